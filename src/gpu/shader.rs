@@ -1,0 +1,195 @@
+//! WGSL sources: one file per kernel under `shaders/`, embedded at compile
+//! time, with `#include "common/..."` lines and a few named `{{PLACEHOLDERS}}`
+//! (workgroup size, transposes) filled in before compilation; and naga
+//! reflection, so bind group layouts and workgroup sizes are read from the
+//! shader instead of being repeated by hand.
+
+use crate::error::{Error, Result};
+
+/// An embedded WGSL kernel: its name (the path under `shaders/` without
+/// `.wgsl`, also the name of its CPU twin) and source.
+#[derive(Debug, Clone, Copy)]
+pub struct ShaderDef {
+    pub name: &'static str,
+    pub source: &'static str,
+}
+
+macro_rules! shaders {
+    ($($path:literal),* $(,)?) => {
+        /// Every kernel shader, for validation and lookup by name.
+        pub const KERNELS: &[ShaderDef] = &[
+            $(ShaderDef { name: $path, source: include_str!(concat!("../../shaders/", $path, ".wgsl")) }),*
+        ];
+    };
+}
+
+shaders!(
+    "linear/matmul",
+    "linear/activation_backward",
+    "conv/conv_bank_forward",
+    "conv/conv_bank_backward_filter",
+    "conv/conv_bank_backward_input",
+    "elementwise/highway_forward",
+    "elementwise/highway_backward",
+    "elementwise/pairwise_forward",
+    "elementwise/pairwise_backward",
+    "elementwise/copy_cols",
+    "elementwise/dropout",
+    "loss/mse_loss",
+    "loss/kl_normal",
+    "loss/reparam_forward",
+    "loss/reparam_backward",
+    "random/rng_fill",
+    "optim/adam",
+    "optim/counter_increment",
+    "reduce/fill",
+    "reduce/sum_rows",
+    "reduce/sum_all",
+);
+
+/// Shared WGSL pieces that kernels `#include`.
+const COMMON: &[ShaderDef] = &[
+    ShaderDef { name: "common/rng.wgsl", source: include_str!("../../shaders/common/rng.wgsl") },
+    ShaderDef { name: "common/index.wgsl", source: include_str!("../../shaders/common/index.wgsl") },
+];
+
+/// Default workgroup size of 1-D kernels (a power of two: the reductions need it).
+pub const WORKGROUP_SIZE: u32 = 256;
+
+/// Looks a kernel up by name.
+pub fn kernel_def(name: &str) -> Result<ShaderDef> {
+    KERNELS
+        .iter()
+        .copied()
+        .find(|def| def.name == name)
+        .ok_or_else(|| Error::Shader { name: name.into(), message: "no such kernel".into() })
+}
+
+/// Resolves includes and fills placeholders. `WG` defaults to [`WORKGROUP_SIZE`];
+/// `defines` adds or overrides others. Any placeholder left unfilled is an error.
+pub fn compose(def: &ShaderDef, defines: &[(&str, String)]) -> Result<String> {
+    let mut text = String::with_capacity(def.source.len() + 2048);
+    for line in def.source.lines() {
+        if let Some(rest) = line.trim().strip_prefix("#include") {
+            let path = rest.trim().trim_matches('"');
+            let common = COMMON.iter().find(|c| c.name == path).ok_or_else(|| Error::Shader {
+                name: def.name.into(),
+                message: format!("unknown include {path:?}"),
+            })?;
+            text.push_str(common.source);
+        } else {
+            text.push_str(line);
+        }
+        text.push('\n');
+    }
+    let mut filled = vec![("WG", WORKGROUP_SIZE.to_string())];
+    for (key, value) in defines {
+        filled.retain(|(k, _)| k != key);
+        filled.push((key, value.clone()));
+    }
+    for (key, value) in &filled {
+        text = text.replace(&format!("{{{{{key}}}}}"), value);
+    }
+    if let Some(pos) = text.find("{{") {
+        let end = text[pos..].find("}}").map_or(text.len(), |e| pos + e + 2);
+        return Err(Error::Shader {
+            name: def.name.into(),
+            message: format!("placeholder {} was not filled", &text[pos..end]),
+        });
+    }
+    Ok(text)
+}
+
+/// What a binding of group 0 is, as the shader declares it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BindingKind {
+    /// `var<uniform>` of this many bytes.
+    Uniform { size: u32 },
+    /// `var<storage, read>` (`read_only`) or `var<storage, read_write>`.
+    Storage { read_only: bool },
+}
+
+/// What naga tells us about a composed kernel.
+#[derive(Debug, Clone)]
+pub struct Reflection {
+    pub workgroup_size: [u32; 3],
+    /// Bindings of group 0, sorted by binding index, which must run 0, 1, 2, ...
+    pub bindings: Vec<BindingKind>,
+    /// Bytes of `var<workgroup>` memory.
+    pub workgroup_memory: u32,
+}
+
+/// Parses and validates composed WGSL with naga (no adapter needed) and
+/// reflects the `main` entry point's workgroup size and bindings.
+pub fn reflect(name: &str, wgsl: &str) -> Result<Reflection> {
+    let module = naga::front::wgsl::parse_str(wgsl).map_err(|e| Error::Shader {
+        name: name.into(),
+        message: e.emit_to_string(wgsl),
+    })?;
+    let mut validator = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty());
+    let info = validator.validate(&module).map_err(|e| Error::Shader {
+        name: name.into(),
+        message: format!("validation failed: {}", e.emit_to_string(wgsl)),
+    })?;
+    let _ = info;
+    let entry = module
+        .entry_points
+        .iter()
+        .find(|ep| ep.name == "main" && ep.stage == naga::ShaderStage::Compute)
+        .ok_or_else(|| Error::Shader { name: name.into(), message: "no @compute fn main".into() })?;
+
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(module.to_ctx()).map_err(|e| Error::Shader { name: name.into(), message: e.to_string() })?;
+
+    let mut bindings: Vec<(u32, BindingKind)> = Vec::new();
+    let mut workgroup_memory = 0u32;
+    for (handle, var) in module.global_variables.iter() {
+        match var.space {
+            naga::AddressSpace::WorkGroup => workgroup_memory += layouter[var.ty].size,
+            naga::AddressSpace::Uniform | naga::AddressSpace::Storage { .. } => {
+                let binding = var.binding.as_ref().ok_or_else(|| Error::Shader {
+                    name: name.into(),
+                    message: format!("global {:?} has no binding", var.name),
+                })?;
+                if binding.group != 0 {
+                    return Err(Error::Shader { name: name.into(), message: "only bind group 0 is used".into() });
+                }
+                let kind = match var.space {
+                    naga::AddressSpace::Uniform => BindingKind::Uniform { size: layouter[var.ty].size },
+                    naga::AddressSpace::Storage { access } => {
+                        BindingKind::Storage { read_only: !access.contains(naga::StorageAccess::STORE) }
+                    }
+                    _ => unreachable!(),
+                };
+                let _ = handle;
+                bindings.push((binding.binding, kind));
+            }
+            _ => {}
+        }
+    }
+    bindings.sort_by_key(|(b, _)| *b);
+    for (i, (b, _)) in bindings.iter().enumerate() {
+        if *b as usize != i {
+            return Err(Error::Shader { name: name.into(), message: format!("bindings must be numbered 0..n, found {b} at position {i}") });
+        }
+    }
+    Ok(Reflection { workgroup_size: entry.workgroup_size, bindings: bindings.into_iter().map(|(_, k)| k).collect(), workgroup_memory })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_placeholder_is_an_error() {
+        let def = ShaderDef { name: "test", source: "const X: u32 = {{NOPE}};" };
+        let err = compose(&def, &[]).unwrap_err().to_string();
+        assert!(err.contains("{{NOPE}}"), "{err}");
+    }
+
+    #[test]
+    fn unknown_include_is_an_error() {
+        let def = ShaderDef { name: "test", source: "#include \"common/nope.wgsl\"" };
+        assert!(compose(&def, &[]).unwrap_err().to_string().contains("unknown include"));
+    }
+}

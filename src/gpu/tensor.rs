@@ -1,0 +1,158 @@
+//! Device buffers: a [`GpuTensor`] is a typed view (offset and length) into a
+//! storage buffer, so a whole parameter set can live in one buffer (one Adam
+//! dispatch updates it) while each layer binds its own slice.
+
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::gpu::GpuContext;
+
+/// Element type of a tensor; every kernel works on 4-byte words.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DType {
+    F32,
+    U32,
+}
+
+/// A view of `len` 4-byte elements at byte `offset` in a storage buffer.
+#[derive(Debug, Clone)]
+pub struct GpuTensor {
+    pub buffer: Arc<wgpu::Buffer>,
+    pub offset: u64,
+    pub len: usize,
+    pub dtype: DType,
+}
+
+impl GpuTensor {
+    /// Size of the view in bytes.
+    pub fn bytes(&self) -> u64 {
+        self.len as u64 * 4
+    }
+
+    pub(crate) fn binding(&self) -> wgpu::BindingResource<'_> {
+        wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+            buffer: &self.buffer,
+            offset: self.offset,
+            size: wgpu::BufferSize::new(self.bytes()),
+        })
+    }
+}
+
+const STORAGE_USAGE: wgpu::BufferUsages =
+    wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
+
+impl GpuContext {
+    /// A zero-filled storage buffer of `len` elements.
+    pub fn tensor(&self, label: &str, len: usize, dtype: DType) -> Result<GpuTensor> {
+        let views = self.tensors(label, &[len], dtype)?;
+        Ok(views.into_iter().next().expect("one view"))
+    }
+
+    /// One buffer holding several views, each aligned to the adapter's minimum
+    /// storage-binding offset so each can be bound on its own.
+    pub fn tensors(&self, label: &str, lens: &[usize], dtype: DType) -> Result<Vec<GpuTensor>> {
+        if let Some(i) = lens.iter().position(|&l| l == 0) {
+            return Err(crate::error::shape_error("tensor", format!("view {i} of {label} has zero elements"), format!("{lens:?}")));
+        }
+        let align = self.limits.min_storage_buffer_offset_alignment as u64;
+        let mut offsets = Vec::with_capacity(lens.len());
+        let mut end = 0u64;
+        for &len in lens {
+            offsets.push(end);
+            end = (end + len as u64 * 4).div_ceil(align) * align;
+        }
+        let biggest = lens.iter().map(|&l| l as u64 * 4).max().unwrap_or(0);
+        if biggest > self.limits.max_storage_buffer_binding_size as u64 {
+            return Err(Error::Limit {
+                kernel: "tensor",
+                what: "a storage binding",
+                needed: biggest,
+                limit: self.limits.max_storage_buffer_binding_size as u64,
+            });
+        }
+        if end > self.limits.max_buffer_size {
+            return Err(Error::Limit { kernel: "tensor", what: "a buffer", needed: end, limit: self.limits.max_buffer_size });
+        }
+        let buffer = self.scoped(&format!("allocating {label} ({end} bytes)"), || {
+            self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(label),
+                size: end.max(4),
+                usage: STORAGE_USAGE,
+                mapped_at_creation: false,
+            })
+        })?;
+        let buffer = Arc::new(buffer);
+        Ok(offsets.into_iter().zip(lens).map(|(offset, &len)| GpuTensor { buffer: buffer.clone(), offset, len, dtype }).collect())
+    }
+
+    /// A new tensor holding `data`.
+    pub fn tensor_from(&self, label: &str, data: &[f32]) -> Result<GpuTensor> {
+        let t = self.tensor(label, data.len(), DType::F32)?;
+        self.write(&t, data)?;
+        Ok(t)
+    }
+
+    /// A new u32 tensor holding `data`.
+    pub fn tensor_from_u32(&self, label: &str, data: &[u32]) -> Result<GpuTensor> {
+        let t = self.tensor(label, data.len(), DType::U32)?;
+        self.write_u32(&t, data)?;
+        Ok(t)
+    }
+
+    fn check_len(t: &GpuTensor, len: usize, what: &str) -> Result<()> {
+        if t.len != len {
+            return Err(crate::error::shape_error("tensor", format!("{what}: host data has {len} elements"), format!("tensor has {}", t.len)));
+        }
+        Ok(())
+    }
+
+    /// Uploads `data` into the view (queued; ordered before the next submit).
+    pub fn write(&self, t: &GpuTensor, data: &[f32]) -> Result<()> {
+        Self::check_len(t, data.len(), "write")?;
+        self.queue.write_buffer(&t.buffer, t.offset, bytemuck::cast_slice(data));
+        Ok(())
+    }
+
+    /// Uploads u32 `data` into the view.
+    pub fn write_u32(&self, t: &GpuTensor, data: &[u32]) -> Result<()> {
+        Self::check_len(t, data.len(), "write")?;
+        self.queue.write_buffer(&t.buffer, t.offset, bytemuck::cast_slice(data));
+        Ok(())
+    }
+
+    /// Copies the view back to the host, waiting for all work before it.
+    pub fn read(&self, t: &GpuTensor) -> Result<Vec<f32>> {
+        Ok(bytemuck::cast_slice(&self.read_bytes(t)?).to_vec())
+    }
+
+    /// Copies a u32 view back to the host.
+    pub fn read_u32(&self, t: &GpuTensor) -> Result<Vec<u32>> {
+        Ok(bytemuck::cast_slice(&self.read_bytes(t)?).to_vec())
+    }
+
+    fn read_bytes(&self, t: &GpuTensor) -> Result<Vec<u8>> {
+        let what = || format!("a tensor of {} elements", t.len);
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: t.bytes(),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut encoder = self.device.create_command_encoder(&Default::default());
+        encoder.copy_buffer_to_buffer(&t.buffer, t.offset, &staging, 0, t.bytes());
+        self.queue.submit([encoder.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait()?;
+        rx.recv()
+            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?
+            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
+        let view = staging.slice(..).get_mapped_range().map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
+        let bytes = view.to_vec();
+        drop(view);
+        staging.unmap();
+        Ok(bytes)
+    }
+}

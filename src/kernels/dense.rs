@@ -1,0 +1,290 @@
+//! Dense layer: `Y[B, out] = act(X[B, in] W[in, out] + b[out])`, row-major,
+//! weights stored input-major (`W[i, o]`, i.e. the transpose of PyTorch's
+//! `Linear.weight`).
+//!
+//! Kernels: `linear/matmul` (forward, and both gradients through its
+//! compile-time transposes) and `linear/activation_backward`. The bias
+//! gradient is `reduce/sum_rows` of `dZ`.
+//!
+//! Backward, with `dZ = dY * act'(Y)`:
+//!   `dX = dZ W^T`, `dW = X^T dZ`, `db = sum_b dZ`.
+
+use crate::error::{Result, shape_error};
+use crate::gpu::{Dispatch, Gpu, GpuTensor};
+use crate::kernels::reduce;
+
+/// Activation fused into the matmul epilogue.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum Activation {
+    Identity = 0,
+    Relu = 1,
+    Tanh = 2,
+    Sigmoid = 3,
+}
+
+impl Activation {
+    pub const ALL: [Activation; 4] = [Activation::Identity, Activation::Relu, Activation::Tanh, Activation::Sigmoid];
+
+    /// The activation itself.
+    pub fn apply(self, x: f32) -> f32 {
+        match self {
+            Activation::Identity => x,
+            Activation::Relu => x.max(0.0),
+            Activation::Tanh => x.tanh(),
+            Activation::Sigmoid => 1.0 / (1.0 + (-x).exp()),
+        }
+    }
+
+    /// Its derivative written in terms of the output `y = act(x)`.
+    pub fn derivative_from_output(self, y: f32) -> f32 {
+        match self {
+            Activation::Identity => 1.0,
+            Activation::Relu => (y > 0.0) as u32 as f32,
+            Activation::Tanh => 1.0 - y * y,
+            Activation::Sigmoid => y * (1.0 - y),
+        }
+    }
+}
+
+/// `C[m, n] = op(A)[m, k] op(B)[k, n]`; a transposed operand is stored as the
+/// transpose (`A` as `[k, m]`, `B` as `[n, k]`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MatmulShape {
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    pub trans_a: bool,
+    pub trans_b: bool,
+}
+
+impl MatmulShape {
+    pub fn new(m: usize, n: usize, k: usize) -> Self {
+        MatmulShape { m, n, k, trans_a: false, trans_b: false }
+    }
+
+    /// Floating-point operations of one product (multiply and add).
+    pub fn flops(&self) -> f64 {
+        2.0 * self.m as f64 * self.n as f64 * self.k as f64
+    }
+
+    fn validate(&self, a: usize, b: usize, bias: Option<usize>, c: usize) -> Result<()> {
+        let shapes = || format!("{self:?}, a {a}, b {b}, bias {bias:?}, c {c}");
+        if self.m == 0 || self.n == 0 || self.k == 0 {
+            return Err(shape_error("linear/matmul", "zero-sized dimension", shapes()));
+        }
+        if a != self.m * self.k || b != self.k * self.n || c != self.m * self.n || bias.is_some_and(|l| l != self.n) {
+            return Err(shape_error("linear/matmul", "buffer lengths do not match m, n, k", shapes()));
+        }
+        Ok(())
+    }
+}
+
+/// Register tile of one invocation (4 x 4) times the workgroup (8 x 8).
+const TILE: u32 = 8;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct MatmulParams {
+    m: u32,
+    n: u32,
+    k: u32,
+    act: u32,
+    has_bias: u32,
+    accumulate: u32,
+    _pad: [u32; 2],
+}
+
+/// GPU matmul with fused bias, activation and optional accumulation into `c`.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul(
+    gpu: &Gpu,
+    a: &GpuTensor,
+    b: &GpuTensor,
+    bias: Option<&GpuTensor>,
+    c: &GpuTensor,
+    shape: MatmulShape,
+    act: Activation,
+    accumulate: bool,
+) -> Result<Dispatch> {
+    shape.validate(a.len, b.len, bias.map(|t| t.len), c.len)?;
+    let defines = [
+        ("TRANS_A", shape.trans_a.to_string()),
+        ("TRANS_B", shape.trans_b.to_string()),
+        ("TILE_X", TILE.to_string()),
+        ("TILE_Y", TILE.to_string()),
+    ];
+    let kernel = gpu.kernel("linear/matmul", &defines)?;
+    let params = MatmulParams {
+        m: shape.m as u32,
+        n: shape.n as u32,
+        k: shape.k as u32,
+        act: act as u32,
+        has_bias: bias.is_some() as u32,
+        accumulate: accumulate as u32,
+        _pad: [0; 2],
+    };
+    // Without a bias, `a` stands in for the unused binding (read-only twice is allowed).
+    let bias = bias.unwrap_or(a);
+    let per_group = 4 * TILE as usize;
+    let groups = [shape.n.div_ceil(per_group) as u32, shape.m.div_ceil(per_group) as u32, 1];
+    gpu.dispatch(&kernel, &params, &[a, b, bias, c], groups)
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ActParams {
+    len: u32,
+    act: u32,
+    _pad: [u32; 2],
+}
+
+/// GPU `dz = dy * act'(y)`.
+pub fn activation_backward(gpu: &Gpu, y: &GpuTensor, dy: &GpuTensor, dz: &GpuTensor, act: Activation) -> Result<Dispatch> {
+    if y.len != dy.len || y.len != dz.len {
+        return Err(shape_error("linear/activation_backward", "y, dy and dz differ in length", format!("{} {} {}", y.len, dy.len, dz.len)));
+    }
+    let kernel = gpu.kernel("linear/activation_backward", &[])?;
+    let params = ActParams { len: y.len as u32, act: act as u32, _pad: [0; 2] };
+    gpu.dispatch(&kernel, &params, &[y, dy, dz], gpu.grid_1d(y.len, kernel.reflection.workgroup_size[0]))
+}
+
+/// Shapes of one dense layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DenseShape {
+    pub batch: usize,
+    pub inputs: usize,
+    pub outputs: usize,
+}
+
+impl DenseShape {
+    fn forward(&self) -> MatmulShape {
+        MatmulShape::new(self.batch, self.outputs, self.inputs)
+    }
+    fn grad_input(&self) -> MatmulShape {
+        MatmulShape { m: self.batch, n: self.inputs, k: self.outputs, trans_a: false, trans_b: true }
+    }
+    fn grad_weight(&self) -> MatmulShape {
+        MatmulShape { m: self.inputs, n: self.outputs, k: self.batch, trans_a: true, trans_b: false }
+    }
+}
+
+/// Buffers of a dense layer's backward pass.
+pub struct DenseGrads<'a> {
+    /// Gradient w.r.t. the pre-activation (scratch, `[batch, outputs]`).
+    pub dz: &'a GpuTensor,
+    pub dw: &'a GpuTensor,
+    pub db: &'a GpuTensor,
+    /// Input gradient, if wanted, and whether to add to what is there.
+    pub dx: Option<(&'a GpuTensor, bool)>,
+}
+
+/// GPU forward pass of a dense layer.
+pub fn dense_forward(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: &GpuTensor, y: &GpuTensor, shape: DenseShape, act: Activation) -> Result<Dispatch> {
+    matmul(gpu, x, w, Some(b), y, shape.forward(), act, false)
+}
+
+/// GPU backward pass of a dense layer: the dispatches, in order.
+#[allow(clippy::too_many_arguments)]
+pub fn dense_backward(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    w: &GpuTensor,
+    y: &GpuTensor,
+    dy: &GpuTensor,
+    grads: DenseGrads<'_>,
+    shape: DenseShape,
+    act: Activation,
+) -> Result<Vec<Dispatch>> {
+    let mut out = Vec::with_capacity(4);
+    // With the identity, dZ is dY itself: skip the elementwise pass.
+    let dz = if act == Activation::Identity {
+        dy
+    } else {
+        out.push(activation_backward(gpu, y, dy, grads.dz, act)?);
+        grads.dz
+    };
+    out.push(matmul(gpu, x, dz, None, grads.dw, shape.grad_weight(), Activation::Identity, false)?);
+    out.push(reduce::sum_rows(gpu, dz, grads.db, shape.batch, shape.outputs, 1.0, false)?);
+    if let Some((dx, accumulate)) = grads.dx {
+        out.push(matmul(gpu, dz, w, None, dx, shape.grad_input(), Activation::Identity, accumulate)?);
+    }
+    Ok(out)
+}
+
+/// CPU twins.
+pub mod cpu {
+    use super::*;
+
+    /// Twin of `linear/matmul`, on the `gemm` crate.
+    #[allow(clippy::too_many_arguments)]
+    pub fn matmul(a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32], shape: MatmulShape, act: Activation, accumulate: bool) -> Result<()> {
+        shape.validate(a.len(), b.len(), bias.map(<[f32]>::len), c.len())?;
+        let MatmulShape { m, n, k, trans_a, trans_b } = shape;
+        let (lhs_rs, lhs_cs) = if trans_a { (1, m as isize) } else { (k as isize, 1) };
+        let (rhs_rs, rhs_cs) = if trans_b { (1, k as isize) } else { (n as isize, 1) };
+        let parallelism = if shape.flops() > 4e6 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+        let product = |dst: &mut [f32], read_dst: bool| {
+            // SAFETY: the pointers cover m*k, k*n and m*n elements with the
+            // strides above (checked by validate); dst does not alias a or b.
+            unsafe {
+                gemm::gemm(
+                    m, n, k,
+                    dst.as_mut_ptr(), 1, n as isize, read_dst,
+                    a.as_ptr(), lhs_cs, lhs_rs,
+                    b.as_ptr(), rhs_cs, rhs_rs,
+                    1.0, 1.0, false, false, false, parallelism,
+                );
+            }
+        };
+        if act == Activation::Identity && bias.is_none() {
+            product(c, accumulate);
+            return Ok(());
+        }
+        // With an epilogue to apply, the product goes to a scratch buffer first.
+        let mut scratch = vec![0.0f32; m * n];
+        product(&mut scratch, false);
+        for (row, out_row) in scratch.chunks_exact(n).zip(c.chunks_exact_mut(n)) {
+            for (j, (&v, out)) in row.iter().zip(out_row.iter_mut()).enumerate() {
+                let value = act.apply(v + bias.map_or(0.0, |b| b[j]));
+                *out = if accumulate { *out + value } else { value };
+            }
+        }
+        Ok(())
+    }
+
+    /// Twin of `linear/activation_backward`.
+    pub fn activation_backward(y: &[f32], dy: &[f32], dz: &mut [f32], act: Activation) {
+        for ((z, &o), &g) in dz.iter_mut().zip(y).zip(dy) {
+            *z = g * act.derivative_from_output(o);
+        }
+    }
+
+    /// Dense forward.
+    pub fn dense_forward(x: &[f32], w: &[f32], b: &[f32], y: &mut [f32], shape: DenseShape, act: Activation) -> Result<()> {
+        matmul(x, w, Some(b), y, shape.forward(), act, false)
+    }
+
+    /// Dense backward; `dx` is written (or added to) when given.
+    #[allow(clippy::too_many_arguments)]
+    pub fn dense_backward(
+        x: &[f32],
+        w: &[f32],
+        y: &[f32],
+        dy: &[f32],
+        dw: &mut [f32],
+        db: &mut [f32],
+        dx: Option<(&mut [f32], bool)>,
+        shape: DenseShape,
+        act: Activation,
+    ) -> Result<()> {
+        let mut dz = vec![0.0; dy.len()];
+        activation_backward(y, dy, &mut dz, act);
+        matmul(x, &dz, None, dw, shape.grad_weight(), Activation::Identity, false)?;
+        crate::kernels::reduce::cpu::sum_rows(&dz, db, shape.batch, shape.outputs, 1.0, false);
+        if let Some((dx, accumulate)) = dx {
+            matmul(&dz, w, None, dx, shape.grad_input(), Activation::Identity, accumulate)?;
+        }
+        Ok(())
+    }
+}

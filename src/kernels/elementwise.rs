@@ -1,0 +1,207 @@
+//! Elementwise kernels of VDFP's layers:
+//! - highway gate `y = s relu(h) + (1 - s) x`, `s = sigmoid(h)` (`h` from a dense layer);
+//! - pairwise-product conditioning `out = sigmoid(a) relu(b)` (`a`, `b` from dense layers);
+//! - column copies (concatenation and its backward, splitting);
+//! - inverted dropout with the counter-based RNG (its own backward).
+
+use crate::error::{Result, shape_error};
+use crate::gpu::{Dispatch, Gpu, GpuTensor};
+use crate::kernels::rng::{self, RngKey};
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct LenParams {
+    len: u32,
+    _pad: [u32; 3],
+}
+
+/// A dispatch of an elementwise kernel whose buffers all have the same length.
+fn same_len(gpu: &Gpu, name: &'static str, buffers: &[&GpuTensor]) -> Result<Dispatch> {
+    let len = buffers[0].len;
+    if buffers.iter().any(|t| t.len != len) {
+        let lens: Vec<_> = buffers.iter().map(|t| t.len).collect();
+        return Err(shape_error(name, "all buffers must have the same length", format!("{lens:?}")));
+    }
+    let kernel = gpu.kernel(name, &[])?;
+    gpu.dispatch(&kernel, &LenParams { len: len as u32, _pad: [0; 3] }, buffers, gpu.grid_1d(len, kernel.reflection.workgroup_size[0]))
+}
+
+/// GPU highway forward.
+pub fn highway_forward(gpu: &Gpu, h: &GpuTensor, x: &GpuTensor, y: &GpuTensor) -> Result<Dispatch> {
+    same_len(gpu, "elementwise/highway_forward", &[h, x, y])
+}
+
+/// GPU highway backward: `dh`, and the direct part of `dx` (overwritten).
+pub fn highway_backward(gpu: &Gpu, h: &GpuTensor, x: &GpuTensor, dy: &GpuTensor, dh: &GpuTensor, dx: &GpuTensor) -> Result<Dispatch> {
+    same_len(gpu, "elementwise/highway_backward", &[h, x, dy, dh, dx])
+}
+
+/// GPU pairwise product forward.
+pub fn pairwise_forward(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, out: &GpuTensor) -> Result<Dispatch> {
+    same_len(gpu, "elementwise/pairwise_forward", &[a, b, out])
+}
+
+/// GPU pairwise product backward.
+pub fn pairwise_backward(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, dout: &GpuTensor, da: &GpuTensor, db: &GpuTensor) -> Result<Dispatch> {
+    same_len(gpu, "elementwise/pairwise_backward", &[a, b, dout, da, db])
+}
+
+/// A block of columns of a row-major matrix: `rows` rows of `stride` values,
+/// columns `offset .. offset + cols`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Cols {
+    pub stride: usize,
+    pub offset: usize,
+}
+
+/// Shape of a column copy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CopyCols {
+    pub rows: usize,
+    pub cols: usize,
+    pub src: Cols,
+    pub dst: Cols,
+    pub accumulate: bool,
+}
+
+impl CopyCols {
+    fn validate(&self, src_len: usize, dst_len: usize) -> Result<()> {
+        let ok = self.rows > 0
+            && self.cols > 0
+            && self.src.offset + self.cols <= self.src.stride
+            && self.dst.offset + self.cols <= self.dst.stride
+            && src_len == self.rows * self.src.stride
+            && dst_len == self.rows * self.dst.stride;
+        if !ok {
+            return Err(shape_error("elementwise/copy_cols", "column block does not fit the matrices", format!("{self:?}, src {src_len}, dst {dst_len}")));
+        }
+        Ok(())
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct CopyParams {
+    rows: u32,
+    cols: u32,
+    src_stride: u32,
+    src_offset: u32,
+    dst_stride: u32,
+    dst_offset: u32,
+    accumulate: u32,
+    _pad: u32,
+}
+
+/// GPU column copy.
+pub fn copy_cols(gpu: &Gpu, src: &GpuTensor, dst: &GpuTensor, shape: CopyCols) -> Result<Dispatch> {
+    shape.validate(src.len, dst.len)?;
+    let kernel = gpu.kernel("elementwise/copy_cols", &[])?;
+    let params = CopyParams {
+        rows: shape.rows as u32,
+        cols: shape.cols as u32,
+        src_stride: shape.src.stride as u32,
+        src_offset: shape.src.offset as u32,
+        dst_stride: shape.dst.stride as u32,
+        dst_offset: shape.dst.offset as u32,
+        accumulate: shape.accumulate as u32,
+        _pad: 0,
+    };
+    gpu.dispatch(&kernel, &params, &[src, dst], gpu.grid_1d(shape.rows * shape.cols, kernel.reflection.workgroup_size[0]))
+}
+
+/// Dispatches that concatenate `parts` (each `[rows, width_i]`) into `dst[rows, sum width_i]`.
+pub fn concat(gpu: &Gpu, parts: &[&GpuTensor], dst: &GpuTensor, rows: usize) -> Result<Vec<Dispatch>> {
+    let widths: Vec<usize> = parts.iter().map(|p| if rows == 0 { 0 } else { p.len / rows }).collect();
+    let total: usize = widths.iter().sum();
+    let mut offset = 0;
+    let mut out = Vec::with_capacity(parts.len());
+    for (part, &w) in parts.iter().zip(&widths) {
+        let shape = CopyCols { rows, cols: w, src: Cols { stride: w, offset: 0 }, dst: Cols { stride: total, offset }, accumulate: false };
+        out.push(copy_cols(gpu, part, dst, shape)?);
+        offset += w;
+    }
+    Ok(out)
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct DropoutParams {
+    len: u32,
+    rate: f32,
+    seed: u32,
+    stream: u32,
+    counter_slot: u32,
+    _pad: [u32; 3],
+}
+
+/// GPU dropout (forward on activations, backward on their gradients: same key, same mask).
+pub fn dropout(gpu: &Gpu, counters: &GpuTensor, x: &GpuTensor, out: &GpuTensor, rate: f32, key: RngKey) -> Result<Dispatch> {
+    if x.len != out.len {
+        return Err(shape_error("elementwise/dropout", "x and out differ in length", format!("{} {}", x.len, out.len)));
+    }
+    if !(0.0..1.0).contains(&rate) {
+        return Err(shape_error("elementwise/dropout", format!("rate {rate} is outside [0, 1)"), format!("len {}", x.len)));
+    }
+    crate::kernels::check_counter_slot("elementwise/dropout", counters, key.counter_slot)?;
+    let kernel = gpu.kernel("elementwise/dropout", &[])?;
+    let params = DropoutParams { len: x.len as u32, rate, seed: key.seed, stream: key.stream, counter_slot: key.counter_slot, _pad: [0; 3] };
+    gpu.dispatch(&kernel, &params, &[counters, x, out], gpu.grid_1d(x.len, kernel.reflection.workgroup_size[0]))
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// CPU twins.
+pub mod cpu {
+    use super::*;
+
+    pub fn highway_forward(h: &[f32], x: &[f32], y: &mut [f32]) {
+        for ((o, &hv), &xv) in y.iter_mut().zip(h).zip(x) {
+            let s = sigmoid(hv);
+            *o = s * hv.max(0.0) + (1.0 - s) * xv;
+        }
+    }
+
+    pub fn highway_backward(h: &[f32], x: &[f32], dy: &[f32], dh: &mut [f32], dx: &mut [f32]) {
+        for i in 0..h.len() {
+            let s = sigmoid(h[i]);
+            let relu_d = if h[i] > 0.0 { s } else { 0.0 };
+            dh[i] = dy[i] * (s * (1.0 - s) * (h[i].max(0.0) - x[i]) + relu_d);
+            dx[i] = dy[i] * (1.0 - s);
+        }
+    }
+
+    pub fn pairwise_forward(a: &[f32], b: &[f32], out: &mut [f32]) {
+        for ((o, &av), &bv) in out.iter_mut().zip(a).zip(b) {
+            *o = bv.max(0.0) * sigmoid(av);
+        }
+    }
+
+    pub fn pairwise_backward(a: &[f32], b: &[f32], dout: &[f32], da: &mut [f32], db: &mut [f32]) {
+        for i in 0..a.len() {
+            let s = sigmoid(a[i]);
+            da[i] = dout[i] * b[i].max(0.0) * s * (1.0 - s);
+            db[i] = if b[i] > 0.0 { dout[i] * s } else { 0.0 };
+        }
+    }
+
+    pub fn copy_cols(src: &[f32], dst: &mut [f32], shape: CopyCols) -> Result<()> {
+        shape.validate(src.len(), dst.len())?;
+        for r in 0..shape.rows {
+            for c in 0..shape.cols {
+                let d = r * shape.dst.stride + shape.dst.offset + c;
+                let v = src[r * shape.src.stride + shape.src.offset + c];
+                dst[d] = if shape.accumulate { dst[d] + v } else { v };
+            }
+        }
+        Ok(())
+    }
+
+    pub fn dropout(x: &[f32], out: &mut [f32], rate: f32, key: RngKey, counter: u32) {
+        for (i, (o, &xv)) in out.iter_mut().zip(x).enumerate() {
+            let u = rng::uniform(key.seed, key.stream, counter, i as u32);
+            *o = if u >= rate { xv / (1.0 - rate) } else { 0.0 };
+        }
+    }
+}

@@ -1,0 +1,23 @@
+//! The kernel library: one module per kernel family, each with its shapes,
+//! its GPU dispatch constructors (WGSL under `shaders/` of the same name) and
+//! its CPU twin in a `cpu` submodule. The twins are the reference in tests
+//! and, being written on a GEMM crate where it matters, the native CPU executor.
+
+pub mod conv;
+pub mod dense;
+pub mod elementwise;
+pub mod loss;
+pub mod optim;
+pub mod reduce;
+pub mod rng;
+
+use crate::error::{Result, shape_error};
+use crate::gpu::GpuTensor;
+
+/// Kernels that read a step counter check its slot exists.
+pub(crate) fn check_counter_slot(kernel: &'static str, counters: &GpuTensor, slot: u32) -> Result<()> {
+    if slot as usize >= counters.len {
+        return Err(shape_error(kernel, format!("counter slot {slot} is out of range"), format!("{} counters", counters.len)));
+    }
+    Ok(())
+}

@@ -1,0 +1,87 @@
+//! Adam over a whole parameter set in one dispatch, and the GPU-resident step
+//! counters it (and the RNG kernels) read, so a recorded training step needs
+//! no host write between replays.
+
+use crate::error::{Result, shape_error};
+use crate::gpu::{Dispatch, Gpu, GpuTensor};
+
+/// Adam's hyperparameters (PyTorch defaults apart from the learning rate).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamConfig {
+    pub lr: f32,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+}
+
+impl AdamConfig {
+    pub fn with_lr(lr: f32) -> Self {
+        AdamConfig { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let ok = self.lr.is_finite() && self.lr > 0.0 && (0.0..1.0).contains(&self.beta1) && (0.0..1.0).contains(&self.beta2) && self.eps > 0.0;
+        if !ok {
+            return Err(shape_error("optim/adam", "need lr > 0, betas in [0, 1), eps > 0", format!("{self:?}")));
+        }
+        Ok(())
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct AdamParams {
+    len: u32,
+    counter_slot: u32,
+    lr: f32,
+    beta1: f32,
+    beta2: f32,
+    eps: f32,
+    _pad: [u32; 2],
+}
+
+/// GPU Adam step with `t = counters[counter_slot]` (increment it first).
+#[allow(clippy::too_many_arguments)]
+pub fn adam(gpu: &Gpu, counters: &GpuTensor, counter_slot: u32, grad: &GpuTensor, param: &GpuTensor, m: &GpuTensor, v: &GpuTensor, cfg: AdamConfig) -> Result<Dispatch> {
+    cfg.validate()?;
+    let n = param.len;
+    if grad.len != n || m.len != n || v.len != n {
+        return Err(shape_error("optim/adam", "param, grad, m and v must match", format!("{n} {} {} {}", grad.len, m.len, v.len)));
+    }
+    crate::kernels::check_counter_slot("optim/adam", counters, counter_slot)?;
+    let kernel = gpu.kernel("optim/adam", &[])?;
+    let params = AdamParams { len: n as u32, counter_slot, lr: cfg.lr, beta1: cfg.beta1, beta2: cfg.beta2, eps: cfg.eps, _pad: [0; 2] };
+    gpu.dispatch(&kernel, &params, &[counters, grad, param, m, v], gpu.grid_1d(n, kernel.reflection.workgroup_size[0]))
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct CounterParams {
+    slot: u32,
+    _pad: [u32; 3],
+}
+
+/// GPU `counters[slot] += 1`.
+pub fn counter_increment(gpu: &Gpu, counters: &GpuTensor, slot: u32) -> Result<Dispatch> {
+    crate::kernels::check_counter_slot("optim/counter_increment", counters, slot)?;
+    let kernel = gpu.kernel("optim/counter_increment", &[])?;
+    gpu.dispatch(&kernel, &CounterParams { slot, _pad: [0; 3] }, &[counters], [1, 1, 1])
+}
+
+/// CPU twins.
+pub mod cpu {
+    use super::*;
+
+    /// One Adam step at time `t` (1-based).
+    pub fn adam(t: u32, grad: &[f32], param: &mut [f32], m: &mut [f32], v: &mut [f32], cfg: AdamConfig) {
+        let t = t.max(1) as f32;
+        let bc1 = 1.0 - cfg.beta1.powf(t);
+        let bc2 = 1.0 - cfg.beta2.powf(t);
+        for i in 0..param.len() {
+            let g = grad[i];
+            m[i] = cfg.beta1 * m[i] + (1.0 - cfg.beta1) * g;
+            v[i] = cfg.beta2 * v[i] + (1.0 - cfg.beta2) * g * g;
+            param[i] -= cfg.lr * (m[i] / bc1) / ((v[i] / bc2).sqrt() + cfg.eps);
+        }
+    }
+}

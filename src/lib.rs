@@ -1,0 +1,21 @@
+//! vdfp-gpu: VDFP (Value Decomposition with Future Prediction) and its
+//! baselines on hand-written WGSL compute kernels through wgpu, with MuJoCo
+//! physics on the host.
+//!
+//! - [`gpu`]: adapter choice, device buffers, shader composition and
+//!   reflection, pipeline cache, recorded programs.
+//! - [`kernels`]: every kernel, its GPU dispatch and its CPU twin.
+//! - [`bench`]: kernel microbenchmarks shared by `vdfp-gpu bench` and criterion.
+
+pub mod bench;
+pub mod error;
+pub mod gpu;
+pub mod kernels;
+
+pub use error::{Error, Result};
+
+/// The linked MuJoCo library's version (e.g. 3017000 for 3.17.0).
+pub fn mujoco_version() -> i32 {
+    // SAFETY: mj_version takes no arguments and reads a constant.
+    unsafe { mujoco_rs::mujoco_c::mj_version() }
+}

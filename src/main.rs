@@ -1,0 +1,1 @@
+fn main() { println!("{}", vdfp_gpu::mujoco_version()); }
