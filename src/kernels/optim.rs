@@ -37,7 +37,24 @@ struct AdamParams {
     beta1: f32,
     beta2: f32,
     eps: f32,
-    _pad: [u32; 2],
+    log_beta1: f32,
+    log_beta2: f32,
+}
+
+/// `1 - beta^t` from `ln(beta)` (computed in f64), by the series of
+/// `-expm1(t ln beta)` where `1 - exp` would cancel; the same formula as
+/// `optim/adam.wgsl`.
+pub fn one_minus_pow(log_beta: f32, t: f32) -> f32 {
+    let x = t * log_beta;
+    if x > -0.5 {
+        -x * (1.0 + x / 2.0 * (1.0 + x / 3.0 * (1.0 + x / 4.0 * (1.0 + x / 5.0 * (1.0 + x / 6.0 * (1.0 + x / 7.0 * (1.0 + x / 8.0)))))))
+    } else {
+        1.0 - x.exp()
+    }
+}
+
+fn ln(beta: f32) -> f32 {
+    (beta as f64).ln() as f32
 }
 
 /// GPU Adam step with `t = counters[counter_slot]` (increment it first).
@@ -50,7 +67,7 @@ pub fn adam(gpu: &Gpu, counters: &GpuTensor, counter_slot: u32, grad: &GpuTensor
     }
     crate::kernels::check_counter_slot("optim/adam", counters, counter_slot)?;
     let kernel = gpu.kernel("optim/adam", &[])?;
-    let params = AdamParams { len: n as u32, counter_slot, lr: cfg.lr, beta1: cfg.beta1, beta2: cfg.beta2, eps: cfg.eps, _pad: [0; 2] };
+    let params = AdamParams { len: n as u32, counter_slot, lr: cfg.lr, beta1: cfg.beta1, beta2: cfg.beta2, eps: cfg.eps, log_beta1: ln(cfg.beta1), log_beta2: ln(cfg.beta2) };
     gpu.dispatch(&kernel, &params, &[counters, grad, param, m, v], gpu.grid_1d(n, kernel.reflection.workgroup_size[0]))
 }
 
@@ -75,8 +92,8 @@ pub mod cpu {
     /// One Adam step at time `t` (1-based).
     pub fn adam(t: u32, grad: &[f32], param: &mut [f32], m: &mut [f32], v: &mut [f32], cfg: AdamConfig) {
         let t = t.max(1) as f32;
-        let bc1 = 1.0 - cfg.beta1.powf(t);
-        let bc2 = 1.0 - cfg.beta2.powf(t);
+        let bc1 = one_minus_pow(ln(cfg.beta1), t);
+        let bc2 = one_minus_pow(ln(cfg.beta2), t);
         for i in 0..param.len() {
             let g = grad[i];
             m[i] = cfg.beta1 * m[i] + (1.0 - cfg.beta1) * g;

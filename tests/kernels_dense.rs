@@ -1,0 +1,169 @@
+//! linear/matmul and linear/activation_backward on the GPU against their CPU
+//! twins (which use the gemm crate), and the dense backward against finite
+//! differences.
+//!
+//! Tolerance: both sides sum k products in f32 in different orders, so the
+//! difference is bounded by about k * 2^-24 * sum|a_ik b_kj|; with inputs in
+//! [-1, 1] we allow atol = 2e-6 * k (an order above the typical sqrt(k) error,
+//! well below any indexing mistake, which is O(1)) plus rtol 1e-5 for the
+//! tanh/sigmoid epilogues whose GPU and libm versions differ by a few ulp.
+
+mod common;
+use common::*;
+use vdfp_gpu::kernels::dense::{self, Activation, DenseGrads, DenseShape, MatmulShape};
+
+const SHAPES: &[(usize, usize, usize)] = &[
+    (1, 1, 1),
+    (1, 7, 3),
+    (5, 1, 9),
+    (33, 65, 17),    // not divisible by the 32 x 32 workgroup tile
+    (64, 400, 18),   // VAE condition (17 obs + 1 time) -> 400
+    (64, 200, 400),
+    (64, 100, 200),
+    (64, 50, 200),   // mu / log-sigma heads
+    (64, 1, 100),    // return model U
+    (4096, 100, 75), // representation output layer over B*64 rows (aggregation view)
+];
+
+fn run_matmul(shape: MatmulShape, act: Activation, with_bias: bool, accumulate: bool, seed_name: &str) {
+    let mut r = rng(seed_name);
+    let a = random_vec(&mut r, shape.m * shape.k, 1.0);
+    let b = random_vec(&mut r, shape.k * shape.n, 1.0);
+    let bias = random_vec(&mut r, shape.n, 1.0);
+    let c0 = random_vec(&mut r, shape.m * shape.n, 1.0);
+    let g = gpu();
+    let (ta, tb, tbias) = (upload(&a), upload(&b), upload(&bias));
+    let tc = if accumulate { upload(&c0) } else { poisoned(shape.m * shape.n) };
+    let d = dense::matmul(g, &ta, &tb, with_bias.then_some(&tbias), &tc, shape, act, accumulate).unwrap();
+    g.run_one(d).unwrap();
+    let mut want = if accumulate { c0 } else { vec![0.0; shape.m * shape.n] };
+    dense::cpu::matmul(&a, &b, with_bias.then_some(&bias[..]), &mut want, shape, act, accumulate).unwrap();
+    let got = download(&tc);
+    assert_close(&format!("matmul {shape:?} {act:?} bias={with_bias} acc={accumulate}"), &got, &want, 2e-6 * shape.k as f32 + 1e-6, 1e-5);
+}
+
+#[test]
+fn matmul_matches_twin_on_odd_and_paper_shapes_every_transpose() {
+    for &(m, n, k) in SHAPES {
+        for (trans_a, trans_b) in [(false, false), (true, false), (false, true), (true, true)] {
+            run_matmul(MatmulShape { m, n, k, trans_a, trans_b }, Activation::Identity, false, false, "matmul");
+        }
+    }
+}
+
+#[test]
+fn matmul_fused_bias_and_every_activation() {
+    for &(m, n, k) in &SHAPES[..9] {
+        for act in Activation::ALL {
+            run_matmul(MatmulShape::new(m, n, k), act, true, false, "matmul_act");
+        }
+    }
+}
+
+#[test]
+fn matmul_accumulates_into_output() {
+    for &(m, n, k) in &[(1, 1, 1), (33, 65, 17), (64, 24, 100)] {
+        run_matmul(MatmulShape { m, n, k, trans_a: false, trans_b: true }, Activation::Identity, false, true, "matmul_acc");
+    }
+}
+
+#[test]
+fn matmul_large_shape() {
+    run_matmul(MatmulShape::new(256, 384, 512), Activation::Relu, true, false, "matmul_large");
+}
+
+#[test]
+fn activation_backward_matches_twin() {
+    let mut r = rng("activation_backward");
+    for len in [1, 255, 257, 64 * 400] {
+        for act in Activation::ALL {
+            let pre = random_vec(&mut r, len, 3.0);
+            let y: Vec<f32> = pre.iter().map(|&p| act.apply(p)).collect();
+            let dy = random_vec(&mut r, len, 1.0);
+            let out = poisoned(len);
+            gpu().run_one(dense::activation_backward(gpu(), &upload(&y), &upload(&dy), &out, act).unwrap()).unwrap();
+            let mut want = vec![0.0; len];
+            dense::cpu::activation_backward(&y, &dy, &mut want, act);
+            assert_close(&format!("activation_backward {act:?} {len}"), &download(&out), &want, 0.0, 0.0);
+        }
+    }
+}
+
+#[test]
+fn dense_backward_gpu_matches_twin() {
+    let mut r = rng("dense_backward");
+    for &(batch, inputs, outputs) in &[(1, 1, 1), (3, 5, 7), (64, 200, 100), (64, 24, 400)] {
+        for act in Activation::ALL {
+            let shape = DenseShape { batch, inputs, outputs };
+            let x = random_vec(&mut r, batch * inputs, 1.0);
+            let w = random_vec(&mut r, inputs * outputs, 0.5);
+            let b = random_vec(&mut r, outputs, 0.5);
+            let dy = random_vec(&mut r, batch * outputs, 1.0);
+            let mut y = vec![0.0; batch * outputs];
+            dense::cpu::dense_forward(&x, &w, &b, &mut y, shape, act).unwrap();
+            let (mut dw, mut db, mut dx) = (vec![0.0; w.len()], vec![0.0; b.len()], vec![0.0; x.len()]);
+            dense::cpu::dense_backward(&x, &w, &y, &dy, &mut dw, &mut db, Some((&mut dx, false)), shape, act).unwrap();
+
+            let g = gpu();
+            let (tx, tw, ty, tdy) = (upload(&x), upload(&w), upload(&y), upload(&dy));
+            let (tdz, tdw, tdb, tdx) = (poisoned(dy.len()), poisoned(w.len()), poisoned(b.len()), poisoned(x.len()));
+            let grads = DenseGrads { dz: &tdz, dw: &tdw, db: &tdb, dx: Some((&tdx, false)) };
+            let mut p = vdfp_gpu::gpu::Program::new();
+            p.extend(dense::dense_backward(g, &tx, &tw, &ty, &tdy, grads, shape, act).unwrap());
+            g.run(&p).unwrap();
+            let tol = |k: usize| 2e-6 * k as f32 + 1e-6;
+            assert_close(&format!("dW {shape:?} {act:?}"), &download(&tdw), &dw, tol(batch), 1e-5);
+            assert_close(&format!("db {shape:?} {act:?}"), &download(&tdb), &db, tol(batch), 1e-5);
+            assert_close(&format!("dX {shape:?} {act:?}"), &download(&tdx), &dx, tol(outputs), 1e-5);
+        }
+    }
+}
+
+#[test]
+fn dense_backward_twin_matches_finite_differences() {
+    let mut r = rng("dense_fd");
+    let shape = DenseShape { batch: 3, inputs: 4, outputs: 5 };
+    for act in Activation::ALL {
+        let x = random_vec(&mut r, 12, 1.0);
+        let w = random_vec(&mut r, 20, 1.0);
+        let b = random_vec(&mut r, 5, 1.0);
+        let dy = random_vec(&mut r, 15, 1.0);
+        let forward = |x: &[f32], w: &[f32], b: &[f32]| {
+            let mut y = vec![0.0; 15];
+            dense::cpu::dense_forward(x, w, b, &mut y, shape, act).unwrap();
+            dot(&y, &dy)
+        };
+        let pre = |x: &[f32], w: &[f32], b: &[f32]| {
+            let mut z = vec![0.0; 15];
+            dense::cpu::dense_forward(x, w, b, &mut z, shape, Activation::Identity).unwrap();
+            z
+        };
+        // A step that moves a ReLU pre-activation across zero is a kink, not a gradient.
+        let z0 = pre(&x, &w, &b);
+        let crosses = |z: Vec<f32>| act == Activation::Relu && z.iter().zip(&z0).any(|(a, b)| (a > &0.0) != (b > &0.0));
+        let mut y = vec![0.0; 15];
+        dense::cpu::dense_forward(&x, &w, &b, &mut y, shape, act).unwrap();
+        let (mut dw, mut db, mut dx) = (vec![0.0; 20], vec![0.0; 5], vec![0.0; 12]);
+        dense::cpu::dense_backward(&x, &w, &y, &dy, &mut dw, &mut db, Some((&mut dx, false)), shape, act).unwrap();
+        let h = 1e-2;
+        let n = check_gradient("dense dX", &x, &dx, h, 2e-3, |xp| forward(xp, &w, &b), |_, p, m| crosses(pre(p, &w, &b)) || crosses(pre(m, &w, &b)));
+        let n2 = check_gradient("dense dW", &w, &dw, h, 2e-3, |wp| forward(&x, wp, &b), |_, p, m| crosses(pre(&x, p, &b)) || crosses(pre(&x, m, &b)));
+        let n3 = check_gradient("dense db", &b, &db, h, 2e-3, |bp| forward(&x, &w, bp), |_, p, m| crosses(pre(&x, &w, p)) || crosses(pre(&x, &w, m)));
+        assert!(n + n2 + n3 >= 30, "{act:?}: too few coordinates checked ({})", n + n2 + n3);
+    }
+}
+
+#[test]
+fn shape_errors_name_the_kernel_and_shapes() {
+    let g = gpu();
+    let a = upload(&[1.0; 6]);
+    let b = upload(&[1.0; 6]);
+    let c = poisoned(4);
+    let err = dense::matmul(g, &a, &b, None, &c, MatmulShape::new(2, 2, 4), Activation::Identity, false).err().unwrap().to_string();
+    assert!(err.contains("linear/matmul") && err.contains("m: 2"), "{err}");
+    let err = dense::matmul(g, &a, &b, None, &c, MatmulShape::new(0, 2, 3), Activation::Identity, false).err().unwrap().to_string();
+    assert!(err.contains("zero-sized"), "{err}");
+    let mut out = vec![0.0; 4];
+    assert!(dense::cpu::matmul(&[1.0; 6], &[1.0; 6], None, &mut out, MatmulShape::new(2, 2, 4), Activation::Identity, false).is_err());
+    assert!(g.ctx.tensor("empty", 0, vdfp_gpu::gpu::DType::F32).is_err());
+}
