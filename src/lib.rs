@@ -8,6 +8,7 @@
 //! - [`bench`]: kernel microbenchmarks shared by `vdfp-gpu bench` and criterion.
 
 pub mod bench;
+pub mod cli;
 pub mod error;
 pub mod gpu;
 pub mod kernels;

@@ -1,1 +1,13 @@
-fn main() { println!("{}", vdfp_gpu::mujoco_version()); }
+//! `vdfp-gpu`: parse the command line, call the library, print errors.
+use clap::Parser;
+
+fn main() -> std::process::ExitCode {
+    let cli = vdfp_gpu::cli::Cli::parse();
+    match vdfp_gpu::cli::run(cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -63,7 +63,9 @@ fn matmul_fused_bias_and_every_activation() {
 #[test]
 fn matmul_accumulates_into_output() {
     for &(m, n, k) in &[(1, 1, 1), (33, 65, 17), (64, 24, 100)] {
-        run_matmul(MatmulShape { m, n, k, trans_a: false, trans_b: true }, Activation::Identity, false, true, "matmul_acc");
+        for (trans_a, trans_b) in [(false, false), (true, false), (false, true)] {
+            run_matmul(MatmulShape { m, n, k, trans_a, trans_b }, Activation::Identity, false, true, "matmul_acc");
+        }
     }
 }
 

@@ -26,7 +26,7 @@ pub enum DeviceChoice {
 
 impl fmt::Display for DeviceChoice {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
+        f.pad(match self {
             DeviceChoice::Auto => "auto",
             DeviceChoice::Gpu => "gpu",
             DeviceChoice::CpuAdapter => "cpu-adapter",

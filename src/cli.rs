@@ -1,0 +1,137 @@
+//! Command line: parsed and validated here (clap derive), then handed to the
+//! library. Every command that computes takes `--device`.
+
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+
+use crate::bench;
+use crate::gpu::{self, DeviceChoice, Gpu, GpuContext, Resolved};
+
+#[derive(Debug, Parser)]
+#[command(name = "vdfp-gpu", version, about = "VDFP and its baselines on hand-written WGSL kernels, MuJoCo on the host")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// List the adapters wgpu sees and say which one `--device auto` picks.
+    Info,
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+    /// Train an agent (VDFP on HalfCheetah-v5 by default).
+    Train {
+        #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+        device: DeviceChoice,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Kernel microbenchmarks on a wgpu device and on the CPU twins, side by side.
+    Kernels {
+        /// Executors to time: `all` (every adapter found, plus the CPU twins) or one device.
+        #[arg(long, default_value = "all")]
+        device: String,
+        /// Only the paper's shapes (skip the large ones).
+        #[arg(long)]
+        quick: bool,
+        /// Time budget per case and executor, in milliseconds.
+        #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(1..=60_000))]
+        budget_ms: u64,
+    },
+}
+
+/// Runs a parsed command line.
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Info => info(),
+        Command::Bench { what: BenchCommand::Kernels { device, quick, budget_ms } } => bench_kernels(&device, quick, Duration::from_millis(budget_ms)),
+        Command::Train { device } => {
+            let _ = device;
+            bail!("`vdfp-gpu train` is not built yet: the compute core and kernels are in place; VDFP training lands with the MuJoCo tasks (see README, Status)")
+        }
+    }
+}
+
+fn info() -> Result<()> {
+    let adapters = gpu::list_adapters();
+    println!("vdfp-gpu {}  (MuJoCo {})", env!("CARGO_PKG_VERSION"), mujoco_version_string());
+    if adapters.is_empty() {
+        println!("wgpu sees no adapters (install a Vulkan driver: scripts/setup.sh installs Mesa's lavapipe).");
+    }
+    for (i, a) in adapters.iter().enumerate() {
+        println!("adapter {i}: {}", a.name);
+        println!("  backend {:?}, type {:?}, driver {} {}", a.backend, a.device_type, a.driver, a.driver_info);
+        println!(
+            "  limits: max buffer {} MiB, max storage binding {} MiB, {} workgroups/dim, {} invocations/workgroup, {} B workgroup memory",
+            a.max_buffer_size >> 20,
+            a.max_storage_buffer_binding_size >> 20,
+            a.max_compute_workgroups_per_dimension,
+            a.max_compute_invocations_per_workgroup,
+            a.max_compute_workgroup_storage_size
+        );
+    }
+    for choice in [DeviceChoice::Auto, DeviceChoice::Gpu, DeviceChoice::CpuAdapter, DeviceChoice::Cpu] {
+        let what = match gpu::resolve(choice, &adapters) {
+            Ok(Resolved::Adapter(i, a)) => format!("adapter {i}: {}", a.label()),
+            Ok(Resolved::NativeCpu) => format!("native CPU twins ({} threads)", rayon::current_num_threads()),
+            Err(_) => "unavailable".into(),
+        };
+        println!("--device {choice:<12} -> {what}");
+    }
+    Ok(())
+}
+
+fn mujoco_version_string() -> String {
+    let v = crate::mujoco_version();
+    format!("{}.{}.{}", v / 1_000_000, (v / 1000) % 1000, v % 1000)
+}
+
+fn bench_kernels(device: &str, quick: bool, budget: Duration) -> Result<()> {
+    let choices: Vec<DeviceChoice> = match device {
+        "all" => {
+            let adapters = gpu::list_adapters();
+            let mut c = Vec::new();
+            if adapters.iter().any(|a| a.is_hardware()) {
+                c.push(DeviceChoice::Gpu);
+            }
+            if adapters.iter().any(|a| a.is_cpu_adapter()) {
+                c.push(DeviceChoice::CpuAdapter);
+            }
+            c.push(DeviceChoice::Cpu);
+            c
+        }
+        other => vec![<DeviceChoice as clap::ValueEnum>::from_str(other, true).map_err(|_| anyhow::anyhow!("unknown --device {other:?}: use all, auto, gpu, cpu-adapter or cpu"))?],
+    };
+    let mut gpus = Vec::new();
+    let mut twins = false;
+    for choice in choices {
+        match gpu::resolve(choice, &gpu::list_adapters())? {
+            Resolved::NativeCpu => twins = true,
+            Resolved::Adapter(..) => gpus.push(Gpu::new(GpuContext::new(choice).with_context(|| format!("opening --device {choice}"))?)),
+        }
+    }
+    let cases = bench::cases(quick);
+    let mut rows = Vec::new();
+    for case in &cases {
+        for g in &gpus {
+            let m = bench::measure_gpu(g, case, budget).with_context(|| format!("benchmarking {} {}", case.kernel, case.shape))?;
+            eprintln!("{:<36} {:<28} {:<40} {:>10.1} us", m.kernel, m.shape, m.executor, m.seconds * 1e6);
+            rows.push(m);
+        }
+        if twins {
+            let m = bench::measure_cpu(case, budget);
+            eprintln!("{:<36} {:<28} {:<40} {:>10.1} us", m.kernel, m.shape, m.executor, m.seconds * 1e6);
+            rows.push(m);
+        }
+    }
+    println!("{}", bench::markdown(&rows));
+    Ok(())
+}
