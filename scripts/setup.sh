@@ -35,7 +35,7 @@ install_system_packages() {
     command -v apt-get >/dev/null || { log "no apt-get: install a Vulkan loader and driver yourself"; return; }
     local mesa_major
     mesa_major=$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null | sed -E 's/^([0-9]+:)?([0-9]+).*/\2/' || true)
-    if [ -n "$mesa_major" ] && [ "$mesa_major" -ge 25 ] && dpkg -s libvulkan1 python3-pip >/dev/null 2>&1; then
+    if [ -n "$mesa_major" ] && [ "$mesa_major" -ge 25 ] && dpkg -s libvulkan1 >/dev/null 2>&1 && python3 -m pip --version >/dev/null 2>&1; then
         log "Mesa $mesa_major lavapipe and the Vulkan loader are installed"
         return
     fi
@@ -53,7 +53,9 @@ install_system_packages() {
     as_root apt-get update -qq
     as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${apt_target[@]}" \
         mesa-vulkan-drivers libvulkan1 >/dev/null
-    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-pip ca-certificates >/dev/null || true
+    if ! python3 -m pip --version >/dev/null 2>&1; then
+        as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-pip ca-certificates >/dev/null
+    fi
 }
 
 pip_download() {  # pip_download PACKAGE==VERSION: one wheel, no dependencies, into .deps/wheels
