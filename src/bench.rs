@@ -61,13 +61,26 @@ fn matmul_case(m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool, act: 
     }
 }
 
-fn conv_case(batch: usize, backward: bool) -> Case {
+/// Which pass of the convolution bank a case times.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum ConvPass {
+    Forward,
+    Filter,
+    Input,
+}
+
+fn conv_case(batch: usize, pass: ConvPass) -> Case {
     let bank = ConvBank::paper(24);
-    let flops = if backward { 4.0 * (batch * bank.weights()) as f64 } else { bank.flops(batch) };
+    // Backward passes touch each weight once per window (a multiply-add each).
+    let flops = if pass == ConvPass::Forward { bank.flops(batch) } else { 2.0 * (batch * bank.weights()) as f64 };
     let nf = bank.filters();
     let b2 = bank.clone();
     Case {
-        kernel: if backward { "conv_bank_backward_filter" } else { "conv_bank_forward" },
+        kernel: match pass {
+            ConvPass::Forward => "conv_bank_forward",
+            ConvPass::Filter => "conv_bank_backward_filter",
+            ConvPass::Input => "conv_bank_backward_input",
+        },
         shape: format!("B{batch} T{} F{} filters {nf}", bank.time, bank.features),
         flops: Some(flops),
         bytes: None,
@@ -79,14 +92,19 @@ fn conv_case(batch: usize, backward: bool) -> Case {
             let y = g.ctx.tensor("y", batch * nf, DType::F32)?;
             let am = g.ctx.tensor("argmax", batch * nf, DType::U32)?;
             let mut p = Program::new();
-            if backward {
-                let mut warm = Program::new();
-                warm.push(gb.forward(g, &x, &w, &bias, &y, &am, batch)?);
-                g.run(&warm)?;
-                let (dy, dw, db) = (upload(g, batch * nf, 4)?, g.ctx.tensor("dw", bank.weights(), DType::F32)?, g.ctx.tensor("db", nf, DType::F32)?);
+            p.push(gb.forward(g, &x, &w, &bias, &y, &am, batch)?);
+            if pass == ConvPass::Forward {
+                return Ok(p);
+            }
+            g.run(&p)?; // y and argmax for the backward pass
+            let mut p = Program::new();
+            let dy = upload(g, batch * nf, 4)?;
+            if pass == ConvPass::Filter {
+                let (dw, db) = (g.ctx.tensor("dw", bank.weights(), DType::F32)?, g.ctx.tensor("db", nf, DType::F32)?);
                 p.push(gb.backward_filter(g, &x, &y, &dy, &am, &dw, &db, batch)?);
             } else {
-                p.push(gb.forward(g, &x, &w, &bias, &y, &am, batch)?);
+                let dx = g.ctx.tensor("dx", x.len, DType::F32)?;
+                p.push(gb.backward_input(g, &w, &y, &dy, &am, &dx, batch)?);
             }
             Ok(p)
         }),
@@ -98,13 +116,11 @@ fn conv_case(batch: usize, backward: bool) -> Case {
             let (mut y, mut am) = (vec![0.0; batch * nf], vec![0u32; batch * nf]);
             conv::cpu::conv_bank_forward(&bank, &x, &w, &bias, &mut y, &mut am, batch).expect("shape");
             let dy = random(batch * nf, 4);
-            let (mut dw, mut db) = (vec![0.0; bank.weights()], vec![0.0; nf]);
-            Box::new(move || {
-                if backward {
-                    conv::cpu::conv_bank_backward_filter(&bank, &x, &y, &dy, &am, &mut dw, &mut db, batch).expect("shape");
-                } else {
-                    conv::cpu::conv_bank_forward(&bank, &x, &w, &bias, &mut y, &mut am, batch).expect("shape");
-                }
+            let (mut dw, mut db, mut dx) = (vec![0.0; bank.weights()], vec![0.0; nf], vec![0.0; x.len()]);
+            Box::new(move || match pass {
+                ConvPass::Forward => conv::cpu::conv_bank_forward(&bank, &x, &w, &bias, &mut y, &mut am, batch).expect("shape"),
+                ConvPass::Filter => conv::cpu::conv_bank_backward_filter(&bank, &x, &y, &dy, &am, &mut dw, &mut db, batch).expect("shape"),
+                ConvPass::Input => conv::cpu::conv_bank_backward_input(&bank, &w, &y, &dy, &am, &mut dx, batch).expect("shape"),
             })
         }),
     }
@@ -163,14 +179,15 @@ pub fn cases(quick: bool) -> Vec<Case> {
         matmul_case(200, 100, 64, true, false, Identity, "dense_backward_weight"),
         matmul_case(64, 200, 100, false, true, Identity, "dense_backward_input"),
         matmul_case(4096, 24, 96, false, false, Relu, "dense_forward (aggregation, L=256)"),
-        conv_case(64, false),
-        conv_case(64, true),
+        conv_case(64, ConvPass::Forward),
+        conv_case(64, ConvPass::Filter),
+        conv_case(64, ConvPass::Input),
         adam_case(100_000),
         highway_case(64 * 75),
     ];
     if !quick {
         out.push(matmul_case(1024, 1024, 1024, false, false, Identity, "dense_forward"));
-        out.push(conv_case(512, false));
+        out.push(conv_case(512, ConvPass::Forward));
         out.push(adam_case(4_000_000));
     }
     out

@@ -369,3 +369,27 @@ fn large_one_dimensional_problems_use_a_two_dimensional_grid() {
     let back = download(&t);
     assert!(back.iter().all(|&v| v == 3.0), "every element written");
 }
+
+#[test]
+fn buffers_over_the_adapters_limits_are_errors_not_panics() {
+    let g = gpu();
+    let limit = g.ctx.limits.max_storage_buffer_binding_size as usize;
+    let err = g.ctx.tensor("replay", limit / 4 + 1, DType::F32).err().expect("over the binding limit").to_string();
+    assert!(err.contains("tensor") && err.contains("storage binding") && err.contains(&limit.to_string()), "{err}");
+    // A dispatch needing more workgroups than a dimension allows is refused with the kernel's name.
+    let kernel = g.kernel("reduce/fill", &[]).unwrap();
+    let t = poisoned(4);
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    struct P([u32; 4]);
+    let err = g.dispatch(&kernel, &P([4, 0, 0, 0]), &[&t], [u32::MAX, 1, 1]).err().expect("too many workgroups").to_string();
+    assert!(err.contains("reduce/fill") && err.contains("workgroups"), "{err}");
+    // Params of the wrong size for the shader's uniform are caught before binding.
+    #[repr(C)]
+    #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+    struct Wrong([u32; 2]);
+    let err = g.dispatch(&kernel, &Wrong([4, 0]), &[&t], [1, 1, 1]).err().expect("wrong params size").to_string();
+    assert!(err.contains("8 bytes"), "{err}");
+    let err = g.dispatch(&kernel, &P([4, 0, 0, 0]), &[&t, &t], [1, 1, 1]).err().expect("extra buffer").to_string();
+    assert!(err.contains("1 buffer bindings, host passes 2"), "{err}");
+}

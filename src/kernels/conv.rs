@@ -74,6 +74,20 @@ impl ConvBank {
         2.0 * (batch * per) as f64
     }
 
+    /// Checks buffer lengths for `batch` windows: x `[B, T, F]`, all weights,
+    /// one bias per filter, y and argmax `[B, filters]`.
+    pub fn check_lengths(&self, batch: usize, x: usize, w: usize, bias: usize, y: usize, argmax: usize) -> Result<()> {
+        let nf = self.filters();
+        if batch == 0 || x != batch * self.time * self.features || w != self.weights() || bias != nf || y != batch * nf || argmax != batch * nf {
+            return Err(shape_error(
+                "conv/conv_bank",
+                "buffer lengths do not match the bank",
+                format!("batch {batch}, time {}, features {}, filters {nf}, weights {}; x {x}, w {w}, bias {bias}, y {y}, argmax {argmax}", self.time, self.features, self.weights()),
+            ));
+        }
+        Ok(())
+    }
+
     fn table_u32(&self) -> Vec<u32> {
         self.table().into_iter().flat_map(|(h, o)| [h as u32, o as u32]).collect()
     }
@@ -101,26 +115,13 @@ impl ConvBankGpu {
         Ok(ConvBankGpu { bank, table })
     }
 
-    fn check(&self, batch: usize, x: usize, w: usize, bias: usize, y: usize, argmax: usize) -> Result<()> {
-        let b = &self.bank;
-        let nf = b.filters();
-        if batch == 0 || x != batch * b.time * b.features || w != b.weights() || bias != nf || y != batch * nf || argmax != batch * nf {
-            return Err(shape_error(
-                "conv/conv_bank",
-                "buffer lengths do not match the bank",
-                format!("batch {batch}, time {}, features {}, filters {nf}, weights {}; x {x}, w {w}, bias {bias}, y {y}, argmax {argmax}", b.time, b.features, b.weights()),
-            ));
-        }
-        Ok(())
-    }
-
     fn params(&self, batch: usize) -> ConvParams {
         ConvParams { batch: batch as u32, time: self.bank.time as u32, features: self.bank.features as u32, filters: self.bank.filters() as u32 }
     }
 
     /// GPU forward: `y`, `argmax` from `x`.
     pub fn forward(&self, gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, bias: &GpuTensor, y: &GpuTensor, argmax: &GpuTensor, batch: usize) -> Result<Dispatch> {
-        self.check(batch, x.len, w.len, bias.len, y.len, argmax.len)?;
+        self.bank.check_lengths(batch, x.len, w.len, bias.len, y.len, argmax.len)?;
         let kernel = gpu.kernel("conv/conv_bank_forward", &[("WG", "64".into())])?;
         let n = batch * self.bank.filters();
         gpu.dispatch(&kernel, &self.params(batch), &[x, w, bias, &self.table, y, argmax], gpu.grid_1d(n, 64))
@@ -139,7 +140,7 @@ impl ConvBankGpu {
         dbias: &GpuTensor,
         batch: usize,
     ) -> Result<Dispatch> {
-        self.check(batch, x.len, dw.len, dbias.len, y.len, argmax.len)?;
+        self.bank.check_lengths(batch, x.len, dw.len, dbias.len, y.len, argmax.len)?;
         if dy.len != y.len {
             return Err(shape_error("conv/conv_bank_backward_filter", "dy must match y", format!("dy {}, y {}", dy.len, y.len)));
         }
@@ -163,7 +164,7 @@ impl ConvBankGpu {
         dx: &GpuTensor,
         batch: usize,
     ) -> Result<Dispatch> {
-        self.check(batch, dx.len, w.len, self.bank.filters(), y.len, argmax.len)?;
+        self.bank.check_lengths(batch, dx.len, w.len, self.bank.filters(), y.len, argmax.len)?;
         if dy.len != y.len {
             return Err(shape_error("conv/conv_bank_backward_input", "dy must match y", format!("dy {}, y {}", dy.len, y.len)));
         }
@@ -199,11 +200,7 @@ pub mod cpu {
 
     fn check(bank: &ConvBank, batch: usize, x: usize, w: usize, bias: usize, y: usize, argmax: usize) -> Result<()> {
         bank.validate()?;
-        let nf = bank.filters();
-        if batch == 0 || x != batch * bank.time * bank.features || w != bank.weights() || bias != nf || y != batch * nf || argmax != batch * nf {
-            return Err(shape_error("conv/conv_bank", "buffer lengths do not match the bank", format!("{bank:?}, batch {batch}; x {x}, w {w}, bias {bias}, y {y}, argmax {argmax}")));
-        }
-        Ok(())
+        bank.check_lengths(batch, x, w, bias, y, argmax)
     }
 
     /// Twin of `conv/conv_bank_forward`. For each window and filter group the
