@@ -95,9 +95,9 @@ fn mujoco_version_string() -> String {
 }
 
 fn bench_kernels(device: &str, quick: bool, budget: Duration) -> Result<()> {
+    let adapters = gpu::list_adapters();
     let choices: Vec<DeviceChoice> = match device {
         "all" => {
-            let adapters = gpu::list_adapters();
             let mut c = Vec::new();
             if adapters.iter().any(|a| a.is_hardware()) {
                 c.push(DeviceChoice::Gpu);
@@ -113,7 +113,7 @@ fn bench_kernels(device: &str, quick: bool, budget: Duration) -> Result<()> {
     let mut gpus = Vec::new();
     let mut twins = false;
     for choice in choices {
-        match gpu::resolve(choice, &gpu::list_adapters())? {
+        match gpu::resolve(choice, &adapters)? {
             Resolved::NativeCpu => twins = true,
             Resolved::Adapter(..) => gpus.push(Gpu::new(GpuContext::new(choice).with_context(|| format!("opening --device {choice}"))?)),
         }

@@ -127,11 +127,10 @@ pub fn reflect(name: &str, wgsl: &str) -> Result<Reflection> {
         message: e.emit_to_string(wgsl),
     })?;
     let mut validator = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty());
-    let info = validator.validate(&module).map_err(|e| Error::Shader {
+    validator.validate(&module).map_err(|e| Error::Shader {
         name: name.into(),
         message: format!("validation failed: {}", e.emit_to_string(wgsl)),
     })?;
-    let _ = info;
     let entry = module
         .entry_points
         .iter()
@@ -143,7 +142,7 @@ pub fn reflect(name: &str, wgsl: &str) -> Result<Reflection> {
 
     let mut bindings: Vec<(u32, BindingKind)> = Vec::new();
     let mut workgroup_memory = 0u32;
-    for (handle, var) in module.global_variables.iter() {
+    for (_, var) in module.global_variables.iter() {
         match var.space {
             naga::AddressSpace::WorkGroup => workgroup_memory += layouter[var.ty].size,
             naga::AddressSpace::Uniform | naga::AddressSpace::Storage { .. } => {
@@ -161,7 +160,6 @@ pub fn reflect(name: &str, wgsl: &str) -> Result<Reflection> {
                     }
                     _ => unreachable!(),
                 };
-                let _ = handle;
                 bindings.push((binding.binding, kind));
             }
             _ => {}

@@ -7,7 +7,6 @@
 //! Scalar losses are one-workgroup reductions in a fixed order (deterministic).
 
 use crate::error::{Result, shape_error};
-use crate::gpu::shader::WORKGROUP_SIZE;
 use crate::gpu::{Dispatch, Gpu, GpuTensor};
 use crate::kernels::rng::{self, RngKey};
 
@@ -186,7 +185,6 @@ pub mod cpu {
             dmu[i] = scale * mu[i];
             dlog_sigma[i] = if clip.inside(log_sigma[i]) { scale * (var - 1.0) } else { 0.0 };
         }
-        let _ = WORKGROUP_SIZE;
         scale
             * tree_sum_of(mu.len(), |i| {
                 let l = clip.apply(log_sigma[i]);
