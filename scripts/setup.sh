@@ -11,7 +11,7 @@
 #      against scripts/gymnasium-assets.sha256, into .deps/gymnasium-assets.
 #
 # Variables:
-#   VDFP_MUJOCO_DIR   use an existing MuJoCo 3.17.0 (a folder with lib/libmujoco.so
+#   VDFP_MUJOCO_DIR   use an existing MuJoCo 3.17.0 (a folder with lib/libmujoco.so or .dylib
 #                     and include/mujoco/) instead of downloading the wheel.
 #   VDFP_SKIP_APT=1   do not touch system packages (e.g. macOS, or no root).
 set -euo pipefail
@@ -69,7 +69,8 @@ pip_download() {  # pip_download PACKAGE==VERSION: one wheel, no dependencies, i
 install_mujoco() {
     local dest="$DEPS/mujoco"
     if [ -n "${VDFP_MUJOCO_DIR:-}" ]; then
-        [ -e "$VDFP_MUJOCO_DIR/lib/libmujoco.so" ] || die "VDFP_MUJOCO_DIR=$VDFP_MUJOCO_DIR has no lib/libmujoco.so"
+        [ -e "$VDFP_MUJOCO_DIR/lib/libmujoco.so" ] || [ -e "$VDFP_MUJOCO_DIR/lib/libmujoco.dylib" ] \
+            || die "VDFP_MUJOCO_DIR=$VDFP_MUJOCO_DIR has no lib/libmujoco.so (or lib/libmujoco.dylib on macOS)"
         rm -rf "$dest"; mkdir -p "$DEPS"; ln -s "$(cd "$VDFP_MUJOCO_DIR" && pwd)" "$dest"
         log "using MuJoCo from $VDFP_MUJOCO_DIR"
         return
