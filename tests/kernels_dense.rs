@@ -147,7 +147,8 @@ fn dense_backward_twin_matches_finite_differences() {
         dense::cpu::dense_forward(&x, &w, &b, &mut y, shape, act).unwrap();
         let (mut dw, mut db, mut dx) = (vec![0.0; 20], vec![0.0; 5], vec![0.0; 12]);
         dense::cpu::dense_backward(&x, &w, &y, &dy, &mut dw, &mut db, Some((&mut dx, false)), shape, act).unwrap();
-        let h = 1e-2;
+        // ReLU is piecewise linear: a small step is exact away from kinks and crosses few of them.
+        let h = if act == Activation::Relu { 1e-3 } else { 1e-2 };
         let n = check_gradient("dense dX", &x, &dx, h, 2e-3, |xp| forward(xp, &w, &b), |_, p, m| crosses(pre(p, &w, &b)) || crosses(pre(m, &w, &b)));
         let n2 = check_gradient("dense dW", &w, &dw, h, 2e-3, |wp| forward(&x, wp, &b), |_, p, m| crosses(pre(&x, p, &b)) || crosses(pre(&x, m, &b)));
         let n3 = check_gradient("dense db", &b, &db, h, 2e-3, |bp| forward(&x, &w, bp), |_, p, m| crosses(pre(&x, &w, p)) || crosses(pre(&x, &w, m)));
