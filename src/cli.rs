@@ -1,12 +1,15 @@
 //! Command line: parsed and validated here (clap derive), then handed to the
 //! library. Every command that computes takes `--device`.
 
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 
 use crate::bench;
+use crate::env::{self, TaskKind};
 use crate::gpu::{self, DeviceChoice, Gpu, GpuContext, Resolved};
 
 #[derive(Debug, Parser)]
@@ -25,10 +28,37 @@ pub enum Command {
         #[command(subcommand)]
         what: BenchCommand,
     },
+    /// MuJoCo tasks: replay a start state and actions, or time a random rollout.
+    Env {
+        #[command(subcommand)]
+        what: EnvCommand,
+    },
     /// Train an agent (VDFP on HalfCheetah-v5 by default).
     Train {
         #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
         device: DeviceChoice,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EnvCommand {
+    /// Replay `{"qpos", "qvel", "actions"}` from a JSON file; print one JSON line per step.
+    Replay {
+        /// Task name, e.g. HalfCheetah-v5.
+        #[arg(long)]
+        task: String,
+        /// The JSON file (`-` reads standard input).
+        #[arg(long)]
+        input: PathBuf,
+    },
+    /// Run a uniformly random policy; print steps per second and the mean episode return.
+    Rollout {
+        #[arg(long)]
+        task: String,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 10_000, value_parser = clap::value_parser!(u64).range(1..))]
+        steps: u64,
     },
 }
 
@@ -53,6 +83,8 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Info => info(),
         Command::Bench { what: BenchCommand::Kernels { device, quick, budget_ms } } => bench_kernels(&device, quick, Duration::from_millis(budget_ms)),
+        Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),
+        Command::Env { what: EnvCommand::Rollout { task, seed, steps } } => env_rollout(&task, seed, steps),
         Command::Train { device } => {
             let _ = device;
             bail!("`vdfp-gpu train` is not built yet: the compute core and kernels are in place; VDFP training lands with the MuJoCo tasks (see README, Status)")
@@ -133,5 +165,33 @@ fn bench_kernels(device: &str, quick: bool, budget: Duration) -> Result<()> {
         }
     }
     println!("{}", bench::markdown(&rows));
+    Ok(())
+}
+
+fn env_replay(task: &str, input: &Path) -> Result<()> {
+    let kind = TaskKind::from_name(task)?;
+    let source = input.display().to_string();
+    let text = if input == Path::new("-") {
+        let mut text = String::new();
+        std::io::stdin().read_to_string(&mut text).context("reading standard input")?;
+        text
+    } else {
+        std::fs::read_to_string(input).with_context(|| format!("reading {source}"))?
+    };
+    let replay_input = env::replay::ReplayInput::parse(&text, &source)?;
+    let mut task = env::Task::with_defaults(kind, 0)?;
+    let steps = env::replay::replay(&mut task, &replay_input, &source)?;
+    let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+    for step in &steps {
+        writeln!(out, "{}", env::replay::step_json(step))?;
+    }
+    out.flush()?;
+    Ok(())
+}
+
+fn env_rollout(task: &str, seed: u64, steps: u64) -> Result<()> {
+    let kind = TaskKind::from_name(task)?;
+    let report = env::rollout::random_rollout(kind, seed, steps)?;
+    println!("{}", report.summary());
     Ok(())
 }

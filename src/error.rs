@@ -35,6 +35,10 @@ pub enum Error {
     /// The native CPU executor was asked for something only a wgpu adapter has.
     #[error("{0}")]
     Unsupported(String),
+
+    /// A task, its wrappers or the environment thread failed.
+    #[error(transparent)]
+    Env(#[from] crate::env::EnvError),
 }
 
 /// Result with the library's [`Error`].

@@ -11,6 +11,7 @@ pub mod bench;
 pub mod cli;
 pub mod error;
 pub mod gpu;
+pub mod env;
 pub mod kernels;
 
 pub use error::{Error, Result};

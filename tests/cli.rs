@@ -44,3 +44,39 @@ fn train_says_it_is_not_built_yet() {
     assert!(!ok);
     assert!(err.contains("not built yet"), "{err}");
 }
+
+#[test]
+fn env_replay_prints_one_json_line_per_step_and_stops_at_termination() {
+    let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/env/Hopper-v5__random.json");
+    let (ok, out, err) = vdfp(&["env", "replay", "--task", "Hopper-v5", "--input", fixture]);
+    assert!(ok, "{err}");
+    let lines: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let golden: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture).unwrap()).unwrap();
+    assert_eq!(lines.len(), golden["steps"].as_array().unwrap().len());
+    assert_eq!(lines.last().unwrap()["terminated"], true);
+    assert_eq!(lines[0]["obs"], golden["steps"][0]["obs"]);
+    assert!(lines[0]["info"]["reward_survive"].is_number());
+}
+
+#[test]
+fn env_replay_bad_file_names_the_field_and_fails() {
+    let dir = std::env::temp_dir().join(format!("vdfp-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("bad.json");
+    std::fs::write(&path, r#"{"qpos": [0, 0], "qvel": [0, 0], "actions": [[0.1], ["x"]]}"#).unwrap();
+    let (ok, _, err) = vdfp(&["env", "replay", "--task", "InvertedPendulum-v5", "--input", path.to_str().unwrap()]);
+    assert!(!ok);
+    assert!(err.contains("actions[1][0] is not a number"), "{err}");
+    let (ok, _, err) = vdfp(&["env", "replay", "--task", "Ant-v5", "--input", path.to_str().unwrap()]);
+    assert!(!ok && err.contains("known tasks"), "{err}");
+    let (ok, _, err) = vdfp(&["env", "replay", "--task", "Hopper-v5", "--input", dir.join("missing.json").to_str().unwrap()]);
+    assert!(!ok && err.contains("missing.json"), "{err}");
+}
+
+#[test]
+fn env_rollout_reports_rates_and_returns() {
+    let (ok, out, err) = vdfp(&["env", "rollout", "--task", "InvertedPendulum-v5", "--seed", "1", "--steps", "2000"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("bare MuJoCo") && out.contains("EnvRunner") && out.contains("steps/s"), "{out}");
+    assert!(out.contains("mean episode return:"), "{out}");
+}
