@@ -5,7 +5,7 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use crate::bench;
@@ -33,8 +33,32 @@ pub enum Command {
         #[command(subcommand)]
         what: EnvCommand,
     },
-    /// Train an agent (VDFP on HalfCheetah-v5 by default).
+    /// Train an agent (VDFP on HalfCheetah-v5 with the paper's settings by default).
     Train {
+        #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+        device: DeviceChoice,
+        /// A TOML config merged over the embedded default (see configs/).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Override one key, e.g. `--set vdfp.lr_actor=1e-4` (repeatable; applied after --config).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// Continue the run in this folder from its checkpoint (only `--set total_steps=N` may change).
+        #[arg(long, conflicts_with = "config")]
+        resume: Option<PathBuf>,
+        /// Print the resolved config and exit.
+        #[arg(long)]
+        print_config: bool,
+        /// No progress bar (one summary line per 10k steps instead).
+        #[arg(long)]
+        no_progress: bool,
+    },
+    /// Evaluate a run's checkpoint with the deterministic policy.
+    Eval {
+        /// The run folder.
+        run: PathBuf,
+        #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..))]
+        episodes: u32,
         #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
         device: DeviceChoice,
     },
@@ -76,6 +100,19 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(1..=60_000))]
         budget_ms: u64,
     },
+    /// Env steps per second of VDFP's post-pre-train loop on each executor, with a per-component breakdown.
+    Train {
+        /// Executors to time: `all` or one device.
+        #[arg(long, default_value = "all")]
+        device: String,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// Seconds per component and executor.
+        #[arg(long, default_value_t = 2.0)]
+        seconds: f64,
+    },
 }
 
 /// Runs a parsed command line.
@@ -83,12 +120,13 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Info => info(),
         Command::Bench { what: BenchCommand::Kernels { device, quick, budget_ms } } => bench_kernels(&device, quick, Duration::from_millis(budget_ms)),
+        Command::Bench { what: BenchCommand::Train { device, config, sets, seconds } } => crate::train_cmd::bench_train(&device, config.as_deref(), &sets, seconds),
         Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),
         Command::Env { what: EnvCommand::Rollout { task, seed, steps } } => env_rollout(&task, seed, steps),
-        Command::Train { device } => {
-            let _ = device;
-            bail!("`vdfp-gpu train` is not built yet: the compute core and kernels are in place; VDFP training lands with the MuJoCo tasks (see README, Status)")
+        Command::Train { device, config, sets, resume, print_config, no_progress } => {
+            crate::train_cmd::train(device, config.as_deref(), &sets, resume.as_deref(), print_config, !no_progress)
         }
+        Command::Eval { run, episodes, device } => crate::train_cmd::eval(&run, episodes, device),
     }
 }
 
@@ -126,9 +164,10 @@ fn mujoco_version_string() -> String {
     format!("{}.{}.{}", v / 1_000_000, (v / 1000) % 1000, v % 1000)
 }
 
-fn bench_kernels(device: &str, quick: bool, budget: Duration) -> Result<()> {
+/// The executors `--device` names for a benchmark: `all` is every adapter kind found plus the CPU twins.
+pub fn bench_devices(device: &str) -> Result<Vec<DeviceChoice>> {
     let adapters = gpu::list_adapters();
-    let choices: Vec<DeviceChoice> = match device {
+    Ok(match device {
         "all" => {
             let mut c = Vec::new();
             if adapters.iter().any(|a| a.is_hardware()) {
@@ -141,7 +180,12 @@ fn bench_kernels(device: &str, quick: bool, budget: Duration) -> Result<()> {
             c
         }
         other => vec![<DeviceChoice as clap::ValueEnum>::from_str(other, true).map_err(|_| anyhow::anyhow!("unknown --device {other:?}: use all, auto, gpu, cpu-adapter or cpu"))?],
-    };
+    })
+}
+
+fn bench_kernels(device: &str, quick: bool, budget: Duration) -> Result<()> {
+    let adapters = gpu::list_adapters();
+    let choices = bench_devices(device)?;
     let mut gpus = Vec::new();
     let mut twins = false;
     for choice in choices {

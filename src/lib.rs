@@ -13,6 +13,11 @@ pub mod error;
 pub mod gpu;
 pub mod env;
 pub mod kernels;
+pub mod nn;
+pub mod algo;
+pub mod config;
+pub mod run;
+pub mod train_cmd;
 
 pub use error::{Error, Result};
 

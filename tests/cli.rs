@@ -39,10 +39,37 @@ fn unknown_device_is_a_clear_error() {
 }
 
 #[test]
-fn train_says_it_is_not_built_yet() {
-    let (ok, _, err) = vdfp(&["train"]);
-    assert!(!ok);
-    assert!(err.contains("not built yet"), "{err}");
+fn train_print_config_shows_the_papers_defaults() {
+    let (ok, out, err) = vdfp(&["train", "--print-config"]);
+    assert!(ok, "{err}");
+    for line in ["task = \"HalfCheetah-v5\"", "kl_weight = 1000.0", "generative_noise_clip = 0.2", "batch_size = 64", "window = 64", "lr_actor = 0.00025", "conv_filters = [\n    20,"] {
+        assert!(out.contains(line), "{line} missing from:\n{out}");
+    }
+    let (ok, out, _) = vdfp(&["train", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/configs/walker2d.toml"), "--set", "vdfp.lr_actor=1e-4", "--print-config"]);
+    assert!(ok);
+    assert!(out.contains("task = \"Walker2d-v5\"") && out.contains("window = 256") && out.contains("lr_actor = 0.0001"), "{out}");
+}
+
+#[test]
+fn train_rejects_bad_configs_with_the_key_named() {
+    let cases: [(&[&str], &str); 7] = [
+        (&["--set", "vdfp.lr_actr=1e-4"], "did you mean vdfp.lr_actor"),
+        (&["--set", "vdfp.lr_actor=-1"], "vdfp.lr_actor must be a positive number"),
+        (&["--set", "vdfp.window=100"], "multiple of 64"),
+        (&["--set", "vdfp.batch_size=0"], "batch_size must be at least 1"),
+        (&["--set", "env.task=Ant-v5"], "known tasks"),
+        (&["--set", "env.delay=sum:x"], "sum:D"),
+        (&["--set", "nonsense"], "expected KEY=VALUE"),
+    ];
+    for (args, needle) in cases {
+        let mut all = vec!["train", "--print-config"];
+        all.extend_from_slice(args);
+        let (ok, _, err) = vdfp(&all);
+        assert!(!ok, "{args:?} was accepted");
+        assert!(err.contains(needle), "{args:?}: {err}");
+    }
+    let (ok, _, err) = vdfp(&["train", "--config", "/nonexistent/x.toml"]);
+    assert!(!ok && err.contains("/nonexistent/x.toml"), "{err}");
 }
 
 #[test]

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 /// Which delay, and how long.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(tag = "mode", content = "steps", rename_all = "lowercase")]
+#[serde(try_from = "String", into = "String")]
 pub enum RewardDelay {
     /// Rewards as the task pays them.
     #[default]
@@ -40,6 +40,19 @@ impl RewardDelay {
             "lag" => Ok(RewardDelay::Lag(d)),
             _ => Err(bad()),
         }
+    }
+}
+
+impl TryFrom<String> for RewardDelay {
+    type Error = String;
+    fn try_from(text: String) -> Result<Self, String> {
+        RewardDelay::parse(&text)
+    }
+}
+
+impl From<RewardDelay> for String {
+    fn from(d: RewardDelay) -> String {
+        d.to_string()
     }
 }
 

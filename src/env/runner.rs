@@ -73,12 +73,36 @@ struct Slot {
     task: Task,
     delay: DelayedRewards,
     episodic_return: f64,
+    /// Per-episode reseeding (see [`EnvRunner::spawn_from`]): base seed and episode number.
+    reseed: Option<(u64, u64)>,
+}
+
+impl Slot {
+    fn reset(&mut self) -> Vec<f64> {
+        if let Some((seed, episode)) = &mut self.reseed {
+            self.task.seed(seed.wrapping_add(episode.wrapping_mul(0x9E37_79B9_7F4A_7C15)));
+            *episode += 1;
+        }
+        self.task.reset()
+    }
 }
 
 impl EnvRunner {
     /// Starts `count` environments on one thread; environment `i` is seeded
     /// with `seed + i`. Fails if a task cannot be built.
     pub fn spawn(spec: EnvSpec, count: usize, seed: u64) -> Result<Self, EnvError> {
+        Self::start(spec, count, seed, None)
+    }
+
+    /// Like [`spawn`](Self::spawn), but every episode's reset noise is seeded
+    /// from `(seed, environment, episode number)`, counting from
+    /// `first_episode`: a run resumed at an episode boundary sees the same
+    /// start states as one that never stopped.
+    pub fn spawn_from(spec: EnvSpec, count: usize, seed: u64, first_episode: u64) -> Result<Self, EnvError> {
+        Self::start(spec, count, seed, Some(first_episode))
+    }
+
+    fn start(spec: EnvSpec, count: usize, seed: u64, first_episode: Option<u64>) -> Result<Self, EnvError> {
         if count == 0 {
             return Err(EnvError::Runner("needs at least one environment".into()));
         }
@@ -91,14 +115,18 @@ impl EnvRunner {
                 let mut slots = Vec::with_capacity(count);
                 for i in 0..count {
                     match Task::new(spec.kind, spec.params.clone(), seed.wrapping_add(i as u64)) {
-                        Ok(task) => slots.push(Slot { task, delay: DelayedRewards::new(spec.delay), episodic_return: 0.0 }),
+                        Ok(task) => {
+                            let env_seed = seed.wrapping_add((i as u64).wrapping_mul(0xD1B5_4A32_D192_ED03));
+                            let reseed = first_episode.map(|e| (env_seed, e));
+                            slots.push(Slot { task, delay: DelayedRewards::new(spec.delay), episodic_return: 0.0, reseed })
+                        }
                         Err(e) => {
                             let _ = init_tx.send(Err(e));
                             return;
                         }
                     }
                 }
-                let first: Vec<Vec<f64>> = slots.iter_mut().map(|s| s.task.reset()).collect();
+                let first: Vec<Vec<f64>> = slots.iter_mut().map(|s| s.reset()).collect();
                 let dims = (slots[0].task.action_dim(), slots[0].task.obs_dim());
                 if init_tx.send(Ok((first, dims.0, dims.1))).is_err() {
                     return;
@@ -262,7 +290,7 @@ fn step_one(slot: &mut Slot, action: &[f64]) -> Result<Outcome, EnvError> {
     let reward = slot.delay.deliver(step.reward, done);
     slot.episodic_return += step.reward;
     let finished = done.then(|| {
-        let summary = FinishedEpisode { episodic_return: slot.episodic_return, length: slot.task.steps(), next_obs: slot.task.reset() };
+        let summary = FinishedEpisode { episodic_return: slot.episodic_return, length: slot.task.steps(), next_obs: slot.reset() };
         slot.episodic_return = 0.0;
         summary
     });

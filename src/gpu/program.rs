@@ -63,15 +63,30 @@ impl Program {
 pub struct Gpu {
     pub ctx: Arc<GpuContext>,
     cache: Mutex<HashMap<String, Arc<Kernel>>>,
+    /// Compile every storage binding as `read_write` (see [`Gpu::for_arena`]).
+    all_read_write: bool,
 }
 
 impl Gpu {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
-        Gpu { ctx, cache: Mutex::new(HashMap::new()) }
+        Gpu { ctx, cache: Mutex::new(HashMap::new()), all_read_write: false }
+    }
+
+    /// A `Gpu` whose kernels bind views of one shared buffer: WebGPU forbids
+    /// binding one buffer read-only and read-write in the same dispatch, but
+    /// allows several read-write bindings, so every storage binding is
+    /// compiled `read_write` (the kernels themselves are unchanged).
+    pub fn for_arena(ctx: Arc<GpuContext>) -> Self {
+        Gpu { ctx, cache: Mutex::new(HashMap::new()), all_read_write: true }
     }
 
     /// The compiled kernel `name` with `defines`, compiled on first use.
     pub fn kernel(&self, name: &'static str, defines: &[(&str, String)]) -> Result<Arc<Kernel>> {
+        let mut defines = defines.to_vec();
+        if self.all_read_write {
+            defines.push((shader::ALL_READ_WRITE, "1".into()));
+        }
+        let defines = &defines[..];
         let key = format!("{name}{defines:?}");
         if let Some(k) = self.cache.lock().expect("pipeline cache").get(&key) {
             return Ok(k.clone());

@@ -67,6 +67,9 @@ pub fn kernel_def(name: &str) -> Result<ShaderDef> {
 
 /// Resolves includes and fills placeholders. `WG` defaults to [`WORKGROUP_SIZE`];
 /// `defines` adds or overrides others. Any placeholder left unfilled is an error.
+/// Define that turns every `var<storage, read>` into `read_write` (for kernels over one arena buffer).
+pub const ALL_READ_WRITE: &str = "ALL_READ_WRITE";
+
 pub fn compose(def: &ShaderDef, defines: &[(&str, String)]) -> Result<String> {
     let mut text = String::with_capacity(def.source.len() + 2048);
     for line in def.source.lines() {
@@ -89,6 +92,9 @@ pub fn compose(def: &ShaderDef, defines: &[(&str, String)]) -> Result<String> {
     }
     for (key, value) in &filled {
         text = text.replace(&format!("{{{{{key}}}}}"), value);
+    }
+    if defines.iter().any(|(k, _)| *k == ALL_READ_WRITE) {
+        text = text.replace("var<storage, read>", "var<storage, read_write>");
     }
     if let Some(pos) = text.find("{{") {
         let end = text[pos..].find("}}").map_or(text.len(), |e| pos + e + 2);

@@ -215,6 +215,7 @@ pub fn dense_backward(
 /// CPU twins.
 pub mod cpu {
     use super::*;
+    use rayon::prelude::*;
 
     /// Twin of `linear/matmul`, on the `gemm` crate.
     #[allow(clippy::too_many_arguments)]
@@ -223,31 +224,51 @@ pub mod cpu {
         let MatmulShape { m, n, k, trans_a, trans_b } = shape;
         let (lhs_rs, lhs_cs) = if trans_a { (1, m as isize) } else { (k as isize, 1) };
         let (rhs_rs, rhs_cs) = if trans_b { (1, k as isize) } else { (n as isize, 1) };
-        let parallelism = if shape.flops() > 4e6 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+        // Large products are split by output rows across the rayon pool, each
+        // part a single-threaded GEMM (faster here than gemm's own threading
+        // at these sizes).
+        let threads = rayon::current_num_threads();
+        let parts = if shape.flops() > 1e6 && m >= 2 * threads { threads } else { 1 };
+        let rows_per_part = m.div_ceil(parts);
+        let (a_addr, b_addr) = (a.as_ptr() as usize, b.as_ptr() as usize);
         let product = |dst: &mut [f32], read_dst: bool| {
-            // SAFETY: the pointers cover m*k, k*n and m*n elements with the
-            // strides above (checked by validate); dst does not alias a or b.
-            unsafe {
-                gemm::gemm(
-                    m, n, k,
-                    dst.as_mut_ptr(), 1, n as isize, read_dst,
-                    a.as_ptr(), lhs_cs, lhs_rs,
-                    b.as_ptr(), rhs_cs, rhs_rs,
-                    1.0, 1.0, false, false, false, parallelism,
-                );
-            }
+            dst.par_chunks_mut(rows_per_part * n).enumerate().for_each(|(part, dst)| {
+                let r0 = part * rows_per_part;
+                let rows = dst.len() / n;
+                // SAFETY: rows r0..r0+rows of op(A) start at element r0 * lhs_rs
+                // and stay inside a (checked by validate); dst is this part's
+                // own rows of c, which does not alias a or b.
+                unsafe {
+                    gemm::gemm(
+                        rows, n, k,
+                        dst.as_mut_ptr(), 1, n as isize, read_dst,
+                        (a_addr as *const f32).offset(r0 as isize * lhs_rs), lhs_cs, lhs_rs,
+                        b_addr as *const f32, rhs_cs, rhs_rs,
+                        1.0, 1.0, false, false, false, gemm::Parallelism::None,
+                    );
+                }
+            });
         };
         if act == Activation::Identity && bias.is_none() {
             product(c, accumulate);
             return Ok(());
         }
-        // With an epilogue to apply, the product goes to a scratch buffer first.
+        if !accumulate {
+            // The product lands in `c`; bias and activation are applied in place.
+            product(c, false);
+            for row in c.chunks_exact_mut(n) {
+                for (j, out) in row.iter_mut().enumerate() {
+                    *out = act.apply(*out + bias.map_or(0.0, |b| b[j]));
+                }
+            }
+            return Ok(());
+        }
+        // Accumulating with an epilogue: the product goes to a scratch buffer first.
         let mut scratch = vec![0.0f32; m * n];
         product(&mut scratch, false);
         for (row, out_row) in scratch.chunks_exact(n).zip(c.chunks_exact_mut(n)) {
             for (j, (&v, out)) in row.iter().zip(out_row.iter_mut()).enumerate() {
-                let value = act.apply(v + bias.map_or(0.0, |b| b[j]));
-                *out = if accumulate { *out + value } else { value };
+                *out += act.apply(v + bias.map_or(0.0, |b| b[j]));
             }
         }
         Ok(())

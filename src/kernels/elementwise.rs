@@ -164,11 +164,11 @@ pub mod cpu {
     }
 
     pub fn highway_backward(h: &[f32], x: &[f32], dy: &[f32], dh: &mut [f32], dx: &mut [f32]) {
-        for i in 0..h.len() {
-            let s = sigmoid(h[i]);
-            let relu_d = if h[i] > 0.0 { s } else { 0.0 };
-            dh[i] = dy[i] * (s * (1.0 - s) * (h[i].max(0.0) - x[i]) + relu_d);
-            dx[i] = dy[i] * (1.0 - s);
+        for ((((&hv, &xv), &g), dh), dx) in h.iter().zip(x).zip(dy).zip(dh.iter_mut()).zip(dx.iter_mut()) {
+            let s = sigmoid(hv);
+            let relu_d = if hv > 0.0 { s } else { 0.0 };
+            *dh = g * (s * (1.0 - s) * (hv.max(0.0) - xv) + relu_d);
+            *dx = g * (1.0 - s);
         }
     }
 
@@ -179,10 +179,10 @@ pub mod cpu {
     }
 
     pub fn pairwise_backward(a: &[f32], b: &[f32], dout: &[f32], da: &mut [f32], db: &mut [f32]) {
-        for i in 0..a.len() {
-            let s = sigmoid(a[i]);
-            da[i] = dout[i] * b[i].max(0.0) * s * (1.0 - s);
-            db[i] = if b[i] > 0.0 { dout[i] * s } else { 0.0 };
+        for ((((&av, &bv), &g), da), db) in a.iter().zip(b).zip(dout).zip(da.iter_mut()).zip(db.iter_mut()) {
+            let s = sigmoid(av);
+            *da = g * bv.max(0.0) * s * (1.0 - s);
+            *db = if bv > 0.0 { g * s } else { 0.0 };
         }
     }
 

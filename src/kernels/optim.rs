@@ -91,14 +91,20 @@ pub mod cpu {
 
     /// One Adam step at time `t` (1-based).
     pub fn adam(t: u32, grad: &[f32], param: &mut [f32], m: &mut [f32], v: &mut [f32], cfg: AdamConfig) {
+        use rayon::prelude::*;
         let t = t.max(1) as f32;
         let bc1 = one_minus_pow(ln(cfg.beta1), t);
         let bc2 = one_minus_pow(ln(cfg.beta2), t);
-        for i in 0..param.len() {
-            let g = grad[i];
-            m[i] = cfg.beta1 * m[i] + (1.0 - cfg.beta1) * g;
-            v[i] = cfg.beta2 * v[i] + (1.0 - cfg.beta2) * g * g;
-            param[i] -= cfg.lr * (m[i] / bc1) / ((v[i] / bc2).sqrt() + cfg.eps);
-        }
+        // Zipped slices (no bounds checks) so the loop vectorises; large sets split across threads.
+        let update = |(((p, m), v), &g): (((&mut f32, &mut f32), &mut f32), &f32)| {
+            *m = cfg.beta1 * *m + (1.0 - cfg.beta1) * g;
+            *v = cfg.beta2 * *v + (1.0 - cfg.beta2) * g * g;
+            *p -= cfg.lr * (*m / bc1) / ((*v / bc2).sqrt() + cfg.eps);
+        };
+        const CHUNK: usize = 1 << 15;
+        param.par_chunks_mut(CHUNK).zip(m.par_chunks_mut(CHUNK)).zip(v.par_chunks_mut(CHUNK)).zip(grad.par_chunks(CHUNK)).for_each(|(((p, m), v), g)| {
+            p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g).for_each(update);
+        });
     }
+
 }

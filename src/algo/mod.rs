@@ -1,0 +1,7 @@
+//! The algorithms. Each file reads top to bottom: its networks as graph
+//! programs, its replay store, its training loop.
+
+pub mod replay;
+pub mod vdfp;
+pub mod vdfp_config;
+pub mod vdfp_model;

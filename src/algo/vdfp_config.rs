@@ -1,0 +1,135 @@
+//! VDFP's hyperparameters, each with the paper's value (or, where the paper
+//! is silent, the authors' code's) as its default. See
+//! `shared/notes/reference.md` for where each comes from.
+
+use serde::{Deserialize, Serialize};
+
+/// Every VDFP setting. Unknown keys in a config file are rejected.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VdfpConfig {
+    /// Window length L (64 for HalfCheetah, 256 for Walker2d); above 64 it must be a multiple of 64.
+    pub window: usize,
+    /// Windows whose start lies in an episode's last `min_window` steps are not stored.
+    pub min_window: usize,
+    pub gamma: f64,
+    /// Replay capacity in windows (first in, first out).
+    pub replay_windows: usize,
+    pub batch_size: usize,
+    /// Size m of the trajectory representation.
+    pub code_size: usize,
+    /// Size of the VAE's latent z.
+    pub latent_size: usize,
+    pub conv_heights: Vec<usize>,
+    pub conv_filters: Vec<usize>,
+    /// Dropout after the highway layer while the return model trains (the paper; the authors' code never fired it).
+    pub dropout: bool,
+    pub dropout_rate: f32,
+    pub encoder_width: usize,
+    pub encoder_hidden: usize,
+    pub decoder_width: usize,
+    pub decoder_hidden: usize,
+    pub actor_hidden: Vec<usize>,
+    pub kl_weight: f32,
+    pub log_sigma_min: f32,
+    pub log_sigma_max: f32,
+    /// Clip of the VAE's training noise.
+    pub train_noise_clip: f32,
+    /// Clip c of the generative noise when the actor trains (0: the mean; `inf`: none).
+    pub generative_noise_clip: f32,
+    pub lr_return: f32,
+    pub lr_vae: f32,
+    pub lr_actor: f32,
+    /// Std of the Gaussian exploration noise added to the actor's action.
+    pub exploration_noise: f64,
+    /// Env steps of collection only.
+    pub collect_steps: u64,
+    /// Env step at which the actor starts training (the end of pre-training).
+    pub pretrain_until: u64,
+    /// During pre-training: return-model updates per finished episode = steps / this.
+    pub pretrain_return_every: u64,
+    /// After pre-training: one return-model update every this many env steps.
+    pub return_every: u64,
+}
+
+impl Default for VdfpConfig {
+    fn default() -> Self {
+        VdfpConfig {
+            window: 64,
+            min_window: 16,
+            gamma: 0.99,
+            replay_windows: 100_000,
+            batch_size: 64,
+            code_size: 100,
+            latent_size: 50,
+            conv_heights: vec![1, 2, 4, 8, 16, 32, 64],
+            conv_filters: vec![20, 20, 10, 10, 5, 5, 5],
+            dropout: true,
+            dropout_rate: 0.2,
+            encoder_width: 400,
+            encoder_hidden: 200,
+            decoder_width: 200,
+            decoder_hidden: 400,
+            actor_hidden: vec![200, 100],
+            kl_weight: 1000.0,
+            log_sigma_min: -4.0,
+            log_sigma_max: 15.0,
+            train_noise_clip: 2.0,
+            generative_noise_clip: 0.2,
+            lr_return: 5e-4,
+            lr_vae: 1e-3,
+            lr_actor: 2.5e-4,
+            exploration_noise: 0.1,
+            collect_steps: 5_000,
+            pretrain_until: 20_000,
+            pretrain_return_every: 10,
+            return_every: 50,
+        }
+    }
+}
+
+impl VdfpConfig {
+    /// Checks ranges; the message names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = |key: &str, v: f32| if v.is_finite() && v > 0.0 { Ok(()) } else { Err(format!("vdfp.{key} must be a positive number, got {v}")) };
+        positive("lr_return", self.lr_return)?;
+        positive("lr_vae", self.lr_vae)?;
+        positive("lr_actor", self.lr_actor)?;
+        if self.window == 0 || (self.window > 64 && self.window % 64 != 0) {
+            return Err(format!("vdfp.window must be at most 64 or a multiple of 64, got {}", self.window));
+        }
+        if self.window < 64 && self.conv_heights.iter().any(|&h| h > self.window) {
+            return Err(format!("vdfp.window {} is shorter than a conv height in {:?}", self.window, self.conv_heights));
+        }
+        if self.min_window >= self.window.max(1000) {
+            return Err("vdfp.min_window must be shorter than an episode".into());
+        }
+        for (key, v) in [("batch_size", self.batch_size), ("code_size", self.code_size), ("latent_size", self.latent_size), ("replay_windows", self.replay_windows)] {
+            if v == 0 {
+                return Err(format!("vdfp.{key} must be at least 1"));
+            }
+        }
+        if self.conv_heights.len() != self.conv_filters.len() || self.conv_heights.is_empty() || self.conv_heights.contains(&0) || self.conv_filters.contains(&0) {
+            return Err("vdfp.conv_heights and vdfp.conv_filters must be non-empty lists of positive numbers of equal length".into());
+        }
+        if !(0.0..1.0).contains(&self.dropout_rate) {
+            return Err(format!("vdfp.dropout_rate must be in [0, 1), got {}", self.dropout_rate));
+        }
+        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
+            return Err(format!("vdfp.gamma must be in (0, 1], got {}", self.gamma));
+        }
+        if !(self.kl_weight >= 0.0) || !(self.generative_noise_clip >= 0.0) || !(self.train_noise_clip >= 0.0) || !(self.exploration_noise >= 0.0) {
+            return Err("vdfp.kl_weight, the noise clips and exploration_noise must not be negative".into());
+        }
+        if !(self.log_sigma_min < self.log_sigma_max) {
+            return Err("vdfp.log_sigma_min must be below log_sigma_max".into());
+        }
+        if self.collect_steps > self.pretrain_until {
+            return Err("vdfp.collect_steps must not exceed vdfp.pretrain_until".into());
+        }
+        if self.pretrain_return_every == 0 || self.return_every == 0 {
+            return Err("vdfp.pretrain_return_every and vdfp.return_every must be at least 1".into());
+        }
+        Ok(())
+    }
+}

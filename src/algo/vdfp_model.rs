@@ -1,0 +1,445 @@
+//! VDFP's networks as graph programs (the paper's Table "VDFP critic" and the
+//! open details in `shared/notes/reference.md`):
+//!
+//! - representation `f(window)`: for windows longer than 64 an aggregation
+//!   layer (dense + ReLU over 64 rows of `L/64` steps), then the conv bank
+//!   (heights {1..64}, ReLU, max over time), a highway layer, dropout (only
+//!   while the return model trains) and a linear layer to `m` values;
+//! - return model `U`: linear `m -> 1`; `f` and `U` train together on MSE to
+//!   the window's truncated discounted return;
+//! - conditional VAE with pairwise-product conditioning
+//!   `sigmoid(W x) * relu(W' y)`, log-sigma clipped, training noise clipped;
+//! - actor `s -> 200 -> 100 -> a` (ReLU, tanh), trained on `-mean U(decoder(s, pi(s), eps))`
+//!   with generative noise clipped to `+-c`; gradients flow through `U` and
+//!   the decoder into the actor only.
+//!
+//! Four programs: `act` (one state), `train_return`, `train_vae`,
+//! `train_actor`. Host inputs are the batch tensors; outputs are the
+//! one-value loss tensors and the action.
+
+use std::sync::Arc;
+
+use super::vdfp_config::VdfpConfig;
+use crate::error::Result;
+use crate::kernels::conv::{ConvBank, aggregation_view};
+use crate::kernels::dense::Activation;
+use crate::kernels::elementwise::{Cols, CopyCols};
+use crate::kernels::loss::LogSigmaClip;
+use crate::kernels::optim::AdamConfig;
+use crate::kernels::rng::RngKey;
+use crate::nn::graph::{Graph, Op, Program, T};
+use crate::nn::layers::{Dense, ParamSet, ParamSetBuilder};
+
+/// Sizes the networks are built for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct VdfpDims {
+    pub obs: usize,
+    pub act: usize,
+    pub window: usize,
+    pub batch: usize,
+}
+
+impl VdfpDims {
+    /// Values per time step of a window: `(s, a)`.
+    pub fn features(&self) -> usize {
+        self.obs + self.act
+    }
+}
+
+/// Tensors the host writes before running a program, or reads after.
+#[derive(Clone, Copy, Debug)]
+pub struct VdfpIo {
+    /// `[B, L * (s + a)]` windows.
+    pub windows: T,
+    /// `[B, s + a]` conditions `(s_i, a_i)`.
+    pub conditions: T,
+    /// `[B, s]` states for the actor update.
+    pub states: T,
+    /// `[B, 1]` truncated discounted returns.
+    pub returns: T,
+    /// `[1, s]` the state to act on, and `[1, a]` the actor's action.
+    pub act_state: T,
+    pub act_action: T,
+    pub loss_return: T,
+    pub loss_reconstruction: T,
+    pub loss_kl: T,
+    pub loss_actor: T,
+    /// `[B, 1]` U's predictions in the return-model pass (for diagnostics).
+    pub predicted_returns: T,
+    /// `[B, a]` the actor's actions in the actor pass (for saturation diagnostics).
+    pub actor_actions: T,
+}
+
+/// The graph, its programs and the parameter sets.
+pub struct VdfpModel {
+    pub dims: VdfpDims,
+    pub graph: Graph,
+    pub io: VdfpIo,
+    pub return_model: ParamSet,
+    pub vae: ParamSet,
+    pub actor: ParamSet,
+    pub act: Program,
+    pub train_return: Program,
+    pub train_vae: Program,
+    pub train_actor: Program,
+    /// Counters the RNG ops read; bumped at the start of each program that draws.
+    pub rng_counters: [u32; 3],
+}
+
+/// Layers of the representation and return model.
+struct Representation {
+    aggregation: Option<Dense>,
+    conv_w: T,
+    conv_b: T,
+    conv_dw: T,
+    conv_db: T,
+    bank: Arc<ConvBank>,
+    highway: Dense,
+    code: Dense,
+    u: Dense,
+}
+
+/// Activations of one representation pass (shared by the return and VAE programs).
+struct RepActs {
+    aggregated: Option<T>,
+    agg_dz: Option<T>,
+    d_aggregated: Option<T>,
+    conv_out: T,
+    argmax: crate::nn::graph::U,
+    highway_h: T,
+    highway_y: T,
+    dropped: T,
+    code: T,
+    d_code: T,
+    d_dropped: T,
+    d_highway_y: T,
+    d_highway_h: T,
+    d_conv_out: T,
+}
+
+impl VdfpModel {
+    pub fn build(dims: VdfpDims, cfg: &VdfpConfig, seed: u32) -> Result<Self> {
+        let (b, f, s, a) = (dims.batch, dims.features(), dims.obs, dims.act);
+        let m = cfg.code_size;
+        let z = cfg.latent_size;
+        let mut g = Graph::new();
+
+        // ---- parameters ----
+        let mut rb = ParamSetBuilder::new("return_model");
+        let agg_idx = (dims.window > 64).then(|| rb.dense("aggregation", dims.window / 64 * f, f));
+        let bank = Arc::new(ConvBank { heights: cfg.conv_heights.clone(), counts: cfg.conv_filters.clone(), time: 64.min(dims.window), features: f });
+        bank.validate()?;
+        let conv_w_idx = rb.param("conv.weight", bank.weights(), crate::nn::layers::Init::Normal { fan_in: f });
+        let conv_b_idx = rb.param("conv.bias", bank.filters(), crate::nn::layers::Init::Zeros);
+        let c = bank.filters();
+        let hw_idx = rb.dense("highway", c, c);
+        let code_idx = rb.dense("code", c, m);
+        let u_idx = rb.dense("u", m, 1);
+        let return_model = rb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_return));
+        let (conv_w, conv_dw) = return_model.param(conv_w_idx);
+        let (conv_b, conv_db) = return_model.param(conv_b_idx);
+        let rep = Representation {
+            aggregation: agg_idx.map(|i| return_model.dense(i)),
+            conv_w,
+            conv_b,
+            conv_dw,
+            conv_db,
+            bank: bank.clone(),
+            highway: return_model.dense(hw_idx),
+            code: return_model.dense(code_idx),
+            u: return_model.dense(u_idx),
+        };
+
+        let (enc_w, enc_h, dec_w, dec_h) = (cfg.encoder_width, cfg.encoder_hidden, cfg.decoder_width, cfg.decoder_hidden);
+        let mut vb = ParamSetBuilder::new("vae");
+        let e_cond = vb.dense("encoder.condition", f, enc_w);
+        let e_code = vb.dense("encoder.code", m, enc_w);
+        let e_hidden = vb.dense("encoder.hidden", enc_w, enc_h);
+        let e_mu = vb.dense("encoder.mu", enc_h, z);
+        let e_ls = vb.dense("encoder.log_sigma", enc_h, z);
+        let d_cond = vb.dense("decoder.condition", f, dec_w);
+        let d_latent = vb.dense("decoder.latent", z, dec_w);
+        let d_hidden = vb.dense("decoder.hidden", dec_w, dec_h);
+        let d_out = vb.dense("decoder.out", dec_h, m);
+        let vae = vb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_vae));
+        let [e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out] =
+            [e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out].map(|i| vae.dense(i));
+
+        let mut ab = ParamSetBuilder::new("actor");
+        let mut actor_idx = Vec::new();
+        let mut width = s;
+        for (i, &h) in cfg.actor_hidden.iter().enumerate() {
+            actor_idx.push(ab.dense(&format!("hidden{i}"), width, h));
+            width = h;
+        }
+        actor_idx.push(ab.dense("out", width, a));
+        let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor));
+        let actor_layers: Vec<Dense> = actor_idx.iter().map(|&i| actor.dense(i)).collect();
+
+        // ---- inputs and outputs ----
+        let io = VdfpIo {
+            windows: g.tensor("in.windows", b * dims.window * f),
+            conditions: g.tensor("in.conditions", b * f),
+            states: g.tensor("in.states", b * s),
+            returns: g.tensor("in.returns", b),
+            act_state: g.tensor("in.act_state", s),
+            act_action: g.tensor("out.act_action", a),
+            loss_return: g.tensor("out.loss_return", 1),
+            loss_reconstruction: g.tensor("out.loss_reconstruction", 1),
+            loss_kl: g.tensor("out.loss_kl", 1),
+            loss_actor: g.tensor("out.loss_actor", 1),
+            predicted_returns: g.tensor("out.predicted_returns", b),
+            actor_actions: g.tensor("out.actor_actions", b * a),
+        };
+        let rng_counters = [g.counter(), g.counter(), g.counter()];
+        let dropout_key = RngKey { seed, stream: 1, counter_slot: rng_counters[0] };
+        let vae_noise_key = RngKey { seed, stream: 2, counter_slot: rng_counters[1] };
+        let gen_noise_key = RngKey { seed, stream: 3, counter_slot: rng_counters[2] };
+        let clip = LogSigmaClip { lo: cfg.log_sigma_min, hi: cfg.log_sigma_max };
+
+        // ---- representation activations ----
+        let acts = RepActs {
+            aggregated: rep.aggregation.map(|_| g.tensor("rep.aggregated", b * 64 * f)),
+            agg_dz: rep.aggregation.map(|_| g.tensor("rep.aggregated_dz", b * 64 * f)),
+            d_aggregated: rep.aggregation.map(|_| g.tensor("rep.d_aggregated", b * 64 * f)),
+            conv_out: g.tensor("rep.conv_out", b * c),
+            argmax: g.u32_tensor(b * c),
+            highway_h: g.tensor("rep.highway_h", b * c),
+            highway_y: g.tensor("rep.highway_y", b * c),
+            dropped: g.tensor("rep.dropped", b * c),
+            code: g.tensor("rep.code", b * m),
+            d_code: g.tensor("rep.d_code", b * m),
+            d_dropped: g.tensor("rep.d_dropped", b * c),
+            d_highway_y: g.tensor("rep.d_highway_y", b * c),
+            d_highway_h: g.tensor("rep.d_highway_h", b * c),
+            d_conv_out: g.tensor("rep.d_conv_out", b * c),
+        };
+        let du = g.tensor("ret.du", b);
+
+        // ---- train_return: f and U on MSE to the truncated returns ----
+        let dropout_rate = if cfg.dropout { cfg.dropout_rate } else { 0.0 };
+        let mut train_return = Program::new("train_return");
+        if dropout_rate > 0.0 {
+            train_return.push(Op::CounterIncrement { slot: dropout_key.counter_slot });
+        }
+        rep_forward(&mut train_return, &rep, &acts, io.windows, dims, (dropout_rate > 0.0).then_some((dropout_rate, dropout_key)))?;
+        rep.u.forward(&mut train_return, acts.code, io.predicted_returns, b, Activation::Identity);
+        train_return.push(Op::MseLoss { pred: io.predicted_returns, target: io.returns, grad: du, loss: io.loss_return, weight: 1.0 });
+        rep.u.backward(&mut train_return, acts.code, io.predicted_returns, du, None, b, Activation::Identity, true, false, Some((acts.d_code, false)));
+        let code_input = if dropout_rate > 0.0 { acts.dropped } else { acts.highway_y };
+        rep.code.backward(&mut train_return, code_input, acts.code, acts.d_code, None, b, Activation::Identity, true, false, Some((acts.d_dropped, false)));
+        let d_highway_y = if dropout_rate > 0.0 {
+            // Dropout's backward is the same mask (same key and counter) on the gradient.
+            train_return.push(Op::Dropout { x: acts.d_dropped, out: acts.d_highway_y, rate: dropout_rate, key: dropout_key });
+            acts.d_highway_y
+        } else {
+            acts.d_dropped
+        };
+        train_return.push(Op::HighwayBackward { h: acts.highway_h, x: acts.conv_out, dy: d_highway_y, dh: acts.d_highway_h, dx: acts.d_conv_out });
+        rep.highway.backward(&mut train_return, acts.conv_out, acts.highway_h, acts.d_highway_h, None, b, Activation::Identity, true, false, Some((acts.d_conv_out, true)));
+        let conv_in = acts.aggregated.unwrap_or(io.windows);
+        train_return.push(Op::ConvBackwardFilter {
+            bank: rep.bank.clone(),
+            x: conv_in,
+            y: acts.conv_out,
+            dy: acts.d_conv_out,
+            argmax: acts.argmax,
+            dw: rep.conv_dw,
+            dbias: rep.conv_db,
+            batch: b,
+        });
+        if let (Some(agg), Some(aggregated), Some(agg_dz), Some(d_aggregated)) = (rep.aggregation, acts.aggregated, acts.agg_dz, acts.d_aggregated) {
+            train_return.push(Op::ConvBackwardInput { bank: rep.bank.clone(), w: rep.conv_w, y: acts.conv_out, dy: acts.d_conv_out, argmax: acts.argmax, dx: d_aggregated, batch: b });
+            let (rows, _) = aggregation_view(b, dims.window, f)?;
+            agg.backward(&mut train_return, io.windows, aggregated, d_aggregated, Some(agg_dz), rows, Activation::Relu, true, false, None);
+        }
+        return_model.adam_step(&mut train_return);
+
+        // ---- train_vae: the CVAE on (s, a) -> m = f(window), no gradient into f ----
+        let vt = |g: &mut Graph, name: &str, len: usize| g.tensor(format!("vae.{name}"), len);
+        let e_a = vt(&mut g, "enc_a", b * enc_w);
+        let e_b = vt(&mut g, "enc_b", b * enc_w);
+        let e_h1 = vt(&mut g, "enc_h1", b * enc_w);
+        let e_h2 = vt(&mut g, "enc_h2", b * enc_h);
+        let mu = vt(&mut g, "mu", b * z);
+        let ls = vt(&mut g, "log_sigma", b * z);
+        let latent = vt(&mut g, "z", b * z);
+        let eps = vt(&mut g, "eps", b * z);
+        let dvae = DecoderActs::new(&mut g, "vae", b, dec_w, dec_h, m);
+        let d_e_a = vt(&mut g, "d_enc_a", b * enc_w);
+        let d_e_b = vt(&mut g, "d_enc_b", b * enc_w);
+        let d_e_h1 = vt(&mut g, "d_enc_h1", b * enc_w);
+        let d_e_h2 = vt(&mut g, "d_enc_h2", b * enc_h);
+        let e_h2_dz = vt(&mut g, "enc_h2_dz", b * enc_h);
+        let d_mu = vt(&mut g, "d_mu", b * z);
+        let d_ls = vt(&mut g, "d_log_sigma", b * z);
+        let grad_latent = vt(&mut g, "d_z", b * z);
+
+        let mut train_vae = Program::new("train_vae");
+        train_vae.push(Op::CounterIncrement { slot: vae_noise_key.counter_slot });
+        rep_forward(&mut train_vae, &rep, &acts, io.windows, dims, None)?;
+        let code = acts.code;
+        e_cond.forward(&mut train_vae, io.conditions, e_a, b, Activation::Identity);
+        e_code.forward(&mut train_vae, code, e_b, b, Activation::Identity);
+        train_vae.push(Op::PairwiseForward { a: e_a, b: e_b, out: e_h1 });
+        e_hidden.forward(&mut train_vae, e_h1, e_h2, b, Activation::Relu);
+        e_mu.forward(&mut train_vae, e_h2, mu, b, Activation::Identity);
+        e_ls.forward(&mut train_vae, e_h2, ls, b, Activation::Identity);
+        train_vae.push(Op::KlNormal { mu, log_sigma: ls, dmu: d_mu, dlog_sigma: d_ls, loss: io.loss_kl, rows: b, clip, weight: cfg.kl_weight });
+        train_vae.push(Op::ReparamForward { mu, log_sigma: ls, z: latent, eps, noise_clip: cfg.train_noise_clip, clip, key: vae_noise_key });
+        decoder_forward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b);
+        train_vae.push(Op::MseLoss { pred: dvae.out, target: code, grad: dvae.d_out, loss: io.loss_reconstruction, weight: 1.0 });
+        decoder_backward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, true, None, Some(grad_latent));
+        train_vae.push(Op::ReparamBackward { log_sigma: ls, eps, dz: grad_latent, dmu: d_mu, dlog_sigma: d_ls, clip, accumulate: true });
+        e_mu.backward(&mut train_vae, e_h2, mu, d_mu, None, b, Activation::Identity, true, false, Some((d_e_h2, false)));
+        e_ls.backward(&mut train_vae, e_h2, ls, d_ls, None, b, Activation::Identity, true, false, Some((d_e_h2, true)));
+        e_hidden.backward(&mut train_vae, e_h1, e_h2, d_e_h2, Some(e_h2_dz), b, Activation::Relu, true, false, Some((d_e_h1, false)));
+        train_vae.push(Op::PairwiseBackward { a: e_a, b: e_b, dout: d_e_h1, da: d_e_a, db: d_e_b });
+        e_cond.backward(&mut train_vae, io.conditions, e_a, d_e_a, None, b, Activation::Identity, true, false, None);
+        e_code.backward(&mut train_vae, code, e_b, d_e_b, None, b, Activation::Identity, true, false, None);
+        vae.adam_step(&mut train_vae);
+
+        // ---- actor programs ----
+        let actor_acts: Vec<T> = actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.h{i}"), b * l.outputs)).collect();
+        let actor_dz: Vec<T> = actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.dz{i}"), b * l.outputs)).collect();
+        let actor_d: Vec<T> = actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.d{i}"), b * l.outputs)).collect();
+        let one_acts: Vec<T> = actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("act.h{i}"), l.outputs)).collect();
+        let cond_pi = g.tensor("actor.condition", b * f);
+        let d_cond_pi = g.tensor("actor.d_condition", b * f);
+        let zeros_z = g.tensor("actor.zeros", b * z);
+        let gen_z = g.tensor("actor.z", b * z);
+        let gen_eps = g.tensor("actor.eps", b * z);
+        let dact = DecoderActs::new(&mut g, "actor_decoder", b, dec_w, dec_h, m);
+        let u_pred = g.tensor("actor.u", b);
+        let d_u_pred = g.tensor("actor.du", b);
+
+        let mut act = Program::new("act");
+        actor_forward(&mut act, &actor_layers, io.act_state, &one_acts, 1);
+        act.push(Op::CopyCols { src: *one_acts.last().unwrap(), dst: io.act_action, shape: CopyCols { rows: 1, cols: a, src: Cols { stride: a, offset: 0 }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
+
+        let mut train_actor = Program::new("train_actor");
+        train_actor.push(Op::CounterIncrement { slot: gen_noise_key.counter_slot });
+        actor_forward(&mut train_actor, &actor_layers, io.states, &actor_acts, b);
+        let pi = *actor_acts.last().unwrap();
+        train_actor.push(Op::CopyCols { src: pi, dst: io.actor_actions, shape: CopyCols { rows: b, cols: a, src: Cols { stride: a, offset: 0 }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
+        train_actor.push(Op::CopyCols { src: io.states, dst: cond_pi, shape: CopyCols { rows: b, cols: s, src: Cols { stride: s, offset: 0 }, dst: Cols { stride: f, offset: 0 }, accumulate: false } });
+        train_actor.push(Op::CopyCols { src: pi, dst: cond_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: a, offset: 0 }, dst: Cols { stride: f, offset: s }, accumulate: false } });
+        // Generative noise: z = clip(N(0, 1), -c, c), i.e. the reparameterised sample at mu = 0, sigma = 1.
+        train_actor.push(Op::ReparamForward { mu: zeros_z, log_sigma: zeros_z, z: gen_z, eps: gen_eps, noise_clip: cfg.generative_noise_clip, clip, key: gen_noise_key });
+        decoder_forward(&mut train_actor, [d_cond, d_latent, d_hidden, d_out], &dact, cond_pi, gen_z, b);
+        rep.u.forward(&mut train_actor, dact.out, u_pred, b, Activation::Identity);
+        train_actor.push(Op::SumAll { x: u_pred, out: io.loss_actor, scale: -1.0 / b as f32 });
+        train_actor.push(Op::Fill { out: d_u_pred, value: -1.0 / b as f32 });
+        rep.u.backward(&mut train_actor, dact.out, u_pred, d_u_pred, None, b, Activation::Identity, false, false, Some((dact.d_out, false)));
+        decoder_backward(&mut train_actor, [d_cond, d_latent, d_hidden, d_out], &dact, cond_pi, gen_z, b, false, Some(d_cond_pi), None);
+        let d_pi = *actor_d.last().unwrap();
+        train_actor.push(Op::CopyCols { src: d_cond_pi, dst: d_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: f, offset: s }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
+        let n = actor_layers.len();
+        for i in (0..n).rev() {
+            let x = if i == 0 { io.states } else { actor_acts[i - 1] };
+            let act_fn = if i + 1 == n { Activation::Tanh } else { Activation::Relu };
+            let dx = (i > 0).then(|| (actor_d[i - 1], false));
+            actor_layers[i].backward(&mut train_actor, x, actor_acts[i], actor_d[i], Some(actor_dz[i]), b, act_fn, true, false, dx);
+        }
+        actor.adam_step(&mut train_actor);
+
+        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, train_return, train_vae, train_actor, rng_counters })
+    }
+
+    /// Every parameter set.
+    pub fn param_sets(&self) -> [&ParamSet; 3] {
+        [&self.return_model, &self.vae, &self.actor]
+    }
+}
+
+fn rep_forward(p: &mut Program, rep: &Representation, acts: &RepActs, windows: T, dims: VdfpDims, dropout: Option<(f32, RngKey)>) -> Result<()> {
+    let b = dims.batch;
+    let conv_in = match (rep.aggregation, acts.aggregated) {
+        (Some(agg), Some(aggregated)) => {
+            let (rows, _) = aggregation_view(b, dims.window, dims.features())?;
+            agg.forward(p, windows, aggregated, rows, Activation::Relu);
+            aggregated
+        }
+        _ => windows,
+    };
+    p.push(Op::ConvForward { bank: rep.bank.clone(), x: conv_in, w: rep.conv_w, bias: rep.conv_b, y: acts.conv_out, argmax: acts.argmax, batch: b });
+    rep.highway.forward(p, acts.conv_out, acts.highway_h, b, Activation::Identity);
+    p.push(Op::HighwayForward { h: acts.highway_h, x: acts.conv_out, y: acts.highway_y });
+    let code_input = match dropout {
+        Some((rate, key)) => {
+            p.push(Op::Dropout { x: acts.highway_y, out: acts.dropped, rate, key });
+            acts.dropped
+        }
+        None => acts.highway_y,
+    };
+    rep.code.forward(p, code_input, acts.code, b, Activation::Identity);
+    Ok(())
+}
+
+/// Activations of one decoder pass.
+struct DecoderActs {
+    a: T,
+    b: T,
+    h1: T,
+    h2: T,
+    out: T,
+    d_out: T,
+    d_h2: T,
+    h2_dz: T,
+    d_h1: T,
+    d_a: T,
+    d_b: T,
+}
+
+impl DecoderActs {
+    fn new(g: &mut Graph, prefix: &str, b: usize, width: usize, hidden: usize, m: usize) -> Self {
+        let mut t = |name: &str, len: usize| g.tensor(format!("{prefix}.dec_{name}"), len);
+        DecoderActs {
+            a: t("a", b * width),
+            b: t("b", b * width),
+            h1: t("h1", b * width),
+            h2: t("h2", b * hidden),
+            out: t("out", b * m),
+            d_out: t("d_out", b * m),
+            d_h2: t("d_h2", b * hidden),
+            h2_dz: t("h2_dz", b * hidden),
+            d_h1: t("d_h1", b * width),
+            d_a: t("d_a", b * width),
+            d_b: t("d_b", b * width),
+        }
+    }
+}
+
+/// `out = W_out relu(W_h (sigmoid(W_c cond) * relu(W_z z)))`.
+fn decoder_forward(p: &mut Program, layers: [Dense; 4], acts: &DecoderActs, cond: T, z: T, b: usize) {
+    let [cond_l, latent_l, hidden_l, out_l] = layers;
+    cond_l.forward(p, cond, acts.a, b, Activation::Identity);
+    latent_l.forward(p, z, acts.b, b, Activation::Identity);
+    p.push(Op::PairwiseForward { a: acts.a, b: acts.b, out: acts.h1 });
+    hidden_l.forward(p, acts.h1, acts.h2, b, Activation::Relu);
+    out_l.forward(p, acts.h2, acts.out, b, Activation::Identity);
+}
+
+/// Backward from `acts.d_out`. With `param_grads` the decoder's own
+/// gradients are written; `d_cond` / `d_z` receive the input gradients.
+#[allow(clippy::too_many_arguments)]
+fn decoder_backward(p: &mut Program, layers: [Dense; 4], acts: &DecoderActs, cond: T, z: T, b: usize, param_grads: bool, d_cond: Option<T>, d_z: Option<T>) {
+    let [cond_l, latent_l, hidden_l, out_l] = layers;
+    out_l.backward(p, acts.h2, acts.out, acts.d_out, None, b, Activation::Identity, param_grads, false, Some((acts.d_h2, false)));
+    hidden_l.backward(p, acts.h1, acts.h2, acts.d_h2, Some(acts.h2_dz), b, Activation::Relu, param_grads, false, Some((acts.d_h1, false)));
+    p.push(Op::PairwiseBackward { a: acts.a, b: acts.b, dout: acts.d_h1, da: acts.d_a, db: acts.d_b });
+    cond_l.backward(p, cond, acts.a, acts.d_a, None, b, Activation::Identity, param_grads, false, d_cond.map(|t| (t, false)));
+    if param_grads || d_z.is_some() {
+        latent_l.backward(p, z, acts.b, acts.d_b, None, b, Activation::Identity, param_grads, false, d_z.map(|t| (t, false)));
+    }
+}
+
+fn actor_forward(p: &mut Program, layers: &[Dense], state: T, acts: &[T], b: usize) {
+    let n = layers.len();
+    let mut x = state;
+    for (i, (layer, &y)) in layers.iter().zip(acts).enumerate() {
+        let act = if i + 1 == n { Activation::Tanh } else { Activation::Relu };
+        layer.forward(p, x, y, b, act);
+        x = y;
+    }
+}

@@ -1,0 +1,215 @@
+//! Run configuration: one TOML document with documented defaults (the
+//! paper's settings), so `vdfp-gpu train` needs no file. A file given with
+//! `--config` and `--set key=value` overrides are merged over the defaults,
+//! in that order; every key is checked against the known ones first, so a
+//! misspelt key is an error that names the nearest valid key.
+
+use serde::{Deserialize, Serialize};
+use toml::Value;
+
+use crate::algo::vdfp_config::VdfpConfig;
+use crate::env::{RewardDelay, TaskKind, TaskOverrides, TaskParams};
+
+/// The embedded default: VDFP on HalfCheetah-v5 with the paper's settings.
+pub const DEFAULT_CONFIG: &str = include_str!("../configs/default.toml");
+
+/// Everything a run needs to know.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Algorithm name (`vdfp`).
+    pub algo: String,
+    pub seed: u64,
+    /// Env steps in all (collection and pre-training count).
+    pub total_steps: u64,
+    pub env: EnvConfig,
+    pub vdfp: VdfpConfig,
+    pub run: RunSettings,
+}
+
+/// Which task, its settings and the reward delay.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    pub task: String,
+    /// `none`, `sum:D` (setting 1) or `lag:D` (setting 2).
+    pub delay: RewardDelay,
+    /// Gymnasium's keyword arguments; `time_feature` defaults to on for VDFP.
+    pub params: TaskOverrides,
+}
+
+/// Logging, evaluation and checkpoints.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSettings {
+    /// Parent folder of run folders.
+    pub dir: String,
+    /// Evaluate every this many env steps (0: never).
+    pub eval_every: u64,
+    pub eval_episodes: u32,
+    /// Checkpoint at the first episode end after every this many env steps (0: only at the end).
+    pub checkpoint_every: u64,
+    /// Read losses back and log them every this many env steps.
+    pub log_every: u64,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig { algo: "vdfp".into(), seed: 1, total_steps: 1_000_000, env: EnvConfig::default(), vdfp: VdfpConfig::default(), run: RunSettings::default() }
+    }
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig { task: "HalfCheetah-v5".into(), delay: RewardDelay::None, params: TaskOverrides::default() }
+    }
+}
+
+impl Default for RunSettings {
+    fn default() -> Self {
+        RunSettings { dir: "runs".into(), eval_every: 5_000, eval_episodes: 10, checkpoint_every: 50_000, log_every: 1_000 }
+    }
+}
+
+/// A config problem, with the key it is about.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{source_name}: not valid TOML: {message}")]
+    Syntax { source_name: String, message: String },
+    #[error("{source_name}: unknown key {key}{hint}")]
+    UnknownKey { source_name: String, key: String, hint: String },
+    #[error("--set {text}: expected KEY=VALUE, e.g. --set vdfp.lr_actor=1e-4")]
+    BadSet { text: String },
+    #[error("{source_name}: {message}")]
+    Invalid { source_name: String, message: String },
+}
+
+impl RunConfig {
+    /// Defaults, then `file` (name, text) if given, then each `--set`.
+    pub fn load(file: Option<(&str, &str)>, sets: &[String]) -> Result<Self, ConfigError> {
+        let mut merged = parse_toml("embedded default config", DEFAULT_CONFIG)?;
+        let schema = schema();
+        if let Some((name, text)) = file {
+            let layer = parse_toml(name, text)?;
+            check_keys(&layer, &schema, "", name)?;
+            merge(&mut merged, layer);
+        }
+        for text in sets {
+            let (key, value) = text.split_once('=').ok_or_else(|| ConfigError::BadSet { text: text.clone() })?;
+            let key = key.trim();
+            if key.is_empty() {
+                return Err(ConfigError::BadSet { text: text.clone() });
+            }
+            // A value is TOML (numbers, booleans, arrays, quoted strings); anything else is a bare string.
+            let value = toml::from_str::<toml::Table>(&format!("v = {}", value.trim())).ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| Value::String(value.trim().to_string()));
+            let mut layer = Value::Table(toml::Table::new());
+            let mut slot = &mut layer;
+            for part in key.split('.') {
+                slot = slot.as_table_mut().expect("built as tables").entry(part.to_string()).or_insert(Value::Table(toml::Table::new()));
+            }
+            *slot = value;
+            check_keys(&layer, &schema, "", &format!("--set {text}"))?;
+            merge(&mut merged, layer);
+        }
+        let config: RunConfig = merged.try_into().map_err(|e: toml::de::Error| ConfigError::Invalid { source_name: "config".into(), message: e.message().to_string() })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Range checks that serde cannot express.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let invalid = |message: String| ConfigError::Invalid { source_name: "config".into(), message };
+        if self.algo != "vdfp" {
+            return Err(invalid(format!("unknown algo {:?}; known algorithms: vdfp", self.algo)));
+        }
+        if self.total_steps == 0 {
+            return Err(invalid("total_steps must be at least 1".into()));
+        }
+        self.task().map_err(|e| invalid(e.to_string()))?;
+        self.vdfp.validate().map_err(invalid)?;
+        if self.run.log_every == 0 {
+            return Err(invalid("run.log_every must be at least 1".into()));
+        }
+        if self.run.eval_every > 0 && self.run.eval_episodes == 0 {
+            return Err(invalid("run.eval_episodes must be at least 1 when run.eval_every is set".into()));
+        }
+        Ok(())
+    }
+
+    /// The task and its resolved settings (VDFP turns the time feature on unless told otherwise).
+    pub fn task(&self) -> Result<(TaskKind, TaskParams), crate::env::EnvError> {
+        let kind = TaskKind::from_name(&self.env.task)?;
+        let mut overrides = self.env.params.clone();
+        overrides.time_feature.get_or_insert(true);
+        Ok((kind, overrides.apply(kind)?))
+    }
+
+    /// The resolved config as TOML (written into every run folder).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("configs serialise")
+    }
+}
+
+fn parse_toml(name: &str, text: &str) -> Result<Value, ConfigError> {
+    text.parse::<toml::Table>().map(Value::Table).map_err(|e| ConfigError::Syntax { source_name: name.to_string(), message: e.to_string() })
+}
+
+/// Every key a config may hold, as a TOML tree of the defaults (with the
+/// optional task settings filled in so that their names are known).
+fn schema() -> Value {
+    let mut full = RunConfig::default();
+    full.env.params = TaskOverrides {
+        frame_skip: Some(1),
+        max_episode_steps: Some(1),
+        reset_noise_scale: Some(0.0),
+        forward_reward_weight: Some(0.0),
+        ctrl_cost_weight: Some(0.0),
+        healthy_reward: Some(0.0),
+        terminate_when_unhealthy: Some(true),
+        healthy_z_range: Some([0.0, 1.0]),
+        healthy_angle_range: Some([0.0, 1.0]),
+        healthy_state_range: Some([0.0, 1.0]),
+        exclude_current_positions_from_observation: Some(true),
+        time_feature: Some(true),
+    };
+    Value::try_from(full).expect("configs serialise")
+}
+
+/// Rejects keys the schema does not have, suggesting the nearest one.
+fn check_keys(value: &Value, schema: &Value, prefix: &str, source_name: &str) -> Result<(), ConfigError> {
+    let (Value::Table(table), Value::Table(known)) = (value, schema) else { return Ok(()) };
+    for (key, child) in table {
+        let path = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+        match known.get(key) {
+            Some(sub) => check_keys(child, sub, &path, source_name)?,
+            None => {
+                let nearest = known.keys().min_by_key(|k| strsim::levenshtein(k, key));
+                let hint = match nearest {
+                    Some(n) if strsim::levenshtein(n, key) <= 3.max(key.len() / 3) => {
+                        format!("; did you mean {}?", if prefix.is_empty() { n.clone() } else { format!("{prefix}.{n}") })
+                    }
+                    _ => format!("; valid keys here: {}", known.keys().cloned().collect::<Vec<_>>().join(", ")),
+                };
+                return Err(ConfigError::UnknownKey { source_name: source_name.to_string(), key: path, hint });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Overlays `top` on `base`, table by table.
+fn merge(base: &mut Value, top: Value) {
+    match (base, top) {
+        (Value::Table(b), Value::Table(t)) => {
+            for (k, v) in t {
+                match b.get_mut(&k) {
+                    Some(slot) if slot.is_table() && v.is_table() => merge(slot, v),
+                    _ => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
+    }
+}

@@ -1,0 +1,48 @@
+//! Executors run [`Program`]s over a [`Graph`]'s tensors: the native CPU
+//! twins ([`CpuExecutor`]) or a wgpu adapter ([`super::gpu_executor::GpuExecutor`]).
+//! Training code talks to this trait only, so one training loop serves every
+//! executor.
+
+use super::graph::{CpuExecutor, Program, T};
+use crate::error::Result;
+
+pub trait Executor {
+    /// What runs the kernels (for logs and the progress bar).
+    fn describe(&self) -> String;
+    /// Writes host values into a tensor (ordered before the next program).
+    fn upload(&mut self, t: T, values: &[f32]) -> Result<()>;
+    /// Reads a tensor back, waiting for the programs before it.
+    fn download(&mut self, t: T) -> Result<Vec<f32>>;
+    /// Runs a program (on a GPU: records and submits it; does not wait).
+    fn run(&mut self, program: &Program) -> Result<()>;
+    /// The step counters (RNG streams, Adam step counts).
+    fn counters(&mut self) -> Result<Vec<u32>>;
+    fn set_counters(&mut self, counters: &[u32]) -> Result<()>;
+}
+
+impl Executor for CpuExecutor {
+    fn describe(&self) -> String {
+        format!("native CPU twins ({} threads)", rayon::current_num_threads())
+    }
+
+    fn upload(&mut self, t: T, values: &[f32]) -> Result<()> {
+        self.set(t, values)
+    }
+
+    fn download(&mut self, t: T) -> Result<Vec<f32>> {
+        Ok(self.get(t).to_vec())
+    }
+
+    fn run(&mut self, program: &Program) -> Result<()> {
+        CpuExecutor::run(self, program)
+    }
+
+    fn counters(&mut self) -> Result<Vec<u32>> {
+        Ok(self.counters.clone())
+    }
+
+    fn set_counters(&mut self, counters: &[u32]) -> Result<()> {
+        self.counters.copy_from_slice(counters);
+        Ok(())
+    }
+}

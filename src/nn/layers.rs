@@ -1,0 +1,210 @@
+//! Layers built from graph ops, and parameter sets that one Adam op updates.
+//!
+//! A [`ParamSet`] allocates its parameters in one contiguous run of the arena,
+//! then its gradients, first and second moments in runs of the same layout,
+//! so one `optim/adam` op covers the whole set (alignment padding between
+//! tensors is zero in all four runs and stays zero).
+
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rand_distr::{Distribution as _, Normal};
+
+use super::graph::{Graph, Op, Program, T};
+use crate::kernels::dense::{Activation, MatmulShape};
+use crate::kernels::optim::AdamConfig;
+
+/// How a parameter starts.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Init {
+    /// N(0, 1 / fan_in), as the authors' code initialises weights.
+    Normal { fan_in: usize },
+    Zeros,
+}
+
+/// Parameter sets under construction: names, lengths and initialisers.
+#[derive(Clone, Debug)]
+pub struct ParamSetBuilder {
+    name: &'static str,
+    specs: Vec<(String, usize, Init)>,
+}
+
+/// Index of a dense layer inside a [`ParamSetBuilder`].
+#[derive(Clone, Copy, Debug)]
+pub struct DenseIndex {
+    weight: usize,
+    inputs: usize,
+    outputs: usize,
+}
+
+/// Index of a raw parameter inside a [`ParamSetBuilder`].
+#[derive(Clone, Copy, Debug)]
+pub struct ParamIndex(usize);
+
+impl ParamSetBuilder {
+    pub fn new(name: &'static str) -> Self {
+        ParamSetBuilder { name, specs: Vec::new() }
+    }
+
+    /// A raw parameter tensor.
+    pub fn param(&mut self, name: &str, len: usize, init: Init) -> ParamIndex {
+        self.specs.push((format!("{}.{name}", self.name), len, init));
+        ParamIndex(self.specs.len() - 1)
+    }
+
+    /// A dense layer `inputs -> outputs`: weight `[inputs, outputs]`, bias `[outputs]`.
+    pub fn dense(&mut self, name: &str, inputs: usize, outputs: usize) -> DenseIndex {
+        let w = self.param(&format!("{name}.weight"), inputs * outputs, Init::Normal { fan_in: inputs });
+        self.param(&format!("{name}.bias"), outputs, Init::Zeros);
+        DenseIndex { weight: w.0, inputs, outputs }
+    }
+
+    /// Lays the set out in the graph.
+    pub fn allocate(self, graph: &mut Graph, adam: AdamConfig) -> ParamSet {
+        let params: Vec<T> = self.specs.iter().map(|(n, len, _)| graph.tensor(n.clone(), *len)).collect();
+        let grads: Vec<T> = self.specs.iter().map(|(n, len, _)| graph.tensor(format!("{n}.grad"), *len)).collect();
+        let m: Vec<T> = self.specs.iter().map(|(n, len, _)| graph.tensor(format!("{n}.adam_m"), *len)).collect();
+        let v: Vec<T> = self.specs.iter().map(|(n, len, _)| graph.tensor(format!("{n}.adam_v"), *len)).collect();
+        let span = |ts: &[T]| Graph::span(ts[0], *ts.last().unwrap());
+        ParamSet {
+            name: self.name,
+            specs: self.specs,
+            span_param: span(&params),
+            span_grad: span(&grads),
+            span_m: span(&m),
+            span_v: span(&v),
+            params,
+            grads,
+            adam,
+            counter_slot: graph.counter(),
+        }
+    }
+}
+
+/// A network's parameters, their gradients and Adam state.
+#[derive(Clone, Debug)]
+pub struct ParamSet {
+    pub name: &'static str,
+    specs: Vec<(String, usize, Init)>,
+    pub params: Vec<T>,
+    pub grads: Vec<T>,
+    pub span_param: T,
+    pub span_grad: T,
+    pub span_m: T,
+    pub span_v: T,
+    pub adam: AdamConfig,
+    /// Adam's step counter.
+    pub counter_slot: u32,
+}
+
+impl ParamSet {
+    /// The allocated dense layer.
+    pub fn dense(&self, index: DenseIndex) -> Dense {
+        Dense {
+            w: self.params[index.weight],
+            b: self.params[index.weight + 1],
+            dw: self.grads[index.weight],
+            db: self.grads[index.weight + 1],
+            inputs: index.inputs,
+            outputs: index.outputs,
+        }
+    }
+
+    pub fn param(&self, index: ParamIndex) -> (T, T) {
+        (self.params[index.0], self.grads[index.0])
+    }
+
+    /// (name, tensor) of every parameter, for checkpoints.
+    pub fn named_params(&self) -> impl Iterator<Item = (&str, T)> {
+        self.specs.iter().map(|(n, _, _)| n.as_str()).zip(self.params.iter().copied())
+    }
+
+    /// Initial values of every parameter, drawn from `seed`.
+    pub fn initial_values(&self, seed: u64) -> Vec<(T, Vec<f32>)> {
+        let mut rng = StdRng::seed_from_u64(seed);
+        self.specs
+            .iter()
+            .zip(&self.params)
+            .map(|((_, len, init), &t)| {
+                let values = match *init {
+                    Init::Zeros => vec![0.0; *len],
+                    Init::Normal { fan_in } => {
+                        let normal = Normal::new(0.0, (1.0 / fan_in as f64).sqrt()).expect("finite std");
+                        (0..*len).map(|_| normal.sample(&mut rng) as f32).collect()
+                    }
+                };
+                (t, values)
+            })
+            .collect()
+    }
+
+    /// Zeroes all gradients (needed when several backward passes accumulate).
+    pub fn zero_grads(&self, program: &mut Program) {
+        program.push(Op::Fill { out: self.span_grad, value: 0.0 });
+    }
+
+    /// Bumps the step count and applies Adam to the whole set.
+    pub fn adam_step(&self, program: &mut Program) {
+        program.push(Op::CounterIncrement { slot: self.counter_slot });
+        program.push(Op::Adam { counter_slot: self.counter_slot, grad: self.span_grad, param: self.span_param, m: self.span_m, v: self.span_v, cfg: self.adam });
+    }
+
+    /// Number of trainable values.
+    pub fn parameter_count(&self) -> usize {
+        self.specs.iter().map(|(_, len, _)| len).sum()
+    }
+}
+
+/// A dense layer's tensors: `y = act(x W + b)`, `W` stored `[inputs, outputs]`.
+#[derive(Clone, Copy, Debug)]
+pub struct Dense {
+    pub w: T,
+    pub b: T,
+    pub dw: T,
+    pub db: T,
+    pub inputs: usize,
+    pub outputs: usize,
+}
+
+impl Dense {
+    pub fn forward(&self, p: &mut Program, x: T, y: T, batch: usize, act: Activation) {
+        p.push(Op::Matmul { a: x, b: self.w, bias: Some(self.b), c: y, shape: MatmulShape::new(batch, self.outputs, self.inputs), act, accumulate: false });
+    }
+
+    /// Backward from `dy` (gradient of the output). `dz` is scratch for the
+    /// pre-activation gradient (unused for the identity). `param_grads`
+    /// writes (or with `accumulate_params`, adds to) `dW` and `db`; `dx`
+    /// writes or adds the input gradient.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(&self, p: &mut Program, x: T, y: T, dy: T, dz: Option<T>, batch: usize, act: Activation, param_grads: bool, accumulate_params: bool, dx: Option<(T, bool)>) {
+        let dz = if act == Activation::Identity {
+            dy
+        } else {
+            let dz = dz.expect("a scratch tensor for dz");
+            p.push(Op::ActivationBackward { y, dy, dz, act });
+            dz
+        };
+        if param_grads {
+            p.push(Op::Matmul {
+                a: x,
+                b: dz,
+                bias: None,
+                c: self.dw,
+                shape: MatmulShape { m: self.inputs, n: self.outputs, k: batch, trans_a: true, trans_b: false },
+                act: Activation::Identity,
+                accumulate: accumulate_params,
+            });
+            p.push(Op::SumRows { x: dz, out: self.db, rows: batch, cols: self.outputs, scale: 1.0, accumulate: accumulate_params });
+        }
+        if let Some((dx, accumulate)) = dx {
+            p.push(Op::Matmul {
+                a: dz,
+                b: self.w,
+                bias: None,
+                c: dx,
+                shape: MatmulShape { m: batch, n: self.inputs, k: self.outputs, trans_a: false, trans_b: true },
+                act: Activation::Identity,
+                accumulate,
+            });
+        }
+    }
+}

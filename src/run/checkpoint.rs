@@ -1,0 +1,136 @@
+//! Checkpoints: `checkpoint/model.safetensors` (every parameter by name,
+//! with its Adam moments as `<name>.adam_m` / `<name>.adam_v`; weights are
+//! stored `[inputs, outputs]`, the transpose of PyTorch's `Linear.weight`),
+//! `checkpoint/replay.safetensors` (the stored episodes) and
+//! `checkpoint/state.json` (step, episode, RNG counters, last losses and the
+//! config the state belongs to).
+//!
+//! Writes are atomic: everything goes to `checkpoint.tmp/`, then the old
+//! checkpoint is moved aside, the new one renamed into place and the old one
+//! removed. A crash at any point leaves a complete `checkpoint/` or
+//! `checkpoint.old/`, and [`load`] takes whichever is complete.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use safetensors::tensor::{Dtype, TensorView};
+use serde::{Deserialize, Serialize};
+
+use super::{RunError, io_error};
+
+/// The small part of a checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainerState {
+    pub algo: String,
+    /// The next env step to run.
+    pub step: u64,
+    /// Training episodes finished.
+    pub episode: u64,
+    pub counters: Vec<u32>,
+    /// Last losses read back, by metric name.
+    pub losses: Vec<(String, Option<f64>)>,
+    /// Return-model updates done.
+    pub return_updates: u64,
+    /// Evaluations done.
+    pub evaluations: u64,
+    /// The resolved config (TOML) without run-folder settings; a resume checks it.
+    pub model_config: String,
+}
+
+/// A whole checkpoint in memory.
+#[derive(Clone, Debug)]
+pub struct Checkpoint {
+    pub state: TrainerState,
+    /// Named f32 tensors: parameters and Adam moments.
+    pub tensors: Vec<(String, Vec<f32>)>,
+    /// Stored episodes: (states, actions, window returns), each flat.
+    pub episodes: Vec<[Vec<f32>; 3]>,
+}
+
+fn views(tensors: &[(String, Vec<f32>)]) -> Result<Vec<(String, TensorView<'_>)>, safetensors::SafeTensorError> {
+    tensors.iter().map(|(name, data)| Ok((name.clone(), TensorView::new(Dtype::F32, vec![data.len()], bytemuck::cast_slice(data))?))).collect()
+}
+
+fn read_tensors(path: &Path) -> Result<HashMap<String, Vec<f32>>, RunError> {
+    let bytes = std::fs::read(path).map_err(|e| io_error(path, e))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| io_error(path, format!("not a safetensors file: {e}")))?;
+    let mut out = HashMap::new();
+    for (name, view) in st.tensors() {
+        if view.dtype() != Dtype::F32 {
+            return Err(io_error(path, format!("tensor {name} is {:?}, expected F32", view.dtype())));
+        }
+        let data: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        out.insert(name, data);
+    }
+    Ok(out)
+}
+
+/// Writes `ckpt` into `<run>/checkpoint/` atomically (see the module docs).
+pub fn save(run: &Path, ckpt: &Checkpoint) -> Result<(), RunError> {
+    let tmp = run.join("checkpoint.tmp");
+    let live = run.join("checkpoint");
+    let old = run.join("checkpoint.old");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| io_error(&tmp, e))?;
+    }
+    std::fs::create_dir(&tmp).map_err(|e| io_error(&tmp, e))?;
+    let model = tmp.join("model.safetensors");
+    let meta: Option<HashMap<String, String>> = Some(HashMap::from([("format".to_string(), "vdfp-gpu checkpoint; weights [inputs, outputs]".to_string())]));
+    safetensors::serialize_to_file(views(&ckpt.tensors).map_err(|e| io_error(&model, e))?, &meta, &model).map_err(|e| io_error(&model, e))?;
+    let replay: Vec<(String, Vec<f32>)> = ckpt
+        .episodes
+        .iter()
+        .enumerate()
+        .flat_map(|(i, [s, a, r])| [(format!("{i:06}.states"), s.clone()), (format!("{i:06}.actions"), a.clone()), (format!("{i:06}.window_returns"), r.clone())])
+        .collect();
+    let replay_path = tmp.join("replay.safetensors");
+    safetensors::serialize_to_file(views(&replay).map_err(|e| io_error(&replay_path, e))?, &None, &replay_path).map_err(|e| io_error(&replay_path, e))?;
+    let state_path = tmp.join("state.json");
+    let json = serde_json::to_vec_pretty(&ckpt.state).expect("state serialises");
+    std::fs::write(&state_path, json).map_err(|e| io_error(&state_path, e))?;
+    for f in ["model.safetensors", "replay.safetensors", "state.json"] {
+        let p = tmp.join(f);
+        std::fs::File::open(&p).and_then(|f| f.sync_all()).map_err(|e| io_error(&p, e))?;
+    }
+    if live.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(|e| io_error(&old, e))?;
+        }
+        std::fs::rename(&live, &old).map_err(|e| io_error(&live, e))?;
+    }
+    std::fs::rename(&tmp, &live).map_err(|e| io_error(&tmp, e))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(|e| io_error(&old, e))?;
+    }
+    Ok(())
+}
+
+/// Where the complete checkpoint of a run is, if any.
+pub fn find(run: &Path) -> Option<PathBuf> {
+    ["checkpoint", "checkpoint.old"].into_iter().map(|d| run.join(d)).find(|d| d.join("state.json").is_file() && d.join("model.safetensors").is_file() && d.join("replay.safetensors").is_file())
+}
+
+/// Reads the run's checkpoint.
+pub fn load(run: &Path) -> Result<Checkpoint, RunError> {
+    let dir = find(run).ok_or_else(|| RunError::NotARun { path: run.to_path_buf(), message: "it has no complete checkpoint".into() })?;
+    let state_path = dir.join("state.json");
+    let text = std::fs::read_to_string(&state_path).map_err(|e| io_error(&state_path, e))?;
+    let state: TrainerState = serde_json::from_str(&text).map_err(|e| io_error(&state_path, format!("not a trainer state: {e}")))?;
+    let mut model = read_tensors(&dir.join("model.safetensors"))?;
+    let mut names: Vec<String> = model.keys().cloned().collect();
+    names.sort();
+    let tensors = names.into_iter().map(|n| {
+        let v = model.remove(&n).expect("listed");
+        (n, v)
+    });
+    let mut replay = read_tensors(&dir.join("replay.safetensors"))?;
+    let mut episodes = Vec::new();
+    for i in 0.. {
+        let key = |what: &str| format!("{i:06}.{what}");
+        match (replay.remove(&key("states")), replay.remove(&key("actions")), replay.remove(&key("window_returns"))) {
+            (Some(s), Some(a), Some(r)) => episodes.push([s, a, r]),
+            _ => break,
+        }
+    }
+    Ok(Checkpoint { state, tensors: tensors.collect(), episodes })
+}

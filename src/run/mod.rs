@@ -1,0 +1,164 @@
+//! Run folders: `runs/<task>__<algo>__<seed>__<unix time>/` holding the
+//! resolved `config.toml`, `metrics.csv` (one row per training episode),
+//! `eval.csv` (one row per evaluation) and `checkpoint/` (see
+//! [`checkpoint`]).
+
+pub mod checkpoint;
+
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use crate::config::RunConfig;
+
+/// Columns of `metrics.csv`, in order (CleanRL-style names).
+pub const METRIC_COLUMNS: [&str; 14] = [
+    "step",
+    "episode",
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "losses/return",
+    "losses/vae",
+    "losses/reconstruction",
+    "losses/kl",
+    "losses/actor",
+    "diagnostics/u_predicted_mean",
+    "diagnostics/u_target_mean",
+    "diagnostics/action_saturation",
+    "charts/SPS",
+    "wall_time",
+];
+
+/// Columns of `eval.csv`.
+pub const EVAL_COLUMNS: [&str; 4] = ["step", "eval/mean_return", "eval/std_return", "eval/episodes"];
+
+/// Errors about run folders and their files.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("{path}: {message}")]
+    Io { path: PathBuf, message: String },
+    #[error("{path} is not a run folder: {message}")]
+    NotARun { path: PathBuf, message: String },
+}
+
+pub(crate) fn io_error(path: &Path, e: impl std::fmt::Display) -> RunError {
+    RunError::Io { path: path.to_path_buf(), message: e.to_string() }
+}
+
+/// One run's folder.
+#[derive(Clone, Debug)]
+pub struct RunDir {
+    pub path: PathBuf,
+}
+
+impl RunDir {
+    /// Creates a fresh folder for `config` under `config.run.dir` and writes the resolved config.
+    pub fn create(config: &RunConfig) -> Result<Self, RunError> {
+        let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+        let parent = PathBuf::from(&config.run.dir);
+        std::fs::create_dir_all(&parent).map_err(|e| io_error(&parent, format!("cannot create the runs folder: {e}")))?;
+        let base = format!("{}__{}__{}__{}", config.env.task, config.algo, config.seed, stamp);
+        let mut path = parent.join(&base);
+        let mut n = 1;
+        while path.exists() {
+            path = parent.join(format!("{base}-{n}"));
+            n += 1;
+        }
+        std::fs::create_dir(&path).map_err(|e| io_error(&path, format!("cannot create the run folder: {e}")))?;
+        let dir = RunDir { path };
+        dir.write_config(config)?;
+        Ok(dir)
+    }
+
+    /// Opens an existing run folder and reads its config.
+    pub fn open(path: &Path) -> Result<(Self, RunConfig), RunError> {
+        let config_path = path.join("config.toml");
+        if !path.is_dir() || !config_path.is_file() {
+            return Err(RunError::NotARun { path: path.to_path_buf(), message: "no config.toml in it".into() });
+        }
+        let text = std::fs::read_to_string(&config_path).map_err(|e| io_error(&config_path, e))?;
+        let config = RunConfig::load(Some((&config_path.display().to_string(), &text)), &[])
+            .map_err(|e| RunError::NotARun { path: path.to_path_buf(), message: format!("its config.toml does not load: {e}") })?;
+        Ok((RunDir { path: path.to_path_buf() }, config))
+    }
+
+    fn write_config(&self, config: &RunConfig) -> Result<(), RunError> {
+        let path = self.path.join("config.toml");
+        atomic_write(&path, config.to_toml().as_bytes())
+    }
+
+    pub fn metrics_path(&self) -> PathBuf {
+        self.path.join("metrics.csv")
+    }
+
+    pub fn eval_path(&self) -> PathBuf {
+        self.path.join("eval.csv")
+    }
+
+    pub fn checkpoint_path(&self) -> PathBuf {
+        self.path.join("checkpoint")
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename, so a
+/// crash leaves either the old file or the new one.
+pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
+    let tmp = path.with_extension("tmp");
+    let mut f = File::create(&tmp).map_err(|e| io_error(&tmp, e))?;
+    f.write_all(bytes).and_then(|_| f.sync_all()).map_err(|e| io_error(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| io_error(path, e))
+}
+
+/// An append-only CSV file with a fixed header.
+pub struct CsvLog {
+    path: PathBuf,
+    out: BufWriter<File>,
+}
+
+impl CsvLog {
+    /// Opens `path` for appending, writing the header if the file is new.
+    /// With `keep_through_step`, rows whose first column (the step) is beyond
+    /// it are dropped first: rows written after the checkpoint a run resumes
+    /// from (rows at the checkpoint's step were written before it).
+    pub fn open(path: &Path, columns: &[&str], keep_through_step: Option<u64>) -> Result<Self, RunError> {
+        if let Some(limit) = keep_through_step
+            && path.exists()
+        {
+            let f = File::open(path).map_err(|e| io_error(path, e))?;
+            let mut kept = String::new();
+            for (i, line) in BufReader::new(f).lines().enumerate() {
+                let line = line.map_err(|e| io_error(path, e))?;
+                let step = line.split(',').next().and_then(|s| s.parse::<u64>().ok());
+                if i == 0 || step.is_some_and(|s| s <= limit) {
+                    kept.push_str(&line);
+                    kept.push('\n');
+                }
+            }
+            atomic_write(path, kept.as_bytes())?;
+        }
+        let new = !path.exists();
+        let file = OpenOptions::new().create(true).append(true).open(path).map_err(|e| io_error(path, e))?;
+        let mut log = CsvLog { path: path.to_path_buf(), out: BufWriter::new(file) };
+        if new {
+            log.write_line(&columns.join(","))?;
+        }
+        Ok(log)
+    }
+
+    fn write_line(&mut self, line: &str) -> Result<(), RunError> {
+        writeln!(self.out, "{line}").map_err(|e| io_error(&self.path, e))
+    }
+
+    pub fn row(&mut self, values: &[String]) -> Result<(), RunError> {
+        self.write_line(&values.join(","))
+    }
+
+    pub fn flush(&mut self) -> Result<(), RunError> {
+        self.out.flush().and_then(|_| self.out.get_ref().sync_data()).map_err(|e| io_error(&self.path, e))
+    }
+}
+
+/// A float as a CSV cell (empty when not yet known).
+pub fn cell(v: Option<f64>) -> String {
+    v.map(|x| format!("{x}")).unwrap_or_default()
+}

@@ -1,0 +1,151 @@
+//! `vdfp-gpu train` and `vdfp-gpu eval`: config in, executor chosen, run
+//! folder made (or reopened), the trainer driven with a progress bar and
+//! Ctrl-C handling.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::{Context, Result, bail};
+
+use crate::algo::vdfp::{Progress, VdfpTrainer, model_config};
+use crate::config::RunConfig;
+use crate::gpu::{self, DeviceChoice, GpuContext, Resolved};
+use crate::nn::executor::Executor;
+use crate::nn::graph::CpuExecutor;
+use crate::nn::gpu_executor::GpuExecutor;
+use crate::run::{RunDir, checkpoint};
+
+/// Builds the executor `device` resolves to, for the model `config` describes.
+pub fn executor(device: DeviceChoice, config: &RunConfig) -> Result<Box<dyn Executor>> {
+    let (kind, params) = config.task()?;
+    let probe = crate::env::Task::new(kind, params, 0)?;
+    let dims = crate::algo::vdfp_model::VdfpDims { obs: probe.obs_dim(), act: probe.action_dim(), window: config.vdfp.window, batch: config.vdfp.batch_size };
+    let model = crate::algo::vdfp_model::VdfpModel::build(dims, &config.vdfp, 0)?;
+    Ok(match gpu::resolve(device, &gpu::list_adapters())? {
+        Resolved::NativeCpu => Box::new(CpuExecutor::new(&model.graph)),
+        Resolved::Adapter(..) => Box::new(GpuExecutor::new(GpuContext::new(device)?, &model.graph)?),
+    })
+}
+
+fn load_config(file: Option<&Path>, sets: &[String]) -> Result<RunConfig> {
+    let text = match file {
+        Some(path) => Some((path.display().to_string(), std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?)),
+        None => None,
+    };
+    Ok(RunConfig::load(text.as_ref().map(|(n, t)| (n.as_str(), t.as_str())), sets)?)
+}
+
+pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], resume: Option<&Path>, print_config: bool, progress: bool) -> Result<()> {
+    let (run, config, ckpt) = match resume {
+        Some(path) => {
+            let (run, mut config) = RunDir::open(path)?;
+            for s in sets {
+                let (key, value) = s.split_once('=').unwrap_or((s, ""));
+                if key.trim() != "total_steps" {
+                    bail!("--resume continues a run as it was configured; only --set total_steps=N may change, not {key:?}");
+                }
+                config.total_steps = value.trim().replace('_', "").parse().with_context(|| format!("--set {s}: total_steps must be a whole number"))?;
+            }
+            let ckpt = checkpoint::load(&run.path)?;
+            if ckpt.state.model_config != model_config(&config) {
+                bail!("cannot resume {}: its config.toml differs from the config its checkpoint was trained with", run.path.display());
+            }
+            (Some(run), config, Some(ckpt))
+        }
+        None => (None, load_config(config_file, sets)?, None),
+    };
+    if print_config {
+        print!("{}", config.to_toml());
+        return Ok(());
+    }
+    let mut exec = executor(device, &config)?;
+    let run = match run {
+        Some(r) => r,
+        None => RunDir::create(&config)?,
+    };
+    eprintln!("run folder: {}", run.path.display());
+    eprintln!("executor: {}", exec.describe());
+    let mut trainer = VdfpTrainer::new(&config, exec.as_mut())?;
+    if let Some(ckpt) = ckpt {
+        let at = ckpt.state.step;
+        trainer.restore(ckpt, &run.path.display().to_string())?;
+        eprintln!("resumed at step {at}");
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    // First Ctrl-C: finish the episode, checkpoint, exit. Second: exit now (the last checkpoint stays).
+    let _ = ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            eprintln!("\nsecond Ctrl-C: exiting without a new checkpoint");
+            std::process::exit(130);
+        }
+        eprintln!("\nCtrl-C: finishing this episode, then checkpointing (Ctrl-C again to quit now)");
+    });
+    if let Ok(path) = std::env::var("VDFP_STOP_AFTER_STEP") {
+        // For tests: raise the stop flag at a given step, as Ctrl-C would.
+        let at: u64 = path.parse().context("VDFP_STOP_AFTER_STEP must be a step number")?;
+        let flag = stop.clone();
+        let bar_stop = move |p: &Progress| {
+            if p.step >= at {
+                flag.store(true, Ordering::SeqCst);
+            }
+        };
+        return finish(trainer.train(&run, &stop, bar_stop), &run);
+    }
+    let bar = if progress { indicatif::ProgressBar::new(config.total_steps) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {msg}  ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_position(trainer.step());
+    let mut last_line = 0u64;
+    let result = trainer.train(&run, &stop, |p| {
+        let fmt = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
+        let msg = format!("{} | {:.0} steps/s | return latest {} mean(100) {}", p.phase, p.steps_per_second, fmt(p.latest_return), fmt(p.mean_return));
+        bar.set_position(p.step);
+        bar.set_message(msg.clone());
+        if !progress && p.step >= last_line + 10_000 {
+            last_line = p.step;
+            eprintln!("step {}/{}: {msg}", p.step, p.total);
+        }
+    });
+    bar.finish_and_clear();
+    finish(result, &run)
+}
+
+fn finish(result: Result<crate::algo::vdfp::TrainSummary, crate::algo::vdfp::TrainError>, run: &RunDir) -> Result<()> {
+    let summary = result?;
+    let eval = summary.last_eval.map(|(m, s)| format!(", last evaluation {m:.1} +- {s:.1}")).unwrap_or_default();
+    let how = if summary.interrupted { "stopped (checkpoint written)" } else { "finished" };
+    println!("{how} at step {} after {} episodes, {:.0} steps/s{eval}; run folder {}", summary.steps, summary.episodes, summary.steps_per_second, run.path.display());
+    Ok(())
+}
+
+pub fn eval(path: &Path, episodes: u32, device: DeviceChoice) -> Result<()> {
+    let (run, config) = RunDir::open(path)?;
+    let ckpt = checkpoint::load(&run.path)?;
+    let step = ckpt.state.step;
+    let mut exec = executor(device, &config)?;
+    let mut trainer = VdfpTrainer::new(&config, exec.as_mut())?;
+    trainer.restore(ckpt, &run.path.display().to_string())?;
+    let (mean, std) = trainer.evaluate(episodes)?;
+    println!("{}: checkpoint at step {step}, {episodes} episodes: mean return {mean:.2}, std {std:.2}", config.env.task);
+    Ok(())
+}
+
+pub fn bench_train(device: &str, config_file: Option<&Path>, sets: &[String], seconds: f64) -> Result<()> {
+    let config = load_config(config_file, sets)?;
+    println!("VDFP post-pre-train loop, {} (L = {}, batch {}), {seconds} s per component\n", config.env.task, config.vdfp.window, config.vdfp.batch_size);
+    println!("| executor | act | batch gather+upload | VAE update | actor update | return update (every {}) | env step | loop steps/s |", config.vdfp.return_every);
+    println!("|---|---|---|---|---|---|---|---|");
+    for choice in crate::cli::bench_devices(device)? {
+        let mut exec = executor(choice, &config)?;
+        let name = exec.describe();
+        let mut trainer = VdfpTrainer::new(&config, exec.as_mut())?;
+        let t = trainer.bench_components(seconds)?;
+
+        let ms = |s: f64| format!("{:.3} ms", s * 1e3);
+        println!("| {name} | {} | {} | {} | {} | {} | {} | {:.0} |", ms(t.act), ms(t.batch), ms(t.vae), ms(t.actor), ms(t.return_model), ms(t.env_step), t.loop_steps_per_second());
+    }
+    Ok(())
+}

@@ -1,0 +1,186 @@
+//! VDFP training end to end: the two executors agree step by step, a resumed
+//! run reproduces an uninterrupted one, and bad input or faults stop cleanly.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use vdfp_gpu::algo::vdfp::VdfpTrainer;
+use vdfp_gpu::config::RunConfig;
+use vdfp_gpu::gpu::{DeviceChoice, GpuContext};
+use vdfp_gpu::nn::executor::Executor;
+use vdfp_gpu::train_cmd::executor;
+
+const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml");
+
+fn tiny(sets: &[&str]) -> RunConfig {
+    let text = std::fs::read_to_string(TINY).unwrap();
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    RunConfig::load(Some(("tiny.toml", &text)), &sets).unwrap()
+}
+
+fn vdfp(args: &[&str], envs: &[(&str, &str)]) -> (bool, String, String) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"));
+    cmd.args(args);
+    for (k, v) in envs {
+        cmd.env(k, v);
+    }
+    let out = cmd.output().expect("run vdfp-gpu");
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("vdfp-train-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn only_run_in(dir: &Path) -> PathBuf {
+    let runs: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(runs.len(), 1, "{runs:?}");
+    runs[0].clone()
+}
+
+/// CSV rows without the columns that measure time.
+fn comparable(path: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let keep: Vec<usize> = header.iter().enumerate().filter(|(_, h)| !matches!(**h, "charts/SPS" | "wall_time")).map(|(i, _)| i).collect();
+    lines.map(|l| {
+        let cells: Vec<&str> = l.split(',').collect();
+        keep.iter().map(|&i| cells[i]).collect::<Vec<_>>().join(",")
+    }).collect()
+}
+
+#[test]
+fn cpu_twins_and_fallback_adapter_agree_step_by_step() {
+    let config = tiny(&[]);
+    let mut cpu = executor(DeviceChoice::Cpu, &config).unwrap();
+    let ctx = GpuContext::new(DeviceChoice::CpuAdapter).expect("the fallback adapter (lavapipe) is needed for this test");
+    let (kind, params) = config.task().unwrap();
+    let probe = vdfp_gpu::env::Task::new(kind, params, 0).unwrap();
+    let dims = vdfp_gpu::algo::vdfp_model::VdfpDims { obs: probe.obs_dim(), act: probe.action_dim(), window: 64, batch: config.vdfp.batch_size };
+    let graph = vdfp_gpu::algo::vdfp_model::VdfpModel::build(dims, &config.vdfp, 0).unwrap().graph;
+    let mut gpu: Box<dyn Executor> = Box::new(vdfp_gpu::nn::gpu_executor::GpuExecutor::new(ctx, &graph).unwrap());
+    let mut a = VdfpTrainer::new(&config, cpu.as_mut()).unwrap();
+    let mut b = VdfpTrainer::new(&config, gpu.as_mut()).unwrap();
+    a.fill_replay_synthetic(5);
+    b.fill_replay_synthetic(5);
+    let checkpoints = [1u64, 10, 50, 100, 200];
+    let mut worst_overall = 0.0f32;
+    for step in 1..=200u64 {
+        a.update_all(step).unwrap();
+        b.update_all(step).unwrap();
+        if checkpoints.contains(&step) {
+            let (pa, pb) = (a.parameters().unwrap(), b.parameters().unwrap());
+            for ((name, x), (_, y)) in pa.iter().zip(&pb) {
+                let scale = x.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-3);
+                let worst = x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max) / scale;
+                // Float sums run in different orders on the two sides (and
+                // log/cos differ in the last bits); after 200 Adam steps the
+                // parameters still agree to 1e-3 of their largest magnitude.
+                let tol = if step <= 10 { 1e-4 } else { 1e-3 };
+                assert!(worst <= tol, "step {step}: {name} differs by {worst:e} of its scale");
+                worst_overall = worst_overall.max(worst);
+            }
+            for ((name, x), (_, y)) in a.losses().unwrap().iter().zip(b.losses().unwrap()) {
+                assert!((x - y).abs() <= 1e-3 * (1.0 + x.abs()), "step {step}: loss {name} {x} vs {y}");
+            }
+        }
+    }
+    eprintln!("largest relative parameter difference after 200 steps: {worst_overall:e}");
+}
+
+#[test]
+fn a_resumed_run_matches_one_that_never_stopped_on_both_executors() {
+    for device in ["cpu", "cpu-adapter"] {
+        let dir = scratch(&format!("resume-{device}"));
+        let (straight, stopped) = (dir.join("straight"), dir.join("stopped"));
+        let (ok, _, err) = vdfp(&["train", "--config", TINY, "--device", device, "--no-progress", "--set", &format!("run.dir=\"{}\"", straight.display())], &[]);
+        assert!(ok, "{err}");
+        let (ok, out, err) = vdfp(&["train", "--config", TINY, "--device", device, "--no-progress", "--set", &format!("run.dir=\"{}\"", stopped.display())], &[("VDFP_STOP_AFTER_STEP", "170")]);
+        assert!(ok, "{err}");
+        assert!(out.contains("stopped"), "{out}");
+        let run = only_run_in(&stopped);
+        let (ok, out, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--device", device, "--no-progress"], &[]);
+        assert!(ok, "{err}");
+        assert!(err.contains("resumed at step") && out.contains("finished at step 400"), "{out}\n{err}");
+        let a = only_run_in(&straight);
+        let (ma, mb) = (comparable(&a.join("metrics.csv")), comparable(&run.join("metrics.csv")));
+        assert!(ma.len() > 10, "too few episodes logged");
+        assert_eq!(ma, mb, "{device}: metrics differ after resume");
+        assert_eq!(comparable(&a.join("eval.csv")), comparable(&run.join("eval.csv")), "{device}: evaluations differ");
+        let (ok, out, err) = vdfp(&["eval", run.to_str().unwrap(), "--episodes", "2", "--device", device], &[]);
+        assert!(ok && out.contains("mean return"), "{out}{err}");
+    }
+}
+
+#[test]
+fn a_nan_loss_stops_the_run_naming_the_loss_and_keeps_the_last_checkpoint() {
+    let dir = scratch("nan");
+    let (ok, _, err) = vdfp(
+        &["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &format!("run.dir=\"{}\"", dir.display()), "--set", "vdfp.lr_return=1e30", "--set", "run.checkpoint_every=10"],
+        &[],
+    );
+    assert!(!ok);
+    assert!(err.contains("loss losses/") && err.contains("at step"), "{err}");
+    let run = only_run_in(&dir);
+    let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap()).unwrap();
+    let at = state["step"].as_u64().unwrap();
+    assert!(at > 0 && at < 400, "checkpoint kept from step {at}");
+}
+
+#[test]
+fn resume_refuses_folders_that_are_not_runs_or_whose_config_changed() {
+    let dir = scratch("refuse");
+    let (ok, _, err) = vdfp(&["train", "--resume", dir.to_str().unwrap(), "--device", "cpu"], &[]);
+    assert!(!ok && err.contains("not a run folder"), "{err}");
+
+    let (ok, _, err) = vdfp(&["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &format!("run.dir=\"{}\"", dir.display()), "--set", "total_steps=120"], &[]);
+    assert!(ok, "{err}");
+    let run = only_run_in(&dir);
+    let (ok, _, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--set", "vdfp.lr_vae=1", "--device", "cpu"], &[]);
+    assert!(!ok && err.contains("only --set total_steps"), "{err}");
+    let config = run.join("config.toml");
+    let text = std::fs::read_to_string(&config).unwrap().replace("kl_weight = 1000.0", "kl_weight = 10.0");
+    std::fs::write(&config, text).unwrap();
+    let (ok, _, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--device", "cpu"], &[]);
+    assert!(!ok && err.contains("differs"), "{err}");
+}
+
+#[test]
+fn an_unwritable_runs_folder_is_a_clear_error() {
+    let (ok, _, err) = vdfp(&["train", "--config", TINY, "--device", "cpu", "--set", "run.dir=\"/proc/vdfp-runs\""], &[]);
+    assert!(!ok && err.contains("/proc/vdfp-runs"), "{err}");
+}
+
+#[test]
+fn ctrl_c_flushes_metrics_writes_a_checkpoint_and_exits_cleanly() {
+    let dir = scratch("ctrlc");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+        .args(["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &format!("run.dir=\"{}\"", dir.display()), "--set", "total_steps=1000000", "--set", "run.checkpoint_every=0"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait until it is training (the metrics file has rows), then interrupt.
+    let start = std::time::Instant::now();
+    loop {
+        let rows = std::fs::read_dir(&dir).ok().and_then(|mut d| d.next()).and_then(|e| std::fs::read_to_string(e.ok()?.path().join("metrics.csv")).ok()).map_or(0, |t| t.lines().count());
+        if rows > 3 || start.elapsed().as_secs() > 60 {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    assert!(Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap().success());
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("stopped (checkpoint written)"), "{stdout}");
+    let run = only_run_in(&dir);
+    let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap()).unwrap();
+    let step = state["step"].as_u64().unwrap();
+    let last_row = std::fs::read_to_string(run.join("metrics.csv")).unwrap().lines().last().unwrap().to_string();
+    assert_eq!(last_row.split(',').next().unwrap(), step.to_string(), "the checkpoint is at the last logged episode end");
+}
