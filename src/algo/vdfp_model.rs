@@ -119,6 +119,13 @@ struct RepActs {
 
 impl VdfpModel {
     pub fn build(dims: VdfpDims, cfg: &VdfpConfig, seed: u32) -> Result<Self> {
+        Self::build_with(dims, cfg, seed, true)
+    }
+
+    /// With `optimizer` false the training programs stop after the backward
+    /// pass (gradients in each set's `grads`, parameters untouched): for
+    /// finite-difference checks of the whole model.
+    pub fn build_with(dims: VdfpDims, cfg: &VdfpConfig, seed: u32, optimizer: bool) -> Result<Self> {
         let (b, f, s, a) = (dims.batch, dims.features(), dims.obs, dims.act);
         let m = cfg.code_size;
         let z = cfg.latent_size;
@@ -253,7 +260,9 @@ impl VdfpModel {
             let (rows, _) = aggregation_view(b, dims.window, f)?;
             agg.backward(&mut train_return, io.windows, aggregated, d_aggregated, Some(agg_dz), rows, Activation::Relu, true, false, None);
         }
-        return_model.adam_step(&mut train_return);
+        if optimizer {
+            return_model.adam_step(&mut train_return);
+        }
 
         // ---- train_vae: the CVAE on (s, a) -> m = f(window), no gradient into f ----
         let vt = |g: &mut Graph, name: &str, len: usize| g.tensor(format!("vae.{name}"), len);
@@ -297,7 +306,9 @@ impl VdfpModel {
         train_vae.push(Op::PairwiseBackward { a: e_a, b: e_b, dout: d_e_h1, da: d_e_a, db: d_e_b });
         e_cond.backward(&mut train_vae, io.conditions, e_a, d_e_a, None, b, Activation::Identity, true, false, None);
         e_code.backward(&mut train_vae, code, e_b, d_e_b, None, b, Activation::Identity, true, false, None);
-        vae.adam_step(&mut train_vae);
+        if optimizer {
+            vae.adam_step(&mut train_vae);
+        }
 
         // ---- actor programs ----
         let actor_acts: Vec<T> = actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.h{i}"), b * l.outputs)).collect();
@@ -341,7 +352,9 @@ impl VdfpModel {
             let dx = (i > 0).then(|| (actor_d[i - 1], false));
             actor_layers[i].backward(&mut train_actor, x, actor_acts[i], actor_d[i], Some(actor_dz[i]), b, act_fn, true, false, dx);
         }
-        actor.adam_step(&mut train_actor);
+        if optimizer {
+            actor.adam_step(&mut train_actor);
+        }
 
         Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, train_return, train_vae, train_actor, rng_counters })
     }

@@ -1,0 +1,121 @@
+//! The whole VDFP model's backward passes against finite differences: each
+//! training program (return model, VAE, actor) is run without its optimiser
+//! step, its gradients read, and compared with central differences of the
+//! program's own loss, on the CPU twins. The kernels are checked one by one
+//! elsewhere; this checks the wiring between them (which tensor feeds which,
+//! accumulation, the gradient paths through U and the decoder).
+
+use rand::{Rng, SeedableRng};
+use vdfp_gpu::algo::vdfp_config::VdfpConfig;
+use vdfp_gpu::algo::vdfp_model::{VdfpDims, VdfpModel};
+use vdfp_gpu::nn::graph::{CpuExecutor, Program, T};
+use vdfp_gpu::nn::layers::ParamSet;
+
+fn small_config(window: usize) -> VdfpConfig {
+    VdfpConfig {
+        window,
+        batch_size: 5,
+        code_size: 7,
+        latent_size: 4,
+        conv_heights: vec![1, 3, 64],
+        conv_filters: vec![3, 2, 2],
+        encoder_width: 9,
+        encoder_hidden: 6,
+        decoder_width: 8,
+        decoder_hidden: 10,
+        actor_hidden: vec![8, 6],
+        // Dropout and noise are reproduced exactly by resetting the counters before each run.
+        ..VdfpConfig::default()
+    }
+}
+
+fn run_loss(exec: &mut CpuExecutor, program: &Program, loss: &[T], counters: &[u32]) -> f64 {
+    exec.counters.copy_from_slice(counters);
+    exec.run(program).unwrap();
+    loss.iter().map(|&t| exec.get(t)[0] as f64).sum()
+}
+
+/// Checks a few coordinates of every parameter tensor of `set`.
+fn check_set(exec: &mut CpuExecutor, program: &Program, loss: &[T], set: &ParamSet, rng: &mut impl Rng) -> (usize, usize) {
+    let counters = exec.counters.clone();
+    run_loss(exec, program, loss, &counters);
+    let grads: Vec<Vec<f32>> = set.grads.iter().map(|&g| exec.get(g).to_vec()).collect();
+    let (mut checked, mut bad) = (0, 0);
+    for ((name, p), grad) in set.named_params().zip(&grads) {
+        for _ in 0..4 {
+            let i = rng.random_range(0..p.len);
+            let original = exec.get(p)[i];
+            // The aggregation layer feeds every position of the max-pool, so a
+            // larger step often crosses an arg-max switch (a kink): step smaller there.
+            let h = if name.contains("aggregation") { 3e-4f32 } else { 3e-3f32.max(original.abs() * 3e-3) };
+            exec.get_mut(p)[i] = original + h;
+            let up = run_loss(exec, program, loss, &counters);
+            exec.get_mut(p)[i] = original - h;
+            let down = run_loss(exec, program, loss, &counters);
+            exec.get_mut(p)[i] = original;
+            let numeric = (up - down) / (2.0 * h as f64);
+            let analytic = grad[i] as f64;
+            let scale = numeric.abs().max(analytic.abs());
+            if scale < 1e-4 {
+                continue; // both essentially zero (e.g. a ReLU that is off)
+            }
+            checked += 1;
+            if (numeric - analytic).abs() > 0.05 * scale + 1e-4 {
+                bad += 1;
+                eprintln!("{}: {name}[{i}] analytic {analytic:e} numeric {numeric:e}", program.name);
+            }
+        }
+    }
+    run_loss(exec, program, loss, &counters);
+    (checked, bad)
+}
+
+fn model_and_inputs(window: usize, seed: u64) -> (VdfpModel, CpuExecutor) {
+    let cfg = small_config(window);
+    let dims = VdfpDims { obs: 5, act: 2, window, batch: cfg.batch_size };
+    let model = VdfpModel::build_with(dims, &cfg, 3, false).unwrap();
+    let mut exec = CpuExecutor::new(&model.graph);
+    for (i, set) in model.param_sets().into_iter().enumerate() {
+        for (t, v) in set.initial_values(seed + i as u64) {
+            exec.set(t, &v).unwrap();
+        }
+        // Non-zero biases so that no layer sits exactly at a kink.
+        for &p in &set.params {
+            let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ p.offset as u64);
+            for x in exec.get_mut(p) {
+                *x += rng.random_range(-0.1..0.1);
+            }
+        }
+    }
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let io = model.io;
+    for t in [io.windows, io.conditions, io.states] {
+        let v: Vec<f32> = (0..t.len).map(|_| rng.random_range(-1.0..1.0)).collect();
+        exec.set(t, &v).unwrap();
+    }
+    let r: Vec<f32> = (0..io.returns.len).map(|_| rng.random_range(-2.0..2.0)).collect();
+    exec.set(io.returns, &r).unwrap();
+    (model, exec)
+}
+
+#[test]
+fn every_training_program_matches_finite_differences() {
+    for window in [64, 128] {
+        let (model, mut exec) = model_and_inputs(window, 13);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(window as u64);
+        let io = model.io;
+        let mut report = Vec::new();
+        for (program, loss, set) in [
+            (&model.train_return, vec![io.loss_return], &model.return_model),
+            (&model.train_vae, vec![io.loss_reconstruction, io.loss_kl], &model.vae),
+            (&model.train_actor, vec![io.loss_actor], &model.actor),
+        ] {
+            let (checked, bad) = check_set(&mut exec, program, &loss, set, &mut rng);
+            report.push(format!("{} L={window}: {bad} of {checked} coordinates off", program.name));
+            assert!(checked >= 2 * set.params.len(), "{}: too few coordinates had a gradient ({checked})", program.name);
+            // f32 differences across kinks (ReLU, max-pool) can miss now and then; the wiring is wrong if many do.
+            assert!(bad * 10 <= checked, "{}", report.last().unwrap());
+        }
+        eprintln!("{}", report.join("\n"));
+    }
+}
