@@ -184,3 +184,37 @@ fn ctrl_c_flushes_metrics_writes_a_checkpoint_and_exits_cleanly() {
     let last_row = std::fs::read_to_string(run.join("metrics.csv")).unwrap().lines().last().unwrap().to_string();
     assert_eq!(last_row.split(',').next().unwrap(), step.to_string(), "the checkpoint is at the last logged episode end");
 }
+
+/// A tiny tmpfs, unmounted when dropped (needs root, as CI and scripts/test.sh run).
+struct SmallDisk(PathBuf);
+
+impl SmallDisk {
+    fn mount(name: &str, bytes: usize) -> Self {
+        let dir = scratch(name);
+        let ok = Command::new("mount").args(["-t", "tmpfs", "-o", &format!("size={bytes}"), "tmpfs", dir.to_str().unwrap()]).status().map(|s| s.success()).unwrap_or(false);
+        assert!(ok, "mounting a small tmpfs at {} failed: this test needs root (it simulates a full disk)", dir.display());
+        SmallDisk(dir)
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_is_a_clear_error_and_the_checkpoint_survives() {
+    let disk = SmallDisk::mount("full", 4 << 20);
+    let (ok, _, err) = vdfp(&["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &format!("run.dir=\"{}\"", disk.0.display()), "--set", "total_steps=150"], &[]);
+    assert!(ok, "{err}");
+    let run = only_run_in(&disk.0);
+    let before = std::fs::read(run.join("checkpoint/state.json")).unwrap();
+    // Fill the disk.
+    let filler = disk.0.join("filler");
+    let _ = Command::new("dd").args(["if=/dev/zero", &format!("of={}", filler.display()), "bs=64k"]).stderr(std::process::Stdio::null()).status();
+    let (ok, _, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--set", "total_steps=400", "--device", "cpu", "--no-progress"], &[]);
+    assert!(!ok, "training went on with a full disk");
+    assert!(err.contains("No space left on device") && err.contains(&run.display().to_string()), "{err}");
+    assert_eq!(std::fs::read(run.join("checkpoint/state.json")).unwrap(), before, "the checkpoint is untouched");
+}

@@ -149,10 +149,13 @@ impl CsvLog {
         writeln!(self.out, "{line}").map_err(|e| io_error(&self.path, e))
     }
 
+    /// Appends a row and hands it to the OS (a killed process loses no finished row).
     pub fn row(&mut self, values: &[String]) -> Result<(), RunError> {
-        self.write_line(&values.join(","))
+        self.write_line(&values.join(","))?;
+        self.out.flush().map_err(|e| io_error(&self.path, e))
     }
 
+    /// Flushes and waits for the disk (before a checkpoint, at the end).
     pub fn flush(&mut self) -> Result<(), RunError> {
         self.out.flush().and_then(|_| self.out.get_ref().sync_data()).map_err(|e| io_error(&self.path, e))
     }
