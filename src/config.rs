@@ -10,6 +10,9 @@ use toml::Value;
 use crate::algo::vdfp_config::VdfpConfig;
 use crate::env::{RewardDelay, TaskKind, TaskOverrides, TaskParams};
 
+/// Algorithms `algo` may name.
+pub const ALGORITHMS: [&str; 1] = ["vdfp"];
+
 /// The embedded default: VDFP on HalfCheetah-v5 with the paper's settings.
 pub const DEFAULT_CONFIG: &str = include_str!("../configs/default.toml");
 
@@ -119,8 +122,8 @@ impl RunConfig {
     /// Range checks that serde cannot express.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let invalid = |message: String| ConfigError::Invalid { source_name: "config".into(), message };
-        if self.algo != "vdfp" {
-            return Err(invalid(format!("unknown algo {:?}; known algorithms: vdfp", self.algo)));
+        if !ALGORITHMS.contains(&self.algo.as_str()) {
+            return Err(invalid(format!("unknown algo {:?}; known algorithms: {}", self.algo, ALGORITHMS.join(", "))));
         }
         if self.total_steps == 0 {
             return Err(invalid("total_steps must be at least 1".into()));

@@ -8,23 +8,29 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result, bail};
 
-use crate::algo::vdfp::{Progress, VdfpTrainer, model_config};
+use crate::algo::trainer::{Agent, Progress, TrainError, TrainSummary, Trainer, model_config};
+use crate::algo::vdfp::VdfpAgent;
 use crate::config::RunConfig;
 use crate::gpu::{self, DeviceChoice, GpuContext, Resolved};
 use crate::nn::executor::Executor;
-use crate::nn::graph::CpuExecutor;
+use crate::nn::graph::{CpuExecutor, Graph};
 use crate::nn::gpu_executor::GpuExecutor;
 use crate::run::{RunDir, checkpoint};
 
-/// Builds the executor `device` resolves to, for the model `config` describes.
-pub fn executor(device: DeviceChoice, config: &RunConfig) -> Result<Box<dyn Executor>> {
-    let (kind, params) = config.task()?;
-    let probe = crate::env::Task::new(kind, params, 0)?;
-    let dims = crate::algo::vdfp_model::VdfpDims { obs: probe.obs_dim(), act: probe.action_dim(), window: config.vdfp.window, batch: config.vdfp.batch_size };
-    let model = crate::algo::vdfp_model::VdfpModel::build(dims, &config.vdfp, 0)?;
+/// The executor `device` resolves to, laid out for `graph`.
+pub fn executor(device: DeviceChoice, graph: &Graph) -> crate::Result<Box<dyn Executor>> {
     Ok(match gpu::resolve(device, &gpu::list_adapters())? {
-        Resolved::NativeCpu => Box::new(CpuExecutor::new(&model.graph)),
-        Resolved::Adapter(..) => Box::new(GpuExecutor::new(GpuContext::new(device)?, &model.graph)?),
+        Resolved::NativeCpu => Box::new(CpuExecutor::new(graph)),
+        Resolved::Adapter(..) => Box::new(GpuExecutor::new(GpuContext::new(device)?, graph)?),
+    })
+}
+
+/// The agent the config names, on `device`.
+pub fn agent(config: &RunConfig, device: DeviceChoice) -> Result<Box<dyn Agent>> {
+    let make = move |g: &Graph| executor(device, g);
+    Ok(match config.algo.as_str() {
+        "vdfp" => Box::new(VdfpAgent::new(config, &make)?),
+        other => bail!("unknown algo {other:?}; known algorithms: {}", crate::config::ALGORITHMS.join(", ")),
     })
 }
 
@@ -59,14 +65,14 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
         print!("{}", config.to_toml());
         return Ok(());
     }
-    let mut exec = executor(device, &config)?;
+    let agent = agent(&config, device)?;
     let run = match run {
         Some(r) => r,
         None => RunDir::create(&config)?,
     };
     eprintln!("run folder: {}", run.path.display());
-    eprintln!("executor: {}", exec.describe());
-    let mut trainer = VdfpTrainer::new(&config, exec.as_mut())?;
+    let mut trainer = Trainer::new(&config, agent)?;
+    eprintln!("executor: {}", trainer.agent.executor().describe());
     if let Some(ckpt) = ckpt {
         let at = ckpt.state.step;
         trainer.restore(ckpt, &run.path.display().to_string())?;
@@ -113,7 +119,7 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
     finish(result, &run)
 }
 
-fn finish(result: Result<crate::algo::vdfp::TrainSummary, crate::algo::vdfp::TrainError>, run: &RunDir) -> Result<()> {
+fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir) -> Result<()> {
     let summary = result?;
     let eval = summary.last_eval.map(|(m, s)| format!(", last evaluation {m:.1} +- {s:.1}")).unwrap_or_default();
     let how = if summary.interrupted { "stopped (checkpoint written)" } else { "finished" };
@@ -125,8 +131,7 @@ pub fn eval(path: &Path, episodes: u32, device: DeviceChoice) -> Result<()> {
     let (run, config) = RunDir::open(path)?;
     let ckpt = checkpoint::load(&run.path)?;
     let step = ckpt.state.step;
-    let mut exec = executor(device, &config)?;
-    let mut trainer = VdfpTrainer::new(&config, exec.as_mut())?;
+    let mut trainer = Trainer::new(&config, agent(&config, device)?)?;
     trainer.restore(ckpt, &run.path.display().to_string())?;
     let (mean, std) = trainer.evaluate(episodes)?;
     println!("{}: checkpoint at step {step}, {episodes} episodes: mean return {mean:.2}, std {std:.2}", config.env.task);
@@ -139,10 +144,9 @@ pub fn bench_train(device: &str, config_file: Option<&Path>, sets: &[String], se
     println!("| executor | act | batch gather+upload | VAE update | actor update | return update (every {}) | env step | loop steps/s |", config.vdfp.return_every);
     println!("|---|---|---|---|---|---|---|---|");
     for choice in crate::cli::bench_devices(device)? {
-        let mut exec = executor(choice, &config)?;
-        let name = exec.describe();
-        let mut trainer = VdfpTrainer::new(&config, exec.as_mut())?;
-        let t = trainer.bench_components(seconds)?;
+        let mut vdfp = VdfpAgent::new(&config, &move |g: &Graph| executor(choice, g))?;
+        let name = vdfp.executor().describe();
+        let t = vdfp.bench_components(seconds)?;
 
         let ms = |s: f64| format!("{:.3} ms", s * 1e3);
         println!("| {name} | {} | {} | {} | {} | {} | {} | {:.0} |", ms(t.act), ms(t.batch), ms(t.vae), ms(t.actor), ms(t.return_model), ms(t.env_step), t.loop_steps_per_second());

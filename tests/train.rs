@@ -4,10 +4,10 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use vdfp_gpu::algo::vdfp::VdfpTrainer;
+use vdfp_gpu::algo::vdfp::VdfpAgent;
 use vdfp_gpu::config::RunConfig;
-use vdfp_gpu::gpu::{DeviceChoice, GpuContext};
-use vdfp_gpu::nn::executor::Executor;
+use vdfp_gpu::gpu::DeviceChoice;
+use vdfp_gpu::nn::graph::Graph;
 use vdfp_gpu::train_cmd::executor;
 
 const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml");
@@ -56,15 +56,8 @@ fn comparable(path: &Path) -> Vec<String> {
 #[test]
 fn cpu_twins_and_fallback_adapter_agree_step_by_step() {
     let config = tiny(&[]);
-    let mut cpu = executor(DeviceChoice::Cpu, &config).unwrap();
-    let ctx = GpuContext::new(DeviceChoice::CpuAdapter).expect("the fallback adapter (lavapipe) is needed for this test");
-    let (kind, params) = config.task().unwrap();
-    let probe = vdfp_gpu::env::Task::new(kind, params, 0).unwrap();
-    let dims = vdfp_gpu::algo::vdfp_model::VdfpDims { obs: probe.obs_dim(), act: probe.action_dim(), window: 64, batch: config.vdfp.batch_size };
-    let graph = vdfp_gpu::algo::vdfp_model::VdfpModel::build(dims, &config.vdfp, 0).unwrap().graph;
-    let mut gpu: Box<dyn Executor> = Box::new(vdfp_gpu::nn::gpu_executor::GpuExecutor::new(ctx, &graph).unwrap());
-    let mut a = VdfpTrainer::new(&config, cpu.as_mut()).unwrap();
-    let mut b = VdfpTrainer::new(&config, gpu.as_mut()).unwrap();
+    let mut a = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
+    let mut b = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::CpuAdapter, g)).expect("the fallback adapter (lavapipe) is needed for this test");
     a.fill_replay_synthetic(5);
     b.fill_replay_synthetic(5);
     let checkpoints = [1u64, 10, 50, 100, 200];

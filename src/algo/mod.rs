@@ -2,6 +2,7 @@
 //! programs, its replay store, its training loop.
 
 pub mod replay;
+pub mod trainer;
 pub mod vdfp;
 pub mod vdfp_config;
 pub mod vdfp_model;

@@ -120,13 +120,29 @@ pub fn truncated_return(rewards: &[f64], gamma: f64) -> f64 {
 }
 
 impl EpisodeReplay {
-    /// Every stored episode as (states, actions, window returns), oldest first (for checkpoints).
-    pub fn export(&self) -> Vec<[Vec<f32>; 3]> {
-        self.episodes.iter().map(|e| [e.states.clone(), e.actions.clone(), e.window_returns.clone()]).collect()
+    /// Every stored episode as named tensors `NNNNNN.{states,actions,window_returns}`, oldest first (for checkpoints).
+    pub fn export(&self) -> Vec<(String, Vec<f32>)> {
+        self.episodes
+            .iter()
+            .enumerate()
+            .flat_map(|(i, e)| [(format!("{i:06}.states"), e.states.clone()), (format!("{i:06}.actions"), e.actions.clone()), (format!("{i:06}.window_returns"), e.window_returns.clone())])
+            .collect()
     }
 
     /// Replaces the contents with exported episodes.
-    pub fn import(&mut self, episodes: Vec<[Vec<f32>; 3]>) -> Result<(), String> {
+    pub fn import(&mut self, tensors: Vec<(String, Vec<f32>)>) -> Result<(), String> {
+        let mut map: std::collections::HashMap<String, Vec<f32>> = tensors.into_iter().collect();
+        let mut episodes = Vec::new();
+        for i in 0.. {
+            let key = |what: &str| format!("{i:06}.{what}");
+            match (map.remove(&key("states")), map.remove(&key("actions")), map.remove(&key("window_returns"))) {
+                (Some(s), Some(a), Some(r)) => episodes.push([s, a, r]),
+                _ => break,
+            }
+        }
+        if !map.is_empty() {
+            return Err(format!("the replay checkpoint has {} tensors that are not VDFP episodes", map.len()));
+        }
         self.episodes.clear();
         self.windows = 0;
         for [states, actions, window_returns] in episodes {

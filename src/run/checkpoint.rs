@@ -29,8 +29,8 @@ pub struct TrainerState {
     pub counters: Vec<u32>,
     /// Last losses read back, by metric name.
     pub losses: Vec<(String, Option<f64>)>,
-    /// Return-model updates done.
-    pub return_updates: u64,
+    /// The algorithm's own counters (e.g. VDFP's return-model updates).
+    pub agent: serde_json::Value,
     /// Evaluations done.
     pub evaluations: u64,
     /// The resolved config (TOML) without run-folder settings; a resume checks it.
@@ -43,8 +43,8 @@ pub struct Checkpoint {
     pub state: TrainerState,
     /// Named f32 tensors: parameters and Adam moments.
     pub tensors: Vec<(String, Vec<f32>)>,
-    /// Stored episodes: (states, actions, window returns), each flat.
-    pub episodes: Vec<[Vec<f32>; 3]>,
+    /// The replay store as named flat tensors (each algorithm's own layout).
+    pub replay: Vec<(String, Vec<f32>)>,
 }
 
 fn views(tensors: &[(String, Vec<f32>)]) -> Result<Vec<(String, TensorView<'_>)>, safetensors::SafeTensorError> {
@@ -77,14 +77,8 @@ pub fn save(run: &Path, ckpt: &Checkpoint) -> Result<(), RunError> {
     let model = tmp.join("model.safetensors");
     let meta: Option<HashMap<String, String>> = Some(HashMap::from([("format".to_string(), "vdfp-gpu checkpoint; weights [inputs, outputs]".to_string())]));
     safetensors::serialize_to_file(views(&ckpt.tensors).map_err(|e| io_error(&model, e))?, &meta, &model).map_err(|e| io_error(&model, e))?;
-    let replay: Vec<(String, Vec<f32>)> = ckpt
-        .episodes
-        .iter()
-        .enumerate()
-        .flat_map(|(i, [s, a, r])| [(format!("{i:06}.states"), s.clone()), (format!("{i:06}.actions"), a.clone()), (format!("{i:06}.window_returns"), r.clone())])
-        .collect();
     let replay_path = tmp.join("replay.safetensors");
-    safetensors::serialize_to_file(views(&replay).map_err(|e| io_error(&replay_path, e))?, &None, &replay_path).map_err(|e| io_error(&replay_path, e))?;
+    safetensors::serialize_to_file(views(&ckpt.replay).map_err(|e| io_error(&replay_path, e))?, &None, &replay_path).map_err(|e| io_error(&replay_path, e))?;
     let state_path = tmp.join("state.json");
     let json = serde_json::to_vec_pretty(&ckpt.state).expect("state serialises");
     std::fs::write(&state_path, json).map_err(|e| io_error(&state_path, e))?;
@@ -116,21 +110,12 @@ pub fn load(run: &Path) -> Result<Checkpoint, RunError> {
     let state_path = dir.join("state.json");
     let text = std::fs::read_to_string(&state_path).map_err(|e| io_error(&state_path, e))?;
     let state: TrainerState = serde_json::from_str(&text).map_err(|e| io_error(&state_path, format!("not a trainer state: {e}")))?;
-    let mut model = read_tensors(&dir.join("model.safetensors"))?;
-    let mut names: Vec<String> = model.keys().cloned().collect();
-    names.sort();
-    let tensors = names.into_iter().map(|n| {
-        let v = model.remove(&n).expect("listed");
-        (n, v)
-    });
-    let mut replay = read_tensors(&dir.join("replay.safetensors"))?;
-    let mut episodes = Vec::new();
-    for i in 0.. {
-        let key = |what: &str| format!("{i:06}.{what}");
-        match (replay.remove(&key("states")), replay.remove(&key("actions")), replay.remove(&key("window_returns"))) {
-            (Some(s), Some(a), Some(r)) => episodes.push([s, a, r]),
-            _ => break,
-        }
-    }
-    Ok(Checkpoint { state, tensors: tensors.collect(), episodes })
+    let sorted = |map: HashMap<String, Vec<f32>>| {
+        let mut v: Vec<(String, Vec<f32>)> = map.into_iter().collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let tensors = sorted(read_tensors(&dir.join("model.safetensors"))?);
+    let replay = sorted(read_tensors(&dir.join("replay.safetensors"))?);
+    Ok(Checkpoint { state, tensors, replay })
 }

@@ -1,5 +1,7 @@
 //! Run folders: `runs/<task>__<algo>__<seed>__<unix time>/` holding the
-//! resolved `config.toml`, `metrics.csv` (one row per training episode),
+//! resolved `config.toml`, `metrics.csv` (one row per training episode:
+//! step, episode, `charts/episodic_return`, `charts/episodic_length`, the
+//! algorithm's losses and diagnostics, `charts/SPS`, `wall_time`),
 //! `eval.csv` (one row per evaluation) and `checkpoint/` (see
 //! [`checkpoint`]).
 
@@ -10,24 +12,6 @@ use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use crate::config::RunConfig;
-
-/// Columns of `metrics.csv`, in order (CleanRL-style names).
-pub const METRIC_COLUMNS: [&str; 14] = [
-    "step",
-    "episode",
-    "charts/episodic_return",
-    "charts/episodic_length",
-    "losses/return",
-    "losses/vae",
-    "losses/reconstruction",
-    "losses/kl",
-    "losses/actor",
-    "diagnostics/u_predicted_mean",
-    "diagnostics/u_target_mean",
-    "diagnostics/action_saturation",
-    "charts/SPS",
-    "wall_time",
-];
 
 /// Columns of `eval.csv`.
 pub const EVAL_COLUMNS: [&str; 4] = ["step", "eval/mean_return", "eval/std_return", "eval/episodes"];

@@ -1,0 +1,398 @@
+//! The training loop every off-policy algorithm shares, and the [`Agent`]
+//! trait an algorithm implements to plug into it.
+//!
+//! Each env step: the agent's deterministic action plus Gaussian exploration
+//! noise (clipped to the action bounds; or uniform random actions while the
+//! agent asks for them) goes to the MuJoCo thread; while it simulates, the
+//! agent runs this step's updates ([`Agent::updates`]); then the transition
+//! is handed over ([`Agent::observe`]) and, at episode ends, the whole
+//! episode ([`Agent::episode_end`]). Losses are read back every `log_every`
+//! steps (a NaN or infinity stops the run naming the loss). The
+//! deterministic policy is evaluated on its own task every `eval_every`
+//! steps. Checkpoints are taken at the first episode end after every
+//! `checkpoint_every` steps, so a resumed run starts at an episode boundary
+//! and, with every random number keyed on (seed, step) or (seed, episode),
+//! continues exactly as the uninterrupted run would.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+
+use crate::config::RunConfig;
+use crate::env::{EnvRunner, EnvSpec, Task, TaskKind, TaskParams};
+use crate::nn::executor::Executor;
+use crate::run::checkpoint::{self, Checkpoint, TrainerState};
+use crate::run::{CsvLog, EVAL_COLUMNS, RunDir, cell};
+
+/// Why training stopped early, or how it failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("loss {loss} became {value} at step {step}; the last good checkpoint (if any) is kept in {run}")]
+    NonFinite { loss: String, value: f64, step: u64, run: String },
+    #[error(transparent)]
+    Core(#[from] crate::Error),
+    #[error(transparent)]
+    Env(#[from] crate::env::EnvError),
+    #[error(transparent)]
+    Run(#[from] crate::run::RunError),
+    #[error("cannot resume {run}: {message}")]
+    Resume { run: String, message: String },
+}
+
+/// What a finished (or interrupted) run reports.
+#[derive(Clone, Debug)]
+pub struct TrainSummary {
+    pub steps: u64,
+    pub episodes: u64,
+    pub interrupted: bool,
+    pub last_eval: Option<(f64, f64)>,
+    pub steps_per_second: f64,
+}
+
+/// Progress shown while training (the CLI draws it).
+#[derive(Clone, Debug, Default)]
+pub struct Progress {
+    pub step: u64,
+    pub total: u64,
+    pub phase: &'static str,
+    pub latest_return: Option<f64>,
+    pub mean_return: Option<f64>,
+    pub steps_per_second: f64,
+}
+
+/// Mixes a seed with a purpose and an index into an independent stream seed.
+pub fn stream_seed(seed: u64, purpose: u64, index: u64) -> u64 {
+    let mut x = seed ^ purpose.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ index.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x ^= x >> 31;
+    x = x.wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 29)
+}
+
+pub const PURPOSE_EXPLORE: u64 = 1;
+pub const PURPOSE_BATCH: u64 = 2;
+pub const PURPOSE_RETURN_BATCH: u64 = 3;
+pub const PURPOSE_EVAL: u64 = 4;
+pub const PURPOSE_EPISODE: u64 = 5;
+pub const PURPOSE_INIT: u64 = 100;
+
+/// The config parts a checkpoint belongs to (everything but run-folder settings and the step budget).
+pub fn model_config(config: &RunConfig) -> String {
+    let mut c = config.clone();
+    c.run = Default::default();
+    c.total_steps = 0;
+    c.to_toml()
+}
+
+/// How the loop explores at a step.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Exploration {
+    /// Policy action plus N(0, std), clipped to the bounds.
+    Gaussian(f64),
+    /// Uniform over the action bounds (e.g. DDPG's first steps).
+    Uniform,
+}
+
+/// One finished training episode as the loop saw it.
+pub struct EpisodeData<'a> {
+    pub states: &'a [f32],
+    pub actions: &'a [f32],
+    /// Rewards as delivered (after the reward delay).
+    pub rewards: &'a [f64],
+}
+
+/// What an algorithm provides to the shared loop.
+pub trait Agent {
+    /// The config's `algo` name.
+    fn algo(&self) -> &'static str;
+    /// Loss and diagnostic columns of `metrics.csv`, in order.
+    fn metric_names(&self) -> &'static [&'static str];
+    /// The deterministic policy.
+    fn policy(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError>;
+    fn exploration(&self, step: u64) -> Exploration;
+    /// This step's updates, run while MuJoCo simulates the step.
+    fn updates(&mut self, step: u64) -> Result<(), TrainError>;
+    /// The step's transition, once MuJoCo has returned it. `done` marks a
+    /// termination (not a time-out): the value after it is zero.
+    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> Result<(), TrainError>;
+    /// A finished episode (`step` is the env steps done so far).
+    fn episode_end(&mut self, step: u64, episode: EpisodeData<'_>) -> Result<(), TrainError>;
+    /// Reads the metrics back, in [`metric_names`](Self::metric_names) order (`None`: not trained yet).
+    fn read_metrics(&mut self, step: u64) -> Result<Vec<Option<f64>>, TrainError>;
+    /// Which metrics are losses (checked for NaN).
+    fn is_loss(&self, index: usize) -> bool;
+    fn phase(&self, step: u64) -> &'static str;
+    fn executor(&mut self) -> &mut dyn Executor;
+    /// Parameters and optimiser state by name, the replay store as named
+    /// tensors, and the agent's own counters.
+    fn save(&mut self) -> Result<(Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value), TrainError>;
+    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String>;
+}
+
+/// The loop's own state, around an agent.
+pub struct Trainer<'a> {
+    pub config: RunConfig,
+    kind: TaskKind,
+    params: TaskParams,
+    pub agent: Box<dyn Agent + 'a>,
+    step: u64,
+    episode: u64,
+    evaluations: u64,
+    metrics: Vec<Option<f64>>,
+    recent_returns: std::collections::VecDeque<f64>,
+    last_eval: Option<(f64, f64)>,
+}
+
+impl<'a> Trainer<'a> {
+    pub fn new(config: &RunConfig, agent: Box<dyn Agent + 'a>) -> Result<Self, TrainError> {
+        let (kind, params) = config.task()?;
+        let n = agent.metric_names().len();
+        Ok(Trainer { config: config.clone(), kind, params, agent, step: 0, episode: 0, evaluations: 0, metrics: vec![None; n], recent_returns: Default::default(), last_eval: None })
+    }
+
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    /// Loads a checkpoint taken by a run with the same config.
+    pub fn restore(&mut self, ckpt: Checkpoint, run: &str) -> Result<(), TrainError> {
+        let resume_err = |message: String| TrainError::Resume { run: run.to_string(), message };
+        if ckpt.state.algo != self.config.algo {
+            return Err(resume_err(format!("the checkpoint was written by algorithm {:?}, this run is {:?}", ckpt.state.algo, self.config.algo)));
+        }
+        if ckpt.state.model_config != model_config(&self.config) {
+            return Err(resume_err("the run's config.toml differs from the one its checkpoint was trained with".into()));
+        }
+        self.agent.load(ckpt.tensors, ckpt.replay, ckpt.state.agent).map_err(resume_err)?;
+        self.agent.executor().set_counters(&ckpt.state.counters)?;
+        self.step = ckpt.state.step;
+        self.episode = ckpt.state.episode;
+        self.evaluations = ckpt.state.evaluations;
+        let names = self.agent.metric_names();
+        for (slot, name) in self.metrics.iter_mut().zip(names) {
+            *slot = ckpt.state.losses.iter().find(|(n, _)| n == name).and_then(|(_, v)| *v);
+        }
+        Ok(())
+    }
+
+    fn checkpoint(&mut self) -> Result<Checkpoint, TrainError> {
+        let (tensors, replay, agent) = self.agent.save()?;
+        let names = self.agent.metric_names();
+        Ok(Checkpoint {
+            state: TrainerState {
+                algo: self.config.algo.clone(),
+                step: self.step,
+                episode: self.episode,
+                counters: self.agent.executor().counters()?,
+                losses: names.iter().zip(&self.metrics).map(|(n, v)| (n.to_string(), *v)).collect(),
+                agent,
+                evaluations: self.evaluations,
+                model_config: model_config(&self.config),
+            },
+            tensors,
+            replay,
+        })
+    }
+
+    fn read_metrics(&mut self, run: &str) -> Result<(), TrainError> {
+        let values = self.agent.read_metrics(self.step)?;
+        for (i, (slot, v)) in self.metrics.iter_mut().zip(values).enumerate() {
+            if let Some(x) = v {
+                *slot = Some(x);
+                if self.agent.is_loss(i) && !x.is_finite() {
+                    let loss = self.agent.metric_names()[i].to_string();
+                    return Err(TrainError::NonFinite { loss, value: x, step: self.step, run: run.to_string() });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs `episodes` deterministic-policy episodes; returns (mean, std) of their returns.
+    pub fn evaluate(&mut self, episodes: u32) -> Result<(f64, f64), TrainError> {
+        let mut task = Task::new(self.kind, self.params.clone(), 0)?;
+        let mut returns = Vec::new();
+        for e in 0..episodes {
+            task.seed(stream_seed(self.config.seed, PURPOSE_EVAL, self.evaluations * 1000 + e as u64));
+            let mut obs = task.reset();
+            let mut total = 0.0;
+            loop {
+                let obs32: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
+                let action: Vec<f64> = self.agent.policy(&obs32)?.iter().map(|&a| a as f64).collect();
+                let step = task.step(&action)?;
+                total += step.reward;
+                if step.done() {
+                    break;
+                }
+                obs = step.obs;
+            }
+            returns.push(total);
+        }
+        self.evaluations += 1;
+        let n = returns.len() as f64;
+        let mean = returns.iter().sum::<f64>() / n;
+        let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
+        Ok((mean, std))
+    }
+
+    /// Trains until `total_steps` (or until `stop` is raised, then up to the
+    /// end of the current episode, checkpointing there).
+    pub fn train(&mut self, run: &RunDir, stop: &AtomicBool, mut on_progress: impl FnMut(&Progress)) -> Result<TrainSummary, TrainError> {
+        let run_name = run.path.display().to_string();
+        let resumed_at = (self.step > 0).then_some(self.step);
+        let mut columns = vec!["step", "episode", "charts/episodic_return", "charts/episodic_length"];
+        columns.extend_from_slice(self.agent.metric_names());
+        columns.extend_from_slice(&["charts/SPS", "wall_time"]);
+        let mut metrics = CsvLog::open(&run.metrics_path(), &columns, resumed_at)?;
+        let mut evals = CsvLog::open(&run.eval_path(), &EVAL_COLUMNS, resumed_at)?;
+        let total = self.config.total_steps;
+        let spec = EnvSpec { kind: self.kind, params: self.params.clone(), delay: self.config.env.delay };
+        let mut runner = EnvRunner::spawn_from(spec, 1, stream_seed(self.config.seed, PURPOSE_EPISODE, 0), self.episode)?;
+        let bounds: Vec<[f64; 2]> = Task::new(self.kind, self.params.clone(), 0)?.action_bounds().to_vec();
+        let mut obs: Vec<f32> = runner.initial_observations()[0].iter().map(|&x| x as f32).collect();
+        let mut ep_states: Vec<f32> = Vec::new();
+        let mut ep_actions: Vec<f32> = Vec::new();
+        let mut ep_rewards: Vec<f64> = Vec::new();
+        let start = Instant::now();
+        let start_step = self.step;
+        let mut last_checkpoint = self.step;
+        let mut interrupted = false;
+        let sps = |s: &Instant, steps: u64| steps as f64 / s.elapsed().as_secs_f64().max(1e-9);
+
+        while self.step < total {
+            let mut noise = StdRng::seed_from_u64(stream_seed(self.config.seed, PURPOSE_EXPLORE, self.step));
+            let action: Vec<f64> = match self.agent.exploration(self.step) {
+                Exploration::Gaussian(std) => {
+                    let mean = self.agent.policy(&obs)?;
+                    mean.iter().zip(&bounds).map(|(&a, [lo, hi])| (a as f64 + std * noise.sample::<f64, _>(StandardNormal)).clamp(*lo, *hi)).collect()
+                }
+                Exploration::Uniform => bounds.iter().map(|[lo, hi]| noise.random_range(*lo..*hi)).collect(),
+            };
+            runner.send(vec![action.clone()])?;
+            self.agent.updates(self.step)?;
+            let outcome = runner.receive()?.remove(0);
+            let action32: Vec<f32> = action.iter().map(|&a| a as f32).collect();
+            let next_obs: Vec<f32> = outcome.obs.iter().map(|&x| x as f32).collect();
+            self.agent.observe(&obs, &action32, outcome.reward, &next_obs, outcome.terminated)?;
+            ep_states.extend_from_slice(&obs);
+            ep_actions.extend_from_slice(&action32);
+            ep_rewards.push(outcome.reward);
+            self.step += 1;
+
+            if self.step % self.config.run.log_every == 0 || self.step == total {
+                self.read_metrics(&run_name)?;
+            }
+            if self.config.run.eval_every > 0 && self.step % self.config.run.eval_every == 0 {
+                let (mean, std) = self.evaluate(self.config.run.eval_episodes)?;
+                self.last_eval = Some((mean, std));
+                evals.row(&[self.step.to_string(), cell(Some(mean)), cell(Some(std)), self.config.run.eval_episodes.to_string()])?;
+            }
+
+            match outcome.finished {
+                None => obs = next_obs,
+                Some(done) => {
+                    self.agent.episode_end(self.step, EpisodeData { states: &ep_states, actions: &ep_actions, rewards: &ep_rewards })?;
+                    ep_states.clear();
+                    ep_actions.clear();
+                    ep_rewards.clear();
+                    self.episode += 1;
+                    self.recent_returns.push_back(done.episodic_return);
+                    if self.recent_returns.len() > 100 {
+                        self.recent_returns.pop_front();
+                    }
+                    let mut row = vec![self.step.to_string(), self.episode.to_string(), cell(Some(done.episodic_return)), done.length.to_string()];
+                    row.extend(self.metrics.iter().map(|&m| cell(m)));
+                    row.push(format!("{:.1}", sps(&start, self.step - start_step)));
+                    row.push(format!("{:.3}", start.elapsed().as_secs_f64()));
+                    metrics.row(&row)?;
+                    obs = done.next_obs.iter().map(|&x| x as f32).collect();
+                    let every = self.config.run.checkpoint_every;
+                    let due = every > 0 && self.step - last_checkpoint >= every;
+                    let stopping = stop.load(Ordering::Relaxed);
+                    if due || stopping {
+                        metrics.flush()?;
+                        evals.flush()?;
+                        let ckpt = self.checkpoint()?;
+                        checkpoint::save(&run.path, &ckpt)?;
+                        last_checkpoint = self.step;
+                    }
+                    if stopping {
+                        interrupted = true;
+                        break;
+                    }
+                }
+            }
+            if self.step % 100 == 0 || self.step == total {
+                let mean = (!self.recent_returns.is_empty()).then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64);
+                on_progress(&Progress {
+                    step: self.step,
+                    total,
+                    phase: self.agent.phase(self.step),
+                    latest_return: self.recent_returns.back().copied(),
+                    mean_return: mean,
+                    steps_per_second: sps(&start, self.step - start_step),
+                });
+            }
+        }
+        metrics.flush()?;
+        evals.flush()?;
+        if !interrupted && last_checkpoint != self.step {
+            // The end of the run: checkpoint the final state (a partial episode is dropped).
+            let ckpt = self.checkpoint()?;
+            checkpoint::save(&run.path, &ckpt)?;
+        }
+        runner.stop()?;
+        Ok(TrainSummary { steps: self.step, episodes: self.episode, interrupted, last_eval: self.last_eval, steps_per_second: sps(&start, self.step - start_step) })
+    }
+}
+
+/// The Adam moments of a parameter set's tensor: the parameter `t` (which = 0),
+/// its first (1) or second (2) moment.
+pub fn moment_view(set: &crate::nn::layers::ParamSet, t: crate::nn::graph::T, which: usize) -> crate::nn::graph::T {
+    let base = [set.span_param, set.span_m, set.span_v][which];
+    crate::nn::graph::T { offset: base.offset + (t.offset - set.span_param.offset), len: t.len }
+}
+
+/// Every parameter of `sets` with its Adam moments, by name (for checkpoints).
+pub fn save_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::ParamSet]) -> Result<Vec<(String, Vec<f32>)>, TrainError> {
+    let mut tensors = Vec::new();
+    for set in sets {
+        for (name, t) in set.named_params() {
+            for (suffix, which) in [("", 0usize), (".adam_m", 1), (".adam_v", 2)] {
+                tensors.push((format!("{name}{suffix}"), exec.download(moment_view(set, t, which))?));
+            }
+        }
+    }
+    Ok(tensors)
+}
+
+/// Loads what [`save_param_sets`] saved.
+pub fn load_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::ParamSet], tensors: Vec<(String, Vec<f32>)>) -> Result<(), String> {
+    let by_name: std::collections::HashMap<_, _> = tensors.into_iter().collect();
+    for set in sets {
+        for (name, t) in set.named_params() {
+            for (suffix, which) in [("", 0usize), (".adam_m", 1), (".adam_v", 2)] {
+                let key = format!("{name}{suffix}");
+                let values = by_name.get(&key).ok_or_else(|| format!("the checkpoint lacks tensor {key}"))?;
+                let target = moment_view(set, t, which);
+                if values.len() != target.len {
+                    return Err(format!("tensor {key} has {} values, the model needs {}", values.len(), target.len));
+                }
+                exec.upload(target, values).map_err(|e| e.to_string())?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Uploads each set's initial parameters, drawn from the run's seed.
+pub fn init_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::ParamSet], seed: u64) -> Result<(), TrainError> {
+    for (i, set) in sets.iter().enumerate() {
+        for (t, values) in set.initial_values(stream_seed(seed, PURPOSE_INIT + i as u64, 0)) {
+            exec.upload(t, &values)?;
+        }
+    }
+    Ok(())
+}
