@@ -46,6 +46,9 @@ pub enum Command {
         /// Continue the run in this folder from its checkpoint (only `--set total_steps=N` may change).
         #[arg(long, conflicts_with = "config")]
         resume: Option<PathBuf>,
+        /// The algorithm (same as `--set algo=NAME`): vdfp or ddpg.
+        #[arg(long)]
+        algo: Option<String>,
         /// Print the resolved config and exit.
         #[arg(long)]
         print_config: bool,
@@ -123,7 +126,10 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench { what: BenchCommand::Train { device, config, sets, seconds } } => crate::train_cmd::bench_train(&device, config.as_deref(), &sets, seconds),
         Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),
         Command::Env { what: EnvCommand::Rollout { task, seed, steps } } => env_rollout(&task, seed, steps),
-        Command::Train { device, config, sets, resume, print_config, no_progress } => {
+        Command::Train { device, config, mut sets, resume, algo, print_config, no_progress } => {
+            if let Some(algo) = algo {
+                sets.insert(0, format!("algo=\"{algo}\""));
+            }
             crate::train_cmd::train(device, config.as_deref(), &sets, resume.as_deref(), print_config, !no_progress)
         }
         Command::Eval { run, episodes, device } => crate::train_cmd::eval(&run, episodes, device),

@@ -7,11 +7,12 @@
 use serde::{Deserialize, Serialize};
 use toml::Value;
 
+use crate::algo::ddpg::DdpgConfig;
 use crate::algo::vdfp_config::VdfpConfig;
 use crate::env::{RewardDelay, TaskKind, TaskOverrides, TaskParams};
 
 /// Algorithms `algo` may name.
-pub const ALGORITHMS: [&str; 1] = ["vdfp"];
+pub const ALGORITHMS: [&str; 2] = ["vdfp", "ddpg"];
 
 /// The embedded default: VDFP on HalfCheetah-v5 with the paper's settings.
 pub const DEFAULT_CONFIG: &str = include_str!("../configs/default.toml");
@@ -27,6 +28,7 @@ pub struct RunConfig {
     pub total_steps: u64,
     pub env: EnvConfig,
     pub vdfp: VdfpConfig,
+    pub ddpg: DdpgConfig,
     pub run: RunSettings,
 }
 
@@ -58,7 +60,15 @@ pub struct RunSettings {
 
 impl Default for RunConfig {
     fn default() -> Self {
-        RunConfig { algo: "vdfp".into(), seed: 1, total_steps: 1_000_000, env: EnvConfig::default(), vdfp: VdfpConfig::default(), run: RunSettings::default() }
+        RunConfig {
+            algo: "vdfp".into(),
+            seed: 1,
+            total_steps: 1_000_000,
+            env: EnvConfig::default(),
+            vdfp: VdfpConfig::default(),
+            ddpg: DdpgConfig::default(),
+            run: RunSettings::default(),
+        }
     }
 }
 
@@ -129,7 +139,11 @@ impl RunConfig {
             return Err(invalid("total_steps must be at least 1".into()));
         }
         self.task().map_err(|e| invalid(e.to_string()))?;
-        self.vdfp.validate().map_err(invalid)?;
+        match self.algo.as_str() {
+            "vdfp" => self.vdfp.validate().map_err(invalid)?,
+            "ddpg" => self.ddpg.validate().map_err(invalid)?,
+            _ => {}
+        }
         if self.run.log_every == 0 {
             return Err(invalid("run.log_every must be at least 1".into()));
         }
@@ -139,11 +153,12 @@ impl RunConfig {
         Ok(())
     }
 
-    /// The task and its resolved settings (VDFP turns the time feature on unless told otherwise).
+    /// The task and its resolved settings (VDFP turns the time feature on
+    /// unless told otherwise, as the authors' code did; the baselines see the raw task).
     pub fn task(&self) -> Result<(TaskKind, TaskParams), crate::env::EnvError> {
         let kind = TaskKind::from_name(&self.env.task)?;
         let mut overrides = self.env.params.clone();
-        overrides.time_feature.get_or_insert(true);
+        overrides.time_feature.get_or_insert(self.algo == "vdfp");
         Ok((kind, overrides.apply(kind)?))
     }
 

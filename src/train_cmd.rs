@@ -30,6 +30,7 @@ pub fn agent(config: &RunConfig, device: DeviceChoice) -> Result<Box<dyn Agent>>
     let make = move |g: &Graph| executor(device, g);
     Ok(match config.algo.as_str() {
         "vdfp" => Box::new(VdfpAgent::new(config, &make)?),
+        "ddpg" => Box::new(crate::algo::ddpg::DdpgAgent::new(config, &make)?),
         other => bail!("unknown algo {other:?}; known algorithms: {}", crate::config::ALGORITHMS.join(", ")),
     })
 }

@@ -393,3 +393,30 @@ fn buffers_over_the_adapters_limits_are_errors_not_panics() {
     let err = g.dispatch(&kernel, &P([4, 0, 0, 0]), &[&t, &t], [1, 1, 1]).err().expect("extra buffer").to_string();
     assert!(err.contains("1 buffer bindings, host passes 2"), "{err}");
 }
+
+#[test]
+fn polyak_and_td_target_match_twins() {
+    let mut r = rng("polyak_td");
+    let g = gpu();
+    for &n in LENS {
+        let (src, tgt, rew, q) = (random_vec(&mut r, n, 1.0), random_vec(&mut r, n, 1.0), random_vec(&mut r, n, 2.0), random_vec(&mut r, n, 5.0));
+        let done: Vec<f32> = (0..n).map(|i| (i % 3 == 0) as u32 as f32).collect();
+        let (ts, tt) = (upload(&src), upload(&tgt));
+        let (tr, td, tq, ty) = (upload(&rew), upload(&done), upload(&q), poisoned(n));
+        let mut p = Program::new();
+        p.push(vdfp_gpu::kernels::optim::polyak(g, &ts, &tt, 0.05).unwrap());
+        p.push(vdfp_gpu::kernels::loss::td_target(g, &tr, &td, &tq, &ty, 0.99).unwrap());
+        g.run(&p).unwrap();
+        let mut want_t = tgt.clone();
+        vdfp_gpu::kernels::optim::cpu::polyak(&src, &mut want_t, 0.05);
+        let mut want_y = vec![0.0; n];
+        vdfp_gpu::kernels::loss::cpu::td_target(&rew, &done, &q, &mut want_y, 0.99);
+        assert_close("polyak", &download(&tt), &want_t, 1e-6, 1e-6);
+        assert_close("td_target", &download(&ty), &want_y, 1e-5, 1e-6);
+        // Hand-checked values: tau blends, done rows drop the bootstrap.
+        assert!((want_t[0] - (0.95 * tgt[0] + 0.05 * src[0])).abs() < 1e-6);
+        assert_eq!(want_y[0], rew[0]);
+    }
+    assert!(vdfp_gpu::kernels::optim::polyak(g, &upload(&[1.0]), &upload(&[1.0, 2.0]), 0.1).is_err());
+    assert!(vdfp_gpu::kernels::optim::polyak(g, &upload(&[1.0]), &upload(&[1.0]), 1.5).is_err());
+}

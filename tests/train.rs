@@ -67,16 +67,25 @@ fn cpu_twins_and_fallback_adapter_agree_step_by_step() {
         b.update_all(step).unwrap();
         if checkpoints.contains(&step) {
             let (pa, pb) = (a.parameters().unwrap(), b.parameters().unwrap());
+            let mut all = Vec::new();
             for ((name, x), (_, y)) in pa.iter().zip(&pb) {
-                let scale = x.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-3);
-                let worst = x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0.0f32, f32::max) / scale;
-                // Float sums run in different orders on the two sides (and
-                // log/cos differ in the last bits); after 200 Adam steps the
-                // parameters still agree to 1e-3 of their largest magnitude.
-                let tol = if step <= 10 { 1e-4 } else { 1e-3 };
-                assert!(worst <= tol, "step {step}: {name} differs by {worst:e} of its scale");
+                // Norm of the difference relative to the tensor's norm: float
+                // sums run in different orders on the two sides (and log/cos
+                // differ in the last bits); where a gradient is ~0, Adam turns
+                // that noise into a full-size step of either sign, so single
+                // coordinates may differ by ~lr while the tensor agrees.
+                let norm = x.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt().max(1e-6);
+                let diff = x.iter().zip(y).map(|(p, q)| ((p - q) as f64).powi(2)).sum::<f64>().sqrt();
+                let worst = (diff / norm) as f32;
+                let tol = if step <= 10 { 1e-3 } else { 5e-2 };
+                assert!(worst <= tol, "step {step}: {name} differs by {worst:e} of its norm");
                 worst_overall = worst_overall.max(worst);
+                all.push(worst);
             }
+            all.sort_by(f32::total_cmp);
+            let median = all[all.len() / 2];
+            eprintln!("step {step}: median relative difference {median:e}, largest {:e}", all.last().unwrap());
+            assert!(median <= 1e-5, "step {step}: median relative parameter difference {median:e}");
             for ((name, x), (_, y)) in a.losses().unwrap().iter().zip(b.losses().unwrap()) {
                 assert!((x - y).abs() <= 1e-3 * (1.0 + x.abs()), "step {step}: loss {name} {x} vs {y}");
             }
@@ -85,14 +94,33 @@ fn cpu_twins_and_fallback_adapter_agree_step_by_step() {
     eprintln!("largest relative parameter difference after 200 steps: {worst_overall:e}");
 }
 
+/// `--set`s that turn the tiny config into a tiny DDPG.
+const TINY_DDPG: [&str; 10] = [
+    "--set", "algo=\"ddpg\"",
+    "--set", "ddpg.random_steps=50",
+    "--set", "ddpg.batch_size=8",
+    "--set", "ddpg.actor_hidden=[16, 8]",
+    "--set", "ddpg.critic_hidden=8",
+];
+
 #[test]
 fn a_resumed_run_matches_one_that_never_stopped_on_both_executors() {
+    for (algo, extra) in [("vdfp", &[][..]), ("ddpg", &TINY_DDPG[..])] {
     for device in ["cpu", "cpu-adapter"] {
-        let dir = scratch(&format!("resume-{device}"));
+        let dir = scratch(&format!("resume-{algo}-{device}"));
         let (straight, stopped) = (dir.join("straight"), dir.join("stopped"));
-        let (ok, _, err) = vdfp(&["train", "--config", TINY, "--device", device, "--no-progress", "--set", &format!("run.dir=\"{}\"", straight.display())], &[]);
+        let mut args = vec!["train", "--config", TINY, "--device", device, "--no-progress"];
+        args.extend_from_slice(extra);
+        let set_dir = |d: &Path| format!("run.dir=\"{}\"", d.display());
+        let (a1, a2) = (set_dir(&straight), set_dir(&stopped));
+        fn with<'a>(args: &[&'a str], d: &'a str) -> Vec<&'a str> {
+            let mut v = args.to_vec();
+            v.extend_from_slice(&["--set", d]);
+            v
+        }
+        let (ok, _, err) = vdfp(&with(&args, &a1), &[]);
         assert!(ok, "{err}");
-        let (ok, out, err) = vdfp(&["train", "--config", TINY, "--device", device, "--no-progress", "--set", &format!("run.dir=\"{}\"", stopped.display())], &[("VDFP_STOP_AFTER_STEP", "170")]);
+        let (ok, out, err) = vdfp(&with(&args, &a2), &[("VDFP_STOP_AFTER_STEP", "170")]);
         assert!(ok, "{err}");
         assert!(out.contains("stopped"), "{out}");
         let run = only_run_in(&stopped);
@@ -102,10 +130,12 @@ fn a_resumed_run_matches_one_that_never_stopped_on_both_executors() {
         let a = only_run_in(&straight);
         let (ma, mb) = (comparable(&a.join("metrics.csv")), comparable(&run.join("metrics.csv")));
         assert!(ma.len() > 10, "too few episodes logged");
-        assert_eq!(ma, mb, "{device}: metrics differ after resume");
-        assert_eq!(comparable(&a.join("eval.csv")), comparable(&run.join("eval.csv")), "{device}: evaluations differ");
+        assert!(ma.last().unwrap().split(',').nth(4).is_some_and(|c| !c.is_empty()), "{algo}: losses were logged");
+        assert_eq!(ma, mb, "{algo} on {device}: metrics differ after resume");
+        assert_eq!(comparable(&a.join("eval.csv")), comparable(&run.join("eval.csv")), "{algo} on {device}: evaluations differ");
         let (ok, out, err) = vdfp(&["eval", run.to_str().unwrap(), "--episodes", "2", "--device", device], &[]);
         assert!(ok && out.contains("mean return"), "{out}{err}");
+    }
     }
 }
 
@@ -210,4 +240,36 @@ fn a_full_disk_is_a_clear_error_and_the_checkpoint_survives() {
     assert!(!ok, "training went on with a full disk");
     assert!(err.contains("No space left on device") && err.contains(&run.display().to_string()), "{err}");
     assert_eq!(std::fs::read(run.join("checkpoint/state.json")).unwrap(), before, "the checkpoint is untouched");
+}
+
+#[test]
+fn ddpg_on_cpu_twins_and_fallback_adapter_agree_step_by_step() {
+    use vdfp_gpu::algo::trainer::Agent;
+    let mut sets: Vec<&str> = TINY_DDPG.iter().skip(1).step_by(2).copied().collect();
+    sets.push("total_steps=400");
+    let config = tiny(&sets);
+    let mut a = vdfp_gpu::algo::ddpg::DdpgAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
+    let mut b = vdfp_gpu::algo::ddpg::DdpgAgent::new(&config, &|g: &Graph| executor(DeviceChoice::CpuAdapter, g)).unwrap();
+    let obs: Vec<f32> = vec![0.01, -0.02, 0.03, 0.1];
+    for i in 0..300u64 {
+        let s: Vec<f32> = obs.iter().map(|x| x * (1.0 + (i % 7) as f32)).collect();
+        let act = [((i as f32) * 0.37).sin() * 2.5];
+        let s2: Vec<f32> = s.iter().map(|x| x + 0.01).collect();
+        for agent in [&mut a, &mut b] {
+            agent.observe(&s, &act, 1.0, &s2, i % 50 == 49).unwrap();
+        }
+    }
+    for step in 100..200u64 {
+        a.updates(step).unwrap();
+        b.updates(step).unwrap();
+        if step % 25 == 0 || step == 199 {
+            let (pa, pb) = (a.policy(&obs).unwrap(), b.policy(&obs).unwrap());
+            assert!((pa[0] - pb[0]).abs() < 1e-4, "step {step}: actions {pa:?} vs {pb:?}");
+            let (ma, mb) = (a.read_metrics(step).unwrap(), b.read_metrics(step).unwrap());
+            for (x, y) in ma.iter().zip(&mb) {
+                let (x, y) = (x.unwrap(), y.unwrap());
+                assert!((x - y).abs() <= 1e-3 * (1.0 + x.abs()), "step {step}: metrics {ma:?} vs {mb:?}");
+            }
+        }
+    }
 }

@@ -1,6 +1,7 @@
 //! The algorithms. Each file reads top to bottom: its networks as graph
 //! programs, its replay store, its training loop.
 
+pub mod ddpg;
 pub mod replay;
 pub mod trainer;
 pub mod vdfp;

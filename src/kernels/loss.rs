@@ -163,10 +163,35 @@ pub fn reparam_backward(
     gpu.dispatch(&kernel, &params, &[log_sigma, eps, dz, dmu, dlog_sigma], gpu.grid_1d(n, kernel.reflection.workgroup_size[0]))
 }
 
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct TdParams {
+    len: u32,
+    gamma: f32,
+    _pad: [u32; 2],
+}
+
+/// GPU one-step TD target `y = r + gamma (1 - done) q_next` over a batch.
+pub fn td_target(gpu: &Gpu, reward: &GpuTensor, done: &GpuTensor, q_next: &GpuTensor, y: &GpuTensor, gamma: f32) -> Result<Dispatch> {
+    let n = y.len;
+    if reward.len != n || done.len != n || q_next.len != n {
+        return Err(shape_error("loss/td_target", "reward, done, q_next and y must match", format!("{} {} {} {n}", reward.len, done.len, q_next.len)));
+    }
+    let kernel = gpu.kernel("loss/td_target", &[])?;
+    gpu.dispatch(&kernel, &TdParams { len: n as u32, gamma, _pad: [0; 2] }, &[reward, done, q_next, y], gpu.grid_1d(n, kernel.reflection.workgroup_size[0]))
+}
+
 /// CPU twins.
 pub mod cpu {
     use super::*;
     use crate::kernels::reduce::cpu::tree_sum_of;
+
+    /// Twin of `loss/td_target`.
+    pub fn td_target(reward: &[f32], done: &[f32], q_next: &[f32], y: &mut [f32], gamma: f32) {
+        for (((y, &r), &d), &q) in y.iter_mut().zip(reward).zip(done).zip(q_next) {
+            *y = r + gamma * (1.0 - d) * q;
+        }
+    }
 
     /// Returns the loss; writes the gradient.
     pub fn mse_loss(pred: &[f32], target: &[f32], grad: &mut [f32], weight: f32) -> f32 {

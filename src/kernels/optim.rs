@@ -85,9 +85,33 @@ pub fn counter_increment(gpu: &Gpu, counters: &GpuTensor, slot: u32) -> Result<D
     gpu.dispatch(&kernel, &CounterParams { slot, _pad: [0; 3] }, &[counters], [1, 1, 1])
 }
 
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PolyakParams {
+    len: u32,
+    tau: f32,
+    _pad: [u32; 2],
+}
+
+/// GPU soft target update `target = (1 - tau) target + tau source`.
+pub fn polyak(gpu: &Gpu, source: &GpuTensor, target: &GpuTensor, tau: f32) -> Result<Dispatch> {
+    if source.len != target.len || !(0.0..=1.0).contains(&tau) {
+        return Err(shape_error("optim/polyak", "source and target must match and tau be in [0, 1]", format!("{} {} tau {tau}", source.len, target.len)));
+    }
+    let kernel = gpu.kernel("optim/polyak", &[])?;
+    gpu.dispatch(&kernel, &PolyakParams { len: target.len as u32, tau, _pad: [0; 2] }, &[source, target], gpu.grid_1d(target.len, kernel.reflection.workgroup_size[0]))
+}
+
 /// CPU twins.
 pub mod cpu {
     use super::*;
+
+    /// Twin of `optim/polyak`.
+    pub fn polyak(source: &[f32], target: &mut [f32], tau: f32) {
+        for (t, &s) in target.iter_mut().zip(source) {
+            *t = (1.0 - tau) * *t + tau * s;
+        }
+    }
 
     /// One Adam step at time `t` (1-based).
     pub fn adam(t: u32, grad: &[f32], param: &mut [f32], m: &mut [f32], v: &mut [f32], cfg: AdamConfig) {

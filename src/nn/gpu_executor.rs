@@ -98,6 +98,8 @@ impl GpuExecutor {
                 Op::RngFill { out: o, key, dist } => rng::rng_fill(g, c, &v(*o), *key, *dist)?,
                 Op::Adam { counter_slot, grad, param, m, v: vv, cfg } => optim::adam(g, c, *counter_slot, &v(*grad), &v(*param), &v(*m), &v(*vv), *cfg)?,
                 Op::CounterIncrement { slot } => optim::counter_increment(g, c, *slot)?,
+                Op::Polyak { source, target, tau } => optim::polyak(g, &v(*source), &v(*target), *tau)?,
+                Op::TdTarget { reward, done, q_next, y, gamma } => loss::td_target(g, &v(*reward), &v(*done), &v(*q_next), &v(*y), *gamma)?,
             };
             out.push(dispatch);
         }

@@ -135,6 +135,8 @@ pub enum Op {
     RngFill { out: T, key: RngKey, dist: Distribution },
     Adam { counter_slot: u32, grad: T, param: T, m: T, v: T, cfg: AdamConfig },
     CounterIncrement { slot: u32 },
+    Polyak { source: T, target: T, tau: f32 },
+    TdTarget { reward: T, done: T, q_next: T, y: T, gamma: f32 },
 }
 
 impl Op {
@@ -162,6 +164,8 @@ impl Op {
             Op::RngFill { .. } => "random/rng_fill",
             Op::Adam { .. } => "optim/adam",
             Op::CounterIncrement { .. } => "optim/counter_increment",
+            Op::Polyak { .. } => "optim/polyak",
+            Op::TdTarget { .. } => "loss/td_target",
         }
     }
 
@@ -188,6 +192,8 @@ impl Op {
             Op::ReparamBackward { log_sigma, eps, dz, dmu, dlog_sigma, .. } => (vec![log_sigma, eps, dz], vec![dmu, dlog_sigma]),
             Op::Adam { grad, param, m, v, .. } => (vec![grad], vec![param, m, v]),
             Op::CounterIncrement { .. } => (vec![], vec![]),
+            Op::Polyak { source, target, .. } => (vec![source], vec![target]),
+            Op::TdTarget { reward, done, q_next, y, .. } => (vec![reward, done, q_next], vec![y]),
         }
     }
 }
@@ -304,6 +310,8 @@ impl CpuExecutor {
             Op::RngFill { out, key, dist } => rng::cpu::rng_fill(w(out), key, self.counters[key.counter_slot as usize], dist),
             Op::Adam { counter_slot, grad, param, m, v, cfg } => optim::cpu::adam(self.counters[counter_slot as usize], r(grad), w(param), w(m), w(v), cfg),
             Op::CounterIncrement { slot } => self.counters[slot as usize] = self.counters[slot as usize].wrapping_add(1),
+            Op::Polyak { source, target, tau } => optim::cpu::polyak(r(source), w(target), tau),
+            Op::TdTarget { reward, done, q_next, y, gamma } => loss::cpu::td_target(r(reward), r(done), r(q_next), w(y), gamma),
         }
         Ok(())
     }

@@ -16,7 +16,11 @@ use crate::kernels::optim::AdamConfig;
 /// How a parameter starts.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Init {
-    /// N(0, 1 / fan_in), as the authors' code initialises weights.
+    /// Normal with mean 0 and standard deviation 1 / fan_in: the authors'
+    /// TensorFlow code's `random_normal_initializer(0., 1 / fan_in)`, whose
+    /// second argument is the standard deviation. (Reading it as a variance,
+    /// std 1 / sqrt(fan_in), starts HalfCheetah's tanh actor saturated at
+    /// +-1, where it stays.)
     Normal { fan_in: usize },
     Zeros,
 }
@@ -128,7 +132,7 @@ impl ParamSet {
                 let values = match *init {
                     Init::Zeros => vec![0.0; *len],
                     Init::Normal { fan_in } => {
-                        let normal = Normal::new(0.0, (1.0 / fan_in as f64).sqrt()).expect("finite std");
+                        let normal = Normal::new(0.0, 1.0 / fan_in as f64).expect("finite std");
                         (0..*len).map(|_| normal.sample(&mut rng) as f32).collect()
                     }
                 };

@@ -1,0 +1,518 @@
+//! DDPG (Lillicrap et al. 2016) with the VDFP paper's Appendix B settings,
+//! as an [`Agent`] of the shared training loop:
+//! - actor `s -> 200 -> 100 -> a` (ReLU, tanh out); critic `s -> 200`, then
+//!   `(200 + a) -> 100 -> 1` (ReLU);
+//! - target networks for both, soft-updated with rate `tau` after every update;
+//! - replay of transitions (100k, uniform), batch 64, one critic and one actor
+//!   update per env step after `random_steps` steps of uniformly random
+//!   actions (counted in the total);
+//! - exploration N(0, 0.1) on the actor's action.
+//!
+//! Programs: `act`, `train_critic` (target actor and critic on s', TD target,
+//! MSE, Adam), `train_actor` (-mean Q(s, pi(s)) through the critic, Adam),
+//! `update_targets` (two soft updates).
+
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use super::trainer::{Agent, EpisodeData, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets, stream_seed};
+use crate::config::RunConfig;
+use crate::env::Task;
+use crate::error::Result;
+use crate::kernels::dense::Activation;
+use crate::kernels::elementwise::{Cols, CopyCols};
+use crate::kernels::optim::AdamConfig;
+use crate::nn::executor::Executor;
+use crate::nn::graph::{Graph, Op, Program, T};
+use crate::nn::layers::{Dense, ParamSet, ParamSetBuilder};
+
+/// DDPG's settings (the paper's Appendix B values as defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DdpgConfig {
+    pub actor_hidden: Vec<usize>,
+    pub critic_state_hidden: usize,
+    pub critic_hidden: usize,
+    pub lr_actor: f32,
+    pub lr_critic: f32,
+    /// Soft target-update rate.
+    pub tau: f32,
+    pub gamma: f32,
+    pub batch_size: usize,
+    pub replay_size: usize,
+    pub exploration_noise: f64,
+    /// Steps of uniformly random actions before learning starts (counted in the total).
+    pub random_steps: u64,
+}
+
+impl Default for DdpgConfig {
+    fn default() -> Self {
+        DdpgConfig {
+            actor_hidden: vec![200, 100],
+            critic_state_hidden: 200,
+            critic_hidden: 100,
+            lr_actor: 1e-4,
+            lr_critic: 1e-3,
+            tau: 1e-3,
+            gamma: 0.99,
+            batch_size: 64,
+            replay_size: 100_000,
+            exploration_noise: 0.1,
+            random_steps: 10_000,
+        }
+    }
+}
+
+impl DdpgConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        for (key, v) in [("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("ddpg.{key} must be a positive number, got {v}"));
+            }
+        }
+        if !(self.tau > 0.0 && self.tau <= 1.0) {
+            return Err(format!("ddpg.tau must be in (0, 1], got {}", self.tau));
+        }
+        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
+            return Err(format!("ddpg.gamma must be in (0, 1], got {}", self.gamma));
+        }
+        if self.batch_size == 0 || self.replay_size == 0 || self.critic_hidden == 0 || self.critic_state_hidden == 0 || self.actor_hidden.contains(&0) {
+            return Err("ddpg.batch_size, ddpg.replay_size and every layer width must be at least 1".into());
+        }
+        if !(self.exploration_noise >= 0.0) {
+            return Err("ddpg.exploration_noise must not be negative".into());
+        }
+        Ok(())
+    }
+}
+
+/// The critic's layers: `h1 = relu(s W1)`, `h2 = relu([h1, a] W2)`, `q = h2 W3`.
+#[derive(Clone, Copy)]
+struct Critic {
+    state: Dense,
+    hidden: Dense,
+    out: Dense,
+}
+
+/// One critic pass's activations.
+struct CriticActs {
+    h1: T,
+    x2: T,
+    h2: T,
+    q: T,
+    dq: T,
+    dh2: T,
+    h2_dz: T,
+    dx2: T,
+    dh1: T,
+    h1_dz: T,
+}
+
+impl CriticActs {
+    fn new(g: &mut Graph, prefix: &str, b: usize, c: &Critic) -> Self {
+        let mut t = |n: &str, len: usize| g.tensor(format!("{prefix}.{n}"), len);
+        let (w1, w2x) = (c.state.outputs, c.hidden.inputs);
+        CriticActs {
+            h1: t("h1", b * w1),
+            x2: t("x2", b * w2x),
+            h2: t("h2", b * c.hidden.outputs),
+            q: t("q", b),
+            dq: t("dq", b),
+            dh2: t("dh2", b * c.hidden.outputs),
+            h2_dz: t("h2_dz", b * c.hidden.outputs),
+            dx2: t("dx2", b * w2x),
+            dh1: t("dh1", b * w1),
+            h1_dz: t("h1_dz", b * w1),
+        }
+    }
+}
+
+fn copy(rows: usize, cols: usize, src: (usize, usize), dst: (usize, usize)) -> CopyCols {
+    CopyCols { rows, cols, src: Cols { stride: src.0, offset: src.1 }, dst: Cols { stride: dst.0, offset: dst.1 }, accumulate: false }
+}
+
+impl Critic {
+    fn forward(&self, p: &mut Program, acts: &CriticActs, s: T, a: T, b: usize, act_dim: usize) {
+        let w1 = self.state.outputs;
+        self.state.forward(p, s, acts.h1, b, Activation::Relu);
+        p.push(Op::CopyCols { src: acts.h1, dst: acts.x2, shape: copy(b, w1, (w1, 0), (w1 + act_dim, 0)) });
+        p.push(Op::CopyCols { src: a, dst: acts.x2, shape: copy(b, act_dim, (act_dim, 0), (w1 + act_dim, w1)) });
+        self.hidden.forward(p, acts.x2, acts.h2, b, Activation::Relu);
+        self.out.forward(p, acts.h2, acts.q, b, Activation::Identity);
+    }
+
+    /// Backward from `acts.dq`; `param_grads` writes the critic's gradients; returns `dx2` (gradient of `[h1, a]`).
+    fn backward(&self, p: &mut Program, acts: &CriticActs, s: T, b: usize, param_grads: bool) {
+        self.out.backward(p, acts.h2, acts.q, acts.dq, None, b, Activation::Identity, param_grads, false, Some((acts.dh2, false)));
+        self.hidden.backward(p, acts.x2, acts.h2, acts.dh2, Some(acts.h2_dz), b, Activation::Relu, param_grads, false, Some((acts.dx2, false)));
+        if param_grads {
+            let w1 = self.state.outputs;
+            let act_dim = self.hidden.inputs - w1;
+            p.push(Op::CopyCols { src: acts.dx2, dst: acts.dh1, shape: copy(b, w1, (w1 + act_dim, 0), (w1, 0)) });
+            self.state.backward(p, s, acts.h1, acts.dh1, Some(acts.h1_dz), b, Activation::Relu, true, false, None);
+        }
+    }
+}
+
+fn mlp_forward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], b: usize) {
+    let n = layers.len();
+    let mut input = x;
+    for (i, (l, &y)) in layers.iter().zip(acts).enumerate() {
+        l.forward(p, input, y, b, if i + 1 == n { Activation::Tanh } else { Activation::Relu });
+        input = y;
+    }
+}
+
+/// Host-facing tensors.
+#[derive(Clone, Copy, Debug)]
+pub struct DdpgIo {
+    pub states: T,
+    pub actions: T,
+    pub rewards: T,
+    pub next_states: T,
+    pub dones: T,
+    pub act_state: T,
+    pub act_action: T,
+    pub loss_critic: T,
+    pub loss_actor: T,
+    pub q_values: T,
+}
+
+/// DDPG's graph and programs.
+pub struct DdpgModel {
+    pub graph: Graph,
+    pub io: DdpgIo,
+    pub actor: ParamSet,
+    pub critic: ParamSet,
+    pub actor_target: ParamSet,
+    pub critic_target: ParamSet,
+    pub act: Program,
+    pub train_critic: Program,
+    pub train_actor: Program,
+    pub update_targets: Program,
+}
+
+fn actor_builder(name: &'static str, obs: usize, act: usize, hidden: &[usize]) -> (ParamSetBuilder, Vec<crate::nn::layers::DenseIndex>) {
+    let mut bld = ParamSetBuilder::new(name);
+    let mut idx = Vec::new();
+    let mut w = obs;
+    for (i, &h) in hidden.iter().enumerate() {
+        idx.push(bld.dense(&format!("hidden{i}"), w, h));
+        w = h;
+    }
+    idx.push(bld.dense("out", w, act));
+    (bld, idx)
+}
+
+fn critic_builder(name: &'static str, obs: usize, act: usize, cfg: &DdpgConfig) -> (ParamSetBuilder, [crate::nn::layers::DenseIndex; 3]) {
+    let mut bld = ParamSetBuilder::new(name);
+    let s = bld.dense("state", obs, cfg.critic_state_hidden);
+    let h = bld.dense("hidden", cfg.critic_state_hidden + act, cfg.critic_hidden);
+    let o = bld.dense("out", cfg.critic_hidden, 1);
+    (bld, [s, h, o])
+}
+
+impl DdpgModel {
+    pub fn build(obs: usize, act: usize, cfg: &DdpgConfig) -> Result<Self> {
+        let b = cfg.batch_size;
+        let mut g = Graph::new();
+        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden);
+        let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor));
+        let (cb, c_idx) = critic_builder("critic", obs, act, cfg);
+        let critic = cb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic));
+        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden);
+        let actor_target = atb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor));
+        let (ctb, ct_idx) = critic_builder("critic_target", obs, act, cfg);
+        let critic_target = ctb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic));
+        let actor_layers: Vec<Dense> = a_idx.iter().map(|&i| actor.dense(i)).collect();
+        let target_actor_layers: Vec<Dense> = at_idx.iter().map(|&i| actor_target.dense(i)).collect();
+        let crit = Critic { state: critic.dense(c_idx[0]), hidden: critic.dense(c_idx[1]), out: critic.dense(c_idx[2]) };
+        let crit_t = Critic { state: critic_target.dense(ct_idx[0]), hidden: critic_target.dense(ct_idx[1]), out: critic_target.dense(ct_idx[2]) };
+
+        let io = DdpgIo {
+            states: g.tensor("in.states", b * obs),
+            actions: g.tensor("in.actions", b * act),
+            rewards: g.tensor("in.rewards", b),
+            next_states: g.tensor("in.next_states", b * obs),
+            dones: g.tensor("in.dones", b),
+            act_state: g.tensor("in.act_state", obs),
+            act_action: g.tensor("out.act_action", act),
+            loss_critic: g.tensor("out.loss_critic", 1),
+            loss_actor: g.tensor("out.loss_actor", 1),
+            q_values: g.tensor("out.q_values", b),
+        };
+        let tensors = |g: &mut Graph, prefix: &str, layers: &[Dense], rows: usize| -> Vec<T> {
+            layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.h{i}"), rows * l.outputs)).collect()
+        };
+
+        // act
+        let one = tensors(&mut g, "act", &actor_layers, 1);
+        let mut act_p = Program::new("act");
+        mlp_forward(&mut act_p, &actor_layers, io.act_state, &one, 1);
+        act_p.push(Op::CopyCols { src: *one.last().unwrap(), dst: io.act_action, shape: copy(1, act, (act, 0), (act, 0)) });
+
+        // train_critic
+        let next_pi = tensors(&mut g, "critic_update.next_pi", &target_actor_layers, b);
+        let target_acts = CriticActs::new(&mut g, "critic_update.target", b, &crit_t);
+        let online_acts = CriticActs::new(&mut g, "critic_update.online", b, &crit);
+        let y = g.tensor("critic_update.y", b);
+        let mut train_critic = Program::new("train_critic");
+        mlp_forward(&mut train_critic, &target_actor_layers, io.next_states, &next_pi, b);
+        crit_t.forward(&mut train_critic, &target_acts, io.next_states, *next_pi.last().unwrap(), b, act);
+        train_critic.push(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: target_acts.q, y, gamma: cfg.gamma });
+        crit.forward(&mut train_critic, &online_acts, io.states, io.actions, b, act);
+        train_critic.push(Op::CopyCols { src: online_acts.q, dst: io.q_values, shape: copy(b, 1, (1, 0), (1, 0)) });
+        train_critic.push(Op::MseLoss { pred: online_acts.q, target: y, grad: online_acts.dq, loss: io.loss_critic, weight: 1.0 });
+        crit.backward(&mut train_critic, &online_acts, io.states, b, true);
+        critic.adam_step(&mut train_critic);
+
+        // train_actor
+        let pi_acts = tensors(&mut g, "actor_update.pi", &actor_layers, b);
+        let pi_dz = tensors(&mut g, "actor_update.dz", &actor_layers, b);
+        let pi_d = tensors(&mut g, "actor_update.d", &actor_layers, b);
+        let q_acts = CriticActs::new(&mut g, "actor_update.critic", b, &crit);
+        let mut train_actor = Program::new("train_actor");
+        mlp_forward(&mut train_actor, &actor_layers, io.states, &pi_acts, b);
+        let pi = *pi_acts.last().unwrap();
+        crit.forward(&mut train_actor, &q_acts, io.states, pi, b, act);
+        train_actor.push(Op::SumAll { x: q_acts.q, out: io.loss_actor, scale: -1.0 / b as f32 });
+        train_actor.push(Op::Fill { out: q_acts.dq, value: -1.0 / b as f32 });
+        crit.backward(&mut train_actor, &q_acts, io.states, b, false);
+        let w1 = cfg.critic_state_hidden;
+        let d_pi = *pi_d.last().unwrap();
+        train_actor.push(Op::CopyCols { src: q_acts.dx2, dst: d_pi, shape: copy(b, act, (w1 + act, w1), (act, 0)) });
+        let n = actor_layers.len();
+        for i in (0..n).rev() {
+            let x = if i == 0 { io.states } else { pi_acts[i - 1] };
+            let f = if i + 1 == n { Activation::Tanh } else { Activation::Relu };
+            actor_layers[i].backward(&mut train_actor, x, pi_acts[i], pi_d[i], Some(pi_dz[i]), b, f, true, false, (i > 0).then(|| (pi_d[i - 1], false)));
+        }
+        actor.adam_step(&mut train_actor);
+
+        // update_targets
+        let mut update_targets = Program::new("update_targets");
+        update_targets.push(Op::Polyak { source: actor.span_param, target: actor_target.span_param, tau: cfg.tau });
+        update_targets.push(Op::Polyak { source: critic.span_param, target: critic_target.span_param, tau: cfg.tau });
+
+        Ok(DdpgModel { graph: g, io, actor, critic, actor_target, critic_target, act: act_p, train_critic, train_actor, update_targets })
+    }
+}
+
+/// A ring buffer of transitions.
+pub struct TransitionReplay {
+    obs: usize,
+    act: usize,
+    capacity: usize,
+    len: usize,
+    next: usize,
+    states: Vec<f32>,
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+    next_states: Vec<f32>,
+    dones: Vec<f32>,
+}
+
+impl TransitionReplay {
+    pub fn new(obs: usize, act: usize, capacity: usize) -> Self {
+        TransitionReplay {
+            obs,
+            act,
+            capacity,
+            len: 0,
+            next: 0,
+            states: vec![0.0; capacity * obs],
+            actions: vec![0.0; capacity * act],
+            rewards: vec![0.0; capacity],
+            next_states: vec![0.0; capacity * obs],
+            dones: vec![0.0; capacity],
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn push(&mut self, s: &[f32], a: &[f32], r: f64, s2: &[f32], done: bool) {
+        let i = self.next;
+        self.states[i * self.obs..(i + 1) * self.obs].copy_from_slice(s);
+        self.actions[i * self.act..(i + 1) * self.act].copy_from_slice(a);
+        self.rewards[i] = r as f32;
+        self.next_states[i * self.obs..(i + 1) * self.obs].copy_from_slice(s2);
+        self.dones[i] = done as u32 as f32;
+        self.next = (i + 1) % self.capacity;
+        self.len = (self.len + 1).min(self.capacity);
+    }
+
+    /// Gathers `batch` uniformly sampled transitions into `out` (s, a, r, s', done).
+    pub fn sample(&self, rng: &mut impl Rng, batch: usize, out: &mut [Vec<f32>; 5]) {
+        let (o, a) = (self.obs, self.act);
+        out[0].resize(batch * o, 0.0);
+        out[1].resize(batch * a, 0.0);
+        out[2].resize(batch, 0.0);
+        out[3].resize(batch * o, 0.0);
+        out[4].resize(batch, 0.0);
+        for b in 0..batch {
+            let i = rng.random_range(0..self.len);
+            out[0][b * o..(b + 1) * o].copy_from_slice(&self.states[i * o..(i + 1) * o]);
+            out[1][b * a..(b + 1) * a].copy_from_slice(&self.actions[i * a..(i + 1) * a]);
+            out[2][b] = self.rewards[i];
+            out[3][b * o..(b + 1) * o].copy_from_slice(&self.next_states[i * o..(i + 1) * o]);
+            out[4][b] = self.dones[i];
+        }
+    }
+}
+
+const METRICS: [&str; 3] = ["losses/critic", "losses/actor", "diagnostics/q_mean"];
+
+/// DDPG on an executor.
+pub struct DdpgAgent {
+    cfg: DdpgConfig,
+    seed: u64,
+    model: DdpgModel,
+    exec: Box<dyn Executor>,
+    replay: TransitionReplay,
+    batch: [Vec<f32>; 5],
+    updates: u64,
+}
+
+impl DdpgAgent {
+    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> Result<Box<dyn Executor>>) -> std::result::Result<Self, TrainError> {
+        let (kind, params) = config.task()?;
+        let probe = Task::new(kind, params, 0)?;
+        let (obs, act) = (probe.obs_dim(), probe.action_dim());
+        let cfg = config.ddpg.clone();
+        let model = DdpgModel::build(obs, act, &cfg)?;
+        let mut exec = make_exec(&model.graph)?;
+        init_param_sets(exec.as_mut(), &[&model.actor, &model.critic], config.seed)?;
+        // Targets start as copies of the online networks.
+        for (src, dst) in [(&model.actor, &model.actor_target), (&model.critic, &model.critic_target)] {
+            let values = exec.download(src.span_param)?;
+            exec.upload(dst.span_param, &values)?;
+        }
+        let replay = TransitionReplay::new(obs, act, cfg.replay_size);
+        Ok(DdpgAgent { cfg, seed: config.seed, model, exec, replay, batch: Default::default(), updates: 0 })
+    }
+}
+
+impl Agent for DdpgAgent {
+    fn algo(&self) -> &'static str {
+        "ddpg"
+    }
+
+    fn metric_names(&self) -> &'static [&'static str] {
+        &METRICS
+    }
+
+    fn is_loss(&self, index: usize) -> bool {
+        index < 2
+    }
+
+    fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
+        self.exec.upload(self.model.io.act_state, obs)?;
+        self.exec.run(&self.model.act)?;
+        Ok(self.exec.download(self.model.io.act_action)?)
+    }
+
+    fn exploration(&self, step: u64) -> Exploration {
+        if step < self.cfg.random_steps { Exploration::Uniform } else { Exploration::Gaussian(self.cfg.exploration_noise) }
+    }
+
+    fn phase(&self, step: u64) -> &'static str {
+        if step < self.cfg.random_steps { "collect" } else { "train" }
+    }
+
+    fn updates(&mut self, step: u64) -> std::result::Result<(), TrainError> {
+        if step < self.cfg.random_steps || self.replay.len() < self.cfg.batch_size {
+            return Ok(());
+        }
+        let mut rng = StdRng::seed_from_u64(stream_seed(self.seed, PURPOSE_BATCH, step));
+        self.replay.sample(&mut rng, self.cfg.batch_size, &mut self.batch);
+        let io = self.model.io;
+        for (t, v) in [io.states, io.actions, io.rewards, io.next_states, io.dones].into_iter().zip(&self.batch) {
+            self.exec.upload(t, v)?;
+        }
+        self.exec.run(&self.model.train_critic)?;
+        self.exec.run(&self.model.train_actor)?;
+        self.exec.run(&self.model.update_targets)?;
+        self.updates += 1;
+        Ok(())
+    }
+
+    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
+        self.replay.push(obs, action, reward, next_obs, terminated);
+        Ok(())
+    }
+
+    fn episode_end(&mut self, _step: u64, _episode: EpisodeData<'_>) -> std::result::Result<(), TrainError> {
+        Ok(())
+    }
+
+    fn read_metrics(&mut self, _step: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
+        if self.updates == 0 {
+            return Ok(vec![None; METRICS.len()]);
+        }
+        let io = self.model.io;
+        let critic = self.exec.download(io.loss_critic)?[0] as f64;
+        let actor = self.exec.download(io.loss_actor)?[0] as f64;
+        let q = self.exec.download(io.q_values)?;
+        Ok(vec![Some(critic), Some(actor), Some(q.iter().map(|&x| x as f64).sum::<f64>() / q.len() as f64)])
+    }
+
+    fn executor(&mut self) -> &mut dyn Executor {
+        self.exec.as_mut()
+    }
+
+    fn save(&mut self) -> std::result::Result<(Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value), TrainError> {
+        let m = &self.model;
+        let mut tensors = save_param_sets(self.exec.as_mut(), &[&m.actor, &m.critic])?;
+        for set in [&m.actor_target, &m.critic_target] {
+            for (name, t) in set.named_params() {
+                tensors.push((name.to_string(), self.exec.download(t)?));
+            }
+        }
+        let r = &self.replay;
+        let n = r.len;
+        let replay = vec![
+            ("states".into(), r.states[..n * r.obs].to_vec()),
+            ("actions".into(), r.actions[..n * r.act].to_vec()),
+            ("rewards".into(), r.rewards[..n].to_vec()),
+            ("next_states".into(), r.next_states[..n * r.obs].to_vec()),
+            ("dones".into(), r.dones[..n].to_vec()),
+        ];
+        Ok((tensors, replay, serde_json::json!({ "updates": self.updates, "replay_len": r.len, "replay_next": r.next })))
+    }
+
+    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
+        let by_name: std::collections::HashMap<String, Vec<f32>> = tensors.iter().cloned().collect();
+        load_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic], tensors)?;
+        for set in [&self.model.actor_target, &self.model.critic_target] {
+            for (name, t) in set.named_params() {
+                let v = by_name.get(name).ok_or_else(|| format!("the checkpoint lacks tensor {name}"))?;
+                self.exec.upload(t, v).map_err(|e| e.to_string())?;
+            }
+        }
+        let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
+        self.updates = get("updates")?;
+        let (len, next) = (get("replay_len")? as usize, get("replay_next")? as usize);
+        let map: std::collections::HashMap<String, Vec<f32>> = replay.into_iter().collect();
+        let r = &mut self.replay;
+        if len > r.capacity || next >= r.capacity.max(1) {
+            return Err(format!("the replay checkpoint holds {len} transitions, more than ddpg.replay_size {}", r.capacity));
+        }
+        for (name, dst, width) in [("states", &mut r.states, r.obs), ("actions", &mut r.actions, r.act), ("rewards", &mut r.rewards, 1), ("next_states", &mut r.next_states, r.obs), ("dones", &mut r.dones, 1)] {
+            let v = map.get(name).ok_or_else(|| format!("the replay checkpoint lacks {name}"))?;
+            if v.len() != len * width {
+                return Err(format!("replay tensor {name} has {} values, expected {}", v.len(), len * width));
+            }
+            dst[..v.len()].copy_from_slice(v);
+        }
+        r.len = len;
+        r.next = next;
+        Ok(())
+    }
+}
