@@ -24,6 +24,9 @@ fn small_config(window: usize) -> VdfpConfig {
         decoder_width: 8,
         decoder_hidden: 10,
         actor_hidden: vec![8, 6],
+        // A KL weight of 1000 would make the loss large enough that f32 finite
+        // differences lose the reconstruction term; the wiring is the same.
+        kl_weight: 1.0,
         // Dropout and noise are reproduced exactly by resetting the counters before each run.
         ..VdfpConfig::default()
     }
@@ -56,11 +59,11 @@ fn check_set(exec: &mut CpuExecutor, program: &Program, loss: &[T], set: &ParamS
             let numeric = (up - down) / (2.0 * h as f64);
             let analytic = grad[i] as f64;
             let scale = numeric.abs().max(analytic.abs());
-            if scale < 1e-4 {
+            if scale < 1e-6 {
                 continue; // both essentially zero (e.g. a ReLU that is off)
             }
             checked += 1;
-            if (numeric - analytic).abs() > 0.05 * scale + 1e-4 {
+            if (numeric - analytic).abs() > 0.05 * scale + 1e-6 {
                 bad += 1;
                 eprintln!("{}: {name}[{i}] analytic {analytic:e} numeric {numeric:e}", program.name);
             }
@@ -79,11 +82,12 @@ fn model_and_inputs(window: usize, seed: u64) -> (VdfpModel, CpuExecutor) {
         for (t, v) in set.initial_values(seed + i as u64) {
             exec.set(t, &v).unwrap();
         }
-        // Non-zero biases so that no layer sits exactly at a kink.
+        // Parameters of order 0.1 (the initialiser gives ~1/fan_in): gradients
+        // large enough for f32 differences, and no layer sits exactly at a kink.
         for &p in &set.params {
             let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ p.offset as u64);
             for x in exec.get_mut(p) {
-                *x += rng.random_range(-0.1..0.1);
+                *x += rng.random_range(-0.3..0.3);
             }
         }
     }
