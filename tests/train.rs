@@ -273,3 +273,22 @@ fn ddpg_on_cpu_twins_and_fallback_adapter_agree_step_by_step() {
         }
     }
 }
+
+#[test]
+fn ddpg_actor_update_raises_q_on_its_batch() {
+    use vdfp_gpu::algo::trainer::Agent;
+    // A critic that barely moves, so the actor's own effect shows.
+    let config = tiny(&["algo=\"ddpg\"", "ddpg.random_steps=0", "ddpg.batch_size=32", "ddpg.lr_critic=1e-9", "ddpg.tau=1e-9", "ddpg.lr_actor=1e-2"]);
+    let mut a = vdfp_gpu::algo::ddpg::DdpgAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
+    for i in 0..200u64 {
+        let s: Vec<f32> = (0..4).map(|k| (((i * 7 + k) % 11) as f32 - 5.0) * 0.1).collect();
+        let act = [((i as f32) * 0.37).sin()];
+        a.observe(&s, &act, 1.0, &s, false).unwrap();
+    }
+    let mut losses = Vec::new();
+    for _ in 0..20 {
+        a.updates(7).unwrap(); // the same batch each time
+        losses.push(a.read_metrics(7).unwrap()[1].unwrap());
+    }
+    assert!(losses.last().unwrap() < &(losses[0] - 1e-4), "actor loss -mean Q did not fall: {losses:?}");
+}

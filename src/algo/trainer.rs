@@ -1,9 +1,14 @@
 //! The training loop every off-policy algorithm shares, and the [`Agent`]
 //! trait an algorithm implements to plug into it.
 //!
+//! Agents act in `[-1, 1]` per action dimension (their tanh outputs); the
+//! loop maps that box onto the task's control range (InvertedPendulum's is
+//! `[-3, 3]`; the locomotion tasks' is `[-1, 1]`, where the map is the
+//! identity), and agents store and learn from the `[-1, 1]` actions.
+//!
 //! Each env step: the agent's deterministic action plus Gaussian exploration
-//! noise (clipped to the action bounds; or uniform random actions while the
-//! agent asks for them) goes to the MuJoCo thread; while it simulates, the
+//! noise (clipped to `[-1, 1]`; or uniform random actions while the agent
+//! asks for them) goes to the MuJoCo thread; while it simulates, the
 //! agent runs this step's updates ([`Agent::updates`]); then the transition
 //! is handed over ([`Agent::observe`]) and, at episode ends, the whole
 //! episode ([`Agent::episode_end`]). Losses are read back every `log_every`
@@ -221,7 +226,7 @@ impl<'a> Trainer<'a> {
             loop {
                 let obs32: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
                 let action: Vec<f64> = self.agent.policy(&obs32)?.iter().map(|&a| a as f64).collect();
-                let step = task.step(&action)?;
+                let step = task.step(&to_control(&action, task.action_bounds()))?;
                 total += step.reward;
                 if step.done() {
                     break;
@@ -266,11 +271,11 @@ impl<'a> Trainer<'a> {
             let action: Vec<f64> = match self.agent.exploration(self.step) {
                 Exploration::Gaussian(std) => {
                     let mean = self.agent.policy(&obs)?;
-                    mean.iter().zip(&bounds).map(|(&a, [lo, hi])| (a as f64 + std * noise.sample::<f64, _>(StandardNormal)).clamp(*lo, *hi)).collect()
+                    mean.iter().map(|&a| (a as f64 + std * noise.sample::<f64, _>(StandardNormal)).clamp(-1.0, 1.0)).collect()
                 }
-                Exploration::Uniform => bounds.iter().map(|[lo, hi]| noise.random_range(*lo..*hi)).collect(),
+                Exploration::Uniform => bounds.iter().map(|_| noise.random_range(-1.0..1.0)).collect(),
             };
-            runner.send(vec![action.clone()])?;
+            runner.send(vec![to_control(&action, &bounds)])?;
             self.agent.updates(self.step)?;
             let outcome = runner.receive()?.remove(0);
             let action32: Vec<f32> = action.iter().map(|&a| a as f32).collect();
@@ -346,6 +351,11 @@ impl<'a> Trainer<'a> {
         runner.stop()?;
         Ok(TrainSummary { steps: self.step, episodes: self.episode, interrupted, last_eval: self.last_eval, steps_per_second: sps(&start, self.step - start_step) })
     }
+}
+
+/// Maps an action in `[-1, 1]` per dimension onto the control range.
+pub fn to_control(action: &[f64], bounds: &[[f64; 2]]) -> Vec<f64> {
+    action.iter().zip(bounds).map(|(&a, [lo, hi])| lo + (a.clamp(-1.0, 1.0) + 1.0) * 0.5 * (hi - lo)).collect()
 }
 
 /// The Adam moments of a parameter set's tensor: the parameter `t` (which = 0),
