@@ -34,11 +34,11 @@ pub struct DdpgConfig {
     pub actor_hidden: Vec<usize>,
     pub critic_state_hidden: usize,
     pub critic_hidden: usize,
-    pub lr_actor: f32,
-    pub lr_critic: f32,
+    pub lr_actor: f64,
+    pub lr_critic: f64,
     /// Soft target-update rate.
-    pub tau: f32,
-    pub gamma: f32,
+    pub tau: f64,
+    pub gamma: f64,
     pub batch_size: usize,
     pub replay_size: usize,
     pub exploration_noise: f64,
@@ -218,13 +218,13 @@ impl DdpgModel {
         let b = cfg.batch_size;
         let mut g = Graph::new();
         let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden);
-        let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor));
+        let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let (cb, c_idx) = critic_builder("critic", obs, act, cfg);
-        let critic = cb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic));
+        let critic = cb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));
         let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden);
-        let actor_target = atb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor));
+        let actor_target = atb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let (ctb, ct_idx) = critic_builder("critic_target", obs, act, cfg);
-        let critic_target = ctb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic));
+        let critic_target = ctb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));
         let actor_layers: Vec<Dense> = a_idx.iter().map(|&i| actor.dense(i)).collect();
         let target_actor_layers: Vec<Dense> = at_idx.iter().map(|&i| actor_target.dense(i)).collect();
         let crit = Critic { state: critic.dense(c_idx[0]), hidden: critic.dense(c_idx[1]), out: critic.dense(c_idx[2]) };
@@ -260,7 +260,7 @@ impl DdpgModel {
         let mut train_critic = Program::new("train_critic");
         mlp_forward(&mut train_critic, &target_actor_layers, io.next_states, &next_pi, b);
         crit_t.forward(&mut train_critic, &target_acts, io.next_states, *next_pi.last().unwrap(), b, act);
-        train_critic.push(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: target_acts.q, y, gamma: cfg.gamma });
+        train_critic.push(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: target_acts.q, y, gamma: cfg.gamma as f32 });
         crit.forward(&mut train_critic, &online_acts, io.states, io.actions, b, act);
         train_critic.push(Op::CopyCols { src: online_acts.q, dst: io.q_values, shape: copy(b, 1, (1, 0), (1, 0)) });
         train_critic.push(Op::MseLoss { pred: online_acts.q, target: y, grad: online_acts.dq, loss: io.loss_critic, weight: 1.0 });
@@ -292,8 +292,8 @@ impl DdpgModel {
 
         // update_targets
         let mut update_targets = Program::new("update_targets");
-        update_targets.push(Op::Polyak { source: actor.span_param, target: actor_target.span_param, tau: cfg.tau });
-        update_targets.push(Op::Polyak { source: critic.span_param, target: critic_target.span_param, tau: cfg.tau });
+        update_targets.push(Op::Polyak { source: actor.span_param, target: actor_target.span_param, tau: cfg.tau as f32 });
+        update_targets.push(Op::Polyak { source: critic.span_param, target: critic_target.span_param, tau: cfg.tau as f32 });
 
         Ok(DdpgModel { graph: g, io, actor, critic, actor_target, critic_target, act: act_p, train_critic, train_actor, update_targets })
     }

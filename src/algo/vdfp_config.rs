@@ -24,22 +24,22 @@ pub struct VdfpConfig {
     pub conv_filters: Vec<usize>,
     /// Dropout after the highway layer while the return model trains (the paper; the authors' code never fired it).
     pub dropout: bool,
-    pub dropout_rate: f32,
+    pub dropout_rate: f64,
     pub encoder_width: usize,
     pub encoder_hidden: usize,
     pub decoder_width: usize,
     pub decoder_hidden: usize,
     pub actor_hidden: Vec<usize>,
-    pub kl_weight: f32,
-    pub log_sigma_min: f32,
-    pub log_sigma_max: f32,
+    pub kl_weight: f64,
+    pub log_sigma_min: f64,
+    pub log_sigma_max: f64,
     /// Clip of the VAE's training noise.
-    pub train_noise_clip: f32,
+    pub train_noise_clip: f64,
     /// Clip c of the generative noise when the actor trains (0: the mean; `inf`: none).
-    pub generative_noise_clip: f32,
-    pub lr_return: f32,
-    pub lr_vae: f32,
-    pub lr_actor: f32,
+    pub generative_noise_clip: f64,
+    pub lr_return: f64,
+    pub lr_vae: f64,
+    pub lr_actor: f64,
     /// Std of the Gaussian exploration noise added to the actor's action.
     pub exploration_noise: f64,
     /// Env steps of collection only.
@@ -91,7 +91,7 @@ impl Default for VdfpConfig {
 impl VdfpConfig {
     /// Checks ranges; the message names the key.
     pub fn validate(&self) -> Result<(), String> {
-        let positive = |key: &str, v: f32| if v.is_finite() && v > 0.0 { Ok(()) } else { Err(format!("vdfp.{key} must be a positive number, got {v}")) };
+        let positive = |key: &str, v: f64| if v.is_finite() && v > 0.0 { Ok(()) } else { Err(format!("vdfp.{key} must be a positive number, got {v}")) };
         positive("lr_return", self.lr_return)?;
         positive("lr_vae", self.lr_vae)?;
         positive("lr_actor", self.lr_actor)?;

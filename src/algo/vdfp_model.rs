@@ -142,7 +142,7 @@ impl VdfpModel {
         let hw_idx = rb.dense("highway", c, c);
         let code_idx = rb.dense("code", c, m);
         let u_idx = rb.dense("u", m, 1);
-        let return_model = rb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_return));
+        let return_model = rb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_return as f32));
         let (conv_w, conv_dw) = return_model.param(conv_w_idx);
         let (conv_b, conv_db) = return_model.param(conv_b_idx);
         let rep = Representation {
@@ -168,7 +168,7 @@ impl VdfpModel {
         let d_latent = vb.dense("decoder.latent", z, dec_w);
         let d_hidden = vb.dense("decoder.hidden", dec_w, dec_h);
         let d_out = vb.dense("decoder.out", dec_h, m);
-        let vae = vb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_vae));
+        let vae = vb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_vae as f32));
         let [e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out] =
             [e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out].map(|i| vae.dense(i));
 
@@ -180,7 +180,7 @@ impl VdfpModel {
             width = h;
         }
         actor_idx.push(ab.dense("out", width, a));
-        let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor));
+        let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let actor_layers: Vec<Dense> = actor_idx.iter().map(|&i| actor.dense(i)).collect();
 
         // ---- inputs and outputs ----
@@ -202,7 +202,7 @@ impl VdfpModel {
         let dropout_key = RngKey { seed, stream: 1, counter_slot: rng_counters[0] };
         let vae_noise_key = RngKey { seed, stream: 2, counter_slot: rng_counters[1] };
         let gen_noise_key = RngKey { seed, stream: 3, counter_slot: rng_counters[2] };
-        let clip = LogSigmaClip { lo: cfg.log_sigma_min, hi: cfg.log_sigma_max };
+        let clip = LogSigmaClip { lo: cfg.log_sigma_min as f32, hi: cfg.log_sigma_max as f32 };
 
         // ---- representation activations ----
         let acts = RepActs {
@@ -224,7 +224,7 @@ impl VdfpModel {
         let du = g.tensor("ret.du", b);
 
         // ---- train_return: f and U on MSE to the truncated returns ----
-        let dropout_rate = if cfg.dropout { cfg.dropout_rate } else { 0.0 };
+        let dropout_rate = if cfg.dropout { cfg.dropout_rate as f32 } else { 0.0 };
         let mut train_return = Program::new("train_return");
         if dropout_rate > 0.0 {
             train_return.push(Op::CounterIncrement { slot: dropout_key.counter_slot });
@@ -294,8 +294,8 @@ impl VdfpModel {
         e_hidden.forward(&mut train_vae, e_h1, e_h2, b, Activation::Relu);
         e_mu.forward(&mut train_vae, e_h2, mu, b, Activation::Identity);
         e_ls.forward(&mut train_vae, e_h2, ls, b, Activation::Identity);
-        train_vae.push(Op::KlNormal { mu, log_sigma: ls, dmu: d_mu, dlog_sigma: d_ls, loss: io.loss_kl, rows: b, clip, weight: cfg.kl_weight });
-        train_vae.push(Op::ReparamForward { mu, log_sigma: ls, z: latent, eps, noise_clip: cfg.train_noise_clip, clip, key: vae_noise_key });
+        train_vae.push(Op::KlNormal { mu, log_sigma: ls, dmu: d_mu, dlog_sigma: d_ls, loss: io.loss_kl, rows: b, clip, weight: cfg.kl_weight as f32 });
+        train_vae.push(Op::ReparamForward { mu, log_sigma: ls, z: latent, eps, noise_clip: cfg.train_noise_clip as f32, clip, key: vae_noise_key });
         decoder_forward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b);
         train_vae.push(Op::MseLoss { pred: dvae.out, target: code, grad: dvae.d_out, loss: io.loss_reconstruction, weight: 1.0 });
         decoder_backward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, true, None, Some(grad_latent));
@@ -336,7 +336,7 @@ impl VdfpModel {
         train_actor.push(Op::CopyCols { src: io.states, dst: cond_pi, shape: CopyCols { rows: b, cols: s, src: Cols { stride: s, offset: 0 }, dst: Cols { stride: f, offset: 0 }, accumulate: false } });
         train_actor.push(Op::CopyCols { src: pi, dst: cond_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: a, offset: 0 }, dst: Cols { stride: f, offset: s }, accumulate: false } });
         // Generative noise: z = clip(N(0, 1), -c, c), i.e. the reparameterised sample at mu = 0, sigma = 1.
-        train_actor.push(Op::ReparamForward { mu: zeros_z, log_sigma: zeros_z, z: gen_z, eps: gen_eps, noise_clip: cfg.generative_noise_clip, clip, key: gen_noise_key });
+        train_actor.push(Op::ReparamForward { mu: zeros_z, log_sigma: zeros_z, z: gen_z, eps: gen_eps, noise_clip: cfg.generative_noise_clip as f32, clip, key: gen_noise_key });
         decoder_forward(&mut train_actor, [d_cond, d_latent, d_hidden, d_out], &dact, cond_pi, gen_z, b);
         rep.u.forward(&mut train_actor, dact.out, u_pred, b, Activation::Identity);
         train_actor.push(Op::SumAll { x: u_pred, out: io.loss_actor, scale: -1.0 / b as f32 });
