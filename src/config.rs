@@ -8,11 +8,12 @@ use serde::{Deserialize, Serialize};
 use toml::Value;
 
 use crate::algo::ddpg::DdpgConfig;
+use crate::algo::td3::Td3Config;
 use crate::algo::vdfp_config::VdfpConfig;
 use crate::env::{RewardDelay, TaskKind, TaskOverrides, TaskParams};
 
 /// Algorithms `algo` may name.
-pub const ALGORITHMS: [&str; 2] = ["vdfp", "ddpg"];
+pub const ALGORITHMS: [&str; 3] = ["vdfp", "ddpg", "td3"];
 
 /// The embedded default: VDFP on HalfCheetah-v5 with the paper's settings.
 pub const DEFAULT_CONFIG: &str = include_str!("../configs/default.toml");
@@ -29,6 +30,7 @@ pub struct RunConfig {
     pub env: EnvConfig,
     pub vdfp: VdfpConfig,
     pub ddpg: DdpgConfig,
+    pub td3: Td3Config,
     pub run: RunSettings,
 }
 
@@ -67,6 +69,7 @@ impl Default for RunConfig {
             env: EnvConfig::default(),
             vdfp: VdfpConfig::default(),
             ddpg: DdpgConfig::default(),
+            td3: Td3Config::default(),
             run: RunSettings::default(),
         }
     }
@@ -142,6 +145,7 @@ impl RunConfig {
         match self.algo.as_str() {
             "vdfp" => self.vdfp.validate().map_err(invalid)?,
             "ddpg" => self.ddpg.validate().map_err(invalid)?,
+            "td3" => self.td3.validate().map_err(invalid)?,
             _ => {}
         }
         if self.run.log_every == 0 {

@@ -31,6 +31,7 @@ pub fn agent(config: &RunConfig, device: DeviceChoice) -> Result<Box<dyn Agent>>
     Ok(match config.algo.as_str() {
         "vdfp" => Box::new(VdfpAgent::new(config, &make)?),
         "ddpg" => Box::new(crate::algo::ddpg::DdpgAgent::new(config, &make)?),
+        "td3" => Box::new(crate::algo::td3::Td3Agent::new(config, &make)?),
         other => bail!("unknown algo {other:?}; known algorithms: {}", crate::config::ALGORITHMS.join(", ")),
     })
 }

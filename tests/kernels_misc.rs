@@ -420,3 +420,26 @@ fn polyak_and_td_target_match_twins() {
     assert!(vdfp_gpu::kernels::optim::polyak(g, &upload(&[1.0]), &upload(&[1.0, 2.0]), 0.1).is_err());
     assert!(vdfp_gpu::kernels::optim::polyak(g, &upload(&[1.0]), &upload(&[1.0]), 1.5).is_err());
 }
+
+#[test]
+fn minimum_and_add_clamp_match_twins() {
+    let mut r = rng("min_add_clamp");
+    let g = gpu();
+    for &n in LENS {
+        let (a, b) = (random_vec(&mut r, n, 2.0), random_vec(&mut r, n, 2.0));
+        let (ta, tb, tmin, tsum) = (upload(&a), upload(&b), poisoned(n), poisoned(n));
+        let mut p = Program::new();
+        p.push(elementwise::minimum(g, &ta, &tb, &tmin).unwrap());
+        p.push(elementwise::add_clamp(g, &ta, &tb, &tsum, -1.0, 1.0).unwrap());
+        g.run(&p).unwrap();
+        let (mut want_min, mut want_sum) = (vec![0.0; n], vec![0.0; n]);
+        elementwise::cpu::minimum(&a, &b, &mut want_min);
+        elementwise::cpu::add_clamp(&a, &b, &mut want_sum, -1.0, 1.0);
+        assert_eq!(download(&tmin), want_min, "minimum is exact");
+        assert_close("add_clamp", &download(&tsum), &want_sum, 0.0, 0.0);
+        assert!(want_sum.iter().all(|v| (-1.0..=1.0).contains(v)));
+        assert_eq!(want_min[0], a[0].min(b[0]));
+    }
+    assert!(elementwise::add_clamp(g, &upload(&[1.0]), &upload(&[1.0]), &poisoned(1), 1.0, -1.0).is_err());
+    assert!(elementwise::minimum(g, &upload(&[1.0]), &upload(&[1.0, 2.0]), &poisoned(1)).is_err());
+}

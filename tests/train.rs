@@ -103,9 +103,18 @@ const TINY_DDPG: [&str; 10] = [
     "--set", "ddpg.critic_hidden=8",
 ];
 
+/// `--set`s that turn the tiny config into a tiny TD3.
+const TINY_TD3: [&str; 10] = [
+    "--set", "algo=\"td3\"",
+    "--set", "td3.random_steps=50",
+    "--set", "td3.batch_size=8",
+    "--set", "td3.actor_hidden=[16, 8]",
+    "--set", "td3.critic_hidden=[16, 8]",
+];
+
 #[test]
 fn a_resumed_run_matches_one_that_never_stopped_on_both_executors() {
-    for (algo, extra) in [("vdfp", &[][..]), ("ddpg", &TINY_DDPG[..])] {
+    for (algo, extra) in [("vdfp", &[][..]), ("ddpg", &TINY_DDPG[..]), ("td3", &TINY_TD3[..])] {
     for device in ["cpu", "cpu-adapter"] {
         let dir = scratch(&format!("resume-{algo}-{device}"));
         let (straight, stopped) = (dir.join("straight"), dir.join("stopped"));
@@ -243,32 +252,40 @@ fn a_full_disk_is_a_clear_error_and_the_checkpoint_survives() {
 }
 
 #[test]
-fn ddpg_on_cpu_twins_and_fallback_adapter_agree_step_by_step() {
+fn ddpg_and_td3_on_cpu_twins_and_fallback_adapter_agree_step_by_step() {
     use vdfp_gpu::algo::trainer::Agent;
-    let mut sets: Vec<&str> = TINY_DDPG.iter().skip(1).step_by(2).copied().collect();
-    sets.push("total_steps=400");
-    let config = tiny(&sets);
-    let mut a = vdfp_gpu::algo::ddpg::DdpgAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
-    let mut b = vdfp_gpu::algo::ddpg::DdpgAgent::new(&config, &|g: &Graph| executor(DeviceChoice::CpuAdapter, g)).unwrap();
-    let obs: Vec<f32> = vec![0.01, -0.02, 0.03, 0.1];
-    for i in 0..300u64 {
-        let s: Vec<f32> = obs.iter().map(|x| x * (1.0 + (i % 7) as f32)).collect();
-        let act = [((i as f32) * 0.37).sin() * 2.5];
-        let s2: Vec<f32> = s.iter().map(|x| x + 0.01).collect();
-        for agent in [&mut a, &mut b] {
-            agent.observe(&s, &act, 1.0, &s2, i % 50 == 49).unwrap();
+    for (algo, extra) in [("ddpg", &TINY_DDPG), ("td3", &TINY_TD3)] {
+        let mut sets: Vec<&str> = extra.iter().skip(1).step_by(2).copied().collect();
+        sets.push("total_steps=400");
+        let config = tiny(&sets);
+        let make = |device: DeviceChoice| -> Box<dyn Agent> {
+            let f = move |g: &Graph| executor(device, g);
+            match algo {
+                "ddpg" => Box::new(vdfp_gpu::algo::ddpg::DdpgAgent::new(&config, &f).unwrap()),
+                _ => Box::new(vdfp_gpu::algo::td3::Td3Agent::new(&config, &f).unwrap()),
+            }
+        };
+        let (mut a, mut b) = (make(DeviceChoice::Cpu), make(DeviceChoice::CpuAdapter));
+        let obs: Vec<f32> = vec![0.01, -0.02, 0.03, 0.1];
+        for i in 0..300u64 {
+            let s: Vec<f32> = obs.iter().map(|x| x * (1.0 + (i % 7) as f32)).collect();
+            let act = [((i as f32) * 0.37).sin()];
+            let s2: Vec<f32> = s.iter().map(|x| x + 0.01).collect();
+            for agent in [&mut a, &mut b] {
+                agent.observe(&s, &act, 1.0, &s2, i % 50 == 49).unwrap();
+            }
         }
-    }
-    for step in 100..200u64 {
-        a.updates(step).unwrap();
-        b.updates(step).unwrap();
-        if step % 25 == 0 || step == 199 {
-            let (pa, pb) = (a.policy(&obs).unwrap(), b.policy(&obs).unwrap());
-            assert!((pa[0] - pb[0]).abs() < 1e-4, "step {step}: actions {pa:?} vs {pb:?}");
-            let (ma, mb) = (a.read_metrics(step).unwrap(), b.read_metrics(step).unwrap());
-            for (x, y) in ma.iter().zip(&mb) {
-                let (x, y) = (x.unwrap(), y.unwrap());
-                assert!((x - y).abs() <= 1e-3 * (1.0 + x.abs()), "step {step}: metrics {ma:?} vs {mb:?}");
+        for step in 100..200u64 {
+            a.updates(step).unwrap();
+            b.updates(step).unwrap();
+            if step % 25 == 0 || step == 199 {
+                let (pa, pb) = (a.policy(&obs).unwrap(), b.policy(&obs).unwrap());
+                assert!((pa[0] - pb[0]).abs() < 1e-4, "{algo} step {step}: actions {pa:?} vs {pb:?}");
+                let (ma, mb) = (a.read_metrics(step).unwrap(), b.read_metrics(step).unwrap());
+                assert_eq!(ma.iter().map(Option::is_some).collect::<Vec<_>>(), mb.iter().map(Option::is_some).collect::<Vec<_>>());
+                for (x, y) in ma.iter().zip(&mb).filter_map(|(x, y)| Some((x.as_ref()?, y.as_ref()?))) {
+                    assert!((x - y).abs() <= 1e-3 * (1.0 + x.abs()), "{algo} step {step}: metrics {ma:?} vs {mb:?}");
+                }
             }
         }
     }

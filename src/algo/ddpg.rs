@@ -128,7 +128,7 @@ impl CriticActs {
     }
 }
 
-fn copy(rows: usize, cols: usize, src: (usize, usize), dst: (usize, usize)) -> CopyCols {
+pub(crate) fn copy(rows: usize, cols: usize, src: (usize, usize), dst: (usize, usize)) -> CopyCols {
     CopyCols { rows, cols, src: Cols { stride: src.0, offset: src.1 }, dst: Cols { stride: dst.0, offset: dst.1 }, accumulate: false }
 }
 
@@ -155,7 +155,7 @@ impl Critic {
     }
 }
 
-fn mlp_forward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], b: usize) {
+pub(crate) fn mlp_forward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], b: usize) {
     let n = layers.len();
     let mut input = x;
     for (i, (l, &y)) in layers.iter().zip(acts).enumerate() {
@@ -193,7 +193,7 @@ pub struct DdpgModel {
     pub update_targets: Program,
 }
 
-fn actor_builder(name: &'static str, obs: usize, act: usize, hidden: &[usize]) -> (ParamSetBuilder, Vec<crate::nn::layers::DenseIndex>) {
+pub(crate) fn actor_builder(name: &'static str, obs: usize, act: usize, hidden: &[usize]) -> (ParamSetBuilder, Vec<crate::nn::layers::DenseIndex>) {
     let mut bld = ParamSetBuilder::new(name);
     let mut idx = Vec::new();
     let mut w = obs;
@@ -348,6 +348,43 @@ impl TransitionReplay {
         self.len = (self.len + 1).min(self.capacity);
     }
 
+    /// The stored transitions as named tensors, with the fill level and write position (for checkpoints).
+    pub fn export(&self) -> (Vec<(String, Vec<f32>)>, usize, usize) {
+        let n = self.len;
+        let tensors = vec![
+            ("states".into(), self.states[..n * self.obs].to_vec()),
+            ("actions".into(), self.actions[..n * self.act].to_vec()),
+            ("rewards".into(), self.rewards[..n].to_vec()),
+            ("next_states".into(), self.next_states[..n * self.obs].to_vec()),
+            ("dones".into(), self.dones[..n].to_vec()),
+        ];
+        (tensors, self.len, self.next)
+    }
+
+    /// Restores what [`export`](Self::export) wrote.
+    pub fn import(&mut self, tensors: Vec<(String, Vec<f32>)>, len: usize, next: usize) -> std::result::Result<(), String> {
+        if len > self.capacity || next >= self.capacity.max(1) {
+            return Err(format!("the replay checkpoint holds {len} transitions, more than the replay size {}", self.capacity));
+        }
+        let map: std::collections::HashMap<String, Vec<f32>> = tensors.into_iter().collect();
+        for (name, dst, width) in [
+            ("states", &mut self.states, self.obs),
+            ("actions", &mut self.actions, self.act),
+            ("rewards", &mut self.rewards, 1),
+            ("next_states", &mut self.next_states, self.obs),
+            ("dones", &mut self.dones, 1),
+        ] {
+            let v = map.get(name).ok_or_else(|| format!("the replay checkpoint lacks {name}"))?;
+            if v.len() != len * width {
+                return Err(format!("replay tensor {name} has {} values, expected {}", v.len(), len * width));
+            }
+            dst[..v.len()].copy_from_slice(v);
+        }
+        self.len = len;
+        self.next = next;
+        Ok(())
+    }
+
     /// Gathers `batch` uniformly sampled transitions into `out` (s, a, r, s', done).
     pub fn sample(&self, rng: &mut impl Rng, batch: usize, out: &mut [Vec<f32>; 5]) {
         let (o, a) = (self.obs, self.act);
@@ -475,16 +512,8 @@ impl Agent for DdpgAgent {
                 tensors.push((name.to_string(), self.exec.download(t)?));
             }
         }
-        let r = &self.replay;
-        let n = r.len;
-        let replay = vec![
-            ("states".into(), r.states[..n * r.obs].to_vec()),
-            ("actions".into(), r.actions[..n * r.act].to_vec()),
-            ("rewards".into(), r.rewards[..n].to_vec()),
-            ("next_states".into(), r.next_states[..n * r.obs].to_vec()),
-            ("dones".into(), r.dones[..n].to_vec()),
-        ];
-        Ok((tensors, replay, serde_json::json!({ "updates": self.updates, "replay_len": r.len, "replay_next": r.next })))
+        let (replay, len, next) = self.replay.export();
+        Ok((tensors, replay, serde_json::json!({ "updates": self.updates, "replay_len": len, "replay_next": next })))
     }
 
     fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
@@ -498,21 +527,6 @@ impl Agent for DdpgAgent {
         }
         let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
         self.updates = get("updates")?;
-        let (len, next) = (get("replay_len")? as usize, get("replay_next")? as usize);
-        let map: std::collections::HashMap<String, Vec<f32>> = replay.into_iter().collect();
-        let r = &mut self.replay;
-        if len > r.capacity || next >= r.capacity.max(1) {
-            return Err(format!("the replay checkpoint holds {len} transitions, more than ddpg.replay_size {}", r.capacity));
-        }
-        for (name, dst, width) in [("states", &mut r.states, r.obs), ("actions", &mut r.actions, r.act), ("rewards", &mut r.rewards, 1), ("next_states", &mut r.next_states, r.obs), ("dones", &mut r.dones, 1)] {
-            let v = map.get(name).ok_or_else(|| format!("the replay checkpoint lacks {name}"))?;
-            if v.len() != len * width {
-                return Err(format!("replay tensor {name} has {} values, expected {}", v.len(), len * width));
-            }
-            dst[..v.len()].copy_from_slice(v);
-        }
-        r.len = len;
-        r.next = next;
-        Ok(())
+        self.replay.import(replay, get("replay_len")? as usize, get("replay_next")? as usize)
     }
 }

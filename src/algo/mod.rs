@@ -3,6 +3,7 @@
 
 pub mod ddpg;
 pub mod replay;
+pub mod td3;
 pub mod trainer;
 pub mod vdfp;
 pub mod vdfp_config;

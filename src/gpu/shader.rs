@@ -35,6 +35,8 @@ shaders!(
     "elementwise/pairwise_backward",
     "elementwise/copy_cols",
     "elementwise/dropout",
+    "elementwise/minimum",
+    "elementwise/add_clamp",
     "loss/mse_loss",
     "loss/kl_normal",
     "loss/reparam_forward",

@@ -152,9 +152,54 @@ fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct BinaryParams {
+    len: u32,
+    lo: f32,
+    hi: f32,
+    _pad: u32,
+}
+
+fn check_binary(kernel: &'static str, a: &GpuTensor, b: &GpuTensor, out: &GpuTensor) -> Result<()> {
+    if a.len != b.len || a.len != out.len {
+        return Err(shape_error(kernel, "a, b and out differ in length", format!("{} {} {}", a.len, b.len, out.len)));
+    }
+    Ok(())
+}
+
+/// GPU `out = min(a, b)`.
+pub fn minimum(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, out: &GpuTensor) -> Result<Dispatch> {
+    check_binary("elementwise/minimum", a, b, out)?;
+    let kernel = gpu.kernel("elementwise/minimum", &[])?;
+    gpu.dispatch(&kernel, &BinaryParams { len: a.len as u32, lo: 0.0, hi: 0.0, _pad: 0 }, &[a, b, out], gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]))
+}
+
+/// GPU `out = clamp(a + b, lo, hi)`.
+pub fn add_clamp(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, out: &GpuTensor, lo: f32, hi: f32) -> Result<Dispatch> {
+    check_binary("elementwise/add_clamp", a, b, out)?;
+    if !(lo <= hi) {
+        return Err(shape_error("elementwise/add_clamp", format!("needs lo <= hi, got {lo} > {hi}"), format!("len {}", a.len)));
+    }
+    let kernel = gpu.kernel("elementwise/add_clamp", &[])?;
+    gpu.dispatch(&kernel, &BinaryParams { len: a.len as u32, lo, hi, _pad: 0 }, &[a, b, out], gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]))
+}
+
 /// CPU twins.
 pub mod cpu {
     use super::*;
+
+    pub fn minimum(a: &[f32], b: &[f32], out: &mut [f32]) {
+        for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+            *o = x.min(y);
+        }
+    }
+
+    pub fn add_clamp(a: &[f32], b: &[f32], out: &mut [f32], lo: f32, hi: f32) {
+        for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+            *o = (x + y).clamp(lo, hi);
+        }
+    }
 
     pub fn highway_forward(h: &[f32], x: &[f32], y: &mut [f32]) {
         for ((o, &hv), &xv) in y.iter_mut().zip(h).zip(x) {

@@ -100,6 +100,8 @@ impl GpuExecutor {
                 Op::CounterIncrement { slot } => optim::counter_increment(g, c, *slot)?,
                 Op::Polyak { source, target, tau } => optim::polyak(g, &v(*source), &v(*target), *tau)?,
                 Op::TdTarget { reward, done, q_next, y, gamma } => loss::td_target(g, &v(*reward), &v(*done), &v(*q_next), &v(*y), *gamma)?,
+                Op::Minimum { a, b, out: o } => elementwise::minimum(g, &v(*a), &v(*b), &v(*o))?,
+                Op::AddClamp { a, b, out: o, lo, hi } => elementwise::add_clamp(g, &v(*a), &v(*b), &v(*o), *lo, *hi)?,
             };
             out.push(dispatch);
         }

@@ -137,6 +137,8 @@ pub enum Op {
     CounterIncrement { slot: u32 },
     Polyak { source: T, target: T, tau: f32 },
     TdTarget { reward: T, done: T, q_next: T, y: T, gamma: f32 },
+    Minimum { a: T, b: T, out: T },
+    AddClamp { a: T, b: T, out: T, lo: f32, hi: f32 },
 }
 
 impl Op {
@@ -166,6 +168,8 @@ impl Op {
             Op::CounterIncrement { .. } => "optim/counter_increment",
             Op::Polyak { .. } => "optim/polyak",
             Op::TdTarget { .. } => "loss/td_target",
+            Op::Minimum { .. } => "elementwise/minimum",
+            Op::AddClamp { .. } => "elementwise/add_clamp",
         }
     }
 
@@ -194,6 +198,7 @@ impl Op {
             Op::CounterIncrement { .. } => (vec![], vec![]),
             Op::Polyak { source, target, .. } => (vec![source], vec![target]),
             Op::TdTarget { reward, done, q_next, y, .. } => (vec![reward, done, q_next], vec![y]),
+            Op::Minimum { a, b, out } | Op::AddClamp { a, b, out, .. } => (vec![a, b], vec![out]),
         }
     }
 }
@@ -312,6 +317,8 @@ impl CpuExecutor {
             Op::CounterIncrement { slot } => self.counters[slot as usize] = self.counters[slot as usize].wrapping_add(1),
             Op::Polyak { source, target, tau } => optim::cpu::polyak(r(source), w(target), tau),
             Op::TdTarget { reward, done, q_next, y, gamma } => loss::cpu::td_target(r(reward), r(done), r(q_next), w(y), gamma),
+            Op::Minimum { a, b, out } => elementwise::cpu::minimum(r(a), r(b), w(out)),
+            Op::AddClamp { a, b, out, lo, hi } => elementwise::cpu::add_clamp(r(a), r(b), w(out), lo, hi),
         }
         Ok(())
     }

@@ -1,0 +1,14 @@
+// out = min(a, b): TD3's clipped double-Q target (no gradient flows through it).
+#include "common/index.wgsl"
+
+struct Params { len: u32, _p0: u32, _p1: u32, _p2: u32 }
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> a: array<f32>;
+@group(0) @binding(2) var<storage, read> b: array<f32>;
+@group(0) @binding(3) var<storage, read_write> out: array<f32>;
+
+@compute @workgroup_size({{WG}})
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = linear_index(gid, groups);
+    if (i < params.len) { out[i] = min(a[i], b[i]); }
+}

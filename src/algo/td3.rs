@@ -1,0 +1,435 @@
+//! TD3 (Fujimoto et al. 2018), with its paper's defaults, as an [`Agent`]:
+//! twin critics `(s, a) -> 256 -> 256 -> 1` and their minimum in the target,
+//! target policy smoothing (noise 0.2 clipped to 0.5), actor and target
+//! updates every `policy_delay` (2) critic updates, actor `s -> 256 -> 256
+//! -> a` (tanh), lr 3e-4, batch 256, tau 0.005, 25k uniformly random steps,
+//! exploration N(0, 0.1).
+//!
+//! Programs: `act`, `train_critics` (smoothed target action, min of the two
+//! target critics, TD target, both critics' MSE and Adam), `train_actor`
+//! (-mean Q1(s, pi(s)), Adam, then the three soft target updates).
+
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use serde::{Deserialize, Serialize};
+
+use super::ddpg::{TransitionReplay, actor_builder, copy, mlp_forward};
+use super::trainer::{Agent, EpisodeData, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets, stream_seed};
+use crate::config::RunConfig;
+use crate::env::Task;
+use crate::error::Result;
+use crate::kernels::dense::Activation;
+use crate::kernels::loss::LogSigmaClip;
+use crate::kernels::optim::AdamConfig;
+use crate::kernels::rng::RngKey;
+use crate::nn::executor::Executor;
+use crate::nn::graph::{Graph, Op, Program, T};
+use crate::nn::layers::{Dense, ParamSet, ParamSetBuilder};
+
+/// TD3's settings (its paper's values as defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Td3Config {
+    pub actor_hidden: Vec<usize>,
+    pub critic_hidden: Vec<usize>,
+    pub lr_actor: f64,
+    pub lr_critic: f64,
+    pub tau: f64,
+    pub gamma: f64,
+    pub batch_size: usize,
+    pub replay_size: usize,
+    pub exploration_noise: f64,
+    /// Std of the target policy smoothing noise, and its clip.
+    pub policy_noise: f64,
+    pub noise_clip: f64,
+    /// Critic updates per actor (and target) update.
+    pub policy_delay: u64,
+    pub random_steps: u64,
+}
+
+impl Default for Td3Config {
+    fn default() -> Self {
+        Td3Config {
+            actor_hidden: vec![256, 256],
+            critic_hidden: vec![256, 256],
+            lr_actor: 3e-4,
+            lr_critic: 3e-4,
+            tau: 0.005,
+            gamma: 0.99,
+            batch_size: 256,
+            replay_size: 1_000_000,
+            exploration_noise: 0.1,
+            policy_noise: 0.2,
+            noise_clip: 0.5,
+            policy_delay: 2,
+            random_steps: 25_000,
+        }
+    }
+}
+
+impl Td3Config {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        for (key, v) in [("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic), ("policy_noise", self.policy_noise), ("noise_clip", self.noise_clip)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("td3.{key} must be a positive number, got {v}"));
+            }
+        }
+        if !(self.tau > 0.0 && self.tau <= 1.0) || !(self.gamma > 0.0 && self.gamma <= 1.0) {
+            return Err("td3.tau and td3.gamma must be in (0, 1]".into());
+        }
+        if self.batch_size == 0 || self.replay_size == 0 || self.policy_delay == 0 || self.actor_hidden.contains(&0) || self.critic_hidden.contains(&0) || self.critic_hidden.is_empty() {
+            return Err("td3.batch_size, td3.replay_size, td3.policy_delay and every layer width must be at least 1".into());
+        }
+        if !(self.exploration_noise >= 0.0) {
+            return Err("td3.exploration_noise must not be negative".into());
+        }
+        Ok(())
+    }
+}
+
+/// A Q network over the concatenation `[s, a]`.
+struct QNet {
+    layers: Vec<Dense>,
+}
+
+/// Activations of one Q pass.
+struct QActs {
+    x: T,
+    h: Vec<T>,
+    dz: Vec<T>,
+    d: Vec<T>,
+    dx: T,
+}
+
+impl QNet {
+    fn acts(&self, g: &mut Graph, prefix: &str, b: usize) -> QActs {
+        QActs {
+            x: g.tensor(format!("{prefix}.x"), b * self.layers[0].inputs),
+            h: self.layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.h{i}"), b * l.outputs)).collect(),
+            dz: self.layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.dz{i}"), b * l.outputs)).collect(),
+            d: self.layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.d{i}"), b * l.outputs)).collect(),
+            dx: g.tensor(format!("{prefix}.dx"), b * self.layers[0].inputs),
+        }
+    }
+
+    fn q(acts: &QActs) -> T {
+        *acts.h.last().expect("layers")
+    }
+
+    fn dq(acts: &QActs) -> T {
+        *acts.d.last().expect("layers")
+    }
+
+    /// Concatenates `s` and `a` into the input, then runs the layers.
+    fn forward(&self, p: &mut Program, acts: &QActs, s: T, a: T, b: usize, obs: usize, act: usize) {
+        p.push(Op::CopyCols { src: s, dst: acts.x, shape: copy(b, obs, (obs, 0), (obs + act, 0)) });
+        p.push(Op::CopyCols { src: a, dst: acts.x, shape: copy(b, act, (act, 0), (obs + act, obs)) });
+        let n = self.layers.len();
+        let mut input = acts.x;
+        for (i, l) in self.layers.iter().enumerate() {
+            l.forward(p, input, acts.h[i], b, if i + 1 == n { Activation::Identity } else { Activation::Relu });
+            input = acts.h[i];
+        }
+    }
+
+    /// Backward from `dq` (in `acts.d.last()`); `input_grad` also writes `acts.dx`.
+    fn backward(&self, p: &mut Program, acts: &QActs, b: usize, param_grads: bool, input_grad: bool) {
+        let n = self.layers.len();
+        for i in (0..n).rev() {
+            let x = if i == 0 { acts.x } else { acts.h[i - 1] };
+            let f = if i + 1 == n { Activation::Identity } else { Activation::Relu };
+            let dx = if i > 0 { Some((acts.d[i - 1], false)) } else { input_grad.then_some((acts.dx, false)) };
+            self.layers[i].backward(p, x, acts.h[i], acts.d[i], Some(acts.dz[i]), b, f, param_grads, false, dx);
+        }
+    }
+}
+
+fn q_builder(name: &'static str, inputs: usize, hidden: &[usize]) -> (ParamSetBuilder, Vec<crate::nn::layers::DenseIndex>) {
+    let mut bld = ParamSetBuilder::new(name);
+    let mut idx = Vec::new();
+    let mut w = inputs;
+    for (i, &h) in hidden.iter().enumerate() {
+        idx.push(bld.dense(&format!("hidden{i}"), w, h));
+        w = h;
+    }
+    idx.push(bld.dense("out", w, 1));
+    (bld, idx)
+}
+
+/// Host-facing tensors.
+#[derive(Clone, Copy, Debug)]
+pub struct Td3Io {
+    pub states: T,
+    pub actions: T,
+    pub rewards: T,
+    pub next_states: T,
+    pub dones: T,
+    pub act_state: T,
+    pub act_action: T,
+    pub loss_critic: T,
+    pub loss_critic2: T,
+    pub loss_actor: T,
+    pub q_values: T,
+    /// `[B, a]` filled with ln(policy_noise): the smoothing noise is the reparameterised sample at mu = 0.
+    pub noise_log_sigma: T,
+}
+
+pub struct Td3Model {
+    pub graph: Graph,
+    pub io: Td3Io,
+    pub actor: ParamSet,
+    pub critic1: ParamSet,
+    pub critic2: ParamSet,
+    pub actor_target: ParamSet,
+    pub critic1_target: ParamSet,
+    pub critic2_target: ParamSet,
+    pub act: Program,
+    pub train_critics: Program,
+    pub train_actor: Program,
+}
+
+impl Td3Model {
+    pub fn build(obs: usize, act: usize, cfg: &Td3Config, seed: u32) -> Result<Self> {
+        let b = cfg.batch_size;
+        let mut g = Graph::new();
+        let lr = |x: f64| AdamConfig::with_lr(x as f32);
+        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden);
+        let actor = ab.allocate(&mut g, lr(cfg.lr_actor));
+        let (c1b, c1_idx) = q_builder("critic1", obs + act, &cfg.critic_hidden);
+        let critic1 = c1b.allocate(&mut g, lr(cfg.lr_critic));
+        let (c2b, c2_idx) = q_builder("critic2", obs + act, &cfg.critic_hidden);
+        let critic2 = c2b.allocate(&mut g, lr(cfg.lr_critic));
+        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden);
+        let actor_target = atb.allocate(&mut g, lr(cfg.lr_actor));
+        let (c1tb, c1t_idx) = q_builder("critic1_target", obs + act, &cfg.critic_hidden);
+        let critic1_target = c1tb.allocate(&mut g, lr(cfg.lr_critic));
+        let (c2tb, c2t_idx) = q_builder("critic2_target", obs + act, &cfg.critic_hidden);
+        let critic2_target = c2tb.allocate(&mut g, lr(cfg.lr_critic));
+        let layers = |set: &ParamSet, idx: &[crate::nn::layers::DenseIndex]| -> Vec<Dense> { idx.iter().map(|&i| set.dense(i)).collect() };
+        let actor_l = layers(&actor, &a_idx);
+        let actor_t_l = layers(&actor_target, &at_idx);
+        let q1 = QNet { layers: layers(&critic1, &c1_idx) };
+        let q2 = QNet { layers: layers(&critic2, &c2_idx) };
+        let q1t = QNet { layers: layers(&critic1_target, &c1t_idx) };
+        let q2t = QNet { layers: layers(&critic2_target, &c2t_idx) };
+
+        let io = Td3Io {
+            states: g.tensor("in.states", b * obs),
+            actions: g.tensor("in.actions", b * act),
+            rewards: g.tensor("in.rewards", b),
+            next_states: g.tensor("in.next_states", b * obs),
+            dones: g.tensor("in.dones", b),
+            act_state: g.tensor("in.act_state", obs),
+            act_action: g.tensor("out.act_action", act),
+            loss_critic: g.tensor("out.loss_critic1", 1),
+            loss_critic2: g.tensor("out.loss_critic2", 1),
+            loss_actor: g.tensor("out.loss_actor", 1),
+            q_values: g.tensor("out.q_values", b),
+            noise_log_sigma: g.tensor("const.noise_log_sigma", b * act),
+        };
+        let hidden = |g: &mut Graph, prefix: &str, l: &[Dense], rows: usize| -> Vec<T> { l.iter().enumerate().map(|(i, d)| g.tensor(format!("{prefix}.h{i}"), rows * d.outputs)).collect() };
+
+        let one = hidden(&mut g, "act", &actor_l, 1);
+        let mut act_p = Program::new("act");
+        mlp_forward(&mut act_p, &actor_l, io.act_state, &one, 1);
+        act_p.push(Op::CopyCols { src: *one.last().unwrap(), dst: io.act_action, shape: copy(1, act, (act, 0), (act, 0)) });
+
+        // train_critics
+        let noise_slot = g.counter();
+        let key = RngKey { seed, stream: 11, counter_slot: noise_slot };
+        let next_pi = hidden(&mut g, "critics.next_pi", &actor_t_l, b);
+        let zeros = g.tensor("critics.zeros", b * act);
+        let noise = g.tensor("critics.noise", b * act);
+        let eps = g.tensor("critics.eps", b * act);
+        let next_a = g.tensor("critics.next_a", b * act);
+        let (t1, t2) = (q1t.acts(&mut g, "critics.target1", b), q2t.acts(&mut g, "critics.target2", b));
+        let q_min = g.tensor("critics.q_min", b);
+        let y = g.tensor("critics.y", b);
+        let (o1, o2) = (q1.acts(&mut g, "critics.online1", b), q2.acts(&mut g, "critics.online2", b));
+        let wide = LogSigmaClip { lo: -20.0, hi: 20.0 };
+        let mut train_critics = Program::new("train_critics");
+        train_critics.push(Op::CounterIncrement { slot: noise_slot });
+        mlp_forward(&mut train_critics, &actor_t_l, io.next_states, &next_pi, b);
+        // noise = policy_noise * clip(N(0, 1), -noise_clip / policy_noise, +...) = clip(N(0, policy_noise^2), -noise_clip, noise_clip)
+        train_critics.push(Op::ReparamForward { mu: zeros, log_sigma: io.noise_log_sigma, z: noise, eps, noise_clip: (cfg.noise_clip / cfg.policy_noise) as f32, clip: wide, key });
+        train_critics.push(Op::AddClamp { a: *next_pi.last().unwrap(), b: noise, out: next_a, lo: -1.0, hi: 1.0 });
+        q1t.forward(&mut train_critics, &t1, io.next_states, next_a, b, obs, act);
+        q2t.forward(&mut train_critics, &t2, io.next_states, next_a, b, obs, act);
+        train_critics.push(Op::Minimum { a: QNet::q(&t1), b: QNet::q(&t2), out: q_min });
+        train_critics.push(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: q_min, y, gamma: cfg.gamma as f32 });
+        for (q, o, set, loss) in [(&q1, &o1, &critic1, io.loss_critic), (&q2, &o2, &critic2, io.loss_critic2)] {
+            q.forward(&mut train_critics, o, io.states, io.actions, b, obs, act);
+            train_critics.push(Op::MseLoss { pred: QNet::q(o), target: y, grad: QNet::dq(o), loss, weight: 1.0 });
+            q.backward(&mut train_critics, o, b, true, false);
+            set.adam_step(&mut train_critics);
+        }
+        train_critics.push(Op::CopyCols { src: QNet::q(&o1), dst: io.q_values, shape: copy(b, 1, (1, 0), (1, 0)) });
+
+        // train_actor
+        let pi = hidden(&mut g, "actor_update.pi", &actor_l, b);
+        let pi_dz = hidden(&mut g, "actor_update.dz", &actor_l, b);
+        let pi_d = hidden(&mut g, "actor_update.d", &actor_l, b);
+        let qa = q1.acts(&mut g, "actor_update.q1", b);
+        let mut train_actor = Program::new("train_actor");
+        mlp_forward(&mut train_actor, &actor_l, io.states, &pi, b);
+        q1.forward(&mut train_actor, &qa, io.states, *pi.last().unwrap(), b, obs, act);
+        train_actor.push(Op::SumAll { x: QNet::q(&qa), out: io.loss_actor, scale: -1.0 / b as f32 });
+        train_actor.push(Op::Fill { out: QNet::dq(&qa), value: -1.0 / b as f32 });
+        q1.backward(&mut train_actor, &qa, b, false, true);
+        train_actor.push(Op::CopyCols { src: qa.dx, dst: *pi_d.last().unwrap(), shape: copy(b, act, (obs + act, obs), (act, 0)) });
+        let n = actor_l.len();
+        for i in (0..n).rev() {
+            let x = if i == 0 { io.states } else { pi[i - 1] };
+            let f = if i + 1 == n { Activation::Tanh } else { Activation::Relu };
+            actor_l[i].backward(&mut train_actor, x, pi[i], pi_d[i], Some(pi_dz[i]), b, f, true, false, (i > 0).then(|| (pi_d[i - 1], false)));
+        }
+        actor.adam_step(&mut train_actor);
+        let tau = cfg.tau as f32;
+        for (src, dst) in [(&actor, &actor_target), (&critic1, &critic1_target), (&critic2, &critic2_target)] {
+            train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });
+        }
+        Ok(Td3Model { graph: g, io, actor, critic1, critic2, actor_target, critic1_target, critic2_target, act: act_p, train_critics, train_actor })
+    }
+
+    fn online(&self) -> [&ParamSet; 3] {
+        [&self.actor, &self.critic1, &self.critic2]
+    }
+
+    fn targets(&self) -> [(&ParamSet, &ParamSet); 3] {
+        [(&self.actor, &self.actor_target), (&self.critic1, &self.critic1_target), (&self.critic2, &self.critic2_target)]
+    }
+}
+
+const METRICS: [&str; 4] = ["losses/critic1", "losses/critic2", "losses/actor", "diagnostics/q_mean"];
+
+/// TD3 on an executor.
+pub struct Td3Agent {
+    cfg: Td3Config,
+    seed: u64,
+    model: Td3Model,
+    exec: Box<dyn Executor>,
+    replay: TransitionReplay,
+    batch: [Vec<f32>; 5],
+    critic_updates: u64,
+    actor_updates: u64,
+}
+
+impl Td3Agent {
+    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> Result<Box<dyn Executor>>) -> std::result::Result<Self, TrainError> {
+        let (kind, params) = config.task()?;
+        let probe = Task::new(kind, params, 0)?;
+        let (obs, act) = (probe.obs_dim(), probe.action_dim());
+        let cfg = config.td3.clone();
+        let model = Td3Model::build(obs, act, &cfg, (config.seed as u32) ^ 0x7d3)?;
+        let mut exec = make_exec(&model.graph)?;
+        init_param_sets(exec.as_mut(), &model.online(), config.seed)?;
+        for (src, dst) in model.targets() {
+            let values = exec.download(src.span_param)?;
+            exec.upload(dst.span_param, &values)?;
+        }
+        exec.upload(model.io.noise_log_sigma, &vec![(cfg.policy_noise as f32).ln(); model.io.noise_log_sigma.len])?;
+        let replay = TransitionReplay::new(obs, act, cfg.replay_size);
+        Ok(Td3Agent { cfg, seed: config.seed, model, exec, replay, batch: Default::default(), critic_updates: 0, actor_updates: 0 })
+    }
+}
+
+impl Agent for Td3Agent {
+    fn algo(&self) -> &'static str {
+        "td3"
+    }
+
+    fn metric_names(&self) -> &'static [&'static str] {
+        &METRICS
+    }
+
+    fn is_loss(&self, index: usize) -> bool {
+        index < 3
+    }
+
+    fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
+        self.exec.upload(self.model.io.act_state, obs)?;
+        self.exec.run(&self.model.act)?;
+        Ok(self.exec.download(self.model.io.act_action)?)
+    }
+
+    fn exploration(&self, step: u64) -> Exploration {
+        if step < self.cfg.random_steps { Exploration::Uniform } else { Exploration::Gaussian(self.cfg.exploration_noise) }
+    }
+
+    fn phase(&self, step: u64) -> &'static str {
+        if step < self.cfg.random_steps { "collect" } else { "train" }
+    }
+
+    fn updates(&mut self, step: u64) -> std::result::Result<(), TrainError> {
+        if step < self.cfg.random_steps || self.replay.len() < self.cfg.batch_size {
+            return Ok(());
+        }
+        let mut rng = StdRng::seed_from_u64(stream_seed(self.seed, PURPOSE_BATCH, step));
+        self.replay.sample(&mut rng, self.cfg.batch_size, &mut self.batch);
+        let io = self.model.io;
+        for (t, v) in [io.states, io.actions, io.rewards, io.next_states, io.dones].into_iter().zip(&self.batch) {
+            self.exec.upload(t, v)?;
+        }
+        self.exec.run(&self.model.train_critics)?;
+        self.critic_updates += 1;
+        if self.critic_updates % self.cfg.policy_delay == 0 {
+            self.exec.run(&self.model.train_actor)?;
+            self.actor_updates += 1;
+        }
+        Ok(())
+    }
+
+    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
+        self.replay.push(obs, action, reward, next_obs, terminated);
+        Ok(())
+    }
+
+    fn episode_end(&mut self, _step: u64, _episode: EpisodeData<'_>) -> std::result::Result<(), TrainError> {
+        Ok(())
+    }
+
+    fn read_metrics(&mut self, _step: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
+        let mut out = vec![None; METRICS.len()];
+        let io = self.model.io;
+        if self.critic_updates > 0 {
+            out[0] = Some(self.exec.download(io.loss_critic)?[0] as f64);
+            out[1] = Some(self.exec.download(io.loss_critic2)?[0] as f64);
+            let q = self.exec.download(io.q_values)?;
+            out[3] = Some(q.iter().map(|&x| x as f64).sum::<f64>() / q.len() as f64);
+        }
+        if self.actor_updates > 0 {
+            out[2] = Some(self.exec.download(io.loss_actor)?[0] as f64);
+        }
+        Ok(out)
+    }
+
+    fn executor(&mut self) -> &mut dyn Executor {
+        self.exec.as_mut()
+    }
+
+    fn save(&mut self) -> std::result::Result<(Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value), TrainError> {
+        let mut tensors = save_param_sets(self.exec.as_mut(), &self.model.online())?;
+        for (_, set) in self.model.targets() {
+            for (name, t) in set.named_params() {
+                tensors.push((name.to_string(), self.exec.download(t)?));
+            }
+        }
+        let (replay, len, next) = self.replay.export();
+        Ok((tensors, replay, serde_json::json!({ "critic_updates": self.critic_updates, "actor_updates": self.actor_updates, "replay_len": len, "replay_next": next })))
+    }
+
+    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
+        let by_name: std::collections::HashMap<String, Vec<f32>> = tensors.iter().cloned().collect();
+        load_param_sets(self.exec.as_mut(), &self.model.online(), tensors)?;
+        for (_, set) in self.model.targets() {
+            for (name, t) in set.named_params() {
+                let v = by_name.get(name).ok_or_else(|| format!("the checkpoint lacks tensor {name}"))?;
+                self.exec.upload(t, v).map_err(|e| e.to_string())?;
+            }
+        }
+        let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
+        self.critic_updates = get("critic_updates")?;
+        self.actor_updates = get("actor_updates")?;
+        self.replay.import(replay, get("replay_len")? as usize, get("replay_next")? as usize)
+    }
+}
