@@ -193,8 +193,8 @@ pub struct DdpgModel {
     pub update_targets: Program,
 }
 
-pub(crate) fn actor_builder(name: &'static str, obs: usize, act: usize, hidden: &[usize]) -> (ParamSetBuilder, Vec<crate::nn::layers::DenseIndex>) {
-    let mut bld = ParamSetBuilder::new(name);
+pub(crate) fn actor_builder(name: &'static str, obs: usize, act: usize, hidden: &[usize], scheme: crate::nn::layers::InitScheme) -> (ParamSetBuilder, Vec<crate::nn::layers::DenseIndex>) {
+    let mut bld = ParamSetBuilder::with_init(name, scheme);
     let mut idx = Vec::new();
     let mut w = obs;
     for (i, &h) in hidden.iter().enumerate() {
@@ -217,11 +217,11 @@ impl DdpgModel {
     pub fn build(obs: usize, act: usize, cfg: &DdpgConfig) -> Result<Self> {
         let b = cfg.batch_size;
         let mut g = Graph::new();
-        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden);
+        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden, Default::default());
         let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let (cb, c_idx) = critic_builder("critic", obs, act, cfg);
         let critic = cb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));
-        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden);
+        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden, Default::default());
         let actor_target = atb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let (ctb, ct_idx) = critic_builder("critic_target", obs, act, cfg);
         let critic_target = ctb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));

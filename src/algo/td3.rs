@@ -3,7 +3,8 @@
 //! target policy smoothing (noise 0.2 clipped to 0.5), actor and target
 //! updates every `policy_delay` (2) critic updates, actor `s -> 256 -> 256
 //! -> a` (tanh), lr 3e-4, batch 256, tau 0.005, 25k uniformly random steps,
-//! exploration N(0, 0.1).
+//! exploration N(0, 0.1); layers start as PyTorch's `nn.Linear` defaults (as
+//! in the TD3 authors' code).
 //!
 //! Programs: `act`, `train_critics` (smoothed target action, min of the two
 //! target critics, TD target, both critics' MSE and Adam), `train_actor`
@@ -24,7 +25,7 @@ use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, ParamSet, ParamSetBuilder};
+use crate::nn::layers::{Dense, InitScheme, ParamSet, ParamSetBuilder};
 
 /// TD3's settings (its paper's values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -145,7 +146,7 @@ impl QNet {
 }
 
 fn q_builder(name: &'static str, inputs: usize, hidden: &[usize]) -> (ParamSetBuilder, Vec<crate::nn::layers::DenseIndex>) {
-    let mut bld = ParamSetBuilder::new(name);
+    let mut bld = ParamSetBuilder::with_init(name, InitScheme::Torch);
     let mut idx = Vec::new();
     let mut w = inputs;
     for (i, &h) in hidden.iter().enumerate() {
@@ -193,13 +194,13 @@ impl Td3Model {
         let b = cfg.batch_size;
         let mut g = Graph::new();
         let lr = |x: f64| AdamConfig::with_lr(x as f32);
-        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden);
+        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden, InitScheme::Torch);
         let actor = ab.allocate(&mut g, lr(cfg.lr_actor));
         let (c1b, c1_idx) = q_builder("critic1", obs + act, &cfg.critic_hidden);
         let critic1 = c1b.allocate(&mut g, lr(cfg.lr_critic));
         let (c2b, c2_idx) = q_builder("critic2", obs + act, &cfg.critic_hidden);
         let critic2 = c2b.allocate(&mut g, lr(cfg.lr_critic));
-        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden);
+        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden, InitScheme::Torch);
         let actor_target = atb.allocate(&mut g, lr(cfg.lr_actor));
         let (c1tb, c1t_idx) = q_builder("critic1_target", obs + act, &cfg.critic_hidden);
         let critic1_target = c1tb.allocate(&mut g, lr(cfg.lr_critic));

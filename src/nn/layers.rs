@@ -22,7 +22,20 @@ pub enum Init {
     /// std 1 / sqrt(fan_in), starts HalfCheetah's tanh actor saturated at
     /// +-1, where it stays.)
     Normal { fan_in: usize },
+    /// Uniform on [-1/sqrt(fan_in), 1/sqrt(fan_in)]: PyTorch's `nn.Linear`
+    /// default for weights and biases (what TD3's and SAC's reference code use).
+    TorchUniform { fan_in: usize },
     Zeros,
+}
+
+/// How [`ParamSetBuilder::dense`] initialises a layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum InitScheme {
+    /// Weights [`Init::Normal`], biases zero (the VDFP authors' code).
+    #[default]
+    Authors,
+    /// Weights and biases [`Init::TorchUniform`].
+    Torch,
 }
 
 /// Parameter sets under construction: names, lengths and initialisers.
@@ -30,6 +43,7 @@ pub enum Init {
 pub struct ParamSetBuilder {
     name: &'static str,
     specs: Vec<(String, usize, Init)>,
+    scheme: InitScheme,
 }
 
 /// Index of a dense layer inside a [`ParamSetBuilder`].
@@ -46,7 +60,12 @@ pub struct ParamIndex(usize);
 
 impl ParamSetBuilder {
     pub fn new(name: &'static str) -> Self {
-        ParamSetBuilder { name, specs: Vec::new() }
+        ParamSetBuilder { name, specs: Vec::new(), scheme: InitScheme::Authors }
+    }
+
+    /// The same, initialising dense layers with `scheme`.
+    pub fn with_init(name: &'static str, scheme: InitScheme) -> Self {
+        ParamSetBuilder { name, specs: Vec::new(), scheme }
     }
 
     /// A raw parameter tensor.
@@ -57,8 +76,12 @@ impl ParamSetBuilder {
 
     /// A dense layer `inputs -> outputs`: weight `[inputs, outputs]`, bias `[outputs]`.
     pub fn dense(&mut self, name: &str, inputs: usize, outputs: usize) -> DenseIndex {
-        let w = self.param(&format!("{name}.weight"), inputs * outputs, Init::Normal { fan_in: inputs });
-        self.param(&format!("{name}.bias"), outputs, Init::Zeros);
+        let (wi, bi) = match self.scheme {
+            InitScheme::Authors => (Init::Normal { fan_in: inputs }, Init::Zeros),
+            InitScheme::Torch => (Init::TorchUniform { fan_in: inputs }, Init::TorchUniform { fan_in: inputs }),
+        };
+        let w = self.param(&format!("{name}.weight"), inputs * outputs, wi);
+        self.param(&format!("{name}.bias"), outputs, bi);
         DenseIndex { weight: w.0, inputs, outputs }
     }
 
@@ -131,6 +154,10 @@ impl ParamSet {
             .map(|((_, len, init), &t)| {
                 let values = match *init {
                     Init::Zeros => vec![0.0; *len],
+                    Init::TorchUniform { fan_in } => {
+                        let bound = (1.0 / fan_in as f64).sqrt();
+                        (0..*len).map(|_| rand::Rng::random_range(&mut rng, -bound..bound) as f32).collect()
+                    }
                     Init::Normal { fan_in } => {
                         let normal = Normal::new(0.0, 1.0 / fan_in as f64).expect("finite std");
                         (0..*len).map(|_| normal.sample(&mut rng) as f32).collect()
