@@ -103,11 +103,14 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(1..=60_000))]
         budget_ms: u64,
     },
-    /// Env steps per second of VDFP's post-pre-train loop on each executor, with a per-component breakdown.
+    /// Env steps per second of the training loop on each executor, with a per-component breakdown.
     Train {
         /// Executors to time: `all` or one device.
         #[arg(long, default_value = "all")]
         device: String,
+        /// The algorithm (same as `--set algo=NAME`).
+        #[arg(long)]
+        algo: Option<String>,
         #[arg(long)]
         config: Option<PathBuf>,
         #[arg(long = "set", value_name = "KEY=VALUE")]
@@ -123,7 +126,12 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Info => info(),
         Command::Bench { what: BenchCommand::Kernels { device, quick, budget_ms } } => bench_kernels(&device, quick, Duration::from_millis(budget_ms)),
-        Command::Bench { what: BenchCommand::Train { device, config, sets, seconds } } => crate::train_cmd::bench_train(&device, config.as_deref(), &sets, seconds),
+        Command::Bench { what: BenchCommand::Train { device, algo, config, mut sets, seconds } } => {
+            if let Some(algo) = algo {
+                sets.insert(0, format!("algo=\"{algo}\""));
+            }
+            crate::train_cmd::bench_train(&device, config.as_deref(), &sets, seconds)
+        }
         Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),
         Command::Env { what: EnvCommand::Rollout { task, seed, steps } } => env_rollout(&task, seed, steps),
         Command::Train { device, config, mut sets, resume, algo, print_config, no_progress } => {

@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result, bail};
 
+
 use crate::algo::trainer::{Agent, Progress, TrainError, TrainSummary, Trainer, model_config};
 use crate::algo::vdfp::VdfpAgent;
 use crate::config::RunConfig;
@@ -142,6 +143,9 @@ pub fn eval(path: &Path, episodes: u32, device: DeviceChoice) -> Result<()> {
 
 pub fn bench_train(device: &str, config_file: Option<&Path>, sets: &[String], seconds: f64) -> Result<()> {
     let config = load_config(config_file, sets)?;
+    if config.algo != "vdfp" {
+        return bench_agent(device, &config, seconds);
+    }
     println!("VDFP post-pre-train loop, {} (L = {}, batch {}), {seconds} s per component\n", config.env.task, config.vdfp.window, config.vdfp.batch_size);
     println!("| executor | act | batch gather+upload | VAE update | actor update | return update (every {}) | env step | loop steps/s |", config.vdfp.return_every);
     println!("|---|---|---|---|---|---|---|---|");
@@ -149,9 +153,64 @@ pub fn bench_train(device: &str, config_file: Option<&Path>, sets: &[String], se
         let mut vdfp = VdfpAgent::new(&config, &move |g: &Graph| executor(choice, g))?;
         let name = vdfp.executor().describe();
         let t = vdfp.bench_components(seconds)?;
-
         let ms = |s: f64| format!("{:.3} ms", s * 1e3);
         println!("| {name} | {} | {} | {} | {} | {} | {} | {:.0} |", ms(t.act), ms(t.batch), ms(t.vae), ms(t.actor), ms(t.return_model), ms(t.env_step), t.loop_steps_per_second());
+    }
+    Ok(())
+}
+
+/// `bench train` for the transition-replay agents: the policy, one step's
+/// updates (batch gather and upload, every program the step runs) and the env step.
+fn bench_agent(device: &str, config: &RunConfig, seconds: f64) -> Result<()> {
+    use rand::{Rng, SeedableRng};
+    let (kind, params) = config.task()?;
+    let mut task = crate::env::Task::new(kind, params, 0)?;
+    let (obs, act) = (task.obs_dim(), task.action_dim());
+    println!("{} training loop after its random phase, {}, {seconds} s per component\n", config.algo, config.env.task);
+    println!("| executor | act | updates per env step | env step | loop steps/s |");
+    println!("|---|---|---|---|---|");
+    let timed = |f: &mut dyn FnMut(u64) -> Result<()>| -> Result<f64> {
+        f(0)?;
+        let start = std::time::Instant::now();
+        let mut n = 0u64;
+        while start.elapsed().as_secs_f64() < seconds || n < 3 {
+            f(n)?;
+            n += 1;
+        }
+        Ok(start.elapsed().as_secs_f64() / n as f64)
+    };
+    for choice in crate::cli::bench_devices(device)? {
+        let mut agent = agent(config, choice)?;
+        let name = agent.executor().describe();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        for i in 0..5000 {
+            let s: Vec<f32> = (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let a: Vec<f32> = (0..act).map(|_| rng.random_range(-1.0..1.0)).collect();
+            agent.observe(&s, &a, rng.random_range(-1.0..1.0), &s, i % 1000 == 999)?;
+        }
+        let state = vec![0.1f32; obs];
+        let t_act = timed(&mut |_| {
+            agent.policy(&state)?;
+            Ok(())
+        })?;
+        let base = 1u64 << 40; // far past any random phase
+        let t_upd = timed(&mut |i| {
+            agent.updates(base + i)?;
+            if i % 10 == 9 {
+                agent.read_metrics(base + i)?; // waits for queued GPU work
+            }
+            Ok(())
+        })?;
+        task.reset();
+        let zero = vec![0.0; act];
+        let t_env = timed(&mut |_| {
+            if task.step(&zero)?.done() {
+                task.reset();
+            }
+            Ok(())
+        })?;
+        let ms = |s: f64| format!("{:.3} ms", s * 1e3);
+        println!("| {name} | {} | {} | {} | {:.0} |", ms(t_act), ms(t_upd), ms(t_env), 1.0 / (t_act + t_upd.max(t_env)));
     }
     Ok(())
 }
