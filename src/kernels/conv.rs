@@ -211,40 +211,65 @@ pub mod cpu {
     pub fn conv_bank_forward(bank: &ConvBank, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32], argmax: &mut [u32], batch: usize) -> Result<()> {
         check(bank, batch, x.len(), w.len(), bias.len(), y.len(), argmax.len())?;
         let (t_len, f_len, nf) = (bank.time, bank.features, bank.filters());
-        y.par_chunks_mut(nf).zip(argmax.par_chunks_mut(nf)).enumerate().for_each(|(b, (y_row, a_row))| {
-            let xb = &x[b * t_len * f_len..(b + 1) * t_len * f_len];
+        // Windows are split into one chunk per thread. Within a chunk, a filter
+        // group of small height h is one GEMM over all its windows at once: row
+        // r of the product starts at time step r of the chunk (row stride F),
+        // so rows b*T + t with t <= T - h are window b's positions and the
+        // h - 1 rows per window that straddle two windows are computed and
+        // ignored (at most 15/64 wasted for h <= 16). Taller filters have few
+        // positions per window and run window by window.
+        const FOLD_MAX_HEIGHT: usize = 16;
+        let threads = rayon::current_num_threads().max(1);
+        let per_chunk = batch.div_ceil(threads);
+        let window = t_len * f_len;
+        y.par_chunks_mut(per_chunk * nf).zip(argmax.par_chunks_mut(per_chunk * nf)).enumerate().for_each(|(c, (y_chunk, a_chunk))| {
+            let first_window = c * per_chunk;
+            let windows = y_chunk.len() / nf;
+            let xc = &x[first_window * window..(first_window + windows) * window];
             let mut first_filter = 0;
             let mut w_off = 0;
             let mut z = Vec::new();
             for (&h, &n) in bank.heights.iter().zip(&bank.counts) {
                 let positions = t_len - h + 1;
                 let span = h * f_len;
+                let fold = h <= FOLD_MAX_HEIGHT;
+                // (first row of the product, rows) for each GEMM, and where window b's positions start in z.
+                let gemms: Vec<(usize, usize)> = if fold { vec![(0, windows * t_len - (h - 1))] } else { (0..windows).map(|b| (b * t_len, positions)).collect() };
+                let rows_total: usize = gemms.iter().map(|g| g.1).sum();
                 z.clear();
-                z.resize(positions * n, 0.0f32);
-                // SAFETY: lhs rows t*F .. t*F + span stay inside xb (t + h <= T);
-                // rhs column j is filter j's contiguous block inside w.
-                unsafe {
-                    gemm::gemm(
-                        positions, n, span,
-                        z.as_mut_ptr(), 1, n as isize, false,
-                        xb.as_ptr(), 1, f_len as isize,
-                        w[w_off..].as_ptr(), span as isize, 1,
-                        1.0, 1.0, false, false, false, gemm::Parallelism::None,
-                    );
-                }
-                for j in 0..n {
-                    let mut best = f32::NEG_INFINITY;
-                    let mut best_t = 0u32;
-                    for t in 0..positions {
-                        let v = z[t * n + j];
-                        if v > best {
-                            best = v;
-                            best_t = t as u32;
-                        }
+                z.resize(rows_total * n, 0.0f32);
+                let mut z_off = 0;
+                for &(first_row, rows) in &gemms {
+                    // SAFETY: row r reads r*F .. r*F + span; the last row read is
+                    // first_row + rows - 1 <= windows*T - h, so it stays inside xc.
+                    // Column j of the rhs is filter j's contiguous block inside w.
+                    unsafe {
+                        gemm::gemm(
+                            rows, n, span,
+                            z[z_off..].as_mut_ptr(), 1, n as isize, false,
+                            xc[first_row * f_len..].as_ptr(), 1, f_len as isize,
+                            w[w_off..].as_ptr(), span as isize, 1,
+                            1.0, 1.0, false, false, false, gemm::Parallelism::None,
+                        );
                     }
-                    let f = first_filter + j;
-                    y_row[f] = (best + bias[f]).max(0.0);
-                    a_row[f] = best_t;
+                    z_off += rows * n;
+                }
+                for b in 0..windows {
+                    let z_row0 = if fold { b * t_len } else { b * positions };
+                    for j in 0..n {
+                        let mut best = f32::NEG_INFINITY;
+                        let mut best_t = 0u32;
+                        for t in 0..positions {
+                            let v = z[(z_row0 + t) * n + j];
+                            if v > best {
+                                best = v;
+                                best_t = t as u32;
+                            }
+                        }
+                        let f = first_filter + j;
+                        y_chunk[b * nf + f] = (best + bias[f]).max(0.0);
+                        a_chunk[b * nf + f] = best_t;
+                    }
                 }
                 first_filter += n;
                 w_off += n * span;
