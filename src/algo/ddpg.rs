@@ -12,11 +12,11 @@
 //! MSE, Adam), `train_actor` (-mean Q(s, pi(s)) through the critic, Adam),
 //! `update_targets` (two soft updates).
 
-use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use super::trainer::{Agent, EpisodeData, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets, stream_seed};
+use super::trainer::{Agent, EpisodeData, Exploration, TrainError, init_param_sets};
+pub use super::transitions::TransitionReplay;
+use super::transitions::{OffPolicyCore, TransitionInputs};
 use crate::config::RunConfig;
 use crate::env::Task;
 use crate::error::Result;
@@ -299,121 +299,12 @@ impl DdpgModel {
     }
 }
 
-/// A ring buffer of transitions.
-pub struct TransitionReplay {
-    obs: usize,
-    act: usize,
-    capacity: usize,
-    len: usize,
-    next: usize,
-    states: Vec<f32>,
-    actions: Vec<f32>,
-    rewards: Vec<f32>,
-    next_states: Vec<f32>,
-    dones: Vec<f32>,
-}
-
-impl TransitionReplay {
-    pub fn new(obs: usize, act: usize, capacity: usize) -> Self {
-        TransitionReplay {
-            obs,
-            act,
-            capacity,
-            len: 0,
-            next: 0,
-            states: vec![0.0; capacity * obs],
-            actions: vec![0.0; capacity * act],
-            rewards: vec![0.0; capacity],
-            next_states: vec![0.0; capacity * obs],
-            dones: vec![0.0; capacity],
-        }
-    }
-
-    pub fn len(&self) -> usize {
-        self.len
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
-
-    pub fn push(&mut self, s: &[f32], a: &[f32], r: f64, s2: &[f32], done: bool) {
-        let i = self.next;
-        self.states[i * self.obs..(i + 1) * self.obs].copy_from_slice(s);
-        self.actions[i * self.act..(i + 1) * self.act].copy_from_slice(a);
-        self.rewards[i] = r as f32;
-        self.next_states[i * self.obs..(i + 1) * self.obs].copy_from_slice(s2);
-        self.dones[i] = done as u32 as f32;
-        self.next = (i + 1) % self.capacity;
-        self.len = (self.len + 1).min(self.capacity);
-    }
-
-    /// The stored transitions as named tensors, with the fill level and write position (for checkpoints).
-    pub fn export(&self) -> (Vec<(String, Vec<f32>)>, usize, usize) {
-        let n = self.len;
-        let tensors = vec![
-            ("states".into(), self.states[..n * self.obs].to_vec()),
-            ("actions".into(), self.actions[..n * self.act].to_vec()),
-            ("rewards".into(), self.rewards[..n].to_vec()),
-            ("next_states".into(), self.next_states[..n * self.obs].to_vec()),
-            ("dones".into(), self.dones[..n].to_vec()),
-        ];
-        (tensors, self.len, self.next)
-    }
-
-    /// Restores what [`export`](Self::export) wrote.
-    pub fn import(&mut self, tensors: Vec<(String, Vec<f32>)>, len: usize, next: usize) -> std::result::Result<(), String> {
-        if len > self.capacity || next >= self.capacity.max(1) {
-            return Err(format!("the replay checkpoint holds {len} transitions, more than the replay size {}", self.capacity));
-        }
-        let map: std::collections::HashMap<String, Vec<f32>> = tensors.into_iter().collect();
-        for (name, dst, width) in [
-            ("states", &mut self.states, self.obs),
-            ("actions", &mut self.actions, self.act),
-            ("rewards", &mut self.rewards, 1),
-            ("next_states", &mut self.next_states, self.obs),
-            ("dones", &mut self.dones, 1),
-        ] {
-            let v = map.get(name).ok_or_else(|| format!("the replay checkpoint lacks {name}"))?;
-            if v.len() != len * width {
-                return Err(format!("replay tensor {name} has {} values, expected {}", v.len(), len * width));
-            }
-            dst[..v.len()].copy_from_slice(v);
-        }
-        self.len = len;
-        self.next = next;
-        Ok(())
-    }
-
-    /// Gathers `batch` uniformly sampled transitions into `out` (s, a, r, s', done).
-    pub fn sample(&self, rng: &mut impl Rng, batch: usize, out: &mut [Vec<f32>; 5]) {
-        let (o, a) = (self.obs, self.act);
-        out[0].resize(batch * o, 0.0);
-        out[1].resize(batch * a, 0.0);
-        out[2].resize(batch, 0.0);
-        out[3].resize(batch * o, 0.0);
-        out[4].resize(batch, 0.0);
-        for b in 0..batch {
-            let i = rng.random_range(0..self.len);
-            out[0][b * o..(b + 1) * o].copy_from_slice(&self.states[i * o..(i + 1) * o]);
-            out[1][b * a..(b + 1) * a].copy_from_slice(&self.actions[i * a..(i + 1) * a]);
-            out[2][b] = self.rewards[i];
-            out[3][b * o..(b + 1) * o].copy_from_slice(&self.next_states[i * o..(i + 1) * o]);
-            out[4][b] = self.dones[i];
-        }
-    }
-}
-
 const METRICS: [&str; 3] = ["losses/critic", "losses/actor", "diagnostics/q_mean"];
 
 /// DDPG on an executor.
 pub struct DdpgAgent {
-    cfg: DdpgConfig,
-    seed: u64,
     model: DdpgModel,
-    exec: Box<dyn Executor>,
-    replay: TransitionReplay,
-    batch: [Vec<f32>; 5],
+    core: OffPolicyCore,
     updates: u64,
 }
 
@@ -422,17 +313,19 @@ impl DdpgAgent {
         let (kind, params) = config.task()?;
         let probe = Task::new(kind, params, 0)?;
         let (obs, act) = (probe.obs_dim(), probe.action_dim());
-        let cfg = config.ddpg.clone();
-        let model = DdpgModel::build(obs, act, &cfg)?;
+        let cfg = &config.ddpg;
+        let model = DdpgModel::build(obs, act, cfg)?;
         let mut exec = make_exec(&model.graph)?;
         init_param_sets(exec.as_mut(), &[&model.actor, &model.critic], config.seed)?;
-        // Targets start as copies of the online networks.
-        for (src, dst) in [(&model.actor, &model.actor_target), (&model.critic, &model.critic_target)] {
-            let values = exec.download(src.span_param)?;
-            exec.upload(dst.span_param, &values)?;
-        }
         let replay = TransitionReplay::new(obs, act, cfg.replay_size);
-        Ok(DdpgAgent { cfg, seed: config.seed, model, exec, replay, batch: Default::default(), updates: 0 })
+        let mut core = OffPolicyCore::new(exec, replay, config.seed, cfg.batch_size, cfg.random_steps, cfg.exploration_noise);
+        core.init_targets(&[(&model.actor, &model.actor_target), (&model.critic, &model.critic_target)])?;
+        Ok(DdpgAgent { model, core, updates: 0 })
+    }
+
+    fn inputs(&self) -> TransitionInputs {
+        let io = self.model.io;
+        TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones }
     }
 }
 
@@ -450,38 +343,33 @@ impl Agent for DdpgAgent {
     }
 
     fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
-        self.exec.upload(self.model.io.act_state, obs)?;
-        self.exec.run(&self.model.act)?;
-        Ok(self.exec.download(self.model.io.act_action)?)
+        let io = self.model.io;
+        self.core.policy(&self.model.act, io.act_state, io.act_action, obs)
     }
 
     fn exploration(&self, step: u64) -> Exploration {
-        if step < self.cfg.random_steps { Exploration::Uniform } else { Exploration::Gaussian(self.cfg.exploration_noise) }
+        self.core.exploration(step)
     }
 
     fn phase(&self, step: u64) -> &'static str {
-        if step < self.cfg.random_steps { "collect" } else { "train" }
+        self.core.phase(step)
     }
 
     fn updates(&mut self, step: u64) -> std::result::Result<(), TrainError> {
-        if step < self.cfg.random_steps || self.replay.len() < self.cfg.batch_size {
+        if !self.core.trains_at(step) {
             return Ok(());
         }
-        let mut rng = StdRng::seed_from_u64(stream_seed(self.seed, PURPOSE_BATCH, step));
-        self.replay.sample(&mut rng, self.cfg.batch_size, &mut self.batch);
-        let io = self.model.io;
-        for (t, v) in [io.states, io.actions, io.rewards, io.next_states, io.dones].into_iter().zip(&self.batch) {
-            self.exec.upload(t, v)?;
+        let inputs = self.inputs();
+        self.core.upload_batch(&inputs, step)?;
+        for program in [&self.model.train_critic, &self.model.train_actor, &self.model.update_targets] {
+            self.core.exec.run(program)?;
         }
-        self.exec.run(&self.model.train_critic)?;
-        self.exec.run(&self.model.train_actor)?;
-        self.exec.run(&self.model.update_targets)?;
         self.updates += 1;
         Ok(())
     }
 
     fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
-        self.replay.push(obs, action, reward, next_obs, terminated);
+        self.core.replay.push(obs, action, reward, next_obs, terminated);
         Ok(())
     }
 
@@ -494,39 +382,26 @@ impl Agent for DdpgAgent {
             return Ok(vec![None; METRICS.len()]);
         }
         let io = self.model.io;
-        let critic = self.exec.download(io.loss_critic)?[0] as f64;
-        let actor = self.exec.download(io.loss_actor)?[0] as f64;
-        let q = self.exec.download(io.q_values)?;
+        let exec = self.core.exec.as_mut();
+        let critic = exec.download(io.loss_critic)?[0] as f64;
+        let actor = exec.download(io.loss_actor)?[0] as f64;
+        let q = exec.download(io.q_values)?;
         Ok(vec![Some(critic), Some(actor), Some(q.iter().map(|&x| x as f64).sum::<f64>() / q.len() as f64)])
     }
 
     fn executor(&mut self) -> &mut dyn Executor {
-        self.exec.as_mut()
+        self.core.exec.as_mut()
     }
 
     fn save(&mut self) -> std::result::Result<(Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value), TrainError> {
         let m = &self.model;
-        let mut tensors = save_param_sets(self.exec.as_mut(), &[&m.actor, &m.critic])?;
-        for set in [&m.actor_target, &m.critic_target] {
-            for (name, t) in set.named_params() {
-                tensors.push((name.to_string(), self.exec.download(t)?));
-            }
-        }
-        let (replay, len, next) = self.replay.export();
-        Ok((tensors, replay, serde_json::json!({ "updates": self.updates, "replay_len": len, "replay_next": next })))
+        self.core.save(&[&m.actor, &m.critic], &[&m.actor_target, &m.critic_target], serde_json::json!({ "updates": self.updates }))
     }
 
     fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
-        let by_name: std::collections::HashMap<String, Vec<f32>> = tensors.iter().cloned().collect();
-        load_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic], tensors)?;
-        for set in [&self.model.actor_target, &self.model.critic_target] {
-            for (name, t) in set.named_params() {
-                let v = by_name.get(name).ok_or_else(|| format!("the checkpoint lacks tensor {name}"))?;
-                self.exec.upload(t, v).map_err(|e| e.to_string())?;
-            }
-        }
-        let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
-        self.updates = get("updates")?;
-        self.replay.import(replay, get("replay_len")? as usize, get("replay_next")? as usize)
+        let m = &self.model;
+        self.core.load(&[&m.actor, &m.critic], &[&m.actor_target, &m.critic_target], tensors, replay, &agent)?;
+        self.updates = agent["updates"].as_u64().ok_or("state.json lacks agent.updates")?;
+        Ok(())
     }
 }

@@ -5,6 +5,7 @@ pub mod ddpg;
 pub mod replay;
 pub mod td3;
 pub mod trainer;
+pub mod transitions;
 pub mod vdfp;
 pub mod vdfp_config;
 pub mod vdfp_model;

@@ -10,12 +10,11 @@
 //! target critics, TD target, both critics' MSE and Adam), `train_actor`
 //! (-mean Q1(s, pi(s)), Adam, then the three soft target updates).
 
-use rand::SeedableRng;
-use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
-use super::ddpg::{TransitionReplay, actor_builder, copy, mlp_forward};
-use super::trainer::{Agent, EpisodeData, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets, stream_seed};
+use super::ddpg::{actor_builder, copy, mlp_forward};
+use super::transitions::{OffPolicyCore, TransitionInputs, TransitionReplay};
+use super::trainer::{Agent, EpisodeData, Exploration, TrainError, init_param_sets};
 use crate::config::RunConfig;
 use crate::env::Task;
 use crate::error::Result;
@@ -305,12 +304,9 @@ const METRICS: [&str; 4] = ["losses/critic1", "losses/critic2", "losses/actor", 
 
 /// TD3 on an executor.
 pub struct Td3Agent {
-    cfg: Td3Config,
-    seed: u64,
     model: Td3Model,
-    exec: Box<dyn Executor>,
-    replay: TransitionReplay,
-    batch: [Vec<f32>; 5],
+    core: OffPolicyCore,
+    policy_delay: u64,
     critic_updates: u64,
     actor_updates: u64,
 }
@@ -320,17 +316,22 @@ impl Td3Agent {
         let (kind, params) = config.task()?;
         let probe = Task::new(kind, params, 0)?;
         let (obs, act) = (probe.obs_dim(), probe.action_dim());
-        let cfg = config.td3.clone();
-        let model = Td3Model::build(obs, act, &cfg, (config.seed as u32) ^ 0x7d3)?;
+        let cfg = &config.td3;
+        let model = Td3Model::build(obs, act, cfg, (config.seed as u32) ^ 0x7d3)?;
         let mut exec = make_exec(&model.graph)?;
         init_param_sets(exec.as_mut(), &model.online(), config.seed)?;
-        for (src, dst) in model.targets() {
-            let values = exec.download(src.span_param)?;
-            exec.upload(dst.span_param, &values)?;
-        }
         exec.upload(model.io.noise_log_sigma, &vec![(cfg.policy_noise as f32).ln(); model.io.noise_log_sigma.len])?;
         let replay = TransitionReplay::new(obs, act, cfg.replay_size);
-        Ok(Td3Agent { cfg, seed: config.seed, model, exec, replay, batch: Default::default(), critic_updates: 0, actor_updates: 0 })
+        let mut core = OffPolicyCore::new(exec, replay, config.seed, cfg.batch_size, cfg.random_steps, cfg.exploration_noise);
+        core.init_targets(&model.targets())?;
+        Ok(Td3Agent { model, core, policy_delay: cfg.policy_delay, critic_updates: 0, actor_updates: 0 })
+    }
+
+}
+
+impl Td3Model {
+    fn target_sets(&self) -> [&ParamSet; 3] {
+        self.targets().map(|(_, t)| t)
     }
 }
 
@@ -348,40 +349,36 @@ impl Agent for Td3Agent {
     }
 
     fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
-        self.exec.upload(self.model.io.act_state, obs)?;
-        self.exec.run(&self.model.act)?;
-        Ok(self.exec.download(self.model.io.act_action)?)
+        let io = self.model.io;
+        self.core.policy(&self.model.act, io.act_state, io.act_action, obs)
     }
 
     fn exploration(&self, step: u64) -> Exploration {
-        if step < self.cfg.random_steps { Exploration::Uniform } else { Exploration::Gaussian(self.cfg.exploration_noise) }
+        self.core.exploration(step)
     }
 
     fn phase(&self, step: u64) -> &'static str {
-        if step < self.cfg.random_steps { "collect" } else { "train" }
+        self.core.phase(step)
     }
 
     fn updates(&mut self, step: u64) -> std::result::Result<(), TrainError> {
-        if step < self.cfg.random_steps || self.replay.len() < self.cfg.batch_size {
+        if !self.core.trains_at(step) {
             return Ok(());
         }
-        let mut rng = StdRng::seed_from_u64(stream_seed(self.seed, PURPOSE_BATCH, step));
-        self.replay.sample(&mut rng, self.cfg.batch_size, &mut self.batch);
         let io = self.model.io;
-        for (t, v) in [io.states, io.actions, io.rewards, io.next_states, io.dones].into_iter().zip(&self.batch) {
-            self.exec.upload(t, v)?;
-        }
-        self.exec.run(&self.model.train_critics)?;
+        let inputs = TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones };
+        self.core.upload_batch(&inputs, step)?;
+        self.core.exec.run(&self.model.train_critics)?;
         self.critic_updates += 1;
-        if self.critic_updates % self.cfg.policy_delay == 0 {
-            self.exec.run(&self.model.train_actor)?;
+        if self.critic_updates % self.policy_delay == 0 {
+            self.core.exec.run(&self.model.train_actor)?;
             self.actor_updates += 1;
         }
         Ok(())
     }
 
     fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
-        self.replay.push(obs, action, reward, next_obs, terminated);
+        self.core.replay.push(obs, action, reward, next_obs, terminated);
         Ok(())
     }
 
@@ -392,45 +389,34 @@ impl Agent for Td3Agent {
     fn read_metrics(&mut self, _step: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
         let mut out = vec![None; METRICS.len()];
         let io = self.model.io;
+        let exec = self.core.exec.as_mut();
         if self.critic_updates > 0 {
-            out[0] = Some(self.exec.download(io.loss_critic)?[0] as f64);
-            out[1] = Some(self.exec.download(io.loss_critic2)?[0] as f64);
-            let q = self.exec.download(io.q_values)?;
+            out[0] = Some(exec.download(io.loss_critic)?[0] as f64);
+            out[1] = Some(exec.download(io.loss_critic2)?[0] as f64);
+            let q = exec.download(io.q_values)?;
             out[3] = Some(q.iter().map(|&x| x as f64).sum::<f64>() / q.len() as f64);
         }
         if self.actor_updates > 0 {
-            out[2] = Some(self.exec.download(io.loss_actor)?[0] as f64);
+            out[2] = Some(exec.download(io.loss_actor)?[0] as f64);
         }
         Ok(out)
     }
 
     fn executor(&mut self) -> &mut dyn Executor {
-        self.exec.as_mut()
+        self.core.exec.as_mut()
     }
 
     fn save(&mut self) -> std::result::Result<(Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value), TrainError> {
-        let mut tensors = save_param_sets(self.exec.as_mut(), &self.model.online())?;
-        for (_, set) in self.model.targets() {
-            for (name, t) in set.named_params() {
-                tensors.push((name.to_string(), self.exec.download(t)?));
-            }
-        }
-        let (replay, len, next) = self.replay.export();
-        Ok((tensors, replay, serde_json::json!({ "critic_updates": self.critic_updates, "actor_updates": self.actor_updates, "replay_len": len, "replay_next": next })))
+        let (online, targets) = (self.model.online(), self.model.target_sets());
+        self.core.save(&online, &targets, serde_json::json!({ "critic_updates": self.critic_updates, "actor_updates": self.actor_updates }))
     }
 
     fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
-        let by_name: std::collections::HashMap<String, Vec<f32>> = tensors.iter().cloned().collect();
-        load_param_sets(self.exec.as_mut(), &self.model.online(), tensors)?;
-        for (_, set) in self.model.targets() {
-            for (name, t) in set.named_params() {
-                let v = by_name.get(name).ok_or_else(|| format!("the checkpoint lacks tensor {name}"))?;
-                self.exec.upload(t, v).map_err(|e| e.to_string())?;
-            }
-        }
+        let (online, targets) = (self.model.online(), self.model.target_sets());
+        self.core.load(&online, &targets, tensors, replay, &agent)?;
         let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
         self.critic_updates = get("critic_updates")?;
         self.actor_updates = get("actor_updates")?;
-        self.replay.import(replay, get("replay_len")? as usize, get("replay_next")? as usize)
+        Ok(())
     }
 }

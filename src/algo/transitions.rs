@@ -1,0 +1,212 @@
+//! What the transition-replay agents (DDPG, TD3) share: the replay ring
+//! buffer, and [`OffPolicyCore`], which owns the executor and the replay and
+//! does the jobs every such agent does the same way (random phase, policy
+//! call, batch upload, target initialisation, checkpoint layout).
+
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+use super::trainer::{Exploration, PURPOSE_BATCH, TrainError, load_param_sets, save_param_sets, stream_seed};
+use crate::nn::executor::Executor;
+use crate::nn::graph::{Program, T};
+use crate::nn::layers::ParamSet;
+
+/// A ring buffer of transitions.
+pub struct TransitionReplay {
+    obs: usize,
+    act: usize,
+    capacity: usize,
+    len: usize,
+    next: usize,
+    states: Vec<f32>,
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+    next_states: Vec<f32>,
+    dones: Vec<f32>,
+}
+
+impl TransitionReplay {
+    pub fn new(obs: usize, act: usize, capacity: usize) -> Self {
+        TransitionReplay {
+            obs,
+            act,
+            capacity,
+            len: 0,
+            next: 0,
+            states: vec![0.0; capacity * obs],
+            actions: vec![0.0; capacity * act],
+            rewards: vec![0.0; capacity],
+            next_states: vec![0.0; capacity * obs],
+            dones: vec![0.0; capacity],
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn push(&mut self, s: &[f32], a: &[f32], r: f64, s2: &[f32], done: bool) {
+        let i = self.next;
+        self.states[i * self.obs..(i + 1) * self.obs].copy_from_slice(s);
+        self.actions[i * self.act..(i + 1) * self.act].copy_from_slice(a);
+        self.rewards[i] = r as f32;
+        self.next_states[i * self.obs..(i + 1) * self.obs].copy_from_slice(s2);
+        self.dones[i] = done as u32 as f32;
+        self.next = (i + 1) % self.capacity;
+        self.len = (self.len + 1).min(self.capacity);
+    }
+
+    /// The stored transitions as named tensors, with the fill level and write position (for checkpoints).
+    pub fn export(&self) -> (Vec<(String, Vec<f32>)>, usize, usize) {
+        let n = self.len;
+        let tensors = vec![
+            ("states".into(), self.states[..n * self.obs].to_vec()),
+            ("actions".into(), self.actions[..n * self.act].to_vec()),
+            ("rewards".into(), self.rewards[..n].to_vec()),
+            ("next_states".into(), self.next_states[..n * self.obs].to_vec()),
+            ("dones".into(), self.dones[..n].to_vec()),
+        ];
+        (tensors, self.len, self.next)
+    }
+
+    /// Restores what [`export`](Self::export) wrote.
+    pub fn import(&mut self, tensors: Vec<(String, Vec<f32>)>, len: usize, next: usize) -> std::result::Result<(), String> {
+        if len > self.capacity || next >= self.capacity.max(1) {
+            return Err(format!("the replay checkpoint holds {len} transitions, more than the replay size {}", self.capacity));
+        }
+        let map: std::collections::HashMap<String, Vec<f32>> = tensors.into_iter().collect();
+        for (name, dst, width) in [
+            ("states", &mut self.states, self.obs),
+            ("actions", &mut self.actions, self.act),
+            ("rewards", &mut self.rewards, 1),
+            ("next_states", &mut self.next_states, self.obs),
+            ("dones", &mut self.dones, 1),
+        ] {
+            let v = map.get(name).ok_or_else(|| format!("the replay checkpoint lacks {name}"))?;
+            if v.len() != len * width {
+                return Err(format!("replay tensor {name} has {} values, expected {}", v.len(), len * width));
+            }
+            dst[..v.len()].copy_from_slice(v);
+        }
+        self.len = len;
+        self.next = next;
+        Ok(())
+    }
+
+    /// Gathers `batch` uniformly sampled transitions into `out` (s, a, r, s', done).
+    pub fn sample(&self, rng: &mut impl Rng, batch: usize, out: &mut [Vec<f32>; 5]) {
+        let (o, a) = (self.obs, self.act);
+        out[0].resize(batch * o, 0.0);
+        out[1].resize(batch * a, 0.0);
+        out[2].resize(batch, 0.0);
+        out[3].resize(batch * o, 0.0);
+        out[4].resize(batch, 0.0);
+        for b in 0..batch {
+            let i = rng.random_range(0..self.len);
+            out[0][b * o..(b + 1) * o].copy_from_slice(&self.states[i * o..(i + 1) * o]);
+            out[1][b * a..(b + 1) * a].copy_from_slice(&self.actions[i * a..(i + 1) * a]);
+            out[2][b] = self.rewards[i];
+            out[3][b * o..(b + 1) * o].copy_from_slice(&self.next_states[i * o..(i + 1) * o]);
+            out[4][b] = self.dones[i];
+        }
+    }
+}
+
+/// The batch tensors of a transition-replay model.
+#[derive(Clone, Copy, Debug)]
+pub struct TransitionInputs {
+    pub states: T,
+    pub actions: T,
+    pub rewards: T,
+    pub next_states: T,
+    pub dones: T,
+}
+
+/// Executor, replay and the schedule knobs shared by DDPG and TD3.
+pub struct OffPolicyCore {
+    pub exec: Box<dyn Executor>,
+    pub replay: TransitionReplay,
+    batch: [Vec<f32>; 5],
+    seed: u64,
+    pub batch_size: usize,
+    pub random_steps: u64,
+    pub exploration_noise: f64,
+}
+
+impl OffPolicyCore {
+    pub fn new(exec: Box<dyn Executor>, replay: TransitionReplay, seed: u64, batch_size: usize, random_steps: u64, exploration_noise: f64) -> Self {
+        OffPolicyCore { exec, replay, batch: Default::default(), seed, batch_size, random_steps, exploration_noise }
+    }
+
+    /// Uniform actions during the random phase, then the policy plus Gaussian noise.
+    pub fn exploration(&self, step: u64) -> Exploration {
+        if step < self.random_steps { Exploration::Uniform } else { Exploration::Gaussian(self.exploration_noise) }
+    }
+
+    pub fn phase(&self, step: u64) -> &'static str {
+        if step < self.random_steps { "collect" } else { "train" }
+    }
+
+    /// Whether step `step` trains (past the random phase, with a batch's worth stored).
+    pub fn trains_at(&self, step: u64) -> bool {
+        step >= self.random_steps && self.replay.len() >= self.batch_size
+    }
+
+    /// Runs the `act` program on one observation.
+    pub fn policy(&mut self, act: &Program, state: T, action: T, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
+        self.exec.upload(state, obs)?;
+        self.exec.run(act)?;
+        Ok(self.exec.download(action)?)
+    }
+
+    /// Samples step `step`'s batch (the same on every executor for a seed) and uploads it.
+    pub fn upload_batch(&mut self, inputs: &TransitionInputs, step: u64) -> Result<(), TrainError> {
+        let mut rng = StdRng::seed_from_u64(stream_seed(self.seed, PURPOSE_BATCH, step));
+        self.replay.sample(&mut rng, self.batch_size, &mut self.batch);
+        for (t, v) in [inputs.states, inputs.actions, inputs.rewards, inputs.next_states, inputs.dones].into_iter().zip(&self.batch) {
+            self.exec.upload(t, v)?;
+        }
+        Ok(())
+    }
+
+    /// Copies each online set's parameters into its target set.
+    pub fn init_targets(&mut self, pairs: &[(&ParamSet, &ParamSet)]) -> Result<(), TrainError> {
+        for (src, dst) in pairs {
+            let values = self.exec.download(src.span_param)?;
+            self.exec.upload(dst.span_param, &values)?;
+        }
+        Ok(())
+    }
+
+    /// Online sets with their Adam moments, target sets' parameters, the replay, and `agent` plus the replay's position.
+    pub fn save(&mut self, online: &[&ParamSet], targets: &[&ParamSet], mut agent: serde_json::Value) -> Result<(Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value), TrainError> {
+        let mut tensors = save_param_sets(self.exec.as_mut(), online)?;
+        for set in targets {
+            for (name, t) in set.named_params() {
+                tensors.push((name.to_string(), self.exec.download(t)?));
+            }
+        }
+        let (replay, len, next) = self.replay.export();
+        agent["replay_len"] = len.into();
+        agent["replay_next"] = next.into();
+        Ok((tensors, replay, agent))
+    }
+
+    /// Restores what [`save`](Self::save) wrote.
+    pub fn load(&mut self, online: &[&ParamSet], targets: &[&ParamSet], tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: &serde_json::Value) -> Result<(), String> {
+        let by_name: std::collections::HashMap<String, Vec<f32>> = tensors.iter().cloned().collect();
+        load_param_sets(self.exec.as_mut(), online, tensors)?;
+        for set in targets {
+            for (name, t) in set.named_params() {
+                let v = by_name.get(name).ok_or_else(|| format!("the checkpoint lacks tensor {name}"))?;
+                self.exec.upload(t, v).map_err(|e| e.to_string())?;
+            }
+        }
+        let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
+        self.replay.import(replay, get("replay_len")? as usize, get("replay_next")? as usize)
+    }
+}
