@@ -17,7 +17,7 @@ fn steps(c: &mut Criterion) {
             b.iter(|| {
                 task.physics_only_step(&action);
                 n += 1;
-                if n % 1000 == 0 {
+                if n.is_multiple_of(1000) {
                     task.reset();
                 }
             })

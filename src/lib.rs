@@ -7,6 +7,9 @@
 //! - [`kernels`]: every kernel, its GPU dispatch and its CPU twin.
 //! - [`bench`]: kernel microbenchmarks shared by `vdfp-gpu bench` and criterion.
 
+// `!(x > 0.0)` is how our range checks reject NaN along with the out-of-range values.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod bench;
 pub mod cli;
 pub mod error;

@@ -374,7 +374,7 @@ fn large_one_dimensional_problems_use_a_two_dimensional_grid() {
 fn buffers_over_the_adapters_limits_are_errors_not_panics() {
     let g = gpu();
     let limit = g.ctx.limits.max_storage_buffer_binding_size as usize;
-    let err = g.ctx.tensor("replay", limit / 4 + 1, DType::F32).err().expect("over the binding limit").to_string();
+    let err = g.ctx.tensor("replay", limit / 4 + 1, DType::F32).expect_err("over the binding limit").to_string();
     assert!(err.contains("tensor") && err.contains("storage binding") && err.contains(&limit.to_string()), "{err}");
     // A dispatch needing more workgroups than a dimension allows is refused with the kernel's name.
     let kernel = g.kernel("reduce/fill", &[]).unwrap();

@@ -190,7 +190,7 @@ fn an_unwritable_runs_folder_is_a_clear_error() {
 #[test]
 fn ctrl_c_flushes_metrics_writes_a_checkpoint_and_exits_cleanly() {
     let dir = scratch("ctrlc");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+    let child = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
         .args(["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &format!("run.dir=\"{}\"", dir.display()), "--set", "total_steps=1000000", "--set", "run.checkpoint_every=0"])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())

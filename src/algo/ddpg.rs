@@ -14,7 +14,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::trainer::{Agent, EpisodeData, Exploration, TrainError, init_param_sets};
+use super::trainer::{AgentState, Agent, EpisodeData, Exploration, TrainError, init_param_sets};
 pub use super::transitions::TransitionReplay;
 use super::transitions::{OffPolicyCore, TransitionInputs};
 use crate::config::RunConfig;
@@ -393,7 +393,7 @@ impl Agent for DdpgAgent {
         self.core.exec.as_mut()
     }
 
-    fn save(&mut self) -> std::result::Result<(Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value), TrainError> {
+    fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
         let m = &self.model;
         self.core.save(&[&m.actor, &m.critic], &[&m.actor_target, &m.critic_target], serde_json::json!({ "updates": self.updates }))
     }

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ddpg::{actor_builder, copy, mlp_forward};
 use super::transitions::{OffPolicyCore, TransitionInputs, TransitionReplay};
-use super::trainer::{Agent, EpisodeData, Exploration, TrainError, init_param_sets};
+use super::trainer::{AgentState, Agent, EpisodeData, Exploration, TrainError, init_param_sets};
 use crate::config::RunConfig;
 use crate::env::Task;
 use crate::error::Result;
@@ -370,7 +370,7 @@ impl Agent for Td3Agent {
         self.core.upload_batch(&inputs, step)?;
         self.core.exec.run(&self.model.train_critics)?;
         self.critic_updates += 1;
-        if self.critic_updates % self.policy_delay == 0 {
+        if self.critic_updates.is_multiple_of(self.policy_delay) {
             self.core.exec.run(&self.model.train_actor)?;
             self.actor_updates += 1;
         }
@@ -406,7 +406,7 @@ impl Agent for Td3Agent {
         self.core.exec.as_mut()
     }
 
-    fn save(&mut self) -> std::result::Result<(Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value), TrainError> {
+    fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
         let (online, targets) = (self.model.online(), self.model.target_sets());
         self.core.save(&online, &targets, serde_json::json!({ "critic_updates": self.critic_updates, "actor_updates": self.actor_updates }))
     }

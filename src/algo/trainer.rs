@@ -108,6 +108,10 @@ pub struct EpisodeData<'a> {
     pub rewards: &'a [f64],
 }
 
+/// What an agent saves: parameters and optimiser state by name, the replay
+/// store as named tensors, and its own counters.
+pub type AgentState = (Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value);
+
 /// What an algorithm provides to the shared loop.
 pub trait Agent {
     /// The config's `algo` name.
@@ -132,7 +136,7 @@ pub trait Agent {
     fn executor(&mut self) -> &mut dyn Executor;
     /// Parameters and optimiser state by name, the replay store as named
     /// tensors, and the agent's own counters.
-    fn save(&mut self) -> Result<(Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value), TrainError>;
+    fn save(&mut self) -> Result<AgentState, TrainError>;
     fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String>;
 }
 
@@ -286,10 +290,10 @@ impl<'a> Trainer<'a> {
             ep_rewards.push(outcome.reward);
             self.step += 1;
 
-            if self.step % self.config.run.log_every == 0 || self.step == total {
+            if self.step.is_multiple_of(self.config.run.log_every) || self.step == total {
                 self.read_metrics(&run_name)?;
             }
-            if self.config.run.eval_every > 0 && self.step % self.config.run.eval_every == 0 {
+            if self.config.run.eval_every > 0 && self.step.is_multiple_of(self.config.run.eval_every) {
                 let (mean, std) = self.evaluate(self.config.run.eval_episodes)?;
                 self.last_eval = Some((mean, std));
                 evals.row(&[self.step.to_string(), cell(Some(mean)), cell(Some(std)), self.config.run.eval_episodes.to_string()])?;
@@ -329,7 +333,7 @@ impl<'a> Trainer<'a> {
                     }
                 }
             }
-            if self.step % 100 == 0 || self.step == total {
+            if self.step.is_multiple_of(100) || self.step == total {
                 let mean = (!self.recent_returns.is_empty()).then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64);
                 on_progress(&Progress {
                     step: self.step,

@@ -6,7 +6,7 @@
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use super::trainer::{Exploration, PURPOSE_BATCH, TrainError, load_param_sets, save_param_sets, stream_seed};
+use super::trainer::{AgentState, Exploration, PURPOSE_BATCH, TrainError, load_param_sets, save_param_sets, stream_seed};
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Program, T};
 use crate::nn::layers::ParamSet;
@@ -183,7 +183,7 @@ impl OffPolicyCore {
     }
 
     /// Online sets with their Adam moments, target sets' parameters, the replay, and `agent` plus the replay's position.
-    pub fn save(&mut self, online: &[&ParamSet], targets: &[&ParamSet], mut agent: serde_json::Value) -> Result<(Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value), TrainError> {
+    pub fn save(&mut self, online: &[&ParamSet], targets: &[&ParamSet], mut agent: serde_json::Value) -> Result<AgentState, TrainError> {
         let mut tensors = save_param_sets(self.exec.as_mut(), online)?;
         for set in targets {
             for (name, t) in set.named_params() {

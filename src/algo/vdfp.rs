@@ -15,7 +15,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use super::replay::{EpisodeReplay, WindowBatch};
-use super::trainer::{Agent, EpisodeData, Exploration, PURPOSE_BATCH, PURPOSE_RETURN_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets};
+use super::trainer::{AgentState, Agent, EpisodeData, Exploration, PURPOSE_BATCH, PURPOSE_RETURN_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets};
 use super::vdfp_model::{VdfpDims, VdfpModel};
 use crate::config::RunConfig;
 use crate::env::{Task, TaskKind, TaskParams};
@@ -126,7 +126,7 @@ impl Agent for VdfpAgent {
         self.exec.run(&self.model.train_vae)?;
         if step >= v.pretrain_until {
             self.exec.run(&self.model.train_actor)?;
-            if step % v.return_every == 0 {
+            if step.is_multiple_of(v.return_every) {
                 self.train_return_model(step)?;
             }
         }
@@ -178,7 +178,7 @@ impl Agent for VdfpAgent {
         self.exec.as_mut()
     }
 
-    fn save(&mut self) -> Result<(Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value), TrainError> {
+    fn save(&mut self) -> Result<AgentState, TrainError> {
         let tensors = save_param_sets(self.exec.as_mut(), &self.model.param_sets())?;
         Ok((tensors, self.replay.export(), serde_json::json!({ "return_updates": self.return_updates })))
     }
@@ -231,7 +231,7 @@ impl VdfpAgent {
             while start.elapsed().as_secs_f64() < seconds || n < 3 {
                 f(t, n)?;
                 n += 1;
-                if n % 10 == 0 {
+                if n.is_multiple_of(10) {
                     sync(t)?;
                 }
             }

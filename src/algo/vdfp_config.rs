@@ -95,7 +95,7 @@ impl VdfpConfig {
         positive("lr_return", self.lr_return)?;
         positive("lr_vae", self.lr_vae)?;
         positive("lr_actor", self.lr_actor)?;
-        if self.window == 0 || (self.window > 64 && self.window % 64 != 0) {
+        if self.window == 0 || (self.window > 64 && !self.window.is_multiple_of(64)) {
             return Err(format!("vdfp.window must be at most 64 or a multiple of 64, got {}", self.window));
         }
         if self.window < 64 && self.conv_heights.iter().any(|&h| h > self.window) {

@@ -62,12 +62,12 @@ impl GpuContext {
             end = (end + len as u64 * 4).div_ceil(align) * align;
         }
         let biggest = lens.iter().map(|&l| l as u64 * 4).max().unwrap_or(0);
-        if biggest > self.limits.max_storage_buffer_binding_size as u64 {
+        if biggest > self.limits.max_storage_buffer_binding_size {
             return Err(Error::Limit {
                 kernel: "tensor",
                 what: "a storage binding",
                 needed: biggest,
-                limit: self.limits.max_storage_buffer_binding_size as u64,
+                limit: self.limits.max_storage_buffer_binding_size,
             });
         }
         if end > self.limits.max_buffer_size {

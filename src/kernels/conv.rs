@@ -96,7 +96,7 @@ impl ConvBank {
 /// Rows and width of the aggregation view of windows of length `window` (a
 /// multiple of 64 above 64): `[B, L, F]` seen as `[B*64, (L/64)*F]`.
 pub fn aggregation_view(batch: usize, window: usize, features: usize) -> Result<(usize, usize)> {
-    if window <= 64 || window % 64 != 0 {
+    if window <= 64 || !window.is_multiple_of(64) {
         return Err(shape_error("conv/aggregation", "the aggregation layer needs a window that is a multiple of 64 above 64", format!("window {window}")));
     }
     Ok((batch * 64, (window / 64) * features))

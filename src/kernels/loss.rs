@@ -71,7 +71,7 @@ pub fn kl_normal(
     weight: f32,
 ) -> Result<Dispatch> {
     let n = mu.len;
-    if rows == 0 || n == 0 || n % rows != 0 || log_sigma.len != n || dmu.len != n || dlog_sigma.len != n || loss.len != 1 {
+    if rows == 0 || n == 0 || !n.is_multiple_of(rows) || log_sigma.len != n || dmu.len != n || dlog_sigma.len != n || loss.len != 1 {
         return Err(shape_error("loss/kl_normal", "mu, log_sigma and grads must be [rows, cols]; loss one value", format!("rows {rows}, mu {n}, log_sigma {}, loss {}", log_sigma.len, loss.len)));
     }
     let kernel = gpu.kernel("loss/kl_normal", &[])?;
