@@ -14,7 +14,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::trainer::{AgentState, Agent, EpisodeData, Exploration, TrainError, init_param_sets};
+use super::trainer::{AgentState, Agent, Exploration, TrainError, init_param_sets};
 pub use super::transitions::TransitionReplay;
 use super::transitions::{OffPolicyCore, TransitionInputs};
 use crate::config::RunConfig;
@@ -370,10 +370,6 @@ impl Agent for DdpgAgent {
 
     fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
         self.core.replay.push(obs, action, reward, next_obs, terminated);
-        Ok(())
-    }
-
-    fn episode_end(&mut self, _step: u64, _episode: EpisodeData<'_>) -> std::result::Result<(), TrainError> {
         Ok(())
     }
 

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ddpg::{actor_builder, copy, mlp_forward};
 use super::transitions::{OffPolicyCore, TransitionInputs, TransitionReplay};
-use super::trainer::{AgentState, Agent, EpisodeData, Exploration, TrainError, init_param_sets};
+use super::trainer::{AgentState, Agent, Exploration, TrainError, init_param_sets};
 use crate::config::RunConfig;
 use crate::env::Task;
 use crate::error::Result;
@@ -379,10 +379,6 @@ impl Agent for Td3Agent {
 
     fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
         self.core.replay.push(obs, action, reward, next_obs, terminated);
-        Ok(())
-    }
-
-    fn episode_end(&mut self, _step: u64, _episode: EpisodeData<'_>) -> std::result::Result<(), TrainError> {
         Ok(())
     }
 

@@ -123,11 +123,17 @@ pub trait Agent {
     fn exploration(&self, step: u64) -> Exploration;
     /// This step's updates, run while MuJoCo simulates the step.
     fn updates(&mut self, step: u64) -> Result<(), TrainError>;
-    /// The step's transition, once MuJoCo has returned it. `done` marks a
-    /// termination (not a time-out): the value after it is zero.
-    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> Result<(), TrainError>;
-    /// A finished episode (`step` is the env steps done so far).
-    fn episode_end(&mut self, step: u64, episode: EpisodeData<'_>) -> Result<(), TrainError>;
+    /// The step's transition, once MuJoCo has returned it. `terminated`
+    /// marks a termination (not a time-out): the value after it is zero.
+    /// Agents that learn from whole episodes ignore it.
+    fn observe(&mut self, _obs: &[f32], _action: &[f32], _reward: f64, _next_obs: &[f32], _terminated: bool) -> Result<(), TrainError> {
+        Ok(())
+    }
+    /// A finished episode (`step` is the env steps done so far). Agents that
+    /// learn from transitions ignore it.
+    fn episode_end(&mut self, _step: u64, _episode: EpisodeData<'_>) -> Result<(), TrainError> {
+        Ok(())
+    }
     /// Reads the metrics back, in [`metric_names`](Self::metric_names) order (`None`: not trained yet).
     fn read_metrics(&mut self, step: u64) -> Result<Vec<Option<f64>>, TrainError>;
     /// Which metrics are losses (checked for NaN).

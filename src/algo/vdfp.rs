@@ -133,10 +133,6 @@ impl Agent for VdfpAgent {
         Ok(())
     }
 
-    fn observe(&mut self, _obs: &[f32], _action: &[f32], _reward: f64, _next_obs: &[f32], _terminated: bool) -> Result<(), TrainError> {
-        Ok(()) // VDFP learns from whole episodes.
-    }
-
     fn episode_end(&mut self, step: u64, episode: EpisodeData<'_>) -> Result<(), TrainError> {
         self.replay.push(episode.states.to_vec(), episode.actions.to_vec(), episode.rewards);
         let v = &self.config.vdfp;
