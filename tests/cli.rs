@@ -52,7 +52,8 @@ fn train_print_config_shows_the_papers_defaults() {
 
 #[test]
 fn train_rejects_bad_configs_with_the_key_named() {
-    let cases: [(&[&str], &str); 7] = [
+    let cases: [(&[&str], &str); 8] = [
+        (&["--set", "vdfp.conditioning=product"], "expected `pairwise` or `concat`"),
         (&["--set", "vdfp.lr_actr=1e-4"], "did you mean vdfp.lr_actor"),
         (&["--set", "vdfp.lr_actor=-1"], "vdfp.lr_actor must be a positive number"),
         (&["--set", "vdfp.window=100"], "multiple of 64"),

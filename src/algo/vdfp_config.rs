@@ -4,6 +4,19 @@
 
 use serde::{Deserialize, Serialize};
 
+/// How the CVAE combines the condition (s, a) with its stream (m in the
+/// encoder, z in the decoder).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Conditioning {
+    /// `sigmoid(W x) * relu(W' y)` (the paper).
+    #[default]
+    Pairwise,
+    /// `relu(W [x, y])`, the paper's concatenation ablation (computed as
+    /// `relu(W_x x + W_y y)`, the same map).
+    Concat,
+}
+
 /// Every VDFP setting. Unknown keys in a config file are rejected.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -29,6 +42,8 @@ pub struct VdfpConfig {
     pub encoder_hidden: usize,
     pub decoder_width: usize,
     pub decoder_hidden: usize,
+    /// `pairwise` (the paper) or `concat` (its ablation).
+    pub conditioning: Conditioning,
     pub actor_hidden: Vec<usize>,
     pub kl_weight: f64,
     pub log_sigma_min: f64,
@@ -70,6 +85,7 @@ impl Default for VdfpConfig {
             encoder_hidden: 200,
             decoder_width: 200,
             decoder_hidden: 400,
+            conditioning: Conditioning::Pairwise,
             actor_hidden: vec![200, 100],
             kl_weight: 1000.0,
             log_sigma_min: -4.0,

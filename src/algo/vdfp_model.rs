@@ -8,7 +8,9 @@
 //! - return model `U`: linear `m -> 1`; `f` and `U` train together on MSE to
 //!   the window's truncated discounted return;
 //! - conditional VAE with pairwise-product conditioning
-//!   `sigmoid(W x) * relu(W' y)`, log-sigma clipped, training noise clipped;
+//!   `sigmoid(W x) * relu(W' y)` (or, as the paper's ablation,
+//!   concatenation: `vdfp.conditioning = "concat"`), log-sigma clipped,
+//!   training noise clipped;
 //! - actor `s -> 200 -> 100 -> a` (ReLU, tanh), trained on `-mean U(decoder(s, pi(s), eps))`
 //!   with generative noise clipped to `+-c`; gradients flow through `U` and
 //!   the decoder into the actor only.
@@ -19,7 +21,7 @@
 
 use std::sync::Arc;
 
-use super::vdfp_config::VdfpConfig;
+use super::vdfp_config::{Conditioning, VdfpConfig};
 use crate::error::Result;
 use crate::kernels::conv::{ConvBank, aggregation_view};
 use crate::kernels::dense::Activation;
@@ -290,20 +292,20 @@ impl VdfpModel {
         let code = acts.code;
         e_cond.forward(&mut train_vae, io.conditions, e_a, b, Activation::Identity);
         e_code.forward(&mut train_vae, code, e_b, b, Activation::Identity);
-        train_vae.push(Op::PairwiseForward { a: e_a, b: e_b, out: e_h1 });
+        condition_forward(&mut train_vae, cfg.conditioning, e_a, e_b, e_h1);
         e_hidden.forward(&mut train_vae, e_h1, e_h2, b, Activation::Relu);
         e_mu.forward(&mut train_vae, e_h2, mu, b, Activation::Identity);
         e_ls.forward(&mut train_vae, e_h2, ls, b, Activation::Identity);
         train_vae.push(Op::KlNormal { mu, log_sigma: ls, dmu: d_mu, dlog_sigma: d_ls, loss: io.loss_kl, rows: b, clip, weight: cfg.kl_weight as f32 });
         train_vae.push(Op::ReparamForward { mu, log_sigma: ls, z: latent, eps, noise_clip: cfg.train_noise_clip as f32, clip, key: vae_noise_key });
-        decoder_forward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b);
+        decoder_forward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, cfg.conditioning);
         train_vae.push(Op::MseLoss { pred: dvae.out, target: code, grad: dvae.d_out, loss: io.loss_reconstruction, weight: 1.0 });
-        decoder_backward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, true, None, Some(grad_latent));
+        decoder_backward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, cfg.conditioning, true, None, Some(grad_latent));
         train_vae.push(Op::ReparamBackward { log_sigma: ls, eps, dz: grad_latent, dmu: d_mu, dlog_sigma: d_ls, clip, accumulate: true });
         e_mu.backward(&mut train_vae, e_h2, mu, d_mu, None, b, Activation::Identity, true, false, Some((d_e_h2, false)));
         e_ls.backward(&mut train_vae, e_h2, ls, d_ls, None, b, Activation::Identity, true, false, Some((d_e_h2, true)));
         e_hidden.backward(&mut train_vae, e_h1, e_h2, d_e_h2, Some(e_h2_dz), b, Activation::Relu, true, false, Some((d_e_h1, false)));
-        train_vae.push(Op::PairwiseBackward { a: e_a, b: e_b, dout: d_e_h1, da: d_e_a, db: d_e_b });
+        condition_backward(&mut train_vae, cfg.conditioning, [e_a, e_b, e_h1], d_e_h1, d_e_a, d_e_b, b * enc_w);
         e_cond.backward(&mut train_vae, io.conditions, e_a, d_e_a, None, b, Activation::Identity, true, false, None);
         e_code.backward(&mut train_vae, code, e_b, d_e_b, None, b, Activation::Identity, true, false, None);
         if optimizer {
@@ -337,12 +339,12 @@ impl VdfpModel {
         train_actor.push(Op::CopyCols { src: pi, dst: cond_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: a, offset: 0 }, dst: Cols { stride: f, offset: s }, accumulate: false } });
         // Generative noise: z = clip(N(0, 1), -c, c), i.e. the reparameterised sample at mu = 0, sigma = 1.
         train_actor.push(Op::ReparamForward { mu: zeros_z, log_sigma: zeros_z, z: gen_z, eps: gen_eps, noise_clip: cfg.generative_noise_clip as f32, clip, key: gen_noise_key });
-        decoder_forward(&mut train_actor, [d_cond, d_latent, d_hidden, d_out], &dact, cond_pi, gen_z, b);
+        decoder_forward(&mut train_actor, [d_cond, d_latent, d_hidden, d_out], &dact, cond_pi, gen_z, b, cfg.conditioning);
         rep.u.forward(&mut train_actor, dact.out, u_pred, b, Activation::Identity);
         train_actor.push(Op::SumAll { x: u_pred, out: io.loss_actor, scale: -1.0 / b as f32 });
         train_actor.push(Op::Fill { out: d_u_pred, value: -1.0 / b as f32 });
         rep.u.backward(&mut train_actor, dact.out, u_pred, d_u_pred, None, b, Activation::Identity, false, false, Some((dact.d_out, false)));
-        decoder_backward(&mut train_actor, [d_cond, d_latent, d_hidden, d_out], &dact, cond_pi, gen_z, b, false, Some(d_cond_pi), None);
+        decoder_backward(&mut train_actor, [d_cond, d_latent, d_hidden, d_out], &dact, cond_pi, gen_z, b, cfg.conditioning, false, Some(d_cond_pi), None);
         let d_pi = *actor_d.last().unwrap();
         train_actor.push(Op::CopyCols { src: d_cond_pi, dst: d_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: f, offset: s }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
         let n = actor_layers.len();
@@ -424,11 +426,11 @@ impl DecoderActs {
 }
 
 /// `out = W_out relu(W_h (sigmoid(W_c cond) * relu(W_z z)))`.
-fn decoder_forward(p: &mut Program, layers: [Dense; 4], acts: &DecoderActs, cond: T, z: T, b: usize) {
+fn decoder_forward(p: &mut Program, layers: [Dense; 4], acts: &DecoderActs, cond: T, z: T, b: usize, conditioning: Conditioning) {
     let [cond_l, latent_l, hidden_l, out_l] = layers;
     cond_l.forward(p, cond, acts.a, b, Activation::Identity);
     latent_l.forward(p, z, acts.b, b, Activation::Identity);
-    p.push(Op::PairwiseForward { a: acts.a, b: acts.b, out: acts.h1 });
+    condition_forward(p, conditioning, acts.a, acts.b, acts.h1);
     hidden_l.forward(p, acts.h1, acts.h2, b, Activation::Relu);
     out_l.forward(p, acts.h2, acts.out, b, Activation::Identity);
 }
@@ -436,14 +438,35 @@ fn decoder_forward(p: &mut Program, layers: [Dense; 4], acts: &DecoderActs, cond
 /// Backward from `acts.d_out`. With `param_grads` the decoder's own
 /// gradients are written; `d_cond` / `d_z` receive the input gradients.
 #[allow(clippy::too_many_arguments)]
-fn decoder_backward(p: &mut Program, layers: [Dense; 4], acts: &DecoderActs, cond: T, z: T, b: usize, param_grads: bool, d_cond: Option<T>, d_z: Option<T>) {
+fn decoder_backward(p: &mut Program, layers: [Dense; 4], acts: &DecoderActs, cond: T, z: T, b: usize, conditioning: Conditioning, param_grads: bool, d_cond: Option<T>, d_z: Option<T>) {
     let [cond_l, latent_l, hidden_l, out_l] = layers;
     out_l.backward(p, acts.h2, acts.out, acts.d_out, None, b, Activation::Identity, param_grads, false, Some((acts.d_h2, false)));
     hidden_l.backward(p, acts.h1, acts.h2, acts.d_h2, Some(acts.h2_dz), b, Activation::Relu, param_grads, false, Some((acts.d_h1, false)));
-    p.push(Op::PairwiseBackward { a: acts.a, b: acts.b, dout: acts.d_h1, da: acts.d_a, db: acts.d_b });
+    condition_backward(p, conditioning, [acts.a, acts.b, acts.h1], acts.d_h1, acts.d_a, acts.d_b, acts.a.len);
     cond_l.backward(p, cond, acts.a, acts.d_a, None, b, Activation::Identity, param_grads, false, d_cond.map(|t| (t, false)));
     if param_grads || d_z.is_some() {
         latent_l.backward(p, z, acts.b, acts.d_b, None, b, Activation::Identity, param_grads, false, d_z.map(|t| (t, false)));
+    }
+}
+
+/// Combines the condition branch `a` with the stream branch `b` into `out` (see [`Conditioning`]).
+fn condition_forward(p: &mut Program, conditioning: Conditioning, a: T, b: T, out: T) {
+    match conditioning {
+        Conditioning::Pairwise => p.push(Op::PairwiseForward { a, b, out }),
+        // relu(a + b): the two affine maps of a concatenated input, then ReLU.
+        Conditioning::Concat => p.push(Op::AddClamp { a, b, out, lo: 0.0, hi: f32::MAX }),
+    }
+}
+
+/// Gradients of [`condition_forward`] into `da` and `db` from `dout`; `[a, b, out]` are its tensors.
+fn condition_backward(p: &mut Program, conditioning: Conditioning, [a, b, out]: [T; 3], dout: T, da: T, db: T, len: usize) {
+    match conditioning {
+        Conditioning::Pairwise => p.push(Op::PairwiseBackward { a, b, dout, da, db }),
+        Conditioning::Concat => {
+            // Both branches get the same gradient: dout where the ReLU is on.
+            p.push(Op::ActivationBackward { y: out, dy: dout, dz: da, act: Activation::Relu });
+            p.push(Op::CopyCols { src: da, dst: db, shape: CopyCols { rows: 1, cols: len, src: Cols { stride: len, offset: 0 }, dst: Cols { stride: len, offset: 0 }, accumulate: false } });
+        }
     }
 }
 
