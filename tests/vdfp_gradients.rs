@@ -11,10 +11,11 @@ use vdfp_gpu::algo::vdfp_model::{VdfpDims, VdfpModel};
 use vdfp_gpu::nn::graph::{CpuExecutor, Program, T};
 use vdfp_gpu::nn::layers::ParamSet;
 
-fn small_config(window: usize, conditioning: Conditioning) -> VdfpConfig {
+fn small_config(window: usize, conditioning: Conditioning, return_hidden: usize) -> VdfpConfig {
     VdfpConfig {
         window,
         conditioning,
+        return_hidden,
         batch_size: 5,
         code_size: 7,
         latent_size: 4,
@@ -74,8 +75,8 @@ fn check_set(exec: &mut CpuExecutor, program: &Program, loss: &[T], set: &ParamS
     (checked, bad)
 }
 
-fn model_and_inputs(window: usize, conditioning: Conditioning, seed: u64) -> (VdfpModel, CpuExecutor) {
-    let cfg = small_config(window, conditioning);
+fn model_and_inputs(window: usize, conditioning: Conditioning, return_hidden: usize, seed: u64) -> (VdfpModel, CpuExecutor) {
+    let cfg = small_config(window, conditioning, return_hidden);
     let dims = VdfpDims { obs: 5, act: 2, window, batch: cfg.batch_size };
     let model = VdfpModel::build_with(dims, &cfg, 3, false).unwrap();
     let mut exec = CpuExecutor::new(&model.graph);
@@ -105,8 +106,9 @@ fn model_and_inputs(window: usize, conditioning: Conditioning, seed: u64) -> (Vd
 
 #[test]
 fn every_training_program_matches_finite_differences() {
-    for (window, conditioning) in [(64, Conditioning::Pairwise), (128, Conditioning::Pairwise), (64, Conditioning::Concat)] {
-        let (model, mut exec) = model_and_inputs(window, conditioning, 13);
+    // The paper's model, with aggregation (L = 128), and the two ablations built so far.
+    for (window, conditioning, return_hidden) in [(64, Conditioning::Pairwise, 0), (128, Conditioning::Pairwise, 0), (64, Conditioning::Concat, 0), (64, Conditioning::Pairwise, 6)] {
+        let (model, mut exec) = model_and_inputs(window, conditioning, return_hidden, 13);
         let mut rng = rand::rngs::StdRng::seed_from_u64(window as u64);
         let io = model.io;
         let mut report = Vec::new();
@@ -116,7 +118,7 @@ fn every_training_program_matches_finite_differences() {
             (&model.train_actor, vec![io.loss_actor], &model.actor),
         ] {
             let (checked, bad) = check_set(&mut exec, program, &loss, set, &mut rng);
-            report.push(format!("{} L={window} {conditioning:?}: {bad} of {checked} coordinates off", program.name));
+            report.push(format!("{} L={window} {conditioning:?} return_hidden={return_hidden}: {bad} of {checked} coordinates off", program.name));
             assert!(checked >= 2 * set.params.len(), "{}: too few coordinates had a gradient ({checked})", program.name);
             // f32 differences across kinks (ReLU, max-pool) can miss now and then; the wiring is wrong if many do.
             assert!(bad * 10 <= checked, "{}", report.last().unwrap());

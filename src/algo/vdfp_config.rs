@@ -44,6 +44,8 @@ pub struct VdfpConfig {
     pub decoder_hidden: usize,
     /// `pairwise` (the paper) or `concat` (its ablation).
     pub conditioning: Conditioning,
+    /// Width of a ReLU layer before U's linear output: 0 (the paper, U linear) or e.g. 50 (its ablation).
+    pub return_hidden: usize,
     pub actor_hidden: Vec<usize>,
     pub kl_weight: f64,
     pub log_sigma_min: f64,
@@ -86,6 +88,7 @@ impl Default for VdfpConfig {
             decoder_width: 200,
             decoder_hidden: 400,
             conditioning: Conditioning::Pairwise,
+            return_hidden: 0,
             actor_hidden: vec![200, 100],
             kl_weight: 1000.0,
             log_sigma_min: -4.0,

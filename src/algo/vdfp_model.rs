@@ -5,8 +5,9 @@
 //!   layer (dense + ReLU over 64 rows of `L/64` steps), then the conv bank
 //!   (heights {1..64}, ReLU, max over time), a highway layer, dropout (only
 //!   while the return model trains) and a linear layer to `m` values;
-//! - return model `U`: linear `m -> 1`; `f` and `U` train together on MSE to
-//!   the window's truncated discounted return;
+//! - return model `U`: linear `m -> 1` (or, as the paper's ablation, a ReLU
+//!   layer first: `vdfp.return_hidden = 50`); `f` and `U` train together on
+//!   MSE to the window's truncated discounted return;
 //! - conditional VAE with pairwise-product conditioning
 //!   `sigmoid(W x) * relu(W' y)` (or, as the paper's ablation,
 //!   concatenation: `vdfp.conditioning = "concat"`), log-sigma clipped,
@@ -98,7 +99,49 @@ struct Representation {
     bank: Arc<ConvBank>,
     highway: Dense,
     code: Dense,
-    u: Dense,
+    u: ReturnHead,
+}
+
+/// U: linear `m -> 1` (the paper), or with a ReLU layer before it (its ablation).
+struct ReturnHead {
+    hidden: Option<Dense>,
+    out: Dense,
+}
+
+/// Activations of one pass through U.
+struct ReturnActs {
+    h: Option<(T, T, T)>, // (hidden output, its dz scratch, its gradient)
+    u: T,
+}
+
+impl ReturnHead {
+    fn acts(&self, g: &mut Graph, prefix: &str, b: usize, u: T) -> ReturnActs {
+        ReturnActs {
+            h: self.hidden.map(|l| (g.tensor(format!("{prefix}.u_h"), b * l.outputs), g.tensor(format!("{prefix}.u_dz"), b * l.outputs), g.tensor(format!("{prefix}.u_dh"), b * l.outputs))),
+            u,
+        }
+    }
+
+    fn forward(&self, p: &mut Program, x: T, acts: &ReturnActs, b: usize) {
+        let mut input = x;
+        if let (Some(l), Some((h, _, _))) = (self.hidden, acts.h) {
+            l.forward(p, x, h, b, Activation::Relu);
+            input = h;
+        }
+        self.out.forward(p, input, acts.u, b, Activation::Identity);
+    }
+
+    /// Backward from `du`; `param_grads` writes U's gradients; `dx` gets the input gradient.
+    #[allow(clippy::too_many_arguments)]
+    fn backward(&self, p: &mut Program, x: T, acts: &ReturnActs, du: T, b: usize, param_grads: bool, dx: T) {
+        match (self.hidden, acts.h) {
+            (Some(l), Some((h, dz, dh))) => {
+                self.out.backward(p, h, acts.u, du, None, b, Activation::Identity, param_grads, false, Some((dh, false)));
+                l.backward(p, x, h, dh, Some(dz), b, Activation::Relu, param_grads, false, Some((dx, false)));
+            }
+            _ => self.out.backward(p, x, acts.u, du, None, b, Activation::Identity, param_grads, false, Some((dx, false))),
+        }
+    }
 }
 
 /// Activations of one representation pass (shared by the return and VAE programs).
@@ -143,7 +186,8 @@ impl VdfpModel {
         let c = bank.filters();
         let hw_idx = rb.dense("highway", c, c);
         let code_idx = rb.dense("code", c, m);
-        let u_idx = rb.dense("u", m, 1);
+        let u_hidden_idx = (cfg.return_hidden > 0).then(|| rb.dense("u_hidden", m, cfg.return_hidden));
+        let u_idx = rb.dense("u", if cfg.return_hidden > 0 { cfg.return_hidden } else { m }, 1);
         let return_model = rb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_return as f32));
         let (conv_w, conv_dw) = return_model.param(conv_w_idx);
         let (conv_b, conv_db) = return_model.param(conv_b_idx);
@@ -156,7 +200,7 @@ impl VdfpModel {
             bank: bank.clone(),
             highway: return_model.dense(hw_idx),
             code: return_model.dense(code_idx),
-            u: return_model.dense(u_idx),
+            u: ReturnHead { hidden: u_hidden_idx.map(|i| return_model.dense(i)), out: return_model.dense(u_idx) },
         };
 
         let (enc_w, enc_h, dec_w, dec_h) = (cfg.encoder_width, cfg.encoder_hidden, cfg.decoder_width, cfg.decoder_hidden);
@@ -224,6 +268,7 @@ impl VdfpModel {
             d_conv_out: g.tensor("rep.d_conv_out", b * c),
         };
         let du = g.tensor("ret.du", b);
+        let ret_acts = rep.u.acts(&mut g, "ret", b, io.predicted_returns);
 
         // ---- train_return: f and U on MSE to the truncated returns ----
         let dropout_rate = if cfg.dropout { cfg.dropout_rate as f32 } else { 0.0 };
@@ -232,9 +277,9 @@ impl VdfpModel {
             train_return.push(Op::CounterIncrement { slot: dropout_key.counter_slot });
         }
         rep_forward(&mut train_return, &rep, &acts, io.windows, dims, (dropout_rate > 0.0).then_some((dropout_rate, dropout_key)))?;
-        rep.u.forward(&mut train_return, acts.code, io.predicted_returns, b, Activation::Identity);
+        rep.u.forward(&mut train_return, acts.code, &ret_acts, b);
         train_return.push(Op::MseLoss { pred: io.predicted_returns, target: io.returns, grad: du, loss: io.loss_return, weight: 1.0 });
-        rep.u.backward(&mut train_return, acts.code, io.predicted_returns, du, None, b, Activation::Identity, true, false, Some((acts.d_code, false)));
+        rep.u.backward(&mut train_return, acts.code, &ret_acts, du, b, true, acts.d_code);
         let code_input = if dropout_rate > 0.0 { acts.dropped } else { acts.highway_y };
         rep.code.backward(&mut train_return, code_input, acts.code, acts.d_code, None, b, Activation::Identity, true, false, Some((acts.d_dropped, false)));
         let d_highway_y = if dropout_rate > 0.0 {
@@ -340,10 +385,11 @@ impl VdfpModel {
         // Generative noise: z = clip(N(0, 1), -c, c), i.e. the reparameterised sample at mu = 0, sigma = 1.
         train_actor.push(Op::ReparamForward { mu: zeros_z, log_sigma: zeros_z, z: gen_z, eps: gen_eps, noise_clip: cfg.generative_noise_clip as f32, clip, key: gen_noise_key });
         decoder_forward(&mut train_actor, [d_cond, d_latent, d_hidden, d_out], &dact, cond_pi, gen_z, b, cfg.conditioning);
-        rep.u.forward(&mut train_actor, dact.out, u_pred, b, Activation::Identity);
+        let actor_u_acts = rep.u.acts(&mut g, "actor", b, u_pred);
+        rep.u.forward(&mut train_actor, dact.out, &actor_u_acts, b);
         train_actor.push(Op::SumAll { x: u_pred, out: io.loss_actor, scale: -1.0 / b as f32 });
         train_actor.push(Op::Fill { out: d_u_pred, value: -1.0 / b as f32 });
-        rep.u.backward(&mut train_actor, dact.out, u_pred, d_u_pred, None, b, Activation::Identity, false, false, Some((dact.d_out, false)));
+        rep.u.backward(&mut train_actor, dact.out, &actor_u_acts, d_u_pred, b, false, dact.d_out);
         decoder_backward(&mut train_actor, [d_cond, d_latent, d_hidden, d_out], &dact, cond_pi, gen_z, b, cfg.conditioning, false, Some(d_cond_pi), None);
         let d_pi = *actor_d.last().unwrap();
         train_actor.push(Op::CopyCols { src: d_cond_pi, dst: d_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: f, offset: s }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
