@@ -5,6 +5,11 @@
 //! - [`gpu`]: adapter choice, device buffers, shader composition and
 //!   reflection, pipeline cache, recorded programs.
 //! - [`kernels`]: every kernel, its GPU dispatch and its CPU twin.
+//! - [`nn`]: a training step as a graph of kernel ops, layers and parameter
+//!   sets, and the executors that run it (CPU twins, wgpu).
+//! - [`env`]: the MuJoCo tasks (Gymnasium v5), delayed rewards, the host-thread runner.
+//! - [`algo`]: the training loop and the algorithms (VDFP, DDPG, TD3).
+//! - [`config`], [`run`]: run configuration, run folders, metrics, checkpoints.
 //! - [`bench`]: kernel microbenchmarks shared by `vdfp-gpu bench` and criterion.
 
 // `!(x > 0.0)` is how our range checks reject NaN along with the out-of-range values.
