@@ -188,7 +188,7 @@ impl Agent for VdfpAgent {
 }
 
 /// Seconds per call of each part of the post-pre-train loop, measured by
-/// [`VdfpTrainer::bench_components`].
+/// [`VdfpAgent::bench_components`].
 #[derive(Clone, Debug)]
 pub struct ComponentTimes {
     pub act: f64,

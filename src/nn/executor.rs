@@ -1,4 +1,4 @@
-//! Executors run [`Program`]s over a [`Graph`]'s tensors: the native CPU
+//! Executors run [`Program`]s over a [`Graph`](super::graph::Graph)'s tensors: the native CPU
 //! twins ([`CpuExecutor`]) or a wgpu adapter ([`super::gpu_executor::GpuExecutor`]).
 //! Training code talks to this trait only, so one training loop serves every
 //! executor.
