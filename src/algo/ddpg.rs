@@ -25,7 +25,7 @@ use crate::kernels::elementwise::{Cols, CopyCols};
 use crate::kernels::optim::AdamConfig;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, ParamSet, ParamSetBuilder};
+use crate::nn::layers::{Dense, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward};
 
 /// DDPG's settings (the paper's Appendix B values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -142,7 +142,7 @@ impl Critic {
         self.out.forward(p, acts.h2, acts.q, b, Activation::Identity);
     }
 
-    /// Backward from `acts.dq`; `param_grads` writes the critic's gradients; returns `dx2` (gradient of `[h1, a]`).
+    /// Backward from `acts.dq` into `acts.dx2` (the gradient of `[h1, a]`); `param_grads` also writes the critic's gradients.
     fn backward(&self, p: &mut Program, acts: &CriticActs, s: T, b: usize, param_grads: bool) {
         self.out.backward(p, acts.h2, acts.q, acts.dq, None, b, Activation::Identity, param_grads, false, Some((acts.dh2, false)));
         self.hidden.backward(p, acts.x2, acts.h2, acts.dh2, Some(acts.h2_dz), b, Activation::Relu, param_grads, false, Some((acts.dx2, false)));
@@ -152,15 +152,6 @@ impl Critic {
             p.push(Op::CopyCols { src: acts.dx2, dst: acts.dh1, shape: copy(b, w1, (w1 + act_dim, 0), (w1, 0)) });
             self.state.backward(p, s, acts.h1, acts.dh1, Some(acts.h1_dz), b, Activation::Relu, true, false, None);
         }
-    }
-}
-
-pub(crate) fn mlp_forward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], b: usize) {
-    let n = layers.len();
-    let mut input = x;
-    for (i, (l, &y)) in layers.iter().zip(acts).enumerate() {
-        l.forward(p, input, y, b, if i + 1 == n { Activation::Tanh } else { Activation::Relu });
-        input = y;
     }
 }
 
@@ -191,18 +182,6 @@ pub struct DdpgModel {
     pub train_critic: Program,
     pub train_actor: Program,
     pub update_targets: Program,
-}
-
-pub(crate) fn actor_builder(name: &'static str, obs: usize, act: usize, hidden: &[usize], scheme: crate::nn::layers::InitScheme) -> (ParamSetBuilder, Vec<crate::nn::layers::DenseIndex>) {
-    let mut bld = ParamSetBuilder::with_init(name, scheme);
-    let mut idx = Vec::new();
-    let mut w = obs;
-    for (i, &h) in hidden.iter().enumerate() {
-        idx.push(bld.dense(&format!("hidden{i}"), w, h));
-        w = h;
-    }
-    idx.push(bld.dense("out", w, act));
-    (bld, idx)
 }
 
 fn critic_builder(name: &'static str, obs: usize, act: usize, cfg: &DdpgConfig) -> (ParamSetBuilder, [crate::nn::layers::DenseIndex; 3]) {
@@ -249,7 +228,7 @@ impl DdpgModel {
         // act
         let one = tensors(&mut g, "act", &actor_layers, 1);
         let mut act_p = Program::new("act");
-        mlp_forward(&mut act_p, &actor_layers, io.act_state, &one, 1);
+        actor_forward(&mut act_p, &actor_layers, io.act_state, &one, 1);
         act_p.push(Op::CopyCols { src: *one.last().unwrap(), dst: io.act_action, shape: copy(1, act, (act, 0), (act, 0)) });
 
         // train_critic
@@ -258,7 +237,7 @@ impl DdpgModel {
         let online_acts = CriticActs::new(&mut g, "critic_update.online", b, &crit);
         let y = g.tensor("critic_update.y", b);
         let mut train_critic = Program::new("train_critic");
-        mlp_forward(&mut train_critic, &target_actor_layers, io.next_states, &next_pi, b);
+        actor_forward(&mut train_critic, &target_actor_layers, io.next_states, &next_pi, b);
         crit_t.forward(&mut train_critic, &target_acts, io.next_states, *next_pi.last().unwrap(), b, act);
         train_critic.push(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: target_acts.q, y, gamma: cfg.gamma as f32 });
         crit.forward(&mut train_critic, &online_acts, io.states, io.actions, b, act);
@@ -273,7 +252,7 @@ impl DdpgModel {
         let pi_d = tensors(&mut g, "actor_update.d", &actor_layers, b);
         let q_acts = CriticActs::new(&mut g, "actor_update.critic", b, &crit);
         let mut train_actor = Program::new("train_actor");
-        mlp_forward(&mut train_actor, &actor_layers, io.states, &pi_acts, b);
+        actor_forward(&mut train_actor, &actor_layers, io.states, &pi_acts, b);
         let pi = *pi_acts.last().unwrap();
         crit.forward(&mut train_actor, &q_acts, io.states, pi, b, act);
         train_actor.push(Op::SumAll { x: q_acts.q, out: io.loss_actor, scale: -1.0 / b as f32 });
@@ -282,12 +261,7 @@ impl DdpgModel {
         let w1 = cfg.critic_state_hidden;
         let d_pi = *pi_d.last().unwrap();
         train_actor.push(Op::CopyCols { src: q_acts.dx2, dst: d_pi, shape: copy(b, act, (w1 + act, w1), (act, 0)) });
-        let n = actor_layers.len();
-        for i in (0..n).rev() {
-            let x = if i == 0 { io.states } else { pi_acts[i - 1] };
-            let f = if i + 1 == n { Activation::Tanh } else { Activation::Relu };
-            actor_layers[i].backward(&mut train_actor, x, pi_acts[i], pi_d[i], Some(pi_dz[i]), b, f, true, false, (i > 0).then(|| (pi_d[i - 1], false)));
-        }
+        actor_backward(&mut train_actor, &actor_layers, io.states, &pi_acts, &pi_d, &pi_dz, b);
         actor.adam_step(&mut train_actor);
 
         // update_targets

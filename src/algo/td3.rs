@@ -12,7 +12,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::ddpg::{actor_builder, copy, mlp_forward};
+use super::ddpg::copy;
 use super::transitions::{OffPolicyCore, TransitionInputs, TransitionReplay};
 use super::trainer::{AgentState, Agent, Exploration, TrainError, init_param_sets};
 use crate::config::RunConfig;
@@ -24,7 +24,7 @@ use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, InitScheme, ParamSet, ParamSetBuilder};
+use crate::nn::layers::{Dense, InitScheme, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward};
 
 /// TD3's settings (its paper's values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -231,7 +231,7 @@ impl Td3Model {
 
         let one = hidden(&mut g, "act", &actor_l, 1);
         let mut act_p = Program::new("act");
-        mlp_forward(&mut act_p, &actor_l, io.act_state, &one, 1);
+        actor_forward(&mut act_p, &actor_l, io.act_state, &one, 1);
         act_p.push(Op::CopyCols { src: *one.last().unwrap(), dst: io.act_action, shape: copy(1, act, (act, 0), (act, 0)) });
 
         // train_critics
@@ -249,7 +249,7 @@ impl Td3Model {
         let wide = LogSigmaClip { lo: -20.0, hi: 20.0 };
         let mut train_critics = Program::new("train_critics");
         train_critics.push(Op::CounterIncrement { slot: noise_slot });
-        mlp_forward(&mut train_critics, &actor_t_l, io.next_states, &next_pi, b);
+        actor_forward(&mut train_critics, &actor_t_l, io.next_states, &next_pi, b);
         // noise = policy_noise * clip(N(0, 1), -noise_clip / policy_noise, +...) = clip(N(0, policy_noise^2), -noise_clip, noise_clip)
         train_critics.push(Op::ReparamForward { mu: zeros, log_sigma: io.noise_log_sigma, z: noise, eps, noise_clip: (cfg.noise_clip / cfg.policy_noise) as f32, clip: wide, key });
         train_critics.push(Op::AddClamp { a: *next_pi.last().unwrap(), b: noise, out: next_a, lo: -1.0, hi: 1.0 });
@@ -271,18 +271,13 @@ impl Td3Model {
         let pi_d = hidden(&mut g, "actor_update.d", &actor_l, b);
         let qa = q1.acts(&mut g, "actor_update.q1", b);
         let mut train_actor = Program::new("train_actor");
-        mlp_forward(&mut train_actor, &actor_l, io.states, &pi, b);
+        actor_forward(&mut train_actor, &actor_l, io.states, &pi, b);
         q1.forward(&mut train_actor, &qa, io.states, *pi.last().unwrap(), b, obs, act);
         train_actor.push(Op::SumAll { x: QNet::q(&qa), out: io.loss_actor, scale: -1.0 / b as f32 });
         train_actor.push(Op::Fill { out: QNet::dq(&qa), value: -1.0 / b as f32 });
         q1.backward(&mut train_actor, &qa, b, false, true);
         train_actor.push(Op::CopyCols { src: qa.dx, dst: *pi_d.last().unwrap(), shape: copy(b, act, (obs + act, obs), (act, 0)) });
-        let n = actor_l.len();
-        for i in (0..n).rev() {
-            let x = if i == 0 { io.states } else { pi[i - 1] };
-            let f = if i + 1 == n { Activation::Tanh } else { Activation::Relu };
-            actor_l[i].backward(&mut train_actor, x, pi[i], pi_d[i], Some(pi_dz[i]), b, f, true, false, (i > 0).then(|| (pi_d[i - 1], false)));
-        }
+        actor_backward(&mut train_actor, &actor_l, io.states, &pi, &pi_d, &pi_dz, b);
         actor.adam_step(&mut train_actor);
         let tau = cfg.tau as f32;
         for (src, dst) in [(&actor, &actor_target), (&critic1, &critic1_target), (&critic2, &critic2_target)] {

@@ -31,7 +31,7 @@ use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, ParamSet, ParamSetBuilder};
+use crate::nn::layers::{Dense, InitScheme, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward};
 
 /// Sizes the networks are built for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -218,14 +218,7 @@ impl VdfpModel {
         let [e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out] =
             [e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out].map(|i| vae.dense(i));
 
-        let mut ab = ParamSetBuilder::new("actor");
-        let mut actor_idx = Vec::new();
-        let mut width = s;
-        for (i, &h) in cfg.actor_hidden.iter().enumerate() {
-            actor_idx.push(ab.dense(&format!("hidden{i}"), width, h));
-            width = h;
-        }
-        actor_idx.push(ab.dense("out", width, a));
+        let (ab, actor_idx) = actor_builder("actor", s, a, &cfg.actor_hidden, InitScheme::Authors);
         let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let actor_layers: Vec<Dense> = actor_idx.iter().map(|&i| actor.dense(i)).collect();
 
@@ -393,13 +386,7 @@ impl VdfpModel {
         decoder_backward(&mut train_actor, [d_cond, d_latent, d_hidden, d_out], &dact, cond_pi, gen_z, b, cfg.conditioning, false, Some(d_cond_pi), None);
         let d_pi = *actor_d.last().unwrap();
         train_actor.push(Op::CopyCols { src: d_cond_pi, dst: d_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: f, offset: s }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
-        let n = actor_layers.len();
-        for i in (0..n).rev() {
-            let x = if i == 0 { io.states } else { actor_acts[i - 1] };
-            let act_fn = if i + 1 == n { Activation::Tanh } else { Activation::Relu };
-            let dx = (i > 0).then(|| (actor_d[i - 1], false));
-            actor_layers[i].backward(&mut train_actor, x, actor_acts[i], actor_d[i], Some(actor_dz[i]), b, act_fn, true, false, dx);
-        }
+        actor_backward(&mut train_actor, &actor_layers, io.states, &actor_acts, &actor_d, &actor_dz, b);
         if optimizer {
             actor.adam_step(&mut train_actor);
         }
@@ -513,15 +500,5 @@ fn condition_backward(p: &mut Program, conditioning: Conditioning, [a, b, out]: 
             p.push(Op::ActivationBackward { y: out, dy: dout, dz: da, act: Activation::Relu });
             p.push(Op::CopyCols { src: da, dst: db, shape: CopyCols { rows: 1, cols: len, src: Cols { stride: len, offset: 0 }, dst: Cols { stride: len, offset: 0 }, accumulate: false } });
         }
-    }
-}
-
-fn actor_forward(p: &mut Program, layers: &[Dense], state: T, acts: &[T], b: usize) {
-    let n = layers.len();
-    let mut x = state;
-    for (i, (layer, &y)) in layers.iter().zip(acts).enumerate() {
-        let act = if i + 1 == n { Activation::Tanh } else { Activation::Relu };
-        layer.forward(p, x, y, b, act);
-        x = y;
     }
 }

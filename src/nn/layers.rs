@@ -239,3 +239,41 @@ impl Dense {
         }
     }
 }
+
+/// The actor every algorithm here uses, `s -> hidden... -> a`: ReLU hidden
+/// layers named `hidden{i}`, a tanh output layer named `out`.
+pub fn actor_builder(name: &'static str, obs: usize, act: usize, hidden: &[usize], scheme: InitScheme) -> (ParamSetBuilder, Vec<DenseIndex>) {
+    let mut bld = ParamSetBuilder::with_init(name, scheme);
+    let mut idx = Vec::new();
+    let mut w = obs;
+    for (i, &h) in hidden.iter().enumerate() {
+        idx.push(bld.dense(&format!("hidden{i}"), w, h));
+        w = h;
+    }
+    idx.push(bld.dense("out", w, act));
+    (bld, idx)
+}
+
+fn actor_activation(i: usize, n: usize) -> Activation {
+    if i + 1 == n { Activation::Tanh } else { Activation::Relu }
+}
+
+/// Forward pass of an [`actor_builder`] actor: `acts[i]` is layer i's output.
+pub fn actor_forward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], b: usize) {
+    let mut input = x;
+    for (i, (l, &y)) in layers.iter().zip(acts).enumerate() {
+        l.forward(p, input, y, b, actor_activation(i, layers.len()));
+        input = y;
+    }
+}
+
+/// Backward pass of an actor from `d.last()` (the gradient of its action):
+/// writes every layer's parameter gradients; `d[i]` and `dz[i]` are scratch
+/// of layer i's output size.
+pub fn actor_backward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], d: &[T], dz: &[T], b: usize) {
+    for i in (0..layers.len()).rev() {
+        let input = if i == 0 { x } else { acts[i - 1] };
+        let dx = (i > 0).then(|| (d[i - 1], false));
+        layers[i].backward(p, input, acts[i], d[i], Some(dz[i]), b, actor_activation(i, layers.len()), true, false, dx);
+    }
+}
