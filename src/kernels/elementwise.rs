@@ -185,6 +185,24 @@ pub fn add_clamp(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, out: &GpuTensor, lo: f
     gpu.dispatch(&kernel, &BinaryParams { len: a.len as u32, lo, hi, _pad: 0 }, &[a, b, out], gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]))
 }
 
+/// GPU gradient of `min(a, b)`: `dout` goes to the smaller input (`a` on ties).
+pub fn minimum_backward(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, dout: &GpuTensor, da: &GpuTensor, db: &GpuTensor) -> Result<Dispatch> {
+    check_binary("elementwise/minimum_backward", a, b, dout)?;
+    check_binary("elementwise/minimum_backward", a, da, db)?;
+    let kernel = gpu.kernel("elementwise/minimum_backward", &[])?;
+    gpu.dispatch(&kernel, &BinaryParams { len: a.len as u32, lo: 0.0, hi: 0.0, _pad: 0 }, &[a, b, dout, da, db], gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]))
+}
+
+/// GPU `out = a + k * s[0] * b`, `s` a one-value device tensor.
+pub fn scale_add(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, s: &GpuTensor, out: &GpuTensor, k: f32) -> Result<Dispatch> {
+    check_binary("elementwise/scale_add", a, b, out)?;
+    if s.len != 1 {
+        return Err(shape_error("elementwise/scale_add", "the scale tensor holds one value", format!("{}", s.len)));
+    }
+    let kernel = gpu.kernel("elementwise/scale_add", &[])?;
+    gpu.dispatch(&kernel, &BinaryParams { len: a.len as u32, lo: k /* the shader's k */, hi: 0.0, _pad: 0 }, &[a, b, s, out], gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]))
+}
+
 /// CPU twins.
 pub mod cpu {
     use super::*;
@@ -192,6 +210,20 @@ pub mod cpu {
     pub fn minimum(a: &[f32], b: &[f32], out: &mut [f32]) {
         for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
             *o = x.min(y);
+        }
+    }
+
+    pub fn minimum_backward(a: &[f32], b: &[f32], dout: &[f32], da: &mut [f32], db: &mut [f32]) {
+        for i in 0..a.len() {
+            let a_wins = a[i] <= b[i];
+            da[i] = if a_wins { dout[i] } else { 0.0 };
+            db[i] = if a_wins { 0.0 } else { dout[i] };
+        }
+    }
+
+    pub fn scale_add(a: &[f32], b: &[f32], s: f32, out: &mut [f32], k: f32) {
+        for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+            *o = x + k * s * y;
         }
     }
 

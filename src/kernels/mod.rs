@@ -8,6 +8,7 @@ pub mod dense;
 pub mod elementwise;
 pub mod loss;
 pub mod optim;
+pub mod policy;
 pub mod reduce;
 pub mod rng;
 

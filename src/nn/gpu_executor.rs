@@ -13,7 +13,7 @@ use super::graph::{Graph, Op, Program, T, U};
 use crate::error::Result;
 use crate::gpu::{self, DType, Gpu, GpuContext, GpuTensor};
 use crate::kernels::conv::{ConvBank, ConvBankGpu};
-use crate::kernels::{dense, elementwise, loss, optim, reduce, rng};
+use crate::kernels::{dense, elementwise, loss, optim, policy, reduce, rng};
 
 pub struct GpuExecutor {
     gpu: Gpu,
@@ -102,6 +102,24 @@ impl GpuExecutor {
                 Op::TdTarget { reward, done, q_next, y, gamma } => loss::td_target(g, &v(*reward), &v(*done), &v(*q_next), &v(*y), *gamma)?,
                 Op::Minimum { a, b, out: o } => elementwise::minimum(g, &v(*a), &v(*b), &v(*o))?,
                 Op::AddClamp { a, b, out: o, lo, hi } => elementwise::add_clamp(g, &v(*a), &v(*b), &v(*o), *lo, *hi)?,
+                Op::MinimumBackward { a, b, dout, da, db } => elementwise::minimum_backward(g, &v(*a), &v(*b), &v(*dout), &v(*da), &v(*db))?,
+                Op::ScaleAdd { a, b, s, out: o, k } => elementwise::scale_add(g, &v(*a), &v(*b), &v(*s), &v(*o), *k)?,
+                Op::SquashedGaussianForward { head, action, eps, logp, rows, clip, sample, key } => {
+                    policy::squashed_gaussian_forward(g, c, &v(*head), &v(*action), &v(*eps), &v(*logp), *rows, *clip, *sample, *key)?
+                }
+                Op::SquashedGaussianBackward { head, eps, action, daction, dlogp, dhead, rows, clip } => {
+                    policy::squashed_gaussian_backward(g, &v(*head), &v(*eps), &v(*action), &v(*daction), &v(*dlogp), &v(*dhead), *rows, *clip)?
+                }
+                Op::GaussianLogProb { mu, log_std, action, logp, rows } => policy::gaussian_log_prob(g, &v(*mu), &v(*log_std), &v(*action), &v(*logp), *rows)?,
+                Op::GaussianLogProbBackward { mu, log_std, action, dlogp, dmu, dlog_std_rows, rows } => {
+                    policy::gaussian_log_prob_backward(g, &v(*mu), &v(*log_std), &v(*action), &v(*dlogp), &v(*dmu), &v(*dlog_std_rows), *rows)?
+                }
+                Op::ClippedSurrogate { logp, logp_old, advantage, dlogp, loss: l, clipped, clip } => {
+                    policy::clipped_surrogate(g, &v(*logp), &v(*logp_old), &v(*advantage), &v(*dlogp), &v(*l), &v(*clipped), *clip)?
+                }
+                Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss: l, alpha, target_entropy } => {
+                    policy::entropy_temperature(g, &v(*log_alpha), &v(*logp), &v(*dlog_alpha), &v(*l), &v(*alpha), *target_entropy)?
+                }
             };
             out.push(dispatch);
         }
