@@ -8,12 +8,14 @@ use serde::{Deserialize, Serialize};
 use toml::Value;
 
 use crate::algo::ddpg::DdpgConfig;
+use crate::algo::ppo::PolicyGradientConfig;
+use crate::algo::sac::SacConfig;
 use crate::algo::td3::Td3Config;
 use crate::algo::vdfp_config::VdfpConfig;
 use crate::env::{RewardDelay, TaskKind, TaskOverrides, TaskParams};
 
 /// Algorithms `algo` may name.
-pub const ALGORITHMS: [&str; 3] = ["vdfp", "ddpg", "td3"];
+pub const ALGORITHMS: [&str; 6] = ["vdfp", "ddpg", "td3", "sac", "ppo", "a2c"];
 
 /// The embedded default: VDFP on HalfCheetah-v5 with the paper's settings.
 pub const DEFAULT_CONFIG: &str = include_str!("../configs/default.toml");
@@ -31,6 +33,9 @@ pub struct RunConfig {
     pub vdfp: VdfpConfig,
     pub ddpg: DdpgConfig,
     pub td3: Td3Config,
+    pub sac: SacConfig,
+    pub ppo: PolicyGradientConfig,
+    pub a2c: PolicyGradientConfig,
     pub run: RunSettings,
 }
 
@@ -70,6 +75,9 @@ impl Default for RunConfig {
             vdfp: VdfpConfig::default(),
             ddpg: DdpgConfig::default(),
             td3: Td3Config::default(),
+            sac: SacConfig::default(),
+            ppo: PolicyGradientConfig::ppo(),
+            a2c: PolicyGradientConfig::a2c(),
             run: RunSettings::default(),
         }
     }
@@ -103,7 +111,10 @@ pub enum ConfigError {
 impl RunConfig {
     /// Defaults, then `file` (name, text) if given, then each `--set`.
     pub fn load(file: Option<(&str, &str)>, sets: &[String]) -> Result<Self, ConfigError> {
-        let mut merged = parse_toml("embedded default config", DEFAULT_CONFIG)?;
+        // Start from every default written out, so that a section given in
+        // part keeps its own defaults (ppo and a2c share a type, not defaults).
+        let mut merged = Value::try_from(RunConfig::default()).expect("configs serialise");
+        merge(&mut merged, parse_toml("embedded default config", DEFAULT_CONFIG)?);
         let schema = schema();
         if let Some((name, text)) = file {
             let layer = parse_toml(name, text)?;
@@ -146,6 +157,9 @@ impl RunConfig {
             "vdfp" => self.vdfp.validate().map_err(invalid)?,
             "ddpg" => self.ddpg.validate().map_err(invalid)?,
             "td3" => self.td3.validate().map_err(invalid)?,
+            "sac" => self.sac.validate().map_err(invalid)?,
+            "ppo" => self.ppo.validate("ppo").map_err(invalid)?,
+            "a2c" => self.a2c.validate("a2c").map_err(invalid)?,
             _ => {}
         }
         if self.run.log_every == 0 {
@@ -194,6 +208,7 @@ fn schema() -> Value {
         exclude_current_positions_from_observation: Some(true),
         time_feature: Some(true),
     };
+    full.sac.target_entropy = Some(0.0);
     Value::try_from(full).expect("configs serialise")
 }
 

@@ -33,6 +33,8 @@ pub fn agent(config: &RunConfig, device: DeviceChoice) -> Result<Box<dyn Agent>>
         "vdfp" => Box::new(VdfpAgent::new(config, &make)?),
         "ddpg" => Box::new(crate::algo::ddpg::DdpgAgent::new(config, &make)?),
         "td3" => Box::new(crate::algo::td3::Td3Agent::new(config, &make)?),
+        "sac" => Box::new(crate::algo::sac::SacAgent::new(config, &make)?),
+        "ppo" | "a2c" => Box::new(crate::algo::ppo::PolicyGradientAgent::new(config, &make)?),
         other => bail!("unknown algo {other:?}; known algorithms: {}", crate::config::ALGORITHMS.join(", ")),
     })
 }

@@ -193,14 +193,13 @@ fn entropy_temperature_matches_twin_and_finite_differences() {
     for &n in &[1usize, 255, 256, 1000] {
         let logp = random_vec(&mut r, n, 5.0);
         let log_alpha: f32 = r.random_range(-3.0..1.0);
-        let (tg, tl, ta) = (poisoned(1), poisoned(1), poisoned(1));
+        let (tg, tl) = (poisoned(1), poisoned(1));
         let mut p = Program::new();
-        p.push(policy::entropy_temperature(g, &upload(&[log_alpha]), &upload(&logp), &tg, &tl, &ta, -6.0).unwrap());
+        p.push(policy::entropy_temperature(g, &upload(&[log_alpha]), &upload(&logp), &tg, &tl, -6.0).unwrap());
         g.run(&p).unwrap();
-        let (loss, grad, alpha) = policy::cpu::entropy_temperature(log_alpha, &logp, -6.0);
+        let (loss, grad) = policy::cpu::entropy_temperature(log_alpha, &logp, -6.0);
         assert_close("loss", &download(&tl), &[loss], 1e-5, 1e-5);
         assert_close("grad", &download(&tg), &[grad], 1e-5, 1e-5);
-        assert_close("alpha", &download(&ta), &[alpha], 0.0, 1e-6);
         let h = 1e-2f32;
         let fd = (policy::cpu::entropy_temperature(log_alpha + h, &logp, -6.0).0 - policy::cpu::entropy_temperature(log_alpha - h, &logp, -6.0).0) / (2.0 * h);
         assert!((fd - grad).abs() <= 1e-3 * (1.0 + grad.abs()), "{fd} vs {grad}");
@@ -210,7 +209,7 @@ fn entropy_temperature_matches_twin_and_finite_differences() {
 }
 
 #[test]
-fn minimum_backward_and_scale_add_match_twins() {
+fn minimum_backward_and_add_exp_scaled_match_twins() {
     let mut r = rng("minimum_backward");
     let g = gpu();
     for &n in &[1usize, 255, 257, 64 * 400] {
@@ -218,17 +217,17 @@ fn minimum_backward_and_scale_add_match_twins() {
         b[0] = a[0]; // a tie
         let (tda, tdb, tout) = (poisoned(n), poisoned(n), poisoned(n));
         let (ta, tb, tdo) = (upload(&a), upload(&b), upload(&dout));
-        let s: f32 = r.random_range(0.01..2.0);
+        let log_s: f32 = r.random_range(-3.0..1.0);
         let mut p = Program::new();
         p.push(elementwise::minimum_backward(g, &ta, &tb, &tdo, &tda, &tdb).unwrap());
-        p.push(elementwise::scale_add(g, &ta, &tb, &upload(&[s]), &tout, -0.5).unwrap());
+        p.push(elementwise::add_exp_scaled(g, &ta, &tb, &upload(&[log_s]), &tout, -0.5).unwrap());
         g.run(&p).unwrap();
         let (mut da, mut db, mut out) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
         elementwise::cpu::minimum_backward(&a, &b, &dout, &mut da, &mut db);
-        elementwise::cpu::scale_add(&a, &b, s, &mut out, -0.5);
+        elementwise::cpu::add_exp_scaled(&a, &b, log_s, &mut out, -0.5);
         assert_close("min da", &download(&tda), &da, 0.0, 0.0);
         assert_close("min db", &download(&tdb), &db, 0.0, 0.0);
-        assert_close("scale_add", &download(&tout), &out, 1e-6, 1e-6);
+        assert_close("add_exp_scaled", &download(&tout), &out, 1e-6, 1e-5);
         assert_eq!((da[0], db[0]), (dout[0], 0.0), "ties go to a");
         // The gradient of sum dout * min(a, b) by finite differences (away from ties).
         if n <= 257 {
@@ -256,7 +255,7 @@ fn policy_kernels_reject_bad_shapes() {
     assert!(policy::gaussian_log_prob_backward(g, &t(6), &t(3), &t(6), &t(2), &t(6), &t(5), 2).is_err());
     assert!(policy::clipped_surrogate(g, &t(3), &t(3), &t(3), &t(3), &t(1), &t(1), 0.0).is_err(), "clip must be positive");
     assert!(policy::clipped_surrogate(g, &t(3), &t(2), &t(3), &t(3), &t(1), &t(1), 0.2).is_err());
-    assert!(policy::entropy_temperature(g, &t(2), &t(3), &t(1), &t(1), &t(1), 0.0).is_err());
-    assert!(elementwise::scale_add(g, &t(3), &t(3), &t(2), &t(3), 1.0).is_err());
+    assert!(policy::entropy_temperature(g, &t(2), &t(3), &t(1), &t(1), 0.0).is_err());
+    assert!(elementwise::add_exp_scaled(g, &t(3), &t(3), &t(2), &t(3), 1.0).is_err());
     assert!(elementwise::minimum_backward(g, &t(3), &t(3), &t(3), &t(2), &t(3)).is_err());
 }

@@ -112,9 +112,38 @@ const TINY_TD3: [&str; 10] = [
     "--set", "td3.critic_hidden=[16, 8]",
 ];
 
+/// `--set`s that turn the tiny config into a tiny SAC.
+const TINY_SAC: [&str; 10] = [
+    "--set", "algo=\"sac\"",
+    "--set", "sac.random_steps=50",
+    "--set", "sac.batch_size=8",
+    "--set", "sac.actor_hidden=[16, 8]",
+    "--set", "sac.critic_hidden=[16, 8]",
+];
+
+/// `--set`s that turn the tiny config into a tiny PPO (A2C: [`TINY_A2C`]).
+const TINY_PPO: [&str; 12] = [
+    "--set", "algo=\"ppo\"",
+    "--set", "ppo.batch_size=8",
+    "--set", "ppo.min_steps_per_update=16",
+    "--set", "ppo.actor_hidden=[16, 8]",
+    "--set", "ppo.critic_hidden=[16]",
+    "--set", "ppo.actor_epochs=3",
+];
+
+const TINY_A2C: [&str; 12] = [
+    "--set", "algo=\"a2c\"",
+    "--set", "a2c.batch_size=8",
+    "--set", "a2c.min_steps_per_update=16",
+    "--set", "a2c.actor_hidden=[16, 8]",
+    "--set", "a2c.critic_hidden=[16]",
+    "--set", "a2c.actor_epochs=3",
+];
+
 #[test]
 fn a_resumed_run_matches_one_that_never_stopped_on_both_executors() {
-    for (algo, extra) in [("vdfp", &[][..]), ("ddpg", &TINY_DDPG[..]), ("td3", &TINY_TD3[..])] {
+    let algos = [("vdfp", &[][..]), ("ddpg", &TINY_DDPG[..]), ("td3", &TINY_TD3[..]), ("sac", &TINY_SAC[..]), ("ppo", &TINY_PPO[..]), ("a2c", &TINY_A2C[..])];
+    for (algo, extra) in algos {
     for device in ["cpu", "cpu-adapter"] {
         let dir = scratch(&format!("resume-{algo}-{device}"));
         let (straight, stopped) = (dir.join("straight"), dir.join("stopped"));
@@ -251,21 +280,37 @@ fn a_full_disk_is_a_clear_error_and_the_checkpoint_survives() {
     assert_eq!(std::fs::read(run.join("checkpoint/state.json")).unwrap(), before, "the checkpoint is untouched");
 }
 
+/// The tiny config with `extra`'s `--set`s applied.
+fn tiny_from(extra: &[&str]) -> RunConfig {
+    let mut sets: Vec<&str> = extra.iter().skip(1).step_by(2).copied().collect();
+    sets.push("total_steps=400");
+    tiny(&sets)
+}
+
+/// The same algorithm on the CPU twins and on the fallback adapter.
+fn agent_pair(extra: &[&str]) -> (Box<dyn vdfp_gpu::algo::trainer::Agent>, Box<dyn vdfp_gpu::algo::trainer::Agent>) {
+    let config = tiny_from(extra);
+    let make = |device| vdfp_gpu::train_cmd::agent(&config, device).unwrap();
+    (make(DeviceChoice::Cpu), make(DeviceChoice::CpuAdapter))
+}
+
+/// Greedy and sampled actions and every metric agree between two agents.
+fn assert_agents_agree(algo: &str, step: u64, a: &mut dyn vdfp_gpu::algo::trainer::Agent, b: &mut dyn vdfp_gpu::algo::trainer::Agent, obs: &[f32]) {
+    let (pa, pb) = (a.policy(obs).unwrap(), b.policy(obs).unwrap());
+    assert!((pa[0] - pb[0]).abs() < 1e-4, "{algo} step {step}: actions {pa:?} vs {pb:?}");
+    let (sa, sb) = (a.sample_action(obs, step).unwrap(), b.sample_action(obs, step).unwrap());
+    assert!((sa[0] - sb[0]).abs() < 1e-4, "{algo} step {step}: sampled actions {sa:?} vs {sb:?}");
+    let (ma, mb) = (a.read_metrics(step).unwrap(), b.read_metrics(step).unwrap());
+    assert_eq!(ma.iter().map(Option::is_some).collect::<Vec<_>>(), mb.iter().map(Option::is_some).collect::<Vec<_>>());
+    for (x, y) in ma.iter().zip(&mb).filter_map(|(x, y)| Some((x.as_ref()?, y.as_ref()?))) {
+        assert!((x - y).abs() <= 1e-3 * (1.0 + x.abs()), "{algo} step {step}: metrics {ma:?} vs {mb:?}");
+    }
+}
+
 #[test]
-fn ddpg_and_td3_on_cpu_twins_and_fallback_adapter_agree_step_by_step() {
-    use vdfp_gpu::algo::trainer::Agent;
-    for (algo, extra) in [("ddpg", &TINY_DDPG), ("td3", &TINY_TD3)] {
-        let mut sets: Vec<&str> = extra.iter().skip(1).step_by(2).copied().collect();
-        sets.push("total_steps=400");
-        let config = tiny(&sets);
-        let make = |device: DeviceChoice| -> Box<dyn Agent> {
-            let f = move |g: &Graph| executor(device, g);
-            match algo {
-                "ddpg" => Box::new(vdfp_gpu::algo::ddpg::DdpgAgent::new(&config, &f).unwrap()),
-                _ => Box::new(vdfp_gpu::algo::td3::Td3Agent::new(&config, &f).unwrap()),
-            }
-        };
-        let (mut a, mut b) = (make(DeviceChoice::Cpu), make(DeviceChoice::CpuAdapter));
+fn off_policy_baselines_on_cpu_twins_and_fallback_adapter_agree_step_by_step() {
+    for (algo, extra) in [("ddpg", &TINY_DDPG), ("td3", &TINY_TD3), ("sac", &TINY_SAC)] {
+        let (mut a, mut b) = agent_pair(extra);
         let obs: Vec<f32> = vec![0.01, -0.02, 0.03, 0.1];
         for i in 0..300u64 {
             let s: Vec<f32> = obs.iter().map(|x| x * (1.0 + (i % 7) as f32)).collect();
@@ -279,15 +324,54 @@ fn ddpg_and_td3_on_cpu_twins_and_fallback_adapter_agree_step_by_step() {
             a.updates(step).unwrap();
             b.updates(step).unwrap();
             if step % 25 == 0 || step == 199 {
-                let (pa, pb) = (a.policy(&obs).unwrap(), b.policy(&obs).unwrap());
-                assert!((pa[0] - pb[0]).abs() < 1e-4, "{algo} step {step}: actions {pa:?} vs {pb:?}");
-                let (ma, mb) = (a.read_metrics(step).unwrap(), b.read_metrics(step).unwrap());
-                assert_eq!(ma.iter().map(Option::is_some).collect::<Vec<_>>(), mb.iter().map(Option::is_some).collect::<Vec<_>>());
-                for (x, y) in ma.iter().zip(&mb).filter_map(|(x, y)| Some((x.as_ref()?, y.as_ref()?))) {
-                    assert!((x - y).abs() <= 1e-3 * (1.0 + x.abs()), "{algo} step {step}: metrics {ma:?} vs {mb:?}");
-                }
+                assert_agents_agree(algo, step, a.as_mut(), b.as_mut(), &obs);
             }
         }
+    }
+}
+
+#[test]
+fn ppo_and_a2c_on_cpu_twins_and_fallback_adapter_agree_update_by_update() {
+    use vdfp_gpu::algo::trainer::EpisodeData;
+    for (algo, extra) in [("ppo", &TINY_PPO), ("a2c", &TINY_A2C)] {
+        let (mut a, mut b) = agent_pair(extra);
+        let obs: Vec<f32> = vec![0.01, -0.02, 0.03, 0.1];
+        let empty = || EpisodeData { states: &[], actions: &[], rewards: &[] };
+        for i in 0..300u64 {
+            let s: Vec<f32> = obs.iter().map(|x| x * (1.0 + (i % 7) as f32)).collect();
+            let act = [((i as f32) * 0.37).sin() * 1.5];
+            let s2: Vec<f32> = s.iter().map(|x| x + 0.01).collect();
+            let reward = 1.0 - 0.1 * (i % 5) as f64;
+            for agent in [&mut a, &mut b] {
+                agent.observe(&s, &act, reward, &s2, i % 50 == 49 && i % 100 != 99).unwrap();
+            }
+            if i % 25 == 24 {
+                // Episodes of 25 steps, alternately terminated and timed out; an update every 2.
+                a.episode_end(i + 1, empty()).unwrap();
+                b.episode_end(i + 1, empty()).unwrap();
+                assert_agents_agree(algo, i, a.as_mut(), b.as_mut(), &obs);
+            }
+        }
+        let m = a.read_metrics(300).unwrap();
+        assert!(m[0].is_some() && m[1].is_some(), "{algo} updated: {m:?}");
+    }
+}
+
+#[test]
+fn gae_matches_a_hand_computation() {
+    use vdfp_gpu::algo::ppo::gae;
+    // Two episodes: a termination after 2 steps, then a time-out after 1 (bootstrapped from V(s')).
+    let (rewards, values, next_values) = ([1.0f32, 2.0, 3.0], [0.5f32, 1.0, 2.0], [1.0f32, 9.0, 4.0]);
+    let (terminated, ends) = ([0.0f32, 1.0, 0.0], [0.0f32, 1.0, 1.0]);
+    let (g, l) = (0.9, 0.5);
+    let (adv, ret) = gae(&rewards, &values, &next_values, &terminated, &ends, g, l);
+    let d2 = 3.0 + g * 4.0 - 2.0;
+    let d1 = 2.0 - 1.0;
+    let d0 = 1.0 + g * 1.0 - 0.5;
+    let want = [d0 + g * l * d1, d1, d2];
+    for i in 0..3 {
+        assert!((adv[i] - want[i]).abs() < 1e-9, "{adv:?} vs {want:?}");
+        assert!((ret[i] - (want[i] + values[i] as f64)).abs() < 1e-6);
     }
 }
 

@@ -12,19 +12,19 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::critics::{QNet, q_builder};
 use super::ddpg::copy;
 use super::transitions::{OffPolicyCore, TransitionInputs, TransitionReplay};
 use super::trainer::{AgentState, Agent, Exploration, TrainError, init_param_sets};
 use crate::config::RunConfig;
 use crate::env::Task;
 use crate::error::Result;
-use crate::kernels::dense::Activation;
 use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, InitScheme, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward};
+use crate::nn::layers::{Dense, InitScheme, ParamSet, actor_backward, actor_builder, actor_forward};
 
 /// TD3's settings (its paper's values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -85,75 +85,6 @@ impl Td3Config {
         }
         Ok(())
     }
-}
-
-/// A Q network over the concatenation `[s, a]`.
-struct QNet {
-    layers: Vec<Dense>,
-}
-
-/// Activations of one Q pass.
-struct QActs {
-    x: T,
-    h: Vec<T>,
-    dz: Vec<T>,
-    d: Vec<T>,
-    dx: T,
-}
-
-impl QNet {
-    fn acts(&self, g: &mut Graph, prefix: &str, b: usize) -> QActs {
-        QActs {
-            x: g.tensor(format!("{prefix}.x"), b * self.layers[0].inputs),
-            h: self.layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.h{i}"), b * l.outputs)).collect(),
-            dz: self.layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.dz{i}"), b * l.outputs)).collect(),
-            d: self.layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.d{i}"), b * l.outputs)).collect(),
-            dx: g.tensor(format!("{prefix}.dx"), b * self.layers[0].inputs),
-        }
-    }
-
-    fn q(acts: &QActs) -> T {
-        *acts.h.last().expect("layers")
-    }
-
-    fn dq(acts: &QActs) -> T {
-        *acts.d.last().expect("layers")
-    }
-
-    /// Concatenates `s` and `a` into the input, then runs the layers.
-    fn forward(&self, p: &mut Program, acts: &QActs, s: T, a: T, b: usize, obs: usize, act: usize) {
-        p.push(Op::CopyCols { src: s, dst: acts.x, shape: copy(b, obs, (obs, 0), (obs + act, 0)) });
-        p.push(Op::CopyCols { src: a, dst: acts.x, shape: copy(b, act, (act, 0), (obs + act, obs)) });
-        let n = self.layers.len();
-        let mut input = acts.x;
-        for (i, l) in self.layers.iter().enumerate() {
-            l.forward(p, input, acts.h[i], b, if i + 1 == n { Activation::Identity } else { Activation::Relu });
-            input = acts.h[i];
-        }
-    }
-
-    /// Backward from `dq` (in `acts.d.last()`); `input_grad` also writes `acts.dx`.
-    fn backward(&self, p: &mut Program, acts: &QActs, b: usize, param_grads: bool, input_grad: bool) {
-        let n = self.layers.len();
-        for i in (0..n).rev() {
-            let x = if i == 0 { acts.x } else { acts.h[i - 1] };
-            let f = if i + 1 == n { Activation::Identity } else { Activation::Relu };
-            let dx = if i > 0 { Some((acts.d[i - 1], false)) } else { input_grad.then_some((acts.dx, false)) };
-            self.layers[i].backward(p, x, acts.h[i], acts.d[i], Some(acts.dz[i]), b, f, param_grads, false, dx);
-        }
-    }
-}
-
-fn q_builder(name: &'static str, inputs: usize, hidden: &[usize]) -> (ParamSetBuilder, Vec<crate::nn::layers::DenseIndex>) {
-    let mut bld = ParamSetBuilder::with_init(name, InitScheme::Torch);
-    let mut idx = Vec::new();
-    let mut w = inputs;
-    for (i, &h) in hidden.iter().enumerate() {
-        idx.push(bld.dense(&format!("hidden{i}"), w, h));
-        w = h;
-    }
-    idx.push(bld.dense("out", w, 1));
-    (bld, idx)
 }
 
 /// Host-facing tensors.

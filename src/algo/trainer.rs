@@ -98,6 +98,8 @@ pub enum Exploration {
     Gaussian(f64),
     /// Uniform over the action bounds (e.g. DDPG's first steps).
     Uniform,
+    /// The agent's own stochastic policy ([`Agent::sample_action`]).
+    Sampled,
 }
 
 /// One finished training episode as the loop saw it.
@@ -121,6 +123,12 @@ pub trait Agent {
     /// The deterministic policy.
     fn policy(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError>;
     fn exploration(&self, step: u64) -> Exploration;
+    /// An action drawn from the agent's stochastic policy at `step` (for
+    /// [`Exploration::Sampled`]); the loop clamps it into the action box when
+    /// it steps the task, and hands the agent the action as drawn.
+    fn sample_action(&mut self, obs: &[f32], _step: u64) -> Result<Vec<f32>, TrainError> {
+        self.policy(obs)
+    }
     /// This step's updates, run while MuJoCo simulates the step.
     fn updates(&mut self, step: u64) -> Result<(), TrainError>;
     /// The step's transition, once MuJoCo has returned it. `terminated`
@@ -284,6 +292,7 @@ impl<'a> Trainer<'a> {
                     mean.iter().map(|&a| (a as f64 + std * noise.sample::<f64, _>(StandardNormal)).clamp(-1.0, 1.0)).collect()
                 }
                 Exploration::Uniform => bounds.iter().map(|_| noise.random_range(-1.0..1.0)).collect(),
+                Exploration::Sampled => self.agent.sample_action(&obs, self.step)?.iter().map(|&a| a as f64).collect(),
             };
             runner.send(vec![to_control(&action, &bounds)])?;
             self.agent.updates(self.step)?;

@@ -38,7 +38,7 @@ shaders!(
     "elementwise/minimum",
     "elementwise/add_clamp",
     "elementwise/minimum_backward",
-    "elementwise/scale_add",
+    "elementwise/add_exp_scaled",
     "loss/mse_loss",
     "loss/kl_normal",
     "loss/reparam_forward",

@@ -193,14 +193,14 @@ pub fn minimum_backward(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, dout: &GpuTenso
     gpu.dispatch(&kernel, &BinaryParams { len: a.len as u32, lo: 0.0, hi: 0.0, _pad: 0 }, &[a, b, dout, da, db], gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]))
 }
 
-/// GPU `out = a + k * s[0] * b`, `s` a one-value device tensor.
-pub fn scale_add(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, s: &GpuTensor, out: &GpuTensor, k: f32) -> Result<Dispatch> {
-    check_binary("elementwise/scale_add", a, b, out)?;
-    if s.len != 1 {
-        return Err(shape_error("elementwise/scale_add", "the scale tensor holds one value", format!("{}", s.len)));
+/// GPU `out = a + k * exp(log_s[0]) * b`, `log_s` a one-value device tensor.
+pub fn add_exp_scaled(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, log_s: &GpuTensor, out: &GpuTensor, k: f32) -> Result<Dispatch> {
+    check_binary("elementwise/add_exp_scaled", a, b, out)?;
+    if log_s.len != 1 {
+        return Err(shape_error("elementwise/add_exp_scaled", "the log-scale tensor holds one value", format!("{}", log_s.len)));
     }
-    let kernel = gpu.kernel("elementwise/scale_add", &[])?;
-    gpu.dispatch(&kernel, &BinaryParams { len: a.len as u32, lo: k /* the shader's k */, hi: 0.0, _pad: 0 }, &[a, b, s, out], gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]))
+    let kernel = gpu.kernel("elementwise/add_exp_scaled", &[])?;
+    gpu.dispatch(&kernel, &BinaryParams { len: a.len as u32, lo: k /* the shader's k */, hi: 0.0, _pad: 0 }, &[a, b, log_s, out], gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]))
 }
 
 /// CPU twins.
@@ -221,7 +221,8 @@ pub mod cpu {
         }
     }
 
-    pub fn scale_add(a: &[f32], b: &[f32], s: f32, out: &mut [f32], k: f32) {
+    pub fn add_exp_scaled(a: &[f32], b: &[f32], log_s: f32, out: &mut [f32], k: f32) {
+        let s = log_s.exp();
         for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
             *o = x + k * s * y;
         }

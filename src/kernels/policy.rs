@@ -164,15 +164,14 @@ pub fn clipped_surrogate(gpu: &Gpu, logp: &GpuTensor, logp_old: &GpuTensor, adva
     gpu.dispatch(&kernel, &ScalarParams { len: n as u32, value: surrogate_clip(clip), _pad: [0; 2] }, &[logp, logp_old, advantage, dlogp, loss, clipped], [1, 1, 1])
 }
 
-/// GPU entropy temperature: `dlog_alpha`, `loss` and `alpha = exp(log_alpha)`.
-#[allow(clippy::too_many_arguments)]
-pub fn entropy_temperature(gpu: &Gpu, log_alpha: &GpuTensor, logp: &GpuTensor, dlog_alpha: &GpuTensor, loss: &GpuTensor, alpha: &GpuTensor, target_entropy: f32) -> Result<Dispatch> {
+/// GPU entropy temperature: writes `dlog_alpha` and `loss`.
+pub fn entropy_temperature(gpu: &Gpu, log_alpha: &GpuTensor, logp: &GpuTensor, dlog_alpha: &GpuTensor, loss: &GpuTensor, target_entropy: f32) -> Result<Dispatch> {
     let name = "policy/entropy_temperature";
-    if logp.len == 0 || log_alpha.len != 1 || dlog_alpha.len != 1 || loss.len != 1 || alpha.len != 1 {
-        return Err(shape_error(name, "log_alpha, its gradient, loss and alpha hold one value each; logp at least one", format!("logp {}", logp.len)));
+    if logp.len == 0 || log_alpha.len != 1 || dlog_alpha.len != 1 || loss.len != 1 {
+        return Err(shape_error(name, "log_alpha, its gradient and loss hold one value each; logp at least one", format!("logp {}", logp.len)));
     }
     let kernel = gpu.kernel(name, &[])?;
-    gpu.dispatch(&kernel, &ScalarParams { len: logp.len as u32, value: target_entropy, _pad: [0; 2] }, &[log_alpha, logp, dlog_alpha, loss, alpha], [1, 1, 1])
+    gpu.dispatch(&kernel, &ScalarParams { len: logp.len as u32, value: target_entropy, _pad: [0; 2] }, &[log_alpha, logp, dlog_alpha, loss], [1, 1, 1])
 }
 
 /// CPU twins.
@@ -271,9 +270,9 @@ pub mod cpu {
         (loss, clipped)
     }
 
-    /// Returns (loss, dlog_alpha, alpha).
-    pub fn entropy_temperature(log_alpha: f32, logp: &[f32], target_entropy: f32) -> (f32, f32, f32) {
+    /// Returns (loss, dlog_alpha).
+    pub fn entropy_temperature(log_alpha: f32, logp: &[f32], target_entropy: f32) -> (f32, f32) {
         let m = tree_sum_of(logp.len(), |i| logp[i] + target_entropy) / logp.len() as f32;
-        (-log_alpha * m, -m, log_alpha.exp())
+        (-log_alpha * m, -m)
     }
 }

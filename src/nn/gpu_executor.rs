@@ -103,7 +103,7 @@ impl GpuExecutor {
                 Op::Minimum { a, b, out: o } => elementwise::minimum(g, &v(*a), &v(*b), &v(*o))?,
                 Op::AddClamp { a, b, out: o, lo, hi } => elementwise::add_clamp(g, &v(*a), &v(*b), &v(*o), *lo, *hi)?,
                 Op::MinimumBackward { a, b, dout, da, db } => elementwise::minimum_backward(g, &v(*a), &v(*b), &v(*dout), &v(*da), &v(*db))?,
-                Op::ScaleAdd { a, b, s, out: o, k } => elementwise::scale_add(g, &v(*a), &v(*b), &v(*s), &v(*o), *k)?,
+                Op::AddExpScaled { a, b, log_s, out: o, k } => elementwise::add_exp_scaled(g, &v(*a), &v(*b), &v(*log_s), &v(*o), *k)?,
                 Op::SquashedGaussianForward { head, action, eps, logp, rows, clip, sample, key } => {
                     policy::squashed_gaussian_forward(g, c, &v(*head), &v(*action), &v(*eps), &v(*logp), *rows, *clip, *sample, *key)?
                 }
@@ -117,8 +117,8 @@ impl GpuExecutor {
                 Op::ClippedSurrogate { logp, logp_old, advantage, dlogp, loss: l, clipped, clip } => {
                     policy::clipped_surrogate(g, &v(*logp), &v(*logp_old), &v(*advantage), &v(*dlogp), &v(*l), &v(*clipped), *clip)?
                 }
-                Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss: l, alpha, target_entropy } => {
-                    policy::entropy_temperature(g, &v(*log_alpha), &v(*logp), &v(*dlog_alpha), &v(*l), &v(*alpha), *target_entropy)?
+                Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss: l, target_entropy } => {
+                    policy::entropy_temperature(g, &v(*log_alpha), &v(*logp), &v(*dlog_alpha), &v(*l), *target_entropy)?
                 }
             };
             out.push(dispatch);

@@ -140,13 +140,13 @@ pub enum Op {
     Minimum { a: T, b: T, out: T },
     AddClamp { a: T, b: T, out: T, lo: f32, hi: f32 },
     MinimumBackward { a: T, b: T, dout: T, da: T, db: T },
-    ScaleAdd { a: T, b: T, s: T, out: T, k: f32 },
+    AddExpScaled { a: T, b: T, log_s: T, out: T, k: f32 },
     SquashedGaussianForward { head: T, action: T, eps: T, logp: T, rows: usize, clip: LogSigmaClip, sample: bool, key: RngKey },
     SquashedGaussianBackward { head: T, eps: T, action: T, daction: T, dlogp: T, dhead: T, rows: usize, clip: LogSigmaClip },
     GaussianLogProb { mu: T, log_std: T, action: T, logp: T, rows: usize },
     GaussianLogProbBackward { mu: T, log_std: T, action: T, dlogp: T, dmu: T, dlog_std_rows: T, rows: usize },
     ClippedSurrogate { logp: T, logp_old: T, advantage: T, dlogp: T, loss: T, clipped: T, clip: f32 },
-    EntropyTemperature { log_alpha: T, logp: T, dlog_alpha: T, loss: T, alpha: T, target_entropy: f32 },
+    EntropyTemperature { log_alpha: T, logp: T, dlog_alpha: T, loss: T, target_entropy: f32 },
 }
 
 impl Op {
@@ -179,7 +179,7 @@ impl Op {
             Op::Minimum { .. } => "elementwise/minimum",
             Op::AddClamp { .. } => "elementwise/add_clamp",
             Op::MinimumBackward { .. } => "elementwise/minimum_backward",
-            Op::ScaleAdd { .. } => "elementwise/scale_add",
+            Op::AddExpScaled { .. } => "elementwise/add_exp_scaled",
             Op::SquashedGaussianForward { .. } => "policy/squashed_gaussian_forward",
             Op::SquashedGaussianBackward { .. } => "policy/squashed_gaussian_backward",
             Op::GaussianLogProb { .. } => "policy/gaussian_log_prob",
@@ -216,13 +216,13 @@ impl Op {
             Op::TdTarget { reward, done, q_next, y, .. } => (vec![reward, done, q_next], vec![y]),
             Op::Minimum { a, b, out } | Op::AddClamp { a, b, out, .. } => (vec![a, b], vec![out]),
             Op::MinimumBackward { a, b, dout, da, db } => (vec![a, b, dout], vec![da, db]),
-            Op::ScaleAdd { a, b, s, out, .. } => (vec![a, b, s], vec![out]),
+            Op::AddExpScaled { a, b, log_s, out, .. } => (vec![a, b, log_s], vec![out]),
             Op::SquashedGaussianForward { head, action, eps, logp, .. } => (vec![head], vec![action, eps, logp]),
             Op::SquashedGaussianBackward { head, eps, action, daction, dlogp, dhead, .. } => (vec![head, eps, action, daction, dlogp], vec![dhead]),
             Op::GaussianLogProb { mu, log_std, action, logp, .. } => (vec![mu, log_std, action], vec![logp]),
             Op::GaussianLogProbBackward { mu, log_std, action, dlogp, dmu, dlog_std_rows, .. } => (vec![mu, log_std, action, dlogp], vec![dmu, dlog_std_rows]),
             Op::ClippedSurrogate { logp, logp_old, advantage, dlogp, loss, clipped, .. } => (vec![logp, logp_old, advantage], vec![dlogp, loss, clipped]),
-            Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss, alpha, .. } => (vec![log_alpha, logp], vec![dlog_alpha, loss, alpha]),
+            Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss, .. } => (vec![log_alpha, logp], vec![dlog_alpha, loss]),
         }
     }
 }
@@ -344,7 +344,7 @@ impl CpuExecutor {
             Op::Minimum { a, b, out } => elementwise::cpu::minimum(r(a), r(b), w(out)),
             Op::AddClamp { a, b, out, lo, hi } => elementwise::cpu::add_clamp(r(a), r(b), w(out), lo, hi),
             Op::MinimumBackward { a, b, dout, da, db } => elementwise::cpu::minimum_backward(r(a), r(b), r(dout), w(da), w(db)),
-            Op::ScaleAdd { a, b, s, out, k } => elementwise::cpu::scale_add(r(a), r(b), r(s)[0], w(out), k),
+            Op::AddExpScaled { a, b, log_s, out, k } => elementwise::cpu::add_exp_scaled(r(a), r(b), r(log_s)[0], w(out), k),
             Op::SquashedGaussianForward { head, action, eps, logp, rows, clip, sample, key } => {
                 policy::cpu::squashed_gaussian_forward(r(head), w(action), w(eps), w(logp), rows, clip, sample, key, self.counters[key.counter_slot as usize])
             }
@@ -360,11 +360,10 @@ impl CpuExecutor {
                 w(loss)[0] = l;
                 w(clipped)[0] = c;
             }
-            Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss, alpha, target_entropy } => {
-                let (l, g, a) = policy::cpu::entropy_temperature(r(log_alpha)[0], r(logp), target_entropy);
+            Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss, target_entropy } => {
+                let (l, g) = policy::cpu::entropy_temperature(r(log_alpha)[0], r(logp), target_entropy);
                 w(loss)[0] = l;
                 w(dlog_alpha)[0] = g;
-                w(alpha)[0] = a;
             }
         }
         Ok(())

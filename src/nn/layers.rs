@@ -240,40 +240,61 @@ impl Dense {
     }
 }
 
-/// The actor every algorithm here uses, `s -> hidden... -> a`: ReLU hidden
-/// layers named `hidden{i}`, a tanh output layer named `out`.
-pub fn actor_builder(name: &'static str, obs: usize, act: usize, hidden: &[usize], scheme: InitScheme) -> (ParamSetBuilder, Vec<DenseIndex>) {
+/// A multilayer perceptron `inputs -> hidden... -> outputs`: ReLU hidden
+/// layers named `hidden{i}`, an output layer named `out` (its activation is
+/// the caller's: tanh for deterministic actors, identity for critics and
+/// Gaussian heads).
+pub fn mlp_builder(name: &'static str, inputs: usize, outputs: usize, hidden: &[usize], scheme: InitScheme) -> (ParamSetBuilder, Vec<DenseIndex>) {
     let mut bld = ParamSetBuilder::with_init(name, scheme);
     let mut idx = Vec::new();
-    let mut w = obs;
+    let mut w = inputs;
     for (i, &h) in hidden.iter().enumerate() {
         idx.push(bld.dense(&format!("hidden{i}"), w, h));
         w = h;
     }
-    idx.push(bld.dense("out", w, act));
+    idx.push(bld.dense("out", w, outputs));
     (bld, idx)
 }
 
-fn actor_activation(i: usize, n: usize) -> Activation {
-    if i + 1 == n { Activation::Tanh } else { Activation::Relu }
+fn mlp_activation(i: usize, n: usize, out: Activation) -> Activation {
+    if i + 1 == n { out } else { Activation::Relu }
 }
 
-/// Forward pass of an [`actor_builder`] actor: `acts[i]` is layer i's output.
-pub fn actor_forward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], b: usize) {
+/// Forward pass of an [`mlp_builder`] network: `acts[i]` is layer i's output.
+pub fn mlp_forward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], b: usize, out: Activation) {
     let mut input = x;
     for (i, (l, &y)) in layers.iter().zip(acts).enumerate() {
-        l.forward(p, input, y, b, actor_activation(i, layers.len()));
+        l.forward(p, input, y, b, mlp_activation(i, layers.len(), out));
         input = y;
     }
 }
 
-/// Backward pass of an actor from `d.last()` (the gradient of its action):
-/// writes every layer's parameter gradients; `d[i]` and `dz[i]` are scratch
-/// of layer i's output size.
-pub fn actor_backward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], d: &[T], dz: &[T], b: usize) {
+/// Backward pass of an [`mlp_builder`] network from `d.last()` (the gradient
+/// of its output); `d[i]` and `dz[i]` are scratch of layer i's output size.
+/// `param_grads` writes every layer's parameter gradients; `dx` also writes
+/// the input gradient.
+#[allow(clippy::too_many_arguments)]
+pub fn mlp_backward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], d: &[T], dz: &[T], b: usize, out: Activation, param_grads: bool, dx: Option<T>) {
     for i in (0..layers.len()).rev() {
         let input = if i == 0 { x } else { acts[i - 1] };
-        let dx = (i > 0).then(|| (d[i - 1], false));
-        layers[i].backward(p, input, acts[i], d[i], Some(dz[i]), b, actor_activation(i, layers.len()), true, false, dx);
+        let input_grad = if i > 0 { Some((d[i - 1], false)) } else { dx.map(|t| (t, false)) };
+        layers[i].backward(p, input, acts[i], d[i], Some(dz[i]), b, mlp_activation(i, layers.len(), out), param_grads, false, input_grad);
     }
+}
+
+/// The deterministic actor of VDFP, DDPG and TD3, `s -> hidden... -> a`: an
+/// [`mlp_builder`] network with a tanh output.
+pub fn actor_builder(name: &'static str, obs: usize, act: usize, hidden: &[usize], scheme: InitScheme) -> (ParamSetBuilder, Vec<DenseIndex>) {
+    mlp_builder(name, obs, act, hidden, scheme)
+}
+
+/// Forward pass of an [`actor_builder`] actor: `acts[i]` is layer i's output.
+pub fn actor_forward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], b: usize) {
+    mlp_forward(p, layers, x, acts, b, Activation::Tanh);
+}
+
+/// Backward pass of an actor from `d.last()` (the gradient of its action):
+/// writes every layer's parameter gradients.
+pub fn actor_backward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], d: &[T], dz: &[T], b: usize) {
+    mlp_backward(p, layers, x, acts, d, dz, b, Activation::Tanh, true, None);
 }

@@ -1,0 +1,480 @@
+//! PPO (Schulman et al. 2017) and A2C (Mnih et al. 2016, non-parallel) as
+//! the paper ran them, as one on-policy [`Agent`]: a Gaussian policy whose
+//! mean is the paper's actor `s -> 200 -> 100 -> a` (ReLU, tanh out) with a
+//! state-independent log-std (starting at 0), a value network `s -> 200 ->
+//! 100 -> 1`, GAE (lambda 0.95, gamma 0.99) on the rollout, advantages
+//! normalised over the rollout, and an update after every 2 episodes
+//! (`episodes_per_update`; the paper used 5 on Walker2d) once at least a
+//! batch of steps is stored: 10 actor epochs then 10 critic epochs of
+//! shuffled minibatches of 256 (a final partial minibatch is left out of
+//! that epoch), lr 1e-4 (actor) and 1e-3 (critic).
+//!
+//! The actor's objective is `policy/clipped_surrogate`: PPO clips the ratio
+//! to 1 +- 0.2 against the rollout's log-probs. A2C takes each minibatch's
+//! own log-probs as the old ones, so the ratio is 1 and the gradient is
+//! A2C's `-mean(A grad log pi)`; `ppo.clip = inf` gives PPO's unclipped
+//! importance-weighted surrogate.
+//!
+//! Programs: `act` (the mean, for evaluation), `sample` (mean plus sigma
+//! times N(0, 1) from the counter RNG), `evaluate` (log-probs of stored
+//! actions and V of states and next states, a batch at a time, before an
+//! update), `train_actor`, `train_critic`.
+
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+use serde::{Deserialize, Serialize};
+
+use super::ddpg::copy;
+use super::trainer::{Agent, AgentState, EpisodeData, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets, stream_seed};
+use crate::config::RunConfig;
+use crate::env::Task;
+use crate::error::Result;
+use crate::kernels::dense::Activation;
+use crate::kernels::loss::LogSigmaClip;
+use crate::kernels::optim::AdamConfig;
+use crate::kernels::rng::RngKey;
+use crate::nn::executor::Executor;
+use crate::nn::graph::{Graph, Op, Program, T};
+use crate::nn::layers::{Dense, Init, InitScheme, ParamSet, mlp_backward, mlp_builder, mlp_forward};
+
+/// PPO's and A2C's settings (the paper's Appendix B as defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyGradientConfig {
+    pub actor_hidden: Vec<usize>,
+    pub critic_hidden: Vec<usize>,
+    pub lr_actor: f64,
+    pub lr_critic: f64,
+    pub gamma: f64,
+    pub gae_lambda: f64,
+    /// PPO's ratio clip (`inf`: no clipping). A2C takes none (`inf`).
+    pub clip: f64,
+    pub batch_size: usize,
+    pub actor_epochs: u32,
+    pub critic_epochs: u32,
+    /// Update after this many episodes...
+    pub episodes_per_update: u32,
+    /// ...once at least this many steps are stored (at least a batch).
+    pub min_steps_per_update: usize,
+    pub initial_log_std: f64,
+}
+
+impl Default for PolicyGradientConfig {
+    fn default() -> Self {
+        Self::ppo()
+    }
+}
+
+impl PolicyGradientConfig {
+    /// PPO's defaults.
+    pub fn ppo() -> Self {
+        PolicyGradientConfig {
+            actor_hidden: vec![200, 100],
+            critic_hidden: vec![200, 100],
+            lr_actor: 1e-4,
+            lr_critic: 1e-3,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip: 0.2,
+            batch_size: 256,
+            actor_epochs: 10,
+            critic_epochs: 10,
+            episodes_per_update: 2,
+            min_steps_per_update: 256,
+            initial_log_std: 0.0,
+        }
+    }
+
+    /// A2C's defaults: PPO's without the clip.
+    pub fn a2c() -> Self {
+        PolicyGradientConfig { clip: f64::INFINITY, ..Self::ppo() }
+    }
+
+    pub fn validate(&self, algo: &str) -> std::result::Result<(), String> {
+        for (key, v) in [("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("{algo}.{key} must be a positive number, got {v}"));
+            }
+        }
+        if !(self.gamma > 0.0 && self.gamma <= 1.0) || !(self.gae_lambda >= 0.0 && self.gae_lambda <= 1.0) {
+            return Err(format!("{algo}.gamma must be in (0, 1] and {algo}.gae_lambda in [0, 1]"));
+        }
+        if algo == "a2c" && self.clip.is_finite() {
+            return Err("a2c.clip: A2C does not clip (leave it inf); for a clipped objective use algo = \"ppo\"".into());
+        }
+        if !(self.clip > 0.0) {
+            return Err(format!("{algo}.clip must be positive (inf: no clipping), got {}", self.clip));
+        }
+        if self.batch_size == 0 || self.actor_epochs == 0 || self.critic_epochs == 0 || self.episodes_per_update == 0 || self.actor_hidden.is_empty() || self.critic_hidden.is_empty() || self.actor_hidden.contains(&0) || self.critic_hidden.contains(&0) {
+            return Err(format!("{algo}: batch_size, epochs, episodes_per_update and every layer width must be at least 1, with at least one hidden layer each"));
+        }
+        if self.min_steps_per_update < self.batch_size {
+            return Err(format!("{algo}.min_steps_per_update ({}) must be at least {algo}.batch_size ({})", self.min_steps_per_update, self.batch_size));
+        }
+        if !self.initial_log_std.is_finite() {
+            return Err(format!("{algo}.initial_log_std must be finite"));
+        }
+        Ok(())
+    }
+}
+
+/// Host-facing tensors (all batch tensors are `[B, ...]`).
+#[derive(Clone, Copy, Debug)]
+pub struct PgIo {
+    pub states: T,
+    pub actions: T,
+    pub next_states: T,
+    pub logp_old: T,
+    pub advantages: T,
+    pub returns: T,
+    pub logp: T,
+    pub values: T,
+    pub next_values: T,
+    pub act_state: T,
+    pub act_action: T,
+    pub sample_action: T,
+    pub loss_actor: T,
+    pub loss_critic: T,
+    pub clip_fraction: T,
+    pub log_std: T,
+}
+
+pub struct PgModel {
+    pub graph: Graph,
+    pub io: PgIo,
+    /// The mean network and the log-std, one Adam op.
+    pub actor: ParamSet,
+    pub critic: ParamSet,
+    pub act: Program,
+    pub sample: Program,
+    pub evaluate: Program,
+    pub train_actor: Program,
+    pub train_critic: Program,
+}
+
+fn layer_tensors(g: &mut Graph, prefix: &str, layers: &[Dense], rows: usize) -> Vec<T> {
+    layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}{i}"), rows * l.outputs)).collect()
+}
+
+impl PgModel {
+    /// `refresh_old_logp`: A2C (the minibatch's own log-probs are the old ones).
+    pub fn build(obs: usize, act: usize, cfg: &PolicyGradientConfig, refresh_old_logp: bool, seed: u32) -> Result<Self> {
+        let b = cfg.batch_size;
+        let mut g = Graph::new();
+        let (mut ab, a_idx) = mlp_builder("actor", obs, act, &cfg.actor_hidden, InitScheme::Authors);
+        let ls_idx = ab.param("log_std", act, Init::Zeros);
+        let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
+        let (cb, c_idx) = mlp_builder("critic", obs, 1, &cfg.critic_hidden, InitScheme::Authors);
+        let critic = cb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));
+        let actor_l: Vec<Dense> = a_idx.iter().map(|&i| actor.dense(i)).collect();
+        let critic_l: Vec<Dense> = c_idx.iter().map(|&i| critic.dense(i)).collect();
+        let (log_std, dlog_std) = actor.param(ls_idx);
+        let io = PgIo {
+            states: g.tensor("in.states", b * obs),
+            actions: g.tensor("in.actions", b * act),
+            next_states: g.tensor("in.next_states", b * obs),
+            logp_old: g.tensor("in.logp_old", b),
+            advantages: g.tensor("in.advantages", b),
+            returns: g.tensor("in.returns", b),
+            logp: g.tensor("out.logp", b),
+            values: g.tensor("out.values", b),
+            next_values: g.tensor("out.next_values", b),
+            act_state: g.tensor("in.act_state", obs),
+            act_action: g.tensor("out.act_action", act),
+            sample_action: g.tensor("out.sample_action", act),
+            loss_actor: g.tensor("out.loss_actor", 1),
+            loss_critic: g.tensor("out.loss_critic", 1),
+            clip_fraction: g.tensor("out.clip_fraction", 1),
+            log_std,
+        };
+        let whole = |rows: usize, cols: usize| copy(rows, cols, (cols, 0), (cols, 0));
+        let mean = |p: &mut Program, x: T, h: &[T], rows: usize| mlp_forward(p, &actor_l, x, h, rows, Activation::Tanh);
+        let value = |p: &mut Program, x: T, h: &[T], rows: usize| mlp_forward(p, &critic_l, x, h, rows, Activation::Identity);
+
+        let one = layer_tensors(&mut g, "act.h", &actor_l, 1);
+        let mut act_p = Program::new("act");
+        mean(&mut act_p, io.act_state, &one, 1);
+        act_p.push(Op::CopyCols { src: *one.last().unwrap(), dst: io.act_action, shape: whole(1, act) });
+
+        let sample_slot = g.counter();
+        let drawn = layer_tensors(&mut g, "sample.h", &actor_l, 1);
+        let eps = g.tensor("sample.eps", act);
+        let mut sample_p = Program::new("sample");
+        sample_p.push(Op::CounterIncrement { slot: sample_slot });
+        mean(&mut sample_p, io.act_state, &drawn, 1);
+        let unclipped = LogSigmaClip { lo: -20.0, hi: 20.0 };
+        let key = RngKey { seed, stream: 31, counter_slot: sample_slot };
+        sample_p.push(Op::ReparamForward { mu: *drawn.last().unwrap(), log_sigma: log_std, z: io.sample_action, eps, noise_clip: f32::MAX, clip: unclipped, key });
+
+        let (eh, ev, en) = (layer_tensors(&mut g, "evaluate.pi", &actor_l, b), layer_tensors(&mut g, "evaluate.v", &critic_l, b), layer_tensors(&mut g, "evaluate.next_v", &critic_l, b));
+        let mut evaluate = Program::new("evaluate");
+        mean(&mut evaluate, io.states, &eh, b);
+        evaluate.push(Op::GaussianLogProb { mu: *eh.last().unwrap(), log_std, action: io.actions, logp: io.logp, rows: b });
+        value(&mut evaluate, io.states, &ev, b);
+        evaluate.push(Op::CopyCols { src: *ev.last().unwrap(), dst: io.values, shape: whole(b, 1) });
+        value(&mut evaluate, io.next_states, &en, b);
+        evaluate.push(Op::CopyCols { src: *en.last().unwrap(), dst: io.next_values, shape: whole(b, 1) });
+
+        let (ph, pd, pdz) = (layer_tensors(&mut g, "actor_update.h", &actor_l, b), layer_tensors(&mut g, "actor_update.d", &actor_l, b), layer_tensors(&mut g, "actor_update.dz", &actor_l, b));
+        let (dlogp, dls_rows) = (g.tensor("actor_update.dlogp", b), g.tensor("actor_update.dlog_std_rows", b * act));
+        let mut train_actor = Program::new("train_actor");
+        mean(&mut train_actor, io.states, &ph, b);
+        let mu = *ph.last().unwrap();
+        train_actor.push(Op::GaussianLogProb { mu, log_std, action: io.actions, logp: io.logp, rows: b });
+        if refresh_old_logp {
+            train_actor.push(Op::CopyCols { src: io.logp, dst: io.logp_old, shape: whole(b, 1) });
+        }
+        let clip = cfg.clip as f32;
+        train_actor.push(Op::ClippedSurrogate { logp: io.logp, logp_old: io.logp_old, advantage: io.advantages, dlogp, loss: io.loss_actor, clipped: io.clip_fraction, clip });
+        train_actor.push(Op::GaussianLogProbBackward { mu, log_std, action: io.actions, dlogp, dmu: *pd.last().unwrap(), dlog_std_rows: dls_rows, rows: b });
+        train_actor.push(Op::SumRows { x: dls_rows, out: dlog_std, rows: b, cols: act, scale: 1.0, accumulate: false });
+        mlp_backward(&mut train_actor, &actor_l, io.states, &ph, &pd, &pdz, b, Activation::Tanh, true, None);
+        actor.adam_step(&mut train_actor);
+
+        let (vh, vd, vdz) = (layer_tensors(&mut g, "critic_update.h", &critic_l, b), layer_tensors(&mut g, "critic_update.d", &critic_l, b), layer_tensors(&mut g, "critic_update.dz", &critic_l, b));
+        let mut train_critic = Program::new("train_critic");
+        value(&mut train_critic, io.states, &vh, b);
+        train_critic.push(Op::MseLoss { pred: *vh.last().unwrap(), target: io.returns, grad: *vd.last().unwrap(), loss: io.loss_critic, weight: 1.0 });
+        mlp_backward(&mut train_critic, &critic_l, io.states, &vh, &vd, &vdz, b, Activation::Identity, true, None);
+        critic.adam_step(&mut train_critic);
+        Ok(PgModel { graph: g, io, actor, critic, act: act_p, sample: sample_p, evaluate, train_actor, train_critic })
+    }
+}
+
+/// The transitions since the last update.
+#[derive(Default)]
+struct Rollout {
+    states: Vec<f32>,
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+    next_states: Vec<f32>,
+    terminated: Vec<f32>,
+    /// 1 where an episode ended (termination or time limit).
+    episode_end: Vec<f32>,
+    episodes: u32,
+}
+
+impl Rollout {
+    fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    fn clear(&mut self) {
+        *self = Rollout::default();
+    }
+
+    fn tensors(&self) -> Vec<(String, Vec<f32>)> {
+        [("states", &self.states), ("actions", &self.actions), ("rewards", &self.rewards), ("next_states", &self.next_states), ("terminated", &self.terminated), ("episode_end", &self.episode_end)]
+            .into_iter()
+            .map(|(n, v)| (n.to_string(), v.clone()))
+            .collect()
+    }
+
+    fn restore(&mut self, tensors: Vec<(String, Vec<f32>)>, episodes: u32, obs: usize, act: usize) -> std::result::Result<(), String> {
+        let mut map: std::collections::HashMap<String, Vec<f32>> = tensors.into_iter().collect();
+        let mut take = |name: &str| map.remove(name).ok_or_else(|| format!("the checkpoint's rollout lacks {name}"));
+        let r = Rollout { states: take("states")?, actions: take("actions")?, rewards: take("rewards")?, next_states: take("next_states")?, terminated: take("terminated")?, episode_end: take("episode_end")?, episodes };
+        let n = r.len();
+        if r.states.len() != n * obs || r.actions.len() != n * act || r.next_states.len() != n * obs || r.terminated.len() != n || r.episode_end.len() != n {
+            return Err(format!("the checkpoint's rollout tensors do not fit {n} transitions of {obs} observations and {act} actions"));
+        }
+        *self = r;
+        Ok(())
+    }
+}
+
+/// Generalised advantage estimates and the value targets (advantage + V(s)).
+/// `next_values` bootstraps time-limit ends; terminations get no bootstrap.
+pub fn gae(rewards: &[f32], values: &[f32], next_values: &[f32], terminated: &[f32], episode_end: &[f32], gamma: f64, lambda: f64) -> (Vec<f64>, Vec<f64>) {
+    let n = rewards.len();
+    let mut adv = vec![0.0f64; n];
+    let mut running = 0.0f64;
+    for t in (0..n).rev() {
+        if episode_end[t] != 0.0 {
+            running = 0.0;
+        }
+        let bootstrap = if terminated[t] != 0.0 { 0.0 } else { next_values[t] as f64 };
+        let delta = rewards[t] as f64 + gamma * bootstrap - values[t] as f64;
+        running = delta + gamma * lambda * running;
+        adv[t] = running;
+    }
+    let returns = adv.iter().zip(values).map(|(a, &v)| a + v as f64).collect();
+    (adv, returns)
+}
+
+const METRICS: [&str; 4] = ["losses/actor", "losses/value", "diagnostics/clip_fraction", "diagnostics/action_std"];
+
+/// PPO or A2C on an executor.
+pub struct PolicyGradientAgent {
+    algo: &'static str,
+    model: PgModel,
+    exec: Box<dyn Executor>,
+    cfg: PolicyGradientConfig,
+    obs: usize,
+    act: usize,
+    seed: u64,
+    rollout: Rollout,
+    updates: u64,
+}
+
+impl PolicyGradientAgent {
+    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> Result<Box<dyn Executor>>) -> std::result::Result<Self, TrainError> {
+        let (kind, params) = config.task()?;
+        let probe = Task::new(kind, params, 0)?;
+        let (obs, act) = (probe.obs_dim(), probe.action_dim());
+        let (algo, cfg) = match config.algo.as_str() {
+            "a2c" => ("a2c", config.a2c.clone()),
+            _ => ("ppo", config.ppo.clone()),
+        };
+        let model = PgModel::build(obs, act, &cfg, algo == "a2c", (config.seed as u32) ^ 0x990)?;
+        let mut exec = make_exec(&model.graph)?;
+        init_param_sets(exec.as_mut(), &[&model.actor, &model.critic], config.seed)?;
+        exec.upload(model.io.log_std, &vec![cfg.initial_log_std as f32; act])?;
+        Ok(PolicyGradientAgent { algo, model, exec, cfg, obs, act, seed: config.seed, rollout: Rollout::default(), updates: 0 })
+    }
+
+    /// Runs `evaluate` over the rollout a batch at a time (the last batch padded): log-probs, V(s), V(s').
+    fn evaluate_rollout(&mut self) -> std::result::Result<(Vec<f32>, Vec<f32>, Vec<f32>), TrainError> {
+        let (b, n, io) = (self.cfg.batch_size, self.rollout.len(), self.model.io);
+        let (mut logp, mut values, mut next_values) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+        for start in (0..n).step_by(b) {
+            let rows = b.min(n - start);
+            let chunk = |v: &[f32], width: usize| {
+                let mut c = v[start * width..(start + rows) * width].to_vec();
+                c.resize(b * width, 0.0);
+                c
+            };
+            self.exec.upload(io.states, &chunk(&self.rollout.states, self.obs))?;
+            self.exec.upload(io.actions, &chunk(&self.rollout.actions, self.act))?;
+            self.exec.upload(io.next_states, &chunk(&self.rollout.next_states, self.obs))?;
+            self.exec.run(&self.model.evaluate)?;
+            logp.extend_from_slice(&self.exec.download(io.logp)?[..rows]);
+            values.extend_from_slice(&self.exec.download(io.values)?[..rows]);
+            next_values.extend_from_slice(&self.exec.download(io.next_values)?[..rows]);
+        }
+        Ok((logp, values, next_values))
+    }
+
+    /// One update on the rollout: GAE, then the actor's and the critic's epochs.
+    fn update(&mut self) -> std::result::Result<(), TrainError> {
+        let (logp_old, values, next_values) = self.evaluate_rollout()?;
+        let r = &self.rollout;
+        let (adv, returns) = gae(&r.rewards, &values, &next_values, &r.terminated, &r.episode_end, self.cfg.gamma, self.cfg.gae_lambda);
+        let n = adv.len();
+        let mean = adv.iter().sum::<f64>() / n as f64;
+        let std = (adv.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
+        let adv: Vec<f32> = adv.iter().map(|a| ((a - mean) / (std + 1e-8)) as f32).collect();
+        let returns: Vec<f32> = returns.iter().map(|&x| x as f32).collect();
+        let (b, io) = (self.cfg.batch_size, self.model.io);
+        let gather = |v: &[f32], idx: &[usize], width: usize| -> Vec<f32> { idx.iter().flat_map(|&i| v[i * width..(i + 1) * width].iter().copied()).collect() };
+        let mut order: Vec<usize> = (0..n).collect();
+        for (epoch, actor) in (0..self.cfg.actor_epochs).map(|e| (e, true)).chain((0..self.cfg.critic_epochs).map(|e| (e, false))) {
+            let stream = self.updates * 1000 + epoch as u64 * 2 + (!actor) as u64;
+            order.shuffle(&mut StdRng::seed_from_u64(stream_seed(self.seed, PURPOSE_BATCH, stream)));
+            for idx in order.chunks_exact(b) {
+                let r = &self.rollout;
+                self.exec.upload(io.states, &gather(&r.states, idx, self.obs))?;
+                if actor {
+                    self.exec.upload(io.actions, &gather(&r.actions, idx, self.act))?;
+                    self.exec.upload(io.logp_old, &gather(&logp_old, idx, 1))?;
+                    self.exec.upload(io.advantages, &gather(&adv, idx, 1))?;
+                    self.exec.run(&self.model.train_actor)?;
+                } else {
+                    self.exec.upload(io.returns, &gather(&returns, idx, 1))?;
+                    self.exec.run(&self.model.train_critic)?;
+                }
+            }
+        }
+        self.updates += 1;
+        self.rollout.clear();
+        Ok(())
+    }
+}
+
+impl Agent for PolicyGradientAgent {
+    fn algo(&self) -> &'static str {
+        self.algo
+    }
+
+    fn metric_names(&self) -> &'static [&'static str] {
+        &METRICS
+    }
+
+    fn is_loss(&self, index: usize) -> bool {
+        index < 2
+    }
+
+    fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
+        self.exec.upload(self.model.io.act_state, obs)?;
+        self.exec.run(&self.model.act)?;
+        Ok(self.exec.download(self.model.io.act_action)?)
+    }
+
+    fn sample_action(&mut self, obs: &[f32], _step: u64) -> std::result::Result<Vec<f32>, TrainError> {
+        self.exec.upload(self.model.io.act_state, obs)?;
+        self.exec.run(&self.model.sample)?;
+        Ok(self.exec.download(self.model.io.sample_action)?)
+    }
+
+    fn exploration(&self, _step: u64) -> Exploration {
+        Exploration::Sampled
+    }
+
+    fn phase(&self, _step: u64) -> &'static str {
+        "train"
+    }
+
+    fn updates(&mut self, _step: u64) -> std::result::Result<(), TrainError> {
+        Ok(())
+    }
+
+    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
+        let r = &mut self.rollout;
+        r.states.extend_from_slice(obs);
+        r.actions.extend_from_slice(action);
+        r.rewards.push(reward as f32);
+        r.next_states.extend_from_slice(next_obs);
+        r.terminated.push(terminated as u32 as f32);
+        r.episode_end.push(0.0);
+        Ok(())
+    }
+
+    fn episode_end(&mut self, _step: u64, _episode: EpisodeData<'_>) -> std::result::Result<(), TrainError> {
+        if let Some(last) = self.rollout.episode_end.last_mut() {
+            *last = 1.0;
+        }
+        self.rollout.episodes += 1;
+        if self.rollout.episodes >= self.cfg.episodes_per_update && self.rollout.len() >= self.cfg.min_steps_per_update {
+            self.update()?;
+        }
+        Ok(())
+    }
+
+    fn read_metrics(&mut self, _step: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
+        let io = self.model.io;
+        let log_std = self.exec.download(io.log_std)?;
+        let std = log_std.iter().map(|&l| (l as f64).exp()).sum::<f64>() / log_std.len() as f64;
+        if self.updates == 0 {
+            return Ok(vec![None, None, None, Some(std)]);
+        }
+        let mut one = |t: T| -> std::result::Result<Option<f64>, TrainError> { Ok(Some(self.exec.download(t)?[0] as f64)) };
+        Ok(vec![one(io.loss_actor)?, one(io.loss_critic)?, one(io.clip_fraction)?, Some(std)])
+    }
+
+    fn executor(&mut self) -> &mut dyn Executor {
+        self.exec.as_mut()
+    }
+
+    fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
+        let tensors = save_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic])?;
+        Ok((tensors, self.rollout.tensors(), serde_json::json!({ "updates": self.updates, "rollout_episodes": self.rollout.episodes })))
+    }
+
+    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
+        load_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic], tensors)?;
+        let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
+        self.updates = get("updates")?;
+        self.rollout.restore(replay, get("rollout_episodes")? as u32, self.obs, self.act)
+    }
+}

@@ -1,0 +1,419 @@
+//! SAC (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and
+//! Applications") with automatic entropy tuning, as an [`Agent`]: twin
+//! critics `(s, a) -> 256 -> 256 -> 1` with Polyak-averaged targets (tau
+//! 0.005), a tanh-squashed Gaussian actor `s -> 256 -> 256 -> [mu | log_std]`
+//! (log-std clamped to [-5, 2]), temperature trained towards the entropy
+//! target -|A|, lr 3e-4 everywhere, batch 256, gamma 0.99, 5k uniformly
+//! random steps first (CleanRL's `learning_starts`); layers start as
+//! PyTorch's `nn.Linear` defaults, as in the reference implementations.
+//!
+//! Programs: `act` (the mean action tanh(mu), for evaluation), `sample` (a
+//! drawn action, for exploration), `train_critics` (soft TD target
+//! `r + gamma (1 - done) (min Q'(s', a') - alpha logp(a'|s'))` with a' drawn
+//! from the current policy; both critics' MSE and Adam), `train_actor`
+//! (`mean alpha logp - min Q(s, a~pi)`, through the squashed sample; then the
+//! temperature loss and the critics' target updates). alpha enters every
+//! op as `log_alpha`, the trained parameter, so each use sees its current value.
+
+use serde::{Deserialize, Serialize};
+
+use super::critics::{QActs, QNet, q_builder};
+use super::ddpg::copy;
+use super::trainer::{Agent, AgentState, Exploration, TrainError, init_param_sets};
+use super::transitions::{OffPolicyCore, TransitionInputs, TransitionReplay};
+use crate::config::RunConfig;
+use crate::env::Task;
+use crate::error::Result;
+use crate::kernels::dense::Activation;
+use crate::kernels::elementwise::CopyCols;
+use crate::kernels::loss::LogSigmaClip;
+use crate::kernels::optim::AdamConfig;
+use crate::kernels::rng::RngKey;
+use crate::nn::executor::Executor;
+use crate::nn::graph::{Graph, Op, Program, T};
+use crate::nn::layers::{Dense, Init, InitScheme, ParamSet, ParamSetBuilder, mlp_backward, mlp_builder, mlp_forward};
+
+/// SAC's settings (its paper's values as defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SacConfig {
+    pub actor_hidden: Vec<usize>,
+    pub critic_hidden: Vec<usize>,
+    pub lr_actor: f64,
+    pub lr_critic: f64,
+    pub lr_alpha: f64,
+    pub tau: f64,
+    pub gamma: f64,
+    pub batch_size: usize,
+    pub replay_size: usize,
+    pub random_steps: u64,
+    /// Train the temperature towards `target_entropy` (else alpha stays `initial_alpha`).
+    pub autotune: bool,
+    pub initial_alpha: f64,
+    /// Entropy target; unset means -(action dimensions), the paper's heuristic.
+    pub target_entropy: Option<f64>,
+    pub log_std_min: f64,
+    pub log_std_max: f64,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        SacConfig {
+            actor_hidden: vec![256, 256],
+            critic_hidden: vec![256, 256],
+            lr_actor: 3e-4,
+            lr_critic: 3e-4,
+            lr_alpha: 3e-4,
+            tau: 0.005,
+            gamma: 0.99,
+            batch_size: 256,
+            replay_size: 1_000_000,
+            random_steps: 5_000,
+            autotune: true,
+            initial_alpha: 1.0,
+            target_entropy: None,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+        }
+    }
+}
+
+impl SacConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        for (key, v) in [("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic), ("lr_alpha", self.lr_alpha), ("initial_alpha", self.initial_alpha)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("sac.{key} must be a positive number, got {v}"));
+            }
+        }
+        if !(self.tau > 0.0 && self.tau <= 1.0) || !(self.gamma > 0.0 && self.gamma <= 1.0) {
+            return Err("sac.tau and sac.gamma must be in (0, 1]".into());
+        }
+        if self.batch_size == 0 || self.replay_size == 0 || self.actor_hidden.is_empty() || self.critic_hidden.is_empty() || self.actor_hidden.contains(&0) || self.critic_hidden.contains(&0) {
+            return Err("sac.batch_size, sac.replay_size and every layer width must be at least 1, with at least one hidden layer each".into());
+        }
+        if !(self.log_std_min.is_finite() && self.log_std_max.is_finite() && self.log_std_min < self.log_std_max) {
+            return Err(format!("sac.log_std_min ({}) must be below sac.log_std_max ({})", self.log_std_min, self.log_std_max));
+        }
+        if let Some(h) = self.target_entropy
+            && !h.is_finite()
+        {
+            return Err(format!("sac.target_entropy must be finite, got {h}"));
+        }
+        Ok(())
+    }
+}
+
+/// Host-facing tensors.
+#[derive(Clone, Copy, Debug)]
+pub struct SacIo {
+    pub states: T,
+    pub actions: T,
+    pub rewards: T,
+    pub next_states: T,
+    pub dones: T,
+    pub act_state: T,
+    pub act_action: T,
+    pub sample_action: T,
+    pub loss_critic1: T,
+    pub loss_critic2: T,
+    pub loss_actor: T,
+    pub loss_alpha: T,
+    pub q_values: T,
+    /// Log-probs of the actor update's sampled actions (for the entropy diagnostic).
+    pub logp: T,
+    /// `[B]` of ones (the log-prob gradient is alpha / B times it).
+    pub ones: T,
+}
+
+/// The squashed Gaussian actor's tensors for one batch size.
+struct PolicyPass {
+    h: Vec<T>,
+    action: T,
+    eps: T,
+    logp: T,
+}
+
+impl PolicyPass {
+    fn new(g: &mut Graph, prefix: &str, layers: &[Dense], rows: usize, act: usize) -> Self {
+        PolicyPass {
+            h: layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.h{i}"), rows * l.outputs)).collect(),
+            action: g.tensor(format!("{prefix}.action"), rows * act),
+            eps: g.tensor(format!("{prefix}.eps"), rows * act),
+            logp: g.tensor(format!("{prefix}.logp"), rows),
+        }
+    }
+
+    fn head(&self) -> T {
+        *self.h.last().expect("layers")
+    }
+
+    fn forward(&self, p: &mut Program, layers: &[Dense], x: T, rows: usize, clip: LogSigmaClip, sample: bool, key: RngKey) {
+        mlp_forward(p, layers, x, &self.h, rows, Activation::Identity);
+        p.push(Op::SquashedGaussianForward { head: self.head(), action: self.action, eps: self.eps, logp: self.logp, rows, clip, sample, key });
+    }
+}
+
+pub struct SacModel {
+    pub graph: Graph,
+    pub io: SacIo,
+    pub actor: ParamSet,
+    pub critic1: ParamSet,
+    pub critic2: ParamSet,
+    pub critic1_target: ParamSet,
+    pub critic2_target: ParamSet,
+    /// One value, log alpha.
+    pub temperature: ParamSet,
+    pub log_alpha: T,
+    pub act: Program,
+    pub sample: Program,
+    pub train_critics: Program,
+    pub train_actor: Program,
+}
+
+impl SacModel {
+    pub fn build(obs: usize, act: usize, cfg: &SacConfig, seed: u32) -> Result<Self> {
+        let b = cfg.batch_size;
+        let mut g = Graph::new();
+        let lr = |x: f64| AdamConfig::with_lr(x as f32);
+        let clip = LogSigmaClip { lo: cfg.log_std_min as f32, hi: cfg.log_std_max as f32 };
+        let (ab, a_idx) = mlp_builder("actor", obs, 2 * act, &cfg.actor_hidden, InitScheme::Torch);
+        let actor = ab.allocate(&mut g, lr(cfg.lr_actor));
+        let mut sets = Vec::new();
+        for name in ["critic1", "critic2", "critic1_target", "critic2_target"] {
+            let (bld, idx) = q_builder(name, obs + act, &cfg.critic_hidden);
+            let set = bld.allocate(&mut g, lr(cfg.lr_critic));
+            let q = QNet { layers: idx.iter().map(|&i| set.dense(i)).collect() };
+            sets.push((set, q));
+        }
+        let mut tb = ParamSetBuilder::new("temperature");
+        let la_idx = tb.param("log_alpha", 1, Init::Zeros);
+        let temperature = tb.allocate(&mut g, lr(cfg.lr_alpha));
+        let (log_alpha, dlog_alpha) = temperature.param(la_idx);
+        let actor_l: Vec<Dense> = a_idx.iter().map(|&i| actor.dense(i)).collect();
+        let [(critic1, q1), (critic2, q2), (critic1_target, q1t), (critic2_target, q2t)]: [(ParamSet, QNet); 4] = sets.try_into().ok().expect("four critics");
+
+        let io = SacIo {
+            states: g.tensor("in.states", b * obs),
+            actions: g.tensor("in.actions", b * act),
+            rewards: g.tensor("in.rewards", b),
+            next_states: g.tensor("in.next_states", b * obs),
+            dones: g.tensor("in.dones", b),
+            act_state: g.tensor("in.act_state", obs),
+            act_action: g.tensor("out.act_action", act),
+            sample_action: g.tensor("out.sample_action", act),
+            loss_critic1: g.tensor("out.loss_critic1", 1),
+            loss_critic2: g.tensor("out.loss_critic2", 1),
+            loss_actor: g.tensor("out.loss_actor", 1),
+            loss_alpha: g.tensor("out.loss_alpha", 1),
+            q_values: g.tensor("out.q_values", b),
+            logp: g.tensor("out.logp", b),
+            ones: g.tensor("const.ones", b),
+        };
+        let whole = |rows: usize, cols: usize| -> CopyCols { copy(rows, cols, (cols, 0), (cols, 0)) };
+        let stream = |n: u32, slot: u32| RngKey { seed, stream: n, counter_slot: slot };
+
+        // act: the mean action; sample: a drawn one (its own counter, bumped per call).
+        let one = PolicyPass::new(&mut g, "act", &actor_l, 1, act);
+        let mut act_p = Program::new("act");
+        one.forward(&mut act_p, &actor_l, io.act_state, 1, clip, false, stream(21, 0));
+        act_p.push(Op::CopyCols { src: one.action, dst: io.act_action, shape: whole(1, act) });
+        let sample_slot = g.counter();
+        let drawn = PolicyPass::new(&mut g, "sample", &actor_l, 1, act);
+        let mut sample_p = Program::new("sample");
+        sample_p.push(Op::CounterIncrement { slot: sample_slot });
+        drawn.forward(&mut sample_p, &actor_l, io.act_state, 1, clip, true, stream(22, sample_slot));
+        sample_p.push(Op::CopyCols { src: drawn.action, dst: io.sample_action, shape: whole(1, act) });
+
+        // train_critics
+        let critic_slot = g.counter();
+        let next_pi = PolicyPass::new(&mut g, "critics.next_pi", &actor_l, b, act);
+        let (t1, t2) = (q1t.acts(&mut g, "critics.target1", b), q2t.acts(&mut g, "critics.target2", b));
+        let q_min = g.tensor("critics.q_min", b);
+        let soft = g.tensor("critics.soft_value", b);
+        let y = g.tensor("critics.y", b);
+        let (o1, o2) = (q1.acts(&mut g, "critics.online1", b), q2.acts(&mut g, "critics.online2", b));
+        let mut train_critics = Program::new("train_critics");
+        train_critics.push(Op::CounterIncrement { slot: critic_slot });
+        next_pi.forward(&mut train_critics, &actor_l, io.next_states, b, clip, true, stream(23, critic_slot));
+        q1t.forward(&mut train_critics, &t1, io.next_states, next_pi.action, b, obs, act);
+        q2t.forward(&mut train_critics, &t2, io.next_states, next_pi.action, b, obs, act);
+        train_critics.push(Op::Minimum { a: QNet::q(&t1), b: QNet::q(&t2), out: q_min });
+        train_critics.push(Op::AddExpScaled { a: q_min, b: next_pi.logp, log_s: log_alpha, out: soft, k: -1.0 });
+        train_critics.push(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: soft, y, gamma: cfg.gamma as f32 });
+        for (q, o, set, loss) in [(&q1, &o1, &critic1, io.loss_critic1), (&q2, &o2, &critic2, io.loss_critic2)] {
+            q.forward(&mut train_critics, o, io.states, io.actions, b, obs, act);
+            train_critics.push(Op::MseLoss { pred: QNet::q(o), target: y, grad: QNet::dq(o), loss, weight: 1.0 });
+            q.backward(&mut train_critics, o, b, true, false);
+            set.adam_step(&mut train_critics);
+        }
+        train_critics.push(Op::CopyCols { src: QNet::q(&o1), dst: io.q_values, shape: whole(b, 1) });
+
+        // train_actor
+        let actor_slot = g.counter();
+        let pi = PolicyPass::new(&mut g, "actor_update.pi", &actor_l, b, act);
+        let pi_d: Vec<T> = actor_l.iter().enumerate().map(|(i, l)| g.tensor(format!("actor_update.d{i}"), b * l.outputs)).collect();
+        let pi_dz: Vec<T> = actor_l.iter().enumerate().map(|(i, l)| g.tensor(format!("actor_update.dz{i}"), b * l.outputs)).collect();
+        let (a1, a2): (QActs, QActs) = (q1.acts(&mut g, "actor_update.q1", b), q2.acts(&mut g, "actor_update.q2", b));
+        let (pq_min, dq_min, per_sample) = (g.tensor("actor_update.q_min", b), g.tensor("actor_update.dq_min", b), g.tensor("actor_update.objective", b));
+        let (daction, dlogp, zeros) = (g.tensor("actor_update.daction", b * act), g.tensor("actor_update.dlogp", b), g.tensor("actor_update.zeros", b));
+        let mut train_actor = Program::new("train_actor");
+        train_actor.push(Op::CounterIncrement { slot: actor_slot });
+        pi.forward(&mut train_actor, &actor_l, io.states, b, clip, true, stream(24, actor_slot));
+        q1.forward(&mut train_actor, &a1, io.states, pi.action, b, obs, act);
+        q2.forward(&mut train_actor, &a2, io.states, pi.action, b, obs, act);
+        train_actor.push(Op::Minimum { a: QNet::q(&a1), b: QNet::q(&a2), out: pq_min });
+        // loss = mean(alpha logp - min Q) = -(1/B) sum(min Q - alpha logp)
+        train_actor.push(Op::AddExpScaled { a: pq_min, b: pi.logp, log_s: log_alpha, out: per_sample, k: -1.0 });
+        train_actor.push(Op::SumAll { x: per_sample, out: io.loss_actor, scale: -1.0 / b as f32 });
+        train_actor.push(Op::Fill { out: dq_min, value: -1.0 / b as f32 });
+        train_actor.push(Op::MinimumBackward { a: QNet::q(&a1), b: QNet::q(&a2), dout: dq_min, da: QNet::dq(&a1), db: QNet::dq(&a2) });
+        q1.backward(&mut train_actor, &a1, b, false, true);
+        q2.backward(&mut train_actor, &a2, b, false, true);
+        let action_cols = |accumulate: bool| CopyCols { accumulate, ..copy(b, act, (obs + act, obs), (act, 0)) };
+        train_actor.push(Op::CopyCols { src: a1.dx, dst: daction, shape: action_cols(false) });
+        train_actor.push(Op::CopyCols { src: a2.dx, dst: daction, shape: action_cols(true) });
+        train_actor.push(Op::Fill { out: zeros, value: 0.0 });
+        train_actor.push(Op::AddExpScaled { a: zeros, b: io.ones, log_s: log_alpha, out: dlogp, k: 1.0 / b as f32 });
+        let dhead = *pi_d.last().expect("layers");
+        train_actor.push(Op::SquashedGaussianBackward { head: pi.head(), eps: pi.eps, action: pi.action, daction, dlogp, dhead, rows: b, clip });
+        mlp_backward(&mut train_actor, &actor_l, io.states, &pi.h, &pi_d, &pi_dz, b, Activation::Identity, true, None);
+        actor.adam_step(&mut train_actor);
+        train_actor.push(Op::CopyCols { src: pi.logp, dst: io.logp, shape: whole(b, 1) });
+        if cfg.autotune {
+            let target = cfg.target_entropy.unwrap_or(-(act as f64)) as f32;
+            train_actor.push(Op::EntropyTemperature { log_alpha, logp: pi.logp, dlog_alpha, loss: io.loss_alpha, target_entropy: target });
+            temperature.adam_step(&mut train_actor);
+        }
+        let tau = cfg.tau as f32;
+        for (src, dst) in [(&critic1, &critic1_target), (&critic2, &critic2_target)] {
+            train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });
+        }
+        Ok(SacModel { graph: g, io, actor, critic1, critic2, critic1_target, critic2_target, temperature, log_alpha, act: act_p, sample: sample_p, train_critics, train_actor })
+    }
+
+    fn online(&self) -> [&ParamSet; 4] {
+        [&self.actor, &self.critic1, &self.critic2, &self.temperature]
+    }
+
+    fn targets(&self) -> [(&ParamSet, &ParamSet); 2] {
+        [(&self.critic1, &self.critic1_target), (&self.critic2, &self.critic2_target)]
+    }
+
+    fn target_sets(&self) -> [&ParamSet; 2] {
+        [&self.critic1_target, &self.critic2_target]
+    }
+}
+
+const METRICS: [&str; 7] = ["losses/qf1", "losses/qf2", "losses/actor", "losses/alpha", "diagnostics/alpha", "diagnostics/q_mean", "diagnostics/entropy"];
+
+/// SAC on an executor.
+pub struct SacAgent {
+    model: SacModel,
+    core: OffPolicyCore,
+    updates: u64,
+    autotune: bool,
+}
+
+impl SacAgent {
+    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> Result<Box<dyn Executor>>) -> std::result::Result<Self, TrainError> {
+        let (kind, params) = config.task()?;
+        let probe = Task::new(kind, params, 0)?;
+        let (obs, act) = (probe.obs_dim(), probe.action_dim());
+        let cfg = &config.sac;
+        let model = SacModel::build(obs, act, cfg, (config.seed as u32) ^ 0x5ac)?;
+        let mut exec = make_exec(&model.graph)?;
+        init_param_sets(exec.as_mut(), &model.online(), config.seed)?;
+        exec.upload(model.log_alpha, &[(cfg.initial_alpha as f32).ln()])?;
+        exec.upload(model.io.ones, &vec![1.0; cfg.batch_size])?;
+        let replay = TransitionReplay::new(obs, act, cfg.replay_size);
+        let mut core = OffPolicyCore::new(exec, replay, config.seed, cfg.batch_size, cfg.random_steps, 0.0);
+        core.init_targets(&model.targets())?;
+        Ok(SacAgent { model, core, updates: 0, autotune: cfg.autotune })
+    }
+}
+
+impl Agent for SacAgent {
+    fn algo(&self) -> &'static str {
+        "sac"
+    }
+
+    fn metric_names(&self) -> &'static [&'static str] {
+        &METRICS
+    }
+
+    fn is_loss(&self, index: usize) -> bool {
+        index < 4
+    }
+
+    fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
+        let io = self.model.io;
+        self.core.policy(&self.model.act, io.act_state, io.act_action, obs)
+    }
+
+    fn sample_action(&mut self, obs: &[f32], _step: u64) -> std::result::Result<Vec<f32>, TrainError> {
+        let io = self.model.io;
+        self.core.policy(&self.model.sample, io.act_state, io.sample_action, obs)
+    }
+
+    fn exploration(&self, step: u64) -> Exploration {
+        if step < self.core.random_steps { Exploration::Uniform } else { Exploration::Sampled }
+    }
+
+    fn phase(&self, step: u64) -> &'static str {
+        self.core.phase(step)
+    }
+
+    fn updates(&mut self, step: u64) -> std::result::Result<(), TrainError> {
+        if !self.core.trains_at(step) {
+            return Ok(());
+        }
+        let io = self.model.io;
+        let inputs = TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones };
+        self.core.upload_batch(&inputs, step)?;
+        self.core.exec.run(&self.model.train_critics)?;
+        self.core.exec.run(&self.model.train_actor)?;
+        self.updates += 1;
+        Ok(())
+    }
+
+    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
+        self.core.replay.push(obs, action, reward, next_obs, terminated);
+        Ok(())
+    }
+
+    fn read_metrics(&mut self, _step: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
+        let mut out = vec![None; METRICS.len()];
+        let io = self.model.io;
+        let exec = self.core.exec.as_mut();
+        out[4] = Some((exec.download(self.model.log_alpha)?[0] as f64).exp());
+        if self.updates > 0 {
+            let one = |exec: &mut dyn Executor, t: T| -> std::result::Result<f64, TrainError> { Ok(exec.download(t)?[0] as f64) };
+            out[0] = Some(one(exec, io.loss_critic1)?);
+            out[1] = Some(one(exec, io.loss_critic2)?);
+            out[2] = Some(one(exec, io.loss_actor)?);
+            if self.autotune {
+                out[3] = Some(one(exec, io.loss_alpha)?);
+            }
+            let mean = |v: Vec<f32>| v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
+            out[5] = Some(mean(exec.download(io.q_values)?));
+            out[6] = Some(-mean(exec.download(io.logp)?));
+        }
+        Ok(out)
+    }
+
+    fn executor(&mut self) -> &mut dyn Executor {
+        self.core.exec.as_mut()
+    }
+
+    fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
+        let (online, targets) = (self.model.online(), self.model.target_sets());
+        self.core.save(&online, &targets, serde_json::json!({ "updates": self.updates }))
+    }
+
+    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
+        let (online, targets) = (self.model.online(), self.model.target_sets());
+        self.core.load(&online, &targets, tensors, replay, &agent)?;
+        self.updates = agent["updates"].as_u64().ok_or("state.json lacks agent.updates")?;
+        Ok(())
+    }
+}
