@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 use toml::Value;
 
 use crate::algo::ddpg::DdpgConfig;
+use crate::algo::ddsr::DdsrConfig;
 use crate::algo::ppo::PolicyGradientConfig;
 use crate::algo::sac::SacConfig;
 use crate::algo::td3::Td3Config;
@@ -15,7 +16,7 @@ use crate::algo::vdfp_config::VdfpConfig;
 use crate::env::{RewardDelay, TaskKind, TaskOverrides, TaskParams};
 
 /// Algorithms `algo` may name.
-pub const ALGORITHMS: [&str; 6] = ["vdfp", "ddpg", "td3", "sac", "ppo", "a2c"];
+pub const ALGORITHMS: [&str; 7] = ["vdfp", "ddpg", "ddsr", "ppo", "a2c", "td3", "sac"];
 
 /// The embedded default: VDFP on HalfCheetah-v5 with the paper's settings.
 pub const DEFAULT_CONFIG: &str = include_str!("../configs/default.toml");
@@ -32,6 +33,7 @@ pub struct RunConfig {
     pub env: EnvConfig,
     pub vdfp: VdfpConfig,
     pub ddpg: DdpgConfig,
+    pub ddsr: DdsrConfig,
     pub td3: Td3Config,
     pub sac: SacConfig,
     pub ppo: PolicyGradientConfig,
@@ -74,6 +76,7 @@ impl Default for RunConfig {
             env: EnvConfig::default(),
             vdfp: VdfpConfig::default(),
             ddpg: DdpgConfig::default(),
+            ddsr: DdsrConfig::default(),
             td3: Td3Config::default(),
             sac: SacConfig::default(),
             ppo: PolicyGradientConfig::ppo(),
@@ -156,6 +159,7 @@ impl RunConfig {
         match self.algo.as_str() {
             "vdfp" => self.vdfp.validate().map_err(invalid)?,
             "ddpg" => self.ddpg.validate().map_err(invalid)?,
+            "ddsr" => self.ddsr.validate().map_err(invalid)?,
             "td3" => self.td3.validate().map_err(invalid)?,
             "sac" => self.sac.validate().map_err(invalid)?,
             "ppo" => self.ppo.validate("ppo").map_err(invalid)?,

@@ -32,6 +32,7 @@ pub fn agent(config: &RunConfig, device: DeviceChoice) -> Result<Box<dyn Agent>>
     Ok(match config.algo.as_str() {
         "vdfp" => Box::new(VdfpAgent::new(config, &make)?),
         "ddpg" => Box::new(crate::algo::ddpg::DdpgAgent::new(config, &make)?),
+        "ddsr" => Box::new(crate::algo::ddsr::DdsrAgent::new(config, &make)?),
         "td3" => Box::new(crate::algo::td3::Td3Agent::new(config, &make)?),
         "sac" => Box::new(crate::algo::sac::SacAgent::new(config, &make)?),
         "ppo" | "a2c" => Box::new(crate::algo::ppo::PolicyGradientAgent::new(config, &make)?),
@@ -161,15 +162,19 @@ pub fn bench_train(device: &str, config_file: Option<&Path>, sets: &[String], se
     Ok(())
 }
 
-/// `bench train` for the transition-replay agents: the policy, one step's
-/// updates (batch gather and upload, every program the step runs) and the env step.
+/// `bench train` for the baselines: the action (drawn, as in training), the
+/// learning work per env step (for the off-policy agents one step's updates,
+/// batch gather and upload included, which overlap the env step; for PPO and
+/// A2C the rollout updates spread over the steps they follow, which do not
+/// overlap it) and the env step.
 fn bench_agent(device: &str, config: &RunConfig, seconds: f64) -> Result<()> {
     use rand::{Rng, SeedableRng};
     let (kind, params) = config.task()?;
     let mut task = crate::env::Task::new(kind, params, 0)?;
     let (obs, act) = (task.obs_dim(), task.action_dim());
+    let on_policy = matches!(config.algo.as_str(), "ppo" | "a2c");
     println!("{} training loop after its random phase, {}, {seconds} s per component\n", config.algo, config.env.task);
-    println!("| executor | act | updates per env step | env step | loop steps/s |");
+    println!("| executor | act | learning per env step ({}) | env step | loop steps/s |", if on_policy { "rollout updates, after the step" } else { "updates, overlapping the step" });
     println!("|---|---|---|---|---|");
     let timed = |f: &mut dyn FnMut(u64) -> Result<()>| -> Result<f64> {
         f(0)?;
@@ -181,23 +186,33 @@ fn bench_agent(device: &str, config: &RunConfig, seconds: f64) -> Result<()> {
         }
         Ok(start.elapsed().as_secs_f64() / n as f64)
     };
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    let mut transition = move || -> (Vec<f32>, Vec<f32>, f64) {
+        ((0..obs).map(|_| rng.random_range(-1.0..1.0)).collect(), (0..act).map(|_| rng.random_range(-1.0..1.0)).collect(), rng.random_range(-1.0..1.0))
+    };
     for choice in crate::cli::bench_devices(device)? {
         let mut agent = agent(config, choice)?;
         let name = agent.executor().describe();
-        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-        for i in 0..5000 {
-            let s: Vec<f32> = (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect();
-            let a: Vec<f32> = (0..act).map(|_| rng.random_range(-1.0..1.0)).collect();
-            agent.observe(&s, &a, rng.random_range(-1.0..1.0), &s, i % 1000 == 999)?;
+        if !on_policy {
+            for i in 0..5000 {
+                let (s, a, r) = transition();
+                agent.observe(&s, &a, r, &s, i % 1000 == 999)?;
+            }
         }
         let state = vec![0.1f32; obs];
-        let t_act = timed(&mut |_| {
-            agent.policy(&state)?;
+        let t_act = timed(&mut |i| {
+            agent.sample_action(&state, i)?;
             Ok(())
         })?;
         let base = 1u64 << 40; // far past any random phase
-        let t_upd = timed(&mut |i| {
+        let episode = crate::algo::trainer::EpisodeData { states: &[], actions: &[], rewards: &[] };
+        let t_learn = timed(&mut |i| {
             agent.updates(base + i)?;
+            let (s, a, r) = transition();
+            agent.observe(&s, &a, r, &s, false)?;
+            if i % 1000 == 999 {
+                agent.episode_end(base + i, crate::algo::trainer::EpisodeData { ..episode })?;
+            }
             if i % 10 == 9 {
                 agent.read_metrics(base + i)?; // waits for queued GPU work
             }
@@ -212,7 +227,8 @@ fn bench_agent(device: &str, config: &RunConfig, seconds: f64) -> Result<()> {
             Ok(())
         })?;
         let ms = |s: f64| format!("{:.3} ms", s * 1e3);
-        println!("| {name} | {} | {} | {} | {:.0} |", ms(t_act), ms(t_upd), ms(t_env), 1.0 / (t_act + t_upd.max(t_env)));
+        let step = if on_policy { t_act + t_learn + t_env } else { t_act + t_learn.max(t_env) };
+        println!("| {name} | {} | {} | {} | {:.0} |", ms(t_act), ms(t_learn), ms(t_env), 1.0 / step);
     }
     Ok(())
 }

@@ -112,6 +112,18 @@ const TINY_TD3: [&str; 10] = [
     "--set", "td3.critic_hidden=[16, 8]",
 ];
 
+/// `--set`s that turn the tiny config into a tiny DDSR.
+const TINY_DDSR: [&str; 16] = [
+    "--set", "algo=\"ddsr\"",
+    "--set", "ddsr.random_steps=50",
+    "--set", "ddsr.batch_size=8",
+    "--set", "ddsr.actor_hidden=[16, 8]",
+    "--set", "ddsr.representation_hidden=[16]",
+    "--set", "ddsr.representation_dim=6",
+    "--set", "ddsr.reconstruction_hidden=[8]",
+    "--set", "ddsr.sr_hidden=[16, 8]",
+];
+
 /// `--set`s that turn the tiny config into a tiny SAC.
 const TINY_SAC: [&str; 10] = [
     "--set", "algo=\"sac\"",
@@ -142,7 +154,7 @@ const TINY_A2C: [&str; 12] = [
 
 #[test]
 fn a_resumed_run_matches_one_that_never_stopped_on_both_executors() {
-    let algos = [("vdfp", &[][..]), ("ddpg", &TINY_DDPG[..]), ("td3", &TINY_TD3[..]), ("sac", &TINY_SAC[..]), ("ppo", &TINY_PPO[..]), ("a2c", &TINY_A2C[..])];
+    let algos = [("vdfp", &[][..]), ("ddpg", &TINY_DDPG[..]), ("td3", &TINY_TD3[..]), ("sac", &TINY_SAC[..]), ("ddsr", &TINY_DDSR[..]), ("ppo", &TINY_PPO[..]), ("a2c", &TINY_A2C[..])];
     for (algo, extra) in algos {
     for device in ["cpu", "cpu-adapter"] {
         let dir = scratch(&format!("resume-{algo}-{device}"));
@@ -309,7 +321,7 @@ fn assert_agents_agree(algo: &str, step: u64, a: &mut dyn vdfp_gpu::algo::traine
 
 #[test]
 fn off_policy_baselines_on_cpu_twins_and_fallback_adapter_agree_step_by_step() {
-    for (algo, extra) in [("ddpg", &TINY_DDPG), ("td3", &TINY_TD3), ("sac", &TINY_SAC)] {
+    for (algo, extra) in [("ddpg", &TINY_DDPG[..]), ("td3", &TINY_TD3[..]), ("sac", &TINY_SAC[..]), ("ddsr", &TINY_DDSR[..])] {
         let (mut a, mut b) = agent_pair(extra);
         let obs: Vec<f32> = vec![0.01, -0.02, 0.03, 0.1];
         for i in 0..300u64 {
@@ -333,7 +345,7 @@ fn off_policy_baselines_on_cpu_twins_and_fallback_adapter_agree_step_by_step() {
 #[test]
 fn ppo_and_a2c_on_cpu_twins_and_fallback_adapter_agree_update_by_update() {
     use vdfp_gpu::algo::trainer::EpisodeData;
-    for (algo, extra) in [("ppo", &TINY_PPO), ("a2c", &TINY_A2C)] {
+    for (algo, extra) in [("ppo", &TINY_PPO[..]), ("a2c", &TINY_A2C[..])] {
         let (mut a, mut b) = agent_pair(extra);
         let obs: Vec<f32> = vec![0.01, -0.02, 0.03, 0.1];
         let empty = || EpisodeData { states: &[], actions: &[], rewards: &[] };

@@ -2,12 +2,13 @@
 //! an [`trainer::Agent`] that reads top to bottom: its settings, its networks
 //! as graph programs, its replay store and its per-step schedule.
 //! - VDFP: [`vdfp`] (agent), [`vdfp_model`] (networks), [`vdfp_config`], [`replay`] (episodes);
-//! - DDPG: [`ddpg`]; TD3: [`td3`]; SAC: [`sac`]; all on [`transitions`] (transition replay and
+//! - DDPG: [`ddpg`]; DDSR: [`ddsr`]; TD3: [`td3`]; SAC: [`sac`]; all on [`transitions`] (transition replay and
 //!   shared jobs); TD3's and SAC's Q networks: [`critics`];
 //! - PPO and A2C: [`ppo`] (on-policy, from rollouts).
 
 pub mod critics;
 pub mod ddpg;
+pub mod ddsr;
 pub mod ppo;
 pub mod replay;
 pub mod sac;

@@ -282,6 +282,39 @@ pub fn mlp_backward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], d: &[T]
     }
 }
 
+/// The activations of one [`mlp_forward`] over `rows` rows and the scratch
+/// of its [`mlp_backward`] (`d[i]`, `dz[i]` of layer i's output size).
+pub struct MlpPass {
+    pub h: Vec<T>,
+    pub d: Vec<T>,
+    pub dz: Vec<T>,
+}
+
+impl MlpPass {
+    pub fn new(g: &mut Graph, prefix: &str, layers: &[Dense], rows: usize) -> Self {
+        let mut run = |what: &str| -> Vec<T> { layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.{what}{i}"), rows * l.outputs)).collect() };
+        MlpPass { h: run("h"), d: run("d"), dz: run("dz") }
+    }
+
+    /// The network's output.
+    pub fn out(&self) -> T {
+        *self.h.last().expect("layers")
+    }
+
+    /// Where the gradient of the output goes before the backward pass.
+    pub fn dout(&self) -> T {
+        *self.d.last().expect("layers")
+    }
+
+    pub fn forward(&self, p: &mut Program, layers: &[Dense], x: T, rows: usize, out: Activation) {
+        mlp_forward(p, layers, x, &self.h, rows, out);
+    }
+
+    pub fn backward(&self, p: &mut Program, layers: &[Dense], x: T, rows: usize, out: Activation, param_grads: bool, dx: Option<T>) {
+        mlp_backward(p, layers, x, &self.h, &self.d, &self.dz, rows, out, param_grads, dx);
+    }
+}
+
 /// The deterministic actor of VDFP, DDPG and TD3, `s -> hidden... -> a`: an
 /// [`mlp_builder`] network with a tanh output.
 pub fn actor_builder(name: &'static str, obs: usize, act: usize, hidden: &[usize], scheme: InitScheme) -> (ParamSetBuilder, Vec<DenseIndex>) {

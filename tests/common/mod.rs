@@ -3,6 +3,8 @@
 //! poisoned outputs and a tolerance check that reports the worst element.
 #![allow(dead_code)]
 
+pub mod gradients;
+
 use std::sync::{Arc, OnceLock};
 
 use rand::rngs::StdRng;

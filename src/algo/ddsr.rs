@@ -1,0 +1,389 @@
+//! DDSR: DDPG with the factored critic of Deep Successor Representation
+//! (Kulkarni et al. 2016), as the VDFP paper's baseline (Appendix B, table
+//! "DDSR critic"), as an [`Agent`]:
+//! - representation `phi: s -> 200 -> 100 -> 100` (ReLU, linear out), with a
+//!   reconstruction network `phi -> 100 -> 200 -> s` and a linear reward
+//!   vector `w` without bias, `r ~ phi . w`;
+//! - successor representation `m: [phi(s), a] -> 200 -> 100 -> 100`, so that
+//!   `Q(s, a) = m(s, a) . w`. The paper's table gives the SR network the
+//!   representation alone; a deterministic actor needs Q to depend on the
+//!   action, so (like DDPG's critic) the action is concatenated to its input;
+//! - SR trained by TD against target SR and target actor networks,
+//!   `m(s, a) <- phi(s') + gamma (1 - done) m'(s', pi'(s'))`, with `phi(s')`
+//!   the features of the state the reward `r ~ phi(s') . w` is paid in
+//!   (MuJoCo's reward is mostly a function of the state after the step);
+//! - features (representation and reconstruction, lr 1e-3) trained on the
+//!   reconstruction MSE of s' plus the reward MSE; reward vector lr 5e-4;
+//!   SR lr 1e-3; actor `s -> 200 -> 100 -> a` lr 2.5e-4, through `m . w`;
+//! - DDPG's schedule otherwise: tau 1e-3, batch 64, 100k replay, 10k random
+//!   steps, N(0, 0.1) exploration, one update of every network per step.
+//!
+//! Programs: `act`, `train_features`, `train_sr`, `train_actor` (then the
+//! two soft target updates).
+
+use serde::{Deserialize, Serialize};
+
+use super::ddpg::copy;
+use super::trainer::{Agent, AgentState, Exploration, TrainError, init_param_sets};
+use super::transitions::{OffPolicyCore, TransitionInputs, TransitionReplay};
+use crate::config::RunConfig;
+use crate::env::Task;
+use crate::error::Result;
+use crate::kernels::dense::{Activation, MatmulShape};
+use crate::kernels::optim::AdamConfig;
+use crate::nn::executor::Executor;
+use crate::nn::graph::{Graph, Op, Program, T};
+use crate::nn::layers::{Dense, Init, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_builder, mlp_builder};
+
+/// DDSR's settings (the paper's Appendix B values as defaults).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DdsrConfig {
+    pub actor_hidden: Vec<usize>,
+    pub representation_hidden: Vec<usize>,
+    pub representation_dim: usize,
+    pub reconstruction_hidden: Vec<usize>,
+    pub sr_hidden: Vec<usize>,
+    pub lr_actor: f64,
+    pub lr_sr: f64,
+    pub lr_reward: f64,
+    /// Representation and reconstruction networks.
+    pub lr_features: f64,
+    pub tau: f64,
+    pub gamma: f64,
+    pub batch_size: usize,
+    pub replay_size: usize,
+    pub exploration_noise: f64,
+    pub random_steps: u64,
+}
+
+impl Default for DdsrConfig {
+    fn default() -> Self {
+        DdsrConfig {
+            actor_hidden: vec![200, 100],
+            representation_hidden: vec![200, 100],
+            representation_dim: 100,
+            reconstruction_hidden: vec![100, 200],
+            sr_hidden: vec![200, 100],
+            lr_actor: 2.5e-4,
+            lr_sr: 1e-3,
+            lr_reward: 5e-4,
+            lr_features: 1e-3,
+            tau: 1e-3,
+            gamma: 0.99,
+            batch_size: 64,
+            replay_size: 100_000,
+            exploration_noise: 0.1,
+            random_steps: 10_000,
+        }
+    }
+}
+
+impl DdsrConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        for (key, v) in [("lr_actor", self.lr_actor), ("lr_sr", self.lr_sr), ("lr_reward", self.lr_reward), ("lr_features", self.lr_features)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("ddsr.{key} must be a positive number, got {v}"));
+            }
+        }
+        if !(self.tau > 0.0 && self.tau <= 1.0) || !(self.gamma > 0.0 && self.gamma <= 1.0) {
+            return Err("ddsr.tau and ddsr.gamma must be in (0, 1]".into());
+        }
+        let widths = [&self.actor_hidden, &self.representation_hidden, &self.reconstruction_hidden, &self.sr_hidden];
+        if self.batch_size == 0 || self.replay_size == 0 || self.representation_dim == 0 || widths.iter().any(|w| w.contains(&0)) {
+            return Err("ddsr.batch_size, ddsr.replay_size, ddsr.representation_dim and every layer width must be at least 1".into());
+        }
+        if !(self.exploration_noise >= 0.0) {
+            return Err("ddsr.exploration_noise must not be negative".into());
+        }
+        Ok(())
+    }
+}
+
+/// Host-facing tensors.
+#[derive(Clone, Copy, Debug)]
+pub struct DdsrIo {
+    pub states: T,
+    pub actions: T,
+    pub rewards: T,
+    pub next_states: T,
+    pub dones: T,
+    pub act_state: T,
+    pub act_action: T,
+    pub loss_sr: T,
+    pub loss_reward: T,
+    pub loss_reconstruction: T,
+    pub loss_actor: T,
+    pub q_values: T,
+    /// `[1, d]` of ones: spreads the batch's done flags over the SR's columns.
+    pub ones_row: T,
+}
+
+/// A network's layers.
+fn layers(set: &ParamSet, idx: &[crate::nn::layers::DenseIndex]) -> Vec<Dense> {
+    idx.iter().map(|&i| set.dense(i)).collect()
+}
+
+pub struct DdsrModel {
+    pub graph: Graph,
+    pub io: DdsrIo,
+    pub actor: ParamSet,
+    pub actor_target: ParamSet,
+    /// Representation and reconstruction networks.
+    pub features: ParamSet,
+    pub reward: ParamSet,
+    pub sr: ParamSet,
+    pub sr_target: ParamSet,
+    pub act: Program,
+    pub train_features: Program,
+    pub train_sr: Program,
+    pub train_actor: Program,
+}
+
+/// `[phi, a]` -> the SR network, concatenating first.
+struct SrPass {
+    x: T,
+    dx: T,
+    net: MlpPass,
+}
+
+impl SrPass {
+    fn new(g: &mut Graph, prefix: &str, net: &[Dense], b: usize) -> Self {
+        SrPass { x: g.tensor(format!("{prefix}.x"), b * net[0].inputs), dx: g.tensor(format!("{prefix}.dx"), b * net[0].inputs), net: MlpPass::new(g, prefix, net, b) }
+    }
+
+    fn forward(&self, p: &mut Program, net: &[Dense], phi: T, a: T, b: usize, d: usize, act: usize) {
+        p.push(Op::CopyCols { src: phi, dst: self.x, shape: copy(b, d, (d, 0), (d + act, 0)) });
+        p.push(Op::CopyCols { src: a, dst: self.x, shape: copy(b, act, (act, 0), (d + act, d)) });
+        self.net.forward(p, net, self.x, b, Activation::Identity);
+    }
+}
+
+impl DdsrModel {
+    pub fn build(obs: usize, act: usize, cfg: &DdsrConfig) -> Result<Self> {
+        let (b, d) = (cfg.batch_size, cfg.representation_dim);
+        let mut g = Graph::new();
+        let adam = |x: f64| AdamConfig::with_lr(x as f32);
+        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden, InitScheme::Authors);
+        let actor = ab.allocate(&mut g, adam(cfg.lr_actor));
+        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden, InitScheme::Authors);
+        let actor_target = atb.allocate(&mut g, adam(cfg.lr_actor));
+        // One set for the representation and the reconstruction, so one Adam op trains both.
+        let (mut fb, rep_idx) = mlp_builder("features", obs, d, &cfg.representation_hidden, InitScheme::Authors);
+        let mut rec_idx = Vec::new();
+        let mut w = d;
+        for (i, &h) in cfg.reconstruction_hidden.iter().chain(std::iter::once(&obs)).enumerate() {
+            rec_idx.push(fb.dense(&format!("reconstruction{i}"), w, h));
+            w = h;
+        }
+        let features = fb.allocate(&mut g, adam(cfg.lr_features));
+        let mut rb = ParamSetBuilder::new("reward");
+        let w_idx = rb.param("weight", d, Init::Normal { fan_in: d });
+        let reward = rb.allocate(&mut g, adam(cfg.lr_reward));
+        let (w_reward, dw_reward) = reward.param(w_idx);
+        let (sb, s_idx) = mlp_builder("sr", d + act, d, &cfg.sr_hidden, InitScheme::Authors);
+        let sr = sb.allocate(&mut g, adam(cfg.lr_sr));
+        let (stb, st_idx) = mlp_builder("sr_target", d + act, d, &cfg.sr_hidden, InitScheme::Authors);
+        let sr_target = stb.allocate(&mut g, adam(cfg.lr_sr));
+        let (actor_l, actor_t_l) = (layers(&actor, &a_idx), layers(&actor_target, &at_idx));
+        let (rep_l, rec_l) = (layers(&features, &rep_idx), layers(&features, &rec_idx));
+        let (sr_l, sr_t_l) = (layers(&sr, &s_idx), layers(&sr_target, &st_idx));
+
+        let io = DdsrIo {
+            states: g.tensor("in.states", b * obs),
+            actions: g.tensor("in.actions", b * act),
+            rewards: g.tensor("in.rewards", b),
+            next_states: g.tensor("in.next_states", b * obs),
+            dones: g.tensor("in.dones", b),
+            act_state: g.tensor("in.act_state", obs),
+            act_action: g.tensor("out.act_action", act),
+            loss_sr: g.tensor("out.loss_sr", 1),
+            loss_reward: g.tensor("out.loss_reward", 1),
+            loss_reconstruction: g.tensor("out.loss_reconstruction", 1),
+            loss_actor: g.tensor("out.loss_actor", 1),
+            q_values: g.tensor("out.q_values", b),
+            ones_row: g.tensor("const.ones_row", d),
+        };
+        // phi . w over rows: [rows, d] x [d, 1].
+        let dot_w = |p: &mut Program, phi: T, out: T, rows: usize| {
+            p.push(Op::Matmul { a: phi, b: w_reward, bias: None, c: out, shape: MatmulShape::new(rows, 1, d), act: Activation::Identity, accumulate: false });
+        };
+
+        let one = MlpPass::new(&mut g, "act", &actor_l, 1);
+        let mut act_p = Program::new("act");
+        one.forward(&mut act_p, &actor_l, io.act_state, 1, Activation::Tanh);
+        act_p.push(Op::CopyCols { src: one.out(), dst: io.act_action, shape: copy(1, act, (act, 0), (act, 0)) });
+
+        // train_features: phi(s'), its reward prediction and its reconstruction of s'.
+        let (fphi, frec) = (MlpPass::new(&mut g, "features.phi", &rep_l, b), MlpPass::new(&mut g, "features.rec", &rec_l, b));
+        let (r_pred, dr) = (g.tensor("features.r_pred", b), g.tensor("features.dr", b));
+        let mut train_features = Program::new("train_features");
+        fphi.forward(&mut train_features, &rep_l, io.next_states, b, Activation::Identity);
+        dot_w(&mut train_features, fphi.out(), r_pred, b);
+        train_features.push(Op::MseLoss { pred: r_pred, target: io.rewards, grad: dr, loss: io.loss_reward, weight: 1.0 });
+        frec.forward(&mut train_features, &rec_l, fphi.out(), b, Activation::Identity);
+        train_features.push(Op::MseLoss { pred: frec.out(), target: io.next_states, grad: frec.dout(), loss: io.loss_reconstruction, weight: 1.0 });
+        // dw = phi^T dr; dphi = dr w^T + the reconstruction's input gradient.
+        train_features.push(Op::Matmul { a: fphi.out(), b: dr, bias: None, c: dw_reward, shape: MatmulShape { m: d, n: 1, k: b, trans_a: true, trans_b: false }, act: Activation::Identity, accumulate: false });
+        frec.backward(&mut train_features, &rec_l, fphi.out(), b, Activation::Identity, true, Some(fphi.dout()));
+        train_features.push(Op::Matmul { a: dr, b: w_reward, bias: None, c: fphi.dout(), shape: MatmulShape { m: b, n: d, k: 1, trans_a: false, trans_b: true }, act: Activation::Identity, accumulate: true });
+        fphi.backward(&mut train_features, &rep_l, io.next_states, b, Activation::Identity, true, None);
+        features.adam_step(&mut train_features);
+        reward.adam_step(&mut train_features);
+
+        // train_sr
+        let (sphi_next, sphi) = (MlpPass::new(&mut g, "sr_update.phi_next", &rep_l, b), MlpPass::new(&mut g, "sr_update.phi", &rep_l, b));
+        let next_pi = MlpPass::new(&mut g, "sr_update.next_pi", &actor_t_l, b);
+        let (target, online) = (SrPass::new(&mut g, "sr_update.target", &sr_t_l, b), SrPass::new(&mut g, "sr_update.online", &sr_l, b));
+        let (dones_wide, y) = (g.tensor("sr_update.dones_wide", b * d), g.tensor("sr_update.y", b * d));
+        let mut train_sr = Program::new("train_sr");
+        sphi_next.forward(&mut train_sr, &rep_l, io.next_states, b, Activation::Identity);
+        next_pi.forward(&mut train_sr, &actor_t_l, io.next_states, b, Activation::Tanh);
+        target.forward(&mut train_sr, &sr_t_l, sphi_next.out(), next_pi.out(), b, d, act);
+        train_sr.push(Op::Matmul { a: io.dones, b: io.ones_row, bias: None, c: dones_wide, shape: MatmulShape::new(b, d, 1), act: Activation::Identity, accumulate: false });
+        train_sr.push(Op::TdTarget { reward: sphi_next.out(), done: dones_wide, q_next: target.net.out(), y, gamma: cfg.gamma as f32 });
+        sphi.forward(&mut train_sr, &rep_l, io.states, b, Activation::Identity);
+        online.forward(&mut train_sr, &sr_l, sphi.out(), io.actions, b, d, act);
+        train_sr.push(Op::MseLoss { pred: online.net.out(), target: y, grad: online.net.dout(), loss: io.loss_sr, weight: 1.0 });
+        online.net.backward(&mut train_sr, &sr_l, online.x, b, Activation::Identity, true, None);
+        sr.adam_step(&mut train_sr);
+        dot_w(&mut train_sr, online.net.out(), io.q_values, b);
+
+        // train_actor: -mean m(s, pi(s)) . w
+        let (aphi, pi) = (MlpPass::new(&mut g, "actor_update.phi", &rep_l, b), MlpPass::new(&mut g, "actor_update.pi", &actor_l, b));
+        let apass = SrPass::new(&mut g, "actor_update.sr", &sr_l, b);
+        let (q, dq) = (g.tensor("actor_update.q", b), g.tensor("actor_update.dq", b));
+        let mut train_actor = Program::new("train_actor");
+        aphi.forward(&mut train_actor, &rep_l, io.states, b, Activation::Identity);
+        pi.forward(&mut train_actor, &actor_l, io.states, b, Activation::Tanh);
+        apass.forward(&mut train_actor, &sr_l, aphi.out(), pi.out(), b, d, act);
+        dot_w(&mut train_actor, apass.net.out(), q, b);
+        train_actor.push(Op::SumAll { x: q, out: io.loss_actor, scale: -1.0 / b as f32 });
+        train_actor.push(Op::Fill { out: dq, value: -1.0 / b as f32 });
+        train_actor.push(Op::Matmul { a: dq, b: w_reward, bias: None, c: apass.net.dout(), shape: MatmulShape { m: b, n: d, k: 1, trans_a: false, trans_b: true }, act: Activation::Identity, accumulate: false });
+        apass.net.backward(&mut train_actor, &sr_l, apass.x, b, Activation::Identity, false, Some(apass.dx));
+        train_actor.push(Op::CopyCols { src: apass.dx, dst: pi.dout(), shape: copy(b, act, (d + act, d), (act, 0)) });
+        pi.backward(&mut train_actor, &actor_l, io.states, b, Activation::Tanh, true, None);
+        actor.adam_step(&mut train_actor);
+        let tau = cfg.tau as f32;
+        for (src, dst) in [(&actor, &actor_target), (&sr, &sr_target)] {
+            train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });
+        }
+        Ok(DdsrModel { graph: g, io, actor, actor_target, features, reward, sr, sr_target, act: act_p, train_features, train_sr, train_actor })
+    }
+
+    fn online(&self) -> [&ParamSet; 4] {
+        [&self.actor, &self.features, &self.reward, &self.sr]
+    }
+
+    fn targets(&self) -> [(&ParamSet, &ParamSet); 2] {
+        [(&self.actor, &self.actor_target), (&self.sr, &self.sr_target)]
+    }
+
+    fn target_sets(&self) -> [&ParamSet; 2] {
+        [&self.actor_target, &self.sr_target]
+    }
+}
+
+const METRICS: [&str; 5] = ["losses/sr", "losses/reward", "losses/reconstruction", "losses/actor", "diagnostics/q_mean"];
+
+/// DDSR on an executor.
+pub struct DdsrAgent {
+    model: DdsrModel,
+    core: OffPolicyCore,
+    updates: u64,
+}
+
+impl DdsrAgent {
+    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> Result<Box<dyn Executor>>) -> std::result::Result<Self, TrainError> {
+        let (kind, params) = config.task()?;
+        let probe = Task::new(kind, params, 0)?;
+        let (obs, act) = (probe.obs_dim(), probe.action_dim());
+        let cfg = &config.ddsr;
+        let model = DdsrModel::build(obs, act, cfg)?;
+        let mut exec = make_exec(&model.graph)?;
+        init_param_sets(exec.as_mut(), &model.online(), config.seed)?;
+        exec.upload(model.io.ones_row, &vec![1.0; cfg.representation_dim])?;
+        let replay = TransitionReplay::new(obs, act, cfg.replay_size);
+        let mut core = OffPolicyCore::new(exec, replay, config.seed, cfg.batch_size, cfg.random_steps, cfg.exploration_noise);
+        core.init_targets(&model.targets())?;
+        Ok(DdsrAgent { model, core, updates: 0 })
+    }
+}
+
+impl Agent for DdsrAgent {
+    fn algo(&self) -> &'static str {
+        "ddsr"
+    }
+
+    fn metric_names(&self) -> &'static [&'static str] {
+        &METRICS
+    }
+
+    fn is_loss(&self, index: usize) -> bool {
+        index < 4
+    }
+
+    fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
+        let io = self.model.io;
+        self.core.policy(&self.model.act, io.act_state, io.act_action, obs)
+    }
+
+    fn exploration(&self, step: u64) -> Exploration {
+        self.core.exploration(step)
+    }
+
+    fn phase(&self, step: u64) -> &'static str {
+        self.core.phase(step)
+    }
+
+    fn updates(&mut self, step: u64) -> std::result::Result<(), TrainError> {
+        if !self.core.trains_at(step) {
+            return Ok(());
+        }
+        let io = self.model.io;
+        let inputs = TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones };
+        self.core.upload_batch(&inputs, step)?;
+        for p in [&self.model.train_features, &self.model.train_sr, &self.model.train_actor] {
+            self.core.exec.run(p)?;
+        }
+        self.updates += 1;
+        Ok(())
+    }
+
+    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
+        self.core.replay.push(obs, action, reward, next_obs, terminated);
+        Ok(())
+    }
+
+    fn read_metrics(&mut self, _step: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
+        if self.updates == 0 {
+            return Ok(vec![None; METRICS.len()]);
+        }
+        let io = self.model.io;
+        let exec = self.core.exec.as_mut();
+        let mut out = Vec::new();
+        for t in [io.loss_sr, io.loss_reward, io.loss_reconstruction, io.loss_actor] {
+            out.push(Some(exec.download(t)?[0] as f64));
+        }
+        let q = exec.download(io.q_values)?;
+        out.push(Some(q.iter().map(|&x| x as f64).sum::<f64>() / q.len() as f64));
+        Ok(out)
+    }
+
+    fn executor(&mut self) -> &mut dyn Executor {
+        self.core.exec.as_mut()
+    }
+
+    fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
+        let (online, targets) = (self.model.online(), self.model.target_sets());
+        self.core.save(&online, &targets, serde_json::json!({ "updates": self.updates }))
+    }
+
+    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
+        let (online, targets) = (self.model.online(), self.model.target_sets());
+        self.core.load(&online, &targets, tensors, replay, &agent)?;
+        self.updates = agent["updates"].as_u64().ok_or("state.json lacks agent.updates")?;
+        Ok(())
+    }
+}
