@@ -60,6 +60,9 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
                 config.total_steps = value.trim().replace('_', "").parse().with_context(|| format!("--set {s}: total_steps must be a whole number"))?;
             }
             let ckpt = checkpoint::load(&run.path)?;
+            if ckpt.state.algo != config.algo {
+                bail!("cannot resume {}: its checkpoint was written by algorithm {:?}, but its config.toml says {:?}", run.path.display(), ckpt.state.algo, config.algo);
+            }
             if ckpt.state.model_config != model_config(&config) {
                 bail!("cannot resume {}: its config.toml differs from the config its checkpoint was trained with", run.path.display());
             }

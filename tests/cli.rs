@@ -52,7 +52,14 @@ fn train_print_config_shows_the_papers_defaults() {
 
 #[test]
 fn train_rejects_bad_configs_with_the_key_named() {
-    let cases: [(&[&str], &str); 8] = [
+    let cases: [(&[&str], &str); 15] = [
+        (&["--algo", "dqn"], "known algorithms: vdfp, ddpg, ddsr, ppo, a2c, td3, sac"),
+        (&["--algo", "sac", "--set", "sac.log_std_min=3"], "must be below sac.log_std_max"),
+        (&["--algo", "sac", "--set", "sac.lr_alpha=0"], "sac.lr_alpha must be a positive number"),
+        (&["--algo", "a2c", "--set", "a2c.clip=0.2"], "A2C does not clip"),
+        (&["--algo", "ppo", "--set", "ppo.min_steps_per_update=10"], "at least ppo.batch_size"),
+        (&["--algo", "ddsr", "--set", "ddsr.representation_dim=0"], "ddsr.representation_dim"),
+        (&["--algo", "ppo", "--set", "ppo.gae_lamda=0.9"], "did you mean ppo.gae_lambda"),
         (&["--set", "vdfp.conditioning=product"], "expected `pairwise` or `concat`"),
         (&["--set", "vdfp.lr_actr=1e-4"], "did you mean vdfp.lr_actor"),
         (&["--set", "vdfp.lr_actor=-1"], "vdfp.lr_actor must be a positive number"),

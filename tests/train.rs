@@ -191,17 +191,27 @@ fn a_resumed_run_matches_one_that_never_stopped_on_both_executors() {
 
 #[test]
 fn a_nan_loss_stops_the_run_naming_the_loss_and_keeps_the_last_checkpoint() {
-    let dir = scratch("nan");
-    let (ok, _, err) = vdfp(
-        &["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &format!("run.dir=\"{}\"", dir.display()), "--set", "vdfp.lr_return=1e30", "--set", "run.checkpoint_every=10"],
-        &[],
-    );
-    assert!(!ok);
-    assert!(err.contains("loss losses/") && err.contains("at step"), "{err}");
-    let run = only_run_in(&dir);
-    let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap()).unwrap();
-    let at = state["step"].as_u64().unwrap();
-    assert!(at > 0 && at < 400, "checkpoint kept from step {at}");
+    let cases: [(&str, &[&str], &str); 4] = [
+        ("vdfp", &[][..], "vdfp.lr_return=1e30"),
+        ("sac", &TINY_SAC[..], "sac.lr_critic=1e30"),
+        ("ddsr", &TINY_DDSR[..], "ddsr.lr_sr=1e30"),
+        ("ppo", &TINY_PPO[..], "ppo.lr_critic=1e30"),
+    ];
+    for (algo, extra, blow_up) in cases {
+        let dir = scratch(&format!("nan-{algo}"));
+        let set_dir = format!("run.dir=\"{}\"", dir.display());
+        let mut args = vec!["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &set_dir, "--set", "run.checkpoint_every=10", "--set", "run.log_every=10"];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--set", blow_up]);
+        let (ok, _, err) = vdfp(&args, &[]);
+        assert!(!ok, "{algo}: the run went on");
+        // Either a loss read-back or the next action sees the divergence first.
+        assert!((err.contains("loss losses/") || err.contains("the policy's action became")) && err.contains("at step"), "{algo}: {err}");
+        let run = only_run_in(&dir);
+        let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap()).unwrap();
+        let at = state["step"].as_u64().unwrap();
+        assert!(at > 0 && at < 400, "{algo}: checkpoint kept from step {at}");
+    }
 }
 
 #[test]
@@ -220,6 +230,30 @@ fn resume_refuses_folders_that_are_not_runs_or_whose_config_changed() {
     std::fs::write(&config, text).unwrap();
     let (ok, _, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--device", "cpu"], &[]);
     assert!(!ok && err.contains("differs"), "{err}");
+}
+
+#[test]
+fn resume_refuses_a_checkpoint_written_by_another_algorithm() {
+    let dir = scratch("other-algo");
+    let base = ["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", "total_steps=120"];
+    let mut runs = Vec::new();
+    for (name, extra) in [("ddpg", &TINY_DDPG[..]), ("sac", &TINY_SAC[..])] {
+        let sub = dir.join(name);
+        let set_dir = format!("run.dir=\"{}\"", sub.display());
+        let mut args = base.to_vec();
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--set", &set_dir]);
+        let (ok, _, err) = vdfp(&args, &[]);
+        assert!(ok, "{err}");
+        runs.push(only_run_in(&sub));
+    }
+    // The SAC checkpoint moved into the DDPG run.
+    std::fs::remove_dir_all(runs[0].join("checkpoint")).unwrap();
+    assert!(Command::new("cp").args(["-r", runs[1].join("checkpoint").to_str().unwrap(), runs[0].to_str().unwrap()]).status().unwrap().success());
+    let (ok, _, err) = vdfp(&["train", "--resume", runs[0].to_str().unwrap(), "--device", "cpu", "--set", "total_steps=200"], &[]);
+    assert!(!ok && err.contains("written by algorithm \"sac\"") && err.contains("\"ddpg\""), "{err}");
+    let (ok, _, err) = vdfp(&["train", "--resume", runs[1].to_str().unwrap(), "--algo", "td3", "--device", "cpu"], &[]);
+    assert!(!ok, "{err}");
 }
 
 #[test]

@@ -37,6 +37,8 @@ use crate::run::{CsvLog, EVAL_COLUMNS, RunDir, cell};
 pub enum TrainError {
     #[error("loss {loss} became {value} at step {step}; the last good checkpoint (if any) is kept in {run}")]
     NonFinite { loss: String, value: f64, step: u64, run: String },
+    #[error("the policy's action became {value} at step {step} (training diverged); the last good checkpoint (if any) is kept in {run}")]
+    NonFiniteAction { value: f64, step: u64, run: String },
     #[error(transparent)]
     Core(#[from] crate::Error),
     #[error(transparent)]
@@ -294,6 +296,9 @@ impl<'a> Trainer<'a> {
                 Exploration::Uniform => bounds.iter().map(|_| noise.random_range(-1.0..1.0)).collect(),
                 Exploration::Sampled => self.agent.sample_action(&obs, self.step)?.iter().map(|&a| a as f64).collect(),
             };
+            if let Some(&value) = action.iter().find(|a| !a.is_finite()) {
+                return Err(TrainError::NonFiniteAction { value, step: self.step, run: run_name });
+            }
             runner.send(vec![to_control(&action, &bounds)])?;
             self.agent.updates(self.step)?;
             let outcome = runner.receive()?.remove(0);
