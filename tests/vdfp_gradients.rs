@@ -6,18 +6,20 @@
 //! accumulation, the gradient paths through U and the decoder).
 
 use rand::{Rng, SeedableRng};
-use vdfp_gpu::algo::vdfp_config::{Conditioning, VdfpConfig};
+use vdfp_gpu::algo::vdfp_config::{Conditioning, Predictor, VdfpConfig};
 use vdfp_gpu::algo::vdfp_model::{VdfpDims, VdfpModel};
 use vdfp_gpu::nn::graph::CpuExecutor;
 
 mod common;
 use common::gradients::check_set;
 
-fn small_config(window: usize, conditioning: Conditioning, return_hidden: usize) -> VdfpConfig {
+fn small_config(window: usize, conditioning: Conditioning, return_hidden: usize, predictor: Predictor) -> VdfpConfig {
     VdfpConfig {
         window,
         conditioning,
         return_hidden,
+        predictor,
+        predictor_hidden: vec![9, 6],
         batch_size: 5,
         code_size: 7,
         latent_size: 4,
@@ -36,8 +38,8 @@ fn small_config(window: usize, conditioning: Conditioning, return_hidden: usize)
     }
 }
 
-fn model_and_inputs(window: usize, conditioning: Conditioning, return_hidden: usize, seed: u64) -> (VdfpModel, CpuExecutor) {
-    let cfg = small_config(window, conditioning, return_hidden);
+fn model_and_inputs(window: usize, conditioning: Conditioning, return_hidden: usize, predictor: Predictor, seed: u64) -> (VdfpModel, CpuExecutor) {
+    let cfg = small_config(window, conditioning, return_hidden, predictor);
     let dims = VdfpDims { obs: 5, act: 2, window, batch: cfg.batch_size };
     let model = VdfpModel::build_with(dims, &cfg, 3, false).unwrap();
     let mut exec = CpuExecutor::new(&model.graph);
@@ -67,9 +69,16 @@ fn model_and_inputs(window: usize, conditioning: Conditioning, return_hidden: us
 
 #[test]
 fn every_training_program_matches_finite_differences() {
-    // The paper's model, with aggregation (L = 128), and the two ablations built so far.
-    for (window, conditioning, return_hidden) in [(64, Conditioning::Pairwise, 0), (128, Conditioning::Pairwise, 0), (64, Conditioning::Concat, 0), (64, Conditioning::Pairwise, 6)] {
-        let (model, mut exec) = model_and_inputs(window, conditioning, return_hidden, 13);
+    // The paper's model, with aggregation (L = 128), and the ablations of its model.
+    let cases = [
+        (64, Conditioning::Pairwise, 0, Predictor::Cvae),
+        (128, Conditioning::Pairwise, 0, Predictor::Cvae),
+        (64, Conditioning::Concat, 0, Predictor::Cvae),
+        (64, Conditioning::Pairwise, 6, Predictor::Cvae),
+        (64, Conditioning::Pairwise, 0, Predictor::Mlp),
+    ];
+    for (window, conditioning, return_hidden, predictor) in cases {
+        let (model, mut exec) = model_and_inputs(window, conditioning, return_hidden, predictor, 13);
         let mut rng = rand::rngs::StdRng::seed_from_u64(window as u64);
         let io = model.io;
         let mut report = Vec::new();
@@ -79,7 +88,7 @@ fn every_training_program_matches_finite_differences() {
             (&model.train_actor, vec![io.loss_actor], &model.actor),
         ] {
             let (checked, bad) = check_set(&mut exec, program, &loss, set, &mut rng);
-            report.push(format!("{} L={window} {conditioning:?} return_hidden={return_hidden}: {bad} of {checked} coordinates off", program.name));
+            report.push(format!("{} L={window} {conditioning:?} return_hidden={return_hidden} {predictor:?}: {bad} of {checked} coordinates off", program.name));
             assert!(checked >= 2 * set.params.len(), "{}: too few coordinates had a gradient ({checked})", program.name);
             // f32 differences across kinks (ReLU, max-pool) can miss now and then; the wiring is wrong if many do.
             assert!(bad * 10 <= checked, "{}", report.last().unwrap());

@@ -17,6 +17,18 @@ pub enum Conditioning {
     Concat,
 }
 
+/// What predicts the future trajectory's representation m from (s, a).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Predictor {
+    /// The conditional VAE (the paper).
+    #[default]
+    Cvae,
+    /// The paper's VDFP_MLP ablation: a deterministic MLP `P(s, a) -> m`
+    /// (`predictor_hidden`, ReLU) trained by MSE to f(window).
+    Mlp,
+}
+
 /// Every VDFP setting. Unknown keys in a config file are rejected.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -44,6 +56,10 @@ pub struct VdfpConfig {
     pub decoder_hidden: usize,
     /// `pairwise` (the paper) or `concat` (its ablation).
     pub conditioning: Conditioning,
+    /// `cvae` (the paper) or `mlp` (its ablation).
+    pub predictor: Predictor,
+    /// Hidden widths of the MLP predictor.
+    pub predictor_hidden: Vec<usize>,
     /// Width of a ReLU layer before U's linear output: 0 (the paper, U linear) or e.g. 50 (its ablation).
     pub return_hidden: usize,
     pub actor_hidden: Vec<usize>,
@@ -88,6 +104,8 @@ impl Default for VdfpConfig {
             decoder_width: 200,
             decoder_hidden: 400,
             conditioning: Conditioning::Pairwise,
+            predictor: Predictor::Cvae,
+            predictor_hidden: vec![200, 100],
             return_hidden: 0,
             actor_hidden: vec![200, 100],
             kl_weight: 1000.0,

@@ -22,7 +22,7 @@
 
 use std::sync::Arc;
 
-use super::vdfp_config::{Conditioning, VdfpConfig};
+use super::vdfp_config::{Conditioning, Predictor, VdfpConfig};
 use crate::error::Result;
 use crate::kernels::conv::{ConvBank, aggregation_view};
 use crate::kernels::dense::Activation;
@@ -31,7 +31,7 @@ use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, InitScheme, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward};
+use crate::nn::layers::{Dense, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward, mlp_builder};
 
 /// Sizes the networks are built for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -79,6 +79,7 @@ pub struct VdfpModel {
     pub graph: Graph,
     pub io: VdfpIo,
     pub return_model: ParamSet,
+    /// The CVAE, or the MLP predictor of the `predictor = "mlp"` ablation.
     pub vae: ParamSet,
     pub actor: ParamSet,
     pub act: Program,
@@ -204,19 +205,29 @@ impl VdfpModel {
         };
 
         let (enc_w, enc_h, dec_w, dec_h) = (cfg.encoder_width, cfg.encoder_hidden, cfg.decoder_width, cfg.decoder_hidden);
-        let mut vb = ParamSetBuilder::new("vae");
-        let e_cond = vb.dense("encoder.condition", f, enc_w);
-        let e_code = vb.dense("encoder.code", m, enc_w);
-        let e_hidden = vb.dense("encoder.hidden", enc_w, enc_h);
-        let e_mu = vb.dense("encoder.mu", enc_h, z);
-        let e_ls = vb.dense("encoder.log_sigma", enc_h, z);
-        let d_cond = vb.dense("decoder.condition", f, dec_w);
-        let d_latent = vb.dense("decoder.latent", z, dec_w);
-        let d_hidden = vb.dense("decoder.hidden", dec_w, dec_h);
-        let d_out = vb.dense("decoder.out", dec_h, m);
+        let mlp = cfg.predictor == Predictor::Mlp;
+        let mut vb = ParamSetBuilder::new(if mlp { "predictor" } else { "vae" });
+        let cvae_idx = (!mlp).then(|| {
+            [
+                vb.dense("encoder.condition", f, enc_w),
+                vb.dense("encoder.code", m, enc_w),
+                vb.dense("encoder.hidden", enc_w, enc_h),
+                vb.dense("encoder.mu", enc_h, z),
+                vb.dense("encoder.log_sigma", enc_h, z),
+                vb.dense("decoder.condition", f, dec_w),
+                vb.dense("decoder.latent", z, dec_w),
+                vb.dense("decoder.hidden", dec_w, dec_h),
+                vb.dense("decoder.out", dec_h, m),
+            ]
+        });
+        let predictor_idx = mlp.then(|| {
+            let (pb, idx) = mlp_builder("predictor", f, m, &cfg.predictor_hidden, InitScheme::Authors);
+            vb = pb;
+            idx
+        });
         let vae = vb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_vae as f32));
-        let [e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out] =
-            [e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out].map(|i| vae.dense(i));
+        let cvae_layers = cvae_idx.map(|idx| idx.map(|i| vae.dense(i)));
+        let predictor_layers: Option<Vec<Dense>> = predictor_idx.map(|idx| idx.iter().map(|&i| vae.dense(i)).collect());
 
         let (ab, actor_idx) = actor_builder("actor", s, a, &cfg.actor_hidden, InitScheme::Authors);
         let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
@@ -304,51 +315,66 @@ impl VdfpModel {
             return_model.adam_step(&mut train_return);
         }
 
-        // ---- train_vae: the CVAE on (s, a) -> m = f(window), no gradient into f ----
-        let vt = |g: &mut Graph, name: &str, len: usize| g.tensor(format!("vae.{name}"), len);
-        let e_a = vt(&mut g, "enc_a", b * enc_w);
-        let e_b = vt(&mut g, "enc_b", b * enc_w);
-        let e_h1 = vt(&mut g, "enc_h1", b * enc_w);
-        let e_h2 = vt(&mut g, "enc_h2", b * enc_h);
-        let mu = vt(&mut g, "mu", b * z);
-        let ls = vt(&mut g, "log_sigma", b * z);
-        let latent = vt(&mut g, "z", b * z);
-        let eps = vt(&mut g, "eps", b * z);
-        let dvae = DecoderActs::new(&mut g, "vae", b, dec_w, dec_h, m);
-        let d_e_a = vt(&mut g, "d_enc_a", b * enc_w);
-        let d_e_b = vt(&mut g, "d_enc_b", b * enc_w);
-        let d_e_h1 = vt(&mut g, "d_enc_h1", b * enc_w);
-        let d_e_h2 = vt(&mut g, "d_enc_h2", b * enc_h);
-        let e_h2_dz = vt(&mut g, "enc_h2_dz", b * enc_h);
-        let d_mu = vt(&mut g, "d_mu", b * z);
-        let d_ls = vt(&mut g, "d_log_sigma", b * z);
-        let grad_latent = vt(&mut g, "d_z", b * z);
-
+        // ---- train_vae: the CVAE (or the MLP predictor) on (s, a) -> m = f(window), no gradient into f ----
         let mut train_vae = Program::new("train_vae");
-        train_vae.push(Op::CounterIncrement { slot: vae_noise_key.counter_slot });
-        rep_forward(&mut train_vae, &rep, &acts, io.windows, dims, None)?;
-        let code = acts.code;
-        e_cond.forward(&mut train_vae, io.conditions, e_a, b, Activation::Identity);
-        e_code.forward(&mut train_vae, code, e_b, b, Activation::Identity);
-        condition_forward(&mut train_vae, cfg.conditioning, e_a, e_b, e_h1);
-        e_hidden.forward(&mut train_vae, e_h1, e_h2, b, Activation::Relu);
-        e_mu.forward(&mut train_vae, e_h2, mu, b, Activation::Identity);
-        e_ls.forward(&mut train_vae, e_h2, ls, b, Activation::Identity);
-        train_vae.push(Op::KlNormal { mu, log_sigma: ls, dmu: d_mu, dlog_sigma: d_ls, loss: io.loss_kl, rows: b, clip, weight: cfg.kl_weight as f32 });
-        train_vae.push(Op::ReparamForward { mu, log_sigma: ls, z: latent, eps, noise_clip: cfg.train_noise_clip as f32, clip, key: vae_noise_key });
-        decoder_forward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, cfg.conditioning);
-        train_vae.push(Op::MseLoss { pred: dvae.out, target: code, grad: dvae.d_out, loss: io.loss_reconstruction, weight: 1.0 });
-        decoder_backward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, cfg.conditioning, true, None, Some(grad_latent));
-        train_vae.push(Op::ReparamBackward { log_sigma: ls, eps, dz: grad_latent, dmu: d_mu, dlog_sigma: d_ls, clip, accumulate: true });
-        e_mu.backward(&mut train_vae, e_h2, mu, d_mu, None, b, Activation::Identity, true, false, Some((d_e_h2, false)));
-        e_ls.backward(&mut train_vae, e_h2, ls, d_ls, None, b, Activation::Identity, true, false, Some((d_e_h2, true)));
-        e_hidden.backward(&mut train_vae, e_h1, e_h2, d_e_h2, Some(e_h2_dz), b, Activation::Relu, true, false, Some((d_e_h1, false)));
-        condition_backward(&mut train_vae, cfg.conditioning, [e_a, e_b, e_h1], d_e_h1, d_e_a, d_e_b, b * enc_w);
-        e_cond.backward(&mut train_vae, io.conditions, e_a, d_e_a, None, b, Activation::Identity, true, false, None);
-        e_code.backward(&mut train_vae, code, e_b, d_e_b, None, b, Activation::Identity, true, false, None);
-        if optimizer {
-            vae.adam_step(&mut train_vae);
+        let mut decoder_layers = None;
+        if let Some(layers) = &predictor_layers {
+            let pass = MlpPass::new(&mut g, "predictor", layers, b);
+            rep_forward(&mut train_vae, &rep, &acts, io.windows, dims, None)?;
+            pass.forward(&mut train_vae, layers, io.conditions, b, Activation::Identity);
+            train_vae.push(Op::MseLoss { pred: pass.out(), target: acts.code, grad: pass.dout(), loss: io.loss_reconstruction, weight: 1.0 });
+            pass.backward(&mut train_vae, layers, io.conditions, b, Activation::Identity, true, None);
+            if optimizer {
+                vae.adam_step(&mut train_vae);
+            }
         }
+        if let Some([e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out]) = cvae_layers {
+            decoder_layers = Some([d_cond, d_latent, d_hidden, d_out]);
+            let vt = |g: &mut Graph, name: &str, len: usize| g.tensor(format!("vae.{name}"), len);
+            let e_a = vt(&mut g, "enc_a", b * enc_w);
+            let e_b = vt(&mut g, "enc_b", b * enc_w);
+            let e_h1 = vt(&mut g, "enc_h1", b * enc_w);
+            let e_h2 = vt(&mut g, "enc_h2", b * enc_h);
+            let mu = vt(&mut g, "mu", b * z);
+            let ls = vt(&mut g, "log_sigma", b * z);
+            let latent = vt(&mut g, "z", b * z);
+            let eps = vt(&mut g, "eps", b * z);
+            let dvae = DecoderActs::new(&mut g, "vae", b, dec_w, dec_h, m);
+            let d_e_a = vt(&mut g, "d_enc_a", b * enc_w);
+            let d_e_b = vt(&mut g, "d_enc_b", b * enc_w);
+            let d_e_h1 = vt(&mut g, "d_enc_h1", b * enc_w);
+            let d_e_h2 = vt(&mut g, "d_enc_h2", b * enc_h);
+            let e_h2_dz = vt(&mut g, "enc_h2_dz", b * enc_h);
+            let d_mu = vt(&mut g, "d_mu", b * z);
+            let d_ls = vt(&mut g, "d_log_sigma", b * z);
+            let grad_latent = vt(&mut g, "d_z", b * z);
+
+            train_vae.push(Op::CounterIncrement { slot: vae_noise_key.counter_slot });
+            rep_forward(&mut train_vae, &rep, &acts, io.windows, dims, None)?;
+            let code = acts.code;
+            e_cond.forward(&mut train_vae, io.conditions, e_a, b, Activation::Identity);
+            e_code.forward(&mut train_vae, code, e_b, b, Activation::Identity);
+            condition_forward(&mut train_vae, cfg.conditioning, e_a, e_b, e_h1);
+            e_hidden.forward(&mut train_vae, e_h1, e_h2, b, Activation::Relu);
+            e_mu.forward(&mut train_vae, e_h2, mu, b, Activation::Identity);
+            e_ls.forward(&mut train_vae, e_h2, ls, b, Activation::Identity);
+            train_vae.push(Op::KlNormal { mu, log_sigma: ls, dmu: d_mu, dlog_sigma: d_ls, loss: io.loss_kl, rows: b, clip, weight: cfg.kl_weight as f32 });
+            train_vae.push(Op::ReparamForward { mu, log_sigma: ls, z: latent, eps, noise_clip: cfg.train_noise_clip as f32, clip, key: vae_noise_key });
+            decoder_forward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, cfg.conditioning);
+            train_vae.push(Op::MseLoss { pred: dvae.out, target: code, grad: dvae.d_out, loss: io.loss_reconstruction, weight: 1.0 });
+            decoder_backward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, cfg.conditioning, true, None, Some(grad_latent));
+            train_vae.push(Op::ReparamBackward { log_sigma: ls, eps, dz: grad_latent, dmu: d_mu, dlog_sigma: d_ls, clip, accumulate: true });
+            e_mu.backward(&mut train_vae, e_h2, mu, d_mu, None, b, Activation::Identity, true, false, Some((d_e_h2, false)));
+            e_ls.backward(&mut train_vae, e_h2, ls, d_ls, None, b, Activation::Identity, true, false, Some((d_e_h2, true)));
+            e_hidden.backward(&mut train_vae, e_h1, e_h2, d_e_h2, Some(e_h2_dz), b, Activation::Relu, true, false, Some((d_e_h1, false)));
+            condition_backward(&mut train_vae, cfg.conditioning, [e_a, e_b, e_h1], d_e_h1, d_e_a, d_e_b, b * enc_w);
+            e_cond.backward(&mut train_vae, io.conditions, e_a, d_e_a, None, b, Activation::Identity, true, false, None);
+            e_code.backward(&mut train_vae, code, e_b, d_e_b, None, b, Activation::Identity, true, false, None);
+            if optimizer {
+                vae.adam_step(&mut train_vae);
+            }
+
+}
 
         // ---- actor programs ----
         let actor_acts: Vec<T> = actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.h{i}"), b * l.outputs)).collect();
@@ -375,15 +401,35 @@ impl VdfpModel {
         train_actor.push(Op::CopyCols { src: pi, dst: io.actor_actions, shape: CopyCols { rows: b, cols: a, src: Cols { stride: a, offset: 0 }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
         train_actor.push(Op::CopyCols { src: io.states, dst: cond_pi, shape: CopyCols { rows: b, cols: s, src: Cols { stride: s, offset: 0 }, dst: Cols { stride: f, offset: 0 }, accumulate: false } });
         train_actor.push(Op::CopyCols { src: pi, dst: cond_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: a, offset: 0 }, dst: Cols { stride: f, offset: s }, accumulate: false } });
-        // Generative noise: z = clip(N(0, 1), -c, c), i.e. the reparameterised sample at mu = 0, sigma = 1.
-        train_actor.push(Op::ReparamForward { mu: zeros_z, log_sigma: zeros_z, z: gen_z, eps: gen_eps, noise_clip: cfg.generative_noise_clip as f32, clip, key: gen_noise_key });
-        decoder_forward(&mut train_actor, [d_cond, d_latent, d_hidden, d_out], &dact, cond_pi, gen_z, b, cfg.conditioning);
         let actor_u_acts = rep.u.acts(&mut g, "actor", b, u_pred);
-        rep.u.forward(&mut train_actor, dact.out, &actor_u_acts, b);
+        // The predicted future representation of (s, pi(s)), and where its gradient goes.
+        let (future, d_future) = match (&predictor_layers, decoder_layers) {
+            (Some(layers), _) => {
+                let pass = MlpPass::new(&mut g, "actor_predictor", layers, b);
+                pass.forward(&mut train_actor, layers, cond_pi, b, Activation::Identity);
+                (pass.out(), Some((pass, layers)))
+            }
+            (None, Some(dec)) => {
+                // Generative noise: z = clip(N(0, 1), -c, c), i.e. the reparameterised sample at mu = 0, sigma = 1.
+                train_actor.push(Op::ReparamForward { mu: zeros_z, log_sigma: zeros_z, z: gen_z, eps: gen_eps, noise_clip: cfg.generative_noise_clip as f32, clip, key: gen_noise_key });
+                decoder_forward(&mut train_actor, dec, &dact, cond_pi, gen_z, b, cfg.conditioning);
+                (dact.out, None)
+            }
+            (None, None) => unreachable!("one predictor is built"),
+        };
+        rep.u.forward(&mut train_actor, future, &actor_u_acts, b);
         train_actor.push(Op::SumAll { x: u_pred, out: io.loss_actor, scale: -1.0 / b as f32 });
         train_actor.push(Op::Fill { out: d_u_pred, value: -1.0 / b as f32 });
-        rep.u.backward(&mut train_actor, dact.out, &actor_u_acts, d_u_pred, b, false, dact.d_out);
-        decoder_backward(&mut train_actor, [d_cond, d_latent, d_hidden, d_out], &dact, cond_pi, gen_z, b, cfg.conditioning, false, Some(d_cond_pi), None);
+        match d_future {
+            Some((pass, layers)) => {
+                rep.u.backward(&mut train_actor, future, &actor_u_acts, d_u_pred, b, false, pass.dout());
+                pass.backward(&mut train_actor, layers, cond_pi, b, Activation::Identity, false, Some(d_cond_pi));
+            }
+            None => {
+                rep.u.backward(&mut train_actor, future, &actor_u_acts, d_u_pred, b, false, dact.d_out);
+                decoder_backward(&mut train_actor, decoder_layers.expect("the CVAE"), &dact, cond_pi, gen_z, b, cfg.conditioning, false, Some(d_cond_pi), None);
+            }
+        }
         let d_pi = *actor_d.last().unwrap();
         train_actor.push(Op::CopyCols { src: d_cond_pi, dst: d_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: f, offset: s }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
         actor_backward(&mut train_actor, &actor_layers, io.states, &actor_acts, &actor_d, &actor_dz, b);
