@@ -46,7 +46,7 @@ pub enum Command {
         /// Continue the run in this folder from its checkpoint (only `--set total_steps=N` may change).
         #[arg(long, conflicts_with = "config")]
         resume: Option<PathBuf>,
-        /// The algorithm (same as `--set algo=NAME`): vdfp or ddpg.
+        /// The algorithm (same as `--set algo=NAME`): vdfp, ddpg, ddsr, ppo, a2c, td3 or sac.
         #[arg(long)]
         algo: Option<String>,
         /// Print the resolved config and exit.
@@ -55,6 +55,50 @@ pub enum Command {
         /// No progress bar (one summary line per 10k steps instead).
         #[arg(long)]
         no_progress: bool,
+    },
+    /// Run a suite of the paper's experiments (main, ablation, delay1, delay2, smoke), here or on Slurm.
+    Sweep {
+        /// The suite.
+        suite: String,
+        /// One seed and short schedules: minutes on a laptop.
+        #[arg(long)]
+        quick: bool,
+        /// The sweep folder (one folder per run inside; run the command again to resume).
+        #[arg(long)]
+        out: PathBuf,
+        /// Runs at once on this machine.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=256))]
+        jobs: u64,
+        /// Each run's `--device`.
+        #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+        device: DeviceChoice,
+        /// Submit the unfinished runs to Slurm as one job array instead.
+        #[arg(long)]
+        slurm: bool,
+        #[arg(long, requires = "slurm")]
+        partition: Option<String>,
+        /// Slurm time limit per task, e.g. 12:00:00.
+        #[arg(long, requires = "slurm")]
+        time: Option<String>,
+        #[arg(long, requires = "slurm")]
+        gpus_per_task: Option<u32>,
+        /// An extra `sbatch` option, passed through (repeatable), e.g. `--sbatch-arg=--qos=long`.
+        #[arg(long = "sbatch-arg", requires = "slurm", allow_hyphen_values = true)]
+        sbatch_args: Vec<String>,
+        /// Wait until the job array has finished.
+        #[arg(long, requires = "slurm")]
+        wait: bool,
+        /// Run only this run of the suite, in the foreground (what each Slurm array task does).
+        #[arg(long, conflicts_with = "slurm")]
+        index: Option<usize>,
+        /// List the suite's runs and where each stands, then exit.
+        #[arg(long)]
+        list: bool,
+    },
+    /// Learning-curve plots (PNG, SVG) and result tables (Markdown, CSV) of a sweep folder.
+    Report {
+        /// The sweep folder.
+        dir: PathBuf,
     },
     /// Evaluate a run's checkpoint with the deterministic policy.
     Eval {
@@ -141,6 +185,35 @@ pub fn run(cli: Cli) -> Result<()> {
             crate::train_cmd::train(device, config.as_deref(), &sets, resume.as_deref(), print_config, !no_progress)
         }
         Command::Eval { run, episodes, device } => crate::train_cmd::eval(&run, episodes, device),
+        Command::Sweep { suite, quick, out, jobs, device, slurm, partition, time, gpus_per_task, sbatch_args, wait, index, list } => {
+            let sweep = crate::sweep::Sweep::open(&out, &suite, quick)?;
+            let device = device.to_string();
+            if list {
+                for i in 0..sweep.runs.len() {
+                    println!("{i:>4}  {:<48} {:?}", sweep.runs[i].name, sweep.state(i)?);
+                }
+                return Ok(());
+            }
+            match (index, slurm) {
+                (Some(i), _) => sweep.run_one(i, &device),
+                (None, true) => {
+                    let opts = crate::sweep::SlurmOptions { partition, time, gpus_per_task, sbatch_args, wait };
+                    sweep.submit_slurm(&opts, &device).map(|_| ())
+                }
+                (None, false) => sweep.run_local(jobs as usize, &device),
+            }
+        }
+        Command::Report { dir } => {
+            let summary = crate::report::report(&dir)?;
+            for l in &summary.left_out {
+                eprintln!("left out: {l}");
+            }
+            println!("report of {} runs ({} left out):", summary.runs_used, summary.left_out.len());
+            for f in &summary.files {
+                println!("  {}", f.display());
+            }
+            Ok(())
+        }
     }
 }
 

@@ -24,7 +24,9 @@ pub mod kernels;
 pub mod nn;
 pub mod algo;
 pub mod config;
+pub mod report;
 pub mod run;
+pub mod sweep;
 pub mod train_cmd;
 
 pub use error::{Error, Result};

@@ -1,0 +1,255 @@
+//! `vdfp-gpu sweep`: a suite's runs as separate `vdfp-gpu train` processes,
+//! on this machine (`--jobs` at once) or as one Slurm job array.
+//!
+//! A sweep folder holds `sweep.json` (suite, quick or full, the version that
+//! wrote it and the run names), `runs/<run name>/` (each run's parent
+//! folder: the run folder `train` creates lies inside it) and `logs/`.
+//! Running a sweep again skips finished runs and resumes interrupted ones
+//! from their checkpoints, so an interrupted sweep, a failed run or a failed
+//! array task is redone by running the same command again.
+
+pub mod suite;
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+
+pub use suite::{RunSpec, SUITES, suite};
+
+/// What `sweep.json` records.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SweepInfo {
+    pub suite: String,
+    pub quick: bool,
+    pub version: String,
+    pub runs: Vec<String>,
+}
+
+/// How a suite's run stands in its sweep folder.
+#[derive(Clone, Debug, PartialEq)]
+pub enum RunState {
+    NotStarted,
+    /// A checkpoint at this step.
+    Interrupted(PathBuf, u64),
+    /// Started, but no checkpoint was written.
+    NoCheckpoint(PathBuf),
+    Finished(PathBuf),
+}
+
+/// Slurm submission settings.
+#[derive(Clone, Debug, Default)]
+pub struct SlurmOptions {
+    pub partition: Option<String>,
+    pub time: Option<String>,
+    pub gpus_per_task: Option<u32>,
+    /// Passed to `sbatch` as they are.
+    pub sbatch_args: Vec<String>,
+    /// Wait for the array to finish (`sbatch --wait`).
+    pub wait: bool,
+}
+
+/// A sweep folder of one suite.
+pub struct Sweep {
+    pub dir: PathBuf,
+    pub info: SweepInfo,
+    pub runs: Vec<RunSpec>,
+}
+
+impl Sweep {
+    /// Opens `dir` for `suite` (creating it), refusing a folder written for another suite, form or version.
+    pub fn open(dir: &Path, suite_name: &str, quick: bool) -> Result<Self> {
+        let runs = suite(suite_name, quick).map_err(anyhow::Error::msg)?;
+        let info = SweepInfo { suite: suite_name.into(), quick, version: env!("CARGO_PKG_VERSION").into(), runs: runs.iter().map(|r| r.name.clone()).collect() };
+        let path = dir.join("sweep.json");
+        if path.exists() {
+            let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+            let found: SweepInfo = serde_json::from_str(&text).with_context(|| format!("{} is not a sweep record", path.display()))?;
+            let form = |q: bool| if q { "--quick" } else { "full" };
+            if found.suite != info.suite || found.quick != info.quick {
+                bail!("{} holds the {} form of suite {:?}, not the {} form of {:?}: use another --out folder", dir.display(), form(found.quick), found.suite, form(quick), suite_name);
+            }
+            if found.version != info.version || found.runs != info.runs {
+                bail!("{} was written by vdfp-gpu {} whose suite {:?} had other runs; this is {}: use another --out folder", dir.display(), found.version, found.suite, info.version);
+            }
+        } else {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating the sweep folder {}", dir.display()))?;
+            crate::run::atomic_write(&path, serde_json::to_string_pretty(&info)?.as_bytes())?;
+        }
+        for sub in ["runs", "logs"] {
+            std::fs::create_dir_all(dir.join(sub)).with_context(|| format!("creating {}", dir.join(sub).display()))?;
+        }
+        Ok(Sweep { dir: dir.to_path_buf(), info, runs })
+    }
+
+    /// The folder `train` puts run `i`'s run folder in.
+    pub fn parent(&self, i: usize) -> PathBuf {
+        self.dir.join("runs").join(&self.runs[i].name)
+    }
+
+    pub fn log(&self, i: usize) -> PathBuf {
+        self.dir.join("logs").join(format!("{}.log", self.runs[i].name))
+    }
+
+    /// Where run `i` stands.
+    pub fn state(&self, i: usize) -> Result<RunState> {
+        let parent = self.parent(i);
+        let Ok(entries) = std::fs::read_dir(&parent) else { return Ok(RunState::NotStarted) };
+        let mut folders: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
+        folders.sort();
+        let Some(run) = folders.pop() else { return Ok(RunState::NotStarted) };
+        let state = run.join("checkpoint").join("state.json");
+        if !state.exists() {
+            return Ok(RunState::NoCheckpoint(run));
+        }
+        let text = std::fs::read_to_string(&state).with_context(|| format!("reading {}", state.display()))?;
+        let json: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{} is corrupt", state.display()))?;
+        let step = json["step"].as_u64().with_context(|| format!("{} has no step", state.display()))?;
+        let total = self.runs[i].config()?.total_steps;
+        Ok(if step >= total { RunState::Finished(run) } else { RunState::Interrupted(run, step) })
+    }
+
+    /// The `vdfp-gpu train` command line for run `i` (a resume where a checkpoint exists).
+    fn train_command(&self, i: usize, device: &str) -> Result<Command> {
+        let exe = std::env::current_exe().context("locating the vdfp-gpu executable")?;
+        let mut cmd = Command::new(exe);
+        cmd.args(["train", "--no-progress", "--device", device]);
+        match self.state(i)? {
+            RunState::Interrupted(run, _) => {
+                cmd.arg("--resume").arg(run);
+            }
+            state => {
+                if let RunState::NoCheckpoint(run) = state {
+                    // Nothing to resume from: start over (the partial folder would otherwise be read as this run).
+                    std::fs::remove_dir_all(&run).with_context(|| format!("removing {} (a start with no checkpoint)", run.display()))?;
+                }
+                let spec = &self.runs[i];
+                let config = self.dir.join("runs").join(format!("{}.toml", spec.name));
+                let mut resolved = spec.config()?;
+                resolved.run.dir = self.parent(i).display().to_string();
+                crate::run::atomic_write(&config, resolved.to_toml().as_bytes())?;
+                cmd.arg("--config").arg(config);
+            }
+        }
+        Ok(cmd)
+    }
+
+    /// Runs run `i` in this process's foreground (what a Slurm array task does).
+    pub fn run_one(&self, i: usize, device: &str) -> Result<()> {
+        if i >= self.runs.len() {
+            bail!("run index {i} is out of range: suite {:?} has {} runs", self.info.suite, self.runs.len());
+        }
+        if let RunState::Finished(_) = self.state(i)? {
+            println!("{}: already finished", self.runs[i].name);
+            return Ok(());
+        }
+        let status = self.train_command(i, device)?.status().context("starting vdfp-gpu train")?;
+        if !status.success() {
+            bail!("{} failed ({status})", self.runs[i].name);
+        }
+        Ok(())
+    }
+
+    /// Indices of the runs not finished yet.
+    pub fn unfinished(&self) -> Result<Vec<usize>> {
+        let mut out = Vec::new();
+        for i in 0..self.runs.len() {
+            if !matches!(self.state(i)?, RunState::Finished(_)) {
+                out.push(i);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Runs every unfinished run here, `jobs` at a time; each one's output goes to its log.
+    pub fn run_local(&self, jobs: usize, device: &str) -> Result<()> {
+        let todo = self.unfinished()?;
+        let total = self.runs.len();
+        println!("suite {} ({}): {} of {total} runs to do, {jobs} at a time; logs in {}", self.info.suite, if self.info.quick { "quick" } else { "full" }, todo.len(), self.dir.join("logs").display());
+        let mut queue = todo.into_iter();
+        let mut running: Vec<(usize, Child)> = Vec::new();
+        let mut failed = Vec::new();
+        loop {
+            while running.len() < jobs.max(1) {
+                let Some(i) = queue.next() else { break };
+                let log = std::fs::File::create(self.log(i)).with_context(|| format!("creating {}", self.log(i).display()))?;
+                let child = self.train_command(i, device)?.stdout(log.try_clone()?).stderr(log).stdin(Stdio::null()).spawn().context("starting vdfp-gpu train")?;
+                println!("started {}", self.runs[i].name);
+                running.push((i, child));
+            }
+            if running.is_empty() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(200));
+            let mut still = Vec::new();
+            for (i, mut child) in running {
+                match child.try_wait()? {
+                    None => still.push((i, child)),
+                    Some(status) if status.success() => println!("finished {}", self.runs[i].name),
+                    Some(status) => {
+                        println!("FAILED {} ({status}); see {}", self.runs[i].name, self.log(i).display());
+                        failed.push(i);
+                    }
+                }
+            }
+            running = still;
+        }
+        if !failed.is_empty() {
+            bail!("{} of {total} runs failed (their logs are in {}); run the same command again to retry them", failed.len(), self.dir.join("logs").display());
+        }
+        println!("all {total} runs of suite {} are finished; `vdfp-gpu report {}` makes the plots and tables", self.info.suite, self.dir.display());
+        Ok(())
+    }
+
+    /// Writes the job-array script for the unfinished runs and submits it with
+    /// `sbatch`; returns the job id (None when nothing is left to do).
+    pub fn submit_slurm(&self, opts: &SlurmOptions, device: &str) -> Result<Option<String>> {
+        let todo = self.unfinished()?;
+        if todo.is_empty() {
+            println!("all {} runs of suite {} are finished", self.runs.len(), self.info.suite);
+            return Ok(None);
+        }
+        let exe = std::env::current_exe().context("locating the vdfp-gpu executable")?;
+        let dir = std::fs::canonicalize(&self.dir)?;
+        let indices = todo.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(",");
+        let mut script = String::from("#!/bin/bash\n");
+        script.push_str(&format!("#SBATCH --job-name=vdfp-{}\n#SBATCH --array={indices}\n", self.info.suite));
+        script.push_str(&format!("#SBATCH --output={}/logs/slurm-%A_%a.log\n", dir.display()));
+        if let Some(p) = &opts.partition {
+            script.push_str(&format!("#SBATCH --partition={p}\n"));
+        }
+        if let Some(t) = &opts.time {
+            script.push_str(&format!("#SBATCH --time={t}\n"));
+        }
+        if let Some(g) = opts.gpus_per_task {
+            script.push_str(&format!("#SBATCH --gpus-per-task={g}\n"));
+        }
+        script.push_str("# One array task is one run; a failed task is resubmitted alone by submitting the sweep again.\n");
+        let quick = if self.info.quick { " --quick" } else { "" };
+        script.push_str(&format!("exec {} sweep {}{quick} --out {} --device {device} --index \"$SLURM_ARRAY_TASK_ID\"\n", exe.display(), self.info.suite, dir.display()));
+        let path = dir.join("slurm-array.sh");
+        crate::run::atomic_write(&path, script.as_bytes())?;
+        let mut cmd = Command::new("sbatch");
+        cmd.arg("--parsable");
+        if opts.wait {
+            cmd.arg("--wait");
+        }
+        cmd.args(&opts.sbatch_args).arg(&path);
+        let out = match cmd.output() {
+            Ok(out) => out,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => bail!("sbatch not found on PATH: is Slurm installed here? (run without --slurm to use this machine)"),
+            Err(e) => return Err(e).context("starting sbatch"),
+        };
+        let stdout = String::from_utf8_lossy(&out.stdout).trim().to_string();
+        if !out.status.success() {
+            let stderr = String::from_utf8_lossy(&out.stderr);
+            let job = if stdout.is_empty() { String::new() } else { format!(" (job {stdout})") };
+            bail!("sbatch {} failed{job}: {}", path.display(), stderr.trim());
+        }
+        let job = stdout.split(';').next().unwrap_or_default().to_string();
+        println!("submitted job array {job} ({} tasks: {indices}); script {}", todo.len(), path.display());
+        Ok(Some(job))
+    }
+}
