@@ -4,3 +4,7 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh
 cargo test --release "$@"
+# The Slurm path of `vdfp-gpu sweep` against a real single-node cluster (root; CI sets it).
+if [ "${VDFP_SLURM_CHECK:-0}" = 1 ]; then
+    bash scripts/slurm_check.sh
+fi
