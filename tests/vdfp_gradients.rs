@@ -6,20 +6,22 @@
 //! accumulation, the gradient paths through U and the decoder).
 
 use rand::{Rng, SeedableRng};
-use vdfp_gpu::algo::vdfp_config::{Conditioning, Predictor, VdfpConfig};
+use vdfp_gpu::algo::vdfp_config::{Conditioning, Predictor, RepresentationKind, VdfpConfig};
 use vdfp_gpu::algo::vdfp_model::{VdfpDims, VdfpModel};
 use vdfp_gpu::nn::graph::CpuExecutor;
 
 mod common;
 use common::gradients::check_set;
 
-fn small_config(window: usize, conditioning: Conditioning, return_hidden: usize, predictor: Predictor) -> VdfpConfig {
+fn small_config(window: usize, conditioning: Conditioning, return_hidden: usize, predictor: Predictor, representation: RepresentationKind) -> VdfpConfig {
     VdfpConfig {
         window,
         conditioning,
         return_hidden,
         predictor,
         predictor_hidden: vec![9, 6],
+        representation,
+        lstm_hidden: 6,
         batch_size: 5,
         code_size: 7,
         latent_size: 4,
@@ -38,8 +40,8 @@ fn small_config(window: usize, conditioning: Conditioning, return_hidden: usize,
     }
 }
 
-fn model_and_inputs(window: usize, conditioning: Conditioning, return_hidden: usize, predictor: Predictor, seed: u64) -> (VdfpModel, CpuExecutor) {
-    let cfg = small_config(window, conditioning, return_hidden, predictor);
+fn model_and_inputs(window: usize, conditioning: Conditioning, return_hidden: usize, predictor: Predictor, representation: RepresentationKind, seed: u64) -> (VdfpModel, CpuExecutor) {
+    let cfg = small_config(window, conditioning, return_hidden, predictor, representation);
     let dims = VdfpDims { obs: 5, act: 2, window, batch: cfg.batch_size };
     let model = VdfpModel::build_with(dims, &cfg, 3, false).unwrap();
     let mut exec = CpuExecutor::new(&model.graph);
@@ -70,15 +72,18 @@ fn model_and_inputs(window: usize, conditioning: Conditioning, return_hidden: us
 #[test]
 fn every_training_program_matches_finite_differences() {
     // The paper's model, with aggregation (L = 128), and the ablations of its model.
+    use RepresentationKind::{Cnn, Lstm};
     let cases = [
-        (64, Conditioning::Pairwise, 0, Predictor::Cvae),
-        (128, Conditioning::Pairwise, 0, Predictor::Cvae),
-        (64, Conditioning::Concat, 0, Predictor::Cvae),
-        (64, Conditioning::Pairwise, 6, Predictor::Cvae),
-        (64, Conditioning::Pairwise, 0, Predictor::Mlp),
+        (64, Conditioning::Pairwise, 0, Predictor::Cvae, Cnn),
+        (128, Conditioning::Pairwise, 0, Predictor::Cvae, Cnn),
+        (64, Conditioning::Concat, 0, Predictor::Cvae, Cnn),
+        (64, Conditioning::Pairwise, 6, Predictor::Cvae, Cnn),
+        (64, Conditioning::Pairwise, 0, Predictor::Mlp, Cnn),
+        (64, Conditioning::Pairwise, 0, Predictor::Cvae, Lstm),
+        (128, Conditioning::Pairwise, 0, Predictor::Cvae, Lstm),
     ];
-    for (window, conditioning, return_hidden, predictor) in cases {
-        let (model, mut exec) = model_and_inputs(window, conditioning, return_hidden, predictor, 13);
+    for (window, conditioning, return_hidden, predictor, representation) in cases {
+        let (model, mut exec) = model_and_inputs(window, conditioning, return_hidden, predictor, representation, 13);
         let mut rng = rand::rngs::StdRng::seed_from_u64(window as u64);
         let io = model.io;
         let mut report = Vec::new();
@@ -87,8 +92,13 @@ fn every_training_program_matches_finite_differences() {
             (&model.train_vae, vec![io.loss_reconstruction, io.loss_kl], &model.vae),
             (&model.train_actor, vec![io.loss_actor], &model.actor),
         ] {
+            // The representation is not on the actor's path (actor -> decoder -> U), so the
+            // LSTM cases check the two programs it is in; the actor's wiring is checked above.
+            if representation == Lstm && program.name == "train_actor" {
+                continue;
+            }
             let (checked, bad) = check_set(&mut exec, program, &loss, set, &mut rng);
-            report.push(format!("{} L={window} {conditioning:?} return_hidden={return_hidden} {predictor:?}: {bad} of {checked} coordinates off", program.name));
+            report.push(format!("{} L={window} {conditioning:?} return_hidden={return_hidden} {predictor:?} {representation:?}: {bad} of {checked} coordinates off", program.name));
             assert!(checked >= 2 * set.params.len(), "{}: too few coordinates had a gradient ({checked})", program.name);
             // f32 differences across kinks (ReLU, max-pool) can miss now and then; the wiring is wrong if many do.
             assert!(bad * 10 <= checked, "{}", report.last().unwrap());

@@ -17,6 +17,18 @@ pub enum Conditioning {
     Concat,
 }
 
+/// What encodes a trajectory window before the highway layer.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RepresentationKind {
+    /// The multi-width convolutions and max-pool over time (the paper).
+    #[default]
+    Cnn,
+    /// The paper's VDFP_LSTM ablation: one LSTM layer (`lstm_hidden` units)
+    /// over the window's steps, its last hidden state in place of the pooled filters.
+    Lstm,
+}
+
 /// What predicts the future trajectory's representation m from (s, a).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -54,6 +66,9 @@ pub struct VdfpConfig {
     pub encoder_hidden: usize,
     pub decoder_width: usize,
     pub decoder_hidden: usize,
+    /// `cnn` (the paper) or `lstm` (its ablation).
+    pub representation: RepresentationKind,
+    pub lstm_hidden: usize,
     /// `pairwise` (the paper) or `concat` (its ablation).
     pub conditioning: Conditioning,
     /// `cvae` (the paper) or `mlp` (its ablation).
@@ -103,6 +118,8 @@ impl Default for VdfpConfig {
             encoder_hidden: 200,
             decoder_width: 200,
             decoder_hidden: 400,
+            representation: RepresentationKind::Cnn,
+            lstm_hidden: 100,
             conditioning: Conditioning::Pairwise,
             predictor: Predictor::Cvae,
             predictor_hidden: vec![200, 100],

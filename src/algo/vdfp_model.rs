@@ -3,8 +3,10 @@
 //!
 //! - representation `f(window)`: for windows longer than 64 an aggregation
 //!   layer (dense + ReLU over 64 rows of `L/64` steps), then the conv bank
-//!   (heights {1..64}, ReLU, max over time), a highway layer, dropout (only
-//!   while the return model trains) and a linear layer to `m` values;
+//!   (heights {1..64}, ReLU, max over time; or, as the paper's ablation, one
+//!   LSTM layer's last hidden state: `vdfp.representation = "lstm"`), a
+//!   highway layer, dropout (only while the return model trains) and a
+//!   linear layer to `m` values;
 //! - return model `U`: linear `m -> 1` (or, as the paper's ablation, a ReLU
 //!   layer first: `vdfp.return_hidden = 50`); `f` and `U` train together on
 //!   MSE to the window's truncated discounted return;
@@ -12,6 +14,7 @@
 //!   `sigmoid(W x) * relu(W' y)` (or, as the paper's ablation,
 //!   concatenation: `vdfp.conditioning = "concat"`), log-sigma clipped,
 //!   training noise clipped;
+//!   (or, as the paper's ablation, an MLP `P(s, a) -> m`: `vdfp.predictor = "mlp"`);
 //! - actor `s -> 200 -> 100 -> a` (ReLU, tanh), trained on `-mean U(decoder(s, pi(s), eps))`
 //!   with generative noise clipped to `+-c`; gradients flow through `U` and
 //!   the decoder into the actor only.
@@ -22,7 +25,7 @@
 
 use std::sync::Arc;
 
-use super::vdfp_config::{Conditioning, Predictor, VdfpConfig};
+use super::vdfp_config::{Conditioning, Predictor, RepresentationKind, VdfpConfig};
 use crate::error::Result;
 use crate::kernels::conv::{ConvBank, aggregation_view};
 use crate::kernels::dense::Activation;
@@ -31,6 +34,7 @@ use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
 use crate::nn::graph::{Graph, Op, Program, T};
+use crate::nn::lstm::{Lstm, LstmActs, lstm_params};
 use crate::nn::layers::{Dense, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward, mlp_builder};
 
 /// Sizes the networks are built for.
@@ -90,14 +94,18 @@ pub struct VdfpModel {
     pub rng_counters: [u32; 3],
 }
 
+/// The window encoder before the highway layer.
+enum Encoder {
+    /// The conv bank (weights, biases and their gradients), max-pooled over time.
+    Conv { w: T, b: T, dw: T, db: T, bank: Arc<ConvBank> },
+    /// One LSTM layer; its last hidden state.
+    Lstm(Lstm),
+}
+
 /// Layers of the representation and return model.
 struct Representation {
     aggregation: Option<Dense>,
-    conv_w: T,
-    conv_b: T,
-    conv_dw: T,
-    conv_db: T,
-    bank: Arc<ConvBank>,
+    encoder: Encoder,
     highway: Dense,
     code: Dense,
     u: ReturnHead,
@@ -147,6 +155,8 @@ impl ReturnHead {
 
 /// Activations of one representation pass (shared by the return and VAE programs).
 struct RepActs {
+    /// The LSTM's per-step states (its last hidden state is `conv_out`).
+    lstm: Option<LstmActs>,
     aggregated: Option<T>,
     agg_dz: Option<T>,
     d_aggregated: Option<T>,
@@ -180,25 +190,33 @@ impl VdfpModel {
         // ---- parameters ----
         let mut rb = ParamSetBuilder::new("return_model");
         let agg_idx = (dims.window > 64).then(|| rb.dense("aggregation", dims.window / 64 * f, f));
-        let bank = Arc::new(ConvBank { heights: cfg.conv_heights.clone(), counts: cfg.conv_filters.clone(), time: 64.min(dims.window), features: f });
-        bank.validate()?;
-        let conv_w_idx = rb.param("conv.weight", bank.weights(), crate::nn::layers::Init::Normal { fan_in: f });
-        let conv_b_idx = rb.param("conv.bias", bank.filters(), crate::nn::layers::Init::Zeros);
-        let c = bank.filters();
+        let lstm_idx = (cfg.representation == RepresentationKind::Lstm).then(|| lstm_params(&mut rb, "lstm", f, cfg.lstm_hidden));
+        let bank = lstm_idx.is_none().then(|| Arc::new(ConvBank { heights: cfg.conv_heights.clone(), counts: cfg.conv_filters.clone(), time: 64.min(dims.window), features: f }));
+        if let Some(bank) = &bank {
+            bank.validate()?;
+        }
+        let conv_idx = bank.map(|bank| {
+            let w = rb.param("conv.weight", bank.weights(), crate::nn::layers::Init::Normal { fan_in: f });
+            let b = rb.param("conv.bias", bank.filters(), crate::nn::layers::Init::Zeros);
+            (bank, w, b)
+        });
+        let c = conv_idx.as_ref().map_or(cfg.lstm_hidden, |(bank, _, _)| bank.filters());
         let hw_idx = rb.dense("highway", c, c);
         let code_idx = rb.dense("code", c, m);
         let u_hidden_idx = (cfg.return_hidden > 0).then(|| rb.dense("u_hidden", m, cfg.return_hidden));
         let u_idx = rb.dense("u", if cfg.return_hidden > 0 { cfg.return_hidden } else { m }, 1);
         let return_model = rb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_return as f32));
-        let (conv_w, conv_dw) = return_model.param(conv_w_idx);
-        let (conv_b, conv_db) = return_model.param(conv_b_idx);
+        let encoder = match (conv_idx, lstm_idx) {
+            (Some((bank, wi, bi)), _) => {
+                let ((w, dw), (b, db)) = (return_model.param(wi), return_model.param(bi));
+                Encoder::Conv { w, b, dw, db, bank }
+            }
+            (None, Some(li)) => Encoder::Lstm(Lstm::from_set(&return_model, li)),
+            (None, None) => unreachable!("one encoder is built"),
+        };
         let rep = Representation {
             aggregation: agg_idx.map(|i| return_model.dense(i)),
-            conv_w,
-            conv_b,
-            conv_dw,
-            conv_db,
-            bank: bank.clone(),
+            encoder,
             highway: return_model.dense(hw_idx),
             code: return_model.dense(code_idx),
             u: ReturnHead { hidden: u_hidden_idx.map(|i| return_model.dense(i)), out: return_model.dense(u_idx) },
@@ -255,11 +273,17 @@ impl VdfpModel {
         let clip = LogSigmaClip { lo: cfg.log_sigma_min as f32, hi: cfg.log_sigma_max as f32 };
 
         // ---- representation activations ----
+        let conv_out = g.tensor("rep.conv_out", b * c);
+        let lstm_acts = match &rep.encoder {
+            Encoder::Lstm(l) => Some(LstmActs::new(&mut g, "rep.lstm", l, b, 64.min(dims.window), conv_out)),
+            Encoder::Conv { .. } => None,
+        };
         let acts = RepActs {
+            lstm: lstm_acts,
             aggregated: rep.aggregation.map(|_| g.tensor("rep.aggregated", b * 64 * f)),
             agg_dz: rep.aggregation.map(|_| g.tensor("rep.aggregated_dz", b * 64 * f)),
             d_aggregated: rep.aggregation.map(|_| g.tensor("rep.d_aggregated", b * 64 * f)),
-            conv_out: g.tensor("rep.conv_out", b * c),
+            conv_out,
             argmax: g.u32_tensor(b * c),
             highway_h: g.tensor("rep.highway_h", b * c),
             highway_y: g.tensor("rep.highway_y", b * c),
@@ -296,18 +320,18 @@ impl VdfpModel {
         train_return.push(Op::HighwayBackward { h: acts.highway_h, x: acts.conv_out, dy: d_highway_y, dh: acts.d_highway_h, dx: acts.d_conv_out });
         rep.highway.backward(&mut train_return, acts.conv_out, acts.highway_h, acts.d_highway_h, None, b, Activation::Identity, true, false, Some((acts.d_conv_out, true)));
         let conv_in = acts.aggregated.unwrap_or(io.windows);
-        train_return.push(Op::ConvBackwardFilter {
-            bank: rep.bank.clone(),
-            x: conv_in,
-            y: acts.conv_out,
-            dy: acts.d_conv_out,
-            argmax: acts.argmax,
-            dw: rep.conv_dw,
-            dbias: rep.conv_db,
-            batch: b,
-        });
+        let d_conv_in = acts.d_aggregated;
+        match (&rep.encoder, &acts.lstm) {
+            (Encoder::Conv { w, dw, db, bank, .. }, _) => {
+                train_return.push(Op::ConvBackwardFilter { bank: bank.clone(), x: conv_in, y: acts.conv_out, dy: acts.d_conv_out, argmax: acts.argmax, dw: *dw, dbias: *db, batch: b });
+                if let Some(dx) = d_conv_in {
+                    train_return.push(Op::ConvBackwardInput { bank: bank.clone(), w: *w, y: acts.conv_out, dy: acts.d_conv_out, argmax: acts.argmax, dx, batch: b });
+                }
+            }
+            (Encoder::Lstm(l), Some(la)) => la.backward(&mut train_return, l, conv_in, acts.d_conv_out, d_conv_in),
+            (Encoder::Lstm(_), None) => unreachable!("LSTM activations are built with the LSTM"),
+        }
         if let (Some(agg), Some(aggregated), Some(agg_dz), Some(d_aggregated)) = (rep.aggregation, acts.aggregated, acts.agg_dz, acts.d_aggregated) {
-            train_return.push(Op::ConvBackwardInput { bank: rep.bank.clone(), w: rep.conv_w, y: acts.conv_out, dy: acts.d_conv_out, argmax: acts.argmax, dx: d_aggregated, batch: b });
             let (rows, _) = aggregation_view(b, dims.window, f)?;
             agg.backward(&mut train_return, io.windows, aggregated, d_aggregated, Some(agg_dz), rows, Activation::Relu, true, false, None);
         }
@@ -456,7 +480,11 @@ fn rep_forward(p: &mut Program, rep: &Representation, acts: &RepActs, windows: T
         }
         _ => windows,
     };
-    p.push(Op::ConvForward { bank: rep.bank.clone(), x: conv_in, w: rep.conv_w, bias: rep.conv_b, y: acts.conv_out, argmax: acts.argmax, batch: b });
+    match (&rep.encoder, &acts.lstm) {
+        (Encoder::Conv { w, b: bias, bank, .. }, _) => p.push(Op::ConvForward { bank: bank.clone(), x: conv_in, w: *w, bias: *bias, y: acts.conv_out, argmax: acts.argmax, batch: b }),
+        (Encoder::Lstm(l), Some(la)) => la.forward(p, l, conv_in),
+        (Encoder::Lstm(_), None) => unreachable!("LSTM activations are built with the LSTM"),
+    }
     rep.highway.forward(p, acts.conv_out, acts.highway_h, b, Activation::Identity);
     p.push(Op::HighwayForward { h: acts.highway_h, x: acts.conv_out, y: acts.highway_y });
     let code_input = match dropout {

@@ -39,6 +39,8 @@ shaders!(
     "elementwise/add_clamp",
     "elementwise/minimum_backward",
     "elementwise/add_exp_scaled",
+    "lstm/cell_forward",
+    "lstm/cell_backward",
     "loss/mse_loss",
     "loss/kl_normal",
     "loss/reparam_forward",

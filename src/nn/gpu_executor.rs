@@ -13,7 +13,7 @@ use super::graph::{Graph, Op, Program, T, U};
 use crate::error::Result;
 use crate::gpu::{self, DType, Gpu, GpuContext, GpuTensor};
 use crate::kernels::conv::{ConvBank, ConvBankGpu};
-use crate::kernels::{dense, elementwise, loss, optim, policy, reduce, rng};
+use crate::kernels::{dense, elementwise, loss, lstm, optim, policy, reduce, rng};
 
 pub struct GpuExecutor {
     gpu: Gpu,
@@ -103,6 +103,12 @@ impl GpuExecutor {
                 Op::Minimum { a, b, out: o } => elementwise::minimum(g, &v(*a), &v(*b), &v(*o))?,
                 Op::AddClamp { a, b, out: o, lo, hi } => elementwise::add_clamp(g, &v(*a), &v(*b), &v(*o), *lo, *hi)?,
                 Op::MinimumBackward { a, b, dout, da, db } => elementwise::minimum_backward(g, &v(*a), &v(*b), &v(*dout), &v(*da), &v(*db))?,
+                Op::LstmCellForward { pre_x, hw, c_prev, gates, c: cell, h, step, forget_bias } => {
+                    lstm::cell_forward(g, &v(*pre_x), &v(*hw), &v(*c_prev), &v(*gates), &v(*cell), &v(*h), *step, *forget_bias)?
+                }
+                Op::LstmCellBackward { gates, c_prev, c: cell, dh, dc_next, dgates, dgates_all, dc_prev, step } => {
+                    lstm::cell_backward(g, &v(*gates), &v(*c_prev), &v(*cell), &v(*dh), &v(*dc_next), &v(*dgates), &v(*dgates_all), &v(*dc_prev), *step)?
+                }
                 Op::AddExpScaled { a, b, log_s, out: o, k } => elementwise::add_exp_scaled(g, &v(*a), &v(*b), &v(*log_s), &v(*o), *k)?,
                 Op::SquashedGaussianForward { head, action, eps, logp, rows, clip, sample, key } => {
                     policy::squashed_gaussian_forward(g, c, &v(*head), &v(*action), &v(*eps), &v(*logp), *rows, *clip, *sample, *key)?

@@ -5,3 +5,4 @@ pub mod graph;
 pub mod executor;
 pub mod gpu_executor;
 pub mod layers;
+pub mod lstm;

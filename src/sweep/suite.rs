@@ -74,8 +74,9 @@ const ALL_ALGOS: [&str; 7] = ["vdfp", "ddpg", "ddsr", "ppo", "a2c", "td3", "sac"
 const DELAY_ALGOS: [&str; 4] = ["vdfp", "ddpg", "ppo", "ddsr"];
 
 /// The ablation table's rows: (label, overrides).
-pub const ABLATIONS: [(&str, &[&str]); 8] = [
+pub const ABLATIONS: [(&str, &[&str]); 9] = [
     ("VDFP", &[]),
+    ("VDFP_LSTM", &["vdfp.representation=\"lstm\""]),
     ("VDFP_MLP", &["vdfp.predictor=\"mlp\""]),
     ("VDFP_Concat", &["vdfp.conditioning=\"concat\""]),
     ("VDFP_ReLU", &["vdfp.return_hidden=50"]),

@@ -35,11 +35,14 @@ pub fn check_set(exec: &mut CpuExecutor, program: &Program, loss: &[T], set: &Pa
             let numeric = (up - down) / (2.0 * h as f64);
             let analytic = grad[i] as f64;
             let scale = numeric.abs().max(analytic.abs());
-            if scale < 1e-6 {
-                continue; // both essentially zero (e.g. a ReLU that is off)
+            // The smallest slope f32 differences of this loss resolve: one
+            // rounding step of the loss over the step width.
+            let resolution = up.abs().max(down.abs()) * f32::EPSILON as f64 / (2.0 * h as f64);
+            if scale < 1e-6 || scale < 4.0 * resolution {
+                continue; // both essentially zero (e.g. a ReLU that is off), or below what f32 resolves
             }
             checked += 1;
-            if (numeric - analytic).abs() > 0.05 * scale + 1e-6 {
+            if (numeric - analytic).abs() > 0.05 * scale + 2.0 * resolution + 1e-6 {
                 bad += 1;
                 eprintln!("{}: {name}[{i}] analytic {analytic:e} numeric {numeric:e}", program.name);
             }

@@ -1,0 +1,135 @@
+//! One LSTM layer, a time step at a time (VDFP's `vdfp.representation =
+//! "lstm"` ablation: one layer of 100 units in place of the convolutions
+//! and max-pool):
+//! - `lstm/cell_forward`: the gates, cell and hidden state of step t from the
+//!   input projection of every step (`x W_x + b`, one dense matmul over all
+//!   steps) and this step's recurrent projection (`h_{t-1} W_h`);
+//! - `lstm/cell_backward`: back through step t to the gates' pre-activations
+//!   (per step, and into the all-steps gradient the input weights need) and
+//!   to the previous cell state.
+//!
+//! The matmuls around them are `linear/matmul`; the forward and backward
+//! through time are lists of these ops (see `algo::vdfp_model`). Gates are
+//! ordered i, f, g, o; the forget gate gets a constant bias (TensorFlow's
+//! `forget_bias`, 1.0).
+
+use crate::error::{Result, shape_error};
+use crate::gpu::{Dispatch, Gpu, GpuTensor};
+
+/// Which step of which layer shape an op is about.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LstmStep {
+    pub batch: usize,
+    pub hidden: usize,
+    /// Steps of the sequence (the stride of the all-steps tensors).
+    pub steps: usize,
+    pub t: usize,
+}
+
+impl LstmStep {
+    fn check(&self, kernel: &'static str, all_steps: &[&GpuTensor], per_step: &[&GpuTensor], per_unit: &[&GpuTensor]) -> Result<()> {
+        let (b, h, n) = (self.batch, self.hidden, self.steps);
+        let ok = b > 0 && h > 0 && self.t < n && all_steps.iter().all(|x| x.len == b * n * 4 * h) && per_step.iter().all(|x| x.len == b * 4 * h) && per_unit.iter().all(|x| x.len == b * h);
+        if !ok {
+            return Err(shape_error(kernel, "all-steps tensors are [batch * steps, 4 hidden], gate tensors [batch, 4 hidden], states [batch, hidden], and t < steps", format!("{self:?}")));
+        }
+        Ok(())
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ForwardParams {
+    batch: u32,
+    hidden: u32,
+    steps: u32,
+    t: u32,
+    forget_bias: f32,
+    _pad: [u32; 3],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct BackwardParams {
+    batch: u32,
+    hidden: u32,
+    steps: u32,
+    t: u32,
+}
+
+/// GPU forward of step `step.t`: writes the gate activations, `c` and `h`.
+#[allow(clippy::too_many_arguments)]
+pub fn cell_forward(gpu: &Gpu, pre_x: &GpuTensor, hw: &GpuTensor, c_prev: &GpuTensor, gates: &GpuTensor, c: &GpuTensor, h: &GpuTensor, step: LstmStep, forget_bias: f32) -> Result<Dispatch> {
+    step.check("lstm/cell_forward", &[pre_x], &[hw, gates], &[c_prev, c, h])?;
+    let kernel = gpu.kernel("lstm/cell_forward", &[])?;
+    let params = ForwardParams { batch: step.batch as u32, hidden: step.hidden as u32, steps: step.steps as u32, t: step.t as u32, forget_bias, _pad: [0; 3] };
+    gpu.dispatch(&kernel, &params, &[pre_x, hw, c_prev, gates, c, h], gpu.grid_1d(step.batch * step.hidden, kernel.reflection.workgroup_size[0]))
+}
+
+/// GPU backward of step `step.t`: writes `dgates`, row block t of `dgates_all`, and `dc_prev`.
+#[allow(clippy::too_many_arguments)]
+pub fn cell_backward(
+    gpu: &Gpu,
+    gates: &GpuTensor,
+    c_prev: &GpuTensor,
+    c: &GpuTensor,
+    dh: &GpuTensor,
+    dc_next: &GpuTensor,
+    dgates: &GpuTensor,
+    dgates_all: &GpuTensor,
+    dc_prev: &GpuTensor,
+    step: LstmStep,
+) -> Result<Dispatch> {
+    step.check("lstm/cell_backward", &[dgates_all], &[gates, dgates], &[c_prev, c, dh, dc_next, dc_prev])?;
+    let kernel = gpu.kernel("lstm/cell_backward", &[])?;
+    let params = BackwardParams { batch: step.batch as u32, hidden: step.hidden as u32, steps: step.steps as u32, t: step.t as u32 };
+    gpu.dispatch(&kernel, &params, &[gates, c_prev, c, dh, dc_next, dgates, dgates_all, dc_prev], gpu.grid_1d(step.batch * step.hidden, kernel.reflection.workgroup_size[0]))
+}
+
+/// CPU twins.
+pub mod cpu {
+    use super::LstmStep;
+
+    fn sigmoid(x: f32) -> f32 {
+        1.0 / (1.0 + (-x).exp())
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn cell_forward(pre_x: &[f32], hw: &[f32], c_prev: &[f32], gates: &mut [f32], c: &mut [f32], h: &mut [f32], step: LstmStep, forget_bias: f32) {
+        let hid = step.hidden;
+        for b in 0..step.batch {
+            let (xb, hb) = ((b * step.steps + step.t) * 4 * hid, b * 4 * hid);
+            for k in 0..hid {
+                let z = |gate: usize| pre_x[xb + gate * hid + k] + hw[hb + gate * hid + k];
+                let (i, f, g, o) = (sigmoid(z(0)), sigmoid(z(1) + forget_bias), z(2).clamp(-20.0, 20.0).tanh(), sigmoid(z(3)));
+                let idx = b * hid + k;
+                let cell = f * c_prev[idx] + i * g;
+                for (gate, v) in [i, f, g, o].into_iter().enumerate() {
+                    gates[hb + gate * hid + k] = v;
+                }
+                c[idx] = cell;
+                h[idx] = o * cell.clamp(-20.0, 20.0).tanh();
+            }
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn cell_backward(gates: &[f32], c_prev: &[f32], c: &[f32], dh: &[f32], dc_next: &[f32], dgates: &mut [f32], dgates_all: &mut [f32], dc_prev: &mut [f32], step: LstmStep) {
+        let hid = step.hidden;
+        for b in 0..step.batch {
+            let (hb, ab) = (b * 4 * hid, (b * step.steps + step.t) * 4 * hid);
+            for k in 0..hid {
+                let idx = b * hid + k;
+                let (i, f, g, o) = (gates[hb + k], gates[hb + hid + k], gates[hb + 2 * hid + k], gates[hb + 3 * hid + k]);
+                let tc = c[idx].clamp(-20.0, 20.0).tanh();
+                let dc = dc_next[idx] + dh[idx] * o * (1.0 - tc * tc);
+                dc_prev[idx] = dc * f;
+                let dz = [dc * g * i * (1.0 - i), dc * c_prev[idx] * f * (1.0 - f), dc * i * (1.0 - g * g), dh[idx] * tc * o * (1.0 - o)];
+                for (gate, v) in dz.into_iter().enumerate() {
+                    dgates[hb + gate * hid + k] = v;
+                    dgates_all[ab + gate * hid + k] = v;
+                }
+            }
+        }
+    }
+}
