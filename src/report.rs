@@ -234,16 +234,17 @@ pub fn report(dir: &Path) -> Result<ReportSummary> {
     Ok(ReportSummary { files, left_out, runs_used })
 }
 
-/// Colours a reader can tell apart (Okabe-Ito, then two more).
+/// Colours a reader can tell apart, neighbours in a suite's order most of all
+/// (Okabe-Ito's, reordered, with a purple and a grey).
 const COLOURS: [RGBColor; 9] = [
     RGBColor(0, 114, 178),
     RGBColor(213, 94, 0),
     RGBColor(0, 158, 115),
     RGBColor(204, 121, 167),
     RGBColor(230, 159, 0),
-    RGBColor(86, 180, 233),
     RGBColor(0, 0, 0),
-    RGBColor(240, 228, 66),
+    RGBColor(117, 112, 179),
+    RGBColor(86, 180, 233),
     RGBColor(128, 128, 128),
 ];
 
@@ -274,7 +275,8 @@ impl Plot<'_> {
             // Mean and half-std band per grid point, over the seeds that have a value there.
             let mut lines = Vec::new();
             let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-            for (name, s) in series {
+            // In the suite's order (the legend's order too).
+            for (name, s) in self.series_names.iter().filter_map(|n| series.get_key_value(n)) {
                 let mut pts = Vec::new();
                 for (k, &x) in self.grid.iter().enumerate() {
                     let vals: Vec<f64> = s.seeds.iter().filter_map(|r| r.grid_values[k]).collect();
