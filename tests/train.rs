@@ -55,14 +55,27 @@ fn comparable(path: &Path) -> Vec<String> {
 
 #[test]
 fn cpu_twins_and_fallback_adapter_agree_step_by_step() {
-    let config = tiny(&[]);
+    agree_step_by_step(&[], 200, 1e-3);
+}
+
+#[test]
+fn cpu_twins_and_fallback_adapter_agree_step_by_step_with_the_lstm_representation() {
+    // 64 recurrent steps put more rounding into the code than the conv bank's max-pool,
+    // so the first steps get the later steps' per-tensor tolerance (the median bound is the same).
+    agree_step_by_step(&["vdfp.representation=\"lstm\"", "vdfp.lstm_hidden=12"], 50, 5e-2);
+}
+
+/// VDFP with `sets` on both executors from the same seed and batches: parameters and losses agree
+/// after several steps (each tensor within `early_tol` of its norm up to step 10, 5e-2 after).
+fn agree_step_by_step(sets: &[&str], steps: u64, early_tol: f32) {
+    let config = tiny(sets);
     let mut a = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
     let mut b = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::CpuAdapter, g)).expect("the fallback adapter (lavapipe) is needed for this test");
     a.fill_replay_synthetic(5);
     b.fill_replay_synthetic(5);
     let checkpoints = [1u64, 10, 50, 100, 200];
     let mut worst_overall = 0.0f32;
-    for step in 1..=200u64 {
+    for step in 1..=steps {
         a.update_all(step).unwrap();
         b.update_all(step).unwrap();
         if checkpoints.contains(&step) {
@@ -77,7 +90,7 @@ fn cpu_twins_and_fallback_adapter_agree_step_by_step() {
                 let norm = x.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt().max(1e-6);
                 let diff = x.iter().zip(y).map(|(p, q)| ((p - q) as f64).powi(2)).sum::<f64>().sqrt();
                 let worst = (diff / norm) as f32;
-                let tol = if step <= 10 { 1e-3 } else { 5e-2 };
+                let tol = if step <= 10 { early_tol } else { 5e-2 };
                 assert!(worst <= tol, "step {step}: {name} differs by {worst:e} of its norm");
                 worst_overall = worst_overall.max(worst);
                 all.push(worst);
@@ -91,7 +104,7 @@ fn cpu_twins_and_fallback_adapter_agree_step_by_step() {
             }
         }
     }
-    eprintln!("largest relative parameter difference after 200 steps: {worst_overall:e}");
+    eprintln!("largest relative parameter difference after {steps} steps: {worst_overall:e}");
 }
 
 /// `--set`s that turn the tiny config into a tiny DDPG.
@@ -254,6 +267,24 @@ fn resume_refuses_a_checkpoint_written_by_another_algorithm() {
     assert!(!ok && err.contains("written by algorithm \"sac\"") && err.contains("\"ddpg\""), "{err}");
     let (ok, _, err) = vdfp(&["train", "--resume", runs[1].to_str().unwrap(), "--algo", "td3", "--device", "cpu"], &[]);
     assert!(!ok, "{err}");
+}
+
+#[test]
+fn every_vdfp_ablation_trains_on_the_tiny_config() {
+    for variant in vdfp_gpu::sweep::suite::ABLATIONS.iter().map(|(_, sets)| *sets) {
+        let dir = scratch(&format!("ablation-{}", variant.join("-").replace(['"', '.', '='], "_")));
+        let set_dir = format!("run.dir=\"{}\"", dir.display());
+        let mut args = vec!["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &set_dir, "--set", "total_steps=250", "--set", "vdfp.lstm_hidden=12", "--set", "vdfp.predictor_hidden=[16]"];
+        for s in variant {
+            args.extend_from_slice(&["--set", s]);
+        }
+        let (ok, _, err) = vdfp(&args, &[]);
+        assert!(ok, "{variant:?}: {err}");
+        let rows = comparable(&only_run_in(&dir).join("metrics.csv"));
+        let last = rows.last().unwrap();
+        let actor_loss = last.split(',').nth(8).unwrap();
+        assert!(actor_loss.parse::<f64>().is_ok_and(f64::is_finite), "{variant:?}: the actor trained: {last}");
+    }
 }
 
 #[test]
