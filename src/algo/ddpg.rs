@@ -14,11 +14,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::trainer::{AgentState, Agent, Exploration, TrainError, init_param_sets};
+use super::trainer::TrainError;
 pub use super::transitions::TransitionReplay;
-use super::transitions::{OffPolicyCore, TransitionInputs};
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, mean_of};
 use crate::config::RunConfig;
-use crate::env::Task;
 use crate::error::Result;
 use crate::kernels::dense::Activation;
 use crate::kernels::elementwise::{Cols, CopyCols};
@@ -273,105 +272,52 @@ impl DdpgModel {
     }
 }
 
-const METRICS: [&str; 3] = ["losses/critic", "losses/actor", "diagnostics/q_mean"];
-
 /// DDPG on an executor.
-pub struct DdpgAgent {
-    model: DdpgModel,
-    core: OffPolicyCore,
-    updates: u64,
-}
+pub type DdpgAgent = OffPolicyAgent<DdpgModel>;
 
-impl DdpgAgent {
-    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> Result<Box<dyn Executor>>) -> std::result::Result<Self, TrainError> {
-        let (kind, params) = config.task()?;
-        let probe = Task::new(kind, params, 0)?;
-        let (obs, act) = (probe.obs_dim(), probe.action_dim());
-        let cfg = &config.ddpg;
-        let model = DdpgModel::build(obs, act, cfg)?;
-        let mut exec = make_exec(&model.graph)?;
-        init_param_sets(exec.as_mut(), &[&model.actor, &model.critic], config.seed)?;
-        let replay = TransitionReplay::new(obs, act, cfg.replay_size);
-        let mut core = OffPolicyCore::new(exec, replay, config.seed, cfg.batch_size, cfg.random_steps, cfg.exploration_noise);
-        core.init_targets(&[(&model.actor, &model.actor_target), (&model.critic, &model.critic_target)])?;
-        Ok(DdpgAgent { model, core, updates: 0 })
+impl OffPolicyModel for DdpgModel {
+    const ALGO: &'static str = "ddpg";
+    const METRICS: &'static [&'static str] = &["losses/critic", "losses/actor", "diagnostics/q_mean"];
+    const LOSSES: usize = 2;
+
+    fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
+        DdpgModel::build(obs, act, &config.ddpg)
+    }
+
+    fn schedule(config: &RunConfig) -> OffPolicySchedule {
+        let c = &config.ddpg;
+        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: c.exploration_noise }
+    }
+
+    fn graph(&self) -> &Graph {
+        &self.graph
     }
 
     fn inputs(&self) -> TransitionInputs {
-        let io = self.model.io;
+        let io = self.io;
         TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones }
     }
-}
 
-impl Agent for DdpgAgent {
-    fn algo(&self) -> &'static str {
-        "ddpg"
+    fn act(&self) -> (&Program, T, T) {
+        (&self.act, self.io.act_state, self.io.act_action)
     }
 
-    fn metric_names(&self) -> &'static [&'static str] {
-        &METRICS
+    fn online(&self) -> Vec<&ParamSet> {
+        vec![&self.actor, &self.critic]
     }
 
-    fn is_loss(&self, index: usize) -> bool {
-        index < 2
+    fn targets(&self) -> Vec<(&ParamSet, &ParamSet)> {
+        vec![(&self.actor, &self.actor_target), (&self.critic, &self.critic_target)]
     }
 
-    fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
-        let io = self.model.io;
-        self.core.policy(&self.model.act, io.act_state, io.act_action, obs)
+    fn update_programs(&self, _n: u64) -> Vec<&Program> {
+        vec![&self.train_critic, &self.train_actor, &self.update_targets]
     }
 
-    fn exploration(&self, step: u64) -> Exploration {
-        self.core.exploration(step)
-    }
-
-    fn phase(&self, step: u64) -> &'static str {
-        self.core.phase(step)
-    }
-
-    fn updates(&mut self, step: u64) -> std::result::Result<(), TrainError> {
-        if !self.core.trains_at(step) {
-            return Ok(());
+    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
+        if updates == 0 {
+            return Ok(vec![None; 3]);
         }
-        let inputs = self.inputs();
-        self.core.upload_batch(&inputs, step)?;
-        for program in [&self.model.train_critic, &self.model.train_actor, &self.model.update_targets] {
-            self.core.exec.run(program)?;
-        }
-        self.updates += 1;
-        Ok(())
-    }
-
-    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
-        self.core.replay.push(obs, action, reward, next_obs, terminated);
-        Ok(())
-    }
-
-    fn read_metrics(&mut self, _step: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
-        if self.updates == 0 {
-            return Ok(vec![None; METRICS.len()]);
-        }
-        let io = self.model.io;
-        let exec = self.core.exec.as_mut();
-        let critic = exec.download(io.loss_critic)?[0] as f64;
-        let actor = exec.download(io.loss_actor)?[0] as f64;
-        let q = exec.download(io.q_values)?;
-        Ok(vec![Some(critic), Some(actor), Some(q.iter().map(|&x| x as f64).sum::<f64>() / q.len() as f64)])
-    }
-
-    fn executor(&mut self) -> &mut dyn Executor {
-        self.core.exec.as_mut()
-    }
-
-    fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
-        let m = &self.model;
-        self.core.save(&[&m.actor, &m.critic], &[&m.actor_target, &m.critic_target], serde_json::json!({ "updates": self.updates }))
-    }
-
-    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
-        let m = &self.model;
-        self.core.load(&[&m.actor, &m.critic], &[&m.actor_target, &m.critic_target], tensors, replay, &agent)?;
-        self.updates = agent["updates"].as_u64().ok_or("state.json lacks agent.updates")?;
-        Ok(())
+        Ok(vec![Some(mean_of(exec, self.io.loss_critic)?), Some(mean_of(exec, self.io.loss_actor)?), Some(mean_of(exec, self.io.q_values)?)])
     }
 }

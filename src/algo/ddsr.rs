@@ -24,10 +24,9 @@
 use serde::{Deserialize, Serialize};
 
 use super::ddpg::copy;
-use super::trainer::{Agent, AgentState, Exploration, TrainError, init_param_sets};
-use super::transitions::{OffPolicyCore, TransitionInputs, TransitionReplay};
+use super::trainer::TrainError;
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, mean_of};
 use crate::config::RunConfig;
-use crate::env::Task;
 use crate::error::Result;
 use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::optim::AdamConfig;
@@ -272,118 +271,59 @@ impl DdsrModel {
         Ok(DdsrModel { graph: g, io, actor, actor_target, features, reward, sr, sr_target, act: act_p, train_features, train_sr, train_actor })
     }
 
-    fn online(&self) -> [&ParamSet; 4] {
-        [&self.actor, &self.features, &self.reward, &self.sr]
-    }
-
-    fn targets(&self) -> [(&ParamSet, &ParamSet); 2] {
-        [(&self.actor, &self.actor_target), (&self.sr, &self.sr_target)]
-    }
-
-    fn target_sets(&self) -> [&ParamSet; 2] {
-        [&self.actor_target, &self.sr_target]
-    }
 }
-
-const METRICS: [&str; 5] = ["losses/sr", "losses/reward", "losses/reconstruction", "losses/actor", "diagnostics/q_mean"];
 
 /// DDSR on an executor.
-pub struct DdsrAgent {
-    model: DdsrModel,
-    core: OffPolicyCore,
-    updates: u64,
-}
+pub type DdsrAgent = OffPolicyAgent<DdsrModel>;
 
-impl DdsrAgent {
-    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> Result<Box<dyn Executor>>) -> std::result::Result<Self, TrainError> {
-        let (kind, params) = config.task()?;
-        let probe = Task::new(kind, params, 0)?;
-        let (obs, act) = (probe.obs_dim(), probe.action_dim());
-        let cfg = &config.ddsr;
-        let model = DdsrModel::build(obs, act, cfg)?;
-        let mut exec = make_exec(&model.graph)?;
-        init_param_sets(exec.as_mut(), &model.online(), config.seed)?;
-        exec.upload(model.io.ones_row, &vec![1.0; cfg.representation_dim])?;
-        let replay = TransitionReplay::new(obs, act, cfg.replay_size);
-        let mut core = OffPolicyCore::new(exec, replay, config.seed, cfg.batch_size, cfg.random_steps, cfg.exploration_noise);
-        core.init_targets(&model.targets())?;
-        Ok(DdsrAgent { model, core, updates: 0 })
-    }
-}
+impl OffPolicyModel for DdsrModel {
+    const ALGO: &'static str = "ddsr";
+    const METRICS: &'static [&'static str] = &["losses/sr", "losses/reward", "losses/reconstruction", "losses/actor", "diagnostics/q_mean"];
+    const LOSSES: usize = 4;
 
-impl Agent for DdsrAgent {
-    fn algo(&self) -> &'static str {
-        "ddsr"
+    fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
+        DdsrModel::build(obs, act, &config.ddsr)
     }
 
-    fn metric_names(&self) -> &'static [&'static str] {
-        &METRICS
+    fn schedule(config: &RunConfig) -> OffPolicySchedule {
+        let c = &config.ddsr;
+        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: c.exploration_noise }
     }
 
-    fn is_loss(&self, index: usize) -> bool {
-        index < 4
+    fn graph(&self) -> &Graph {
+        &self.graph
     }
 
-    fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
-        let io = self.model.io;
-        self.core.policy(&self.model.act, io.act_state, io.act_action, obs)
+    fn inputs(&self) -> TransitionInputs {
+        let io = self.io;
+        TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones }
     }
 
-    fn exploration(&self, step: u64) -> Exploration {
-        self.core.exploration(step)
+    fn act(&self) -> (&Program, T, T) {
+        (&self.act, self.io.act_state, self.io.act_action)
     }
 
-    fn phase(&self, step: u64) -> &'static str {
-        self.core.phase(step)
+    fn online(&self) -> Vec<&ParamSet> {
+        vec![&self.actor, &self.features, &self.reward, &self.sr]
     }
 
-    fn updates(&mut self, step: u64) -> std::result::Result<(), TrainError> {
-        if !self.core.trains_at(step) {
-            return Ok(());
+    fn targets(&self) -> Vec<(&ParamSet, &ParamSet)> {
+        vec![(&self.actor, &self.actor_target), (&self.sr, &self.sr_target)]
+    }
+
+    fn constants(&self, _config: &RunConfig) -> Vec<(T, Vec<f32>)> {
+        vec![(self.io.ones_row, vec![1.0; self.io.ones_row.len])]
+    }
+
+    fn update_programs(&self, _n: u64) -> Vec<&Program> {
+        vec![&self.train_features, &self.train_sr, &self.train_actor]
+    }
+
+    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
+        if updates == 0 {
+            return Ok(vec![None; 5]);
         }
-        let io = self.model.io;
-        let inputs = TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones };
-        self.core.upload_batch(&inputs, step)?;
-        for p in [&self.model.train_features, &self.model.train_sr, &self.model.train_actor] {
-            self.core.exec.run(p)?;
-        }
-        self.updates += 1;
-        Ok(())
-    }
-
-    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
-        self.core.replay.push(obs, action, reward, next_obs, terminated);
-        Ok(())
-    }
-
-    fn read_metrics(&mut self, _step: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
-        if self.updates == 0 {
-            return Ok(vec![None; METRICS.len()]);
-        }
-        let io = self.model.io;
-        let exec = self.core.exec.as_mut();
-        let mut out = Vec::new();
-        for t in [io.loss_sr, io.loss_reward, io.loss_reconstruction, io.loss_actor] {
-            out.push(Some(exec.download(t)?[0] as f64));
-        }
-        let q = exec.download(io.q_values)?;
-        out.push(Some(q.iter().map(|&x| x as f64).sum::<f64>() / q.len() as f64));
-        Ok(out)
-    }
-
-    fn executor(&mut self) -> &mut dyn Executor {
-        self.core.exec.as_mut()
-    }
-
-    fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
-        let (online, targets) = (self.model.online(), self.model.target_sets());
-        self.core.save(&online, &targets, serde_json::json!({ "updates": self.updates }))
-    }
-
-    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
-        let (online, targets) = (self.model.online(), self.model.target_sets());
-        self.core.load(&online, &targets, tensors, replay, &agent)?;
-        self.updates = agent["updates"].as_u64().ok_or("state.json lacks agent.updates")?;
-        Ok(())
+        let io = self.io;
+        [io.loss_sr, io.loss_reward, io.loss_reconstruction, io.loss_actor, io.q_values].into_iter().map(|t| Ok(Some(mean_of(exec, t)?))).collect()
     }
 }

@@ -19,10 +19,9 @@ use serde::{Deserialize, Serialize};
 
 use super::critics::{QActs, QNet, q_builder};
 use super::ddpg::copy;
-use super::trainer::{Agent, AgentState, Exploration, TrainError, init_param_sets};
-use super::transitions::{OffPolicyCore, TransitionInputs, TransitionReplay};
+use super::trainer::TrainError;
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, mean_of};
 use crate::config::RunConfig;
-use crate::env::Task;
 use crate::error::Result;
 use crate::kernels::dense::Activation;
 use crate::kernels::elementwise::CopyCols;
@@ -168,6 +167,8 @@ pub struct SacModel {
     pub sample: Program,
     pub train_critics: Program,
     pub train_actor: Program,
+    /// Whether the temperature trains (its loss is logged).
+    pub autotune: bool,
 }
 
 impl SacModel {
@@ -288,132 +289,75 @@ impl SacModel {
         for (src, dst) in [(&critic1, &critic1_target), (&critic2, &critic2_target)] {
             train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });
         }
-        Ok(SacModel { graph: g, io, actor, critic1, critic2, critic1_target, critic2_target, temperature, log_alpha, act: act_p, sample: sample_p, train_critics, train_actor })
+        Ok(SacModel { graph: g, io, actor, critic1, critic2, critic1_target, critic2_target, temperature, log_alpha, act: act_p, sample: sample_p, train_critics, train_actor, autotune: cfg.autotune })
     }
 
-    fn online(&self) -> [&ParamSet; 4] {
-        [&self.actor, &self.critic1, &self.critic2, &self.temperature]
-    }
-
-    fn targets(&self) -> [(&ParamSet, &ParamSet); 2] {
-        [(&self.critic1, &self.critic1_target), (&self.critic2, &self.critic2_target)]
-    }
-
-    fn target_sets(&self) -> [&ParamSet; 2] {
-        [&self.critic1_target, &self.critic2_target]
-    }
 }
-
-const METRICS: [&str; 7] = ["losses/qf1", "losses/qf2", "losses/actor", "losses/alpha", "diagnostics/alpha", "diagnostics/q_mean", "diagnostics/entropy"];
 
 /// SAC on an executor.
-pub struct SacAgent {
-    model: SacModel,
-    core: OffPolicyCore,
-    updates: u64,
-    autotune: bool,
-}
+pub type SacAgent = OffPolicyAgent<SacModel>;
 
-impl SacAgent {
-    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> Result<Box<dyn Executor>>) -> std::result::Result<Self, TrainError> {
-        let (kind, params) = config.task()?;
-        let probe = Task::new(kind, params, 0)?;
-        let (obs, act) = (probe.obs_dim(), probe.action_dim());
-        let cfg = &config.sac;
-        let model = SacModel::build(obs, act, cfg, (config.seed as u32) ^ 0x5ac)?;
-        let mut exec = make_exec(&model.graph)?;
-        init_param_sets(exec.as_mut(), &model.online(), config.seed)?;
-        exec.upload(model.log_alpha, &[(cfg.initial_alpha as f32).ln()])?;
-        exec.upload(model.io.ones, &vec![1.0; cfg.batch_size])?;
-        let replay = TransitionReplay::new(obs, act, cfg.replay_size);
-        let mut core = OffPolicyCore::new(exec, replay, config.seed, cfg.batch_size, cfg.random_steps, 0.0);
-        core.init_targets(&model.targets())?;
-        Ok(SacAgent { model, core, updates: 0, autotune: cfg.autotune })
-    }
-}
+impl OffPolicyModel for SacModel {
+    const ALGO: &'static str = "sac";
+    const METRICS: &'static [&'static str] = &["losses/qf1", "losses/qf2", "losses/actor", "losses/alpha", "diagnostics/alpha", "diagnostics/q_mean", "diagnostics/entropy"];
+    const LOSSES: usize = 4;
 
-impl Agent for SacAgent {
-    fn algo(&self) -> &'static str {
-        "sac"
+    fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
+        SacModel::build(obs, act, &config.sac, (config.seed as u32) ^ 0x5ac)
     }
 
-    fn metric_names(&self) -> &'static [&'static str] {
-        &METRICS
+    fn schedule(config: &RunConfig) -> OffPolicySchedule {
+        let c = &config.sac;
+        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: 0.0 }
     }
 
-    fn is_loss(&self, index: usize) -> bool {
-        index < 4
+    fn graph(&self) -> &Graph {
+        &self.graph
     }
 
-    fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
-        let io = self.model.io;
-        self.core.policy(&self.model.act, io.act_state, io.act_action, obs)
+    fn inputs(&self) -> TransitionInputs {
+        let io = self.io;
+        TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones }
     }
 
-    fn sample_action(&mut self, obs: &[f32], _step: u64) -> std::result::Result<Vec<f32>, TrainError> {
-        let io = self.model.io;
-        self.core.policy(&self.model.sample, io.act_state, io.sample_action, obs)
+    fn act(&self) -> (&Program, T, T) {
+        (&self.act, self.io.act_state, self.io.act_action)
     }
 
-    fn exploration(&self, step: u64) -> Exploration {
-        if step < self.core.random_steps { Exploration::Uniform } else { Exploration::Sampled }
+    fn sample(&self) -> Option<(&Program, T, T)> {
+        Some((&self.sample, self.io.act_state, self.io.sample_action))
     }
 
-    fn phase(&self, step: u64) -> &'static str {
-        self.core.phase(step)
+    fn online(&self) -> Vec<&ParamSet> {
+        vec![&self.actor, &self.critic1, &self.critic2, &self.temperature]
     }
 
-    fn updates(&mut self, step: u64) -> std::result::Result<(), TrainError> {
-        if !self.core.trains_at(step) {
-            return Ok(());
-        }
-        let io = self.model.io;
-        let inputs = TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones };
-        self.core.upload_batch(&inputs, step)?;
-        self.core.exec.run(&self.model.train_critics)?;
-        self.core.exec.run(&self.model.train_actor)?;
-        self.updates += 1;
-        Ok(())
+    fn targets(&self) -> Vec<(&ParamSet, &ParamSet)> {
+        vec![(&self.critic1, &self.critic1_target), (&self.critic2, &self.critic2_target)]
     }
 
-    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
-        self.core.replay.push(obs, action, reward, next_obs, terminated);
-        Ok(())
+    fn constants(&self, config: &RunConfig) -> Vec<(T, Vec<f32>)> {
+        vec![(self.log_alpha, vec![(config.sac.initial_alpha as f32).ln()]), (self.io.ones, vec![1.0; self.io.ones.len])]
     }
 
-    fn read_metrics(&mut self, _step: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
-        let mut out = vec![None; METRICS.len()];
-        let io = self.model.io;
-        let exec = self.core.exec.as_mut();
-        out[4] = Some((exec.download(self.model.log_alpha)?[0] as f64).exp());
-        if self.updates > 0 {
-            let one = |exec: &mut dyn Executor, t: T| -> std::result::Result<f64, TrainError> { Ok(exec.download(t)?[0] as f64) };
-            out[0] = Some(one(exec, io.loss_critic1)?);
-            out[1] = Some(one(exec, io.loss_critic2)?);
-            out[2] = Some(one(exec, io.loss_actor)?);
+    fn update_programs(&self, _n: u64) -> Vec<&Program> {
+        vec![&self.train_critics, &self.train_actor]
+    }
+
+    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
+        let io = self.io;
+        let mut out = vec![None; 7];
+        out[4] = Some(mean_of(exec, self.log_alpha)?.exp());
+        if updates > 0 {
+            out[0] = Some(mean_of(exec, io.loss_critic1)?);
+            out[1] = Some(mean_of(exec, io.loss_critic2)?);
+            out[2] = Some(mean_of(exec, io.loss_actor)?);
             if self.autotune {
-                out[3] = Some(one(exec, io.loss_alpha)?);
+                out[3] = Some(mean_of(exec, io.loss_alpha)?);
             }
-            let mean = |v: Vec<f32>| v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
-            out[5] = Some(mean(exec.download(io.q_values)?));
-            out[6] = Some(-mean(exec.download(io.logp)?));
+            out[5] = Some(mean_of(exec, io.q_values)?);
+            out[6] = Some(-mean_of(exec, io.logp)?);
         }
         Ok(out)
-    }
-
-    fn executor(&mut self) -> &mut dyn Executor {
-        self.core.exec.as_mut()
-    }
-
-    fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
-        let (online, targets) = (self.model.online(), self.model.target_sets());
-        self.core.save(&online, &targets, serde_json::json!({ "updates": self.updates }))
-    }
-
-    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
-        let (online, targets) = (self.model.online(), self.model.target_sets());
-        self.core.load(&online, &targets, tensors, replay, &agent)?;
-        self.updates = agent["updates"].as_u64().ok_or("state.json lacks agent.updates")?;
-        Ok(())
     }
 }

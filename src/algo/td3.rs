@@ -14,10 +14,9 @@ use serde::{Deserialize, Serialize};
 
 use super::critics::{QNet, q_builder};
 use super::ddpg::copy;
-use super::transitions::{OffPolicyCore, TransitionInputs, TransitionReplay};
-use super::trainer::{AgentState, Agent, Exploration, TrainError, init_param_sets};
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, mean_of};
+use super::trainer::TrainError;
 use crate::config::RunConfig;
-use crate::env::Task;
 use crate::error::Result;
 use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
@@ -117,6 +116,8 @@ pub struct Td3Model {
     pub act: Program,
     pub train_critics: Program,
     pub train_actor: Program,
+    /// Critic updates per actor (and target) update.
+    pub policy_delay: u64,
 }
 
 impl Td3Model {
@@ -214,131 +215,69 @@ impl Td3Model {
         for (src, dst) in [(&actor, &actor_target), (&critic1, &critic1_target), (&critic2, &critic2_target)] {
             train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });
         }
-        Ok(Td3Model { graph: g, io, actor, critic1, critic2, actor_target, critic1_target, critic2_target, act: act_p, train_critics, train_actor })
+        Ok(Td3Model { graph: g, io, actor, critic1, critic2, actor_target, critic1_target, critic2_target, act: act_p, train_critics, train_actor, policy_delay: cfg.policy_delay })
     }
 
-    fn online(&self) -> [&ParamSet; 3] {
-        [&self.actor, &self.critic1, &self.critic2]
-    }
-
-    fn targets(&self) -> [(&ParamSet, &ParamSet); 3] {
-        [(&self.actor, &self.actor_target), (&self.critic1, &self.critic1_target), (&self.critic2, &self.critic2_target)]
-    }
 }
-
-const METRICS: [&str; 4] = ["losses/critic1", "losses/critic2", "losses/actor", "diagnostics/q_mean"];
 
 /// TD3 on an executor.
-pub struct Td3Agent {
-    model: Td3Model,
-    core: OffPolicyCore,
-    policy_delay: u64,
-    critic_updates: u64,
-    actor_updates: u64,
-}
+pub type Td3Agent = OffPolicyAgent<Td3Model>;
 
-impl Td3Agent {
-    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> Result<Box<dyn Executor>>) -> std::result::Result<Self, TrainError> {
-        let (kind, params) = config.task()?;
-        let probe = Task::new(kind, params, 0)?;
-        let (obs, act) = (probe.obs_dim(), probe.action_dim());
-        let cfg = &config.td3;
-        let model = Td3Model::build(obs, act, cfg, (config.seed as u32) ^ 0x7d3)?;
-        let mut exec = make_exec(&model.graph)?;
-        init_param_sets(exec.as_mut(), &model.online(), config.seed)?;
-        exec.upload(model.io.noise_log_sigma, &vec![(cfg.policy_noise as f32).ln(); model.io.noise_log_sigma.len])?;
-        let replay = TransitionReplay::new(obs, act, cfg.replay_size);
-        let mut core = OffPolicyCore::new(exec, replay, config.seed, cfg.batch_size, cfg.random_steps, cfg.exploration_noise);
-        core.init_targets(&model.targets())?;
-        Ok(Td3Agent { model, core, policy_delay: cfg.policy_delay, critic_updates: 0, actor_updates: 0 })
+impl OffPolicyModel for Td3Model {
+    const ALGO: &'static str = "td3";
+    const METRICS: &'static [&'static str] = &["losses/critic1", "losses/critic2", "losses/actor", "diagnostics/q_mean"];
+    const LOSSES: usize = 3;
+
+    fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
+        Td3Model::build(obs, act, &config.td3, (config.seed as u32) ^ 0x7d3)
     }
 
-}
-
-impl Td3Model {
-    fn target_sets(&self) -> [&ParamSet; 3] {
-        self.targets().map(|(_, t)| t)
-    }
-}
-
-impl Agent for Td3Agent {
-    fn algo(&self) -> &'static str {
-        "td3"
+    fn schedule(config: &RunConfig) -> OffPolicySchedule {
+        let c = &config.td3;
+        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: c.exploration_noise }
     }
 
-    fn metric_names(&self) -> &'static [&'static str] {
-        &METRICS
+    fn graph(&self) -> &Graph {
+        &self.graph
     }
 
-    fn is_loss(&self, index: usize) -> bool {
-        index < 3
+    fn inputs(&self) -> TransitionInputs {
+        let io = self.io;
+        TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones }
     }
 
-    fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
-        let io = self.model.io;
-        self.core.policy(&self.model.act, io.act_state, io.act_action, obs)
+    fn act(&self) -> (&Program, T, T) {
+        (&self.act, self.io.act_state, self.io.act_action)
     }
 
-    fn exploration(&self, step: u64) -> Exploration {
-        self.core.exploration(step)
+    fn online(&self) -> Vec<&ParamSet> {
+        vec![&self.actor, &self.critic1, &self.critic2]
     }
 
-    fn phase(&self, step: u64) -> &'static str {
-        self.core.phase(step)
+    fn targets(&self) -> Vec<(&ParamSet, &ParamSet)> {
+        vec![(&self.actor, &self.actor_target), (&self.critic1, &self.critic1_target), (&self.critic2, &self.critic2_target)]
     }
 
-    fn updates(&mut self, step: u64) -> std::result::Result<(), TrainError> {
-        if !self.core.trains_at(step) {
-            return Ok(());
+    fn constants(&self, config: &RunConfig) -> Vec<(T, Vec<f32>)> {
+        vec![(self.io.noise_log_sigma, vec![(config.td3.policy_noise as f32).ln(); self.io.noise_log_sigma.len])]
+    }
+
+    /// The critics every update; the actor and the targets every `policy_delay`-th.
+    fn update_programs(&self, n: u64) -> Vec<&Program> {
+        if (n + 1).is_multiple_of(self.policy_delay) { vec![&self.train_critics, &self.train_actor] } else { vec![&self.train_critics] }
+    }
+
+    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
+        let io = self.io;
+        let mut out = vec![None; 4];
+        if updates > 0 {
+            out[0] = Some(mean_of(exec, io.loss_critic)?);
+            out[1] = Some(mean_of(exec, io.loss_critic2)?);
+            out[3] = Some(mean_of(exec, io.q_values)?);
         }
-        let io = self.model.io;
-        let inputs = TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones };
-        self.core.upload_batch(&inputs, step)?;
-        self.core.exec.run(&self.model.train_critics)?;
-        self.critic_updates += 1;
-        if self.critic_updates.is_multiple_of(self.policy_delay) {
-            self.core.exec.run(&self.model.train_actor)?;
-            self.actor_updates += 1;
-        }
-        Ok(())
-    }
-
-    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
-        self.core.replay.push(obs, action, reward, next_obs, terminated);
-        Ok(())
-    }
-
-    fn read_metrics(&mut self, _step: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
-        let mut out = vec![None; METRICS.len()];
-        let io = self.model.io;
-        let exec = self.core.exec.as_mut();
-        if self.critic_updates > 0 {
-            out[0] = Some(exec.download(io.loss_critic)?[0] as f64);
-            out[1] = Some(exec.download(io.loss_critic2)?[0] as f64);
-            let q = exec.download(io.q_values)?;
-            out[3] = Some(q.iter().map(|&x| x as f64).sum::<f64>() / q.len() as f64);
-        }
-        if self.actor_updates > 0 {
-            out[2] = Some(exec.download(io.loss_actor)?[0] as f64);
+        if updates >= self.policy_delay {
+            out[2] = Some(mean_of(exec, io.loss_actor)?);
         }
         Ok(out)
-    }
-
-    fn executor(&mut self) -> &mut dyn Executor {
-        self.core.exec.as_mut()
-    }
-
-    fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
-        let (online, targets) = (self.model.online(), self.model.target_sets());
-        self.core.save(&online, &targets, serde_json::json!({ "critic_updates": self.critic_updates, "actor_updates": self.actor_updates }))
-    }
-
-    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
-        let (online, targets) = (self.model.online(), self.model.target_sets());
-        self.core.load(&online, &targets, tensors, replay, &agent)?;
-        let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
-        self.critic_updates = get("critic_updates")?;
-        self.actor_updates = get("actor_updates")?;
-        Ok(())
     }
 }

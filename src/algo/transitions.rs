@@ -1,14 +1,18 @@
-//! What the transition-replay agents (DDPG, TD3) share: the replay ring
-//! buffer, and [`OffPolicyCore`], which owns the executor and the replay and
-//! does the jobs every such agent does the same way (random phase, policy
-//! call, batch upload, target initialisation, checkpoint layout).
+//! What the transition-replay agents (DDPG, DDSR, TD3, SAC) share: the
+//! replay ring buffer; [`OffPolicyCore`], which owns the executor and the
+//! replay and does the jobs every such agent does the same way (random
+//! phase, policy call, batch upload, target initialisation, checkpoint
+//! layout); and [`OffPolicyAgent`], the one [`Agent`] over them, for which
+//! an algorithm only describes its networks and programs ([`OffPolicyModel`]).
 
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use super::trainer::{AgentState, Exploration, PURPOSE_BATCH, TrainError, load_param_sets, save_param_sets, stream_seed};
+use super::trainer::{Agent, AgentState, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets, stream_seed};
+use crate::config::RunConfig;
+use crate::env::Task;
 use crate::nn::executor::Executor;
-use crate::nn::graph::{Program, T};
+use crate::nn::graph::{Graph, Program, T};
 use crate::nn::layers::ParamSet;
 
 /// A ring buffer of transitions.
@@ -208,5 +212,162 @@ impl OffPolicyCore {
         }
         let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
         self.replay.import(replay, get("replay_len")? as usize, get("replay_next")? as usize)
+    }
+}
+
+/// The schedule knobs every transition-replay algorithm's config has.
+#[derive(Clone, Copy, Debug)]
+pub struct OffPolicySchedule {
+    pub batch_size: usize,
+    pub replay_size: usize,
+    /// Steps of uniformly random actions first (counted in the total).
+    pub random_steps: u64,
+    /// Std of the Gaussian noise on a deterministic actor's action.
+    pub exploration_noise: f64,
+}
+
+/// A transition-replay algorithm's networks and programs, as
+/// [`OffPolicyAgent`] drives them.
+pub trait OffPolicyModel: Sized {
+    /// The config's `algo` name.
+    const ALGO: &'static str;
+    /// `metrics.csv` columns; the first [`LOSSES`](Self::LOSSES) are losses.
+    const METRICS: &'static [&'static str];
+    const LOSSES: usize;
+
+    /// Builds the networks for the run's task (`obs`, `act`) and config.
+    fn build(obs: usize, act: usize, config: &RunConfig) -> crate::error::Result<Self>;
+    fn schedule(config: &RunConfig) -> OffPolicySchedule;
+    fn graph(&self) -> &Graph;
+    fn inputs(&self) -> TransitionInputs;
+    /// The deterministic policy: program, its state input, its action output.
+    fn act(&self) -> (&Program, T, T);
+    /// A stochastic policy's sampling program (state, action), if the
+    /// algorithm explores with its own policy instead of Gaussian noise.
+    fn sample(&self) -> Option<(&Program, T, T)> {
+        None
+    }
+    /// Trained parameter sets (checkpointed with their Adam moments).
+    fn online(&self) -> Vec<&ParamSet>;
+    /// (online, target) pairs; targets start as copies and are checkpointed.
+    fn targets(&self) -> Vec<(&ParamSet, &ParamSet)>;
+    /// Constant tensors to upload once after initialisation.
+    fn constants(&self, _config: &RunConfig) -> Vec<(T, Vec<f32>)> {
+        Vec::new()
+    }
+    /// The programs of update number `n` (0-based), in order.
+    fn update_programs(&self, n: u64) -> Vec<&Program>;
+    /// The metrics after `updates` updates, in [`METRICS`](Self::METRICS) order.
+    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> Result<Vec<Option<f64>>, TrainError>;
+}
+
+/// The mean of a tensor read back from the executor.
+pub fn mean_of(exec: &mut dyn Executor, t: T) -> Result<f64, TrainError> {
+    let v = exec.download(t)?;
+    Ok(v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64)
+}
+
+/// A transition-replay algorithm on an executor.
+pub struct OffPolicyAgent<M: OffPolicyModel> {
+    pub model: M,
+    core: OffPolicyCore,
+    updates: u64,
+}
+
+impl<M: OffPolicyModel> OffPolicyAgent<M> {
+    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> crate::error::Result<Box<dyn Executor>>) -> Result<Self, TrainError> {
+        let (kind, params) = config.task()?;
+        let probe = Task::new(kind, params, 0)?;
+        let (obs, act) = (probe.obs_dim(), probe.action_dim());
+        let model = M::build(obs, act, config)?;
+        let mut exec = make_exec(model.graph())?;
+        init_param_sets(exec.as_mut(), &model.online(), config.seed)?;
+        for (t, values) in model.constants(config) {
+            exec.upload(t, &values)?;
+        }
+        let s = M::schedule(config);
+        let replay = TransitionReplay::new(obs, act, s.replay_size);
+        let mut core = OffPolicyCore::new(exec, replay, config.seed, s.batch_size, s.random_steps, s.exploration_noise);
+        core.init_targets(&model.targets())?;
+        Ok(OffPolicyAgent { model, core, updates: 0 })
+    }
+}
+
+/// The target sets of `model`'s (online, target) pairs.
+fn target_sets<M: OffPolicyModel>(model: &M) -> Vec<&ParamSet> {
+    model.targets().into_iter().map(|(_, t)| t).collect()
+}
+
+impl<M: OffPolicyModel> Agent for OffPolicyAgent<M> {
+    fn algo(&self) -> &'static str {
+        M::ALGO
+    }
+
+    fn metric_names(&self) -> &'static [&'static str] {
+        M::METRICS
+    }
+
+    fn is_loss(&self, index: usize) -> bool {
+        index < M::LOSSES
+    }
+
+    fn policy(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
+        let (program, state, action) = self.model.act();
+        self.core.policy(program, state, action, obs)
+    }
+
+    fn sample_action(&mut self, obs: &[f32], _step: u64) -> Result<Vec<f32>, TrainError> {
+        match self.model.sample() {
+            Some((program, state, action)) => self.core.policy(program, state, action, obs),
+            None => self.policy(obs),
+        }
+    }
+
+    fn exploration(&self, step: u64) -> Exploration {
+        match (self.core.exploration(step), self.model.sample()) {
+            (Exploration::Gaussian(_), Some(_)) => Exploration::Sampled,
+            (e, _) => e,
+        }
+    }
+
+    fn phase(&self, step: u64) -> &'static str {
+        self.core.phase(step)
+    }
+
+    fn updates(&mut self, step: u64) -> Result<(), TrainError> {
+        if !self.core.trains_at(step) {
+            return Ok(());
+        }
+        self.core.upload_batch(&self.model.inputs(), step)?;
+        for program in self.model.update_programs(self.updates) {
+            self.core.exec.run(program)?;
+        }
+        self.updates += 1;
+        Ok(())
+    }
+
+    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> Result<(), TrainError> {
+        self.core.replay.push(obs, action, reward, next_obs, terminated);
+        Ok(())
+    }
+
+    fn read_metrics(&mut self, _step: u64) -> Result<Vec<Option<f64>>, TrainError> {
+        self.model.read_metrics(self.core.exec.as_mut(), self.updates)
+    }
+
+    fn executor(&mut self) -> &mut dyn Executor {
+        self.core.exec.as_mut()
+    }
+
+    fn save(&mut self) -> Result<AgentState, TrainError> {
+        let (online, targets) = (self.model.online(), target_sets(&self.model));
+        self.core.save(&online, &targets, serde_json::json!({ "updates": self.updates }))
+    }
+
+    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String> {
+        let (online, targets) = (self.model.online(), target_sets(&self.model));
+        self.core.load(&online, &targets, tensors, replay, &agent)?;
+        self.updates = agent["updates"].as_u64().ok_or("state.json lacks agent.updates")?;
+        Ok(())
     }
 }
