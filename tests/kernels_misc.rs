@@ -443,3 +443,39 @@ fn minimum_and_add_clamp_match_twins() {
     assert!(elementwise::add_clamp(g, &upload(&[1.0]), &upload(&[1.0]), &poisoned(1), 1.0, -1.0).is_err());
     assert!(elementwise::minimum(g, &upload(&[1.0]), &upload(&[1.0, 2.0]), &poisoned(1)).is_err());
 }
+
+#[test]
+fn gather_windows_matches_twin() {
+    use rand::Rng;
+    use vdfp_gpu::kernels::replay::{self, GatherShape};
+    let mut r = rng("gather_windows");
+    let g = gpu();
+    // One window, a window past the workgroup, and the paper's batch of 64 windows of 64 x 24.
+    for &(batch, window, features, obs, ring) in &[(1usize, 1usize, 1usize, 1usize, 1usize), (3, 7, 5, 3, 40), (64, 64, 24, 18, 5000)] {
+        let shape = GatherShape { batch, window, features, obs, ring };
+        let steps = random_vec(&mut r, ring * features, 1.0);
+        let starts: Vec<u32> = (0..batch).map(|_| r.random_range(0..ring as u32)).collect();
+        // Some windows cut short by their episode's end (zero padding), some across the ring's end.
+        let lengths: Vec<u32> = (0..batch).map(|b| if b % 3 == 0 { r.random_range(1..=window as u32) } else { window as u32 }).collect();
+        let (tw, tc, ts) = (poisoned(batch * window * features), poisoned(batch * features), poisoned(batch * obs));
+        let (tst, tl) = (counters(&starts), counters(&lengths));
+        let mut p = Program::new();
+        p.push(replay::gather_windows(g, &upload(&steps), &tst, &tl, &tw, &tc, &ts, shape).unwrap());
+        g.run(&p).unwrap();
+        let (mut w, mut c, mut s) = (vec![0.0; batch * window * features], vec![0.0; batch * features], vec![0.0; batch * obs]);
+        replay::cpu::gather_windows(&steps, &starts, &lengths, &mut w, &mut c, &mut s, shape);
+        assert_close("windows", &download(&tw), &w, 0.0, 0.0);
+        assert_close("conditions", &download(&tc), &c, 0.0, 0.0);
+        assert_close("states", &download(&ts), &s, 0.0, 0.0);
+        // The twin against its definition for the first window.
+        let (s0, l0) = (starts[0] as usize, lengths[0] as usize);
+        for j in 0..window {
+            for f in 0..features {
+                let want = if j < l0 { steps[((s0 + j) % ring) * features + f] } else { 0.0 };
+                assert_eq!(w[j * features + f], want);
+            }
+        }
+    }
+    let shape = GatherShape { batch: 2, window: 3, features: 4, obs: 5, ring: 10 };
+    assert!(replay::gather_windows(g, &upload(&[0.0; 40]), &counters(&[0, 0]), &counters(&[1, 1]), &poisoned(24), &poisoned(8), &poisoned(10), shape).is_err(), "obs > features");
+}

@@ -1,10 +1,17 @@
 //! VDFP's replay store: whole episodes, not copies of windows (100k windows
 //! of 256 x 24 floats would be 2.4 GB). A window is an index `(episode,
-//! start)`; a batch is gathered from the episodes when it is sampled.
+//! start)`; a batch is sampled as indices and gathered on the executor
+//! (`replay/gather_windows`) from a ring of steps that mirrors the stored
+//! episodes, so on a GPU the store lives on the device and a step uploads
+//! two indices and a return per window.
 //!
 //! Capacity is counted in windows; when a new episode pushes the total past
 //! it, the oldest episodes are dropped whole (first in, first out at
 //! episode granularity, so the store never holds more than the capacity).
+//! Each episode occupies a contiguous span of the ring (an episode that
+//! would run past the ring's end starts at 0 instead); the ring is sized
+//! with room to spare (see [`ring_steps`]), and an old episode whose span a
+//! new one would overwrite is dropped too.
 
 use std::collections::VecDeque;
 
@@ -20,6 +27,8 @@ pub struct StoredEpisode {
     /// `[n_windows]` truncated discounted return of each stored window.
     pub window_returns: Vec<f32>,
     pub len: usize,
+    /// Where its steps start in the ring.
+    pub ring_offset: usize,
 }
 
 /// The store and its window index.
@@ -32,20 +41,29 @@ pub struct EpisodeReplay {
     capacity: usize,
     episodes: VecDeque<StoredEpisode>,
     windows: usize,
+    ring: usize,
+    next_offset: usize,
 }
 
-/// A gathered batch, laid out for the model's input tensors.
+/// A sampled batch as the gather takes it: per window its first step's ring
+/// position, its valid steps (zero padding after) and its truncated return.
 #[derive(Clone, Debug, Default)]
-pub struct WindowBatch {
-    pub windows: Vec<f32>,
-    pub conditions: Vec<f32>,
-    pub states: Vec<f32>,
+pub struct WindowIndices {
+    pub starts: Vec<u32>,
+    pub lengths: Vec<u32>,
     pub returns: Vec<f32>,
 }
 
+/// Ring size (in steps) for a store of `capacity` windows of episodes up to
+/// `max_episode` steps: the capacity, a quarter more for the steps whose
+/// windows are not stored (an episode's last `min_window`), and one episode.
+pub fn ring_steps(capacity: usize, max_episode: usize) -> usize {
+    capacity + capacity / 4 + max_episode
+}
+
 impl EpisodeReplay {
-    pub fn new(obs_dim: usize, act_dim: usize, window: usize, min_window: usize, gamma: f64, capacity: usize) -> Self {
-        EpisodeReplay { obs_dim, act_dim, window, min_window, gamma, capacity, episodes: VecDeque::new(), windows: 0 }
+    pub fn new(obs_dim: usize, act_dim: usize, window: usize, min_window: usize, gamma: f64, capacity: usize, ring: usize) -> Self {
+        EpisodeReplay { obs_dim, act_dim, window, min_window, gamma, capacity, episodes: VecDeque::new(), windows: 0, ring, next_offset: 0 }
     }
 
     /// Windows currently stored.
@@ -58,48 +76,55 @@ impl EpisodeReplay {
     }
 
     /// Stores a finished episode: `states[T, s]`, `actions[T, a]`, `rewards[T]`.
-    /// Windows start at every step except the last `min_window`.
-    pub fn push(&mut self, states: Vec<f32>, actions: Vec<f32>, rewards: &[f64]) {
+    /// Windows start at every step except the last `min_window`. Returns the
+    /// stored episode (its ring span is where the executor's copy goes), or
+    /// None when it has no window or is longer than the ring.
+    pub fn push(&mut self, states: Vec<f32>, actions: Vec<f32>, rewards: &[f64]) -> Option<&StoredEpisode> {
         let len = rewards.len();
         assert_eq!(states.len(), len * self.obs_dim);
         assert_eq!(actions.len(), len * self.act_dim);
         let starts = len.saturating_sub(self.min_window);
-        if starts == 0 {
-            return;
+        if starts == 0 || len > self.ring {
+            return None;
+        }
+        let offset = if self.next_offset + len > self.ring { 0 } else { self.next_offset };
+        let overlaps = |e: &StoredEpisode| e.ring_offset < offset + len && offset < e.ring_offset + e.len;
+        while self.episodes.iter().any(overlaps) {
+            let old = self.episodes.pop_front().expect("an overlapping episode is stored");
+            self.windows -= old.window_returns.len();
         }
         let window_returns = (0..starts).map(|i| truncated_return(&rewards[i..(i + self.window).min(len)], self.gamma) as f32).collect();
-        self.episodes.push_back(StoredEpisode { states, actions, window_returns, len });
+        self.episodes.push_back(StoredEpisode { states, actions, window_returns, len, ring_offset: offset });
+        self.next_offset = offset + len;
         self.windows += starts;
         while self.windows > self.capacity && self.episodes.len() > 1 {
             let old = self.episodes.pop_front().expect("non-empty");
             self.windows -= old.window_returns.len();
         }
+        self.episodes.back()
     }
 
-    /// Samples `batch` windows uniformly and gathers them.
-    pub fn sample(&self, rng: &mut impl Rng, batch: usize, out: &mut WindowBatch) {
-        let (s, a, l) = (self.obs_dim, self.act_dim, self.window);
-        let f = s + a;
-        out.windows.clear();
-        out.windows.resize(batch * l * f, 0.0);
-        out.conditions.resize(batch * f, 0.0);
-        out.states.resize(batch * s, 0.0);
-        out.returns.resize(batch, 0.0);
-        for b in 0..batch {
+    /// Samples `batch` windows uniformly, as indices for the gather.
+    pub fn sample(&self, rng: &mut impl Rng, batch: usize, out: &mut WindowIndices) {
+        out.starts.clear();
+        out.lengths.clear();
+        out.returns.clear();
+        for _ in 0..batch {
             let (episode, start) = self.locate(rng.random_range(0..self.windows));
-            let steps = l.min(episode.len - start);
-            let dst = &mut out.windows[b * l * f..(b + 1) * l * f];
-            // Zero padding past the episode's end.
-            dst[steps * f..].fill(0.0);
-            for j in 0..steps {
-                let t = start + j;
-                dst[j * f..j * f + s].copy_from_slice(&episode.states[t * s..(t + 1) * s]);
-                dst[j * f + s..(j + 1) * f].copy_from_slice(&episode.actions[t * a..(t + 1) * a]);
-            }
-            out.conditions[b * f..(b + 1) * f].copy_from_slice(&dst[..f]);
-            out.states[b * s..(b + 1) * s].copy_from_slice(&dst[..s]);
-            out.returns[b] = episode.window_returns[start];
+            out.starts.push((episode.ring_offset + start) as u32);
+            out.lengths.push(self.window.min(episode.len - start) as u32);
+            out.returns.push(episode.window_returns[start]);
         }
+    }
+
+    /// Steps in the ring.
+    pub fn ring(&self) -> usize {
+        self.ring
+    }
+
+    /// The stored episodes, oldest first.
+    pub fn stored(&self) -> impl Iterator<Item = &StoredEpisode> {
+        self.episodes.iter()
     }
 
     /// The episode and start step of global window `index`.
@@ -129,8 +154,13 @@ impl EpisodeReplay {
             .collect()
     }
 
-    /// Replaces the contents with exported episodes.
-    pub fn import(&mut self, tensors: Vec<(String, Vec<f32>)>) -> Result<(), String> {
+    /// Each stored episode's ring offset, and where the next one goes (for checkpoints).
+    pub fn layout(&self) -> (Vec<usize>, usize) {
+        (self.episodes.iter().map(|e| e.ring_offset).collect(), self.next_offset)
+    }
+
+    /// Replaces the contents with exported episodes laid out as [`layout`](Self::layout) said.
+    pub fn import(&mut self, tensors: Vec<(String, Vec<f32>)>, layout: (Vec<usize>, usize)) -> Result<(), String> {
         let mut map: std::collections::HashMap<String, Vec<f32>> = tensors.into_iter().collect();
         let mut episodes = Vec::new();
         for i in 0.. {
@@ -143,16 +173,79 @@ impl EpisodeReplay {
         if !map.is_empty() {
             return Err(format!("the replay checkpoint has {} tensors that are not VDFP episodes", map.len()));
         }
+        let (offsets, next_offset) = layout;
+        if offsets.len() != episodes.len() || next_offset > self.ring {
+            return Err(format!("the replay checkpoint's layout lists {} episodes for {} stored", offsets.len(), episodes.len()));
+        }
         self.episodes.clear();
         self.windows = 0;
-        for [states, actions, window_returns] in episodes {
+        for ([states, actions, window_returns], ring_offset) in episodes.into_iter().zip(offsets) {
             let len = states.len() / self.obs_dim;
-            if states.len() != len * self.obs_dim || actions.len() != len * self.act_dim || window_returns.len() > len {
-                return Err(format!("a stored episode has inconsistent sizes (states {}, actions {}, windows {})", states.len(), actions.len(), window_returns.len()));
+            if states.len() != len * self.obs_dim || actions.len() != len * self.act_dim || window_returns.len() > len || ring_offset + len > self.ring {
+                return Err(format!("a stored episode has inconsistent sizes (states {}, actions {}, windows {}, ring offset {ring_offset} of {})", states.len(), actions.len(), window_returns.len(), self.ring));
             }
             self.windows += window_returns.len();
-            self.episodes.push_back(StoredEpisode { states, actions, window_returns, len });
+            self.episodes.push_back(StoredEpisode { states, actions, window_returns, len, ring_offset });
         }
+        self.next_offset = next_offset;
         Ok(())
+    }
+}
+
+impl StoredEpisode {
+    /// Its steps as the ring holds them: `[len, s + a]`, each step's state then action.
+    pub fn interleaved(&self, obs: usize, act: usize) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.len * (obs + act));
+        for t in 0..self.len {
+            out.extend_from_slice(&self.states[t * obs..(t + 1) * obs]);
+            out.extend_from_slice(&self.actions[t * act..(t + 1) * act]);
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn episode(len: usize, first: f32) -> (Vec<f32>, Vec<f32>, Vec<f64>) {
+        ((0..len * 2).map(|i| first + i as f32).collect(), (0..len).map(|i| -(first + i as f32)).collect(), vec![1.0; len])
+    }
+
+    #[test]
+    fn episodes_take_contiguous_ring_spans_and_evict_what_they_overwrite() {
+        // obs 2, act 1, window 4, no min_window, capacity 100 windows, a ring of 20 steps.
+        let mut r = EpisodeReplay::new(2, 1, 4, 0, 0.5, 100, 20);
+        for (len, want_offset) in [(8, 0), (8, 8), (8, 0), (3, 8)] {
+            let (s, a, rw) = episode(len, 0.0);
+            assert_eq!(r.push(s, a, &rw).unwrap().ring_offset, want_offset);
+        }
+        // The third episode wrapped to 0 and overwrote the first; the fourth, at 8, the second.
+        assert_eq!(r.layout(), (vec![0, 8], 11));
+        assert_eq!(r.windows(), 8 + 3);
+        // Longer than the ring: not stored.
+        let (s, a, rw) = episode(21, 0.0);
+        assert!(r.push(s, a, &rw).is_none());
+    }
+
+    #[test]
+    fn sampled_indices_point_at_the_windows_and_their_returns() {
+        let mut r = EpisodeReplay::new(2, 1, 4, 1, 0.5, 100, ring_steps(100, 10));
+        let (s, a, _) = episode(6, 10.0);
+        r.push(s, a, &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let mut out = WindowIndices::default();
+        r.sample(&mut rng, 50, &mut out);
+        for b in 0..50 {
+            let start = out.starts[b] as usize;
+            assert!(start < 5, "min_window 1 leaves the last step out");
+            assert_eq!(out.lengths[b] as usize, 4.min(6 - start));
+            let rewards = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+            let want = truncated_return(&rewards[start..(start + 4).min(6)], 0.5) as f32;
+            assert_eq!(out.returns[b], want);
+        }
+        let e = r.stored().next().unwrap();
+        assert_eq!(&e.interleaved(2, 1)[..6], &[10.0, 11.0, -10.0, 12.0, 13.0, -11.0]);
     }
 }

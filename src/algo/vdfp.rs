@@ -5,8 +5,9 @@
 //! - afterwards: one VAE and one actor update per env step, and a
 //!   return-model update every `return_every` steps.
 //!
-//! Finished episodes go to the replay store whole; windows are gathered from
-//! them when a batch is sampled. Exploration is the actor's action plus
+//! Finished episodes go to the replay store whole, and their steps to the
+//! executor's copy of it (on a GPU, device memory); a batch is sampled as
+//! window indices and gathered there. Exploration is the actor's action plus
 //! N(0, 0.1) from the first step.
 
 use std::time::Instant;
@@ -14,7 +15,7 @@ use std::time::Instant;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use super::replay::{EpisodeReplay, WindowBatch};
+use super::replay::{EpisodeReplay, StoredEpisode, WindowIndices, ring_steps};
 use super::trainer::{AgentState, Agent, EpisodeData, Exploration, PURPOSE_BATCH, PURPOSE_RETURN_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets};
 use super::vdfp_model::{VdfpDims, VdfpModel};
 use crate::config::RunConfig;
@@ -42,7 +43,7 @@ pub struct VdfpAgent {
     model: VdfpModel,
     exec: Box<dyn Executor>,
     replay: EpisodeReplay,
-    batch: WindowBatch,
+    batch: WindowIndices,
     return_updates: u64,
 }
 
@@ -52,12 +53,13 @@ impl VdfpAgent {
     pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> crate::Result<Box<dyn Executor>>) -> Result<Self, TrainError> {
         let (kind, params) = config.task()?;
         let probe = Task::new(kind, params.clone(), 0)?;
-        let dims = VdfpDims { obs: probe.obs_dim(), act: probe.action_dim(), window: config.vdfp.window, batch: config.vdfp.batch_size };
+        let ring = ring_steps(config.vdfp.replay_windows, params.max_episode_steps as usize);
+        let dims = VdfpDims { obs: probe.obs_dim(), act: probe.action_dim(), window: config.vdfp.window, batch: config.vdfp.batch_size, replay_ring: ring };
         let model = VdfpModel::build(dims, &config.vdfp, (config.seed as u32) ^ 0x7d1f)?;
         let mut exec = make_exec(&model.graph)?;
         init_param_sets(exec.as_mut(), &model.param_sets(), config.seed)?;
-        let replay = EpisodeReplay::new(dims.obs, dims.act, config.vdfp.window, config.vdfp.min_window, config.vdfp.gamma, config.vdfp.replay_windows);
-        Ok(VdfpAgent { config: config.clone(), kind, params, model, exec, replay, batch: WindowBatch::default(), return_updates: 0 })
+        let replay = EpisodeReplay::new(dims.obs, dims.act, config.vdfp.window, config.vdfp.min_window, config.vdfp.gamma, config.vdfp.replay_windows, ring);
+        Ok(VdfpAgent { config: config.clone(), kind, params, model, exec, replay, batch: WindowIndices::default(), return_updates: 0 })
     }
 
     pub fn model(&self) -> &VdfpModel {
@@ -68,10 +70,19 @@ impl VdfpAgent {
         let mut rng = StdRng::seed_from_u64(super::trainer::stream_seed(self.config.seed, purpose, index));
         self.replay.sample(&mut rng, self.config.vdfp.batch_size, &mut self.batch);
         let io = self.model.io;
-        self.exec.upload(io.windows, &self.batch.windows)?;
-        self.exec.upload(io.conditions, &self.batch.conditions)?;
-        self.exec.upload(io.states, &self.batch.states)?;
+        self.exec.upload_u32(io.window_starts, &self.batch.starts)?;
+        self.exec.upload_u32(io.window_lengths, &self.batch.lengths)?;
         self.exec.upload(io.returns, &self.batch.returns)?;
+        self.exec.run(&self.model.gather)?;
+        Ok(())
+    }
+
+    /// Stores a finished episode, and its steps in the executor's ring.
+    fn store_episode(&mut self, states: Vec<f32>, actions: Vec<f32>, rewards: &[f64]) -> Result<(), TrainError> {
+        let (model, exec) = (&self.model, self.exec.as_mut());
+        if let Some(episode) = self.replay.push(states, actions, rewards) {
+            upload_episode(exec, model, episode)?;
+        }
         Ok(())
     }
 
@@ -134,7 +145,7 @@ impl Agent for VdfpAgent {
     }
 
     fn episode_end(&mut self, step: u64, episode: EpisodeData<'_>) -> Result<(), TrainError> {
-        self.replay.push(episode.states.to_vec(), episode.actions.to_vec(), episode.rewards);
+        self.store_episode(episode.states.to_vec(), episode.actions.to_vec(), episode.rewards)?;
         let v = &self.config.vdfp;
         if step > v.collect_steps && step <= v.pretrain_until {
             for k in 0..episode.rewards.len() as u64 / v.pretrain_return_every {
@@ -176,15 +187,31 @@ impl Agent for VdfpAgent {
 
     fn save(&mut self) -> Result<AgentState, TrainError> {
         let tensors = save_param_sets(self.exec.as_mut(), &self.model.param_sets())?;
-        Ok((tensors, self.replay.export(), serde_json::json!({ "return_updates": self.return_updates })))
+        let (offsets, next_offset) = self.replay.layout();
+        Ok((tensors, self.replay.export(), serde_json::json!({ "return_updates": self.return_updates, "replay_offsets": offsets, "replay_next_offset": next_offset })))
     }
 
     fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String> {
         load_param_sets(self.exec.as_mut(), &self.model.param_sets(), tensors)?;
-        self.replay.import(replay)?;
+        let offsets: Vec<usize> = serde_json::from_value(agent["replay_offsets"].clone()).map_err(|_| "state.json lacks agent.replay_offsets".to_string())?;
+        let next_offset = agent["replay_next_offset"].as_u64().ok_or("state.json lacks agent.replay_next_offset")? as usize;
+        self.replay.import(replay, (offsets, next_offset))?;
+        for episode in self.replay.stored() {
+            upload_episode(self.exec.as_mut(), &self.model, episode).map_err(|e| e.to_string())?;
+        }
         self.return_updates = agent["return_updates"].as_u64().ok_or("state.json lacks agent.return_updates")?;
         Ok(())
     }
+}
+
+/// Writes an episode's steps into the executor's ring at its offset.
+fn upload_episode(exec: &mut dyn Executor, model: &VdfpModel, episode: &StoredEpisode) -> Result<(), TrainError> {
+    let (s, a) = (model.dims.obs, model.dims.act);
+    let f = s + a;
+    let ring = model.io.replay_steps;
+    let span = crate::nn::graph::T { offset: ring.offset + episode.ring_offset * f, len: episode.len * f };
+    exec.upload(span, &episode.interleaved(s, a))?;
+    Ok(())
 }
 
 /// Seconds per call of each part of the post-pre-train loop, measured by
@@ -266,7 +293,7 @@ impl VdfpAgent {
             let states: Vec<f32> = (0..len * s).map(|_| rng.random_range(-1.0..1.0)).collect();
             let actions: Vec<f32> = (0..len * a).map(|_| rng.random_range(-1.0..1.0)).collect();
             let rewards: Vec<f64> = (0..len).map(|_| rng.random_range(-1.0..1.0)).collect();
-            self.replay.push(states, actions, &rewards);
+            self.store_episode(states, actions, &rewards).expect("uploading a synthetic episode");
         }
     }
 

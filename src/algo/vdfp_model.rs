@@ -44,6 +44,8 @@ pub struct VdfpDims {
     pub act: usize,
     pub window: usize,
     pub batch: usize,
+    /// Steps in the replay's ring on the executor ([`super::replay::ring_steps`]).
+    pub replay_ring: usize,
 }
 
 impl VdfpDims {
@@ -56,7 +58,12 @@ impl VdfpDims {
 /// Tensors the host writes before running a program, or reads after.
 #[derive(Clone, Copy, Debug)]
 pub struct VdfpIo {
-    /// `[B, L * (s + a)]` windows.
+    /// `[ring, s + a]`: the replay's steps, written once per stored episode.
+    pub replay_steps: T,
+    /// `[B]` ring position of each sampled window's first step, and its valid steps.
+    pub window_starts: crate::nn::graph::U,
+    pub window_lengths: crate::nn::graph::U,
+    /// `[B, L * (s + a)]` windows (gathered from `replay_steps`).
     pub windows: T,
     /// `[B, s + a]` conditions `(s_i, a_i)`.
     pub conditions: T,
@@ -87,6 +94,8 @@ pub struct VdfpModel {
     pub vae: ParamSet,
     pub actor: ParamSet,
     pub act: Program,
+    /// Gathers the sampled windows, their conditions and states from the replay's ring.
+    pub gather: Program,
     pub train_return: Program,
     pub train_vae: Program,
     pub train_actor: Program,
@@ -253,6 +262,9 @@ impl VdfpModel {
 
         // ---- inputs and outputs ----
         let io = VdfpIo {
+            replay_steps: g.tensor("replay.steps", dims.replay_ring * f),
+            window_starts: g.u32_tensor(b),
+            window_lengths: g.u32_tensor(b),
             windows: g.tensor("in.windows", b * dims.window * f),
             conditions: g.tensor("in.conditions", b * f),
             states: g.tensor("in.states", b * s),
@@ -266,6 +278,9 @@ impl VdfpModel {
             predicted_returns: g.tensor("out.predicted_returns", b),
             actor_actions: g.tensor("out.actor_actions", b * a),
         };
+        let mut gather = Program::new("gather");
+        let shape = crate::kernels::replay::GatherShape { batch: b, window: dims.window, features: f, obs: s, ring: dims.replay_ring };
+        gather.push(Op::GatherWindows { steps: io.replay_steps, starts: io.window_starts, lengths: io.window_lengths, windows: io.windows, conditions: io.conditions, states: io.states, shape });
         let rng_counters = [g.counter(), g.counter(), g.counter()];
         let dropout_key = RngKey { seed, stream: 1, counter_slot: rng_counters[0] };
         let vae_noise_key = RngKey { seed, stream: 2, counter_slot: rng_counters[1] };
@@ -461,7 +476,7 @@ impl VdfpModel {
             actor.adam_step(&mut train_actor);
         }
 
-        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, train_return, train_vae, train_actor, rng_counters })
+        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, train_actor, rng_counters })
     }
 
     /// Every parameter set.

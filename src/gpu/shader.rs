@@ -53,6 +53,7 @@ shaders!(
     "policy/clipped_surrogate",
     "policy/entropy_temperature",
     "random/rng_fill",
+    "replay/gather_windows",
     "optim/adam",
     "optim/counter_increment",
     "optim/polyak",

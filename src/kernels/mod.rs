@@ -11,6 +11,7 @@ pub mod lstm;
 pub mod optim;
 pub mod policy;
 pub mod reduce;
+pub mod replay;
 pub mod rng;
 
 use crate::error::{Result, shape_error};

@@ -3,8 +3,8 @@
 //! Training code talks to this trait only, so one training loop serves every
 //! executor.
 
-use super::graph::{CpuExecutor, Program, T};
-use crate::error::Result;
+use super::graph::{CpuExecutor, Program, T, U};
+use crate::error::{Result, shape_error};
 
 pub trait Executor {
     /// What runs the kernels (for logs and the progress bar).
@@ -13,6 +13,8 @@ pub trait Executor {
     fn upload(&mut self, t: T, values: &[f32]) -> Result<()>;
     /// Reads a tensor back, waiting for the programs before it.
     fn download(&mut self, t: T) -> Result<Vec<f32>>;
+    /// Writes host values into a u32 tensor (indices), ordered before the next program.
+    fn upload_u32(&mut self, u: U, values: &[u32]) -> Result<()>;
     /// Runs a program (on a GPU: records and submits it; does not wait).
     fn run(&mut self, program: &Program) -> Result<()>;
     /// The step counters (RNG streams, Adam step counts).
@@ -31,6 +33,14 @@ impl Executor for CpuExecutor {
 
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
         Ok(self.get(t).to_vec())
+    }
+
+    fn upload_u32(&mut self, u: U, values: &[u32]) -> Result<()> {
+        if values.len() != u.len {
+            return Err(shape_error("upload", format!("{} values for a u32 tensor of {}", values.len(), u.len), format!("{u:?}")));
+        }
+        self.indices[u.offset..u.offset + u.len].copy_from_slice(values);
+        Ok(())
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {

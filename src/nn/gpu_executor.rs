@@ -13,7 +13,7 @@ use super::graph::{Graph, Op, Program, T, U};
 use crate::error::Result;
 use crate::gpu::{self, DType, Gpu, GpuContext, GpuTensor};
 use crate::kernels::conv::{ConvBank, ConvBankGpu};
-use crate::kernels::{dense, elementwise, loss, lstm, optim, policy, reduce, rng};
+use crate::kernels::{dense, elementwise, loss, lstm, optim, policy, reduce, replay, rng};
 
 pub struct GpuExecutor {
     gpu: Gpu,
@@ -103,6 +103,9 @@ impl GpuExecutor {
                 Op::Minimum { a, b, out: o } => elementwise::minimum(g, &v(*a), &v(*b), &v(*o))?,
                 Op::AddClamp { a, b, out: o, lo, hi } => elementwise::add_clamp(g, &v(*a), &v(*b), &v(*o), *lo, *hi)?,
                 Op::MinimumBackward { a, b, dout, da, db } => elementwise::minimum_backward(g, &v(*a), &v(*b), &v(*dout), &v(*da), &v(*db))?,
+                Op::GatherWindows { steps, starts, lengths, windows, conditions, states, shape } => {
+                    replay::gather_windows(g, &v(*steps), &self.view_u32(*starts), &self.view_u32(*lengths), &v(*windows), &v(*conditions), &v(*states), *shape)?
+                }
                 Op::LstmCellForward { pre_x, hw, c_prev, gates, c: cell, h, step, forget_bias } => {
                     lstm::cell_forward(g, &v(*pre_x), &v(*hw), &v(*c_prev), &v(*gates), &v(*cell), &v(*h), *step, *forget_bias)?
                 }
@@ -144,6 +147,10 @@ impl Executor for GpuExecutor {
 
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
         self.gpu.ctx.read(&self.view(t))
+    }
+
+    fn upload_u32(&mut self, u: U, values: &[u32]) -> Result<()> {
+        self.gpu.ctx.write_u32(&self.view_u32(u), values)
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {

@@ -20,9 +20,10 @@ use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::elementwise::CopyCols;
 use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::lstm::LstmStep;
+use crate::kernels::replay::GatherShape;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::{Distribution, RngKey};
-use crate::kernels::{conv, dense, elementwise, loss, lstm, optim, policy, reduce, rng};
+use crate::kernels::{conv, dense, elementwise, loss, lstm, optim, policy, reduce, replay, rng};
 
 /// Tensor offsets are multiples of this many floats (256 bytes).
 pub const ALIGN: usize = 64;
@@ -141,6 +142,7 @@ pub enum Op {
     Minimum { a: T, b: T, out: T },
     AddClamp { a: T, b: T, out: T, lo: f32, hi: f32 },
     MinimumBackward { a: T, b: T, dout: T, da: T, db: T },
+    GatherWindows { steps: T, starts: U, lengths: U, windows: T, conditions: T, states: T, shape: GatherShape },
     LstmCellForward { pre_x: T, hw: T, c_prev: T, gates: T, c: T, h: T, step: LstmStep, forget_bias: f32 },
     LstmCellBackward { gates: T, c_prev: T, c: T, dh: T, dc_next: T, dgates: T, dgates_all: T, dc_prev: T, step: LstmStep },
     AddExpScaled { a: T, b: T, log_s: T, out: T, k: f32 },
@@ -182,6 +184,7 @@ impl Op {
             Op::Minimum { .. } => "elementwise/minimum",
             Op::AddClamp { .. } => "elementwise/add_clamp",
             Op::MinimumBackward { .. } => "elementwise/minimum_backward",
+            Op::GatherWindows { .. } => "replay/gather_windows",
             Op::LstmCellForward { .. } => "lstm/cell_forward",
             Op::LstmCellBackward { .. } => "lstm/cell_backward",
             Op::AddExpScaled { .. } => "elementwise/add_exp_scaled",
@@ -221,6 +224,7 @@ impl Op {
             Op::TdTarget { reward, done, q_next, y, .. } => (vec![reward, done, q_next], vec![y]),
             Op::Minimum { a, b, out } | Op::AddClamp { a, b, out, .. } => (vec![a, b], vec![out]),
             Op::MinimumBackward { a, b, dout, da, db } => (vec![a, b, dout], vec![da, db]),
+            Op::GatherWindows { steps, windows, conditions, states, .. } => (vec![steps], vec![windows, conditions, states]),
             Op::LstmCellForward { pre_x, hw, c_prev, gates, c, h, .. } => (vec![pre_x, hw, c_prev], vec![gates, c, h]),
             Op::LstmCellBackward { gates, c_prev, c, dh, dc_next, dgates, dgates_all, dc_prev, .. } => (vec![gates, c_prev, c, dh, dc_next], vec![dgates, dgates_all, dc_prev]),
             Op::AddExpScaled { a, b, log_s, out, .. } => (vec![a, b, log_s], vec![out]),
@@ -351,6 +355,11 @@ impl CpuExecutor {
             Op::Minimum { a, b, out } => elementwise::cpu::minimum(r(a), r(b), w(out)),
             Op::AddClamp { a, b, out, lo, hi } => elementwise::cpu::add_clamp(r(a), r(b), w(out), lo, hi),
             Op::MinimumBackward { a, b, dout, da, db } => elementwise::cpu::minimum_backward(r(a), r(b), r(dout), w(da), w(db)),
+            Op::GatherWindows { steps, starts, lengths, windows, conditions, states, shape } => {
+                let idx = &self.indices;
+                let (st, ln) = (&idx[starts.offset..starts.offset + starts.len], &idx[lengths.offset..lengths.offset + lengths.len]);
+                replay::cpu::gather_windows(r(steps), st, ln, w(windows), w(conditions), w(states), shape)
+            }
             Op::LstmCellForward { pre_x, hw, c_prev, gates, c, h, step, forget_bias } => lstm::cpu::cell_forward(r(pre_x), r(hw), r(c_prev), w(gates), w(c), w(h), step, forget_bias),
             Op::LstmCellBackward { gates, c_prev, c, dh, dc_next, dgates, dgates_all, dc_prev, step } => {
                 lstm::cpu::cell_backward(r(gates), r(c_prev), r(c), r(dh), r(dc_next), w(dgates), w(dgates_all), w(dc_prev), step)
