@@ -57,6 +57,15 @@ fn a_sweep_runs_skips_finished_runs_resumes_interrupted_ones_and_reports() {
     // Finished runs are skipped.
     let (ok, out, _) = smoke(&dir, &[], &[]);
     assert!(ok && out.contains("0 of 4 runs to do"), "{out}");
+    // A run that died before its first checkpoint is started over, the partial folder kept aside.
+    let parent = dir.join("runs/InvertedPendulum-v5__ppo__seed1");
+    std::fs::remove_dir_all(&parent).unwrap();
+    std::fs::create_dir_all(parent.join("InvertedPendulum-v5__ppo__1__0")).unwrap();
+    std::fs::write(parent.join("InvertedPendulum-v5__ppo__1__0/metrics.csv"), "step\n").unwrap();
+    let (ok, out, err) = smoke(&dir, &[], &[]);
+    assert!(ok && out.contains("1 of 4 runs to do"), "{out}{err}");
+    let aside: Vec<PathBuf> = std::fs::read_dir(dir.join("abandoned")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert!(aside.len() == 1 && aside[0].join("run/metrics.csv").exists(), "{aside:?}");
 
     // A corrupt metrics file is reported and left out of the report, not silently.
     let metrics = runs[0].join("metrics.csv");

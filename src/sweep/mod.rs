@@ -3,7 +3,9 @@
 //!
 //! A sweep folder holds `sweep.json` (suite, quick or full, the version that
 //! wrote it and the run names), `runs/<run name>/` (each run's parent
-//! folder: the run folder `train` creates lies inside it) and `logs/`.
+//! folder: the run folder `train` creates lies inside it), `logs/`, and
+//! `abandoned/` (runs that stopped before their first checkpoint, kept when
+//! they are started over).
 //! Running a sweep again skips finished runs and resumes interrupted ones
 //! from their checkpoints, so an interrupted sweep, a failed run or a failed
 //! array task is redone by running the same command again.
@@ -122,8 +124,15 @@ impl Sweep {
             }
             state => {
                 if let RunState::NoCheckpoint(run) = state {
-                    // Nothing to resume from: start over (the partial folder would otherwise be read as this run).
-                    std::fs::remove_dir_all(&run).with_context(|| format!("removing {} (a start with no checkpoint)", run.display()))?;
+                    // Nothing to resume from: start over, keeping the partial folder (and its log) under abandoned/.
+                    let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+                    let aside = self.dir.join("abandoned").join(format!("{}__{stamp}", self.runs[i].name));
+                    std::fs::create_dir_all(&aside).with_context(|| format!("creating {}", aside.display()))?;
+                    std::fs::rename(&run, aside.join("run")).with_context(|| format!("moving {} (a start with no checkpoint) aside", run.display()))?;
+                    let log = self.log(i);
+                    if log.exists() {
+                        std::fs::rename(&log, aside.join("train.log")).with_context(|| format!("moving {} aside", log.display()))?;
+                    }
                 }
                 let spec = &self.runs[i];
                 let config = self.dir.join("runs").join(format!("{}.toml", spec.name));
@@ -174,8 +183,9 @@ impl Sweep {
         loop {
             while running.len() < jobs.max(1) {
                 let Some(i) = queue.next() else { break };
+                let mut cmd = self.train_command(i, device)?;
                 let log = std::fs::File::create(self.log(i)).with_context(|| format!("creating {}", self.log(i).display()))?;
-                let child = self.train_command(i, device)?.stdout(log.try_clone()?).stderr(log).stdin(Stdio::null()).spawn().context("starting vdfp-gpu train")?;
+                let child = cmd.stdout(log.try_clone()?).stderr(log).stdin(Stdio::null()).spawn().context("starting vdfp-gpu train")?;
                 println!("started {}", self.runs[i].name);
                 running.push((i, child));
             }
