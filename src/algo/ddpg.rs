@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use super::trainer::TrainError;
 pub use super::transitions::TransitionReplay;
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, mean_of};
-use crate::config::RunConfig;
+use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::dense::Activation;
 use crate::kernels::elementwise::{Cols, CopyCols};
@@ -65,24 +65,11 @@ impl Default for DdpgConfig {
 
 impl DdpgConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
-        for (key, v) in [("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic)] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("ddpg.{key} must be a positive number, got {v}"));
-            }
-        }
-        if !(self.tau > 0.0 && self.tau <= 1.0) {
-            return Err(format!("ddpg.tau must be in (0, 1], got {}", self.tau));
-        }
-        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
-            return Err(format!("ddpg.gamma must be in (0, 1], got {}", self.gamma));
-        }
-        if self.batch_size == 0 || self.replay_size == 0 || self.critic_hidden == 0 || self.critic_state_hidden == 0 || self.actor_hidden.contains(&0) {
-            return Err("ddpg.batch_size, ddpg.replay_size and every layer width must be at least 1".into());
-        }
-        if !(self.exploration_noise >= 0.0) {
-            return Err("ddpg.exploration_noise must not be negative".into());
-        }
-        Ok(())
+        check::positive("ddpg", &[("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic)])?;
+        check::unit_interval("ddpg", &[("tau", self.tau), ("gamma", self.gamma)])?;
+        check::at_least_one("ddpg", &[("batch_size", self.batch_size), ("replay_size", self.replay_size), ("critic_hidden", self.critic_hidden), ("critic_state_hidden", self.critic_state_hidden)])?;
+        check::widths("ddpg", &[("actor_hidden", &self.actor_hidden)])?;
+        check::non_negative("ddpg", &[("exploration_noise", self.exploration_noise)])
     }
 }
 

@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use super::ddpg::copy;
 use super::trainer::TrainError;
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, mean_of};
-use crate::config::RunConfig;
+use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::optim::AdamConfig;
@@ -80,22 +80,11 @@ impl Default for DdsrConfig {
 
 impl DdsrConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
-        for (key, v) in [("lr_actor", self.lr_actor), ("lr_sr", self.lr_sr), ("lr_reward", self.lr_reward), ("lr_features", self.lr_features)] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("ddsr.{key} must be a positive number, got {v}"));
-            }
-        }
-        if !(self.tau > 0.0 && self.tau <= 1.0) || !(self.gamma > 0.0 && self.gamma <= 1.0) {
-            return Err("ddsr.tau and ddsr.gamma must be in (0, 1]".into());
-        }
-        let widths = [&self.actor_hidden, &self.representation_hidden, &self.reconstruction_hidden, &self.sr_hidden];
-        if self.batch_size == 0 || self.replay_size == 0 || self.representation_dim == 0 || widths.iter().any(|w| w.contains(&0)) {
-            return Err("ddsr.batch_size, ddsr.replay_size, ddsr.representation_dim and every layer width must be at least 1".into());
-        }
-        if !(self.exploration_noise >= 0.0) {
-            return Err("ddsr.exploration_noise must not be negative".into());
-        }
-        Ok(())
+        check::positive("ddsr", &[("lr_actor", self.lr_actor), ("lr_sr", self.lr_sr), ("lr_reward", self.lr_reward), ("lr_features", self.lr_features)])?;
+        check::unit_interval("ddsr", &[("tau", self.tau), ("gamma", self.gamma)])?;
+        check::at_least_one("ddsr", &[("batch_size", self.batch_size), ("replay_size", self.replay_size), ("representation_dim", self.representation_dim)])?;
+        check::widths("ddsr", &[("actor_hidden", &self.actor_hidden), ("representation_hidden", &self.representation_hidden), ("reconstruction_hidden", &self.reconstruction_hidden), ("sr_hidden", &self.sr_hidden)])?;
+        check::non_negative("ddsr", &[("exploration_noise", self.exploration_noise)])
     }
 }
 

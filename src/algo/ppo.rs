@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ddpg::copy;
 use super::trainer::{Agent, AgentState, EpisodeData, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets, stream_seed};
-use crate::config::RunConfig;
+use crate::config::{RunConfig, check};
 use crate::env::Task;
 use crate::error::Result;
 use crate::kernels::dense::Activation;
@@ -92,13 +92,10 @@ impl PolicyGradientConfig {
     }
 
     pub fn validate(&self, algo: &str) -> std::result::Result<(), String> {
-        for (key, v) in [("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic)] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("{algo}.{key} must be a positive number, got {v}"));
-            }
-        }
-        if !(self.gamma > 0.0 && self.gamma <= 1.0) || !(self.gae_lambda >= 0.0 && self.gae_lambda <= 1.0) {
-            return Err(format!("{algo}.gamma must be in (0, 1] and {algo}.gae_lambda in [0, 1]"));
+        check::positive(algo, &[("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic)])?;
+        check::unit_interval(algo, &[("gamma", self.gamma)])?;
+        if !(self.gae_lambda >= 0.0 && self.gae_lambda <= 1.0) {
+            return Err(format!("{algo}.gae_lambda must be in [0, 1], got {}", self.gae_lambda));
         }
         if algo == "a2c" && self.clip.is_finite() {
             return Err("a2c.clip: A2C does not clip (leave it inf); for a clipped objective use algo = \"ppo\"".into());
@@ -106,9 +103,8 @@ impl PolicyGradientConfig {
         if !(self.clip > 0.0) {
             return Err(format!("{algo}.clip must be positive (inf: no clipping), got {}", self.clip));
         }
-        if self.batch_size == 0 || self.actor_epochs == 0 || self.critic_epochs == 0 || self.episodes_per_update == 0 || self.actor_hidden.is_empty() || self.critic_hidden.is_empty() || self.actor_hidden.contains(&0) || self.critic_hidden.contains(&0) {
-            return Err(format!("{algo}: batch_size, epochs, episodes_per_update and every layer width must be at least 1, with at least one hidden layer each"));
-        }
+        check::at_least_one(algo, &[("batch_size", self.batch_size), ("actor_epochs", self.actor_epochs as usize), ("critic_epochs", self.critic_epochs as usize), ("episodes_per_update", self.episodes_per_update as usize)])?;
+        check::widths(algo, &[("actor_hidden", &self.actor_hidden), ("critic_hidden", &self.critic_hidden)])?;
         if self.min_steps_per_update < self.batch_size {
             return Err(format!("{algo}.min_steps_per_update ({}) must be at least {algo}.batch_size ({})", self.min_steps_per_update, self.batch_size));
         }

@@ -21,7 +21,7 @@ use super::critics::{QActs, QNet, q_builder};
 use super::ddpg::copy;
 use super::trainer::TrainError;
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, mean_of};
-use crate::config::RunConfig;
+use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::dense::Activation;
 use crate::kernels::elementwise::CopyCols;
@@ -79,17 +79,10 @@ impl Default for SacConfig {
 
 impl SacConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
-        for (key, v) in [("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic), ("lr_alpha", self.lr_alpha), ("initial_alpha", self.initial_alpha)] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("sac.{key} must be a positive number, got {v}"));
-            }
-        }
-        if !(self.tau > 0.0 && self.tau <= 1.0) || !(self.gamma > 0.0 && self.gamma <= 1.0) {
-            return Err("sac.tau and sac.gamma must be in (0, 1]".into());
-        }
-        if self.batch_size == 0 || self.replay_size == 0 || self.actor_hidden.is_empty() || self.critic_hidden.is_empty() || self.actor_hidden.contains(&0) || self.critic_hidden.contains(&0) {
-            return Err("sac.batch_size, sac.replay_size and every layer width must be at least 1, with at least one hidden layer each".into());
-        }
+        check::positive("sac", &[("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic), ("lr_alpha", self.lr_alpha), ("initial_alpha", self.initial_alpha)])?;
+        check::unit_interval("sac", &[("tau", self.tau), ("gamma", self.gamma)])?;
+        check::at_least_one("sac", &[("batch_size", self.batch_size), ("replay_size", self.replay_size)])?;
+        check::widths("sac", &[("actor_hidden", &self.actor_hidden), ("critic_hidden", &self.critic_hidden)])?;
         if !(self.log_std_min.is_finite() && self.log_std_max.is_finite() && self.log_std_min < self.log_std_max) {
             return Err(format!("sac.log_std_min ({}) must be below sac.log_std_max ({})", self.log_std_min, self.log_std_max));
         }

@@ -16,7 +16,7 @@ use super::critics::{QNet, q_builder};
 use super::ddpg::copy;
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, mean_of};
 use super::trainer::TrainError;
-use crate::config::RunConfig;
+use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
@@ -68,21 +68,11 @@ impl Default for Td3Config {
 
 impl Td3Config {
     pub fn validate(&self) -> std::result::Result<(), String> {
-        for (key, v) in [("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic), ("policy_noise", self.policy_noise), ("noise_clip", self.noise_clip)] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(format!("td3.{key} must be a positive number, got {v}"));
-            }
-        }
-        if !(self.tau > 0.0 && self.tau <= 1.0) || !(self.gamma > 0.0 && self.gamma <= 1.0) {
-            return Err("td3.tau and td3.gamma must be in (0, 1]".into());
-        }
-        if self.batch_size == 0 || self.replay_size == 0 || self.policy_delay == 0 || self.actor_hidden.contains(&0) || self.critic_hidden.contains(&0) || self.critic_hidden.is_empty() {
-            return Err("td3.batch_size, td3.replay_size, td3.policy_delay and every layer width must be at least 1".into());
-        }
-        if !(self.exploration_noise >= 0.0) {
-            return Err("td3.exploration_noise must not be negative".into());
-        }
-        Ok(())
+        check::positive("td3", &[("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic), ("policy_noise", self.policy_noise), ("noise_clip", self.noise_clip)])?;
+        check::unit_interval("td3", &[("tau", self.tau), ("gamma", self.gamma)])?;
+        check::at_least_one("td3", &[("batch_size", self.batch_size), ("replay_size", self.replay_size), ("policy_delay", self.policy_delay as usize)])?;
+        check::widths("td3", &[("actor_hidden", &self.actor_hidden), ("critic_hidden", &self.critic_hidden)])?;
+        check::non_negative("td3", &[("exploration_noise", self.exploration_noise)])
     }
 }
 
