@@ -7,10 +7,13 @@
 //! - [`kernels`]: every kernel, its GPU dispatch and its CPU twin.
 //! - [`nn`]: a training step as a graph of kernel ops, layers and parameter
 //!   sets, and the executors that run it (CPU twins, wgpu).
-//! - [`env`]: the MuJoCo tasks (Gymnasium v5), delayed rewards, the host-thread runner.
-//! - [`algo`]: the training loop and the algorithms (VDFP, DDPG, TD3).
+//! - [`env`](mod@env): the MuJoCo tasks (Gymnasium v5), delayed rewards, the host-thread runner.
+//! - [`algo`]: the training loop and the algorithms (VDFP and its ablations,
+//!   DDPG, DDSR, PPO, A2C, TD3, SAC).
 //! - [`config`], [`run`]: run configuration, run folders, metrics, checkpoints.
-//! - [`bench`]: kernel microbenchmarks shared by `vdfp-gpu bench` and criterion.
+//! - [`sweep`], [`report`]: the paper's experiments as suites, run here or on
+//!   Slurm, and their curves and tables.
+//! - [`bench`](mod@bench): kernel microbenchmarks shared by `vdfp-gpu bench` and criterion.
 
 // `!(x > 0.0)` is how our range checks reject NaN along with the out-of-range values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]

@@ -1,5 +1,5 @@
 //! DDPG (Lillicrap et al. 2016) with the VDFP paper's Appendix B settings,
-//! as an [`Agent`] of the shared training loop:
+//! as an [`Agent`](super::trainer::Agent) (through [`super::transitions::OffPolicyAgent`]) of the shared training loop:
 //! - actor `s -> 200 -> 100 -> a` (ReLU, tanh out); critic `s -> 200`, then
 //!   `(200 + a) -> 100 -> 1` (ReLU);
 //! - target networks for both, soft-updated with rate `tau` after every update;

@@ -1,6 +1,6 @@
 //! DDSR: DDPG with the factored critic of Deep Successor Representation
 //! (Kulkarni et al. 2016), as the VDFP paper's baseline (Appendix B, table
-//! "DDSR critic"), as an [`Agent`]:
+//! "DDSR critic"), as an [`Agent`](super::trainer::Agent) (through [`super::transitions::OffPolicyAgent`]):
 //! - representation `phi: s -> 200 -> 100 -> 100` (ReLU, linear out), with a
 //!   reconstruction network `phi -> 100 -> 200 -> s` and a linear reward
 //!   vector `w` without bias, `r ~ phi . w`;

@@ -1,5 +1,5 @@
 //! SAC (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and
-//! Applications") with automatic entropy tuning, as an [`Agent`]: twin
+//! Applications") with automatic entropy tuning, as an [`Agent`](super::trainer::Agent) (through [`super::transitions::OffPolicyAgent`]): twin
 //! critics `(s, a) -> 256 -> 256 -> 1` with Polyak-averaged targets (tau
 //! 0.005), a tanh-squashed Gaussian actor `s -> 256 -> 256 -> [mu | log_std]`
 //! (log-std clamped to [-5, 2]), temperature trained towards the entropy

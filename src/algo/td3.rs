@@ -1,4 +1,4 @@
-//! TD3 (Fujimoto et al. 2018), with its paper's defaults, as an [`Agent`]:
+//! TD3 (Fujimoto et al. 2018), with its paper's defaults, as an [`Agent`](super::trainer::Agent) (through [`super::transitions::OffPolicyAgent`]):
 //! twin critics `(s, a) -> 256 -> 256 -> 1` and their minimum in the target,
 //! target policy smoothing (noise 0.2 clipped to 0.5), actor and target
 //! updates every `policy_delay` (2) critic updates, actor `s -> 256 -> 256
