@@ -140,6 +140,7 @@ impl SrPass {
         SrPass { x: g.tensor(format!("{prefix}.x"), b * net[0].inputs), dx: g.tensor(format!("{prefix}.dx"), b * net[0].inputs), net: MlpPass::new(g, prefix, net, b) }
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn forward(&self, p: &mut Program, net: &[Dense], phi: T, a: T, b: usize, d: usize, act: usize) {
         p.push(Op::CopyCols { src: phi, dst: self.x, shape: copy(b, d, (d, 0), (d + act, 0)) });
         p.push(Op::CopyCols { src: a, dst: self.x, shape: copy(b, act, (act, 0), (d + act, d)) });

@@ -301,6 +301,9 @@ pub fn gae(rewards: &[f32], values: &[f32], next_values: &[f32], terminated: &[f
 
 const METRICS: [&str; 4] = ["losses/actor", "losses/value", "diagnostics/clip_fraction", "diagnostics/action_std"];
 
+/// Per rollout step: the log-prob of its action, V(s) and V(s').
+type RolloutEvaluation = (Vec<f32>, Vec<f32>, Vec<f32>);
+
 /// PPO or A2C on an executor.
 pub struct PolicyGradientAgent {
     algo: &'static str,
@@ -331,7 +334,7 @@ impl PolicyGradientAgent {
     }
 
     /// Runs `evaluate` over the rollout a batch at a time (the last batch padded): log-probs, V(s), V(s').
-    fn evaluate_rollout(&mut self) -> std::result::Result<(Vec<f32>, Vec<f32>, Vec<f32>), TrainError> {
+    fn evaluate_rollout(&mut self) -> std::result::Result<RolloutEvaluation, TrainError> {
         let (b, n, io) = (self.cfg.batch_size, self.rollout.len(), self.model.io);
         let (mut logp, mut values, mut next_values) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
         for start in (0..n).step_by(b) {

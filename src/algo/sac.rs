@@ -139,6 +139,7 @@ impl PolicyPass {
         *self.h.last().expect("layers")
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn forward(&self, p: &mut Program, layers: &[Dense], x: T, rows: usize, clip: LogSigmaClip, sample: bool, key: RngKey) {
         mlp_forward(p, layers, x, &self.h, rows, Activation::Identity);
         p.push(Op::SquashedGaussianForward { head: self.head(), action: self.action, eps: self.eps, logp: self.logp, rows, clip, sample, key });

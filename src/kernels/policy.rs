@@ -174,7 +174,8 @@ pub fn entropy_temperature(gpu: &Gpu, log_alpha: &GpuTensor, logp: &GpuTensor, d
     gpu.dispatch(&kernel, &ScalarParams { len: logp.len as u32, value: target_entropy, _pad: [0; 2] }, &[log_alpha, logp, dlog_alpha, loss], [1, 1, 1])
 }
 
-/// CPU twins.
+/// CPU twins (index loops written as the kernels index).
+#[allow(clippy::needless_range_loop)]
 pub mod cpu {
     use super::*;
     use crate::kernels::reduce::cpu::tree_sum_of;

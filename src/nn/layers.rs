@@ -310,6 +310,7 @@ impl MlpPass {
         mlp_forward(p, layers, x, &self.h, rows, out);
     }
 
+    #[allow(clippy::too_many_arguments)]
     pub fn backward(&self, p: &mut Program, layers: &[Dense], x: T, rows: usize, out: Activation, param_grads: bool, dx: Option<T>) {
         mlp_backward(p, layers, x, &self.h, &self.d, &self.dz, rows, out, param_grads, dx);
     }
