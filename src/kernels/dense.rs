@@ -95,7 +95,21 @@ struct MatmulParams {
     _pad: [u32; 2],
 }
 
-/// GPU matmul with fused bias, activation and optional accumulation into `c`.
+/// Whether `linear/matmul_vec4` serves `shape`: the dimensions it reads as
+/// vec4s are multiples of 4 (the three layouts of a dense layer; both
+/// operands transposed goes to the scalar kernel).
+pub fn matmul_vec4_fits(shape: MatmulShape) -> bool {
+    let four = |x: usize| x.is_multiple_of(4);
+    match (shape.trans_a, shape.trans_b) {
+        (false, false) => four(shape.k) && four(shape.n),
+        (true, false) => four(shape.m) && four(shape.n),
+        (false, true) => four(shape.k),
+        (true, true) => false,
+    }
+}
+
+/// GPU matmul with fused bias, activation and optional accumulation into `c`
+/// (`linear/matmul_vec4` where [`matmul_vec4_fits`], else `linear/matmul`).
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(
     gpu: &Gpu,
@@ -108,13 +122,14 @@ pub fn matmul(
     accumulate: bool,
 ) -> Result<Dispatch> {
     shape.validate(a.len, b.len, bias.map(|t| t.len), c.len)?;
+    let name = if matmul_vec4_fits(shape) { "linear/matmul_vec4" } else { "linear/matmul" };
     let defines = [
         ("TRANS_A", shape.trans_a.to_string()),
         ("TRANS_B", shape.trans_b.to_string()),
         ("TILE_X", TILE.to_string()),
         ("TILE_Y", TILE.to_string()),
     ];
-    let kernel = gpu.kernel("linear/matmul", &defines)?;
+    let kernel = gpu.kernel(name, &defines)?;
     let params = MatmulParams {
         m: shape.m as u32,
         n: shape.n as u32,
