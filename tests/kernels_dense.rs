@@ -17,6 +17,7 @@ const SHAPES: &[(usize, usize, usize)] = &[
     (1, 7, 3),
     (5, 1, 9),
     (33, 65, 17),    // not divisible by the 32 x 32 workgroup tile
+    (33, 12, 8),     // the vec4 kernel (k, n multiples of 4) with rows past a 4-row tile
     (64, 400, 18),   // VAE condition (17 obs + 1 time) -> 400
     (64, 200, 400),
     (64, 100, 200),
@@ -62,7 +63,7 @@ fn matmul_fused_bias_and_every_activation() {
 
 #[test]
 fn matmul_accumulates_into_output() {
-    for &(m, n, k) in &[(1, 1, 1), (33, 65, 17), (64, 24, 100)] {
+    for &(m, n, k) in &[(1, 1, 1), (33, 65, 17), (64, 24, 100), (33, 12, 8), (64, 200, 400)] {
         for (trans_a, trans_b) in [(false, false), (true, false), (false, true)] {
             run_matmul(MatmulShape { m, n, k, trans_a, trans_b }, Activation::Identity, false, true, "matmul_acc");
         }
