@@ -20,6 +20,8 @@ struct Params {
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
 
+#include "common/matmul_epilogue.wgsl"
+
 const TRANS_A: bool = {{TRANS_A}};
 const TRANS_B: bool = {{TRANS_B}};
 
@@ -31,15 +33,6 @@ fn load_a(row: u32, kk: u32) -> f32 {
 fn load_b(kk: u32, col: u32) -> f32 {
     if (TRANS_B) { return b[col * params.k + kk]; }
     return b[kk * params.n + col];
-}
-
-fn activate(x: f32) -> f32 {
-    switch params.act {
-        case 1u: { return max(x, 0.0); }
-        case 2u: { return tanh(x); }
-        case 3u: { return 1.0 / (1.0 + exp(-x)); }
-        default: { return x; }
-    }
 }
 
 @compute @workgroup_size({{TILE_X}}, {{TILE_Y}})
@@ -64,21 +57,5 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         acc3 += load_a(r.w, kk) * bv;
     }
 
-    var bias_v = vec4<f32>(0.0);
-    if (params.has_bias != 0u) {
-        bias_v = vec4<f32>(bias[cc.x], bias[cc.y], bias[cc.z], bias[cc.w]);
-    }
-    let tile = array<vec4<f32>, 4>(acc0 + bias_v, acc1 + bias_v, acc2 + bias_v, acc3 + bias_v);
-    for (var i = 0u; i < 4u; i++) {
-        let row = row0 + i;
-        if (row >= params.m) { break; }
-        for (var j = 0u; j < 4u; j++) {
-            let col = col0 + j;
-            if (col >= params.n) { break; }
-            let idx = row * params.n + col;
-            var value = activate(tile[i][j]);
-            if (params.accumulate != 0u) { value += c[idx]; }
-            c[idx] = value;
-        }
-    }
+    store_tile(row0, col0, cc, array<vec4<f32>, 4>(acc0, acc1, acc2, acc3));
 }

@@ -22,17 +22,10 @@ struct Params {
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
 
+#include "common/matmul_epilogue.wgsl"
+
 const TRANS_A: bool = {{TRANS_A}};
 const TRANS_B: bool = {{TRANS_B}};
-
-fn activate(x: f32) -> f32 {
-    switch params.act {
-        case 1u: { return max(x, 0.0); }
-        case 2u: { return tanh(x); }
-        case 3u: { return 1.0 / (1.0 + exp(-x)); }
-        default: { return x; }
-    }
-}
 
 @compute @workgroup_size({{TILE_X}}, {{TILE_Y}})
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -78,21 +71,5 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
     }
 
-    var bias_v = vec4<f32>(0.0);
-    if (params.has_bias != 0u) {
-        bias_v = vec4<f32>(bias[cc.x], bias[cc.y], bias[cc.z], bias[cc.w]);
-    }
-    for (var i = 0u; i < 4u; i++) {
-        let row = row0 + i;
-        if (row >= params.m) { break; }
-        let tile = acc[i] + bias_v;
-        for (var j = 0u; j < 4u; j++) {
-            let col = col0 + j;
-            if (col >= params.n) { break; }
-            let idx = row * params.n + col;
-            var value = activate(tile[j]);
-            if (params.accumulate != 0u) { value += c[idx]; }
-            c[idx] = value;
-        }
-    }
+    store_tile(row0, col0, cc, acc);
 }

@@ -67,6 +67,7 @@ shaders!(
 const COMMON: &[ShaderDef] = &[
     ShaderDef { name: "common/rng.wgsl", source: include_str!("../../shaders/common/rng.wgsl") },
     ShaderDef { name: "common/index.wgsl", source: include_str!("../../shaders/common/index.wgsl") },
+    ShaderDef { name: "common/matmul_epilogue.wgsl", source: include_str!("../../shaders/common/matmul_epilogue.wgsl") },
 ];
 
 /// Default workgroup size of 1-D kernels (a power of two: the reductions need it).
