@@ -205,21 +205,8 @@ pub fn report(dir: &Path) -> Result<ReportSummary> {
 
     // Curves.
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
-    let series_names: Vec<String> = {
-        let mut v: Vec<String> = Vec::new();
-        for (_, s) in &order {
-            if !v.contains(s) {
-                v.push(s.clone());
-            }
-        }
-        v
-    };
-    let panel_names: Vec<String> = order.iter().map(|(p, _)| p.clone()).fold(Vec::new(), |mut v, p| {
-        if !v.contains(&p) {
-            v.push(p);
-        }
-        v
-    });
+    let series_names = first_appearances(order.iter().map(|(_, s)| s));
+    let panel_names = first_appearances(order.iter().map(|(p, _)| p));
     let cols = panel_names.len().min(if panel_names.len() > 4 { 4 } else { 2 });
     let rows = panel_names.len().div_ceil(cols);
     let size = (560 * cols as u32, 420 * rows as u32 + 40);
@@ -232,6 +219,17 @@ pub fn report(dir: &Path) -> Result<ReportSummary> {
     files.push(png);
     files.push(svg);
     Ok(ReportSummary { files, left_out, runs_used })
+}
+
+/// The distinct values, in the order they first appear.
+fn first_appearances<'a>(values: impl Iterator<Item = &'a String>) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    for v in values {
+        if !out.contains(v) {
+            out.push(v.clone());
+        }
+    }
+    out
 }
 
 /// Colours a reader can tell apart, neighbours in a suite's order most of all

@@ -14,9 +14,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::trainer::TrainError;
+use super::trainer::{TrainError, mean_of};
 pub use super::transitions::TransitionReplay;
-use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, mean_of};
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::dense::Activation;
@@ -190,8 +190,8 @@ impl DdpgModel {
         let actor_target = atb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let (ctb, ct_idx) = critic_builder("critic_target", obs, act, cfg);
         let critic_target = ctb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));
-        let actor_layers: Vec<Dense> = a_idx.iter().map(|&i| actor.dense(i)).collect();
-        let target_actor_layers: Vec<Dense> = at_idx.iter().map(|&i| actor_target.dense(i)).collect();
+        let actor_layers: Vec<Dense> = actor.dense_layers(&a_idx);
+        let target_actor_layers: Vec<Dense> = actor_target.dense_layers(&at_idx);
         let crit = Critic { state: critic.dense(c_idx[0]), hidden: critic.dense(c_idx[1]), out: critic.dense(c_idx[2]) };
         let crit_t = Critic { state: critic_target.dense(ct_idx[0]), hidden: critic_target.dense(ct_idx[1]), out: critic_target.dense(ct_idx[2]) };
 

@@ -24,8 +24,8 @@
 use serde::{Deserialize, Serialize};
 
 use super::ddpg::copy;
-use super::trainer::TrainError;
-use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, mean_of};
+use super::trainer::{TrainError, mean_of};
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::dense::{Activation, MatmulShape};
@@ -107,11 +107,6 @@ pub struct DdsrIo {
     pub ones_row: T,
 }
 
-/// A network's layers.
-fn layers(set: &ParamSet, idx: &[crate::nn::layers::DenseIndex]) -> Vec<Dense> {
-    idx.iter().map(|&i| set.dense(i)).collect()
-}
-
 pub struct DdsrModel {
     pub graph: Graph,
     pub io: DdsrIo,
@@ -174,9 +169,9 @@ impl DdsrModel {
         let sr = sb.allocate(&mut g, adam(cfg.lr_sr));
         let (stb, st_idx) = mlp_builder("sr_target", d + act, d, &cfg.sr_hidden, InitScheme::Authors);
         let sr_target = stb.allocate(&mut g, adam(cfg.lr_sr));
-        let (actor_l, actor_t_l) = (layers(&actor, &a_idx), layers(&actor_target, &at_idx));
-        let (rep_l, rec_l) = (layers(&features, &rep_idx), layers(&features, &rec_idx));
-        let (sr_l, sr_t_l) = (layers(&sr, &s_idx), layers(&sr_target, &st_idx));
+        let (actor_l, actor_t_l) = (actor.dense_layers(&a_idx), actor_target.dense_layers(&at_idx));
+        let (rep_l, rec_l) = (features.dense_layers(&rep_idx), features.dense_layers(&rec_idx));
+        let (sr_l, sr_t_l) = (sr.dense_layers(&s_idx), sr_target.dense_layers(&st_idx));
 
         let io = DdsrIo {
             states: g.tensor("in.states", b * obs),

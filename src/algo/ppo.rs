@@ -26,7 +26,7 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
 use super::ddpg::copy;
-use super::trainer::{Agent, AgentState, EpisodeData, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets, stream_seed};
+use super::trainer::{Agent, AgentState, EpisodeData, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, mean_of, save_param_sets, stream_seed};
 use crate::config::{RunConfig, check};
 use crate::env::Task;
 use crate::error::Result;
@@ -163,8 +163,8 @@ impl PgModel {
         let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let (cb, c_idx) = mlp_builder("critic", obs, 1, &cfg.critic_hidden, InitScheme::Authors);
         let critic = cb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));
-        let actor_l: Vec<Dense> = a_idx.iter().map(|&i| actor.dense(i)).collect();
-        let critic_l: Vec<Dense> = c_idx.iter().map(|&i| critic.dense(i)).collect();
+        let actor_l: Vec<Dense> = actor.dense_layers(&a_idx);
+        let critic_l: Vec<Dense> = critic.dense_layers(&c_idx);
         let (log_std, dlog_std) = actor.param(ls_idx);
         let io = PgIo {
             states: g.tensor("in.states", b * obs),
@@ -457,8 +457,8 @@ impl Agent for PolicyGradientAgent {
         if self.updates == 0 {
             return Ok(vec![None, None, None, Some(std)]);
         }
-        let mut one = |t: T| -> std::result::Result<Option<f64>, TrainError> { Ok(Some(self.exec.download(t)?[0] as f64)) };
-        Ok(vec![one(io.loss_actor)?, one(io.loss_critic)?, one(io.clip_fraction)?, Some(std)])
+        let exec = self.exec.as_mut();
+        Ok(vec![Some(mean_of(exec, io.loss_actor)?), Some(mean_of(exec, io.loss_critic)?), Some(mean_of(exec, io.clip_fraction)?), Some(std)])
     }
 
     fn executor(&mut self) -> &mut dyn Executor {

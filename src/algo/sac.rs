@@ -19,8 +19,8 @@ use serde::{Deserialize, Serialize};
 
 use super::critics::{QActs, QNet, q_builder};
 use super::ddpg::copy;
-use super::trainer::TrainError;
-use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, mean_of};
+use super::trainer::{TrainError, mean_of};
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::dense::Activation;
@@ -177,14 +177,14 @@ impl SacModel {
         for name in ["critic1", "critic2", "critic1_target", "critic2_target"] {
             let (bld, idx) = q_builder(name, obs + act, &cfg.critic_hidden);
             let set = bld.allocate(&mut g, lr(cfg.lr_critic));
-            let q = QNet { layers: idx.iter().map(|&i| set.dense(i)).collect() };
+            let q = QNet { layers: set.dense_layers(&idx) };
             sets.push((set, q));
         }
         let mut tb = ParamSetBuilder::new("temperature");
         let la_idx = tb.param("log_alpha", 1, Init::Zeros);
         let temperature = tb.allocate(&mut g, lr(cfg.lr_alpha));
         let (log_alpha, dlog_alpha) = temperature.param(la_idx);
-        let actor_l: Vec<Dense> = a_idx.iter().map(|&i| actor.dense(i)).collect();
+        let actor_l: Vec<Dense> = actor.dense_layers(&a_idx);
         let [(critic1, q1), (critic2, q2), (critic1_target, q1t), (critic2_target, q2t)]: [(ParamSet, QNet); 4] = sets.try_into().ok().expect("four critics");
 
         let io = SacIo {

@@ -14,8 +14,8 @@ use serde::{Deserialize, Serialize};
 
 use super::critics::{QNet, q_builder};
 use super::ddpg::copy;
-use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, mean_of};
-use super::trainer::TrainError;
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
+use super::trainer::{TrainError, mean_of};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::loss::LogSigmaClip;
@@ -127,13 +127,12 @@ impl Td3Model {
         let critic1_target = c1tb.allocate(&mut g, lr(cfg.lr_critic));
         let (c2tb, c2t_idx) = q_builder("critic2_target", obs + act, &cfg.critic_hidden);
         let critic2_target = c2tb.allocate(&mut g, lr(cfg.lr_critic));
-        let layers = |set: &ParamSet, idx: &[crate::nn::layers::DenseIndex]| -> Vec<Dense> { idx.iter().map(|&i| set.dense(i)).collect() };
-        let actor_l = layers(&actor, &a_idx);
-        let actor_t_l = layers(&actor_target, &at_idx);
-        let q1 = QNet { layers: layers(&critic1, &c1_idx) };
-        let q2 = QNet { layers: layers(&critic2, &c2_idx) };
-        let q1t = QNet { layers: layers(&critic1_target, &c1t_idx) };
-        let q2t = QNet { layers: layers(&critic2_target, &c2t_idx) };
+        let actor_l = actor.dense_layers(&a_idx);
+        let actor_t_l = actor_target.dense_layers(&at_idx);
+        let q1 = QNet { layers: critic1.dense_layers(&c1_idx) };
+        let q2 = QNet { layers: critic2.dense_layers(&c2_idx) };
+        let q1t = QNet { layers: critic1_target.dense_layers(&c1t_idx) };
+        let q2t = QNet { layers: critic2_target.dense_layers(&c2t_idx) };
 
         let io = Td3Io {
             states: g.tensor("in.states", b * obs),

@@ -389,6 +389,12 @@ pub fn moment_view(set: &crate::nn::layers::ParamSet, t: crate::nn::graph::T, wh
     crate::nn::graph::T { offset: base.offset + (t.offset - set.span_param.offset), len: t.len }
 }
 
+/// The mean of a tensor read back from the executor.
+pub fn mean_of(exec: &mut dyn Executor, t: crate::nn::graph::T) -> Result<f64, TrainError> {
+    let v = exec.download(t)?;
+    Ok(v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64)
+}
+
 /// Every parameter of `sets` with its Adam moments, by name (for checkpoints).
 pub fn save_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::ParamSet]) -> Result<Vec<(String, Vec<f32>)>, TrainError> {
     let mut tensors = Vec::new();

@@ -261,12 +261,6 @@ pub trait OffPolicyModel: Sized {
     fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> Result<Vec<Option<f64>>, TrainError>;
 }
 
-/// The mean of a tensor read back from the executor.
-pub fn mean_of(exec: &mut dyn Executor, t: T) -> Result<f64, TrainError> {
-    let v = exec.download(t)?;
-    Ok(v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64)
-}
-
 /// A transition-replay algorithm on an executor.
 pub struct OffPolicyAgent<M: OffPolicyModel> {
     pub model: M,

@@ -254,11 +254,11 @@ impl VdfpModel {
         });
         let vae = vb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_vae as f32));
         let cvae_layers = cvae_idx.map(|idx| idx.map(|i| vae.dense(i)));
-        let predictor_layers: Option<Vec<Dense>> = predictor_idx.map(|idx| idx.iter().map(|&i| vae.dense(i)).collect());
+        let predictor_layers: Option<Vec<Dense>> = predictor_idx.map(|idx| vae.dense_layers(&idx));
 
         let (ab, actor_idx) = actor_builder("actor", s, a, &cfg.actor_hidden, InitScheme::Authors);
         let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
-        let actor_layers: Vec<Dense> = actor_idx.iter().map(|&i| actor.dense(i)).collect();
+        let actor_layers: Vec<Dense> = actor.dense_layers(&actor_idx);
 
         // ---- inputs and outputs ----
         let io = VdfpIo {

@@ -136,6 +136,11 @@ impl ParamSet {
         }
     }
 
+    /// The allocated dense layers, in order (a network's layers).
+    pub fn dense_layers(&self, indices: &[DenseIndex]) -> Vec<Dense> {
+        indices.iter().map(|&i| self.dense(i)).collect()
+    }
+
     pub fn param(&self, index: ParamIndex) -> (T, T) {
         (self.params[index.0], self.grads[index.0])
     }
