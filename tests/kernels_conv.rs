@@ -27,6 +27,47 @@ fn preact(bank: &ConvBank, x: &[f32], w: &[f32], b: usize, f: usize, t: usize) -
     (0..h * bank.features).map(|j| w[off + j] as f64 * x[start + j] as f64).sum()
 }
 
+/// Banks that walk the CPU twin's paths: filter counts that leave partial
+/// register tiles (not multiples of 5), windows that are not multiples of
+/// the 16-position blocks, 1 to 4 blocks per tile, and filters tall enough
+/// to take the dot-product path (fewer than 4 positions).
+fn awkward_banks() -> Vec<(ConvBank, usize)> {
+    vec![
+        (ConvBank { heights: vec![1, 2, 3, 17, 35, 37], counts: vec![7, 3, 11, 6, 2, 1], time: 37, features: 5 }, 9),
+        (ConvBank { heights: vec![1, 16, 33, 49, 64], counts: vec![4, 9, 5, 5, 13], time: 64, features: 24 }, 5),
+        (ConvBank { heights: vec![4, 70], counts: vec![16, 2], time: 70, features: 3 }, 2),
+        (ConvBank { heights: vec![1], counts: vec![1], time: 1, features: 1 }, 3),
+    ]
+}
+
+/// The twin against the definition (f64 sums): each output is the ReLU of
+/// the best position's pre-activation plus bias, and the kept arg-max
+/// attains that best position.
+#[test]
+fn conv_bank_forward_twin_matches_the_definition() {
+    let mut r = rng("conv_forward_definition");
+    for (bank, batch) in awkward_banks().into_iter().chain(banks()) {
+        let nf = bank.filters();
+        let x = random_vec(&mut r, batch * bank.time * bank.features, 1.0);
+        let w = random_vec(&mut r, bank.weights(), 0.5);
+        let bias = random_vec(&mut r, nf, 0.5);
+        let (mut y, mut am) = (vec![f32::NAN; batch * nf], vec![u32::MAX; batch * nf]);
+        conv::cpu::conv_bank_forward(&bank, &x, &w, &bias, &mut y, &mut am, batch).unwrap();
+        for b in 0..batch {
+            for f in 0..nf {
+                let positions = bank.time - bank.table()[f].0 + 1;
+                let best = (0..positions).map(|t| preact(&bank, &x, &w, b, f, t)).fold(f64::NEG_INFINITY, f64::max);
+                let i = b * nf + f;
+                let expected = (best + bias[f] as f64).max(0.0);
+                assert!((y[i] as f64 - expected).abs() < 1e-4, "{bank:?} window {b} filter {f}: {} against {expected}", y[i]);
+                assert!((am[i] as usize) < positions, "{bank:?} window {b} filter {f}: arg-max {} of {positions} positions", am[i]);
+                let at = preact(&bank, &x, &w, b, f, am[i] as usize);
+                assert!(best - at < 1e-4, "{bank:?} window {b} filter {f}: arg-max {} reaches {at}, best {best}", am[i]);
+            }
+        }
+    }
+}
+
 #[test]
 fn conv_bank_forward_matches_twin() {
     let mut r = rng("conv_forward");

@@ -203,77 +203,19 @@ pub mod cpu {
         bank.check_lengths(batch, x, w, bias, y, argmax)
     }
 
-    /// Twin of `conv/conv_bank_forward`. For each window and filter group the
-    /// pre-activations are one GEMM: the window slices of height h form a
-    /// `[T-h+1, h*F]` matrix with row stride F (overlapping rows, no copy), and
-    /// the group's filters a `[h*F, n]` matrix.
+    /// Twin of `conv/conv_bank_forward`, window by window on the rayon pool
+    /// (see [`forward_kernel`] for how one window is computed).
     #[allow(clippy::too_many_arguments)]
     pub fn conv_bank_forward(bank: &ConvBank, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32], argmax: &mut [u32], batch: usize) -> Result<()> {
         check(bank, batch, x.len(), w.len(), bias.len(), y.len(), argmax.len())?;
-        let (t_len, f_len, nf) = (bank.time, bank.features, bank.filters());
-        // Windows are split into one chunk per thread. Within a chunk, a filter
-        // group of small height h is one GEMM over all its windows at once: row
-        // r of the product starts at time step r of the chunk (row stride F),
-        // so rows b*T + t with t <= T - h are window b's positions and the
-        // h - 1 rows per window that straddle two windows are computed and
-        // ignored (at most 15/64 wasted for h <= 16). Taller filters have few
-        // positions per window and run window by window.
-        const FOLD_MAX_HEIGHT: usize = 16;
-        let threads = rayon::current_num_threads().max(1);
-        let per_chunk = batch.div_ceil(threads);
-        let window = t_len * f_len;
-        y.par_chunks_mut(per_chunk * nf).zip(argmax.par_chunks_mut(per_chunk * nf)).enumerate().for_each(|(c, (y_chunk, a_chunk))| {
-            let first_window = c * per_chunk;
-            let windows = y_chunk.len() / nf;
-            let xc = &x[first_window * window..(first_window + windows) * window];
-            let mut first_filter = 0;
-            let mut w_off = 0;
-            let mut z = Vec::new();
-            for (&h, &n) in bank.heights.iter().zip(&bank.counts) {
-                let positions = t_len - h + 1;
-                let span = h * f_len;
-                let fold = h <= FOLD_MAX_HEIGHT;
-                // (first row of the product, rows) for each GEMM, and where window b's positions start in z.
-                let gemms: Vec<(usize, usize)> = if fold { vec![(0, windows * t_len - (h - 1))] } else { (0..windows).map(|b| (b * t_len, positions)).collect() };
-                let rows_total: usize = gemms.iter().map(|g| g.1).sum();
-                z.clear();
-                z.resize(rows_total * n, 0.0f32);
-                let mut z_off = 0;
-                for &(first_row, rows) in &gemms {
-                    // SAFETY: row r reads r*F .. r*F + span; the last row read is
-                    // first_row + rows - 1 <= windows*T - h, so it stays inside xc.
-                    // Column j of the rhs is filter j's contiguous block inside w.
-                    unsafe {
-                        gemm::gemm(
-                            rows, n, span,
-                            z[z_off..].as_mut_ptr(), 1, n as isize, false,
-                            xc[first_row * f_len..].as_ptr(), 1, f_len as isize,
-                            w[w_off..].as_ptr(), span as isize, 1,
-                            1.0, 1.0, false, false, false, gemm::Parallelism::None,
-                        );
-                    }
-                    z_off += rows * n;
-                }
-                for b in 0..windows {
-                    let z_row0 = if fold { b * t_len } else { b * positions };
-                    for j in 0..n {
-                        let mut best = f32::NEG_INFINITY;
-                        let mut best_t = 0u32;
-                        for t in 0..positions {
-                            let v = z[(z_row0 + t) * n + j];
-                            if v > best {
-                                best = v;
-                                best_t = t as u32;
-                            }
-                        }
-                        let f = first_filter + j;
-                        y_chunk[b * nf + f] = (best + bias[f]).max(0.0);
-                        a_chunk[b * nf + f] = best_t;
-                    }
-                }
-                first_filter += n;
-                w_off += n * span;
-            }
+        let (window, nf) = (bank.time * bank.features, bank.filters());
+        // Small tasks, so a thread that finishes other work (a concurrent
+        // program) can steal the rest of the batch.
+        const WINDOWS_PER_TASK: usize = 4;
+        y.par_chunks_mut(WINDOWS_PER_TASK * nf).zip(argmax.par_chunks_mut(WINDOWS_PER_TASK * nf)).enumerate().for_each(|(task, (y_task, a_task))| {
+            let first = task * WINDOWS_PER_TASK;
+            let windows = y_task.len() / nf;
+            forward_kernel::windows(bank, &x[first * window..(first + windows) * window], w, bias, y_task, a_task);
         });
         Ok(())
     }
@@ -337,3 +279,277 @@ pub mod cpu {
         Ok(())
     }
 }
+
+/// The CPU forward of the conv bank for a run of windows.
+///
+/// A filter of height h over a window of T steps and F features has
+/// `T - h + 1` positions, each an `h*F`-long dot product over overlapping
+/// slices of the window. A GEMM over those slices packs every slice (h
+/// copies of each input) to feed only the few filters of its group (5 to
+/// 20), so it was bound by the copying. Instead the window is transposed
+/// once to `xt[f][t]`, so that 16 consecutive positions of one feature are
+/// 16 contiguous floats: one vector register (two on AVX2) holds the
+/// partial sums of 16 positions, and each (tap, feature) step is one load
+/// of `xt`, one broadcast weight and one fused multiply-add per block of 16
+/// positions and filter, for a register tile of up to 5 filters x 4 blocks.
+/// Groups with fewer than `DOT_MAX_POSITIONS` positions (the full-height
+/// filters) are plain dot products instead, which waste no lanes.
+///
+/// The body is compiled three times, for AVX-512, AVX2 (both with FMA) and
+/// plain x86-64 or other targets, and picked once per call by CPU features.
+mod forward_kernel {
+    use super::ConvBank;
+
+    /// Positions per block: one AVX-512 register of f32.
+    const LANES: usize = 16;
+    /// Filters per register tile (the paper's counts are multiples of 5).
+    const TILE_FILTERS: usize = 5;
+    const DOT_MAX_POSITIONS: usize = 4;
+
+    /// A multiply-add: fused where the CPU has FMA (one rounding), plain otherwise.
+    trait MulAdd {
+        fn mul_add(a: f32, b: f32, c: f32) -> f32;
+    }
+    struct Fused;
+    struct Plain;
+    impl MulAdd for Fused {
+        #[inline(always)]
+        fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+            a.mul_add(b, c)
+        }
+    }
+    impl MulAdd for Plain {
+        #[inline(always)]
+        fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+            a * b + c
+        }
+    }
+
+    pub fn windows(bank: &ConvBank, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32], argmax: &mut [u32]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU has the features the function is compiled for.
+                return unsafe { windows_avx512(bank, x, w, bias, y, argmax) };
+            }
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                // SAFETY: as above.
+                return unsafe { windows_avx2(bank, x, w, bias, y, argmax) };
+            }
+        }
+        windows_generic::<Plain, 1>(bank, x, w, bias, y, argmax)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,fma")]
+    unsafe fn windows_avx512(bank: &ConvBank, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32], argmax: &mut [u32]) {
+        windows_generic::<Fused, 4>(bank, x, w, bias, y, argmax)
+    }
+
+    // Two ymm registers per block: one block per tile keeps the 5 x 2
+    // accumulators inside AVX2's 16 registers.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn windows_avx2(bank: &ConvBank, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32], argmax: &mut [u32]) {
+        windows_generic::<Fused, 1>(bank, x, w, bias, y, argmax)
+    }
+
+    /// Every compiled variant this CPU can run, for tests: (name, function).
+    #[cfg(test)]
+    pub fn variants() -> Vec<(&'static str, fn(&ConvBank, &[f32], &[f32], &[f32], &mut [f32], &mut [u32]))> {
+        let mut out: Vec<(&'static str, fn(&ConvBank, &[f32], &[f32], &[f32], &mut [f32], &mut [u32]))> = vec![("generic", windows_generic::<Plain, 1>), ("generic, 4 blocks", windows_generic::<Fused, 4>)];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU has the features (checked just above).
+                out.push(("avx512", |b, x, w, bias, y, a| unsafe { windows_avx512(b, x, w, bias, y, a) }));
+            }
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                // SAFETY: as above.
+                out.push(("avx2", |b, x, w, bias, y, a| unsafe { windows_avx2(b, x, w, bias, y, a) }));
+            }
+        }
+        out
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        #[test]
+        fn every_compiled_variant_agrees() {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+            let bank = ConvBank { heights: vec![1, 2, 3, 17, 35, 37], counts: vec![7, 3, 11, 6, 2, 1], time: 37, features: 5 };
+            let batch = 3;
+            let mut random = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+            let (x, w, bias) = (random(batch * bank.time * bank.features), random(bank.weights()), random(bank.filters()));
+            let n = batch * bank.filters();
+            let mut reference: Option<(Vec<f32>, Vec<u32>)> = None;
+            for (name, variant) in variants() {
+                let (mut y, mut a) = (vec![f32::NAN; n], vec![u32::MAX; n]);
+                variant(&bank, &x, &w, &bias, &mut y, &mut a);
+                assert!(a.iter().zip(bank.table().iter().cycle()).all(|(&t, &(h, _))| (t as usize) <= bank.time - h), "{name}: an arg-max out of range");
+                match &reference {
+                    None => reference = Some((y, a)),
+                    Some((ry, ra)) => {
+                        for i in 0..n {
+                            assert!((y[i] - ry[i]).abs() < 1e-4, "{name}: output {i} is {} against {}", y[i], ry[i]);
+                        }
+                    }
+                }
+            }
+            assert!(variants().len() >= 2);
+        }
+    }
+
+    /// `MAX_BLOCKS`: blocks of positions per register tile.
+    #[inline(always)]
+    fn windows_generic<M: MulAdd, const MAX_BLOCKS: usize>(bank: &ConvBank, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32], argmax: &mut [u32]) {
+        let (t_len, f_len, nf) = (bank.time, bank.features, bank.filters());
+        // Row f of xt: feature f at times 0..T, then zeros, so that a block
+        // reading past the last position stays inside the row.
+        let row = t_len + LANES;
+        let mut xt = vec![0.0f32; f_len * row];
+        let max_n = bank.counts.iter().copied().max().unwrap_or(0);
+        let z_stride = t_len.next_multiple_of(LANES);
+        let mut z = vec![0.0f32; max_n * z_stride];
+        for (b, xw) in x.chunks_exact(t_len * f_len).enumerate() {
+            for (t, step) in xw.chunks_exact(f_len).enumerate() {
+                for (f, &v) in step.iter().enumerate() {
+                    xt[f * row + t] = v;
+                }
+            }
+            let (mut first_filter, mut w_off) = (0, 0);
+            for (&h, &n) in bank.heights.iter().zip(&bank.counts) {
+                let positions = t_len - h + 1;
+                let span = h * f_len;
+                let wg = &w[w_off..w_off + n * span];
+                if positions < DOT_MAX_POSITIONS {
+                    for j in 0..n {
+                        for t in 0..positions {
+                            z[j * z_stride + t] = dot::<M>(&xw[t * f_len..t * f_len + span], &wg[j * span..(j + 1) * span]);
+                        }
+                    }
+                } else {
+                    let blocks = positions.div_ceil(LANES);
+                    let mut j0 = 0;
+                    while j0 < n {
+                        let tile = TILE_FILTERS.min(n - j0);
+                        let mut b0 = 0;
+                        while b0 < blocks {
+                            let nb = MAX_BLOCKS.min(blocks - b0);
+                            tile_dispatch::<M, MAX_BLOCKS>(tile, nb, &xt, row, f_len, h, &wg[j0 * span..], span, b0 * LANES, &mut z[j0 * z_stride..], z_stride);
+                            b0 += nb;
+                        }
+                        j0 += tile;
+                    }
+                }
+                for j in 0..n {
+                    let (best, best_t) = first_max(&z[j * z_stride..j * z_stride + positions]);
+                    let f = first_filter + j;
+                    y[b * nf + f] = (best + bias[f]).max(0.0);
+                    argmax[b * nf + f] = best_t as u32;
+                }
+                first_filter += n;
+                w_off += n * span;
+            }
+        }
+    }
+
+    /// The maximum of `z` and the first position that attains it (NaN never
+    /// wins; all-NaN gives -inf at 0, as a strict `>` scan would). The
+    /// maximum is taken 16 lanes at a time, then the position found by a scan
+    /// that stops at the first match.
+    #[inline(always)]
+    fn first_max(z: &[f32]) -> (f32, usize) {
+        let mut lanes = [f32::NEG_INFINITY; LANES];
+        let chunks = z.chunks_exact(LANES);
+        let mut best = chunks.remainder().iter().fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m });
+        for c in chunks {
+            for l in 0..LANES {
+                lanes[l] = if c[l] > lanes[l] { c[l] } else { lanes[l] };
+            }
+        }
+        for &v in &lanes {
+            best = if v > best { v } else { best };
+        }
+        (best, z.iter().position(|&v| v == best).unwrap_or(0))
+    }
+
+    /// A dot product with 16 partial sums, so that it vectorises.
+    #[inline(always)]
+    fn dot<M: MulAdd>(a: &[f32], b: &[f32]) -> f32 {
+        let mut acc = [0.0f32; LANES];
+        let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+        let (ra, rb) = (ca.remainder(), cb.remainder());
+        for (xa, xb) in ca.zip(cb) {
+            for l in 0..LANES {
+                acc[l] = M::mul_add(xa[l], xb[l], acc[l]);
+            }
+        }
+        let tail: f32 = ra.iter().zip(rb).map(|(p, q)| p * q).sum();
+        acc.iter().sum::<f32>() + tail
+    }
+
+    /// Picks the register tile with `tile` filters and `nb` blocks.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn tile_dispatch<M: MulAdd, const MAX_BLOCKS: usize>(tile: usize, nb: usize, xt: &[f32], row: usize, f_len: usize, h: usize, w: &[f32], span: usize, t0: usize, z: &mut [f32], z_stride: usize) {
+        macro_rules! blocks {
+            ($nj:literal) => {
+                match nb.min(MAX_BLOCKS) {
+                    1 => tile_kernel::<M, $nj, 1>(xt, row, f_len, h, w, span, t0, z, z_stride),
+                    2 => tile_kernel::<M, $nj, 2>(xt, row, f_len, h, w, span, t0, z, z_stride),
+                    3 => tile_kernel::<M, $nj, 3>(xt, row, f_len, h, w, span, t0, z, z_stride),
+                    _ => tile_kernel::<M, $nj, 4>(xt, row, f_len, h, w, span, t0, z, z_stride),
+                }
+            };
+        }
+        match tile {
+            1 => blocks!(1),
+            2 => blocks!(2),
+            3 => blocks!(3),
+            4 => blocks!(4),
+            _ => blocks!(5),
+        }
+    }
+
+    /// `NJ` filters x `NB` blocks of 16 positions starting at `t0`: z[j][t0 + i] for i < 16 * NB.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn tile_kernel<M: MulAdd, const NJ: usize, const NB: usize>(xt: &[f32], row: usize, f_len: usize, h: usize, w: &[f32], span: usize, t0: usize, z: &mut [f32], z_stride: usize) {
+        let mut acc = [[[0.0f32; LANES]; NB]; NJ];
+        // The checks below bound every index the loop takes: the last read of
+        // xt is t0 + 16 NB - 1 + h - 1 <= T + 15 within a row of T + 16 (the
+        // caller's blocks end at most 15 past the last position T - h), and the
+        // last weight is (NJ - 1) span + span - 1.
+        assert!(t0 + LANES * NB + h - 1 <= row && xt.len() >= f_len * row && w.len() >= NJ * span && z.len() >= (NJ - 1) * z_stride + t0 + LANES * NB);
+        for kr in 0..h {
+            for f in 0..f_len {
+                let base = f * row + t0 + kr;
+                let mut xv = [[0.0f32; LANES]; NB];
+                for (bk, v) in xv.iter_mut().enumerate() {
+                    // SAFETY: base + 16 NB <= f row + row (asserted above).
+                    *v = unsafe { std::ptr::read_unaligned(xt.as_ptr().add(base + bk * LANES) as *const [f32; LANES]) };
+                }
+                for (j, acc_j) in acc.iter_mut().enumerate() {
+                    // SAFETY: j span + kr F + f < NJ span <= w.len().
+                    let wv = unsafe { *w.get_unchecked(j * span + kr * f_len + f) };
+                    for (acc_jb, v) in acc_j.iter_mut().zip(&xv) {
+                        for l in 0..LANES {
+                            acc_jb[l] = M::mul_add(wv, v[l], acc_jb[l]);
+                        }
+                    }
+                }
+            }
+        }
+        for (j, acc_j) in acc.iter().enumerate() {
+            for (bk, acc_jb) in acc_j.iter().enumerate() {
+                let at = j * z_stride + t0 + bk * LANES;
+                z[at..at + LANES].copy_from_slice(acc_jb);
+            }
+        }
+    }
+}
+

@@ -32,7 +32,7 @@ impl Activation {
             Activation::Identity => x,
             Activation::Relu => x.max(0.0),
             Activation::Tanh => x.tanh(),
-            Activation::Sigmoid => 1.0 / (1.0 + (-x).exp()),
+            Activation::Sigmoid => super::math::sigmoid(x),
         }
     }
 
@@ -241,13 +241,17 @@ pub mod cpu {
         let (rhs_rs, rhs_cs) = if trans_b { (1, k as isize) } else { (n as isize, 1) };
         // Large products are split by output rows across the rayon pool, each
         // part a single-threaded GEMM (faster here than gemm's own threading
-        // at these sizes).
+        // at these sizes). A part needs enough rows to pay for packing its own
+        // copy of B: at VDFP's shapes a split was slower than one thread
+        // (64x200x400: 0.18 ms on two, 0.10 on one; 400x200x64: 0.15 on two,
+        // 0.09 on one).
+        const MIN_ROWS_PER_PART: usize = 512;
         let threads = rayon::current_num_threads();
-        let parts = if shape.flops() > 1e6 && m >= 2 * threads { threads } else { 1 };
+        let parts = if shape.flops() > 1e6 && m >= MIN_ROWS_PER_PART * threads { threads } else { 1 };
         let rows_per_part = m.div_ceil(parts);
         let (a_addr, b_addr) = (a.as_ptr() as usize, b.as_ptr() as usize);
         let product = |dst: &mut [f32], read_dst: bool| {
-            dst.par_chunks_mut(rows_per_part * n).enumerate().for_each(|(part, dst)| {
+            let part_product = |(part, dst): (usize, &mut [f32])| {
                 let r0 = part * rows_per_part;
                 let rows = dst.len() / n;
                 // SAFETY: rows r0..r0+rows of op(A) start at element r0 * lhs_rs
@@ -262,7 +266,13 @@ pub mod cpu {
                         1.0, 1.0, false, false, false, gemm::Parallelism::None,
                     );
                 }
-            });
+            };
+            // One part runs here: a rayon call would cost a thread hand-off.
+            if parts == 1 {
+                part_product((0, dst));
+            } else {
+                dst.par_chunks_mut(rows_per_part * n).enumerate().for_each(part_product);
+            }
         };
         if act == Activation::Identity && bias.is_none() {
             product(c, accumulate);

@@ -148,9 +148,7 @@ pub fn dropout(gpu: &Gpu, counters: &GpuTensor, x: &GpuTensor, out: &GpuTensor, 
     gpu.dispatch(&kernel, &params, &[counters, x, out], gpu.grid_1d(x.len, kernel.reflection.workgroup_size[0]))
 }
 
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
-}
+use super::math::sigmoid;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]

@@ -90,9 +90,7 @@ pub fn cell_backward(
 pub mod cpu {
     use super::LstmStep;
 
-    fn sigmoid(x: f32) -> f32 {
-        1.0 / (1.0 + (-x).exp())
-    }
+    use crate::kernels::math::sigmoid;
 
     #[allow(clippy::too_many_arguments)]
     pub fn cell_forward(pre_x: &[f32], hw: &[f32], c_prev: &[f32], gates: &mut [f32], c: &mut [f32], h: &mut [f32], step: LstmStep, forget_bias: f32) {

@@ -5,9 +5,11 @@
 
 pub mod conv;
 pub mod dense;
+pub mod denormals;
 pub mod elementwise;
 pub mod loss;
 pub mod lstm;
+pub mod math;
 pub mod optim;
 pub mod policy;
 pub mod reduce;

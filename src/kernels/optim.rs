@@ -126,6 +126,10 @@ pub mod cpu {
             *p -= cfg.lr * (*m / bc1) / ((*v / bc2).sqrt() + cfg.eps);
         };
         const CHUNK: usize = 1 << 15;
+        if param.len() <= CHUNK {
+            param.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(grad).for_each(update);
+            return;
+        }
         param.par_chunks_mut(CHUNK).zip(m.par_chunks_mut(CHUNK)).zip(v.par_chunks_mut(CHUNK)).zip(grad.par_chunks(CHUNK)).for_each(|(((p, m), v), g)| {
             p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g).for_each(update);
         });

@@ -69,12 +69,16 @@ pub mod cpu {
     }
 
     pub fn sum_rows(x: &[f32], out: &mut [f32], rows: usize, cols: usize, scale: f32, accumulate: bool) {
-        for (n, o) in out.iter_mut().enumerate().take(cols) {
-            let mut acc = 0.0f32;
-            for r in 0..rows {
-                acc += x[r * cols + n];
+        // Row by row, so the adds vectorise across columns; each column is
+        // still summed in row order.
+        let mut acc = vec![0.0f32; cols];
+        for row in x.chunks_exact(cols).take(rows) {
+            for (a, &v) in acc.iter_mut().zip(row) {
+                *a += v;
             }
-            let v = scale * acc;
+        }
+        for (o, a) in out.iter_mut().zip(acc) {
+            let v = scale * a;
             *o = if accumulate { *o + v } else { v };
         }
     }
