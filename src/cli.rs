@@ -162,6 +162,9 @@ pub enum BenchCommand {
         /// Seconds per component and executor.
         #[arg(long, default_value_t = 2.0)]
         seconds: f64,
+        /// Also time every op of the CPU twins and print where the time goes.
+        #[arg(long)]
+        profile: bool,
     },
 }
 
@@ -170,11 +173,11 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Info => info(),
         Command::Bench { what: BenchCommand::Kernels { device, quick, budget_ms } } => bench_kernels(&device, quick, Duration::from_millis(budget_ms)),
-        Command::Bench { what: BenchCommand::Train { device, algo, config, mut sets, seconds } } => {
+        Command::Bench { what: BenchCommand::Train { device, algo, config, mut sets, seconds, profile } } => {
             if let Some(algo) = algo {
                 sets.insert(0, format!("algo=\"{algo}\""));
             }
-            crate::train_cmd::bench_train(&device, config.as_deref(), &sets, seconds)
+            crate::train_cmd::bench_train(&device, config.as_deref(), &sets, seconds, profile)
         }
         Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),
         Command::Env { what: EnvCommand::Rollout { task, seed, steps } } => env_rollout(&task, seed, steps),

@@ -14,7 +14,8 @@ use crate::algo::vdfp::VdfpAgent;
 use crate::config::RunConfig;
 use crate::gpu::{self, DeviceChoice, GpuContext, Resolved};
 use crate::nn::executor::Executor;
-use crate::nn::graph::{CpuExecutor, Graph};
+use crate::nn::cpu_executor::CpuExecutor;
+use crate::nn::graph::Graph;
 use crate::nn::gpu_executor::GpuExecutor;
 use crate::run::{RunDir, checkpoint};
 
@@ -147,22 +148,56 @@ pub fn eval(path: &Path, episodes: u32, device: DeviceChoice) -> Result<()> {
     Ok(())
 }
 
-pub fn bench_train(device: &str, config_file: Option<&Path>, sets: &[String], seconds: f64) -> Result<()> {
+pub fn bench_train(device: &str, config_file: Option<&Path>, sets: &[String], seconds: f64, profile: bool) -> Result<()> {
     let config = load_config(config_file, sets)?;
     if config.algo != "vdfp" {
-        return bench_agent(device, &config, seconds);
+        return bench_agent(device, &config, seconds, profile);
     }
+    let mut profiles = Vec::new();
     println!("VDFP post-pre-train loop, {} (L = {}, batch {}), {seconds} s per component\n", config.env.task, config.vdfp.window, config.vdfp.batch_size);
-    println!("| executor | act | batch gather+upload | VAE update | actor update | return update (every {}) | env step | loop steps/s |", config.vdfp.return_every);
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("| executor | act | batch gather+upload | VAE update | actor update | VAE + actor, as trained | return update (every {}) | env step | loop steps/s |", config.vdfp.return_every);
+    println!("|---|---|---|---|---|---|---|---|---|");
     for choice in crate::cli::bench_devices(device)? {
         let mut vdfp = VdfpAgent::new(&config, &move |g: &Graph| executor(choice, g))?;
         let name = vdfp.executor().describe();
+        let profiling = profile && vdfp.executor().start_profile();
         let t = vdfp.bench_components(seconds)?;
+        if profiling {
+            profiles.extend(vdfp.executor().profile().map(|p| (name.clone(), p.clone())));
+        }
         let ms = |s: f64| format!("{:.3} ms", s * 1e3);
-        println!("| {name} | {} | {} | {} | {} | {} | {} | {:.0} |", ms(t.act), ms(t.batch), ms(t.vae), ms(t.actor), ms(t.return_model), ms(t.env_step), t.loop_steps_per_second());
+        println!(
+            "| {name} | {} | {} | {} | {} | {} | {} | {} | {:.0} |",
+            ms(t.act),
+            ms(t.batch),
+            ms(t.vae),
+            ms(t.actor),
+            ms(t.vae_and_actor),
+            ms(t.return_model),
+            ms(t.env_step),
+            t.loop_steps_per_second()
+        );
     }
+    print_profiles(&profiles);
     Ok(())
+}
+
+/// The op profiles of `bench train --profile`: each program's ops by total
+/// time, with the time per call (one call of a program's op per program run).
+fn print_profiles(profiles: &[(String, crate::nn::cpu_executor::OpProfile)]) {
+    for (name, profile) in profiles {
+        println!("\nOp profile, {name} (all components of the run above):\n");
+        println!("| program | op | calls | ms per call | share of the program |");
+        println!("|---|---|---:|---:|---:|");
+        let rows = profile.rows();
+        let mut program_totals = std::collections::HashMap::new();
+        for (program, _, seconds, _) in &rows {
+            *program_totals.entry(*program).or_insert(0.0) += seconds;
+        }
+        for (program, op, seconds, calls) in rows.iter().filter(|r| r.2 / program_totals[r.0] >= 0.01) {
+            println!("| {program} | {op} | {calls} | {:.4} | {:.1}% |", seconds / *calls as f64 * 1e3, 100.0 * seconds / program_totals[program]);
+        }
+    }
 }
 
 /// `bench train` for the baselines: the action (drawn, as in training), the
@@ -170,7 +205,8 @@ pub fn bench_train(device: &str, config_file: Option<&Path>, sets: &[String], se
 /// batch gather and upload included, which overlap the env step; for PPO and
 /// A2C the rollout updates spread over the steps they follow, which do not
 /// overlap it) and the env step.
-fn bench_agent(device: &str, config: &RunConfig, seconds: f64) -> Result<()> {
+fn bench_agent(device: &str, config: &RunConfig, seconds: f64, profile: bool) -> Result<()> {
+    let mut profiles = Vec::new();
     use rand::{Rng, SeedableRng};
     let (kind, params) = config.task()?;
     let mut task = crate::env::Task::new(kind, params, 0)?;
@@ -196,6 +232,7 @@ fn bench_agent(device: &str, config: &RunConfig, seconds: f64) -> Result<()> {
     for choice in crate::cli::bench_devices(device)? {
         let mut agent = agent(config, choice)?;
         let name = agent.executor().describe();
+        let profiling = profile && agent.executor().start_profile();
         if !on_policy {
             for i in 0..5000 {
                 let (s, a, r) = transition();
@@ -232,6 +269,10 @@ fn bench_agent(device: &str, config: &RunConfig, seconds: f64) -> Result<()> {
         let ms = |s: f64| format!("{:.3} ms", s * 1e3);
         let step = if on_policy { t_act + t_learn + t_env } else { t_act + t_learn.max(t_env) };
         println!("| {name} | {} | {} | {} | {:.0} |", ms(t_act), ms(t_learn), ms(t_env), 1.0 / step);
+        if profiling {
+            profiles.extend(agent.executor().profile().map(|p| (name.clone(), p.clone())));
+        }
     }
+    print_profiles(&profiles);
     Ok(())
 }

@@ -9,7 +9,8 @@ use rand::{Rng, SeedableRng};
 use vdfp_gpu::algo::ddsr::{DdsrConfig, DdsrModel};
 use vdfp_gpu::algo::ppo::{PgModel, PolicyGradientConfig};
 use vdfp_gpu::algo::sac::{SacConfig, SacModel};
-use vdfp_gpu::nn::graph::{CpuExecutor, Graph, Op, Program, T};
+use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+use vdfp_gpu::nn::graph::{Graph, Op, Program, T};
 use vdfp_gpu::nn::layers::ParamSet;
 
 mod common;
@@ -21,8 +22,11 @@ const BATCH: usize = 6;
 
 /// `program` without its Adam steps and soft target updates.
 fn gradients_only(program: &Program) -> Program {
-    let ops = program.ops.iter().filter(|op| !matches!(op, Op::Adam { .. } | Op::Polyak { .. })).cloned().collect();
-    Program { name: program.name, ops }
+    let mut out = Program::new(program.name);
+    for op in program.ops.iter().filter(|op| !matches!(op, Op::Adam { .. } | Op::Polyak { .. })) {
+        out.push(op.clone());
+    }
+    out
 }
 
 /// An executor with every set initialised (plus noise of 0.3, so no layer sits at a kink) and `inputs` random.

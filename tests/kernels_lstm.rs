@@ -14,7 +14,8 @@ use vdfp_gpu::gpu::{DeviceChoice, GpuContext, Program as GpuProgram};
 use vdfp_gpu::kernels::lstm::{self, LstmStep};
 use vdfp_gpu::nn::executor::Executor;
 use vdfp_gpu::nn::gpu_executor::GpuExecutor;
-use vdfp_gpu::nn::graph::{CpuExecutor, Graph, Op, Program, T};
+use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+use vdfp_gpu::nn::graph::{Graph, Op, Program, T};
 use vdfp_gpu::nn::layers::{ParamSet, ParamSetBuilder};
 use vdfp_gpu::nn::lstm::{Lstm, LstmActs, lstm_params};
 use vdfp_gpu::kernels::optim::AdamConfig;
@@ -125,7 +126,7 @@ fn a_layers_gradients_match_finite_differences() {
         exec.run(&lp.program).unwrap();
         let (x, dx) = (exec.get(lp.x).to_vec(), exec.get(lp.dx).to_vec());
         let f = |xp: &[f32]| {
-            let mut e = CpuExecutor { data: exec.data.clone(), indices: exec.indices.clone(), counters: exec.counters.clone() };
+            let mut e = exec.clone();
             e.set(lp.x, xp).unwrap();
             e.run(&lp.program).unwrap();
             e.get(lp.loss)[0] as f64

@@ -8,7 +8,7 @@
 use rand::{Rng, SeedableRng};
 use vdfp_gpu::algo::vdfp_config::{Conditioning, Predictor, RepresentationKind, VdfpConfig};
 use vdfp_gpu::algo::vdfp_model::{VdfpDims, VdfpModel};
-use vdfp_gpu::nn::graph::CpuExecutor;
+use vdfp_gpu::nn::cpu_executor::CpuExecutor;
 
 mod common;
 use common::gradients::check_set;

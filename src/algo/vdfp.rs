@@ -86,6 +86,15 @@ impl VdfpAgent {
         Ok(())
     }
 
+    /// One VAE and one actor update on the uploaded batch. The actor's
+    /// gradient goes through the decoder as it was before this step's VAE
+    /// update, so the two backward passes can run at once.
+    fn train_vae_and_actor(&mut self) -> Result<(), TrainError> {
+        self.exec.run_concurrent(&self.model.vae_and_actor)?;
+        self.exec.run(&self.model.vae_adam)?;
+        Ok(())
+    }
+
     fn train_return_model(&mut self, index: u64) -> Result<(), TrainError> {
         self.upload_batch(PURPOSE_RETURN_BATCH, index)?;
         self.exec.run(&self.model.train_return)?;
@@ -134,12 +143,14 @@ impl Agent for VdfpAgent {
             return Ok(());
         }
         self.upload_batch(PURPOSE_BATCH, step)?;
-        self.exec.run(&self.model.train_vae)?;
         if step >= v.pretrain_until {
-            self.exec.run(&self.model.train_actor)?;
+            self.train_vae_and_actor()?;
             if step.is_multiple_of(v.return_every) {
                 self.train_return_model(step)?;
             }
+        } else {
+            self.exec.run(&self.model.train_vae)?;
+            self.exec.run(&self.model.vae_adam)?;
         }
         Ok(())
     }
@@ -220,8 +231,11 @@ fn upload_episode(exec: &mut dyn Executor, model: &VdfpModel, episode: &StoredEp
 pub struct ComponentTimes {
     pub act: f64,
     pub batch: f64,
+    /// Each alone (the VAE with its Adam step).
     pub vae: f64,
     pub actor: f64,
+    /// Both, as one training step runs them (at once where the executor can).
+    pub vae_and_actor: f64,
     pub return_model: f64,
     pub env_step: f64,
     pub return_every: u64,
@@ -231,7 +245,7 @@ impl ComponentTimes {
     /// Env steps per second of the whole loop: device work per step plus
     /// the part of the env step it does not hide (physics overlaps the updates).
     pub fn loop_steps_per_second(&self) -> f64 {
-        let device = self.batch + self.vae + self.actor + self.return_model / self.return_every as f64;
+        let device = self.batch + self.vae_and_actor + self.return_model / self.return_every as f64;
         1.0 / (self.act + device.max(self.env_step))
     }
 }
@@ -264,8 +278,12 @@ impl VdfpAgent {
         let obs = vec![0.1f32; s];
         let act = time(self, &mut |t, _| t.policy(&obs).map(|_| ()))?;
         let batch = time(self, &mut |t, i| t.upload_batch(PURPOSE_BATCH, i))?;
-        let vae = time(self, &mut |t, _| Ok(t.exec.run(&t.model.train_vae)?))?;
+        let vae = time(self, &mut |t, _| {
+            t.exec.run(&t.model.train_vae)?;
+            Ok(t.exec.run(&t.model.vae_adam)?)
+        })?;
         let actor = time(self, &mut |t, _| Ok(t.exec.run(&t.model.train_actor)?))?;
+        let vae_and_actor = time(self, &mut |t, _| t.train_vae_and_actor())?;
         let return_model = time(self, &mut |t, _| Ok(t.exec.run(&t.model.train_return)?))?;
         let mut task = Task::new(self.kind, self.params.clone(), 0)?;
         task.reset();
@@ -279,7 +297,7 @@ impl VdfpAgent {
             n += 1;
         }
         let env_step = start.elapsed().as_secs_f64() / n as f64;
-        Ok(ComponentTimes { act, batch, vae, actor, return_model, env_step, return_every: self.config.vdfp.return_every })
+        Ok(ComponentTimes { act, batch, vae, actor, vae_and_actor, return_model, env_step, return_every: self.config.vdfp.return_every })
     }
 }
 
@@ -302,9 +320,7 @@ impl VdfpAgent {
     pub fn update_all(&mut self, index: u64) -> Result<(), TrainError> {
         self.train_return_model(index)?;
         self.upload_batch(PURPOSE_BATCH, index)?;
-        self.exec.run(&self.model.train_vae)?;
-        self.exec.run(&self.model.train_actor)?;
-        Ok(())
+        self.train_vae_and_actor()
     }
 
     /// Every parameter by name.

@@ -33,7 +33,7 @@ use crate::kernels::elementwise::{Cols, CopyCols};
 use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
-use crate::nn::graph::{Graph, Op, Program, T};
+use crate::nn::graph::{Concurrent, Graph, Op, Program, T};
 use crate::nn::lstm::{Lstm, LstmActs, lstm_params};
 use crate::nn::layers::{Dense, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward, mlp_builder};
 
@@ -97,8 +97,13 @@ pub struct VdfpModel {
     /// Gathers the sampled windows, their conditions and states from the replay's ring.
     pub gather: Program,
     pub train_return: Program,
+    /// The predictor's loss and gradients; `vae_adam` then steps its parameters.
     pub train_vae: Program,
+    pub vae_adam: Program,
     pub train_actor: Program,
+    /// `train_vae` and `train_actor`, which touch disjoint memory, to run at
+    /// once. The actor reads the decoder before this step's `vae_adam`.
+    pub vae_and_actor: Concurrent,
     /// Counters the RNG ops read; bumped at the start of each program that draws.
     pub rng_counters: [u32; 3],
 }
@@ -363,9 +368,6 @@ impl VdfpModel {
             pass.forward(&mut train_vae, layers, io.conditions, b, Activation::Identity);
             train_vae.push(Op::MseLoss { pred: pass.out(), target: acts.code, grad: pass.dout(), loss: io.loss_reconstruction, weight: 1.0 });
             pass.backward(&mut train_vae, layers, io.conditions, b, Activation::Identity, true, None);
-            if optimizer {
-                vae.adam_step(&mut train_vae);
-            }
         }
         if let Some([e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out]) = cvae_layers {
             decoder_layers = Some([d_cond, d_latent, d_hidden, d_out]);
@@ -409,11 +411,13 @@ impl VdfpModel {
             condition_backward(&mut train_vae, cfg.conditioning, [e_a, e_b, e_h1], d_e_h1, d_e_a, d_e_b, b * enc_w);
             e_cond.backward(&mut train_vae, io.conditions, e_a, d_e_a, None, b, Activation::Identity, true, false, None);
             e_code.backward(&mut train_vae, code, e_b, d_e_b, None, b, Activation::Identity, true, false, None);
-            if optimizer {
-                vae.adam_step(&mut train_vae);
-            }
 
 }
+
+        let mut vae_adam = Program::new("vae_adam");
+        if optimizer {
+            vae.adam_step(&mut vae_adam);
+        }
 
         // ---- actor programs ----
         let actor_acts: Vec<T> = actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.h{i}"), b * l.outputs)).collect();
@@ -476,7 +480,8 @@ impl VdfpModel {
             actor.adam_step(&mut train_actor);
         }
 
-        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, train_actor, rng_counters })
+        let vae_and_actor = Concurrent::new(vec![train_vae.clone(), train_actor.clone()])?;
+        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, vae_adam, train_actor, vae_and_actor, rng_counters })
     }
 
     /// Every parameter set.

@@ -23,7 +23,6 @@ use crate::kernels::lstm::LstmStep;
 use crate::kernels::replay::GatherShape;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::{Distribution, RngKey};
-use crate::kernels::{conv, dense, elementwise, loss, lstm, optim, policy, reduce, replay, rng};
 
 /// Tensor offsets are multiples of this many floats (256 bytes).
 pub const ALIGN: usize = 64;
@@ -50,6 +49,12 @@ impl T {
 pub struct U {
     pub offset: usize,
     pub len: usize,
+}
+
+impl U {
+    fn overlaps(&self, other: &U) -> bool {
+        self.offset < other.offset + other.len && other.offset < self.offset + self.len
+    }
 }
 
 /// The layout of every tensor of a model.
@@ -197,6 +202,59 @@ impl Op {
         }
     }
 
+    /// A rough size of the op: multiply-adds for products, otherwise the
+    /// floats it writes.
+    fn work(&self) -> usize {
+        match self {
+            Op::Matmul { shape, .. } => shape.m * shape.n * shape.k,
+            Op::ConvForward { bank, batch, .. } | Op::ConvBackwardFilter { bank, batch, .. } | Op::ConvBackwardInput { bank, batch, .. } => {
+                (bank.flops(*batch) / 2.0) as usize
+            }
+            _ => self.access().1.iter().map(|t| t.len).sum(),
+        }
+    }
+
+    /// The kernel with its shape, for profiles.
+    pub fn label(&self) -> String {
+        match self {
+            Op::Matmul { shape, act, accumulate, bias, .. } => format!(
+                "{} {}x{}x{}{}{} {:?}{}{}",
+                self.name(),
+                shape.m,
+                shape.n,
+                shape.k,
+                if shape.trans_a { " At" } else { "" },
+                if shape.trans_b { " Bt" } else { "" },
+                act,
+                if bias.is_some() { " +bias" } else { "" },
+                if *accumulate { " +=" } else { "" }
+            ),
+            Op::ConvForward { batch, .. } | Op::ConvBackwardFilter { batch, .. } | Op::ConvBackwardInput { batch, .. } => format!("{} batch {batch}", self.name()),
+            Op::Adam { grad, .. } => format!("{} {} params", self.name(), grad.len),
+            _ => self.name().to_string(),
+        }
+    }
+
+    /// (u32 tensors read, u32 tensors written)
+    fn u32_access(&self) -> (Vec<U>, Vec<U>) {
+        match *self {
+            Op::ConvForward { argmax, .. } => (vec![], vec![argmax]),
+            Op::ConvBackwardFilter { argmax, .. } | Op::ConvBackwardInput { argmax, .. } => (vec![argmax], vec![]),
+            Op::GatherWindows { starts, lengths, .. } => (vec![starts, lengths], vec![]),
+            _ => (vec![], vec![]),
+        }
+    }
+
+    /// (counter slots read, counter slots written)
+    fn counter_access(&self) -> (Vec<u32>, Vec<u32>) {
+        match *self {
+            Op::CounterIncrement { slot } => (vec![], vec![slot]),
+            Op::Adam { counter_slot, .. } => (vec![counter_slot], vec![]),
+            Op::Dropout { key, .. } | Op::ReparamForward { key, .. } | Op::RngFill { key, .. } | Op::SquashedGaussianForward { key, .. } => (vec![key.counter_slot], vec![]),
+            _ => (vec![], vec![]),
+        }
+    }
+
     /// (tensors read only, tensors written) — a tensor both read and written
     /// (accumulation, Adam's parameter) is listed as written.
     fn access(&self) -> (Vec<T>, Vec<T>) {
@@ -243,11 +301,22 @@ impl Op {
 pub struct Program {
     pub name: &'static str,
     pub ops: Vec<Op>,
+    /// A rough count of the floats the ops touch or multiply (see [`Op::work`]).
+    work: usize,
 }
+
+/// Below this much [`Op::work`] a program runs on the caller's thread: handing
+/// it to a rayon worker costs more than a policy's forward pass.
+const SMALL_PROGRAM_WORK: usize = 100_000;
 
 impl Program {
     pub fn new(name: &'static str) -> Self {
-        Program { name, ops: Vec::new() }
+        Program { name, ops: Vec::new(), work: 0 }
+    }
+
+    /// Whether the program is too small to be worth a thread hand-off.
+    pub fn is_small(&self) -> bool {
+        self.work < SMALL_PROGRAM_WORK
     }
 
     /// Appends an op. A written tensor may not overlap any other operand: the
@@ -258,134 +327,81 @@ impl Program {
             let clash = reads.iter().any(|r| r.overlaps(w)) || writes[i + 1..].iter().any(|o| o.overlaps(w));
             assert!(!clash, "{} in program {}: an output overlaps another operand ({op:?})", op.name(), self.name);
         }
+        self.work += op.work();
         self.ops.push(op);
     }
 }
 
-/// Runs programs with the kernels' CPU twins, on host memory laid out as the graph says.
-pub struct CpuExecutor {
-    pub data: Vec<f32>,
-    pub indices: Vec<u32>,
-    pub counters: Vec<u32>,
+/// Everything a program reads and writes, in the three arenas.
+#[derive(Default)]
+struct Footprint {
+    reads: Vec<T>,
+    writes: Vec<T>,
+    u32_reads: Vec<U>,
+    u32_writes: Vec<U>,
+    counter_reads: Vec<u32>,
+    counter_writes: Vec<u32>,
 }
 
-impl CpuExecutor {
-    pub fn new(graph: &Graph) -> Self {
-        CpuExecutor { data: vec![0.0; graph.f32_len()], indices: vec![0; graph.u32_len()], counters: vec![0; graph.counters() as usize] }
-    }
-
-    pub fn get(&self, t: T) -> &[f32] {
-        &self.data[t.offset..t.end()]
-    }
-
-    pub fn get_mut(&mut self, t: T) -> &mut [f32] {
-        &mut self.data[t.offset..t.end()]
-    }
-
-    pub fn set(&mut self, t: T, values: &[f32]) -> Result<()> {
-        if values.len() != t.len {
-            return Err(shape_error("upload", format!("{} values for a tensor of {}", values.len(), t.len), format!("{t:?}")));
-        }
-        self.get_mut(t).copy_from_slice(values);
-        Ok(())
-    }
-
-    /// Runs every op of `program` in order.
-    pub fn run(&mut self, program: &Program) -> Result<()> {
+impl Footprint {
+    fn of(program: &Program) -> Self {
+        let mut f = Footprint::default();
         for op in &program.ops {
-            self.run_op(op)?;
+            let (r, w) = op.access();
+            f.reads.extend(r);
+            f.writes.extend(w);
+            let (r, w) = op.u32_access();
+            f.u32_reads.extend(r);
+            f.u32_writes.extend(w);
+            let (r, w) = op.counter_access();
+            f.counter_reads.extend(r);
+            f.counter_writes.extend(w);
         }
-        Ok(())
+        f
     }
 
-    fn run_op(&mut self, op: &Op) -> Result<()> {
-        let len = self.data.len();
-        let base = self.data.as_mut_ptr();
-        let check = |t: &T| assert!(t.end() <= len, "tensor {t:?} outside the arena of {len}");
-        // SAFETY: every range is inside the arena (checked above each use),
-        // and Program::push has checked that written ranges overlap no other
-        // operand of the same op, so no &mut aliases a & or another &mut.
-        let r = |t: T| -> &[f32] {
-            check(&t);
-            unsafe { std::slice::from_raw_parts(base.add(t.offset), t.len) }
-        };
-        let w = |t: T| -> &mut [f32] {
-            check(&t);
-            unsafe { std::slice::from_raw_parts_mut(base.add(t.offset), t.len) }
-        };
-        match op.clone() {
-            Op::Matmul { a, b, bias, c, shape, act, accumulate } => dense::cpu::matmul(r(a), r(b), bias.map(r), w(c), shape, act, accumulate)?,
-            Op::ActivationBackward { y, dy, dz, act } => dense::cpu::activation_backward(r(y), r(dy), w(dz), act),
-            Op::SumRows { x, out, rows, cols, scale, accumulate } => reduce::cpu::sum_rows(r(x), w(out), rows, cols, scale, accumulate),
-            Op::SumAll { x, out, scale } => w(out)[0] = reduce::cpu::sum_all(r(x), scale),
-            Op::Fill { out, value } => reduce::cpu::fill(w(out), value),
-            Op::ConvForward { bank, x, w: wt, bias, y, argmax, batch } => {
-                let idx = &mut self.indices[argmax.offset..argmax.offset + argmax.len];
-                conv::cpu::conv_bank_forward(&bank, r(x), r(wt), r(bias), w(y), idx, batch)?
-            }
-            Op::ConvBackwardFilter { bank, x, y, dy, argmax, dw, dbias, batch } => {
-                let idx = &self.indices[argmax.offset..argmax.offset + argmax.len];
-                conv::cpu::conv_bank_backward_filter(&bank, r(x), r(y), r(dy), idx, w(dw), w(dbias), batch)?
-            }
-            Op::ConvBackwardInput { bank, w: wt, y, dy, argmax, dx, batch } => {
-                let idx = &self.indices[argmax.offset..argmax.offset + argmax.len];
-                conv::cpu::conv_bank_backward_input(&bank, r(wt), r(y), r(dy), idx, w(dx), batch)?
-            }
-            Op::HighwayForward { h, x, y } => elementwise::cpu::highway_forward(r(h), r(x), w(y)),
-            Op::HighwayBackward { h, x, dy, dh, dx } => elementwise::cpu::highway_backward(r(h), r(x), r(dy), w(dh), w(dx)),
-            Op::PairwiseForward { a, b, out } => elementwise::cpu::pairwise_forward(r(a), r(b), w(out)),
-            Op::PairwiseBackward { a, b, dout, da, db } => elementwise::cpu::pairwise_backward(r(a), r(b), r(dout), w(da), w(db)),
-            Op::CopyCols { src, dst, shape } => elementwise::cpu::copy_cols(r(src), w(dst), shape)?,
-            Op::Dropout { x, out, rate, key } => elementwise::cpu::dropout(r(x), w(out), rate, key, self.counters[key.counter_slot as usize]),
-            Op::MseLoss { pred, target, grad, loss, weight } => w(loss)[0] = loss::cpu::mse_loss(r(pred), r(target), w(grad), weight),
-            Op::KlNormal { mu, log_sigma, dmu, dlog_sigma, loss, rows, clip, weight } => {
-                w(loss)[0] = loss::cpu::kl_normal(r(mu), r(log_sigma), w(dmu), w(dlog_sigma), rows, clip, weight)
-            }
-            Op::ReparamForward { mu, log_sigma, z, eps, noise_clip, clip, key } => {
-                loss::cpu::reparam_forward(r(mu), r(log_sigma), w(z), w(eps), noise_clip, clip, key, self.counters[key.counter_slot as usize])
-            }
-            Op::ReparamBackward { log_sigma, eps, dz, dmu, dlog_sigma, clip, accumulate } => {
-                loss::cpu::reparam_backward(r(log_sigma), r(eps), r(dz), w(dmu), w(dlog_sigma), clip, accumulate)
-            }
-            Op::RngFill { out, key, dist } => rng::cpu::rng_fill(w(out), key, self.counters[key.counter_slot as usize], dist),
-            Op::Adam { counter_slot, grad, param, m, v, cfg } => optim::cpu::adam(self.counters[counter_slot as usize], r(grad), w(param), w(m), w(v), cfg),
-            Op::CounterIncrement { slot } => self.counters[slot as usize] = self.counters[slot as usize].wrapping_add(1),
-            Op::Polyak { source, target, tau } => optim::cpu::polyak(r(source), w(target), tau),
-            Op::TdTarget { reward, done, q_next, y, gamma } => loss::cpu::td_target(r(reward), r(done), r(q_next), w(y), gamma),
-            Op::Minimum { a, b, out } => elementwise::cpu::minimum(r(a), r(b), w(out)),
-            Op::AddClamp { a, b, out, lo, hi } => elementwise::cpu::add_clamp(r(a), r(b), w(out), lo, hi),
-            Op::MinimumBackward { a, b, dout, da, db } => elementwise::cpu::minimum_backward(r(a), r(b), r(dout), w(da), w(db)),
-            Op::GatherWindows { steps, starts, lengths, windows, conditions, states, shape } => {
-                let idx = &self.indices;
-                let (st, ln) = (&idx[starts.offset..starts.offset + starts.len], &idx[lengths.offset..lengths.offset + lengths.len]);
-                replay::cpu::gather_windows(r(steps), st, ln, w(windows), w(conditions), w(states), shape)
-            }
-            Op::LstmCellForward { pre_x, hw, c_prev, gates, c, h, step, forget_bias } => lstm::cpu::cell_forward(r(pre_x), r(hw), r(c_prev), w(gates), w(c), w(h), step, forget_bias),
-            Op::LstmCellBackward { gates, c_prev, c, dh, dc_next, dgates, dgates_all, dc_prev, step } => {
-                lstm::cpu::cell_backward(r(gates), r(c_prev), r(c), r(dh), r(dc_next), w(dgates), w(dgates_all), w(dc_prev), step)
-            }
-            Op::AddExpScaled { a, b, log_s, out, k } => elementwise::cpu::add_exp_scaled(r(a), r(b), r(log_s)[0], w(out), k),
-            Op::SquashedGaussianForward { head, action, eps, logp, rows, clip, sample, key } => {
-                policy::cpu::squashed_gaussian_forward(r(head), w(action), w(eps), w(logp), rows, clip, sample, key, self.counters[key.counter_slot as usize])
-            }
-            Op::SquashedGaussianBackward { head, eps, action, daction, dlogp, dhead, rows, clip } => {
-                policy::cpu::squashed_gaussian_backward(r(head), r(eps), r(action), r(daction), r(dlogp), w(dhead), rows, clip)
-            }
-            Op::GaussianLogProb { mu, log_std, action, logp, rows } => policy::cpu::gaussian_log_prob(r(mu), r(log_std), r(action), w(logp), rows),
-            Op::GaussianLogProbBackward { mu, log_std, action, dlogp, dmu, dlog_std_rows, rows } => {
-                policy::cpu::gaussian_log_prob_backward(r(mu), r(log_std), r(action), r(dlogp), w(dmu), w(dlog_std_rows), rows)
-            }
-            Op::ClippedSurrogate { logp, logp_old, advantage, dlogp, loss, clipped, clip } => {
-                let (l, c) = policy::cpu::clipped_surrogate(r(logp), r(logp_old), r(advantage), w(dlogp), clip);
-                w(loss)[0] = l;
-                w(clipped)[0] = c;
-            }
-            Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss, target_entropy } => {
-                let (l, g) = policy::cpu::entropy_temperature(r(log_alpha)[0], r(logp), target_entropy);
-                w(loss)[0] = l;
-                w(dlog_alpha)[0] = g;
-            }
+    /// The first thing `self` writes that `other` reads or writes, if any.
+    fn clash(&self, other: &Footprint) -> Option<String> {
+        let touched = other.reads.iter().chain(&other.writes);
+        if let Some((w, t)) = self.writes.iter().find_map(|w| touched.clone().find(|t| w.overlaps(t)).map(|t| (w, t))) {
+            return Some(format!("f32 tensor {w:?} written by one, {t:?} used by the other"));
         }
-        Ok(())
+        let touched = other.u32_reads.iter().chain(&other.u32_writes);
+        if let Some(w) = self.u32_writes.iter().find(|w| touched.clone().any(|t| w.overlaps(t))) {
+            return Some(format!("u32 tensor {w:?} written by one and used by the other"));
+        }
+        let touched = other.counter_reads.iter().chain(&other.counter_writes);
+        if let Some(w) = self.counter_writes.iter().find(|w| touched.clone().any(|t| t == *w)) {
+            return Some(format!("counter slot {w} written by one and used by the other"));
+        }
+        None
     }
 }
+
+/// Programs that may run at the same time: none writes anything another
+/// reads or writes (checked when the group is built), so any order, or
+/// running them at once, gives the same result. The CPU twins run them on
+/// separate threads; a GPU queue runs them one after another.
+#[derive(Clone, Debug)]
+pub struct Concurrent {
+    pub programs: Vec<Program>,
+}
+
+impl Concurrent {
+    pub fn new(programs: Vec<Program>) -> Result<Self> {
+        let footprints: Vec<Footprint> = programs.iter().map(Footprint::of).collect();
+        for (i, a) in footprints.iter().enumerate() {
+            for (j, b) in footprints.iter().enumerate().skip(i + 1) {
+                if let Some(what) = a.clash(b).or_else(|| b.clash(a)) {
+                    return Err(shape_error(
+                        "concurrent programs",
+                        format!("{} and {} share memory: {what}", programs[i].name, programs[j].name),
+                        "programs that run at the same time must write disjoint tensors".to_string(),
+                    ));
+                }
+            }
+        }
+        Ok(Concurrent { programs })
+    }
+}
+

@@ -2,7 +2,8 @@
 //! against central differences of its own loss, on the CPU twins.
 
 use rand::Rng;
-use vdfp_gpu::nn::graph::{CpuExecutor, Program, T};
+use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+use vdfp_gpu::nn::graph::{Program, T};
 use vdfp_gpu::nn::layers::ParamSet;
 
 /// Runs `program` from the step counters `counters` (so its random numbers
