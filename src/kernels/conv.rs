@@ -292,8 +292,10 @@ pub mod cpu {
 /// partial sums of 16 positions, and each (tap, feature) step is one load
 /// of `xt`, one broadcast weight and one fused multiply-add per block of 16
 /// positions and filter, for a register tile of up to 5 filters x 4 blocks.
-/// Groups with fewer than `DOT_MAX_POSITIONS` positions (the full-height
-/// filters) are plain dot products instead, which waste no lanes.
+/// Where fewer than `DOT_MAX_POSITIONS` positions are left after the whole
+/// blocks (all of a full-height filter's one position; the 33rd of a
+/// height-32 filter over 64 steps), they are plain dot products instead,
+/// which waste no lanes.
 ///
 /// The body is compiled three times, for AVX-512, AVX2 (both with FMA) and
 /// plain x86-64 or other targets, and picked once per call by CPU features.
@@ -425,14 +427,17 @@ mod forward_kernel {
                 let positions = t_len - h + 1;
                 let span = h * f_len;
                 let wg = &w[w_off..w_off + n * span];
-                if positions < DOT_MAX_POSITIONS {
-                    for j in 0..n {
-                        for t in 0..positions {
-                            z[j * z_stride + t] = dot::<M>(&xw[t * f_len..t * f_len + span], &wg[j * span..(j + 1) * span]);
-                        }
+                // Positions past the last whole block: a block of their own
+                // unless there are so few that dot products waste less.
+                let tail = positions % LANES;
+                let dot_from = if tail < DOT_MAX_POSITIONS { positions - tail } else { positions };
+                for j in 0..n {
+                    for t in dot_from..positions {
+                        z[j * z_stride + t] = dot::<M>(&xw[t * f_len..t * f_len + span], &wg[j * span..(j + 1) * span]);
                     }
-                } else {
-                    let blocks = positions.div_ceil(LANES);
+                }
+                if dot_from > 0 {
+                    let blocks = dot_from.div_ceil(LANES);
                     let mut j0 = 0;
                     while j0 < n {
                         let tile = TILE_FILTERS.min(n - j0);
