@@ -3,7 +3,9 @@
 //! - until `pretrain_until`: one VAE update per env step; at each episode end
 //!   `length / pretrain_return_every` return-model updates; the actor is frozen;
 //! - afterwards: one VAE and one actor update per env step, and a
-//!   return-model update every `return_every` steps.
+//!   return-model update every `return_every` steps. The two backward passes
+//!   run at once (where the executor can), so the actor's gradient goes
+//!   through the decoder as it was before the step's VAE Adam step.
 //!
 //! Finished episodes go to the replay store whole, and their steps to the
 //! executor's copy of it (on a GPU, device memory); a batch is sampled as
