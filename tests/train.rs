@@ -65,6 +65,33 @@ fn cpu_twins_and_fallback_adapter_agree_step_by_step_with_the_lstm_representatio
     agree_step_by_step(&["vdfp.representation=\"lstm\"", "vdfp.lstm_hidden=12"], 50, 5e-2);
 }
 
+#[test]
+fn cpu_twins_and_fallback_adapter_agree_step_by_step_with_the_actor_update_overlapped() {
+    agree_step_by_step(&["vdfp.overlap_actor_update=true"], 50, 1e-3);
+}
+
+/// The switch changes what the actor trains through: after one update from
+/// the same start, the actors differ, and the VAEs (which see the same
+/// batch either way) do not.
+#[test]
+fn overlapping_the_actor_update_uses_the_decoder_from_before_the_vae_step() {
+    let run = |overlap: &str| {
+        let config = tiny(&[overlap]);
+        let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
+        agent.fill_replay_synthetic(5);
+        agent.update_all(1).unwrap();
+        agent.update_all(2).unwrap();
+        agent.parameters().unwrap()
+    };
+    let (paper, overlapped) = (run("vdfp.overlap_actor_update=false"), run("vdfp.overlap_actor_update=true"));
+    let differs = |prefix: &str| {
+        assert!(paper.iter().any(|(name, _)| name.starts_with(prefix)), "no parameter is named {prefix}.*");
+        paper.iter().zip(&overlapped).filter(|((name, _), _)| name.starts_with(prefix)).any(|((_, x), (_, y))| x != y)
+    };
+    assert!(differs("actor"), "the actor should train through a different decoder");
+    assert!(!differs("vae"), "the VAE's update does not depend on the order");
+}
+
 /// VDFP with `sets` on both executors from the same seed and batches: parameters and losses agree
 /// after several steps (each tensor within `early_tol` of its norm up to step 10, 5e-2 after).
 fn agree_step_by_step(sets: &[&str], steps: u64, early_tol: f32) {

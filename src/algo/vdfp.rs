@@ -3,9 +3,10 @@
 //! - until `pretrain_until`: one VAE update per env step; at each episode end
 //!   `length / pretrain_return_every` return-model updates; the actor is frozen;
 //! - afterwards: one VAE and one actor update per env step, and a
-//!   return-model update every `return_every` steps. The two backward passes
-//!   run at once (where the executor can), so the actor's gradient goes
-//!   through the decoder as it was before the step's VAE Adam step.
+//!   return-model update every `return_every` steps. The actor trains
+//!   through the decoder the step's VAE update left (the paper), or, with
+//!   `overlap_actor_update`, both backward passes run at once and the actor
+//!   sees the decoder from before that update.
 //!
 //! Finished episodes go to the replay store whole, and their steps to the
 //! executor's copy of it (on a GPU, device memory); a batch is sampled as
@@ -88,12 +89,17 @@ impl VdfpAgent {
         Ok(())
     }
 
-    /// One VAE and one actor update on the uploaded batch. The actor's
-    /// gradient goes through the decoder as it was before this step's VAE
-    /// update, so the two backward passes can run at once.
+    /// One VAE and one actor update on the uploaded batch: in the paper's
+    /// order, or overlapped (see `VdfpConfig::overlap_actor_update`).
     fn train_vae_and_actor(&mut self) -> Result<(), TrainError> {
-        self.exec.run_concurrent(&self.model.vae_and_actor)?;
-        self.exec.run(&self.model.vae_adam)?;
+        if self.config.vdfp.overlap_actor_update {
+            self.exec.run_concurrent(&self.model.vae_and_actor)?;
+            self.exec.run(&self.model.vae_adam)?;
+        } else {
+            self.exec.run(&self.model.train_vae)?;
+            self.exec.run(&self.model.vae_adam)?;
+            self.exec.run(&self.model.train_actor)?;
+        }
         Ok(())
     }
 

@@ -100,6 +100,12 @@ pub struct VdfpConfig {
     pub pretrain_return_every: u64,
     /// After pre-training: one return-model update every this many env steps.
     pub return_every: u64,
+    /// false (the paper's Algorithm 1): the actor's update follows the
+    /// step's VAE update and goes through the updated decoder. true: the two
+    /// backward passes run at once (two threads on the CPU twins, about 15%
+    /// faster there) and the actor's gradient goes through the decoder as it
+    /// was before the step's VAE update.
+    pub overlap_actor_update: bool,
 }
 
 impl Default for VdfpConfig {
@@ -140,6 +146,7 @@ impl Default for VdfpConfig {
             pretrain_until: 20_000,
             pretrain_return_every: 10,
             return_every: 50,
+            overlap_actor_update: false,
         }
     }
 }
