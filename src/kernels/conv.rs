@@ -394,7 +394,7 @@ mod forward_kernel {
                 assert!(a.iter().zip(bank.table().iter().cycle()).all(|(&t, &(h, _))| (t as usize) <= bank.time - h), "{name}: an arg-max out of range");
                 match &reference {
                     None => reference = Some((y, a)),
-                    Some((ry, ra)) => {
+                    Some((ry, _)) => {
                         for i in 0..n {
                             assert!((y[i] - ry[i]).abs() < 1e-4, "{name}: output {i} is {} against {}", y[i], ry[i]);
                         }
