@@ -65,6 +65,43 @@ fn cpu_twins_and_fallback_adapter_agree_step_by_step_with_the_lstm_representatio
     agree_step_by_step(&["vdfp.representation=\"lstm\"", "vdfp.lstm_hidden=12"], 50, 5e-2);
 }
 
+/// The CPU executor runs a program's independent ops at the same time; that
+/// must give the same bits as running them one by one (the paper's CVAE, the
+/// LSTM ablation's long chains, and the overlapped actor update).
+#[test]
+fn overlapping_independent_ops_gives_the_same_bits_as_program_order() {
+    use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+    use vdfp_gpu::nn::executor::Executor;
+    // The paper's widths and batch on the tiny task, so that no program is
+    // small enough to run inline.
+    let paper = ["vdfp.batch_size=64", "vdfp.code_size=100", "vdfp.latent_size=50", "vdfp.conv_heights=[1, 2, 4, 8, 16, 32, 64]", "vdfp.conv_filters=[20, 20, 10, 10, 5, 5, 5]"];
+    let widths = ["vdfp.encoder_width=400", "vdfp.encoder_hidden=200", "vdfp.decoder_width=200", "vdfp.decoder_hidden=400", "vdfp.actor_hidden=[200, 100]"];
+    for extra in [&[][..], &["vdfp.representation=\"lstm\"", "vdfp.lstm_hidden=100"][..], &["vdfp.overlap_actor_update=true"][..]] {
+        let sets: Vec<&str> = paper.iter().chain(&widths).chain(extra).copied().collect();
+        let config = tiny(&sets);
+        let run = |overlap_ops: bool| {
+            let make = move |g: &Graph| -> vdfp_gpu::Result<Box<dyn Executor>> {
+                let mut e = CpuExecutor::new(g);
+                e.overlap_ops = overlap_ops;
+                Ok(Box::new(e))
+            };
+            let mut agent = VdfpAgent::new(&config, &make).unwrap();
+            let model = agent.model();
+            assert!(!model.train_vae.is_small() && !model.train_actor.is_small() && !model.train_return.is_small());
+            agent.fill_replay_synthetic(5);
+            for step in 1..=5 {
+                agent.update_all(step).unwrap();
+            }
+            agent.parameters().unwrap()
+        };
+        let (overlapped, in_order) = (run(true), run(false));
+        assert_eq!(overlapped.len(), in_order.len());
+        for ((name, x), (_, y)) in overlapped.iter().zip(&in_order) {
+            assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "{extra:?}: {name} differs");
+        }
+    }
+}
+
 #[test]
 fn cpu_twins_and_fallback_adapter_agree_step_by_step_with_the_actor_update_overlapped() {
     agree_step_by_step(&["vdfp.overlap_actor_update=true"], 50, 1e-3);

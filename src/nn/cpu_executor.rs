@@ -5,7 +5,10 @@
 use crate::error::{Result, shape_error};
 use crate::kernels::{conv, dense, denormals, elementwise, loss, lstm, optim, policy, reduce, replay, rng};
 
-use super::graph::{Concurrent, Graph, Op, Program, T, U};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+
+use super::graph::{Concurrent, Graph, Op, OpGraph, Program, T, U};
 
 /// Runs programs with the kernels' CPU twins, on host memory laid out as the graph says.
 #[derive(Clone)]
@@ -15,6 +18,10 @@ pub struct CpuExecutor {
     pub counters: Vec<u32>,
     /// Wall time per op while profiling is on (`bench train --profile`).
     pub profile: Option<OpProfile>,
+    /// Run a program's independent ops at the same time (see [`OpGraph`]);
+    /// off, ops run one by one in program order. Either way gives the same
+    /// bits.
+    pub overlap_ops: bool,
 }
 
 /// Time spent per (program, op, shape), for finding the CPU twins' hot spots.
@@ -53,7 +60,7 @@ unsafe impl Sync for Arena {}
 
 impl CpuExecutor {
     pub fn new(graph: &Graph) -> Self {
-        CpuExecutor { data: vec![0.0; graph.f32_len()], indices: vec![0; graph.u32_len()], counters: vec![0; graph.counters() as usize], profile: None }
+        CpuExecutor { data: vec![0.0; graph.f32_len()], indices: vec![0; graph.u32_len()], counters: vec![0; graph.counters() as usize], profile: None, overlap_ops: true }
     }
 
     pub fn get(&self, t: T) -> &[f32] {
@@ -100,6 +107,10 @@ impl CpuExecutor {
             return self.run_profiled(program);
         }
         let arena = self.arena();
+        if self.overlap_ops && !program.is_small() {
+            return run_overlapped(arena, program);
+        }
+        // SAFETY: one program on this thread; see `run_op`.
         program.ops.iter().try_for_each(|op| unsafe { run_op(arena, op) })
     }
 
@@ -129,6 +140,76 @@ impl CpuExecutor {
             entry.1 += 1;
         }
         Ok(())
+    }
+}
+
+/// A program in flight on the pool: how many unfinished ops each op still
+/// waits for, and the first error.
+struct Schedule<'a> {
+    arena: Arena,
+    ops: &'a [Op],
+    graph: &'a OpGraph,
+    waiting: Vec<AtomicU32>,
+    failed: AtomicBool,
+    error: Mutex<Option<crate::error::Error>>,
+}
+
+/// Runs a program's ops as their dependencies allow: each op starts once
+/// every earlier op it conflicts with has finished, on whichever worker is
+/// free. In a backward pass, for example, a layer's weight gradient runs
+/// beside the next layer's input gradient.
+fn run_overlapped(arena: Arena, program: &Program) -> Result<()> {
+    let graph = program.op_graph();
+    let schedule = Schedule {
+        arena,
+        ops: &program.ops,
+        graph,
+        waiting: graph.waits_for.iter().map(|&n| AtomicU32::new(n)).collect(),
+        failed: AtomicBool::new(false),
+        error: Mutex::new(None),
+    };
+    let schedule = &schedule;
+    rayon::scope(|s| {
+        for (i, _) in graph.waits_for.iter().enumerate().filter(|(_, n)| **n == 0) {
+            s.spawn(move |s| run_from(s, schedule, i));
+        }
+    });
+    match schedule.error.lock().expect("no op panicked while holding the error").take() {
+        Some(e) => Err(e),
+        None => Ok(()),
+    }
+}
+
+/// Runs op `i`, then whatever it was the last wait of: the first such op on
+/// this thread (the chain goes on without a hand-off), the others spawned.
+fn run_from<'s>(s: &rayon::Scope<'s>, schedule: &'s Schedule<'s>, first: usize) {
+    let mut i = first;
+    loop {
+        if schedule.failed.load(Ordering::Acquire) {
+            return;
+        }
+        // SAFETY: every op that conflicts with op i has finished (its
+        // decrement of `waiting` happened before this op was released), and
+        // ops that run meanwhile touch memory disjoint from op i's.
+        if let Err(e) = unsafe { run_op(schedule.arena, &schedule.ops[i]) } {
+            schedule.error.lock().expect("no op panicked while holding the error").get_or_insert(e);
+            schedule.failed.store(true, Ordering::Release);
+            return;
+        }
+        let mut next = None;
+        for &d in &schedule.graph.dependents[i] {
+            let d = d as usize;
+            if schedule.waiting[d].fetch_sub(1, Ordering::AcqRel) == 1 {
+                match next {
+                    None => next = Some(d),
+                    Some(_) => s.spawn(move |s| run_from(s, schedule, d)),
+                }
+            }
+        }
+        match next {
+            Some(n) => i = n,
+            None => return,
+        }
     }
 }
 

@@ -303,6 +303,36 @@ pub struct Program {
     pub ops: Vec<Op>,
     /// A rough count of the floats the ops touch or multiply (see [`Op::work`]).
     work: usize,
+    /// Which ops must wait for which, built on first use (see [`OpGraph`]).
+    graph: std::sync::OnceLock<OpGraph>,
+}
+
+/// The order a program's ops must keep: op `j` waits for an earlier op `i`
+/// when one writes memory the other reads or writes. Ops with no path
+/// between them touch disjoint memory, so running them at the same time
+/// gives bit for bit what running them in program order gives.
+#[derive(Clone, Debug, Default)]
+pub struct OpGraph {
+    /// How many earlier ops each op waits for.
+    pub waits_for: Vec<u32>,
+    /// The later ops that wait for each op.
+    pub dependents: Vec<Vec<u32>>,
+}
+
+impl OpGraph {
+    fn of(ops: &[Op]) -> Self {
+        let footprints: Vec<Footprint> = ops.iter().map(|op| Footprint::of_ops(std::slice::from_ref(op))).collect();
+        let mut graph = OpGraph { waits_for: vec![0; ops.len()], dependents: vec![Vec::new(); ops.len()] };
+        for j in 0..ops.len() {
+            for i in 0..j {
+                if footprints[i].conflicts(&footprints[j]) {
+                    graph.waits_for[j] += 1;
+                    graph.dependents[i].push(j as u32);
+                }
+            }
+        }
+        graph
+    }
 }
 
 /// Below this much [`Op::work`] a program runs on the caller's thread: handing
@@ -311,7 +341,12 @@ const SMALL_PROGRAM_WORK: usize = 100_000;
 
 impl Program {
     pub fn new(name: &'static str) -> Self {
-        Program { name, ops: Vec::new(), work: 0 }
+        Program { name, ops: Vec::new(), work: 0, graph: std::sync::OnceLock::new() }
+    }
+
+    /// The ops' dependencies (computed once per program).
+    pub fn op_graph(&self) -> &OpGraph {
+        self.graph.get_or_init(|| OpGraph::of(&self.ops))
     }
 
     /// Whether the program is too small to be worth a thread hand-off.
@@ -329,6 +364,7 @@ impl Program {
         }
         self.work += op.work();
         self.ops.push(op);
+        self.graph = std::sync::OnceLock::new();
     }
 }
 
@@ -344,9 +380,9 @@ struct Footprint {
 }
 
 impl Footprint {
-    fn of(program: &Program) -> Self {
+    fn of_ops(ops: &[Op]) -> Self {
         let mut f = Footprint::default();
-        for op in &program.ops {
+        for op in ops {
             let (r, w) = op.access();
             f.reads.extend(r);
             f.writes.extend(w);
@@ -358,6 +394,11 @@ impl Footprint {
             f.counter_writes.extend(w);
         }
         f
+    }
+
+    /// Whether either writes something the other reads or writes.
+    fn conflicts(&self, other: &Footprint) -> bool {
+        self.clash(other).is_some() || other.clash(self).is_some()
     }
 
     /// The first thing `self` writes that `other` reads or writes, if any.
@@ -389,7 +430,7 @@ pub struct Concurrent {
 
 impl Concurrent {
     pub fn new(programs: Vec<Program>) -> Result<Self> {
-        let footprints: Vec<Footprint> = programs.iter().map(Footprint::of).collect();
+        let footprints: Vec<Footprint> = programs.iter().map(|p| Footprint::of_ops(&p.ops)).collect();
         for (i, a) in footprints.iter().enumerate() {
             for (j, b) in footprints.iter().enumerate().skip(i + 1) {
                 if let Some(what) = a.clash(b).or_else(|| b.clash(a)) {
