@@ -96,9 +96,7 @@ impl VdfpAgent {
             self.exec.run_concurrent(&self.model.vae_and_actor)?;
             self.exec.run(&self.model.vae_adam)?;
         } else {
-            self.exec.run(&self.model.train_vae)?;
-            self.exec.run(&self.model.vae_adam)?;
-            self.exec.run(&self.model.train_actor)?;
+            self.exec.run(&self.model.vae_then_actor)?;
         }
         Ok(())
     }

@@ -101,8 +101,13 @@ pub struct VdfpModel {
     pub train_vae: Program,
     pub vae_adam: Program,
     pub train_actor: Program,
+    /// `train_vae`, `vae_adam`, `train_actor` as one program: the paper's
+    /// step, in which the actor trains through the updated decoder (the
+    /// CPU twins still overlap what does not depend on that).
+    pub vae_then_actor: Program,
     /// `train_vae` and `train_actor`, which touch disjoint memory, to run at
-    /// once. The actor reads the decoder before this step's `vae_adam`.
+    /// once (`overlap_actor_update`): the actor reads the decoder from
+    /// before this step's `vae_adam`.
     pub vae_and_actor: Concurrent,
     /// Counters the RNG ops read; bumped at the start of each program that draws.
     pub rng_counters: [u32; 3],
@@ -480,8 +485,9 @@ impl VdfpModel {
             actor.adam_step(&mut train_actor);
         }
 
+        let vae_then_actor = Program::concat("vae_then_actor", &[&train_vae, &vae_adam, &train_actor]);
         let vae_and_actor = Concurrent::new(vec![train_vae.clone(), train_actor.clone()])?;
-        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, vae_adam, train_actor, vae_and_actor, rng_counters })
+        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, vae_adam, train_actor, vae_then_actor, vae_and_actor, rng_counters })
     }
 
     /// Every parameter set.

@@ -344,6 +344,16 @@ impl Program {
         Program { name, ops: Vec::new(), work: 0, graph: std::sync::OnceLock::new() }
     }
 
+    /// One program running `parts` in order: an executor that overlaps
+    /// independent ops can then overlap ops across the parts' boundaries.
+    pub fn concat(name: &'static str, parts: &[&Program]) -> Program {
+        let mut out = Program::new(name);
+        for op in parts.iter().flat_map(|p| &p.ops) {
+            out.push(op.clone());
+        }
+        out
+    }
+
     /// The ops' dependencies (computed once per program).
     pub fn op_graph(&self) -> &OpGraph {
         self.graph.get_or_init(|| OpGraph::of(&self.ops))
