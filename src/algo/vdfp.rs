@@ -92,13 +92,8 @@ impl VdfpAgent {
     /// One VAE and one actor update on the uploaded batch: in the paper's
     /// order, or overlapped (see `VdfpConfig::overlap_actor_update`).
     fn train_vae_and_actor(&mut self) -> Result<(), TrainError> {
-        if self.config.vdfp.overlap_actor_update {
-            self.exec.run_concurrent(&self.model.vae_and_actor)?;
-            self.exec.run(&self.model.vae_adam)?;
-        } else {
-            self.exec.run(&self.model.vae_then_actor)?;
-        }
-        Ok(())
+        let step = if self.config.vdfp.overlap_actor_update { &self.model.vae_and_actor } else { &self.model.vae_then_actor };
+        Ok(self.exec.run(step)?)
     }
 
     fn train_return_model(&mut self, index: u64) -> Result<(), TrainError> {

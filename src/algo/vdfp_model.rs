@@ -33,7 +33,7 @@ use crate::kernels::elementwise::{Cols, CopyCols};
 use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
-use crate::nn::graph::{Concurrent, Graph, Op, Program, T};
+use crate::nn::graph::{Graph, Op, Program, T};
 use crate::nn::lstm::{Lstm, LstmActs, lstm_params};
 use crate::nn::layers::{Dense, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward, mlp_builder};
 
@@ -105,10 +105,11 @@ pub struct VdfpModel {
     /// step, in which the actor trains through the updated decoder (the
     /// CPU twins still overlap what does not depend on that).
     pub vae_then_actor: Program,
-    /// `train_vae` and `train_actor`, which touch disjoint memory, to run at
-    /// once (`overlap_actor_update`): the actor reads the decoder from
-    /// before this step's `vae_adam`.
-    pub vae_and_actor: Concurrent,
+    /// `train_vae`, `train_actor`, `vae_adam` as one program
+    /// (`overlap_actor_update`): the actor reads the decoder from before
+    /// this step's `vae_adam`, so the two backward passes, which touch
+    /// disjoint memory, can run at once.
+    pub vae_and_actor: Program,
     /// Counters the RNG ops read; bumped at the start of each program that draws.
     pub rng_counters: [u32; 3],
 }
@@ -486,7 +487,7 @@ impl VdfpModel {
         }
 
         let vae_then_actor = Program::concat("vae_then_actor", &[&train_vae, &vae_adam, &train_actor]);
-        let vae_and_actor = Concurrent::new(vec![train_vae.clone(), train_actor.clone()])?;
+        let vae_and_actor = Program::concat("vae_and_actor", &[&train_vae, &train_actor, &vae_adam]);
         Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, vae_adam, train_actor, vae_then_actor, vae_and_actor, rng_counters })
     }
 

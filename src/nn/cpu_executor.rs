@@ -1,6 +1,6 @@
 //! The native CPU executor: runs [`Program`]s with the kernels' CPU twins on
-//! host memory laid out as the [`Graph`] says, a program at a time or, for a
-//! [`Concurrent`] group, its programs on separate threads.
+//! host memory laid out as the [`Graph`] says, each program's independent
+//! ops at the same time (see [`OpGraph`]).
 
 use crate::error::{Result, shape_error};
 use crate::kernels::{conv, dense, denormals, elementwise, loss, lstm, optim, policy, reduce, replay, rng};
@@ -8,7 +8,7 @@ use crate::kernels::{conv, dense, denormals, elementwise, loss, lstm, optim, pol
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 
-use super::graph::{Concurrent, Graph, Op, OpGraph, Program, T, U};
+use super::graph::{Graph, Op, OpGraph, Program, T, U};
 
 /// Runs programs with the kernels' CPU twins, on host memory laid out as the graph says.
 #[derive(Clone)]
@@ -40,8 +40,8 @@ impl OpProfile {
     }
 }
 
-/// The executor's three arenas as raw parts, so that the programs of a
-/// [`Concurrent`] group can run on two threads at once.
+/// The executor's three arenas as raw parts, so that independent ops of a
+/// program can run on two threads at once.
 #[derive(Clone, Copy)]
 struct Arena {
     data: *mut f32,
@@ -52,9 +52,9 @@ struct Arena {
     counters_len: usize,
 }
 
-// SAFETY: an Arena is only shared between threads by `run_concurrent`, whose
-// programs were checked by `Concurrent::new` to write nothing another reads
-// or writes.
+// SAFETY: an Arena is only shared between threads by `run_overlapped`, which
+// runs at the same time only ops that the program's OpGraph shows to touch
+// disjoint memory.
 unsafe impl Send for Arena {}
 unsafe impl Sync for Arena {}
 
@@ -112,20 +112,6 @@ impl CpuExecutor {
         }
         // SAFETY: one program on this thread; see `run_op`.
         program.ops.iter().try_for_each(|op| unsafe { run_op(arena, op) })
-    }
-
-    /// Runs a group's programs at the same time, one per thread of the pool
-    /// (one after another while profiling, so each op's time is its own).
-    pub fn run_concurrent(&mut self, group: &Concurrent) -> Result<()> {
-        if self.profile.is_some() {
-            return group.programs.iter().try_for_each(|p| self.run(p));
-        }
-        if rayon::current_thread_index().is_none() {
-            denormals::on_rayon_pool();
-            return rayon::scope(|_| self.run_concurrent(group));
-        }
-        let arena = self.arena();
-        run_all(arena, &group.programs)
     }
 
     fn run_profiled(&mut self, program: &Program) -> Result<()> {
@@ -213,29 +199,13 @@ fn run_from<'s>(s: &rayon::Scope<'s>, schedule: &'s Schedule<'s>, first: usize) 
     }
 }
 
-/// Runs `programs` at the same time, halving the list across `rayon::join`.
-fn run_all(arena: Arena, programs: &[Program]) -> Result<()> {
-    match programs {
-        [] => Ok(()),
-        [one] => {
-            let _flush = denormals::FlushDenormals::on_this_thread();
-            // SAFETY: `Concurrent::new` checked that the group's programs touch disjoint memory.
-            one.ops.iter().try_for_each(|op| unsafe { run_op(arena, op) })
-        }
-        _ => {
-            let (left, right) = programs.split_at(programs.len() / 2);
-            let (a, b) = rayon::join(|| run_all(arena, left), || run_all(arena, right));
-            a.and(b)
-        }
-    }
-}
-
 /// Runs one op with its CPU twin.
 ///
 /// # Safety
 /// `arena` must point at live arenas of the stated lengths, and no other
 /// thread may touch what this op writes, nor write what it reads, while it
-/// runs (one program per thread, or a checked [`Concurrent`] group).
+/// runs (one op at a time, or ops the program's [`OpGraph`] leaves free to
+/// overlap).
 unsafe fn run_op(arena: Arena, op: &Op) -> Result<()> {
     let Arena { data, data_len, indices, indices_len, counters, counters_len } = arena;
     let check = |t: &T| assert!(t.offset + t.len <= data_len, "tensor {t:?} outside the arena of {data_len}");

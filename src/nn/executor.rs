@@ -4,7 +4,7 @@
 //! executor.
 
 use super::cpu_executor::{CpuExecutor, OpProfile};
-use super::graph::{Concurrent, Program, T, U};
+use super::graph::{Program, T, U};
 use crate::error::{Result, shape_error};
 
 pub trait Executor {
@@ -21,11 +21,6 @@ pub trait Executor {
     /// The step counters (RNG streams, Adam step counts).
     fn counters(&mut self) -> Result<Vec<u32>>;
     fn set_counters(&mut self, counters: &[u32]) -> Result<()>;
-    /// Runs a group of independent programs; the order does not matter (see
-    /// [`Concurrent`]). Executors that cannot overlap them run them in turn.
-    fn run_concurrent(&mut self, group: &Concurrent) -> Result<()> {
-        group.programs.iter().try_for_each(|p| self.run(p))
-    }
     /// Starts timing every op (only the CPU twins can: a wgpu executor's ops
     /// run inside one submit). Returns whether profiling is on.
     fn start_profile(&mut self) -> bool {
@@ -69,10 +64,6 @@ impl Executor for CpuExecutor {
     fn set_counters(&mut self, counters: &[u32]) -> Result<()> {
         self.counters.copy_from_slice(counters);
         Ok(())
-    }
-
-    fn run_concurrent(&mut self, group: &Concurrent) -> Result<()> {
-        CpuExecutor::run_concurrent(self, group)
     }
 
     fn start_profile(&mut self) -> bool {

@@ -14,7 +14,6 @@
 
 use std::sync::Arc;
 
-use crate::error::{Result, shape_error};
 use crate::kernels::conv::ConvBank;
 use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::elementwise::CopyCols;
@@ -378,7 +377,7 @@ impl Program {
     }
 }
 
-/// Everything a program reads and writes, in the three arenas.
+/// Everything an op (or a list of ops) reads and writes, in the three arenas.
 #[derive(Default)]
 struct Footprint {
     reads: Vec<T>,
@@ -408,51 +407,16 @@ impl Footprint {
 
     /// Whether either writes something the other reads or writes.
     fn conflicts(&self, other: &Footprint) -> bool {
-        self.clash(other).is_some() || other.clash(self).is_some()
+        self.writes_into(other) || other.writes_into(self)
     }
 
-    /// The first thing `self` writes that `other` reads or writes, if any.
-    fn clash(&self, other: &Footprint) -> Option<String> {
-        let touched = other.reads.iter().chain(&other.writes);
-        if let Some((w, t)) = self.writes.iter().find_map(|w| touched.clone().find(|t| w.overlaps(t)).map(|t| (w, t))) {
-            return Some(format!("f32 tensor {w:?} written by one, {t:?} used by the other"));
-        }
-        let touched = other.u32_reads.iter().chain(&other.u32_writes);
-        if let Some(w) = self.u32_writes.iter().find(|w| touched.clone().any(|t| w.overlaps(t))) {
-            return Some(format!("u32 tensor {w:?} written by one and used by the other"));
-        }
-        let touched = other.counter_reads.iter().chain(&other.counter_writes);
-        if let Some(w) = self.counter_writes.iter().find(|w| touched.clone().any(|t| t == *w)) {
-            return Some(format!("counter slot {w} written by one and used by the other"));
-        }
-        None
+    /// Whether `self` writes something `other` reads or writes.
+    fn writes_into(&self, other: &Footprint) -> bool {
+        let f32_touched = || other.reads.iter().chain(&other.writes);
+        let u32_touched = || other.u32_reads.iter().chain(&other.u32_writes);
+        let counters_touched = || other.counter_reads.iter().chain(&other.counter_writes);
+        self.writes.iter().any(|w| f32_touched().any(|t| w.overlaps(t)))
+            || self.u32_writes.iter().any(|w| u32_touched().any(|t| w.overlaps(t)))
+            || self.counter_writes.iter().any(|w| counters_touched().any(|t| t == w))
     }
 }
-
-/// Programs that may run at the same time: none writes anything another
-/// reads or writes (checked when the group is built), so any order, or
-/// running them at once, gives the same result. The CPU twins run them on
-/// separate threads; a GPU queue runs them one after another.
-#[derive(Clone, Debug)]
-pub struct Concurrent {
-    pub programs: Vec<Program>,
-}
-
-impl Concurrent {
-    pub fn new(programs: Vec<Program>) -> Result<Self> {
-        let footprints: Vec<Footprint> = programs.iter().map(|p| Footprint::of_ops(&p.ops)).collect();
-        for (i, a) in footprints.iter().enumerate() {
-            for (j, b) in footprints.iter().enumerate().skip(i + 1) {
-                if let Some(what) = a.clash(b).or_else(|| b.clash(a)) {
-                    return Err(shape_error(
-                        "concurrent programs",
-                        format!("{} and {} share memory: {what}", programs[i].name, programs[j].name),
-                        "programs that run at the same time must write disjoint tensors".to_string(),
-                    ));
-                }
-            }
-        }
-        Ok(Concurrent { programs })
-    }
-}
-
