@@ -150,8 +150,7 @@ impl Agent for VdfpAgent {
                 self.train_return_model(step)?;
             }
         } else {
-            self.exec.run(&self.model.train_vae)?;
-            self.exec.run(&self.model.vae_adam)?;
+            self.exec.run(&self.model.vae_step)?;
         }
         Ok(())
     }
@@ -279,10 +278,7 @@ impl VdfpAgent {
         let obs = vec![0.1f32; s];
         let act = time(self, &mut |t, _| t.policy(&obs).map(|_| ()))?;
         let batch = time(self, &mut |t, i| t.upload_batch(PURPOSE_BATCH, i))?;
-        let vae = time(self, &mut |t, _| {
-            t.exec.run(&t.model.train_vae)?;
-            Ok(t.exec.run(&t.model.vae_adam)?)
-        })?;
+        let vae = time(self, &mut |t, _| Ok(t.exec.run(&t.model.vae_step)?))?;
         let actor = time(self, &mut |t, _| Ok(t.exec.run(&t.model.train_actor)?))?;
         let vae_and_actor = time(self, &mut |t, _| t.train_vae_and_actor())?;
         let return_model = time(self, &mut |t, _| Ok(t.exec.run(&t.model.train_return)?))?;

@@ -97,9 +97,10 @@ pub struct VdfpModel {
     /// Gathers the sampled windows, their conditions and states from the replay's ring.
     pub gather: Program,
     pub train_return: Program,
-    /// The predictor's loss and gradients; `vae_adam` then steps its parameters.
+    /// The predictor's loss and gradients (no optimiser step).
     pub train_vae: Program,
-    pub vae_adam: Program,
+    /// `train_vae` then the predictor's Adam step: a pre-training step.
+    pub vae_step: Program,
     pub train_actor: Program,
     /// `train_vae`, `vae_adam`, `train_actor` as one program: the paper's
     /// step, in which the actor trains through the updated decoder (the
@@ -486,9 +487,10 @@ impl VdfpModel {
             actor.adam_step(&mut train_actor);
         }
 
+        let vae_step = Program::concat("vae_step", &[&train_vae, &vae_adam]);
         let vae_then_actor = Program::concat("vae_then_actor", &[&train_vae, &vae_adam, &train_actor]);
         let vae_and_actor = Program::concat("vae_and_actor", &[&train_vae, &train_actor, &vae_adam]);
-        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, vae_adam, train_actor, vae_then_actor, vae_and_actor, rng_counters })
+        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, vae_step, train_actor, vae_then_actor, vae_and_actor, rng_counters })
     }
 
     /// Every parameter set.

@@ -90,7 +90,8 @@ impl CpuExecutor {
         }
     }
 
-    /// Runs every op of `program` in order.
+    /// Runs `program`: its ops in order, or independent ops at once where
+    /// `overlap_ops` is on (the same bits either way).
     ///
     /// A program that is not small runs on one of rayon's worker threads: the
     /// twins split large ops across the pool, and from a worker a split costs

@@ -320,7 +320,7 @@ pub struct OpGraph {
 
 impl OpGraph {
     fn of(ops: &[Op]) -> Self {
-        let footprints: Vec<Footprint> = ops.iter().map(|op| Footprint::of_ops(std::slice::from_ref(op))).collect();
+        let footprints: Vec<Footprint> = ops.iter().map(Footprint::of).collect();
         let mut graph = OpGraph { waits_for: vec![0; ops.len()], dependents: vec![Vec::new(); ops.len()] };
         for j in 0..ops.len() {
             for i in 0..j {
@@ -377,8 +377,7 @@ impl Program {
     }
 }
 
-/// Everything an op (or a list of ops) reads and writes, in the three arenas.
-#[derive(Default)]
+/// Everything an op reads and writes, in the three arenas.
 struct Footprint {
     reads: Vec<T>,
     writes: Vec<T>,
@@ -389,20 +388,11 @@ struct Footprint {
 }
 
 impl Footprint {
-    fn of_ops(ops: &[Op]) -> Self {
-        let mut f = Footprint::default();
-        for op in ops {
-            let (r, w) = op.access();
-            f.reads.extend(r);
-            f.writes.extend(w);
-            let (r, w) = op.u32_access();
-            f.u32_reads.extend(r);
-            f.u32_writes.extend(w);
-            let (r, w) = op.counter_access();
-            f.counter_reads.extend(r);
-            f.counter_writes.extend(w);
-        }
-        f
+    fn of(op: &Op) -> Self {
+        let (reads, writes) = op.access();
+        let (u32_reads, u32_writes) = op.u32_access();
+        let (counter_reads, counter_writes) = op.counter_access();
+        Footprint { reads, writes, u32_reads, u32_writes, counter_reads, counter_writes }
     }
 
     /// Whether either writes something the other reads or writes.
