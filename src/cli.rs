@@ -146,6 +146,9 @@ pub enum BenchCommand {
         /// Time budget per case and executor, in milliseconds.
         #[arg(long, default_value_t = 400, value_parser = clap::value_parser!(u64).range(1..=60_000))]
         budget_ms: u64,
+        /// Only the cases whose kernel name or shape contains this text (e.g. `dense_forward`, `1024`).
+        #[arg(long)]
+        filter: Option<String>,
     },
     /// Env steps per second of the training loop on each executor, with a per-component breakdown.
     Train {
@@ -172,7 +175,7 @@ pub enum BenchCommand {
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Info => info(),
-        Command::Bench { what: BenchCommand::Kernels { device, quick, budget_ms } } => bench_kernels(&device, quick, Duration::from_millis(budget_ms)),
+        Command::Bench { what: BenchCommand::Kernels { device, quick, budget_ms, filter } } => bench_kernels(&device, quick, filter.as_deref(), Duration::from_millis(budget_ms)),
         Command::Bench { what: BenchCommand::Train { device, algo, config, mut sets, seconds, profile } } => {
             if let Some(algo) = algo {
                 sets.insert(0, format!("algo=\"{algo}\""));
@@ -273,7 +276,7 @@ pub fn bench_devices(device: &str) -> Result<Vec<DeviceChoice>> {
     })
 }
 
-fn bench_kernels(device: &str, quick: bool, budget: Duration) -> Result<()> {
+fn bench_kernels(device: &str, quick: bool, filter: Option<&str>, budget: Duration) -> Result<()> {
     let adapters = gpu::list_adapters();
     let choices = bench_devices(device)?;
     let mut gpus = Vec::new();
@@ -284,7 +287,10 @@ fn bench_kernels(device: &str, quick: bool, budget: Duration) -> Result<()> {
             Resolved::Adapter(..) => gpus.push(Gpu::new(GpuContext::new(choice).with_context(|| format!("opening --device {choice}"))?)),
         }
     }
-    let cases = bench::cases(quick);
+    let cases: Vec<_> = bench::cases(quick).into_iter().filter(|c| filter.is_none_or(|f| c.kernel.contains(f) || c.shape.contains(f))).collect();
+    if cases.is_empty() {
+        anyhow::bail!("--filter {:?} matches no benchmark case", filter.unwrap_or_default());
+    }
     let mut rows = Vec::new();
     for case in &cases {
         for g in &gpus {

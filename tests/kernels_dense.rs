@@ -24,6 +24,7 @@ const SHAPES: &[(usize, usize, usize)] = &[
     (64, 50, 200),   // mu / log-sigma heads
     (64, 1, 100),    // return model U
     (4096, 100, 75), // representation output layer over B*64 rows (aggregation view)
+    (261, 268, 12),  // the 8 x 8 wide kernel: rows past an 8-row tile, a last half-empty 8-column tile
 ];
 
 fn run_matmul(shape: MatmulShape, act: Activation, with_bias: bool, accumulate: bool, seed_name: &str) {
@@ -54,7 +55,7 @@ fn matmul_matches_twin_on_odd_and_paper_shapes_every_transpose() {
 
 #[test]
 fn matmul_fused_bias_and_every_activation() {
-    for &(m, n, k) in &SHAPES[..9] {
+    for &(m, n, k) in SHAPES[..9].iter().chain(&[(261, 268, 12)]) {
         for act in Activation::ALL {
             run_matmul(MatmulShape::new(m, n, k), act, true, false, "matmul_act");
         }
@@ -63,11 +64,20 @@ fn matmul_fused_bias_and_every_activation() {
 
 #[test]
 fn matmul_accumulates_into_output() {
-    for &(m, n, k) in &[(1, 1, 1), (33, 65, 17), (64, 24, 100), (33, 12, 8), (64, 200, 400)] {
+    for &(m, n, k) in &[(1, 1, 1), (33, 65, 17), (64, 24, 100), (33, 12, 8), (64, 200, 400), (261, 268, 12)] {
         for (trans_a, trans_b) in [(false, false), (true, false), (false, true)] {
             run_matmul(MatmulShape { m, n, k, trans_a, trans_b }, Activation::Identity, false, true, "matmul_acc");
         }
     }
+}
+
+#[test]
+fn wide_kernel_serves_large_forward_products_only() {
+    assert_eq!(dense::matmul_kernel_for(MatmulShape::new(261, 268, 12)), "linear/matmul_wide");
+    assert_eq!(dense::matmul_kernel_for(MatmulShape::new(1024, 1024, 1024)), "linear/matmul_wide");
+    assert_eq!(dense::matmul_kernel_for(MatmulShape::new(64, 200, 100)), "linear/matmul_vec4");
+    assert_eq!(dense::matmul_kernel_for(MatmulShape { m: 512, n: 512, k: 64, trans_a: true, trans_b: false }), "linear/matmul_vec4");
+    assert_eq!(dense::matmul_kernel_for(MatmulShape::new(512, 510, 64)), "linear/matmul");
 }
 
 #[test]

@@ -5,7 +5,7 @@ use vdfp_gpu::gpu::shader::{self, BindingKind, KERNELS};
 
 fn variants(name: &str) -> Vec<Vec<(&'static str, String)>> {
     match name {
-        "linear/matmul" | "linear/matmul_vec4" => [(false, false), (true, false), (false, true), (true, true)]
+        "linear/matmul" | "linear/matmul_vec4" | "linear/matmul_wide" => [(false, false), (true, false), (false, true), (true, true)]
             .into_iter()
             .map(|(a, b)| vec![("TRANS_A", a.to_string()), ("TRANS_B", b.to_string()), ("TILE_X", "8".into()), ("TILE_Y", "8".into())])
             .collect(),

@@ -26,6 +26,7 @@ macro_rules! shaders {
 shaders!(
     "linear/matmul",
     "linear/matmul_vec4",
+    "linear/matmul_wide",
     "linear/activation_backward",
     "conv/conv_bank_forward",
     "conv/conv_bank_backward_filter",

@@ -80,7 +80,8 @@ impl MatmulShape {
     }
 }
 
-/// Register tile of one invocation (4 x 4) times the workgroup (8 x 8).
+/// Workgroup side (8 x 8 invocations); each invocation computes a 4 x 4 tile
+/// of C (8 x 8 in `linear/matmul_wide`).
 const TILE: u32 = 8;
 
 #[repr(C)]
@@ -108,8 +109,23 @@ pub fn matmul_vec4_fits(shape: MatmulShape) -> bool {
     }
 }
 
+/// Which matmul shader serves `shape`: `linear/matmul_wide` (8 x 8 tile) for
+/// dense-forward products with at least 256 rows and columns (measured faster
+/// on lavapipe there, and slower below: too few invocations),
+/// `linear/matmul_vec4` where [`matmul_vec4_fits`], else `linear/matmul`.
+pub fn matmul_kernel_for(shape: MatmulShape) -> &'static str {
+    let forward = !shape.trans_a && !shape.trans_b;
+    if forward && matmul_vec4_fits(shape) && shape.m >= 256 && shape.n >= 256 {
+        "linear/matmul_wide"
+    } else if matmul_vec4_fits(shape) {
+        "linear/matmul_vec4"
+    } else {
+        "linear/matmul"
+    }
+}
+
 /// GPU matmul with fused bias, activation and optional accumulation into `c`
-/// (`linear/matmul_vec4` where [`matmul_vec4_fits`], else `linear/matmul`).
+/// (the shader [`matmul_kernel_for`] picks).
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(
     gpu: &Gpu,
@@ -122,7 +138,7 @@ pub fn matmul(
     accumulate: bool,
 ) -> Result<Dispatch> {
     shape.validate(a.len, b.len, bias.map(|t| t.len), c.len)?;
-    let name = if matmul_vec4_fits(shape) { "linear/matmul_vec4" } else { "linear/matmul" };
+    let name = matmul_kernel_for(shape);
     let defines = [
         ("TRANS_A", shape.trans_a.to_string()),
         ("TRANS_B", shape.trans_b.to_string()),
@@ -141,7 +157,7 @@ pub fn matmul(
     };
     // Without a bias, `a` stands in for the unused binding (read-only twice is allowed).
     let bias = bias.unwrap_or(a);
-    let per_group = 4 * TILE as usize;
+    let per_group = if name == "linear/matmul_wide" { 8 } else { 4 } * TILE as usize;
     let groups = [shape.n.div_ceil(per_group) as u32, shape.m.div_ceil(per_group) as u32, 1];
     gpu.dispatch(&kernel, &params, &[a, b, bias, c], groups)
 }
