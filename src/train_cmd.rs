@@ -155,7 +155,7 @@ pub fn bench_train(device: &str, config_file: Option<&Path>, sets: &[String], se
     }
     let mut profiles = Vec::new();
     println!("VDFP post-pre-train loop, {} (L = {}, batch {}), {seconds} s per component\n", config.env.task, config.vdfp.window, config.vdfp.batch_size);
-    println!("| executor | act | batch gather+upload | VAE update | actor update | VAE + actor, as trained | return update (every {}) | env step | loop steps/s |", config.vdfp.return_every);
+    println!("| executor | act | batch gather+upload | VAE update | actor update | return update | one step as trained (batch, VAE + actor, return update every {}) | env step | loop steps/s |", config.vdfp.return_every);
     println!("|---|---|---|---|---|---|---|---|---|");
     for choice in crate::cli::bench_devices(device)? {
         let mut vdfp = VdfpAgent::new(&config, &move |g: &Graph| executor(choice, g))?;
@@ -172,8 +172,8 @@ pub fn bench_train(device: &str, config_file: Option<&Path>, sets: &[String], se
             ms(t.batch),
             ms(t.vae),
             ms(t.actor),
-            ms(t.vae_and_actor),
             ms(t.return_model),
+            ms(t.step_as_trained),
             ms(t.env_step),
             t.loop_steps_per_second()
         );

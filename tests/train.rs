@@ -102,6 +102,44 @@ fn overlapping_independent_ops_gives_the_same_bits_as_program_order() {
     }
 }
 
+/// The prefetch (the next step's batch gathered and encoded during this
+/// step) gives the same bits as computing each batch in its own step, through
+/// episode ends and return-model updates that make a prefetch stale, in both
+/// step orders, on the CPU twins and on the fallback adapter.
+#[test]
+fn prefetching_the_next_batch_gives_the_same_bits_as_not() {
+    use vdfp_gpu::algo::trainer::{Agent, EpisodeData};
+    for (device, order) in [(DeviceChoice::Cpu, "false"), (DeviceChoice::Cpu, "true"), (DeviceChoice::CpuAdapter, "false")] {
+        let run = |prefetch: bool| {
+            let overlap = format!("vdfp.overlap_actor_update={order}");
+            let config = tiny(&[&format!("vdfp.prefetch_batch={prefetch}"), &overlap]);
+            let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(device, g)).unwrap();
+            agent.fill_replay_synthetic(5);
+            let (s, a) = (agent.model().dims.obs, agent.model().dims.act);
+            let start = config.vdfp.pretrain_until;
+            for step in start..start + 40 {
+                agent.updates(step).unwrap();
+                if step % 13 == 12 {
+                    // An episode ends: the replay changes under the prefetched batch.
+                    let len = 70;
+                    let states: Vec<f32> = (0..len * s).map(|i| (i as f32 * 0.37).sin()).collect();
+                    let actions: Vec<f32> = (0..len * a).map(|i| (i as f32 * 0.11).cos()).collect();
+                    let rewards: Vec<f64> = (0..len).map(|i| (i as f64 * 0.05).sin()).collect();
+                    agent.episode_end(step, EpisodeData { states: &states, actions: &actions, rewards: &rewards }).unwrap();
+                }
+            }
+            (agent.parameters().unwrap(), agent.prefetch_hits())
+        };
+        let ((with, hits), (without, no_hits)) = (run(true), run(false));
+        assert_eq!(no_hits, 0);
+        // 40 steps, of which the ones after a return update (every 10) or an episode end (every 13) start cold.
+        assert!(hits >= 25, "{device:?}: only {hits} steps used a prefetched batch");
+        for ((name, x), (_, y)) in with.iter().zip(&without) {
+            assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "{device:?}, overlap {order}: {name} differs with the prefetch");
+        }
+    }
+}
+
 #[test]
 fn cpu_twins_and_fallback_adapter_agree_step_by_step_with_the_actor_update_overlapped() {
     agree_step_by_step(&["vdfp.overlap_actor_update=true"], 50, 1e-3);

@@ -48,6 +48,12 @@ pub struct VdfpAgent {
     replay: EpisodeReplay,
     batch: WindowIndices,
     return_updates: u64,
+    /// Mean target of the last return-model batch (the diagnostic beside U's mean prediction on it).
+    return_targets_mean: f64,
+    /// The step whose batch `prefetch_batch` last gathered and encoded, while still valid.
+    prefetched: Option<u64>,
+    /// Steps that trained on a batch prefetched during the step before.
+    prefetch_hits: u64,
 }
 
 impl VdfpAgent {
@@ -62,7 +68,7 @@ impl VdfpAgent {
         let mut exec = make_exec(&model.graph)?;
         init_param_sets(exec.as_mut(), &model.param_sets(), config.seed)?;
         let replay = EpisodeReplay::new(dims.obs, dims.act, config.vdfp.window, config.vdfp.min_window, config.vdfp.gamma, config.vdfp.replay_windows, ring);
-        Ok(VdfpAgent { config: config.clone(), kind, params, model, exec, replay, batch: WindowIndices::default(), return_updates: 0 })
+        Ok(VdfpAgent { config: config.clone(), kind, params, model, exec, replay, batch: WindowIndices::default(), return_updates: 0, return_targets_mean: 0.0, prefetched: None, prefetch_hits: 0 })
     }
 
     pub fn model(&self) -> &VdfpModel {
@@ -70,8 +76,7 @@ impl VdfpAgent {
     }
 
     fn upload_batch(&mut self, purpose: u64, index: u64) -> Result<(), TrainError> {
-        let mut rng = StdRng::seed_from_u64(super::trainer::stream_seed(self.config.seed, purpose, index));
-        self.replay.sample(&mut rng, self.config.vdfp.batch_size, &mut self.batch);
+        self.sample_batch(purpose, index);
         let io = self.model.io;
         self.exec.upload_u32(io.window_starts, &self.batch.starts)?;
         self.exec.upload_u32(io.window_lengths, &self.batch.lengths)?;
@@ -80,8 +85,48 @@ impl VdfpAgent {
         Ok(())
     }
 
+    /// Batch `index` of `purpose`: a pure function of the seed, the index and
+    /// the replay's contents, so it can be drawn ahead of its step.
+    fn sample_batch(&mut self, purpose: u64, index: u64) {
+        let mut rng = StdRng::seed_from_u64(super::trainer::stream_seed(self.config.seed, purpose, index));
+        self.replay.sample(&mut rng, self.config.vdfp.batch_size, &mut self.batch);
+    }
+
+    /// Uploads batch `step`'s window positions for `prefetch_batch` to gather.
+    fn upload_next_batch(&mut self, step: u64) -> Result<(), TrainError> {
+        self.sample_batch(PURPOSE_BATCH, step);
+        let io = self.model.io;
+        self.exec.upload_u32(io.next_window_starts, &self.batch.starts)?;
+        self.exec.upload_u32(io.next_window_lengths, &self.batch.lengths)?;
+        Ok(())
+    }
+
+    /// One post-pre-training VAE and actor update on batch `step`, through
+    /// the prefetch when `vdfp.prefetch_batch` is on: batch `step` was
+    /// gathered and encoded during the previous step unless an episode was
+    /// stored or the return model trained since (then it is done now), and
+    /// batch `step + 1` is prefetched during this one.
+    fn train_step(&mut self, step: u64) -> Result<(), TrainError> {
+        if !self.config.vdfp.prefetch_batch {
+            self.upload_batch(PURPOSE_BATCH, step)?;
+            return self.train_vae_and_actor();
+        }
+        if self.prefetched == Some(step) {
+            self.prefetch_hits += 1;
+        } else {
+            self.upload_next_batch(step)?;
+            self.exec.run(&self.model.prefetch_batch)?;
+        }
+        self.upload_next_batch(step + 1)?;
+        let program = if self.config.vdfp.overlap_actor_update { &self.model.vae_and_actor_prefetched } else { &self.model.vae_then_actor_prefetched };
+        self.exec.run(program)?;
+        self.prefetched = Some(step + 1);
+        Ok(())
+    }
+
     /// Stores a finished episode, and its steps in the executor's ring.
     fn store_episode(&mut self, states: Vec<f32>, actions: Vec<f32>, rewards: &[f64]) -> Result<(), TrainError> {
+        self.prefetched = None; // the replay changes: batches drawn from it before are stale
         let (model, exec) = (&self.model, self.exec.as_mut());
         if let Some(episode) = self.replay.push(states, actions, rewards) {
             upload_episode(exec, model, episode)?;
@@ -99,6 +144,8 @@ impl VdfpAgent {
     fn train_return_model(&mut self, index: u64) -> Result<(), TrainError> {
         self.upload_batch(PURPOSE_RETURN_BATCH, index)?;
         self.exec.run(&self.model.train_return)?;
+        self.prefetched = None; // f changed: a prefetched code is stale
+        self.return_targets_mean = self.batch.returns.iter().map(|&x| x as f64).sum::<f64>() / self.batch.returns.len().max(1) as f64;
         self.return_updates += 1;
         Ok(())
     }
@@ -143,13 +190,13 @@ impl Agent for VdfpAgent {
         if step < v.collect_steps || self.replay.windows() == 0 {
             return Ok(());
         }
-        self.upload_batch(PURPOSE_BATCH, step)?;
         if step >= v.pretrain_until {
-            self.train_vae_and_actor()?;
+            self.train_step(step)?;
             if step.is_multiple_of(v.return_every) {
                 self.train_return_model(step)?;
             }
         } else {
+            self.upload_batch(PURPOSE_BATCH, step)?;
             self.exec.run(&self.model.vae_step)?;
         }
         Ok(())
@@ -175,7 +222,7 @@ impl Agent for VdfpAgent {
             out[0] = Some(read1(self.exec.as_mut(), io.loss_return)?);
             let pred = self.exec.download(io.predicted_returns)?;
             out[5] = Some(pred.iter().map(|&x| x as f64).sum::<f64>() / pred.len() as f64);
-            out[6] = Some(self.batch.returns.iter().map(|&x| x as f64).sum::<f64>() / self.batch.returns.len().max(1) as f64);
+            out[6] = Some(self.return_targets_mean);
         }
         if step > v.collect_steps && self.replay.windows() > 0 {
             let rec = read1(self.exec.as_mut(), io.loss_reconstruction)?;
@@ -234,9 +281,12 @@ pub struct ComponentTimes {
     /// Each alone (the VAE with its Adam step).
     pub vae: f64,
     pub actor: f64,
-    /// Both, as one training step runs them (at once where the executor can).
-    pub vae_and_actor: f64,
     pub return_model: f64,
+    /// One post-pre-training step's device work as training runs it: the
+    /// batch, the VAE and actor updates (at once where the executor can, and
+    /// through the prefetch when it is on) and, every `return_every` steps,
+    /// the return-model update.
+    pub step_as_trained: f64,
     pub env_step: f64,
     pub return_every: u64,
 }
@@ -245,8 +295,7 @@ impl ComponentTimes {
     /// Env steps per second of the whole loop: device work per step plus
     /// the part of the env step it does not hide (physics overlaps the updates).
     pub fn loop_steps_per_second(&self) -> f64 {
-        let device = self.batch + self.vae_and_actor + self.return_model / self.return_every as f64;
-        1.0 / (self.act + device.max(self.env_step))
+        1.0 / (self.act + self.step_as_trained.max(self.env_step))
     }
 }
 
@@ -280,8 +329,15 @@ impl VdfpAgent {
         let batch = time(self, &mut |t, i| t.upload_batch(PURPOSE_BATCH, i))?;
         let vae = time(self, &mut |t, _| Ok(t.exec.run(&t.model.vae_step)?))?;
         let actor = time(self, &mut |t, _| Ok(t.exec.run(&t.model.train_actor)?))?;
-        let vae_and_actor = time(self, &mut |t, _| t.train_vae_and_actor())?;
         let return_model = time(self, &mut |t, _| Ok(t.exec.run(&t.model.train_return)?))?;
+        let every = self.config.vdfp.return_every;
+        let step_as_trained = time(self, &mut |t, i| {
+            t.train_step(i)?;
+            if (i + 1).is_multiple_of(every) {
+                t.train_return_model(i)?;
+            }
+            Ok(())
+        })?;
         let mut task = Task::new(self.kind, self.params.clone(), 0)?;
         task.reset();
         let zero = vec![0.0; a];
@@ -294,7 +350,7 @@ impl VdfpAgent {
             n += 1;
         }
         let env_step = start.elapsed().as_secs_f64() / n as f64;
-        Ok(ComponentTimes { act, batch, vae, actor, vae_and_actor, return_model, env_step, return_every: self.config.vdfp.return_every })
+        Ok(ComponentTimes { act, batch, vae, actor, return_model, step_as_trained, env_step, return_every: every })
     }
 }
 
@@ -316,8 +372,12 @@ impl VdfpAgent {
     /// executor for the same seed): return model, VAE, actor.
     pub fn update_all(&mut self, index: u64) -> Result<(), TrainError> {
         self.train_return_model(index)?;
-        self.upload_batch(PURPOSE_BATCH, index)?;
-        self.train_vae_and_actor()
+        self.train_step(index)
+    }
+
+    /// Steps so far that trained on a batch prefetched during the step before.
+    pub fn prefetch_hits(&self) -> u64 {
+        self.prefetch_hits
     }
 
     /// Every parameter by name.

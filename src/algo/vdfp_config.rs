@@ -106,6 +106,12 @@ pub struct VdfpConfig {
     /// faster there) and the actor's gradient goes through the decoder as it
     /// was before the step's VAE update.
     pub overlap_actor_update: bool,
+    /// After pre-training, gather and encode the next step's batch during
+    /// this step's updates (`VdfpModel::prefetch_batch`), so on the CPU twins
+    /// the conv bank runs beside the dense chain. Exact: the results are the
+    /// same bits as without it (the prefetch is redone whenever an episode
+    /// is stored or the return model trains in between).
+    pub prefetch_batch: bool,
 }
 
 impl Default for VdfpConfig {
@@ -147,6 +153,7 @@ impl Default for VdfpConfig {
             pretrain_return_every: 10,
             return_every: 50,
             overlap_actor_update: false,
+            prefetch_batch: true,
         }
     }
 }

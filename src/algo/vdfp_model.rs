@@ -71,6 +71,10 @@ pub struct VdfpIo {
     pub states: T,
     /// `[B, 1]` truncated discounted returns.
     pub returns: T,
+    /// Ring positions and valid steps of the next step's batch, which the
+    /// prefetching step programs gather and encode (see `VdfpModel::prefetch_batch`).
+    pub next_window_starts: crate::nn::graph::U,
+    pub next_window_lengths: crate::nn::graph::U,
     /// `[1, s]` the state to act on, and `[1, a]` the actor's action.
     pub act_state: T,
     pub act_action: T,
@@ -111,6 +115,17 @@ pub struct VdfpModel {
     /// this step's `vae_adam`, so the two backward passes, which touch
     /// disjoint memory, can run at once.
     pub vae_and_actor: Program,
+    /// Gathers the batch named by `io.next_window_*` into buffers of its own
+    /// and computes its code `f(window)` (no dropout): the VAE's target for
+    /// the next step. f changes only in `train_return` and the windows only
+    /// when an episode is stored, so while neither happens the prefetched
+    /// code is exactly what the next step would compute itself.
+    pub prefetch_batch: Program,
+    /// `vae_then_actor` / `vae_and_actor` on the prefetched batch (copied in
+    /// first), with `prefetch_batch` for the step after appended: on the CPU
+    /// twins its conv bank runs on the core the 64-row dense chain leaves idle.
+    pub vae_then_actor_prefetched: Program,
+    pub vae_and_actor_prefetched: Program,
     /// Counters the RNG ops read; bumped at the start of each program that draws.
     pub rng_counters: [u32; 3],
 }
@@ -192,6 +207,37 @@ struct RepActs {
     d_highway_y: T,
     d_highway_h: T,
     d_conv_out: T,
+}
+
+impl RepActs {
+    /// `c` values per window out of the encoder, `m` out of the code layer.
+    fn new(g: &mut Graph, prefix: &str, rep: &Representation, dims: VdfpDims, c: usize, m: usize) -> Self {
+        let (b, f) = (dims.batch, dims.features());
+        let conv_out = g.tensor(format!("{prefix}.conv_out"), b * c);
+        let lstm = match &rep.encoder {
+            Encoder::Lstm(l) => Some(LstmActs::new(g, &format!("{prefix}.lstm"), l, b, 64.min(dims.window), conv_out)),
+            Encoder::Conv { .. } => None,
+        };
+        let argmax = g.u32_tensor(b * c);
+        let mut t = |name: &str, len: usize| g.tensor(format!("{prefix}.{name}"), len);
+        RepActs {
+            lstm,
+            aggregated: rep.aggregation.map(|_| t("aggregated", b * 64 * f)),
+            agg_dz: rep.aggregation.map(|_| t("aggregated_dz", b * 64 * f)),
+            d_aggregated: rep.aggregation.map(|_| t("d_aggregated", b * 64 * f)),
+            conv_out,
+            argmax,
+            highway_h: t("highway_h", b * c),
+            highway_y: t("highway_y", b * c),
+            dropped: t("dropped", b * c),
+            code: t("code", b * m),
+            d_code: t("d_code", b * m),
+            d_dropped: t("d_dropped", b * c),
+            d_highway_y: t("d_highway_y", b * c),
+            d_highway_h: t("d_highway_h", b * c),
+            d_conv_out: t("d_conv_out", b * c),
+        }
+    }
 }
 
 impl VdfpModel {
@@ -281,6 +327,8 @@ impl VdfpModel {
             conditions: g.tensor("in.conditions", b * f),
             states: g.tensor("in.states", b * s),
             returns: g.tensor("in.returns", b),
+            next_window_starts: g.u32_tensor(b),
+            next_window_lengths: g.u32_tensor(b),
             act_state: g.tensor("in.act_state", s),
             act_action: g.tensor("out.act_action", a),
             loss_return: g.tensor("out.loss_return", 1),
@@ -299,29 +347,9 @@ impl VdfpModel {
         let gen_noise_key = RngKey { seed, stream: 3, counter_slot: rng_counters[2] };
         let clip = LogSigmaClip { lo: cfg.log_sigma_min as f32, hi: cfg.log_sigma_max as f32 };
 
-        // ---- representation activations ----
-        let conv_out = g.tensor("rep.conv_out", b * c);
-        let lstm_acts = match &rep.encoder {
-            Encoder::Lstm(l) => Some(LstmActs::new(&mut g, "rep.lstm", l, b, 64.min(dims.window), conv_out)),
-            Encoder::Conv { .. } => None,
-        };
-        let acts = RepActs {
-            lstm: lstm_acts,
-            aggregated: rep.aggregation.map(|_| g.tensor("rep.aggregated", b * 64 * f)),
-            agg_dz: rep.aggregation.map(|_| g.tensor("rep.aggregated_dz", b * 64 * f)),
-            d_aggregated: rep.aggregation.map(|_| g.tensor("rep.d_aggregated", b * 64 * f)),
-            conv_out,
-            argmax: g.u32_tensor(b * c),
-            highway_h: g.tensor("rep.highway_h", b * c),
-            highway_y: g.tensor("rep.highway_y", b * c),
-            dropped: g.tensor("rep.dropped", b * c),
-            code: g.tensor("rep.code", b * m),
-            d_code: g.tensor("rep.d_code", b * m),
-            d_dropped: g.tensor("rep.d_dropped", b * c),
-            d_highway_y: g.tensor("rep.d_highway_y", b * c),
-            d_highway_h: g.tensor("rep.d_highway_h", b * c),
-            d_conv_out: g.tensor("rep.d_conv_out", b * c),
-        };
+        // ---- representation activations: this step's, and the prefetched next batch's ----
+        let acts = RepActs::new(&mut g, "rep", &rep, dims, c, m);
+        let next_acts = RepActs::new(&mut g, "next_rep", &rep, dims, c, m);
         let du = g.tensor("ret.du", b);
         let ret_acts = rep.u.acts(&mut g, "ret", b, io.predicted_returns);
 
@@ -367,11 +395,27 @@ impl VdfpModel {
         }
 
         // ---- train_vae: the CVAE (or the MLP predictor) on (s, a) -> m = f(window), no gradient into f ----
-        let mut train_vae = Program::new("train_vae");
+        // Built as a head that provides the code m (computed here, or copied
+        // from the prefetch) and a body that trains on it.
+        let mut vae_head = Program::new("vae_head");
+        if cvae_layers.is_some() {
+            vae_head.push(Op::CounterIncrement { slot: vae_noise_key.counter_slot });
+        }
+        let mut prefetched_head = vae_head.clone();
+        rep_forward(&mut vae_head, &rep, &acts, io.windows, dims, None)?;
+        let next_windows = g.tensor("next.windows", b * dims.window * f);
+        let next_conditions = g.tensor("next.conditions", b * f);
+        let next_states = g.tensor("next.states", b * s);
+        for (src, dst) in [(next_conditions, io.conditions), (next_states, io.states), (next_acts.code, acts.code)] {
+            prefetched_head.push(Op::CopyCols { src, dst, shape: CopyCols { rows: 1, cols: src.len, src: Cols { stride: src.len, offset: 0 }, dst: Cols { stride: src.len, offset: 0 }, accumulate: false } });
+        }
+        let mut prefetch_batch = Program::new("prefetch_batch");
+        prefetch_batch.push(Op::GatherWindows { steps: io.replay_steps, starts: io.next_window_starts, lengths: io.next_window_lengths, windows: next_windows, conditions: next_conditions, states: next_states, shape });
+        rep_forward(&mut prefetch_batch, &rep, &next_acts, next_windows, dims, None)?;
+        let mut train_vae = Program::new("vae_body");
         let mut decoder_layers = None;
         if let Some(layers) = &predictor_layers {
             let pass = MlpPass::new(&mut g, "predictor", layers, b);
-            rep_forward(&mut train_vae, &rep, &acts, io.windows, dims, None)?;
             pass.forward(&mut train_vae, layers, io.conditions, b, Activation::Identity);
             train_vae.push(Op::MseLoss { pred: pass.out(), target: acts.code, grad: pass.dout(), loss: io.loss_reconstruction, weight: 1.0 });
             pass.backward(&mut train_vae, layers, io.conditions, b, Activation::Identity, true, None);
@@ -397,8 +441,6 @@ impl VdfpModel {
             let d_ls = vt(&mut g, "d_log_sigma", b * z);
             let grad_latent = vt(&mut g, "d_z", b * z);
 
-            train_vae.push(Op::CounterIncrement { slot: vae_noise_key.counter_slot });
-            rep_forward(&mut train_vae, &rep, &acts, io.windows, dims, None)?;
             let code = acts.code;
             e_cond.forward(&mut train_vae, io.conditions, e_a, b, Activation::Identity);
             e_code.forward(&mut train_vae, code, e_b, b, Activation::Identity);
@@ -487,10 +529,15 @@ impl VdfpModel {
             actor.adam_step(&mut train_actor);
         }
 
+        let vae_body = train_vae;
+        let train_vae = Program::concat("train_vae", &[&vae_head, &vae_body]);
+        let train_vae_prefetched = Program::concat("train_vae_prefetched", &[&prefetched_head, &vae_body]);
+        let vae_then_actor_prefetched = Program::concat("vae_then_actor_prefetched", &[&train_vae_prefetched, &vae_adam, &train_actor, &prefetch_batch]);
+        let vae_and_actor_prefetched = Program::concat("vae_and_actor_prefetched", &[&train_vae_prefetched, &train_actor, &vae_adam, &prefetch_batch]);
         let vae_step = Program::concat("vae_step", &[&train_vae, &vae_adam]);
         let vae_then_actor = Program::concat("vae_then_actor", &[&train_vae, &vae_adam, &train_actor]);
         let vae_and_actor = Program::concat("vae_and_actor", &[&train_vae, &train_actor, &vae_adam]);
-        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, vae_step, train_actor, vae_then_actor, vae_and_actor, rng_counters })
+        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, vae_step, train_actor, vae_then_actor, vae_and_actor, prefetch_batch, vae_then_actor_prefetched, vae_and_actor_prefetched, rng_counters })
     }
 
     /// Every parameter set.
