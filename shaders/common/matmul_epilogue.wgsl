@@ -1,6 +1,14 @@
-// The epilogue both matmul kernels share: bias, activation, optional
-// accumulation into C, and stores skipped past the matrix's edges. Uses the
-// including kernel's `params` (m, n, act, has_bias, accumulate), `bias` and `c`.
+// What the matmul kernels share: their parameters, and the epilogue (bias,
+// activation, optional accumulation into C, stores skipped past the
+// matrix's edges). Uses the including kernel's `params`, `bias` and `c`.
+
+struct Params {
+    m: u32, n: u32, k: u32,
+    act: u32,         // 0 identity, 1 ReLU, 2 tanh, 3 sigmoid
+    has_bias: u32,
+    accumulate: u32,  // 1: C += result (gradient accumulation)
+    _p0: u32, _p1: u32,
+}
 
 fn activate(x: f32) -> f32 {
     switch params.act {

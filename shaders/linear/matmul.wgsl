@@ -7,13 +7,6 @@
 // registers, so every loaded value is used four times. Loads past the edge are
 // clamped to the last row/column (no branches in the inner loop) and the
 // matching stores are skipped.
-struct Params {
-    m: u32, n: u32, k: u32,
-    act: u32,         // 0 identity, 1 ReLU, 2 tanh, 3 sigmoid
-    has_bias: u32,
-    accumulate: u32,  // 1: C += result (gradient accumulation)
-    _p0: u32, _p1: u32,
-}
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> a: array<f32>;
 @group(0) @binding(2) var<storage, read> b: array<f32>;

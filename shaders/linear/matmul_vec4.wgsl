@@ -9,13 +9,6 @@
 //   NT (input gradient, k a multiple of 4): per 4 steps of k, 4 rows of A and
 //       4 columns of B^T as vec4s.
 // The host picks this kernel only for those shapes (`matmul_vec4_fits`).
-struct Params {
-    m: u32, n: u32, k: u32,
-    act: u32,
-    has_bias: u32,
-    accumulate: u32,
-    _p0: u32, _p1: u32,
-}
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;

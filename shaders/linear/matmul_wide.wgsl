@@ -9,13 +9,6 @@
 // is only 200 invocations here, too few to fill the workgroups.
 // The 16 accumulators are plain variables, not an array: lavapipe keeps
 // indexed arrays in per-lane scratch memory, which made that version 3x slower.
-struct Params {
-    m: u32, n: u32, k: u32,
-    act: u32,
-    has_bias: u32,
-    accumulate: u32,
-    _p0: u32, _p1: u32,
-}
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;
