@@ -10,7 +10,9 @@
 //!
 //! Finished episodes go to the replay store whole, and their steps to the
 //! executor's copy of it (on a GPU, device memory); a batch is sampled as
-//! window indices and gathered there. Exploration is the actor's action plus
+//! window indices and gathered there; after pre-training the next step's
+//! batch is gathered and encoded during the current step (exactly, see
+//! `VdfpConfig::prefetch_batch`). Exploration is the actor's action plus
 //! N(0, 0.1) from the first step.
 
 use std::time::Instant;
@@ -288,7 +290,6 @@ pub struct ComponentTimes {
     /// the return-model update.
     pub step_as_trained: f64,
     pub env_step: f64,
-    pub return_every: u64,
 }
 
 impl ComponentTimes {
@@ -350,7 +351,7 @@ impl VdfpAgent {
             n += 1;
         }
         let env_step = start.elapsed().as_secs_f64() / n as f64;
-        Ok(ComponentTimes { act, batch, vae, actor, return_model, step_as_trained, env_step, return_every: every })
+        Ok(ComponentTimes { act, batch, vae, actor, return_model, step_as_trained, env_step })
     }
 }
 

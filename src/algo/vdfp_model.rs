@@ -19,8 +19,11 @@
 //!   with generative noise clipped to `+-c`; gradients flow through `U` and
 //!   the decoder into the actor only.
 //!
-//! Four programs: `act` (one state), `train_return`, `train_vae`,
-//! `train_actor`. Host inputs are the batch tensors; outputs are the
+//! Programs: `act` (one state), `gather`, `train_return`, `train_vae`,
+//! `vae_adam` and `train_actor`, and the concatenations a step runs
+//! (`vae_step`, `vae_then_actor`, `vae_and_actor`, and their `_prefetched`
+//! forms, which train on a batch `prefetch_batch` gathered and encoded in
+//! the step before). Host inputs are the batch tensors; outputs are the
 //! one-value loss tensors and the action.
 
 use std::sync::Arc;
@@ -412,13 +415,13 @@ impl VdfpModel {
         let mut prefetch_batch = Program::new("prefetch_batch");
         prefetch_batch.push(Op::GatherWindows { steps: io.replay_steps, starts: io.next_window_starts, lengths: io.next_window_lengths, windows: next_windows, conditions: next_conditions, states: next_states, shape });
         rep_forward(&mut prefetch_batch, &rep, &next_acts, next_windows, dims, None)?;
-        let mut train_vae = Program::new("vae_body");
+        let mut vae_body = Program::new("vae_body");
         let mut decoder_layers = None;
         if let Some(layers) = &predictor_layers {
             let pass = MlpPass::new(&mut g, "predictor", layers, b);
-            pass.forward(&mut train_vae, layers, io.conditions, b, Activation::Identity);
-            train_vae.push(Op::MseLoss { pred: pass.out(), target: acts.code, grad: pass.dout(), loss: io.loss_reconstruction, weight: 1.0 });
-            pass.backward(&mut train_vae, layers, io.conditions, b, Activation::Identity, true, None);
+            pass.forward(&mut vae_body, layers, io.conditions, b, Activation::Identity);
+            vae_body.push(Op::MseLoss { pred: pass.out(), target: acts.code, grad: pass.dout(), loss: io.loss_reconstruction, weight: 1.0 });
+            pass.backward(&mut vae_body, layers, io.conditions, b, Activation::Identity, true, None);
         }
         if let Some([e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out]) = cvae_layers {
             decoder_layers = Some([d_cond, d_latent, d_hidden, d_out]);
@@ -442,24 +445,24 @@ impl VdfpModel {
             let grad_latent = vt(&mut g, "d_z", b * z);
 
             let code = acts.code;
-            e_cond.forward(&mut train_vae, io.conditions, e_a, b, Activation::Identity);
-            e_code.forward(&mut train_vae, code, e_b, b, Activation::Identity);
-            condition_forward(&mut train_vae, cfg.conditioning, e_a, e_b, e_h1);
-            e_hidden.forward(&mut train_vae, e_h1, e_h2, b, Activation::Relu);
-            e_mu.forward(&mut train_vae, e_h2, mu, b, Activation::Identity);
-            e_ls.forward(&mut train_vae, e_h2, ls, b, Activation::Identity);
-            train_vae.push(Op::KlNormal { mu, log_sigma: ls, dmu: d_mu, dlog_sigma: d_ls, loss: io.loss_kl, rows: b, clip, weight: cfg.kl_weight as f32 });
-            train_vae.push(Op::ReparamForward { mu, log_sigma: ls, z: latent, eps, noise_clip: cfg.train_noise_clip as f32, clip, key: vae_noise_key });
-            decoder_forward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, cfg.conditioning);
-            train_vae.push(Op::MseLoss { pred: dvae.out, target: code, grad: dvae.d_out, loss: io.loss_reconstruction, weight: 1.0 });
-            decoder_backward(&mut train_vae, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, cfg.conditioning, true, None, Some(grad_latent));
-            train_vae.push(Op::ReparamBackward { log_sigma: ls, eps, dz: grad_latent, dmu: d_mu, dlog_sigma: d_ls, clip, accumulate: true });
-            e_mu.backward(&mut train_vae, e_h2, mu, d_mu, None, b, Activation::Identity, true, false, Some((d_e_h2, false)));
-            e_ls.backward(&mut train_vae, e_h2, ls, d_ls, None, b, Activation::Identity, true, false, Some((d_e_h2, true)));
-            e_hidden.backward(&mut train_vae, e_h1, e_h2, d_e_h2, Some(e_h2_dz), b, Activation::Relu, true, false, Some((d_e_h1, false)));
-            condition_backward(&mut train_vae, cfg.conditioning, [e_a, e_b, e_h1], d_e_h1, d_e_a, d_e_b, b * enc_w);
-            e_cond.backward(&mut train_vae, io.conditions, e_a, d_e_a, None, b, Activation::Identity, true, false, None);
-            e_code.backward(&mut train_vae, code, e_b, d_e_b, None, b, Activation::Identity, true, false, None);
+            e_cond.forward(&mut vae_body, io.conditions, e_a, b, Activation::Identity);
+            e_code.forward(&mut vae_body, code, e_b, b, Activation::Identity);
+            condition_forward(&mut vae_body, cfg.conditioning, e_a, e_b, e_h1);
+            e_hidden.forward(&mut vae_body, e_h1, e_h2, b, Activation::Relu);
+            e_mu.forward(&mut vae_body, e_h2, mu, b, Activation::Identity);
+            e_ls.forward(&mut vae_body, e_h2, ls, b, Activation::Identity);
+            vae_body.push(Op::KlNormal { mu, log_sigma: ls, dmu: d_mu, dlog_sigma: d_ls, loss: io.loss_kl, rows: b, clip, weight: cfg.kl_weight as f32 });
+            vae_body.push(Op::ReparamForward { mu, log_sigma: ls, z: latent, eps, noise_clip: cfg.train_noise_clip as f32, clip, key: vae_noise_key });
+            decoder_forward(&mut vae_body, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, cfg.conditioning);
+            vae_body.push(Op::MseLoss { pred: dvae.out, target: code, grad: dvae.d_out, loss: io.loss_reconstruction, weight: 1.0 });
+            decoder_backward(&mut vae_body, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, cfg.conditioning, true, None, Some(grad_latent));
+            vae_body.push(Op::ReparamBackward { log_sigma: ls, eps, dz: grad_latent, dmu: d_mu, dlog_sigma: d_ls, clip, accumulate: true });
+            e_mu.backward(&mut vae_body, e_h2, mu, d_mu, None, b, Activation::Identity, true, false, Some((d_e_h2, false)));
+            e_ls.backward(&mut vae_body, e_h2, ls, d_ls, None, b, Activation::Identity, true, false, Some((d_e_h2, true)));
+            e_hidden.backward(&mut vae_body, e_h1, e_h2, d_e_h2, Some(e_h2_dz), b, Activation::Relu, true, false, Some((d_e_h1, false)));
+            condition_backward(&mut vae_body, cfg.conditioning, [e_a, e_b, e_h1], d_e_h1, d_e_a, d_e_b, b * enc_w);
+            e_cond.backward(&mut vae_body, io.conditions, e_a, d_e_a, None, b, Activation::Identity, true, false, None);
+            e_code.backward(&mut vae_body, code, e_b, d_e_b, None, b, Activation::Identity, true, false, None);
 
 }
 
@@ -529,7 +532,6 @@ impl VdfpModel {
             actor.adam_step(&mut train_actor);
         }
 
-        let vae_body = train_vae;
         let train_vae = Program::concat("train_vae", &[&vae_head, &vae_body]);
         let train_vae_prefetched = Program::concat("train_vae_prefetched", &[&prefetched_head, &vae_body]);
         let vae_then_actor_prefetched = Program::concat("vae_then_actor_prefetched", &[&train_vae_prefetched, &vae_adam, &train_actor, &prefetch_batch]);
