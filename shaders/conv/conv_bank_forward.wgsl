@@ -2,60 +2,98 @@
 // global max-pool over time, in one pass.
 //   x      [B, T, F]   window (T time steps of F features)
 //   filter f has height h_f and spans the whole feature width, so its weights
-//          are one contiguous block of h_f * F values at table[f].y, and the
-//          window slice it sees at time t is the contiguous x[b, t..t+h_f, :].
+//          are one contiguous block of h_f * F values, and the window slice
+//          it sees at time t is the contiguous x[b, t..t+h_f, :].
 //   y[b, f] = max_t relu(bias[f] + <w_f, x[b, t..t+h_f, :]>),  t in [0, T - h_f]
 //   argmax[b, f] = the first t attaining the maximum (kept for the backward pass).
 // Since relu is monotone, max_t relu(z_t) = relu(max_t z_t): we pool z, then clamp.
-// Each invocation owns one (b, f) and computes four time steps at once, so each
-// weight load is reused four times.
+//
+// Each invocation owns one window b and a group of up to 5 filters of the
+// same height (`groups`, built by the host; the paper's counts are all
+// multiples of 5), and computes 4 time steps of all 5 at once: per weight
+// index, 5 weight loads and 4 window loads feed 20 FMAs, the loads a CPU
+// adapter (lavapipe) pays per SIMD lane. Neighbouring invocations are
+// neighbouring windows of the same group, so they run the same loop bounds.
+// Past the group's count the last filter is computed again and not stored;
+// past the last time step the last one is (an equal value never replaces the
+// first maximum, so argmax is unchanged).
 #include "common/index.wgsl"
 
-struct Params { batch: u32, time: u32, features: u32, filters: u32 }
+struct Params { batch: u32, time: u32, features: u32, filters: u32, groups: u32, _p0: u32, _p1: u32, _p2: u32 }
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read> w: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
-@group(0) @binding(4) var<storage, read> table: array<vec2<u32>>;   // (height, weight offset)
+// (height, weight offset of the first filter, index of the first filter, filters in the group)
+@group(0) @binding(4) var<storage, read> groups: array<vec4<u32>>;
 @group(0) @binding(5) var<storage, read_write> y: array<f32>;
 @group(0) @binding(6) var<storage, read_write> argmax: array<u32>;
 
-@compute @workgroup_size({{WG}})
-fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
-    let idx = linear_index(gid, groups);
-    if (idx >= params.batch * params.filters) { return; }
-    let b = idx / params.filters;
-    let f = idx % params.filters;
-    let height = table[f].x;
-    let w_off = table[f].y;
-    let span = height * params.features;
-    let positions = params.time - height + 1u;
-    let x_base = b * params.time * params.features;
-    let fs = params.features;
+// Keeps the first maximum over the 4 time steps from t0 of one filter.
+fn pool(z: vec4<f32>, t0: u32, last: u32, best: ptr<function, f32>, best_t: ptr<function, u32>) {
+    for (var q = 0u; q < 4u; q++) {
+        if (z[q] > *best) { *best = z[q]; *best_t = min(t0 + q, last); }
+    }
+}
 
-    var best = -3.4028235e38;
-    var best_t = 0u;
-    var t = 0u;
-    // Four positions per pass: x slices for t..t+3 are offset by F from each other.
-    for (; t + 4u <= positions; t += 4u) {
-        var z = vec4<f32>(0.0);
-        let base = x_base + t * fs;
+fn store(b: u32, f: u32, best: f32, best_t: u32) {
+    let out = b * params.filters + f;
+    y[out] = max(best + bias[f], 0.0);
+    argmax[out] = best_t;
+}
+
+@compute @workgroup_size({{WG}})
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) num_groups: vec3<u32>) {
+    let idx = linear_index(gid, num_groups);
+    if (idx >= params.batch * params.groups) { return; }
+    let group = groups[idx / params.batch];
+    let b = idx % params.batch;
+    let height = group.x;
+    let f0 = group.z;
+    let count = group.w;
+    let fs = params.features;
+    let span = height * fs;
+    let positions = params.time - height + 1u;
+    let last = positions - 1u;
+    let x_base = b * params.time * fs;
+    // Weight offsets of the group's 5 filters (the last one repeated past `count`).
+    let w0 = group.y;
+    let w1 = group.y + min(1u, count - 1u) * span;
+    let w2 = group.y + min(2u, count - 1u) * span;
+    let w3 = group.y + min(3u, count - 1u) * span;
+    let w4 = group.y + min(4u, count - 1u) * span;
+
+    // The running maximum of each filter and its first time step.
+    var best0 = -3.4028235e38; var best1 = best0; var best2 = best0; var best3 = best0; var best4 = best0;
+    var at0 = 0u; var at1 = 0u; var at2 = 0u; var at3 = 0u; var at4 = 0u;
+    for (var t = 0u; t < positions; t += 4u) {
+        // Window slices of time steps t .. t + 3 (clamped to the last).
+        let x0 = x_base + t * fs;
+        let x1 = x_base + min(t + 1u, last) * fs;
+        let x2 = x_base + min(t + 2u, last) * fs;
+        let x3 = x_base + min(t + 3u, last) * fs;
+        var z0 = vec4<f32>(0.0);
+        var z1 = vec4<f32>(0.0);
+        var z2 = vec4<f32>(0.0);
+        var z3 = vec4<f32>(0.0);
+        var z4 = vec4<f32>(0.0);
         for (var j = 0u; j < span; j++) {
-            let wj = w[w_off + j];
-            z += wj * vec4<f32>(x[base + j], x[base + fs + j], x[base + 2u * fs + j], x[base + 3u * fs + j]);
+            let xv = vec4<f32>(x[x0 + j], x[x1 + j], x[x2 + j], x[x3 + j]);
+            z0 += w[w0 + j] * xv;
+            z1 += w[w1 + j] * xv;
+            z2 += w[w2 + j] * xv;
+            z3 += w[w3 + j] * xv;
+            z4 += w[w4 + j] * xv;
         }
-        for (var q = 0u; q < 4u; q++) {
-            if (z[q] > best) { best = z[q]; best_t = t + q; }
-        }
+        pool(z0, t, last, &best0, &at0);
+        pool(z1, t, last, &best1, &at1);
+        pool(z2, t, last, &best2, &at2);
+        pool(z3, t, last, &best3, &at3);
+        pool(z4, t, last, &best4, &at4);
     }
-    for (; t < positions; t++) {
-        var z = 0.0;
-        let base = x_base + t * fs;
-        for (var j = 0u; j < span; j++) {
-            z += w[w_off + j] * x[base + j];
-        }
-        if (z > best) { best = z; best_t = t; }
-    }
-    y[idx] = max(best + bias[f], 0.0);
-    argmax[idx] = best_t;
+    store(b, f0, best0, at0);
+    if (count > 1u) { store(b, f0 + 1u, best1, at1); }
+    if (count > 2u) { store(b, f0 + 2u, best2, at2); }
+    if (count > 3u) { store(b, f0 + 3u, best3, at3); }
+    if (count > 4u) { store(b, f0 + 4u, best4, at4); }
 }

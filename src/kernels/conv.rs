@@ -91,6 +91,24 @@ impl ConvBank {
     fn table_u32(&self) -> Vec<u32> {
         self.table().into_iter().flat_map(|(h, o)| [h as u32, o as u32]).collect()
     }
+
+    /// The forward kernel's filter groups: runs of up to
+    /// [`FORWARD_GROUP`] filters of one height, each as (height, weight
+    /// offset of its first filter, index of its first filter, filters in it).
+    fn forward_groups(&self) -> Vec<[u32; 4]> {
+        let table = self.table();
+        let mut out = Vec::new();
+        let mut first = 0;
+        for &n in &self.counts {
+            for start in (0..n).step_by(FORWARD_GROUP) {
+                let f = first + start;
+                let (h, offset) = table[f];
+                out.push([h as u32, offset as u32, f as u32, FORWARD_GROUP.min(n - start) as u32]);
+            }
+            first += n;
+        }
+        out
+    }
 }
 
 /// Rows and width of the aggregation view of windows of length `window` (a
@@ -103,16 +121,24 @@ pub fn aggregation_view(batch: usize, window: usize, features: usize) -> Result<
 }
 
 /// GPU buffers of one bank: its filter table lives on the device.
+/// Filters of one height that one invocation of `conv/conv_bank_forward` computes together.
+const FORWARD_GROUP: usize = 5;
+
 pub struct ConvBankGpu {
     pub bank: ConvBank,
     pub table: GpuTensor,
+    /// [`ConvBank::forward_groups`], for the forward kernel.
+    forward_groups: GpuTensor,
+    groups: usize,
 }
 
 impl ConvBankGpu {
     pub fn new(gpu: &Gpu, bank: ConvBank) -> Result<Self> {
         bank.validate()?;
         let table = gpu.ctx.tensor_from_u32("conv bank table", &bank.table_u32())?;
-        Ok(ConvBankGpu { bank, table })
+        let groups = bank.forward_groups();
+        let forward_groups = gpu.ctx.tensor_from_u32("conv bank forward groups", &groups.concat())?;
+        Ok(ConvBankGpu { bank, table, forward_groups, groups: groups.len() })
     }
 
     fn params(&self, batch: usize) -> ConvParams {
@@ -123,8 +149,10 @@ impl ConvBankGpu {
     pub fn forward(&self, gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, bias: &GpuTensor, y: &GpuTensor, argmax: &GpuTensor, batch: usize) -> Result<Dispatch> {
         self.bank.check_lengths(batch, x.len, w.len, bias.len, y.len, argmax.len)?;
         let kernel = gpu.kernel("conv/conv_bank_forward", &[("WG", "64".into())])?;
-        let n = batch * self.bank.filters();
-        gpu.dispatch(&kernel, &self.params(batch), &[x, w, bias, &self.table, y, argmax], gpu.grid_1d(n, 64))
+        let p = self.params(batch);
+        let params = ForwardParams { batch: p.batch, time: p.time, features: p.features, filters: p.filters, groups: self.groups as u32, _pad: [0; 3] };
+        let n = batch * self.groups;
+        gpu.dispatch(&kernel, &params, &[x, w, bias, &self.forward_groups, y, argmax], gpu.grid_1d(n, 64))
     }
 
     /// GPU weight and bias gradients.
@@ -171,6 +199,17 @@ impl ConvBankGpu {
         let kernel = gpu.kernel("conv/conv_bank_backward_input", &[])?;
         gpu.dispatch(&kernel, &self.params(batch), &[w, y, dy, argmax, &self.table, dx], gpu.grid_1d(dx.len, kernel.reflection.workgroup_size[0]))
     }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct ForwardParams {
+    batch: u32,
+    time: u32,
+    features: u32,
+    filters: u32,
+    groups: u32,
+    _pad: [u32; 3],
 }
 
 #[repr(C)]
