@@ -468,7 +468,12 @@ impl VdfpModel {
 
         let mut vae_adam = Program::new("vae_adam");
         if optimizer {
-            vae.adam_step(&mut vae_adam);
+            // The decoder's part first and on its own: the actor's update
+            // reads the decoder only, so it need not wait for the encoder's.
+            match cvae_idx {
+                Some(idx) => vae.adam_step_in_parts(&mut vae_adam, &[idx[5].first_param()]),
+                None => vae.adam_step(&mut vae_adam),
+            }
         }
 
         // ---- actor programs ----

@@ -54,6 +54,13 @@ pub struct DenseIndex {
     outputs: usize,
 }
 
+impl DenseIndex {
+    /// The index of the layer's first parameter (its weight) in the set.
+    pub fn first_param(&self) -> usize {
+        self.weight
+    }
+}
+
 /// Index of a raw parameter inside a [`ParamSetBuilder`].
 #[derive(Clone, Copy, Debug)]
 pub struct ParamIndex(usize);
@@ -180,8 +187,26 @@ impl ParamSet {
 
     /// Bumps the step count and applies Adam to the whole set.
     pub fn adam_step(&self, program: &mut Program) {
+        self.adam_step_in_parts(program, &[]);
+    }
+
+    /// Bumps the step count and applies Adam as one op per part: the
+    /// parameters from index 0, and from each of `part_starts` (ascending
+    /// parameter indices) on; the last part first. Adam is elementwise, so
+    /// the result is the same as one op, and a program's later ops that read
+    /// one part wait only for that part's op.
+    pub fn adam_step_in_parts(&self, program: &mut Program, part_starts: &[usize]) {
         program.push(Op::CounterIncrement { slot: self.counter_slot });
-        program.push(Op::Adam { counter_slot: self.counter_slot, grad: self.span_grad, param: self.span_param, m: self.span_m, v: self.span_v, cfg: self.adam });
+        let mut bounds = vec![0];
+        bounds.extend_from_slice(part_starts);
+        bounds.push(self.params.len());
+        for part in bounds.windows(2).rev() {
+            let param = Graph::span(self.params[part[0]], self.params[part[1] - 1]);
+            // The moments are laid out as the parameters are, from their own span's start.
+            let moment = |span: T| T { offset: span.offset + (param.offset - self.span_param.offset), len: param.len };
+            let grad = Graph::span(self.grads[part[0]], self.grads[part[1] - 1]);
+            program.push(Op::Adam { counter_slot: self.counter_slot, grad, param, m: moment(self.span_m), v: moment(self.span_v), cfg: self.adam });
+        }
     }
 
     /// Number of trainable values.
@@ -336,4 +361,44 @@ pub fn actor_forward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], b: usi
 /// writes every layer's parameter gradients.
 pub fn actor_backward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], d: &[T], dz: &[T], b: usize) {
     mlp_backward(p, layers, x, acts, d, dz, b, Activation::Tanh, true, None);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::cpu_executor::CpuExecutor;
+    use crate::nn::executor::Executor;
+
+    /// Adam in parts touches every parameter and moment exactly as one op
+    /// over the set does (odd sizes, so the parts have alignment gaps).
+    #[test]
+    fn adam_in_parts_gives_the_same_bits_as_one_op() {
+        let run = |parts: &[usize]| {
+            let mut g = Graph::new();
+            let mut b = ParamSetBuilder::new("net");
+            b.dense("a", 3, 5);
+            b.dense("b", 5, 7);
+            b.param("c", 11, Init::Zeros);
+            let set = b.allocate(&mut g, AdamConfig::with_lr(0.01));
+            let mut step = Program::new("step");
+            set.adam_step_in_parts(&mut step, parts);
+            let mut exec = CpuExecutor::new(&g);
+            for (k, (&p, &d)) in set.params.iter().zip(&set.grads).enumerate() {
+                exec.upload(p, &(0..p.len).map(|i| (i as f32 * 0.3 + k as f32).sin()).collect::<Vec<_>>()).unwrap();
+                exec.upload(d, &(0..d.len).map(|i| (i as f32 * 0.7 - k as f32).cos()).collect::<Vec<_>>()).unwrap();
+            }
+            for _ in 0..3 {
+                exec.run(&step).unwrap();
+            }
+            [set.span_param, set.span_m, set.span_v].map(|t| exec.download(t).unwrap())
+        };
+        let whole = run(&[]);
+        assert!(whole[1].iter().any(|&m| m != 0.0), "the moments moved");
+        for parts in [&[2][..], &[1, 4], &[1, 2, 3, 4]] {
+            let split = run(parts);
+            for (x, y) in whole.iter().zip(&split) {
+                assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "parts {parts:?} differ");
+            }
+        }
+    }
 }
