@@ -246,6 +246,7 @@ pub fn dense_backward(
 /// CPU twins.
 pub mod cpu {
     use super::*;
+    use crate::kernels::simd::simd_twin;
     use rayon::prelude::*;
 
     /// Twin of `linear/matmul`, on the `gemm` crate.
@@ -297,11 +298,7 @@ pub mod cpu {
         if !accumulate {
             // The product lands in `c`; bias and activation are applied in place.
             product(c, false);
-            for row in c.chunks_exact_mut(n) {
-                for (j, out) in row.iter_mut().enumerate() {
-                    *out = act.apply(*out + bias.map_or(0.0, |b| b[j]));
-                }
-            }
+            bias_activation_in_place(c, bias, n, act);
             return Ok(());
         }
         // Accumulating with an epilogue: the product goes to a scratch buffer first.
@@ -315,10 +312,25 @@ pub mod cpu {
         Ok(())
     }
 
-    /// Twin of `linear/activation_backward`.
-    pub fn activation_backward(y: &[f32], dy: &[f32], dz: &mut [f32], act: Activation) {
-        for ((z, &o), &g) in dz.iter_mut().zip(y).zip(dy) {
-            *z = g * act.derivative_from_output(o);
+    simd_twin! {
+        /// Twin of `linear/activation_backward`.
+        pub fn activation_backward(y: &[f32], dy: &[f32], dz: &mut [f32], act: Activation) {
+            for ((z, &o), &g) in dz.iter_mut().zip(y).zip(dy) {
+                *z = g * act.derivative_from_output(o);
+            }
+        }
+    }
+
+    simd_twin! {
+        /// `c = act(c + bias)` row by row, `n` values per row.
+        fn bias_activation_in_place(c: &mut [f32], bias: Option<&[f32]>, n: usize, act: Activation) {
+            for row in c.chunks_exact_mut(n) {
+                match bias {
+                    Some(b) => row.iter_mut().zip(b).for_each(|(out, &bj)| *out = act.apply(*out + bj)),
+                    // + 0.0 as with a bias of zeros (it turns -0.0 into +0.0).
+                    None => row.iter_mut().for_each(|out| *out = act.apply(*out + 0.0)),
+                }
+            }
         }
     }
 

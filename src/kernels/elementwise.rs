@@ -204,61 +204,78 @@ pub fn add_exp_scaled(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, log_s: &GpuTensor
 /// CPU twins.
 pub mod cpu {
     use super::*;
+    use crate::kernels::simd::simd_twin;
 
-    pub fn minimum(a: &[f32], b: &[f32], out: &mut [f32]) {
-        for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
-            *o = x.min(y);
+    simd_twin! {
+        pub fn minimum(a: &[f32], b: &[f32], out: &mut [f32]) {
+            for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+                *o = x.min(y);
+            }
         }
     }
 
-    pub fn minimum_backward(a: &[f32], b: &[f32], dout: &[f32], da: &mut [f32], db: &mut [f32]) {
-        for i in 0..a.len() {
-            let a_wins = a[i] <= b[i];
-            da[i] = if a_wins { dout[i] } else { 0.0 };
-            db[i] = if a_wins { 0.0 } else { dout[i] };
+    simd_twin! {
+        pub fn minimum_backward(a: &[f32], b: &[f32], dout: &[f32], da: &mut [f32], db: &mut [f32]) {
+            for i in 0..a.len() {
+                let a_wins = a[i] <= b[i];
+                da[i] = if a_wins { dout[i] } else { 0.0 };
+                db[i] = if a_wins { 0.0 } else { dout[i] };
+            }
         }
     }
 
-    pub fn add_exp_scaled(a: &[f32], b: &[f32], log_s: f32, out: &mut [f32], k: f32) {
-        let s = log_s.exp();
-        for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
-            *o = x + k * s * y;
+    simd_twin! {
+        pub fn add_exp_scaled(a: &[f32], b: &[f32], log_s: f32, out: &mut [f32], k: f32) {
+            let s = log_s.exp();
+            for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+                *o = x + k * s * y;
+            }
         }
     }
 
-    pub fn add_clamp(a: &[f32], b: &[f32], out: &mut [f32], lo: f32, hi: f32) {
-        for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
-            *o = (x + y).clamp(lo, hi);
+    simd_twin! {
+        pub fn add_clamp(a: &[f32], b: &[f32], out: &mut [f32], lo: f32, hi: f32) {
+            for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+                *o = (x + y).clamp(lo, hi);
+            }
         }
     }
 
-    pub fn highway_forward(h: &[f32], x: &[f32], y: &mut [f32]) {
-        for ((o, &hv), &xv) in y.iter_mut().zip(h).zip(x) {
-            let s = sigmoid(hv);
-            *o = s * hv.max(0.0) + (1.0 - s) * xv;
+    simd_twin! {
+        pub fn highway_forward(h: &[f32], x: &[f32], y: &mut [f32]) {
+            for ((o, &hv), &xv) in y.iter_mut().zip(h).zip(x) {
+                let s = sigmoid(hv);
+                *o = s * hv.max(0.0) + (1.0 - s) * xv;
+            }
         }
     }
 
-    pub fn highway_backward(h: &[f32], x: &[f32], dy: &[f32], dh: &mut [f32], dx: &mut [f32]) {
-        for ((((&hv, &xv), &g), dh), dx) in h.iter().zip(x).zip(dy).zip(dh.iter_mut()).zip(dx.iter_mut()) {
-            let s = sigmoid(hv);
-            let relu_d = if hv > 0.0 { s } else { 0.0 };
-            *dh = g * (s * (1.0 - s) * (hv.max(0.0) - xv) + relu_d);
-            *dx = g * (1.0 - s);
+    simd_twin! {
+        pub fn highway_backward(h: &[f32], x: &[f32], dy: &[f32], dh: &mut [f32], dx: &mut [f32]) {
+            for ((((&hv, &xv), &g), dh), dx) in h.iter().zip(x).zip(dy).zip(dh.iter_mut()).zip(dx.iter_mut()) {
+                let s = sigmoid(hv);
+                let relu_d = if hv > 0.0 { s } else { 0.0 };
+                *dh = g * (s * (1.0 - s) * (hv.max(0.0) - xv) + relu_d);
+                *dx = g * (1.0 - s);
+            }
         }
     }
 
-    pub fn pairwise_forward(a: &[f32], b: &[f32], out: &mut [f32]) {
-        for ((o, &av), &bv) in out.iter_mut().zip(a).zip(b) {
-            *o = bv.max(0.0) * sigmoid(av);
+    simd_twin! {
+        pub fn pairwise_forward(a: &[f32], b: &[f32], out: &mut [f32]) {
+            for ((o, &av), &bv) in out.iter_mut().zip(a).zip(b) {
+                *o = bv.max(0.0) * sigmoid(av);
+            }
         }
     }
 
-    pub fn pairwise_backward(a: &[f32], b: &[f32], dout: &[f32], da: &mut [f32], db: &mut [f32]) {
-        for ((((&av, &bv), &g), da), db) in a.iter().zip(b).zip(dout).zip(da.iter_mut()).zip(db.iter_mut()) {
-            let s = sigmoid(av);
-            *da = g * bv.max(0.0) * s * (1.0 - s);
-            *db = if bv > 0.0 { g * s } else { 0.0 };
+    simd_twin! {
+        pub fn pairwise_backward(a: &[f32], b: &[f32], dout: &[f32], da: &mut [f32], db: &mut [f32]) {
+            for ((((&av, &bv), &g), da), db) in a.iter().zip(b).zip(dout).zip(da.iter_mut()).zip(db.iter_mut()) {
+                let s = sigmoid(av);
+                *da = g * bv.max(0.0) * s * (1.0 - s);
+                *db = if bv > 0.0 { g * s } else { 0.0 };
+            }
         }
     }
 

@@ -15,6 +15,7 @@ pub mod policy;
 pub mod reduce;
 pub mod replay;
 pub mod rng;
+pub mod simd;
 
 use crate::error::{Result, shape_error};
 use crate::gpu::GpuTensor;

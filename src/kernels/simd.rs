@@ -1,0 +1,148 @@
+//! Wider vectors for the elementwise CPU twins. The crate is built for
+//! baseline x86-64, so a plain loop vectorises 4 floats wide (SSE2);
+//! [`simd_twin!`] compiles a twin's body again for AVX2 and for AVX-512 and
+//! picks the widest the CPU has, at run time. Every variant gives the same
+//! bits: Rust never contracts `a * b + c` into an FMA, and an elementwise
+//! loop does the same operations per element at any width.
+
+use std::cell::Cell;
+
+/// The vector extension a [`simd_twin!`] function runs with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Level {
+    Baseline,
+    Avx2,
+    Avx512,
+}
+
+thread_local! {
+    static FORCED: Cell<Option<Level>> = const { Cell::new(None) };
+}
+
+/// The widest extension this CPU has (or the one [`with_level`] forces on this thread).
+pub fn level() -> Level {
+    if let Some(forced) = FORCED.with(Cell::get) {
+        return forced;
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512f") {
+            return Level::Avx512;
+        }
+        if is_x86_feature_detected!("avx2") {
+            return Level::Avx2;
+        }
+    }
+    Level::Baseline
+}
+
+/// Runs `f` with the twins on this thread using `level` (tests compare the
+/// variants; a level the CPU lacks falls back to the baseline).
+pub fn with_level<R>(level: Level, f: impl FnOnce() -> R) -> R {
+    let previous = FORCED.with(|c| c.replace(Some(level)));
+    let out = f();
+    FORCED.with(|c| c.set(previous));
+    out
+}
+
+/// Defines `fn $name(args)` (no return value) whose body runs compiled for AVX-512, AVX2
+/// or baseline x86-64, as [`level`] says. The body is an `#[inline(always)]`
+/// function inlined into each `#[target_feature]` wrapper, so its loops are
+/// vectorised for that extension.
+macro_rules! simd_twin {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
+        $(#[$meta])*
+        $vis fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn body($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($arg: $ty),*) { body($($arg),*) }
+                #[target_feature(enable = "avx2")]
+                unsafe fn avx2($($arg: $ty),*) { body($($arg),*) }
+                match $crate::kernels::simd::level() {
+                    // SAFETY: `level` reports only extensions the CPU has.
+                    $crate::kernels::simd::Level::Avx512 if is_x86_feature_detected!("avx512f") => return unsafe { avx512($($arg),*) },
+                    // SAFETY: as above.
+                    $crate::kernels::simd::Level::Avx2 if is_x86_feature_detected!("avx2") => return unsafe { avx2($($arg),*) },
+                    _ => {}
+                }
+            }
+            body($($arg),*)
+        }
+    };
+}
+pub(crate) use simd_twin;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::dense::{self, Activation, MatmulShape};
+    use crate::kernels::elementwise::cpu as ew;
+
+    /// Awkward values: both zeros, tiny and huge magnitudes, a length that
+    /// leaves a remainder at every vector width.
+    fn inputs(seed: u32) -> Vec<f32> {
+        (0..1037u32)
+            .map(|i| match i % 11 {
+                0 => -0.0,
+                1 => 0.0,
+                2 => 1e-30,
+                3 => -95.0,
+                4 => 80.0,
+                _ => ((i * 7 + seed) as f32 * 0.731).sin() * 6.0,
+            })
+            .collect()
+    }
+
+    /// What every twin built with `simd_twin!` writes, at `level`.
+    fn outputs(level: Level) -> Vec<Vec<f32>> {
+        with_level(level, || {
+            let (a, b, g) = (inputs(1), inputs(2), inputs(3));
+            let n = a.len();
+            let mut out = Vec::new();
+            let mut run = |f: &mut dyn FnMut(&mut [f32], &mut [f32])| {
+                let (mut x, mut y) = (vec![f32::NAN; n], vec![f32::NAN; n]);
+                f(&mut x, &mut y);
+                out.push(x);
+                out.push(y);
+            };
+            run(&mut |x, _| ew::minimum(&a, &b, x));
+            run(&mut |x, y| ew::minimum_backward(&a, &b, &g, x, y));
+            run(&mut |x, _| ew::add_exp_scaled(&a, &b, 0.3, x, -0.5));
+            run(&mut |x, _| ew::add_clamp(&a, &b, x, -1.0, 2.0));
+            run(&mut |x, _| ew::highway_forward(&a, &b, x));
+            run(&mut |x, y| ew::highway_backward(&a, &b, &g, x, y));
+            run(&mut |x, _| ew::pairwise_forward(&a, &b, x));
+            run(&mut |x, y| ew::pairwise_backward(&a, &b, &g, x, y));
+            for act in Activation::ALL {
+                run(&mut |x, _| dense::cpu::activation_backward(&a, &g, x, act));
+                // The matmul epilogue (bias and activation in place), with and without a bias.
+                let shape = MatmulShape::new(17, 61, 1);
+                run(&mut |x, y| {
+                    dense::cpu::matmul(&a[..17], &b[..61], Some(&g[..61]), &mut x[..17 * 61], shape, act, false).unwrap();
+                    dense::cpu::matmul(&a[..17], &b[..61], None, &mut y[..17 * 61], shape, act, false).unwrap();
+                });
+            }
+            out
+        })
+    }
+
+    #[test]
+    fn every_vector_width_gives_the_same_bits() {
+        let baseline = outputs(Level::Baseline);
+        for level in [Level::Avx2, Level::Avx512] {
+            for (i, (x, y)) in baseline.iter().zip(&outputs(level)).enumerate() {
+                assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "output {i} differs at {level:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn forcing_a_level_is_scoped_to_the_call() {
+        let native = level();
+        with_level(Level::Baseline, || assert_eq!(level(), Level::Baseline));
+        assert_eq!(level(), native);
+    }
+}
