@@ -120,10 +120,10 @@ pub fn aggregation_view(batch: usize, window: usize, features: usize) -> Result<
     Ok((batch * 64, (window / 64) * features))
 }
 
-/// GPU buffers of one bank: its filter table lives on the device.
 /// Filters of one height that one invocation of `conv/conv_bank_forward` computes together.
 const FORWARD_GROUP: usize = 5;
 
+/// GPU buffers of one bank: its filter tables live on the device.
 pub struct ConvBankGpu {
     pub bank: ConvBank,
     pub table: GpuTensor,
