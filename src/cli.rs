@@ -277,6 +277,10 @@ pub fn bench_devices(device: &str) -> Result<Vec<DeviceChoice>> {
 }
 
 fn bench_kernels(device: &str, quick: bool, filter: Option<&str>, budget: Duration) -> Result<()> {
+    let cases: Vec<_> = bench::cases(quick).into_iter().filter(|c| filter.is_none_or(|f| c.kernel.contains(f) || c.shape.contains(f))).collect();
+    if cases.is_empty() {
+        anyhow::bail!("--filter {:?} matches no benchmark case", filter.unwrap_or_default());
+    }
     let adapters = gpu::list_adapters();
     let choices = bench_devices(device)?;
     let mut gpus = Vec::new();
@@ -286,10 +290,6 @@ fn bench_kernels(device: &str, quick: bool, filter: Option<&str>, budget: Durati
             Resolved::NativeCpu => twins = true,
             Resolved::Adapter(..) => gpus.push(Gpu::new(GpuContext::new(choice).with_context(|| format!("opening --device {choice}"))?)),
         }
-    }
-    let cases: Vec<_> = bench::cases(quick).into_iter().filter(|c| filter.is_none_or(|f| c.kernel.contains(f) || c.shape.contains(f))).collect();
-    if cases.is_empty() {
-        anyhow::bail!("--filter {:?} matches no benchmark case", filter.unwrap_or_default());
     }
     let mut rows = Vec::new();
     for case in &cases {

@@ -30,6 +30,15 @@ fn bench_kernels_prints_a_table_for_each_executor() {
 }
 
 #[test]
+fn bench_kernels_filter_keeps_matching_cases_and_rejects_none() {
+    let (ok, out, err) = vdfp(&["bench", "kernels", "--quick", "--device", "cpu", "--budget-ms", "1", "--filter", "highway"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("| highway_forward |") && !out.contains("| dense_forward |"), "{out}");
+    let (ok, _, err) = vdfp(&["bench", "kernels", "--filter", "no_such_kernel"]);
+    assert!(!ok && err.contains("--filter \"no_such_kernel\" matches no benchmark case"), "{err}");
+}
+
+#[test]
 fn unknown_device_is_a_clear_error() {
     let (ok, _, err) = vdfp(&["bench", "kernels", "--device", "tpu"]);
     assert!(!ok);
