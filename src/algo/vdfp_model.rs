@@ -410,7 +410,7 @@ impl VdfpModel {
         let next_conditions = g.tensor("next.conditions", b * f);
         let next_states = g.tensor("next.states", b * s);
         for (src, dst) in [(next_conditions, io.conditions), (next_states, io.states), (next_acts.code, acts.code)] {
-            prefetched_head.push(Op::CopyCols { src, dst, shape: CopyCols { rows: 1, cols: src.len, src: Cols { stride: src.len, offset: 0 }, dst: Cols { stride: src.len, offset: 0 }, accumulate: false } });
+            prefetched_head.push(Op::CopyCols { src, dst, shape: CopyCols::all(src.len) });
         }
         let mut prefetch_batch = Program::new("prefetch_batch");
         prefetch_batch.push(Op::GatherWindows { steps: io.replay_steps, starts: io.next_window_starts, lengths: io.next_window_lengths, windows: next_windows, conditions: next_conditions, states: next_states, shape });
@@ -492,7 +492,7 @@ impl VdfpModel {
 
         let mut act = Program::new("act");
         actor_forward(&mut act, &actor_layers, io.act_state, &one_acts, 1);
-        act.push(Op::CopyCols { src: *one_acts.last().unwrap(), dst: io.act_action, shape: CopyCols { rows: 1, cols: a, src: Cols { stride: a, offset: 0 }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
+        act.push(Op::CopyCols { src: *one_acts.last().unwrap(), dst: io.act_action, shape: CopyCols::all(a) });
 
         let mut train_actor = Program::new("train_actor");
         train_actor.push(Op::CounterIncrement { slot: gen_noise_key.counter_slot });
@@ -655,7 +655,7 @@ fn condition_backward(p: &mut Program, conditioning: Conditioning, [a, b, out]: 
         Conditioning::Concat => {
             // Both branches get the same gradient: dout where the ReLU is on.
             p.push(Op::ActivationBackward { y: out, dy: dout, dz: da, act: Activation::Relu });
-            p.push(Op::CopyCols { src: da, dst: db, shape: CopyCols { rows: 1, cols: len, src: Cols { stride: len, offset: 0 }, dst: Cols { stride: len, offset: 0 }, accumulate: false } });
+            p.push(Op::CopyCols { src: da, dst: db, shape: CopyCols::all(len) });
         }
     }
 }

@@ -65,6 +65,11 @@ pub struct CopyCols {
 }
 
 impl CopyCols {
+    /// A plain copy of all `len` values.
+    pub fn all(len: usize) -> Self {
+        CopyCols { rows: 1, cols: len, src: Cols { stride: len, offset: 0 }, dst: Cols { stride: len, offset: 0 }, accumulate: false }
+    }
+
     fn validate(&self, src_len: usize, dst_len: usize) -> Result<()> {
         let ok = self.rows > 0
             && self.cols > 0

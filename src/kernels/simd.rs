@@ -7,8 +7,8 @@
 
 use std::cell::Cell;
 
-/// The vector extension a [`simd_twin!`] function runs with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// The vector extension a [`simd_twin!`] function runs with, narrowest first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Level {
     Baseline,
     Avx2,
@@ -19,11 +19,8 @@ thread_local! {
     static FORCED: Cell<Option<Level>> = const { Cell::new(None) };
 }
 
-/// The widest extension this CPU has (or the one [`with_level`] forces on this thread).
-pub fn level() -> Level {
-    if let Some(forced) = FORCED.with(Cell::get) {
-        return forced;
-    }
+/// The widest extension this CPU has.
+fn native() -> Level {
     #[cfg(target_arch = "x86_64")]
     {
         if is_x86_feature_detected!("avx512f") {
@@ -36,8 +33,15 @@ pub fn level() -> Level {
     Level::Baseline
 }
 
-/// Runs `f` with the twins on this thread using `level` (tests compare the
-/// variants; a level the CPU lacks falls back to the baseline).
+/// The extension the twins run with on this thread: the CPU's widest, or
+/// the one [`with_level`] forces where the CPU has it (never a wider one).
+pub fn level() -> Level {
+    let native = native();
+    FORCED.with(Cell::get).map_or(native, |forced| forced.min(native))
+}
+
+/// Runs `f` with the twins on this thread using `level`, or the CPU's widest
+/// where that is narrower (tests compare the variants).
 pub fn with_level<R>(level: Level, f: impl FnOnce() -> R) -> R {
     let previous = FORCED.with(|c| c.replace(Some(level)));
     let out = f();
@@ -63,10 +67,10 @@ macro_rules! simd_twin {
                 unsafe fn avx2($($arg: $ty),*) { body($($arg),*) }
                 match $crate::kernels::simd::level() {
                     // SAFETY: `level` reports only extensions the CPU has.
-                    $crate::kernels::simd::Level::Avx512 if is_x86_feature_detected!("avx512f") => return unsafe { avx512($($arg),*) },
+                    $crate::kernels::simd::Level::Avx512 => return unsafe { avx512($($arg),*) },
                     // SAFETY: as above.
-                    $crate::kernels::simd::Level::Avx2 if is_x86_feature_detected!("avx2") => return unsafe { avx2($($arg),*) },
-                    _ => {}
+                    $crate::kernels::simd::Level::Avx2 => return unsafe { avx2($($arg),*) },
+                    $crate::kernels::simd::Level::Baseline => {}
                 }
             }
             body($($arg),*)
