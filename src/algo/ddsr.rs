@@ -32,7 +32,7 @@ use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::optim::AdamConfig;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, Init, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_builder, mlp_builder};
+use crate::nn::layers::{Dense, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_builder, mlp_builder};
 
 /// DDSR's settings (the paper's Appendix B values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -162,7 +162,7 @@ impl DdsrModel {
         }
         let features = fb.allocate(&mut g, adam(cfg.lr_features));
         let mut rb = ParamSetBuilder::new("reward");
-        let w_idx = rb.param("weight", d, Init::Normal { fan_in: d });
+        let w_idx = rb.param("weight", d, InitScheme::Authors.weight(d));
         let reward = rb.allocate(&mut g, adam(cfg.lr_reward));
         let (w_reward, dw_reward) = reward.param(w_idx);
         let (sb, s_idx) = mlp_builder("sr", d + act, d, &cfg.sr_hidden, InitScheme::Authors);

@@ -5,6 +5,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::config::check;
+use crate::nn::layers::InitScheme;
 
 /// How the CVAE combines the condition (s, a) with its stream (m in the
 /// encoder, z in the decoder).
@@ -112,6 +113,9 @@ pub struct VdfpConfig {
     /// same bits as without it (the prefetch is redone whenever an episode
     /// is stored or the return model trains in between).
     pub prefetch_batch: bool,
+    /// How every VDFP network's weights start: `authors` (std 1 / fan_in),
+    /// `authors_variance` (variance 1 / fan_in) or `torch`.
+    pub weight_init: InitScheme,
 }
 
 impl Default for VdfpConfig {
@@ -154,6 +158,7 @@ impl Default for VdfpConfig {
             return_every: 50,
             overlap_actor_update: false,
             prefetch_batch: true,
+            weight_init: InitScheme::Authors,
         }
     }
 }

@@ -38,7 +38,7 @@ use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
 use crate::nn::graph::{Graph, Op, Program, T};
 use crate::nn::lstm::{Lstm, LstmActs, lstm_params};
-use crate::nn::layers::{Dense, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward, mlp_builder};
+use crate::nn::layers::{Dense, MlpPass, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward, mlp_builder};
 
 /// Sizes the networks are built for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -258,7 +258,7 @@ impl VdfpModel {
         let mut g = Graph::new();
 
         // ---- parameters ----
-        let mut rb = ParamSetBuilder::new("return_model");
+        let mut rb = ParamSetBuilder::with_init("return_model", cfg.weight_init);
         let agg_idx = (dims.window > 64).then(|| rb.dense("aggregation", dims.window / 64 * f, f));
         let lstm_idx = (cfg.representation == RepresentationKind::Lstm).then(|| lstm_params(&mut rb, "lstm", f, cfg.lstm_hidden));
         let bank = lstm_idx.is_none().then(|| Arc::new(ConvBank { heights: cfg.conv_heights.clone(), counts: cfg.conv_filters.clone(), time: 64.min(dims.window), features: f }));
@@ -266,8 +266,8 @@ impl VdfpModel {
             bank.validate()?;
         }
         let conv_idx = bank.map(|bank| {
-            let w = rb.param("conv.weight", bank.weights(), crate::nn::layers::Init::Normal { fan_in: f });
-            let b = rb.param("conv.bias", bank.filters(), crate::nn::layers::Init::Zeros);
+            let w = rb.param("conv.weight", bank.weights(), cfg.weight_init.weight(f));
+            let b = rb.param("conv.bias", bank.filters(), cfg.weight_init.bias(f));
             (bank, w, b)
         });
         let c = conv_idx.as_ref().map_or(cfg.lstm_hidden, |(bank, _, _)| bank.filters());
@@ -294,7 +294,7 @@ impl VdfpModel {
 
         let (enc_w, enc_h, dec_w, dec_h) = (cfg.encoder_width, cfg.encoder_hidden, cfg.decoder_width, cfg.decoder_hidden);
         let mlp = cfg.predictor == Predictor::Mlp;
-        let mut vb = ParamSetBuilder::new(if mlp { "predictor" } else { "vae" });
+        let mut vb = ParamSetBuilder::with_init(if mlp { "predictor" } else { "vae" }, cfg.weight_init);
         let cvae_idx = (!mlp).then(|| {
             [
                 vb.dense("encoder.condition", f, enc_w),
@@ -309,7 +309,7 @@ impl VdfpModel {
             ]
         });
         let predictor_idx = mlp.then(|| {
-            let (pb, idx) = mlp_builder("predictor", f, m, &cfg.predictor_hidden, InitScheme::Authors);
+            let (pb, idx) = mlp_builder("predictor", f, m, &cfg.predictor_hidden, cfg.weight_init);
             vb = pb;
             idx
         });
@@ -317,7 +317,7 @@ impl VdfpModel {
         let cvae_layers = cvae_idx.map(|idx| idx.map(|i| vae.dense(i)));
         let predictor_layers: Option<Vec<Dense>> = predictor_idx.map(|idx| vae.dense_layers(&idx));
 
-        let (ab, actor_idx) = actor_builder("actor", s, a, &cfg.actor_hidden, InitScheme::Authors);
+        let (ab, actor_idx) = actor_builder("actor", s, a, &cfg.actor_hidden, cfg.weight_init);
         let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let actor_layers: Vec<Dense> = actor.dense_layers(&actor_idx);
 

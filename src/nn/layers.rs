@@ -16,26 +16,52 @@ use crate::kernels::optim::AdamConfig;
 /// How a parameter starts.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Init {
-    /// Normal with mean 0 and standard deviation 1 / fan_in: the authors'
-    /// TensorFlow code's `random_normal_initializer(0., 1 / fan_in)`, whose
-    /// second argument is the standard deviation. (Reading it as a variance,
-    /// std 1 / sqrt(fan_in), starts HalfCheetah's tanh actor saturated at
-    /// +-1, where it stays.)
-    Normal { fan_in: usize },
+    /// Normal with mean 0 and this standard deviation.
+    Normal { std: f64 },
     /// Uniform on [-1/sqrt(fan_in), 1/sqrt(fan_in)]: PyTorch's `nn.Linear`
     /// default for weights and biases (what TD3's and SAC's reference code use).
     TorchUniform { fan_in: usize },
     Zeros,
 }
 
-/// How [`ParamSetBuilder::dense`] initialises a layer.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+/// How [`ParamSetBuilder::dense`] (and the conv bank) initialise a layer.
+///
+/// The authors' code draws weights from "N(0, 1/fan_in)" with zero biases;
+/// the two `Authors` schemes are the two readings of that second argument.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum InitScheme {
-    /// Weights [`Init::Normal`], biases zero (the VDFP authors' code).
+    /// Weights normal with standard deviation 1 / fan_in (TensorFlow's
+    /// `random_normal_initializer(0., 1 / fan_in)`), biases zero. Actions
+    /// start near 0.
     #[default]
     Authors,
+    /// Weights normal with variance 1 / fan_in (std 1 / sqrt(fan_in)),
+    /// biases zero. HalfCheetah's tanh actor starts with large actions, as
+    /// the authors' published curves show (returns near -400 before the
+    /// actor first trains); see RESULTS.md.
+    AuthorsVariance,
     /// Weights and biases [`Init::TorchUniform`].
     Torch,
+}
+
+impl InitScheme {
+    /// The initialiser of a weight with `fan_in` inputs per output.
+    pub fn weight(self, fan_in: usize) -> Init {
+        match self {
+            InitScheme::Authors => Init::Normal { std: 1.0 / fan_in as f64 },
+            InitScheme::AuthorsVariance => Init::Normal { std: (1.0 / fan_in as f64).sqrt() },
+            InitScheme::Torch => Init::TorchUniform { fan_in },
+        }
+    }
+
+    /// The initialiser of the bias of a layer with `fan_in` inputs.
+    pub fn bias(self, fan_in: usize) -> Init {
+        match self {
+            InitScheme::Authors | InitScheme::AuthorsVariance => Init::Zeros,
+            InitScheme::Torch => Init::TorchUniform { fan_in },
+        }
+    }
 }
 
 /// Parameter sets under construction: names, lengths and initialisers.
@@ -83,10 +109,7 @@ impl ParamSetBuilder {
 
     /// A dense layer `inputs -> outputs`: weight `[inputs, outputs]`, bias `[outputs]`.
     pub fn dense(&mut self, name: &str, inputs: usize, outputs: usize) -> DenseIndex {
-        let (wi, bi) = match self.scheme {
-            InitScheme::Authors => (Init::Normal { fan_in: inputs }, Init::Zeros),
-            InitScheme::Torch => (Init::TorchUniform { fan_in: inputs }, Init::TorchUniform { fan_in: inputs }),
-        };
+        let (wi, bi) = (self.scheme.weight(inputs), self.scheme.bias(inputs));
         let w = self.param(&format!("{name}.weight"), inputs * outputs, wi);
         self.param(&format!("{name}.bias"), outputs, bi);
         DenseIndex { weight: w.0, inputs, outputs }
@@ -170,8 +193,8 @@ impl ParamSet {
                         let bound = (1.0 / fan_in as f64).sqrt();
                         (0..*len).map(|_| rand::Rng::random_range(&mut rng, -bound..bound) as f32).collect()
                     }
-                    Init::Normal { fan_in } => {
-                        let normal = Normal::new(0.0, 1.0 / fan_in as f64).expect("finite std");
+                    Init::Normal { std } => {
+                        let normal = Normal::new(0.0, std).expect("finite std");
                         (0..*len).map(|_| normal.sample(&mut rng) as f32).collect()
                     }
                 };
@@ -368,6 +391,31 @@ mod tests {
     use super::*;
     use crate::nn::cpu_executor::CpuExecutor;
     use crate::nn::executor::Executor;
+
+    /// Each scheme draws weights at its stated scale and biases as stated:
+    /// the two readings of the authors' N(0, 1/fan_in) differ by sqrt(fan_in).
+    #[test]
+    fn init_schemes_draw_at_their_stated_scale() {
+        let fan_in = 64;
+        let draw = |scheme: InitScheme| {
+            let mut g = Graph::new();
+            let mut b = ParamSetBuilder::with_init("net", scheme);
+            b.dense("layer", fan_in, 500);
+            let set = b.allocate(&mut g, AdamConfig::with_lr(0.01));
+            let values = set.initial_values(7);
+            (values[0].1.clone(), values[1].1.clone())
+        };
+        let rms = |v: &[f32]| (v.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+        for (scheme, std) in [(InitScheme::Authors, 1.0 / 64.0), (InitScheme::AuthorsVariance, 1.0 / 8.0)] {
+            let (w, b) = draw(scheme);
+            assert!((rms(&w) / std - 1.0).abs() < 0.03, "{scheme:?}: weight rms {} against std {std}", rms(&w));
+            assert!(b.iter().all(|&x| x == 0.0), "{scheme:?}: biases start at zero");
+        }
+        let (w, b) = draw(InitScheme::Torch);
+        let bound = 1.0 / 8.0;
+        assert!(w.iter().chain(&b).all(|&x| (x as f64).abs() <= bound) && b.iter().any(|&x| x != 0.0));
+        assert!((rms(&w) / (bound / 3f64.sqrt()) - 1.0).abs() < 0.03, "uniform rms is bound / sqrt(3)");
+    }
 
     /// Adam in parts touches every parameter and moment exactly as one op
     /// over the set does (odd sizes, so the parts have alignment gaps).
