@@ -24,7 +24,7 @@ use crate::kernels::elementwise::{Cols, CopyCols};
 use crate::kernels::optim::AdamConfig;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward};
+use crate::nn::layers::{Dense, InitScheme, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward};
 
 /// DDPG's settings (the paper's Appendix B values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -182,11 +182,11 @@ impl DdpgModel {
     pub fn build(obs: usize, act: usize, cfg: &DdpgConfig) -> Result<Self> {
         let b = cfg.batch_size;
         let mut g = Graph::new();
-        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden, Default::default());
+        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden, InitScheme::StdInvFanIn);
         let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let (cb, c_idx) = critic_builder("critic", obs, act, cfg);
         let critic = cb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));
-        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden, Default::default());
+        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden, InitScheme::StdInvFanIn);
         let actor_target = atb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let (ctb, ct_idx) = critic_builder("critic_target", obs, act, cfg);
         let critic_target = ctb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));

@@ -113,8 +113,10 @@ pub struct VdfpConfig {
     /// same bits as without it (the prefetch is redone whenever an episode
     /// is stored or the return model trains in between).
     pub prefetch_batch: bool,
-    /// How every VDFP network's weights start: `authors` (std 1 / fan_in),
-    /// `authors_variance` (variance 1 / fan_in) or `torch`.
+    /// How every VDFP network's weights start: `authors` (the authors'
+    /// code: normal with std sqrt(1 / fan_in), conv Glorot uniform),
+    /// `std_inv_fan_in` (normal with std 1 / fan_in, this project's runs
+    /// before session 6) or `torch`.
     pub weight_init: InitScheme,
 }
 

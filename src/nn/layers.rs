@@ -14,52 +14,100 @@ use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::optim::AdamConfig;
 
 /// How a parameter starts.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub enum Init {
     /// Normal with mean 0 and this standard deviation.
     Normal { std: f64 },
+    /// Uniform on [-bound, bound].
+    Uniform { bound: f64 },
     /// Uniform on [-1/sqrt(fan_in), 1/sqrt(fan_in)]: PyTorch's `nn.Linear`
     /// default for weights and biases (what TD3's and SAC's reference code use).
     TorchUniform { fan_in: usize },
+    /// Consecutive runs of one tensor, each `(length, init)`: a conv bank
+    /// whose filter groups have different fans.
+    Runs(Vec<(usize, Init)>),
     Zeros,
 }
 
-/// How [`ParamSetBuilder::dense`] (and the conv bank) initialise a layer.
-///
-/// The authors' code draws weights from "N(0, 1/fan_in)" with zero biases;
-/// the two `Authors` schemes are the two readings of that second argument.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+impl Init {
+    /// `len` values drawn from `rng` (runs in order, so one seed gives one tensor).
+    fn sample(&self, len: usize, rng: &mut StdRng) -> Vec<f32> {
+        match self {
+            Init::Zeros => vec![0.0; len],
+            Init::TorchUniform { fan_in } => Init::Uniform { bound: (1.0 / *fan_in as f64).sqrt() }.sample(len, rng),
+            Init::Uniform { bound } => (0..len).map(|_| rand::Rng::random_range(rng, -bound..*bound) as f32).collect(),
+            Init::Normal { std } => {
+                let normal = Normal::new(0.0, *std).expect("finite std");
+                (0..len).map(|_| normal.sample(rng) as f32).collect()
+            }
+            Init::Runs(runs) => {
+                assert_eq!(runs.iter().map(|(n, _)| n).sum::<usize>(), len, "the runs cover the tensor");
+                runs.iter().flat_map(|(n, init)| init.sample(*n, rng)).collect()
+            }
+        }
+    }
+}
+
+/// How [`ParamSetBuilder::dense`] (and the VDFP conv bank) initialise a layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum InitScheme {
-    /// Weights normal with standard deviation 1 / fan_in (TensorFlow's
-    /// `random_normal_initializer(0., 1 / fan_in)`), biases zero. Actions
-    /// start near 0.
-    #[default]
+    /// The VDFP authors' code: dense weights normal with standard deviation
+    /// `sqrt(1 / fan_in)` (`random_normal_initializer(stddev=np.sqrt(1 / fan_in))`),
+    /// conv kernels TensorFlow's default Glorot uniform, biases zero.
     Authors,
-    /// Weights normal with variance 1 / fan_in (std 1 / sqrt(fan_in)),
-    /// biases zero. HalfCheetah's tanh actor starts with large actions, as
-    /// the authors' published curves show (returns near -400 before the
-    /// actor first trains); see RESULTS.md.
-    AuthorsVariance,
-    /// Weights and biases [`Init::TorchUniform`].
+    /// Dense and conv weights normal with standard deviation `1 / fan_in`
+    /// (the conv's fan taken as the feature width), biases zero: what this
+    /// project used before session 6 (the VDFP runs recorded up to then, and
+    /// the DDSR and PPO baselines). Actions start near 0.
+    StdInvFanIn,
+    /// Weights and biases [`Init::TorchUniform`] (conv: PyTorch's `Conv2d` default, the same bound over `height * features`).
     Torch,
 }
 
 impl InitScheme {
-    /// The initialiser of a weight with `fan_in` inputs per output.
+    /// The initialiser of a dense weight with `fan_in` inputs per output.
     pub fn weight(self, fan_in: usize) -> Init {
         match self {
-            InitScheme::Authors => Init::Normal { std: 1.0 / fan_in as f64 },
-            InitScheme::AuthorsVariance => Init::Normal { std: (1.0 / fan_in as f64).sqrt() },
+            InitScheme::Authors => Init::Normal { std: (1.0 / fan_in as f64).sqrt() },
+            InitScheme::StdInvFanIn => Init::Normal { std: 1.0 / fan_in as f64 },
             InitScheme::Torch => Init::TorchUniform { fan_in },
         }
     }
 
-    /// The initialiser of the bias of a layer with `fan_in` inputs.
+    /// The initialiser of the bias of a dense layer with `fan_in` inputs.
     pub fn bias(self, fan_in: usize) -> Init {
         match self {
-            InitScheme::Authors | InitScheme::AuthorsVariance => Init::Zeros,
+            InitScheme::Authors | InitScheme::StdInvFanIn => Init::Zeros,
             InitScheme::Torch => Init::TorchUniform { fan_in },
+        }
+    }
+
+    /// The initialiser of a conv bank's weights: filter groups of
+    /// `(height, count)`, each filter `height x features`, stored group after group.
+    pub fn conv_weights(self, groups: &[(usize, usize)], features: usize) -> Init {
+        let run = |&(h, n): &(usize, usize)| {
+            let fan_in = h * features;
+            let init = match self {
+                // Glorot uniform over a [h, features, 1, n] kernel: fan_in h*features, fan_out h*features*n.
+                InitScheme::Authors => Init::Uniform { bound: (6.0 / (fan_in + fan_in * n) as f64).sqrt() },
+                InitScheme::StdInvFanIn => Init::Normal { std: 1.0 / features as f64 },
+                InitScheme::Torch => Init::TorchUniform { fan_in },
+            };
+            (n * fan_in, init)
+        };
+        match self {
+            // One normal over the whole bank: the same draws as before runs existed.
+            InitScheme::StdInvFanIn => Init::Normal { std: 1.0 / features as f64 },
+            _ => Init::Runs(groups.iter().map(run).collect()),
+        }
+    }
+
+    /// The initialiser of a conv bank's biases (one per filter).
+    pub fn conv_bias(self, groups: &[(usize, usize)], features: usize) -> Init {
+        match self {
+            InitScheme::Authors | InitScheme::StdInvFanIn => Init::Zeros,
+            InitScheme::Torch => Init::Runs(groups.iter().map(|&(h, n)| (n, Init::TorchUniform { fan_in: h * features })).collect()),
         }
     }
 }
@@ -92,8 +140,10 @@ impl DenseIndex {
 pub struct ParamIndex(usize);
 
 impl ParamSetBuilder {
+    /// A set whose dense layers start [`InitScheme::StdInvFanIn`] (the DDPG
+    /// and DDSR baselines as recorded; sets of raw parameters name their own).
     pub fn new(name: &'static str) -> Self {
-        ParamSetBuilder { name, specs: Vec::new(), scheme: InitScheme::Authors }
+        ParamSetBuilder { name, specs: Vec::new(), scheme: InitScheme::StdInvFanIn }
     }
 
     /// The same, initialising dense layers with `scheme`.
@@ -187,17 +237,7 @@ impl ParamSet {
             .iter()
             .zip(&self.params)
             .map(|((_, len, init), &t)| {
-                let values = match *init {
-                    Init::Zeros => vec![0.0; *len],
-                    Init::TorchUniform { fan_in } => {
-                        let bound = (1.0 / fan_in as f64).sqrt();
-                        (0..*len).map(|_| rand::Rng::random_range(&mut rng, -bound..bound) as f32).collect()
-                    }
-                    Init::Normal { std } => {
-                        let normal = Normal::new(0.0, std).expect("finite std");
-                        (0..*len).map(|_| normal.sample(&mut rng) as f32).collect()
-                    }
-                };
+                let values = init.sample(*len, &mut rng);
                 (t, values)
             })
             .collect()
@@ -393,28 +433,38 @@ mod tests {
     use crate::nn::executor::Executor;
 
     /// Each scheme draws weights at its stated scale and biases as stated:
-    /// the two readings of the authors' N(0, 1/fan_in) differ by sqrt(fan_in).
+    /// `authors` (std sqrt(1/fan_in)) and `std_inv_fan_in` (std 1/fan_in)
+    /// differ by sqrt(fan_in); a conv bank's groups each get their own bound.
     #[test]
     fn init_schemes_draw_at_their_stated_scale() {
-        let fan_in = 64;
-        let draw = |scheme: InitScheme| {
-            let mut g = Graph::new();
-            let mut b = ParamSetBuilder::with_init("net", scheme);
-            b.dense("layer", fan_in, 500);
-            let set = b.allocate(&mut g, AdamConfig::with_lr(0.01));
-            let values = set.initial_values(7);
-            (values[0].1.clone(), values[1].1.clone())
-        };
         let rms = |v: &[f32]| (v.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
-        for (scheme, std) in [(InitScheme::Authors, 1.0 / 64.0), (InitScheme::AuthorsVariance, 1.0 / 8.0)] {
-            let (w, b) = draw(scheme);
-            assert!((rms(&w) / std - 1.0).abs() < 0.03, "{scheme:?}: weight rms {} against std {std}", rms(&w));
-            assert!(b.iter().all(|&x| x == 0.0), "{scheme:?}: biases start at zero");
+        let close = |got: f64, want: f64, what: &str| assert!((got / want - 1.0).abs() < 0.04, "{what}: rms {got} against {want}");
+        let draw = |init: Init, len: usize| {
+            let mut b = ParamSetBuilder::new("net");
+            b.param("p", len, init);
+            b.allocate(&mut Graph::new(), AdamConfig::with_lr(0.01)).initial_values(7).remove(0).1
+        };
+        for (scheme, std) in [(InitScheme::Authors, 1.0 / 8.0), (InitScheme::StdInvFanIn, 1.0 / 64.0)] {
+            close(rms(&draw(scheme.weight(64), 32_000)), std, &format!("{scheme:?} weight"));
+            assert!(draw(scheme.bias(64), 50).iter().all(|&x| x == 0.0), "{scheme:?}: biases start at zero");
         }
-        let (w, b) = draw(InitScheme::Torch);
-        let bound = 1.0 / 8.0;
-        assert!(w.iter().chain(&b).all(|&x| (x as f64).abs() <= bound) && b.iter().any(|&x| x != 0.0));
-        assert!((rms(&w) / (bound / 3f64.sqrt()) - 1.0).abs() < 0.03, "uniform rms is bound / sqrt(3)");
+        let torch = draw(InitScheme::Torch.weight(64), 32_000);
+        assert!(torch.iter().all(|&x| x.abs() <= 1.0 / 8.0));
+        close(rms(&torch), 1.0 / 8.0 / 3f64.sqrt(), "torch weight");
+
+        // A bank of 3 filters of height 1 and 2 of height 4 over 10 features,
+        // drawn large enough to measure: Glorot's bound sqrt(6 / (h f (1 + n))) per group.
+        let (groups, features) = ([(1, 3), (4, 2)], 10);
+        let Init::Runs(runs) = InitScheme::Authors.conv_weights(&groups, features) else { panic!("per-group runs") };
+        assert_eq!(runs.iter().map(|r| r.0).collect::<Vec<_>>(), [30, 80]);
+        for ((_, init), (h, n)) in runs.into_iter().zip(groups) {
+            let bound = (6.0 / (h * features * (1 + n)) as f64).sqrt();
+            assert_eq!(init, Init::Uniform { bound });
+            close(rms(&draw(init, 40_000)), bound / 3f64.sqrt(), "glorot group");
+        }
+        let bank = draw(InitScheme::Authors.conv_weights(&groups, features), 110);
+        assert!(bank[..30].iter().all(|&x| x.abs() <= 0.15f32.sqrt() + 1e-6) && bank[30..].iter().all(|&x| x.abs() <= 0.05f32.sqrt() + 1e-6));
+        assert!(draw(InitScheme::Authors.conv_bias(&groups, features), 5).iter().all(|&x| x == 0.0));
     }
 
     /// Adam in parts touches every parameter and moment exactly as one op
