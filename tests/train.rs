@@ -109,10 +109,13 @@ fn overlapping_independent_ops_gives_the_same_bits_as_program_order() {
 #[test]
 fn prefetching_the_next_batch_gives_the_same_bits_as_not() {
     use vdfp_gpu::algo::trainer::{Agent, EpisodeData};
-    for (device, order) in [(DeviceChoice::Cpu, "false"), (DeviceChoice::Cpu, "true"), (DeviceChoice::CpuAdapter, "false")] {
+    // The interleaved return schedule invalidates the prefetch on its own
+    // steps; the episode-end one right after an episode is stored.
+    let cases = [(DeviceChoice::Cpu, "false", "interleaved"), (DeviceChoice::Cpu, "false", "episode_end"), (DeviceChoice::Cpu, "true", "interleaved"), (DeviceChoice::CpuAdapter, "false", "interleaved")];
+    for (device, order, schedule) in cases {
         let run = |prefetch: bool| {
             let overlap = format!("vdfp.overlap_actor_update={order}");
-            let config = tiny(&[&format!("vdfp.prefetch_batch={prefetch}"), &overlap]);
+            let config = tiny(&[&format!("vdfp.prefetch_batch={prefetch}"), &overlap, &format!("vdfp.return_schedule=\"{schedule}\"")]);
             let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(device, g)).unwrap();
             agent.fill_replay_synthetic(5);
             let (s, a) = (agent.model().dims.obs, agent.model().dims.act);
@@ -135,9 +138,42 @@ fn prefetching_the_next_batch_gives_the_same_bits_as_not() {
         // 40 steps, of which the ones after a return update (every 10) or an episode end (every 13) start cold.
         assert!(hits >= 25, "{device:?}: only {hits} steps used a prefetched batch");
         for ((name, x), (_, y)) in with.iter().zip(&without) {
-            assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "{device:?}, overlap {order}: {name} differs with the prefetch");
+            assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "{device:?}, overlap {order}, {schedule}: {name} differs with the prefetch");
         }
     }
+}
+
+/// Both return schedules run one return-model update per `return_every`
+/// training steps; the episode-end one runs an episode's share when it is
+/// stored, so none has run mid-episode and all have after it.
+#[test]
+fn the_episode_end_return_schedule_runs_the_interleaved_count_at_episode_ends() {
+    use vdfp_gpu::algo::trainer::{Agent, EpisodeData};
+    let run = |schedule: &str, stop_mid_episode: bool| {
+        let config = tiny(&[&format!("vdfp.return_schedule=\"{schedule}\"")]);
+        let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
+        agent.fill_replay_synthetic(5);
+        let (s, a) = (agent.model().dims.obs, agent.model().dims.act);
+        let (start, len) = (config.vdfp.pretrain_until, 35u64);
+        let before = agent.return_updates();
+        let end = start + if stop_mid_episode { 2 * len + 20 } else { 3 * len };
+        for step in start..end {
+            agent.updates(step).unwrap();
+            if (step + 1 - start).is_multiple_of(len) {
+                let states: Vec<f32> = (0..len as usize * s).map(|i| (i as f32 * 0.37).sin()).collect();
+                let actions: Vec<f32> = (0..len as usize * a).map(|i| (i as f32 * 0.11).cos()).collect();
+                let rewards: Vec<f64> = (0..len).map(|i| (i as f64 * 0.05).sin()).collect();
+                agent.episode_end(step + 1, EpisodeData { states: &states, actions: &actions, rewards: &rewards }).unwrap();
+            }
+        }
+        agent.return_updates() - before
+    };
+    let v = tiny(&[]).vdfp;
+    let multiples = |steps: u64| (v.pretrain_until..v.pretrain_until + steps).filter(|s| s.is_multiple_of(v.return_every)).count() as u64;
+    assert_eq!(run("interleaved", false), multiples(3 * 35));
+    assert_eq!(run("episode_end", false), multiples(3 * 35));
+    assert_eq!(run("interleaved", true), multiples(2 * 35 + 20));
+    assert_eq!(run("episode_end", true), multiples(2 * 35), "the third episode's share waits for its end");
 }
 
 #[test]

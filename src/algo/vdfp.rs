@@ -2,8 +2,10 @@
 //! - steps `< collect_steps`: collection only;
 //! - until `pretrain_until`: one VAE update per env step; at each episode end
 //!   `length / pretrain_return_every` return-model updates; the actor is frozen;
-//! - afterwards: one VAE and one actor update per env step, and a
-//!   return-model update every `return_every` steps. The actor trains
+//! - afterwards: one VAE and one actor update per env step, and one
+//!   return-model update per `return_every` steps, run when the episode is
+//!   stored (`return_schedule`, the paper's Algorithm 1) or each on its
+//!   step. The actor trains
 //!   through the decoder the step's VAE update left (the paper), or, with
 //!   `overlap_actor_update`, both backward passes run at once and the actor
 //!   sees the decoder from before that update.
@@ -23,6 +25,7 @@ use rand::{Rng, SeedableRng};
 use super::replay::{EpisodeReplay, StoredEpisode, WindowIndices, ring_steps};
 use super::trainer::{AgentState, Agent, EpisodeData, Exploration, PURPOSE_BATCH, PURPOSE_RETURN_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets};
 use super::vdfp_model::{VdfpDims, VdfpModel};
+use super::vdfp_config::ReturnSchedule;
 use crate::config::RunConfig;
 use crate::env::{Task, TaskKind, TaskParams};
 use crate::nn::executor::Executor;
@@ -194,7 +197,7 @@ impl Agent for VdfpAgent {
         }
         if step >= v.pretrain_until {
             self.train_step(step)?;
-            if step.is_multiple_of(v.return_every) {
+            if v.return_schedule == ReturnSchedule::Interleaved && step.is_multiple_of(v.return_every) {
                 self.train_return_model(step)?;
             }
         } else {
@@ -206,10 +209,17 @@ impl Agent for VdfpAgent {
 
     fn episode_end(&mut self, step: u64, episode: EpisodeData<'_>) -> Result<(), TrainError> {
         self.store_episode(episode.states.to_vec(), episode.actions.to_vec(), episode.rewards)?;
-        let v = &self.config.vdfp;
+        let v = self.config.vdfp.clone();
         if step > v.collect_steps && step <= v.pretrain_until {
             for k in 0..episode.rewards.len() as u64 / v.pretrain_return_every {
                 self.train_return_model(step * 1000 + k)?;
+            }
+        } else if v.return_schedule == ReturnSchedule::EpisodeEnd {
+            // The updates the interleaved schedule would run on this
+            // episode's steps (the same batch indices), now that it is stored.
+            let first = step - episode.rewards.len() as u64;
+            for s in (first.max(v.pretrain_until)..step).filter(|s| s.is_multiple_of(v.return_every)) {
+                self.train_return_model(s)?;
             }
         }
         Ok(())
@@ -286,8 +296,8 @@ pub struct ComponentTimes {
     pub return_model: f64,
     /// One post-pre-training step's device work as training runs it: the
     /// batch, the VAE and actor updates (at once where the executor can, and
-    /// through the prefetch when it is on) and, every `return_every` steps,
-    /// the return-model update.
+    /// through the prefetch when it is on) and its share of the return-model
+    /// updates (`return_schedule`).
     pub step_as_trained: f64,
     pub env_step: f64,
 }
@@ -332,13 +342,30 @@ impl VdfpAgent {
         let actor = time(self, &mut |t, _| Ok(t.exec.run(&t.model.train_actor)?))?;
         let return_model = time(self, &mut |t, _| Ok(t.exec.run(&t.model.train_return)?))?;
         let every = self.config.vdfp.return_every;
-        let step_as_trained = time(self, &mut |t, i| {
-            t.train_step(i)?;
-            if (i + 1).is_multiple_of(every) {
-                t.train_return_model(i)?;
+        let step_as_trained = match self.config.vdfp.return_schedule {
+            ReturnSchedule::Interleaved => time(self, &mut |t, i| {
+                t.train_step(i)?;
+                if (i + 1).is_multiple_of(every) {
+                    t.train_return_model(i)?;
+                }
+                Ok(())
+            })?,
+            ReturnSchedule::EpisodeEnd => {
+                // A step between episode ends, plus one episode end's share:
+                // its return updates and the refill of the step after them
+                // (timed as bursts, since a benchmark may not run an episode).
+                let episode = self.params.max_episode_steps as u64;
+                let per_episode = episode / every;
+                let between = time(self, &mut |t, i| t.train_step(i))?;
+                let burst = time(self, &mut |t, i| {
+                    for k in 0..per_episode {
+                        t.train_return_model(i * per_episode + k)?;
+                    }
+                    t.train_step(i)
+                })?;
+                between + (burst - between).max(0.0) / episode as f64
             }
-            Ok(())
-        })?;
+        };
         let mut task = Task::new(self.kind, self.params.clone(), 0)?;
         task.reset();
         let zero = vec![0.0; a];
@@ -379,6 +406,11 @@ impl VdfpAgent {
     /// Steps so far that trained on a batch prefetched during the step before.
     pub fn prefetch_hits(&self) -> u64 {
         self.prefetch_hits
+    }
+
+    /// Return-model updates run so far (pre-training included).
+    pub fn return_updates(&self) -> u64 {
+        self.return_updates
     }
 
     /// Every parameter by name.

@@ -44,6 +44,18 @@ pub enum Predictor {
     Mlp,
 }
 
+/// When the return model trains after pre-training.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReturnSchedule {
+    /// After each episode is stored, one update for every `return_every`-th
+    /// step of the episode (the paper's Algorithm 1 and the authors' code).
+    #[default]
+    EpisodeEnd,
+    /// One update on every `return_every`-th step, as that step trains.
+    Interleaved,
+}
+
 /// Every VDFP setting. Unknown keys in a config file are rejected.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -99,8 +111,12 @@ pub struct VdfpConfig {
     pub pretrain_until: u64,
     /// During pre-training: return-model updates per finished episode = steps / this.
     pub pretrain_return_every: u64,
-    /// After pre-training: one return-model update every this many env steps.
+    /// After pre-training: one return-model update per this many env steps.
     pub return_every: u64,
+    /// `episode_end` (the paper and the authors' code: the episode's share
+    /// of return-model updates after it is stored) or `interleaved` (each on
+    /// its step; this project's runs before session 6).
+    pub return_schedule: ReturnSchedule,
     /// false (the paper's Algorithm 1): the actor's update follows the
     /// step's VAE update and goes through the updated decoder. true: the two
     /// backward passes run at once (two threads on the CPU twins, about 15%
@@ -158,6 +174,7 @@ impl Default for VdfpConfig {
             pretrain_until: 20_000,
             pretrain_return_every: 10,
             return_every: 50,
+            return_schedule: ReturnSchedule::EpisodeEnd,
             overlap_actor_update: false,
             prefetch_batch: true,
             weight_init: InitScheme::Authors,
