@@ -86,20 +86,13 @@ impl InitScheme {
     /// The initialiser of a conv bank's weights: filter groups of
     /// `(height, count)`, each filter `height x features`, stored group after group.
     pub fn conv_weights(self, groups: &[(usize, usize)], features: usize) -> Init {
-        let run = |&(h, n): &(usize, usize)| {
-            let fan_in = h * features;
-            let init = match self {
-                // Glorot uniform over a [h, features, 1, n] kernel: fan_in h*features, fan_out h*features*n.
-                InitScheme::Authors => Init::Uniform { bound: (6.0 / (fan_in + fan_in * n) as f64).sqrt() },
-                InitScheme::StdInvFanIn => Init::Normal { std: 1.0 / features as f64 },
-                InitScheme::Torch => Init::TorchUniform { fan_in },
-            };
-            (n * fan_in, init)
-        };
+        let per_group = |init: &dyn Fn(usize, usize) -> Init| Init::Runs(groups.iter().map(|&(h, n)| (n * h * features, init(h * features, n))).collect());
         match self {
-            // One normal over the whole bank: the same draws as before runs existed.
+            // Glorot uniform over a [h, features, 1, n] kernel: fan_in h*features, fan_out h*features*n.
+            InitScheme::Authors => per_group(&|fan_in, n| Init::Uniform { bound: (6.0 / (fan_in + fan_in * n) as f64).sqrt() }),
+            // One normal over the whole bank, its fan taken as the feature width.
             InitScheme::StdInvFanIn => Init::Normal { std: 1.0 / features as f64 },
-            _ => Init::Runs(groups.iter().map(run).collect()),
+            InitScheme::Torch => per_group(&|fan_in, _| Init::TorchUniform { fan_in }),
         }
     }
 
