@@ -102,13 +102,23 @@ fn overlapping_independent_ops_gives_the_same_bits_as_program_order() {
     }
 }
 
+/// Ends an episode of `len` made-up steps at `step` (states, actions and rewards of fixed patterns).
+fn end_synthetic_episode(agent: &mut VdfpAgent, step: u64, len: usize) {
+    use vdfp_gpu::algo::trainer::{Agent, EpisodeData};
+    let (s, a) = (agent.model().dims.obs, agent.model().dims.act);
+    let states: Vec<f32> = (0..len * s).map(|i| (i as f32 * 0.37).sin()).collect();
+    let actions: Vec<f32> = (0..len * a).map(|i| (i as f32 * 0.11).cos()).collect();
+    let rewards: Vec<f64> = (0..len).map(|i| (i as f64 * 0.05).sin()).collect();
+    agent.episode_end(step, EpisodeData { states: &states, actions: &actions, rewards: &rewards }).unwrap();
+}
+
 /// The prefetch (the next step's batch gathered and encoded during this
 /// step) gives the same bits as computing each batch in its own step, through
 /// episode ends and return-model updates that make a prefetch stale, in both
 /// step orders, on the CPU twins and on the fallback adapter.
 #[test]
 fn prefetching_the_next_batch_gives_the_same_bits_as_not() {
-    use vdfp_gpu::algo::trainer::{Agent, EpisodeData};
+    use vdfp_gpu::algo::trainer::Agent;
     // The interleaved return schedule invalidates the prefetch on its own
     // steps; the episode-end one right after an episode is stored.
     let cases = [(DeviceChoice::Cpu, "false", "interleaved"), (DeviceChoice::Cpu, "false", "episode_end"), (DeviceChoice::Cpu, "true", "interleaved"), (DeviceChoice::CpuAdapter, "false", "interleaved")];
@@ -118,17 +128,12 @@ fn prefetching_the_next_batch_gives_the_same_bits_as_not() {
             let config = tiny(&[&format!("vdfp.prefetch_batch={prefetch}"), &overlap, &format!("vdfp.return_schedule=\"{schedule}\"")]);
             let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(device, g)).unwrap();
             agent.fill_replay_synthetic(5);
-            let (s, a) = (agent.model().dims.obs, agent.model().dims.act);
             let start = config.vdfp.pretrain_until;
             for step in start..start + 40 {
                 agent.updates(step).unwrap();
                 if step % 13 == 12 {
                     // An episode ends: the replay changes under the prefetched batch.
-                    let len = 70;
-                    let states: Vec<f32> = (0..len * s).map(|i| (i as f32 * 0.37).sin()).collect();
-                    let actions: Vec<f32> = (0..len * a).map(|i| (i as f32 * 0.11).cos()).collect();
-                    let rewards: Vec<f64> = (0..len).map(|i| (i as f64 * 0.05).sin()).collect();
-                    agent.episode_end(step, EpisodeData { states: &states, actions: &actions, rewards: &rewards }).unwrap();
+                    end_synthetic_episode(&mut agent, step, 70);
                 }
             }
             (agent.parameters().unwrap(), agent.prefetch_hits())
@@ -148,22 +153,18 @@ fn prefetching_the_next_batch_gives_the_same_bits_as_not() {
 /// stored, so none has run mid-episode and all have after it.
 #[test]
 fn the_episode_end_return_schedule_runs_the_interleaved_count_at_episode_ends() {
-    use vdfp_gpu::algo::trainer::{Agent, EpisodeData};
+    use vdfp_gpu::algo::trainer::Agent;
     let run = |schedule: &str, stop_mid_episode: bool| {
         let config = tiny(&[&format!("vdfp.return_schedule=\"{schedule}\"")]);
         let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
         agent.fill_replay_synthetic(5);
-        let (s, a) = (agent.model().dims.obs, agent.model().dims.act);
         let (start, len) = (config.vdfp.pretrain_until, 35u64);
         let before = agent.return_updates();
         let end = start + if stop_mid_episode { 2 * len + 20 } else { 3 * len };
         for step in start..end {
             agent.updates(step).unwrap();
             if (step + 1 - start).is_multiple_of(len) {
-                let states: Vec<f32> = (0..len as usize * s).map(|i| (i as f32 * 0.37).sin()).collect();
-                let actions: Vec<f32> = (0..len as usize * a).map(|i| (i as f32 * 0.11).cos()).collect();
-                let rewards: Vec<f64> = (0..len).map(|i| (i as f64 * 0.05).sin()).collect();
-                agent.episode_end(step + 1, EpisodeData { states: &states, actions: &actions, rewards: &rewards }).unwrap();
+                end_synthetic_episode(&mut agent, step + 1, len as usize);
             }
         }
         agent.return_updates() - before

@@ -266,9 +266,8 @@ impl VdfpModel {
             bank.validate()?;
         }
         let conv_idx = bank.map(|bank| {
-            let groups: Vec<(usize, usize)> = bank.heights.iter().copied().zip(bank.counts.iter().copied()).collect();
-            let w = rb.param("conv.weight", bank.weights(), cfg.weight_init.conv_weights(&groups, f));
-            let b = rb.param("conv.bias", bank.filters(), cfg.weight_init.conv_bias(&groups, f));
+            let w = rb.param("conv.weight", bank.weights(), cfg.weight_init.conv_weights(&bank));
+            let b = rb.param("conv.bias", bank.filters(), cfg.weight_init.conv_bias(&bank));
             (bank, w, b)
         });
         let c = conv_idx.as_ref().map_or(cfg.lstm_hidden, |(bank, _, _)| bank.filters());

@@ -10,6 +10,7 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution as _, Normal};
 
 use super::graph::{Graph, Op, Program, T};
+use crate::kernels::conv::ConvBank;
 use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::optim::AdamConfig;
 
@@ -83,24 +84,26 @@ impl InitScheme {
         }
     }
 
-    /// The initialiser of a conv bank's weights: filter groups of
-    /// `(height, count)`, each filter `height x features`, stored group after group.
-    pub fn conv_weights(self, groups: &[(usize, usize)], features: usize) -> Init {
-        let per_group = |init: &dyn Fn(usize, usize) -> Init| Init::Runs(groups.iter().map(|&(h, n)| (n * h * features, init(h * features, n))).collect());
+    /// The initialiser of a conv bank's weights (stored group after group of
+    /// same-height filters, each `height x features`).
+    pub fn conv_weights(self, bank: &ConvBank) -> Init {
+        let per_group = |init: &dyn Fn(usize, usize) -> Init| {
+            Init::Runs(bank.heights.iter().zip(&bank.counts).map(|(&h, &n)| (n * h * bank.features, init(h * bank.features, n))).collect())
+        };
         match self {
             // Glorot uniform over a [h, features, 1, n] kernel: fan_in h*features, fan_out h*features*n.
             InitScheme::Authors => per_group(&|fan_in, n| Init::Uniform { bound: (6.0 / (fan_in + fan_in * n) as f64).sqrt() }),
             // One normal over the whole bank, its fan taken as the feature width.
-            InitScheme::StdInvFanIn => Init::Normal { std: 1.0 / features as f64 },
+            InitScheme::StdInvFanIn => Init::Normal { std: 1.0 / bank.features as f64 },
             InitScheme::Torch => per_group(&|fan_in, _| Init::TorchUniform { fan_in }),
         }
     }
 
     /// The initialiser of a conv bank's biases (one per filter).
-    pub fn conv_bias(self, groups: &[(usize, usize)], features: usize) -> Init {
+    pub fn conv_bias(self, bank: &ConvBank) -> Init {
         match self {
             InitScheme::Authors | InitScheme::StdInvFanIn => Init::Zeros,
-            InitScheme::Torch => Init::Runs(groups.iter().map(|&(h, n)| (n, Init::TorchUniform { fan_in: h * features })).collect()),
+            InitScheme::Torch => Init::Runs(bank.heights.iter().zip(&bank.counts).map(|(&h, &n)| (n, Init::TorchUniform { fan_in: h * bank.features })).collect()),
         }
     }
 }
@@ -448,16 +451,17 @@ mod tests {
         // A bank of 3 filters of height 1 and 2 of height 4 over 10 features,
         // drawn large enough to measure: Glorot's bound sqrt(6 / (h f (1 + n))) per group.
         let (groups, features) = ([(1, 3), (4, 2)], 10);
-        let Init::Runs(runs) = InitScheme::Authors.conv_weights(&groups, features) else { panic!("per-group runs") };
+        let bank = ConvBank { heights: vec![1, 4], counts: vec![3, 2], time: 64, features };
+        let Init::Runs(runs) = InitScheme::Authors.conv_weights(&bank) else { panic!("per-group runs") };
         assert_eq!(runs.iter().map(|r| r.0).collect::<Vec<_>>(), [30, 80]);
         for ((_, init), (h, n)) in runs.into_iter().zip(groups) {
             let bound = (6.0 / (h * features * (1 + n)) as f64).sqrt();
             assert_eq!(init, Init::Uniform { bound });
             close(rms(&draw(init, 40_000)), bound / 3f64.sqrt(), "glorot group");
         }
-        let bank = draw(InitScheme::Authors.conv_weights(&groups, features), 110);
-        assert!(bank[..30].iter().all(|&x| x.abs() <= 0.15f32.sqrt() + 1e-6) && bank[30..].iter().all(|&x| x.abs() <= 0.05f32.sqrt() + 1e-6));
-        assert!(draw(InitScheme::Authors.conv_bias(&groups, features), 5).iter().all(|&x| x == 0.0));
+        let values = draw(InitScheme::Authors.conv_weights(&bank), 110);
+        assert!(values[..30].iter().all(|&x| x.abs() <= 0.15f32.sqrt() + 1e-6) && values[30..].iter().all(|&x| x.abs() <= 0.05f32.sqrt() + 1e-6));
+        assert!(draw(InitScheme::Authors.conv_bias(&bank), 5).iter().all(|&x| x == 0.0));
     }
 
     /// Adam in parts touches every parameter and moment exactly as one op
