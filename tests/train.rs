@@ -121,11 +121,17 @@ fn prefetching_the_next_batch_gives_the_same_bits_as_not() {
     use vdfp_gpu::algo::trainer::Agent;
     // The interleaved return schedule invalidates the prefetch on its own
     // steps; the episode-end one right after an episode is stored.
-    let cases = [(DeviceChoice::Cpu, "false", "interleaved"), (DeviceChoice::Cpu, "false", "episode_end"), (DeviceChoice::Cpu, "true", "interleaved"), (DeviceChoice::CpuAdapter, "false", "interleaved")];
-    for (device, order, schedule) in cases {
+    let cases = [
+        (DeviceChoice::Cpu, "false", "interleaved", "shared"),
+        (DeviceChoice::Cpu, "false", "episode_end", "shared"),
+        (DeviceChoice::Cpu, "true", "interleaved", "shared"),
+        (DeviceChoice::Cpu, "false", "episode_end", "separate"),
+        (DeviceChoice::CpuAdapter, "false", "interleaved", "shared"),
+    ];
+    for (device, order, schedule, actor_batch) in cases {
         let run = |prefetch: bool| {
             let overlap = format!("vdfp.overlap_actor_update={order}");
-            let config = tiny(&[&format!("vdfp.prefetch_batch={prefetch}"), &overlap, &format!("vdfp.return_schedule=\"{schedule}\"")]);
+            let config = tiny(&[&format!("vdfp.prefetch_batch={prefetch}"), &overlap, &format!("vdfp.return_schedule=\"{schedule}\""), &format!("vdfp.actor_batch=\"{actor_batch}\"")]);
             let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(device, g)).unwrap();
             agent.fill_replay_synthetic(5);
             let start = config.vdfp.pretrain_until;
@@ -143,7 +149,7 @@ fn prefetching_the_next_batch_gives_the_same_bits_as_not() {
         // 40 steps, of which the ones after a return update (every 10) or an episode end (every 13) start cold.
         assert!(hits >= 25, "{device:?}: only {hits} steps used a prefetched batch");
         for ((name, x), (_, y)) in with.iter().zip(&without) {
-            assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "{device:?}, overlap {order}, {schedule}: {name} differs with the prefetch");
+            assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "{device:?}, overlap {order}, {schedule}, {actor_batch} actor batch: {name} differs with the prefetch");
         }
     }
 }
@@ -202,6 +208,35 @@ fn overlapping_the_actor_update_uses_the_decoder_from_before_the_vae_step() {
     };
     assert!(differs("actor"), "the actor should train through a different decoder");
     assert!(!differs("vae"), "the VAE's update does not depend on the order");
+}
+
+#[test]
+fn cpu_twins_and_fallback_adapter_agree_step_by_step_with_a_separate_actor_batch() {
+    agree_step_by_step(&["vdfp.actor_batch=\"separate\""], 50, 1e-3);
+}
+
+/// `actor_batch = "separate"` gives the actor states of its own: after two
+/// updates from the same start the actors differ and the VAEs (whose batch
+/// does not change) are the same bits; and the actor's batch is its own
+/// draw, not a copy of the VAE's.
+#[test]
+fn a_separate_actor_batch_changes_the_actors_states_and_nothing_else() {
+    let run = |actor_batch: &str| {
+        let config = tiny(&[&format!("vdfp.actor_batch=\"{actor_batch}\"")]);
+        let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
+        agent.fill_replay_synthetic(5);
+        agent.update_all(1).unwrap();
+        agent.update_all(2).unwrap();
+        agent.parameters().unwrap()
+    };
+    let (shared, separate) = (run("shared"), run("separate"));
+    let differs = |prefix: &str| {
+        assert!(shared.iter().any(|(name, _)| name.starts_with(prefix)), "no parameter is named {prefix}.*");
+        shared.iter().zip(&separate).filter(|((name, _), _)| name.starts_with(prefix)).any(|((_, x), (_, y))| x.iter().zip(y).any(|(p, q)| p.to_bits() != q.to_bits()))
+    };
+    assert!(differs("actor"), "the actor should train on other states");
+    assert!(!differs("vae"), "the VAE's batch does not depend on the actor's");
+    assert!(!differs("return"), "nor does the return model's");
 }
 
 /// VDFP with `sets` on both executors from the same seed and batches: parameters and losses agree

@@ -83,6 +83,7 @@ pub const PURPOSE_BATCH: u64 = 2;
 pub const PURPOSE_RETURN_BATCH: u64 = 3;
 pub const PURPOSE_EVAL: u64 = 4;
 pub const PURPOSE_EPISODE: u64 = 5;
+pub const PURPOSE_ACTOR_BATCH: u64 = 6;
 pub const PURPOSE_INIT: u64 = 100;
 
 /// The config parts a checkpoint belongs to (everything but run-folder settings and the step budget).

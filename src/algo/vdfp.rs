@@ -23,9 +23,9 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use super::replay::{EpisodeReplay, StoredEpisode, WindowIndices, ring_steps};
-use super::trainer::{AgentState, Agent, EpisodeData, Exploration, PURPOSE_BATCH, PURPOSE_RETURN_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets};
+use super::trainer::{AgentState, Agent, EpisodeData, Exploration, PURPOSE_ACTOR_BATCH, PURPOSE_BATCH, PURPOSE_RETURN_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets};
 use super::vdfp_model::{VdfpDims, VdfpModel};
-use super::vdfp_config::ReturnSchedule;
+use super::vdfp_config::{ActorBatch, ReturnSchedule};
 use crate::config::RunConfig;
 use crate::env::{Task, TaskKind, TaskParams};
 use crate::nn::executor::Executor;
@@ -52,6 +52,8 @@ pub struct VdfpAgent {
     exec: Box<dyn Executor>,
     replay: EpisodeReplay,
     batch: WindowIndices,
+    /// The actor's own batch (`vdfp.actor_batch = "separate"`).
+    actor_batch: WindowIndices,
     return_updates: u64,
     /// Mean target of the last return-model batch (the diagnostic beside U's mean prediction on it).
     return_targets_mean: f64,
@@ -73,7 +75,7 @@ impl VdfpAgent {
         let mut exec = make_exec(&model.graph)?;
         init_param_sets(exec.as_mut(), &model.param_sets(), config.seed)?;
         let replay = EpisodeReplay::new(dims.obs, dims.act, config.vdfp.window, config.vdfp.min_window, config.vdfp.gamma, config.vdfp.replay_windows, ring);
-        Ok(VdfpAgent { config: config.clone(), kind, params, model, exec, replay, batch: WindowIndices::default(), return_updates: 0, return_targets_mean: 0.0, prefetched: None, prefetch_hits: 0 })
+        Ok(VdfpAgent { config: config.clone(), kind, params, model, exec, replay, batch: WindowIndices::default(), actor_batch: WindowIndices::default(), return_updates: 0, return_targets_mean: 0.0, prefetched: None, prefetch_hits: 0 })
     }
 
     pub fn model(&self) -> &VdfpModel {
@@ -106,12 +108,27 @@ impl VdfpAgent {
         Ok(())
     }
 
+    /// Uploads where the actor's own batch for `step` lies, when
+    /// `vdfp.actor_batch = "separate"` (`train_actor` gathers its states).
+    fn upload_actor_batch(&mut self, step: u64) -> Result<(), TrainError> {
+        if self.config.vdfp.actor_batch == ActorBatch::Shared {
+            return Ok(());
+        }
+        let mut rng = StdRng::seed_from_u64(super::trainer::stream_seed(self.config.seed, PURPOSE_ACTOR_BATCH, step));
+        self.replay.sample(&mut rng, self.config.vdfp.batch_size, &mut self.actor_batch);
+        let io = self.model.io;
+        self.exec.upload_u32(io.actor_starts, &self.actor_batch.starts)?;
+        self.exec.upload_u32(io.actor_lengths, &self.actor_batch.lengths)?;
+        Ok(())
+    }
+
     /// One post-pre-training VAE and actor update on batch `step`, through
     /// the prefetch when `vdfp.prefetch_batch` is on: batch `step` was
     /// gathered and encoded during the previous step unless an episode was
     /// stored or the return model trained since (then it is done now), and
     /// batch `step + 1` is prefetched during this one.
     fn train_step(&mut self, step: u64) -> Result<(), TrainError> {
+        self.upload_actor_batch(step)?;
         if !self.config.vdfp.prefetch_batch {
             self.upload_batch(PURPOSE_BATCH, step)?;
             return self.train_vae_and_actor();
@@ -339,7 +356,10 @@ impl VdfpAgent {
         let act = time(self, &mut |t, _| t.policy(&obs).map(|_| ()))?;
         let batch = time(self, &mut |t, i| t.upload_batch(PURPOSE_BATCH, i))?;
         let vae = time(self, &mut |t, _| Ok(t.exec.run(&t.model.vae_step)?))?;
-        let actor = time(self, &mut |t, _| Ok(t.exec.run(&t.model.train_actor)?))?;
+        let actor = time(self, &mut |t, i| {
+            t.upload_actor_batch(i)?;
+            Ok(t.exec.run(&t.model.train_actor)?)
+        })?;
         let return_model = time(self, &mut |t, _| Ok(t.exec.run(&t.model.train_return)?))?;
         let every = self.config.vdfp.return_every;
         let step_as_trained = match self.config.vdfp.return_schedule {

@@ -56,6 +56,19 @@ pub enum ReturnSchedule {
     Interleaved,
 }
 
+/// Which states the actor's update trains on after pre-training.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActorBatch {
+    /// The states of the step's VAE batch (the paper's Algorithm 1: one
+    /// mini-batch per step).
+    #[default]
+    Shared,
+    /// A batch of its own, drawn from the replay like the VAE's (the
+    /// authors' code: `train_actor` samples its own indices).
+    Separate,
+}
+
 /// Every VDFP setting. Unknown keys in a config file are rejected.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -117,6 +130,9 @@ pub struct VdfpConfig {
     /// of return-model updates after it is stored) or `interleaved` (each on
     /// its step; this project's runs before session 6).
     pub return_schedule: ReturnSchedule,
+    /// `shared` (the paper: the actor trains on the VAE batch's states) or
+    /// `separate` (the authors' code: it draws a batch of its own).
+    pub actor_batch: ActorBatch,
     /// false (the paper's Algorithm 1): the actor's update follows the
     /// step's VAE update and goes through the updated decoder. true: the two
     /// backward passes run at once (two threads on the CPU twins, about 15%
@@ -175,6 +191,7 @@ impl Default for VdfpConfig {
             pretrain_return_every: 10,
             return_every: 50,
             return_schedule: ReturnSchedule::EpisodeEnd,
+            actor_batch: ActorBatch::Shared,
             overlap_actor_update: false,
             prefetch_batch: true,
             weight_init: InitScheme::Authors,

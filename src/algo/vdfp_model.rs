@@ -28,7 +28,7 @@
 
 use std::sync::Arc;
 
-use super::vdfp_config::{Conditioning, Predictor, RepresentationKind, VdfpConfig};
+use super::vdfp_config::{ActorBatch, Conditioning, Predictor, RepresentationKind, VdfpConfig};
 use crate::error::Result;
 use crate::kernels::conv::{ConvBank, aggregation_view};
 use crate::kernels::dense::Activation;
@@ -70,7 +70,7 @@ pub struct VdfpIo {
     pub windows: T,
     /// `[B, s + a]` conditions `(s_i, a_i)`.
     pub conditions: T,
-    /// `[B, s]` states for the actor update.
+    /// `[B, s]` the VAE batch's states (the actor's too, unless `actor_batch = "separate"`).
     pub states: T,
     /// `[B, 1]` truncated discounted returns.
     pub returns: T,
@@ -78,6 +78,10 @@ pub struct VdfpIo {
     /// prefetching step programs gather and encode (see `VdfpModel::prefetch_batch`).
     pub next_window_starts: crate::nn::graph::U,
     pub next_window_lengths: crate::nn::graph::U,
+    /// With `actor_batch = "separate"`: ring positions and valid steps of the
+    /// windows whose first states the actor trains on (`train_actor` gathers them).
+    pub actor_starts: crate::nn::graph::U,
+    pub actor_lengths: crate::nn::graph::U,
     /// `[1, s]` the state to act on, and `[1, a]` the actor's action.
     pub act_state: T,
     pub act_action: T,
@@ -332,6 +336,8 @@ impl VdfpModel {
             returns: g.tensor("in.returns", b),
             next_window_starts: g.u32_tensor(b),
             next_window_lengths: g.u32_tensor(b),
+            actor_starts: g.u32_tensor(b),
+            actor_lengths: g.u32_tensor(b),
             act_state: g.tensor("in.act_state", s),
             act_action: g.tensor("out.act_action", a),
             loss_return: g.tensor("out.loss_return", 1),
@@ -496,10 +502,23 @@ impl VdfpModel {
 
         let mut train_actor = Program::new("train_actor");
         train_actor.push(Op::CounterIncrement { slot: gen_noise_key.counter_slot });
-        actor_forward(&mut train_actor, &actor_layers, io.states, &actor_acts, b);
+        // The states the actor trains on: the VAE batch's, or the first
+        // steps of windows of its own (a one-step gather of those windows).
+        let actor_states = match cfg.actor_batch {
+            ActorBatch::Shared => io.states,
+            ActorBatch::Separate => {
+                let states = g.tensor("actor.states", b * s);
+                let first_steps = g.tensor("actor.first_steps", b * f);
+                let conditions = g.tensor("actor.first_conditions", b * f);
+                let first_step = crate::kernels::replay::GatherShape { window: 1, ..shape };
+                train_actor.push(Op::GatherWindows { steps: io.replay_steps, starts: io.actor_starts, lengths: io.actor_lengths, windows: first_steps, conditions, states, shape: first_step });
+                states
+            }
+        };
+        actor_forward(&mut train_actor, &actor_layers, actor_states, &actor_acts, b);
         let pi = *actor_acts.last().unwrap();
         train_actor.push(Op::CopyCols { src: pi, dst: io.actor_actions, shape: CopyCols { rows: b, cols: a, src: Cols { stride: a, offset: 0 }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
-        train_actor.push(Op::CopyCols { src: io.states, dst: cond_pi, shape: CopyCols { rows: b, cols: s, src: Cols { stride: s, offset: 0 }, dst: Cols { stride: f, offset: 0 }, accumulate: false } });
+        train_actor.push(Op::CopyCols { src: actor_states, dst: cond_pi, shape: CopyCols { rows: b, cols: s, src: Cols { stride: s, offset: 0 }, dst: Cols { stride: f, offset: 0 }, accumulate: false } });
         train_actor.push(Op::CopyCols { src: pi, dst: cond_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: a, offset: 0 }, dst: Cols { stride: f, offset: s }, accumulate: false } });
         let actor_u_acts = rep.u.acts(&mut g, "actor", b, u_pred);
         // The predicted future representation of (s, pi(s)), and where its gradient goes.
@@ -532,7 +551,7 @@ impl VdfpModel {
         }
         let d_pi = *actor_d.last().unwrap();
         train_actor.push(Op::CopyCols { src: d_cond_pi, dst: d_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: f, offset: s }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
-        actor_backward(&mut train_actor, &actor_layers, io.states, &actor_acts, &actor_d, &actor_dz, b);
+        actor_backward(&mut train_actor, &actor_layers, actor_states, &actor_acts, &actor_d, &actor_dz, b);
         if optimizer {
             actor.adam_step(&mut train_actor);
         }
