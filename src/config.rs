@@ -190,6 +190,35 @@ impl RunConfig {
     }
 }
 
+/// The dotted keys whose values differ between two TOML documents (a key
+/// missing from one side counts), each as `key: old -> new`, in key order;
+/// `old` and `new` name the sides in the text (e.g. "checkpoint").
+pub fn toml_differences(old: &str, new: &str) -> Vec<String> {
+    fn flatten(prefix: &str, value: &Value, out: &mut std::collections::BTreeMap<String, String>) {
+        match value {
+            Value::Table(t) => {
+                for (k, v) in t {
+                    flatten(&if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, v, out);
+                }
+            }
+            other => {
+                out.insert(prefix.to_string(), other.to_string());
+            }
+        }
+    }
+    let leaves = |text: &str| {
+        let mut out = std::collections::BTreeMap::new();
+        if let Ok(t) = text.parse::<toml::Table>() {
+            flatten("", &Value::Table(t), &mut out);
+        }
+        out
+    };
+    let (a, b) = (leaves(old), leaves(new));
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    let show = |v: Option<&String>| v.cloned().unwrap_or_else(|| "(not set)".into());
+    keys.into_iter().filter(|k| a.get(*k) != b.get(*k)).map(|k| format!("{k}: {} -> {}", show(a.get(k)), show(b.get(k)))).collect()
+}
+
 fn parse_toml(name: &str, text: &str) -> Result<Value, ConfigError> {
     text.parse::<toml::Table>().map(Value::Table).map_err(|e| ConfigError::Syntax { source_name: name.to_string(), message: e.to_string() })
 }

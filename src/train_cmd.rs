@@ -64,8 +64,14 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
             if ckpt.state.algo != config.algo {
                 bail!("cannot resume {}: its checkpoint was written by algorithm {:?}, but its config.toml says {:?}", run.path.display(), ckpt.state.algo, config.algo);
             }
-            if ckpt.state.model_config != model_config(&config) {
-                bail!("cannot resume {}: its config.toml differs from the config its checkpoint was trained with", run.path.display());
+            let current = model_config(&config);
+            if ckpt.state.model_config != current {
+                let changed = crate::config::toml_differences(&ckpt.state.model_config, &current);
+                bail!(
+                    "cannot resume {}: its config.toml differs from the config its checkpoint was trained with (checkpoint -> config.toml):\n  {}\n(a setting \"(not set)\" in the checkpoint did not exist in the vdfp-gpu that wrote it)",
+                    run.path.display(),
+                    changed.join("\n  ")
+                );
             }
             (Some(run), config, Some(ckpt))
         }

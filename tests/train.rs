@@ -416,7 +416,19 @@ fn resume_refuses_folders_that_are_not_runs_or_whose_config_changed() {
     let text = std::fs::read_to_string(&config).unwrap().replace("kl_weight = 1000.0", "kl_weight = 10.0");
     std::fs::write(&config, text).unwrap();
     let (ok, _, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--device", "cpu"], &[]);
-    assert!(!ok && err.contains("differs"), "{err}");
+    assert!(!ok && err.contains("differs") && err.contains("vdfp.kl_weight: 1000.0 -> 10.0"), "{err}");
+    assert_eq!(err.lines().filter(|l| l.starts_with("  ") && l.contains(" -> ")).count(), 1, "only the changed key is named: {err}");
+}
+
+/// The refusal names each changed key with both values, nested keys dotted,
+/// and a key the checkpoint's older binary did not have as "(not set)".
+#[test]
+fn config_differences_name_changed_added_and_removed_keys() {
+    use vdfp_gpu::config::toml_differences;
+    let old = "seed = 1\n[vdfp]\nkl_weight = 1000.0\nwindow = 64\ngone = true\n";
+    let new = "seed = 1\n[vdfp]\nkl_weight = 10.0\nwindow = 64\nactor_batch = \"shared\"\n";
+    assert_eq!(toml_differences(old, new), ["vdfp.actor_batch: (not set) -> \"shared\"", "vdfp.gone: true -> (not set)", "vdfp.kl_weight: 1000.0 -> 10.0"]);
+    assert!(toml_differences(new, new).is_empty());
 }
 
 #[test]

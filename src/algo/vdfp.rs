@@ -17,6 +17,7 @@
 //! `VdfpConfig::prefetch_batch`). Exploration is the actor's action plus
 //! N(0, 0.1) from the first step.
 
+use std::sync::Arc;
 use std::time::Instant;
 
 use rand::rngs::StdRng;
@@ -45,7 +46,8 @@ const METRICS: [&str; 8] = [
 
 /// VDFP's networks on an executor, its replay store and schedule.
 pub struct VdfpAgent {
-    config: RunConfig,
+    /// Shared so a step can hold the settings while it updates the agent (no per-step copy).
+    config: Arc<RunConfig>,
     kind: TaskKind,
     params: TaskParams,
     model: VdfpModel,
@@ -75,7 +77,7 @@ impl VdfpAgent {
         let mut exec = make_exec(&model.graph)?;
         init_param_sets(exec.as_mut(), &model.param_sets(), config.seed)?;
         let replay = EpisodeReplay::new(dims.obs, dims.act, config.vdfp.window, config.vdfp.min_window, config.vdfp.gamma, config.vdfp.replay_windows, ring);
-        Ok(VdfpAgent { config: config.clone(), kind, params, model, exec, replay, batch: WindowIndices::default(), actor_batch: WindowIndices::default(), return_updates: 0, return_targets_mean: 0.0, prefetched: None, prefetch_hits: 0 })
+        Ok(VdfpAgent { config: Arc::new(config.clone()), kind, params, model, exec, replay, batch: WindowIndices::default(), actor_batch: WindowIndices::default(), return_updates: 0, return_targets_mean: 0.0, prefetched: None, prefetch_hits: 0 })
     }
 
     pub fn model(&self) -> &VdfpModel {
@@ -208,7 +210,8 @@ impl Agent for VdfpAgent {
     }
 
     fn updates(&mut self, step: u64) -> Result<(), TrainError> {
-        let v = self.config.vdfp.clone();
+        let config = Arc::clone(&self.config);
+        let v = &config.vdfp;
         if step < v.collect_steps || self.replay.windows() == 0 {
             return Ok(());
         }
@@ -226,7 +229,8 @@ impl Agent for VdfpAgent {
 
     fn episode_end(&mut self, step: u64, episode: EpisodeData<'_>) -> Result<(), TrainError> {
         self.store_episode(episode.states.to_vec(), episode.actions.to_vec(), episode.rewards)?;
-        let v = self.config.vdfp.clone();
+        let config = Arc::clone(&self.config);
+        let v = &config.vdfp;
         if step > v.collect_steps && step <= v.pretrain_until {
             for k in 0..episode.rewards.len() as u64 / v.pretrain_return_every {
                 self.train_return_model(step * 1000 + k)?;
