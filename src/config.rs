@@ -141,7 +141,8 @@ impl RunConfig {
             check_keys(&layer, &schema, "", &format!("--set {text}"))?;
             merge(&mut merged, layer);
         }
-        let config: RunConfig = merged.try_into().map_err(|e: toml::de::Error| ConfigError::Invalid { source_name: "config".into(), message: e.message().to_string() })?;
+        // The path names the key a type error is in (serde alone says only what it expected).
+        let config: RunConfig = serde_path_to_error::deserialize(merged).map_err(|e: serde_path_to_error::Error<toml::de::Error>| ConfigError::Invalid { source_name: "config".into(), message: format!("{}: {}", e.path(), e.inner().message()) })?;
         config.validate()?;
         Ok(config)
     }

@@ -61,7 +61,7 @@ fn train_print_config_shows_the_papers_defaults() {
 
 #[test]
 fn train_rejects_bad_configs_with_the_key_named() {
-    let cases: [(&[&str], &str); 15] = [
+    let cases: [(&[&str], &str); 17] = [
         (&["--algo", "dqn"], "known algorithms: vdfp, ddpg, ddsr, ppo, a2c, td3, sac"),
         (&["--algo", "sac", "--set", "sac.log_std_min=3"], "must be below sac.log_std_max"),
         (&["--algo", "sac", "--set", "sac.lr_alpha=0"], "sac.lr_alpha must be a positive number"),
@@ -69,7 +69,9 @@ fn train_rejects_bad_configs_with_the_key_named() {
         (&["--algo", "ppo", "--set", "ppo.min_steps_per_update=10"], "at least ppo.batch_size"),
         (&["--algo", "ddsr", "--set", "ddsr.representation_dim=0"], "ddsr.representation_dim"),
         (&["--algo", "ppo", "--set", "ppo.gae_lamda=0.9"], "did you mean ppo.gae_lambda"),
-        (&["--set", "vdfp.conditioning=product"], "expected `pairwise` or `concat`"),
+        (&["--set", "vdfp.conditioning=product"], "vdfp.conditioning: unknown variant `product`, expected `pairwise` or `concat`"),
+        (&["--set", "vdfp.window=\"x\""], "vdfp.window: invalid type"),
+        (&["--set", "vdfp.conv_heights=[1, \"a\"]"], "vdfp.conv_heights[1]: invalid type"),
         (&["--set", "vdfp.lr_actr=1e-4"], "did you mean vdfp.lr_actor"),
         (&["--set", "vdfp.lr_actor=-1"], "vdfp.lr_actor must be a positive number"),
         (&["--set", "vdfp.window=100"], "multiple of 64"),
