@@ -15,6 +15,9 @@ use crate::kernels::dense::{self, Activation, MatmulShape};
 use crate::kernels::elementwise;
 use crate::kernels::optim::{self, AdamConfig};
 
+/// Builds a case's GPU program (one dispatch) over freshly allocated buffers.
+pub type GpuBuilder = Box<dyn Fn(&Gpu) -> Result<Program>>;
+
 /// A kernel to time: work per call and how to build it on each executor.
 pub struct Case {
     pub kernel: &'static str,
@@ -24,7 +27,7 @@ pub struct Case {
     /// Bytes read and written per call (memory-bound kernels).
     pub bytes: Option<f64>,
     /// Builds the GPU program (one dispatch) over freshly allocated buffers.
-    pub gpu: Box<dyn Fn(&Gpu) -> Result<Program>>,
+    pub gpu: GpuBuilder,
     /// Builds the CPU twin call over freshly allocated buffers.
     pub cpu: Box<dyn Fn() -> Box<dyn FnMut()>>,
 }

@@ -44,6 +44,7 @@ fn awkward_banks() -> Vec<(ConvBank, usize)> {
 /// the best position's pre-activation plus bias, and the kept arg-max
 /// attains that best position.
 #[test]
+#[allow(clippy::needless_range_loop)] // f indexes the filter table, the bias and the outputs alike
 fn conv_bank_forward_twin_matches_the_definition() {
     let mut r = rng("conv_forward_definition");
     for (bank, batch) in awkward_banks().into_iter().chain(banks()) {

@@ -219,7 +219,7 @@ mod tests {
     fn auto_prefers_hardware_gpu_then_native_cpu() {
         let lavapipe = adapter("llvmpipe", wgpu::Backend::Vulkan, wgpu::DeviceType::Cpu);
         let gpu = adapter("H100", wgpu::Backend::Vulkan, wgpu::DeviceType::DiscreteGpu);
-        assert!(matches!(resolve(DeviceChoice::Auto, &[lavapipe.clone()]).unwrap(), Resolved::NativeCpu));
+        assert!(matches!(resolve(DeviceChoice::Auto, std::slice::from_ref(&lavapipe)).unwrap(), Resolved::NativeCpu));
         match resolve(DeviceChoice::Auto, &[lavapipe.clone(), gpu]).unwrap() {
             Resolved::Adapter(1, a) => assert_eq!(a.name, "H100"),
             other => panic!("{other:?}"),

@@ -146,6 +146,7 @@ impl ConvBankGpu {
     }
 
     /// GPU forward: `y`, `argmax` from `x`.
+    #[allow(clippy::too_many_arguments)]
     pub fn forward(&self, gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, bias: &GpuTensor, y: &GpuTensor, argmax: &GpuTensor, batch: usize) -> Result<Dispatch> {
         self.bank.check_lengths(batch, x.len, w.len, bias.len, y.len, argmax.len)?;
         let kernel = gpu.kernel("conv/conv_bank_forward", &[("WG", "64".into())])?;
@@ -395,10 +396,14 @@ mod forward_kernel {
         windows_generic::<Fused, 1>(bank, x, w, bias, y, argmax)
     }
 
+    /// A forward over every window of a batch: `(bank, x, w, bias, y, argmax)`.
+    #[cfg(test)]
+    pub type WindowsFn = fn(&ConvBank, &[f32], &[f32], &[f32], &mut [f32], &mut [u32]);
+
     /// Every compiled variant this CPU can run, for tests: (name, function).
     #[cfg(test)]
-    pub fn variants() -> Vec<(&'static str, fn(&ConvBank, &[f32], &[f32], &[f32], &mut [f32], &mut [u32]))> {
-        let mut out: Vec<(&'static str, fn(&ConvBank, &[f32], &[f32], &[f32], &mut [f32], &mut [u32]))> = vec![("generic", windows_generic::<Plain, 1>), ("generic, 4 blocks", windows_generic::<Fused, 4>)];
+    pub fn variants() -> Vec<(&'static str, WindowsFn)> {
+        let mut out: Vec<(&'static str, WindowsFn)> = vec![("generic", windows_generic::<Plain, 1>), ("generic, 4 blocks", windows_generic::<Fused, 4>)];
         #[cfg(target_arch = "x86_64")]
         {
             if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
@@ -411,37 +416,6 @@ mod forward_kernel {
             }
         }
         out
-    }
-
-    #[cfg(test)]
-    mod tests {
-        use super::*;
-
-        #[test]
-        fn every_compiled_variant_agrees() {
-            use rand::{Rng, SeedableRng};
-            let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-            let bank = ConvBank { heights: vec![1, 2, 3, 17, 35, 37], counts: vec![7, 3, 11, 6, 2, 1], time: 37, features: 5 };
-            let batch = 3;
-            let mut random = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
-            let (x, w, bias) = (random(batch * bank.time * bank.features), random(bank.weights()), random(bank.filters()));
-            let n = batch * bank.filters();
-            let mut reference: Option<(Vec<f32>, Vec<u32>)> = None;
-            for (name, variant) in variants() {
-                let (mut y, mut a) = (vec![f32::NAN; n], vec![u32::MAX; n]);
-                variant(&bank, &x, &w, &bias, &mut y, &mut a);
-                assert!(a.iter().zip(bank.table().iter().cycle()).all(|(&t, &(h, _))| (t as usize) <= bank.time - h), "{name}: an arg-max out of range");
-                match &reference {
-                    None => reference = Some((y, a)),
-                    Some((ry, _)) => {
-                        for i in 0..n {
-                            assert!((y[i] - ry[i]).abs() < 1e-4, "{name}: output {i} is {} against {}", y[i], ry[i]);
-                        }
-                    }
-                }
-            }
-            assert!(variants().len() >= 2);
-        }
     }
 
     /// `MAX_BLOCKS`: blocks of positions per register tile.
@@ -593,6 +567,37 @@ mod forward_kernel {
                 let at = j * z_stride + t0 + bk * LANES;
                 z[at..at + LANES].copy_from_slice(acc_jb);
             }
+        }
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        #[test]
+        fn every_compiled_variant_agrees() {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+            let bank = ConvBank { heights: vec![1, 2, 3, 17, 35, 37], counts: vec![7, 3, 11, 6, 2, 1], time: 37, features: 5 };
+            let batch = 3;
+            let mut random = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+            let (x, w, bias) = (random(batch * bank.time * bank.features), random(bank.weights()), random(bank.filters()));
+            let n = batch * bank.filters();
+            let mut reference: Option<(Vec<f32>, Vec<u32>)> = None;
+            for (name, variant) in variants() {
+                let (mut y, mut a) = (vec![f32::NAN; n], vec![u32::MAX; n]);
+                variant(&bank, &x, &w, &bias, &mut y, &mut a);
+                assert!(a.iter().zip(bank.table().iter().cycle()).all(|(&t, &(h, _))| (t as usize) <= bank.time - h), "{name}: an arg-max out of range");
+                match &reference {
+                    None => reference = Some((y, a)),
+                    Some((ry, _)) => {
+                        for i in 0..n {
+                            assert!((y[i] - ry[i]).abs() < 1e-4, "{name}: output {i} is {} against {}", y[i], ry[i]);
+                        }
+                    }
+                }
+            }
+            assert!(variants().len() >= 2);
         }
     }
 }

@@ -116,7 +116,7 @@ pub fn copy_cols(gpu: &Gpu, src: &GpuTensor, dst: &GpuTensor, shape: CopyCols) -
 
 /// Dispatches that concatenate `parts` (each `[rows, width_i]`) into `dst[rows, sum width_i]`.
 pub fn concat(gpu: &Gpu, parts: &[&GpuTensor], dst: &GpuTensor, rows: usize) -> Result<Vec<Dispatch>> {
-    let widths: Vec<usize> = parts.iter().map(|p| if rows == 0 { 0 } else { p.len / rows }).collect();
+    let widths: Vec<usize> = parts.iter().map(|p| p.len.checked_div(rows).unwrap_or(0)).collect();
     let total: usize = widths.iter().sum();
     let mut offset = 0;
     let mut out = Vec::with_capacity(parts.len());

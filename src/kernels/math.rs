@@ -24,7 +24,7 @@ pub fn exp(x: f32) -> f32 {
     p = p * r + 8.333_452e-3;
     p = p * r + 4.166_579_6e-2;
     p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    p = p * r + 5e-1; // 5.000_000_1e-1 in the fit, the same f32
     let e = p * r * r + r + 1.0;
     // 2^n through the exponent bits; n is in [-126, 127] after the clamp.
     e * f32::from_bits(((n_int + 127) << 23) as u32)
