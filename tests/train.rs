@@ -193,21 +193,25 @@ fn cpu_twins_and_fallback_adapter_agree_step_by_step_with_the_actor_update_overl
 /// batch either way) do not.
 #[test]
 fn overlapping_the_actor_update_uses_the_decoder_from_before_the_vae_step() {
-    let run = |overlap: &str| {
-        let config = tiny(&[overlap]);
-        let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
-        agent.fill_replay_synthetic(5);
-        agent.update_all(1).unwrap();
-        agent.update_all(2).unwrap();
-        agent.parameters().unwrap()
-    };
-    let (paper, overlapped) = (run("vdfp.overlap_actor_update=false"), run("vdfp.overlap_actor_update=true"));
-    let differs = |prefix: &str| {
-        assert!(paper.iter().any(|(name, _)| name.starts_with(prefix)), "no parameter is named {prefix}.*");
-        paper.iter().zip(&overlapped).filter(|((name, _), _)| name.starts_with(prefix)).any(|((_, x), (_, y))| x != y)
-    };
-    assert!(differs("actor"), "the actor should train through a different decoder");
-    assert!(!differs("vae"), "the VAE's update does not depend on the order");
+    let (paper, overlapped) = (two_updates_with("vdfp.overlap_actor_update=false"), two_updates_with("vdfp.overlap_actor_update=true"));
+    assert!(any_bits_differ(&paper, &overlapped, "actor"), "the actor should train through a different decoder");
+    assert!(!any_bits_differ(&paper, &overlapped, "vae"), "the VAE's update does not depend on the order");
+}
+
+/// The parameters after two updates of every model on the CPU twins from the seed's start, with `set`.
+fn two_updates_with(set: &str) -> Vec<(String, Vec<f32>)> {
+    let config = tiny(&[set]);
+    let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
+    agent.fill_replay_synthetic(5);
+    agent.update_all(1).unwrap();
+    agent.update_all(2).unwrap();
+    agent.parameters().unwrap()
+}
+
+/// Whether any parameter named `prefix.*` has other bits in `a` than in `b` (there must be one).
+fn any_bits_differ(a: &[(String, Vec<f32>)], b: &[(String, Vec<f32>)], prefix: &str) -> bool {
+    assert!(a.iter().any(|(name, _)| name.starts_with(prefix)), "no parameter is named {prefix}.*");
+    a.iter().zip(b).filter(|((name, _), _)| name.starts_with(prefix)).any(|((_, x), (_, y))| x.iter().zip(y).any(|(p, q)| p.to_bits() != q.to_bits()))
 }
 
 #[test]
@@ -221,22 +225,10 @@ fn cpu_twins_and_fallback_adapter_agree_step_by_step_with_a_separate_actor_batch
 /// draw, not a copy of the VAE's.
 #[test]
 fn a_separate_actor_batch_changes_the_actors_states_and_nothing_else() {
-    let run = |actor_batch: &str| {
-        let config = tiny(&[&format!("vdfp.actor_batch=\"{actor_batch}\"")]);
-        let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
-        agent.fill_replay_synthetic(5);
-        agent.update_all(1).unwrap();
-        agent.update_all(2).unwrap();
-        agent.parameters().unwrap()
-    };
-    let (shared, separate) = (run("shared"), run("separate"));
-    let differs = |prefix: &str| {
-        assert!(shared.iter().any(|(name, _)| name.starts_with(prefix)), "no parameter is named {prefix}.*");
-        shared.iter().zip(&separate).filter(|((name, _), _)| name.starts_with(prefix)).any(|((_, x), (_, y))| x.iter().zip(y).any(|(p, q)| p.to_bits() != q.to_bits()))
-    };
-    assert!(differs("actor"), "the actor should train on other states");
-    assert!(!differs("vae"), "the VAE's batch does not depend on the actor's");
-    assert!(!differs("return"), "nor does the return model's");
+    let (shared, separate) = (two_updates_with("vdfp.actor_batch=\"shared\""), two_updates_with("vdfp.actor_batch=\"separate\""));
+    assert!(any_bits_differ(&shared, &separate, "actor"), "the actor should train on other states");
+    assert!(!any_bits_differ(&shared, &separate, "vae"), "the VAE's batch does not depend on the actor's");
+    assert!(!any_bits_differ(&shared, &separate, "return"), "nor does the return model's");
 }
 
 /// VDFP with `sets` on both executors from the same seed and batches: parameters and losses agree
