@@ -9,7 +9,6 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 rm -rf .gpu
 mkdir -p .gpu/bin .gpu/debs .gpu/mujoco
-grep -qx '/.gpu/' .git/info/exclude 2>/dev/null || echo '/.gpu/' >> .git/info/exclude
 
 # Test binaries that run on a hardware adapter: hardware_gpu always, the
 # kernel suites with VDFP_TEST_DEVICE=gpu.
