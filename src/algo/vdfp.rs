@@ -84,13 +84,21 @@ impl VdfpAgent {
         &self.model
     }
 
+    /// Draws batch `index` of `purpose` and gathers it on the executor.
     fn upload_batch(&mut self, purpose: u64, index: u64) -> Result<(), TrainError> {
+        self.upload_batch_positions(purpose, index)?;
+        self.exec.run(&self.model.gather)?;
+        Ok(())
+    }
+
+    /// Draws batch `index` of `purpose` and uploads where its windows lie
+    /// and their returns, for `gather` (run by itself or inside a program).
+    fn upload_batch_positions(&mut self, purpose: u64, index: u64) -> Result<(), TrainError> {
         self.sample_batch(purpose, index);
         let io = self.model.io;
         self.exec.upload_u32(io.window_starts, &self.batch.starts)?;
         self.exec.upload_u32(io.window_lengths, &self.batch.lengths)?;
         self.exec.upload(io.returns, &self.batch.returns)?;
-        self.exec.run(&self.model.gather)?;
         Ok(())
     }
 
@@ -127,22 +135,29 @@ impl VdfpAgent {
     /// One post-pre-training VAE and actor update on batch `step`, through
     /// the prefetch when `vdfp.prefetch_batch` is on: batch `step` was
     /// gathered and encoded during the previous step unless an episode was
-    /// stored or the return model trained since (then it is done now), and
-    /// batch `step + 1` is prefetched during this one.
+    /// stored or the return model trained since (then this step gathers and
+    /// encodes it itself, a "cold" step), and batch `step + 1` is prefetched
+    /// during this one. Either way the step is one program.
     fn train_step(&mut self, step: u64) -> Result<(), TrainError> {
         self.upload_actor_batch(step)?;
         if !self.config.vdfp.prefetch_batch {
             self.upload_batch(PURPOSE_BATCH, step)?;
             return self.train_vae_and_actor();
         }
-        if self.prefetched == Some(step) {
+        let warm = self.prefetched == Some(step);
+        if warm {
             self.prefetch_hits += 1;
         } else {
-            self.upload_next_batch(step)?;
-            self.exec.run(&self.model.prefetch_batch)?;
+            self.upload_batch_positions(PURPOSE_BATCH, step)?;
         }
         self.upload_next_batch(step + 1)?;
-        let program = if self.config.vdfp.overlap_actor_update { &self.model.vae_and_actor_prefetched } else { &self.model.vae_then_actor_prefetched };
+        let m = &self.model;
+        let program = match (warm, self.config.vdfp.overlap_actor_update) {
+            (true, false) => &m.vae_then_actor_prefetched,
+            (true, true) => &m.vae_and_actor_prefetched,
+            (false, false) => &m.vae_then_actor_cold,
+            (false, true) => &m.vae_and_actor_cold,
+        };
         self.exec.run(program)?;
         self.prefetched = Some(step + 1);
         Ok(())

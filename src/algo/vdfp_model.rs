@@ -23,8 +23,9 @@
 //! `vae_adam` and `train_actor`, and the concatenations a step runs
 //! (`vae_step`, `vae_then_actor`, `vae_and_actor`, and their `_prefetched`
 //! forms, which train on a batch `prefetch_batch` gathered and encoded in
-//! the step before). Host inputs are the batch tensors; outputs are the
-//! one-value loss tensors and the action.
+//! the step before, and `_cold` forms, which gather their own batch
+//! first). Host inputs are the batch tensors; outputs are the one-value
+//! loss tensors and the action.
 
 use std::sync::Arc;
 
@@ -133,6 +134,12 @@ pub struct VdfpModel {
     /// twins its conv bank runs on the core the 64-row dense chain leaves idle.
     pub vae_then_actor_prefetched: Program,
     pub vae_and_actor_prefetched: Program,
+    /// A step whose batch was not prefetched (an episode was stored or f
+    /// trained since): `gather`, `vae_then_actor` / `vae_and_actor` on it,
+    /// and `prefetch_batch` for the step after, so that it too is one
+    /// program (one submit on a GPU).
+    pub vae_then_actor_cold: Program,
+    pub vae_and_actor_cold: Program,
     /// Counters the RNG ops read; bumped at the start of each program that draws.
     pub rng_counters: [u32; 3],
 }
@@ -563,7 +570,9 @@ impl VdfpModel {
         let vae_step = Program::concat("vae_step", &[&train_vae, &vae_adam]);
         let vae_then_actor = Program::concat("vae_then_actor", &[&train_vae, &vae_adam, &train_actor]);
         let vae_and_actor = Program::concat("vae_and_actor", &[&train_vae, &train_actor, &vae_adam]);
-        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, vae_step, train_actor, vae_then_actor, vae_and_actor, prefetch_batch, vae_then_actor_prefetched, vae_and_actor_prefetched, rng_counters })
+        let vae_then_actor_cold = Program::concat("vae_then_actor_cold", &[&gather, &vae_then_actor, &prefetch_batch]);
+        let vae_and_actor_cold = Program::concat("vae_and_actor_cold", &[&gather, &vae_and_actor, &prefetch_batch]);
+        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, vae_step, train_actor, vae_then_actor, vae_and_actor, prefetch_batch, vae_then_actor_prefetched, vae_and_actor_prefetched, vae_then_actor_cold, vae_and_actor_cold, rng_counters })
     }
 
     /// Every parameter set.
