@@ -5,8 +5,9 @@
 //! - afterwards: one VAE and one actor update per env step, and one
 //!   return-model update per `return_every` steps, run when the episode is
 //!   stored (`return_schedule`, the paper's Algorithm 1) or each on its
-//!   step. The actor trains
-//!   through the decoder the step's VAE update left (the paper), or, with
+//!   step. The actor trains on the VAE batch's states (the paper) or on a
+//!   batch of its own (`actor_batch`, the authors' code), through the
+//!   decoder the step's VAE update left (the paper), or, with
 //!   `overlap_actor_update`, both backward passes run at once and the actor
 //!   sees the decoder from before that update.
 //!
