@@ -106,8 +106,13 @@ impl VdfpAgent {
     /// Batch `index` of `purpose`: a pure function of the seed, the index and
     /// the replay's contents, so it can be drawn ahead of its step.
     fn sample_batch(&mut self, purpose: u64, index: u64) {
-        let mut rng = StdRng::seed_from_u64(super::trainer::stream_seed(self.config.seed, purpose, index));
+        let mut rng = self.batch_rng(purpose, index);
         self.replay.sample(&mut rng, self.config.vdfp.batch_size, &mut self.batch);
+    }
+
+    /// The random stream batch `index` of `purpose` is drawn from.
+    fn batch_rng(&self, purpose: u64, index: u64) -> StdRng {
+        StdRng::seed_from_u64(super::trainer::stream_seed(self.config.seed, purpose, index))
     }
 
     /// Uploads batch `step`'s window positions for `prefetch_batch` to gather.
@@ -125,7 +130,7 @@ impl VdfpAgent {
         if self.config.vdfp.actor_batch == ActorBatch::Shared {
             return Ok(());
         }
-        let mut rng = StdRng::seed_from_u64(super::trainer::stream_seed(self.config.seed, PURPOSE_ACTOR_BATCH, step));
+        let mut rng = self.batch_rng(PURPOSE_ACTOR_BATCH, step);
         self.replay.sample(&mut rng, self.config.vdfp.batch_size, &mut self.actor_batch);
         let io = self.model.io;
         self.exec.upload_u32(io.actor_starts, &self.actor_batch.starts)?;
