@@ -191,9 +191,9 @@ impl RunConfig {
     }
 }
 
-/// The dotted keys whose values differ between two TOML documents (a key
-/// missing from one side counts), each as `key: old -> new`, in key order;
-/// `old` and `new` name the sides in the text (e.g. "checkpoint").
+/// The dotted keys whose values differ between the TOML texts `old` and
+/// `new` (a key missing from one side counts, shown as "(not set)"), each as
+/// `key: old value -> new value`, in key order.
 pub fn toml_differences(old: &str, new: &str) -> Vec<String> {
     fn flatten(prefix: &str, value: &Value, out: &mut std::collections::BTreeMap<String, String>) {
         match value {

@@ -87,15 +87,12 @@ impl InitScheme {
     /// The initialiser of a conv bank's weights (stored group after group of
     /// same-height filters, each `height x features`).
     pub fn conv_weights(self, bank: &ConvBank) -> Init {
-        let per_group = |init: &dyn Fn(usize, usize) -> Init| {
-            Init::Runs(bank.heights.iter().zip(&bank.counts).map(|(&h, &n)| (n * h * bank.features, init(h * bank.features, n))).collect())
-        };
         match self {
             // Glorot uniform over a [h, features, 1, n] kernel: fan_in h*features, fan_out h*features*n.
-            InitScheme::Authors => per_group(&|fan_in, n| Init::Uniform { bound: (6.0 / (fan_in + fan_in * n) as f64).sqrt() }),
+            InitScheme::Authors => per_conv_group(bank, |fan_in, n| (n * fan_in, Init::Uniform { bound: (6.0 / (fan_in + fan_in * n) as f64).sqrt() })),
             // One normal over the whole bank, its fan taken as the feature width.
             InitScheme::StdInvFanIn => Init::Normal { std: 1.0 / bank.features as f64 },
-            InitScheme::Torch => per_group(&|fan_in, _| Init::TorchUniform { fan_in }),
+            InitScheme::Torch => per_conv_group(bank, |fan_in, n| (n * fan_in, Init::TorchUniform { fan_in })),
         }
     }
 
@@ -103,9 +100,16 @@ impl InitScheme {
     pub fn conv_bias(self, bank: &ConvBank) -> Init {
         match self {
             InitScheme::Authors | InitScheme::StdInvFanIn => Init::Zeros,
-            InitScheme::Torch => Init::Runs(bank.heights.iter().zip(&bank.counts).map(|(&h, &n)| (n, Init::TorchUniform { fan_in: h * bank.features })).collect()),
+            InitScheme::Torch => per_conv_group(bank, |fan_in, n| (n, Init::TorchUniform { fan_in })),
         }
     }
+}
+
+/// One run per group of same-height filters of `bank`, in storage order:
+/// `run(fan_in, count)` gives the group's length and initialiser, where a
+/// filter's fan-in is `height x features`.
+fn per_conv_group(bank: &ConvBank, run: impl Fn(usize, usize) -> (usize, Init)) -> Init {
+    Init::Runs(bank.heights.iter().zip(&bank.counts).map(|(&h, &n)| run(h * bank.features, n)).collect())
 }
 
 /// Parameter sets under construction: names, lengths and initialisers.
