@@ -369,6 +369,48 @@ fn a_resumed_run_matches_one_that_never_stopped_on_both_executors() {
 }
 
 #[test]
+fn checkpoints_record_layer_shapes_and_flat_ones_from_older_binaries_still_resume() {
+    let dir = scratch("shapes");
+    let (straight, stopped) = (dir.join("straight"), dir.join("stopped"));
+    let run_into = |d: &Path, envs: &[(&str, &str)]| {
+        let set_dir = format!("run.dir=\"{}\"", d.display());
+        let (ok, out, err) = vdfp(&["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &set_dir], envs);
+        assert!(ok, "{out}{err}");
+    };
+    run_into(&straight, &[]);
+    run_into(&stopped, &[("VDFP_STOP_AFTER_STEP", "170")]);
+    let run = only_run_in(&stopped);
+    let model = run.join("checkpoint/model.safetensors");
+    let bytes = std::fs::read(&model).unwrap();
+    let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let shape = |name: &str| file.tensor(name).unwrap_or_else(|e| panic!("{name}: {e}")).shape().to_vec();
+    // InvertedPendulum: 4 observations + the time feature; tiny.toml's actor is 32-16.
+    assert_eq!(shape("actor.hidden0.weight"), [5, 32]);
+    assert_eq!(shape("actor.hidden0.weight.adam_v"), [5, 32]);
+    assert_eq!(shape("actor.hidden1.weight"), [32, 16]);
+    assert_eq!(shape("actor.out.bias"), [1]);
+    assert_eq!(shape("vae.encoder.mu.weight"), [24, 8]);
+    for (name, view) in file.tensors() {
+        assert_eq!(view.shape().iter().product::<usize>() * 4, view.data().len(), "{name}");
+    }
+    // What binaries before shapes were recorded wrote: every tensor 1-D.
+    let flat: Vec<(String, safetensors::tensor::TensorView<'_>)> = file
+        .tensors()
+        .into_iter()
+        .map(|(name, view)| {
+            let len = view.data().len() / 4;
+            (name, safetensors::tensor::TensorView::new(view.dtype(), vec![len], view.data()).unwrap())
+        })
+        .collect();
+    let flat_bytes = safetensors::serialize(flat, &None).unwrap();
+    std::fs::write(&model, flat_bytes).unwrap();
+    let (ok, out, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--device", "cpu", "--no-progress"], &[]);
+    assert!(ok && out.contains("finished at step 400"), "{out}{err}");
+    let a = only_run_in(&straight);
+    assert_eq!(comparable(&a.join("metrics.csv")), comparable(&run.join("metrics.csv")), "a flat checkpoint resumed differently");
+}
+
+#[test]
 fn a_nan_loss_stops_the_run_naming_the_loss_and_keeps_the_last_checkpoint() {
     let cases: [(&str, &[&str], &str); 4] = [
         ("vdfp", &[][..], "vdfp.lr_return=1e30"),

@@ -36,6 +36,7 @@ use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
+use crate::run::checkpoint::NamedTensor;
 use crate::nn::layers::{Dense, Init, InitScheme, ParamSet, mlp_backward, mlp_builder, mlp_forward};
 
 /// PPO's and A2C's settings (the paper's Appendix B as defaults).
@@ -470,8 +471,8 @@ impl Agent for PolicyGradientAgent {
         Ok((tensors, self.rollout.tensors(), serde_json::json!({ "updates": self.updates, "rollout_episodes": self.rollout.episodes })))
     }
 
-    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
-        load_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic], tensors)?;
+    fn load(&mut self, tensors: Vec<NamedTensor>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
+        load_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic], &tensors)?;
         let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
         self.updates = get("updates")?;
         self.rollout.restore(replay, get("rollout_episodes")? as u32, self.obs, self.act)

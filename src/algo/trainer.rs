@@ -29,7 +29,7 @@ use rand_distr::StandardNormal;
 use crate::config::RunConfig;
 use crate::env::{EnvRunner, EnvSpec, Task, TaskKind, TaskParams};
 use crate::nn::executor::Executor;
-use crate::run::checkpoint::{self, Checkpoint, TrainerState};
+use crate::run::checkpoint::{self, Checkpoint, NamedTensor, TrainerState};
 use crate::run::{CsvLog, EVAL_COLUMNS, RunDir, cell};
 
 /// Why training stopped early, or how it failed.
@@ -113,9 +113,9 @@ pub struct EpisodeData<'a> {
     pub rewards: &'a [f64],
 }
 
-/// What an agent saves: parameters and optimiser state by name, the replay
-/// store as named tensors, and its own counters.
-pub type AgentState = (Vec<(String, Vec<f32>)>, Vec<(String, Vec<f32>)>, serde_json::Value);
+/// What an agent saves: parameters and optimiser state by name and shape,
+/// the replay store as named flat tensors, and its own counters.
+pub type AgentState = (Vec<NamedTensor>, Vec<(String, Vec<f32>)>, serde_json::Value);
 
 /// What an algorithm provides to the shared loop.
 pub trait Agent {
@@ -154,7 +154,7 @@ pub trait Agent {
     /// Parameters and optimiser state by name, the replay store as named
     /// tensors, and the agent's own counters.
     fn save(&mut self) -> Result<AgentState, TrainError>;
-    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String>;
+    fn load(&mut self, tensors: Vec<NamedTensor>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String>;
 }
 
 /// The loop's own state, around an agent.
@@ -397,12 +397,12 @@ pub fn mean_of(exec: &mut dyn Executor, t: crate::nn::graph::T) -> Result<f64, T
 }
 
 /// Every parameter of `sets` with its Adam moments, by name (for checkpoints).
-pub fn save_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::ParamSet]) -> Result<Vec<(String, Vec<f32>)>, TrainError> {
+pub fn save_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::ParamSet]) -> Result<Vec<NamedTensor>, TrainError> {
     let mut tensors = Vec::new();
     for set in sets {
-        for (name, t) in set.named_params() {
+        for (name, shape, t) in set.named_params() {
             for (suffix, which) in [("", 0usize), (".adam_m", 1), (".adam_v", 2)] {
-                tensors.push((format!("{name}{suffix}"), exec.download(moment_view(set, t, which))?));
+                tensors.push(NamedTensor { name: format!("{name}{suffix}"), shape: shape.to_vec(), data: exec.download(moment_view(set, t, which))? });
             }
         }
     }
@@ -410,13 +410,13 @@ pub fn save_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::Para
 }
 
 /// Loads what [`save_param_sets`] saved.
-pub fn load_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::ParamSet], tensors: Vec<(String, Vec<f32>)>) -> Result<(), String> {
-    let by_name: std::collections::HashMap<_, _> = tensors.into_iter().collect();
+pub fn load_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::ParamSet], tensors: &[NamedTensor]) -> Result<(), String> {
+    let by_name: std::collections::HashMap<&str, &[f32]> = tensors.iter().map(|t| (t.name.as_str(), t.data.as_slice())).collect();
     for set in sets {
-        for (name, t) in set.named_params() {
+        for (name, _, t) in set.named_params() {
             for (suffix, which) in [("", 0usize), (".adam_m", 1), (".adam_v", 2)] {
                 let key = format!("{name}{suffix}");
-                let values = by_name.get(&key).ok_or_else(|| format!("the checkpoint lacks tensor {key}"))?;
+                let values = by_name.get(key.as_str()).ok_or_else(|| format!("the checkpoint lacks tensor {key}"))?;
                 let target = moment_view(set, t, which);
                 if values.len() != target.len {
                     return Err(format!("tensor {key} has {} values, the model needs {}", values.len(), target.len));

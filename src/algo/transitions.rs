@@ -10,6 +10,7 @@ use rand::{Rng, SeedableRng};
 
 use super::trainer::{Agent, AgentState, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets, stream_seed};
 use crate::config::RunConfig;
+use crate::run::checkpoint::NamedTensor;
 use crate::env::Task;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Program, T};
@@ -190,8 +191,8 @@ impl OffPolicyCore {
     pub fn save(&mut self, online: &[&ParamSet], targets: &[&ParamSet], mut agent: serde_json::Value) -> Result<AgentState, TrainError> {
         let mut tensors = save_param_sets(self.exec.as_mut(), online)?;
         for set in targets {
-            for (name, t) in set.named_params() {
-                tensors.push((name.to_string(), self.exec.download(t)?));
+            for (name, shape, t) in set.named_params() {
+                tensors.push(NamedTensor { name: name.to_string(), shape: shape.to_vec(), data: self.exec.download(t)? });
             }
         }
         let (replay, len, next) = self.replay.export();
@@ -201,11 +202,11 @@ impl OffPolicyCore {
     }
 
     /// Restores what [`save`](Self::save) wrote.
-    pub fn load(&mut self, online: &[&ParamSet], targets: &[&ParamSet], tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: &serde_json::Value) -> Result<(), String> {
-        let by_name: std::collections::HashMap<String, Vec<f32>> = tensors.iter().cloned().collect();
-        load_param_sets(self.exec.as_mut(), online, tensors)?;
+    pub fn load(&mut self, online: &[&ParamSet], targets: &[&ParamSet], tensors: Vec<NamedTensor>, replay: Vec<(String, Vec<f32>)>, agent: &serde_json::Value) -> Result<(), String> {
+        load_param_sets(self.exec.as_mut(), online, &tensors)?;
+        let by_name: std::collections::HashMap<&str, &[f32]> = tensors.iter().map(|t| (t.name.as_str(), t.data.as_slice())).collect();
         for set in targets {
-            for (name, t) in set.named_params() {
+            for (name, _, t) in set.named_params() {
                 let v = by_name.get(name).ok_or_else(|| format!("the checkpoint lacks tensor {name}"))?;
                 self.exec.upload(t, v).map_err(|e| e.to_string())?;
             }
@@ -358,7 +359,7 @@ impl<M: OffPolicyModel> Agent for OffPolicyAgent<M> {
         self.core.save(&online, &targets, serde_json::json!({ "updates": self.updates }))
     }
 
-    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String> {
+    fn load(&mut self, tensors: Vec<NamedTensor>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String> {
         let (online, targets) = (self.model.online(), target_sets(&self.model));
         self.core.load(&online, &targets, tensors, replay, &agent)?;
         self.updates = agent["updates"].as_u64().ok_or("state.json lacks agent.updates")?;

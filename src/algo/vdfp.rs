@@ -29,6 +29,7 @@ use super::trainer::{AgentState, Agent, EpisodeData, Exploration, PURPOSE_ACTOR_
 use super::vdfp_model::{VdfpDims, VdfpModel};
 use super::vdfp_config::{ActorBatch, ReturnSchedule};
 use crate::config::RunConfig;
+use crate::run::checkpoint::NamedTensor;
 use crate::env::{Task, TaskKind, TaskParams};
 use crate::nn::executor::Executor;
 use crate::nn::graph::Graph;
@@ -303,8 +304,8 @@ impl Agent for VdfpAgent {
         Ok((tensors, self.replay.export(), serde_json::json!({ "return_updates": self.return_updates, "replay_offsets": offsets, "replay_next_offset": next_offset })))
     }
 
-    fn load(&mut self, tensors: Vec<(String, Vec<f32>)>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String> {
-        load_param_sets(self.exec.as_mut(), &self.model.param_sets(), tensors)?;
+    fn load(&mut self, tensors: Vec<NamedTensor>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String> {
+        load_param_sets(self.exec.as_mut(), &self.model.param_sets(), &tensors)?;
         let offsets: Vec<usize> = serde_json::from_value(agent["replay_offsets"].clone()).map_err(|_| "state.json lacks agent.replay_offsets".to_string())?;
         let next_offset = agent["replay_next_offset"].as_u64().ok_or("state.json lacks agent.replay_next_offset")? as usize;
         self.replay.import(replay, (offsets, next_offset))?;
@@ -462,7 +463,7 @@ impl VdfpAgent {
     pub fn parameters(&mut self) -> Result<Vec<(String, Vec<f32>)>, TrainError> {
         let mut out = Vec::new();
         for set in self.model.param_sets() {
-            for (name, t) in set.named_params() {
+            for (name, _, t) in set.named_params() {
                 out.push((name.to_string(), self.exec.download(t)?));
             }
         }

@@ -112,11 +112,26 @@ fn per_conv_group(bank: &ConvBank, run: impl Fn(usize, usize) -> (usize, Init)) 
     Init::Runs(bank.heights.iter().zip(&bank.counts).map(|(&h, &n)| run(h * bank.features, n)).collect())
 }
 
-/// Parameter sets under construction: names, lengths and initialisers.
+/// One parameter tensor of a set: its full name, its shape (what a
+/// checkpoint records; row-major) and how it starts.
+#[derive(Clone, Debug)]
+struct ParamSpec {
+    name: String,
+    shape: Vec<usize>,
+    init: Init,
+}
+
+impl ParamSpec {
+    fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
+/// Parameter sets under construction: names, shapes and initialisers.
 #[derive(Clone, Debug)]
 pub struct ParamSetBuilder {
     name: &'static str,
-    specs: Vec<(String, usize, Init)>,
+    specs: Vec<ParamSpec>,
     scheme: InitScheme,
 }
 
@@ -151,26 +166,32 @@ impl ParamSetBuilder {
         ParamSetBuilder { name, specs: Vec::new(), scheme }
     }
 
-    /// A raw parameter tensor.
+    /// A raw parameter tensor of `len` values (recorded as 1-D).
     pub fn param(&mut self, name: &str, len: usize, init: Init) -> ParamIndex {
-        self.specs.push((format!("{}.{name}", self.name), len, init));
+        self.param_shaped(name, &[len], init)
+    }
+
+    /// A raw parameter tensor of `shape` (row-major).
+    pub fn param_shaped(&mut self, name: &str, shape: &[usize], init: Init) -> ParamIndex {
+        self.specs.push(ParamSpec { name: format!("{}.{name}", self.name), shape: shape.to_vec(), init });
         ParamIndex(self.specs.len() - 1)
     }
 
     /// A dense layer `inputs -> outputs`: weight `[inputs, outputs]`, bias `[outputs]`.
     pub fn dense(&mut self, name: &str, inputs: usize, outputs: usize) -> DenseIndex {
         let (wi, bi) = (self.scheme.weight(inputs), self.scheme.bias(inputs));
-        let w = self.param(&format!("{name}.weight"), inputs * outputs, wi);
+        let w = self.param_shaped(&format!("{name}.weight"), &[inputs, outputs], wi);
         self.param(&format!("{name}.bias"), outputs, bi);
         DenseIndex { weight: w.0, inputs, outputs }
     }
 
     /// Lays the set out in the graph.
     pub fn allocate(self, graph: &mut Graph, adam: AdamConfig) -> ParamSet {
-        let params: Vec<T> = self.specs.iter().map(|(n, len, _)| graph.tensor(n.clone(), *len)).collect();
-        let grads: Vec<T> = self.specs.iter().map(|(n, len, _)| graph.tensor(format!("{n}.grad"), *len)).collect();
-        let m: Vec<T> = self.specs.iter().map(|(n, len, _)| graph.tensor(format!("{n}.adam_m"), *len)).collect();
-        let v: Vec<T> = self.specs.iter().map(|(n, len, _)| graph.tensor(format!("{n}.adam_v"), *len)).collect();
+        let tensors = |graph: &mut Graph, suffix: &str| -> Vec<T> { self.specs.iter().map(|s| graph.tensor(format!("{}{suffix}", s.name), s.len())).collect() };
+        let params = tensors(graph, "");
+        let grads = tensors(graph, ".grad");
+        let m = tensors(graph, ".adam_m");
+        let v = tensors(graph, ".adam_v");
         let span = |ts: &[T]| Graph::span(ts[0], *ts.last().unwrap());
         ParamSet {
             name: self.name,
@@ -191,7 +212,7 @@ impl ParamSetBuilder {
 #[derive(Clone, Debug)]
 pub struct ParamSet {
     pub name: &'static str,
-    specs: Vec<(String, usize, Init)>,
+    specs: Vec<ParamSpec>,
     pub params: Vec<T>,
     pub grads: Vec<T>,
     pub span_param: T,
@@ -225,9 +246,9 @@ impl ParamSet {
         (self.params[index.0], self.grads[index.0])
     }
 
-    /// (name, tensor) of every parameter, for checkpoints.
-    pub fn named_params(&self) -> impl Iterator<Item = (&str, T)> {
-        self.specs.iter().map(|(n, _, _)| n.as_str()).zip(self.params.iter().copied())
+    /// (name, shape, tensor) of every parameter, for checkpoints.
+    pub fn named_params(&self) -> impl Iterator<Item = (&str, &[usize], T)> {
+        self.specs.iter().zip(&self.params).map(|(s, &t)| (s.name.as_str(), s.shape.as_slice(), t))
     }
 
     /// Initial values of every parameter, drawn from `seed`.
@@ -236,8 +257,8 @@ impl ParamSet {
         self.specs
             .iter()
             .zip(&self.params)
-            .map(|((_, len, init), &t)| {
-                let values = init.sample(*len, &mut rng);
+            .map(|(spec, &t)| {
+                let values = spec.init.sample(spec.len(), &mut rng);
                 (t, values)
             })
             .collect()
@@ -274,7 +295,7 @@ impl ParamSet {
 
     /// Number of trainable values.
     pub fn parameter_count(&self) -> usize {
-        self.specs.iter().map(|(_, len, _)| len).sum()
+        self.specs.iter().map(ParamSpec::len).sum()
     }
 }
 

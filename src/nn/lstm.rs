@@ -27,8 +27,8 @@ pub struct LstmIndex {
 pub fn lstm_params(bld: &mut ParamSetBuilder, name: &str, inputs: usize, hidden: usize) -> LstmIndex {
     let init = Init::TorchUniform { fan_in: hidden };
     LstmIndex {
-        w_x: bld.param(&format!("{name}.weight_input"), inputs * 4 * hidden, init.clone()),
-        w_h: bld.param(&format!("{name}.weight_hidden"), hidden * 4 * hidden, init),
+        w_x: bld.param_shaped(&format!("{name}.weight_input"), &[inputs, 4 * hidden], init.clone()),
+        w_h: bld.param_shaped(&format!("{name}.weight_hidden"), &[hidden, 4 * hidden], init),
         bias: bld.param(&format!("{name}.bias"), 4 * hidden, Init::Zeros),
         inputs,
         hidden,

@@ -1,6 +1,8 @@
-//! Checkpoints: `checkpoint/model.safetensors` (every parameter by name,
-//! with its Adam moments as `<name>.adam_m` / `<name>.adam_v`; weights are
-//! stored `[inputs, outputs]`, the transpose of PyTorch's `Linear.weight`),
+//! Checkpoints: `checkpoint/model.safetensors` (every parameter by name and
+//! shape, with its Adam moments as `<name>.adam_m` / `<name>.adam_v`; dense
+//! weights are `[inputs, outputs]`, the transpose of PyTorch's
+//! `Linear.weight`; a conv bank's weights are one 1-D tensor, its groups of
+//! same-height filters in order, each `[count, height, features]`),
 //! `checkpoint/replay.safetensors` (the stored episodes) and
 //! `checkpoint/state.json` (step, episode, RNG counters, last losses and the
 //! config the state belongs to).
@@ -37,31 +39,43 @@ pub struct TrainerState {
     pub model_config: String,
 }
 
+/// A named f32 tensor and the shape its safetensors entry records
+/// (row-major). Loading goes by name and length, so checkpoints written
+/// before shapes were recorded (every tensor 1-D) still load.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NamedTensor {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
 /// A whole checkpoint in memory.
 #[derive(Clone, Debug)]
 pub struct Checkpoint {
     pub state: TrainerState,
-    /// Named f32 tensors: parameters and Adam moments.
-    pub tensors: Vec<(String, Vec<f32>)>,
+    /// Parameters and Adam moments.
+    pub tensors: Vec<NamedTensor>,
     /// The replay store as named flat tensors (each algorithm's own layout).
     pub replay: Vec<(String, Vec<f32>)>,
 }
 
-fn views(tensors: &[(String, Vec<f32>)]) -> Result<Vec<(String, TensorView<'_>)>, safetensors::SafeTensorError> {
-    tensors.iter().map(|(name, data)| Ok((name.clone(), TensorView::new(Dtype::F32, vec![data.len()], bytemuck::cast_slice(data))?))).collect()
+fn views<'a>(tensors: impl Iterator<Item = (&'a str, Vec<usize>, &'a [f32])>) -> Result<Vec<(String, TensorView<'a>)>, safetensors::SafeTensorError> {
+    tensors.map(|(name, shape, data)| Ok((name.to_string(), TensorView::new(Dtype::F32, shape, bytemuck::cast_slice(data))?))).collect()
 }
 
-fn read_tensors(path: &Path) -> Result<HashMap<String, Vec<f32>>, RunError> {
+/// Every tensor of a safetensors file, flattened, with its shape, sorted by name.
+fn read_tensors(path: &Path) -> Result<Vec<NamedTensor>, RunError> {
     let bytes = std::fs::read(path).map_err(|e| io_error(path, e))?;
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| io_error(path, format!("not a safetensors file: {e}")))?;
-    let mut out = HashMap::new();
+    let mut out = Vec::new();
     for (name, view) in st.tensors() {
         if view.dtype() != Dtype::F32 {
             return Err(io_error(path, format!("tensor {name} is {:?}, expected F32", view.dtype())));
         }
         let data: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
-        out.insert(name, data);
+        out.push(NamedTensor { name, shape: view.shape().to_vec(), data });
     }
+    out.sort_by(|a, b| a.name.cmp(&b.name));
     Ok(out)
 }
 
@@ -76,9 +90,11 @@ pub fn save(run: &Path, ckpt: &Checkpoint) -> Result<(), RunError> {
     std::fs::create_dir(&tmp).map_err(|e| io_error(&tmp, e))?;
     let model = tmp.join("model.safetensors");
     let meta: Option<HashMap<String, String>> = Some(HashMap::from([("format".to_string(), "vdfp-gpu checkpoint; weights [inputs, outputs]".to_string())]));
-    safetensors::serialize_to_file(views(&ckpt.tensors).map_err(|e| io_error(&model, e))?, &meta, &model).map_err(|e| io_error(&model, e))?;
+    let model_views = views(ckpt.tensors.iter().map(|t| (t.name.as_str(), t.shape.clone(), t.data.as_slice())));
+    safetensors::serialize_to_file(model_views.map_err(|e| io_error(&model, e))?, &meta, &model).map_err(|e| io_error(&model, e))?;
     let replay_path = tmp.join("replay.safetensors");
-    safetensors::serialize_to_file(views(&ckpt.replay).map_err(|e| io_error(&replay_path, e))?, &None, &replay_path).map_err(|e| io_error(&replay_path, e))?;
+    let replay_views = views(ckpt.replay.iter().map(|(name, data)| (name.as_str(), vec![data.len()], data.as_slice())));
+    safetensors::serialize_to_file(replay_views.map_err(|e| io_error(&replay_path, e))?, &None, &replay_path).map_err(|e| io_error(&replay_path, e))?;
     let state_path = tmp.join("state.json");
     let json = serde_json::to_vec_pretty(&ckpt.state).expect("state serialises");
     std::fs::write(&state_path, json).map_err(|e| io_error(&state_path, e))?;
@@ -110,12 +126,7 @@ pub fn load(run: &Path) -> Result<Checkpoint, RunError> {
     let state_path = dir.join("state.json");
     let text = std::fs::read_to_string(&state_path).map_err(|e| io_error(&state_path, e))?;
     let state: TrainerState = serde_json::from_str(&text).map_err(|e| io_error(&state_path, format!("not a trainer state: {e}")))?;
-    let sorted = |map: HashMap<String, Vec<f32>>| {
-        let mut v: Vec<(String, Vec<f32>)> = map.into_iter().collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
-    };
-    let tensors = sorted(read_tensors(&dir.join("model.safetensors"))?);
-    let replay = sorted(read_tensors(&dir.join("replay.safetensors"))?);
+    let tensors = read_tensors(&dir.join("model.safetensors"))?;
+    let replay = read_tensors(&dir.join("replay.safetensors"))?.into_iter().map(|t| (t.name, t.data)).collect();
     Ok(Checkpoint { state, tensors, replay })
 }

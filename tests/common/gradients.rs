@@ -21,7 +21,7 @@ pub fn check_set(exec: &mut CpuExecutor, program: &Program, loss: &[T], set: &Pa
     run_loss(exec, program, loss, &counters);
     let grads: Vec<Vec<f32>> = set.grads.iter().map(|&g| exec.get(g).to_vec()).collect();
     let (mut checked, mut bad) = (0, 0);
-    for ((name, p), grad) in set.named_params().zip(&grads) {
+    for ((name, _, p), grad) in set.named_params().zip(&grads) {
         for _ in 0..4 {
             let i = rng.random_range(0..p.len);
             let original = exec.get(p)[i];
