@@ -36,8 +36,8 @@ use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::run::checkpoint::NamedTensor;
 use crate::nn::layers::{Dense, Init, InitScheme, ParamSet, mlp_backward, mlp_builder, mlp_forward};
+use crate::run::checkpoint::NamedTensor;
 
 /// PPO's and A2C's settings (the paper's Appendix B as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -396,12 +396,16 @@ pub fn mean_of(exec: &mut dyn Executor, t: crate::nn::graph::T) -> Result<f64, T
     Ok(v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64)
 }
 
+/// The tensors a checkpoint keeps of each parameter: suffix of its name and
+/// [`moment_view`]'s index.
+const SAVED_VIEWS: [(&str, usize); 3] = [("", 0), (".adam_m", 1), (".adam_v", 2)];
+
 /// Every parameter of `sets` with its Adam moments, by name (for checkpoints).
 pub fn save_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::ParamSet]) -> Result<Vec<NamedTensor>, TrainError> {
     let mut tensors = Vec::new();
     for set in sets {
         for (name, shape, t) in set.named_params() {
-            for (suffix, which) in [("", 0usize), (".adam_m", 1), (".adam_v", 2)] {
+            for (suffix, which) in SAVED_VIEWS {
                 tensors.push(NamedTensor { name: format!("{name}{suffix}"), shape: shape.to_vec(), data: exec.download(moment_view(set, t, which))? });
             }
         }
@@ -414,7 +418,7 @@ pub fn load_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::Para
     let by_name: std::collections::HashMap<&str, &[f32]> = tensors.iter().map(|t| (t.name.as_str(), t.data.as_slice())).collect();
     for set in sets {
         for (name, _, t) in set.named_params() {
-            for (suffix, which) in [("", 0usize), (".adam_m", 1), (".adam_v", 2)] {
+            for (suffix, which) in SAVED_VIEWS {
                 let key = format!("{name}{suffix}");
                 let values = by_name.get(key.as_str()).ok_or_else(|| format!("the checkpoint lacks tensor {key}"))?;
                 let target = moment_view(set, t, which);

@@ -10,11 +10,11 @@ use rand::{Rng, SeedableRng};
 
 use super::trainer::{Agent, AgentState, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets, stream_seed};
 use crate::config::RunConfig;
-use crate::run::checkpoint::NamedTensor;
 use crate::env::Task;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Program, T};
 use crate::nn::layers::ParamSet;
+use crate::run::checkpoint::NamedTensor;
 
 /// A ring buffer of transitions.
 pub struct TransitionReplay {

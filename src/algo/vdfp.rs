@@ -29,10 +29,10 @@ use super::trainer::{AgentState, Agent, EpisodeData, Exploration, PURPOSE_ACTOR_
 use super::vdfp_model::{VdfpDims, VdfpModel};
 use super::vdfp_config::{ActorBatch, ReturnSchedule};
 use crate::config::RunConfig;
-use crate::run::checkpoint::NamedTensor;
 use crate::env::{Task, TaskKind, TaskParams};
 use crate::nn::executor::Executor;
 use crate::nn::graph::Graph;
+use crate::run::checkpoint::NamedTensor;
 
 /// Metric columns: losses, then diagnostics (predicted vs actual returns of U, action saturation).
 const METRICS: [&str; 8] = [
