@@ -23,11 +23,18 @@ from safetensors.numpy import load_file
 
 
 def actor_layers(params):
-    layers, i = [], 0
+    """(weight [inputs, outputs], bias) per layer. A layer's output width is
+    its bias length, so 1-D weights (checkpoints written before shapes were
+    recorded) reshape the same way."""
+    names, i = [], 0
     while f"actor.hidden{i}.weight" in params:
-        layers.append((params[f"actor.hidden{i}.weight"], params[f"actor.hidden{i}.bias"]))
+        names.append(f"actor.hidden{i}")
         i += 1
-    layers.append((params["actor.out.weight"], params["actor.out.bias"]))
+    names.append("actor.out")
+    layers = []
+    for name in names:
+        w, b = params[f"{name}.weight"], params[f"{name}.bias"]
+        layers.append((w.reshape(-1, b.size), b))
     return layers
 
 
@@ -48,8 +55,6 @@ def main():
         raise SystemExit(f"{args.run}: algo is {config['algo']!r}; this script reads VDFP's actor")
     params = load_file(args.run / "checkpoint" / "model.safetensors")
     layers = actor_layers(params)
-    if layers[0][0].ndim != 2:
-        raise SystemExit("the checkpoint's weights are 1-D (written before shapes were recorded); resume it once to rewrite it")
     env = gym.make(config["env"]["task"])
     max_steps = env.spec.max_episode_steps
     low, high = env.action_space.low, env.action_space.high
