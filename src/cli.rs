@@ -173,6 +173,8 @@ pub enum BenchCommand {
 
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> Result<()> {
+    // VDFP_CPU_LEVEL is checked before any command computes (a level this CPU lacks is an error).
+    crate::kernels::simd::configure_from_env().map_err(anyhow::Error::msg)?;
     match cli.command {
         Command::Info => info(),
         Command::Bench { what: BenchCommand::Kernels { device, quick, budget_ms, filter } } => bench_kernels(&device, quick, filter.as_deref(), Duration::from_millis(budget_ms)),

@@ -36,6 +36,10 @@ pub enum Error {
     #[error("{0}")]
     Unsupported(String),
 
+    /// A model's tensors would not fit the memory they are to live in.
+    #[error("{0}")]
+    TooLarge(String),
+
     /// A task, its wrappers or the environment thread failed.
     #[error(transparent)]
     Env(#[from] crate::env::EnvError),

@@ -153,6 +153,11 @@ pub fn report(dir: &Path) -> Result<ReportSummary> {
                 left_out.push(format!("{}: not started", spec.name));
                 continue;
             }
+            // A corrupt checkpoint still leaves the metrics readable; say so.
+            RunState::Corrupt(r, why) => {
+                eprintln!("note: {}: {why}", spec.name);
+                r
+            }
             RunState::Finished(r) | RunState::Interrupted(r, _) | RunState::NoCheckpoint(r) => r,
         };
         let episodes = match read_episodes(&run.join("metrics.csv")) {

@@ -17,6 +17,8 @@ use crate::nn::executor::Executor;
 use crate::nn::cpu_executor::CpuExecutor;
 use crate::nn::graph::Graph;
 use crate::nn::gpu_executor::GpuExecutor;
+use crate::run::lock::{FolderLock, RUN_LOCK};
+use crate::run::provenance::{self, RunEntry};
 use crate::run::{RunDir, checkpoint};
 
 /// The executor `device` resolves to, laid out for `graph`.
@@ -29,7 +31,10 @@ pub fn executor(device: DeviceChoice, graph: &Graph) -> crate::Result<Box<dyn Ex
 
 /// The agent the config names, on `device`.
 pub fn agent(config: &RunConfig, device: DeviceChoice) -> Result<Box<dyn Agent>> {
-    let make = move |g: &Graph| executor(device, g);
+    let make = move |g: &Graph| {
+        check_fits_memory(config, g, device)?;
+        executor(device, g)
+    };
     Ok(match config.algo.as_str() {
         "vdfp" => Box::new(VdfpAgent::new(config, &make)?),
         "ddpg" => Box::new(crate::algo::ddpg::DdpgAgent::new(config, &make)?),
@@ -41,6 +46,74 @@ pub fn agent(config: &RunConfig, device: DeviceChoice) -> Result<Box<dyn Agent>>
     })
 }
 
+/// Refuses a model whose tensors need more than the memory they would live
+/// in (the host's available memory for the CPU twins, the adapter's largest
+/// buffer for wgpu), before anything is allocated, naming the bytes, the
+/// largest tensors and the config's size keys.
+fn check_fits_memory(config: &RunConfig, graph: &Graph, device: DeviceChoice) -> crate::Result<()> {
+    let needed = (graph.f32_len() as u64 + graph.u32_len() as u64) * 4;
+    let (limit, what) = match gpu::resolve(device, &gpu::list_adapters())? {
+        Resolved::NativeCpu => match available_memory() {
+            Some(bytes) => (bytes, "the memory available on this machine"),
+            None => return Ok(()),
+        },
+        Resolved::Adapter(_, a) => (a.max_buffer_size, "the adapter's largest buffer"),
+    };
+    if needed <= limit {
+        return Ok(());
+    }
+    let mut largest: Vec<&(String, crate::nn::graph::T)> = graph.named().iter().collect();
+    largest.sort_by_key(|(_, t)| std::cmp::Reverse(t.len));
+    let largest: Vec<String> = largest.iter().take(3).map(|(name, t)| format!("{name} {}", bytes_text(t.len as u64 * 4))).collect();
+    Err(crate::Error::TooLarge(format!(
+        "the {} model's tensors need {}, more than {what} ({}); the largest are {}. Its sizes come from {}",
+        config.algo,
+        bytes_text(needed),
+        bytes_text(limit),
+        largest.join(", "),
+        size_keys(config).join(", ")
+    )))
+}
+
+/// The config's keys (with their values) that set tensor sizes: the
+/// algorithm's whole-number settings (batch, replay, window and layer sizes).
+fn size_keys(config: &RunConfig) -> Vec<String> {
+    let Ok(toml::Value::Table(root)) = toml::from_str::<toml::Value>(&config.to_toml()) else { return Vec::new() };
+    let Some(toml::Value::Table(section)) = root.get(&config.algo) else { return Vec::new() };
+    let is_size = |v: &toml::Value| match v {
+        toml::Value::Integer(n) => *n > 1,
+        toml::Value::Array(items) => !items.is_empty() && items.iter().all(|i| i.is_integer()),
+        _ => false,
+    };
+    let mut keys: Vec<(i64, String)> = section
+        .iter()
+        .filter(|(key, v)| is_size(v) && !key.starts_with("min_") && !key.ends_with("_steps") && !key.ends_with("_every") && !key.ends_with("_until"))
+        .map(|(key, v)| {
+            let weight = match v {
+                toml::Value::Integer(n) => *n,
+                toml::Value::Array(items) => items.iter().filter_map(toml::Value::as_integer).sum(),
+                _ => 0,
+            };
+            (weight, format!("{}.{key} = {v}", config.algo))
+        })
+        .collect();
+    keys.sort_by_key(|(w, _)| std::cmp::Reverse(*w));
+    keys.into_iter().map(|(_, k)| k).collect()
+}
+
+/// `MemAvailable` from `/proc/meminfo`, in bytes (None where there is no such file).
+fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+fn bytes_text(bytes: u64) -> String {
+    let gib = bytes as f64 / (1u64 << 30) as f64;
+    if gib >= 1.0 { format!("{gib:.1} GiB") } else { format!("{:.1} MiB", bytes as f64 / (1u64 << 20) as f64) }
+}
+
 fn load_config(file: Option<&Path>, sets: &[String]) -> Result<RunConfig> {
     let text = match file {
         Some(path) => Some((path.display().to_string(), std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?)),
@@ -50,9 +123,12 @@ fn load_config(file: Option<&Path>, sets: &[String]) -> Result<RunConfig> {
 }
 
 pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], resume: Option<&Path>, print_config: bool, progress: bool) -> Result<()> {
+    let mut lock = None;
     let (run, config, ckpt) = match resume {
         Some(path) => {
             let (run, mut config) = RunDir::open(path)?;
+            // Before anything is read: a second process on the folder is refused here.
+            lock = Some(FolderLock::acquire(&run.path, RUN_LOCK, "train --resume")?);
             for s in sets {
                 let (key, value) = s.split_once('=').unwrap_or((s, ""));
                 if key.trim() != "total_steps" {
@@ -64,15 +140,7 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
             if ckpt.state.algo != config.algo {
                 bail!("cannot resume {}: its checkpoint was written by algorithm {:?}, but its config.toml says {:?}", run.path.display(), ckpt.state.algo, config.algo);
             }
-            let current = model_config(&config);
-            if ckpt.state.model_config != current {
-                let changed = crate::config::toml_differences(&ckpt.state.model_config, &current);
-                bail!(
-                    "cannot resume {}: its config.toml differs from the config its checkpoint was trained with (checkpoint -> config.toml):\n  {}\n(a setting \"(not set)\" in the checkpoint did not exist in the vdfp-gpu that wrote it)",
-                    run.path.display(),
-                    changed.join("\n  ")
-                );
-            }
+            check_same_model_config(&run, &config, &ckpt, "resume")?;
             (Some(run), config, Some(ckpt))
         }
         None => (None, load_config(config_file, sets)?, None),
@@ -84,25 +152,37 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
     let agent = agent(&config, device)?;
     let run = match run {
         Some(r) => r,
-        None => RunDir::create(&config)?,
+        None => {
+            let run = RunDir::create(&config)?;
+            lock = Some(FolderLock::acquire(&run.path, RUN_LOCK, "train")?);
+            run
+        }
     };
+    let _lock = lock;
     eprintln!("run folder: {}", run.path.display());
     let mut trainer = Trainer::new(&config, agent)?;
-    eprintln!("executor: {}", trainer.agent.executor().describe());
+    let executor = trainer.agent.executor().describe();
+    eprintln!("executor: {executor}");
+    let resumed = ckpt.is_some();
     if let Some(ckpt) = ckpt {
         let at = ckpt.state.step;
         trainer.restore(ckpt, &run.path.display().to_string())?;
         eprintln!("resumed at step {at}");
     }
+    let adapter = trainer.agent.executor().adapter();
+    provenance::append(&run.path, RunEntry::now(if resumed { "resume" } else { "start" }, trainer.step(), executor, adapter))?;
+    let resume_hint = resume_command(&run, device);
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
-    // First Ctrl-C: finish the episode, checkpoint, exit. Second: exit now (the last checkpoint stays).
+    // First Ctrl-C, SIGTERM (Slurm's time limit) or SIGHUP: finish the
+    // episode, checkpoint, flush, exit. A second one: exit now (the last checkpoint stays).
+    let hint = resume_hint.clone();
     let _ = ctrlc::set_handler(move || {
         if flag.swap(true, Ordering::SeqCst) {
-            eprintln!("\nsecond Ctrl-C: exiting without a new checkpoint");
+            eprintln!("\nsecond stop signal: exiting without a new checkpoint; resume from the last one with\n  {hint}");
             std::process::exit(130);
         }
-        eprintln!("\nCtrl-C: finishing this episode, then checkpointing (Ctrl-C again to quit now)");
+        eprintln!("\nstop signal: finishing this episode, then checkpointing (send it again to quit now)");
     });
     if let Ok(path) = std::env::var("VDFP_STOP_AFTER_STEP") {
         // For tests: raise the stop flag at a given step, as Ctrl-C would.
@@ -113,7 +193,7 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
                 flag.store(true, Ordering::SeqCst);
             }
         };
-        return finish(trainer.train(&run, &stop, bar_stop), &run);
+        return finish(trainer.train(&run, &stop, bar_stop), &run, &resume_hint);
     }
     let bar = if progress { indicatif::ProgressBar::new(config.total_steps) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
@@ -132,20 +212,53 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
         }
     });
     bar.finish_and_clear();
-    finish(result, &run)
+    finish(result, &run, &resume_hint)
 }
 
-fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir) -> Result<()> {
-    let summary = result?;
+/// Refuses a run whose config.toml no longer matches its checkpoint's, listing each changed key.
+fn check_same_model_config(run: &RunDir, config: &RunConfig, ckpt: &checkpoint::Checkpoint, what: &str) -> Result<()> {
+    let current = model_config(config);
+    if ckpt.state.model_config != current {
+        let changed = crate::config::toml_differences(&ckpt.state.model_config, &current);
+        bail!(
+            "cannot {what} {}: its config.toml differs from the config its checkpoint was trained with (checkpoint -> config.toml):\n  {}\n(a setting \"(not set)\" in the checkpoint did not exist in the vdfp-gpu that wrote it)",
+            run.path.display(),
+            changed.join("\n  ")
+        );
+    }
+    Ok(())
+}
+
+/// The command line that continues `run`, quoted for a POSIX shell.
+fn resume_command(run: &RunDir, device: DeviceChoice) -> String {
+    let exe = std::env::args().next().unwrap_or_else(|| "vdfp-gpu".into());
+    let device = if device == DeviceChoice::Auto { String::new() } else { format!(" --device {device}") };
+    format!("{} train --resume {}{device}", crate::sweep::shell_quote(&exe), crate::sweep::shell_quote(&run.path.display().to_string()))
+}
+
+fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir, resume_hint: &str) -> Result<()> {
+    let summary = match result {
+        Ok(summary) => summary,
+        Err(e) => {
+            if checkpoint::find(&run.path).is_some() {
+                eprintln!("the last checkpoint is kept; after fixing the cause, resume it with\n  {resume_hint}");
+            }
+            return Err(e.into());
+        }
+    };
     let eval = summary.last_eval.map(|(m, s)| format!(", last evaluation {m:.1} +- {s:.1}")).unwrap_or_default();
     let how = if summary.interrupted { "stopped (checkpoint written)" } else { "finished" };
     println!("{how} at step {} after {} episodes, {:.0} steps/s{eval}; run folder {}", summary.steps, summary.episodes, summary.steps_per_second, run.path.display());
+    if summary.interrupted {
+        println!("resume with:\n  {resume_hint}");
+    }
     Ok(())
 }
 
 pub fn eval(path: &Path, episodes: u32, device: DeviceChoice) -> Result<()> {
     let (run, config) = RunDir::open(path)?;
     let ckpt = checkpoint::load(&run.path)?;
+    check_same_model_config(&run, &config, &ckpt, "evaluate")?;
     let step = ckpt.state.step;
     let mut trainer = Trainer::new(&config, agent(&config, device)?)?;
     trainer.restore(ckpt, &run.path.display().to_string())?;

@@ -106,6 +106,7 @@ impl EpisodeReplay {
 
     /// Samples `batch` windows uniformly, as indices for the gather.
     pub fn sample(&self, rng: &mut impl Rng, batch: usize, out: &mut WindowIndices) {
+        assert!(self.windows > 0, "no window to sample yet: callers wait until an episode outlasts vdfp.min_window");
         out.starts.clear();
         out.lengths.clear();
         out.returns.clear();

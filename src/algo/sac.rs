@@ -331,7 +331,7 @@ impl OffPolicyModel for SacModel {
     }
 
     fn constants(&self, config: &RunConfig) -> Vec<(T, Vec<f32>)> {
-        vec![(self.log_alpha, vec![(config.sac.initial_alpha as f32).ln()]), (self.io.ones, vec![1.0; self.io.ones.len])]
+        vec![(self.log_alpha, vec![libm::logf(config.sac.initial_alpha as f32)]), (self.io.ones, vec![1.0; self.io.ones.len])]
     }
 
     fn update_programs(&self, _n: u64) -> Vec<&Program> {

@@ -248,7 +248,7 @@ impl OffPolicyModel for Td3Model {
     }
 
     fn constants(&self, config: &RunConfig) -> Vec<(T, Vec<f32>)> {
-        vec![(self.io.noise_log_sigma, vec![(config.td3.policy_noise as f32).ln(); self.io.noise_log_sigma.len])]
+        vec![(self.io.noise_log_sigma, vec![libm::logf(config.td3.policy_noise as f32); self.io.noise_log_sigma.len])]
     }
 
     /// The critics every update; the actor and the targets every `policy_delay`-th.

@@ -24,7 +24,6 @@ use std::time::Instant;
 
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use rand_distr::StandardNormal;
 
 use crate::config::RunConfig;
 use crate::env::{EnvRunner, EnvSpec, Task, TaskKind, TaskParams};
@@ -169,13 +168,15 @@ pub struct Trainer<'a> {
     metrics: Vec<Option<f64>>,
     recent_returns: std::collections::VecDeque<f64>,
     last_eval: Option<(f64, f64)>,
+    /// Seconds trained before this process took over (from the checkpoint).
+    wall_time_before: f64,
 }
 
 impl<'a> Trainer<'a> {
     pub fn new(config: &RunConfig, agent: Box<dyn Agent + 'a>) -> Result<Self, TrainError> {
         let (kind, params) = config.task()?;
         let n = agent.metric_names().len();
-        Ok(Trainer { config: config.clone(), kind, params, agent, step: 0, episode: 0, evaluations: 0, metrics: vec![None; n], recent_returns: Default::default(), last_eval: None })
+        Ok(Trainer { config: config.clone(), kind, params, agent, step: 0, episode: 0, evaluations: 0, metrics: vec![None; n], recent_returns: Default::default(), last_eval: None, wall_time_before: 0.0 })
     }
 
     pub fn step(&self) -> u64 {
@@ -191,11 +192,26 @@ impl<'a> Trainer<'a> {
         if ckpt.state.model_config != model_config(&self.config) {
             return Err(resume_err("the run's config.toml differs from the one its checkpoint was trained with".into()));
         }
+        let state = &ckpt.state;
+        let counters = self.agent.executor().counters()?.len();
+        if state.counters.len() != counters {
+            return Err(resume_err(format!("its state.json has {} RNG and step counters, the model has {counters}", state.counters.len())));
+        }
+        if state.episode > state.step {
+            return Err(resume_err(format!("its state.json says {} episodes in {} steps (each episode takes a step at least)", state.episode, state.step)));
+        }
+        if state.evaluations > state.step {
+            return Err(resume_err(format!("its state.json says {} evaluations in {} steps", state.evaluations, state.step)));
+        }
+        if !(state.wall_time >= 0.0 && state.wall_time.is_finite()) {
+            return Err(resume_err(format!("its state.json has wall_time {}", state.wall_time)));
+        }
         self.agent.load(ckpt.tensors, ckpt.replay, ckpt.state.agent).map_err(resume_err)?;
         self.agent.executor().set_counters(&ckpt.state.counters)?;
         self.step = ckpt.state.step;
         self.episode = ckpt.state.episode;
         self.evaluations = ckpt.state.evaluations;
+        self.wall_time_before = ckpt.state.wall_time;
         let names = self.agent.metric_names();
         for (slot, name) in self.metrics.iter_mut().zip(names) {
             *slot = ckpt.state.losses.iter().find(|(n, _)| n == name).and_then(|(_, v)| *v);
@@ -203,7 +219,7 @@ impl<'a> Trainer<'a> {
         Ok(())
     }
 
-    fn checkpoint(&mut self) -> Result<Checkpoint, TrainError> {
+    fn checkpoint(&mut self, wall_time: f64) -> Result<Checkpoint, TrainError> {
         let (tensors, replay, agent) = self.agent.save()?;
         let names = self.agent.metric_names();
         Ok(Checkpoint {
@@ -216,6 +232,7 @@ impl<'a> Trainer<'a> {
                 agent,
                 evaluations: self.evaluations,
                 model_config: model_config(&self.config),
+                wall_time,
             },
             tensors,
             replay,
@@ -268,6 +285,9 @@ impl<'a> Trainer<'a> {
     pub fn train(&mut self, run: &RunDir, stop: &AtomicBool, mut on_progress: impl FnMut(&Progress)) -> Result<TrainSummary, TrainError> {
         let run_name = run.path.display().to_string();
         let resumed_at = (self.step > 0).then_some(self.step);
+        if resumed_at.is_some() {
+            check_metrics_reach_checkpoint(&run.metrics_path(), self.step, self.episode).map_err(|message| TrainError::Resume { run: run_name.clone(), message })?;
+        }
         let mut columns = vec!["step", "episode", "charts/episodic_return", "charts/episodic_length"];
         columns.extend_from_slice(self.agent.metric_names());
         columns.extend_from_slice(&["charts/SPS", "wall_time"]);
@@ -292,7 +312,7 @@ impl<'a> Trainer<'a> {
             let action: Vec<f64> = match self.agent.exploration(self.step) {
                 Exploration::Gaussian(std) => {
                     let mean = self.agent.policy(&obs)?;
-                    mean.iter().map(|&a| (a as f64 + std * noise.sample::<f64, _>(StandardNormal)).clamp(-1.0, 1.0)).collect()
+                    mean.iter().map(|&a| (a as f64 + std * crate::kernels::rng::host_normal(&mut noise)).clamp(-1.0, 1.0)).collect()
                 }
                 Exploration::Uniform => bounds.iter().map(|_| noise.random_range(-1.0..1.0)).collect(),
                 Exploration::Sampled => self.agent.sample_action(&obs, self.step)?.iter().map(|&a| a as f64).collect(),
@@ -335,7 +355,7 @@ impl<'a> Trainer<'a> {
                     let mut row = vec![self.step.to_string(), self.episode.to_string(), cell(Some(done.episodic_return)), done.length.to_string()];
                     row.extend(self.metrics.iter().map(|&m| cell(m)));
                     row.push(format!("{:.1}", sps(&start, self.step - start_step)));
-                    row.push(format!("{:.3}", start.elapsed().as_secs_f64()));
+                    row.push(format!("{:.3}", self.wall_time_before + start.elapsed().as_secs_f64()));
                     metrics.row(&row)?;
                     obs = done.next_obs.iter().map(|&x| x as f32).collect();
                     let every = self.config.run.checkpoint_every;
@@ -344,7 +364,7 @@ impl<'a> Trainer<'a> {
                     if due || stopping {
                         metrics.flush()?;
                         evals.flush()?;
-                        let ckpt = self.checkpoint()?;
+                        let ckpt = self.checkpoint(self.wall_time_before + start.elapsed().as_secs_f64())?;
                         checkpoint::save(&run.path, &ckpt)?;
                         last_checkpoint = self.step;
                     }
@@ -370,12 +390,39 @@ impl<'a> Trainer<'a> {
         evals.flush()?;
         if !interrupted && last_checkpoint != self.step {
             // The end of the run: checkpoint the final state (a partial episode is dropped).
-            let ckpt = self.checkpoint()?;
+            let ckpt = self.checkpoint(self.wall_time_before + start.elapsed().as_secs_f64())?;
             checkpoint::save(&run.path, &ckpt)?;
         }
         runner.stop()?;
         Ok(TrainSummary { steps: self.step, episodes: self.episode, interrupted, last_eval: self.last_eval, steps_per_second: sps(&start, self.step - start_step) })
     }
+}
+
+/// Checks that `metrics.csv` holds the row of the checkpoint's last episode,
+/// ending at or before the checkpoint's step, and no row of a later episode
+/// before it: a resume then drops only rows written after the checkpoint.
+/// A state edited or damaged to another step or episode is refused.
+fn check_metrics_reach_checkpoint(path: &std::path::Path, step: u64, episode: u64) -> Result<(), String> {
+    if episode == 0 {
+        return Ok(());
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| format!("its checkpoint is at episode {episode}, but {} cannot be read: {e}", path.display()))?;
+    let mut last_row = None;
+    for line in text.lines().skip(1) {
+        let mut cells = line.split(',');
+        let (Some(Ok(row_step)), Some(Ok(row_episode))) = (cells.next().map(str::parse::<u64>), cells.next().map(str::parse::<u64>)) else { continue };
+        if row_episode == episode {
+            if row_step > step {
+                return Err(format!("its state.json says step {step}, but {} has episode {episode} ending at step {row_step}", path.display()));
+            }
+            return Ok(());
+        }
+        if row_episode < episode {
+            last_row = Some((row_step, row_episode));
+        }
+    }
+    let ends = last_row.map_or("has no episode rows".to_string(), |(s, e)| format!("ends at episode {e} (step {s})"));
+    Err(format!("its state.json says episode {episode} at step {step}, but {} {ends}", path.display()))
 }
 
 /// Maps an action in `[-1, 1]` per dimension onto the control range.

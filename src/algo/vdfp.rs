@@ -188,6 +188,10 @@ impl VdfpAgent {
     }
 
     fn train_return_model(&mut self, index: u64) -> Result<(), TrainError> {
+        if self.replay.windows() == 0 {
+            // No episode has outlasted vdfp.min_window yet: wait for data.
+            return Ok(());
+        }
         self.upload_batch(PURPOSE_RETURN_BATCH, index)?;
         self.exec.run(&self.model.train_return)?;
         self.prefetched = None; // f changed: a prefetched code is stale

@@ -25,7 +25,6 @@ use mujoco_rs::mujoco_c::mjtWarning;
 use mujoco_rs::prelude::{MjData, MjModel};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use super::EnvError;
@@ -192,8 +191,10 @@ impl TaskOverrides {
             p.max_episode_steps = v;
         }
         if let Some(v) = self.reset_noise_scale {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(bad("reset_noise_scale", "must be finite and not negative"));
+            // Noise is drawn from [-v, v] (and v times a normal): past 1e300
+            // the range or the start state overflows to infinity.
+            if !(v.is_finite() && (0.0..=MAX_RESET_NOISE_SCALE).contains(&v)) {
+                return Err(bad("reset_noise_scale", "must be a number from 0 to 1e300 (larger scales make the start state infinite)"));
             }
             p.reset_noise_scale = v;
         }
@@ -255,6 +256,9 @@ impl Step {
 }
 
 /// Uniform on [-scale, scale), as NumPy's `uniform(low, high)`; no draw when the scale is 0.
+/// The largest reset noise scale whose start states stay finite.
+const MAX_RESET_NOISE_SCALE: f64 = 1e300;
+
 fn uniform_noise(rng: &mut StdRng, scale: f64) -> f64 {
     if scale > 0.0 { rng.random_range(-scale..scale) } else { 0.0 }
 }
@@ -388,7 +392,7 @@ impl Task {
         let qvel: Vec<f64> = match self.kind {
             // These two draw velocity noise from a scaled standard normal.
             TaskKind::HalfCheetah | TaskKind::InvertedDoublePendulum => {
-                self.init_qvel.iter().map(|v| v + s * self.rng.sample::<f64, _>(StandardNormal)).collect()
+                self.init_qvel.iter().map(|v| v + s * crate::kernels::rng::host_normal(&mut self.rng)).collect()
             }
             _ => self.init_qvel.iter().map(|v| v + uniform_noise(&mut self.rng, s)).collect(),
         };

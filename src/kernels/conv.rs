@@ -337,8 +337,10 @@ pub mod cpu {
 /// height-32 filter over 64 steps), they are plain dot products instead,
 /// which waste no lanes.
 ///
-/// The body is compiled three times, for AVX-512, AVX2 (both with FMA) and
-/// plain x86-64 or other targets, and picked once per call by CPU features.
+/// The body is compiled three times, for AVX-512, AVX2 and plain x86-64 or
+/// other targets, and picked by [`level`](crate::kernels::simd::level). Each
+/// sum runs in the same order in every variant, one fused multiply-add per
+/// term (software where the CPU has no FMA), so every variant gives the same bits.
 mod forward_kernel {
     use super::ConvBank;
 
@@ -348,38 +350,42 @@ mod forward_kernel {
     const TILE_FILTERS: usize = 5;
     const DOT_MAX_POSITIONS: usize = 4;
 
-    /// A multiply-add: fused where the CPU has FMA (one rounding), plain otherwise.
+    /// A fused multiply-add: the CPU's instruction (in functions compiled
+    /// with FMA), or the exact software one where the CPU has none. Both
+    /// round once, so they give the same bits.
     trait MulAdd {
         fn mul_add(a: f32, b: f32, c: f32) -> f32;
     }
     struct Fused;
-    struct Plain;
+    struct Emulated;
     impl MulAdd for Fused {
         #[inline(always)]
         fn mul_add(a: f32, b: f32, c: f32) -> f32 {
             a.mul_add(b, c)
         }
     }
-    impl MulAdd for Plain {
+    impl MulAdd for Emulated {
         #[inline(always)]
         fn mul_add(a: f32, b: f32, c: f32) -> f32 {
-            a * b + c
+            crate::kernels::math::fma_exact(a, b, c)
         }
     }
 
     pub fn windows(bank: &ConvBank, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32], argmax: &mut [u32]) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
-                // SAFETY: the CPU has the features the function is compiled for.
-                return unsafe { windows_avx512(bank, x, w, bias, y, argmax) };
-            }
-            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-                // SAFETY: as above.
-                return unsafe { windows_avx2(bank, x, w, bias, y, argmax) };
-            }
+        use crate::kernels::simd::{Level, level};
+        match level() {
+            // SAFETY: `level` reports only extensions the CPU has.
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx512 => unsafe { windows_avx512(bank, x, w, bias, y, argmax) },
+            // SAFETY: as above.
+            #[cfg(target_arch = "x86_64")]
+            Level::Avx2 => unsafe { windows_avx2(bank, x, w, bias, y, argmax) },
+            // aarch64 always has FMA.
+            #[cfg(target_arch = "aarch64")]
+            _ => windows_generic::<Fused, 1>(bank, x, w, bias, y, argmax),
+            #[cfg(not(target_arch = "aarch64"))]
+            _ => windows_generic::<Emulated, 1>(bank, x, w, bias, y, argmax),
         }
-        windows_generic::<Plain, 1>(bank, x, w, bias, y, argmax)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -403,7 +409,7 @@ mod forward_kernel {
     /// Every compiled variant this CPU can run, for tests: (name, function).
     #[cfg(test)]
     pub fn variants() -> Vec<(&'static str, WindowsFn)> {
-        let mut out: Vec<(&'static str, WindowsFn)> = vec![("generic", windows_generic::<Plain, 1>), ("generic, 4 blocks", windows_generic::<Fused, 4>)];
+        let mut out: Vec<(&'static str, WindowsFn)> = vec![("emulated fma", windows_generic::<Emulated, 1>), ("emulated fma, 4 blocks", windows_generic::<Emulated, 4>)];
         #[cfg(target_arch = "x86_64")]
         {
             if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
@@ -592,7 +598,7 @@ mod forward_kernel {
                     None => reference = Some((y, a)),
                     Some((ry, _)) => {
                         for i in 0..n {
-                            assert!((y[i] - ry[i]).abs() < 1e-4, "{name}: output {i} is {} against {}", y[i], ry[i]);
+                            assert_eq!(y[i].to_bits(), ry[i].to_bits(), "{name}: output {i} is {} against {}", y[i], ry[i]);
                         }
                     }
                 }

@@ -14,12 +14,19 @@ use std::sync::Once;
 #[cfg(target_arch = "x86_64")]
 const FTZ_DAZ: u32 = 0x8040;
 
+/// FPCR's flush-to-zero bit (24), which on aarch64 flushes subnormal inputs
+/// and results alike, as FTZ and DAZ together do on x86-64.
+#[cfg(target_arch = "aarch64")]
+const FPCR_FZ: u64 = 1 << 24;
+
 /// Sets flush-to-zero on this thread for as long as the guard lives, then
 /// restores the thread's previous floating-point mode (MuJoCo, which runs on
 /// the caller's thread, keeps IEEE subnormals).
 pub struct FlushDenormals {
     #[cfg(target_arch = "x86_64")]
     saved: u32,
+    #[cfg(target_arch = "aarch64")]
+    saved: u64,
 }
 
 impl FlushDenormals {
@@ -34,7 +41,18 @@ impl FlushDenormals {
             unsafe { _mm_setcsr(saved | FTZ_DAZ) };
             FlushDenormals { saved }
         }
-        #[cfg(not(target_arch = "x86_64"))]
+        #[cfg(target_arch = "aarch64")]
+        {
+            let saved: u64;
+            // SAFETY: reading and writing FPCR only changes this thread's
+            // floating-point mode (rounding is left as it is).
+            unsafe {
+                std::arch::asm!("mrs {}, fpcr", out(reg) saved);
+                std::arch::asm!("msr fpcr, {}", in(reg) saved | FPCR_FZ);
+            }
+            FlushDenormals { saved }
+        }
+        #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
         FlushDenormals {}
     }
 }
@@ -46,6 +64,11 @@ impl Drop for FlushDenormals {
         // SAFETY: restores the mode saved in `on_this_thread`.
         unsafe {
             std::arch::x86_64::_mm_setcsr(self.saved)
+        };
+        #[cfg(target_arch = "aarch64")]
+        // SAFETY: as above.
+        unsafe {
+            std::arch::asm!("msr fpcr, {}", in(reg) self.saved)
         };
     }
 }
@@ -77,7 +100,7 @@ mod tests {
         let before = flushing();
         {
             let _guard = FlushDenormals::on_this_thread();
-            assert!(flushing() || !cfg!(target_arch = "x86_64"));
+            assert!(flushing() || !cfg!(any(target_arch = "x86_64", target_arch = "aarch64")));
         }
         assert_eq!(flushing(), before);
     }
@@ -86,6 +109,6 @@ mod tests {
     fn the_pool_flushes() {
         on_rayon_pool();
         let all = rayon::broadcast(|_| flushing());
-        assert!(all.iter().all(|&f| f) || !cfg!(target_arch = "x86_64"));
+        assert!(all.iter().all(|&f| f) || !cfg!(any(target_arch = "x86_64", target_arch = "aarch64")));
     }
 }

@@ -31,7 +31,7 @@ impl Activation {
         match self {
             Activation::Identity => x,
             Activation::Relu => x.max(0.0),
-            Activation::Tanh => x.tanh(),
+            Activation::Tanh => libm::tanhf(x),
             Activation::Sigmoid => super::math::sigmoid(x),
         }
     }
@@ -246,43 +246,32 @@ pub fn dense_backward(
 /// CPU twins.
 pub mod cpu {
     use super::*;
+    use crate::kernels::gemm::{Strided, gemm};
     use crate::kernels::simd::simd_twin;
     use rayon::prelude::*;
 
-    /// Twin of `linear/matmul`, on the `gemm` crate.
+    /// Twin of `linear/matmul`, on the fixed-order [`gemm`](crate::kernels::gemm).
     #[allow(clippy::too_many_arguments)]
     pub fn matmul(a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32], shape: MatmulShape, act: Activation, accumulate: bool) -> Result<()> {
         shape.validate(a.len(), b.len(), bias.map(<[f32]>::len), c.len())?;
         let MatmulShape { m, n, k, trans_a, trans_b } = shape;
-        let (lhs_rs, lhs_cs) = if trans_a { (1, m as isize) } else { (k as isize, 1) };
-        let (rhs_rs, rhs_cs) = if trans_b { (1, k as isize) } else { (n as isize, 1) };
-        // Large products are split by output rows across the rayon pool, each
-        // part a single-threaded GEMM (faster here than gemm's own threading
-        // at these sizes). A part needs enough rows to pay for packing its own
-        // copy of B: at VDFP's shapes a split was slower than one thread
-        // (64x200x400: 0.18 ms on two, 0.10 on one; 400x200x64: 0.15 on two,
-        // 0.09 on one).
+        let (lhs_rs, lhs_cs) = if trans_a { (1, m) } else { (k, 1) };
+        let (rhs_rs, rhs_cs) = if trans_b { (1, k) } else { (n, 1) };
+        let rhs = Strided { data: b, rs: rhs_rs, cs: rhs_cs };
+        // Large products are split by output rows across the rayon pool. The
+        // split changes no bits (each output is one fixed-order sum); a part
+        // needs enough rows to pay for packing its own copy of B: at VDFP's
+        // shapes one thread is faster than two.
         const MIN_ROWS_PER_PART: usize = 512;
         let threads = rayon::current_num_threads();
         let parts = if shape.flops() > 1e6 && m >= MIN_ROWS_PER_PART * threads { threads } else { 1 };
         let rows_per_part = m.div_ceil(parts);
-        let (a_addr, b_addr) = (a.as_ptr() as usize, b.as_ptr() as usize);
         let product = |dst: &mut [f32], read_dst: bool| {
             let part_product = |(part, dst): (usize, &mut [f32])| {
                 let r0 = part * rows_per_part;
                 let rows = dst.len() / n;
-                // SAFETY: rows r0..r0+rows of op(A) start at element r0 * lhs_rs
-                // and stay inside a (checked by validate); dst is this part's
-                // own rows of c, which does not alias a or b.
-                unsafe {
-                    gemm::gemm(
-                        rows, n, k,
-                        dst.as_mut_ptr(), 1, n as isize, read_dst,
-                        (a_addr as *const f32).offset(r0 as isize * lhs_rs), lhs_cs, lhs_rs,
-                        b_addr as *const f32, rhs_cs, rhs_rs,
-                        1.0, 1.0, false, false, false, gemm::Parallelism::None,
-                    );
-                }
+                let lhs = Strided { data: &a[r0 * lhs_rs..], rs: lhs_rs, cs: lhs_cs };
+                gemm(rows, n, k, lhs, rhs, dst, read_dst);
             };
             // One part runs here: a rayon call would cost a thread hand-off.
             if parts == 1 {

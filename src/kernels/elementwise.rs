@@ -231,7 +231,7 @@ pub mod cpu {
 
     simd_twin! {
         pub fn add_exp_scaled(a: &[f32], b: &[f32], log_s: f32, out: &mut [f32], k: f32) {
-            let s = log_s.exp();
+            let s = libm::expf(log_s);
             for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
                 *o = x + k * s * y;
             }

@@ -20,10 +20,12 @@ pub struct LogSigmaClip {
 impl LogSigmaClip {
     pub const PAPER: LogSigmaClip = LogSigmaClip { lo: -4.0, hi: 15.0 };
 
+    #[inline(always)]
     fn apply(&self, x: f32) -> f32 {
         x.clamp(self.lo, self.hi)
     }
 
+    #[inline(always)]
     fn inside(&self, x: f32) -> bool {
         x >= self.lo && x <= self.hi
     }
@@ -94,6 +96,7 @@ struct ReparamParams {
 
 /// Noise clip value as the kernels take it: `f32::INFINITY` becomes `f32::MAX`
 /// (WGSL has no infinity literal and clamp with MAX is the identity on finite noise).
+#[inline(always)]
 pub fn noise_clip(c: f32) -> f32 {
     if c.is_infinite() { f32::MAX } else { c }
 }
@@ -184,7 +187,9 @@ pub fn td_target(gpu: &Gpu, reward: &GpuTensor, done: &GpuTensor, q_next: &GpuTe
 /// CPU twins.
 pub mod cpu {
     use super::*;
+    use crate::kernels::math::exp;
     use crate::kernels::reduce::cpu::tree_sum_of;
+    use crate::kernels::simd::simd_twin;
 
     /// Twin of `loss/td_target`.
     pub fn td_target(reward: &[f32], done: &[f32], q_next: &[f32], y: &mut [f32], gamma: f32) {
@@ -206,31 +211,35 @@ pub mod cpu {
     pub fn kl_normal(mu: &[f32], log_sigma: &[f32], dmu: &mut [f32], dlog_sigma: &mut [f32], rows: usize, clip: LogSigmaClip, weight: f32) -> f32 {
         let scale = weight / rows as f32;
         for i in 0..mu.len() {
-            let var = (2.0 * clip.apply(log_sigma[i])).exp();
+            let var = exp(2.0 * clip.apply(log_sigma[i]));
             dmu[i] = scale * mu[i];
             dlog_sigma[i] = if clip.inside(log_sigma[i]) { scale * (var - 1.0) } else { 0.0 };
         }
         scale
             * tree_sum_of(mu.len(), |i| {
                 let l = clip.apply(log_sigma[i]);
-                0.5 * (mu[i] * mu[i] + (2.0 * l).exp() - 1.0 - 2.0 * l)
+                0.5 * (mu[i] * mu[i] + exp(2.0 * l) - 1.0 - 2.0 * l)
             })
     }
 
-    #[allow(clippy::too_many_arguments)]
-    pub fn reparam_forward(mu: &[f32], log_sigma: &[f32], z: &mut [f32], eps: &mut [f32], noise_clip_value: f32, clip: LogSigmaClip, key: RngKey, counter: u32) {
-        let c = noise_clip(noise_clip_value);
-        for i in 0..mu.len() {
-            let e = rng::normal(key.seed, key.stream, counter, i as u32).clamp(-c, c);
-            eps[i] = e;
-            z[i] = mu[i] + clip.apply(log_sigma[i]).exp() * e;
+    simd_twin! {
+        /// Twin of `loss/reparam_forward` (vectorised: the draws are a hash and polynomials).
+        #[allow(clippy::too_many_arguments)]
+        pub fn reparam_forward(mu: &[f32], log_sigma: &[f32], z: &mut [f32], eps: &mut [f32], noise_clip_value: f32, clip: LogSigmaClip, key: RngKey, counter: u32) {
+            let c = noise_clip(noise_clip_value);
+            let n = mu.len().min(log_sigma.len()).min(z.len()).min(eps.len());
+            for i in 0..n {
+                let e = rng::normal(key.seed, key.stream, counter, i as u32).clamp(-c, c);
+                eps[i] = e;
+                z[i] = mu[i] + exp(clip.apply(log_sigma[i])) * e;
+            }
         }
     }
 
     pub fn reparam_backward(log_sigma: &[f32], eps: &[f32], dz: &[f32], dmu: &mut [f32], dlog_sigma: &mut [f32], clip: LogSigmaClip, accumulate: bool) {
         for i in 0..log_sigma.len() {
             let gm = dz[i];
-            let gl = if clip.inside(log_sigma[i]) { dz[i] * clip.apply(log_sigma[i]).exp() * eps[i] } else { 0.0 };
+            let gl = if clip.inside(log_sigma[i]) { dz[i] * exp(clip.apply(log_sigma[i])) * eps[i] } else { 0.0 };
             dmu[i] = if accumulate { dmu[i] + gm } else { gm };
             dlog_sigma[i] = if accumulate { dlog_sigma[i] + gl } else { gl };
         }

@@ -99,14 +99,14 @@ pub mod cpu {
             let (xb, hb) = ((b * step.steps + step.t) * 4 * hid, b * 4 * hid);
             for k in 0..hid {
                 let z = |gate: usize| pre_x[xb + gate * hid + k] + hw[hb + gate * hid + k];
-                let (i, f, g, o) = (sigmoid(z(0)), sigmoid(z(1) + forget_bias), z(2).clamp(-20.0, 20.0).tanh(), sigmoid(z(3)));
+                let (i, f, g, o) = (sigmoid(z(0)), sigmoid(z(1) + forget_bias), libm::tanhf(z(2).clamp(-20.0, 20.0)), sigmoid(z(3)));
                 let idx = b * hid + k;
                 let cell = f * c_prev[idx] + i * g;
                 for (gate, v) in [i, f, g, o].into_iter().enumerate() {
                     gates[hb + gate * hid + k] = v;
                 }
                 c[idx] = cell;
-                h[idx] = o * cell.clamp(-20.0, 20.0).tanh();
+                h[idx] = o * libm::tanhf(cell.clamp(-20.0, 20.0));
             }
         }
     }
@@ -119,7 +119,7 @@ pub mod cpu {
             for k in 0..hid {
                 let idx = b * hid + k;
                 let (i, f, g, o) = (gates[hb + k], gates[hb + hid + k], gates[hb + 2 * hid + k], gates[hb + 3 * hid + k]);
-                let tc = c[idx].clamp(-20.0, 20.0).tanh();
+                let tc = libm::tanhf(c[idx].clamp(-20.0, 20.0));
                 let dc = dc_next[idx] + dh[idx] * o * (1.0 - tc * tc);
                 dc_prev[idx] = dc * f;
                 let dz = [dc * g * i * (1.0 - i), dc * c_prev[idx] * f * (1.0 - f), dc * i * (1.0 - g * g), dh[idx] * tc * o * (1.0 - o)];

@@ -1,12 +1,14 @@
 //! The kernel library: one module per kernel family, each with its shapes,
 //! its GPU dispatch constructors (WGSL under `shaders/` of the same name) and
 //! its CPU twin in a `cpu` submodule. The twins are the reference in tests
-//! and, being written on a GEMM crate where it matters, the native CPU executor.
+//! and the native CPU executor: every twin computes in a fixed order, so it gives
+//! the same bits on every CPU and thread count (see [`gemm`] and [`simd`]).
 
 pub mod conv;
 pub mod dense;
 pub mod denormals;
 pub mod elementwise;
+pub mod gemm;
 pub mod loss;
 pub mod lstm;
 pub mod math;

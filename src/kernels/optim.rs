@@ -49,12 +49,12 @@ pub fn one_minus_pow(log_beta: f32, t: f32) -> f32 {
     if x > -0.5 {
         -x * (1.0 + x / 2.0 * (1.0 + x / 3.0 * (1.0 + x / 4.0 * (1.0 + x / 5.0 * (1.0 + x / 6.0 * (1.0 + x / 7.0 * (1.0 + x / 8.0)))))))
     } else {
-        1.0 - x.exp()
+        1.0 - libm::expf(x)
     }
 }
 
 fn ln(beta: f32) -> f32 {
-    (beta as f64).ln() as f32
+    libm::log(beta as f64) as f32
 }
 
 /// GPU Adam step with `t = counters[counter_slot]` (increment it first).

@@ -183,7 +183,7 @@ pub mod cpu {
     /// ln(1 - tanh(u)^2), exact where 1 - tanh(u)^2 rounds to 0 in f32.
     fn log_one_minus_tanh2(u: f32) -> f32 {
         let au = u.abs();
-        2.0 * (LN_2 - au - (1.0 + (-2.0 * au).exp()).ln())
+        2.0 * (LN_2 - au - libm::logf(1.0 + libm::expf(-2.0 * au)))
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -196,8 +196,8 @@ pub mod cpu {
                 let mu = head[row * 2 * cols + j];
                 let l = head[row * 2 * cols + cols + j].clamp(clip.lo, clip.hi);
                 let e = if sample { rng::normal(key.seed, key.stream, counter, i as u32) } else { 0.0 };
-                let u = mu + l.exp() * e;
-                let a = u.clamp(-U_LIMIT, U_LIMIT).tanh();
+                let u = mu + libm::expf(l) * e;
+                let a = libm::tanhf(u.clamp(-U_LIMIT, U_LIMIT));
                 eps[i] = e;
                 action[i] = a;
                 total += -0.5 * e * e - l - HALF_LN_2PI - log_one_minus_tanh2(u);
@@ -219,7 +219,7 @@ pub mod cpu {
                 let raw_l = head[row * 2 * cols + cols + j];
                 let inside = raw_l >= clip.lo && raw_l <= clip.hi;
                 dhead[row * 2 * cols + j] = gu;
-                dhead[row * 2 * cols + cols + j] = if inside { gu * raw_l.exp() * eps[i] - gl } else { 0.0 };
+                dhead[row * 2 * cols + cols + j] = if inside { gu * libm::expf(raw_l) * eps[i] - gl } else { 0.0 };
             }
         }
     }
@@ -230,7 +230,7 @@ pub mod cpu {
             let mut total = 0.0f32;
             for j in 0..cols {
                 let i = row * cols + j;
-                let z = (action[i] - mu[i]) * (-log_std[j]).exp();
+                let z = (action[i] - mu[i]) * libm::expf(-log_std[j]);
                 total += -0.5 * z * z - log_std[j] - HALF_LN_2PI;
             }
             logp[row] = total;
@@ -243,7 +243,7 @@ pub mod cpu {
         for row in 0..rows {
             for j in 0..cols {
                 let i = row * cols + j;
-                let inv_sigma = (-log_std[j]).exp();
+                let inv_sigma = libm::expf(-log_std[j]);
                 let z = (action[i] - mu[i]) * inv_sigma;
                 dmu[i] = dlogp[row] * z * inv_sigma;
                 dlog_std_rows[i] = dlogp[row] * (z * z - 1.0);
@@ -257,7 +257,7 @@ pub mod cpu {
         let n = logp.len();
         let inv = 1.0 / n as f32;
         let term = |i: usize| -> (f32, bool) {
-            let r = (logp[i] - logp_old[i]).exp();
+            let r = libm::expf(logp[i] - logp_old[i]);
             let plain = r * advantage[i];
             let clipped = r.clamp(1.0 - c, 1.0 + c) * advantage[i];
             if plain <= clipped { (plain, false) } else { (clipped, true) }

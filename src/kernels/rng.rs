@@ -2,8 +2,9 @@
 //! function of `(seed, stream, counter, index)` (pcg4d hash), so every
 //! executor draws the same numbers and no generator state needs saving beyond
 //! the counters. Uniforms are bit-identical on both sides; normals go through
-//! `log` and `cos`, whose last bits differ between the GPU's and Rust's libm
-//! (agreement within 1e-5 is tested).
+//! `log` and `cos`, which the twins compute with their own polynomials (the
+//! same bits on every CPU, see [`math`](super::math)) and the GPU with WGSL's
+//! built-ins (agreement within 1e-5 is tested).
 //!
 //! Kernel `random/rng_fill` fills a buffer; `elementwise/dropout` and
 //! `loss/reparam_forward` draw inline from the same functions.
@@ -12,6 +13,7 @@ use crate::error::Result;
 use crate::gpu::{Dispatch, Gpu, GpuTensor};
 
 /// pcg4d: four rounds of multiply-add and xorshift over a u32 4-vector.
+#[inline(always)]
 pub fn pcg4d(key: [u32; 4]) -> [u32; 4] {
     let mut v = key.map(|x| x.wrapping_mul(1664525).wrapping_add(1013904223));
     let mix = |v: &mut [u32; 4]| {
@@ -27,17 +29,30 @@ pub fn pcg4d(key: [u32; 4]) -> [u32; 4] {
 }
 
 /// Uniform in [0, 1) with 24 bits.
+#[inline(always)]
 pub fn uniform(seed: u32, stream: u32, counter: u32, index: u32) -> f32 {
     let h = pcg4d([seed, stream, counter, index]);
     (h[0] >> 8) as f32 * (1.0 / 16_777_216.0)
 }
 
 /// Standard normal (Box-Muller).
+#[inline(always)]
 pub fn normal(seed: u32, stream: u32, counter: u32, index: u32) -> f32 {
     let h = pcg4d([seed, stream, counter, index]);
     let u1 = ((h[0] >> 8) + 1) as f32 * (1.0 / 16_777_216.0);
     let u2 = (h[1] >> 8) as f32 * (1.0 / 16_777_216.0);
-    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+    (-2.0 * super::math::ln(u1)).sqrt() * super::math::cos_turns(u2)
+}
+
+/// A standard normal drawn on the host from `rng` (exploration noise, reset
+/// noise, initial weights): Box-Muller in f64 on two uniforms, through the
+/// `libm` crate, so that the same generator gives the same bits on every CPU
+/// (the C library's `log` and `cos` may pick FMA variants on some CPUs).
+pub fn host_normal(rng: &mut impl rand::Rng) -> f64 {
+    // u1 in (0, 1]: the log stays finite.
+    let u1 = 1.0 - rng.random::<f64>();
+    let u2 = rng.random::<f64>();
+    libm::sqrt(-2.0 * libm::log(u1)) * libm::cos(std::f64::consts::TAU * u2)
 }
 
 /// What `rng_fill` draws.
@@ -109,6 +124,21 @@ mod tests {
     fn normal_moments_are_right() {
         let n = 200_000;
         let xs: Vec<f64> = (0..n).map(|i| normal(11, 2, 5, i) as f64).collect();
+        let mean = xs.iter().sum::<f64>() / n as f64;
+        let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
+        let kurt = xs.iter().map(|x| (x - mean).powi(4)).sum::<f64>() / n as f64 / (var * var);
+        assert!(mean.abs() < 0.01, "mean {mean}");
+        assert!((var - 1.0).abs() < 0.02, "var {var}");
+        assert!((kurt - 3.0).abs() < 0.1, "kurtosis {kurt}");
+        assert!(xs.iter().all(|x| x.is_finite()));
+    }
+
+    #[test]
+    fn host_normal_moments_are_right() {
+        use rand::SeedableRng;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        let n = 200_000;
+        let xs: Vec<f64> = (0..n).map(|_| host_normal(&mut rng)).collect();
         let mean = xs.iter().sum::<f64>() / n as f64;
         let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
         let kurt = xs.iter().map(|x| (x - mean).powi(4)).sum::<f64>() / n as f64 / (var * var);

@@ -1,11 +1,20 @@
-//! Wider vectors for the elementwise CPU twins. The crate is built for
-//! baseline x86-64, so a plain loop vectorises 4 floats wide (SSE2);
-//! [`simd_twin!`] compiles a twin's body again for AVX2 and for AVX-512 and
-//! picks the widest the CPU has, at run time. Every variant gives the same
-//! bits: Rust never contracts `a * b + c` into an FMA, and an elementwise
-//! loop does the same operations per element at any width.
+//! Wider vectors for the elementwise CPU twins, and the CPU level every
+//! twin runs at. The crate is built for baseline x86-64, so a plain loop
+//! vectorises 4 floats wide (SSE2); [`simd_twin!`] compiles a twin's body
+//! again for AVX2 and for AVX-512 and picks the one [`level`] names, at run
+//! time. Every variant gives the same bits: Rust never contracts `a * b + c`
+//! into an FMA, and an elementwise loop does the same operations per element
+//! at any width. The GEMM and the conv bank keep one summation order at every
+//! width and use fused multiply-adds throughout: the CPU's FMA at `avx2`
+//! (AVX2 with FMA), `avx512` and on aarch64, and an exact software fma at
+//! x86-64's `baseline`, which is slow but gives the same bits.
+//!
+//! The level is the CPU's widest unless `VDFP_CPU_LEVEL` forces one
+//! (`baseline`, `avx2`, `avx512` or `native`), which [`configure_from_env`]
+//! reads once at start-up; tests pin one with [`with_level`].
 
 use std::cell::Cell;
+use std::sync::OnceLock;
 
 /// The vector extension a [`simd_twin!`] function runs with, narrowest first.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -15,29 +24,80 @@ pub enum Level {
     Avx512,
 }
 
+impl Level {
+    pub const ALL: [Level; 3] = [Level::Baseline, Level::Avx2, Level::Avx512];
+
+    /// The name `VDFP_CPU_LEVEL` and `run.json` use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Level::Baseline => "baseline",
+            Level::Avx2 => "avx2",
+            Level::Avx512 => "avx512",
+        }
+    }
+
+    /// Whether this CPU can run the level.
+    pub fn available(self) -> bool {
+        self <= native()
+    }
+}
+
+/// The environment variable that forces a level.
+pub const LEVEL_VAR: &str = "VDFP_CPU_LEVEL";
+
 thread_local! {
     static FORCED: Cell<Option<Level>> = const { Cell::new(None) };
 }
 
-/// The widest extension this CPU has.
-fn native() -> Level {
+static CONFIGURED: OnceLock<Level> = OnceLock::new();
+
+/// The widest extension this CPU has. Both wide levels need FMA (every
+/// AVX-512 CPU has it; AVX2 without FMA counts as baseline).
+pub fn native() -> Level {
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx512f") {
+        if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
             return Level::Avx512;
         }
-        if is_x86_feature_detected!("avx2") {
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
             return Level::Avx2;
         }
     }
     Level::Baseline
 }
 
-/// The extension the twins run with on this thread: the CPU's widest, or
-/// the one [`with_level`] forces where the CPU has it (never a wider one).
+/// The level a `VDFP_CPU_LEVEL` value names on this CPU (`None`: unset).
+pub fn parse_level(value: Option<&str>) -> Result<Level, String> {
+    let Some(value) = value else { return Ok(native()) };
+    let level = match value.trim().to_ascii_lowercase().as_str() {
+        "" | "native" => return Ok(native()),
+        "baseline" => Level::Baseline,
+        "avx2" => Level::Avx2,
+        "avx512" => Level::Avx512,
+        other => return Err(format!("{LEVEL_VAR}={other:?} is not a CPU level; use baseline, avx2, avx512 or native")),
+    };
+    if !level.available() {
+        return Err(format!("{LEVEL_VAR}={}: this CPU lacks {}; the widest it has is {}", level.name(), level.name(), native().name()));
+    }
+    Ok(level)
+}
+
+/// Reads `VDFP_CPU_LEVEL` once for the whole process (every thread of it);
+/// an unknown level, or one this CPU lacks, is an error. Later calls return
+/// the level the first one set.
+pub fn configure_from_env() -> Result<Level, String> {
+    if let Some(&level) = CONFIGURED.get() {
+        return Ok(level);
+    }
+    let level = parse_level(std::env::var(LEVEL_VAR).ok().as_deref())?;
+    Ok(*CONFIGURED.get_or_init(|| level))
+}
+
+/// The extension the twins run with on this thread: the configured level,
+/// or the one [`with_level`] forces where the CPU has it (never a wider one).
 pub fn level() -> Level {
-    let native = native();
-    FORCED.with(Cell::get).map_or(native, |forced| forced.min(native))
+    let configured = *CONFIGURED.get_or_init(|| parse_level(std::env::var(LEVEL_VAR).ok().as_deref()).unwrap_or_else(|e| panic!("{e}")));
+    FORCED.with(Cell::get).map_or(configured, |forced| forced.min(native()))
 }
 
 /// Runs `f` with the twins on this thread using `level`, or the CPU's widest
@@ -145,8 +205,24 @@ mod tests {
 
     #[test]
     fn forcing_a_level_is_scoped_to_the_call() {
-        let native = level();
+        let configured = level();
         with_level(Level::Baseline, || assert_eq!(level(), Level::Baseline));
-        assert_eq!(level(), native);
+        assert_eq!(level(), configured);
+    }
+
+    #[test]
+    fn level_names_parse_and_a_missing_extension_is_refused() {
+        assert_eq!(parse_level(None), Ok(native()));
+        assert_eq!(parse_level(Some("native")), Ok(native()));
+        assert_eq!(parse_level(Some("baseline")), Ok(Level::Baseline));
+        for level in Level::ALL {
+            let parsed = parse_level(Some(level.name()));
+            if level.available() {
+                assert_eq!(parsed, Ok(level));
+            } else {
+                assert!(parsed.unwrap_err().contains("this CPU lacks"), "{level:?}");
+            }
+        }
+        assert!(parse_level(Some("sse9")).unwrap_err().contains("not a CPU level"));
     }
 }

@@ -10,6 +10,10 @@ use crate::error::{Result, shape_error};
 pub trait Executor {
     /// What runs the kernels (for logs and the progress bar).
     fn describe(&self) -> String;
+    /// The wgpu adapter the executor runs on (none for the CPU twins).
+    fn adapter(&self) -> Option<String> {
+        None
+    }
     /// Writes host values into a tensor (ordered before the next program).
     fn upload(&mut self, t: T, values: &[f32]) -> Result<()>;
     /// Reads a tensor back, waiting for the programs before it.
@@ -34,7 +38,7 @@ pub trait Executor {
 
 impl Executor for CpuExecutor {
     fn describe(&self) -> String {
-        format!("native CPU twins ({} threads)", rayon::current_num_threads())
+        format!("native CPU twins ({} threads, {})", rayon::current_num_threads(), crate::kernels::simd::level().name())
     }
 
     fn upload(&mut self, t: T, values: &[f32]) -> Result<()> {

@@ -141,6 +141,10 @@ impl Executor for GpuExecutor {
         format!("wgpu adapter {}", self.gpu.ctx.adapter.label())
     }
 
+    fn adapter(&self) -> Option<String> {
+        Some(self.gpu.ctx.adapter.label())
+    }
+
     fn upload(&mut self, t: T, values: &[f32]) -> Result<()> {
         self.gpu.ctx.write(&self.view(t), values)
     }

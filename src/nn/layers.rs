@@ -7,7 +7,6 @@
 
 use rand::SeedableRng;
 use rand::rngs::StdRng;
-use rand_distr::{Distribution as _, Normal};
 
 use super::graph::{Graph, Op, Program, T};
 use crate::kernels::conv::ConvBank;
@@ -37,10 +36,7 @@ impl Init {
             Init::Zeros => vec![0.0; len],
             Init::TorchUniform { fan_in } => Init::Uniform { bound: (1.0 / *fan_in as f64).sqrt() }.sample(len, rng),
             Init::Uniform { bound } => (0..len).map(|_| rand::Rng::random_range(rng, -bound..*bound) as f32).collect(),
-            Init::Normal { std } => {
-                let normal = Normal::new(0.0, *std).expect("finite std");
-                (0..len).map(|_| normal.sample(rng) as f32).collect()
-            }
+            Init::Normal { std } => (0..len).map(|_| (std * crate::kernels::rng::host_normal(rng)) as f32).collect(),
             Init::Runs(runs) => {
                 assert_eq!(runs.iter().map(|(n, _)| n).sum::<usize>(), len, "the runs cover the tensor");
                 runs.iter().flat_map(|(n, init)| init.sample(*n, rng)).collect()

@@ -7,18 +7,39 @@
 //! `checkpoint/state.json` (step, episode, RNG counters, last losses and the
 //! config the state belongs to).
 //!
-//! Writes are atomic: everything goes to `checkpoint.tmp/`, then the old
-//! checkpoint is moved aside, the new one renamed into place and the old one
-//! removed. A crash at any point leaves a complete `checkpoint/` or
-//! `checkpoint.old/`, and [`load`] takes whichever is complete.
+//! `checkpoint/manifest.json` records the SHA-256 of the three files, and
+//! [`load`] verifies them, naming a corrupt file (checkpoints of older
+//! binaries have no manifest and load unverified).
+//!
+//! Writes are atomic: everything goes to `checkpoint.tmp/` and is synced,
+//! then the old checkpoint is moved aside, the new one renamed into place and
+//! the old one removed, syncing the run folder after each rename. A crash or
+//! a power loss at any point leaves a complete `checkpoint/` or
+//! `checkpoint.old/`, and [`find`] (which `train --resume`, `eval` and
+//! `sweep` all use) takes whichever is complete.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use safetensors::tensor::{Dtype, TensorView};
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 
-use super::{RunError, io_error};
+use super::{RunError, io_error, sync_dir};
+
+/// The files of a checkpoint, each checksummed in its manifest.
+const FILES: [&str; 3] = ["model.safetensors", "replay.safetensors", "state.json"];
+const MANIFEST: &str = "manifest.json";
+
+/// What `manifest.json` records: each file's SHA-256, in hex.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub sha256: std::collections::BTreeMap<String, String>,
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
 
 /// The small part of a checkpoint.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -37,6 +58,9 @@ pub struct TrainerState {
     pub evaluations: u64,
     /// The resolved config (TOML) without run-folder settings; a resume checks it.
     pub model_config: String,
+    /// Seconds of training before this checkpoint (`wall_time` continues from it on resume).
+    #[serde(default)]
+    pub wall_time: f64,
 }
 
 /// A named f32 tensor and the shape its safetensors entry records
@@ -63,10 +87,9 @@ fn views<'a>(tensors: impl Iterator<Item = (&'a str, Vec<usize>, &'a [f32])>) ->
     tensors.map(|(name, shape, data)| Ok((name.to_string(), TensorView::new(Dtype::F32, shape, bytemuck::cast_slice(data))?))).collect()
 }
 
-/// Every tensor of a safetensors file, flattened, with its shape, sorted by name.
-fn read_tensors(path: &Path) -> Result<Vec<NamedTensor>, RunError> {
-    let bytes = std::fs::read(path).map_err(|e| io_error(path, e))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| io_error(path, format!("not a safetensors file: {e}")))?;
+/// Every tensor of a safetensors file's bytes, flattened, with its shape, sorted by name.
+fn read_tensors(path: &Path, bytes: &[u8]) -> Result<Vec<NamedTensor>, RunError> {
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| io_error(path, format!("not a safetensors file: {e}")))?;
     let mut out = Vec::new();
     for (name, view) in st.tensors() {
         if view.dtype() != Dtype::F32 {
@@ -98,35 +121,115 @@ pub fn save(run: &Path, ckpt: &Checkpoint) -> Result<(), RunError> {
     let state_path = tmp.join("state.json");
     let json = serde_json::to_vec_pretty(&ckpt.state).expect("state serialises");
     std::fs::write(&state_path, json).map_err(|e| io_error(&state_path, e))?;
-    for f in ["model.safetensors", "replay.safetensors", "state.json"] {
+    let mut manifest = Manifest::default();
+    for f in FILES {
+        let p = tmp.join(f);
+        let bytes = std::fs::read(&p).map_err(|e| io_error(&p, e))?;
+        manifest.sha256.insert(f.to_string(), sha256_hex(&bytes));
+    }
+    let manifest_path = tmp.join(MANIFEST);
+    std::fs::write(&manifest_path, serde_json::to_vec_pretty(&manifest).expect("a manifest serialises")).map_err(|e| io_error(&manifest_path, e))?;
+    for f in FILES.iter().chain(&[MANIFEST]) {
         let p = tmp.join(f);
         std::fs::File::open(&p).and_then(|f| f.sync_all()).map_err(|e| io_error(&p, e))?;
     }
+    sync_dir(&tmp)?;
     if live.exists() {
         if old.exists() {
             std::fs::remove_dir_all(&old).map_err(|e| io_error(&old, e))?;
         }
         std::fs::rename(&live, &old).map_err(|e| io_error(&live, e))?;
+        sync_dir(run)?;
     }
     std::fs::rename(&tmp, &live).map_err(|e| io_error(&tmp, e))?;
+    sync_dir(run)?;
     if old.exists() {
         std::fs::remove_dir_all(&old).map_err(|e| io_error(&old, e))?;
+        sync_dir(run)?;
     }
     Ok(())
 }
 
-/// Where the complete checkpoint of a run is, if any.
+/// Where the complete checkpoint of a run is, if any: `checkpoint/`, or
+/// `checkpoint.old/` where a crash between the writer's two renames left only it.
 pub fn find(run: &Path) -> Option<PathBuf> {
-    ["checkpoint", "checkpoint.old"].into_iter().map(|d| run.join(d)).find(|d| d.join("state.json").is_file() && d.join("model.safetensors").is_file() && d.join("replay.safetensors").is_file())
+    ["checkpoint", "checkpoint.old"].into_iter().map(|d| run.join(d)).find(|d| FILES.iter().all(|f| d.join(f).is_file()))
 }
 
-/// Reads the run's checkpoint.
+/// A checkpoint folder's files, read and checked against its manifest.
+struct Verified {
+    state: TrainerState,
+    model: Vec<u8>,
+    replay: Vec<u8>,
+}
+
+/// Reads the checkpoint in `dir`, verifying each file against its manifest.
+fn read_verified(dir: &Path) -> Result<Verified, RunError> {
+    let read = |f: &str| {
+        let p = dir.join(f);
+        std::fs::read(&p).map_err(|e| io_error(&p, e))
+    };
+    let (model, replay, state_bytes) = (read(FILES[0])?, read(FILES[1])?, read(FILES[2])?);
+    let manifest_path = dir.join(MANIFEST);
+    if manifest_path.is_file() {
+        let text = std::fs::read(&manifest_path).map_err(|e| io_error(&manifest_path, e))?;
+        let manifest: Manifest = serde_json::from_slice(&text).map_err(|e| io_error(&manifest_path, format!("not a checkpoint manifest: {e}")))?;
+        for (name, bytes) in FILES.iter().zip([&model, &replay, &state_bytes]) {
+            let want = manifest.sha256.get(*name).ok_or_else(|| io_error(&manifest_path, format!("lists no checksum for {name}")))?;
+            if sha256_hex(bytes) != *want {
+                return Err(RunError::Corrupt { path: dir.join(name), message: format!("its SHA-256 differs from the one {} records", manifest_path.display()) });
+            }
+        }
+    }
+    let state_path = dir.join(FILES[2]);
+    let state: TrainerState = serde_json::from_slice(&state_bytes).map_err(|e| RunError::Corrupt { path: state_path.clone(), message: format!("not a trainer state: {e}") })?;
+    Ok(Verified { state, model, replay })
+}
+
+/// Reads the run's checkpoint, verified against its manifest. A writer
+/// renaming a new checkpoint into place while this reads is retried (`eval`
+/// reads without the run's lock); a corrupt file is an error naming it, and
+/// saying whether `checkpoint.old/` is intact.
 pub fn load(run: &Path) -> Result<Checkpoint, RunError> {
+    let mut last_error = None;
+    for attempt in 0..5 {
+        if attempt > 0 {
+            std::thread::sleep(std::time::Duration::from_millis(100 * attempt));
+        }
+        let Some(dir) = find(run) else {
+            last_error = Some(RunError::NotARun { path: run.to_path_buf(), message: "it has no complete checkpoint".into() });
+            continue;
+        };
+        match read_verified(&dir) {
+            Ok(v) => {
+                let tensors = read_tensors(&dir.join(FILES[0]), &v.model)?;
+                let replay = read_tensors(&dir.join(FILES[1]), &v.replay)?.into_iter().map(|t| (t.name, t.data)).collect();
+                return Ok(Checkpoint { state: v.state, tensors, replay });
+            }
+            Err(RunError::Corrupt { path, message }) => {
+                last_error = Some(RunError::Corrupt { path, message: format!("{message}{}", old_checkpoint_note(run, &dir)) });
+                // A mismatch may be a writer's rename between two reads: look again.
+            }
+            Err(e) => last_error = Some(e),
+        }
+    }
+    Err(last_error.expect("at least one attempt"))
+}
+
+/// What to say about `checkpoint.old/` when `bad` is corrupt.
+fn old_checkpoint_note(run: &Path, bad: &Path) -> String {
+    let old = run.join("checkpoint.old");
+    if bad == old || !old.is_dir() {
+        return "; there is no other checkpoint (checkpoint.old/) to fall back on".into();
+    }
+    match read_verified(&old) {
+        Ok(v) => format!("; {} is intact (step {}): move it to {} to resume from it", old.display(), v.state.step, run.join("checkpoint").display()),
+        Err(e) => format!("; {} is damaged too ({e})", old.display()),
+    }
+}
+
+/// The state of the run's checkpoint alone (what `sweep` needs to know where a run stands).
+pub fn load_state(run: &Path) -> Result<TrainerState, RunError> {
     let dir = find(run).ok_or_else(|| RunError::NotARun { path: run.to_path_buf(), message: "it has no complete checkpoint".into() })?;
-    let state_path = dir.join("state.json");
-    let text = std::fs::read_to_string(&state_path).map_err(|e| io_error(&state_path, e))?;
-    let state: TrainerState = serde_json::from_str(&text).map_err(|e| io_error(&state_path, format!("not a trainer state: {e}")))?;
-    let tensors = read_tensors(&dir.join("model.safetensors"))?;
-    let replay = read_tensors(&dir.join("replay.safetensors"))?.into_iter().map(|t| (t.name, t.data)).collect();
-    Ok(Checkpoint { state, tensors, replay })
+    read_verified(&dir).map(|v| v.state)
 }

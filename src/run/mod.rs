@@ -6,6 +6,8 @@
 //! [`checkpoint`]).
 
 pub mod checkpoint;
+pub mod lock;
+pub mod provenance;
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, BufWriter, Write};
@@ -23,6 +25,10 @@ pub enum RunError {
     Io { path: PathBuf, message: String },
     #[error("{path} is not a run folder: {message}")]
     NotARun { path: PathBuf, message: String },
+    #[error("{path} is corrupt: {message}")]
+    Corrupt { path: PathBuf, message: String },
+    #[error("{path} is in use: {message}")]
+    Locked { path: PathBuf, message: String },
 }
 
 pub(crate) fn io_error(path: &Path, e: impl std::fmt::Display) -> RunError {
@@ -85,12 +91,33 @@ impl RunDir {
 }
 
 /// Writes `bytes` to `path` through a temporary file and a rename, so a
-/// crash leaves either the old file or the new one.
+/// crash or a power loss leaves either the old file or the new one: the
+/// file is synced before the rename and its folder after it.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
     let tmp = path.with_extension("tmp");
     let mut f = File::create(&tmp).map_err(|e| io_error(&tmp, e))?;
     f.write_all(bytes).and_then(|_| f.sync_all()).map_err(|e| io_error(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| io_error(path, e))
+    std::fs::rename(&tmp, path).map_err(|e| io_error(path, e))?;
+    sync_parent(path)
+}
+
+/// Syncs the folder holding `path`, so that a rename or a new entry in it
+/// survives a power loss (a no-op where folders cannot be opened, as on Windows).
+pub fn sync_parent(path: &Path) -> Result<(), RunError> {
+    let parent = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    sync_dir(parent)
+}
+
+/// Syncs a folder's entries to disk.
+pub fn sync_dir(dir: &Path) -> Result<(), RunError> {
+    #[cfg(unix)]
+    File::open(dir).and_then(|d| d.sync_all()).map_err(|e| io_error(dir, format!("cannot sync the folder: {e}")))?;
+    #[cfg(not(unix))]
+    let _ = dir;
+    Ok(())
 }
 
 /// An append-only CSV file with a fixed header.

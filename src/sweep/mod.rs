@@ -39,6 +39,8 @@ pub enum RunState {
     /// Started, but no checkpoint was written.
     NoCheckpoint(PathBuf),
     Finished(PathBuf),
+    /// Its checkpoint is damaged (the reason): left out until someone looks at it.
+    Corrupt(PathBuf, String),
 }
 
 /// Slurm submission settings.
@@ -102,15 +104,21 @@ impl Sweep {
         let mut folders: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
         folders.sort();
         let Some(run) = folders.pop() else { return Ok(RunState::NotStarted) };
-        let state = run.join("checkpoint").join("state.json");
-        if !state.exists() {
+        // The same lookup as `train --resume` and `eval` (checkpoint/, or checkpoint.old/ after a crash).
+        if crate::run::checkpoint::find(&run).is_none() {
             return Ok(RunState::NoCheckpoint(run));
         }
-        let text = std::fs::read_to_string(&state).with_context(|| format!("reading {}", state.display()))?;
-        let json: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{} is corrupt", state.display()))?;
-        let step = json["step"].as_u64().with_context(|| format!("{} has no step", state.display()))?;
+        let step = match crate::run::checkpoint::load_state(&run) {
+            Ok(state) => state.step,
+            Err(e) => return Ok(RunState::Corrupt(run, e.to_string())),
+        };
         let total = self.runs[i].config()?.total_steps;
         Ok(if step >= total { RunState::Finished(run) } else { RunState::Interrupted(run, step) })
+    }
+
+    /// Takes the sweep folder's lock: one `sweep` at a time drives it.
+    pub fn lock(&self) -> Result<crate::run::lock::FolderLock> {
+        Ok(crate::run::lock::FolderLock::acquire(&self.dir, crate::run::lock::SWEEP_LOCK, "sweep")?)
     }
 
     /// The `vdfp-gpu train` command line for run `i` (a resume where a checkpoint exists).
@@ -124,6 +132,8 @@ impl Sweep {
             }
             state => {
                 if let RunState::NoCheckpoint(run) = state {
+                    // A run still training (from another sweep process or array task) is not touched.
+                    drop(crate::run::lock::FolderLock::acquire(&run, crate::run::lock::RUN_LOCK, "sweep")?);
                     // Nothing to resume from: start over, keeping the partial folder (and its log) under abandoned/.
                     let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
                     let aside = self.dir.join("abandoned").join(format!("{}__{stamp}", self.runs[i].name));
@@ -150,9 +160,13 @@ impl Sweep {
         if i >= self.runs.len() {
             bail!("run index {i} is out of range: suite {:?} has {} runs", self.info.suite, self.runs.len());
         }
-        if let RunState::Finished(_) = self.state(i)? {
-            println!("{}: already finished", self.runs[i].name);
-            return Ok(());
+        match self.state(i)? {
+            RunState::Finished(_) => {
+                println!("{}: already finished", self.runs[i].name);
+                return Ok(());
+            }
+            RunState::Corrupt(_, why) => bail!("{}: {why}", self.runs[i].name),
+            _ => {}
         }
         let status = self.train_command(i, device)?.status().context("starting vdfp-gpu train")?;
         if !status.success() {
@@ -161,30 +175,52 @@ impl Sweep {
         Ok(())
     }
 
-    /// Indices of the runs not finished yet.
+    /// Indices of the runs not finished yet. Runs with a corrupt checkpoint
+    /// are left out, each named on standard error.
     pub fn unfinished(&self) -> Result<Vec<usize>> {
         let mut out = Vec::new();
         for i in 0..self.runs.len() {
-            if !matches!(self.state(i)?, RunState::Finished(_)) {
-                out.push(i);
+            match self.state(i)? {
+                RunState::Finished(_) => {}
+                RunState::Corrupt(_, why) => eprintln!("left out {}: {why}", self.runs[i].name),
+                _ => out.push(i),
             }
         }
         Ok(out)
     }
 
-    /// Runs every unfinished run here, `jobs` at a time; each one's output goes to its log.
+    /// Runs every unfinished run here, `jobs` at a time; each one's output
+    /// goes to its log. The runs stop with this process: each child is asked
+    /// to stop (SIGTERM, which checkpoints) when the sweep is stopped by a
+    /// signal, and the OS sends it SIGTERM if the sweep dies outright.
     pub fn run_local(&self, jobs: usize, device: &str) -> Result<()> {
+        let _lock = self.lock()?;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let _ = ctrlc::set_handler(move || {
+            if !flag.swap(true, std::sync::atomic::Ordering::SeqCst) {
+                eprintln!("\nstop signal: asking every run to checkpoint and stop");
+            }
+        });
         let todo = self.unfinished()?;
         let total = self.runs.len();
         println!("suite {} ({}): {} of {total} runs to do, {jobs} at a time; logs in {}", self.info.suite, if self.info.quick { "quick" } else { "full" }, todo.len(), self.dir.join("logs").display());
         let mut queue = todo.into_iter();
         let mut running: Vec<(usize, Child)> = Vec::new();
         let mut failed = Vec::new();
+        let mut stopping = false;
         loop {
-            while running.len() < jobs.max(1) {
+            if !stopping && stop.load(std::sync::atomic::Ordering::SeqCst) {
+                stopping = true;
+                for (_, child) in &running {
+                    signal_stop(child);
+                }
+            }
+            while !stopping && running.len() < jobs.max(1) {
                 let Some(i) = queue.next() else { break };
                 let mut cmd = self.train_command(i, device)?;
                 let log = std::fs::File::create(self.log(i)).with_context(|| format!("creating {}", self.log(i).display()))?;
+                stop_with_parent(&mut cmd);
                 let child = cmd.stdout(log.try_clone()?).stderr(log).stdin(Stdio::null()).spawn().context("starting vdfp-gpu train")?;
                 println!("started {}", self.runs[i].name);
                 running.push((i, child));
@@ -206,6 +242,9 @@ impl Sweep {
             }
             running = still;
         }
+        if stopping {
+            bail!("stopped: the runs that had started checkpointed; run the same command again to resume them");
+        }
         if !failed.is_empty() {
             bail!("{} of {total} runs failed (their logs are in {}); run the same command again to retry them", failed.len(), self.dir.join("logs").display());
         }
@@ -216,6 +255,7 @@ impl Sweep {
     /// Writes the job-array script for the unfinished runs and submits it with
     /// `sbatch`; returns the job id (None when nothing is left to do).
     pub fn submit_slurm(&self, opts: &SlurmOptions, device: &str) -> Result<Option<String>> {
+        let _lock = self.lock()?;
         let todo = self.unfinished()?;
         if todo.is_empty() {
             println!("all {} runs of suite {} are finished", self.runs.len(), self.info.suite);
@@ -224,9 +264,12 @@ impl Sweep {
         let exe = std::env::current_exe().context("locating the vdfp-gpu executable")?;
         let dir = std::fs::canonicalize(&self.dir)?;
         let indices = todo.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(",");
+        // Paths go on sbatch's command line (no parsing) and, quoted, into
+        // the script, so spaces and any other characters in them are safe.
         let mut script = String::from("#!/bin/bash\n");
         script.push_str(&format!("#SBATCH --job-name=vdfp-{}\n#SBATCH --array={indices}\n", self.info.suite));
-        script.push_str(&format!("#SBATCH --output={}/logs/slurm-%A_%a.log\n", dir.display()));
+        // SIGTERM two minutes before the time limit: the run checkpoints and stops, and the next submission resumes it.
+        script.push_str("#SBATCH --signal=TERM@120\n");
         if let Some(p) = &opts.partition {
             script.push_str(&format!("#SBATCH --partition={p}\n"));
         }
@@ -238,11 +281,16 @@ impl Sweep {
         }
         script.push_str("# One array task is one run; a failed task is resubmitted alone by submitting the sweep again.\n");
         let quick = if self.info.quick { " --quick" } else { "" };
-        script.push_str(&format!("exec {} sweep {}{quick} --out {} --device {device} --index \"$SLURM_ARRAY_TASK_ID\"\n", exe.display(), self.info.suite, dir.display()));
+        script.push_str(&format!(
+            "exec {} sweep {}{quick} --out {} --device {device} --index \"$SLURM_ARRAY_TASK_ID\"\n",
+            shell_quote(&exe.display().to_string()),
+            shell_quote(&self.info.suite),
+            shell_quote(&dir.display().to_string())
+        ));
         let path = dir.join("slurm-array.sh");
         crate::run::atomic_write(&path, script.as_bytes())?;
         let mut cmd = Command::new("sbatch");
-        cmd.arg("--parsable");
+        cmd.arg("--parsable").arg(format!("--output={}", dir.join("logs").join("slurm-%A_%a.log").display()));
         if opts.wait {
             cmd.arg("--wait");
         }
@@ -261,5 +309,67 @@ impl Sweep {
         let job = stdout.split(';').next().unwrap_or_default().to_string();
         println!("submitted job array {job} ({} tasks: {indices}); script {}", todo.len(), path.display());
         Ok(Some(job))
+    }
+}
+
+/// `text` quoted for a POSIX shell (single quotes; a quote inside becomes `'\''`).
+pub fn shell_quote(text: &str) -> String {
+    if !text.is_empty() && text.chars().all(|c| c.is_ascii_alphanumeric() || "/._-+:=@%,".contains(c)) {
+        return text.to_string();
+    }
+    format!("'{}'", text.replace('\'', r"'\''"))
+}
+
+/// Makes a child `train` stop when this process dies: Linux sends it SIGTERM
+/// (which checkpoints) when its parent exits. It runs in its own process
+/// group, so a terminal's Ctrl-C reaches only the sweep, which forwards one
+/// stop to each run.
+fn stop_with_parent(cmd: &mut Command) {
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::CommandExt;
+        cmd.process_group(0);
+        #[cfg(target_os = "linux")]
+        {
+            // SAFETY: getpid is async-signal-safe and called before the fork.
+            let parent = unsafe { libc::getpid() };
+            // SAFETY: prctl, getppid and kill are async-signal-safe, as pre_exec requires.
+            unsafe {
+                cmd.pre_exec(move || {
+                    libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                    // The parent may have died before prctl took effect.
+                    if libc::getppid() != parent {
+                        libc::kill(libc::getpid(), libc::SIGTERM);
+                    }
+                    Ok(())
+                });
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = cmd;
+}
+
+/// Asks a running child to checkpoint and stop, as Slurm or a Ctrl-C would.
+fn signal_stop(child: &Child) {
+    #[cfg(unix)]
+    // SAFETY: kill sends a signal; the pid is our own child's, not yet reaped.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+    }
+    #[cfg(not(unix))]
+    let _ = child;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::shell_quote;
+
+    #[test]
+    fn shell_quoting_survives_spaces_quotes_and_non_ascii() {
+        for text in ["plain/path", "with space", "it's", "ünïcödé dir", "$HOME `x`", ""] {
+            let out = std::process::Command::new("sh").arg("-c").arg(format!("printf %s {}", shell_quote(text))).output().unwrap();
+            assert_eq!(String::from_utf8(out.stdout).unwrap(), text);
+        }
     }
 }
