@@ -162,13 +162,22 @@ pub enum BenchCommand {
         config: Option<PathBuf>,
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
-        /// Seconds per component and executor.
-        #[arg(long, default_value_t = 2.0)]
+        /// Seconds per component and executor (a positive number).
+        #[arg(long, default_value_t = 2.0, value_parser = positive_seconds, allow_hyphen_values = true)]
         seconds: f64,
         /// Also time every op of the CPU twins and print where the time goes.
         #[arg(long)]
         profile: bool,
     },
+}
+
+/// A duration in seconds: finite and above zero.
+fn positive_seconds(text: &str) -> std::result::Result<f64, String> {
+    let value: f64 = text.trim().parse().map_err(|_| format!("{text:?} is not a number of seconds"))?;
+    if !(value.is_finite() && value > 0.0) {
+        return Err(format!("{text} is not a positive, finite number of seconds"));
+    }
+    Ok(value)
 }
 
 /// Runs a parsed command line.

@@ -177,13 +177,37 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
     // First Ctrl-C, SIGTERM (Slurm's time limit) or SIGHUP: finish the
     // episode, checkpoint, flush, exit. A second one: exit now (the last checkpoint stays).
     let hint = resume_hint.clone();
+    // A run that a sweep started is stopped by the sweep or by the OS when the
+    // sweep dies, and the latter can deliver its signal more than once: there,
+    // every signal after the first is ignored (the run is already stopping).
+    let stop_once = std::env::var_os(crate::sweep::STOP_ONCE_VAR).is_some();
     let _ = ctrlc::set_handler(move || {
         if flag.swap(true, Ordering::SeqCst) {
+            if stop_once {
+                return;
+            }
             eprintln!("\nsecond stop signal: exiting without a new checkpoint; resume from the last one with\n  {hint}");
             std::process::exit(130);
         }
         eprintln!("\nstop signal: finishing this episode, then checkpointing (send it again to quit now)");
     });
+    if let Ok(text) = std::env::var("VDFP_PAUSE_AT_STEP") {
+        // For tests of signals and locks: hold still at a given step (after
+        // printing "paused") until a stop signal arrives.
+        let at: u64 = text.parse().context("VDFP_PAUSE_AT_STEP must be a step number")?;
+        let flag = stop.clone();
+        let mut paused = false;
+        let pause = move |p: &Progress| {
+            if p.step >= at && !paused {
+                paused = true;
+                eprintln!("paused at step {}", p.step);
+                while !flag.load(Ordering::SeqCst) {
+                    std::thread::sleep(std::time::Duration::from_millis(10));
+                }
+            }
+        };
+        return finish(trainer.train(&run, &stop, pause), &run, &resume_hint);
+    }
     if let Ok(path) = std::env::var("VDFP_STOP_AFTER_STEP") {
         // For tests: raise the stop flag at a given step, as Ctrl-C would.
         let at: u64 = path.parse().context("VDFP_STOP_AFTER_STEP must be a step number")?;

@@ -64,7 +64,7 @@ fn squashed_gaussian_matches_twin() {
                 assert!(e.iter().all(|&x| x == 0.0), "the mean action draws no noise");
                 for row in 0..rows {
                     for j in 0..cols {
-                        assert_eq!(a[row * cols + j], head[row * 2 * cols + j].tanh());
+                        assert_eq!(a[row * cols + j], libm::tanhf(head[row * 2 * cols + j]));
                     }
                 }
             }

@@ -312,6 +312,9 @@ impl Sweep {
     }
 }
 
+/// Set in the environment of each run a sweep starts (see `stop_with_parent`).
+pub const STOP_ONCE_VAR: &str = "VDFP_STOP_ONCE";
+
 /// `text` quoted for a POSIX shell (single quotes; a quote inside becomes `'\''`).
 pub fn shell_quote(text: &str) -> String {
     if !text.is_empty() && text.chars().all(|c| c.is_ascii_alphanumeric() || "/._-+:=@%,".contains(c)) {
@@ -325,6 +328,10 @@ pub fn shell_quote(text: &str) -> String {
 /// group, so a terminal's Ctrl-C reaches only the sweep, which forwards one
 /// stop to each run.
 fn stop_with_parent(cmd: &mut Command) {
+    // The parent-death signal comes once per exiting thread of the parent
+    // (the child is handed from thread to thread): the run must not take the
+    // second one for a user's "quit now".
+    cmd.env(STOP_ONCE_VAR, "1");
     #[cfg(unix)]
     {
         use std::os::unix::process::CommandExt;
