@@ -36,6 +36,7 @@ fn run_folder(dir: &Path) -> PathBuf {
 }
 
 /// Starts `vdfp-gpu args` paused at `step` (VDFP_PAUSE_AT_STEP) and waits until it says so.
+#[allow(clippy::zombie_processes)] // the caller waits for the child (`finish`)
 fn start_paused(args: &[&str], step: u64) -> (Child, std::sync::mpsc::Receiver<String>) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
         .args(args)
@@ -151,6 +152,7 @@ fn a_second_sweep_on_one_folder_is_refused_and_a_killed_sweep_stops_its_runs() {
 }
 
 /// A sweep whose runs pause at step 100; returns once both children have paused.
+#[allow(clippy::zombie_processes)] // the caller kills and waits for it
 fn start_paused_sweep(args: &[&str]) -> Child {
     let child = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu")).args(args).env("VDFP_PAUSE_AT_STEP", "100").stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
     let out = PathBuf::from(args[3]);
@@ -233,7 +235,8 @@ fn edited_or_damaged_state_is_refused_and_metrics_are_kept() {
     let good = state_json(&run);
     let metrics_before = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
     let resume = || vdfp(&["train", "--resume", run_arg, "--set", "total_steps=600", "--no-progress", "--device", "cpu"], &[]);
-    let cases: [(&str, Box<dyn Fn(&mut serde_json::Value)>, &str); 3] = [
+    type Edit = Box<dyn Fn(&mut serde_json::Value)>;
+    let cases: [(&str, Edit, &str); 3] = [
         ("counters", Box::new(|s| s["counters"] = serde_json::json!([1, 2, 3])), "counters"),
         ("smaller step", Box::new(|s| s["step"] = serde_json::json!(s["step"].as_u64().unwrap() / 2)), "metrics.csv has episode"),
         ("episode u64::MAX", Box::new(|s| s["episode"] = serde_json::json!(u64::MAX)), "episodes in"),

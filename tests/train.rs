@@ -404,6 +404,8 @@ fn checkpoints_record_layer_shapes_and_flat_ones_from_older_binaries_still_resum
         .collect();
     let flat_bytes = safetensors::serialize(flat, &None).unwrap();
     std::fs::write(&model, flat_bytes).unwrap();
+    // Those binaries wrote no checksum manifest either (a checkpoint without one loads unverified).
+    std::fs::remove_file(run.join("checkpoint/manifest.json")).unwrap();
     let (ok, out, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--device", "cpu", "--no-progress"], &[]);
     assert!(ok && out.contains("finished at step 400"), "{out}{err}");
     let a = only_run_in(&straight);

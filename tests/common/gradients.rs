@@ -18,7 +18,7 @@ pub fn run_loss(exec: &mut CpuExecutor, program: &Program, loss: &[T], counters:
 /// (coordinates checked, coordinates off by more than 5%).
 pub fn check_set(exec: &mut CpuExecutor, program: &Program, loss: &[T], set: &ParamSet, rng: &mut impl Rng) -> (usize, usize) {
     let counters = exec.counters.clone();
-    run_loss(exec, program, loss, &counters);
+    let base = run_loss(exec, program, loss, &counters);
     let grads: Vec<Vec<f32>> = set.grads.iter().map(|&g| exec.get(g).to_vec()).collect();
     let (mut checked, mut bad) = (0, 0);
     for ((name, _, p), grad) in set.named_params().zip(&grads) {
@@ -41,6 +41,12 @@ pub fn check_set(exec: &mut CpuExecutor, program: &Program, loss: &[T], set: &Pa
             let resolution = up.abs().max(down.abs()) * f32::EPSILON as f64 / (2.0 * h as f64);
             if scale < 1e-6 || scale < 4.0 * resolution {
                 continue; // both essentially zero (e.g. a ReLU that is off), or below what f32 resolves
+            }
+            // A kink (a ReLU switching, an arg-max moving) inside [x - h, x + h]
+            // shows as one-sided slopes that disagree: no derivative to compare there.
+            let (right, left) = ((up - base) / h as f64, (base - down) / h as f64);
+            if (right - left).abs() > 0.2 * scale + 4.0 * resolution {
+                continue;
             }
             checked += 1;
             if (numeric - analytic).abs() > 0.05 * scale + 2.0 * resolution + 1e-6 {
