@@ -46,41 +46,49 @@ pub fn gemm(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mu
         c.iter_mut().for_each(|o| *o = if accumulate { *o + 0.0 } else { 0.0 });
         return;
     }
+    // A transposed op(B) is packed before use; where op(A) is the smaller
+    // operand, compute C^T = op(B)^T op(A)^T instead, which packs op(A).
+    // Every output is the same sum in the same order either way.
+    let swap = b.rs == 1 && b.cs != 1 && m < n;
+    let (m, n, a, b) = if swap { (n, m, Strided { data: b.data, rs: b.cs, cs: b.rs }, Strided { data: a.data, rs: a.cs, cs: a.rs }) } else { (m, n, a, b) };
     match super::simd::level() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `level` reports only extensions the CPU has.
-        Level::Avx512 => unsafe { gemm_avx512(m, n, k, a, b, c, accumulate) },
+        Level::Avx512 => unsafe { gemm_avx512(m, n, k, a, b, c, accumulate, swap) },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: as above.
-        Level::Avx2 => unsafe { gemm_avx2(m, n, k, a, b, c, accumulate) },
+        Level::Avx2 => unsafe { gemm_avx2(m, n, k, a, b, c, accumulate, swap) },
         // aarch64's baseline has a fused multiply-add (NEON).
         #[cfg(target_arch = "aarch64")]
-        _ => gemm_tiled::<vector::F32x4, 8, 2>(m, n, k, a, b, c, accumulate),
+        _ => gemm_tiled::<vector::F32x4, 8, 2>(m, n, k, a, b, c, accumulate, swap),
         // No FMA instruction: the same bits through a software fma.
         #[cfg(not(target_arch = "aarch64"))]
-        _ => gemm_tiled::<vector::Emulated4, 4, 2>(m, n, k, a, b, c, accumulate),
+        _ => gemm_tiled::<vector::Emulated4, 4, 2>(m, n, k, a, b, c, accumulate, swap),
     }
 }
 
 // Two zmm registers of columns and 8 rows: 16 accumulators of AVX-512's 32.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
-unsafe fn gemm_avx512(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mut [f32], accumulate: bool) {
-    // One row (the policy's forward for one state): a wide tile of one row.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_avx512(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mut [f32], accumulate: bool, c_transposed: bool) {
+    // One row (the policy's forward for one state): a one-row tile, so that the
+    // packed last panel stays short.
     if m == 1 {
-        return gemm_tiled::<vector::F32x16, 1, 4>(m, n, k, a, b, c, accumulate);
+        return gemm_tiled::<vector::F32x16, 1, 1>(m, n, k, a, b, c, accumulate, c_transposed);
     }
-    gemm_tiled::<vector::F32x16, 8, 2>(m, n, k, a, b, c, accumulate)
+    gemm_tiled::<vector::F32x16, 8, 2>(m, n, k, a, b, c, accumulate, c_transposed)
 }
 
 // Two ymm registers of columns and 6 rows: 12 accumulators of AVX2's 16.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn gemm_avx2(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mut [f32], accumulate: bool) {
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_avx2(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mut [f32], accumulate: bool, c_transposed: bool) {
     if m == 1 {
-        return gemm_tiled::<vector::F32x8, 1, 4>(m, n, k, a, b, c, accumulate);
+        return gemm_tiled::<vector::F32x8, 1, 2>(m, n, k, a, b, c, accumulate, c_transposed);
     }
-    gemm_tiled::<vector::F32x8, 6, 2>(m, n, k, a, b, c, accumulate)
+    gemm_tiled::<vector::F32x8, 6, 2>(m, n, k, a, b, c, accumulate, c_transposed)
 }
 
 /// The tiled product with a register tile of `MR` rows by `NB` vectors of
@@ -88,8 +96,10 @@ unsafe fn gemm_avx2(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>
 /// partial panel of columns, are packed into `k x NR` panels (zero-padded:
 /// the padded lanes compute sums nobody stores). A is read in place through
 /// its strides; rows past the last are clamped to it and not stored.
+/// With `c_transposed`, output (i, j) goes to `c[j * m + i]`.
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn gemm_tiled<V: vector::Vector, const MR: usize, const NB: usize>(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mut [f32], accumulate: bool) {
+fn gemm_tiled<V: vector::Vector, const MR: usize, const NB: usize>(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mut [f32], accumulate: bool, c_transposed: bool) {
     let nr = NB * V::LANES;
     let col_panels = n.div_ceil(nr);
     let in_place = b.cs == 1;
@@ -107,11 +117,20 @@ fn gemm_tiled<V: vector::Vector, const MR: usize, const NB: usize>(m: usize, n: 
             let j0 = p * nr;
             let cols = nr.min(n - j0);
             if b.rs == 1 {
-                // Transposed B: column j of op(B) is contiguous, so walk it.
-                for l in 0..cols {
-                    let column = &b.data[(j0 + l) * b.cs..];
-                    for (kk, &v) in column[..k].iter().enumerate() {
-                        panel[kk * nr + l] = v;
+                // Transposed B: column j of op(B) is a contiguous run of k.
+                // Copy blocks of 8 columns by 8 rows, so that reads and writes
+                // both stay within a few cache lines.
+                const BLOCK: usize = 8;
+                for l0 in (0..cols).step_by(BLOCK) {
+                    let lc = BLOCK.min(cols - l0);
+                    for k0 in (0..k).step_by(BLOCK) {
+                        let kc = BLOCK.min(k - k0);
+                        for l in l0..l0 + lc {
+                            let column = &b.data[(j0 + l) * b.cs + k0..(j0 + l) * b.cs + k0 + kc];
+                            for (dk, &v) in column.iter().enumerate() {
+                                panel[(k0 + dk) * nr + l] = v;
+                            }
+                        }
                     }
                 }
             } else {
@@ -122,7 +141,7 @@ fn gemm_tiled<V: vector::Vector, const MR: usize, const NB: usize>(m: usize, n: 
                 }
             }
         }
-        tiles::<V, MR, NB>(m, n, k, a, b, &packed_b, packed_from, c, accumulate);
+        tiles::<V, MR, NB>(m, n, k, a, b, &packed_b, packed_from, c, accumulate, c_transposed);
     }
     PACKED_B.set(packed_b);
 }
@@ -137,7 +156,7 @@ thread_local! {
 /// The register tiles over every row panel and column panel (see [`gemm_tiled`]).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn tiles<V: vector::Vector, const MR: usize, const NB: usize>(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, packed_b: &[f32], packed_from: usize, c: &mut [f32], accumulate: bool) {
+fn tiles<V: vector::Vector, const MR: usize, const NB: usize>(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, packed_b: &[f32], packed_from: usize, c: &mut [f32], accumulate: bool, c_transposed: bool) {
     let nr = NB * V::LANES;
     let col_panels = n.div_ceil(nr);
     // The last element each operand's reads reach, checked once here.
@@ -160,6 +179,16 @@ fn tiles<V: vector::Vector, const MR: usize, const NB: usize>(m: usize, n: usize
             // an in-place B panel reads columns j0..j0 + nr <= n of rows kk < k,
             // a packed one its k * nr values; tile_out holds MR * nr.
             unsafe { tile::<V, MR, NB>(k, &row_ptrs, a.cs, panel, panel_rs, tile_out.as_mut_ptr()) };
+            if c_transposed {
+                for l in 0..cols {
+                    let out = &mut c[(j0 + l) * m + i0..(j0 + l) * m + i0 + rows];
+                    for (r, o) in out.iter_mut().enumerate() {
+                        let s = tile_out[r * nr + l];
+                        *o = if accumulate { *o + s } else { s };
+                    }
+                }
+                continue;
+            }
             for (r, sums) in tile_out.chunks_exact(nr).enumerate().take(rows) {
                 let out = &mut c[(i0 + r) * n + j0..(i0 + r) * n + j0 + cols];
                 if accumulate {
@@ -335,7 +364,7 @@ mod tests {
 
     #[test]
     fn every_level_and_shape_gives_the_reference_bits() {
-        let shapes = [(1, 1, 1), (1, 1, 0), (7, 33, 5), (9, 17, 64), (64, 200, 24), (13, 65, 129), (65, 1, 3), (3, 97, 400)];
+        let shapes = [(1, 1, 1), (1, 1, 0), (1, 100, 200), (1, 6, 100), (7, 33, 5), (9, 17, 64), (64, 200, 24), (13, 65, 129), (65, 1, 3), (3, 97, 400)];
         for &(m, n, k) in &shapes {
             let (a, b, c0) = (values(m * k, 1), values(k * n, 2), values(m * n, 3));
             for accumulate in [false, true] {
@@ -353,14 +382,31 @@ mod tests {
 
     #[test]
     fn transposed_operands_read_through_their_strides() {
-        let (m, n, k) = (5, 11, 7);
+        for (m, n, k) in [(5, 11, 7), (11, 5, 7), (3, 70, 9), (64, 200, 33)] {
+            transposed_case(m, n, k);
+        }
+    }
+
+    fn transposed_case(m: usize, n: usize, k: usize) {
         let (a, b) = (values(m * k, 4), values(k * n, 5));
         let at: Vec<f32> = (0..k * m).map(|idx| a[(idx % m) * k + idx / m]).collect();
         let bt: Vec<f32> = (0..n * k).map(|idx| b[(idx % k) * n + idx / k]).collect();
-        let mut want = vec![0.0; m * n];
-        reference(m, n, k, &a, &b, &mut want, false);
-        let mut got = vec![f32::NAN; m * n];
-        gemm(m, n, k, Strided { data: &at, rs: 1, cs: m }, Strided { data: &bt, rs: 1, cs: k }, &mut got, false);
-        assert!(want.iter().zip(&got).all(|(x, y)| x.to_bits() == y.to_bits()));
+        let c0 = values(m * n, 6);
+        for accumulate in [false, true] {
+            let mut want = c0.clone();
+            reference(m, n, k, &a, &b, &mut want, accumulate);
+            for level in [Level::Baseline, Level::Avx2, Level::Avx512] {
+                let views = [
+                    (Strided { data: &at, rs: 1, cs: m }, Strided { data: &bt, rs: 1, cs: k }),
+                    (Strided { data: &a, rs: k, cs: 1 }, Strided { data: &bt, rs: 1, cs: k }),
+                    (Strided { data: &at, rs: 1, cs: m }, Strided { data: &b, rs: n, cs: 1 }),
+                ];
+                for (va, vb) in views {
+                    let mut got = c0.clone();
+                    with_level(level, || gemm(m, n, k, va, vb, &mut got, accumulate));
+                    assert!(want.iter().zip(&got).all(|(x, y)| x.to_bits() == y.to_bits()), "{m}x{n}x{k} accumulate={accumulate} {level:?}");
+                }
+            }
+        }
     }
 }
