@@ -176,12 +176,13 @@ impl RunConfig {
         Ok(())
     }
 
-    /// The task and its resolved settings (VDFP turns the time feature on
-    /// unless told otherwise, as the authors' code did; the baselines see the raw task).
+    /// The task and its resolved settings (VDFP and DDPG turn the time
+    /// feature on unless told otherwise, as the authors' scripts did; the
+    /// other baselines see the raw task).
     pub fn task(&self) -> Result<(TaskKind, TaskParams), crate::env::EnvError> {
         let kind = TaskKind::from_name(&self.env.task)?;
         let mut overrides = self.env.params.clone();
-        overrides.time_feature.get_or_insert(self.algo == "vdfp");
+        overrides.time_feature.get_or_insert(matches!(self.algo.as_str(), "vdfp" | "ddpg"));
         Ok((kind, overrides.apply(kind)?))
     }
 

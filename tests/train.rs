@@ -692,3 +692,21 @@ fn ddpg_actor_update_raises_q_on_its_batch() {
     }
     assert!(losses.last().unwrap() < &(losses[0] - 1e-4), "actor loss -mean Q did not fall: {losses:?}");
 }
+
+/// During pre-training an episode's return-model updates are the multiples
+/// of `pretrain_return_every` among its steps, as the authors count them: a
+/// 15-step episode over steps 46..=60 crosses 50 and 60 (two updates), where
+/// 15 / 10 would give one.
+#[test]
+fn pretraining_counts_the_multiples_of_ten_an_episode_crosses() {
+    let config = tiny(&[]);
+    let v = &config.vdfp;
+    assert_eq!((v.collect_steps, v.pretrain_until, v.pretrain_return_every), (50, 150, 10), "tiny.toml's schedule");
+    let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
+    agent.fill_replay_synthetic(5);
+    for (end, len, want) in [(60u64, 15usize, 2u64), (75, 15, 1), (79, 4, 0), (100, 21, 3)] {
+        let before = agent.return_updates();
+        end_synthetic_episode(&mut agent, end, len);
+        assert_eq!(agent.return_updates() - before, want, "an episode of {len} steps ending at step {end}");
+    }
+}

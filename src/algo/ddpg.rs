@@ -4,9 +4,13 @@
 //!   `(200 + a) -> 100 -> 1` (ReLU);
 //! - target networks for both, soft-updated with rate `tau` after every update;
 //! - replay of transitions (100k, uniform), batch 64, one critic and one actor
-//!   update per env step after `random_steps` steps of uniformly random
-//!   actions (counted in the total);
-//! - exploration N(0, 0.1) on the actor's action.
+//!   update per env step after `random_steps` (10k) steps of collection
+//!   (counted in the total);
+//! - exploration N(0, 0.1) on the actor's action from the first step, and
+//!   the time feature `t / 1000` in the observation, as the VDFP authors'
+//!   DDPG script has them (`ddpg.warmup = "uniform"` collects with random
+//!   actions instead);
+//! - weights normal with std sqrt(1 / fan_in), biases zero (the authors' code).
 //!
 //! Programs: `act`, `train_critic` (target actor and critic on s', TD target,
 //! MSE, Adam), `train_actor` (-mean Q(s, pi(s)) through the critic, Adam),
@@ -16,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use super::trainer::{TrainError, mean_of};
 pub use super::transitions::TransitionReplay;
-use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::dense::Activation;
@@ -41,8 +45,12 @@ pub struct DdpgConfig {
     pub batch_size: usize,
     pub replay_size: usize,
     pub exploration_noise: f64,
-    /// Steps of uniformly random actions before learning starts (counted in the total).
+    /// Steps of collection before learning starts (counted in the total).
     pub random_steps: u64,
+    /// How those steps act: `"policy"` (the untrained actor plus the
+    /// exploration noise, as the VDFP authors' DDPG script does) or
+    /// `"uniform"` (uniformly random actions).
+    pub warmup: Warmup,
 }
 
 impl Default for DdpgConfig {
@@ -59,6 +67,7 @@ impl Default for DdpgConfig {
             replay_size: 100_000,
             exploration_noise: 0.1,
             random_steps: 10_000,
+            warmup: Warmup::Policy,
         }
     }
 }
@@ -182,11 +191,11 @@ impl DdpgModel {
     pub fn build(obs: usize, act: usize, cfg: &DdpgConfig) -> Result<Self> {
         let b = cfg.batch_size;
         let mut g = Graph::new();
-        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden, InitScheme::StdInvFanIn);
+        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden, InitScheme::Authors);
         let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let (cb, c_idx) = critic_builder("critic", obs, act, cfg);
         let critic = cb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));
-        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden, InitScheme::StdInvFanIn);
+        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden, InitScheme::Authors);
         let actor_target = atb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
         let (ctb, ct_idx) = critic_builder("critic_target", obs, act, cfg);
         let critic_target = ctb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));
@@ -273,7 +282,7 @@ impl OffPolicyModel for DdpgModel {
 
     fn schedule(config: &RunConfig) -> OffPolicySchedule {
         let c = &config.ddpg;
-        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: c.exploration_noise }
+        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: c.exploration_noise, warmup: c.warmup }
     }
 
     fn graph(&self) -> &Graph {

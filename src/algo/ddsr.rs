@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 
 use super::ddpg::copy;
 use super::trainer::{TrainError, mean_of};
-use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::dense::{Activation, MatmulShape};
@@ -148,12 +148,12 @@ impl DdsrModel {
         let (b, d) = (cfg.batch_size, cfg.representation_dim);
         let mut g = Graph::new();
         let adam = |x: f64| AdamConfig::with_lr(x as f32);
-        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden, InitScheme::StdInvFanIn);
+        let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden, InitScheme::Authors);
         let actor = ab.allocate(&mut g, adam(cfg.lr_actor));
-        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden, InitScheme::StdInvFanIn);
+        let (atb, at_idx) = actor_builder("actor_target", obs, act, &cfg.actor_hidden, InitScheme::Authors);
         let actor_target = atb.allocate(&mut g, adam(cfg.lr_actor));
         // One set for the representation and the reconstruction, so one Adam op trains both.
-        let (mut fb, rep_idx) = mlp_builder("features", obs, d, &cfg.representation_hidden, InitScheme::StdInvFanIn);
+        let (mut fb, rep_idx) = mlp_builder("features", obs, d, &cfg.representation_hidden, InitScheme::Authors);
         let mut rec_idx = Vec::new();
         let mut w = d;
         for (i, &h) in cfg.reconstruction_hidden.iter().chain(std::iter::once(&obs)).enumerate() {
@@ -162,12 +162,12 @@ impl DdsrModel {
         }
         let features = fb.allocate(&mut g, adam(cfg.lr_features));
         let mut rb = ParamSetBuilder::new("reward");
-        let w_idx = rb.param("weight", d, InitScheme::StdInvFanIn.weight(d));
+        let w_idx = rb.param("weight", d, InitScheme::Authors.weight(d));
         let reward = rb.allocate(&mut g, adam(cfg.lr_reward));
         let (w_reward, dw_reward) = reward.param(w_idx);
-        let (sb, s_idx) = mlp_builder("sr", d + act, d, &cfg.sr_hidden, InitScheme::StdInvFanIn);
+        let (sb, s_idx) = mlp_builder("sr", d + act, d, &cfg.sr_hidden, InitScheme::Authors);
         let sr = sb.allocate(&mut g, adam(cfg.lr_sr));
-        let (stb, st_idx) = mlp_builder("sr_target", d + act, d, &cfg.sr_hidden, InitScheme::StdInvFanIn);
+        let (stb, st_idx) = mlp_builder("sr_target", d + act, d, &cfg.sr_hidden, InitScheme::Authors);
         let sr_target = stb.allocate(&mut g, adam(cfg.lr_sr));
         let (actor_l, actor_t_l) = (actor.dense_layers(&a_idx), actor_target.dense_layers(&at_idx));
         let (rep_l, rec_l) = (features.dense_layers(&rep_idx), features.dense_layers(&rec_idx));
@@ -272,7 +272,7 @@ impl OffPolicyModel for DdsrModel {
 
     fn schedule(config: &RunConfig) -> OffPolicySchedule {
         let c = &config.ddsr;
-        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: c.exploration_noise }
+        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: c.exploration_noise, warmup: Warmup::Uniform }
     }
 
     fn graph(&self) -> &Graph {

@@ -159,10 +159,10 @@ impl PgModel {
     pub fn build(obs: usize, act: usize, cfg: &PolicyGradientConfig, refresh_old_logp: bool, seed: u32) -> Result<Self> {
         let b = cfg.batch_size;
         let mut g = Graph::new();
-        let (mut ab, a_idx) = mlp_builder("actor", obs, act, &cfg.actor_hidden, InitScheme::StdInvFanIn);
+        let (mut ab, a_idx) = mlp_builder("actor", obs, act, &cfg.actor_hidden, InitScheme::Authors);
         let ls_idx = ab.param("log_std", act, Init::Zeros);
         let actor = ab.allocate(&mut g, AdamConfig::with_lr(cfg.lr_actor as f32));
-        let (cb, c_idx) = mlp_builder("critic", obs, 1, &cfg.critic_hidden, InitScheme::StdInvFanIn);
+        let (cb, c_idx) = mlp_builder("critic", obs, 1, &cfg.critic_hidden, InitScheme::Authors);
         let critic = cb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));
         let actor_l: Vec<Dense> = actor.dense_layers(&a_idx);
         let critic_l: Vec<Dense> = critic.dense_layers(&c_idx);

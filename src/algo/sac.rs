@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use super::critics::{QActs, QNet, q_builder};
 use super::ddpg::copy;
 use super::trainer::{TrainError, mean_of};
-use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::dense::Activation;
@@ -302,7 +302,7 @@ impl OffPolicyModel for SacModel {
 
     fn schedule(config: &RunConfig) -> OffPolicySchedule {
         let c = &config.sac;
-        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: 0.0 }
+        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: 0.0, warmup: Warmup::Uniform }
     }
 
     fn graph(&self) -> &Graph {

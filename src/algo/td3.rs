@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::critics::{QNet, q_builder};
 use super::ddpg::copy;
-use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use super::trainer::{TrainError, mean_of};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
@@ -223,7 +223,7 @@ impl OffPolicyModel for Td3Model {
 
     fn schedule(config: &RunConfig) -> OffPolicySchedule {
         let c = &config.td3;
-        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: c.exploration_noise }
+        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: c.exploration_noise, warmup: Warmup::Uniform }
     }
 
     fn graph(&self) -> &Graph {

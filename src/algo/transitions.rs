@@ -131,6 +131,17 @@ pub struct TransitionInputs {
     pub dones: T,
 }
 
+/// How an off-policy agent acts during its first `random_steps` steps,
+/// before it learns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Warmup {
+    /// Uniformly random actions (TD3's and SAC's reference code).
+    Uniform,
+    /// The untrained policy plus its exploration noise (the VDFP authors' DDPG).
+    Policy,
+}
+
 /// Executor, replay and the schedule knobs shared by DDPG and TD3.
 pub struct OffPolicyCore {
     pub exec: Box<dyn Executor>,
@@ -140,16 +151,19 @@ pub struct OffPolicyCore {
     pub batch_size: usize,
     pub random_steps: u64,
     pub exploration_noise: f64,
+    pub warmup: Warmup,
 }
 
 impl OffPolicyCore {
-    pub fn new(exec: Box<dyn Executor>, replay: TransitionReplay, seed: u64, batch_size: usize, random_steps: u64, exploration_noise: f64) -> Self {
-        OffPolicyCore { exec, replay, batch: Default::default(), seed, batch_size, random_steps, exploration_noise }
+    pub fn new(exec: Box<dyn Executor>, replay: TransitionReplay, seed: u64, schedule: &OffPolicySchedule) -> Self {
+        let s = schedule;
+        OffPolicyCore { exec, replay, batch: Default::default(), seed, batch_size: s.batch_size, random_steps: s.random_steps, exploration_noise: s.exploration_noise, warmup: s.warmup }
     }
 
-    /// Uniform actions during the random phase, then the policy plus Gaussian noise.
+    /// During the random phase, uniform actions or the policy plus noise
+    /// (as `warmup` says); then the policy plus Gaussian noise.
     pub fn exploration(&self, step: u64) -> Exploration {
-        if step < self.random_steps { Exploration::Uniform } else { Exploration::Gaussian(self.exploration_noise) }
+        if step < self.random_steps && self.warmup == Warmup::Uniform { Exploration::Uniform } else { Exploration::Gaussian(self.exploration_noise) }
     }
 
     pub fn phase(&self, step: u64) -> &'static str {
@@ -221,10 +235,12 @@ impl OffPolicyCore {
 pub struct OffPolicySchedule {
     pub batch_size: usize,
     pub replay_size: usize,
-    /// Steps of uniformly random actions first (counted in the total).
+    /// Steps of collection before learning starts (counted in the total).
     pub random_steps: u64,
     /// Std of the Gaussian noise on a deterministic actor's action.
     pub exploration_noise: f64,
+    /// How those first steps act.
+    pub warmup: Warmup,
 }
 
 /// A transition-replay algorithm's networks and programs, as
@@ -282,7 +298,7 @@ impl<M: OffPolicyModel> OffPolicyAgent<M> {
         }
         let s = M::schedule(config);
         let replay = TransitionReplay::new(obs, act, s.replay_size);
-        let mut core = OffPolicyCore::new(exec, replay, config.seed, s.batch_size, s.random_steps, s.exploration_noise);
+        let mut core = OffPolicyCore::new(exec, replay, config.seed, &s);
         core.init_targets(&model.targets())?;
         Ok(OffPolicyAgent { model, core, updates: 0 })
     }

@@ -258,7 +258,11 @@ impl Agent for VdfpAgent {
         let config = Arc::clone(&self.config);
         let v = &config.vdfp;
         if step > v.collect_steps && step <= v.pretrain_until {
-            for k in 0..episode.rewards.len() as u64 / v.pretrain_return_every {
+            // One update per multiple of pretrain_return_every among the
+            // episode's steps, as the authors count them (not len / every).
+            let first = step - episode.rewards.len() as u64;
+            let updates = (first + 1..=step).filter(|s| s.is_multiple_of(v.pretrain_return_every)).count() as u64;
+            for k in 0..updates {
                 self.train_return_model(step * 1000 + k)?;
             }
         } else if v.return_schedule == ReturnSchedule::EpisodeEnd {

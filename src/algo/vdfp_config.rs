@@ -122,7 +122,8 @@ pub struct VdfpConfig {
     pub collect_steps: u64,
     /// Env step at which the actor starts training (the end of pre-training).
     pub pretrain_until: u64,
-    /// During pre-training: return-model updates per finished episode = steps / this.
+    /// During pre-training: at each episode end, one return-model update per
+    /// multiple of this among the episode's steps (the authors' count).
     pub pretrain_return_every: u64,
     /// After pre-training: one return-model update per this many env steps.
     pub return_every: u64,

@@ -54,9 +54,9 @@ pub enum InitScheme {
     /// conv kernels TensorFlow's default Glorot uniform, biases zero.
     Authors,
     /// Dense and conv weights normal with standard deviation `1 / fan_in`
-    /// (the conv's fan taken as the feature width), biases zero: what this
-    /// project used before session 6 (the VDFP runs recorded up to then, and
-    /// the DDSR and PPO baselines). Actions start near 0.
+    /// (the conv's fan taken as the feature width), biases zero: a misreading
+    /// of the authors' N(0, 1/fan_in) that some recorded runs used
+    /// (`vdfp.weight_init = "std_inv_fan_in"`). Actions start near 0.
     StdInvFanIn,
     /// Weights and biases [`Init::TorchUniform`] (conv: PyTorch's `Conv2d` default, the same bound over `height * features`).
     Torch,
@@ -151,10 +151,10 @@ impl DenseIndex {
 pub struct ParamIndex(usize);
 
 impl ParamSetBuilder {
-    /// A set whose dense layers start [`InitScheme::StdInvFanIn`] (the DDPG
-    /// and DDSR baselines as recorded; sets of raw parameters name their own).
+    /// A set whose dense layers start [`InitScheme::Authors`] (the VDFP
+    /// authors' code, for its baselines too; sets of raw parameters name their own).
     pub fn new(name: &'static str) -> Self {
-        ParamSetBuilder { name, specs: Vec::new(), scheme: InitScheme::StdInvFanIn }
+        ParamSetBuilder { name, specs: Vec::new(), scheme: InitScheme::Authors }
     }
 
     /// The same, initialising dense layers with `scheme`.
