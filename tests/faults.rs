@@ -289,3 +289,21 @@ fn a_corrupt_checkpoint_file_is_named_and_an_edited_config_lists_its_changes() {
     let (ok, _, err) = vdfp(&["eval", run.to_str().unwrap(), "--episodes", "1", "--device", "cpu"], &[]);
     assert!(!ok && err.contains("seed: 1 -> 7"), "{err}");
 }
+
+/// Slurm starts a sweep's array tasks at once, each opening the sweep folder
+/// (and writing sweep.json when it is new): none may trip over another's
+/// temporary file.
+#[test]
+fn array_tasks_started_at_once_share_a_new_sweep_folder() {
+    let dir = scratch("array-at-once");
+    let out = dir.join("sweep");
+    let children: Vec<Child> = (0..4)
+        .map(|i| Command::new(env!("CARGO_BIN_EXE_vdfp-gpu")).args(["sweep", "smoke", "--out", out.to_str().unwrap(), "--device", "cpu", "--index", &i.to_string()]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap())
+        .collect();
+    for child in children {
+        let out = child.wait_with_output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let (_, listing, _) = vdfp(&["sweep", "smoke", "--out", out.to_str().unwrap(), "--list"], &[]);
+    assert_eq!(listing.matches("Finished").count(), 4, "{listing}");
+}

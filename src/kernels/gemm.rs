@@ -46,6 +46,10 @@ pub fn gemm(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mu
         c.iter_mut().for_each(|o| *o = if accumulate { *o + 0.0 } else { 0.0 });
         return;
     }
+    if k == 1 {
+        outer_product(m, n, a, b, c, accumulate);
+        return;
+    }
     // A transposed op(B) is packed before use; where op(A) is the smaller
     // operand, compute C^T = op(B)^T op(A)^T instead, which packs op(A).
     // Every output is the same sum in the same order either way.
@@ -67,6 +71,21 @@ pub fn gemm(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mu
     }
 }
 
+/// `k = 1`: every output is one fused multiply-add from zero, which is the
+/// product rounded once, plus zero (`+ 0.0` turns a -0 product into +0 as
+/// `fma(a, b, +0)` does). Plain arithmetic, the same at every level.
+fn outer_product(m: usize, n: usize, a: Strided<'_>, b: Strided<'_>, c: &mut [f32], accumulate: bool) {
+    let b_row: Vec<f32> = (0..n).map(|j| b.at(0, j)).collect();
+    for (i, out) in c.chunks_exact_mut(n).enumerate().take(m) {
+        let ai = a.at(i, 0);
+        if accumulate {
+            out.iter_mut().zip(&b_row).for_each(|(o, &bj)| *o += ai * bj + 0.0);
+        } else {
+            out.iter_mut().zip(&b_row).for_each(|(o, &bj)| *o = ai * bj + 0.0);
+        }
+    }
+}
+
 // Two zmm registers of columns and 8 rows: 16 accumulators of AVX-512's 32.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
@@ -76,6 +95,10 @@ unsafe fn gemm_avx512(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'
     // packed last panel stays short.
     if m == 1 {
         return gemm_tiled::<vector::F32x16, 1, 1>(m, n, k, a, b, c, accumulate, c_transposed);
+    }
+    // Narrow outputs (critic heads, action layers): one vector of columns.
+    if n <= 16 {
+        return gemm_tiled::<vector::F32x16, 8, 1>(m, n, k, a, b, c, accumulate, c_transposed);
     }
     gemm_tiled::<vector::F32x16, 8, 2>(m, n, k, a, b, c, accumulate, c_transposed)
 }
@@ -364,7 +387,7 @@ mod tests {
 
     #[test]
     fn every_level_and_shape_gives_the_reference_bits() {
-        let shapes = [(1, 1, 1), (1, 1, 0), (1, 100, 200), (1, 6, 100), (7, 33, 5), (9, 17, 64), (64, 200, 24), (13, 65, 129), (65, 1, 3), (3, 97, 400)];
+        let shapes = [(1, 1, 1), (1, 1, 0), (1, 100, 200), (1, 6, 100), (256, 1, 37), (19, 3, 11), (40, 12, 9), (33, 40, 1), (7, 33, 5), (9, 17, 64), (64, 200, 24), (13, 65, 129), (65, 1, 3), (3, 97, 400)];
         for &(m, n, k) in &shapes {
             let (a, b, c0) = (values(m * k, 1), values(k * n, 2), values(m * n, 3));
             for accumulate in [false, true] {
@@ -382,7 +405,7 @@ mod tests {
 
     #[test]
     fn transposed_operands_read_through_their_strides() {
-        for (m, n, k) in [(5, 11, 7), (11, 5, 7), (3, 70, 9), (64, 200, 33)] {
+        for (m, n, k) in [(5, 11, 7), (11, 5, 7), (3, 70, 9), (64, 200, 33), (30, 20, 1), (20, 2, 6)] {
             transposed_case(m, n, k);
         }
     }

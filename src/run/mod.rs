@@ -94,7 +94,12 @@ impl RunDir {
 /// crash or a power loss leaves either the old file or the new one: the
 /// file is synced before the rename and its folder after it.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
-    let tmp = path.with_extension("tmp");
+    // A temporary name of this process and call: two processes writing the
+    // same file at once (Slurm array tasks opening one sweep) never share one.
+    static CALLS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.{}.{call}.tmp", std::process::id()));
     let mut f = File::create(&tmp).map_err(|e| io_error(&tmp, e))?;
     f.write_all(bytes).and_then(|_| f.sync_all()).map_err(|e| io_error(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| io_error(path, e))?;
