@@ -120,3 +120,34 @@ fn ppo_programs_match_finite_differences() {
         assert!(grad_log_std.iter().all(|g| g.abs() > 0.0), "the log-std gets a gradient: {grad_log_std:?}");
     }
 }
+
+/// DDSR as DSR and the VDFP authors have it: the SR's TD target and the
+/// reward model use phi(s), not phi(s'), and the action joins the SR network
+/// at its second layer. With every transition terminal, the SR target is
+/// phi(s) itself; the reward prediction is phi(s) . w.
+#[test]
+fn ddsr_targets_use_phi_of_s_and_the_action_joins_at_the_second_layer() {
+    let cfg = DdsrConfig { actor_hidden: vec![7, 6], representation_hidden: vec![8], representation_dim: 4, reconstruction_hidden: vec![6], sr_hidden: vec![9, 5], batch_size: BATCH, ..DdsrConfig::default() };
+    let m = DdsrModel::build(OBS, ACT, &cfg).unwrap();
+    let shapes: Vec<(String, Vec<usize>)> = m.sr.named_params().map(|(name, shape, _)| (name.to_string(), shape.to_vec())).collect();
+    let shape = |name: &str| shapes.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("{name} in {shapes:?}")).1.clone();
+    assert_eq!(shape("sr.hidden0.weight"), [4, 9], "phi alone enters the first layer");
+    assert_eq!(shape("sr.hidden1.weight"), [9 + ACT, 5], "the action joins at the second");
+    let io = m.io;
+    let sets = [&m.actor, &m.actor_target, &m.features, &m.reward, &m.sr, &m.sr_target];
+    let mut exec = executor(&m.graph, &sets, &[io.states, io.actions, io.rewards, io.next_states], 31);
+    exec.set(io.dones, &[1.0; BATCH]).unwrap();
+    exec.set(io.ones_row, &[1.0; 4]).unwrap();
+    let named = |name: &str| m.graph.named().iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("tensor {name}")).1;
+    exec.run(&gradients_only(&m.train_sr)).unwrap();
+    let phi_s = exec.get(named("sr_update.phi.h1")).to_vec();
+    let phi_next = exec.get(named("sr_update.phi_next.h1")).to_vec();
+    assert_ne!(phi_s, phi_next, "s and s' differ");
+    assert_eq!(exec.get(named("sr_update.y")), &phi_s[..], "the SR target of a terminal transition is phi(s)");
+    exec.run(&gradients_only(&m.train_features)).unwrap();
+    let w = exec.get(m.reward.params[0]).to_vec();
+    let predicted: Vec<f32> = phi_s.chunks_exact(4).map(|row| row.iter().zip(&w).map(|(p, q)| p * q).sum()).collect();
+    for (got, want) in exec.get(named("features.r_pred")).iter().zip(&predicted) {
+        assert!((got - want).abs() < 1e-5, "the reward prediction is phi(s) . w: {got} against {want}");
+    }
+}

@@ -610,7 +610,11 @@ fn assert_agents_agree(algo: &str, step: u64, a: &mut dyn vdfp_gpu::algo::traine
 fn off_policy_baselines_on_cpu_twins_and_fallback_adapter_agree_step_by_step() {
     for (algo, extra) in [("ddpg", &TINY_DDPG[..]), ("td3", &TINY_TD3[..]), ("sac", &TINY_SAC[..]), ("ddsr", &TINY_DDSR[..])] {
         let (mut a, mut b) = agent_pair(extra);
-        let obs: Vec<f32> = vec![0.01, -0.02, 0.03, 0.1];
+        // DDPG sees the time feature (a fifth input).
+        let mut obs: Vec<f32> = vec![0.01, -0.02, 0.03, 0.1];
+        if algo == "ddpg" {
+            obs.push(0.05);
+        }
         for i in 0..300u64 {
             let s: Vec<f32> = obs.iter().map(|x| x * (1.0 + (i % 7) as f32)).collect();
             let act = [((i as f32) * 0.37).sin()];
@@ -681,7 +685,8 @@ fn ddpg_actor_update_raises_q_on_its_batch() {
     let config = tiny(&["algo=\"ddpg\"", "ddpg.random_steps=0", "ddpg.batch_size=32", "ddpg.lr_critic=1e-9", "ddpg.tau=1e-9", "ddpg.lr_actor=1e-2"]);
     let mut a = vdfp_gpu::algo::ddpg::DdpgAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
     for i in 0..200u64 {
-        let s: Vec<f32> = (0..4).map(|k| (((i * 7 + k) % 11) as f32 - 5.0) * 0.1).collect();
+        // InvertedPendulum's 4 observations and the time feature.
+        let s: Vec<f32> = (0..5).map(|k| (((i * 7 + k) % 11) as f32 - 5.0) * 0.1).collect();
         let act = [((i as f32) * 0.37).sin()];
         a.observe(&s, &act, 1.0, &s, false).unwrap();
     }

@@ -4,16 +4,16 @@
 //! - representation `phi: s -> 200 -> 100 -> 100` (ReLU, linear out), with a
 //!   reconstruction network `phi -> 100 -> 200 -> s` and a linear reward
 //!   vector `w` without bias, `r ~ phi . w`;
-//! - successor representation `m: [phi(s), a] -> 200 -> 100 -> 100`, so that
-//!   `Q(s, a) = m(s, a) . w`. The paper's table gives the SR network the
-//!   representation alone; a deterministic actor needs Q to depend on the
-//!   action, so (like DDPG's critic) the action is concatenated to its input;
+//! - successor representation `m: phi(s) -> 200`, then `[h, a] -> 100 -> 100`
+//!   (the action joins at the second layer, as in the authors' code; the
+//!   paper's table gives the SR network the representation alone, but a
+//!   deterministic actor needs Q to depend on the action), so that
+//!   `Q(s, a) = m(s, a) . w`;
 //! - SR trained by TD against target SR and target actor networks,
-//!   `m(s, a) <- phi(s') + gamma (1 - done) m'(s', pi'(s'))`, with `phi(s')`
-//!   the features of the state the reward `r ~ phi(s') . w` is paid in
-//!   (MuJoCo's reward is mostly a function of the state after the step);
+//!   `m(s, a) <- phi(s) + gamma (1 - done) m'(s', pi'(s'))`, and the reward
+//!   `r ~ phi(s) . w`, as in DSR and the authors' code;
 //! - features (representation and reconstruction, lr 1e-3) trained on the
-//!   reconstruction MSE of s' plus the reward MSE; reward vector lr 5e-4;
+//!   reconstruction MSE of s plus the reward MSE; reward vector lr 5e-4;
 //!   SR lr 1e-3; actor `s -> 200 -> 100 -> a` lr 2.5e-4, through `m . w`;
 //! - DDPG's schedule otherwise: tau 1e-3, batch 64, 100k replay, 10k random
 //!   steps, N(0, 0.1) exploration, one update of every network per step.
@@ -32,7 +32,7 @@ use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::optim::AdamConfig;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_builder, mlp_builder};
+use crate::nn::layers::{Dense, DenseIndex, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_builder, mlp_builder};
 
 /// DDSR's settings (the paper's Appendix B values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -84,6 +84,9 @@ impl DdsrConfig {
         check::unit_interval("ddsr", &[("tau", self.tau), ("gamma", self.gamma)])?;
         check::at_least_one("ddsr", &[("batch_size", self.batch_size), ("replay_size", self.replay_size), ("representation_dim", self.representation_dim)])?;
         check::widths("ddsr", &[("actor_hidden", &self.actor_hidden), ("representation_hidden", &self.representation_hidden), ("reconstruction_hidden", &self.reconstruction_hidden), ("sr_hidden", &self.sr_hidden)])?;
+        if self.sr_hidden.is_empty() {
+            return Err("ddsr.sr_hidden needs at least one layer: the action joins the SR network at its second".into());
+        }
         check::non_negative("ddsr", &[("exploration_noise", self.exploration_noise)])
     }
 }
@@ -123,23 +126,71 @@ pub struct DdsrModel {
     pub train_actor: Program,
 }
 
-/// `[phi, a]` -> the SR network, concatenating first.
+/// The SR network's layers: `phi` through the first, then the action joins
+/// (the authors' DDSR adds it at the second layer): `d -> h0`, `(h0 + a) ->
+/// h1 ...`, `-> d`.
+fn sr_builder(name: &'static str, d: usize, act: usize, hidden: &[usize]) -> (ParamSetBuilder, Vec<DenseIndex>) {
+    let mut bld = ParamSetBuilder::with_init(name, InitScheme::Authors);
+    let mut idx = vec![bld.dense("hidden0", d, hidden[0])];
+    let mut w = hidden[0] + act;
+    for (i, &h) in hidden.iter().enumerate().skip(1) {
+        idx.push(bld.dense(&format!("hidden{i}"), w, h));
+        w = h;
+    }
+    idx.push(bld.dense("out", w, d));
+    (bld, idx)
+}
+
+/// One pass of the SR network `m(phi, a)` (see [`sr_builder`]): its first
+/// layer on `phi`, then `[h0, a]` through the rest.
 struct SrPass {
+    head: MlpPass,
+    /// `[h0, a]`, and its gradient.
     x: T,
     dx: T,
-    net: MlpPass,
+    tail: MlpPass,
 }
 
 impl SrPass {
     fn new(g: &mut Graph, prefix: &str, net: &[Dense], b: usize) -> Self {
-        SrPass { x: g.tensor(format!("{prefix}.x"), b * net[0].inputs), dx: g.tensor(format!("{prefix}.dx"), b * net[0].inputs), net: MlpPass::new(g, prefix, net, b) }
+        SrPass {
+            head: MlpPass::new(g, &format!("{prefix}.head"), &net[..1], b),
+            x: g.tensor(format!("{prefix}.x"), b * net[1].inputs),
+            dx: g.tensor(format!("{prefix}.dx"), b * net[1].inputs),
+            tail: MlpPass::new(g, &format!("{prefix}.tail"), &net[1..], b),
+        }
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn forward(&self, p: &mut Program, net: &[Dense], phi: T, a: T, b: usize, d: usize, act: usize) {
-        p.push(Op::CopyCols { src: phi, dst: self.x, shape: copy(b, d, (d, 0), (d + act, 0)) });
-        p.push(Op::CopyCols { src: a, dst: self.x, shape: copy(b, act, (act, 0), (d + act, d)) });
-        self.net.forward(p, net, self.x, b, Activation::Identity);
+    fn out(&self) -> T {
+        self.tail.out()
+    }
+
+    /// Where the gradient of the output goes before a backward pass.
+    fn dout(&self) -> T {
+        self.tail.dout()
+    }
+
+    fn forward(&self, p: &mut Program, net: &[Dense], phi: T, a: T, b: usize, act: usize) {
+        let h0 = net[0].outputs;
+        self.head.forward(p, &net[..1], phi, b, Activation::Relu);
+        p.push(Op::CopyCols { src: self.head.out(), dst: self.x, shape: copy(b, h0, (h0, 0), (h0 + act, 0)) });
+        p.push(Op::CopyCols { src: a, dst: self.x, shape: copy(b, act, (act, 0), (h0 + act, h0)) });
+        self.tail.forward(p, &net[1..], self.x, b, Activation::Identity);
+    }
+
+    /// From `dout`: every layer's parameter gradients (the SR's own update).
+    fn backward_params(&self, p: &mut Program, net: &[Dense], phi: T, b: usize, act: usize) {
+        let h0 = net[0].outputs;
+        self.tail.backward(p, &net[1..], self.x, b, Activation::Identity, true, Some(self.dx));
+        p.push(Op::CopyCols { src: self.dx, dst: self.head.dout(), shape: copy(b, h0, (h0 + act, 0), (h0, 0)) });
+        self.head.backward(p, &net[..1], phi, b, Activation::Relu, true, None);
+    }
+
+    /// From `dout`: the gradient with respect to the action only, into `da` (the actor's update).
+    fn backward_to_action(&self, p: &mut Program, net: &[Dense], b: usize, act: usize, da: T) {
+        let h0 = net[0].outputs;
+        self.tail.backward(p, &net[1..], self.x, b, Activation::Identity, false, Some(self.dx));
+        p.push(Op::CopyCols { src: self.dx, dst: da, shape: copy(b, act, (h0 + act, h0), (act, 0)) });
     }
 }
 
@@ -165,9 +216,9 @@ impl DdsrModel {
         let w_idx = rb.param("weight", d, InitScheme::Authors.weight(d));
         let reward = rb.allocate(&mut g, adam(cfg.lr_reward));
         let (w_reward, dw_reward) = reward.param(w_idx);
-        let (sb, s_idx) = mlp_builder("sr", d + act, d, &cfg.sr_hidden, InitScheme::Authors);
+        let (sb, s_idx) = sr_builder("sr", d, act, &cfg.sr_hidden);
         let sr = sb.allocate(&mut g, adam(cfg.lr_sr));
-        let (stb, st_idx) = mlp_builder("sr_target", d + act, d, &cfg.sr_hidden, InitScheme::Authors);
+        let (stb, st_idx) = sr_builder("sr_target", d, act, &cfg.sr_hidden);
         let sr_target = stb.allocate(&mut g, adam(cfg.lr_sr));
         let (actor_l, actor_t_l) = (actor.dense_layers(&a_idx), actor_target.dense_layers(&at_idx));
         let (rep_l, rec_l) = (features.dense_layers(&rep_idx), features.dense_layers(&rec_idx));
@@ -198,20 +249,20 @@ impl DdsrModel {
         one.forward(&mut act_p, &actor_l, io.act_state, 1, Activation::Tanh);
         act_p.push(Op::CopyCols { src: one.out(), dst: io.act_action, shape: copy(1, act, (act, 0), (act, 0)) });
 
-        // train_features: phi(s'), its reward prediction and its reconstruction of s'.
+        // train_features: phi(s), its reward prediction and its reconstruction of s.
         let (fphi, frec) = (MlpPass::new(&mut g, "features.phi", &rep_l, b), MlpPass::new(&mut g, "features.rec", &rec_l, b));
         let (r_pred, dr) = (g.tensor("features.r_pred", b), g.tensor("features.dr", b));
         let mut train_features = Program::new("train_features");
-        fphi.forward(&mut train_features, &rep_l, io.next_states, b, Activation::Identity);
+        fphi.forward(&mut train_features, &rep_l, io.states, b, Activation::Identity);
         dot_w(&mut train_features, fphi.out(), r_pred, b);
         train_features.push(Op::MseLoss { pred: r_pred, target: io.rewards, grad: dr, loss: io.loss_reward, weight: 1.0 });
         frec.forward(&mut train_features, &rec_l, fphi.out(), b, Activation::Identity);
-        train_features.push(Op::MseLoss { pred: frec.out(), target: io.next_states, grad: frec.dout(), loss: io.loss_reconstruction, weight: 1.0 });
+        train_features.push(Op::MseLoss { pred: frec.out(), target: io.states, grad: frec.dout(), loss: io.loss_reconstruction, weight: 1.0 });
         // dw = phi^T dr; dphi = dr w^T + the reconstruction's input gradient.
         train_features.push(Op::Matmul { a: fphi.out(), b: dr, bias: None, c: dw_reward, shape: MatmulShape { m: d, n: 1, k: b, trans_a: true, trans_b: false }, act: Activation::Identity, accumulate: false });
         frec.backward(&mut train_features, &rec_l, fphi.out(), b, Activation::Identity, true, Some(fphi.dout()));
         train_features.push(Op::Matmul { a: dr, b: w_reward, bias: None, c: fphi.dout(), shape: MatmulShape { m: b, n: d, k: 1, trans_a: false, trans_b: true }, act: Activation::Identity, accumulate: true });
-        fphi.backward(&mut train_features, &rep_l, io.next_states, b, Activation::Identity, true, None);
+        fphi.backward(&mut train_features, &rep_l, io.states, b, Activation::Identity, true, None);
         features.adam_step(&mut train_features);
         reward.adam_step(&mut train_features);
 
@@ -220,18 +271,19 @@ impl DdsrModel {
         let next_pi = MlpPass::new(&mut g, "sr_update.next_pi", &actor_t_l, b);
         let (target, online) = (SrPass::new(&mut g, "sr_update.target", &sr_t_l, b), SrPass::new(&mut g, "sr_update.online", &sr_l, b));
         let (dones_wide, y) = (g.tensor("sr_update.dones_wide", b * d), g.tensor("sr_update.y", b * d));
+        // m(s, a) <- phi(s) + gamma (1 - done) m'(s', pi'(s')), as DSR and the authors have it.
         let mut train_sr = Program::new("train_sr");
+        sphi.forward(&mut train_sr, &rep_l, io.states, b, Activation::Identity);
         sphi_next.forward(&mut train_sr, &rep_l, io.next_states, b, Activation::Identity);
         next_pi.forward(&mut train_sr, &actor_t_l, io.next_states, b, Activation::Tanh);
-        target.forward(&mut train_sr, &sr_t_l, sphi_next.out(), next_pi.out(), b, d, act);
+        target.forward(&mut train_sr, &sr_t_l, sphi_next.out(), next_pi.out(), b, act);
         train_sr.push(Op::Matmul { a: io.dones, b: io.ones_row, bias: None, c: dones_wide, shape: MatmulShape::new(b, d, 1), act: Activation::Identity, accumulate: false });
-        train_sr.push(Op::TdTarget { reward: sphi_next.out(), done: dones_wide, q_next: target.net.out(), y, gamma: cfg.gamma as f32 });
-        sphi.forward(&mut train_sr, &rep_l, io.states, b, Activation::Identity);
-        online.forward(&mut train_sr, &sr_l, sphi.out(), io.actions, b, d, act);
-        train_sr.push(Op::MseLoss { pred: online.net.out(), target: y, grad: online.net.dout(), loss: io.loss_sr, weight: 1.0 });
-        online.net.backward(&mut train_sr, &sr_l, online.x, b, Activation::Identity, true, None);
+        train_sr.push(Op::TdTarget { reward: sphi.out(), done: dones_wide, q_next: target.out(), y, gamma: cfg.gamma as f32 });
+        online.forward(&mut train_sr, &sr_l, sphi.out(), io.actions, b, act);
+        train_sr.push(Op::MseLoss { pred: online.out(), target: y, grad: online.dout(), loss: io.loss_sr, weight: 1.0 });
+        online.backward_params(&mut train_sr, &sr_l, sphi.out(), b, act);
         sr.adam_step(&mut train_sr);
-        dot_w(&mut train_sr, online.net.out(), io.q_values, b);
+        dot_w(&mut train_sr, online.out(), io.q_values, b);
 
         // train_actor: -mean m(s, pi(s)) . w
         let (aphi, pi) = (MlpPass::new(&mut g, "actor_update.phi", &rep_l, b), MlpPass::new(&mut g, "actor_update.pi", &actor_l, b));
@@ -240,13 +292,12 @@ impl DdsrModel {
         let mut train_actor = Program::new("train_actor");
         aphi.forward(&mut train_actor, &rep_l, io.states, b, Activation::Identity);
         pi.forward(&mut train_actor, &actor_l, io.states, b, Activation::Tanh);
-        apass.forward(&mut train_actor, &sr_l, aphi.out(), pi.out(), b, d, act);
-        dot_w(&mut train_actor, apass.net.out(), q, b);
+        apass.forward(&mut train_actor, &sr_l, aphi.out(), pi.out(), b, act);
+        dot_w(&mut train_actor, apass.out(), q, b);
         train_actor.push(Op::SumAll { x: q, out: io.loss_actor, scale: -1.0 / b as f32 });
         train_actor.push(Op::Fill { out: dq, value: -1.0 / b as f32 });
-        train_actor.push(Op::Matmul { a: dq, b: w_reward, bias: None, c: apass.net.dout(), shape: MatmulShape { m: b, n: d, k: 1, trans_a: false, trans_b: true }, act: Activation::Identity, accumulate: false });
-        apass.net.backward(&mut train_actor, &sr_l, apass.x, b, Activation::Identity, false, Some(apass.dx));
-        train_actor.push(Op::CopyCols { src: apass.dx, dst: pi.dout(), shape: copy(b, act, (d + act, d), (act, 0)) });
+        train_actor.push(Op::Matmul { a: dq, b: w_reward, bias: None, c: apass.dout(), shape: MatmulShape { m: b, n: d, k: 1, trans_a: false, trans_b: true }, act: Activation::Identity, accumulate: false });
+        apass.backward_to_action(&mut train_actor, &sr_l, b, act, pi.dout());
         pi.backward(&mut train_actor, &actor_l, io.states, b, Activation::Tanh, true, None);
         actor.adam_step(&mut train_actor);
         let tau = cfg.tau as f32;
