@@ -10,10 +10,7 @@ fn main() {
     if let Ok(dir) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
         let dir = std::fs::canonicalize(&dir).unwrap_or_else(|_| dir.into());
         if !dir.join("libmujoco.so").exists() && cfg!(target_os = "linux") {
-            println!(
-                "cargo:warning=no libmujoco.so in {} (run scripts/setup.sh first)",
-                dir.display()
-            );
+            println!("cargo:warning=no libmujoco.so in {} (run scripts/setup.sh first)", dir.display());
         }
         println!("cargo:rustc-link-arg=-Wl,-rpath,{}", dir.display());
     }

@@ -31,7 +31,8 @@ fn steps(c: &mut Criterion) {
                 }
             })
         });
-        let mut runner = EnvRunner::spawn(EnvSpec { kind, params: kind.defaults(), delay: RewardDelay::None }, 1, 0).unwrap();
+        let mut runner =
+            EnvRunner::spawn(EnvSpec { kind, params: kind.defaults(), delay: RewardDelay::None }, 1, 0).unwrap();
         group.bench_function("EnvRunner::step", |b| b.iter(|| runner.step(vec![action.clone()]).unwrap()));
         group.finish();
     }

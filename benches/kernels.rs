@@ -10,7 +10,8 @@ use vdfp_gpu::gpu::{DeviceChoice, Gpu, GpuContext};
 
 fn kernels(c: &mut Criterion) {
     let quick = std::env::var("VDFP_BENCH_LARGE").is_err();
-    let gpu = GpuContext::new(DeviceChoice::Gpu).or_else(|_| GpuContext::new(DeviceChoice::CpuAdapter)).ok().map(Gpu::new);
+    let gpu =
+        GpuContext::new(DeviceChoice::Gpu).or_else(|_| GpuContext::new(DeviceChoice::CpuAdapter)).ok().map(Gpu::new);
     if gpu.is_none() {
         eprintln!("no wgpu adapter: benchmarking the CPU twins only");
     }

@@ -41,7 +41,15 @@ fn upload(gpu: &Gpu, n: usize, seed: u64) -> Result<GpuTensor> {
     gpu.ctx.tensor_from("bench", &random(n, seed))
 }
 
-fn matmul_case(m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool, act: Activation, label: &'static str) -> Case {
+fn matmul_case(
+    m: usize,
+    n: usize,
+    k: usize,
+    trans_a: bool,
+    trans_b: bool,
+    act: Activation,
+    label: &'static str,
+) -> Case {
     let shape = MatmulShape { m, n, k, trans_a, trans_b };
     let bias = !trans_a && !trans_b;
     Case {
@@ -59,7 +67,9 @@ fn matmul_case(m: usize, n: usize, k: usize, trans_a: bool, trans_b: bool, act: 
         cpu: Box::new(move || {
             let (a, b, bv) = (random(m * k, 1), random(k * n, 2), random(n, 3));
             let mut c = vec![0.0; m * n];
-            Box::new(move || dense::cpu::matmul(&a, &b, bias.then_some(&bv[..]), &mut c, shape, act, false).expect("shape"))
+            Box::new(move || {
+                dense::cpu::matmul(&a, &b, bias.then_some(&bv[..]), &mut c, shape, act, false).expect("shape")
+            })
         }),
     }
 }
@@ -121,9 +131,16 @@ fn conv_case(batch: usize, pass: ConvPass) -> Case {
             let dy = random(batch * nf, 4);
             let (mut dw, mut db, mut dx) = (vec![0.0; bank.weights()], vec![0.0; nf], vec![0.0; x.len()]);
             Box::new(move || match pass {
-                ConvPass::Forward => conv::cpu::conv_bank_forward(&bank, &x, &w, &bias, &mut y, &mut am, batch).expect("shape"),
-                ConvPass::Filter => conv::cpu::conv_bank_backward_filter(&bank, &x, &y, &dy, &am, &mut dw, &mut db, batch).expect("shape"),
-                ConvPass::Input => conv::cpu::conv_bank_backward_input(&bank, &w, &y, &dy, &am, &mut dx, batch).expect("shape"),
+                ConvPass::Forward => {
+                    conv::cpu::conv_bank_forward(&bank, &x, &w, &bias, &mut y, &mut am, batch).expect("shape")
+                }
+                ConvPass::Filter => {
+                    conv::cpu::conv_bank_backward_filter(&bank, &x, &y, &dy, &am, &mut dw, &mut db, batch)
+                        .expect("shape")
+                }
+                ConvPass::Input => {
+                    conv::cpu::conv_bank_backward_input(&bank, &w, &y, &dy, &am, &mut dx, batch).expect("shape")
+                }
             })
         }),
     }
@@ -138,7 +155,12 @@ fn adam_case(n: usize) -> Case {
         bytes: Some(7.0 * 4.0 * n as f64), // read p, g, m, v; write p, m, v
         gpu: Box::new(move |g| {
             let c = g.ctx.tensor_from_u32("counters", &[1])?;
-            let (gr, p, m, v) = (upload(g, n, 1)?, upload(g, n, 2)?, g.ctx.tensor("m", n, DType::F32)?, g.ctx.tensor("v", n, DType::F32)?);
+            let (gr, p, m, v) = (
+                upload(g, n, 1)?,
+                upload(g, n, 2)?,
+                g.ctx.tensor("m", n, DType::F32)?,
+                g.ctx.tensor("v", n, DType::F32)?,
+            );
             let mut prog = Program::new();
             prog.push(optim::adam(g, &c, 0, &gr, &p, &m, &v, cfg)?);
             Ok(prog)
@@ -272,7 +294,9 @@ pub fn measure_cpu(case: &Case, budget: Duration) -> Measurement {
 /// Formats measurements as a Markdown table; rows of the same case are
 /// compared with the first executor's row (a ratio measured in one run).
 pub fn markdown(rows: &[Measurement]) -> String {
-    let mut s = String::from("| kernel | shape | executor | time (us) | GFLOP/s | GB/s | speed vs first row |\n|---|---|---|---:|---:|---:|---:|\n");
+    let mut s = String::from(
+        "| kernel | shape | executor | time (us) | GFLOP/s | GB/s | speed vs first row |\n|---|---|---|---:|---:|---:|---:|\n",
+    );
     let mut base: Option<(&str, String, f64)> = None;
     for r in rows {
         let same = base.as_ref().is_some_and(|(k, sh, _)| *k == r.kernel && *sh == r.shape);

@@ -13,7 +13,11 @@ use crate::env::{self, TaskKind};
 use crate::gpu::{self, DeviceChoice, Gpu, GpuContext, Resolved};
 
 #[derive(Debug, Parser)]
-#[command(name = "vdfp-gpu", version, about = "VDFP and its baselines on hand-written WGSL kernels, MuJoCo on the host")]
+#[command(
+    name = "vdfp-gpu",
+    version,
+    about = "VDFP and its baselines on hand-written WGSL kernels, MuJoCo on the host"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -186,7 +190,9 @@ pub fn run(cli: Cli) -> Result<()> {
     crate::kernels::simd::configure_from_env().map_err(anyhow::Error::msg)?;
     match cli.command {
         Command::Info => info(),
-        Command::Bench { what: BenchCommand::Kernels { device, quick, budget_ms, filter } } => bench_kernels(&device, quick, filter.as_deref(), Duration::from_millis(budget_ms)),
+        Command::Bench { what: BenchCommand::Kernels { device, quick, budget_ms, filter } } => {
+            bench_kernels(&device, quick, filter.as_deref(), Duration::from_millis(budget_ms))
+        }
         Command::Bench { what: BenchCommand::Train { device, algo, config, mut sets, seconds, profile } } => {
             if let Some(algo) = algo {
                 sets.insert(0, format!("algo=\"{algo}\""));
@@ -202,7 +208,21 @@ pub fn run(cli: Cli) -> Result<()> {
             crate::train_cmd::train(device, config.as_deref(), &sets, resume.as_deref(), print_config, !no_progress)
         }
         Command::Eval { run, episodes, device } => crate::train_cmd::eval(&run, episodes, device),
-        Command::Sweep { suite, quick, out, jobs, device, slurm, partition, time, gpus_per_task, sbatch_args, wait, index, list } => {
+        Command::Sweep {
+            suite,
+            quick,
+            out,
+            jobs,
+            device,
+            slurm,
+            partition,
+            time,
+            gpus_per_task,
+            sbatch_args,
+            wait,
+            index,
+            list,
+        } => {
             let sweep = crate::sweep::Sweep::open(&out, &suite, quick)?;
             let device = device.to_string();
             if list {
@@ -283,12 +303,18 @@ pub fn bench_devices(device: &str) -> Result<Vec<DeviceChoice>> {
             c.push(DeviceChoice::Cpu);
             c
         }
-        other => vec![<DeviceChoice as clap::ValueEnum>::from_str(other, true).map_err(|_| anyhow::anyhow!("unknown --device {other:?}: use all, auto, gpu, cpu-adapter or cpu"))?],
+        other => vec![
+            <DeviceChoice as clap::ValueEnum>::from_str(other, true)
+                .map_err(|_| anyhow::anyhow!("unknown --device {other:?}: use all, auto, gpu, cpu-adapter or cpu"))?,
+        ],
     })
 }
 
 fn bench_kernels(device: &str, quick: bool, filter: Option<&str>, budget: Duration) -> Result<()> {
-    let cases: Vec<_> = bench::cases(quick).into_iter().filter(|c| filter.is_none_or(|f| c.kernel.contains(f) || c.shape.contains(f))).collect();
+    let cases: Vec<_> = bench::cases(quick)
+        .into_iter()
+        .filter(|c| filter.is_none_or(|f| c.kernel.contains(f) || c.shape.contains(f)))
+        .collect();
     if cases.is_empty() {
         anyhow::bail!("--filter {:?} matches no benchmark case", filter.unwrap_or_default());
     }
@@ -299,13 +325,16 @@ fn bench_kernels(device: &str, quick: bool, filter: Option<&str>, budget: Durati
     for choice in choices {
         match gpu::resolve(choice, &adapters)? {
             Resolved::NativeCpu => twins = true,
-            Resolved::Adapter(..) => gpus.push(Gpu::new(GpuContext::new(choice).with_context(|| format!("opening --device {choice}"))?)),
+            Resolved::Adapter(..) => {
+                gpus.push(Gpu::new(GpuContext::new(choice).with_context(|| format!("opening --device {choice}"))?))
+            }
         }
     }
     let mut rows = Vec::new();
     for case in &cases {
         for g in &gpus {
-            let m = bench::measure_gpu(g, case, budget).with_context(|| format!("benchmarking {} {}", case.kernel, case.shape))?;
+            let m = bench::measure_gpu(g, case, budget)
+                .with_context(|| format!("benchmarking {} {}", case.kernel, case.shape))?;
             eprintln!("{:<36} {:<28} {:<40} {:>10.1} us", m.kernel, m.shape, m.executor, m.seconds * 1e6);
             rows.push(m);
         }

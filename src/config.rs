@@ -94,7 +94,13 @@ impl Default for EnvConfig {
 
 impl Default for RunSettings {
     fn default() -> Self {
-        RunSettings { dir: "runs".into(), eval_every: 5_000, eval_episodes: 10, checkpoint_every: 50_000, log_every: 1_000 }
+        RunSettings {
+            dir: "runs".into(),
+            eval_every: 5_000,
+            eval_episodes: 10,
+            checkpoint_every: 50_000,
+            log_every: 1_000,
+        }
     }
 }
 
@@ -131,18 +137,31 @@ impl RunConfig {
                 return Err(ConfigError::BadSet { text: text.clone() });
             }
             // A value is TOML (numbers, booleans, arrays, quoted strings); anything else is a bare string.
-            let value = toml::from_str::<toml::Table>(&format!("v = {}", value.trim())).ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| Value::String(value.trim().to_string()));
+            let value = toml::from_str::<toml::Table>(&format!("v = {}", value.trim()))
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| Value::String(value.trim().to_string()));
             let mut layer = Value::Table(toml::Table::new());
             let mut slot = &mut layer;
             for part in key.split('.') {
-                slot = slot.as_table_mut().expect("built as tables").entry(part.to_string()).or_insert(Value::Table(toml::Table::new()));
+                slot = slot
+                    .as_table_mut()
+                    .expect("built as tables")
+                    .entry(part.to_string())
+                    .or_insert(Value::Table(toml::Table::new()));
             }
             *slot = value;
             check_keys(&layer, &schema, "", &format!("--set {text}"))?;
             merge(&mut merged, layer);
         }
         // The path names the key a type error is in (serde alone says only what it expected).
-        let config: RunConfig = serde_path_to_error::deserialize(merged).map_err(|e: serde_path_to_error::Error<toml::de::Error>| ConfigError::Invalid { source_name: "config".into(), message: format!("{}: {}", e.path(), e.inner().message()) })?;
+        let config: RunConfig =
+            serde_path_to_error::deserialize(merged).map_err(|e: serde_path_to_error::Error<toml::de::Error>| {
+                ConfigError::Invalid {
+                    source_name: "config".into(),
+                    message: format!("{}: {}", e.path(), e.inner().message()),
+                }
+            })?;
         config.validate()?;
         Ok(config)
     }
@@ -218,11 +237,16 @@ pub fn toml_differences(old: &str, new: &str) -> Vec<String> {
     let (a, b) = (leaves(old), leaves(new));
     let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
     let show = |v: Option<&String>| v.cloned().unwrap_or_else(|| "(not set)".into());
-    keys.into_iter().filter(|k| a.get(*k) != b.get(*k)).map(|k| format!("{k}: {} -> {}", show(a.get(k)), show(b.get(k)))).collect()
+    keys.into_iter()
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| format!("{k}: {} -> {}", show(a.get(k)), show(b.get(k))))
+        .collect()
 }
 
 fn parse_toml(name: &str, text: &str) -> Result<Value, ConfigError> {
-    text.parse::<toml::Table>().map(Value::Table).map_err(|e| ConfigError::Syntax { source_name: name.to_string(), message: e.to_string() })
+    text.parse::<toml::Table>()
+        .map(Value::Table)
+        .map_err(|e| ConfigError::Syntax { source_name: name.to_string(), message: e.to_string() })
 }
 
 /// Every key a config may hold, as a TOML tree of the defaults (with the
@@ -258,7 +282,10 @@ fn check_keys(value: &Value, schema: &Value, prefix: &str, source_name: &str) ->
                 let nearest = known.keys().min_by_key(|k| strsim::levenshtein(k, key));
                 let hint = match nearest {
                     Some(n) if strsim::levenshtein(n, key) <= 3.max(key.len() / 3) => {
-                        format!("; did you mean {}?", if prefix.is_empty() { n.clone() } else { format!("{prefix}.{n}") })
+                        format!(
+                            "; did you mean {}?",
+                            if prefix.is_empty() { n.clone() } else { format!("{prefix}.{n}") }
+                        )
                     }
                     _ => format!("; valid keys here: {}", known.keys().cloned().collect::<Vec<_>>().join(", ")),
                 };
@@ -323,7 +350,9 @@ pub mod check {
     /// Every list of layer widths non-empty, every width at least 1.
     pub fn widths(section: &str, pairs: &[(&str, &[usize])]) -> Result<(), String> {
         match pairs.iter().find(|(_, w)| w.is_empty() || w.contains(&0)) {
-            Some((key, w)) => Err(format!("{section}.{key} must list at least one layer width, each at least 1, got {w:?}")),
+            Some((key, w)) => {
+                Err(format!("{section}.{key} must list at least one layer width, each at least 1, got {w:?}"))
+            }
             None => Ok(()),
         }
     }

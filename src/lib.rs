@@ -18,15 +18,15 @@
 // `!(x > 0.0)` is how our range checks reject NaN along with the out-of-range values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod algo;
 pub mod bench;
 pub mod cli;
+pub mod config;
+pub mod env;
 pub mod error;
 pub mod gpu;
-pub mod env;
 pub mod kernels;
 pub mod nn;
-pub mod algo;
-pub mod config;
 pub mod report;
 pub mod run;
 pub mod sweep;

@@ -69,7 +69,9 @@ pub fn read_episodes(path: &Path) -> std::result::Result<Vec<(u64, f64)>, String
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().ok_or_else(|| format!("{}: empty", path.display()))?.split(',').collect();
-    let col = |name: &str| header.iter().position(|h| *h == name).ok_or_else(|| format!("{}: no {name} column", path.display()));
+    let col = |name: &str| {
+        header.iter().position(|h| *h == name).ok_or_else(|| format!("{}: no {name} column", path.display()))
+    };
     let (step_col, ret_col) = (col("step")?, col("charts/episodic_return")?);
     let mut out = Vec::new();
     for (n, line) in lines.enumerate() {
@@ -135,7 +137,8 @@ pub struct ReportSummary {
 /// Writes `DIR/report/`: `curves.png`, `curves.svg`, `results.md`, `results.csv`.
 pub fn report(dir: &Path) -> Result<ReportSummary> {
     let info_path = dir.join("sweep.json");
-    let text = std::fs::read_to_string(&info_path).with_context(|| format!("{} is not a sweep folder (no readable sweep.json)", dir.display()))?;
+    let text = std::fs::read_to_string(&info_path)
+        .with_context(|| format!("{} is not a sweep folder (no readable sweep.json)", dir.display()))?;
     let info: SweepInfo = serde_json::from_str(&text).with_context(|| format!("{} is corrupt", info_path.display()))?;
     let sweep = Sweep::open(dir, &info.suite, info.quick)?;
     let mut panels: BTreeMap<String, BTreeMap<String, Series>> = BTreeMap::new();
@@ -172,7 +175,11 @@ pub fn report(dir: &Path) -> Result<ReportSummary> {
         let late: Vec<f64> = episodes.iter().filter(|(s, _)| *s as f64 > 0.9 * total as f64).map(|&(_, r)| r).collect();
         let last_tenth = if late.is_empty() { f64::NAN } else { late.iter().sum::<f64>() / late.len() as f64 };
         let max_average = curve.iter().map(|&(_, v)| v).fold(f64::NEG_INFINITY, f64::max);
-        panels.entry(spec.panel.clone()).or_default().entry(spec.series.clone()).or_default().seeds.push(SeedResult { grid_values: on_grid(&curve, &grid), max_average, last_tenth });
+        panels.entry(spec.panel.clone()).or_default().entry(spec.series.clone()).or_default().seeds.push(SeedResult {
+            grid_values: on_grid(&curve, &grid),
+            max_average,
+            last_tenth,
+        });
     }
     let runs_used: usize = panels.values().flat_map(|p| p.values()).map(|s| s.seeds.len()).sum();
     if runs_used == 0 {
@@ -183,9 +190,15 @@ pub fn report(dir: &Path) -> Result<ReportSummary> {
     let mut files = Vec::new();
 
     // Tables.
-    let mut md = format!("# Suite `{}`{}\n\nMean +- half a standard deviation over seeds. Max average return: the best mean of 100 consecutive training episodes. Last 10%: the mean training return over the last 10% of steps.\n\n", info.suite, if info.quick { " (quick form: short runs, one seed; not comparable with the published numbers)" } else { "" });
+    let mut md = format!(
+        "# Suite `{}`{}\n\nMean +- half a standard deviation over seeds. Max average return: the best mean of 100 consecutive training episodes. Last 10%: the mean training return over the last 10% of steps.\n\n",
+        info.suite,
+        if info.quick { " (quick form: short runs, one seed; not comparable with the published numbers)" } else { "" }
+    );
     md.push_str("| panel | series | seeds | max average return | last 10% | published | published figure |\n|---|---|---:|---:|---:|---:|---|\n");
-    let mut csv = String::from("panel,series,seeds,max_average_return,max_average_return_half_std,last_tenth_return,last_tenth_return_half_std,published,published_metric\n");
+    let mut csv = String::from(
+        "panel,series,seeds,max_average_return,max_average_return_half_std,last_tenth_return,last_tenth_return_half_std,published,published_metric\n",
+    );
     for (panel, series) in &order {
         let Some(s) = panels.get(panel).and_then(|p| p.get(series)) else { continue };
         let (mx, mx_h) = mean_half_std(&s.seeds.iter().map(|r| r.max_average).collect::<Vec<_>>());
@@ -193,8 +206,15 @@ pub fn report(dir: &Path) -> Result<ReportSummary> {
         let (lt, lt_h) = if lasts.is_empty() { (f64::NAN, f64::NAN) } else { mean_half_std(&lasts) };
         let published = PUBLISHED.iter().find(|(su, p, se, _, _)| *su == info.suite && p == panel && se == series);
         let (pv, pm) = published.map_or((String::from("-"), ""), |&(_, _, _, v, m)| (format!("{v:.0}"), m));
-        md.push_str(&format!("| {panel} | {series} | {} | {mx:.0} +- {mx_h:.0} | {lt:.0} +- {lt_h:.0} | {pv} | {pm} |\n", s.seeds.len()));
-        csv.push_str(&format!("{panel},{series},{},{mx:.1},{mx_h:.1},{lt:.1},{lt_h:.1},{},{pm}\n", s.seeds.len(), published.map_or(String::new(), |p| p.3.to_string())));
+        md.push_str(&format!(
+            "| {panel} | {series} | {} | {mx:.0} +- {mx_h:.0} | {lt:.0} +- {lt_h:.0} | {pv} | {pm} |\n",
+            s.seeds.len()
+        ));
+        csv.push_str(&format!(
+            "{panel},{series},{},{mx:.1},{mx_h:.1},{lt:.1},{lt_h:.1},{},{pm}\n",
+            s.seeds.len(),
+            published.map_or(String::new(), |p| p.3.to_string())
+        ));
     }
     if !left_out.is_empty() {
         md.push_str(&format!("\nLeft out ({}):\n\n", left_out.len()));
@@ -216,9 +236,17 @@ pub fn report(dir: &Path) -> Result<ReportSummary> {
     let rows = panel_names.len().div_ceil(cols);
     let size = (560 * cols as u32, 420 * rows as u32 + 40);
     let grid: Vec<u64> = (1..=GRID).map(|k| total_steps * k as u64 / GRID as u64).collect();
-    let plot = Plot { title: format!("suite {}{}", info.suite, if info.quick { " (quick)" } else { "" }), panels: &panels, panel_names: &panel_names, series_names: &series_names, grid: &grid, cols };
+    let plot = Plot {
+        title: format!("suite {}{}", info.suite, if info.quick { " (quick)" } else { "" }),
+        panels: &panels,
+        panel_names: &panel_names,
+        series_names: &series_names,
+        grid: &grid,
+        cols,
+    };
     let png = out.join("curves.png");
-    plot.draw(BitMapBackend::new(&png, size).into_drawing_area()).with_context(|| format!("drawing {}", png.display()))?;
+    plot.draw(BitMapBackend::new(&png, size).into_drawing_area())
+        .with_context(|| format!("drawing {}", png.display()))?;
     let svg = out.join("curves.svg");
     plot.draw(SVGBackend::new(&svg, size).into_drawing_area()).with_context(|| format!("drawing {}", svg.display()))?;
     files.push(png);
@@ -272,7 +300,8 @@ impl Plot<'_> {
         let areas = root.split_evenly((rows, self.cols));
         for (panel, area) in self.panel_names.iter().zip(areas) {
             let Some(series) = self.panels.get(panel) else {
-                area.draw(&Text::new(format!("{panel}: no readable runs"), (20, 40), ("sans-serif", 16))).map_err(err)?;
+                area.draw(&Text::new(format!("{panel}: no readable runs"), (20, 40), ("sans-serif", 16)))
+                    .map_err(err)?;
                 continue;
             };
             // Mean and half-std band per grid point, over the seeds that have a value there.

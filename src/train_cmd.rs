@@ -8,15 +8,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result, bail};
 
-
 use crate::algo::trainer::{Agent, Progress, TrainError, TrainSummary, Trainer, model_config};
 use crate::algo::vdfp::VdfpAgent;
 use crate::config::RunConfig;
 use crate::gpu::{self, DeviceChoice, GpuContext, Resolved};
-use crate::nn::executor::Executor;
 use crate::nn::cpu_executor::CpuExecutor;
-use crate::nn::graph::Graph;
+use crate::nn::executor::Executor;
 use crate::nn::gpu_executor::GpuExecutor;
+use crate::nn::graph::Graph;
 use crate::run::lock::{FolderLock, RUN_LOCK};
 use crate::run::provenance::{self, RunEntry};
 use crate::run::{RunDir, checkpoint};
@@ -64,7 +63,8 @@ fn check_fits_memory(config: &RunConfig, graph: &Graph, device: DeviceChoice) ->
     }
     let mut largest: Vec<&(String, crate::nn::graph::T)> = graph.named().iter().collect();
     largest.sort_by_key(|(_, t)| std::cmp::Reverse(t.len));
-    let largest: Vec<String> = largest.iter().take(3).map(|(name, t)| format!("{name} {}", bytes_text(t.len as u64 * 4))).collect();
+    let largest: Vec<String> =
+        largest.iter().take(3).map(|(name, t)| format!("{name} {}", bytes_text(t.len as u64 * 4))).collect();
     Err(crate::Error::TooLarge(format!(
         "the {} model's tensors need {}, more than {what} ({}); the largest are {}. Its sizes come from {}",
         config.algo,
@@ -87,7 +87,13 @@ fn size_keys(config: &RunConfig) -> Vec<String> {
     };
     let mut keys: Vec<(i64, String)> = section
         .iter()
-        .filter(|(key, v)| is_size(v) && !key.starts_with("min_") && !key.ends_with("_steps") && !key.ends_with("_every") && !key.ends_with("_until"))
+        .filter(|(key, v)| {
+            is_size(v)
+                && !key.starts_with("min_")
+                && !key.ends_with("_steps")
+                && !key.ends_with("_every")
+                && !key.ends_with("_until")
+        })
         .map(|(key, v)| {
             let weight = match v {
                 toml::Value::Integer(n) => *n,
@@ -116,13 +122,23 @@ fn bytes_text(bytes: u64) -> String {
 
 fn load_config(file: Option<&Path>, sets: &[String]) -> Result<RunConfig> {
     let text = match file {
-        Some(path) => Some((path.display().to_string(), std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?)),
+        Some(path) => Some((
+            path.display().to_string(),
+            std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?,
+        )),
         None => None,
     };
     Ok(RunConfig::load(text.as_ref().map(|(n, t)| (n.as_str(), t.as_str())), sets)?)
 }
 
-pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], resume: Option<&Path>, print_config: bool, progress: bool) -> Result<()> {
+pub fn train(
+    device: DeviceChoice,
+    config_file: Option<&Path>,
+    sets: &[String],
+    resume: Option<&Path>,
+    print_config: bool,
+    progress: bool,
+) -> Result<()> {
     let mut lock = None;
     let (run, config, ckpt) = match resume {
         Some(path) => {
@@ -132,13 +148,24 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
             for s in sets {
                 let (key, value) = s.split_once('=').unwrap_or((s, ""));
                 if key.trim() != "total_steps" {
-                    bail!("--resume continues a run as it was configured; only --set total_steps=N may change, not {key:?}");
+                    bail!(
+                        "--resume continues a run as it was configured; only --set total_steps=N may change, not {key:?}"
+                    );
                 }
-                config.total_steps = value.trim().replace('_', "").parse().with_context(|| format!("--set {s}: total_steps must be a whole number"))?;
+                config.total_steps = value
+                    .trim()
+                    .replace('_', "")
+                    .parse()
+                    .with_context(|| format!("--set {s}: total_steps must be a whole number"))?;
             }
             let ckpt = checkpoint::load(&run.path)?;
             if ckpt.state.algo != config.algo {
-                bail!("cannot resume {}: its checkpoint was written by algorithm {:?}, but its config.toml says {:?}", run.path.display(), ckpt.state.algo, config.algo);
+                bail!(
+                    "cannot resume {}: its checkpoint was written by algorithm {:?}, but its config.toml says {:?}",
+                    run.path.display(),
+                    ckpt.state.algo,
+                    config.algo
+                );
             }
             check_same_model_config(&run, &config, &ckpt, "resume")?;
             (Some(run), config, Some(ckpt))
@@ -170,7 +197,10 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
         eprintln!("resumed at step {at}");
     }
     let adapter = trainer.agent.executor().adapter();
-    provenance::append(&run.path, RunEntry::now(if resumed { "resume" } else { "start" }, trainer.step(), executor, adapter))?;
+    provenance::append(
+        &run.path,
+        RunEntry::now(if resumed { "resume" } else { "start" }, trainer.step(), executor, adapter),
+    )?;
     let resume_hint = resume_command(&run, device);
     let stop = Arc::new(AtomicBool::new(false));
     let flag = stop.clone();
@@ -186,7 +216,9 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
             if stop_once {
                 return;
             }
-            eprintln!("\nsecond stop signal: exiting without a new checkpoint; resume from the last one with\n  {hint}");
+            eprintln!(
+                "\nsecond stop signal: exiting without a new checkpoint; resume from the last one with\n  {hint}"
+            );
             std::process::exit(130);
         }
         eprintln!("\nstop signal: finishing this episode, then checkpointing (send it again to quit now)");
@@ -221,13 +253,20 @@ pub fn train(device: DeviceChoice, config_file: Option<&Path>, sets: &[String], 
     }
     let bar = if progress { indicatif::ProgressBar::new(config.total_steps) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {msg}  ETA {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {msg}  ETA {eta}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_position(trainer.step());
     let mut last_line = 0u64;
     let result = trainer.train(&run, &stop, |p| {
         let fmt = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
-        let msg = format!("{} | {:.0} steps/s | return latest {} mean(100) {}", p.phase, p.steps_per_second, fmt(p.latest_return), fmt(p.mean_return));
+        let msg = format!(
+            "{} | {:.0} steps/s | return latest {} mean(100) {}",
+            p.phase,
+            p.steps_per_second,
+            fmt(p.latest_return),
+            fmt(p.mean_return)
+        );
         bar.set_position(p.step);
         bar.set_message(msg.clone());
         if !progress && p.step >= last_line + 10_000 {
@@ -257,7 +296,11 @@ fn check_same_model_config(run: &RunDir, config: &RunConfig, ckpt: &checkpoint::
 fn resume_command(run: &RunDir, device: DeviceChoice) -> String {
     let exe = std::env::args().next().unwrap_or_else(|| "vdfp-gpu".into());
     let device = if device == DeviceChoice::Auto { String::new() } else { format!(" --device {device}") };
-    format!("{} train --resume {}{device}", crate::sweep::shell_quote(&exe), crate::sweep::shell_quote(&run.path.display().to_string()))
+    format!(
+        "{} train --resume {}{device}",
+        crate::sweep::shell_quote(&exe),
+        crate::sweep::shell_quote(&run.path.display().to_string())
+    )
 }
 
 fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir, resume_hint: &str) -> Result<()> {
@@ -272,7 +315,13 @@ fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir, resume_hint: &
     };
     let eval = summary.last_eval.map(|(m, s)| format!(", last evaluation {m:.1} +- {s:.1}")).unwrap_or_default();
     let how = if summary.interrupted { "stopped (checkpoint written)" } else { "finished" };
-    println!("{how} at step {} after {} episodes, {:.0} steps/s{eval}; run folder {}", summary.steps, summary.episodes, summary.steps_per_second, run.path.display());
+    println!(
+        "{how} at step {} after {} episodes, {:.0} steps/s{eval}; run folder {}",
+        summary.steps,
+        summary.episodes,
+        summary.steps_per_second,
+        run.path.display()
+    );
     if summary.interrupted {
         println!("resume with:\n  {resume_hint}");
     }
@@ -287,18 +336,33 @@ pub fn eval(path: &Path, episodes: u32, device: DeviceChoice) -> Result<()> {
     let mut trainer = Trainer::new(&config, agent(&config, device)?)?;
     trainer.restore(ckpt, &run.path.display().to_string())?;
     let (mean, std) = trainer.evaluate(episodes)?;
-    println!("{}: checkpoint at step {step}, {episodes} episodes: mean return {mean:.2}, std {std:.2}", config.env.task);
+    println!(
+        "{}: checkpoint at step {step}, {episodes} episodes: mean return {mean:.2}, std {std:.2}",
+        config.env.task
+    );
     Ok(())
 }
 
-pub fn bench_train(device: &str, config_file: Option<&Path>, sets: &[String], seconds: f64, profile: bool) -> Result<()> {
+pub fn bench_train(
+    device: &str,
+    config_file: Option<&Path>,
+    sets: &[String],
+    seconds: f64,
+    profile: bool,
+) -> Result<()> {
     let config = load_config(config_file, sets)?;
     if config.algo != "vdfp" {
         return bench_agent(device, &config, seconds, profile);
     }
     let mut profiles = Vec::new();
-    println!("VDFP post-pre-train loop, {} (L = {}, batch {}), {seconds} s per component\n", config.env.task, config.vdfp.window, config.vdfp.batch_size);
-    println!("| executor | act | batch gather+upload | VAE update | actor update | return update | one step as trained (batch, VAE + actor, return update every {}) | env step | loop steps/s |", config.vdfp.return_every);
+    println!(
+        "VDFP post-pre-train loop, {} (L = {}, batch {}), {seconds} s per component\n",
+        config.env.task, config.vdfp.window, config.vdfp.batch_size
+    );
+    println!(
+        "| executor | act | batch gather+upload | VAE update | actor update | return update | one step as trained (batch, VAE + actor, return update every {}) | env step | loop steps/s |",
+        config.vdfp.return_every
+    );
     println!("|---|---|---|---|---|---|---|---|---|");
     for choice in crate::cli::bench_devices(device)? {
         let mut vdfp = VdfpAgent::new(&config, &move |g: &Graph| executor(choice, g))?;
@@ -338,7 +402,11 @@ fn print_profiles(profiles: &[(String, crate::nn::cpu_executor::OpProfile)]) {
             *program_totals.entry(*program).or_insert(0.0) += seconds;
         }
         for (program, op, seconds, calls) in rows.iter().filter(|r| r.2 / program_totals[r.0] >= 0.01) {
-            println!("| {program} | {op} | {calls} | {:.4} | {:.1}% |", seconds / *calls as f64 * 1e3, 100.0 * seconds / program_totals[program]);
+            println!(
+                "| {program} | {op} | {calls} | {:.4} | {:.1}% |",
+                seconds / *calls as f64 * 1e3,
+                100.0 * seconds / program_totals[program]
+            );
         }
     }
 }
@@ -356,7 +424,10 @@ fn bench_agent(device: &str, config: &RunConfig, seconds: f64, profile: bool) ->
     let (obs, act) = (task.obs_dim(), task.action_dim());
     let on_policy = matches!(config.algo.as_str(), "ppo" | "a2c");
     println!("{} training loop after its random phase, {}, {seconds} s per component\n", config.algo, config.env.task);
-    println!("| executor | act | learning per env step ({}) | env step | loop steps/s |", if on_policy { "rollout updates, after the step" } else { "updates, overlapping the step" });
+    println!(
+        "| executor | act | learning per env step ({}) | env step | loop steps/s |",
+        if on_policy { "rollout updates, after the step" } else { "updates, overlapping the step" }
+    );
     println!("|---|---|---|---|---|");
     let timed = |f: &mut dyn FnMut(u64) -> Result<()>| -> Result<f64> {
         f(0)?;
@@ -370,7 +441,11 @@ fn bench_agent(device: &str, config: &RunConfig, seconds: f64, profile: bool) ->
     };
     let mut rng = rand::rngs::StdRng::seed_from_u64(3);
     let mut transition = move || -> (Vec<f32>, Vec<f32>, f64) {
-        ((0..obs).map(|_| rng.random_range(-1.0..1.0)).collect(), (0..act).map(|_| rng.random_range(-1.0..1.0)).collect(), rng.random_range(-1.0..1.0))
+        (
+            (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            (0..act).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            rng.random_range(-1.0..1.0),
+        )
     };
     for choice in crate::cli::bench_devices(device)? {
         let mut agent = agent(config, choice)?;

@@ -60,7 +60,12 @@ fn check(exec: &mut CpuExecutor, program: &Program, loss: &[T], set: &ParamSet, 
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let (checked, bad) = check_set(exec, &gradients_only(program), loss, set, &mut rng);
     eprintln!("{} / {}: {bad} of {checked} coordinates off", program.name, set.name);
-    assert!(checked >= 2 * set.params.len(), "{} / {}: too few coordinates had a gradient ({checked})", program.name, set.name);
+    assert!(
+        checked >= 2 * set.params.len(),
+        "{} / {}: too few coordinates had a gradient ({checked})",
+        program.name,
+        set.name
+    );
     assert!(bad * 10 <= checked, "{} / {}: {bad} of {checked} coordinates off", program.name, set.name);
 }
 
@@ -86,7 +91,15 @@ fn sac_programs_match_finite_differences() {
 
 #[test]
 fn ddsr_programs_match_finite_differences() {
-    let cfg = DdsrConfig { actor_hidden: vec![7, 6], representation_hidden: vec![8], representation_dim: 4, reconstruction_hidden: vec![6], sr_hidden: vec![9, 5], batch_size: BATCH, ..DdsrConfig::default() };
+    let cfg = DdsrConfig {
+        actor_hidden: vec![7, 6],
+        representation_hidden: vec![8],
+        representation_dim: 4,
+        reconstruction_hidden: vec![6],
+        sr_hidden: vec![9, 5],
+        batch_size: BATCH,
+        ..DdsrConfig::default()
+    };
     let m = DdsrModel::build(OBS, ACT, &cfg).unwrap();
     let io = m.io;
     let sets = [&m.actor, &m.actor_target, &m.features, &m.reward, &m.sr, &m.sr_target];
@@ -103,7 +116,13 @@ fn ddsr_programs_match_finite_differences() {
 #[test]
 fn ppo_programs_match_finite_differences() {
     for clip in [0.2, f64::INFINITY] {
-        let cfg = PolicyGradientConfig { actor_hidden: vec![7, 6], critic_hidden: vec![8], batch_size: BATCH, clip, ..PolicyGradientConfig::ppo() };
+        let cfg = PolicyGradientConfig {
+            actor_hidden: vec![7, 6],
+            critic_hidden: vec![8],
+            batch_size: BATCH,
+            clip,
+            ..PolicyGradientConfig::ppo()
+        };
         let m = PgModel::build(OBS, ACT, &cfg, false, 9).unwrap();
         let io = m.io;
         let mut exec = executor(&m.graph, &[&m.actor, &m.critic], &[io.states, io.advantages, io.returns], 23);
@@ -112,7 +131,12 @@ fn ppo_programs_match_finite_differences() {
         exec.set(io.log_std, &[-0.3, 0.2]).unwrap();
         // Old log-probs near the current ones: some ratios inside the clip, some outside.
         exec.run(&m.evaluate).unwrap();
-        let old: Vec<f32> = exec.get(io.logp).iter().enumerate().map(|(i, &l)| l + [0.05, -0.4, 0.1, 0.35, -0.02, 0.0][i % 6]).collect();
+        let old: Vec<f32> = exec
+            .get(io.logp)
+            .iter()
+            .enumerate()
+            .map(|(i, &l)| l + [0.05, -0.4, 0.1, 0.35, -0.02, 0.0][i % 6])
+            .collect();
         exec.set(io.logp_old, &old).unwrap();
         check(&mut exec, &m.train_actor, &[io.loss_actor], &m.actor, 1);
         check(&mut exec, &m.train_critic, &[io.loss_critic], &m.critic, 2);
@@ -127,10 +151,20 @@ fn ppo_programs_match_finite_differences() {
 /// phi(s) itself; the reward prediction is phi(s) . w.
 #[test]
 fn ddsr_targets_use_phi_of_s_and_the_action_joins_at_the_second_layer() {
-    let cfg = DdsrConfig { actor_hidden: vec![7, 6], representation_hidden: vec![8], representation_dim: 4, reconstruction_hidden: vec![6], sr_hidden: vec![9, 5], batch_size: BATCH, ..DdsrConfig::default() };
+    let cfg = DdsrConfig {
+        actor_hidden: vec![7, 6],
+        representation_hidden: vec![8],
+        representation_dim: 4,
+        reconstruction_hidden: vec![6],
+        sr_hidden: vec![9, 5],
+        batch_size: BATCH,
+        ..DdsrConfig::default()
+    };
     let m = DdsrModel::build(OBS, ACT, &cfg).unwrap();
-    let shapes: Vec<(String, Vec<usize>)> = m.sr.named_params().map(|(name, shape, _)| (name.to_string(), shape.to_vec())).collect();
-    let shape = |name: &str| shapes.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("{name} in {shapes:?}")).1.clone();
+    let shapes: Vec<(String, Vec<usize>)> =
+        m.sr.named_params().map(|(name, shape, _)| (name.to_string(), shape.to_vec())).collect();
+    let shape =
+        |name: &str| shapes.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("{name} in {shapes:?}")).1.clone();
     assert_eq!(shape("sr.hidden0.weight"), [4, 9], "phi alone enters the first layer");
     assert_eq!(shape("sr.hidden1.weight"), [9 + ACT, 5], "the action joins at the second");
     let io = m.io;
@@ -138,7 +172,8 @@ fn ddsr_targets_use_phi_of_s_and_the_action_joins_at_the_second_layer() {
     let mut exec = executor(&m.graph, &sets, &[io.states, io.actions, io.rewards, io.next_states], 31);
     exec.set(io.dones, &[1.0; BATCH]).unwrap();
     exec.set(io.ones_row, &[1.0; 4]).unwrap();
-    let named = |name: &str| m.graph.named().iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("tensor {name}")).1;
+    let named =
+        |name: &str| m.graph.named().iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("tensor {name}")).1;
     exec.run(&gradients_only(&m.train_sr)).unwrap();
     let phi_s = exec.get(named("sr_update.phi.h1")).to_vec();
     let phi_next = exec.get(named("sr_update.phi_next.h1")).to_vec();

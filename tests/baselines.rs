@@ -34,7 +34,20 @@ fn baselines_start_from_the_authors_initialisation() {
         let dir = std::env::temp_dir().join(format!("vdfp-baselines-{}-{algo}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let out = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
-            .args(["train", "--device", "cpu", "--no-progress", "--config", QUICK, "--algo", algo, "--set", "total_steps=1", "--set", &format!("run.dir=\"{}\"", dir.display())])
+            .args([
+                "train",
+                "--device",
+                "cpu",
+                "--no-progress",
+                "--config",
+                QUICK,
+                "--algo",
+                algo,
+                "--set",
+                "total_steps=1",
+                "--set",
+                &format!("run.dir=\"{}\"", dir.display()),
+            ])
             .output()
             .unwrap();
         assert!(out.status.success(), "{algo}: {}", String::from_utf8_lossy(&out.stderr));

@@ -31,7 +31,8 @@ fn bench_kernels_prints_a_table_for_each_executor() {
 
 #[test]
 fn bench_kernels_filter_keeps_matching_cases_and_rejects_none() {
-    let (ok, out, err) = vdfp(&["bench", "kernels", "--quick", "--device", "cpu", "--budget-ms", "1", "--filter", "highway"]);
+    let (ok, out, err) =
+        vdfp(&["bench", "kernels", "--quick", "--device", "cpu", "--budget-ms", "1", "--filter", "highway"]);
     assert!(ok, "{err}");
     assert!(out.contains("| highway_forward |") && !out.contains("| dense_forward |"), "{out}");
     let (ok, _, err) = vdfp(&["bench", "kernels", "--filter", "no_such_kernel"]);
@@ -51,12 +52,30 @@ fn unknown_device_is_a_clear_error() {
 fn train_print_config_shows_the_papers_defaults() {
     let (ok, out, err) = vdfp(&["train", "--print-config"]);
     assert!(ok, "{err}");
-    for line in ["task = \"HalfCheetah-v5\"", "kl_weight = 1000.0", "generative_noise_clip = 0.2", "batch_size = 64", "window = 64", "lr_actor = 0.00025", "conv_filters = [\n    20,"] {
+    for line in [
+        "task = \"HalfCheetah-v5\"",
+        "kl_weight = 1000.0",
+        "generative_noise_clip = 0.2",
+        "batch_size = 64",
+        "window = 64",
+        "lr_actor = 0.00025",
+        "conv_filters = [\n    20,",
+    ] {
         assert!(out.contains(line), "{line} missing from:\n{out}");
     }
-    let (ok, out, _) = vdfp(&["train", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/configs/walker2d.toml"), "--set", "vdfp.lr_actor=1e-4", "--print-config"]);
+    let (ok, out, _) = vdfp(&[
+        "train",
+        "--config",
+        concat!(env!("CARGO_MANIFEST_DIR"), "/configs/walker2d.toml"),
+        "--set",
+        "vdfp.lr_actor=1e-4",
+        "--print-config",
+    ]);
     assert!(ok);
-    assert!(out.contains("task = \"Walker2d-v5\"") && out.contains("window = 256") && out.contains("lr_actor = 0.0001"), "{out}");
+    assert!(
+        out.contains("task = \"Walker2d-v5\"") && out.contains("window = 256") && out.contains("lr_actor = 0.0001"),
+        "{out}"
+    );
 }
 
 #[test]
@@ -69,7 +88,10 @@ fn train_rejects_bad_configs_with_the_key_named() {
         (&["--algo", "ppo", "--set", "ppo.min_steps_per_update=10"], "at least ppo.batch_size"),
         (&["--algo", "ddsr", "--set", "ddsr.representation_dim=0"], "ddsr.representation_dim"),
         (&["--algo", "ppo", "--set", "ppo.gae_lamda=0.9"], "did you mean ppo.gae_lambda"),
-        (&["--set", "vdfp.conditioning=product"], "vdfp.conditioning: unknown variant `product`, expected `pairwise` or `concat`"),
+        (
+            &["--set", "vdfp.conditioning=product"],
+            "vdfp.conditioning: unknown variant `product`, expected `pairwise` or `concat`",
+        ),
         (&["--set", "vdfp.window=\"x\""], "vdfp.window: invalid type"),
         (&["--set", "vdfp.conv_heights=[1, \"a\"]"], "vdfp.conv_heights[1]: invalid type"),
         (&["--set", "vdfp.lr_actr=1e-4"], "did you mean vdfp.lr_actor"),
@@ -115,7 +137,8 @@ fn env_replay_bad_file_names_the_field_and_fails() {
     assert!(err.contains("actions[1][0] is not a number"), "{err}");
     let (ok, _, err) = vdfp(&["env", "replay", "--task", "Ant-v5", "--input", path.to_str().unwrap()]);
     assert!(!ok && err.contains("known tasks"), "{err}");
-    let (ok, _, err) = vdfp(&["env", "replay", "--task", "Hopper-v5", "--input", dir.join("missing.json").to_str().unwrap()]);
+    let (ok, _, err) =
+        vdfp(&["env", "replay", "--task", "Hopper-v5", "--input", dir.join("missing.json").to_str().unwrap()]);
     assert!(!ok && err.contains("missing.json"), "{err}");
 }
 

@@ -22,8 +22,20 @@ fn train(name: &str, level: &str, threads: usize, steps: u64, envs: &[(&str, &st
     let dir = std::env::temp_dir().join(format!("vdfp-determinism-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"));
-    cmd.args(["train", "--device", "cpu", "--no-progress", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/configs/quick.toml")]);
-    for set in [format!("total_steps={steps}"), "run.eval_every=500".into(), "run.log_every=100".into(), format!("run.dir=\"{}\"", dir.display())] {
+    cmd.args([
+        "train",
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--config",
+        concat!(env!("CARGO_MANIFEST_DIR"), "/configs/quick.toml"),
+    ]);
+    for set in [
+        format!("total_steps={steps}"),
+        "run.eval_every=500".into(),
+        "run.log_every=100".into(),
+        format!("run.dir=\"{}\"", dir.display()),
+    ] {
         cmd.args(["--set", &set]);
     }
     cmd.env("VDFP_CPU_LEVEL", level).env("RAYON_NUM_THREADS", threads.to_string());
@@ -34,7 +46,10 @@ fn train(name: &str, level: &str, threads: usize, steps: u64, envs: &[(&str, &st
     assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
     let run = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).find(|p| p.is_dir()).expect("a run folder");
     let record = std::fs::read_to_string(run.join("run.json")).unwrap();
-    assert!(record.contains(&format!("\"cpu_level\": \"{level}\"")) && record.contains(&format!("\"threads\": {threads}")), "{name}: {record}");
+    assert!(
+        record.contains(&format!("\"cpu_level\": \"{level}\"")) && record.contains(&format!("\"threads\": {threads}")),
+        "{name}: {record}"
+    );
     run
 }
 
@@ -43,8 +58,13 @@ fn metrics(run: &Path) -> Vec<String> {
     let text = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let keep: Vec<usize> = (0..header.len()).filter(|&i| header[i] != "charts/SPS" && header[i] != "wall_time").collect();
-    lines.map(|l| l.split(',').enumerate().filter(|(i, _)| keep.contains(i)).map(|(_, c)| c).collect::<Vec<_>>().join(",")).collect()
+    let keep: Vec<usize> =
+        (0..header.len()).filter(|&i| header[i] != "charts/SPS" && header[i] != "wall_time").collect();
+    lines
+        .map(|l| {
+            l.split(',').enumerate().filter(|(i, _)| keep.contains(i)).map(|(_, c)| c).collect::<Vec<_>>().join(",")
+        })
+        .collect()
 }
 
 fn file(run: &Path, name: &str) -> Vec<u8> {
@@ -57,7 +77,10 @@ fn every_cpu_level_and_thread_count_gives_the_same_bits() {
     let mut runs = Vec::new();
     for level in &wide {
         for threads in [1, 2] {
-            runs.push((format!("{}, {threads} threads", level.name()), train(&format!("{}-{threads}", level.name()), level.name(), threads, STEPS, &[])));
+            runs.push((
+                format!("{}, {threads} threads", level.name()),
+                train(&format!("{}-{threads}", level.name()), level.name(), threads, STEPS, &[]),
+            ));
         }
     }
     let (reference_name, reference) = runs.first().cloned().unwrap_or_else(|| {
@@ -69,15 +92,26 @@ fn every_cpu_level_and_thread_count_gives_the_same_bits() {
     for (name, run) in &runs[1..] {
         assert_eq!(metrics(run), want, "{name} differs from {reference_name} in metrics.csv");
         assert_eq!(file(run, "eval.csv"), file(&reference, "eval.csv"), "{name}: eval.csv");
-        assert_eq!(file(run, "checkpoint/model.safetensors"), file(&reference, "checkpoint/model.safetensors"), "{name}: checkpoint");
+        assert_eq!(
+            file(run, "checkpoint/model.safetensors"),
+            file(&reference, "checkpoint/model.safetensors"),
+            "{name}: checkpoint"
+        );
     }
     // The baseline, with glibc's FMA and AVX variants off as on an old CPU.
     let tunables = [("GLIBC_TUNABLES", "glibc.cpu.hwcaps=-AVX2,-FMA,-AVX512F,-AVX512VL,-AVX512BW,-AVX512DQ")];
     let baseline = train("baseline", "baseline", 2, BASELINE_STEPS, &tunables);
     let got = metrics(&baseline);
-    assert!(got.iter().any(|row| row.split(',').nth(5).is_some_and(|vae| !vae.is_empty())), "the baseline prefix trains the VAE: {got:?}");
+    assert!(
+        got.iter().any(|row| row.split(',').nth(5).is_some_and(|vae| !vae.is_empty())),
+        "the baseline prefix trains the VAE: {got:?}"
+    );
     assert_eq!(got[..], want[..got.len()], "the baseline differs from {reference_name} in metrics.csv");
     let evals = String::from_utf8(file(&reference, "eval.csv")).unwrap();
-    let prefix: String = evals.lines().take(String::from_utf8(file(&baseline, "eval.csv")).unwrap().lines().count()).map(|l| format!("{l}\n")).collect();
+    let prefix: String = evals
+        .lines()
+        .take(String::from_utf8(file(&baseline, "eval.csv")).unwrap().lines().count())
+        .map(|l| format!("{l}\n"))
+        .collect();
     assert_eq!(String::from_utf8(file(&baseline, "eval.csv")).unwrap(), prefix, "the baseline's evaluations");
 }

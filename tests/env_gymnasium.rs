@@ -17,7 +17,11 @@ const TOLERANCE: f64 = 1e-9;
 
 fn fixtures() -> Vec<std::path::PathBuf> {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/env");
-    let mut files: Vec<_> = std::fs::read_dir(&dir).expect("fixture folder").map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "json")).collect();
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .expect("fixture folder")
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .collect();
     files.sort();
     files
 }
@@ -38,7 +42,13 @@ fn replays_match_gymnasium_step_for_step() {
         let ours = replay(&mut task, &input, "fixture").unwrap();
         let golden = fixture["steps"].as_array().unwrap();
         let name = path.file_name().unwrap().to_string_lossy();
-        assert_eq!(ours.len(), golden.len(), "{name}: episode length differs (ours {}, Gymnasium {})", ours.len(), golden.len());
+        assert_eq!(
+            ours.len(),
+            golden.len(),
+            "{name}: episode length differs (ours {}, Gymnasium {})",
+            ours.len(),
+            golden.len()
+        );
         let mut worst = 0.0f64;
         for (t, (step, want)) in ours.iter().zip(golden).enumerate() {
             let want_obs: Vec<f64> = want["obs"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
@@ -48,7 +58,11 @@ fn replays_match_gymnasium_step_for_step() {
                 worst = worst.max((a - b).abs());
             }
             let want_reward = want["reward"].as_f64().unwrap();
-            assert!((step.reward - want_reward).abs() <= TOLERANCE, "{name} step {t}: reward ours {} Gymnasium {want_reward}", step.reward);
+            assert!(
+                (step.reward - want_reward).abs() <= TOLERANCE,
+                "{name} step {t}: reward ours {} Gymnasium {want_reward}",
+                step.reward
+            );
             worst = worst.max((step.reward - want_reward).abs());
             assert_eq!(step.terminated, want["terminated"].as_bool().unwrap(), "{name} step {t}: terminated");
             assert_eq!(step.truncated, want["truncated"].as_bool().unwrap(), "{name} step {t}: truncated");

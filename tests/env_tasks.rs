@@ -55,7 +55,12 @@ fn reset_noise_stays_within_its_scale() {
     // Walker2d draws uniform noise in [-0.005, 0.005) on qpos and qvel.
     let mut task = Task::with_defaults(TaskKind::Walker2d, 3).unwrap();
     let base = {
-        let mut t = Task::new(TaskKind::Walker2d, TaskOverrides { reset_noise_scale: Some(0.0), ..Default::default() }.apply(TaskKind::Walker2d).unwrap(), 0).unwrap();
+        let mut t = Task::new(
+            TaskKind::Walker2d,
+            TaskOverrides { reset_noise_scale: Some(0.0), ..Default::default() }.apply(TaskKind::Walker2d).unwrap(),
+            0,
+        )
+        .unwrap();
         t.reset()
     };
     let mut moved = 0.0f64;
@@ -112,7 +117,11 @@ fn actions_outside_the_range_are_clamped_but_cost_their_raw_size() {
 fn bad_actions_are_rejected_before_mujoco() {
     let mut task = Task::with_defaults(TaskKind::Hopper, 0).unwrap();
     let before = task.reset();
-    for (action, needle) in [(vec![0.0; 2], "has 2 values"), (vec![0.0, f64::NAN, 0.0], "value 1 is NaN"), (vec![f64::INFINITY, 0.0, 0.0], "value 0 is inf")] {
+    for (action, needle) in [
+        (vec![0.0; 2], "has 2 values"),
+        (vec![0.0, f64::NAN, 0.0], "value 1 is NaN"),
+        (vec![f64::INFINITY, 0.0, 0.0], "value 0 is inf"),
+    ] {
         let err = task.step(&action).unwrap_err().to_string();
         assert!(err.contains(needle), "{err}");
     }
@@ -135,14 +144,20 @@ fn an_unstable_simulation_ends_the_episode_and_says_why() {
 
 #[test]
 fn settings_follow_gymnasium_keywords_and_reject_the_wrong_ones() {
-    let p = TaskOverrides { frame_skip: Some(2), ctrl_cost_weight: Some(0.5), ..Default::default() }.apply(TaskKind::HalfCheetah).unwrap();
+    let p = TaskOverrides { frame_skip: Some(2), ctrl_cost_weight: Some(0.5), ..Default::default() }
+        .apply(TaskKind::HalfCheetah)
+        .unwrap();
     assert_eq!((p.frame_skip, p.ctrl_cost_weight), (2, Some(0.5)));
     let task = Task::new(TaskKind::HalfCheetah, p, 0).unwrap();
     assert!((task.dt() - 0.02).abs() < 1e-15);
 
-    let err = TaskOverrides { healthy_z_range: Some([0.5, 2.0]), ..Default::default() }.apply(TaskKind::HalfCheetah).unwrap_err();
+    let err = TaskOverrides { healthy_z_range: Some([0.5, 2.0]), ..Default::default() }
+        .apply(TaskKind::HalfCheetah)
+        .unwrap_err();
     assert!(err.to_string().contains("healthy_z_range") && err.to_string().contains("no such setting"), "{err}");
-    let err = TaskOverrides { healthy_angle_range: Some([1.0, -1.0]), ..Default::default() }.apply(TaskKind::Walker2d).unwrap_err();
+    let err = TaskOverrides { healthy_angle_range: Some([1.0, -1.0]), ..Default::default() }
+        .apply(TaskKind::Walker2d)
+        .unwrap_err();
     assert!(err.to_string().contains("low < high"), "{err}");
     let err = TaskOverrides { frame_skip: Some(0), ..Default::default() }.apply(TaskKind::Walker2d).unwrap_err();
     assert!(err.to_string().contains("frame_skip"), "{err}");
@@ -153,7 +168,10 @@ fn settings_follow_gymnasium_keywords_and_reject_the_wrong_ones() {
 #[test]
 fn unknown_task_lists_the_known_ones() {
     let err = TaskKind::from_name("HalfCheetah-v4").unwrap_err().to_string();
-    assert!(err.contains("HalfCheetah-v4") && err.contains("Walker2d-v5") && err.contains("InvertedDoublePendulum-v5"), "{err}");
+    assert!(
+        err.contains("HalfCheetah-v4") && err.contains("Walker2d-v5") && err.contains("InvertedDoublePendulum-v5"),
+        "{err}"
+    );
     assert_eq!(TaskKind::from_name("walker2d-v5").unwrap(), TaskKind::Walker2d);
 }
 
@@ -171,7 +189,8 @@ fn replay_input_errors_name_the_field_and_index() {
         assert!(err.contains(needle) && err.contains("f.json"), "{err}");
     }
     let task = Task::with_defaults(TaskKind::InvertedPendulum, 0).unwrap();
-    let input = ReplayInput::parse(r#"{"qpos": [0, 0], "qvel": [0, 0], "actions": [[0.1], [0.1, 0.2]]}"#, "f.json").unwrap();
+    let input =
+        ReplayInput::parse(r#"{"qpos": [0, 0], "qvel": [0, 0], "actions": [[0.1], [0.1, 0.2]]}"#, "f.json").unwrap();
     let err = input.check(&task, "f.json").unwrap_err().to_string();
     assert!(err.contains("actions[1] has 2 values"), "{err}");
 }
@@ -195,7 +214,10 @@ fn delayed_rewards_always_sum_to_the_true_ones() {
             let total: f64 = rewards.iter().sum();
             for delay in [RewardDelay::Sum(d), RewardDelay::Lag(d)] {
                 let paid: f64 = deliver_all(delay, &rewards).iter().sum();
-                assert!((paid - total).abs() <= 1e-9 * (1.0 + total.abs()), "{delay} length {len}: paid {paid}, earned {total}");
+                assert!(
+                    (paid - total).abs() <= 1e-9 * (1.0 + total.abs()),
+                    "{delay} length {len}: paid {paid}, earned {total}"
+                );
             }
         }
     }

@@ -26,7 +26,25 @@ fn scratch(name: &str) -> PathBuf {
 
 /// A short quick-config run (DDPG: cheap steps) into `dir`; returns its run folder.
 fn short_run(dir: &Path, steps: u64) -> PathBuf {
-    let (ok, _, err) = vdfp(&["train", "--device", "cpu", "--no-progress", "--config", QUICK, "--algo", "ddpg", "--set", &format!("total_steps={steps}"), "--set", "run.checkpoint_every=100", "--set", &format!("run.dir=\"{}\"", dir.display())], &[]);
+    let (ok, _, err) = vdfp(
+        &[
+            "train",
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--config",
+            QUICK,
+            "--algo",
+            "ddpg",
+            "--set",
+            &format!("total_steps={steps}"),
+            "--set",
+            "run.checkpoint_every=100",
+            "--set",
+            &format!("run.dir=\"{}\"", dir.display()),
+        ],
+        &[],
+    );
     assert!(ok, "{err}");
     run_folder(dir)
 }
@@ -46,7 +64,10 @@ fn start_paused(args: &[&str], step: u64) -> (Child, std::sync::mpsc::Receiver<S
         .spawn()
         .unwrap();
     let (tx, rx) = std::sync::mpsc::channel();
-    for stream in [Box::new(child.stderr.take().unwrap()) as Box<dyn std::io::Read + Send>, Box::new(child.stdout.take().unwrap())] {
+    for stream in [
+        Box::new(child.stderr.take().unwrap()) as Box<dyn std::io::Read + Send>,
+        Box::new(child.stdout.take().unwrap()),
+    ] {
         let tx = tx.clone();
         std::thread::spawn(move || {
             for line in BufReader::new(stream).lines().map_while(Result::ok) {
@@ -93,11 +114,29 @@ fn write_state(run: &Path, state: &serde_json::Value) {
 fn sigterm_and_sighup_checkpoint_and_print_the_resume_command() {
     for sig in ["TERM", "HUP"] {
         let dir = scratch(&format!("signal-{sig}"));
-        let args = ["train", "--device", "cpu", "--no-progress", "--config", QUICK, "--algo", "ddpg", "--set", "total_steps=5000", "--set", "run.checkpoint_every=0", "--set", &format!("run.dir=\"{}\"", dir.display())];
+        let args = [
+            "train",
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--config",
+            QUICK,
+            "--algo",
+            "ddpg",
+            "--set",
+            "total_steps=5000",
+            "--set",
+            "run.checkpoint_every=0",
+            "--set",
+            &format!("run.dir=\"{}\"", dir.display()),
+        ];
         let (child, rx) = start_paused(&args, 300);
         signal(&child, sig);
         let (ok, out) = finish(child, rx);
-        assert!(ok && out.contains("stopped (checkpoint written)") && out.contains("train --resume"), "SIG{sig}:\n{out}");
+        assert!(
+            ok && out.contains("stopped (checkpoint written)") && out.contains("train --resume"),
+            "SIG{sig}:\n{out}"
+        );
         let run = run_folder(&dir);
         let step = state_json(&run)["step"].as_u64().unwrap();
         assert!((300..5000).contains(&step), "SIG{sig}: checkpoint at {step}");
@@ -109,8 +148,12 @@ fn a_second_process_on_a_run_folder_is_refused_naming_the_first() {
     let dir = scratch("lock");
     let run = short_run(&dir, 200);
     let run_arg = run.to_str().unwrap();
-    let (child, rx) = start_paused(&["train", "--resume", run_arg, "--set", "total_steps=3000", "--no-progress", "--device", "cpu"], 300);
-    let (ok, _, err) = vdfp(&["train", "--resume", run_arg, "--set", "total_steps=3000", "--no-progress", "--device", "cpu"], &[]);
+    let (child, rx) = start_paused(
+        &["train", "--resume", run_arg, "--set", "total_steps=3000", "--no-progress", "--device", "cpu"],
+        300,
+    );
+    let (ok, _, err) =
+        vdfp(&["train", "--resume", run_arg, "--set", "total_steps=3000", "--no-progress", "--device", "cpu"], &[]);
     assert!(!ok && err.contains("is in use") && err.contains(&format!("process {}", child.id())), "{err}");
     // eval reads the checkpoint without the lock.
     let (ok, out, err) = vdfp(&["eval", run_arg, "--episodes", "1", "--device", "cpu"], &[]);
@@ -119,7 +162,8 @@ fn a_second_process_on_a_run_folder_is_refused_naming_the_first() {
     let (ok, out) = finish(child, rx);
     assert!(ok, "{out}");
     // The lock went with the process: the folder can be resumed again.
-    let (ok, _, err) = vdfp(&["train", "--resume", run_arg, "--no-progress", "--device", "cpu", "--set", "total_steps=400"], &[]);
+    let (ok, _, err) =
+        vdfp(&["train", "--resume", run_arg, "--no-progress", "--device", "cpu", "--set", "total_steps=400"], &[]);
     assert!(ok, "{err}");
     // Its metrics reach the checkpoint's step: nothing was lost to a second writer.
     let state = state_json(&run);
@@ -140,25 +184,48 @@ fn a_second_sweep_on_one_folder_is_refused_and_a_killed_sweep_stops_its_runs() {
     parent.kill().unwrap();
     parent.wait().unwrap();
     let deadline = Instant::now() + Duration::from_secs(60);
-    let logs = || -> Vec<String> { std::fs::read_dir(out.join("logs")).unwrap().map(|e| std::fs::read_to_string(e.unwrap().path()).unwrap()).collect() };
-    while Instant::now() < deadline && !logs().iter().filter(|l| l.contains("paused")).all(|l| l.contains("stopped (checkpoint written)")) {
+    let logs = || -> Vec<String> {
+        std::fs::read_dir(out.join("logs"))
+            .unwrap()
+            .map(|e| std::fs::read_to_string(e.unwrap().path()).unwrap())
+            .collect()
+    };
+    while Instant::now() < deadline
+        && !logs().iter().filter(|l| l.contains("paused")).all(|l| l.contains("stopped (checkpoint written)"))
+    {
         std::thread::sleep(Duration::from_millis(200));
     }
     let logs = logs();
     assert!(logs.iter().filter(|l| l.contains("paused")).count() == 2, "{logs:?}");
     for log in logs.iter().filter(|l| l.contains("paused")) {
-        assert!(log.contains("stop signal") && log.contains("stopped (checkpoint written)"), "a child kept running or died without a checkpoint:\n{log}");
+        assert!(
+            log.contains("stop signal") && log.contains("stopped (checkpoint written)"),
+            "a child kept running or died without a checkpoint:\n{log}"
+        );
     }
 }
 
 /// A sweep whose runs pause at step 100; returns once both children have paused.
 #[allow(clippy::zombie_processes)] // the caller kills and waits for it
 fn start_paused_sweep(args: &[&str]) -> Child {
-    let child = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu")).args(args).env("VDFP_PAUSE_AT_STEP", "100").stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let child = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+        .args(args)
+        .env("VDFP_PAUSE_AT_STEP", "100")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
     let out = PathBuf::from(args[3]);
     let deadline = Instant::now() + Duration::from_secs(60);
     loop {
-        let paused = std::fs::read_dir(out.join("logs")).map(|d| d.filter(|e| std::fs::read_to_string(e.as_ref().unwrap().path()).unwrap_or_default().contains("paused at step")).count()).unwrap_or(0);
+        let paused = std::fs::read_dir(out.join("logs"))
+            .map(|d| {
+                d.filter(|e| {
+                    std::fs::read_to_string(e.as_ref().unwrap().path()).unwrap_or_default().contains("paused at step")
+                })
+                .count()
+            })
+            .unwrap_or(0);
         if paused == 2 {
             return child;
         }
@@ -174,7 +241,12 @@ fn sweep_finds_a_checkpoint_old_and_leaves_out_a_corrupt_run_naming_it() {
     let out_arg = out.to_str().unwrap();
     let (ok, o, err) = vdfp(&["sweep", "smoke", "--out", out_arg, "--device", "cpu", "--jobs", "2"], &[]);
     assert!(ok, "{o}{err}");
-    let runs: Vec<PathBuf> = std::fs::read_dir(out.join("runs")).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir()).map(|p| run_folder(&p)).collect();
+    let runs: Vec<PathBuf> = std::fs::read_dir(out.join("runs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_dir())
+        .map(|p| run_folder(&p))
+        .collect();
     // A crash between the checkpoint writer's two renames leaves only checkpoint.old/.
     std::fs::rename(runs[0].join("checkpoint"), runs[0].join("checkpoint.old")).unwrap();
     // Another run's state.json is damaged.
@@ -183,7 +255,12 @@ fn sweep_finds_a_checkpoint_old_and_leaves_out_a_corrupt_run_naming_it() {
     assert!(ok && listing.matches("Finished").count() == 3 && listing.contains("Corrupt"), "{listing}{err}");
     let (ok, o, err) = vdfp(&["sweep", "smoke", "--out", out_arg, "--device", "cpu"], &[]);
     let corrupt_name = runs[1].parent().unwrap().file_name().unwrap().to_str().unwrap();
-    assert!(ok && o.contains("0 of 4 runs to do") && err.contains(&format!("left out {corrupt_name}")) && err.contains("state.json"), "{o}{err}");
+    assert!(
+        ok && o.contains("0 of 4 runs to do")
+            && err.contains(&format!("left out {corrupt_name}"))
+            && err.contains("state.json"),
+        "{o}{err}"
+    );
     assert!(!out.join("abandoned").exists(), "a finished run was started over");
     let (ok, o, err) = vdfp(&["report", out_arg], &[]);
     assert!(ok && o.contains("report of 4 runs"), "{o}{err}");
@@ -197,15 +274,23 @@ fn slurm_scripts_quote_paths_with_spaces_and_non_ascii() {
     std::fs::create_dir_all(&bin).unwrap();
     // An sbatch that runs array task 0 of the script it is given, as Slurm would.
     let fake = bin.join("sbatch");
-    std::fs::write(&fake, "#!/bin/bash\nfor a; do last=$a; done\nSLURM_ARRAY_TASK_ID=0 bash \"$last\" >&2 || exit 1\necho 77\n").unwrap();
+    std::fs::write(
+        &fake,
+        "#!/bin/bash\nfor a; do last=$a; done\nSLURM_ARRAY_TASK_ID=0 bash \"$last\" >&2 || exit 1\necho 77\n",
+    )
+    .unwrap();
     assert!(Command::new("chmod").args(["+x", fake.to_str().unwrap()]).status().unwrap().success());
     let path = format!("{}:{}", bin.display(), std::env::var("PATH").unwrap());
-    let (ok, o, err) = vdfp(&["sweep", "smoke", "--out", out.to_str().unwrap(), "--device", "cpu", "--slurm"], &[("PATH", &path)]);
+    let (ok, o, err) =
+        vdfp(&["sweep", "smoke", "--out", out.to_str().unwrap(), "--device", "cpu", "--slurm"], &[("PATH", &path)]);
     assert!(ok && o.contains("submitted job array 77"), "{o}{err}");
     let script = std::fs::read_to_string(out.join("slurm-array.sh")).unwrap();
     assert!(script.contains("#SBATCH --signal=TERM@120"), "{script}");
     let (_, listing, _) = vdfp(&["sweep", "smoke", "--out", out.to_str().unwrap(), "--list"], &[]);
-    assert!(listing.lines().next().unwrap().contains("Finished"), "array task 0 ran in the quoted folder:\n{listing}\n{err}");
+    assert!(
+        listing.lines().next().unwrap().contains("Finished"),
+        "array task 0 ran in the quoted folder:\n{listing}\n{err}"
+    );
 }
 
 #[test]
@@ -213,12 +298,47 @@ fn configs_that_would_crash_are_clear_errors_or_waits() {
     let dir = scratch("configs");
     let run_dir = format!("run.dir=\"{}\"", dir.display());
     // Episodes shorter than min_window store no window: the return model waits for data.
-    let (ok, _, err) = vdfp(&["train", "--device", "cpu", "--no-progress", "--config", QUICK, "--set", "vdfp.min_window=16", "--set", "vdfp.collect_steps=20", "--set", "total_steps=600", "--set", &run_dir], &[]);
+    let (ok, _, err) = vdfp(
+        &[
+            "train",
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--config",
+            QUICK,
+            "--set",
+            "vdfp.min_window=16",
+            "--set",
+            "vdfp.collect_steps=20",
+            "--set",
+            "total_steps=600",
+            "--set",
+            &run_dir,
+        ],
+        &[],
+    );
     assert!(ok, "{err}");
-    let (ok, _, err) = vdfp(&["train", "--device", "cpu", "--config", QUICK, "--set", "env.params.reset_noise_scale=1e308", "--set", &run_dir], &[]);
+    let (ok, _, err) = vdfp(
+        &[
+            "train",
+            "--device",
+            "cpu",
+            "--config",
+            QUICK,
+            "--set",
+            "env.params.reset_noise_scale=1e308",
+            "--set",
+            &run_dir,
+        ],
+        &[],
+    );
     assert!(!ok && err.contains("reset_noise_scale") && !err.contains("panicked"), "{err}");
-    let (ok, _, err) = vdfp(&["train", "--device", "cpu", "--set", "vdfp.batch_size=100000000", "--set", &run_dir], &[]);
-    assert!(!ok && err.contains("vdfp.batch_size = 100000000") && err.contains("GiB") && err.contains("memory available"), "{err}");
+    let (ok, _, err) =
+        vdfp(&["train", "--device", "cpu", "--set", "vdfp.batch_size=100000000", "--set", &run_dir], &[]);
+    assert!(
+        !ok && err.contains("vdfp.batch_size = 100000000") && err.contains("GiB") && err.contains("memory available"),
+        "{err}"
+    );
     let (ok, _, err) = vdfp(&["bench", "train", "--seconds", "-1"], &[]);
     assert!(!ok && err.contains("positive"), "{err}");
     let (ok, _, err) = vdfp(&["bench", "train", "--seconds", "nan"], &[]);
@@ -234,11 +354,16 @@ fn edited_or_damaged_state_is_refused_and_metrics_are_kept() {
     let run_arg = run.to_str().unwrap();
     let good = state_json(&run);
     let metrics_before = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
-    let resume = || vdfp(&["train", "--resume", run_arg, "--set", "total_steps=600", "--no-progress", "--device", "cpu"], &[]);
+    let resume =
+        || vdfp(&["train", "--resume", run_arg, "--set", "total_steps=600", "--no-progress", "--device", "cpu"], &[]);
     type Edit = Box<dyn Fn(&mut serde_json::Value)>;
     let cases: [(&str, Edit, &str); 3] = [
         ("counters", Box::new(|s| s["counters"] = serde_json::json!([1, 2, 3])), "counters"),
-        ("smaller step", Box::new(|s| s["step"] = serde_json::json!(s["step"].as_u64().unwrap() / 2)), "metrics.csv has episode"),
+        (
+            "smaller step",
+            Box::new(|s| s["step"] = serde_json::json!(s["step"].as_u64().unwrap() / 2)),
+            "metrics.csv has episode",
+        ),
         ("episode u64::MAX", Box::new(|s| s["episode"] = serde_json::json!(u64::MAX)), "episodes in"),
     ];
     for (name, edit, message) in &cases {
@@ -251,7 +376,11 @@ fn edited_or_damaged_state_is_refused_and_metrics_are_kept() {
         let (ok, _, err) = vdfp(&["eval", run_arg, "--episodes", "1", "--device", "cpu"], &[]);
         assert!(!err.contains("panicked") && (ok || *name != "smaller step"), "{name}: eval {err}");
         assert!(!ok || *name == "smaller step", "{name}: eval accepted the state");
-        assert_eq!(std::fs::read_to_string(run.join("metrics.csv")).unwrap(), metrics_before, "{name}: metrics.csv changed");
+        assert_eq!(
+            std::fs::read_to_string(run.join("metrics.csv")).unwrap(),
+            metrics_before,
+            "{name}: metrics.csv changed"
+        );
     }
     write_state(&run, &good);
     let (ok, _, err) = resume();
@@ -262,7 +391,12 @@ fn edited_or_damaged_state_is_refused_and_metrics_are_kept() {
     assert!(walls.windows(2).all(|w| w[1] >= w[0]), "wall_time went back: {walls:?}");
     // run.json has the start and the resume.
     let record = std::fs::read_to_string(run.join("run.json")).unwrap();
-    assert!(record.contains("\"kind\": \"start\"") && record.contains("\"kind\": \"resume\"") && record.contains("\"commit\""), "{record}");
+    assert!(
+        record.contains("\"kind\": \"start\"")
+            && record.contains("\"kind\": \"resume\"")
+            && record.contains("\"commit\""),
+        "{record}"
+    );
 }
 
 #[test]
@@ -298,7 +432,14 @@ fn array_tasks_started_at_once_share_a_new_sweep_folder() {
     let dir = scratch("array-at-once");
     let out = dir.join("sweep");
     let children: Vec<Child> = (0..4)
-        .map(|i| Command::new(env!("CARGO_BIN_EXE_vdfp-gpu")).args(["sweep", "smoke", "--out", out.to_str().unwrap(), "--device", "cpu", "--index", &i.to_string()]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap())
+        .map(|i| {
+            Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+                .args(["sweep", "smoke", "--out", out.to_str().unwrap(), "--device", "cpu", "--index", &i.to_string()])
+                .stdout(Stdio::null())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
         .collect();
     for child in children {
         let out = child.wait_with_output().unwrap();

@@ -10,7 +10,10 @@ use vdfp_gpu::kernels::dense::{self, Activation, MatmulShape};
 #[test]
 fn hardware_gpu_matches_the_twins_when_present() {
     if !list_adapters().iter().any(|a| a.is_hardware()) {
-        let err = GpuContext::new(DeviceChoice::Gpu).err().expect("no hardware adapter, so --device gpu must fail").to_string();
+        let err = GpuContext::new(DeviceChoice::Gpu)
+            .err()
+            .expect("no hardware adapter, so --device gpu must fail")
+            .to_string();
         assert!(err.contains("--device gpu"), "{err}");
         eprintln!("needs a hardware GPU adapter: none found, only the error path was checked");
         return;
@@ -22,7 +25,17 @@ fn hardware_gpu_matches_the_twins_when_present() {
     let shape = MatmulShape::new(64, 200, 100);
     let (a, b, bias) = (rv(64 * 100), rv(100 * 200), rv(200));
     let c = g.ctx.tensor_from("c", &vec![f32::NAN; 64 * 200]).unwrap();
-    let d = dense::matmul(&g, &g.ctx.tensor_from("a", &a).unwrap(), &g.ctx.tensor_from("b", &b).unwrap(), Some(&g.ctx.tensor_from("bias", &bias).unwrap()), &c, shape, Activation::Tanh, false).unwrap();
+    let d = dense::matmul(
+        &g,
+        &g.ctx.tensor_from("a", &a).unwrap(),
+        &g.ctx.tensor_from("b", &b).unwrap(),
+        Some(&g.ctx.tensor_from("bias", &bias).unwrap()),
+        &c,
+        shape,
+        Activation::Tanh,
+        false,
+    )
+    .unwrap();
     g.run_one(d).unwrap();
     let mut want = vec![0.0; 64 * 200];
     dense::cpu::matmul(&a, &b, Some(&bias), &mut want, shape, Activation::Tanh, false).unwrap();
@@ -32,8 +45,23 @@ fn hardware_gpu_matches_the_twins_when_present() {
     let bank = ConvBank::paper(24);
     let (x, w, bb) = (rv(64 * 64 * 24), rv(bank.weights()), rv(75));
     let gb = ConvBankGpu::new(&g, bank.clone()).unwrap();
-    let (y, am) = (g.ctx.tensor_from("y", &vec![f32::NAN; 64 * 75]).unwrap(), g.ctx.tensor("am", 64 * 75, vdfp_gpu::gpu::DType::U32).unwrap());
-    g.run_one(gb.forward(&g, &g.ctx.tensor_from("x", &x).unwrap(), &g.ctx.tensor_from("w", &w).unwrap(), &g.ctx.tensor_from("b", &bb).unwrap(), &y, &am, 64).unwrap()).unwrap();
+    let (y, am) = (
+        g.ctx.tensor_from("y", &vec![f32::NAN; 64 * 75]).unwrap(),
+        g.ctx.tensor("am", 64 * 75, vdfp_gpu::gpu::DType::U32).unwrap(),
+    );
+    g.run_one(
+        gb.forward(
+            &g,
+            &g.ctx.tensor_from("x", &x).unwrap(),
+            &g.ctx.tensor_from("w", &w).unwrap(),
+            &g.ctx.tensor_from("b", &bb).unwrap(),
+            &y,
+            &am,
+            64,
+        )
+        .unwrap(),
+    )
+    .unwrap();
     let (mut wy, mut wam) = (vec![0.0; 64 * 75], vec![0; 64 * 75]);
     conv::cpu::conv_bank_forward(&bank, &x, &w, &bb, &mut wy, &mut wam, 64).unwrap();
     let got = g.ctx.read(&y).unwrap();

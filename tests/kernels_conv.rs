@@ -60,10 +60,22 @@ fn conv_bank_forward_twin_matches_the_definition() {
                 let best = (0..positions).map(|t| preact(&bank, &x, &w, b, f, t)).fold(f64::NEG_INFINITY, f64::max);
                 let i = b * nf + f;
                 let expected = (best + bias[f] as f64).max(0.0);
-                assert!((y[i] as f64 - expected).abs() < 1e-4, "{bank:?} window {b} filter {f}: {} against {expected}", y[i]);
-                assert!((am[i] as usize) < positions, "{bank:?} window {b} filter {f}: arg-max {} of {positions} positions", am[i]);
+                assert!(
+                    (y[i] as f64 - expected).abs() < 1e-4,
+                    "{bank:?} window {b} filter {f}: {} against {expected}",
+                    y[i]
+                );
+                assert!(
+                    (am[i] as usize) < positions,
+                    "{bank:?} window {b} filter {f}: arg-max {} of {positions} positions",
+                    am[i]
+                );
                 let at = preact(&bank, &x, &w, b, f, am[i] as usize);
-                assert!(best - at < 1e-4, "{bank:?} window {b} filter {f}: arg-max {} reaches {at}, best {best}", am[i]);
+                assert!(
+                    best - at < 1e-4,
+                    "{bank:?} window {b} filter {f}: arg-max {} reaches {at}, best {best}",
+                    am[i]
+                );
             }
         }
     }
@@ -89,7 +101,8 @@ fn conv_bank_forward_matches_twin() {
             if gam[i] != am[i] {
                 let (b, f) = (i / nf, i % nf);
                 assert!(gam[i] as usize <= bank.time - bank.table()[f].0, "argmax {} out of range", gam[i]);
-                let gap = (preact(&bank, &x, &w, b, f, gam[i] as usize) - preact(&bank, &x, &w, b, f, am[i] as usize)).abs();
+                let gap =
+                    (preact(&bank, &x, &w, b, f, gam[i] as usize) - preact(&bank, &x, &w, b, f, am[i] as usize)).abs();
                 assert!(gap < 1e-4, "argmax differs at {i}: gpu {} cpu {} with a gap of {gap}", gam[i], am[i]);
             }
         }
@@ -150,10 +163,39 @@ fn conv_bank_twin_backward_matches_finite_differences() {
     // A step that changes an arg-max or a ReLU's side is a kink: leave it out.
     let kink = |(y2, am2): (Vec<f32>, Vec<u32>)| am2 != am || y2.iter().zip(&y).any(|(a, b)| (*a > 0.0) != (*b > 0.0));
     let h = 1e-3;
-    let n1 = check_gradient("conv dX", &x, &dx, h, 5e-3, |xp| dot(&fwd(xp, &w, &bias).0, &dy), |_, p, m| kink(fwd(p, &w, &bias)) || kink(fwd(m, &w, &bias)));
-    let n2 = check_gradient("conv dW", &w, &dw, h, 5e-3, |wp| dot(&fwd(&x, wp, &bias).0, &dy), |_, p, m| kink(fwd(&x, p, &bias)) || kink(fwd(&x, m, &bias)));
-    let n3 = check_gradient("conv dbias", &bias, &db, h, 5e-3, |bp| dot(&fwd(&x, &w, bp).0, &dy), |_, p, m| kink(fwd(&x, &w, p)) || kink(fwd(&x, &w, m)));
-    assert!(n1 > x.len() * 8 / 10 && n2 > w.len() * 8 / 10 && n3 >= nf / 2, "too many kinks: {n1}/{} {n2}/{} {n3}/{nf}", x.len(), w.len());
+    let n1 = check_gradient(
+        "conv dX",
+        &x,
+        &dx,
+        h,
+        5e-3,
+        |xp| dot(&fwd(xp, &w, &bias).0, &dy),
+        |_, p, m| kink(fwd(p, &w, &bias)) || kink(fwd(m, &w, &bias)),
+    );
+    let n2 = check_gradient(
+        "conv dW",
+        &w,
+        &dw,
+        h,
+        5e-3,
+        |wp| dot(&fwd(&x, wp, &bias).0, &dy),
+        |_, p, m| kink(fwd(&x, p, &bias)) || kink(fwd(&x, m, &bias)),
+    );
+    let n3 = check_gradient(
+        "conv dbias",
+        &bias,
+        &db,
+        h,
+        5e-3,
+        |bp| dot(&fwd(&x, &w, bp).0, &dy),
+        |_, p, m| kink(fwd(&x, &w, p)) || kink(fwd(&x, &w, m)),
+    );
+    assert!(
+        n1 > x.len() * 8 / 10 && n2 > w.len() * 8 / 10 && n3 >= nf / 2,
+        "too many kinks: {n1}/{} {n2}/{} {n3}/{nf}",
+        x.len(),
+        w.len()
+    );
 }
 
 #[test]
@@ -187,6 +229,10 @@ fn bad_banks_are_errors() {
     let empty = ConvBank { heights: vec![1], counts: vec![0], time: 4, features: 2 };
     assert!(empty.validate().is_err());
     let bank = ConvBankGpu::new(g, ConvBank { heights: vec![1], counts: vec![2], time: 4, features: 2 }).unwrap();
-    let err = bank.forward(g, &upload(&[0.0; 7]), &upload(&[0.0; 4]), &upload(&[0.0; 2]), &poisoned(2), &poisoned_u32(2), 1).err().unwrap().to_string();
+    let err = bank
+        .forward(g, &upload(&[0.0; 7]), &upload(&[0.0; 4]), &upload(&[0.0; 2]), &poisoned(2), &poisoned_u32(2), 1)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("x 7"), "{err}");
 }

@@ -16,9 +16,9 @@ const SHAPES: &[(usize, usize, usize)] = &[
     (1, 1, 1),
     (1, 7, 3),
     (5, 1, 9),
-    (33, 65, 17),    // not divisible by the 32 x 32 workgroup tile
-    (33, 12, 8),     // the vec4 kernel (k, n multiples of 4) with rows past a 4-row tile
-    (64, 400, 18),   // VAE condition (17 obs + 1 time) -> 400
+    (33, 65, 17),  // not divisible by the 32 x 32 workgroup tile
+    (33, 12, 8),   // the vec4 kernel (k, n multiples of 4) with rows past a 4-row tile
+    (64, 400, 18), // VAE condition (17 obs + 1 time) -> 400
     (64, 200, 400),
     (64, 100, 200),
     (64, 50, 200),   // mu / log-sigma heads
@@ -41,7 +41,13 @@ fn run_matmul(shape: MatmulShape, act: Activation, with_bias: bool, accumulate: 
     let mut want = if accumulate { c0 } else { vec![0.0; shape.m * shape.n] };
     dense::cpu::matmul(&a, &b, with_bias.then_some(&bias[..]), &mut want, shape, act, accumulate).unwrap();
     let got = download(&tc);
-    assert_close(&format!("matmul {shape:?} {act:?} bias={with_bias} acc={accumulate}"), &got, &want, 2e-6 * shape.k as f32 + 1e-6, 1e-5);
+    assert_close(
+        &format!("matmul {shape:?} {act:?} bias={with_bias} acc={accumulate}"),
+        &got,
+        &want,
+        2e-6 * shape.k as f32 + 1e-6,
+        1e-5,
+    );
 }
 
 #[test]
@@ -76,7 +82,10 @@ fn wide_kernel_serves_large_forward_products_only() {
     assert_eq!(dense::matmul_kernel_for(MatmulShape::new(261, 268, 12)), "linear/matmul_wide");
     assert_eq!(dense::matmul_kernel_for(MatmulShape::new(1024, 1024, 1024)), "linear/matmul_wide");
     assert_eq!(dense::matmul_kernel_for(MatmulShape::new(64, 200, 100)), "linear/matmul_vec4");
-    assert_eq!(dense::matmul_kernel_for(MatmulShape { m: 512, n: 512, k: 64, trans_a: true, trans_b: false }), "linear/matmul_vec4");
+    assert_eq!(
+        dense::matmul_kernel_for(MatmulShape { m: 512, n: 512, k: 64, trans_a: true, trans_b: false }),
+        "linear/matmul_vec4"
+    );
     assert_eq!(dense::matmul_kernel_for(MatmulShape::new(512, 510, 64)), "linear/matmul");
 }
 
@@ -160,9 +169,33 @@ fn dense_backward_twin_matches_finite_differences() {
         dense::cpu::dense_backward(&x, &w, &y, &dy, &mut dw, &mut db, Some((&mut dx, false)), shape, act).unwrap();
         // ReLU is piecewise linear: a small step is exact away from kinks and crosses few of them.
         let h = if act == Activation::Relu { 1e-3 } else { 1e-2 };
-        let n = check_gradient("dense dX", &x, &dx, h, 2e-3, |xp| forward(xp, &w, &b), |_, p, m| crosses(pre(p, &w, &b)) || crosses(pre(m, &w, &b)));
-        let n2 = check_gradient("dense dW", &w, &dw, h, 2e-3, |wp| forward(&x, wp, &b), |_, p, m| crosses(pre(&x, p, &b)) || crosses(pre(&x, m, &b)));
-        let n3 = check_gradient("dense db", &b, &db, h, 2e-3, |bp| forward(&x, &w, bp), |_, p, m| crosses(pre(&x, &w, p)) || crosses(pre(&x, &w, m)));
+        let n = check_gradient(
+            "dense dX",
+            &x,
+            &dx,
+            h,
+            2e-3,
+            |xp| forward(xp, &w, &b),
+            |_, p, m| crosses(pre(p, &w, &b)) || crosses(pre(m, &w, &b)),
+        );
+        let n2 = check_gradient(
+            "dense dW",
+            &w,
+            &dw,
+            h,
+            2e-3,
+            |wp| forward(&x, wp, &b),
+            |_, p, m| crosses(pre(&x, p, &b)) || crosses(pre(&x, m, &b)),
+        );
+        let n3 = check_gradient(
+            "dense db",
+            &b,
+            &db,
+            h,
+            2e-3,
+            |bp| forward(&x, &w, bp),
+            |_, p, m| crosses(pre(&x, &w, p)) || crosses(pre(&x, &w, m)),
+        );
         assert!(n + n2 + n3 >= 30, "{act:?}: too few coordinates checked ({})", n + n2 + n3);
     }
 }
@@ -173,11 +206,28 @@ fn shape_errors_name_the_kernel_and_shapes() {
     let a = upload(&[1.0; 6]);
     let b = upload(&[1.0; 6]);
     let c = poisoned(4);
-    let err = dense::matmul(g, &a, &b, None, &c, MatmulShape::new(2, 2, 4), Activation::Identity, false).err().unwrap().to_string();
+    let err = dense::matmul(g, &a, &b, None, &c, MatmulShape::new(2, 2, 4), Activation::Identity, false)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("linear/matmul") && err.contains("m: 2"), "{err}");
-    let err = dense::matmul(g, &a, &b, None, &c, MatmulShape::new(0, 2, 3), Activation::Identity, false).err().unwrap().to_string();
+    let err = dense::matmul(g, &a, &b, None, &c, MatmulShape::new(0, 2, 3), Activation::Identity, false)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("zero-sized"), "{err}");
     let mut out = vec![0.0; 4];
-    assert!(dense::cpu::matmul(&[1.0; 6], &[1.0; 6], None, &mut out, MatmulShape::new(2, 2, 4), Activation::Identity, false).is_err());
+    assert!(
+        dense::cpu::matmul(
+            &[1.0; 6],
+            &[1.0; 6],
+            None,
+            &mut out,
+            MatmulShape::new(2, 2, 4),
+            Activation::Identity,
+            false
+        )
+        .is_err()
+    );
     assert!(g.ctx.tensor("empty", 0, vdfp_gpu::gpu::DType::F32).is_err());
 }

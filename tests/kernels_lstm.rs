@@ -12,13 +12,13 @@ use common::*;
 use rand::{Rng, SeedableRng};
 use vdfp_gpu::gpu::{DeviceChoice, GpuContext, Program as GpuProgram};
 use vdfp_gpu::kernels::lstm::{self, LstmStep};
+use vdfp_gpu::kernels::optim::AdamConfig;
+use vdfp_gpu::nn::cpu_executor::CpuExecutor;
 use vdfp_gpu::nn::executor::Executor;
 use vdfp_gpu::nn::gpu_executor::GpuExecutor;
-use vdfp_gpu::nn::cpu_executor::CpuExecutor;
 use vdfp_gpu::nn::graph::{Graph, Op, Program, T};
 use vdfp_gpu::nn::layers::{ParamSet, ParamSetBuilder};
 use vdfp_gpu::nn::lstm::{Lstm, LstmActs, lstm_params};
-use vdfp_gpu::kernels::optim::AdamConfig;
 
 #[test]
 fn cell_kernels_match_twins() {
@@ -28,12 +28,14 @@ fn cell_kernels_match_twins() {
         for t in [0, steps - 1] {
             let step = LstmStep { batch, hidden, steps, t };
             let (all, gate, state) = (batch * steps * 4 * hidden, batch * 4 * hidden, batch * hidden);
-            let (pre_x, hw, c_prev) = (random_vec(&mut r, all, 2.0), random_vec(&mut r, gate, 2.0), random_vec(&mut r, state, 1.0));
+            let (pre_x, hw, c_prev) =
+                (random_vec(&mut r, all, 2.0), random_vec(&mut r, gate, 2.0), random_vec(&mut r, state, 1.0));
             let (dh, dc_next) = (random_vec(&mut r, state, 1.0), random_vec(&mut r, state, 1.0));
             let (tg, tc, th) = (poisoned(gate), poisoned(state), poisoned(state));
             let (tdg, tdc) = (poisoned(gate), poisoned(state));
             let tall = upload(&vec![7.0; all]); // rows of other steps must stay as they were
-            let (tpre, thw, tcp, tdh, tdcn) = (upload(&pre_x), upload(&hw), upload(&c_prev), upload(&dh), upload(&dc_next));
+            let (tpre, thw, tcp, tdh, tdcn) =
+                (upload(&pre_x), upload(&hw), upload(&c_prev), upload(&dh), upload(&dc_next));
             let mut p = GpuProgram::new();
             p.push(lstm::cell_forward(g, &tpre, &thw, &tcp, &tg, &tc, &th, step, 1.0).unwrap());
             p.push(lstm::cell_backward(g, &tg, &tcp, &tc, &tdh, &tdcn, &tdg, &tall, &tdc, step).unwrap());
@@ -51,7 +53,21 @@ fn cell_kernels_match_twins() {
         }
     }
     let bad = LstmStep { batch: 2, hidden: 3, steps: 4, t: 4 };
-    assert!(lstm::cell_forward(g, &poisoned(96), &poisoned(24), &poisoned(6), &poisoned(24), &poisoned(6), &poisoned(6), bad, 1.0).is_err(), "t past the last step");
+    assert!(
+        lstm::cell_forward(
+            g,
+            &poisoned(96),
+            &poisoned(24),
+            &poisoned(6),
+            &poisoned(24),
+            &poisoned(6),
+            &poisoned(6),
+            bad,
+            1.0
+        )
+        .is_err(),
+        "t past the last step"
+    );
 }
 
 /// One LSTM layer over `[batch, steps, inputs]`, a loss `sum(h_T * weights)` (as MSE against a target) and the backward pass.
@@ -72,7 +88,12 @@ fn layer(batch: usize, steps: usize, inputs: usize, hidden: usize) -> LayerProgr
     let set = bld.allocate(&mut g, AdamConfig::with_lr(1e-3));
     let l = Lstm::from_set(&set, idx);
     let (x, dx) = (g.tensor("x", batch * steps * inputs), g.tensor("dx", batch * steps * inputs));
-    let (out, dout, target, loss) = (g.tensor("out", batch * hidden), g.tensor("dout", batch * hidden), g.tensor("target", batch * hidden), g.tensor("loss", 1));
+    let (out, dout, target, loss) = (
+        g.tensor("out", batch * hidden),
+        g.tensor("dout", batch * hidden),
+        g.tensor("target", batch * hidden),
+        g.tensor("loss", 1),
+    );
     let acts = LstmActs::new(&mut g, "lstm", &l, batch, steps, out);
     let mut program = Program::new("lstm_layer");
     acts.forward(&mut program, &l, x);
@@ -98,7 +119,8 @@ fn a_layer_through_time_on_the_fallback_adapter_matches_the_cpu_twins() {
     for &(batch, steps, inputs, hidden) in &[(1, 1, 3, 2), (5, 12, 7, 9), (64, 64, 24, 100)] {
         let lp = layer(batch, steps, inputs, hidden);
         let mut cpu = CpuExecutor::new(&lp.graph);
-        let ctx = GpuContext::new(DeviceChoice::CpuAdapter).expect("the fallback adapter (lavapipe) is needed for this test");
+        let ctx =
+            GpuContext::new(DeviceChoice::CpuAdapter).expect("the fallback adapter (lavapipe) is needed for this test");
         let mut gpu_exec = GpuExecutor::new(ctx, &lp.graph).unwrap();
         fill(&mut cpu, &lp, 4);
         fill(&mut gpu_exec, &lp, 4);

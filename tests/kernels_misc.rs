@@ -88,19 +88,81 @@ fn concat_and_split_round_trip_and_match_twin() {
         p.extend(elementwise::concat(g, &[&ta, &tb], &tcat, rows).unwrap());
         // Split back, the second part accumulating onto a copy of b (as a gradient would).
         let (ta2, tb2) = (poisoned(rows * 5), upload(&b));
-        p.push(elementwise::copy_cols(g, &tcat, &ta2, CopyCols { rows, cols: 5, src: Cols { stride: 8, offset: 0 }, dst: Cols { stride: 5, offset: 0 }, accumulate: false }).unwrap());
-        p.push(elementwise::copy_cols(g, &tcat, &tb2, CopyCols { rows, cols: 3, src: Cols { stride: 8, offset: 5 }, dst: Cols { stride: 3, offset: 0 }, accumulate: true }).unwrap());
+        p.push(
+            elementwise::copy_cols(
+                g,
+                &tcat,
+                &ta2,
+                CopyCols {
+                    rows,
+                    cols: 5,
+                    src: Cols { stride: 8, offset: 0 },
+                    dst: Cols { stride: 5, offset: 0 },
+                    accumulate: false,
+                },
+            )
+            .unwrap(),
+        );
+        p.push(
+            elementwise::copy_cols(
+                g,
+                &tcat,
+                &tb2,
+                CopyCols {
+                    rows,
+                    cols: 3,
+                    src: Cols { stride: 8, offset: 5 },
+                    dst: Cols { stride: 3, offset: 0 },
+                    accumulate: true,
+                },
+            )
+            .unwrap(),
+        );
         g.run(&p).unwrap();
         let mut cat = vec![0.0; rows * 8];
-        elementwise::cpu::copy_cols(&a, &mut cat, CopyCols { rows, cols: 5, src: Cols { stride: 5, offset: 0 }, dst: Cols { stride: 8, offset: 0 }, accumulate: false }).unwrap();
-        elementwise::cpu::copy_cols(&b, &mut cat, CopyCols { rows, cols: 3, src: Cols { stride: 3, offset: 0 }, dst: Cols { stride: 8, offset: 5 }, accumulate: false }).unwrap();
+        elementwise::cpu::copy_cols(
+            &a,
+            &mut cat,
+            CopyCols {
+                rows,
+                cols: 5,
+                src: Cols { stride: 5, offset: 0 },
+                dst: Cols { stride: 8, offset: 0 },
+                accumulate: false,
+            },
+        )
+        .unwrap();
+        elementwise::cpu::copy_cols(
+            &b,
+            &mut cat,
+            CopyCols {
+                rows,
+                cols: 3,
+                src: Cols { stride: 3, offset: 0 },
+                dst: Cols { stride: 8, offset: 5 },
+                accumulate: false,
+            },
+        )
+        .unwrap();
         assert_close("concat", &download(&tcat), &cat, 0.0, 0.0);
         assert_close("split a", &download(&ta2), &a, 0.0, 0.0);
         let doubled: Vec<f32> = b.iter().map(|v| 2.0 * v).collect();
         assert_close("split b accumulated", &download(&tb2), &doubled, 0.0, 0.0);
     }
-    let bad = CopyCols { rows: 2, cols: 4, src: Cols { stride: 3, offset: 0 }, dst: Cols { stride: 4, offset: 0 }, accumulate: false };
-    assert!(elementwise::copy_cols(g, &upload(&[0.0; 6]), &poisoned(8), bad).err().unwrap().to_string().contains("copy_cols"));
+    let bad = CopyCols {
+        rows: 2,
+        cols: 4,
+        src: Cols { stride: 3, offset: 0 },
+        dst: Cols { stride: 4, offset: 0 },
+        accumulate: false,
+    };
+    assert!(
+        elementwise::copy_cols(g, &upload(&[0.0; 6]), &poisoned(8), bad)
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("copy_cols")
+    );
 }
 
 #[test]
@@ -170,7 +232,11 @@ fn mse_and_kl_match_twins() {
         let ls: Vec<f32> = random_vec(&mut r, n, 1.0).iter().map(|u| 5.5 + 11.5 * u).collect();
         let ls: Vec<f32> = ls.iter().map(|&v| if v > 6.0 && v < 14.0 { v - 8.0 } else { v }).collect();
         let (tdmu, tdls, tkl) = (poisoned(n), poisoned(n), poisoned(1));
-        g.run_one(loss::kl_normal(g, &upload(&mu), &upload(&ls), &tdmu, &tdls, &tkl, rows, LogSigmaClip::PAPER, 1000.0).unwrap()).unwrap();
+        g.run_one(
+            loss::kl_normal(g, &upload(&mu), &upload(&ls), &tdmu, &tdls, &tkl, rows, LogSigmaClip::PAPER, 1000.0)
+                .unwrap(),
+        )
+        .unwrap();
         let (mut dmu, mut dls) = (vec![0.0; n], vec![0.0; n]);
         let kl = loss::cpu::kl_normal(&mu, &ls, &mut dmu, &mut dls, rows, LogSigmaClip::PAPER, 1000.0);
         assert_close("kl dmu", &download(&tdmu), &dmu, 0.0, 1e-6);
@@ -187,7 +253,15 @@ fn loss_twins_match_finite_differences() {
     let (p, t) = (random_vec(&mut r, n, 1.0), random_vec(&mut r, n, 1.0));
     let mut grad = vec![0.0; n];
     loss::cpu::mse_loss(&p, &t, &mut grad, 2.0);
-    check_gradient("mse", &p, &grad, 1e-2, 1e-3, |pp| loss::cpu::mse_loss(pp, &t, &mut vec![0.0; n], 2.0) as f64, |_, _, _| false);
+    check_gradient(
+        "mse",
+        &p,
+        &grad,
+        1e-2,
+        1e-3,
+        |pp| loss::cpu::mse_loss(pp, &t, &mut vec![0.0; n], 2.0) as f64,
+        |_, _, _| false,
+    );
 
     let mu = random_vec(&mut r, n, 1.0);
     // Some log-sigmas outside the clip range: their gradient must be zero, as
@@ -200,7 +274,9 @@ fn loss_twins_match_finite_differences() {
     let clip = LogSigmaClip { lo: -1.0, hi: 1.0 };
     loss::cpu::kl_normal(&mu, &ls, &mut dmu, &mut dls, rows, clip, 3.0);
     assert_eq!((dls[0], dls[1]), (0.0, 0.0));
-    let kl = |mu: &[f32], ls: &[f32]| loss::cpu::kl_normal(mu, ls, &mut vec![0.0; n], &mut vec![0.0; n], rows, clip, 3.0) as f64;
+    let kl = |mu: &[f32], ls: &[f32]| {
+        loss::cpu::kl_normal(mu, ls, &mut vec![0.0; n], &mut vec![0.0; n], rows, clip, 3.0) as f64
+    };
     check_gradient("kl mu", &mu, &dmu, 1e-2, 1e-3, |m| kl(m, &ls), |_, _, _| false);
     check_gradient("kl log_sigma", &ls, &dls, 1e-3, 2e-3, |l| kl(&mu, l), |_, _, _| false);
 
@@ -213,7 +289,10 @@ fn loss_twins_match_finite_differences() {
         (z, eps)
     };
     let (_, eps) = sample(&mu, &ls);
-    assert!(eps.iter().all(|e| e.abs() <= 0.2) && eps.iter().any(|e| e.abs() == 0.2), "noise must be clipped to +-0.2: {eps:?}");
+    assert!(
+        eps.iter().all(|e| e.abs() <= 0.2) && eps.iter().any(|e| e.abs() == 0.2),
+        "noise must be clipped to +-0.2: {eps:?}"
+    );
     let (mut gmu, mut gls) = (vec![0.0; n], vec![0.0; n]);
     loss::cpu::reparam_backward(&ls, &eps, &dz, &mut gmu, &mut gls, clip, false);
     check_gradient("reparam mu", &mu, &gmu, 1e-2, 1e-3, |m| dot(&sample(m, &ls).0, &dz), |_, _, _| false);
@@ -251,7 +330,20 @@ fn reparam_matches_twin_with_every_clip() {
     }
     let c = counters(&[0]);
     let t = upload(&[0.0; 4]);
-    assert!(loss::reparam_forward(g, &c, &t, &t, &poisoned(4), &poisoned(4), -1.0, clip, RngKey { seed: 0, stream: 0, counter_slot: 0 }).is_err());
+    assert!(
+        loss::reparam_forward(
+            g,
+            &c,
+            &t,
+            &t,
+            &poisoned(4),
+            &poisoned(4),
+            -1.0,
+            clip,
+            RngKey { seed: 0, stream: 0, counter_slot: 0 }
+        )
+        .is_err()
+    );
 }
 
 #[test]
@@ -322,7 +414,9 @@ fn adam_matches_twin_on_a_parameter_set() {
     for (i, v) in views.iter().enumerate() {
         assert_close(&format!("adam view {i}"), &download(v), &view_params[i], 1e-6, 1e-5);
     }
-    assert!(optim::adam(g, &c, 0, &state[1].0, &views[1], &state[1].1, &state[1].2, AdamConfig::with_lr(-1.0)).is_err());
+    assert!(
+        optim::adam(g, &c, 0, &state[1].0, &views[1], &state[1].1, &state[1].2, AdamConfig::with_lr(-1.0)).is_err()
+    );
 }
 
 #[test]
@@ -382,7 +476,8 @@ fn buffers_over_the_adapters_limits_are_errors_not_panics() {
     #[repr(C)]
     #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
     struct P([u32; 4]);
-    let err = g.dispatch(&kernel, &P([4, 0, 0, 0]), &[&t], [u32::MAX, 1, 1]).err().expect("too many workgroups").to_string();
+    let err =
+        g.dispatch(&kernel, &P([4, 0, 0, 0]), &[&t], [u32::MAX, 1, 1]).err().expect("too many workgroups").to_string();
     assert!(err.contains("reduce/fill") && err.contains("workgroups"), "{err}");
     // Params of the wrong size for the shader's uniform are caught before binding.
     #[repr(C)]
@@ -399,7 +494,12 @@ fn polyak_and_td_target_match_twins() {
     let mut r = rng("polyak_td");
     let g = gpu();
     for &n in LENS {
-        let (src, tgt, rew, q) = (random_vec(&mut r, n, 1.0), random_vec(&mut r, n, 1.0), random_vec(&mut r, n, 2.0), random_vec(&mut r, n, 5.0));
+        let (src, tgt, rew, q) = (
+            random_vec(&mut r, n, 1.0),
+            random_vec(&mut r, n, 1.0),
+            random_vec(&mut r, n, 2.0),
+            random_vec(&mut r, n, 5.0),
+        );
         let done: Vec<f32> = (0..n).map(|i| (i % 3 == 0) as u32 as f32).collect();
         let (ts, tt) = (upload(&src), upload(&tgt));
         let (tr, td, tq, ty) = (upload(&rew), upload(&done), upload(&q), poisoned(n));
@@ -451,18 +551,22 @@ fn gather_windows_matches_twin() {
     let mut r = rng("gather_windows");
     let g = gpu();
     // One window, a window past the workgroup, and the paper's batch of 64 windows of 64 x 24.
-    for &(batch, window, features, obs, ring) in &[(1usize, 1usize, 1usize, 1usize, 1usize), (3, 7, 5, 3, 40), (64, 64, 24, 18, 5000)] {
+    for &(batch, window, features, obs, ring) in
+        &[(1usize, 1usize, 1usize, 1usize, 1usize), (3, 7, 5, 3, 40), (64, 64, 24, 18, 5000)]
+    {
         let shape = GatherShape { batch, window, features, obs, ring };
         let steps = random_vec(&mut r, ring * features, 1.0);
         let starts: Vec<u32> = (0..batch).map(|_| r.random_range(0..ring as u32)).collect();
         // Some windows cut short by their episode's end (zero padding), some across the ring's end.
-        let lengths: Vec<u32> = (0..batch).map(|b| if b % 3 == 0 { r.random_range(1..=window as u32) } else { window as u32 }).collect();
+        let lengths: Vec<u32> =
+            (0..batch).map(|b| if b % 3 == 0 { r.random_range(1..=window as u32) } else { window as u32 }).collect();
         let (tw, tc, ts) = (poisoned(batch * window * features), poisoned(batch * features), poisoned(batch * obs));
         let (tst, tl) = (counters(&starts), counters(&lengths));
         let mut p = Program::new();
         p.push(replay::gather_windows(g, &upload(&steps), &tst, &tl, &tw, &tc, &ts, shape).unwrap());
         g.run(&p).unwrap();
-        let (mut w, mut c, mut s) = (vec![0.0; batch * window * features], vec![0.0; batch * features], vec![0.0; batch * obs]);
+        let (mut w, mut c, mut s) =
+            (vec![0.0; batch * window * features], vec![0.0; batch * features], vec![0.0; batch * obs]);
         replay::cpu::gather_windows(&steps, &starts, &lengths, &mut w, &mut c, &mut s, shape);
         assert_close("windows", &download(&tw), &w, 0.0, 0.0);
         assert_close("conditions", &download(&tc), &c, 0.0, 0.0);
@@ -477,5 +581,18 @@ fn gather_windows_matches_twin() {
         }
     }
     let shape = GatherShape { batch: 2, window: 3, features: 4, obs: 5, ring: 10 };
-    assert!(replay::gather_windows(g, &upload(&[0.0; 40]), &counters(&[0, 0]), &counters(&[1, 1]), &poisoned(24), &poisoned(8), &poisoned(10), shape).is_err(), "obs > features");
+    assert!(
+        replay::gather_windows(
+            g,
+            &upload(&[0.0; 40]),
+            &counters(&[0, 0]),
+            &counters(&[1, 1]),
+            &poisoned(24),
+            &poisoned(8),
+            &poisoned(10),
+            shape
+        )
+        .is_err(),
+        "obs > features"
+    );
 }

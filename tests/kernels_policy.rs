@@ -82,7 +82,8 @@ fn squashed_gaussian_twin_matches_finite_differences() {
     for row in 0..rows {
         for j in 0..cols {
             head[row * 2 * cols + j] = r.random_range(-0.5..0.5);
-            head[row * 2 * cols + cols + j] = if j == 2 { r.random_range(-7.0..-6.0) } else { r.random_range(-1.0..0.3) };
+            head[row * 2 * cols + cols + j] =
+                if j == 2 { r.random_range(-7.0..-6.0) } else { r.random_range(-1.0..0.3) };
         }
     }
     let (wa, wl) = (random_vec(&mut r, rows * cols, 1.0), random_vec(&mut r, rows, 1.0));
@@ -95,10 +96,18 @@ fn squashed_gaussian_twin_matches_finite_differences() {
     let (a, e, _) = forward(&head);
     let mut dh = vec![0.0; 2 * n];
     policy::cpu::squashed_gaussian_backward(&head, &e, &a, &wa, &wl, &mut dh, rows, SAC_CLIP);
-    let checked = check_gradient("squashed head", &head, &dh, 2e-3, 5e-3, |h| {
-        let (a, _, l) = forward(h);
-        dot(&a, &wa) + dot(&l, &wl)
-    }, |_, _, _| false);
+    let checked = check_gradient(
+        "squashed head",
+        &head,
+        &dh,
+        2e-3,
+        5e-3,
+        |h| {
+            let (a, _, l) = forward(h);
+            dot(&a, &wa) + dot(&l, &wl)
+        },
+        |_, _, _| false,
+    );
     assert_eq!(checked, 2 * n);
     // The clipped log-stds (j = 2, below lo) get no gradient.
     for row in 0..rows {
@@ -112,7 +121,12 @@ fn gaussian_log_prob_matches_twin_and_finite_differences() {
     let g = gpu();
     for &(rows, cols) in SHAPES {
         let n = rows * cols;
-        let (mu, ls, act, dl) = (random_vec(&mut r, n, 1.0), random_vec(&mut r, cols, 1.0), random_vec(&mut r, n, 2.0), random_vec(&mut r, rows, 1.0));
+        let (mu, ls, act, dl) = (
+            random_vec(&mut r, n, 1.0),
+            random_vec(&mut r, cols, 1.0),
+            random_vec(&mut r, n, 2.0),
+            random_vec(&mut r, rows, 1.0),
+        );
         let (tl, tdm, tds) = (poisoned(rows), poisoned(n), poisoned(n));
         let (tmu, tls, tact, tdl) = (upload(&mu), upload(&ls), upload(&act), upload(&dl));
         let mut p = Program::new();
@@ -129,7 +143,12 @@ fn gaussian_log_prob_matches_twin_and_finite_differences() {
     // Finite differences on the twin; the log-std gradient is the per-row terms summed.
     let (rows, cols) = (7, 3);
     let n = rows * cols;
-    let (mu, ls, act, wl) = (random_vec(&mut r, n, 1.0), random_vec(&mut r, cols, 0.5), random_vec(&mut r, n, 2.0), random_vec(&mut r, rows, 1.0));
+    let (mu, ls, act, wl) = (
+        random_vec(&mut r, n, 1.0),
+        random_vec(&mut r, cols, 0.5),
+        random_vec(&mut r, n, 2.0),
+        random_vec(&mut r, rows, 1.0),
+    );
     let logp = |mu: &[f32], ls: &[f32]| {
         let mut l = vec![0.0; rows];
         policy::cpu::gaussian_log_prob(mu, ls, &act, &mut l, rows);
@@ -151,7 +170,9 @@ fn clipped_surrogate_matches_twin_finite_differences_and_its_definition() {
             let (lp, old, adv) = (random_vec(&mut r, n, 0.5), random_vec(&mut r, n, 0.5), random_vec(&mut r, n, 2.0));
             let (td, tl, tc) = (poisoned(n), poisoned(1), poisoned(1));
             let mut p = Program::new();
-            p.push(policy::clipped_surrogate(g, &upload(&lp), &upload(&old), &upload(&adv), &td, &tl, &tc, clip).unwrap());
+            p.push(
+                policy::clipped_surrogate(g, &upload(&lp), &upload(&old), &upload(&adv), &td, &tl, &tc, clip).unwrap(),
+            );
             g.run(&p).unwrap();
             let mut d = vec![0.0; n];
             let (loss, clipped) = policy::cpu::clipped_surrogate(&lp, &old, &adv, &mut d, clip);
@@ -201,7 +222,9 @@ fn entropy_temperature_matches_twin_and_finite_differences() {
         assert_close("loss", &download(&tl), &[loss], 1e-5, 1e-5);
         assert_close("grad", &download(&tg), &[grad], 1e-5, 1e-5);
         let h = 1e-2f32;
-        let fd = (policy::cpu::entropy_temperature(log_alpha + h, &logp, -6.0).0 - policy::cpu::entropy_temperature(log_alpha - h, &logp, -6.0).0) / (2.0 * h);
+        let fd = (policy::cpu::entropy_temperature(log_alpha + h, &logp, -6.0).0
+            - policy::cpu::entropy_temperature(log_alpha - h, &logp, -6.0).0)
+            / (2.0 * h);
         assert!((fd - grad).abs() <= 1e-3 * (1.0 + grad.abs()), "{fd} vs {grad}");
     }
     // Entropy above target (logp below -target): alpha falls.
@@ -248,12 +271,33 @@ fn policy_kernels_reject_bad_shapes() {
     let c = counters(&[0]);
     let key = RngKey { seed: 0, stream: 0, counter_slot: 0 };
     let t = |n: usize| poisoned(n);
-    assert!(policy::squashed_gaussian_forward(g, &c, &t(5), &t(2), &t(2), &t(1), 1, SAC_CLIP, true, key).is_err(), "head must be 2 x action");
-    assert!(policy::squashed_gaussian_forward(g, &c, &t(4), &t(2), &t(2), &t(1), 1, SAC_CLIP, true, RngKey { counter_slot: 3, ..key }).is_err(), "counter slot");
+    assert!(
+        policy::squashed_gaussian_forward(g, &c, &t(5), &t(2), &t(2), &t(1), 1, SAC_CLIP, true, key).is_err(),
+        "head must be 2 x action"
+    );
+    assert!(
+        policy::squashed_gaussian_forward(
+            g,
+            &c,
+            &t(4),
+            &t(2),
+            &t(2),
+            &t(1),
+            1,
+            SAC_CLIP,
+            true,
+            RngKey { counter_slot: 3, ..key }
+        )
+        .is_err(),
+        "counter slot"
+    );
     assert!(policy::squashed_gaussian_backward(g, &t(4), &t(2), &t(2), &t(2), &t(1), &t(3), 1, SAC_CLIP).is_err());
     assert!(policy::gaussian_log_prob(g, &t(6), &t(4), &t(6), &t(2), 2).is_err(), "log_std must have a column count");
     assert!(policy::gaussian_log_prob_backward(g, &t(6), &t(3), &t(6), &t(2), &t(6), &t(5), 2).is_err());
-    assert!(policy::clipped_surrogate(g, &t(3), &t(3), &t(3), &t(3), &t(1), &t(1), 0.0).is_err(), "clip must be positive");
+    assert!(
+        policy::clipped_surrogate(g, &t(3), &t(3), &t(3), &t(3), &t(1), &t(1), 0.0).is_err(),
+        "clip must be positive"
+    );
     assert!(policy::clipped_surrogate(g, &t(3), &t(2), &t(3), &t(3), &t(1), &t(1), 0.2).is_err());
     assert!(policy::entropy_temperature(g, &t(2), &t(3), &t(1), &t(1), 0.0).is_err());
     assert!(elementwise::add_exp_scaled(g, &t(3), &t(3), &t(2), &t(3), 1.0).is_err());

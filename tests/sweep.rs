@@ -72,7 +72,12 @@ fn a_sweep_runs_skips_finished_runs_resumes_interrupted_ones_and_reports() {
     std::fs::write(&metrics, "step,episode,charts/episodic_return\n12,1,not-a-number\n").unwrap();
     let (ok, out, err) = vdfp(&["report", dir.to_str().unwrap()], &[]);
     assert!(ok, "{err}");
-    assert!(out.contains("report of 3 runs (1 left out)") && err.contains("left out:") && err.contains("not a step and a finite return"), "{out}{err}");
+    assert!(
+        out.contains("report of 3 runs (1 left out)")
+            && err.contains("left out:")
+            && err.contains("not a step and a finite return"),
+        "{out}{err}"
+    );
     let md = std::fs::read_to_string(dir.join("report/results.md")).unwrap();
     assert!(md.contains("Left out (1)") && md.contains("| InvertedPendulum-v5 | ddpg | 1 |"), "{md}");
     for f in ["curves.png", "curves.svg", "results.csv"] {
@@ -89,7 +94,10 @@ fn a_sweep_runs_skips_finished_runs_resumes_interrupted_ones_and_reports() {
 #[test]
 fn sweep_refuses_unknown_suites_and_folders_of_another_suite_or_version() {
     let (ok, _, err) = vdfp(&["sweep", "mian", "--out", "/tmp/never-created"], &[]);
-    assert!(!ok && err.contains("unknown suite \"mian\"") && err.contains("main, ablation, delay1, delay2, smoke"), "{err}");
+    assert!(
+        !ok && err.contains("unknown suite \"mian\"") && err.contains("main, ablation, delay1, delay2, smoke"),
+        "{err}"
+    );
     assert!(!Path::new("/tmp/never-created").exists());
     let dir = scratch("refuse");
     let (ok, _, err) = vdfp(&["sweep", "smoke", "--out", dir.to_str().unwrap(), "--list"], &[]);
@@ -121,7 +129,12 @@ fn slurm_submission_shows_a_missing_or_refusing_sbatch() {
     let (ok, _, err) = smoke(&dir, &["--slurm", "--partition", "gpu", "--sbatch-arg=--qos=long"], &[("PATH", &path)]);
     assert!(!ok && err.contains("invalid partition specified: gpu"), "{err}");
     let script = std::fs::read_to_string(dir.join("slurm-array.sh")).unwrap();
-    assert!(script.contains("#SBATCH --array=0,1,2,3") && script.contains("#SBATCH --partition=gpu") && script.contains("--index \"$SLURM_ARRAY_TASK_ID\""), "{script}");
+    assert!(
+        script.contains("#SBATCH --array=0,1,2,3")
+            && script.contains("#SBATCH --partition=gpu")
+            && script.contains("--index \"$SLURM_ARRAY_TASK_ID\""),
+        "{script}"
+    );
     // An sbatch that accepts it: the job id is reported.
     std::fs::write(&fake, "#!/bin/sh\necho 4242\n").unwrap();
     let (ok, out, err) = smoke(&dir, &["--slurm"], &[("PATH", &path)]);

@@ -46,11 +46,14 @@ fn comparable(path: &Path) -> Vec<String> {
     let text = std::fs::read_to_string(path).unwrap();
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let keep: Vec<usize> = header.iter().enumerate().filter(|(_, h)| !matches!(**h, "charts/SPS" | "wall_time")).map(|(i, _)| i).collect();
-    lines.map(|l| {
-        let cells: Vec<&str> = l.split(',').collect();
-        keep.iter().map(|&i| cells[i]).collect::<Vec<_>>().join(",")
-    }).collect()
+    let keep: Vec<usize> =
+        header.iter().enumerate().filter(|(_, h)| !matches!(**h, "charts/SPS" | "wall_time")).map(|(i, _)| i).collect();
+    lines
+        .map(|l| {
+            let cells: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&i| cells[i]).collect::<Vec<_>>().join(",")
+        })
+        .collect()
 }
 
 #[test]
@@ -74,9 +77,25 @@ fn overlapping_independent_ops_gives_the_same_bits_as_program_order() {
     use vdfp_gpu::nn::executor::Executor;
     // The paper's widths and batch on the tiny task, so that no program is
     // small enough to run inline.
-    let paper = ["vdfp.batch_size=64", "vdfp.code_size=100", "vdfp.latent_size=50", "vdfp.conv_heights=[1, 2, 4, 8, 16, 32, 64]", "vdfp.conv_filters=[20, 20, 10, 10, 5, 5, 5]"];
-    let widths = ["vdfp.encoder_width=400", "vdfp.encoder_hidden=200", "vdfp.decoder_width=200", "vdfp.decoder_hidden=400", "vdfp.actor_hidden=[200, 100]"];
-    for extra in [&[][..], &["vdfp.representation=\"lstm\"", "vdfp.lstm_hidden=100"][..], &["vdfp.overlap_actor_update=true"][..]] {
+    let paper = [
+        "vdfp.batch_size=64",
+        "vdfp.code_size=100",
+        "vdfp.latent_size=50",
+        "vdfp.conv_heights=[1, 2, 4, 8, 16, 32, 64]",
+        "vdfp.conv_filters=[20, 20, 10, 10, 5, 5, 5]",
+    ];
+    let widths = [
+        "vdfp.encoder_width=400",
+        "vdfp.encoder_hidden=200",
+        "vdfp.decoder_width=200",
+        "vdfp.decoder_hidden=400",
+        "vdfp.actor_hidden=[200, 100]",
+    ];
+    for extra in [
+        &[][..],
+        &["vdfp.representation=\"lstm\"", "vdfp.lstm_hidden=100"][..],
+        &["vdfp.overlap_actor_update=true"][..],
+    ] {
         let sets: Vec<&str> = paper.iter().chain(&widths).chain(extra).copied().collect();
         let config = tiny(&sets);
         let run = |overlap_ops: bool| {
@@ -131,7 +150,12 @@ fn prefetching_the_next_batch_gives_the_same_bits_as_not() {
     for (device, order, schedule, actor_batch) in cases {
         let run = |prefetch: bool| {
             let overlap = format!("vdfp.overlap_actor_update={order}");
-            let config = tiny(&[&format!("vdfp.prefetch_batch={prefetch}"), &overlap, &format!("vdfp.return_schedule=\"{schedule}\""), &format!("vdfp.actor_batch=\"{actor_batch}\"")]);
+            let config = tiny(&[
+                &format!("vdfp.prefetch_batch={prefetch}"),
+                &overlap,
+                &format!("vdfp.return_schedule=\"{schedule}\""),
+                &format!("vdfp.actor_batch=\"{actor_batch}\""),
+            ]);
             let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(device, g)).unwrap();
             agent.fill_replay_synthetic(5);
             let start = config.vdfp.pretrain_until;
@@ -149,7 +173,10 @@ fn prefetching_the_next_batch_gives_the_same_bits_as_not() {
         // 40 steps, of which the ones after a return update (every 10) or an episode end (every 13) start cold.
         assert!(hits >= 25, "{device:?}: only {hits} steps used a prefetched batch");
         for ((name, x), (_, y)) in with.iter().zip(&without) {
-            assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "{device:?}, overlap {order}, {schedule}, {actor_batch} actor batch: {name} differs with the prefetch");
+            assert!(
+                x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()),
+                "{device:?}, overlap {order}, {schedule}, {actor_batch} actor batch: {name} differs with the prefetch"
+            );
         }
     }
 }
@@ -176,7 +203,9 @@ fn the_episode_end_return_schedule_runs_the_interleaved_count_at_episode_ends() 
         agent.return_updates() - before
     };
     let v = tiny(&[]).vdfp;
-    let multiples = |steps: u64| (v.pretrain_until..v.pretrain_until + steps).filter(|s| s.is_multiple_of(v.return_every)).count() as u64;
+    let multiples = |steps: u64| {
+        (v.pretrain_until..v.pretrain_until + steps).filter(|s| s.is_multiple_of(v.return_every)).count() as u64
+    };
     assert_eq!(run("interleaved", false), multiples(3 * 35));
     assert_eq!(run("episode_end", false), multiples(3 * 35));
     assert_eq!(run("interleaved", true), multiples(2 * 35 + 20));
@@ -193,7 +222,8 @@ fn cpu_twins_and_fallback_adapter_agree_step_by_step_with_the_actor_update_overl
 /// batch either way) do not.
 #[test]
 fn overlapping_the_actor_update_uses_the_decoder_from_before_the_vae_step() {
-    let (paper, overlapped) = (two_updates_with("vdfp.overlap_actor_update=false"), two_updates_with("vdfp.overlap_actor_update=true"));
+    let (paper, overlapped) =
+        (two_updates_with("vdfp.overlap_actor_update=false"), two_updates_with("vdfp.overlap_actor_update=true"));
     assert!(any_bits_differ(&paper, &overlapped, "actor"), "the actor should train through a different decoder");
     assert!(!any_bits_differ(&paper, &overlapped, "vae"), "the VAE's update does not depend on the order");
 }
@@ -211,7 +241,10 @@ fn two_updates_with(set: &str) -> Vec<(String, Vec<f32>)> {
 /// Whether any parameter named `prefix.*` has other bits in `a` than in `b` (there must be one).
 fn any_bits_differ(a: &[(String, Vec<f32>)], b: &[(String, Vec<f32>)], prefix: &str) -> bool {
     assert!(a.iter().any(|(name, _)| name.starts_with(prefix)), "no parameter is named {prefix}.*");
-    a.iter().zip(b).filter(|((name, _), _)| name.starts_with(prefix)).any(|((_, x), (_, y))| x.iter().zip(y).any(|(p, q)| p.to_bits() != q.to_bits()))
+    a.iter()
+        .zip(b)
+        .filter(|((name, _), _)| name.starts_with(prefix))
+        .any(|((_, x), (_, y))| x.iter().zip(y).any(|(p, q)| p.to_bits() != q.to_bits()))
 }
 
 #[test]
@@ -225,7 +258,8 @@ fn cpu_twins_and_fallback_adapter_agree_step_by_step_with_a_separate_actor_batch
 /// draw, not a copy of the VAE's.
 #[test]
 fn a_separate_actor_batch_changes_the_actors_states_and_nothing_else() {
-    let (shared, separate) = (two_updates_with("vdfp.actor_batch=\"shared\""), two_updates_with("vdfp.actor_batch=\"separate\""));
+    let (shared, separate) =
+        (two_updates_with("vdfp.actor_batch=\"shared\""), two_updates_with("vdfp.actor_batch=\"separate\""));
     assert!(any_bits_differ(&shared, &separate, "actor"), "the actor should train on other states");
     assert!(!any_bits_differ(&shared, &separate, "vae"), "the VAE's batch does not depend on the actor's");
     assert!(!any_bits_differ(&shared, &separate, "return"), "nor does the return model's");
@@ -236,7 +270,8 @@ fn a_separate_actor_batch_changes_the_actors_states_and_nothing_else() {
 fn agree_step_by_step(sets: &[&str], steps: u64, early_tol: f32) {
     let config = tiny(sets);
     let mut a = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
-    let mut b = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::CpuAdapter, g)).expect("the fallback adapter (lavapipe) is needed for this test");
+    let mut b = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::CpuAdapter, g))
+        .expect("the fallback adapter (lavapipe) is needed for this test");
     a.fill_replay_synthetic(5);
     b.fill_replay_synthetic(5);
     let checkpoints = [1u64, 10, 50, 100, 200];
@@ -275,96 +310,144 @@ fn agree_step_by_step(sets: &[&str], steps: u64, early_tol: f32) {
 
 /// `--set`s that turn the tiny config into a tiny DDPG.
 const TINY_DDPG: [&str; 10] = [
-    "--set", "algo=\"ddpg\"",
-    "--set", "ddpg.random_steps=50",
-    "--set", "ddpg.batch_size=8",
-    "--set", "ddpg.actor_hidden=[16, 8]",
-    "--set", "ddpg.critic_hidden=8",
+    "--set",
+    "algo=\"ddpg\"",
+    "--set",
+    "ddpg.random_steps=50",
+    "--set",
+    "ddpg.batch_size=8",
+    "--set",
+    "ddpg.actor_hidden=[16, 8]",
+    "--set",
+    "ddpg.critic_hidden=8",
 ];
 
 /// `--set`s that turn the tiny config into a tiny TD3.
 const TINY_TD3: [&str; 10] = [
-    "--set", "algo=\"td3\"",
-    "--set", "td3.random_steps=50",
-    "--set", "td3.batch_size=8",
-    "--set", "td3.actor_hidden=[16, 8]",
-    "--set", "td3.critic_hidden=[16, 8]",
+    "--set",
+    "algo=\"td3\"",
+    "--set",
+    "td3.random_steps=50",
+    "--set",
+    "td3.batch_size=8",
+    "--set",
+    "td3.actor_hidden=[16, 8]",
+    "--set",
+    "td3.critic_hidden=[16, 8]",
 ];
 
 /// `--set`s that turn the tiny config into a tiny DDSR.
 const TINY_DDSR: [&str; 16] = [
-    "--set", "algo=\"ddsr\"",
-    "--set", "ddsr.random_steps=50",
-    "--set", "ddsr.batch_size=8",
-    "--set", "ddsr.actor_hidden=[16, 8]",
-    "--set", "ddsr.representation_hidden=[16]",
-    "--set", "ddsr.representation_dim=6",
-    "--set", "ddsr.reconstruction_hidden=[8]",
-    "--set", "ddsr.sr_hidden=[16, 8]",
+    "--set",
+    "algo=\"ddsr\"",
+    "--set",
+    "ddsr.random_steps=50",
+    "--set",
+    "ddsr.batch_size=8",
+    "--set",
+    "ddsr.actor_hidden=[16, 8]",
+    "--set",
+    "ddsr.representation_hidden=[16]",
+    "--set",
+    "ddsr.representation_dim=6",
+    "--set",
+    "ddsr.reconstruction_hidden=[8]",
+    "--set",
+    "ddsr.sr_hidden=[16, 8]",
 ];
 
 /// `--set`s that turn the tiny config into a tiny SAC.
 const TINY_SAC: [&str; 10] = [
-    "--set", "algo=\"sac\"",
-    "--set", "sac.random_steps=50",
-    "--set", "sac.batch_size=8",
-    "--set", "sac.actor_hidden=[16, 8]",
-    "--set", "sac.critic_hidden=[16, 8]",
+    "--set",
+    "algo=\"sac\"",
+    "--set",
+    "sac.random_steps=50",
+    "--set",
+    "sac.batch_size=8",
+    "--set",
+    "sac.actor_hidden=[16, 8]",
+    "--set",
+    "sac.critic_hidden=[16, 8]",
 ];
 
 /// `--set`s that turn the tiny config into a tiny PPO (A2C: [`TINY_A2C`]).
 const TINY_PPO: [&str; 12] = [
-    "--set", "algo=\"ppo\"",
-    "--set", "ppo.batch_size=8",
-    "--set", "ppo.min_steps_per_update=16",
-    "--set", "ppo.actor_hidden=[16, 8]",
-    "--set", "ppo.critic_hidden=[16]",
-    "--set", "ppo.actor_epochs=3",
+    "--set",
+    "algo=\"ppo\"",
+    "--set",
+    "ppo.batch_size=8",
+    "--set",
+    "ppo.min_steps_per_update=16",
+    "--set",
+    "ppo.actor_hidden=[16, 8]",
+    "--set",
+    "ppo.critic_hidden=[16]",
+    "--set",
+    "ppo.actor_epochs=3",
 ];
 
 const TINY_A2C: [&str; 12] = [
-    "--set", "algo=\"a2c\"",
-    "--set", "a2c.batch_size=8",
-    "--set", "a2c.min_steps_per_update=16",
-    "--set", "a2c.actor_hidden=[16, 8]",
-    "--set", "a2c.critic_hidden=[16]",
-    "--set", "a2c.actor_epochs=3",
+    "--set",
+    "algo=\"a2c\"",
+    "--set",
+    "a2c.batch_size=8",
+    "--set",
+    "a2c.min_steps_per_update=16",
+    "--set",
+    "a2c.actor_hidden=[16, 8]",
+    "--set",
+    "a2c.critic_hidden=[16]",
+    "--set",
+    "a2c.actor_epochs=3",
 ];
 
 #[test]
 fn a_resumed_run_matches_one_that_never_stopped_on_both_executors() {
-    let algos = [("vdfp", &[][..]), ("ddpg", &TINY_DDPG[..]), ("td3", &TINY_TD3[..]), ("sac", &TINY_SAC[..]), ("ddsr", &TINY_DDSR[..]), ("ppo", &TINY_PPO[..]), ("a2c", &TINY_A2C[..])];
+    let algos = [
+        ("vdfp", &[][..]),
+        ("ddpg", &TINY_DDPG[..]),
+        ("td3", &TINY_TD3[..]),
+        ("sac", &TINY_SAC[..]),
+        ("ddsr", &TINY_DDSR[..]),
+        ("ppo", &TINY_PPO[..]),
+        ("a2c", &TINY_A2C[..]),
+    ];
     for (algo, extra) in algos {
-    for device in ["cpu", "cpu-adapter"] {
-        let dir = scratch(&format!("resume-{algo}-{device}"));
-        let (straight, stopped) = (dir.join("straight"), dir.join("stopped"));
-        let mut args = vec!["train", "--config", TINY, "--device", device, "--no-progress"];
-        args.extend_from_slice(extra);
-        let set_dir = |d: &Path| format!("run.dir=\"{}\"", d.display());
-        let (a1, a2) = (set_dir(&straight), set_dir(&stopped));
-        fn with<'a>(args: &[&'a str], d: &'a str) -> Vec<&'a str> {
-            let mut v = args.to_vec();
-            v.extend_from_slice(&["--set", d]);
-            v
+        for device in ["cpu", "cpu-adapter"] {
+            let dir = scratch(&format!("resume-{algo}-{device}"));
+            let (straight, stopped) = (dir.join("straight"), dir.join("stopped"));
+            let mut args = vec!["train", "--config", TINY, "--device", device, "--no-progress"];
+            args.extend_from_slice(extra);
+            let set_dir = |d: &Path| format!("run.dir=\"{}\"", d.display());
+            let (a1, a2) = (set_dir(&straight), set_dir(&stopped));
+            fn with<'a>(args: &[&'a str], d: &'a str) -> Vec<&'a str> {
+                let mut v = args.to_vec();
+                v.extend_from_slice(&["--set", d]);
+                v
+            }
+            let (ok, _, err) = vdfp(&with(&args, &a1), &[]);
+            assert!(ok, "{err}");
+            let (ok, out, err) = vdfp(&with(&args, &a2), &[("VDFP_STOP_AFTER_STEP", "170")]);
+            assert!(ok, "{err}");
+            assert!(out.contains("stopped"), "{out}");
+            let run = only_run_in(&stopped);
+            let (ok, out, err) =
+                vdfp(&["train", "--resume", run.to_str().unwrap(), "--device", device, "--no-progress"], &[]);
+            assert!(ok, "{err}");
+            assert!(err.contains("resumed at step") && out.contains("finished at step 400"), "{out}\n{err}");
+            let a = only_run_in(&straight);
+            let (ma, mb) = (comparable(&a.join("metrics.csv")), comparable(&run.join("metrics.csv")));
+            assert!(ma.len() > 10, "too few episodes logged");
+            assert!(ma.last().unwrap().split(',').nth(4).is_some_and(|c| !c.is_empty()), "{algo}: losses were logged");
+            assert_eq!(ma, mb, "{algo} on {device}: metrics differ after resume");
+            assert_eq!(
+                comparable(&a.join("eval.csv")),
+                comparable(&run.join("eval.csv")),
+                "{algo} on {device}: evaluations differ"
+            );
+            let (ok, out, err) = vdfp(&["eval", run.to_str().unwrap(), "--episodes", "2", "--device", device], &[]);
+            assert!(ok && out.contains("mean return"), "{out}{err}");
         }
-        let (ok, _, err) = vdfp(&with(&args, &a1), &[]);
-        assert!(ok, "{err}");
-        let (ok, out, err) = vdfp(&with(&args, &a2), &[("VDFP_STOP_AFTER_STEP", "170")]);
-        assert!(ok, "{err}");
-        assert!(out.contains("stopped"), "{out}");
-        let run = only_run_in(&stopped);
-        let (ok, out, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--device", device, "--no-progress"], &[]);
-        assert!(ok, "{err}");
-        assert!(err.contains("resumed at step") && out.contains("finished at step 400"), "{out}\n{err}");
-        let a = only_run_in(&straight);
-        let (ma, mb) = (comparable(&a.join("metrics.csv")), comparable(&run.join("metrics.csv")));
-        assert!(ma.len() > 10, "too few episodes logged");
-        assert!(ma.last().unwrap().split(',').nth(4).is_some_and(|c| !c.is_empty()), "{algo}: losses were logged");
-        assert_eq!(ma, mb, "{algo} on {device}: metrics differ after resume");
-        assert_eq!(comparable(&a.join("eval.csv")), comparable(&run.join("eval.csv")), "{algo} on {device}: evaluations differ");
-        let (ok, out, err) = vdfp(&["eval", run.to_str().unwrap(), "--episodes", "2", "--device", device], &[]);
-        assert!(ok && out.contains("mean return"), "{out}{err}");
-    }
     }
 }
 
@@ -374,7 +457,8 @@ fn checkpoints_record_layer_shapes_and_flat_ones_from_older_binaries_still_resum
     let (straight, stopped) = (dir.join("straight"), dir.join("stopped"));
     let run_into = |d: &Path, envs: &[(&str, &str)]| {
         let set_dir = format!("run.dir=\"{}\"", d.display());
-        let (ok, out, err) = vdfp(&["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &set_dir], envs);
+        let (ok, out, err) =
+            vdfp(&["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &set_dir], envs);
         assert!(ok, "{out}{err}");
     };
     run_into(&straight, &[]);
@@ -409,7 +493,11 @@ fn checkpoints_record_layer_shapes_and_flat_ones_from_older_binaries_still_resum
     let (ok, out, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--device", "cpu", "--no-progress"], &[]);
     assert!(ok && out.contains("finished at step 400"), "{out}{err}");
     let a = only_run_in(&straight);
-    assert_eq!(comparable(&a.join("metrics.csv")), comparable(&run.join("metrics.csv")), "a flat checkpoint resumed differently");
+    assert_eq!(
+        comparable(&a.join("metrics.csv")),
+        comparable(&run.join("metrics.csv")),
+        "a flat checkpoint resumed differently"
+    );
 }
 
 #[test]
@@ -423,15 +511,32 @@ fn a_nan_loss_stops_the_run_naming_the_loss_and_keeps_the_last_checkpoint() {
     for (algo, extra, blow_up) in cases {
         let dir = scratch(&format!("nan-{algo}"));
         let set_dir = format!("run.dir=\"{}\"", dir.display());
-        let mut args = vec!["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &set_dir, "--set", "run.checkpoint_every=10", "--set", "run.log_every=10"];
+        let mut args = vec![
+            "train",
+            "--config",
+            TINY,
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--set",
+            &set_dir,
+            "--set",
+            "run.checkpoint_every=10",
+            "--set",
+            "run.log_every=10",
+        ];
         args.extend_from_slice(extra);
         args.extend_from_slice(&["--set", blow_up]);
         let (ok, _, err) = vdfp(&args, &[]);
         assert!(!ok, "{algo}: the run went on");
         // Either a loss read-back or the next action sees the divergence first.
-        assert!((err.contains("loss losses/") || err.contains("the policy's action became")) && err.contains("at step"), "{algo}: {err}");
+        assert!(
+            (err.contains("loss losses/") || err.contains("the policy's action became")) && err.contains("at step"),
+            "{algo}: {err}"
+        );
         let run = only_run_in(&dir);
-        let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap()).unwrap();
+        let state: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap()).unwrap();
         let at = state["step"].as_u64().unwrap();
         assert!(at > 0 && at < 400, "{algo}: checkpoint kept from step {at}");
     }
@@ -443,17 +548,36 @@ fn resume_refuses_folders_that_are_not_runs_or_whose_config_changed() {
     let (ok, _, err) = vdfp(&["train", "--resume", dir.to_str().unwrap(), "--device", "cpu"], &[]);
     assert!(!ok && err.contains("not a run folder"), "{err}");
 
-    let (ok, _, err) = vdfp(&["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &format!("run.dir=\"{}\"", dir.display()), "--set", "total_steps=120"], &[]);
+    let (ok, _, err) = vdfp(
+        &[
+            "train",
+            "--config",
+            TINY,
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--set",
+            &format!("run.dir=\"{}\"", dir.display()),
+            "--set",
+            "total_steps=120",
+        ],
+        &[],
+    );
     assert!(ok, "{err}");
     let run = only_run_in(&dir);
-    let (ok, _, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--set", "vdfp.lr_vae=1", "--device", "cpu"], &[]);
+    let (ok, _, err) =
+        vdfp(&["train", "--resume", run.to_str().unwrap(), "--set", "vdfp.lr_vae=1", "--device", "cpu"], &[]);
     assert!(!ok && err.contains("only --set total_steps"), "{err}");
     let config = run.join("config.toml");
     let text = std::fs::read_to_string(&config).unwrap().replace("kl_weight = 1000.0", "kl_weight = 10.0");
     std::fs::write(&config, text).unwrap();
     let (ok, _, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--device", "cpu"], &[]);
     assert!(!ok && err.contains("differs") && err.contains("vdfp.kl_weight: 1000.0 -> 10.0"), "{err}");
-    assert_eq!(err.lines().filter(|l| l.starts_with("  ") && l.contains(" -> ")).count(), 1, "only the changed key is named: {err}");
+    assert_eq!(
+        err.lines().filter(|l| l.starts_with("  ") && l.contains(" -> ")).count(),
+        1,
+        "only the changed key is named: {err}"
+    );
 }
 
 /// The refusal names each changed key with both values, nested keys dotted,
@@ -463,7 +587,10 @@ fn config_differences_name_changed_added_and_removed_keys() {
     use vdfp_gpu::config::toml_differences;
     let old = "seed = 1\n[vdfp]\nkl_weight = 1000.0\nwindow = 64\ngone = true\n";
     let new = "seed = 1\n[vdfp]\nkl_weight = 10.0\nwindow = 64\nactor_batch = \"shared\"\n";
-    assert_eq!(toml_differences(old, new), ["vdfp.actor_batch: (not set) -> \"shared\"", "vdfp.gone: true -> (not set)", "vdfp.kl_weight: 1000.0 -> 10.0"]);
+    assert_eq!(
+        toml_differences(old, new),
+        ["vdfp.actor_batch: (not set) -> \"shared\"", "vdfp.gone: true -> (not set)", "vdfp.kl_weight: 1000.0 -> 10.0"]
+    );
     assert!(toml_differences(new, new).is_empty());
 }
 
@@ -484,8 +611,15 @@ fn resume_refuses_a_checkpoint_written_by_another_algorithm() {
     }
     // The SAC checkpoint moved into the DDPG run.
     std::fs::remove_dir_all(runs[0].join("checkpoint")).unwrap();
-    assert!(Command::new("cp").args(["-r", runs[1].join("checkpoint").to_str().unwrap(), runs[0].to_str().unwrap()]).status().unwrap().success());
-    let (ok, _, err) = vdfp(&["train", "--resume", runs[0].to_str().unwrap(), "--device", "cpu", "--set", "total_steps=200"], &[]);
+    assert!(
+        Command::new("cp")
+            .args(["-r", runs[1].join("checkpoint").to_str().unwrap(), runs[0].to_str().unwrap()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let (ok, _, err) =
+        vdfp(&["train", "--resume", runs[0].to_str().unwrap(), "--device", "cpu", "--set", "total_steps=200"], &[]);
     assert!(!ok && err.contains("written by algorithm \"sac\"") && err.contains("\"ddpg\""), "{err}");
     let (ok, _, err) = vdfp(&["train", "--resume", runs[1].to_str().unwrap(), "--algo", "td3", "--device", "cpu"], &[]);
     assert!(!ok, "{err}");
@@ -496,7 +630,22 @@ fn every_vdfp_ablation_trains_on_the_tiny_config() {
     for variant in vdfp_gpu::sweep::suite::ABLATIONS.iter().map(|(_, sets)| *sets) {
         let dir = scratch(&format!("ablation-{}", variant.join("-").replace(['"', '.', '='], "_")));
         let set_dir = format!("run.dir=\"{}\"", dir.display());
-        let mut args = vec!["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &set_dir, "--set", "total_steps=250", "--set", "vdfp.lstm_hidden=12", "--set", "vdfp.predictor_hidden=[16]"];
+        let mut args = vec![
+            "train",
+            "--config",
+            TINY,
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--set",
+            &set_dir,
+            "--set",
+            "total_steps=250",
+            "--set",
+            "vdfp.lstm_hidden=12",
+            "--set",
+            "vdfp.predictor_hidden=[16]",
+        ];
         for s in variant {
             args.extend_from_slice(&["--set", s]);
         }
@@ -511,7 +660,8 @@ fn every_vdfp_ablation_trains_on_the_tiny_config() {
 
 #[test]
 fn an_unwritable_runs_folder_is_a_clear_error() {
-    let (ok, _, err) = vdfp(&["train", "--config", TINY, "--device", "cpu", "--set", "run.dir=\"/proc/vdfp-runs\""], &[]);
+    let (ok, _, err) =
+        vdfp(&["train", "--config", TINY, "--device", "cpu", "--set", "run.dir=\"/proc/vdfp-runs\""], &[]);
     assert!(!ok && err.contains("/proc/vdfp-runs"), "{err}");
 }
 
@@ -519,7 +669,20 @@ fn an_unwritable_runs_folder_is_a_clear_error() {
 fn ctrl_c_flushes_metrics_writes_a_checkpoint_and_exits_cleanly() {
     let dir = scratch("ctrlc");
     let child = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
-        .args(["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &format!("run.dir=\"{}\"", dir.display()), "--set", "total_steps=1000000", "--set", "run.checkpoint_every=0"])
+        .args([
+            "train",
+            "--config",
+            TINY,
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--set",
+            &format!("run.dir=\"{}\"", dir.display()),
+            "--set",
+            "total_steps=1000000",
+            "--set",
+            "run.checkpoint_every=0",
+        ])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
@@ -527,7 +690,11 @@ fn ctrl_c_flushes_metrics_writes_a_checkpoint_and_exits_cleanly() {
     // Wait until it is training (the metrics file has rows), then interrupt.
     let start = std::time::Instant::now();
     loop {
-        let rows = std::fs::read_dir(&dir).ok().and_then(|mut d| d.next()).and_then(|e| std::fs::read_to_string(e.ok()?.path().join("metrics.csv")).ok()).map_or(0, |t| t.lines().count());
+        let rows = std::fs::read_dir(&dir)
+            .ok()
+            .and_then(|mut d| d.next())
+            .and_then(|e| std::fs::read_to_string(e.ok()?.path().join("metrics.csv")).ok())
+            .map_or(0, |t| t.lines().count());
         if rows > 3 || start.elapsed().as_secs() > 60 {
             break;
         }
@@ -539,10 +706,15 @@ fn ctrl_c_flushes_metrics_writes_a_checkpoint_and_exits_cleanly() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("stopped (checkpoint written)"), "{stdout}");
     let run = only_run_in(&dir);
-    let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap()).unwrap();
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap()).unwrap();
     let step = state["step"].as_u64().unwrap();
     let last_row = std::fs::read_to_string(run.join("metrics.csv")).unwrap().lines().last().unwrap().to_string();
-    assert_eq!(last_row.split(',').next().unwrap(), step.to_string(), "the checkpoint is at the last logged episode end");
+    assert_eq!(
+        last_row.split(',').next().unwrap(),
+        step.to_string(),
+        "the checkpoint is at the last logged episode end"
+    );
 }
 
 /// A tiny tmpfs, unmounted when dropped (needs root, as CI and scripts/test.sh run).
@@ -551,8 +723,16 @@ struct SmallDisk(PathBuf);
 impl SmallDisk {
     fn mount(name: &str, bytes: usize) -> Self {
         let dir = scratch(name);
-        let ok = Command::new("mount").args(["-t", "tmpfs", "-o", &format!("size={bytes}"), "tmpfs", dir.to_str().unwrap()]).status().map(|s| s.success()).unwrap_or(false);
-        assert!(ok, "mounting a small tmpfs at {} failed: this test needs root (it simulates a full disk)", dir.display());
+        let ok = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={bytes}"), "tmpfs", dir.to_str().unwrap()])
+            .status()
+            .map(|s| s.success())
+            .unwrap_or(false);
+        assert!(
+            ok,
+            "mounting a small tmpfs at {} failed: this test needs root (it simulates a full disk)",
+            dir.display()
+        );
         SmallDisk(dir)
     }
 }
@@ -566,14 +746,34 @@ impl Drop for SmallDisk {
 #[test]
 fn a_full_disk_is_a_clear_error_and_the_checkpoint_survives() {
     let disk = SmallDisk::mount("full", 4 << 20);
-    let (ok, _, err) = vdfp(&["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &format!("run.dir=\"{}\"", disk.0.display()), "--set", "total_steps=150"], &[]);
+    let (ok, _, err) = vdfp(
+        &[
+            "train",
+            "--config",
+            TINY,
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--set",
+            &format!("run.dir=\"{}\"", disk.0.display()),
+            "--set",
+            "total_steps=150",
+        ],
+        &[],
+    );
     assert!(ok, "{err}");
     let run = only_run_in(&disk.0);
     let before = std::fs::read(run.join("checkpoint/state.json")).unwrap();
     // Fill the disk.
     let filler = disk.0.join("filler");
-    let _ = Command::new("dd").args(["if=/dev/zero", &format!("of={}", filler.display()), "bs=64k"]).stderr(std::process::Stdio::null()).status();
-    let (ok, _, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--set", "total_steps=400", "--device", "cpu", "--no-progress"], &[]);
+    let _ = Command::new("dd")
+        .args(["if=/dev/zero", &format!("of={}", filler.display()), "bs=64k"])
+        .stderr(std::process::Stdio::null())
+        .status();
+    let (ok, _, err) = vdfp(
+        &["train", "--resume", run.to_str().unwrap(), "--set", "total_steps=400", "--device", "cpu", "--no-progress"],
+        &[],
+    );
     assert!(!ok, "training went on with a full disk");
     assert!(err.contains("No space left on device") && err.contains(&run.display().to_string()), "{err}");
     assert_eq!(std::fs::read(run.join("checkpoint/state.json")).unwrap(), before, "the checkpoint is untouched");
@@ -594,7 +794,13 @@ fn agent_pair(extra: &[&str]) -> (Box<dyn vdfp_gpu::algo::trainer::Agent>, Box<d
 }
 
 /// Greedy and sampled actions and every metric agree between two agents.
-fn assert_agents_agree(algo: &str, step: u64, a: &mut dyn vdfp_gpu::algo::trainer::Agent, b: &mut dyn vdfp_gpu::algo::trainer::Agent, obs: &[f32]) {
+fn assert_agents_agree(
+    algo: &str,
+    step: u64,
+    a: &mut dyn vdfp_gpu::algo::trainer::Agent,
+    b: &mut dyn vdfp_gpu::algo::trainer::Agent,
+    obs: &[f32],
+) {
     let (pa, pb) = (a.policy(obs).unwrap(), b.policy(obs).unwrap());
     assert!((pa[0] - pb[0]).abs() < 1e-4, "{algo} step {step}: actions {pa:?} vs {pb:?}");
     let (sa, sb) = (a.sample_action(obs, step).unwrap(), b.sample_action(obs, step).unwrap());
@@ -608,7 +814,9 @@ fn assert_agents_agree(algo: &str, step: u64, a: &mut dyn vdfp_gpu::algo::traine
 
 #[test]
 fn off_policy_baselines_on_cpu_twins_and_fallback_adapter_agree_step_by_step() {
-    for (algo, extra) in [("ddpg", &TINY_DDPG[..]), ("td3", &TINY_TD3[..]), ("sac", &TINY_SAC[..]), ("ddsr", &TINY_DDSR[..])] {
+    for (algo, extra) in
+        [("ddpg", &TINY_DDPG[..]), ("td3", &TINY_TD3[..]), ("sac", &TINY_SAC[..]), ("ddsr", &TINY_DDSR[..])]
+    {
         let (mut a, mut b) = agent_pair(extra);
         // DDPG sees the time feature (a fifth input).
         let mut obs: Vec<f32> = vec![0.01, -0.02, 0.03, 0.1];
@@ -682,7 +890,14 @@ fn gae_matches_a_hand_computation() {
 fn ddpg_actor_update_raises_q_on_its_batch() {
     use vdfp_gpu::algo::trainer::Agent;
     // A critic that barely moves, so the actor's own effect shows.
-    let config = tiny(&["algo=\"ddpg\"", "ddpg.random_steps=0", "ddpg.batch_size=32", "ddpg.lr_critic=1e-9", "ddpg.tau=1e-9", "ddpg.lr_actor=1e-2"]);
+    let config = tiny(&[
+        "algo=\"ddpg\"",
+        "ddpg.random_steps=0",
+        "ddpg.batch_size=32",
+        "ddpg.lr_critic=1e-9",
+        "ddpg.tau=1e-9",
+        "ddpg.lr_actor=1e-2",
+    ]);
     let mut a = vdfp_gpu::algo::ddpg::DdpgAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
     for i in 0..200u64 {
         // InvertedPendulum's 4 observations and the time feature.

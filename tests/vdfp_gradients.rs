@@ -13,7 +13,13 @@ use vdfp_gpu::nn::cpu_executor::CpuExecutor;
 mod common;
 use common::gradients::check_set;
 
-fn small_config(window: usize, conditioning: Conditioning, return_hidden: usize, predictor: Predictor, representation: RepresentationKind) -> VdfpConfig {
+fn small_config(
+    window: usize,
+    conditioning: Conditioning,
+    return_hidden: usize,
+    predictor: Predictor,
+    representation: RepresentationKind,
+) -> VdfpConfig {
     VdfpConfig {
         window,
         conditioning,
@@ -40,7 +46,14 @@ fn small_config(window: usize, conditioning: Conditioning, return_hidden: usize,
     }
 }
 
-fn model_and_inputs(window: usize, conditioning: Conditioning, return_hidden: usize, predictor: Predictor, representation: RepresentationKind, seed: u64) -> (VdfpModel, CpuExecutor) {
+fn model_and_inputs(
+    window: usize,
+    conditioning: Conditioning,
+    return_hidden: usize,
+    predictor: Predictor,
+    representation: RepresentationKind,
+    seed: u64,
+) -> (VdfpModel, CpuExecutor) {
     let cfg = small_config(window, conditioning, return_hidden, predictor, representation);
     let dims = VdfpDims { obs: 5, act: 2, window, batch: cfg.batch_size, replay_ring: 1 };
     let model = VdfpModel::build_with(dims, &cfg, 3, false).unwrap();
@@ -99,7 +112,11 @@ fn every_training_program_matches_finite_differences() {
             }
             let (checked, bad) = check_set(&mut exec, program, &loss, set, &mut rng);
             report.push(format!("{} L={window} {conditioning:?} return_hidden={return_hidden} {predictor:?} {representation:?}: {bad} of {checked} coordinates off", program.name));
-            assert!(checked >= 2 * set.params.len(), "{}: too few coordinates had a gradient ({checked})", program.name);
+            assert!(
+                checked >= 2 * set.params.len(),
+                "{}: too few coordinates had a gradient ({checked})",
+                program.name
+            );
             // f32 differences across kinks (ReLU, max-pool) can miss now and then; the wiring is wrong if many do.
             assert!(bad * 10 <= checked, "{}", report.last().unwrap());
         }

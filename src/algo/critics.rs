@@ -27,7 +27,12 @@ impl QNet {
         QActs {
             x: g.tensor(format!("{prefix}.x"), b * self.layers[0].inputs),
             h: self.layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.h{i}"), b * l.outputs)).collect(),
-            dz: self.layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.dz{i}"), b * l.outputs)).collect(),
+            dz: self
+                .layers
+                .iter()
+                .enumerate()
+                .map(|(i, l)| g.tensor(format!("{prefix}.dz{i}"), b * l.outputs))
+                .collect(),
             d: self.layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.d{i}"), b * l.outputs)).collect(),
             dx: g.tensor(format!("{prefix}.dx"), b * self.layers[0].inputs),
         }
@@ -53,7 +58,18 @@ impl QNet {
 
     /// Backward from `dq` (in `acts.d.last()`); `input_grad` also writes `acts.dx`.
     pub fn backward(&self, p: &mut Program, acts: &QActs, b: usize, param_grads: bool, input_grad: bool) {
-        mlp_backward(p, &self.layers, acts.x, &acts.h, &acts.d, &acts.dz, b, Activation::Identity, param_grads, input_grad.then_some(acts.dx));
+        mlp_backward(
+            p,
+            &self.layers,
+            acts.x,
+            &acts.h,
+            &acts.d,
+            &acts.dz,
+            b,
+            Activation::Identity,
+            param_grads,
+            input_grad.then_some(acts.dx),
+        );
     }
 }
 

@@ -76,7 +76,15 @@ impl DdpgConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
         check::positive("ddpg", &[("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic)])?;
         check::unit_interval("ddpg", &[("tau", self.tau), ("gamma", self.gamma)])?;
-        check::at_least_one("ddpg", &[("batch_size", self.batch_size), ("replay_size", self.replay_size), ("critic_hidden", self.critic_hidden), ("critic_state_hidden", self.critic_state_hidden)])?;
+        check::at_least_one(
+            "ddpg",
+            &[
+                ("batch_size", self.batch_size),
+                ("replay_size", self.replay_size),
+                ("critic_hidden", self.critic_hidden),
+                ("critic_state_hidden", self.critic_state_hidden),
+            ],
+        )?;
         check::widths("ddpg", &[("actor_hidden", &self.actor_hidden)])?;
         check::non_negative("ddpg", &[("exploration_noise", self.exploration_noise)])
     }
@@ -124,7 +132,13 @@ impl CriticActs {
 }
 
 pub(crate) fn copy(rows: usize, cols: usize, src: (usize, usize), dst: (usize, usize)) -> CopyCols {
-    CopyCols { rows, cols, src: Cols { stride: src.0, offset: src.1 }, dst: Cols { stride: dst.0, offset: dst.1 }, accumulate: false }
+    CopyCols {
+        rows,
+        cols,
+        src: Cols { stride: src.0, offset: src.1 },
+        dst: Cols { stride: dst.0, offset: dst.1 },
+        accumulate: false,
+    }
 }
 
 impl Critic {
@@ -139,8 +153,30 @@ impl Critic {
 
     /// Backward from `acts.dq` into `acts.dx2` (the gradient of `[h1, a]`); `param_grads` also writes the critic's gradients.
     fn backward(&self, p: &mut Program, acts: &CriticActs, s: T, b: usize, param_grads: bool) {
-        self.out.backward(p, acts.h2, acts.q, acts.dq, None, b, Activation::Identity, param_grads, false, Some((acts.dh2, false)));
-        self.hidden.backward(p, acts.x2, acts.h2, acts.dh2, Some(acts.h2_dz), b, Activation::Relu, param_grads, false, Some((acts.dx2, false)));
+        self.out.backward(
+            p,
+            acts.h2,
+            acts.q,
+            acts.dq,
+            None,
+            b,
+            Activation::Identity,
+            param_grads,
+            false,
+            Some((acts.dh2, false)),
+        );
+        self.hidden.backward(
+            p,
+            acts.x2,
+            acts.h2,
+            acts.dh2,
+            Some(acts.h2_dz),
+            b,
+            Activation::Relu,
+            param_grads,
+            false,
+            Some((acts.dx2, false)),
+        );
         if param_grads {
             let w1 = self.state.outputs;
             let act_dim = self.hidden.inputs - w1;
@@ -179,7 +215,12 @@ pub struct DdpgModel {
     pub update_targets: Program,
 }
 
-fn critic_builder(name: &'static str, obs: usize, act: usize, cfg: &DdpgConfig) -> (ParamSetBuilder, [crate::nn::layers::DenseIndex; 3]) {
+fn critic_builder(
+    name: &'static str,
+    obs: usize,
+    act: usize,
+    cfg: &DdpgConfig,
+) -> (ParamSetBuilder, [crate::nn::layers::DenseIndex; 3]) {
     let mut bld = ParamSetBuilder::new(name);
     let s = bld.dense("state", obs, cfg.critic_state_hidden);
     let h = bld.dense("hidden", cfg.critic_state_hidden + act, cfg.critic_hidden);
@@ -201,8 +242,13 @@ impl DdpgModel {
         let critic_target = ctb.allocate(&mut g, AdamConfig::with_lr(cfg.lr_critic as f32));
         let actor_layers: Vec<Dense> = actor.dense_layers(&a_idx);
         let target_actor_layers: Vec<Dense> = actor_target.dense_layers(&at_idx);
-        let crit = Critic { state: critic.dense(c_idx[0]), hidden: critic.dense(c_idx[1]), out: critic.dense(c_idx[2]) };
-        let crit_t = Critic { state: critic_target.dense(ct_idx[0]), hidden: critic_target.dense(ct_idx[1]), out: critic_target.dense(ct_idx[2]) };
+        let crit =
+            Critic { state: critic.dense(c_idx[0]), hidden: critic.dense(c_idx[1]), out: critic.dense(c_idx[2]) };
+        let crit_t = Critic {
+            state: critic_target.dense(ct_idx[0]),
+            hidden: critic_target.dense(ct_idx[1]),
+            out: critic_target.dense(ct_idx[2]),
+        };
 
         let io = DdpgIo {
             states: g.tensor("in.states", b * obs),
@@ -224,7 +270,11 @@ impl DdpgModel {
         let one = tensors(&mut g, "act", &actor_layers, 1);
         let mut act_p = Program::new("act");
         actor_forward(&mut act_p, &actor_layers, io.act_state, &one, 1);
-        act_p.push(Op::CopyCols { src: *one.last().unwrap(), dst: io.act_action, shape: copy(1, act, (act, 0), (act, 0)) });
+        act_p.push(Op::CopyCols {
+            src: *one.last().unwrap(),
+            dst: io.act_action,
+            shape: copy(1, act, (act, 0), (act, 0)),
+        });
 
         // train_critic
         let next_pi = tensors(&mut g, "critic_update.next_pi", &target_actor_layers, b);
@@ -234,10 +284,22 @@ impl DdpgModel {
         let mut train_critic = Program::new("train_critic");
         actor_forward(&mut train_critic, &target_actor_layers, io.next_states, &next_pi, b);
         crit_t.forward(&mut train_critic, &target_acts, io.next_states, *next_pi.last().unwrap(), b, act);
-        train_critic.push(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: target_acts.q, y, gamma: cfg.gamma as f32 });
+        train_critic.push(Op::TdTarget {
+            reward: io.rewards,
+            done: io.dones,
+            q_next: target_acts.q,
+            y,
+            gamma: cfg.gamma as f32,
+        });
         crit.forward(&mut train_critic, &online_acts, io.states, io.actions, b, act);
         train_critic.push(Op::CopyCols { src: online_acts.q, dst: io.q_values, shape: copy(b, 1, (1, 0), (1, 0)) });
-        train_critic.push(Op::MseLoss { pred: online_acts.q, target: y, grad: online_acts.dq, loss: io.loss_critic, weight: 1.0 });
+        train_critic.push(Op::MseLoss {
+            pred: online_acts.q,
+            target: y,
+            grad: online_acts.dq,
+            loss: io.loss_critic,
+            weight: 1.0,
+        });
         crit.backward(&mut train_critic, &online_acts, io.states, b, true);
         critic.adam_step(&mut train_critic);
 
@@ -261,10 +323,29 @@ impl DdpgModel {
 
         // update_targets
         let mut update_targets = Program::new("update_targets");
-        update_targets.push(Op::Polyak { source: actor.span_param, target: actor_target.span_param, tau: cfg.tau as f32 });
-        update_targets.push(Op::Polyak { source: critic.span_param, target: critic_target.span_param, tau: cfg.tau as f32 });
+        update_targets.push(Op::Polyak {
+            source: actor.span_param,
+            target: actor_target.span_param,
+            tau: cfg.tau as f32,
+        });
+        update_targets.push(Op::Polyak {
+            source: critic.span_param,
+            target: critic_target.span_param,
+            tau: cfg.tau as f32,
+        });
 
-        Ok(DdpgModel { graph: g, io, actor, critic, actor_target, critic_target, act: act_p, train_critic, train_actor, update_targets })
+        Ok(DdpgModel {
+            graph: g,
+            io,
+            actor,
+            critic,
+            actor_target,
+            critic_target,
+            act: act_p,
+            train_critic,
+            train_actor,
+            update_targets,
+        })
     }
 }
 
@@ -282,7 +363,13 @@ impl OffPolicyModel for DdpgModel {
 
     fn schedule(config: &RunConfig) -> OffPolicySchedule {
         let c = &config.ddpg;
-        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: c.exploration_noise, warmup: c.warmup }
+        OffPolicySchedule {
+            batch_size: c.batch_size,
+            replay_size: c.replay_size,
+            random_steps: c.random_steps,
+            exploration_noise: c.exploration_noise,
+            warmup: c.warmup,
+        }
     }
 
     fn graph(&self) -> &Graph {
@@ -291,7 +378,13 @@ impl OffPolicyModel for DdpgModel {
 
     fn inputs(&self) -> TransitionInputs {
         let io = self.io;
-        TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones }
+        TransitionInputs {
+            states: io.states,
+            actions: io.actions,
+            rewards: io.rewards,
+            next_states: io.next_states,
+            dones: io.dones,
+        }
     }
 
     fn act(&self) -> (&Program, T, T) {
@@ -314,6 +407,10 @@ impl OffPolicyModel for DdpgModel {
         if updates == 0 {
             return Ok(vec![None; 3]);
         }
-        Ok(vec![Some(mean_of(exec, self.io.loss_critic)?), Some(mean_of(exec, self.io.loss_actor)?), Some(mean_of(exec, self.io.q_values)?)])
+        Ok(vec![
+            Some(mean_of(exec, self.io.loss_critic)?),
+            Some(mean_of(exec, self.io.loss_actor)?),
+            Some(mean_of(exec, self.io.q_values)?),
+        ])
     }
 }

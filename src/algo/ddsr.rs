@@ -32,7 +32,9 @@ use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::optim::AdamConfig;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, DenseIndex, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_builder, mlp_builder};
+use crate::nn::layers::{
+    Dense, DenseIndex, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_builder, mlp_builder,
+};
 
 /// DDSR's settings (the paper's Appendix B values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -80,10 +82,33 @@ impl Default for DdsrConfig {
 
 impl DdsrConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
-        check::positive("ddsr", &[("lr_actor", self.lr_actor), ("lr_sr", self.lr_sr), ("lr_reward", self.lr_reward), ("lr_features", self.lr_features)])?;
+        check::positive(
+            "ddsr",
+            &[
+                ("lr_actor", self.lr_actor),
+                ("lr_sr", self.lr_sr),
+                ("lr_reward", self.lr_reward),
+                ("lr_features", self.lr_features),
+            ],
+        )?;
         check::unit_interval("ddsr", &[("tau", self.tau), ("gamma", self.gamma)])?;
-        check::at_least_one("ddsr", &[("batch_size", self.batch_size), ("replay_size", self.replay_size), ("representation_dim", self.representation_dim)])?;
-        check::widths("ddsr", &[("actor_hidden", &self.actor_hidden), ("representation_hidden", &self.representation_hidden), ("reconstruction_hidden", &self.reconstruction_hidden), ("sr_hidden", &self.sr_hidden)])?;
+        check::at_least_one(
+            "ddsr",
+            &[
+                ("batch_size", self.batch_size),
+                ("replay_size", self.replay_size),
+                ("representation_dim", self.representation_dim),
+            ],
+        )?;
+        check::widths(
+            "ddsr",
+            &[
+                ("actor_hidden", &self.actor_hidden),
+                ("representation_hidden", &self.representation_hidden),
+                ("reconstruction_hidden", &self.reconstruction_hidden),
+                ("sr_hidden", &self.sr_hidden),
+            ],
+        )?;
         if self.sr_hidden.is_empty() {
             return Err("ddsr.sr_hidden needs at least one layer: the action joins the SR network at its second".into());
         }
@@ -241,7 +266,15 @@ impl DdsrModel {
         };
         // phi . w over rows: [rows, d] x [d, 1].
         let dot_w = |p: &mut Program, phi: T, out: T, rows: usize| {
-            p.push(Op::Matmul { a: phi, b: w_reward, bias: None, c: out, shape: MatmulShape::new(rows, 1, d), act: Activation::Identity, accumulate: false });
+            p.push(Op::Matmul {
+                a: phi,
+                b: w_reward,
+                bias: None,
+                c: out,
+                shape: MatmulShape::new(rows, 1, d),
+                act: Activation::Identity,
+                accumulate: false,
+            });
         };
 
         let one = MlpPass::new(&mut g, "act", &actor_l, 1);
@@ -250,26 +283,57 @@ impl DdsrModel {
         act_p.push(Op::CopyCols { src: one.out(), dst: io.act_action, shape: copy(1, act, (act, 0), (act, 0)) });
 
         // train_features: phi(s), its reward prediction and its reconstruction of s.
-        let (fphi, frec) = (MlpPass::new(&mut g, "features.phi", &rep_l, b), MlpPass::new(&mut g, "features.rec", &rec_l, b));
+        let (fphi, frec) =
+            (MlpPass::new(&mut g, "features.phi", &rep_l, b), MlpPass::new(&mut g, "features.rec", &rec_l, b));
         let (r_pred, dr) = (g.tensor("features.r_pred", b), g.tensor("features.dr", b));
         let mut train_features = Program::new("train_features");
         fphi.forward(&mut train_features, &rep_l, io.states, b, Activation::Identity);
         dot_w(&mut train_features, fphi.out(), r_pred, b);
-        train_features.push(Op::MseLoss { pred: r_pred, target: io.rewards, grad: dr, loss: io.loss_reward, weight: 1.0 });
+        train_features.push(Op::MseLoss {
+            pred: r_pred,
+            target: io.rewards,
+            grad: dr,
+            loss: io.loss_reward,
+            weight: 1.0,
+        });
         frec.forward(&mut train_features, &rec_l, fphi.out(), b, Activation::Identity);
-        train_features.push(Op::MseLoss { pred: frec.out(), target: io.states, grad: frec.dout(), loss: io.loss_reconstruction, weight: 1.0 });
+        train_features.push(Op::MseLoss {
+            pred: frec.out(),
+            target: io.states,
+            grad: frec.dout(),
+            loss: io.loss_reconstruction,
+            weight: 1.0,
+        });
         // dw = phi^T dr; dphi = dr w^T + the reconstruction's input gradient.
-        train_features.push(Op::Matmul { a: fphi.out(), b: dr, bias: None, c: dw_reward, shape: MatmulShape { m: d, n: 1, k: b, trans_a: true, trans_b: false }, act: Activation::Identity, accumulate: false });
+        train_features.push(Op::Matmul {
+            a: fphi.out(),
+            b: dr,
+            bias: None,
+            c: dw_reward,
+            shape: MatmulShape { m: d, n: 1, k: b, trans_a: true, trans_b: false },
+            act: Activation::Identity,
+            accumulate: false,
+        });
         frec.backward(&mut train_features, &rec_l, fphi.out(), b, Activation::Identity, true, Some(fphi.dout()));
-        train_features.push(Op::Matmul { a: dr, b: w_reward, bias: None, c: fphi.dout(), shape: MatmulShape { m: b, n: d, k: 1, trans_a: false, trans_b: true }, act: Activation::Identity, accumulate: true });
+        train_features.push(Op::Matmul {
+            a: dr,
+            b: w_reward,
+            bias: None,
+            c: fphi.dout(),
+            shape: MatmulShape { m: b, n: d, k: 1, trans_a: false, trans_b: true },
+            act: Activation::Identity,
+            accumulate: true,
+        });
         fphi.backward(&mut train_features, &rep_l, io.states, b, Activation::Identity, true, None);
         features.adam_step(&mut train_features);
         reward.adam_step(&mut train_features);
 
         // train_sr
-        let (sphi_next, sphi) = (MlpPass::new(&mut g, "sr_update.phi_next", &rep_l, b), MlpPass::new(&mut g, "sr_update.phi", &rep_l, b));
+        let (sphi_next, sphi) =
+            (MlpPass::new(&mut g, "sr_update.phi_next", &rep_l, b), MlpPass::new(&mut g, "sr_update.phi", &rep_l, b));
         let next_pi = MlpPass::new(&mut g, "sr_update.next_pi", &actor_t_l, b);
-        let (target, online) = (SrPass::new(&mut g, "sr_update.target", &sr_t_l, b), SrPass::new(&mut g, "sr_update.online", &sr_l, b));
+        let (target, online) =
+            (SrPass::new(&mut g, "sr_update.target", &sr_t_l, b), SrPass::new(&mut g, "sr_update.online", &sr_l, b));
         let (dones_wide, y) = (g.tensor("sr_update.dones_wide", b * d), g.tensor("sr_update.y", b * d));
         // m(s, a) <- phi(s) + gamma (1 - done) m'(s', pi'(s')), as DSR and the authors have it.
         let mut train_sr = Program::new("train_sr");
@@ -277,16 +341,37 @@ impl DdsrModel {
         sphi_next.forward(&mut train_sr, &rep_l, io.next_states, b, Activation::Identity);
         next_pi.forward(&mut train_sr, &actor_t_l, io.next_states, b, Activation::Tanh);
         target.forward(&mut train_sr, &sr_t_l, sphi_next.out(), next_pi.out(), b, act);
-        train_sr.push(Op::Matmul { a: io.dones, b: io.ones_row, bias: None, c: dones_wide, shape: MatmulShape::new(b, d, 1), act: Activation::Identity, accumulate: false });
-        train_sr.push(Op::TdTarget { reward: sphi.out(), done: dones_wide, q_next: target.out(), y, gamma: cfg.gamma as f32 });
+        train_sr.push(Op::Matmul {
+            a: io.dones,
+            b: io.ones_row,
+            bias: None,
+            c: dones_wide,
+            shape: MatmulShape::new(b, d, 1),
+            act: Activation::Identity,
+            accumulate: false,
+        });
+        train_sr.push(Op::TdTarget {
+            reward: sphi.out(),
+            done: dones_wide,
+            q_next: target.out(),
+            y,
+            gamma: cfg.gamma as f32,
+        });
         online.forward(&mut train_sr, &sr_l, sphi.out(), io.actions, b, act);
-        train_sr.push(Op::MseLoss { pred: online.out(), target: y, grad: online.dout(), loss: io.loss_sr, weight: 1.0 });
+        train_sr.push(Op::MseLoss {
+            pred: online.out(),
+            target: y,
+            grad: online.dout(),
+            loss: io.loss_sr,
+            weight: 1.0,
+        });
         online.backward_params(&mut train_sr, &sr_l, sphi.out(), b, act);
         sr.adam_step(&mut train_sr);
         dot_w(&mut train_sr, online.out(), io.q_values, b);
 
         // train_actor: -mean m(s, pi(s)) . w
-        let (aphi, pi) = (MlpPass::new(&mut g, "actor_update.phi", &rep_l, b), MlpPass::new(&mut g, "actor_update.pi", &actor_l, b));
+        let (aphi, pi) =
+            (MlpPass::new(&mut g, "actor_update.phi", &rep_l, b), MlpPass::new(&mut g, "actor_update.pi", &actor_l, b));
         let apass = SrPass::new(&mut g, "actor_update.sr", &sr_l, b);
         let (q, dq) = (g.tensor("actor_update.q", b), g.tensor("actor_update.dq", b));
         let mut train_actor = Program::new("train_actor");
@@ -296,7 +381,15 @@ impl DdsrModel {
         dot_w(&mut train_actor, apass.out(), q, b);
         train_actor.push(Op::SumAll { x: q, out: io.loss_actor, scale: -1.0 / b as f32 });
         train_actor.push(Op::Fill { out: dq, value: -1.0 / b as f32 });
-        train_actor.push(Op::Matmul { a: dq, b: w_reward, bias: None, c: apass.dout(), shape: MatmulShape { m: b, n: d, k: 1, trans_a: false, trans_b: true }, act: Activation::Identity, accumulate: false });
+        train_actor.push(Op::Matmul {
+            a: dq,
+            b: w_reward,
+            bias: None,
+            c: apass.dout(),
+            shape: MatmulShape { m: b, n: d, k: 1, trans_a: false, trans_b: true },
+            act: Activation::Identity,
+            accumulate: false,
+        });
         apass.backward_to_action(&mut train_actor, &sr_l, b, act, pi.dout());
         pi.backward(&mut train_actor, &actor_l, io.states, b, Activation::Tanh, true, None);
         actor.adam_step(&mut train_actor);
@@ -304,9 +397,21 @@ impl DdsrModel {
         for (src, dst) in [(&actor, &actor_target), (&sr, &sr_target)] {
             train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });
         }
-        Ok(DdsrModel { graph: g, io, actor, actor_target, features, reward, sr, sr_target, act: act_p, train_features, train_sr, train_actor })
+        Ok(DdsrModel {
+            graph: g,
+            io,
+            actor,
+            actor_target,
+            features,
+            reward,
+            sr,
+            sr_target,
+            act: act_p,
+            train_features,
+            train_sr,
+            train_actor,
+        })
     }
-
 }
 
 /// DDSR on an executor.
@@ -314,7 +419,8 @@ pub type DdsrAgent = OffPolicyAgent<DdsrModel>;
 
 impl OffPolicyModel for DdsrModel {
     const ALGO: &'static str = "ddsr";
-    const METRICS: &'static [&'static str] = &["losses/sr", "losses/reward", "losses/reconstruction", "losses/actor", "diagnostics/q_mean"];
+    const METRICS: &'static [&'static str] =
+        &["losses/sr", "losses/reward", "losses/reconstruction", "losses/actor", "diagnostics/q_mean"];
     const LOSSES: usize = 4;
 
     fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
@@ -323,7 +429,13 @@ impl OffPolicyModel for DdsrModel {
 
     fn schedule(config: &RunConfig) -> OffPolicySchedule {
         let c = &config.ddsr;
-        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: c.exploration_noise, warmup: Warmup::Uniform }
+        OffPolicySchedule {
+            batch_size: c.batch_size,
+            replay_size: c.replay_size,
+            random_steps: c.random_steps,
+            exploration_noise: c.exploration_noise,
+            warmup: Warmup::Uniform,
+        }
     }
 
     fn graph(&self) -> &Graph {
@@ -332,7 +444,13 @@ impl OffPolicyModel for DdsrModel {
 
     fn inputs(&self) -> TransitionInputs {
         let io = self.io;
-        TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones }
+        TransitionInputs {
+            states: io.states,
+            actions: io.actions,
+            rewards: io.rewards,
+            next_states: io.next_states,
+            dones: io.dones,
+        }
     }
 
     fn act(&self) -> (&Program, T, T) {
@@ -360,6 +478,9 @@ impl OffPolicyModel for DdsrModel {
             return Ok(vec![None; 5]);
         }
         let io = self.io;
-        [io.loss_sr, io.loss_reward, io.loss_reconstruction, io.loss_actor, io.q_values].into_iter().map(|t| Ok(Some(mean_of(exec, t)?))).collect()
+        [io.loss_sr, io.loss_reward, io.loss_reconstruction, io.loss_actor, io.q_values]
+            .into_iter()
+            .map(|t| Ok(Some(mean_of(exec, t)?)))
+            .collect()
     }
 }

@@ -26,7 +26,10 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
 use super::ddpg::copy;
-use super::trainer::{Agent, AgentState, EpisodeData, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, mean_of, save_param_sets, stream_seed};
+use super::trainer::{
+    Agent, AgentState, EpisodeData, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, mean_of,
+    save_param_sets, stream_seed,
+};
 use crate::config::{RunConfig, check};
 use crate::env::Task;
 use crate::error::Result;
@@ -104,10 +107,21 @@ impl PolicyGradientConfig {
         if !(self.clip > 0.0) {
             return Err(format!("{algo}.clip must be positive (inf: no clipping), got {}", self.clip));
         }
-        check::at_least_one(algo, &[("batch_size", self.batch_size), ("actor_epochs", self.actor_epochs as usize), ("critic_epochs", self.critic_epochs as usize), ("episodes_per_update", self.episodes_per_update as usize)])?;
+        check::at_least_one(
+            algo,
+            &[
+                ("batch_size", self.batch_size),
+                ("actor_epochs", self.actor_epochs as usize),
+                ("critic_epochs", self.critic_epochs as usize),
+                ("episodes_per_update", self.episodes_per_update as usize),
+            ],
+        )?;
         check::widths(algo, &[("actor_hidden", &self.actor_hidden), ("critic_hidden", &self.critic_hidden)])?;
         if self.min_steps_per_update < self.batch_size {
-            return Err(format!("{algo}.min_steps_per_update ({}) must be at least {algo}.batch_size ({})", self.min_steps_per_update, self.batch_size));
+            return Err(format!(
+                "{algo}.min_steps_per_update ({}) must be at least {algo}.batch_size ({})",
+                self.min_steps_per_update, self.batch_size
+            ));
         }
         if !self.initial_log_std.is_finite() {
             return Err(format!("{algo}.initial_log_std must be finite"));
@@ -156,7 +170,13 @@ fn layer_tensors(g: &mut Graph, prefix: &str, layers: &[Dense], rows: usize) -> 
 
 impl PgModel {
     /// `refresh_old_logp`: A2C (the minibatch's own log-probs are the old ones).
-    pub fn build(obs: usize, act: usize, cfg: &PolicyGradientConfig, refresh_old_logp: bool, seed: u32) -> Result<Self> {
+    pub fn build(
+        obs: usize,
+        act: usize,
+        cfg: &PolicyGradientConfig,
+        refresh_old_logp: bool,
+        seed: u32,
+    ) -> Result<Self> {
         let b = cfg.batch_size;
         let mut g = Graph::new();
         let (mut ab, a_idx) = mlp_builder("actor", obs, act, &cfg.actor_hidden, InitScheme::Authors);
@@ -187,7 +207,8 @@ impl PgModel {
         };
         let whole = |rows: usize, cols: usize| copy(rows, cols, (cols, 0), (cols, 0));
         let mean = |p: &mut Program, x: T, h: &[T], rows: usize| mlp_forward(p, &actor_l, x, h, rows, Activation::Tanh);
-        let value = |p: &mut Program, x: T, h: &[T], rows: usize| mlp_forward(p, &critic_l, x, h, rows, Activation::Identity);
+        let value =
+            |p: &mut Program, x: T, h: &[T], rows: usize| mlp_forward(p, &critic_l, x, h, rows, Activation::Identity);
 
         let one = layer_tensors(&mut g, "act.h", &actor_l, 1);
         let mut act_p = Program::new("act");
@@ -202,18 +223,40 @@ impl PgModel {
         mean(&mut sample_p, io.act_state, &drawn, 1);
         let unclipped = LogSigmaClip { lo: -20.0, hi: 20.0 };
         let key = RngKey { seed, stream: 31, counter_slot: sample_slot };
-        sample_p.push(Op::ReparamForward { mu: *drawn.last().unwrap(), log_sigma: log_std, z: io.sample_action, eps, noise_clip: f32::MAX, clip: unclipped, key });
+        sample_p.push(Op::ReparamForward {
+            mu: *drawn.last().unwrap(),
+            log_sigma: log_std,
+            z: io.sample_action,
+            eps,
+            noise_clip: f32::MAX,
+            clip: unclipped,
+            key,
+        });
 
-        let (eh, ev, en) = (layer_tensors(&mut g, "evaluate.pi", &actor_l, b), layer_tensors(&mut g, "evaluate.v", &critic_l, b), layer_tensors(&mut g, "evaluate.next_v", &critic_l, b));
+        let (eh, ev, en) = (
+            layer_tensors(&mut g, "evaluate.pi", &actor_l, b),
+            layer_tensors(&mut g, "evaluate.v", &critic_l, b),
+            layer_tensors(&mut g, "evaluate.next_v", &critic_l, b),
+        );
         let mut evaluate = Program::new("evaluate");
         mean(&mut evaluate, io.states, &eh, b);
-        evaluate.push(Op::GaussianLogProb { mu: *eh.last().unwrap(), log_std, action: io.actions, logp: io.logp, rows: b });
+        evaluate.push(Op::GaussianLogProb {
+            mu: *eh.last().unwrap(),
+            log_std,
+            action: io.actions,
+            logp: io.logp,
+            rows: b,
+        });
         value(&mut evaluate, io.states, &ev, b);
         evaluate.push(Op::CopyCols { src: *ev.last().unwrap(), dst: io.values, shape: whole(b, 1) });
         value(&mut evaluate, io.next_states, &en, b);
         evaluate.push(Op::CopyCols { src: *en.last().unwrap(), dst: io.next_values, shape: whole(b, 1) });
 
-        let (ph, pd, pdz) = (layer_tensors(&mut g, "actor_update.h", &actor_l, b), layer_tensors(&mut g, "actor_update.d", &actor_l, b), layer_tensors(&mut g, "actor_update.dz", &actor_l, b));
+        let (ph, pd, pdz) = (
+            layer_tensors(&mut g, "actor_update.h", &actor_l, b),
+            layer_tensors(&mut g, "actor_update.d", &actor_l, b),
+            layer_tensors(&mut g, "actor_update.dz", &actor_l, b),
+        );
         let (dlogp, dls_rows) = (g.tensor("actor_update.dlogp", b), g.tensor("actor_update.dlog_std_rows", b * act));
         let mut train_actor = Program::new("train_actor");
         mean(&mut train_actor, io.states, &ph, b);
@@ -223,16 +266,42 @@ impl PgModel {
             train_actor.push(Op::CopyCols { src: io.logp, dst: io.logp_old, shape: whole(b, 1) });
         }
         let clip = cfg.clip as f32;
-        train_actor.push(Op::ClippedSurrogate { logp: io.logp, logp_old: io.logp_old, advantage: io.advantages, dlogp, loss: io.loss_actor, clipped: io.clip_fraction, clip });
-        train_actor.push(Op::GaussianLogProbBackward { mu, log_std, action: io.actions, dlogp, dmu: *pd.last().unwrap(), dlog_std_rows: dls_rows, rows: b });
+        train_actor.push(Op::ClippedSurrogate {
+            logp: io.logp,
+            logp_old: io.logp_old,
+            advantage: io.advantages,
+            dlogp,
+            loss: io.loss_actor,
+            clipped: io.clip_fraction,
+            clip,
+        });
+        train_actor.push(Op::GaussianLogProbBackward {
+            mu,
+            log_std,
+            action: io.actions,
+            dlogp,
+            dmu: *pd.last().unwrap(),
+            dlog_std_rows: dls_rows,
+            rows: b,
+        });
         train_actor.push(Op::SumRows { x: dls_rows, out: dlog_std, rows: b, cols: act, scale: 1.0, accumulate: false });
         mlp_backward(&mut train_actor, &actor_l, io.states, &ph, &pd, &pdz, b, Activation::Tanh, true, None);
         actor.adam_step(&mut train_actor);
 
-        let (vh, vd, vdz) = (layer_tensors(&mut g, "critic_update.h", &critic_l, b), layer_tensors(&mut g, "critic_update.d", &critic_l, b), layer_tensors(&mut g, "critic_update.dz", &critic_l, b));
+        let (vh, vd, vdz) = (
+            layer_tensors(&mut g, "critic_update.h", &critic_l, b),
+            layer_tensors(&mut g, "critic_update.d", &critic_l, b),
+            layer_tensors(&mut g, "critic_update.dz", &critic_l, b),
+        );
         let mut train_critic = Program::new("train_critic");
         value(&mut train_critic, io.states, &vh, b);
-        train_critic.push(Op::MseLoss { pred: *vh.last().unwrap(), target: io.returns, grad: *vd.last().unwrap(), loss: io.loss_critic, weight: 1.0 });
+        train_critic.push(Op::MseLoss {
+            pred: *vh.last().unwrap(),
+            target: io.returns,
+            grad: *vd.last().unwrap(),
+            loss: io.loss_critic,
+            weight: 1.0,
+        });
         mlp_backward(&mut train_critic, &critic_l, io.states, &vh, &vd, &vdz, b, Activation::Identity, true, None);
         critic.adam_step(&mut train_critic);
         Ok(PgModel { graph: g, io, actor, critic, act: act_p, sample: sample_p, evaluate, train_actor, train_critic })
@@ -262,19 +331,47 @@ impl Rollout {
     }
 
     fn tensors(&self) -> Vec<(String, Vec<f32>)> {
-        [("states", &self.states), ("actions", &self.actions), ("rewards", &self.rewards), ("next_states", &self.next_states), ("terminated", &self.terminated), ("episode_end", &self.episode_end)]
-            .into_iter()
-            .map(|(n, v)| (n.to_string(), v.clone()))
-            .collect()
+        [
+            ("states", &self.states),
+            ("actions", &self.actions),
+            ("rewards", &self.rewards),
+            ("next_states", &self.next_states),
+            ("terminated", &self.terminated),
+            ("episode_end", &self.episode_end),
+        ]
+        .into_iter()
+        .map(|(n, v)| (n.to_string(), v.clone()))
+        .collect()
     }
 
-    fn restore(&mut self, tensors: Vec<(String, Vec<f32>)>, episodes: u32, obs: usize, act: usize) -> std::result::Result<(), String> {
+    fn restore(
+        &mut self,
+        tensors: Vec<(String, Vec<f32>)>,
+        episodes: u32,
+        obs: usize,
+        act: usize,
+    ) -> std::result::Result<(), String> {
         let mut map: std::collections::HashMap<String, Vec<f32>> = tensors.into_iter().collect();
         let mut take = |name: &str| map.remove(name).ok_or_else(|| format!("the checkpoint's rollout lacks {name}"));
-        let r = Rollout { states: take("states")?, actions: take("actions")?, rewards: take("rewards")?, next_states: take("next_states")?, terminated: take("terminated")?, episode_end: take("episode_end")?, episodes };
+        let r = Rollout {
+            states: take("states")?,
+            actions: take("actions")?,
+            rewards: take("rewards")?,
+            next_states: take("next_states")?,
+            terminated: take("terminated")?,
+            episode_end: take("episode_end")?,
+            episodes,
+        };
         let n = r.len();
-        if r.states.len() != n * obs || r.actions.len() != n * act || r.next_states.len() != n * obs || r.terminated.len() != n || r.episode_end.len() != n {
-            return Err(format!("the checkpoint's rollout tensors do not fit {n} transitions of {obs} observations and {act} actions"));
+        if r.states.len() != n * obs
+            || r.actions.len() != n * act
+            || r.next_states.len() != n * obs
+            || r.terminated.len() != n
+            || r.episode_end.len() != n
+        {
+            return Err(format!(
+                "the checkpoint's rollout tensors do not fit {n} transitions of {obs} observations and {act} actions"
+            ));
         }
         *self = r;
         Ok(())
@@ -283,7 +380,15 @@ impl Rollout {
 
 /// Generalised advantage estimates and the value targets (advantage + V(s)).
 /// `next_values` bootstraps time-limit ends; terminations get no bootstrap.
-pub fn gae(rewards: &[f32], values: &[f32], next_values: &[f32], terminated: &[f32], episode_end: &[f32], gamma: f64, lambda: f64) -> (Vec<f64>, Vec<f64>) {
+pub fn gae(
+    rewards: &[f32],
+    values: &[f32],
+    next_values: &[f32],
+    terminated: &[f32],
+    episode_end: &[f32],
+    gamma: f64,
+    lambda: f64,
+) -> (Vec<f64>, Vec<f64>) {
     let n = rewards.len();
     let mut adv = vec![0.0f64; n];
     let mut running = 0.0f64;
@@ -319,7 +424,10 @@ pub struct PolicyGradientAgent {
 }
 
 impl PolicyGradientAgent {
-    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> Result<Box<dyn Executor>>) -> std::result::Result<Self, TrainError> {
+    pub fn new(
+        config: &RunConfig,
+        make_exec: &dyn Fn(&Graph) -> Result<Box<dyn Executor>>,
+    ) -> std::result::Result<Self, TrainError> {
         let (kind, params) = config.task()?;
         let probe = Task::new(kind, params, 0)?;
         let (obs, act) = (probe.obs_dim(), probe.action_dim());
@@ -331,13 +439,24 @@ impl PolicyGradientAgent {
         let mut exec = make_exec(&model.graph)?;
         init_param_sets(exec.as_mut(), &[&model.actor, &model.critic], config.seed)?;
         exec.upload(model.io.log_std, &vec![cfg.initial_log_std as f32; act])?;
-        Ok(PolicyGradientAgent { algo, model, exec, cfg, obs, act, seed: config.seed, rollout: Rollout::default(), updates: 0 })
+        Ok(PolicyGradientAgent {
+            algo,
+            model,
+            exec,
+            cfg,
+            obs,
+            act,
+            seed: config.seed,
+            rollout: Rollout::default(),
+            updates: 0,
+        })
     }
 
     /// Runs `evaluate` over the rollout a batch at a time (the last batch padded): log-probs, V(s), V(s').
     fn evaluate_rollout(&mut self) -> std::result::Result<RolloutEvaluation, TrainError> {
         let (b, n, io) = (self.cfg.batch_size, self.rollout.len(), self.model.io);
-        let (mut logp, mut values, mut next_values) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+        let (mut logp, mut values, mut next_values) =
+            (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
         for start in (0..n).step_by(b) {
             let rows = b.min(n - start);
             let chunk = |v: &[f32], width: usize| {
@@ -360,16 +479,21 @@ impl PolicyGradientAgent {
     fn update(&mut self) -> std::result::Result<(), TrainError> {
         let (logp_old, values, next_values) = self.evaluate_rollout()?;
         let r = &self.rollout;
-        let (adv, returns) = gae(&r.rewards, &values, &next_values, &r.terminated, &r.episode_end, self.cfg.gamma, self.cfg.gae_lambda);
+        let (adv, returns) =
+            gae(&r.rewards, &values, &next_values, &r.terminated, &r.episode_end, self.cfg.gamma, self.cfg.gae_lambda);
         let n = adv.len();
         let mean = adv.iter().sum::<f64>() / n as f64;
         let std = (adv.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
         let adv: Vec<f32> = adv.iter().map(|a| ((a - mean) / (std + 1e-8)) as f32).collect();
         let returns: Vec<f32> = returns.iter().map(|&x| x as f32).collect();
         let (b, io) = (self.cfg.batch_size, self.model.io);
-        let gather = |v: &[f32], idx: &[usize], width: usize| -> Vec<f32> { idx.iter().flat_map(|&i| v[i * width..(i + 1) * width].iter().copied()).collect() };
+        let gather = |v: &[f32], idx: &[usize], width: usize| -> Vec<f32> {
+            idx.iter().flat_map(|&i| v[i * width..(i + 1) * width].iter().copied()).collect()
+        };
         let mut order: Vec<usize> = (0..n).collect();
-        for (epoch, actor) in (0..self.cfg.actor_epochs).map(|e| (e, true)).chain((0..self.cfg.critic_epochs).map(|e| (e, false))) {
+        for (epoch, actor) in
+            (0..self.cfg.actor_epochs).map(|e| (e, true)).chain((0..self.cfg.critic_epochs).map(|e| (e, false)))
+        {
             let stream = self.updates * 1000 + epoch as u64 * 2 + (!actor) as u64;
             order.shuffle(&mut StdRng::seed_from_u64(stream_seed(self.seed, PURPOSE_BATCH, stream)));
             for idx in order.chunks_exact(b) {
@@ -429,7 +553,14 @@ impl Agent for PolicyGradientAgent {
         Ok(())
     }
 
-    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> std::result::Result<(), TrainError> {
+    fn observe(
+        &mut self,
+        obs: &[f32],
+        action: &[f32],
+        reward: f64,
+        next_obs: &[f32],
+        terminated: bool,
+    ) -> std::result::Result<(), TrainError> {
         let r = &mut self.rollout;
         r.states.extend_from_slice(obs);
         r.actions.extend_from_slice(action);
@@ -445,7 +576,8 @@ impl Agent for PolicyGradientAgent {
             *last = 1.0;
         }
         self.rollout.episodes += 1;
-        if self.rollout.episodes >= self.cfg.episodes_per_update && self.rollout.len() >= self.cfg.min_steps_per_update {
+        if self.rollout.episodes >= self.cfg.episodes_per_update && self.rollout.len() >= self.cfg.min_steps_per_update
+        {
             self.update()?;
         }
         Ok(())
@@ -459,7 +591,12 @@ impl Agent for PolicyGradientAgent {
             return Ok(vec![None, None, None, Some(std)]);
         }
         let exec = self.exec.as_mut();
-        Ok(vec![Some(mean_of(exec, io.loss_actor)?), Some(mean_of(exec, io.loss_critic)?), Some(mean_of(exec, io.clip_fraction)?), Some(std)])
+        Ok(vec![
+            Some(mean_of(exec, io.loss_actor)?),
+            Some(mean_of(exec, io.loss_critic)?),
+            Some(mean_of(exec, io.clip_fraction)?),
+            Some(std),
+        ])
     }
 
     fn executor(&mut self) -> &mut dyn Executor {
@@ -468,10 +605,19 @@ impl Agent for PolicyGradientAgent {
 
     fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
         let tensors = save_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic])?;
-        Ok((tensors, self.rollout.tensors(), serde_json::json!({ "updates": self.updates, "rollout_episodes": self.rollout.episodes })))
+        Ok((
+            tensors,
+            self.rollout.tensors(),
+            serde_json::json!({ "updates": self.updates, "rollout_episodes": self.rollout.episodes }),
+        ))
     }
 
-    fn load(&mut self, tensors: Vec<NamedTensor>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> std::result::Result<(), String> {
+    fn load(
+        &mut self,
+        tensors: Vec<NamedTensor>,
+        replay: Vec<(String, Vec<f32>)>,
+        agent: serde_json::Value,
+    ) -> std::result::Result<(), String> {
         load_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic], &tensors)?;
         let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
         self.updates = get("updates")?;

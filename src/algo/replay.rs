@@ -62,8 +62,27 @@ pub fn ring_steps(capacity: usize, max_episode: usize) -> usize {
 }
 
 impl EpisodeReplay {
-    pub fn new(obs_dim: usize, act_dim: usize, window: usize, min_window: usize, gamma: f64, capacity: usize, ring: usize) -> Self {
-        EpisodeReplay { obs_dim, act_dim, window, min_window, gamma, capacity, episodes: VecDeque::new(), windows: 0, ring, next_offset: 0 }
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        window: usize,
+        min_window: usize,
+        gamma: f64,
+        capacity: usize,
+        ring: usize,
+    ) -> Self {
+        EpisodeReplay {
+            obs_dim,
+            act_dim,
+            window,
+            min_window,
+            gamma,
+            capacity,
+            episodes: VecDeque::new(),
+            windows: 0,
+            ring,
+            next_offset: 0,
+        }
     }
 
     /// Windows currently stored.
@@ -93,7 +112,8 @@ impl EpisodeReplay {
             let old = self.episodes.pop_front().expect("an overlapping episode is stored");
             self.windows -= old.window_returns.len();
         }
-        let window_returns = (0..starts).map(|i| truncated_return(&rewards[i..(i + self.window).min(len)], self.gamma) as f32).collect();
+        let window_returns =
+            (0..starts).map(|i| truncated_return(&rewards[i..(i + self.window).min(len)], self.gamma) as f32).collect();
         self.episodes.push_back(StoredEpisode { states, actions, window_returns, len, ring_offset: offset });
         self.next_offset = offset + len;
         self.windows += starts;
@@ -151,7 +171,13 @@ impl EpisodeReplay {
         self.episodes
             .iter()
             .enumerate()
-            .flat_map(|(i, e)| [(format!("{i:06}.states"), e.states.clone()), (format!("{i:06}.actions"), e.actions.clone()), (format!("{i:06}.window_returns"), e.window_returns.clone())])
+            .flat_map(|(i, e)| {
+                [
+                    (format!("{i:06}.states"), e.states.clone()),
+                    (format!("{i:06}.actions"), e.actions.clone()),
+                    (format!("{i:06}.window_returns"), e.window_returns.clone()),
+                ]
+            })
             .collect()
     }
 
@@ -176,14 +202,28 @@ impl EpisodeReplay {
         }
         let (offsets, next_offset) = layout;
         if offsets.len() != episodes.len() || next_offset > self.ring {
-            return Err(format!("the replay checkpoint's layout lists {} episodes for {} stored", offsets.len(), episodes.len()));
+            return Err(format!(
+                "the replay checkpoint's layout lists {} episodes for {} stored",
+                offsets.len(),
+                episodes.len()
+            ));
         }
         self.episodes.clear();
         self.windows = 0;
         for ([states, actions, window_returns], ring_offset) in episodes.into_iter().zip(offsets) {
             let len = states.len() / self.obs_dim;
-            if states.len() != len * self.obs_dim || actions.len() != len * self.act_dim || window_returns.len() > len || ring_offset + len > self.ring {
-                return Err(format!("a stored episode has inconsistent sizes (states {}, actions {}, windows {}, ring offset {ring_offset} of {})", states.len(), actions.len(), window_returns.len(), self.ring));
+            if states.len() != len * self.obs_dim
+                || actions.len() != len * self.act_dim
+                || window_returns.len() > len
+                || ring_offset + len > self.ring
+            {
+                return Err(format!(
+                    "a stored episode has inconsistent sizes (states {}, actions {}, windows {}, ring offset {ring_offset} of {})",
+                    states.len(),
+                    actions.len(),
+                    window_returns.len(),
+                    self.ring
+                ));
             }
             self.windows += window_returns.len();
             self.episodes.push_back(StoredEpisode { states, actions, window_returns, len, ring_offset });
@@ -211,7 +251,11 @@ mod tests {
     use rand::SeedableRng;
 
     fn episode(len: usize, first: f32) -> (Vec<f32>, Vec<f32>, Vec<f64>) {
-        ((0..len * 2).map(|i| first + i as f32).collect(), (0..len).map(|i| -(first + i as f32)).collect(), vec![1.0; len])
+        (
+            (0..len * 2).map(|i| first + i as f32).collect(),
+            (0..len).map(|i| -(first + i as f32)).collect(),
+            vec![1.0; len],
+        )
     }
 
     #[test]

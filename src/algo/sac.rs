@@ -79,12 +79,23 @@ impl Default for SacConfig {
 
 impl SacConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
-        check::positive("sac", &[("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic), ("lr_alpha", self.lr_alpha), ("initial_alpha", self.initial_alpha)])?;
+        check::positive(
+            "sac",
+            &[
+                ("lr_actor", self.lr_actor),
+                ("lr_critic", self.lr_critic),
+                ("lr_alpha", self.lr_alpha),
+                ("initial_alpha", self.initial_alpha),
+            ],
+        )?;
         check::unit_interval("sac", &[("tau", self.tau), ("gamma", self.gamma)])?;
         check::at_least_one("sac", &[("batch_size", self.batch_size), ("replay_size", self.replay_size)])?;
         check::widths("sac", &[("actor_hidden", &self.actor_hidden), ("critic_hidden", &self.critic_hidden)])?;
         if !(self.log_std_min.is_finite() && self.log_std_max.is_finite() && self.log_std_min < self.log_std_max) {
-            return Err(format!("sac.log_std_min ({}) must be below sac.log_std_max ({})", self.log_std_min, self.log_std_max));
+            return Err(format!(
+                "sac.log_std_min ({}) must be below sac.log_std_max ({})",
+                self.log_std_min, self.log_std_max
+            ));
         }
         if let Some(h) = self.target_entropy
             && !h.is_finite()
@@ -140,9 +151,27 @@ impl PolicyPass {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn forward(&self, p: &mut Program, layers: &[Dense], x: T, rows: usize, clip: LogSigmaClip, sample: bool, key: RngKey) {
+    fn forward(
+        &self,
+        p: &mut Program,
+        layers: &[Dense],
+        x: T,
+        rows: usize,
+        clip: LogSigmaClip,
+        sample: bool,
+        key: RngKey,
+    ) {
         mlp_forward(p, layers, x, &self.h, rows, Activation::Identity);
-        p.push(Op::SquashedGaussianForward { head: self.head(), action: self.action, eps: self.eps, logp: self.logp, rows, clip, sample, key });
+        p.push(Op::SquashedGaussianForward {
+            head: self.head(),
+            action: self.action,
+            eps: self.eps,
+            logp: self.logp,
+            rows,
+            clip,
+            sample,
+            key,
+        });
     }
 }
 
@@ -185,7 +214,8 @@ impl SacModel {
         let temperature = tb.allocate(&mut g, lr(cfg.lr_alpha));
         let (log_alpha, dlog_alpha) = temperature.param(la_idx);
         let actor_l: Vec<Dense> = actor.dense_layers(&a_idx);
-        let [(critic1, q1), (critic2, q2), (critic1_target, q1t), (critic2_target, q2t)]: [(ParamSet, QNet); 4] = sets.try_into().ok().expect("four critics");
+        let [(critic1, q1), (critic2, q2), (critic1_target, q1t), (critic2_target, q2t)]: [(ParamSet, QNet); 4] =
+            sets.try_into().ok().expect("four critics");
 
         let io = SacIo {
             states: g.tensor("in.states", b * obs),
@@ -234,7 +264,13 @@ impl SacModel {
         q2t.forward(&mut train_critics, &t2, io.next_states, next_pi.action, b, obs, act);
         train_critics.push(Op::Minimum { a: QNet::q(&t1), b: QNet::q(&t2), out: q_min });
         train_critics.push(Op::AddExpScaled { a: q_min, b: next_pi.logp, log_s: log_alpha, out: soft, k: -1.0 });
-        train_critics.push(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: soft, y, gamma: cfg.gamma as f32 });
+        train_critics.push(Op::TdTarget {
+            reward: io.rewards,
+            done: io.dones,
+            q_next: soft,
+            y,
+            gamma: cfg.gamma as f32,
+        });
         for (q, o, set, loss) in [(&q1, &o1, &critic1, io.loss_critic1), (&q2, &o2, &critic2, io.loss_critic2)] {
             q.forward(&mut train_critics, o, io.states, io.actions, b, obs, act);
             train_critics.push(Op::MseLoss { pred: QNet::q(o), target: y, grad: QNet::dq(o), loss, weight: 1.0 });
@@ -246,11 +282,21 @@ impl SacModel {
         // train_actor
         let actor_slot = g.counter();
         let pi = PolicyPass::new(&mut g, "actor_update.pi", &actor_l, b, act);
-        let pi_d: Vec<T> = actor_l.iter().enumerate().map(|(i, l)| g.tensor(format!("actor_update.d{i}"), b * l.outputs)).collect();
-        let pi_dz: Vec<T> = actor_l.iter().enumerate().map(|(i, l)| g.tensor(format!("actor_update.dz{i}"), b * l.outputs)).collect();
+        let pi_d: Vec<T> =
+            actor_l.iter().enumerate().map(|(i, l)| g.tensor(format!("actor_update.d{i}"), b * l.outputs)).collect();
+        let pi_dz: Vec<T> =
+            actor_l.iter().enumerate().map(|(i, l)| g.tensor(format!("actor_update.dz{i}"), b * l.outputs)).collect();
         let (a1, a2): (QActs, QActs) = (q1.acts(&mut g, "actor_update.q1", b), q2.acts(&mut g, "actor_update.q2", b));
-        let (pq_min, dq_min, per_sample) = (g.tensor("actor_update.q_min", b), g.tensor("actor_update.dq_min", b), g.tensor("actor_update.objective", b));
-        let (daction, dlogp, zeros) = (g.tensor("actor_update.daction", b * act), g.tensor("actor_update.dlogp", b), g.tensor("actor_update.zeros", b));
+        let (pq_min, dq_min, per_sample) = (
+            g.tensor("actor_update.q_min", b),
+            g.tensor("actor_update.dq_min", b),
+            g.tensor("actor_update.objective", b),
+        );
+        let (daction, dlogp, zeros) = (
+            g.tensor("actor_update.daction", b * act),
+            g.tensor("actor_update.dlogp", b),
+            g.tensor("actor_update.zeros", b),
+        );
         let mut train_actor = Program::new("train_actor");
         train_actor.push(Op::CounterIncrement { slot: actor_slot });
         pi.forward(&mut train_actor, &actor_l, io.states, b, clip, true, stream(24, actor_slot));
@@ -261,7 +307,13 @@ impl SacModel {
         train_actor.push(Op::AddExpScaled { a: pq_min, b: pi.logp, log_s: log_alpha, out: per_sample, k: -1.0 });
         train_actor.push(Op::SumAll { x: per_sample, out: io.loss_actor, scale: -1.0 / b as f32 });
         train_actor.push(Op::Fill { out: dq_min, value: -1.0 / b as f32 });
-        train_actor.push(Op::MinimumBackward { a: QNet::q(&a1), b: QNet::q(&a2), dout: dq_min, da: QNet::dq(&a1), db: QNet::dq(&a2) });
+        train_actor.push(Op::MinimumBackward {
+            a: QNet::q(&a1),
+            b: QNet::q(&a2),
+            dout: dq_min,
+            da: QNet::dq(&a1),
+            db: QNet::dq(&a2),
+        });
         q1.backward(&mut train_actor, &a1, b, false, true);
         q2.backward(&mut train_actor, &a2, b, false, true);
         let action_cols = |accumulate: bool| CopyCols { accumulate, ..copy(b, act, (obs + act, obs), (act, 0)) };
@@ -270,22 +322,51 @@ impl SacModel {
         train_actor.push(Op::Fill { out: zeros, value: 0.0 });
         train_actor.push(Op::AddExpScaled { a: zeros, b: io.ones, log_s: log_alpha, out: dlogp, k: 1.0 / b as f32 });
         let dhead = *pi_d.last().expect("layers");
-        train_actor.push(Op::SquashedGaussianBackward { head: pi.head(), eps: pi.eps, action: pi.action, daction, dlogp, dhead, rows: b, clip });
+        train_actor.push(Op::SquashedGaussianBackward {
+            head: pi.head(),
+            eps: pi.eps,
+            action: pi.action,
+            daction,
+            dlogp,
+            dhead,
+            rows: b,
+            clip,
+        });
         mlp_backward(&mut train_actor, &actor_l, io.states, &pi.h, &pi_d, &pi_dz, b, Activation::Identity, true, None);
         actor.adam_step(&mut train_actor);
         train_actor.push(Op::CopyCols { src: pi.logp, dst: io.logp, shape: whole(b, 1) });
         if cfg.autotune {
             let target = cfg.target_entropy.unwrap_or(-(act as f64)) as f32;
-            train_actor.push(Op::EntropyTemperature { log_alpha, logp: pi.logp, dlog_alpha, loss: io.loss_alpha, target_entropy: target });
+            train_actor.push(Op::EntropyTemperature {
+                log_alpha,
+                logp: pi.logp,
+                dlog_alpha,
+                loss: io.loss_alpha,
+                target_entropy: target,
+            });
             temperature.adam_step(&mut train_actor);
         }
         let tau = cfg.tau as f32;
         for (src, dst) in [(&critic1, &critic1_target), (&critic2, &critic2_target)] {
             train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });
         }
-        Ok(SacModel { graph: g, io, actor, critic1, critic2, critic1_target, critic2_target, temperature, log_alpha, act: act_p, sample: sample_p, train_critics, train_actor, autotune: cfg.autotune })
+        Ok(SacModel {
+            graph: g,
+            io,
+            actor,
+            critic1,
+            critic2,
+            critic1_target,
+            critic2_target,
+            temperature,
+            log_alpha,
+            act: act_p,
+            sample: sample_p,
+            train_critics,
+            train_actor,
+            autotune: cfg.autotune,
+        })
     }
-
 }
 
 /// SAC on an executor.
@@ -293,7 +374,15 @@ pub type SacAgent = OffPolicyAgent<SacModel>;
 
 impl OffPolicyModel for SacModel {
     const ALGO: &'static str = "sac";
-    const METRICS: &'static [&'static str] = &["losses/qf1", "losses/qf2", "losses/actor", "losses/alpha", "diagnostics/alpha", "diagnostics/q_mean", "diagnostics/entropy"];
+    const METRICS: &'static [&'static str] = &[
+        "losses/qf1",
+        "losses/qf2",
+        "losses/actor",
+        "losses/alpha",
+        "diagnostics/alpha",
+        "diagnostics/q_mean",
+        "diagnostics/entropy",
+    ];
     const LOSSES: usize = 4;
 
     fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
@@ -302,7 +391,13 @@ impl OffPolicyModel for SacModel {
 
     fn schedule(config: &RunConfig) -> OffPolicySchedule {
         let c = &config.sac;
-        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: 0.0, warmup: Warmup::Uniform }
+        OffPolicySchedule {
+            batch_size: c.batch_size,
+            replay_size: c.replay_size,
+            random_steps: c.random_steps,
+            exploration_noise: 0.0,
+            warmup: Warmup::Uniform,
+        }
     }
 
     fn graph(&self) -> &Graph {
@@ -311,7 +406,13 @@ impl OffPolicyModel for SacModel {
 
     fn inputs(&self) -> TransitionInputs {
         let io = self.io;
-        TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones }
+        TransitionInputs {
+            states: io.states,
+            actions: io.actions,
+            rewards: io.rewards,
+            next_states: io.next_states,
+            dones: io.dones,
+        }
     }
 
     fn act(&self) -> (&Program, T, T) {
@@ -331,7 +432,10 @@ impl OffPolicyModel for SacModel {
     }
 
     fn constants(&self, config: &RunConfig) -> Vec<(T, Vec<f32>)> {
-        vec![(self.log_alpha, vec![libm::logf(config.sac.initial_alpha as f32)]), (self.io.ones, vec![1.0; self.io.ones.len])]
+        vec![
+            (self.log_alpha, vec![libm::logf(config.sac.initial_alpha as f32)]),
+            (self.io.ones, vec![1.0; self.io.ones.len]),
+        ]
     }
 
     fn update_programs(&self, _n: u64) -> Vec<&Program> {

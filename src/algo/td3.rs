@@ -14,8 +14,8 @@ use serde::{Deserialize, Serialize};
 
 use super::critics::{QNet, q_builder};
 use super::ddpg::copy;
-use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use super::trainer::{TrainError, mean_of};
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::loss::LogSigmaClip;
@@ -68,9 +68,24 @@ impl Default for Td3Config {
 
 impl Td3Config {
     pub fn validate(&self) -> std::result::Result<(), String> {
-        check::positive("td3", &[("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic), ("policy_noise", self.policy_noise), ("noise_clip", self.noise_clip)])?;
+        check::positive(
+            "td3",
+            &[
+                ("lr_actor", self.lr_actor),
+                ("lr_critic", self.lr_critic),
+                ("policy_noise", self.policy_noise),
+                ("noise_clip", self.noise_clip),
+            ],
+        )?;
         check::unit_interval("td3", &[("tau", self.tau), ("gamma", self.gamma)])?;
-        check::at_least_one("td3", &[("batch_size", self.batch_size), ("replay_size", self.replay_size), ("policy_delay", self.policy_delay as usize)])?;
+        check::at_least_one(
+            "td3",
+            &[
+                ("batch_size", self.batch_size),
+                ("replay_size", self.replay_size),
+                ("policy_delay", self.policy_delay as usize),
+            ],
+        )?;
         check::widths("td3", &[("actor_hidden", &self.actor_hidden), ("critic_hidden", &self.critic_hidden)])?;
         check::non_negative("td3", &[("exploration_noise", self.exploration_noise)])
     }
@@ -148,12 +163,18 @@ impl Td3Model {
             q_values: g.tensor("out.q_values", b),
             noise_log_sigma: g.tensor("const.noise_log_sigma", b * act),
         };
-        let hidden = |g: &mut Graph, prefix: &str, l: &[Dense], rows: usize| -> Vec<T> { l.iter().enumerate().map(|(i, d)| g.tensor(format!("{prefix}.h{i}"), rows * d.outputs)).collect() };
+        let hidden = |g: &mut Graph, prefix: &str, l: &[Dense], rows: usize| -> Vec<T> {
+            l.iter().enumerate().map(|(i, d)| g.tensor(format!("{prefix}.h{i}"), rows * d.outputs)).collect()
+        };
 
         let one = hidden(&mut g, "act", &actor_l, 1);
         let mut act_p = Program::new("act");
         actor_forward(&mut act_p, &actor_l, io.act_state, &one, 1);
-        act_p.push(Op::CopyCols { src: *one.last().unwrap(), dst: io.act_action, shape: copy(1, act, (act, 0), (act, 0)) });
+        act_p.push(Op::CopyCols {
+            src: *one.last().unwrap(),
+            dst: io.act_action,
+            shape: copy(1, act, (act, 0), (act, 0)),
+        });
 
         // train_critics
         let noise_slot = g.counter();
@@ -172,12 +193,26 @@ impl Td3Model {
         train_critics.push(Op::CounterIncrement { slot: noise_slot });
         actor_forward(&mut train_critics, &actor_t_l, io.next_states, &next_pi, b);
         // noise = policy_noise * clip(N(0, 1), -noise_clip / policy_noise, +...) = clip(N(0, policy_noise^2), -noise_clip, noise_clip)
-        train_critics.push(Op::ReparamForward { mu: zeros, log_sigma: io.noise_log_sigma, z: noise, eps, noise_clip: (cfg.noise_clip / cfg.policy_noise) as f32, clip: wide, key });
+        train_critics.push(Op::ReparamForward {
+            mu: zeros,
+            log_sigma: io.noise_log_sigma,
+            z: noise,
+            eps,
+            noise_clip: (cfg.noise_clip / cfg.policy_noise) as f32,
+            clip: wide,
+            key,
+        });
         train_critics.push(Op::AddClamp { a: *next_pi.last().unwrap(), b: noise, out: next_a, lo: -1.0, hi: 1.0 });
         q1t.forward(&mut train_critics, &t1, io.next_states, next_a, b, obs, act);
         q2t.forward(&mut train_critics, &t2, io.next_states, next_a, b, obs, act);
         train_critics.push(Op::Minimum { a: QNet::q(&t1), b: QNet::q(&t2), out: q_min });
-        train_critics.push(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: q_min, y, gamma: cfg.gamma as f32 });
+        train_critics.push(Op::TdTarget {
+            reward: io.rewards,
+            done: io.dones,
+            q_next: q_min,
+            y,
+            gamma: cfg.gamma as f32,
+        });
         for (q, o, set, loss) in [(&q1, &o1, &critic1, io.loss_critic), (&q2, &o2, &critic2, io.loss_critic2)] {
             q.forward(&mut train_critics, o, io.states, io.actions, b, obs, act);
             train_critics.push(Op::MseLoss { pred: QNet::q(o), target: y, grad: QNet::dq(o), loss, weight: 1.0 });
@@ -197,16 +232,32 @@ impl Td3Model {
         train_actor.push(Op::SumAll { x: QNet::q(&qa), out: io.loss_actor, scale: -1.0 / b as f32 });
         train_actor.push(Op::Fill { out: QNet::dq(&qa), value: -1.0 / b as f32 });
         q1.backward(&mut train_actor, &qa, b, false, true);
-        train_actor.push(Op::CopyCols { src: qa.dx, dst: *pi_d.last().unwrap(), shape: copy(b, act, (obs + act, obs), (act, 0)) });
+        train_actor.push(Op::CopyCols {
+            src: qa.dx,
+            dst: *pi_d.last().unwrap(),
+            shape: copy(b, act, (obs + act, obs), (act, 0)),
+        });
         actor_backward(&mut train_actor, &actor_l, io.states, &pi, &pi_d, &pi_dz, b);
         actor.adam_step(&mut train_actor);
         let tau = cfg.tau as f32;
         for (src, dst) in [(&actor, &actor_target), (&critic1, &critic1_target), (&critic2, &critic2_target)] {
             train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });
         }
-        Ok(Td3Model { graph: g, io, actor, critic1, critic2, actor_target, critic1_target, critic2_target, act: act_p, train_critics, train_actor, policy_delay: cfg.policy_delay })
+        Ok(Td3Model {
+            graph: g,
+            io,
+            actor,
+            critic1,
+            critic2,
+            actor_target,
+            critic1_target,
+            critic2_target,
+            act: act_p,
+            train_critics,
+            train_actor,
+            policy_delay: cfg.policy_delay,
+        })
     }
-
 }
 
 /// TD3 on an executor.
@@ -214,7 +265,8 @@ pub type Td3Agent = OffPolicyAgent<Td3Model>;
 
 impl OffPolicyModel for Td3Model {
     const ALGO: &'static str = "td3";
-    const METRICS: &'static [&'static str] = &["losses/critic1", "losses/critic2", "losses/actor", "diagnostics/q_mean"];
+    const METRICS: &'static [&'static str] =
+        &["losses/critic1", "losses/critic2", "losses/actor", "diagnostics/q_mean"];
     const LOSSES: usize = 3;
 
     fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
@@ -223,7 +275,13 @@ impl OffPolicyModel for Td3Model {
 
     fn schedule(config: &RunConfig) -> OffPolicySchedule {
         let c = &config.td3;
-        OffPolicySchedule { batch_size: c.batch_size, replay_size: c.replay_size, random_steps: c.random_steps, exploration_noise: c.exploration_noise, warmup: Warmup::Uniform }
+        OffPolicySchedule {
+            batch_size: c.batch_size,
+            replay_size: c.replay_size,
+            random_steps: c.random_steps,
+            exploration_noise: c.exploration_noise,
+            warmup: Warmup::Uniform,
+        }
     }
 
     fn graph(&self) -> &Graph {
@@ -232,7 +290,13 @@ impl OffPolicyModel for Td3Model {
 
     fn inputs(&self) -> TransitionInputs {
         let io = self.io;
-        TransitionInputs { states: io.states, actions: io.actions, rewards: io.rewards, next_states: io.next_states, dones: io.dones }
+        TransitionInputs {
+            states: io.states,
+            actions: io.actions,
+            rewards: io.rewards,
+            next_states: io.next_states,
+            dones: io.dones,
+        }
     }
 
     fn act(&self) -> (&Program, T, T) {
@@ -244,7 +308,11 @@ impl OffPolicyModel for Td3Model {
     }
 
     fn targets(&self) -> Vec<(&ParamSet, &ParamSet)> {
-        vec![(&self.actor, &self.actor_target), (&self.critic1, &self.critic1_target), (&self.critic2, &self.critic2_target)]
+        vec![
+            (&self.actor, &self.actor_target),
+            (&self.critic1, &self.critic1_target),
+            (&self.critic2, &self.critic2_target),
+        ]
     }
 
     fn constants(&self, config: &RunConfig) -> Vec<(T, Vec<f32>)> {
@@ -253,7 +321,11 @@ impl OffPolicyModel for Td3Model {
 
     /// The critics every update; the actor and the targets every `policy_delay`-th.
     fn update_programs(&self, n: u64) -> Vec<&Program> {
-        if (n + 1).is_multiple_of(self.policy_delay) { vec![&self.train_critics, &self.train_actor] } else { vec![&self.train_critics] }
+        if (n + 1).is_multiple_of(self.policy_delay) {
+            vec![&self.train_critics, &self.train_actor]
+        } else {
+            vec![&self.train_critics]
+        }
     }
 
     fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {

@@ -36,7 +36,9 @@ use crate::run::{CsvLog, EVAL_COLUMNS, RunDir, cell};
 pub enum TrainError {
     #[error("loss {loss} became {value} at step {step}; the last good checkpoint (if any) is kept in {run}")]
     NonFinite { loss: String, value: f64, step: u64, run: String },
-    #[error("the policy's action became {value} at step {step} (training diverged); the last good checkpoint (if any) is kept in {run}")]
+    #[error(
+        "the policy's action became {value} at step {step} (training diverged); the last good checkpoint (if any) is kept in {run}"
+    )]
     NonFiniteAction { value: f64, step: u64, run: String },
     #[error(transparent)]
     Core(#[from] crate::Error),
@@ -136,7 +138,14 @@ pub trait Agent {
     /// The step's transition, once MuJoCo has returned it. `terminated`
     /// marks a termination (not a time-out): the value after it is zero.
     /// Agents that learn from whole episodes ignore it.
-    fn observe(&mut self, _obs: &[f32], _action: &[f32], _reward: f64, _next_obs: &[f32], _terminated: bool) -> Result<(), TrainError> {
+    fn observe(
+        &mut self,
+        _obs: &[f32],
+        _action: &[f32],
+        _reward: f64,
+        _next_obs: &[f32],
+        _terminated: bool,
+    ) -> Result<(), TrainError> {
         Ok(())
     }
     /// A finished episode (`step` is the env steps done so far). Agents that
@@ -153,7 +162,12 @@ pub trait Agent {
     /// Parameters and optimiser state by name, the replay store as named
     /// tensors, and the agent's own counters.
     fn save(&mut self) -> Result<AgentState, TrainError>;
-    fn load(&mut self, tensors: Vec<NamedTensor>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String>;
+    fn load(
+        &mut self,
+        tensors: Vec<NamedTensor>,
+        replay: Vec<(String, Vec<f32>)>,
+        agent: serde_json::Value,
+    ) -> Result<(), String>;
 }
 
 /// The loop's own state, around an agent.
@@ -176,7 +190,19 @@ impl<'a> Trainer<'a> {
     pub fn new(config: &RunConfig, agent: Box<dyn Agent + 'a>) -> Result<Self, TrainError> {
         let (kind, params) = config.task()?;
         let n = agent.metric_names().len();
-        Ok(Trainer { config: config.clone(), kind, params, agent, step: 0, episode: 0, evaluations: 0, metrics: vec![None; n], recent_returns: Default::default(), last_eval: None, wall_time_before: 0.0 })
+        Ok(Trainer {
+            config: config.clone(),
+            kind,
+            params,
+            agent,
+            step: 0,
+            episode: 0,
+            evaluations: 0,
+            metrics: vec![None; n],
+            recent_returns: Default::default(),
+            last_eval: None,
+            wall_time_before: 0.0,
+        })
     }
 
     pub fn step(&self) -> u64 {
@@ -187,21 +213,35 @@ impl<'a> Trainer<'a> {
     pub fn restore(&mut self, ckpt: Checkpoint, run: &str) -> Result<(), TrainError> {
         let resume_err = |message: String| TrainError::Resume { run: run.to_string(), message };
         if ckpt.state.algo != self.config.algo {
-            return Err(resume_err(format!("the checkpoint was written by algorithm {:?}, this run is {:?}", ckpt.state.algo, self.config.algo)));
+            return Err(resume_err(format!(
+                "the checkpoint was written by algorithm {:?}, this run is {:?}",
+                ckpt.state.algo, self.config.algo
+            )));
         }
         if ckpt.state.model_config != model_config(&self.config) {
-            return Err(resume_err("the run's config.toml differs from the one its checkpoint was trained with".into()));
+            return Err(resume_err(
+                "the run's config.toml differs from the one its checkpoint was trained with".into(),
+            ));
         }
         let state = &ckpt.state;
         let counters = self.agent.executor().counters()?.len();
         if state.counters.len() != counters {
-            return Err(resume_err(format!("its state.json has {} RNG and step counters, the model has {counters}", state.counters.len())));
+            return Err(resume_err(format!(
+                "its state.json has {} RNG and step counters, the model has {counters}",
+                state.counters.len()
+            )));
         }
         if state.episode > state.step {
-            return Err(resume_err(format!("its state.json says {} episodes in {} steps (each episode takes a step at least)", state.episode, state.step)));
+            return Err(resume_err(format!(
+                "its state.json says {} episodes in {} steps (each episode takes a step at least)",
+                state.episode, state.step
+            )));
         }
         if state.evaluations > state.step {
-            return Err(resume_err(format!("its state.json says {} evaluations in {} steps", state.evaluations, state.step)));
+            return Err(resume_err(format!(
+                "its state.json says {} evaluations in {} steps",
+                state.evaluations, state.step
+            )));
         }
         if !(state.wall_time >= 0.0 && state.wall_time.is_finite()) {
             return Err(resume_err(format!("its state.json has wall_time {}", state.wall_time)));
@@ -282,11 +322,17 @@ impl<'a> Trainer<'a> {
 
     /// Trains until `total_steps` (or until `stop` is raised, then up to the
     /// end of the current episode, checkpointing there).
-    pub fn train(&mut self, run: &RunDir, stop: &AtomicBool, mut on_progress: impl FnMut(&Progress)) -> Result<TrainSummary, TrainError> {
+    pub fn train(
+        &mut self,
+        run: &RunDir,
+        stop: &AtomicBool,
+        mut on_progress: impl FnMut(&Progress),
+    ) -> Result<TrainSummary, TrainError> {
         let run_name = run.path.display().to_string();
         let resumed_at = (self.step > 0).then_some(self.step);
         if resumed_at.is_some() {
-            check_metrics_reach_checkpoint(&run.metrics_path(), self.step, self.episode).map_err(|message| TrainError::Resume { run: run_name.clone(), message })?;
+            check_metrics_reach_checkpoint(&run.metrics_path(), self.step, self.episode)
+                .map_err(|message| TrainError::Resume { run: run_name.clone(), message })?;
         }
         let mut columns = vec!["step", "episode", "charts/episodic_return", "charts/episodic_length"];
         columns.extend_from_slice(self.agent.metric_names());
@@ -295,7 +341,8 @@ impl<'a> Trainer<'a> {
         let mut evals = CsvLog::open(&run.eval_path(), &EVAL_COLUMNS, resumed_at)?;
         let total = self.config.total_steps;
         let spec = EnvSpec { kind: self.kind, params: self.params.clone(), delay: self.config.env.delay };
-        let mut runner = EnvRunner::spawn_from(spec, 1, stream_seed(self.config.seed, PURPOSE_EPISODE, 0), self.episode)?;
+        let mut runner =
+            EnvRunner::spawn_from(spec, 1, stream_seed(self.config.seed, PURPOSE_EPISODE, 0), self.episode)?;
         let bounds: Vec<[f64; 2]> = Task::new(self.kind, self.params.clone(), 0)?.action_bounds().to_vec();
         let mut obs: Vec<f32> = runner.initial_observations()[0].iter().map(|&x| x as f32).collect();
         let mut ep_states: Vec<f32> = Vec::new();
@@ -312,7 +359,9 @@ impl<'a> Trainer<'a> {
             let action: Vec<f64> = match self.agent.exploration(self.step) {
                 Exploration::Gaussian(std) => {
                     let mean = self.agent.policy(&obs)?;
-                    mean.iter().map(|&a| (a as f64 + std * crate::kernels::rng::host_normal(&mut noise)).clamp(-1.0, 1.0)).collect()
+                    mean.iter()
+                        .map(|&a| (a as f64 + std * crate::kernels::rng::host_normal(&mut noise)).clamp(-1.0, 1.0))
+                        .collect()
                 }
                 Exploration::Uniform => bounds.iter().map(|_| noise.random_range(-1.0..1.0)).collect(),
                 Exploration::Sampled => self.agent.sample_action(&obs, self.step)?.iter().map(|&a| a as f64).collect(),
@@ -337,13 +386,21 @@ impl<'a> Trainer<'a> {
             if self.config.run.eval_every > 0 && self.step.is_multiple_of(self.config.run.eval_every) {
                 let (mean, std) = self.evaluate(self.config.run.eval_episodes)?;
                 self.last_eval = Some((mean, std));
-                evals.row(&[self.step.to_string(), cell(Some(mean)), cell(Some(std)), self.config.run.eval_episodes.to_string()])?;
+                evals.row(&[
+                    self.step.to_string(),
+                    cell(Some(mean)),
+                    cell(Some(std)),
+                    self.config.run.eval_episodes.to_string(),
+                ])?;
             }
 
             match outcome.finished {
                 None => obs = next_obs,
                 Some(done) => {
-                    self.agent.episode_end(self.step, EpisodeData { states: &ep_states, actions: &ep_actions, rewards: &ep_rewards })?;
+                    self.agent.episode_end(
+                        self.step,
+                        EpisodeData { states: &ep_states, actions: &ep_actions, rewards: &ep_rewards },
+                    )?;
                     ep_states.clear();
                     ep_actions.clear();
                     ep_rewards.clear();
@@ -352,7 +409,12 @@ impl<'a> Trainer<'a> {
                     if self.recent_returns.len() > 100 {
                         self.recent_returns.pop_front();
                     }
-                    let mut row = vec![self.step.to_string(), self.episode.to_string(), cell(Some(done.episodic_return)), done.length.to_string()];
+                    let mut row = vec![
+                        self.step.to_string(),
+                        self.episode.to_string(),
+                        cell(Some(done.episodic_return)),
+                        done.length.to_string(),
+                    ];
                     row.extend(self.metrics.iter().map(|&m| cell(m)));
                     row.push(format!("{:.1}", sps(&start, self.step - start_step)));
                     row.push(format!("{:.3}", self.wall_time_before + start.elapsed().as_secs_f64()));
@@ -375,7 +437,8 @@ impl<'a> Trainer<'a> {
                 }
             }
             if self.step.is_multiple_of(100) || self.step == total {
-                let mean = (!self.recent_returns.is_empty()).then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64);
+                let mean = (!self.recent_returns.is_empty())
+                    .then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64);
                 on_progress(&Progress {
                     step: self.step,
                     total,
@@ -394,7 +457,13 @@ impl<'a> Trainer<'a> {
             checkpoint::save(&run.path, &ckpt)?;
         }
         runner.stop()?;
-        Ok(TrainSummary { steps: self.step, episodes: self.episode, interrupted, last_eval: self.last_eval, steps_per_second: sps(&start, self.step - start_step) })
+        Ok(TrainSummary {
+            steps: self.step,
+            episodes: self.episode,
+            interrupted,
+            last_eval: self.last_eval,
+            steps_per_second: sps(&start, self.step - start_step),
+        })
     }
 }
 
@@ -406,14 +475,22 @@ fn check_metrics_reach_checkpoint(path: &std::path::Path, step: u64, episode: u6
     if episode == 0 {
         return Ok(());
     }
-    let text = std::fs::read_to_string(path).map_err(|e| format!("its checkpoint is at episode {episode}, but {} cannot be read: {e}", path.display()))?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("its checkpoint is at episode {episode}, but {} cannot be read: {e}", path.display()))?;
     let mut last_row = None;
     for line in text.lines().skip(1) {
         let mut cells = line.split(',');
-        let (Some(Ok(row_step)), Some(Ok(row_episode))) = (cells.next().map(str::parse::<u64>), cells.next().map(str::parse::<u64>)) else { continue };
+        let (Some(Ok(row_step)), Some(Ok(row_episode))) =
+            (cells.next().map(str::parse::<u64>), cells.next().map(str::parse::<u64>))
+        else {
+            continue;
+        };
         if row_episode == episode {
             if row_step > step {
-                return Err(format!("its state.json says step {step}, but {} has episode {episode} ending at step {row_step}", path.display()));
+                return Err(format!(
+                    "its state.json says step {step}, but {} has episode {episode} ending at step {row_step}",
+                    path.display()
+                ));
             }
             return Ok(());
         }
@@ -448,12 +525,19 @@ pub fn mean_of(exec: &mut dyn Executor, t: crate::nn::graph::T) -> Result<f64, T
 const SAVED_VIEWS: [(&str, usize); 3] = [("", 0), (".adam_m", 1), (".adam_v", 2)];
 
 /// Every parameter of `sets` with its Adam moments, by name (for checkpoints).
-pub fn save_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::ParamSet]) -> Result<Vec<NamedTensor>, TrainError> {
+pub fn save_param_sets(
+    exec: &mut dyn Executor,
+    sets: &[&crate::nn::layers::ParamSet],
+) -> Result<Vec<NamedTensor>, TrainError> {
     let mut tensors = Vec::new();
     for set in sets {
         for (name, shape, t) in set.named_params() {
             for (suffix, which) in SAVED_VIEWS {
-                tensors.push(NamedTensor { name: format!("{name}{suffix}"), shape: shape.to_vec(), data: exec.download(moment_view(set, t, which))? });
+                tensors.push(NamedTensor {
+                    name: format!("{name}{suffix}"),
+                    shape: shape.to_vec(),
+                    data: exec.download(moment_view(set, t, which))?,
+                });
             }
         }
     }
@@ -461,8 +545,13 @@ pub fn save_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::Para
 }
 
 /// Loads what [`save_param_sets`] saved.
-pub fn load_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::ParamSet], tensors: &[NamedTensor]) -> Result<(), String> {
-    let by_name: std::collections::HashMap<&str, &[f32]> = tensors.iter().map(|t| (t.name.as_str(), t.data.as_slice())).collect();
+pub fn load_param_sets(
+    exec: &mut dyn Executor,
+    sets: &[&crate::nn::layers::ParamSet],
+    tensors: &[NamedTensor],
+) -> Result<(), String> {
+    let by_name: std::collections::HashMap<&str, &[f32]> =
+        tensors.iter().map(|t| (t.name.as_str(), t.data.as_slice())).collect();
     for set in sets {
         for (name, _, t) in set.named_params() {
             for (suffix, which) in SAVED_VIEWS {
@@ -480,7 +569,11 @@ pub fn load_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::Para
 }
 
 /// Uploads each set's initial parameters, drawn from the run's seed.
-pub fn init_param_sets(exec: &mut dyn Executor, sets: &[&crate::nn::layers::ParamSet], seed: u64) -> Result<(), TrainError> {
+pub fn init_param_sets(
+    exec: &mut dyn Executor,
+    sets: &[&crate::nn::layers::ParamSet],
+    seed: u64,
+) -> Result<(), TrainError> {
     for (i, set) in sets.iter().enumerate() {
         for (t, values) in set.initial_values(stream_seed(seed, PURPOSE_INIT + i as u64, 0)) {
             exec.upload(t, &values)?;

@@ -8,7 +8,10 @@
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use super::trainer::{Agent, AgentState, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets, stream_seed};
+use super::trainer::{
+    Agent, AgentState, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets,
+    stream_seed,
+};
 use crate::config::RunConfig;
 use crate::env::Task;
 use crate::nn::executor::Executor;
@@ -79,9 +82,17 @@ impl TransitionReplay {
     }
 
     /// Restores what [`export`](Self::export) wrote.
-    pub fn import(&mut self, tensors: Vec<(String, Vec<f32>)>, len: usize, next: usize) -> std::result::Result<(), String> {
+    pub fn import(
+        &mut self,
+        tensors: Vec<(String, Vec<f32>)>,
+        len: usize,
+        next: usize,
+    ) -> std::result::Result<(), String> {
         if len > self.capacity || next >= self.capacity.max(1) {
-            return Err(format!("the replay checkpoint holds {len} transitions, more than the replay size {}", self.capacity));
+            return Err(format!(
+                "the replay checkpoint holds {len} transitions, more than the replay size {}",
+                self.capacity
+            ));
         }
         let map: std::collections::HashMap<String, Vec<f32>> = tensors.into_iter().collect();
         for (name, dst, width) in [
@@ -157,13 +168,26 @@ pub struct OffPolicyCore {
 impl OffPolicyCore {
     pub fn new(exec: Box<dyn Executor>, replay: TransitionReplay, seed: u64, schedule: &OffPolicySchedule) -> Self {
         let s = schedule;
-        OffPolicyCore { exec, replay, batch: Default::default(), seed, batch_size: s.batch_size, random_steps: s.random_steps, exploration_noise: s.exploration_noise, warmup: s.warmup }
+        OffPolicyCore {
+            exec,
+            replay,
+            batch: Default::default(),
+            seed,
+            batch_size: s.batch_size,
+            random_steps: s.random_steps,
+            exploration_noise: s.exploration_noise,
+            warmup: s.warmup,
+        }
     }
 
     /// During the random phase, uniform actions or the policy plus noise
     /// (as `warmup` says); then the policy plus Gaussian noise.
     pub fn exploration(&self, step: u64) -> Exploration {
-        if step < self.random_steps && self.warmup == Warmup::Uniform { Exploration::Uniform } else { Exploration::Gaussian(self.exploration_noise) }
+        if step < self.random_steps && self.warmup == Warmup::Uniform {
+            Exploration::Uniform
+        } else {
+            Exploration::Gaussian(self.exploration_noise)
+        }
     }
 
     pub fn phase(&self, step: u64) -> &'static str {
@@ -186,7 +210,10 @@ impl OffPolicyCore {
     pub fn upload_batch(&mut self, inputs: &TransitionInputs, step: u64) -> Result<(), TrainError> {
         let mut rng = StdRng::seed_from_u64(stream_seed(self.seed, PURPOSE_BATCH, step));
         self.replay.sample(&mut rng, self.batch_size, &mut self.batch);
-        for (t, v) in [inputs.states, inputs.actions, inputs.rewards, inputs.next_states, inputs.dones].into_iter().zip(&self.batch) {
+        for (t, v) in [inputs.states, inputs.actions, inputs.rewards, inputs.next_states, inputs.dones]
+            .into_iter()
+            .zip(&self.batch)
+        {
             self.exec.upload(t, v)?;
         }
         Ok(())
@@ -202,11 +229,20 @@ impl OffPolicyCore {
     }
 
     /// Online sets with their Adam moments, target sets' parameters, the replay, and `agent` plus the replay's position.
-    pub fn save(&mut self, online: &[&ParamSet], targets: &[&ParamSet], mut agent: serde_json::Value) -> Result<AgentState, TrainError> {
+    pub fn save(
+        &mut self,
+        online: &[&ParamSet],
+        targets: &[&ParamSet],
+        mut agent: serde_json::Value,
+    ) -> Result<AgentState, TrainError> {
         let mut tensors = save_param_sets(self.exec.as_mut(), online)?;
         for set in targets {
             for (name, shape, t) in set.named_params() {
-                tensors.push(NamedTensor { name: name.to_string(), shape: shape.to_vec(), data: self.exec.download(t)? });
+                tensors.push(NamedTensor {
+                    name: name.to_string(),
+                    shape: shape.to_vec(),
+                    data: self.exec.download(t)?,
+                });
             }
         }
         let (replay, len, next) = self.replay.export();
@@ -216,9 +252,17 @@ impl OffPolicyCore {
     }
 
     /// Restores what [`save`](Self::save) wrote.
-    pub fn load(&mut self, online: &[&ParamSet], targets: &[&ParamSet], tensors: Vec<NamedTensor>, replay: Vec<(String, Vec<f32>)>, agent: &serde_json::Value) -> Result<(), String> {
+    pub fn load(
+        &mut self,
+        online: &[&ParamSet],
+        targets: &[&ParamSet],
+        tensors: Vec<NamedTensor>,
+        replay: Vec<(String, Vec<f32>)>,
+        agent: &serde_json::Value,
+    ) -> Result<(), String> {
         load_param_sets(self.exec.as_mut(), online, &tensors)?;
-        let by_name: std::collections::HashMap<&str, &[f32]> = tensors.iter().map(|t| (t.name.as_str(), t.data.as_slice())).collect();
+        let by_name: std::collections::HashMap<&str, &[f32]> =
+            tensors.iter().map(|t| (t.name.as_str(), t.data.as_slice())).collect();
         for set in targets {
             for (name, _, t) in set.named_params() {
                 let v = by_name.get(name).ok_or_else(|| format!("the checkpoint lacks tensor {name}"))?;
@@ -286,7 +330,10 @@ pub struct OffPolicyAgent<M: OffPolicyModel> {
 }
 
 impl<M: OffPolicyModel> OffPolicyAgent<M> {
-    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> crate::error::Result<Box<dyn Executor>>) -> Result<Self, TrainError> {
+    pub fn new(
+        config: &RunConfig,
+        make_exec: &dyn Fn(&Graph) -> crate::error::Result<Box<dyn Executor>>,
+    ) -> Result<Self, TrainError> {
         let (kind, params) = config.task()?;
         let probe = Task::new(kind, params, 0)?;
         let (obs, act) = (probe.obs_dim(), probe.action_dim());
@@ -357,7 +404,14 @@ impl<M: OffPolicyModel> Agent for OffPolicyAgent<M> {
         Ok(())
     }
 
-    fn observe(&mut self, obs: &[f32], action: &[f32], reward: f64, next_obs: &[f32], terminated: bool) -> Result<(), TrainError> {
+    fn observe(
+        &mut self,
+        obs: &[f32],
+        action: &[f32],
+        reward: f64,
+        next_obs: &[f32],
+        terminated: bool,
+    ) -> Result<(), TrainError> {
         self.core.replay.push(obs, action, reward, next_obs, terminated);
         Ok(())
     }
@@ -375,7 +429,12 @@ impl<M: OffPolicyModel> Agent for OffPolicyAgent<M> {
         self.core.save(&online, &targets, serde_json::json!({ "updates": self.updates }))
     }
 
-    fn load(&mut self, tensors: Vec<NamedTensor>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String> {
+    fn load(
+        &mut self,
+        tensors: Vec<NamedTensor>,
+        replay: Vec<(String, Vec<f32>)>,
+        agent: serde_json::Value,
+    ) -> Result<(), String> {
         let (online, targets) = (self.model.online(), target_sets(&self.model));
         self.core.load(&online, &targets, tensors, replay, &agent)?;
         self.updates = agent["updates"].as_u64().ok_or("state.json lacks agent.updates")?;

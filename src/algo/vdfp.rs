@@ -25,9 +25,12 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use super::replay::{EpisodeReplay, StoredEpisode, WindowIndices, ring_steps};
-use super::trainer::{AgentState, Agent, EpisodeData, Exploration, PURPOSE_ACTOR_BATCH, PURPOSE_BATCH, PURPOSE_RETURN_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets};
-use super::vdfp_model::{VdfpDims, VdfpModel};
+use super::trainer::{
+    Agent, AgentState, EpisodeData, Exploration, PURPOSE_ACTOR_BATCH, PURPOSE_BATCH, PURPOSE_RETURN_BATCH, TrainError,
+    init_param_sets, load_param_sets, save_param_sets,
+};
 use super::vdfp_config::{ActorBatch, ReturnSchedule};
+use super::vdfp_model::{VdfpDims, VdfpModel};
 use crate::config::RunConfig;
 use crate::env::{Task, TaskKind, TaskParams};
 use crate::nn::executor::Executor;
@@ -70,16 +73,46 @@ pub struct VdfpAgent {
 impl VdfpAgent {
     /// Builds the model, its executor (`make_exec` gets the graph to lay out)
     /// and initialises the parameters from the seed.
-    pub fn new(config: &RunConfig, make_exec: &dyn Fn(&Graph) -> crate::Result<Box<dyn Executor>>) -> Result<Self, TrainError> {
+    pub fn new(
+        config: &RunConfig,
+        make_exec: &dyn Fn(&Graph) -> crate::Result<Box<dyn Executor>>,
+    ) -> Result<Self, TrainError> {
         let (kind, params) = config.task()?;
         let probe = Task::new(kind, params.clone(), 0)?;
         let ring = ring_steps(config.vdfp.replay_windows, params.max_episode_steps as usize);
-        let dims = VdfpDims { obs: probe.obs_dim(), act: probe.action_dim(), window: config.vdfp.window, batch: config.vdfp.batch_size, replay_ring: ring };
+        let dims = VdfpDims {
+            obs: probe.obs_dim(),
+            act: probe.action_dim(),
+            window: config.vdfp.window,
+            batch: config.vdfp.batch_size,
+            replay_ring: ring,
+        };
         let model = VdfpModel::build(dims, &config.vdfp, (config.seed as u32) ^ 0x7d1f)?;
         let mut exec = make_exec(&model.graph)?;
         init_param_sets(exec.as_mut(), &model.param_sets(), config.seed)?;
-        let replay = EpisodeReplay::new(dims.obs, dims.act, config.vdfp.window, config.vdfp.min_window, config.vdfp.gamma, config.vdfp.replay_windows, ring);
-        Ok(VdfpAgent { config: Arc::new(config.clone()), kind, params, model, exec, replay, batch: WindowIndices::default(), actor_batch: WindowIndices::default(), return_updates: 0, return_targets_mean: 0.0, prefetched: None, prefetch_hits: 0 })
+        let replay = EpisodeReplay::new(
+            dims.obs,
+            dims.act,
+            config.vdfp.window,
+            config.vdfp.min_window,
+            config.vdfp.gamma,
+            config.vdfp.replay_windows,
+            ring,
+        );
+        Ok(VdfpAgent {
+            config: Arc::new(config.clone()),
+            kind,
+            params,
+            model,
+            exec,
+            replay,
+            batch: WindowIndices::default(),
+            actor_batch: WindowIndices::default(),
+            return_updates: 0,
+            return_targets_mean: 0.0,
+            prefetched: None,
+            prefetch_hits: 0,
+        })
     }
 
     pub fn model(&self) -> &VdfpModel {
@@ -183,7 +216,8 @@ impl VdfpAgent {
     /// One VAE and one actor update on the uploaded batch: in the paper's
     /// order, or overlapped (see `VdfpConfig::overlap_actor_update`).
     fn train_vae_and_actor(&mut self) -> Result<(), TrainError> {
-        let step = if self.config.vdfp.overlap_actor_update { &self.model.vae_and_actor } else { &self.model.vae_then_actor };
+        let step =
+            if self.config.vdfp.overlap_actor_update { &self.model.vae_and_actor } else { &self.model.vae_then_actor };
         Ok(self.exec.run(step)?)
     }
 
@@ -195,7 +229,8 @@ impl VdfpAgent {
         self.upload_batch(PURPOSE_RETURN_BATCH, index)?;
         self.exec.run(&self.model.train_return)?;
         self.prefetched = None; // f changed: a prefetched code is stale
-        self.return_targets_mean = self.batch.returns.iter().map(|&x| x as f64).sum::<f64>() / self.batch.returns.len().max(1) as f64;
+        self.return_targets_mean =
+            self.batch.returns.iter().map(|&x| x as f64).sum::<f64>() / self.batch.returns.len().max(1) as f64;
         self.return_updates += 1;
         Ok(())
     }
@@ -309,13 +344,24 @@ impl Agent for VdfpAgent {
     fn save(&mut self) -> Result<AgentState, TrainError> {
         let tensors = save_param_sets(self.exec.as_mut(), &self.model.param_sets())?;
         let (offsets, next_offset) = self.replay.layout();
-        Ok((tensors, self.replay.export(), serde_json::json!({ "return_updates": self.return_updates, "replay_offsets": offsets, "replay_next_offset": next_offset })))
+        Ok((
+            tensors,
+            self.replay.export(),
+            serde_json::json!({ "return_updates": self.return_updates, "replay_offsets": offsets, "replay_next_offset": next_offset }),
+        ))
     }
 
-    fn load(&mut self, tensors: Vec<NamedTensor>, replay: Vec<(String, Vec<f32>)>, agent: serde_json::Value) -> Result<(), String> {
+    fn load(
+        &mut self,
+        tensors: Vec<NamedTensor>,
+        replay: Vec<(String, Vec<f32>)>,
+        agent: serde_json::Value,
+    ) -> Result<(), String> {
         load_param_sets(self.exec.as_mut(), &self.model.param_sets(), &tensors)?;
-        let offsets: Vec<usize> = serde_json::from_value(agent["replay_offsets"].clone()).map_err(|_| "state.json lacks agent.replay_offsets".to_string())?;
-        let next_offset = agent["replay_next_offset"].as_u64().ok_or("state.json lacks agent.replay_next_offset")? as usize;
+        let offsets: Vec<usize> = serde_json::from_value(agent["replay_offsets"].clone())
+            .map_err(|_| "state.json lacks agent.replay_offsets".to_string())?;
+        let next_offset =
+            agent["replay_next_offset"].as_u64().ok_or("state.json lacks agent.replay_next_offset")? as usize;
         self.replay.import(replay, (offsets, next_offset))?;
         for episode in self.replay.stored() {
             upload_episode(self.exec.as_mut(), &self.model, episode).map_err(|e| e.to_string())?;
@@ -371,21 +417,22 @@ impl VdfpAgent {
             t.exec.download(t.model.io.loss_actor)?;
             Ok(())
         };
-        let time = |t: &mut Self, f: &mut dyn FnMut(&mut Self, u64) -> Result<(), TrainError>| -> Result<f64, TrainError> {
-            f(t, 0)?; // warm-up (compiles GPU programs)
-            sync(t)?;
-            let start = Instant::now();
-            let mut n = 0u64;
-            while start.elapsed().as_secs_f64() < seconds || n < 3 {
-                f(t, n)?;
-                n += 1;
-                if n.is_multiple_of(10) {
-                    sync(t)?;
+        let time =
+            |t: &mut Self, f: &mut dyn FnMut(&mut Self, u64) -> Result<(), TrainError>| -> Result<f64, TrainError> {
+                f(t, 0)?; // warm-up (compiles GPU programs)
+                sync(t)?;
+                let start = Instant::now();
+                let mut n = 0u64;
+                while start.elapsed().as_secs_f64() < seconds || n < 3 {
+                    f(t, n)?;
+                    n += 1;
+                    if n.is_multiple_of(10) {
+                        sync(t)?;
+                    }
                 }
-            }
-            sync(t)?;
-            Ok(start.elapsed().as_secs_f64() / n as f64)
-        };
+                sync(t)?;
+                Ok(start.elapsed().as_secs_f64() / n as f64)
+            };
         let obs = vec![0.1f32; s];
         let act = time(self, &mut |t, _| t.policy(&obs).map(|_| ()))?;
         let batch = time(self, &mut |t, i| t.upload_batch(PURPOSE_BATCH, i))?;
@@ -482,7 +529,12 @@ impl VdfpAgent {
     pub fn losses(&mut self) -> Result<Vec<(&'static str, f64)>, TrainError> {
         let io = self.model.io;
         let mut out = Vec::new();
-        for (name, t) in [("return", io.loss_return), ("reconstruction", io.loss_reconstruction), ("kl", io.loss_kl), ("actor", io.loss_actor)] {
+        for (name, t) in [
+            ("return", io.loss_return),
+            ("reconstruction", io.loss_reconstruction),
+            ("kl", io.loss_kl),
+            ("actor", io.loss_actor),
+        ] {
             out.push((name, self.exec.download(t)?[0] as f64));
         }
         Ok(out)

@@ -203,25 +203,50 @@ impl Default for VdfpConfig {
 impl VdfpConfig {
     /// Checks ranges; the message names the key.
     pub fn validate(&self) -> Result<(), String> {
-        check::positive("vdfp", &[("lr_return", self.lr_return), ("lr_vae", self.lr_vae), ("lr_actor", self.lr_actor)])?;
+        check::positive(
+            "vdfp",
+            &[("lr_return", self.lr_return), ("lr_vae", self.lr_vae), ("lr_actor", self.lr_actor)],
+        )?;
         if self.window == 0 || (self.window > 64 && !self.window.is_multiple_of(64)) {
             return Err(format!("vdfp.window must be at most 64 or a multiple of 64, got {}", self.window));
         }
         if self.window < 64 && self.conv_heights.iter().any(|&h| h > self.window) {
-            return Err(format!("vdfp.window {} is shorter than a conv height in {:?}", self.window, self.conv_heights));
+            return Err(format!(
+                "vdfp.window {} is shorter than a conv height in {:?}",
+                self.window, self.conv_heights
+            ));
         }
         if self.min_window >= self.window.max(1000) {
             return Err("vdfp.min_window must be shorter than an episode".into());
         }
-        check::at_least_one("vdfp", &[("batch_size", self.batch_size), ("code_size", self.code_size), ("latent_size", self.latent_size), ("replay_windows", self.replay_windows)])?;
-        if self.conv_heights.len() != self.conv_filters.len() || self.conv_heights.is_empty() || self.conv_heights.contains(&0) || self.conv_filters.contains(&0) {
-            return Err("vdfp.conv_heights and vdfp.conv_filters must be non-empty lists of positive numbers of equal length".into());
+        check::at_least_one(
+            "vdfp",
+            &[
+                ("batch_size", self.batch_size),
+                ("code_size", self.code_size),
+                ("latent_size", self.latent_size),
+                ("replay_windows", self.replay_windows),
+            ],
+        )?;
+        if self.conv_heights.len() != self.conv_filters.len()
+            || self.conv_heights.is_empty()
+            || self.conv_heights.contains(&0)
+            || self.conv_filters.contains(&0)
+        {
+            return Err(
+                "vdfp.conv_heights and vdfp.conv_filters must be non-empty lists of positive numbers of equal length"
+                    .into(),
+            );
         }
         if !(0.0..1.0).contains(&self.dropout_rate) {
             return Err(format!("vdfp.dropout_rate must be in [0, 1), got {}", self.dropout_rate));
         }
         check::unit_interval("vdfp", &[("gamma", self.gamma)])?;
-        if !(self.kl_weight >= 0.0) || !(self.generative_noise_clip >= 0.0) || !(self.train_noise_clip >= 0.0) || !(self.exploration_noise >= 0.0) {
+        if !(self.kl_weight >= 0.0)
+            || !(self.generative_noise_clip >= 0.0)
+            || !(self.train_noise_clip >= 0.0)
+            || !(self.exploration_noise >= 0.0)
+        {
             return Err("vdfp.kl_weight, the noise clips and exploration_noise must not be negative".into());
         }
         if !(self.log_sigma_min < self.log_sigma_max) {

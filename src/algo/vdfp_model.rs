@@ -38,8 +38,10 @@ use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
 use crate::nn::graph::{Graph, Op, Program, T};
+use crate::nn::layers::{
+    Dense, MlpPass, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward, mlp_builder,
+};
 use crate::nn::lstm::{Lstm, LstmActs, lstm_params};
-use crate::nn::layers::{Dense, MlpPass, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward, mlp_builder};
 
 /// Sizes the networks are built for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -176,7 +178,13 @@ struct ReturnActs {
 impl ReturnHead {
     fn acts(&self, g: &mut Graph, prefix: &str, b: usize, u: T) -> ReturnActs {
         ReturnActs {
-            h: self.hidden.map(|l| (g.tensor(format!("{prefix}.u_h"), b * l.outputs), g.tensor(format!("{prefix}.u_dz"), b * l.outputs), g.tensor(format!("{prefix}.u_dh"), b * l.outputs))),
+            h: self.hidden.map(|l| {
+                (
+                    g.tensor(format!("{prefix}.u_h"), b * l.outputs),
+                    g.tensor(format!("{prefix}.u_dz"), b * l.outputs),
+                    g.tensor(format!("{prefix}.u_dh"), b * l.outputs),
+                )
+            }),
             u,
         }
     }
@@ -195,10 +203,32 @@ impl ReturnHead {
     fn backward(&self, p: &mut Program, x: T, acts: &ReturnActs, du: T, b: usize, param_grads: bool, dx: T) {
         match (self.hidden, acts.h) {
             (Some(l), Some((h, dz, dh))) => {
-                self.out.backward(p, h, acts.u, du, None, b, Activation::Identity, param_grads, false, Some((dh, false)));
+                self.out.backward(
+                    p,
+                    h,
+                    acts.u,
+                    du,
+                    None,
+                    b,
+                    Activation::Identity,
+                    param_grads,
+                    false,
+                    Some((dh, false)),
+                );
                 l.backward(p, x, h, dh, Some(dz), b, Activation::Relu, param_grads, false, Some((dx, false)));
             }
-            _ => self.out.backward(p, x, acts.u, du, None, b, Activation::Identity, param_grads, false, Some((dx, false))),
+            _ => self.out.backward(
+                p,
+                x,
+                acts.u,
+                du,
+                None,
+                b,
+                Activation::Identity,
+                param_grads,
+                false,
+                Some((dx, false)),
+            ),
         }
     }
 }
@@ -271,8 +301,16 @@ impl VdfpModel {
         // ---- parameters ----
         let mut rb = ParamSetBuilder::with_init("return_model", cfg.weight_init);
         let agg_idx = (dims.window > 64).then(|| rb.dense("aggregation", dims.window / 64 * f, f));
-        let lstm_idx = (cfg.representation == RepresentationKind::Lstm).then(|| lstm_params(&mut rb, "lstm", f, cfg.lstm_hidden));
-        let bank = lstm_idx.is_none().then(|| Arc::new(ConvBank { heights: cfg.conv_heights.clone(), counts: cfg.conv_filters.clone(), time: 64.min(dims.window), features: f }));
+        let lstm_idx =
+            (cfg.representation == RepresentationKind::Lstm).then(|| lstm_params(&mut rb, "lstm", f, cfg.lstm_hidden));
+        let bank = lstm_idx.is_none().then(|| {
+            Arc::new(ConvBank {
+                heights: cfg.conv_heights.clone(),
+                counts: cfg.conv_filters.clone(),
+                time: 64.min(dims.window),
+                features: f,
+            })
+        });
         if let Some(bank) = &bank {
             bank.validate()?;
         }
@@ -303,7 +341,8 @@ impl VdfpModel {
             u: ReturnHead { hidden: u_hidden_idx.map(|i| return_model.dense(i)), out: return_model.dense(u_idx) },
         };
 
-        let (enc_w, enc_h, dec_w, dec_h) = (cfg.encoder_width, cfg.encoder_hidden, cfg.decoder_width, cfg.decoder_hidden);
+        let (enc_w, enc_h, dec_w, dec_h) =
+            (cfg.encoder_width, cfg.encoder_hidden, cfg.decoder_width, cfg.decoder_hidden);
         let mlp = cfg.predictor == Predictor::Mlp;
         let mut vb = ParamSetBuilder::with_init(if mlp { "predictor" } else { "vae" }, cfg.weight_init);
         let cvae_idx = (!mlp).then(|| {
@@ -355,8 +394,22 @@ impl VdfpModel {
             actor_actions: g.tensor("out.actor_actions", b * a),
         };
         let mut gather = Program::new("gather");
-        let shape = crate::kernels::replay::GatherShape { batch: b, window: dims.window, features: f, obs: s, ring: dims.replay_ring };
-        gather.push(Op::GatherWindows { steps: io.replay_steps, starts: io.window_starts, lengths: io.window_lengths, windows: io.windows, conditions: io.conditions, states: io.states, shape });
+        let shape = crate::kernels::replay::GatherShape {
+            batch: b,
+            window: dims.window,
+            features: f,
+            obs: s,
+            ring: dims.replay_ring,
+        };
+        gather.push(Op::GatherWindows {
+            steps: io.replay_steps,
+            starts: io.window_starts,
+            lengths: io.window_lengths,
+            windows: io.windows,
+            conditions: io.conditions,
+            states: io.states,
+            shape,
+        });
         let rng_counters = [g.counter(), g.counter(), g.counter()];
         let dropout_key = RngKey { seed, stream: 1, counter_slot: rng_counters[0] };
         let vae_noise_key = RngKey { seed, stream: 2, counter_slot: rng_counters[1] };
@@ -375,36 +428,112 @@ impl VdfpModel {
         if dropout_rate > 0.0 {
             train_return.push(Op::CounterIncrement { slot: dropout_key.counter_slot });
         }
-        rep_forward(&mut train_return, &rep, &acts, io.windows, dims, (dropout_rate > 0.0).then_some((dropout_rate, dropout_key)))?;
+        rep_forward(
+            &mut train_return,
+            &rep,
+            &acts,
+            io.windows,
+            dims,
+            (dropout_rate > 0.0).then_some((dropout_rate, dropout_key)),
+        )?;
         rep.u.forward(&mut train_return, acts.code, &ret_acts, b);
-        train_return.push(Op::MseLoss { pred: io.predicted_returns, target: io.returns, grad: du, loss: io.loss_return, weight: 1.0 });
+        train_return.push(Op::MseLoss {
+            pred: io.predicted_returns,
+            target: io.returns,
+            grad: du,
+            loss: io.loss_return,
+            weight: 1.0,
+        });
         rep.u.backward(&mut train_return, acts.code, &ret_acts, du, b, true, acts.d_code);
         let code_input = if dropout_rate > 0.0 { acts.dropped } else { acts.highway_y };
-        rep.code.backward(&mut train_return, code_input, acts.code, acts.d_code, None, b, Activation::Identity, true, false, Some((acts.d_dropped, false)));
+        rep.code.backward(
+            &mut train_return,
+            code_input,
+            acts.code,
+            acts.d_code,
+            None,
+            b,
+            Activation::Identity,
+            true,
+            false,
+            Some((acts.d_dropped, false)),
+        );
         let d_highway_y = if dropout_rate > 0.0 {
             // Dropout's backward is the same mask (same key and counter) on the gradient.
-            train_return.push(Op::Dropout { x: acts.d_dropped, out: acts.d_highway_y, rate: dropout_rate, key: dropout_key });
+            train_return.push(Op::Dropout {
+                x: acts.d_dropped,
+                out: acts.d_highway_y,
+                rate: dropout_rate,
+                key: dropout_key,
+            });
             acts.d_highway_y
         } else {
             acts.d_dropped
         };
-        train_return.push(Op::HighwayBackward { h: acts.highway_h, x: acts.conv_out, dy: d_highway_y, dh: acts.d_highway_h, dx: acts.d_conv_out });
-        rep.highway.backward(&mut train_return, acts.conv_out, acts.highway_h, acts.d_highway_h, None, b, Activation::Identity, true, false, Some((acts.d_conv_out, true)));
+        train_return.push(Op::HighwayBackward {
+            h: acts.highway_h,
+            x: acts.conv_out,
+            dy: d_highway_y,
+            dh: acts.d_highway_h,
+            dx: acts.d_conv_out,
+        });
+        rep.highway.backward(
+            &mut train_return,
+            acts.conv_out,
+            acts.highway_h,
+            acts.d_highway_h,
+            None,
+            b,
+            Activation::Identity,
+            true,
+            false,
+            Some((acts.d_conv_out, true)),
+        );
         let conv_in = acts.aggregated.unwrap_or(io.windows);
         let d_conv_in = acts.d_aggregated;
         match (&rep.encoder, &acts.lstm) {
             (Encoder::Conv { w, dw, db, bank, .. }, _) => {
-                train_return.push(Op::ConvBackwardFilter { bank: bank.clone(), x: conv_in, y: acts.conv_out, dy: acts.d_conv_out, argmax: acts.argmax, dw: *dw, dbias: *db, batch: b });
+                train_return.push(Op::ConvBackwardFilter {
+                    bank: bank.clone(),
+                    x: conv_in,
+                    y: acts.conv_out,
+                    dy: acts.d_conv_out,
+                    argmax: acts.argmax,
+                    dw: *dw,
+                    dbias: *db,
+                    batch: b,
+                });
                 if let Some(dx) = d_conv_in {
-                    train_return.push(Op::ConvBackwardInput { bank: bank.clone(), w: *w, y: acts.conv_out, dy: acts.d_conv_out, argmax: acts.argmax, dx, batch: b });
+                    train_return.push(Op::ConvBackwardInput {
+                        bank: bank.clone(),
+                        w: *w,
+                        y: acts.conv_out,
+                        dy: acts.d_conv_out,
+                        argmax: acts.argmax,
+                        dx,
+                        batch: b,
+                    });
                 }
             }
             (Encoder::Lstm(l), Some(la)) => la.backward(&mut train_return, l, conv_in, acts.d_conv_out, d_conv_in),
             (Encoder::Lstm(_), None) => unreachable!("LSTM activations are built with the LSTM"),
         }
-        if let (Some(agg), Some(aggregated), Some(agg_dz), Some(d_aggregated)) = (rep.aggregation, acts.aggregated, acts.agg_dz, acts.d_aggregated) {
+        if let (Some(agg), Some(aggregated), Some(agg_dz), Some(d_aggregated)) =
+            (rep.aggregation, acts.aggregated, acts.agg_dz, acts.d_aggregated)
+        {
             let (rows, _) = aggregation_view(b, dims.window, f)?;
-            agg.backward(&mut train_return, io.windows, aggregated, d_aggregated, Some(agg_dz), rows, Activation::Relu, true, false, None);
+            agg.backward(
+                &mut train_return,
+                io.windows,
+                aggregated,
+                d_aggregated,
+                Some(agg_dz),
+                rows,
+                Activation::Relu,
+                true,
+                false,
+                None,
+            );
         }
         if optimizer {
             return_model.adam_step(&mut train_return);
@@ -426,14 +555,28 @@ impl VdfpModel {
             prefetched_head.push(Op::CopyCols { src, dst, shape: CopyCols::all(src.len) });
         }
         let mut prefetch_batch = Program::new("prefetch_batch");
-        prefetch_batch.push(Op::GatherWindows { steps: io.replay_steps, starts: io.next_window_starts, lengths: io.next_window_lengths, windows: next_windows, conditions: next_conditions, states: next_states, shape });
+        prefetch_batch.push(Op::GatherWindows {
+            steps: io.replay_steps,
+            starts: io.next_window_starts,
+            lengths: io.next_window_lengths,
+            windows: next_windows,
+            conditions: next_conditions,
+            states: next_states,
+            shape,
+        });
         rep_forward(&mut prefetch_batch, &rep, &next_acts, next_windows, dims, None)?;
         let mut vae_body = Program::new("vae_body");
         let mut decoder_layers = None;
         if let Some(layers) = &predictor_layers {
             let pass = MlpPass::new(&mut g, "predictor", layers, b);
             pass.forward(&mut vae_body, layers, io.conditions, b, Activation::Identity);
-            vae_body.push(Op::MseLoss { pred: pass.out(), target: acts.code, grad: pass.dout(), loss: io.loss_reconstruction, weight: 1.0 });
+            vae_body.push(Op::MseLoss {
+                pred: pass.out(),
+                target: acts.code,
+                grad: pass.dout(),
+                loss: io.loss_reconstruction,
+                weight: 1.0,
+            });
             pass.backward(&mut vae_body, layers, io.conditions, b, Activation::Identity, true, None);
         }
         if let Some([e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out]) = cvae_layers {
@@ -464,20 +607,102 @@ impl VdfpModel {
             e_hidden.forward(&mut vae_body, e_h1, e_h2, b, Activation::Relu);
             e_mu.forward(&mut vae_body, e_h2, mu, b, Activation::Identity);
             e_ls.forward(&mut vae_body, e_h2, ls, b, Activation::Identity);
-            vae_body.push(Op::KlNormal { mu, log_sigma: ls, dmu: d_mu, dlog_sigma: d_ls, loss: io.loss_kl, rows: b, clip, weight: cfg.kl_weight as f32 });
-            vae_body.push(Op::ReparamForward { mu, log_sigma: ls, z: latent, eps, noise_clip: cfg.train_noise_clip as f32, clip, key: vae_noise_key });
-            decoder_forward(&mut vae_body, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, cfg.conditioning);
-            vae_body.push(Op::MseLoss { pred: dvae.out, target: code, grad: dvae.d_out, loss: io.loss_reconstruction, weight: 1.0 });
-            decoder_backward(&mut vae_body, [d_cond, d_latent, d_hidden, d_out], &dvae, io.conditions, latent, b, cfg.conditioning, true, None, Some(grad_latent));
-            vae_body.push(Op::ReparamBackward { log_sigma: ls, eps, dz: grad_latent, dmu: d_mu, dlog_sigma: d_ls, clip, accumulate: true });
-            e_mu.backward(&mut vae_body, e_h2, mu, d_mu, None, b, Activation::Identity, true, false, Some((d_e_h2, false)));
-            e_ls.backward(&mut vae_body, e_h2, ls, d_ls, None, b, Activation::Identity, true, false, Some((d_e_h2, true)));
-            e_hidden.backward(&mut vae_body, e_h1, e_h2, d_e_h2, Some(e_h2_dz), b, Activation::Relu, true, false, Some((d_e_h1, false)));
+            vae_body.push(Op::KlNormal {
+                mu,
+                log_sigma: ls,
+                dmu: d_mu,
+                dlog_sigma: d_ls,
+                loss: io.loss_kl,
+                rows: b,
+                clip,
+                weight: cfg.kl_weight as f32,
+            });
+            vae_body.push(Op::ReparamForward {
+                mu,
+                log_sigma: ls,
+                z: latent,
+                eps,
+                noise_clip: cfg.train_noise_clip as f32,
+                clip,
+                key: vae_noise_key,
+            });
+            decoder_forward(
+                &mut vae_body,
+                [d_cond, d_latent, d_hidden, d_out],
+                &dvae,
+                io.conditions,
+                latent,
+                b,
+                cfg.conditioning,
+            );
+            vae_body.push(Op::MseLoss {
+                pred: dvae.out,
+                target: code,
+                grad: dvae.d_out,
+                loss: io.loss_reconstruction,
+                weight: 1.0,
+            });
+            decoder_backward(
+                &mut vae_body,
+                [d_cond, d_latent, d_hidden, d_out],
+                &dvae,
+                io.conditions,
+                latent,
+                b,
+                cfg.conditioning,
+                true,
+                None,
+                Some(grad_latent),
+            );
+            vae_body.push(Op::ReparamBackward {
+                log_sigma: ls,
+                eps,
+                dz: grad_latent,
+                dmu: d_mu,
+                dlog_sigma: d_ls,
+                clip,
+                accumulate: true,
+            });
+            e_mu.backward(
+                &mut vae_body,
+                e_h2,
+                mu,
+                d_mu,
+                None,
+                b,
+                Activation::Identity,
+                true,
+                false,
+                Some((d_e_h2, false)),
+            );
+            e_ls.backward(
+                &mut vae_body,
+                e_h2,
+                ls,
+                d_ls,
+                None,
+                b,
+                Activation::Identity,
+                true,
+                false,
+                Some((d_e_h2, true)),
+            );
+            e_hidden.backward(
+                &mut vae_body,
+                e_h1,
+                e_h2,
+                d_e_h2,
+                Some(e_h2_dz),
+                b,
+                Activation::Relu,
+                true,
+                false,
+                Some((d_e_h1, false)),
+            );
             condition_backward(&mut vae_body, cfg.conditioning, [e_a, e_b, e_h1], d_e_h1, d_e_a, d_e_b, b * enc_w);
             e_cond.backward(&mut vae_body, io.conditions, e_a, d_e_a, None, b, Activation::Identity, true, false, None);
             e_code.backward(&mut vae_body, code, e_b, d_e_b, None, b, Activation::Identity, true, false, None);
-
-}
+        }
 
         let mut vae_adam = Program::new("vae_adam");
         if optimizer {
@@ -490,10 +715,14 @@ impl VdfpModel {
         }
 
         // ---- actor programs ----
-        let actor_acts: Vec<T> = actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.h{i}"), b * l.outputs)).collect();
-        let actor_dz: Vec<T> = actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.dz{i}"), b * l.outputs)).collect();
-        let actor_d: Vec<T> = actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.d{i}"), b * l.outputs)).collect();
-        let one_acts: Vec<T> = actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("act.h{i}"), l.outputs)).collect();
+        let actor_acts: Vec<T> =
+            actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.h{i}"), b * l.outputs)).collect();
+        let actor_dz: Vec<T> =
+            actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.dz{i}"), b * l.outputs)).collect();
+        let actor_d: Vec<T> =
+            actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.d{i}"), b * l.outputs)).collect();
+        let one_acts: Vec<T> =
+            actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("act.h{i}"), l.outputs)).collect();
         let cond_pi = g.tensor("actor.condition", b * f);
         let d_cond_pi = g.tensor("actor.d_condition", b * f);
         let zeros_z = g.tensor("actor.zeros", b * z);
@@ -518,15 +747,53 @@ impl VdfpModel {
                 let first_steps = g.tensor("actor.first_steps", b * f);
                 let conditions = g.tensor("actor.first_conditions", b * f);
                 let first_step = crate::kernels::replay::GatherShape { window: 1, ..shape };
-                train_actor.push(Op::GatherWindows { steps: io.replay_steps, starts: io.actor_starts, lengths: io.actor_lengths, windows: first_steps, conditions, states, shape: first_step });
+                train_actor.push(Op::GatherWindows {
+                    steps: io.replay_steps,
+                    starts: io.actor_starts,
+                    lengths: io.actor_lengths,
+                    windows: first_steps,
+                    conditions,
+                    states,
+                    shape: first_step,
+                });
                 states
             }
         };
         actor_forward(&mut train_actor, &actor_layers, actor_states, &actor_acts, b);
         let pi = *actor_acts.last().unwrap();
-        train_actor.push(Op::CopyCols { src: pi, dst: io.actor_actions, shape: CopyCols { rows: b, cols: a, src: Cols { stride: a, offset: 0 }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
-        train_actor.push(Op::CopyCols { src: actor_states, dst: cond_pi, shape: CopyCols { rows: b, cols: s, src: Cols { stride: s, offset: 0 }, dst: Cols { stride: f, offset: 0 }, accumulate: false } });
-        train_actor.push(Op::CopyCols { src: pi, dst: cond_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: a, offset: 0 }, dst: Cols { stride: f, offset: s }, accumulate: false } });
+        train_actor.push(Op::CopyCols {
+            src: pi,
+            dst: io.actor_actions,
+            shape: CopyCols {
+                rows: b,
+                cols: a,
+                src: Cols { stride: a, offset: 0 },
+                dst: Cols { stride: a, offset: 0 },
+                accumulate: false,
+            },
+        });
+        train_actor.push(Op::CopyCols {
+            src: actor_states,
+            dst: cond_pi,
+            shape: CopyCols {
+                rows: b,
+                cols: s,
+                src: Cols { stride: s, offset: 0 },
+                dst: Cols { stride: f, offset: 0 },
+                accumulate: false,
+            },
+        });
+        train_actor.push(Op::CopyCols {
+            src: pi,
+            dst: cond_pi,
+            shape: CopyCols {
+                rows: b,
+                cols: a,
+                src: Cols { stride: a, offset: 0 },
+                dst: Cols { stride: f, offset: s },
+                accumulate: false,
+            },
+        });
         let actor_u_acts = rep.u.acts(&mut g, "actor", b, u_pred);
         // The predicted future representation of (s, pi(s)), and where its gradient goes.
         let (future, d_future) = match (&predictor_layers, decoder_layers) {
@@ -537,7 +804,15 @@ impl VdfpModel {
             }
             (None, Some(dec)) => {
                 // Generative noise: z = clip(N(0, 1), -c, c), i.e. the reparameterised sample at mu = 0, sigma = 1.
-                train_actor.push(Op::ReparamForward { mu: zeros_z, log_sigma: zeros_z, z: gen_z, eps: gen_eps, noise_clip: cfg.generative_noise_clip as f32, clip, key: gen_noise_key });
+                train_actor.push(Op::ReparamForward {
+                    mu: zeros_z,
+                    log_sigma: zeros_z,
+                    z: gen_z,
+                    eps: gen_eps,
+                    noise_clip: cfg.generative_noise_clip as f32,
+                    clip,
+                    key: gen_noise_key,
+                });
                 decoder_forward(&mut train_actor, dec, &dact, cond_pi, gen_z, b, cfg.conditioning);
                 (dact.out, None)
             }
@@ -553,11 +828,32 @@ impl VdfpModel {
             }
             None => {
                 rep.u.backward(&mut train_actor, future, &actor_u_acts, d_u_pred, b, false, dact.d_out);
-                decoder_backward(&mut train_actor, decoder_layers.expect("the CVAE"), &dact, cond_pi, gen_z, b, cfg.conditioning, false, Some(d_cond_pi), None);
+                decoder_backward(
+                    &mut train_actor,
+                    decoder_layers.expect("the CVAE"),
+                    &dact,
+                    cond_pi,
+                    gen_z,
+                    b,
+                    cfg.conditioning,
+                    false,
+                    Some(d_cond_pi),
+                    None,
+                );
             }
         }
         let d_pi = *actor_d.last().unwrap();
-        train_actor.push(Op::CopyCols { src: d_cond_pi, dst: d_pi, shape: CopyCols { rows: b, cols: a, src: Cols { stride: f, offset: s }, dst: Cols { stride: a, offset: 0 }, accumulate: false } });
+        train_actor.push(Op::CopyCols {
+            src: d_cond_pi,
+            dst: d_pi,
+            shape: CopyCols {
+                rows: b,
+                cols: a,
+                src: Cols { stride: f, offset: s },
+                dst: Cols { stride: a, offset: 0 },
+                accumulate: false,
+            },
+        });
         actor_backward(&mut train_actor, &actor_layers, actor_states, &actor_acts, &actor_d, &actor_dz, b);
         if optimizer {
             actor.adam_step(&mut train_actor);
@@ -565,14 +861,41 @@ impl VdfpModel {
 
         let train_vae = Program::concat("train_vae", &[&vae_head, &vae_body]);
         let train_vae_prefetched = Program::concat("train_vae_prefetched", &[&prefetched_head, &vae_body]);
-        let vae_then_actor_prefetched = Program::concat("vae_then_actor_prefetched", &[&train_vae_prefetched, &vae_adam, &train_actor, &prefetch_batch]);
-        let vae_and_actor_prefetched = Program::concat("vae_and_actor_prefetched", &[&train_vae_prefetched, &train_actor, &vae_adam, &prefetch_batch]);
+        let vae_then_actor_prefetched = Program::concat(
+            "vae_then_actor_prefetched",
+            &[&train_vae_prefetched, &vae_adam, &train_actor, &prefetch_batch],
+        );
+        let vae_and_actor_prefetched = Program::concat(
+            "vae_and_actor_prefetched",
+            &[&train_vae_prefetched, &train_actor, &vae_adam, &prefetch_batch],
+        );
         let vae_step = Program::concat("vae_step", &[&train_vae, &vae_adam]);
         let vae_then_actor = Program::concat("vae_then_actor", &[&train_vae, &vae_adam, &train_actor]);
         let vae_and_actor = Program::concat("vae_and_actor", &[&train_vae, &train_actor, &vae_adam]);
         let vae_then_actor_cold = Program::concat("vae_then_actor_cold", &[&gather, &vae_then_actor, &prefetch_batch]);
         let vae_and_actor_cold = Program::concat("vae_and_actor_cold", &[&gather, &vae_and_actor, &prefetch_batch]);
-        Ok(VdfpModel { dims, graph: g, io, return_model, vae, actor, act, gather, train_return, train_vae, vae_step, train_actor, vae_then_actor, vae_and_actor, prefetch_batch, vae_then_actor_prefetched, vae_and_actor_prefetched, vae_then_actor_cold, vae_and_actor_cold, rng_counters })
+        Ok(VdfpModel {
+            dims,
+            graph: g,
+            io,
+            return_model,
+            vae,
+            actor,
+            act,
+            gather,
+            train_return,
+            train_vae,
+            vae_step,
+            train_actor,
+            vae_then_actor,
+            vae_and_actor,
+            prefetch_batch,
+            vae_then_actor_prefetched,
+            vae_and_actor_prefetched,
+            vae_then_actor_cold,
+            vae_and_actor_cold,
+            rng_counters,
+        })
     }
 
     /// Every parameter set.
@@ -581,7 +904,14 @@ impl VdfpModel {
     }
 }
 
-fn rep_forward(p: &mut Program, rep: &Representation, acts: &RepActs, windows: T, dims: VdfpDims, dropout: Option<(f32, RngKey)>) -> Result<()> {
+fn rep_forward(
+    p: &mut Program,
+    rep: &Representation,
+    acts: &RepActs,
+    windows: T,
+    dims: VdfpDims,
+    dropout: Option<(f32, RngKey)>,
+) -> Result<()> {
     let b = dims.batch;
     let conv_in = match (rep.aggregation, acts.aggregated) {
         (Some(agg), Some(aggregated)) => {
@@ -592,7 +922,15 @@ fn rep_forward(p: &mut Program, rep: &Representation, acts: &RepActs, windows: T
         _ => windows,
     };
     match (&rep.encoder, &acts.lstm) {
-        (Encoder::Conv { w, b: bias, bank, .. }, _) => p.push(Op::ConvForward { bank: bank.clone(), x: conv_in, w: *w, bias: *bias, y: acts.conv_out, argmax: acts.argmax, batch: b }),
+        (Encoder::Conv { w, b: bias, bank, .. }, _) => p.push(Op::ConvForward {
+            bank: bank.clone(),
+            x: conv_in,
+            w: *w,
+            bias: *bias,
+            y: acts.conv_out,
+            argmax: acts.argmax,
+            batch: b,
+        }),
         (Encoder::Lstm(l), Some(la)) => la.forward(p, l, conv_in),
         (Encoder::Lstm(_), None) => unreachable!("LSTM activations are built with the LSTM"),
     }
@@ -644,7 +982,15 @@ impl DecoderActs {
 }
 
 /// `out = W_out relu(W_h (sigmoid(W_c cond) * relu(W_z z)))`.
-fn decoder_forward(p: &mut Program, layers: [Dense; 4], acts: &DecoderActs, cond: T, z: T, b: usize, conditioning: Conditioning) {
+fn decoder_forward(
+    p: &mut Program,
+    layers: [Dense; 4],
+    acts: &DecoderActs,
+    cond: T,
+    z: T,
+    b: usize,
+    conditioning: Conditioning,
+) {
     let [cond_l, latent_l, hidden_l, out_l] = layers;
     cond_l.forward(p, cond, acts.a, b, Activation::Identity);
     latent_l.forward(p, z, acts.b, b, Activation::Identity);
@@ -656,14 +1002,69 @@ fn decoder_forward(p: &mut Program, layers: [Dense; 4], acts: &DecoderActs, cond
 /// Backward from `acts.d_out`. With `param_grads` the decoder's own
 /// gradients are written; `d_cond` / `d_z` receive the input gradients.
 #[allow(clippy::too_many_arguments)]
-fn decoder_backward(p: &mut Program, layers: [Dense; 4], acts: &DecoderActs, cond: T, z: T, b: usize, conditioning: Conditioning, param_grads: bool, d_cond: Option<T>, d_z: Option<T>) {
+fn decoder_backward(
+    p: &mut Program,
+    layers: [Dense; 4],
+    acts: &DecoderActs,
+    cond: T,
+    z: T,
+    b: usize,
+    conditioning: Conditioning,
+    param_grads: bool,
+    d_cond: Option<T>,
+    d_z: Option<T>,
+) {
     let [cond_l, latent_l, hidden_l, out_l] = layers;
-    out_l.backward(p, acts.h2, acts.out, acts.d_out, None, b, Activation::Identity, param_grads, false, Some((acts.d_h2, false)));
-    hidden_l.backward(p, acts.h1, acts.h2, acts.d_h2, Some(acts.h2_dz), b, Activation::Relu, param_grads, false, Some((acts.d_h1, false)));
+    out_l.backward(
+        p,
+        acts.h2,
+        acts.out,
+        acts.d_out,
+        None,
+        b,
+        Activation::Identity,
+        param_grads,
+        false,
+        Some((acts.d_h2, false)),
+    );
+    hidden_l.backward(
+        p,
+        acts.h1,
+        acts.h2,
+        acts.d_h2,
+        Some(acts.h2_dz),
+        b,
+        Activation::Relu,
+        param_grads,
+        false,
+        Some((acts.d_h1, false)),
+    );
     condition_backward(p, conditioning, [acts.a, acts.b, acts.h1], acts.d_h1, acts.d_a, acts.d_b, acts.a.len);
-    cond_l.backward(p, cond, acts.a, acts.d_a, None, b, Activation::Identity, param_grads, false, d_cond.map(|t| (t, false)));
+    cond_l.backward(
+        p,
+        cond,
+        acts.a,
+        acts.d_a,
+        None,
+        b,
+        Activation::Identity,
+        param_grads,
+        false,
+        d_cond.map(|t| (t, false)),
+    );
     if param_grads || d_z.is_some() {
-        latent_l.backward(p, z, acts.b, acts.d_b, None, b, Activation::Identity, param_grads, false, d_z.map(|t| (t, false)));
+        latent_l.backward(
+            p,
+            z,
+            acts.b,
+            acts.d_b,
+            None,
+            b,
+            Activation::Identity,
+            param_grads,
+            false,
+            d_z.map(|t| (t, false)),
+        );
     }
 }
 
@@ -677,7 +1078,15 @@ fn condition_forward(p: &mut Program, conditioning: Conditioning, a: T, b: T, ou
 }
 
 /// Gradients of [`condition_forward`] into `da` and `db` from `dout`; `[a, b, out]` are its tensors.
-fn condition_backward(p: &mut Program, conditioning: Conditioning, [a, b, out]: [T; 3], dout: T, da: T, db: T, len: usize) {
+fn condition_backward(
+    p: &mut Program,
+    conditioning: Conditioning,
+    [a, b, out]: [T; 3],
+    dout: T,
+    da: T,
+    db: T,
+    len: usize,
+) {
     match conditioning {
         Conditioning::Pairwise => p.push(Op::PairwiseBackward { a, b, dout, da, db }),
         Conditioning::Concat => {

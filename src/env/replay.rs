@@ -26,16 +26,25 @@ impl ReplayInput {
     pub fn parse(text: &str, source: &str) -> Result<Self, EnvError> {
         let err = |message: String| EnvError::Replay { path: source.to_string(), message };
         let root: Value = serde_json::from_str(text).map_err(|e| err(format!("not valid JSON: {e}")))?;
-        let object = root.as_object().ok_or_else(|| err("expected a JSON object with qpos, qvel and actions".into()))?;
+        let object =
+            root.as_object().ok_or_else(|| err("expected a JSON object with qpos, qvel and actions".into()))?;
         let field = |name: &str| object.get(name).ok_or_else(|| err(format!("missing field {name:?}")));
         let numbers = |value: &Value, name: &str| -> Result<Vec<f64>, EnvError> {
             let items = value.as_array().ok_or_else(|| err(format!("{name} must be an array of numbers")))?;
-            items.iter().enumerate().map(|(i, v)| v.as_f64().ok_or_else(|| err(format!("{name}[{i}] is not a number: {v}")))).collect()
+            items
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v.as_f64().ok_or_else(|| err(format!("{name}[{i}] is not a number: {v}"))))
+                .collect()
         };
         let qpos = numbers(field("qpos")?, "qpos")?;
         let qvel = numbers(field("qvel")?, "qvel")?;
         let rows = field("actions")?.as_array().ok_or_else(|| err("actions must be an array of arrays".into()))?;
-        let actions = rows.iter().enumerate().map(|(i, row)| numbers(row, &format!("actions[{i}]"))).collect::<Result<Vec<_>, _>>()?;
+        let actions = rows
+            .iter()
+            .enumerate()
+            .map(|(i, row)| numbers(row, &format!("actions[{i}]")))
+            .collect::<Result<Vec<_>, _>>()?;
         Ok(ReplayInput { qpos, qvel, actions })
     }
 
@@ -44,14 +53,29 @@ impl ReplayInput {
     pub fn check(&self, task: &Task, source: &str) -> Result<(), EnvError> {
         let err = |message: String| EnvError::Replay { path: source.to_string(), message };
         if self.qpos.len() != task.nq() {
-            return Err(err(format!("qpos has {} values, {} needs {}", self.qpos.len(), task.kind().name(), task.nq())));
+            return Err(err(format!(
+                "qpos has {} values, {} needs {}",
+                self.qpos.len(),
+                task.kind().name(),
+                task.nq()
+            )));
         }
         if self.qvel.len() != task.nv() {
-            return Err(err(format!("qvel has {} values, {} needs {}", self.qvel.len(), task.kind().name(), task.nv())));
+            return Err(err(format!(
+                "qvel has {} values, {} needs {}",
+                self.qvel.len(),
+                task.kind().name(),
+                task.nv()
+            )));
         }
         for (i, a) in self.actions.iter().enumerate() {
             if a.len() != task.action_dim() {
-                return Err(err(format!("actions[{i}] has {} values, {} takes {}", a.len(), task.kind().name(), task.action_dim())));
+                return Err(err(format!(
+                    "actions[{i}] has {} values, {} takes {}",
+                    a.len(),
+                    task.kind().name(),
+                    task.action_dim()
+                )));
             }
         }
         Ok(())

@@ -28,7 +28,8 @@ impl RolloutReport {
     /// Human-readable lines for the terminal.
     pub fn summary(&self) -> String {
         let overhead = |rate: f64| 100.0 * (self.physics_steps_per_s / rate - 1.0);
-        let mean = if self.episodes > 0 { format!("{:.2}", self.mean_return) } else { "n/a (no episode finished)".into() };
+        let mean =
+            if self.episodes > 0 { format!("{:.2}", self.mean_return) } else { "n/a (no episode finished)".into() };
         format!(
             "{task}: {steps} steps of a uniform random policy\n  bare MuJoCo (mj_step x frame skip): {p:>10.0} steps/s\n  Task::step:                         {t:>10.0} steps/s  ({to:+.1}% time vs bare)\n  EnvRunner (host thread):            {r:>10.0} steps/s  ({ro:+.1}% time vs bare)\n  episodes finished: {e}, mean episode return: {mean}",
             task = self.task,

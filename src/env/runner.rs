@@ -118,7 +118,12 @@ impl EnvRunner {
                         Ok(task) => {
                             let env_seed = seed.wrapping_add((i as u64).wrapping_mul(0xD1B5_4A32_D192_ED03));
                             let reseed = first_episode.map(|e| (env_seed, e));
-                            slots.push(Slot { task, delay: DelayedRewards::new(spec.delay), episodic_return: 0.0, reseed })
+                            slots.push(Slot {
+                                task,
+                                delay: DelayedRewards::new(spec.delay),
+                                episodic_return: 0.0,
+                                reseed,
+                            })
                         }
                         Err(e) => {
                             let _ = init_tx.send(Err(e));
@@ -221,7 +226,9 @@ impl EnvRunner {
     pub fn stop(mut self) -> Result<(), EnvError> {
         self.commands = None;
         match self.thread.take().map(|t| t.join()) {
-            Some(Err(payload)) => Err(EnvError::Runner(format!("the environment thread panicked: {}", panic_message(&payload)))),
+            Some(Err(payload)) => {
+                Err(EnvError::Runner(format!("the environment thread panicked: {}", panic_message(&payload))))
+            }
             _ => Ok(()),
         }
     }
@@ -239,7 +246,9 @@ impl EnvRunner {
     fn thread_failure(&mut self) -> EnvError {
         self.commands = None;
         match self.thread.take().map(|t| t.join()) {
-            Some(Err(payload)) => EnvError::Runner(format!("the environment thread panicked: {}", panic_message(&payload))),
+            Some(Err(payload)) => {
+                EnvError::Runner(format!("the environment thread panicked: {}", panic_message(&payload)))
+            }
             _ => EnvError::Runner("the environment thread stopped".into()),
         }
     }
@@ -275,7 +284,11 @@ fn recv_soon<T>(rx: &Receiver<T>, spin: Duration) -> Result<T, RecvError> {
 }
 
 fn panic_message(payload: &Box<dyn std::any::Any + Send>) -> String {
-    payload.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| payload.downcast_ref::<String>().cloned()).unwrap_or_else(|| "unknown panic".into())
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
 }
 
 fn step_all(slots: &mut [Slot], actions: &[Vec<f64>]) -> Result<Vec<Outcome>, EnvError> {
@@ -284,13 +297,18 @@ fn step_all(slots: &mut [Slot], actions: &[Vec<f64>]) -> Result<Vec<Outcome>, En
 
 fn step_one(slot: &mut Slot, action: &[f64]) -> Result<Outcome, EnvError> {
     // A panic inside MuJoCo's wrapper must not poison the other slots' state silently.
-    let step = std::panic::catch_unwind(AssertUnwindSafe(|| slot.task.step(action)))
-        .map_err(|p| EnvError::Runner(format!("stepping {} panicked: {}", slot.task.kind().name(), panic_message(&p))))??;
+    let step = std::panic::catch_unwind(AssertUnwindSafe(|| slot.task.step(action))).map_err(|p| {
+        EnvError::Runner(format!("stepping {} panicked: {}", slot.task.kind().name(), panic_message(&p)))
+    })??;
     let done = step.done();
     let reward = slot.delay.deliver(step.reward, done);
     slot.episodic_return += step.reward;
     let finished = done.then(|| {
-        let summary = FinishedEpisode { episodic_return: slot.episodic_return, length: slot.task.steps(), next_obs: slot.reset() };
+        let summary = FinishedEpisode {
+            episodic_return: slot.episodic_return,
+            length: slot.task.steps(),
+            next_obs: slot.reset(),
+        };
         slot.episodic_return = 0.0;
         summary
     });

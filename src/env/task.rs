@@ -40,8 +40,13 @@ pub enum TaskKind {
 }
 
 impl TaskKind {
-    pub const ALL: [TaskKind; 5] =
-        [TaskKind::HalfCheetah, TaskKind::Walker2d, TaskKind::Hopper, TaskKind::InvertedPendulum, TaskKind::InvertedDoublePendulum];
+    pub const ALL: [TaskKind; 5] = [
+        TaskKind::HalfCheetah,
+        TaskKind::Walker2d,
+        TaskKind::Hopper,
+        TaskKind::InvertedPendulum,
+        TaskKind::InvertedDoublePendulum,
+    ];
 
     /// Gymnasium's id, e.g. `HalfCheetah-v5`.
     pub fn name(self) -> &'static str {
@@ -167,8 +172,14 @@ impl TaskOverrides {
     /// task does not have, or a value out of range, is an error.
     pub fn apply(&self, kind: TaskKind) -> Result<TaskParams, EnvError> {
         let mut p = kind.defaults();
-        let bad = |key: &str, why: &str| EnvError::BadParam { task: kind.name(), key: key.to_string(), why: why.to_string() };
-        fn set<T: Clone>(slot: &mut Option<T>, value: &Option<T>, key: &str, bad: &dyn Fn(&str, &str) -> EnvError) -> Result<(), EnvError> {
+        let bad =
+            |key: &str, why: &str| EnvError::BadParam { task: kind.name(), key: key.to_string(), why: why.to_string() };
+        fn set<T: Clone>(
+            slot: &mut Option<T>,
+            value: &Option<T>,
+            key: &str,
+            bad: &dyn Fn(&str, &str) -> EnvError,
+        ) -> Result<(), EnvError> {
             match (slot.is_some(), value) {
                 (_, None) => Ok(()),
                 (true, Some(v)) => {
@@ -194,7 +205,10 @@ impl TaskOverrides {
             // Noise is drawn from [-v, v] (and v times a normal): past 1e300
             // the range or the start state overflows to infinity.
             if !(v.is_finite() && (0.0..=MAX_RESET_NOISE_SCALE).contains(&v)) {
-                return Err(bad("reset_noise_scale", "must be a number from 0 to 1e300 (larger scales make the start state infinite)"));
+                return Err(bad(
+                    "reset_noise_scale",
+                    "must be a number from 0 to 1e300 (larger scales make the start state infinite)",
+                ));
             }
             p.reset_noise_scale = v;
         }
@@ -214,7 +228,11 @@ impl TaskOverrides {
             "exclude_current_positions_from_observation",
             &bad,
         )?;
-        for (key, range) in [("healthy_z_range", p.healthy_z_range), ("healthy_angle_range", p.healthy_angle_range), ("healthy_state_range", p.healthy_state_range)] {
+        for (key, range) in [
+            ("healthy_z_range", p.healthy_z_range),
+            ("healthy_angle_range", p.healthy_angle_range),
+            ("healthy_state_range", p.healthy_state_range),
+        ] {
             if let Some([lo, hi]) = range
                 && !(lo < hi)
             {
@@ -293,10 +311,13 @@ impl Task {
         if !path.is_file() {
             return Err(EnvError::Model {
                 path: path.clone(),
-                message: "file not found; run scripts/setup.sh (or set VDFP_ASSETS_DIR to Gymnasium's mujoco/assets folder)".into(),
+                message:
+                    "file not found; run scripts/setup.sh (or set VDFP_ASSETS_DIR to Gymnasium's mujoco/assets folder)"
+                        .into(),
             });
         }
-        let model = MjModel::from_xml(&path).map_err(|e| EnvError::Model { path: path.clone(), message: e.to_string() })?;
+        let model =
+            MjModel::from_xml(&path).map_err(|e| EnvError::Model { path: path.clone(), message: e.to_string() })?;
         let model = Arc::new(model);
         let data = MjData::new(model.clone());
         let init_qpos = data.qpos().to_vec();
@@ -406,7 +427,10 @@ impl Task {
     pub fn reset_to(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Vec<f64>, EnvError> {
         let check = |field: &'static str, v: &[f64], want: usize| -> Result<(), EnvError> {
             if v.len() != want {
-                return Err(EnvError::BadState { field, message: format!("has {} values, the model needs {want}", v.len()) });
+                return Err(EnvError::BadState {
+                    field,
+                    message: format!("has {} values, the model needs {want}", v.len()),
+                });
             }
             if let Some(i) = v.iter().position(|x| !x.is_finite()) {
                 return Err(EnvError::BadState { field, message: format!("value {i} is {}", v[i]) });
@@ -442,7 +466,10 @@ impl Task {
         for (seen, (kind, what)) in self.warnings_seen.iter_mut().zip(INSTABILITY_WARNINGS) {
             let now = w[kind as usize].number;
             if now != *seen && found.is_none() {
-                found = Some(format!("MuJoCo reported {what} (at DOF {}); the simulation is unstable", w[kind as usize].lastinfo));
+                found = Some(format!(
+                    "MuJoCo reported {what} (at DOF {}); the simulation is unstable",
+                    w[kind as usize].lastinfo
+                ));
             }
             *seen = now;
         }
@@ -500,7 +527,10 @@ impl Task {
     /// Checks an action before it reaches MuJoCo: right length, all finite.
     pub fn check_action(&self, action: &[f64]) -> Result<(), EnvError> {
         if action.len() != self.action_dim() {
-            return Err(EnvError::BadAction { task: self.kind.name(), message: format!("has {} values, the task takes {}", action.len(), self.action_dim()) });
+            return Err(EnvError::BadAction {
+                task: self.kind.name(),
+                message: format!("has {} values, the task takes {}", action.len(), self.action_dim()),
+            });
         }
         if let Some(i) = action.iter().position(|a| !a.is_finite()) {
             return Err(EnvError::BadAction { task: self.kind.name(), message: format!("value {i} is {}", action[i]) });
@@ -539,7 +569,12 @@ impl Task {
             TaskKind::HalfCheetah => {
                 let x_velocity = (x_after - x_before) / self.dt;
                 let forward = self.params.forward_reward_weight.unwrap_or(1.0) * x_velocity;
-                let info = vec![("x_position", x_after), ("x_velocity", x_velocity), ("reward_forward", forward), ("reward_ctrl", -ctrl_cost)];
+                let info = vec![
+                    ("x_position", x_after),
+                    ("x_velocity", x_velocity),
+                    ("reward_forward", forward),
+                    ("reward_ctrl", -ctrl_cost),
+                ];
                 (forward - ctrl_cost, false, info)
             }
             TaskKind::Walker2d | TaskKind::Hopper => {
@@ -572,11 +607,16 @@ impl Task {
                 let dist_penalty = 0.01 * x * x + (y - 2.0) * (y - 2.0);
                 let vel_penalty = 1e-3 * v1 * v1 + 5e-3 * v2 * v2;
                 let alive = if terminated { 0.0 } else { self.params.healthy_reward.unwrap_or(10.0) };
-                let info = vec![("reward_survive", alive), ("distance_penalty", -dist_penalty), ("velocity_penalty", -vel_penalty)];
+                let info = vec![
+                    ("reward_survive", alive),
+                    ("distance_penalty", -dist_penalty),
+                    ("velocity_penalty", -vel_penalty),
+                ];
                 (alive - dist_penalty - vel_penalty, terminated, info)
             }
         };
-        let unstable = unstable.or_else(|| obs.iter().any(|v| !v.is_finite()).then(|| "the observation is not finite".to_string()));
+        let unstable = unstable
+            .or_else(|| obs.iter().any(|v| !v.is_finite()).then(|| "the observation is not finite".to_string()));
         let truncated = self.steps >= self.params.max_episode_steps || unstable.is_some();
         Ok(Step { obs, reward, terminated, truncated, info, unstable })
     }

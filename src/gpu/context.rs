@@ -70,7 +70,10 @@ impl AdapterSummary {
 
     /// A hardware GPU, as opposed to a CPU rasteriser or an unknown device.
     pub fn is_hardware(&self) -> bool {
-        matches!(self.device_type, wgpu::DeviceType::DiscreteGpu | wgpu::DeviceType::IntegratedGpu | wgpu::DeviceType::VirtualGpu)
+        matches!(
+            self.device_type,
+            wgpu::DeviceType::DiscreteGpu | wgpu::DeviceType::IntegratedGpu | wgpu::DeviceType::VirtualGpu
+        )
     }
 
     /// wgpu's CPU adapter (lavapipe reports `Cpu`).
@@ -121,7 +124,12 @@ pub fn resolve(choice: DeviceChoice, adapters: &[AdapterSummary]) -> Result<Reso
     // Vulkan first: on Linux it is the backend our kernels are tested on.
     let rank = |a: &AdapterSummary| (a.backend != wgpu::Backend::Vulkan) as u8;
     let pick = |pred: &dyn Fn(&AdapterSummary) -> bool| {
-        adapters.iter().enumerate().filter(|(_, a)| pred(a)).min_by_key(|(_, a)| rank(a)).map(|(i, a)| Resolved::Adapter(i, a.clone()))
+        adapters
+            .iter()
+            .enumerate()
+            .filter(|(_, a)| pred(a))
+            .min_by_key(|(_, a)| rank(a))
+            .map(|(i, a)| Resolved::Adapter(i, a.clone()))
     };
     let no_adapter = || Error::NoAdapter { requested: choice.to_string(), available: describe(adapters) };
     match choice {

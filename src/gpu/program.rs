@@ -50,7 +50,8 @@ impl Program {
     /// Records every dispatch, in order, into one compute pass of `encoder`.
     /// wgpu orders storage writes between dispatches of a pass.
     pub fn record(&self, encoder: &mut wgpu::CommandEncoder) {
-        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("program"), timestamp_writes: None });
+        let mut pass =
+            encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("program"), timestamp_writes: None });
         for d in &self.dispatches {
             pass.set_pipeline(&d.kernel.pipeline);
             pass.set_bind_group(0, &d.bind_group, &[]);
@@ -123,7 +124,9 @@ impl Gpu {
                 ty: wgpu::BindingType::Buffer {
                     ty: match kind {
                         BindingKind::Uniform { .. } => wgpu::BufferBindingType::Uniform,
-                        BindingKind::Storage { read_only } => wgpu::BufferBindingType::Storage { read_only: *read_only },
+                        BindingKind::Storage { read_only } => {
+                            wgpu::BufferBindingType::Storage { read_only: *read_only }
+                        }
                     },
                     has_dynamic_offset: false,
                     min_binding_size: None,
@@ -137,7 +140,8 @@ impl Gpu {
                 label: Some(name),
                 source: wgpu::ShaderSource::Wgsl(wgsl.as_str().into()),
             });
-            let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(name), entries: &entries });
+            let layout = device
+                .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(name), entries: &entries });
             let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
                 label: Some(name),
                 bind_group_layouts: &[Some(&layout)],
@@ -175,19 +179,31 @@ impl Gpu {
             other => {
                 return Err(Error::Shader {
                     name: name.into(),
-                    message: format!("binding 0 is {other:?}, but the host passes {} bytes of params", std::mem::size_of::<P>()),
+                    message: format!(
+                        "binding 0 is {other:?}, but the host passes {} bytes of params",
+                        std::mem::size_of::<P>()
+                    ),
                 });
             }
         }
         if refl.bindings.len() != buffers.len() + 1 {
             return Err(Error::Shader {
                 name: name.into(),
-                message: format!("shader has {} buffer bindings, host passes {}", refl.bindings.len() - 1, buffers.len()),
+                message: format!(
+                    "shader has {} buffer bindings, host passes {}",
+                    refl.bindings.len() - 1,
+                    buffers.len()
+                ),
             });
         }
         let max = self.ctx.limits.max_compute_workgroups_per_dimension;
         if let Some(&w) = workgroups.iter().find(|&&w| w > max) {
-            return Err(Error::Limit { kernel: name, what: "workgroups in one dimension", needed: w as u64, limit: max as u64 });
+            return Err(Error::Limit {
+                kernel: name,
+                what: "workgroups in one dimension",
+                needed: w as u64,
+                limit: max as u64,
+            });
         }
         let device = &self.ctx.device;
         self.ctx.scoped(&format!("binding buffers of {name}"), || {
@@ -197,8 +213,17 @@ impl Gpu {
                 usage: wgpu::BufferUsages::UNIFORM,
             });
             let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: uniform.as_entire_binding() }];
-            entries.extend(buffers.iter().enumerate().map(|(i, t)| wgpu::BindGroupEntry { binding: i as u32 + 1, resource: t.binding() }));
-            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(name), layout: &kernel.layout, entries: &entries });
+            entries.extend(
+                buffers
+                    .iter()
+                    .enumerate()
+                    .map(|(i, t)| wgpu::BindGroupEntry { binding: i as u32 + 1, resource: t.binding() }),
+            );
+            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(name),
+                layout: &kernel.layout,
+                entries: &entries,
+            });
             Dispatch { kernel: kernel.clone(), bind_group, workgroups }
         })
     }
@@ -220,7 +245,8 @@ impl Gpu {
     /// Records `program` into one encoder and submits it without waiting.
     pub fn submit(&self, program: &Program) -> Result<()> {
         self.ctx.scoped("submitting a program", || {
-            let mut encoder = self.ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
+            let mut encoder =
+                self.ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
             program.record(&mut encoder);
             self.ctx.queue.submit([encoder.finish()]);
         })

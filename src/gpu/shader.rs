@@ -68,7 +68,10 @@ shaders!(
 const COMMON: &[ShaderDef] = &[
     ShaderDef { name: "common/rng.wgsl", source: include_str!("../../shaders/common/rng.wgsl") },
     ShaderDef { name: "common/index.wgsl", source: include_str!("../../shaders/common/index.wgsl") },
-    ShaderDef { name: "common/matmul_epilogue.wgsl", source: include_str!("../../shaders/common/matmul_epilogue.wgsl") },
+    ShaderDef {
+        name: "common/matmul_epilogue.wgsl",
+        source: include_str!("../../shaders/common/matmul_epilogue.wgsl"),
+    },
 ];
 
 /// Default workgroup size of 1-D kernels (a power of two: the reductions need it).
@@ -93,10 +96,10 @@ pub fn compose(def: &ShaderDef, defines: &[(&str, String)]) -> Result<String> {
     for line in def.source.lines() {
         if let Some(rest) = line.trim().strip_prefix("#include") {
             let path = rest.trim().trim_matches('"');
-            let common = COMMON.iter().find(|c| c.name == path).ok_or_else(|| Error::Shader {
-                name: def.name.into(),
-                message: format!("unknown include {path:?}"),
-            })?;
+            let common = COMMON
+                .iter()
+                .find(|c| c.name == path)
+                .ok_or_else(|| Error::Shader { name: def.name.into(), message: format!("unknown include {path:?}") })?;
             text.push_str(common.source);
         } else {
             text.push_str(line);
@@ -146,11 +149,10 @@ pub struct Reflection {
 /// Parses and validates composed WGSL with naga (no adapter needed) and
 /// reflects the `main` entry point's workgroup size and bindings.
 pub fn reflect(name: &str, wgsl: &str) -> Result<Reflection> {
-    let module = naga::front::wgsl::parse_str(wgsl).map_err(|e| Error::Shader {
-        name: name.into(),
-        message: e.emit_to_string(wgsl),
-    })?;
-    let mut validator = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty());
+    let module = naga::front::wgsl::parse_str(wgsl)
+        .map_err(|e| Error::Shader { name: name.into(), message: e.emit_to_string(wgsl) })?;
+    let mut validator =
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty());
     validator.validate(&module).map_err(|e| Error::Shader {
         name: name.into(),
         message: format!("validation failed: {}", e.emit_to_string(wgsl)),
@@ -192,10 +194,17 @@ pub fn reflect(name: &str, wgsl: &str) -> Result<Reflection> {
     bindings.sort_by_key(|(b, _)| *b);
     for (i, (b, _)) in bindings.iter().enumerate() {
         if *b as usize != i {
-            return Err(Error::Shader { name: name.into(), message: format!("bindings must be numbered 0..n, found {b} at position {i}") });
+            return Err(Error::Shader {
+                name: name.into(),
+                message: format!("bindings must be numbered 0..n, found {b} at position {i}"),
+            });
         }
     }
-    Ok(Reflection { workgroup_size: entry.workgroup_size, bindings: bindings.into_iter().map(|(_, k)| k).collect(), workgroup_memory })
+    Ok(Reflection {
+        workgroup_size: entry.workgroup_size,
+        bindings: bindings.into_iter().map(|(_, k)| k).collect(),
+        workgroup_memory,
+    })
 }
 
 #[cfg(test)]

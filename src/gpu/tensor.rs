@@ -52,7 +52,11 @@ impl GpuContext {
     /// storage-binding offset so each can be bound on its own.
     pub fn tensors(&self, label: &str, lens: &[usize], dtype: DType) -> Result<Vec<GpuTensor>> {
         if let Some(i) = lens.iter().position(|&l| l == 0) {
-            return Err(crate::error::shape_error("tensor", format!("view {i} of {label} has zero elements"), format!("{lens:?}")));
+            return Err(crate::error::shape_error(
+                "tensor",
+                format!("view {i} of {label} has zero elements"),
+                format!("{lens:?}"),
+            ));
         }
         let align = self.limits.min_storage_buffer_offset_alignment as u64;
         let mut offsets = Vec::with_capacity(lens.len());
@@ -71,7 +75,12 @@ impl GpuContext {
             });
         }
         if end > self.limits.max_buffer_size {
-            return Err(Error::Limit { kernel: "tensor", what: "a buffer", needed: end, limit: self.limits.max_buffer_size });
+            return Err(Error::Limit {
+                kernel: "tensor",
+                what: "a buffer",
+                needed: end,
+                limit: self.limits.max_buffer_size,
+            });
         }
         let buffer = self.scoped(&format!("allocating {label} ({end} bytes)"), || {
             self.device.create_buffer(&wgpu::BufferDescriptor {
@@ -82,7 +91,11 @@ impl GpuContext {
             })
         })?;
         let buffer = Arc::new(buffer);
-        Ok(offsets.into_iter().zip(lens).map(|(offset, &len)| GpuTensor { buffer: buffer.clone(), offset, len, dtype }).collect())
+        Ok(offsets
+            .into_iter()
+            .zip(lens)
+            .map(|(offset, &len)| GpuTensor { buffer: buffer.clone(), offset, len, dtype })
+            .collect())
     }
 
     /// A new tensor holding `data`.
@@ -101,7 +114,11 @@ impl GpuContext {
 
     fn check_len(t: &GpuTensor, len: usize, what: &str) -> Result<()> {
         if t.len != len {
-            return Err(crate::error::shape_error("tensor", format!("{what}: host data has {len} elements"), format!("tensor has {}", t.len)));
+            return Err(crate::error::shape_error(
+                "tensor",
+                format!("{what}: host data has {len} elements"),
+                format!("tensor has {}", t.len),
+            ));
         }
         Ok(())
     }
@@ -149,7 +166,10 @@ impl GpuContext {
         rx.recv()
             .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?
             .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
-        let view = staging.slice(..).get_mapped_range().map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
+        let view = staging
+            .slice(..)
+            .get_mapped_range()
+            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
         let bytes = view.to_vec();
         drop(view);
         staging.unmap();

@@ -34,13 +34,21 @@ impl ConvBank {
     pub fn validate(&self) -> Result<()> {
         let shapes = || format!("{self:?}");
         if self.heights.len() != self.counts.len() || self.heights.is_empty() {
-            return Err(shape_error("conv/conv_bank", "heights and counts must be non-empty and of equal length", shapes()));
+            return Err(shape_error(
+                "conv/conv_bank",
+                "heights and counts must be non-empty and of equal length",
+                shapes(),
+            ));
         }
         if self.time == 0 || self.features == 0 || self.heights.contains(&0) || self.counts.contains(&0) {
             return Err(shape_error("conv/conv_bank", "zero-sized dimension", shapes()));
         }
         if let Some(h) = self.heights.iter().find(|&&h| h > self.time) {
-            return Err(shape_error("conv/conv_bank", format!("filter height {h} is longer than the window"), shapes()));
+            return Err(shape_error(
+                "conv/conv_bank",
+                format!("filter height {h} is longer than the window"),
+                shapes(),
+            ));
         }
         Ok(())
     }
@@ -70,7 +78,8 @@ impl ConvBank {
 
     /// Multiply-adds of one forward pass over `batch` windows, times two.
     pub fn flops(&self, batch: usize) -> f64 {
-        let per: usize = self.heights.iter().zip(&self.counts).map(|(&h, &n)| n * (self.time - h + 1) * h * self.features).sum();
+        let per: usize =
+            self.heights.iter().zip(&self.counts).map(|(&h, &n)| n * (self.time - h + 1) * h * self.features).sum();
         2.0 * (batch * per) as f64
     }
 
@@ -78,11 +87,22 @@ impl ConvBank {
     /// one bias per filter, y and argmax `[B, filters]`.
     pub fn check_lengths(&self, batch: usize, x: usize, w: usize, bias: usize, y: usize, argmax: usize) -> Result<()> {
         let nf = self.filters();
-        if batch == 0 || x != batch * self.time * self.features || w != self.weights() || bias != nf || y != batch * nf || argmax != batch * nf {
+        if batch == 0
+            || x != batch * self.time * self.features
+            || w != self.weights()
+            || bias != nf
+            || y != batch * nf
+            || argmax != batch * nf
+        {
             return Err(shape_error(
                 "conv/conv_bank",
                 "buffer lengths do not match the bank",
-                format!("batch {batch}, time {}, features {}, filters {nf}, weights {}; x {x}, w {w}, bias {bias}, y {y}, argmax {argmax}", self.time, self.features, self.weights()),
+                format!(
+                    "batch {batch}, time {}, features {}, filters {nf}, weights {}; x {x}, w {w}, bias {bias}, y {y}, argmax {argmax}",
+                    self.time,
+                    self.features,
+                    self.weights()
+                ),
             ));
         }
         Ok(())
@@ -115,7 +135,11 @@ impl ConvBank {
 /// multiple of 64 above 64): `[B, L, F]` seen as `[B*64, (L/64)*F]`.
 pub fn aggregation_view(batch: usize, window: usize, features: usize) -> Result<(usize, usize)> {
     if window <= 64 || !window.is_multiple_of(64) {
-        return Err(shape_error("conv/aggregation", "the aggregation layer needs a window that is a multiple of 64 above 64", format!("window {window}")));
+        return Err(shape_error(
+            "conv/aggregation",
+            "the aggregation layer needs a window that is a multiple of 64 above 64",
+            format!("window {window}"),
+        ));
     }
     Ok((batch * 64, (window / 64) * features))
 }
@@ -142,16 +166,37 @@ impl ConvBankGpu {
     }
 
     fn params(&self, batch: usize) -> ConvParams {
-        ConvParams { batch: batch as u32, time: self.bank.time as u32, features: self.bank.features as u32, filters: self.bank.filters() as u32 }
+        ConvParams {
+            batch: batch as u32,
+            time: self.bank.time as u32,
+            features: self.bank.features as u32,
+            filters: self.bank.filters() as u32,
+        }
     }
 
     /// GPU forward: `y`, `argmax` from `x`.
     #[allow(clippy::too_many_arguments)]
-    pub fn forward(&self, gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, bias: &GpuTensor, y: &GpuTensor, argmax: &GpuTensor, batch: usize) -> Result<Dispatch> {
+    pub fn forward(
+        &self,
+        gpu: &Gpu,
+        x: &GpuTensor,
+        w: &GpuTensor,
+        bias: &GpuTensor,
+        y: &GpuTensor,
+        argmax: &GpuTensor,
+        batch: usize,
+    ) -> Result<Dispatch> {
         self.bank.check_lengths(batch, x.len, w.len, bias.len, y.len, argmax.len)?;
         let kernel = gpu.kernel("conv/conv_bank_forward", &[("WG", "64".into())])?;
         let p = self.params(batch);
-        let params = ForwardParams { batch: p.batch, time: p.time, features: p.features, filters: p.filters, groups: self.groups as u32, _pad: [0; 3] };
+        let params = ForwardParams {
+            batch: p.batch,
+            time: p.time,
+            features: p.features,
+            filters: p.filters,
+            groups: self.groups as u32,
+            _pad: [0; 3],
+        };
         let n = batch * self.groups;
         gpu.dispatch(&kernel, &params, &[x, w, bias, &self.forward_groups, y, argmax], gpu.grid_1d(n, 64))
     }
@@ -171,14 +216,30 @@ impl ConvBankGpu {
     ) -> Result<Dispatch> {
         self.bank.check_lengths(batch, x.len, dw.len, dbias.len, y.len, argmax.len)?;
         if dy.len != y.len {
-            return Err(shape_error("conv/conv_bank_backward_filter", "dy must match y", format!("dy {}, y {}", dy.len, y.len)));
+            return Err(shape_error(
+                "conv/conv_bank_backward_filter",
+                "dy must match y",
+                format!("dy {}, y {}", dy.len, y.len),
+            ));
         }
         let kernel = gpu.kernel("conv/conv_bank_backward_filter", &[])?;
         let p = self.params(batch);
         let weights = self.bank.weights();
-        let params = FilterParams { batch: p.batch, time: p.time, features: p.features, filters: p.filters, weights: weights as u32, _pad: [0; 3] };
+        let params = FilterParams {
+            batch: p.batch,
+            time: p.time,
+            features: p.features,
+            filters: p.filters,
+            weights: weights as u32,
+            _pad: [0; 3],
+        };
         let n = weights + self.bank.filters();
-        gpu.dispatch(&kernel, &params, &[x, y, dy, argmax, &self.table, dw, dbias], gpu.grid_1d(n, kernel.reflection.workgroup_size[0]))
+        gpu.dispatch(
+            &kernel,
+            &params,
+            &[x, y, dy, argmax, &self.table, dw, dbias],
+            gpu.grid_1d(n, kernel.reflection.workgroup_size[0]),
+        )
     }
 
     /// GPU input gradient.
@@ -195,10 +256,19 @@ impl ConvBankGpu {
     ) -> Result<Dispatch> {
         self.bank.check_lengths(batch, dx.len, w.len, self.bank.filters(), y.len, argmax.len)?;
         if dy.len != y.len {
-            return Err(shape_error("conv/conv_bank_backward_input", "dy must match y", format!("dy {}, y {}", dy.len, y.len)));
+            return Err(shape_error(
+                "conv/conv_bank_backward_input",
+                "dy must match y",
+                format!("dy {}, y {}", dy.len, y.len),
+            ));
         }
         let kernel = gpu.kernel("conv/conv_bank_backward_input", &[])?;
-        gpu.dispatch(&kernel, &self.params(batch), &[w, y, dy, argmax, &self.table, dx], gpu.grid_1d(dx.len, kernel.reflection.workgroup_size[0]))
+        gpu.dispatch(
+            &kernel,
+            &self.params(batch),
+            &[w, y, dy, argmax, &self.table, dx],
+            gpu.grid_1d(dx.len, kernel.reflection.workgroup_size[0]),
+        )
     }
 }
 
@@ -246,17 +316,27 @@ pub mod cpu {
     /// Twin of `conv/conv_bank_forward`, window by window on the rayon pool
     /// (see [`forward_kernel`] for how one window is computed).
     #[allow(clippy::too_many_arguments)]
-    pub fn conv_bank_forward(bank: &ConvBank, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32], argmax: &mut [u32], batch: usize) -> Result<()> {
+    pub fn conv_bank_forward(
+        bank: &ConvBank,
+        x: &[f32],
+        w: &[f32],
+        bias: &[f32],
+        y: &mut [f32],
+        argmax: &mut [u32],
+        batch: usize,
+    ) -> Result<()> {
         check(bank, batch, x.len(), w.len(), bias.len(), y.len(), argmax.len())?;
         let (window, nf) = (bank.time * bank.features, bank.filters());
         // Small tasks, so a thread that finishes other work (a concurrent
         // program) can steal the rest of the batch.
         const WINDOWS_PER_TASK: usize = 4;
-        y.par_chunks_mut(WINDOWS_PER_TASK * nf).zip(argmax.par_chunks_mut(WINDOWS_PER_TASK * nf)).enumerate().for_each(|(task, (y_task, a_task))| {
-            let first = task * WINDOWS_PER_TASK;
-            let windows = y_task.len() / nf;
-            forward_kernel::windows(bank, &x[first * window..(first + windows) * window], w, bias, y_task, a_task);
-        });
+        y.par_chunks_mut(WINDOWS_PER_TASK * nf).zip(argmax.par_chunks_mut(WINDOWS_PER_TASK * nf)).enumerate().for_each(
+            |(task, (y_task, a_task))| {
+                let first = task * WINDOWS_PER_TASK;
+                let windows = y_task.len() / nf;
+                forward_kernel::windows(bank, &x[first * window..(first + windows) * window], w, bias, y_task, a_task);
+            },
+        );
         Ok(())
     }
 
@@ -298,7 +378,15 @@ pub mod cpu {
 
     /// Twin of `conv/conv_bank_backward_input`.
     #[allow(clippy::too_many_arguments)]
-    pub fn conv_bank_backward_input(bank: &ConvBank, w: &[f32], y: &[f32], dy: &[f32], argmax: &[u32], dx: &mut [f32], batch: usize) -> Result<()> {
+    pub fn conv_bank_backward_input(
+        bank: &ConvBank,
+        w: &[f32],
+        y: &[f32],
+        dy: &[f32],
+        argmax: &[u32],
+        dx: &mut [f32],
+        batch: usize,
+    ) -> Result<()> {
         check(bank, batch, dx.len(), w.len(), bank.filters(), y.len(), argmax.len())?;
         let (t_len, f_len, nf) = (bank.time, bank.features, bank.filters());
         let table = bank.table();
@@ -409,7 +497,10 @@ mod forward_kernel {
     /// Every compiled variant this CPU can run, for tests: (name, function).
     #[cfg(test)]
     pub fn variants() -> Vec<(&'static str, WindowsFn)> {
-        let mut out: Vec<(&'static str, WindowsFn)> = vec![("emulated fma", windows_generic::<Emulated, 1>), ("emulated fma, 4 blocks", windows_generic::<Emulated, 4>)];
+        let mut out: Vec<(&'static str, WindowsFn)> = vec![
+            ("emulated fma", windows_generic::<Emulated, 1>),
+            ("emulated fma, 4 blocks", windows_generic::<Emulated, 4>),
+        ];
         #[cfg(target_arch = "x86_64")]
         {
             if is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("fma") {
@@ -426,7 +517,14 @@ mod forward_kernel {
 
     /// `MAX_BLOCKS`: blocks of positions per register tile.
     #[inline(always)]
-    fn windows_generic<M: MulAdd, const MAX_BLOCKS: usize>(bank: &ConvBank, x: &[f32], w: &[f32], bias: &[f32], y: &mut [f32], argmax: &mut [u32]) {
+    fn windows_generic<M: MulAdd, const MAX_BLOCKS: usize>(
+        bank: &ConvBank,
+        x: &[f32],
+        w: &[f32],
+        bias: &[f32],
+        y: &mut [f32],
+        argmax: &mut [u32],
+    ) {
         let (t_len, f_len, nf) = (bank.time, bank.features, bank.filters());
         // Row f of xt: feature f at times 0..T, then zeros, so that a block
         // reading past the last position stays inside the row.
@@ -463,7 +561,19 @@ mod forward_kernel {
                         let mut b0 = 0;
                         while b0 < blocks {
                             let nb = MAX_BLOCKS.min(blocks - b0);
-                            tile_dispatch::<M, MAX_BLOCKS>(tile, nb, &xt, row, f_len, h, &wg[j0 * span..], span, b0 * LANES, &mut z[j0 * z_stride..], z_stride);
+                            tile_dispatch::<M, MAX_BLOCKS>(
+                                tile,
+                                nb,
+                                &xt,
+                                row,
+                                f_len,
+                                h,
+                                &wg[j0 * span..],
+                                span,
+                                b0 * LANES,
+                                &mut z[j0 * z_stride..],
+                                z_stride,
+                            );
                             b0 += nb;
                         }
                         j0 += tile;
@@ -519,7 +629,19 @@ mod forward_kernel {
     /// Picks the register tile with `tile` filters and `nb` blocks.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    fn tile_dispatch<M: MulAdd, const MAX_BLOCKS: usize>(tile: usize, nb: usize, xt: &[f32], row: usize, f_len: usize, h: usize, w: &[f32], span: usize, t0: usize, z: &mut [f32], z_stride: usize) {
+    fn tile_dispatch<M: MulAdd, const MAX_BLOCKS: usize>(
+        tile: usize,
+        nb: usize,
+        xt: &[f32],
+        row: usize,
+        f_len: usize,
+        h: usize,
+        w: &[f32],
+        span: usize,
+        t0: usize,
+        z: &mut [f32],
+        z_stride: usize,
+    ) {
         macro_rules! blocks {
             ($nj:literal) => {
                 match nb.min(MAX_BLOCKS) {
@@ -542,13 +664,28 @@ mod forward_kernel {
     /// `NJ` filters x `NB` blocks of 16 positions starting at `t0`: z[j][t0 + i] for i < 16 * NB.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    fn tile_kernel<M: MulAdd, const NJ: usize, const NB: usize>(xt: &[f32], row: usize, f_len: usize, h: usize, w: &[f32], span: usize, t0: usize, z: &mut [f32], z_stride: usize) {
+    fn tile_kernel<M: MulAdd, const NJ: usize, const NB: usize>(
+        xt: &[f32],
+        row: usize,
+        f_len: usize,
+        h: usize,
+        w: &[f32],
+        span: usize,
+        t0: usize,
+        z: &mut [f32],
+        z_stride: usize,
+    ) {
         let mut acc = [[[0.0f32; LANES]; NB]; NJ];
         // The checks below bound every index the loop takes: the last read of
         // xt is t0 + 16 NB - 1 + h - 1 <= T + 15 within a row of T + 16 (the
         // caller's blocks end at most 15 past the last position T - h), and the
         // last weight is (NJ - 1) span + span - 1.
-        assert!(t0 + LANES * NB + h - 1 <= row && xt.len() >= f_len * row && w.len() >= NJ * span && z.len() >= (NJ - 1) * z_stride + t0 + LANES * NB);
+        assert!(
+            t0 + LANES * NB + h - 1 <= row
+                && xt.len() >= f_len * row
+                && w.len() >= NJ * span
+                && z.len() >= (NJ - 1) * z_stride + t0 + LANES * NB
+        );
         for kr in 0..h {
             for f in 0..f_len {
                 let base = f * row + t0 + kr;
@@ -584,21 +721,32 @@ mod forward_kernel {
         fn every_compiled_variant_agrees() {
             use rand::{Rng, SeedableRng};
             let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-            let bank = ConvBank { heights: vec![1, 2, 3, 17, 35, 37], counts: vec![7, 3, 11, 6, 2, 1], time: 37, features: 5 };
+            let bank =
+                ConvBank { heights: vec![1, 2, 3, 17, 35, 37], counts: vec![7, 3, 11, 6, 2, 1], time: 37, features: 5 };
             let batch = 3;
             let mut random = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
-            let (x, w, bias) = (random(batch * bank.time * bank.features), random(bank.weights()), random(bank.filters()));
+            let (x, w, bias) =
+                (random(batch * bank.time * bank.features), random(bank.weights()), random(bank.filters()));
             let n = batch * bank.filters();
             let mut reference: Option<(Vec<f32>, Vec<u32>)> = None;
             for (name, variant) in variants() {
                 let (mut y, mut a) = (vec![f32::NAN; n], vec![u32::MAX; n]);
                 variant(&bank, &x, &w, &bias, &mut y, &mut a);
-                assert!(a.iter().zip(bank.table().iter().cycle()).all(|(&t, &(h, _))| (t as usize) <= bank.time - h), "{name}: an arg-max out of range");
+                assert!(
+                    a.iter().zip(bank.table().iter().cycle()).all(|(&t, &(h, _))| (t as usize) <= bank.time - h),
+                    "{name}: an arg-max out of range"
+                );
                 match &reference {
                     None => reference = Some((y, a)),
                     Some((ry, _)) => {
                         for i in 0..n {
-                            assert_eq!(y[i].to_bits(), ry[i].to_bits(), "{name}: output {i} is {} against {}", y[i], ry[i]);
+                            assert_eq!(
+                                y[i].to_bits(),
+                                ry[i].to_bits(),
+                                "{name}: output {i} is {} against {}",
+                                y[i],
+                                ry[i]
+                            );
                         }
                     }
                 }
@@ -607,4 +755,3 @@ mod forward_kernel {
         }
     }
 }
-

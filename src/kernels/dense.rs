@@ -171,9 +171,19 @@ struct ActParams {
 }
 
 /// GPU `dz = dy * act'(y)`.
-pub fn activation_backward(gpu: &Gpu, y: &GpuTensor, dy: &GpuTensor, dz: &GpuTensor, act: Activation) -> Result<Dispatch> {
+pub fn activation_backward(
+    gpu: &Gpu,
+    y: &GpuTensor,
+    dy: &GpuTensor,
+    dz: &GpuTensor,
+    act: Activation,
+) -> Result<Dispatch> {
     if y.len != dy.len || y.len != dz.len {
-        return Err(shape_error("linear/activation_backward", "y, dy and dz differ in length", format!("{} {} {}", y.len, dy.len, dz.len)));
+        return Err(shape_error(
+            "linear/activation_backward",
+            "y, dy and dz differ in length",
+            format!("{} {} {}", y.len, dy.len, dz.len),
+        ));
     }
     let kernel = gpu.kernel("linear/activation_backward", &[])?;
     let params = ActParams { len: y.len as u32, act: act as u32, _pad: [0; 2] };
@@ -211,7 +221,15 @@ pub struct DenseGrads<'a> {
 }
 
 /// GPU forward pass of a dense layer.
-pub fn dense_forward(gpu: &Gpu, x: &GpuTensor, w: &GpuTensor, b: &GpuTensor, y: &GpuTensor, shape: DenseShape, act: Activation) -> Result<Dispatch> {
+pub fn dense_forward(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    w: &GpuTensor,
+    b: &GpuTensor,
+    y: &GpuTensor,
+    shape: DenseShape,
+    act: Activation,
+) -> Result<Dispatch> {
     matmul(gpu, x, w, Some(b), y, shape.forward(), act, false)
 }
 
@@ -252,7 +270,15 @@ pub mod cpu {
 
     /// Twin of `linear/matmul`, on the fixed-order [`gemm`](crate::kernels::gemm).
     #[allow(clippy::too_many_arguments)]
-    pub fn matmul(a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32], shape: MatmulShape, act: Activation, accumulate: bool) -> Result<()> {
+    pub fn matmul(
+        a: &[f32],
+        b: &[f32],
+        bias: Option<&[f32]>,
+        c: &mut [f32],
+        shape: MatmulShape,
+        act: Activation,
+        accumulate: bool,
+    ) -> Result<()> {
         shape.validate(a.len(), b.len(), bias.map(<[f32]>::len), c.len())?;
         let MatmulShape { m, n, k, trans_a, trans_b } = shape;
         let (lhs_rs, lhs_cs) = if trans_a { (1, m) } else { (k, 1) };
@@ -324,7 +350,14 @@ pub mod cpu {
     }
 
     /// Dense forward.
-    pub fn dense_forward(x: &[f32], w: &[f32], b: &[f32], y: &mut [f32], shape: DenseShape, act: Activation) -> Result<()> {
+    pub fn dense_forward(
+        x: &[f32],
+        w: &[f32],
+        b: &[f32],
+        y: &mut [f32],
+        shape: DenseShape,
+        act: Activation,
+    ) -> Result<()> {
         matmul(x, w, Some(b), y, shape.forward(), act, false)
     }
 

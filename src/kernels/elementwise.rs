@@ -23,7 +23,12 @@ fn same_len(gpu: &Gpu, name: &'static str, buffers: &[&GpuTensor]) -> Result<Dis
         return Err(shape_error(name, "all buffers must have the same length", format!("{lens:?}")));
     }
     let kernel = gpu.kernel(name, &[])?;
-    gpu.dispatch(&kernel, &LenParams { len: len as u32, _pad: [0; 3] }, buffers, gpu.grid_1d(len, kernel.reflection.workgroup_size[0]))
+    gpu.dispatch(
+        &kernel,
+        &LenParams { len: len as u32, _pad: [0; 3] },
+        buffers,
+        gpu.grid_1d(len, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 /// GPU highway forward.
@@ -32,7 +37,14 @@ pub fn highway_forward(gpu: &Gpu, h: &GpuTensor, x: &GpuTensor, y: &GpuTensor) -
 }
 
 /// GPU highway backward: `dh`, and the direct part of `dx` (overwritten).
-pub fn highway_backward(gpu: &Gpu, h: &GpuTensor, x: &GpuTensor, dy: &GpuTensor, dh: &GpuTensor, dx: &GpuTensor) -> Result<Dispatch> {
+pub fn highway_backward(
+    gpu: &Gpu,
+    h: &GpuTensor,
+    x: &GpuTensor,
+    dy: &GpuTensor,
+    dh: &GpuTensor,
+    dx: &GpuTensor,
+) -> Result<Dispatch> {
     same_len(gpu, "elementwise/highway_backward", &[h, x, dy, dh, dx])
 }
 
@@ -42,7 +54,14 @@ pub fn pairwise_forward(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, out: &GpuTensor
 }
 
 /// GPU pairwise product backward.
-pub fn pairwise_backward(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, dout: &GpuTensor, da: &GpuTensor, db: &GpuTensor) -> Result<Dispatch> {
+pub fn pairwise_backward(
+    gpu: &Gpu,
+    a: &GpuTensor,
+    b: &GpuTensor,
+    dout: &GpuTensor,
+    da: &GpuTensor,
+    db: &GpuTensor,
+) -> Result<Dispatch> {
     same_len(gpu, "elementwise/pairwise_backward", &[a, b, dout, da, db])
 }
 
@@ -67,7 +86,13 @@ pub struct CopyCols {
 impl CopyCols {
     /// A plain copy of all `len` values.
     pub fn all(len: usize) -> Self {
-        CopyCols { rows: 1, cols: len, src: Cols { stride: len, offset: 0 }, dst: Cols { stride: len, offset: 0 }, accumulate: false }
+        CopyCols {
+            rows: 1,
+            cols: len,
+            src: Cols { stride: len, offset: 0 },
+            dst: Cols { stride: len, offset: 0 },
+            accumulate: false,
+        }
     }
 
     fn validate(&self, src_len: usize, dst_len: usize) -> Result<()> {
@@ -78,7 +103,11 @@ impl CopyCols {
             && src_len == self.rows * self.src.stride
             && dst_len == self.rows * self.dst.stride;
         if !ok {
-            return Err(shape_error("elementwise/copy_cols", "column block does not fit the matrices", format!("{self:?}, src {src_len}, dst {dst_len}")));
+            return Err(shape_error(
+                "elementwise/copy_cols",
+                "column block does not fit the matrices",
+                format!("{self:?}, src {src_len}, dst {dst_len}"),
+            ));
         }
         Ok(())
     }
@@ -111,7 +140,12 @@ pub fn copy_cols(gpu: &Gpu, src: &GpuTensor, dst: &GpuTensor, shape: CopyCols) -
         accumulate: shape.accumulate as u32,
         _pad: 0,
     };
-    gpu.dispatch(&kernel, &params, &[src, dst], gpu.grid_1d(shape.rows * shape.cols, kernel.reflection.workgroup_size[0]))
+    gpu.dispatch(
+        &kernel,
+        &params,
+        &[src, dst],
+        gpu.grid_1d(shape.rows * shape.cols, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 /// Dispatches that concatenate `parts` (each `[rows, width_i]`) into `dst[rows, sum width_i]`.
@@ -121,7 +155,13 @@ pub fn concat(gpu: &Gpu, parts: &[&GpuTensor], dst: &GpuTensor, rows: usize) -> 
     let mut offset = 0;
     let mut out = Vec::with_capacity(parts.len());
     for (part, &w) in parts.iter().zip(&widths) {
-        let shape = CopyCols { rows, cols: w, src: Cols { stride: w, offset: 0 }, dst: Cols { stride: total, offset }, accumulate: false };
+        let shape = CopyCols {
+            rows,
+            cols: w,
+            src: Cols { stride: w, offset: 0 },
+            dst: Cols { stride: total, offset },
+            accumulate: false,
+        };
         out.push(copy_cols(gpu, part, dst, shape)?);
         offset += w;
     }
@@ -140,16 +180,34 @@ struct DropoutParams {
 }
 
 /// GPU dropout (forward on activations, backward on their gradients: same key, same mask).
-pub fn dropout(gpu: &Gpu, counters: &GpuTensor, x: &GpuTensor, out: &GpuTensor, rate: f32, key: RngKey) -> Result<Dispatch> {
+pub fn dropout(
+    gpu: &Gpu,
+    counters: &GpuTensor,
+    x: &GpuTensor,
+    out: &GpuTensor,
+    rate: f32,
+    key: RngKey,
+) -> Result<Dispatch> {
     if x.len != out.len {
         return Err(shape_error("elementwise/dropout", "x and out differ in length", format!("{} {}", x.len, out.len)));
     }
     if !(0.0..1.0).contains(&rate) {
-        return Err(shape_error("elementwise/dropout", format!("rate {rate} is outside [0, 1)"), format!("len {}", x.len)));
+        return Err(shape_error(
+            "elementwise/dropout",
+            format!("rate {rate} is outside [0, 1)"),
+            format!("len {}", x.len),
+        ));
     }
     crate::kernels::check_counter_slot("elementwise/dropout", counters, key.counter_slot)?;
     let kernel = gpu.kernel("elementwise/dropout", &[])?;
-    let params = DropoutParams { len: x.len as u32, rate, seed: key.seed, stream: key.stream, counter_slot: key.counter_slot, _pad: [0; 3] };
+    let params = DropoutParams {
+        len: x.len as u32,
+        rate,
+        seed: key.seed,
+        stream: key.stream,
+        counter_slot: key.counter_slot,
+        _pad: [0; 3],
+    };
     gpu.dispatch(&kernel, &params, &[counters, x, out], gpu.grid_1d(x.len, kernel.reflection.workgroup_size[0]))
 }
 
@@ -175,35 +233,77 @@ fn check_binary(kernel: &'static str, a: &GpuTensor, b: &GpuTensor, out: &GpuTen
 pub fn minimum(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, out: &GpuTensor) -> Result<Dispatch> {
     check_binary("elementwise/minimum", a, b, out)?;
     let kernel = gpu.kernel("elementwise/minimum", &[])?;
-    gpu.dispatch(&kernel, &BinaryParams { len: a.len as u32, lo: 0.0, hi: 0.0, _pad: 0 }, &[a, b, out], gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]))
+    gpu.dispatch(
+        &kernel,
+        &BinaryParams { len: a.len as u32, lo: 0.0, hi: 0.0, _pad: 0 },
+        &[a, b, out],
+        gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 /// GPU `out = clamp(a + b, lo, hi)`.
 pub fn add_clamp(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, out: &GpuTensor, lo: f32, hi: f32) -> Result<Dispatch> {
     check_binary("elementwise/add_clamp", a, b, out)?;
     if !(lo <= hi) {
-        return Err(shape_error("elementwise/add_clamp", format!("needs lo <= hi, got {lo} > {hi}"), format!("len {}", a.len)));
+        return Err(shape_error(
+            "elementwise/add_clamp",
+            format!("needs lo <= hi, got {lo} > {hi}"),
+            format!("len {}", a.len),
+        ));
     }
     let kernel = gpu.kernel("elementwise/add_clamp", &[])?;
-    gpu.dispatch(&kernel, &BinaryParams { len: a.len as u32, lo, hi, _pad: 0 }, &[a, b, out], gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]))
+    gpu.dispatch(
+        &kernel,
+        &BinaryParams { len: a.len as u32, lo, hi, _pad: 0 },
+        &[a, b, out],
+        gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 /// GPU gradient of `min(a, b)`: `dout` goes to the smaller input (`a` on ties).
-pub fn minimum_backward(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, dout: &GpuTensor, da: &GpuTensor, db: &GpuTensor) -> Result<Dispatch> {
+pub fn minimum_backward(
+    gpu: &Gpu,
+    a: &GpuTensor,
+    b: &GpuTensor,
+    dout: &GpuTensor,
+    da: &GpuTensor,
+    db: &GpuTensor,
+) -> Result<Dispatch> {
     check_binary("elementwise/minimum_backward", a, b, dout)?;
     check_binary("elementwise/minimum_backward", a, da, db)?;
     let kernel = gpu.kernel("elementwise/minimum_backward", &[])?;
-    gpu.dispatch(&kernel, &BinaryParams { len: a.len as u32, lo: 0.0, hi: 0.0, _pad: 0 }, &[a, b, dout, da, db], gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]))
+    gpu.dispatch(
+        &kernel,
+        &BinaryParams { len: a.len as u32, lo: 0.0, hi: 0.0, _pad: 0 },
+        &[a, b, dout, da, db],
+        gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 /// GPU `out = a + k * exp(log_s[0]) * b`, `log_s` a one-value device tensor.
-pub fn add_exp_scaled(gpu: &Gpu, a: &GpuTensor, b: &GpuTensor, log_s: &GpuTensor, out: &GpuTensor, k: f32) -> Result<Dispatch> {
+pub fn add_exp_scaled(
+    gpu: &Gpu,
+    a: &GpuTensor,
+    b: &GpuTensor,
+    log_s: &GpuTensor,
+    out: &GpuTensor,
+    k: f32,
+) -> Result<Dispatch> {
     check_binary("elementwise/add_exp_scaled", a, b, out)?;
     if log_s.len != 1 {
-        return Err(shape_error("elementwise/add_exp_scaled", "the log-scale tensor holds one value", format!("{}", log_s.len)));
+        return Err(shape_error(
+            "elementwise/add_exp_scaled",
+            "the log-scale tensor holds one value",
+            format!("{}", log_s.len),
+        ));
     }
     let kernel = gpu.kernel("elementwise/add_exp_scaled", &[])?;
-    gpu.dispatch(&kernel, &BinaryParams { len: a.len as u32, lo: k /* the shader's k */, hi: 0.0, _pad: 0 }, &[a, b, log_s, out], gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]))
+    gpu.dispatch(
+        &kernel,
+        &BinaryParams { len: a.len as u32, lo: k /* the shader's k */, hi: 0.0, _pad: 0 },
+        &[a, b, log_s, out],
+        gpu.grid_1d(a.len, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 /// CPU twins.

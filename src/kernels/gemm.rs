@@ -54,7 +54,11 @@ pub fn gemm(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mu
     // operand, compute C^T = op(B)^T op(A)^T instead, which packs op(A).
     // Every output is the same sum in the same order either way.
     let swap = b.rs == 1 && b.cs != 1 && m < n;
-    let (m, n, a, b) = if swap { (n, m, Strided { data: b.data, rs: b.cs, cs: b.rs }, Strided { data: a.data, rs: a.cs, cs: a.rs }) } else { (m, n, a, b) };
+    let (m, n, a, b) = if swap {
+        (n, m, Strided { data: b.data, rs: b.cs, cs: b.rs }, Strided { data: a.data, rs: a.cs, cs: a.rs })
+    } else {
+        (m, n, a, b)
+    };
     match super::simd::level() {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: `level` reports only extensions the CPU has.
@@ -90,7 +94,16 @@ fn outer_product(m: usize, n: usize, a: Strided<'_>, b: Strided<'_>, c: &mut [f3
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_avx512(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mut [f32], accumulate: bool, c_transposed: bool) {
+unsafe fn gemm_avx512(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Strided<'_>,
+    b: Strided<'_>,
+    c: &mut [f32],
+    accumulate: bool,
+    c_transposed: bool,
+) {
     // One row (the policy's forward for one state): a one-row tile, so that the
     // packed last panel stays short.
     if m == 1 {
@@ -107,7 +120,16 @@ unsafe fn gemm_avx512(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_avx2(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mut [f32], accumulate: bool, c_transposed: bool) {
+unsafe fn gemm_avx2(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Strided<'_>,
+    b: Strided<'_>,
+    c: &mut [f32],
+    accumulate: bool,
+    c_transposed: bool,
+) {
     if m == 1 {
         return gemm_tiled::<vector::F32x8, 1, 2>(m, n, k, a, b, c, accumulate, c_transposed);
     }
@@ -122,7 +144,16 @@ unsafe fn gemm_avx2(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>
 /// With `c_transposed`, output (i, j) goes to `c[j * m + i]`.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn gemm_tiled<V: vector::Vector, const MR: usize, const NB: usize>(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mut [f32], accumulate: bool, c_transposed: bool) {
+fn gemm_tiled<V: vector::Vector, const MR: usize, const NB: usize>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Strided<'_>,
+    b: Strided<'_>,
+    c: &mut [f32],
+    accumulate: bool,
+    c_transposed: bool,
+) {
     let nr = NB * V::LANES;
     let col_panels = n.div_ceil(nr);
     let in_place = b.cs == 1;
@@ -179,7 +210,18 @@ thread_local! {
 /// The register tiles over every row panel and column panel (see [`gemm_tiled`]).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn tiles<V: vector::Vector, const MR: usize, const NB: usize>(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, packed_b: &[f32], packed_from: usize, c: &mut [f32], accumulate: bool, c_transposed: bool) {
+fn tiles<V: vector::Vector, const MR: usize, const NB: usize>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Strided<'_>,
+    b: Strided<'_>,
+    packed_b: &[f32],
+    packed_from: usize,
+    c: &mut [f32],
+    accumulate: bool,
+    c_transposed: bool,
+) {
     let nr = NB * V::LANES;
     let col_panels = n.div_ceil(nr);
     // The last element each operand's reads reach, checked once here.
@@ -231,7 +273,14 @@ fn tiles<V: vector::Vector, const MR: usize, const NB: usize>(m: usize, n: usize
 /// Each `a[r]` must be readable at `kk * a_cs` for `kk < k`, `b` at
 /// `kk * b_rs + l`, and `out` must hold `MR * NB * LANES` floats.
 #[inline(always)]
-unsafe fn tile<V: vector::Vector, const MR: usize, const NB: usize>(k: usize, a: &[*const f32; MR], a_cs: usize, b: *const f32, b_rs: usize, out: *mut f32) {
+unsafe fn tile<V: vector::Vector, const MR: usize, const NB: usize>(
+    k: usize,
+    a: &[*const f32; MR],
+    a_cs: usize,
+    b: *const f32,
+    b_rs: usize,
+    out: *mut f32,
+) {
     let nr = NB * V::LANES;
     let mut acc = [[V::zero(); NB]; MR];
     for kk in 0..k {
@@ -316,8 +365,26 @@ mod vector {
     mod x86 {
         use super::Vector;
         use std::arch::x86_64::*;
-        arch_vector!(F32x16, __m512, 16, _mm512_setzero_ps(), _mm512_set1_ps, _mm512_loadu_ps, _mm512_storeu_ps, |a, b, c| _mm512_fmadd_ps(a, b, c));
-        arch_vector!(F32x8, __m256, 8, _mm256_setzero_ps(), _mm256_set1_ps, _mm256_loadu_ps, _mm256_storeu_ps, |a, b, c| _mm256_fmadd_ps(a, b, c));
+        arch_vector!(
+            F32x16,
+            __m512,
+            16,
+            _mm512_setzero_ps(),
+            _mm512_set1_ps,
+            _mm512_loadu_ps,
+            _mm512_storeu_ps,
+            |a, b, c| _mm512_fmadd_ps(a, b, c)
+        );
+        arch_vector!(
+            F32x8,
+            __m256,
+            8,
+            _mm256_setzero_ps(),
+            _mm256_set1_ps,
+            _mm256_loadu_ps,
+            _mm256_storeu_ps,
+            |a, b, c| _mm256_fmadd_ps(a, b, c)
+        );
     }
     #[cfg(target_arch = "x86_64")]
     pub use x86::{F32x8, F32x16};
@@ -326,7 +393,9 @@ mod vector {
     mod neon {
         use super::Vector;
         use std::arch::aarch64::*;
-        arch_vector!(F32x4, float32x4_t, 4, vdupq_n_f32(0.0), vdupq_n_f32, vld1q_f32, vst1q_f32, |a, b, c| vfmaq_f32(c, a, b));
+        arch_vector!(F32x4, float32x4_t, 4, vdupq_n_f32(0.0), vdupq_n_f32, vld1q_f32, vst1q_f32, |a, b, c| vfmaq_f32(
+            c, a, b
+        ));
     }
     #[cfg(target_arch = "aarch64")]
     pub use neon::F32x4;
@@ -382,12 +451,29 @@ mod tests {
     }
 
     fn values(len: usize, seed: u32) -> Vec<f32> {
-        (0..len as u32).map(|i| (((i.wrapping_mul(2_654_435_761) ^ seed) >> 8) as f32 / 16_777_216.0 - 0.5) * 3.0).collect()
+        (0..len as u32)
+            .map(|i| (((i.wrapping_mul(2_654_435_761) ^ seed) >> 8) as f32 / 16_777_216.0 - 0.5) * 3.0)
+            .collect()
     }
 
     #[test]
     fn every_level_and_shape_gives_the_reference_bits() {
-        let shapes = [(1, 1, 1), (1, 1, 0), (1, 100, 200), (1, 6, 100), (256, 1, 37), (19, 3, 11), (40, 12, 9), (33, 40, 1), (7, 33, 5), (9, 17, 64), (64, 200, 24), (13, 65, 129), (65, 1, 3), (3, 97, 400)];
+        let shapes = [
+            (1, 1, 1),
+            (1, 1, 0),
+            (1, 100, 200),
+            (1, 6, 100),
+            (256, 1, 37),
+            (19, 3, 11),
+            (40, 12, 9),
+            (33, 40, 1),
+            (7, 33, 5),
+            (9, 17, 64),
+            (64, 200, 24),
+            (13, 65, 129),
+            (65, 1, 3),
+            (3, 97, 400),
+        ];
         for &(m, n, k) in &shapes {
             let (a, b, c0) = (values(m * k, 1), values(k * n, 2), values(m * n, 3));
             for accumulate in [false, true] {
@@ -395,7 +481,17 @@ mod tests {
                 reference(m, n, k, &a, &b, &mut want, accumulate);
                 for level in [Level::Baseline, Level::Avx2, Level::Avx512] {
                     let mut got = c0.clone();
-                    with_level(level, || gemm(m, n, k, Strided { data: &a, rs: k, cs: 1 }, Strided { data: &b, rs: n, cs: 1 }, &mut got, accumulate));
+                    with_level(level, || {
+                        gemm(
+                            m,
+                            n,
+                            k,
+                            Strided { data: &a, rs: k, cs: 1 },
+                            Strided { data: &b, rs: n, cs: 1 },
+                            &mut got,
+                            accumulate,
+                        )
+                    });
                     let same = want.iter().zip(&got).all(|(x, y)| x.to_bits() == y.to_bits());
                     assert!(same, "{m}x{n}x{k} accumulate={accumulate} at {level:?}");
                 }
@@ -427,7 +523,10 @@ mod tests {
                 for (va, vb) in views {
                     let mut got = c0.clone();
                     with_level(level, || gemm(m, n, k, va, vb, &mut got, accumulate));
-                    assert!(want.iter().zip(&got).all(|(x, y)| x.to_bits() == y.to_bits()), "{m}x{n}x{k} accumulate={accumulate} {level:?}");
+                    assert!(
+                        want.iter().zip(&got).all(|(x, y)| x.to_bits() == y.to_bits()),
+                        "{m}x{n}x{k} accumulate={accumulate} {level:?}"
+                    );
                 }
             }
         }

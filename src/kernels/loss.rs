@@ -40,12 +40,28 @@ struct MseParams {
 }
 
 /// GPU MSE: writes `grad` and `loss[0]`.
-pub fn mse_loss(gpu: &Gpu, pred: &GpuTensor, target: &GpuTensor, grad: &GpuTensor, loss: &GpuTensor, weight: f32) -> Result<Dispatch> {
+pub fn mse_loss(
+    gpu: &Gpu,
+    pred: &GpuTensor,
+    target: &GpuTensor,
+    grad: &GpuTensor,
+    loss: &GpuTensor,
+    weight: f32,
+) -> Result<Dispatch> {
     if pred.len != target.len || pred.len != grad.len || loss.len != 1 {
-        return Err(shape_error("loss/mse_loss", "pred, target, grad must match and loss hold one value", format!("{} {} {} {}", pred.len, target.len, grad.len, loss.len)));
+        return Err(shape_error(
+            "loss/mse_loss",
+            "pred, target, grad must match and loss hold one value",
+            format!("{} {} {} {}", pred.len, target.len, grad.len, loss.len),
+        ));
     }
     let kernel = gpu.kernel("loss/mse_loss", &[])?;
-    gpu.dispatch(&kernel, &MseParams { len: pred.len as u32, weight, _pad: [0; 2] }, &[pred, target, grad, loss], [1, 1, 1])
+    gpu.dispatch(
+        &kernel,
+        &MseParams { len: pred.len as u32, weight, _pad: [0; 2] },
+        &[pred, target, grad, loss],
+        [1, 1, 1],
+    )
 }
 
 #[repr(C)]
@@ -73,11 +89,23 @@ pub fn kl_normal(
     weight: f32,
 ) -> Result<Dispatch> {
     let n = mu.len;
-    if rows == 0 || n == 0 || !n.is_multiple_of(rows) || log_sigma.len != n || dmu.len != n || dlog_sigma.len != n || loss.len != 1 {
-        return Err(shape_error("loss/kl_normal", "mu, log_sigma and grads must be [rows, cols]; loss one value", format!("rows {rows}, mu {n}, log_sigma {}, loss {}", log_sigma.len, loss.len)));
+    if rows == 0
+        || n == 0
+        || !n.is_multiple_of(rows)
+        || log_sigma.len != n
+        || dmu.len != n
+        || dlog_sigma.len != n
+        || loss.len != 1
+    {
+        return Err(shape_error(
+            "loss/kl_normal",
+            "mu, log_sigma and grads must be [rows, cols]; loss one value",
+            format!("rows {rows}, mu {n}, log_sigma {}, loss {}", log_sigma.len, loss.len),
+        ));
     }
     let kernel = gpu.kernel("loss/kl_normal", &[])?;
-    let params = KlParams { rows: rows as u32, cols: (n / rows) as u32, lo: clip.lo, hi: clip.hi, weight, _pad: [0; 3] };
+    let params =
+        KlParams { rows: rows as u32, cols: (n / rows) as u32, lo: clip.lo, hi: clip.hi, weight, _pad: [0; 3] };
     gpu.dispatch(&kernel, &params, &[mu, log_sigma, dmu, dlog_sigma, loss], [1, 1, 1])
 }
 
@@ -116,10 +144,18 @@ pub fn reparam_forward(
 ) -> Result<Dispatch> {
     let n = mu.len;
     if log_sigma.len != n || z.len != n || eps.len != n {
-        return Err(shape_error("loss/reparam_forward", "mu, log_sigma, z and eps must match", format!("{n} {} {} {}", log_sigma.len, z.len, eps.len)));
+        return Err(shape_error(
+            "loss/reparam_forward",
+            "mu, log_sigma, z and eps must match",
+            format!("{n} {} {} {}", log_sigma.len, z.len, eps.len),
+        ));
     }
     if noise_clip_value.is_nan() || noise_clip_value < 0.0 {
-        return Err(shape_error("loss/reparam_forward", format!("noise clip {noise_clip_value} must be >= 0"), format!("len {n}")));
+        return Err(shape_error(
+            "loss/reparam_forward",
+            format!("noise clip {noise_clip_value} must be >= 0"),
+            format!("len {n}"),
+        ));
     }
     crate::kernels::check_counter_slot("loss/reparam_forward", counters, key.counter_slot)?;
     let kernel = gpu.kernel("loss/reparam_forward", &[])?;
@@ -133,7 +169,12 @@ pub fn reparam_forward(
         counter_slot: key.counter_slot,
         _pad: 0,
     };
-    gpu.dispatch(&kernel, &params, &[counters, mu, log_sigma, z, eps], gpu.grid_1d(n, kernel.reflection.workgroup_size[0]))
+    gpu.dispatch(
+        &kernel,
+        &params,
+        &[counters, mu, log_sigma, z, eps],
+        gpu.grid_1d(n, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 #[repr(C)]
@@ -159,11 +200,20 @@ pub fn reparam_backward(
 ) -> Result<Dispatch> {
     let n = log_sigma.len;
     if eps.len != n || dz.len != n || dmu.len != n || dlog_sigma.len != n {
-        return Err(shape_error("loss/reparam_backward", "all buffers must match", format!("{n} {} {} {} {}", eps.len, dz.len, dmu.len, dlog_sigma.len)));
+        return Err(shape_error(
+            "loss/reparam_backward",
+            "all buffers must match",
+            format!("{n} {} {} {} {}", eps.len, dz.len, dmu.len, dlog_sigma.len),
+        ));
     }
     let kernel = gpu.kernel("loss/reparam_backward", &[])?;
     let params = ReparamBackParams { len: n as u32, lo: clip.lo, hi: clip.hi, accumulate: accumulate as u32 };
-    gpu.dispatch(&kernel, &params, &[log_sigma, eps, dz, dmu, dlog_sigma], gpu.grid_1d(n, kernel.reflection.workgroup_size[0]))
+    gpu.dispatch(
+        &kernel,
+        &params,
+        &[log_sigma, eps, dz, dmu, dlog_sigma],
+        gpu.grid_1d(n, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 #[repr(C)]
@@ -175,13 +225,29 @@ struct TdParams {
 }
 
 /// GPU one-step TD target `y = r + gamma (1 - done) q_next` over a batch.
-pub fn td_target(gpu: &Gpu, reward: &GpuTensor, done: &GpuTensor, q_next: &GpuTensor, y: &GpuTensor, gamma: f32) -> Result<Dispatch> {
+pub fn td_target(
+    gpu: &Gpu,
+    reward: &GpuTensor,
+    done: &GpuTensor,
+    q_next: &GpuTensor,
+    y: &GpuTensor,
+    gamma: f32,
+) -> Result<Dispatch> {
     let n = y.len;
     if reward.len != n || done.len != n || q_next.len != n {
-        return Err(shape_error("loss/td_target", "reward, done, q_next and y must match", format!("{} {} {} {n}", reward.len, done.len, q_next.len)));
+        return Err(shape_error(
+            "loss/td_target",
+            "reward, done, q_next and y must match",
+            format!("{} {} {} {n}", reward.len, done.len, q_next.len),
+        ));
     }
     let kernel = gpu.kernel("loss/td_target", &[])?;
-    gpu.dispatch(&kernel, &TdParams { len: n as u32, gamma, _pad: [0; 2] }, &[reward, done, q_next, y], gpu.grid_1d(n, kernel.reflection.workgroup_size[0]))
+    gpu.dispatch(
+        &kernel,
+        &TdParams { len: n as u32, gamma, _pad: [0; 2] },
+        &[reward, done, q_next, y],
+        gpu.grid_1d(n, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 /// CPU twins.
@@ -208,7 +274,15 @@ pub mod cpu {
     }
 
     /// Returns the loss; writes both gradients.
-    pub fn kl_normal(mu: &[f32], log_sigma: &[f32], dmu: &mut [f32], dlog_sigma: &mut [f32], rows: usize, clip: LogSigmaClip, weight: f32) -> f32 {
+    pub fn kl_normal(
+        mu: &[f32],
+        log_sigma: &[f32],
+        dmu: &mut [f32],
+        dlog_sigma: &mut [f32],
+        rows: usize,
+        clip: LogSigmaClip,
+        weight: f32,
+    ) -> f32 {
         let scale = weight / rows as f32;
         for i in 0..mu.len() {
             let var = exp(2.0 * clip.apply(log_sigma[i]));
@@ -236,7 +310,15 @@ pub mod cpu {
         }
     }
 
-    pub fn reparam_backward(log_sigma: &[f32], eps: &[f32], dz: &[f32], dmu: &mut [f32], dlog_sigma: &mut [f32], clip: LogSigmaClip, accumulate: bool) {
+    pub fn reparam_backward(
+        log_sigma: &[f32],
+        eps: &[f32],
+        dz: &[f32],
+        dmu: &mut [f32],
+        dlog_sigma: &mut [f32],
+        clip: LogSigmaClip,
+        accumulate: bool,
+    ) {
         for i in 0..log_sigma.len() {
             let gm = dz[i];
             let gl = if clip.inside(log_sigma[i]) { dz[i] * exp(clip.apply(log_sigma[i])) * eps[i] } else { 0.0 };

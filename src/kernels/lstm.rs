@@ -27,11 +27,26 @@ pub struct LstmStep {
 }
 
 impl LstmStep {
-    fn check(&self, kernel: &'static str, all_steps: &[&GpuTensor], per_step: &[&GpuTensor], per_unit: &[&GpuTensor]) -> Result<()> {
+    fn check(
+        &self,
+        kernel: &'static str,
+        all_steps: &[&GpuTensor],
+        per_step: &[&GpuTensor],
+        per_unit: &[&GpuTensor],
+    ) -> Result<()> {
         let (b, h, n) = (self.batch, self.hidden, self.steps);
-        let ok = b > 0 && h > 0 && self.t < n && all_steps.iter().all(|x| x.len == b * n * 4 * h) && per_step.iter().all(|x| x.len == b * 4 * h) && per_unit.iter().all(|x| x.len == b * h);
+        let ok = b > 0
+            && h > 0
+            && self.t < n
+            && all_steps.iter().all(|x| x.len == b * n * 4 * h)
+            && per_step.iter().all(|x| x.len == b * 4 * h)
+            && per_unit.iter().all(|x| x.len == b * h);
         if !ok {
-            return Err(shape_error(kernel, "all-steps tensors are [batch * steps, 4 hidden], gate tensors [batch, 4 hidden], states [batch, hidden], and t < steps", format!("{self:?}")));
+            return Err(shape_error(
+                kernel,
+                "all-steps tensors are [batch * steps, 4 hidden], gate tensors [batch, 4 hidden], states [batch, hidden], and t < steps",
+                format!("{self:?}"),
+            ));
         }
         Ok(())
     }
@@ -59,11 +74,33 @@ struct BackwardParams {
 
 /// GPU forward of step `step.t`: writes the gate activations, `c` and `h`.
 #[allow(clippy::too_many_arguments)]
-pub fn cell_forward(gpu: &Gpu, pre_x: &GpuTensor, hw: &GpuTensor, c_prev: &GpuTensor, gates: &GpuTensor, c: &GpuTensor, h: &GpuTensor, step: LstmStep, forget_bias: f32) -> Result<Dispatch> {
+pub fn cell_forward(
+    gpu: &Gpu,
+    pre_x: &GpuTensor,
+    hw: &GpuTensor,
+    c_prev: &GpuTensor,
+    gates: &GpuTensor,
+    c: &GpuTensor,
+    h: &GpuTensor,
+    step: LstmStep,
+    forget_bias: f32,
+) -> Result<Dispatch> {
     step.check("lstm/cell_forward", &[pre_x], &[hw, gates], &[c_prev, c, h])?;
     let kernel = gpu.kernel("lstm/cell_forward", &[])?;
-    let params = ForwardParams { batch: step.batch as u32, hidden: step.hidden as u32, steps: step.steps as u32, t: step.t as u32, forget_bias, _pad: [0; 3] };
-    gpu.dispatch(&kernel, &params, &[pre_x, hw, c_prev, gates, c, h], gpu.grid_1d(step.batch * step.hidden, kernel.reflection.workgroup_size[0]))
+    let params = ForwardParams {
+        batch: step.batch as u32,
+        hidden: step.hidden as u32,
+        steps: step.steps as u32,
+        t: step.t as u32,
+        forget_bias,
+        _pad: [0; 3],
+    };
+    gpu.dispatch(
+        &kernel,
+        &params,
+        &[pre_x, hw, c_prev, gates, c, h],
+        gpu.grid_1d(step.batch * step.hidden, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 /// GPU backward of step `step.t`: writes `dgates`, row block t of `dgates_all`, and `dc_prev`.
@@ -82,8 +119,18 @@ pub fn cell_backward(
 ) -> Result<Dispatch> {
     step.check("lstm/cell_backward", &[dgates_all], &[gates, dgates], &[c_prev, c, dh, dc_next, dc_prev])?;
     let kernel = gpu.kernel("lstm/cell_backward", &[])?;
-    let params = BackwardParams { batch: step.batch as u32, hidden: step.hidden as u32, steps: step.steps as u32, t: step.t as u32 };
-    gpu.dispatch(&kernel, &params, &[gates, c_prev, c, dh, dc_next, dgates, dgates_all, dc_prev], gpu.grid_1d(step.batch * step.hidden, kernel.reflection.workgroup_size[0]))
+    let params = BackwardParams {
+        batch: step.batch as u32,
+        hidden: step.hidden as u32,
+        steps: step.steps as u32,
+        t: step.t as u32,
+    };
+    gpu.dispatch(
+        &kernel,
+        &params,
+        &[gates, c_prev, c, dh, dc_next, dgates, dgates_all, dc_prev],
+        gpu.grid_1d(step.batch * step.hidden, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 /// CPU twins.
@@ -93,13 +140,23 @@ pub mod cpu {
     use crate::kernels::math::sigmoid;
 
     #[allow(clippy::too_many_arguments)]
-    pub fn cell_forward(pre_x: &[f32], hw: &[f32], c_prev: &[f32], gates: &mut [f32], c: &mut [f32], h: &mut [f32], step: LstmStep, forget_bias: f32) {
+    pub fn cell_forward(
+        pre_x: &[f32],
+        hw: &[f32],
+        c_prev: &[f32],
+        gates: &mut [f32],
+        c: &mut [f32],
+        h: &mut [f32],
+        step: LstmStep,
+        forget_bias: f32,
+    ) {
         let hid = step.hidden;
         for b in 0..step.batch {
             let (xb, hb) = ((b * step.steps + step.t) * 4 * hid, b * 4 * hid);
             for k in 0..hid {
                 let z = |gate: usize| pre_x[xb + gate * hid + k] + hw[hb + gate * hid + k];
-                let (i, f, g, o) = (sigmoid(z(0)), sigmoid(z(1) + forget_bias), libm::tanhf(z(2).clamp(-20.0, 20.0)), sigmoid(z(3)));
+                let (i, f, g, o) =
+                    (sigmoid(z(0)), sigmoid(z(1) + forget_bias), libm::tanhf(z(2).clamp(-20.0, 20.0)), sigmoid(z(3)));
                 let idx = b * hid + k;
                 let cell = f * c_prev[idx] + i * g;
                 for (gate, v) in [i, f, g, o].into_iter().enumerate() {
@@ -112,17 +169,33 @@ pub mod cpu {
     }
 
     #[allow(clippy::too_many_arguments)]
-    pub fn cell_backward(gates: &[f32], c_prev: &[f32], c: &[f32], dh: &[f32], dc_next: &[f32], dgates: &mut [f32], dgates_all: &mut [f32], dc_prev: &mut [f32], step: LstmStep) {
+    pub fn cell_backward(
+        gates: &[f32],
+        c_prev: &[f32],
+        c: &[f32],
+        dh: &[f32],
+        dc_next: &[f32],
+        dgates: &mut [f32],
+        dgates_all: &mut [f32],
+        dc_prev: &mut [f32],
+        step: LstmStep,
+    ) {
         let hid = step.hidden;
         for b in 0..step.batch {
             let (hb, ab) = (b * 4 * hid, (b * step.steps + step.t) * 4 * hid);
             for k in 0..hid {
                 let idx = b * hid + k;
-                let (i, f, g, o) = (gates[hb + k], gates[hb + hid + k], gates[hb + 2 * hid + k], gates[hb + 3 * hid + k]);
+                let (i, f, g, o) =
+                    (gates[hb + k], gates[hb + hid + k], gates[hb + 2 * hid + k], gates[hb + 3 * hid + k]);
                 let tc = libm::tanhf(c[idx].clamp(-20.0, 20.0));
                 let dc = dc_next[idx] + dh[idx] * o * (1.0 - tc * tc);
                 dc_prev[idx] = dc * f;
-                let dz = [dc * g * i * (1.0 - i), dc * c_prev[idx] * f * (1.0 - f), dc * i * (1.0 - g * g), dh[idx] * tc * o * (1.0 - o)];
+                let dz = [
+                    dc * g * i * (1.0 - i),
+                    dc * c_prev[idx] * f * (1.0 - f),
+                    dc * i * (1.0 - g * g),
+                    dh[idx] * tc * o * (1.0 - o),
+                ];
                 for (gate, v) in dz.into_iter().enumerate() {
                     dgates[hb + gate * hid + k] = v;
                     dgates_all[ab + gate * hid + k] = v;

@@ -161,14 +161,27 @@ mod tests {
         let mut cases: Vec<(f32, f32, f32)> = (0..200_000)
             .map(|_| {
                 let r = next();
-                let scale = |bits: u64| f32::from_bits((bits as u32 & 0x807f_ffff) | (((bits >> 23) as u32 % 60 + 97) << 23));
+                let scale =
+                    |bits: u64| f32::from_bits((bits as u32 & 0x807f_ffff) | (((bits >> 23) as u32 % 60 + 97) << 23));
                 (scale(r), scale(r >> 21), scale(r >> 42) * if r & 1 == 0 { 1.0 } else { 1e-8 })
             })
             .collect();
-        cases.extend([(1.0 + f32::EPSILON, 1.0 - f32::EPSILON, -1.0), (0.1, 10.0, -1.0), (3e38, 2.0, -3e38), (1e-20, 1e-20, 0.0), (f32::MAX, 2.0, 0.0), (-0.0, 0.0, -0.0), (f32::NAN, 1.0, 1.0), (f32::INFINITY, 1.0, -1.0)]);
+        cases.extend([
+            (1.0 + f32::EPSILON, 1.0 - f32::EPSILON, -1.0),
+            (0.1, 10.0, -1.0),
+            (3e38, 2.0, -3e38),
+            (1e-20, 1e-20, 0.0),
+            (f32::MAX, 2.0, 0.0),
+            (-0.0, 0.0, -0.0),
+            (f32::NAN, 1.0, 1.0),
+            (f32::INFINITY, 1.0, -1.0),
+        ]);
         for &(a, b, c) in &cases {
             let (ours, reference) = (fma_exact(a, b, c), libm::fmaf(a, b, c));
-            assert!(ours.to_bits() == reference.to_bits() || (ours.is_nan() && reference.is_nan()), "fma({a:e}, {b:e}, {c:e}) = {ours:e}, libm says {reference:e}");
+            assert!(
+                ours.to_bits() == reference.to_bits() || (ours.is_nan() && reference.is_nan()),
+                "fma({a:e}, {b:e}, {c:e}) = {ours:e}, libm says {reference:e}"
+            );
         }
     }
 

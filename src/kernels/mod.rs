@@ -5,8 +5,8 @@
 //! the same bits on every CPU and thread count (see [`gemm`] and [`simd`]).
 
 pub mod conv;
-pub mod dense;
 pub mod denormals;
+pub mod dense;
 pub mod elementwise;
 pub mod gemm;
 pub mod loss;
@@ -25,7 +25,11 @@ use crate::gpu::GpuTensor;
 /// Kernels that read a step counter check its slot exists.
 pub(crate) fn check_counter_slot(kernel: &'static str, counters: &GpuTensor, slot: u32) -> Result<()> {
     if slot as usize >= counters.len {
-        return Err(shape_error(kernel, format!("counter slot {slot} is out of range"), format!("{} counters", counters.len)));
+        return Err(shape_error(
+            kernel,
+            format!("counter slot {slot} is out of range"),
+            format!("{} counters", counters.len),
+        ));
     }
     Ok(())
 }

@@ -20,7 +20,11 @@ impl AdamConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        let ok = self.lr.is_finite() && self.lr > 0.0 && (0.0..1.0).contains(&self.beta1) && (0.0..1.0).contains(&self.beta2) && self.eps > 0.0;
+        let ok = self.lr.is_finite()
+            && self.lr > 0.0
+            && (0.0..1.0).contains(&self.beta1)
+            && (0.0..1.0).contains(&self.beta2)
+            && self.eps > 0.0;
         if !ok {
             return Err(shape_error("optim/adam", "need lr > 0, betas in [0, 1), eps > 0", format!("{self:?}")));
         }
@@ -47,7 +51,11 @@ struct AdamParams {
 pub fn one_minus_pow(log_beta: f32, t: f32) -> f32 {
     let x = t * log_beta;
     if x > -0.5 {
-        -x * (1.0 + x / 2.0 * (1.0 + x / 3.0 * (1.0 + x / 4.0 * (1.0 + x / 5.0 * (1.0 + x / 6.0 * (1.0 + x / 7.0 * (1.0 + x / 8.0)))))))
+        -x * (1.0
+            + x / 2.0
+                * (1.0
+                    + x / 3.0
+                        * (1.0 + x / 4.0 * (1.0 + x / 5.0 * (1.0 + x / 6.0 * (1.0 + x / 7.0 * (1.0 + x / 8.0)))))))
     } else {
         1.0 - libm::expf(x)
     }
@@ -59,15 +67,37 @@ fn ln(beta: f32) -> f32 {
 
 /// GPU Adam step with `t = counters[counter_slot]` (increment it first).
 #[allow(clippy::too_many_arguments)]
-pub fn adam(gpu: &Gpu, counters: &GpuTensor, counter_slot: u32, grad: &GpuTensor, param: &GpuTensor, m: &GpuTensor, v: &GpuTensor, cfg: AdamConfig) -> Result<Dispatch> {
+pub fn adam(
+    gpu: &Gpu,
+    counters: &GpuTensor,
+    counter_slot: u32,
+    grad: &GpuTensor,
+    param: &GpuTensor,
+    m: &GpuTensor,
+    v: &GpuTensor,
+    cfg: AdamConfig,
+) -> Result<Dispatch> {
     cfg.validate()?;
     let n = param.len;
     if grad.len != n || m.len != n || v.len != n {
-        return Err(shape_error("optim/adam", "param, grad, m and v must match", format!("{n} {} {} {}", grad.len, m.len, v.len)));
+        return Err(shape_error(
+            "optim/adam",
+            "param, grad, m and v must match",
+            format!("{n} {} {} {}", grad.len, m.len, v.len),
+        ));
     }
     crate::kernels::check_counter_slot("optim/adam", counters, counter_slot)?;
     let kernel = gpu.kernel("optim/adam", &[])?;
-    let params = AdamParams { len: n as u32, counter_slot, lr: cfg.lr, beta1: cfg.beta1, beta2: cfg.beta2, eps: cfg.eps, log_beta1: ln(cfg.beta1), log_beta2: ln(cfg.beta2) };
+    let params = AdamParams {
+        len: n as u32,
+        counter_slot,
+        lr: cfg.lr,
+        beta1: cfg.beta1,
+        beta2: cfg.beta2,
+        eps: cfg.eps,
+        log_beta1: ln(cfg.beta1),
+        log_beta2: ln(cfg.beta2),
+    };
     gpu.dispatch(&kernel, &params, &[counters, grad, param, m, v], gpu.grid_1d(n, kernel.reflection.workgroup_size[0]))
 }
 
@@ -96,10 +126,19 @@ struct PolyakParams {
 /// GPU soft target update `target = (1 - tau) target + tau source`.
 pub fn polyak(gpu: &Gpu, source: &GpuTensor, target: &GpuTensor, tau: f32) -> Result<Dispatch> {
     if source.len != target.len || !(0.0..=1.0).contains(&tau) {
-        return Err(shape_error("optim/polyak", "source and target must match and tau be in [0, 1]", format!("{} {} tau {tau}", source.len, target.len)));
+        return Err(shape_error(
+            "optim/polyak",
+            "source and target must match and tau be in [0, 1]",
+            format!("{} {} tau {tau}", source.len, target.len),
+        ));
     }
     let kernel = gpu.kernel("optim/polyak", &[])?;
-    gpu.dispatch(&kernel, &PolyakParams { len: target.len as u32, tau, _pad: [0; 2] }, &[source, target], gpu.grid_1d(target.len, kernel.reflection.workgroup_size[0]))
+    gpu.dispatch(
+        &kernel,
+        &PolyakParams { len: target.len as u32, tau, _pad: [0; 2] },
+        &[source, target],
+        gpu.grid_1d(target.len, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 /// CPU twins.
@@ -130,9 +169,13 @@ pub mod cpu {
             param.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(grad).for_each(update);
             return;
         }
-        param.par_chunks_mut(CHUNK).zip(m.par_chunks_mut(CHUNK)).zip(v.par_chunks_mut(CHUNK)).zip(grad.par_chunks(CHUNK)).for_each(|(((p, m), v), g)| {
-            p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g).for_each(update);
-        });
+        param
+            .par_chunks_mut(CHUNK)
+            .zip(m.par_chunks_mut(CHUNK))
+            .zip(v.par_chunks_mut(CHUNK))
+            .zip(grad.par_chunks(CHUNK))
+            .for_each(|(((p, m), v), g)| {
+                p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g).for_each(update);
+            });
     }
-
 }

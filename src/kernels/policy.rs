@@ -21,10 +21,25 @@ const LN_2: f32 = std::f32::consts::LN_2;
 /// The pre-tanh value is clamped to this magnitude (tanh is 1 in f32 past it).
 const U_LIMIT: f32 = 20.0;
 
-fn squash_check(kernel: &'static str, rows: usize, cols: usize, head: &GpuTensor, per_elem: &[&GpuTensor], per_row: &[&GpuTensor]) -> Result<()> {
-    let ok = rows > 0 && cols > 0 && head.len == 2 * rows * cols && per_elem.iter().all(|t| t.len == rows * cols) && per_row.iter().all(|t| t.len == rows);
+fn squash_check(
+    kernel: &'static str,
+    rows: usize,
+    cols: usize,
+    head: &GpuTensor,
+    per_elem: &[&GpuTensor],
+    per_row: &[&GpuTensor],
+) -> Result<()> {
+    let ok = rows > 0
+        && cols > 0
+        && head.len == 2 * rows * cols
+        && per_elem.iter().all(|t| t.len == rows * cols)
+        && per_row.iter().all(|t| t.len == rows);
     if !ok {
-        return Err(shape_error(kernel, "head must be [rows, 2 cols], actions [rows, cols], log-probs [rows]", format!("rows {rows}, cols {cols}, head {}", head.len)));
+        return Err(shape_error(
+            kernel,
+            "head must be [rows, 2 cols], actions [rows, cols], log-probs [rows]",
+            format!("rows {rows}, cols {cols}, head {}", head.len),
+        ));
     }
     Ok(())
 }
@@ -62,8 +77,22 @@ pub fn squashed_gaussian_forward(
     squash_check(name, rows, cols, head, &[action, eps], &[logp])?;
     crate::kernels::check_counter_slot(name, counters, key.counter_slot)?;
     let kernel = gpu.kernel(name, &[])?;
-    let params = SquashParams { rows: rows as u32, cols: cols as u32, lo: clip.lo, hi: clip.hi, seed: key.seed, stream: key.stream, counter_slot: key.counter_slot, sample: sample as u32 };
-    gpu.dispatch(&kernel, &params, &[counters, head, action, eps, logp], gpu.grid_1d(rows, kernel.reflection.workgroup_size[0]))
+    let params = SquashParams {
+        rows: rows as u32,
+        cols: cols as u32,
+        lo: clip.lo,
+        hi: clip.hi,
+        seed: key.seed,
+        stream: key.stream,
+        counter_slot: key.counter_slot,
+        sample: sample as u32,
+    };
+    gpu.dispatch(
+        &kernel,
+        &params,
+        &[counters, head, action, eps, logp],
+        gpu.grid_1d(rows, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 #[repr(C)]
@@ -96,20 +125,47 @@ pub fn squashed_gaussian_backward(
     }
     let kernel = gpu.kernel(name, &[])?;
     let params = ShapeParams { rows: rows as u32, cols: cols as u32, lo: clip.lo, hi: clip.hi };
-    gpu.dispatch(&kernel, &params, &[head, eps, action, daction, dlogp, dhead], gpu.grid_1d(rows * cols, kernel.reflection.workgroup_size[0]))
+    gpu.dispatch(
+        &kernel,
+        &params,
+        &[head, eps, action, daction, dlogp, dhead],
+        gpu.grid_1d(rows * cols, kernel.reflection.workgroup_size[0]),
+    )
 }
 
-fn gaussian_check(kernel: &'static str, rows: usize, mu: &GpuTensor, log_std: &GpuTensor, per_elem: &[&GpuTensor], per_row: &[&GpuTensor]) -> Result<usize> {
+fn gaussian_check(
+    kernel: &'static str,
+    rows: usize,
+    mu: &GpuTensor,
+    log_std: &GpuTensor,
+    per_elem: &[&GpuTensor],
+    per_row: &[&GpuTensor],
+) -> Result<usize> {
     let cols = log_std.len;
-    let ok = rows > 0 && cols > 0 && mu.len == rows * cols && per_elem.iter().all(|t| t.len == rows * cols) && per_row.iter().all(|t| t.len == rows);
+    let ok = rows > 0
+        && cols > 0
+        && mu.len == rows * cols
+        && per_elem.iter().all(|t| t.len == rows * cols)
+        && per_row.iter().all(|t| t.len == rows);
     if !ok {
-        return Err(shape_error(kernel, "mu and actions must be [rows, cols], log_std [cols], log-probs [rows]", format!("rows {rows}, mu {}, log_std {cols}", mu.len)));
+        return Err(shape_error(
+            kernel,
+            "mu and actions must be [rows, cols], log_std [cols], log-probs [rows]",
+            format!("rows {rows}, mu {}, log_std {cols}", mu.len),
+        ));
     }
     Ok(cols)
 }
 
 /// GPU log-density of `action` under N(mu, diag(exp(log_std))^2), per row.
-pub fn gaussian_log_prob(gpu: &Gpu, mu: &GpuTensor, log_std: &GpuTensor, action: &GpuTensor, logp: &GpuTensor, rows: usize) -> Result<Dispatch> {
+pub fn gaussian_log_prob(
+    gpu: &Gpu,
+    mu: &GpuTensor,
+    log_std: &GpuTensor,
+    action: &GpuTensor,
+    logp: &GpuTensor,
+    rows: usize,
+) -> Result<Dispatch> {
     let name = "policy/gaussian_log_prob";
     let cols = gaussian_check(name, rows, mu, log_std, &[action], &[logp])?;
     let kernel = gpu.kernel(name, &[])?;
@@ -133,7 +189,12 @@ pub fn gaussian_log_prob_backward(
     let cols = gaussian_check(name, rows, mu, log_std, &[action, dmu, dlog_std_rows], &[dlogp])?;
     let kernel = gpu.kernel(name, &[])?;
     let params = ShapeParams { rows: rows as u32, cols: cols as u32, lo: 0.0, hi: 0.0 };
-    gpu.dispatch(&kernel, &params, &[mu, log_std, action, dlogp, dmu, dlog_std_rows], gpu.grid_1d(rows * cols, kernel.reflection.workgroup_size[0]))
+    gpu.dispatch(
+        &kernel,
+        &params,
+        &[mu, log_std, action, dlogp, dmu, dlog_std_rows],
+        gpu.grid_1d(rows * cols, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 #[repr(C)]
@@ -151,27 +212,61 @@ fn surrogate_clip(clip: f32) -> f32 {
 
 /// GPU clipped surrogate: writes `dlogp`, `loss[0]` and the clipped fraction `clipped[0]`.
 #[allow(clippy::too_many_arguments)]
-pub fn clipped_surrogate(gpu: &Gpu, logp: &GpuTensor, logp_old: &GpuTensor, advantage: &GpuTensor, dlogp: &GpuTensor, loss: &GpuTensor, clipped: &GpuTensor, clip: f32) -> Result<Dispatch> {
+pub fn clipped_surrogate(
+    gpu: &Gpu,
+    logp: &GpuTensor,
+    logp_old: &GpuTensor,
+    advantage: &GpuTensor,
+    dlogp: &GpuTensor,
+    loss: &GpuTensor,
+    clipped: &GpuTensor,
+    clip: f32,
+) -> Result<Dispatch> {
     let name = "policy/clipped_surrogate";
     let n = logp.len;
     if n == 0 || logp_old.len != n || advantage.len != n || dlogp.len != n || loss.len != 1 || clipped.len != 1 {
-        return Err(shape_error(name, "logp, logp_old, advantage and dlogp must match; loss and clipped hold one value", format!("{n} {} {} {}", logp_old.len, advantage.len, dlogp.len)));
+        return Err(shape_error(
+            name,
+            "logp, logp_old, advantage and dlogp must match; loss and clipped hold one value",
+            format!("{n} {} {} {}", logp_old.len, advantage.len, dlogp.len),
+        ));
     }
     if clip.is_nan() || clip <= 0.0 {
         return Err(shape_error(name, format!("clip {clip} must be positive"), format!("len {n}")));
     }
     let kernel = gpu.kernel(name, &[])?;
-    gpu.dispatch(&kernel, &ScalarParams { len: n as u32, value: surrogate_clip(clip), _pad: [0; 2] }, &[logp, logp_old, advantage, dlogp, loss, clipped], [1, 1, 1])
+    gpu.dispatch(
+        &kernel,
+        &ScalarParams { len: n as u32, value: surrogate_clip(clip), _pad: [0; 2] },
+        &[logp, logp_old, advantage, dlogp, loss, clipped],
+        [1, 1, 1],
+    )
 }
 
 /// GPU entropy temperature: writes `dlog_alpha` and `loss`.
-pub fn entropy_temperature(gpu: &Gpu, log_alpha: &GpuTensor, logp: &GpuTensor, dlog_alpha: &GpuTensor, loss: &GpuTensor, target_entropy: f32) -> Result<Dispatch> {
+pub fn entropy_temperature(
+    gpu: &Gpu,
+    log_alpha: &GpuTensor,
+    logp: &GpuTensor,
+    dlog_alpha: &GpuTensor,
+    loss: &GpuTensor,
+    target_entropy: f32,
+) -> Result<Dispatch> {
     let name = "policy/entropy_temperature";
     if logp.len == 0 || log_alpha.len != 1 || dlog_alpha.len != 1 || loss.len != 1 {
-        return Err(shape_error(name, "log_alpha, its gradient and loss hold one value each; logp at least one", format!("logp {}", logp.len)));
+        return Err(shape_error(
+            name,
+            "log_alpha, its gradient and loss hold one value each; logp at least one",
+            format!("logp {}", logp.len),
+        ));
     }
     let kernel = gpu.kernel(name, &[])?;
-    gpu.dispatch(&kernel, &ScalarParams { len: logp.len as u32, value: target_entropy, _pad: [0; 2] }, &[log_alpha, logp, dlog_alpha, loss], [1, 1, 1])
+    gpu.dispatch(
+        &kernel,
+        &ScalarParams { len: logp.len as u32, value: target_entropy, _pad: [0; 2] },
+        &[log_alpha, logp, dlog_alpha, loss],
+        [1, 1, 1],
+    )
 }
 
 /// CPU twins (index loops written as the kernels index).
@@ -187,7 +282,17 @@ pub mod cpu {
     }
 
     #[allow(clippy::too_many_arguments)]
-    pub fn squashed_gaussian_forward(head: &[f32], action: &mut [f32], eps: &mut [f32], logp: &mut [f32], rows: usize, clip: LogSigmaClip, sample: bool, key: RngKey, counter: u32) {
+    pub fn squashed_gaussian_forward(
+        head: &[f32],
+        action: &mut [f32],
+        eps: &mut [f32],
+        logp: &mut [f32],
+        rows: usize,
+        clip: LogSigmaClip,
+        sample: bool,
+        key: RngKey,
+        counter: u32,
+    ) {
         let cols = action.len() / rows;
         for row in 0..rows {
             let mut total = 0.0f32;
@@ -207,7 +312,16 @@ pub mod cpu {
     }
 
     #[allow(clippy::too_many_arguments)]
-    pub fn squashed_gaussian_backward(head: &[f32], eps: &[f32], action: &[f32], daction: &[f32], dlogp: &[f32], dhead: &mut [f32], rows: usize, clip: LogSigmaClip) {
+    pub fn squashed_gaussian_backward(
+        head: &[f32],
+        eps: &[f32],
+        action: &[f32],
+        daction: &[f32],
+        dlogp: &[f32],
+        dhead: &mut [f32],
+        rows: usize,
+        clip: LogSigmaClip,
+    ) {
         let cols = action.len() / rows;
         for row in 0..rows {
             for j in 0..cols {
@@ -238,7 +352,15 @@ pub mod cpu {
     }
 
     #[allow(clippy::too_many_arguments)]
-    pub fn gaussian_log_prob_backward(mu: &[f32], log_std: &[f32], action: &[f32], dlogp: &[f32], dmu: &mut [f32], dlog_std_rows: &mut [f32], rows: usize) {
+    pub fn gaussian_log_prob_backward(
+        mu: &[f32],
+        log_std: &[f32],
+        action: &[f32],
+        dlogp: &[f32],
+        dmu: &mut [f32],
+        dlog_std_rows: &mut [f32],
+        rows: usize,
+    ) {
         let cols = log_std.len();
         for row in 0..rows {
             for j in 0..cols {
@@ -252,7 +374,13 @@ pub mod cpu {
     }
 
     /// Returns (loss, clipped fraction); writes `dlogp`.
-    pub fn clipped_surrogate(logp: &[f32], logp_old: &[f32], advantage: &[f32], dlogp: &mut [f32], clip: f32) -> (f32, f32) {
+    pub fn clipped_surrogate(
+        logp: &[f32],
+        logp_old: &[f32],
+        advantage: &[f32],
+        dlogp: &mut [f32],
+        clip: f32,
+    ) -> (f32, f32) {
         let c = surrogate_clip(clip);
         let n = logp.len();
         let inv = 1.0 / n as f32;

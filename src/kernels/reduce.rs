@@ -32,9 +32,21 @@ struct SumRowsParams {
 }
 
 /// GPU `out[n] (+)= scale * sum_r x[r, n]` for `x[rows, cols]`.
-pub fn sum_rows(gpu: &Gpu, x: &GpuTensor, out: &GpuTensor, rows: usize, cols: usize, scale: f32, accumulate: bool) -> Result<Dispatch> {
+pub fn sum_rows(
+    gpu: &Gpu,
+    x: &GpuTensor,
+    out: &GpuTensor,
+    rows: usize,
+    cols: usize,
+    scale: f32,
+    accumulate: bool,
+) -> Result<Dispatch> {
     if rows == 0 || cols == 0 || x.len != rows * cols || out.len != cols {
-        return Err(shape_error("reduce/sum_rows", "x must be [rows, cols] and out [cols], non-empty", format!("rows {rows}, cols {cols}, x {}, out {}", x.len, out.len)));
+        return Err(shape_error(
+            "reduce/sum_rows",
+            "x must be [rows, cols] and out [cols], non-empty",
+            format!("rows {rows}, cols {cols}, x {}, out {}", x.len, out.len),
+        ));
     }
     let kernel = gpu.kernel("reduce/sum_rows", &[("WG", "64".into())])?;
     let params = SumRowsParams { rows: rows as u32, cols: cols as u32, scale, accumulate: accumulate as u32 };

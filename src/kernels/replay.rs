@@ -30,22 +30,63 @@ struct Params {
 
 /// GPU gather of `shape.batch` windows.
 #[allow(clippy::too_many_arguments)]
-pub fn gather_windows(gpu: &Gpu, steps: &GpuTensor, starts: &GpuTensor, lengths: &GpuTensor, windows: &GpuTensor, conditions: &GpuTensor, states: &GpuTensor, shape: GatherShape) -> Result<Dispatch> {
+pub fn gather_windows(
+    gpu: &Gpu,
+    steps: &GpuTensor,
+    starts: &GpuTensor,
+    lengths: &GpuTensor,
+    windows: &GpuTensor,
+    conditions: &GpuTensor,
+    states: &GpuTensor,
+    shape: GatherShape,
+) -> Result<Dispatch> {
     let GatherShape { batch, window, features, obs, ring } = shape;
-    let ok = batch > 0 && ring > 0 && obs <= features && steps.len == ring * features && starts.len == batch && lengths.len == batch && windows.len == batch * window * features && conditions.len == batch * features && states.len == batch * obs;
+    let ok = batch > 0
+        && ring > 0
+        && obs <= features
+        && steps.len == ring * features
+        && starts.len == batch
+        && lengths.len == batch
+        && windows.len == batch * window * features
+        && conditions.len == batch * features
+        && states.len == batch * obs;
     if !ok {
-        return Err(shape_error("replay/gather_windows", "steps [ring, features], starts and lengths [batch], windows [batch, window, features], conditions [batch, features], states [batch, obs]", format!("{shape:?}, steps {}", steps.len)));
+        return Err(shape_error(
+            "replay/gather_windows",
+            "steps [ring, features], starts and lengths [batch], windows [batch, window, features], conditions [batch, features], states [batch, obs]",
+            format!("{shape:?}, steps {}", steps.len),
+        ));
     }
     let kernel = gpu.kernel("replay/gather_windows", &[])?;
-    let params = Params { batch: batch as u32, window: window as u32, features: features as u32, obs: obs as u32, ring: ring as u32, _pad: [0; 3] };
-    gpu.dispatch(&kernel, &params, &[steps, starts, lengths, windows, conditions, states], gpu.grid_1d(batch * window * features, kernel.reflection.workgroup_size[0]))
+    let params = Params {
+        batch: batch as u32,
+        window: window as u32,
+        features: features as u32,
+        obs: obs as u32,
+        ring: ring as u32,
+        _pad: [0; 3],
+    };
+    gpu.dispatch(
+        &kernel,
+        &params,
+        &[steps, starts, lengths, windows, conditions, states],
+        gpu.grid_1d(batch * window * features, kernel.reflection.workgroup_size[0]),
+    )
 }
 
 /// CPU twin.
 pub mod cpu {
     use super::GatherShape;
 
-    pub fn gather_windows(steps: &[f32], starts: &[u32], lengths: &[u32], windows: &mut [f32], conditions: &mut [f32], states: &mut [f32], shape: GatherShape) {
+    pub fn gather_windows(
+        steps: &[f32],
+        starts: &[u32],
+        lengths: &[u32],
+        windows: &mut [f32],
+        conditions: &mut [f32],
+        states: &mut [f32],
+        shape: GatherShape,
+    ) {
         let GatherShape { batch, window, features, obs, ring } = shape;
         for b in 0..batch {
             for j in 0..window {

@@ -87,7 +87,14 @@ struct FillParams {
 pub fn rng_fill(gpu: &Gpu, counters: &GpuTensor, out: &GpuTensor, key: RngKey, dist: Distribution) -> Result<Dispatch> {
     crate::kernels::check_counter_slot("random/rng_fill", counters, key.counter_slot)?;
     let kernel = gpu.kernel("random/rng_fill", &[])?;
-    let params = FillParams { len: out.len as u32, kind: dist as u32, seed: key.seed, stream: key.stream, counter_slot: key.counter_slot, _pad: [0; 3] };
+    let params = FillParams {
+        len: out.len as u32,
+        kind: dist as u32,
+        seed: key.seed,
+        stream: key.stream,
+        counter_slot: key.counter_slot,
+        _pad: [0; 3],
+    };
     gpu.dispatch(&kernel, &params, &[counters, out], gpu.grid_1d(out.len, kernel.reflection.workgroup_size[0]))
 }
 

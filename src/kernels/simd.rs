@@ -77,7 +77,12 @@ pub fn parse_level(value: Option<&str>) -> Result<Level, String> {
         other => return Err(format!("{LEVEL_VAR}={other:?} is not a CPU level; use baseline, avx2, avx512 or native")),
     };
     if !level.available() {
-        return Err(format!("{LEVEL_VAR}={}: this CPU lacks {}; the widest it has is {}", level.name(), level.name(), native().name()));
+        return Err(format!(
+            "{LEVEL_VAR}={}: this CPU lacks {}; the widest it has is {}",
+            level.name(),
+            level.name(),
+            native().name()
+        ));
     }
     Ok(level)
 }
@@ -96,7 +101,8 @@ pub fn configure_from_env() -> Result<Level, String> {
 /// The extension the twins run with on this thread: the configured level,
 /// or the one [`with_level`] forces where the CPU has it (never a wider one).
 pub fn level() -> Level {
-    let configured = *CONFIGURED.get_or_init(|| parse_level(std::env::var(LEVEL_VAR).ok().as_deref()).unwrap_or_else(|e| panic!("{e}")));
+    let configured = *CONFIGURED
+        .get_or_init(|| parse_level(std::env::var(LEVEL_VAR).ok().as_deref()).unwrap_or_else(|e| panic!("{e}")));
     FORCED.with(Cell::get).map_or(configured, |forced| forced.min(native()))
 }
 
@@ -185,7 +191,8 @@ mod tests {
                 // The matmul epilogue (bias and activation in place), with and without a bias.
                 let shape = MatmulShape::new(17, 61, 1);
                 run(&mut |x, y| {
-                    dense::cpu::matmul(&a[..17], &b[..61], Some(&g[..61]), &mut x[..17 * 61], shape, act, false).unwrap();
+                    dense::cpu::matmul(&a[..17], &b[..61], Some(&g[..61]), &mut x[..17 * 61], shape, act, false)
+                        .unwrap();
                     dense::cpu::matmul(&a[..17], &b[..61], None, &mut y[..17 * 61], shape, act, false).unwrap();
                 });
             }

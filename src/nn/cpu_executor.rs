@@ -3,7 +3,7 @@
 //! ops at the same time (see [`OpGraph`]).
 
 use crate::error::{Result, shape_error};
-use crate::kernels::{conv, dense, denormals, elementwise, loss, lstm, optim, policy, reduce, replay, rng};
+use crate::kernels::{conv, denormals, dense, elementwise, loss, lstm, optim, policy, reduce, replay, rng};
 
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
@@ -60,7 +60,13 @@ unsafe impl Sync for Arena {}
 
 impl CpuExecutor {
     pub fn new(graph: &Graph) -> Self {
-        CpuExecutor { data: vec![0.0; graph.f32_len()], indices: vec![0; graph.u32_len()], counters: vec![0; graph.counters() as usize], profile: None, overlap_ops: true }
+        CpuExecutor {
+            data: vec![0.0; graph.f32_len()],
+            indices: vec![0; graph.u32_len()],
+            counters: vec![0; graph.counters() as usize],
+            profile: None,
+            overlap_ops: true,
+        }
     }
 
     pub fn get(&self, t: T) -> &[f32] {
@@ -73,7 +79,11 @@ impl CpuExecutor {
 
     pub fn set(&mut self, t: T, values: &[f32]) -> Result<()> {
         if values.len() != t.len {
-            return Err(shape_error("upload", format!("{} values for a tensor of {}", values.len(), t.len), format!("{t:?}")));
+            return Err(shape_error(
+                "upload",
+                format!("{} values for a tensor of {}", values.len(), t.len),
+                format!("{t:?}"),
+            ));
         }
         self.get_mut(t).copy_from_slice(values);
         Ok(())
@@ -210,8 +220,10 @@ fn run_from<'s>(s: &rayon::Scope<'s>, schedule: &'s Schedule<'s>, first: usize) 
 unsafe fn run_op(arena: Arena, op: &Op) -> Result<()> {
     let Arena { data, data_len, indices, indices_len, counters, counters_len } = arena;
     let check = |t: &T| assert!(t.offset + t.len <= data_len, "tensor {t:?} outside the arena of {data_len}");
-    let check_u = |u: &U| assert!(u.offset + u.len <= indices_len, "u32 tensor {u:?} outside the arena of {indices_len}");
-    let check_slot = |slot: u32| assert!((slot as usize) < counters_len, "counter slot {slot} outside the {counters_len} counters");
+    let check_u =
+        |u: &U| assert!(u.offset + u.len <= indices_len, "u32 tensor {u:?} outside the arena of {indices_len}");
+    let check_slot =
+        |slot: u32| assert!((slot as usize) < counters_len, "counter slot {slot} outside the {counters_len} counters");
     // SAFETY: every range is inside its arena (checked at each use), and
     // Program::push has checked that written ranges overlap no other operand
     // of the same op, so no &mut aliases a & or another &mut.
@@ -242,68 +254,139 @@ unsafe fn run_op(arena: Arena, op: &Op) -> Result<()> {
             *c = (*c).wrapping_add(1);
         }
     };
-            match op.clone() {
-                Op::Matmul { a, b, bias, c, shape, act, accumulate } => dense::cpu::matmul(r(a), r(b), bias.map(r), w(c), shape, act, accumulate)?,
-                Op::ActivationBackward { y, dy, dz, act } => dense::cpu::activation_backward(r(y), r(dy), w(dz), act),
-                Op::SumRows { x, out, rows, cols, scale, accumulate } => reduce::cpu::sum_rows(r(x), w(out), rows, cols, scale, accumulate),
-                Op::SumAll { x, out, scale } => w(out)[0] = reduce::cpu::sum_all(r(x), scale),
-                Op::Fill { out, value } => reduce::cpu::fill(w(out), value),
-                Op::ConvForward { bank, x, w: wt, bias, y, argmax, batch } => conv::cpu::conv_bank_forward(&bank, r(x), r(wt), r(bias), w(y), uw(argmax), batch)?,
-                Op::ConvBackwardFilter { bank, x, y, dy, argmax, dw, dbias, batch } => {
-                    conv::cpu::conv_bank_backward_filter(&bank, r(x), r(y), r(dy), ur(argmax), w(dw), w(dbias), batch)?
-                }
-                Op::ConvBackwardInput { bank, w: wt, y, dy, argmax, dx, batch } => conv::cpu::conv_bank_backward_input(&bank, r(wt), r(y), r(dy), ur(argmax), w(dx), batch)?,
-                Op::HighwayForward { h, x, y } => elementwise::cpu::highway_forward(r(h), r(x), w(y)),
-                Op::HighwayBackward { h, x, dy, dh, dx } => elementwise::cpu::highway_backward(r(h), r(x), r(dy), w(dh), w(dx)),
-                Op::PairwiseForward { a, b, out } => elementwise::cpu::pairwise_forward(r(a), r(b), w(out)),
-                Op::PairwiseBackward { a, b, dout, da, db } => elementwise::cpu::pairwise_backward(r(a), r(b), r(dout), w(da), w(db)),
-                Op::CopyCols { src, dst, shape } => elementwise::cpu::copy_cols(r(src), w(dst), shape)?,
-                Op::Dropout { x, out, rate, key } => elementwise::cpu::dropout(r(x), w(out), rate, key, counter(key.counter_slot)),
-                Op::MseLoss { pred, target, grad, loss, weight } => w(loss)[0] = loss::cpu::mse_loss(r(pred), r(target), w(grad), weight),
-                Op::KlNormal { mu, log_sigma, dmu, dlog_sigma, loss, rows, clip, weight } => {
-                    w(loss)[0] = loss::cpu::kl_normal(r(mu), r(log_sigma), w(dmu), w(dlog_sigma), rows, clip, weight)
-                }
-                Op::ReparamForward { mu, log_sigma, z, eps, noise_clip, clip, key } => {
-                    loss::cpu::reparam_forward(r(mu), r(log_sigma), w(z), w(eps), noise_clip, clip, key, counter(key.counter_slot))
-                }
-                Op::ReparamBackward { log_sigma, eps, dz, dmu, dlog_sigma, clip, accumulate } => {
-                    loss::cpu::reparam_backward(r(log_sigma), r(eps), r(dz), w(dmu), w(dlog_sigma), clip, accumulate)
-                }
-                Op::RngFill { out, key, dist } => rng::cpu::rng_fill(w(out), key, counter(key.counter_slot), dist),
-                Op::Adam { counter_slot, grad, param, m, v, cfg } => optim::cpu::adam(counter(counter_slot), r(grad), w(param), w(m), w(v), cfg),
-                Op::CounterIncrement { slot } => increment(slot),
-                Op::Polyak { source, target, tau } => optim::cpu::polyak(r(source), w(target), tau),
-                Op::TdTarget { reward, done, q_next, y, gamma } => loss::cpu::td_target(r(reward), r(done), r(q_next), w(y), gamma),
-                Op::Minimum { a, b, out } => elementwise::cpu::minimum(r(a), r(b), w(out)),
-                Op::AddClamp { a, b, out, lo, hi } => elementwise::cpu::add_clamp(r(a), r(b), w(out), lo, hi),
-                Op::MinimumBackward { a, b, dout, da, db } => elementwise::cpu::minimum_backward(r(a), r(b), r(dout), w(da), w(db)),
-                Op::GatherWindows { steps, starts, lengths, windows, conditions, states, shape } => {
-                    replay::cpu::gather_windows(r(steps), ur(starts), ur(lengths), w(windows), w(conditions), w(states), shape)
-                }
-                Op::LstmCellForward { pre_x, hw, c_prev, gates, c, h, step, forget_bias } => lstm::cpu::cell_forward(r(pre_x), r(hw), r(c_prev), w(gates), w(c), w(h), step, forget_bias),
-                Op::LstmCellBackward { gates, c_prev, c, dh, dc_next, dgates, dgates_all, dc_prev, step } => {
-                    lstm::cpu::cell_backward(r(gates), r(c_prev), r(c), r(dh), r(dc_next), w(dgates), w(dgates_all), w(dc_prev), step)
-                }
-                Op::AddExpScaled { a, b, log_s, out, k } => elementwise::cpu::add_exp_scaled(r(a), r(b), r(log_s)[0], w(out), k),
-                Op::SquashedGaussianForward { head, action, eps, logp, rows, clip, sample, key } => {
-                    policy::cpu::squashed_gaussian_forward(r(head), w(action), w(eps), w(logp), rows, clip, sample, key, counter(key.counter_slot))
-                }
-                Op::SquashedGaussianBackward { head, eps, action, daction, dlogp, dhead, rows, clip } => {
-                    policy::cpu::squashed_gaussian_backward(r(head), r(eps), r(action), r(daction), r(dlogp), w(dhead), rows, clip)
-                }
-                Op::GaussianLogProb { mu, log_std, action, logp, rows } => policy::cpu::gaussian_log_prob(r(mu), r(log_std), r(action), w(logp), rows),
-                Op::GaussianLogProbBackward { mu, log_std, action, dlogp, dmu, dlog_std_rows, rows } => {
-                    policy::cpu::gaussian_log_prob_backward(r(mu), r(log_std), r(action), r(dlogp), w(dmu), w(dlog_std_rows), rows)
-                }
-                Op::ClippedSurrogate { logp, logp_old, advantage, dlogp, loss, clipped, clip } => {
-                    let (l, c) = policy::cpu::clipped_surrogate(r(logp), r(logp_old), r(advantage), w(dlogp), clip);
-                    w(loss)[0] = l;
-                    w(clipped)[0] = c;
-                }
-                Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss, target_entropy } => {
-                    let (l, g) = policy::cpu::entropy_temperature(r(log_alpha)[0], r(logp), target_entropy);
-                    w(loss)[0] = l;
-                    w(dlog_alpha)[0] = g;
-                }
-            }    Ok(())
+    match op.clone() {
+        Op::Matmul { a, b, bias, c, shape, act, accumulate } => {
+            dense::cpu::matmul(r(a), r(b), bias.map(r), w(c), shape, act, accumulate)?
+        }
+        Op::ActivationBackward { y, dy, dz, act } => dense::cpu::activation_backward(r(y), r(dy), w(dz), act),
+        Op::SumRows { x, out, rows, cols, scale, accumulate } => {
+            reduce::cpu::sum_rows(r(x), w(out), rows, cols, scale, accumulate)
+        }
+        Op::SumAll { x, out, scale } => w(out)[0] = reduce::cpu::sum_all(r(x), scale),
+        Op::Fill { out, value } => reduce::cpu::fill(w(out), value),
+        Op::ConvForward { bank, x, w: wt, bias, y, argmax, batch } => {
+            conv::cpu::conv_bank_forward(&bank, r(x), r(wt), r(bias), w(y), uw(argmax), batch)?
+        }
+        Op::ConvBackwardFilter { bank, x, y, dy, argmax, dw, dbias, batch } => {
+            conv::cpu::conv_bank_backward_filter(&bank, r(x), r(y), r(dy), ur(argmax), w(dw), w(dbias), batch)?
+        }
+        Op::ConvBackwardInput { bank, w: wt, y, dy, argmax, dx, batch } => {
+            conv::cpu::conv_bank_backward_input(&bank, r(wt), r(y), r(dy), ur(argmax), w(dx), batch)?
+        }
+        Op::HighwayForward { h, x, y } => elementwise::cpu::highway_forward(r(h), r(x), w(y)),
+        Op::HighwayBackward { h, x, dy, dh, dx } => elementwise::cpu::highway_backward(r(h), r(x), r(dy), w(dh), w(dx)),
+        Op::PairwiseForward { a, b, out } => elementwise::cpu::pairwise_forward(r(a), r(b), w(out)),
+        Op::PairwiseBackward { a, b, dout, da, db } => {
+            elementwise::cpu::pairwise_backward(r(a), r(b), r(dout), w(da), w(db))
+        }
+        Op::CopyCols { src, dst, shape } => elementwise::cpu::copy_cols(r(src), w(dst), shape)?,
+        Op::Dropout { x, out, rate, key } => {
+            elementwise::cpu::dropout(r(x), w(out), rate, key, counter(key.counter_slot))
+        }
+        Op::MseLoss { pred, target, grad, loss, weight } => {
+            w(loss)[0] = loss::cpu::mse_loss(r(pred), r(target), w(grad), weight)
+        }
+        Op::KlNormal { mu, log_sigma, dmu, dlog_sigma, loss, rows, clip, weight } => {
+            w(loss)[0] = loss::cpu::kl_normal(r(mu), r(log_sigma), w(dmu), w(dlog_sigma), rows, clip, weight)
+        }
+        Op::ReparamForward { mu, log_sigma, z, eps, noise_clip, clip, key } => loss::cpu::reparam_forward(
+            r(mu),
+            r(log_sigma),
+            w(z),
+            w(eps),
+            noise_clip,
+            clip,
+            key,
+            counter(key.counter_slot),
+        ),
+        Op::ReparamBackward { log_sigma, eps, dz, dmu, dlog_sigma, clip, accumulate } => {
+            loss::cpu::reparam_backward(r(log_sigma), r(eps), r(dz), w(dmu), w(dlog_sigma), clip, accumulate)
+        }
+        Op::RngFill { out, key, dist } => rng::cpu::rng_fill(w(out), key, counter(key.counter_slot), dist),
+        Op::Adam { counter_slot, grad, param, m, v, cfg } => {
+            optim::cpu::adam(counter(counter_slot), r(grad), w(param), w(m), w(v), cfg)
+        }
+        Op::CounterIncrement { slot } => increment(slot),
+        Op::Polyak { source, target, tau } => optim::cpu::polyak(r(source), w(target), tau),
+        Op::TdTarget { reward, done, q_next, y, gamma } => {
+            loss::cpu::td_target(r(reward), r(done), r(q_next), w(y), gamma)
+        }
+        Op::Minimum { a, b, out } => elementwise::cpu::minimum(r(a), r(b), w(out)),
+        Op::AddClamp { a, b, out, lo, hi } => elementwise::cpu::add_clamp(r(a), r(b), w(out), lo, hi),
+        Op::MinimumBackward { a, b, dout, da, db } => {
+            elementwise::cpu::minimum_backward(r(a), r(b), r(dout), w(da), w(db))
+        }
+        Op::GatherWindows { steps, starts, lengths, windows, conditions, states, shape } => {
+            replay::cpu::gather_windows(r(steps), ur(starts), ur(lengths), w(windows), w(conditions), w(states), shape)
+        }
+        Op::LstmCellForward { pre_x, hw, c_prev, gates, c, h, step, forget_bias } => {
+            lstm::cpu::cell_forward(r(pre_x), r(hw), r(c_prev), w(gates), w(c), w(h), step, forget_bias)
+        }
+        Op::LstmCellBackward { gates, c_prev, c, dh, dc_next, dgates, dgates_all, dc_prev, step } => {
+            lstm::cpu::cell_backward(
+                r(gates),
+                r(c_prev),
+                r(c),
+                r(dh),
+                r(dc_next),
+                w(dgates),
+                w(dgates_all),
+                w(dc_prev),
+                step,
+            )
+        }
+        Op::AddExpScaled { a, b, log_s, out, k } => {
+            elementwise::cpu::add_exp_scaled(r(a), r(b), r(log_s)[0], w(out), k)
+        }
+        Op::SquashedGaussianForward { head, action, eps, logp, rows, clip, sample, key } => {
+            policy::cpu::squashed_gaussian_forward(
+                r(head),
+                w(action),
+                w(eps),
+                w(logp),
+                rows,
+                clip,
+                sample,
+                key,
+                counter(key.counter_slot),
+            )
+        }
+        Op::SquashedGaussianBackward { head, eps, action, daction, dlogp, dhead, rows, clip } => {
+            policy::cpu::squashed_gaussian_backward(
+                r(head),
+                r(eps),
+                r(action),
+                r(daction),
+                r(dlogp),
+                w(dhead),
+                rows,
+                clip,
+            )
+        }
+        Op::GaussianLogProb { mu, log_std, action, logp, rows } => {
+            policy::cpu::gaussian_log_prob(r(mu), r(log_std), r(action), w(logp), rows)
+        }
+        Op::GaussianLogProbBackward { mu, log_std, action, dlogp, dmu, dlog_std_rows, rows } => {
+            policy::cpu::gaussian_log_prob_backward(
+                r(mu),
+                r(log_std),
+                r(action),
+                r(dlogp),
+                w(dmu),
+                w(dlog_std_rows),
+                rows,
+            )
+        }
+        Op::ClippedSurrogate { logp, logp_old, advantage, dlogp, loss, clipped, clip } => {
+            let (l, c) = policy::cpu::clipped_surrogate(r(logp), r(logp_old), r(advantage), w(dlogp), clip);
+            w(loss)[0] = l;
+            w(clipped)[0] = c;
+        }
+        Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss, target_entropy } => {
+            let (l, g) = policy::cpu::entropy_temperature(r(log_alpha)[0], r(logp), target_entropy);
+            w(loss)[0] = l;
+            w(dlog_alpha)[0] = g;
+        }
+    }
+    Ok(())
 }

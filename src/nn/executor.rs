@@ -51,7 +51,11 @@ impl Executor for CpuExecutor {
 
     fn upload_u32(&mut self, u: U, values: &[u32]) -> Result<()> {
         if values.len() != u.len {
-            return Err(shape_error("upload", format!("{} values for a u32 tensor of {}", values.len(), u.len), format!("{u:?}")));
+            return Err(shape_error(
+                "upload",
+                format!("{} values for a u32 tensor of {}", values.len(), u.len),
+                format!("{u:?}"),
+            ));
         }
         self.indices[u.offset..u.offset + u.len].copy_from_slice(values);
         Ok(())

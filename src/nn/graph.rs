@@ -19,8 +19,8 @@ use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::elementwise::CopyCols;
 use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::lstm::LstmStep;
-use crate::kernels::replay::GatherShape;
 use crate::kernels::optim::AdamConfig;
+use crate::kernels::replay::GatherShape;
 use crate::kernels::rng::{Distribution, RngKey};
 
 /// Tensor offsets are multiples of this many floats (256 bytes).
@@ -120,42 +120,272 @@ impl Graph {
 /// of a layer) and its CPU twin, with the same arguments.
 #[derive(Clone, Debug)]
 pub enum Op {
-    Matmul { a: T, b: T, bias: Option<T>, c: T, shape: MatmulShape, act: Activation, accumulate: bool },
-    ActivationBackward { y: T, dy: T, dz: T, act: Activation },
-    SumRows { x: T, out: T, rows: usize, cols: usize, scale: f32, accumulate: bool },
-    SumAll { x: T, out: T, scale: f32 },
-    Fill { out: T, value: f32 },
-    ConvForward { bank: Arc<ConvBank>, x: T, w: T, bias: T, y: T, argmax: U, batch: usize },
-    ConvBackwardFilter { bank: Arc<ConvBank>, x: T, y: T, dy: T, argmax: U, dw: T, dbias: T, batch: usize },
-    ConvBackwardInput { bank: Arc<ConvBank>, w: T, y: T, dy: T, argmax: U, dx: T, batch: usize },
-    HighwayForward { h: T, x: T, y: T },
-    HighwayBackward { h: T, x: T, dy: T, dh: T, dx: T },
-    PairwiseForward { a: T, b: T, out: T },
-    PairwiseBackward { a: T, b: T, dout: T, da: T, db: T },
-    CopyCols { src: T, dst: T, shape: CopyCols },
-    Dropout { x: T, out: T, rate: f32, key: RngKey },
-    MseLoss { pred: T, target: T, grad: T, loss: T, weight: f32 },
-    KlNormal { mu: T, log_sigma: T, dmu: T, dlog_sigma: T, loss: T, rows: usize, clip: LogSigmaClip, weight: f32 },
-    ReparamForward { mu: T, log_sigma: T, z: T, eps: T, noise_clip: f32, clip: LogSigmaClip, key: RngKey },
-    ReparamBackward { log_sigma: T, eps: T, dz: T, dmu: T, dlog_sigma: T, clip: LogSigmaClip, accumulate: bool },
-    RngFill { out: T, key: RngKey, dist: Distribution },
-    Adam { counter_slot: u32, grad: T, param: T, m: T, v: T, cfg: AdamConfig },
-    CounterIncrement { slot: u32 },
-    Polyak { source: T, target: T, tau: f32 },
-    TdTarget { reward: T, done: T, q_next: T, y: T, gamma: f32 },
-    Minimum { a: T, b: T, out: T },
-    AddClamp { a: T, b: T, out: T, lo: f32, hi: f32 },
-    MinimumBackward { a: T, b: T, dout: T, da: T, db: T },
-    GatherWindows { steps: T, starts: U, lengths: U, windows: T, conditions: T, states: T, shape: GatherShape },
-    LstmCellForward { pre_x: T, hw: T, c_prev: T, gates: T, c: T, h: T, step: LstmStep, forget_bias: f32 },
-    LstmCellBackward { gates: T, c_prev: T, c: T, dh: T, dc_next: T, dgates: T, dgates_all: T, dc_prev: T, step: LstmStep },
-    AddExpScaled { a: T, b: T, log_s: T, out: T, k: f32 },
-    SquashedGaussianForward { head: T, action: T, eps: T, logp: T, rows: usize, clip: LogSigmaClip, sample: bool, key: RngKey },
-    SquashedGaussianBackward { head: T, eps: T, action: T, daction: T, dlogp: T, dhead: T, rows: usize, clip: LogSigmaClip },
-    GaussianLogProb { mu: T, log_std: T, action: T, logp: T, rows: usize },
-    GaussianLogProbBackward { mu: T, log_std: T, action: T, dlogp: T, dmu: T, dlog_std_rows: T, rows: usize },
-    ClippedSurrogate { logp: T, logp_old: T, advantage: T, dlogp: T, loss: T, clipped: T, clip: f32 },
-    EntropyTemperature { log_alpha: T, logp: T, dlog_alpha: T, loss: T, target_entropy: f32 },
+    Matmul {
+        a: T,
+        b: T,
+        bias: Option<T>,
+        c: T,
+        shape: MatmulShape,
+        act: Activation,
+        accumulate: bool,
+    },
+    ActivationBackward {
+        y: T,
+        dy: T,
+        dz: T,
+        act: Activation,
+    },
+    SumRows {
+        x: T,
+        out: T,
+        rows: usize,
+        cols: usize,
+        scale: f32,
+        accumulate: bool,
+    },
+    SumAll {
+        x: T,
+        out: T,
+        scale: f32,
+    },
+    Fill {
+        out: T,
+        value: f32,
+    },
+    ConvForward {
+        bank: Arc<ConvBank>,
+        x: T,
+        w: T,
+        bias: T,
+        y: T,
+        argmax: U,
+        batch: usize,
+    },
+    ConvBackwardFilter {
+        bank: Arc<ConvBank>,
+        x: T,
+        y: T,
+        dy: T,
+        argmax: U,
+        dw: T,
+        dbias: T,
+        batch: usize,
+    },
+    ConvBackwardInput {
+        bank: Arc<ConvBank>,
+        w: T,
+        y: T,
+        dy: T,
+        argmax: U,
+        dx: T,
+        batch: usize,
+    },
+    HighwayForward {
+        h: T,
+        x: T,
+        y: T,
+    },
+    HighwayBackward {
+        h: T,
+        x: T,
+        dy: T,
+        dh: T,
+        dx: T,
+    },
+    PairwiseForward {
+        a: T,
+        b: T,
+        out: T,
+    },
+    PairwiseBackward {
+        a: T,
+        b: T,
+        dout: T,
+        da: T,
+        db: T,
+    },
+    CopyCols {
+        src: T,
+        dst: T,
+        shape: CopyCols,
+    },
+    Dropout {
+        x: T,
+        out: T,
+        rate: f32,
+        key: RngKey,
+    },
+    MseLoss {
+        pred: T,
+        target: T,
+        grad: T,
+        loss: T,
+        weight: f32,
+    },
+    KlNormal {
+        mu: T,
+        log_sigma: T,
+        dmu: T,
+        dlog_sigma: T,
+        loss: T,
+        rows: usize,
+        clip: LogSigmaClip,
+        weight: f32,
+    },
+    ReparamForward {
+        mu: T,
+        log_sigma: T,
+        z: T,
+        eps: T,
+        noise_clip: f32,
+        clip: LogSigmaClip,
+        key: RngKey,
+    },
+    ReparamBackward {
+        log_sigma: T,
+        eps: T,
+        dz: T,
+        dmu: T,
+        dlog_sigma: T,
+        clip: LogSigmaClip,
+        accumulate: bool,
+    },
+    RngFill {
+        out: T,
+        key: RngKey,
+        dist: Distribution,
+    },
+    Adam {
+        counter_slot: u32,
+        grad: T,
+        param: T,
+        m: T,
+        v: T,
+        cfg: AdamConfig,
+    },
+    CounterIncrement {
+        slot: u32,
+    },
+    Polyak {
+        source: T,
+        target: T,
+        tau: f32,
+    },
+    TdTarget {
+        reward: T,
+        done: T,
+        q_next: T,
+        y: T,
+        gamma: f32,
+    },
+    Minimum {
+        a: T,
+        b: T,
+        out: T,
+    },
+    AddClamp {
+        a: T,
+        b: T,
+        out: T,
+        lo: f32,
+        hi: f32,
+    },
+    MinimumBackward {
+        a: T,
+        b: T,
+        dout: T,
+        da: T,
+        db: T,
+    },
+    GatherWindows {
+        steps: T,
+        starts: U,
+        lengths: U,
+        windows: T,
+        conditions: T,
+        states: T,
+        shape: GatherShape,
+    },
+    LstmCellForward {
+        pre_x: T,
+        hw: T,
+        c_prev: T,
+        gates: T,
+        c: T,
+        h: T,
+        step: LstmStep,
+        forget_bias: f32,
+    },
+    LstmCellBackward {
+        gates: T,
+        c_prev: T,
+        c: T,
+        dh: T,
+        dc_next: T,
+        dgates: T,
+        dgates_all: T,
+        dc_prev: T,
+        step: LstmStep,
+    },
+    AddExpScaled {
+        a: T,
+        b: T,
+        log_s: T,
+        out: T,
+        k: f32,
+    },
+    SquashedGaussianForward {
+        head: T,
+        action: T,
+        eps: T,
+        logp: T,
+        rows: usize,
+        clip: LogSigmaClip,
+        sample: bool,
+        key: RngKey,
+    },
+    SquashedGaussianBackward {
+        head: T,
+        eps: T,
+        action: T,
+        daction: T,
+        dlogp: T,
+        dhead: T,
+        rows: usize,
+        clip: LogSigmaClip,
+    },
+    GaussianLogProb {
+        mu: T,
+        log_std: T,
+        action: T,
+        logp: T,
+        rows: usize,
+    },
+    GaussianLogProbBackward {
+        mu: T,
+        log_std: T,
+        action: T,
+        dlogp: T,
+        dmu: T,
+        dlog_std_rows: T,
+        rows: usize,
+    },
+    ClippedSurrogate {
+        logp: T,
+        logp_old: T,
+        advantage: T,
+        dlogp: T,
+        loss: T,
+        clipped: T,
+        clip: f32,
+    },
+    EntropyTemperature {
+        log_alpha: T,
+        logp: T,
+        dlog_alpha: T,
+        loss: T,
+        target_entropy: f32,
+    },
 }
 
 impl Op {
@@ -206,9 +436,9 @@ impl Op {
     fn work(&self) -> usize {
         match self {
             Op::Matmul { shape, .. } => shape.m * shape.n * shape.k,
-            Op::ConvForward { bank, batch, .. } | Op::ConvBackwardFilter { bank, batch, .. } | Op::ConvBackwardInput { bank, batch, .. } => {
-                (bank.flops(*batch) / 2.0) as usize
-            }
+            Op::ConvForward { bank, batch, .. }
+            | Op::ConvBackwardFilter { bank, batch, .. }
+            | Op::ConvBackwardInput { bank, batch, .. } => (bank.flops(*batch) / 2.0) as usize,
             _ => self.access().1.iter().map(|t| t.len).sum(),
         }
     }
@@ -228,7 +458,9 @@ impl Op {
                 if bias.is_some() { " +bias" } else { "" },
                 if *accumulate { " +=" } else { "" }
             ),
-            Op::ConvForward { batch, .. } | Op::ConvBackwardFilter { batch, .. } | Op::ConvBackwardInput { batch, .. } => format!("{} batch {batch}", self.name()),
+            Op::ConvForward { batch, .. }
+            | Op::ConvBackwardFilter { batch, .. }
+            | Op::ConvBackwardInput { batch, .. } => format!("{} batch {batch}", self.name()),
             Op::Adam { grad, .. } => format!("{} {} params", self.name(), grad.len),
             _ => self.name().to_string(),
         }
@@ -249,7 +481,10 @@ impl Op {
         match *self {
             Op::CounterIncrement { slot } => (vec![], vec![slot]),
             Op::Adam { counter_slot, .. } => (vec![counter_slot], vec![]),
-            Op::Dropout { key, .. } | Op::ReparamForward { key, .. } | Op::RngFill { key, .. } | Op::SquashedGaussianForward { key, .. } => (vec![key.counter_slot], vec![]),
+            Op::Dropout { key, .. }
+            | Op::ReparamForward { key, .. }
+            | Op::RngFill { key, .. }
+            | Op::SquashedGaussianForward { key, .. } => (vec![key.counter_slot], vec![]),
             _ => (vec![], vec![]),
         }
     }
@@ -272,25 +507,41 @@ impl Op {
             Op::CopyCols { src, dst, .. } => (vec![src], vec![dst]),
             Op::Dropout { x, out, .. } => (vec![x], vec![out]),
             Op::MseLoss { pred, target, grad, loss, .. } => (vec![pred, target], vec![grad, loss]),
-            Op::KlNormal { mu, log_sigma, dmu, dlog_sigma, loss, .. } => (vec![mu, log_sigma], vec![dmu, dlog_sigma, loss]),
+            Op::KlNormal { mu, log_sigma, dmu, dlog_sigma, loss, .. } => {
+                (vec![mu, log_sigma], vec![dmu, dlog_sigma, loss])
+            }
             Op::ReparamForward { mu, log_sigma, z, eps, .. } => (vec![mu, log_sigma], vec![z, eps]),
-            Op::ReparamBackward { log_sigma, eps, dz, dmu, dlog_sigma, .. } => (vec![log_sigma, eps, dz], vec![dmu, dlog_sigma]),
+            Op::ReparamBackward { log_sigma, eps, dz, dmu, dlog_sigma, .. } => {
+                (vec![log_sigma, eps, dz], vec![dmu, dlog_sigma])
+            }
             Op::Adam { grad, param, m, v, .. } => (vec![grad], vec![param, m, v]),
             Op::CounterIncrement { .. } => (vec![], vec![]),
             Op::Polyak { source, target, .. } => (vec![source], vec![target]),
             Op::TdTarget { reward, done, q_next, y, .. } => (vec![reward, done, q_next], vec![y]),
             Op::Minimum { a, b, out } | Op::AddClamp { a, b, out, .. } => (vec![a, b], vec![out]),
             Op::MinimumBackward { a, b, dout, da, db } => (vec![a, b, dout], vec![da, db]),
-            Op::GatherWindows { steps, windows, conditions, states, .. } => (vec![steps], vec![windows, conditions, states]),
+            Op::GatherWindows { steps, windows, conditions, states, .. } => {
+                (vec![steps], vec![windows, conditions, states])
+            }
             Op::LstmCellForward { pre_x, hw, c_prev, gates, c, h, .. } => (vec![pre_x, hw, c_prev], vec![gates, c, h]),
-            Op::LstmCellBackward { gates, c_prev, c, dh, dc_next, dgates, dgates_all, dc_prev, .. } => (vec![gates, c_prev, c, dh, dc_next], vec![dgates, dgates_all, dc_prev]),
+            Op::LstmCellBackward { gates, c_prev, c, dh, dc_next, dgates, dgates_all, dc_prev, .. } => {
+                (vec![gates, c_prev, c, dh, dc_next], vec![dgates, dgates_all, dc_prev])
+            }
             Op::AddExpScaled { a, b, log_s, out, .. } => (vec![a, b, log_s], vec![out]),
             Op::SquashedGaussianForward { head, action, eps, logp, .. } => (vec![head], vec![action, eps, logp]),
-            Op::SquashedGaussianBackward { head, eps, action, daction, dlogp, dhead, .. } => (vec![head, eps, action, daction, dlogp], vec![dhead]),
+            Op::SquashedGaussianBackward { head, eps, action, daction, dlogp, dhead, .. } => {
+                (vec![head, eps, action, daction, dlogp], vec![dhead])
+            }
             Op::GaussianLogProb { mu, log_std, action, logp, .. } => (vec![mu, log_std, action], vec![logp]),
-            Op::GaussianLogProbBackward { mu, log_std, action, dlogp, dmu, dlog_std_rows, .. } => (vec![mu, log_std, action, dlogp], vec![dmu, dlog_std_rows]),
-            Op::ClippedSurrogate { logp, logp_old, advantage, dlogp, loss, clipped, .. } => (vec![logp, logp_old, advantage], vec![dlogp, loss, clipped]),
-            Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss, .. } => (vec![log_alpha, logp], vec![dlog_alpha, loss]),
+            Op::GaussianLogProbBackward { mu, log_std, action, dlogp, dmu, dlog_std_rows, .. } => {
+                (vec![mu, log_std, action, dlogp], vec![dmu, dlog_std_rows])
+            }
+            Op::ClippedSurrogate { logp, logp_old, advantage, dlogp, loss, clipped, .. } => {
+                (vec![logp, logp_old, advantage], vec![dlogp, loss, clipped])
+            }
+            Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss, .. } => {
+                (vec![log_alpha, logp], vec![dlog_alpha, loss])
+            }
         }
     }
 }

@@ -17,12 +17,18 @@ use crate::kernels::optim::AdamConfig;
 #[derive(Clone, Debug, PartialEq)]
 pub enum Init {
     /// Normal with mean 0 and this standard deviation.
-    Normal { std: f64 },
+    Normal {
+        std: f64,
+    },
     /// Uniform on [-bound, bound].
-    Uniform { bound: f64 },
+    Uniform {
+        bound: f64,
+    },
     /// Uniform on [-1/sqrt(fan_in), 1/sqrt(fan_in)]: PyTorch's `nn.Linear`
     /// default for weights and biases (what TD3's and SAC's reference code use).
-    TorchUniform { fan_in: usize },
+    TorchUniform {
+        fan_in: usize,
+    },
     /// Consecutive runs of one tensor, each `(length, init)`: a conv bank
     /// whose filter groups have different fans.
     Runs(Vec<(usize, Init)>),
@@ -85,7 +91,9 @@ impl InitScheme {
     pub fn conv_weights(self, bank: &ConvBank) -> Init {
         match self {
             // Glorot uniform over a [h, features, 1, n] kernel: fan_in h*features, fan_out h*features*n.
-            InitScheme::Authors => per_conv_group(bank, |fan_in, n| (n * fan_in, Init::Uniform { bound: (6.0 / (fan_in + fan_in * n) as f64).sqrt() })),
+            InitScheme::Authors => per_conv_group(bank, |fan_in, n| {
+                (n * fan_in, Init::Uniform { bound: (6.0 / (fan_in + fan_in * n) as f64).sqrt() })
+            }),
             // One normal over the whole bank, its fan taken as the feature width.
             InitScheme::StdInvFanIn => Init::Normal { std: 1.0 / bank.features as f64 },
             InitScheme::Torch => per_conv_group(bank, |fan_in, n| (n * fan_in, Init::TorchUniform { fan_in })),
@@ -183,7 +191,9 @@ impl ParamSetBuilder {
 
     /// Lays the set out in the graph.
     pub fn allocate(self, graph: &mut Graph, adam: AdamConfig) -> ParamSet {
-        let tensors = |graph: &mut Graph, suffix: &str| -> Vec<T> { self.specs.iter().map(|s| graph.tensor(format!("{}{suffix}", s.name), s.len())).collect() };
+        let tensors = |graph: &mut Graph, suffix: &str| -> Vec<T> {
+            self.specs.iter().map(|s| graph.tensor(format!("{}{suffix}", s.name), s.len())).collect()
+        };
         let params = tensors(graph, "");
         let grads = tensors(graph, ".grad");
         let m = tensors(graph, ".adam_m");
@@ -285,7 +295,14 @@ impl ParamSet {
             // The moments are laid out as the parameters are, from their own span's start.
             let moment = |span: T| T { offset: span.offset + (param.offset - self.span_param.offset), len: param.len };
             let grad = Graph::span(self.grads[part[0]], self.grads[part[1] - 1]);
-            program.push(Op::Adam { counter_slot: self.counter_slot, grad, param, m: moment(self.span_m), v: moment(self.span_v), cfg: self.adam });
+            program.push(Op::Adam {
+                counter_slot: self.counter_slot,
+                grad,
+                param,
+                m: moment(self.span_m),
+                v: moment(self.span_v),
+                cfg: self.adam,
+            });
         }
     }
 
@@ -308,7 +325,15 @@ pub struct Dense {
 
 impl Dense {
     pub fn forward(&self, p: &mut Program, x: T, y: T, batch: usize, act: Activation) {
-        p.push(Op::Matmul { a: x, b: self.w, bias: Some(self.b), c: y, shape: MatmulShape::new(batch, self.outputs, self.inputs), act, accumulate: false });
+        p.push(Op::Matmul {
+            a: x,
+            b: self.w,
+            bias: Some(self.b),
+            c: y,
+            shape: MatmulShape::new(batch, self.outputs, self.inputs),
+            act,
+            accumulate: false,
+        });
     }
 
     /// Backward from `dy` (gradient of the output). `dz` is scratch for the
@@ -316,7 +341,19 @@ impl Dense {
     /// writes (or with `accumulate_params`, adds to) `dW` and `db`; `dx`
     /// writes or adds the input gradient.
     #[allow(clippy::too_many_arguments)]
-    pub fn backward(&self, p: &mut Program, x: T, y: T, dy: T, dz: Option<T>, batch: usize, act: Activation, param_grads: bool, accumulate_params: bool, dx: Option<(T, bool)>) {
+    pub fn backward(
+        &self,
+        p: &mut Program,
+        x: T,
+        y: T,
+        dy: T,
+        dz: Option<T>,
+        batch: usize,
+        act: Activation,
+        param_grads: bool,
+        accumulate_params: bool,
+        dx: Option<(T, bool)>,
+    ) {
         let dz = if act == Activation::Identity {
             dy
         } else {
@@ -334,7 +371,14 @@ impl Dense {
                 act: Activation::Identity,
                 accumulate: accumulate_params,
             });
-            p.push(Op::SumRows { x: dz, out: self.db, rows: batch, cols: self.outputs, scale: 1.0, accumulate: accumulate_params });
+            p.push(Op::SumRows {
+                x: dz,
+                out: self.db,
+                rows: batch,
+                cols: self.outputs,
+                scale: 1.0,
+                accumulate: accumulate_params,
+            });
         }
         if let Some((dx, accumulate)) = dx {
             p.push(Op::Matmul {
@@ -354,7 +398,13 @@ impl Dense {
 /// layers named `hidden{i}`, an output layer named `out` (its activation is
 /// the caller's: tanh for deterministic actors, identity for critics and
 /// Gaussian heads).
-pub fn mlp_builder(name: &'static str, inputs: usize, outputs: usize, hidden: &[usize], scheme: InitScheme) -> (ParamSetBuilder, Vec<DenseIndex>) {
+pub fn mlp_builder(
+    name: &'static str,
+    inputs: usize,
+    outputs: usize,
+    hidden: &[usize],
+    scheme: InitScheme,
+) -> (ParamSetBuilder, Vec<DenseIndex>) {
     let mut bld = ParamSetBuilder::with_init(name, scheme);
     let mut idx = Vec::new();
     let mut w = inputs;
@@ -384,11 +434,33 @@ pub fn mlp_forward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], b: usize
 /// `param_grads` writes every layer's parameter gradients; `dx` also writes
 /// the input gradient.
 #[allow(clippy::too_many_arguments)]
-pub fn mlp_backward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], d: &[T], dz: &[T], b: usize, out: Activation, param_grads: bool, dx: Option<T>) {
+pub fn mlp_backward(
+    p: &mut Program,
+    layers: &[Dense],
+    x: T,
+    acts: &[T],
+    d: &[T],
+    dz: &[T],
+    b: usize,
+    out: Activation,
+    param_grads: bool,
+    dx: Option<T>,
+) {
     for i in (0..layers.len()).rev() {
         let input = if i == 0 { x } else { acts[i - 1] };
         let input_grad = if i > 0 { Some((d[i - 1], false)) } else { dx.map(|t| (t, false)) };
-        layers[i].backward(p, input, acts[i], d[i], Some(dz[i]), b, mlp_activation(i, layers.len(), out), param_grads, false, input_grad);
+        layers[i].backward(
+            p,
+            input,
+            acts[i],
+            d[i],
+            Some(dz[i]),
+            b,
+            mlp_activation(i, layers.len(), out),
+            param_grads,
+            false,
+            input_grad,
+        );
     }
 }
 
@@ -402,7 +474,9 @@ pub struct MlpPass {
 
 impl MlpPass {
     pub fn new(g: &mut Graph, prefix: &str, layers: &[Dense], rows: usize) -> Self {
-        let mut run = |what: &str| -> Vec<T> { layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.{what}{i}"), rows * l.outputs)).collect() };
+        let mut run = |what: &str| -> Vec<T> {
+            layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.{what}{i}"), rows * l.outputs)).collect()
+        };
         MlpPass { h: run("h"), d: run("d"), dz: run("dz") }
     }
 
@@ -421,14 +495,29 @@ impl MlpPass {
     }
 
     #[allow(clippy::too_many_arguments)]
-    pub fn backward(&self, p: &mut Program, layers: &[Dense], x: T, rows: usize, out: Activation, param_grads: bool, dx: Option<T>) {
+    pub fn backward(
+        &self,
+        p: &mut Program,
+        layers: &[Dense],
+        x: T,
+        rows: usize,
+        out: Activation,
+        param_grads: bool,
+        dx: Option<T>,
+    ) {
         mlp_backward(p, layers, x, &self.h, &self.d, &self.dz, rows, out, param_grads, dx);
     }
 }
 
 /// The deterministic actor of VDFP, DDPG and TD3, `s -> hidden... -> a`: an
 /// [`mlp_builder`] network with a tanh output.
-pub fn actor_builder(name: &'static str, obs: usize, act: usize, hidden: &[usize], scheme: InitScheme) -> (ParamSetBuilder, Vec<DenseIndex>) {
+pub fn actor_builder(
+    name: &'static str,
+    obs: usize,
+    act: usize,
+    hidden: &[usize],
+    scheme: InitScheme,
+) -> (ParamSetBuilder, Vec<DenseIndex>) {
     mlp_builder(name, obs, act, hidden, scheme)
 }
 
@@ -455,7 +544,9 @@ mod tests {
     #[test]
     fn init_schemes_draw_at_their_stated_scale() {
         let rms = |v: &[f32]| (v.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
-        let close = |got: f64, want: f64, what: &str| assert!((got / want - 1.0).abs() < 0.04, "{what}: rms {got} against {want}");
+        let close = |got: f64, want: f64, what: &str| {
+            assert!((got / want - 1.0).abs() < 0.04, "{what}: rms {got} against {want}")
+        };
         let draw = |init: Init, len: usize| {
             let mut b = ParamSetBuilder::new("net");
             b.param("p", len, init);
@@ -481,7 +572,10 @@ mod tests {
             close(rms(&draw(init, 40_000)), bound / 3f64.sqrt(), "glorot group");
         }
         let values = draw(InitScheme::Authors.conv_weights(&bank), 110);
-        assert!(values[..30].iter().all(|&x| x.abs() <= 0.15f32.sqrt() + 1e-6) && values[30..].iter().all(|&x| x.abs() <= 0.05f32.sqrt() + 1e-6));
+        assert!(
+            values[..30].iter().all(|&x| x.abs() <= 0.15f32.sqrt() + 1e-6)
+                && values[30..].iter().all(|&x| x.abs() <= 0.05f32.sqrt() + 1e-6)
+        );
         assert!(draw(InitScheme::Authors.conv_bias(&bank), 5).iter().all(|&x| x == 0.0));
     }
 

@@ -50,7 +50,8 @@ pub struct Lstm {
 
 impl Lstm {
     pub fn from_set(set: &ParamSet, index: LstmIndex) -> Self {
-        let ((w_x, dw_x), (w_h, dw_h), (bias, dbias)) = (set.param(index.w_x), set.param(index.w_h), set.param(index.bias));
+        let ((w_x, dw_x), (w_h, dw_h), (bias, dbias)) =
+            (set.param(index.w_x), set.param(index.w_h), set.param(index.bias));
         Lstm { w_x, w_h, bias, dw_x, dw_h, dbias, inputs: index.inputs, hidden: index.hidden }
     }
 }
@@ -77,7 +78,9 @@ impl LstmActs {
     /// `out` (`[batch, hidden]`) receives the last hidden state.
     pub fn new(g: &mut Graph, prefix: &str, l: &Lstm, batch: usize, steps: usize, out: T) -> Self {
         let (gate_len, state_len) = (batch * 4 * l.hidden, batch * l.hidden);
-        let mut per_step = |what: &str, len: usize| -> Vec<T> { (0..steps).map(|t| g.tensor(format!("{prefix}.{what}{t}"), len)).collect() };
+        let mut per_step = |what: &str, len: usize| -> Vec<T> {
+            (0..steps).map(|t| g.tensor(format!("{prefix}.{what}{t}"), len)).collect()
+        };
         let gates = per_step("gates", gate_len);
         let c = per_step("c", state_len);
         let mut h = per_step("h", state_len);
@@ -108,15 +111,40 @@ impl LstmActs {
         let (b, n, hid) = (self.batch, self.steps, l.hidden);
         p.push(Op::Fill { out: self.zeros_gates, value: 0.0 });
         p.push(Op::Fill { out: self.zeros_state, value: 0.0 });
-        p.push(Op::Matmul { a: x, b: l.w_x, bias: Some(l.bias), c: self.pre_x, shape: MatmulShape::new(b * n, 4 * hid, l.inputs), act: Activation::Identity, accumulate: false });
+        p.push(Op::Matmul {
+            a: x,
+            b: l.w_x,
+            bias: Some(l.bias),
+            c: self.pre_x,
+            shape: MatmulShape::new(b * n, 4 * hid, l.inputs),
+            act: Activation::Identity,
+            accumulate: false,
+        });
         for t in 0..n {
             let (hw, c_prev) = if t == 0 {
                 (self.zeros_gates, self.zeros_state)
             } else {
-                p.push(Op::Matmul { a: self.h[t - 1], b: l.w_h, bias: None, c: self.hw, shape: MatmulShape::new(b, 4 * hid, hid), act: Activation::Identity, accumulate: false });
+                p.push(Op::Matmul {
+                    a: self.h[t - 1],
+                    b: l.w_h,
+                    bias: None,
+                    c: self.hw,
+                    shape: MatmulShape::new(b, 4 * hid, hid),
+                    act: Activation::Identity,
+                    accumulate: false,
+                });
                 (self.hw, self.c[t - 1])
             };
-            p.push(Op::LstmCellForward { pre_x: self.pre_x, hw, c_prev, gates: self.gates[t], c: self.c[t], h: self.h[t], step: self.step(l, t), forget_bias: FORGET_BIAS });
+            p.push(Op::LstmCellForward {
+                pre_x: self.pre_x,
+                hw,
+                c_prev,
+                gates: self.gates[t],
+                c: self.c[t],
+                h: self.h[t],
+                step: self.step(l, t),
+                forget_bias: FORGET_BIAS,
+            });
         }
     }
 
@@ -129,19 +157,72 @@ impl LstmActs {
         }
         for t in (0..n).rev() {
             let dh = if t == n - 1 { d_out } else { self.dh };
-            let (dc_next, dc_prev) = if t == n - 1 { (self.zeros_state, self.dc[0]) } else { (self.dc[(n - 1 - t + 1) % 2], self.dc[(n - 1 - t) % 2]) };
+            let (dc_next, dc_prev) = if t == n - 1 {
+                (self.zeros_state, self.dc[0])
+            } else {
+                (self.dc[(n - 1 - t + 1) % 2], self.dc[(n - 1 - t) % 2])
+            };
             let c_prev = if t == 0 { self.zeros_state } else { self.c[t - 1] };
-            p.push(Op::LstmCellBackward { gates: self.gates[t], c_prev, c: self.c[t], dh, dc_next, dgates: self.dgates, dgates_all: self.dgates_all, dc_prev, step: self.step(l, t) });
+            p.push(Op::LstmCellBackward {
+                gates: self.gates[t],
+                c_prev,
+                c: self.c[t],
+                dh,
+                dc_next,
+                dgates: self.dgates,
+                dgates_all: self.dgates_all,
+                dc_prev,
+                step: self.step(l, t),
+            });
             if t > 0 {
                 // dW_h += h_{t-1}^T dgates_t;  dh_{t-1} = dgates_t W_h^T
-                p.push(Op::Matmul { a: self.h[t - 1], b: self.dgates, bias: None, c: l.dw_h, shape: MatmulShape { m: hid, n: 4 * hid, k: b, trans_a: true, trans_b: false }, act: Activation::Identity, accumulate: t < n - 1 });
-                p.push(Op::Matmul { a: self.dgates, b: l.w_h, bias: None, c: self.dh, shape: MatmulShape { m: b, n: hid, k: 4 * hid, trans_a: false, trans_b: true }, act: Activation::Identity, accumulate: false });
+                p.push(Op::Matmul {
+                    a: self.h[t - 1],
+                    b: self.dgates,
+                    bias: None,
+                    c: l.dw_h,
+                    shape: MatmulShape { m: hid, n: 4 * hid, k: b, trans_a: true, trans_b: false },
+                    act: Activation::Identity,
+                    accumulate: t < n - 1,
+                });
+                p.push(Op::Matmul {
+                    a: self.dgates,
+                    b: l.w_h,
+                    bias: None,
+                    c: self.dh,
+                    shape: MatmulShape { m: b, n: hid, k: 4 * hid, trans_a: false, trans_b: true },
+                    act: Activation::Identity,
+                    accumulate: false,
+                });
             }
         }
-        p.push(Op::Matmul { a: x, b: self.dgates_all, bias: None, c: l.dw_x, shape: MatmulShape { m: l.inputs, n: 4 * hid, k: b * n, trans_a: true, trans_b: false }, act: Activation::Identity, accumulate: false });
-        p.push(Op::SumRows { x: self.dgates_all, out: l.dbias, rows: b * n, cols: 4 * hid, scale: 1.0, accumulate: false });
+        p.push(Op::Matmul {
+            a: x,
+            b: self.dgates_all,
+            bias: None,
+            c: l.dw_x,
+            shape: MatmulShape { m: l.inputs, n: 4 * hid, k: b * n, trans_a: true, trans_b: false },
+            act: Activation::Identity,
+            accumulate: false,
+        });
+        p.push(Op::SumRows {
+            x: self.dgates_all,
+            out: l.dbias,
+            rows: b * n,
+            cols: 4 * hid,
+            scale: 1.0,
+            accumulate: false,
+        });
         if let Some(dx) = dx {
-            p.push(Op::Matmul { a: self.dgates_all, b: l.w_x, bias: None, c: dx, shape: MatmulShape { m: b * n, n: l.inputs, k: 4 * hid, trans_a: false, trans_b: true }, act: Activation::Identity, accumulate: false });
+            p.push(Op::Matmul {
+                a: self.dgates_all,
+                b: l.w_x,
+                bias: None,
+                c: dx,
+                shape: MatmulShape { m: b * n, n: l.inputs, k: 4 * hid, trans_a: false, trans_b: true },
+                act: Activation::Identity,
+                accumulate: false,
+            });
         }
     }
 }

@@ -1,9 +1,9 @@
 //! Networks as data: the tensor layout and op lists of a training step
 //! ([`graph`]) and layers and parameter sets built on them ([`layers`]).
 
-pub mod graph;
 pub mod cpu_executor;
 pub mod executor;
 pub mod gpu_executor;
+pub mod graph;
 pub mod layers;
 pub mod lstm;

@@ -83,19 +83,27 @@ pub struct Checkpoint {
     pub replay: Vec<(String, Vec<f32>)>,
 }
 
-fn views<'a>(tensors: impl Iterator<Item = (&'a str, Vec<usize>, &'a [f32])>) -> Result<Vec<(String, TensorView<'a>)>, safetensors::SafeTensorError> {
-    tensors.map(|(name, shape, data)| Ok((name.to_string(), TensorView::new(Dtype::F32, shape, bytemuck::cast_slice(data))?))).collect()
+fn views<'a>(
+    tensors: impl Iterator<Item = (&'a str, Vec<usize>, &'a [f32])>,
+) -> Result<Vec<(String, TensorView<'a>)>, safetensors::SafeTensorError> {
+    tensors
+        .map(|(name, shape, data)| {
+            Ok((name.to_string(), TensorView::new(Dtype::F32, shape, bytemuck::cast_slice(data))?))
+        })
+        .collect()
 }
 
 /// Every tensor of a safetensors file's bytes, flattened, with its shape, sorted by name.
 fn read_tensors(path: &Path, bytes: &[u8]) -> Result<Vec<NamedTensor>, RunError> {
-    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| io_error(path, format!("not a safetensors file: {e}")))?;
+    let st = safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| io_error(path, format!("not a safetensors file: {e}")))?;
     let mut out = Vec::new();
     for (name, view) in st.tensors() {
         if view.dtype() != Dtype::F32 {
             return Err(io_error(path, format!("tensor {name} is {:?}, expected F32", view.dtype())));
         }
-        let data: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let data: Vec<f32> =
+            view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
         out.push(NamedTensor { name, shape: view.shape().to_vec(), data });
     }
     out.sort_by(|a, b| a.name.cmp(&b.name));
@@ -112,12 +120,15 @@ pub fn save(run: &Path, ckpt: &Checkpoint) -> Result<(), RunError> {
     }
     std::fs::create_dir(&tmp).map_err(|e| io_error(&tmp, e))?;
     let model = tmp.join("model.safetensors");
-    let meta: Option<HashMap<String, String>> = Some(HashMap::from([("format".to_string(), "vdfp-gpu checkpoint; weights [inputs, outputs]".to_string())]));
+    let meta: Option<HashMap<String, String>> =
+        Some(HashMap::from([("format".to_string(), "vdfp-gpu checkpoint; weights [inputs, outputs]".to_string())]));
     let model_views = views(ckpt.tensors.iter().map(|t| (t.name.as_str(), t.shape.clone(), t.data.as_slice())));
-    safetensors::serialize_to_file(model_views.map_err(|e| io_error(&model, e))?, &meta, &model).map_err(|e| io_error(&model, e))?;
+    safetensors::serialize_to_file(model_views.map_err(|e| io_error(&model, e))?, &meta, &model)
+        .map_err(|e| io_error(&model, e))?;
     let replay_path = tmp.join("replay.safetensors");
     let replay_views = views(ckpt.replay.iter().map(|(name, data)| (name.as_str(), vec![data.len()], data.as_slice())));
-    safetensors::serialize_to_file(replay_views.map_err(|e| io_error(&replay_path, e))?, &None, &replay_path).map_err(|e| io_error(&replay_path, e))?;
+    safetensors::serialize_to_file(replay_views.map_err(|e| io_error(&replay_path, e))?, &None, &replay_path)
+        .map_err(|e| io_error(&replay_path, e))?;
     let state_path = tmp.join("state.json");
     let json = serde_json::to_vec_pretty(&ckpt.state).expect("state serialises");
     std::fs::write(&state_path, json).map_err(|e| io_error(&state_path, e))?;
@@ -128,7 +139,8 @@ pub fn save(run: &Path, ckpt: &Checkpoint) -> Result<(), RunError> {
         manifest.sha256.insert(f.to_string(), sha256_hex(&bytes));
     }
     let manifest_path = tmp.join(MANIFEST);
-    std::fs::write(&manifest_path, serde_json::to_vec_pretty(&manifest).expect("a manifest serialises")).map_err(|e| io_error(&manifest_path, e))?;
+    std::fs::write(&manifest_path, serde_json::to_vec_pretty(&manifest).expect("a manifest serialises"))
+        .map_err(|e| io_error(&manifest_path, e))?;
     for f in FILES.iter().chain(&[MANIFEST]) {
         let p = tmp.join(f);
         std::fs::File::open(&p).and_then(|f| f.sync_all()).map_err(|e| io_error(&p, e))?;
@@ -153,7 +165,10 @@ pub fn save(run: &Path, ckpt: &Checkpoint) -> Result<(), RunError> {
 /// Where the complete checkpoint of a run is, if any: `checkpoint/`, or
 /// `checkpoint.old/` where a crash between the writer's two renames left only it.
 pub fn find(run: &Path) -> Option<PathBuf> {
-    ["checkpoint", "checkpoint.old"].into_iter().map(|d| run.join(d)).find(|d| FILES.iter().all(|f| d.join(f).is_file()))
+    ["checkpoint", "checkpoint.old"]
+        .into_iter()
+        .map(|d| run.join(d))
+        .find(|d| FILES.iter().all(|f| d.join(f).is_file()))
 }
 
 /// A checkpoint folder's files, read and checked against its manifest.
@@ -173,16 +188,24 @@ fn read_verified(dir: &Path) -> Result<Verified, RunError> {
     let manifest_path = dir.join(MANIFEST);
     if manifest_path.is_file() {
         let text = std::fs::read(&manifest_path).map_err(|e| io_error(&manifest_path, e))?;
-        let manifest: Manifest = serde_json::from_slice(&text).map_err(|e| io_error(&manifest_path, format!("not a checkpoint manifest: {e}")))?;
+        let manifest: Manifest = serde_json::from_slice(&text)
+            .map_err(|e| io_error(&manifest_path, format!("not a checkpoint manifest: {e}")))?;
         for (name, bytes) in FILES.iter().zip([&model, &replay, &state_bytes]) {
-            let want = manifest.sha256.get(*name).ok_or_else(|| io_error(&manifest_path, format!("lists no checksum for {name}")))?;
+            let want = manifest
+                .sha256
+                .get(*name)
+                .ok_or_else(|| io_error(&manifest_path, format!("lists no checksum for {name}")))?;
             if sha256_hex(bytes) != *want {
-                return Err(RunError::Corrupt { path: dir.join(name), message: format!("its SHA-256 differs from the one {} records", manifest_path.display()) });
+                return Err(RunError::Corrupt {
+                    path: dir.join(name),
+                    message: format!("its SHA-256 differs from the one {} records", manifest_path.display()),
+                });
             }
         }
     }
     let state_path = dir.join(FILES[2]);
-    let state: TrainerState = serde_json::from_slice(&state_bytes).map_err(|e| RunError::Corrupt { path: state_path.clone(), message: format!("not a trainer state: {e}") })?;
+    let state: TrainerState = serde_json::from_slice(&state_bytes)
+        .map_err(|e| RunError::Corrupt { path: state_path.clone(), message: format!("not a trainer state: {e}") })?;
     Ok(Verified { state, model, replay })
 }
 
@@ -197,17 +220,20 @@ pub fn load(run: &Path) -> Result<Checkpoint, RunError> {
             std::thread::sleep(std::time::Duration::from_millis(100 * attempt));
         }
         let Some(dir) = find(run) else {
-            last_error = Some(RunError::NotARun { path: run.to_path_buf(), message: "it has no complete checkpoint".into() });
+            last_error =
+                Some(RunError::NotARun { path: run.to_path_buf(), message: "it has no complete checkpoint".into() });
             continue;
         };
         match read_verified(&dir) {
             Ok(v) => {
                 let tensors = read_tensors(&dir.join(FILES[0]), &v.model)?;
-                let replay = read_tensors(&dir.join(FILES[1]), &v.replay)?.into_iter().map(|t| (t.name, t.data)).collect();
+                let replay =
+                    read_tensors(&dir.join(FILES[1]), &v.replay)?.into_iter().map(|t| (t.name, t.data)).collect();
                 return Ok(Checkpoint { state: v.state, tensors, replay });
             }
             Err(RunError::Corrupt { path, message }) => {
-                last_error = Some(RunError::Corrupt { path, message: format!("{message}{}", old_checkpoint_note(run, &dir)) });
+                last_error =
+                    Some(RunError::Corrupt { path, message: format!("{message}{}", old_checkpoint_note(run, &dir)) });
                 // A mismatch may be a writer's rename between two reads: look again.
             }
             Err(e) => last_error = Some(e),
@@ -223,13 +249,21 @@ fn old_checkpoint_note(run: &Path, bad: &Path) -> String {
         return "; there is no other checkpoint (checkpoint.old/) to fall back on".into();
     }
     match read_verified(&old) {
-        Ok(v) => format!("; {} is intact (step {}): move it to {} to resume from it", old.display(), v.state.step, run.join("checkpoint").display()),
+        Ok(v) => format!(
+            "; {} is intact (step {}): move it to {} to resume from it",
+            old.display(),
+            v.state.step,
+            run.join("checkpoint").display()
+        ),
         Err(e) => format!("; {} is damaged too ({e})", old.display()),
     }
 }
 
 /// The state of the run's checkpoint alone (what `sweep` needs to know where a run stands).
 pub fn load_state(run: &Path) -> Result<TrainerState, RunError> {
-    let dir = find(run).ok_or_else(|| RunError::NotARun { path: run.to_path_buf(), message: "it has no complete checkpoint".into() })?;
+    let dir = find(run).ok_or_else(|| RunError::NotARun {
+        path: run.to_path_buf(),
+        message: "it has no complete checkpoint".into(),
+    })?;
     read_verified(&dir).map(|v| v.state)
 }

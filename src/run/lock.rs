@@ -24,7 +24,13 @@ impl FolderLock {
     /// refuses at once, naming the process that holds it.
     pub fn acquire(dir: &Path, name: &str, what: &str) -> Result<FolderLock, RunError> {
         let path = dir.join(name);
-        let mut file = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).map_err(|e| io_error(&path, format!("cannot open the lock file: {e}")))?;
+        let mut file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(|e| io_error(&path, format!("cannot open the lock file: {e}")))?;
         match file.try_lock() {
             Ok(()) => {}
             Err(std::fs::TryLockError::WouldBlock) => {
@@ -32,12 +38,22 @@ impl FolderLock {
                 let _ = file.read_to_string(&mut holder);
                 let holder = holder.trim();
                 let who = if holder.is_empty() { "another process".to_string() } else { format!("process {holder}") };
-                return Err(RunError::Locked { path: dir.to_path_buf(), message: format!("{who} is using it (lock {}); wait for it to stop, or stop it first", path.display()) });
+                return Err(RunError::Locked {
+                    path: dir.to_path_buf(),
+                    message: format!(
+                        "{who} is using it (lock {}); wait for it to stop, or stop it first",
+                        path.display()
+                    ),
+                });
             }
             Err(std::fs::TryLockError::Error(e)) => return Err(io_error(&path, format!("cannot lock: {e}"))),
         }
         let pid = format!("{} ({what})\n", std::process::id());
-        file.set_len(0).and_then(|_| file.seek(SeekFrom::Start(0))).and_then(|_| file.write_all(pid.as_bytes())).and_then(|_| file.flush()).map_err(|e| io_error(&path, e))?;
+        file.set_len(0)
+            .and_then(|_| file.seek(SeekFrom::Start(0)))
+            .and_then(|_| file.write_all(pid.as_bytes()))
+            .and_then(|_| file.flush())
+            .map_err(|e| io_error(&path, e))?;
         Ok(FolderLock { _file: file, path })
     }
 }

@@ -44,9 +44,11 @@ pub struct RunDir {
 impl RunDir {
     /// Creates a fresh folder for `config` under `config.run.dir` and writes the resolved config.
     pub fn create(config: &RunConfig) -> Result<Self, RunError> {
-        let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+        let stamp =
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
         let parent = PathBuf::from(&config.run.dir);
-        std::fs::create_dir_all(&parent).map_err(|e| io_error(&parent, format!("cannot create the runs folder: {e}")))?;
+        std::fs::create_dir_all(&parent)
+            .map_err(|e| io_error(&parent, format!("cannot create the runs folder: {e}")))?;
         let base = format!("{}__{}__{}__{}", config.env.task, config.algo, config.seed, stamp);
         let mut path = parent.join(&base);
         let mut n = 1;
@@ -67,8 +69,9 @@ impl RunDir {
             return Err(RunError::NotARun { path: path.to_path_buf(), message: "no config.toml in it".into() });
         }
         let text = std::fs::read_to_string(&config_path).map_err(|e| io_error(&config_path, e))?;
-        let config = RunConfig::load(Some((&config_path.display().to_string(), &text)), &[])
-            .map_err(|e| RunError::NotARun { path: path.to_path_buf(), message: format!("its config.toml does not load: {e}") })?;
+        let config = RunConfig::load(Some((&config_path.display().to_string(), &text)), &[]).map_err(|e| {
+            RunError::NotARun { path: path.to_path_buf(), message: format!("its config.toml does not load: {e}") }
+        })?;
         Ok((RunDir { path: path.to_path_buf() }, config))
     }
 

@@ -53,7 +53,8 @@ pub struct RunRecord {
 impl RunEntry {
     /// An entry for this process, now.
     pub fn now(kind: &str, from_step: u64, executor: String, adapter: Option<String>) -> Self {
-        let unix_time = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+        let unix_time =
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
         RunEntry {
             kind: kind.into(),
             from_step,
@@ -76,7 +77,9 @@ impl RunEntry {
 pub fn append(run: &Path, entry: RunEntry) -> Result<(), RunError> {
     let path = run.join("run.json");
     let mut record = match std::fs::read_to_string(&path) {
-        Ok(text) => serde_json::from_str::<RunRecord>(&text).map_err(|e| io_error(&path, format!("not a run record: {e}")))?,
+        Ok(text) => {
+            serde_json::from_str::<RunRecord>(&text).map_err(|e| io_error(&path, format!("not a run record: {e}")))?
+        }
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => RunRecord::default(),
         Err(e) => return Err(io_error(&path, e)),
     };
@@ -95,7 +98,12 @@ pub fn read(run: &Path) -> Result<RunRecord, RunError> {
 pub fn cpu_model() -> String {
     std::fs::read_to_string("/proc/cpuinfo")
         .ok()
-        .and_then(|text| text.lines().find(|l| l.starts_with("model name") || l.starts_with("Model")).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim().to_string()))
+        .and_then(|text| {
+            text.lines()
+                .find(|l| l.starts_with("model name") || l.starts_with("Model"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
         .unwrap_or_else(|| format!("unknown {} CPU", std::env::consts::ARCH))
 }
 
@@ -134,7 +142,10 @@ mod tests {
         append(&dir, RunEntry::now("start", 0, "twins".into(), None)).unwrap();
         append(&dir, RunEntry::now("resume", 500, "twins".into(), None)).unwrap();
         let record = read(&dir).unwrap();
-        assert_eq!(record.entries.iter().map(|e| (e.kind.as_str(), e.from_step)).collect::<Vec<_>>(), [("start", 0), ("resume", 500)]);
+        assert_eq!(
+            record.entries.iter().map(|e| (e.kind.as_str(), e.from_step)).collect::<Vec<_>>(),
+            [("start", 0), ("resume", 500)]
+        );
         assert_eq!(record.entries[0].commit, GIT_COMMIT);
         assert!(!record.entries[0].cpu_level.is_empty() && record.entries[0].threads >= 1);
         std::fs::remove_dir_all(&dir).unwrap();

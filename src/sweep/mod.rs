@@ -66,17 +66,36 @@ impl Sweep {
     /// Opens `dir` for `suite` (creating it), refusing a folder written for another suite, form or version.
     pub fn open(dir: &Path, suite_name: &str, quick: bool) -> Result<Self> {
         let runs = suite(suite_name, quick).map_err(anyhow::Error::msg)?;
-        let info = SweepInfo { suite: suite_name.into(), quick, version: env!("CARGO_PKG_VERSION").into(), runs: runs.iter().map(|r| r.name.clone()).collect() };
+        let info = SweepInfo {
+            suite: suite_name.into(),
+            quick,
+            version: env!("CARGO_PKG_VERSION").into(),
+            runs: runs.iter().map(|r| r.name.clone()).collect(),
+        };
         let path = dir.join("sweep.json");
         if path.exists() {
             let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-            let found: SweepInfo = serde_json::from_str(&text).with_context(|| format!("{} is not a sweep record", path.display()))?;
+            let found: SweepInfo =
+                serde_json::from_str(&text).with_context(|| format!("{} is not a sweep record", path.display()))?;
             let form = |q: bool| if q { "--quick" } else { "full" };
             if found.suite != info.suite || found.quick != info.quick {
-                bail!("{} holds the {} form of suite {:?}, not the {} form of {:?}: use another --out folder", dir.display(), form(found.quick), found.suite, form(quick), suite_name);
+                bail!(
+                    "{} holds the {} form of suite {:?}, not the {} form of {:?}: use another --out folder",
+                    dir.display(),
+                    form(found.quick),
+                    found.suite,
+                    form(quick),
+                    suite_name
+                );
             }
             if found.version != info.version || found.runs != info.runs {
-                bail!("{} was written by vdfp-gpu {} whose suite {:?} had other runs; this is {}: use another --out folder", dir.display(), found.version, found.suite, info.version);
+                bail!(
+                    "{} was written by vdfp-gpu {} whose suite {:?} had other runs; this is {}: use another --out folder",
+                    dir.display(),
+                    found.version,
+                    found.suite,
+                    info.version
+                );
             }
         } else {
             std::fs::create_dir_all(dir).with_context(|| format!("creating the sweep folder {}", dir.display()))?;
@@ -101,7 +120,8 @@ impl Sweep {
     pub fn state(&self, i: usize) -> Result<RunState> {
         let parent = self.parent(i);
         let Ok(entries) = std::fs::read_dir(&parent) else { return Ok(RunState::NotStarted) };
-        let mut folders: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
+        let mut folders: Vec<PathBuf> =
+            entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
         folders.sort();
         let Some(run) = folders.pop() else { return Ok(RunState::NotStarted) };
         // The same lookup as `train --resume` and `eval` (checkpoint/, or checkpoint.old/ after a crash).
@@ -135,13 +155,18 @@ impl Sweep {
                     // A run still training (from another sweep process or array task) is not touched.
                     drop(crate::run::lock::FolderLock::acquire(&run, crate::run::lock::RUN_LOCK, "sweep")?);
                     // Nothing to resume from: start over, keeping the partial folder (and its log) under abandoned/.
-                    let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+                    let stamp = std::time::SystemTime::now()
+                        .duration_since(std::time::UNIX_EPOCH)
+                        .map(|d| d.as_secs())
+                        .unwrap_or(0);
                     let aside = self.dir.join("abandoned").join(format!("{}__{stamp}", self.runs[i].name));
                     std::fs::create_dir_all(&aside).with_context(|| format!("creating {}", aside.display()))?;
-                    std::fs::rename(&run, aside.join("run")).with_context(|| format!("moving {} (a start with no checkpoint) aside", run.display()))?;
+                    std::fs::rename(&run, aside.join("run"))
+                        .with_context(|| format!("moving {} (a start with no checkpoint) aside", run.display()))?;
                     let log = self.log(i);
                     if log.exists() {
-                        std::fs::rename(&log, aside.join("train.log")).with_context(|| format!("moving {} aside", log.display()))?;
+                        std::fs::rename(&log, aside.join("train.log"))
+                            .with_context(|| format!("moving {} aside", log.display()))?;
                     }
                 }
                 let spec = &self.runs[i];
@@ -204,7 +229,13 @@ impl Sweep {
         });
         let todo = self.unfinished()?;
         let total = self.runs.len();
-        println!("suite {} ({}): {} of {total} runs to do, {jobs} at a time; logs in {}", self.info.suite, if self.info.quick { "quick" } else { "full" }, todo.len(), self.dir.join("logs").display());
+        println!(
+            "suite {} ({}): {} of {total} runs to do, {jobs} at a time; logs in {}",
+            self.info.suite,
+            if self.info.quick { "quick" } else { "full" },
+            todo.len(),
+            self.dir.join("logs").display()
+        );
         let mut queue = todo.into_iter();
         let mut running: Vec<(usize, Child)> = Vec::new();
         let mut failed = Vec::new();
@@ -219,9 +250,15 @@ impl Sweep {
             while !stopping && running.len() < jobs.max(1) {
                 let Some(i) = queue.next() else { break };
                 let mut cmd = self.train_command(i, device)?;
-                let log = std::fs::File::create(self.log(i)).with_context(|| format!("creating {}", self.log(i).display()))?;
+                let log = std::fs::File::create(self.log(i))
+                    .with_context(|| format!("creating {}", self.log(i).display()))?;
                 stop_with_parent(&mut cmd);
-                let child = cmd.stdout(log.try_clone()?).stderr(log).stdin(Stdio::null()).spawn().context("starting vdfp-gpu train")?;
+                let child = cmd
+                    .stdout(log.try_clone()?)
+                    .stderr(log)
+                    .stdin(Stdio::null())
+                    .spawn()
+                    .context("starting vdfp-gpu train")?;
                 println!("started {}", self.runs[i].name);
                 running.push((i, child));
             }
@@ -246,9 +283,17 @@ impl Sweep {
             bail!("stopped: the runs that had started checkpointed; run the same command again to resume them");
         }
         if !failed.is_empty() {
-            bail!("{} of {total} runs failed (their logs are in {}); run the same command again to retry them", failed.len(), self.dir.join("logs").display());
+            bail!(
+                "{} of {total} runs failed (their logs are in {}); run the same command again to retry them",
+                failed.len(),
+                self.dir.join("logs").display()
+            );
         }
-        println!("all {total} runs of suite {} are finished; `vdfp-gpu report {}` makes the plots and tables", self.info.suite, self.dir.display());
+        println!(
+            "all {total} runs of suite {} are finished; `vdfp-gpu report {}` makes the plots and tables",
+            self.info.suite,
+            self.dir.display()
+        );
         Ok(())
     }
 
@@ -279,7 +324,9 @@ impl Sweep {
         if let Some(g) = opts.gpus_per_task {
             script.push_str(&format!("#SBATCH --gpus-per-task={g}\n"));
         }
-        script.push_str("# One array task is one run; a failed task is resubmitted alone by submitting the sweep again.\n");
+        script.push_str(
+            "# One array task is one run; a failed task is resubmitted alone by submitting the sweep again.\n",
+        );
         let quick = if self.info.quick { " --quick" } else { "" };
         script.push_str(&format!(
             "exec {} sweep {}{quick} --out {} --device {device} --index \"$SLURM_ARRAY_TASK_ID\"\n",
@@ -297,7 +344,9 @@ impl Sweep {
         cmd.args(&opts.sbatch_args).arg(&path);
         let out = match cmd.output() {
             Ok(out) => out,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => bail!("sbatch not found on PATH: is Slurm installed here? (run without --slurm to use this machine)"),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                bail!("sbatch not found on PATH: is Slurm installed here? (run without --slurm to use this machine)")
+            }
             Err(e) => return Err(e).context("starting sbatch"),
         };
         let stdout = String::from_utf8_lossy(&out.stdout).trim().to_string();
@@ -375,7 +424,11 @@ mod tests {
     #[test]
     fn shell_quoting_survives_spaces_quotes_and_non_ascii() {
         for text in ["plain/path", "with space", "it's", "ünïcödé dir", "$HOME `x`", ""] {
-            let out = std::process::Command::new("sh").arg("-c").arg(format!("printf %s {}", shell_quote(text))).output().unwrap();
+            let out = std::process::Command::new("sh")
+                .arg("-c")
+                .arg(format!("printf %s {}", shell_quote(text)))
+                .output()
+                .unwrap();
             assert_eq!(String::from_utf8(out.stdout).unwrap(), text);
         }
     }

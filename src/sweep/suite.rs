@@ -39,11 +39,25 @@ macro_rules! configs {
 }
 
 configs!(
-    "halfcheetah.toml", "walker2d.toml", "tiny.toml",
-    "halfcheetah_delay1_d16.toml", "halfcheetah_delay1_d32.toml", "halfcheetah_delay1_d64.toml", "halfcheetah_delay1_d128.toml",
-    "walker2d_delay1_d16.toml", "walker2d_delay1_d32.toml", "walker2d_delay1_d64.toml", "walker2d_delay1_d128.toml",
-    "halfcheetah_delay2_d16.toml", "halfcheetah_delay2_d32.toml", "halfcheetah_delay2_d64.toml", "halfcheetah_delay2_d128.toml",
-    "walker2d_delay2_d16.toml", "walker2d_delay2_d32.toml", "walker2d_delay2_d64.toml", "walker2d_delay2_d128.toml",
+    "halfcheetah.toml",
+    "walker2d.toml",
+    "tiny.toml",
+    "halfcheetah_delay1_d16.toml",
+    "halfcheetah_delay1_d32.toml",
+    "halfcheetah_delay1_d64.toml",
+    "halfcheetah_delay1_d128.toml",
+    "walker2d_delay1_d16.toml",
+    "walker2d_delay1_d32.toml",
+    "walker2d_delay1_d64.toml",
+    "walker2d_delay1_d128.toml",
+    "halfcheetah_delay2_d16.toml",
+    "halfcheetah_delay2_d32.toml",
+    "halfcheetah_delay2_d64.toml",
+    "halfcheetah_delay2_d128.toml",
+    "walker2d_delay2_d16.toml",
+    "walker2d_delay2_d32.toml",
+    "walker2d_delay2_d64.toml",
+    "walker2d_delay2_d128.toml",
 );
 
 fn base(name: &str) -> (&'static str, &'static str) {
@@ -104,7 +118,14 @@ pub fn suite(name: &str, quick: bool) -> Result<Vec<RunSpec>, String> {
             for (task, config) in [("HalfCheetah-v5", "halfcheetah.toml"), ("Walker2d-v5", "walker2d.toml")] {
                 for algo in ALL_ALGOS {
                     for &seed in &seeds {
-                        add(task.into(), algo, config, &[format!("algo=\"{algo}\"")], seed, &schedule(if quick { 3_000 } else { 1_000_000 }));
+                        add(
+                            task.into(),
+                            algo,
+                            config,
+                            &[format!("algo=\"{algo}\"")],
+                            seed,
+                            &schedule(if quick { 3_000 } else { 1_000_000 }),
+                        );
                     }
                 }
             }
@@ -113,7 +134,14 @@ pub fn suite(name: &str, quick: bool) -> Result<Vec<RunSpec>, String> {
             for (label, sets) in ABLATIONS {
                 let extra: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
                 for &seed in &seeds {
-                    add("HalfCheetah-v5".into(), label, "halfcheetah.toml", &extra, seed, &schedule(if quick { 3_000 } else { 1_000_000 }));
+                    add(
+                        "HalfCheetah-v5".into(),
+                        label,
+                        "halfcheetah.toml",
+                        &extra,
+                        seed,
+                        &schedule(if quick { 3_000 } else { 1_000_000 }),
+                    );
                 }
             }
         }
@@ -123,7 +151,14 @@ pub fn suite(name: &str, quick: bool) -> Result<Vec<RunSpec>, String> {
                     let config = format!("{file}_{name}_d{d}.toml");
                     for algo in DELAY_ALGOS {
                         for &seed in &seeds {
-                            add(format!("{task} d={d}"), algo, &config, &[format!("algo=\"{algo}\"")], seed, &schedule(if quick { 3_000 } else { 1_000_000 }));
+                            add(
+                                format!("{task} d={d}"),
+                                algo,
+                                &config,
+                                &[format!("algo=\"{algo}\"")],
+                                seed,
+                                &schedule(if quick { 3_000 } else { 1_000_000 }),
+                            );
                         }
                     }
                 }
@@ -133,8 +168,19 @@ pub fn suite(name: &str, quick: bool) -> Result<Vec<RunSpec>, String> {
             // The smallest sweep (tests and the Slurm check in CI): two algorithms, two seeds, 400 steps.
             for algo in ["ddpg", "ppo"] {
                 for seed in [1, 2] {
-                    let extra = vec![format!("algo=\"{algo}\""), "ddpg.random_steps=100".into(), "ppo.min_steps_per_update=256".into()];
-                    add("InvertedPendulum-v5".into(), algo, "tiny.toml", &extra, seed, &[if quick { "total_steps=300".into() } else { "total_steps=400".into() }]);
+                    let extra = vec![
+                        format!("algo=\"{algo}\""),
+                        "ddpg.random_steps=100".into(),
+                        "ppo.min_steps_per_update=256".into(),
+                    ];
+                    add(
+                        "InvertedPendulum-v5".into(),
+                        algo,
+                        "tiny.toml",
+                        &extra,
+                        seed,
+                        &[if quick { "total_steps=300".into() } else { "total_steps=400".into() }],
+                    );
                 }
             }
         }
@@ -173,11 +219,23 @@ mod tests {
         // Window 256 except HalfCheetah with d <= 32, as the paper ran it.
         for r in d1.iter().filter(|r| r.series == "vdfp") {
             let c = r.config().unwrap();
-            let want = if r.panel.starts_with("HalfCheetah") && (r.panel.ends_with("=16") || r.panel.ends_with("=32")) { 64 } else { 256 };
+            let want = if r.panel.starts_with("HalfCheetah") && (r.panel.ends_with("=16") || r.panel.ends_with("=32")) {
+                64
+            } else {
+                256
+            };
             assert_eq!(c.vdfp.window, want, "{}", r.name);
             assert!(c.env.delay.to_string().starts_with("sum:"), "{}", r.name);
         }
-        assert!(suite("delay2", true).unwrap().iter().all(|r| r.config().unwrap().env.delay.to_string().starts_with("lag:")));
+        assert!(
+            suite("delay2", true).unwrap().iter().all(|r| r
+                .config()
+                .unwrap()
+                .env
+                .delay
+                .to_string()
+                .starts_with("lag:"))
+        );
         assert!(suite("nope", false).unwrap_err().contains("main, ablation"));
     }
 }

@@ -16,7 +16,13 @@ pub fn run_loss(exec: &mut CpuExecutor, program: &Program, loss: &[T], counters:
 
 /// Checks a few coordinates of every parameter tensor of `set`; returns
 /// (coordinates checked, coordinates off by more than 5%).
-pub fn check_set(exec: &mut CpuExecutor, program: &Program, loss: &[T], set: &ParamSet, rng: &mut impl Rng) -> (usize, usize) {
+pub fn check_set(
+    exec: &mut CpuExecutor,
+    program: &Program,
+    loss: &[T],
+    set: &ParamSet,
+    rng: &mut impl Rng,
+) -> (usize, usize) {
     let counters = exec.counters.clone();
     let base = run_loss(exec, program, loss, &counters);
     let grads: Vec<Vec<f32>> = set.grads.iter().map(|&g| exec.get(g).to_vec()).collect();
@@ -58,4 +64,3 @@ pub fn check_set(exec: &mut CpuExecutor, program: &Program, loss: &[T], set: &Pa
     run_loss(exec, program, loss, &counters);
     (checked, bad)
 }
-

@@ -29,7 +29,10 @@ pub fn gpu() -> &'static Gpu {
 
 /// A fresh RNG for one test, its seed printed so a failure can be replayed.
 pub fn rng(test: &str) -> StdRng {
-    let seed = std::env::var("VDFP_TEST_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| rand::rng().random::<u64>());
+    let seed = std::env::var("VDFP_TEST_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| rand::rng().random::<u64>());
     eprintln!("{test}: VDFP_TEST_SEED={seed}");
     StdRng::seed_from_u64(seed)
 }
@@ -69,7 +72,10 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32)
         let err = (g - w).abs();
         let ok = err <= atol + rtol * w.abs();
         if !ok || err.is_nan() {
-            panic!("{what}: element {i} is {g}, expected {w} (|err| {err}, atol {atol}, rtol {rtol}, len {})", got.len());
+            panic!(
+                "{what}: element {i} is {g}, expected {w} (|err| {err}, atol {atol}, rtol {rtol}, len {})",
+                got.len()
+            );
         }
         if err > worst.1 {
             worst = (i, err);
@@ -82,7 +88,15 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32)
 /// `coords` (central differences, f64 accumulation by the caller's `f`).
 /// `skip(i)` lets a caller leave out coordinates where the step crosses a kink.
 #[track_caller]
-pub fn check_gradient(what: &str, x: &[f32], analytic: &[f32], h: f32, tol: f64, f: impl Fn(&[f32]) -> f64, skip: impl Fn(usize, &[f32], &[f32]) -> bool) -> usize {
+pub fn check_gradient(
+    what: &str,
+    x: &[f32],
+    analytic: &[f32],
+    h: f32,
+    tol: f64,
+    f: impl Fn(&[f32]) -> f64,
+    skip: impl Fn(usize, &[f32], &[f32]) -> bool,
+) -> usize {
     let mut checked = 0;
     let mut xp = x.to_vec();
     for i in 0..x.len() {
@@ -99,7 +113,10 @@ pub fn check_gradient(what: &str, x: &[f32], analytic: &[f32], h: f32, tol: f64,
         let numeric = (fp - fm) / (2.0 * h as f64);
         let a = analytic[i] as f64;
         let err = (numeric - a).abs();
-        assert!(err <= tol * (1.0 + a.abs().max(numeric.abs())), "{what}: d/dx[{i}] analytic {a}, finite difference {numeric} (|err| {err})");
+        assert!(
+            err <= tol * (1.0 + a.abs().max(numeric.abs())),
+            "{what}: d/dx[{i}] analytic {a}, finite difference {numeric} (|err| {err})"
+        );
         checked += 1;
     }
     checked
