@@ -129,7 +129,7 @@ pub struct VdfpConfig {
     pub return_every: u64,
     /// `episode_end` (the paper and the authors' code: the episode's share
     /// of return-model updates after it is stored) or `interleaved` (each on
-    /// its step; this project's runs before session 6).
+    /// its step; the earliest recorded runs).
     pub return_schedule: ReturnSchedule,
     /// `shared` (the paper: the actor trains on the VAE batch's states) or
     /// `separate` (the authors' code: it draws a batch of its own).
@@ -148,8 +148,8 @@ pub struct VdfpConfig {
     pub prefetch_batch: bool,
     /// How every VDFP network's weights start: `authors` (the authors'
     /// code: normal with std sqrt(1 / fan_in), conv Glorot uniform),
-    /// `std_inv_fan_in` (normal with std 1 / fan_in, this project's runs
-    /// before session 6) or `torch`.
+    /// `std_inv_fan_in` (normal with std 1 / fan_in, the earliest recorded
+    /// runs) or `torch`.
     pub weight_init: InitScheme,
 }
 
