@@ -3,7 +3,8 @@
 # the README's two commands and by .ci/run. It installs, by package name and
 # pinned version:
 #   1. the Vulkan loader and Mesa's lavapipe (CPU Vulkan driver) from Debian's
-#      bookworm-backports suite (Mesa 25 runs compute ~1.5x faster than Mesa 22);
+#      bookworm-backports suite (Mesa 25 runs compute ~1.5x faster than Mesa 22),
+#      and strace (the tests trace that files are synced to disk);
 #   2. the MuJoCo 3.17.0 shared library and headers, taken from the
 #      `mujoco==3.17.0` wheel on PyPI, into .deps/mujoco (git-ignored), where
 #      .cargo/config.toml points mujoco-rs at it and build.rs adds an rpath;
@@ -35,7 +36,7 @@ install_system_packages() {
     command -v apt-get >/dev/null || { log "no apt-get: install a Vulkan loader and driver yourself"; return; }
     local mesa_major
     mesa_major=$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null | sed -E 's/^([0-9]+:)?([0-9]+).*/\2/' || true)
-    if [ -n "$mesa_major" ] && [ "$mesa_major" -ge 25 ] && dpkg -s libvulkan1 >/dev/null 2>&1 && python3 -m pip --version >/dev/null 2>&1; then
+    if [ -n "$mesa_major" ] && [ "$mesa_major" -ge 25 ] && dpkg -s libvulkan1 >/dev/null 2>&1 && python3 -m pip --version >/dev/null 2>&1 && command -v strace >/dev/null; then
         log "Mesa $mesa_major lavapipe and the Vulkan loader are installed"
         return
     fi
@@ -53,6 +54,8 @@ install_system_packages() {
     as_root apt-get update -qq
     as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${apt_target[@]}" \
         mesa-vulkan-drivers libvulkan1 >/dev/null
+    # strace: the tests check that checkpoints and run files are synced to disk.
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq strace >/dev/null
     if ! python3 -m pip --version >/dev/null 2>&1; then
         as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-pip ca-certificates >/dev/null
     fi

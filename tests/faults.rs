@@ -448,3 +448,79 @@ fn array_tasks_started_at_once_share_a_new_sweep_folder() {
     let (_, listing, _) = vdfp(&["sweep", "smoke", "--out", out.to_str().unwrap(), "--list"], &[]);
     assert_eq!(listing.matches("Finished").count(), 4, "{listing}");
 }
+
+/// A power loss must leave the old or the new file, never neither: every
+/// rename that puts a checkpoint or a run file in place is followed by a
+/// sync of the folder it is in (traced with strace, which the set-up installs).
+#[test]
+fn renames_into_place_are_followed_by_a_sync_of_their_folder() {
+    let dir = scratch("fsync");
+    let log = dir.join("strace.log");
+    let status = Command::new("strace")
+        .args(["-f", "-y", "-qq", "-e", "trace=fsync,fdatasync,rename,renameat,renameat2", "-o", log.to_str().unwrap()])
+        .arg(env!("CARGO_BIN_EXE_vdfp-gpu"))
+        .args([
+            "train",
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--config",
+            QUICK,
+            "--algo",
+            "ddpg",
+            "--set",
+            "total_steps=300",
+            "--set",
+            "run.checkpoint_every=100",
+        ])
+        .args(["--set", &format!("run.dir=\"{}\"", dir.join("runs").display())])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .expect("strace is installed (scripts/setup.sh installs it)");
+    assert!(status.success());
+    let run = run_folder(&dir.join("runs"));
+    let run_path = run.display().to_string();
+    let trace = std::fs::read_to_string(&log).unwrap();
+    let lines: Vec<&str> = trace.lines().collect();
+    let mut checked = Vec::new();
+    for (i, line) in lines.iter().enumerate() {
+        let is_rename = line.contains("rename") && line.ends_with("= 0");
+        let target = ["/checkpoint\"", "/config.toml\"", "/run.json\"", "/metrics.csv\""]
+            .iter()
+            .find(|t| line.contains(&format!("{run_path}{}", t)));
+        if let (true, Some(target)) = (is_rename, target) {
+            let synced = lines[i + 1..].iter().any(|l| l.contains("fsync(") && l.contains(&format!("<{run_path}>")));
+            assert!(synced, "no sync of {run_path} after the rename to {target}:\n{line}");
+            checked.push(*target);
+        }
+    }
+    for target in ["/checkpoint\"", "/config.toml\"", "/run.json\""] {
+        assert!(checked.contains(&target), "no rename to {target} traced: {checked:?}\n{trace}");
+    }
+}
+
+/// A corrupt checkpoint next to an intact `checkpoint.old/` says so, with its step.
+#[test]
+fn a_corrupt_checkpoint_names_an_intact_checkpoint_old() {
+    let dir = scratch("corrupt-old");
+    let run = short_run(&dir, 300);
+    let copy = |from: &Path, to: &Path| {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    };
+    copy(&run.join("checkpoint"), &run.join("checkpoint.old"));
+    let model = run.join("checkpoint/model.safetensors");
+    let mut bytes = std::fs::read(&model).unwrap();
+    let n = bytes.len();
+    bytes[n - 10] ^= 0xff;
+    std::fs::write(&model, &bytes).unwrap();
+    let (ok, _, err) = vdfp(&["eval", run.to_str().unwrap(), "--episodes", "1", "--device", "cpu"], &[]);
+    assert!(
+        !ok && err.contains("model.safetensors is corrupt") && err.contains("checkpoint.old is intact (step 300)"),
+        "{err}"
+    );
+}
