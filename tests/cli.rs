@@ -149,3 +149,33 @@ fn env_rollout_reports_rates_and_returns() {
     assert!(out.contains("bare MuJoCo") && out.contains("EnvRunner") && out.contains("steps/s"), "{out}");
     assert!(out.contains("mean episode return:"), "{out}");
 }
+
+/// Gymnasium's half_cheetah.xml raises MuJoCo's `settotalmass` deprecation
+/// on every load: it stays out of the output. Other warnings (an unstable
+/// simulation here) are still shown.
+#[test]
+fn gymnasiums_own_xml_warning_is_quiet_and_other_mujoco_warnings_are_not() {
+    let (ok, _, err) = vdfp(&["env", "rollout", "--task", "HalfCheetah-v5", "--steps", "20"]);
+    assert!(ok && !err.contains("settotalmass"), "{err}");
+    let dir = std::env::temp_dir().join(format!("vdfp-cli-warnings-{}", std::process::id()));
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/quick.toml");
+    let run_dir = format!("run.dir=\"{}\"", dir.display());
+    let args = [
+        "train",
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--config",
+        config,
+        "--algo",
+        "ddpg",
+        "--set",
+        "env.params.reset_noise_scale=1e10",
+        "--set",
+        "total_steps=20",
+        "--set",
+        &run_dir,
+    ];
+    let (ok, _, err) = vdfp(&args);
+    assert!(ok && err.contains("MuJoCo warning") && err.contains("unstable"), "{err}");
+}

@@ -15,10 +15,15 @@ pub use delay::{DelayedRewards, RewardDelay};
 pub use runner::{EnvRunner, EnvSpec, FinishedEpisode, Outcome};
 pub use task::{Step, Task, TaskKind, TaskOverrides, TaskParams};
 
-/// Routes MuJoCo's warnings to standard error once per distinct message
-/// (Gymnasium's half_cheetah.xml, for one, triggers a compiler deprecation
-/// warning on every load). Instabilities are also reported per step by
-/// [`Step::unstable`]. Installed once per process by [`Task::new`].
+/// Warnings that Gymnasium's own task files raise on every load and that say
+/// nothing about a run (MuJoCo 3.17 deprecates `settotalmass`, which
+/// half_cheetah.xml sets; the model is kept exactly as Gymnasium has it).
+const EXPECTED_WARNINGS: [&str; 1] = ["compiler attribute 'settotalmass' is deprecated"];
+
+/// Routes MuJoCo's warnings to standard error once per distinct message,
+/// except the [`EXPECTED_WARNINGS`] of Gymnasium's task files. Instabilities
+/// are also reported per step by [`Step::unstable`]. Installed once per
+/// process by [`Task::new`].
 pub(crate) fn install_warning_handler() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
@@ -27,6 +32,9 @@ pub(crate) fn install_warning_handler() {
             // SAFETY: MuJoCo passes a NUL-terminated message.
             let text = unsafe { std::ffi::CStr::from_ptr(message) }.to_string_lossy().trim().to_string();
             // Time stamps make instability messages unique; key on the text before them.
+            if EXPECTED_WARNINGS.iter().any(|w| text.contains(w)) {
+                return;
+            }
             let key = text.split(" Time =").next().unwrap_or(&text).to_string();
             let mut seen = SEEN.lock().unwrap_or_else(|e| e.into_inner());
             if !seen.contains(&key) {
