@@ -56,9 +56,12 @@ pub enum Command {
         /// Print the resolved config and exit.
         #[arg(long)]
         print_config: bool,
-        /// No progress bar (one summary line per 10k steps instead).
+        /// No progress bar: plain progress lines instead (as whenever standard error is not a terminal).
         #[arg(long)]
         no_progress: bool,
+        /// Seconds between plain progress lines (without a terminal or with --no-progress).
+        #[arg(long, default_value_t = 30.0, value_parser = positive_seconds, allow_hyphen_values = true)]
+        progress_every: f64,
     },
     /// Run a suite of the paper's experiments (main, ablation, delay1, delay2, smoke), here or on Slurm.
     Sweep {
@@ -201,11 +204,19 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),
         Command::Env { what: EnvCommand::Rollout { task, seed, steps } } => env_rollout(&task, seed, steps),
-        Command::Train { device, config, mut sets, resume, algo, print_config, no_progress } => {
+        Command::Train { device, config, mut sets, resume, algo, print_config, no_progress, progress_every } => {
             if let Some(algo) = algo {
                 sets.insert(0, format!("algo=\"{algo}\""));
             }
-            crate::train_cmd::train(device, config.as_deref(), &sets, resume.as_deref(), print_config, !no_progress)
+            crate::train_cmd::train(
+                device,
+                config.as_deref(),
+                &sets,
+                resume.as_deref(),
+                print_config,
+                !no_progress,
+                progress_every,
+            )
         }
         Command::Eval { run, episodes, device } => crate::train_cmd::eval(&run, episodes, device),
         Command::Sweep {

@@ -138,6 +138,7 @@ pub fn train(
     resume: Option<&Path>,
     print_config: bool,
     progress: bool,
+    progress_every: f64,
 ) -> Result<()> {
     let mut lock = None;
     let (run, config, ckpt) = match resume {
@@ -251,13 +252,27 @@ pub fn train(
         };
         return finish(trainer.train(&run, &stop, bar_stop), &run, &resume_hint);
     }
-    let bar = if progress { indicatif::ProgressBar::new(config.total_steps) } else { indicatif::ProgressBar::hidden() };
+    // A bar where standard error is a terminal; plain lines (every
+    // `progress_every` seconds and at every evaluation) where it is not
+    // (nohup, sbatch) or with --no-progress.
+    use std::io::IsTerminal;
+    let draw_bar = progress && std::io::stderr().is_terminal();
+    let bar = if draw_bar { indicatif::ProgressBar::new(config.total_steps) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {msg}  ETA {eta}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_position(trainer.step());
-    let mut last_line = 0u64;
+    eprintln!(
+        "training {} with {} from step {} to {} ({} steps to go)",
+        config.env.task,
+        config.algo,
+        trainer.step(),
+        config.total_steps,
+        config.total_steps.saturating_sub(trainer.step())
+    );
+    let mut last_line = std::time::Instant::now();
+    let mut last_eval_shown = None;
     let result = trainer.train(&run, &stop, |p| {
         let fmt = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
         let msg = format!(
@@ -269,13 +284,33 @@ pub fn train(
         );
         bar.set_position(p.step);
         bar.set_message(msg.clone());
-        if !progress && p.step >= last_line + 10_000 {
-            last_line = p.step;
-            eprintln!("step {}/{}: {msg}", p.step, p.total);
+        if draw_bar {
+            return;
+        }
+        if let Some((at, mean, std)) = p.last_eval
+            && last_eval_shown != Some(at)
+        {
+            last_eval_shown = Some(at);
+            eprintln!("step {at}/{}: evaluation {mean:.1} +- {std:.1}", p.total);
+        }
+        if last_line.elapsed().as_secs_f64() >= progress_every {
+            last_line = std::time::Instant::now();
+            let left = p.total.saturating_sub(p.step) as f64 / p.steps_per_second.max(1e-9);
+            eprintln!("step {}/{}: {msg} | ETA {}", p.step, p.total, duration_text(left));
         }
     });
     bar.finish_and_clear();
     finish(result, &run, &resume_hint)
+}
+
+/// Seconds as `1h02m`, `3m05s` or `12s`.
+fn duration_text(seconds: f64) -> String {
+    let s = seconds.max(0.0).round() as u64;
+    match s {
+        0..60 => format!("{s}s"),
+        60..3600 => format!("{}m{:02}s", s / 60, s % 60),
+        _ => format!("{}h{:02}m", s / 3600, s / 60 % 60),
+    }
 }
 
 /// Refuses a run whose config.toml no longer matches its checkpoint's, listing each changed key.

@@ -179,3 +179,37 @@ fn gymnasiums_own_xml_warning_is_quiet_and_other_mujoco_warnings_are_not() {
     let (ok, _, err) = vdfp(&args);
     assert!(ok && err.contains("MuJoCo warning") && err.contains("unstable"), "{err}");
 }
+
+/// Without a terminal (as under nohup or sbatch) a run prints plain progress
+/// lines, every `--progress-every` seconds and at every evaluation.
+#[test]
+fn a_redirected_run_logs_progress_lines() {
+    let dir = std::env::temp_dir().join(format!("vdfp-cli-progress-{}", std::process::id()));
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/quick.toml");
+    let run_dir = format!("run.dir=\"{}\"", dir.display());
+    let args = [
+        "train",
+        "--device",
+        "cpu",
+        "--config",
+        config,
+        "--algo",
+        "ddpg",
+        "--set",
+        "total_steps=3000",
+        "--set",
+        "run.eval_every=1000",
+        "--set",
+        &run_dir,
+        "--progress-every",
+        "0.05",
+    ];
+    let (ok, _, err) = vdfp(&args);
+    assert!(ok, "{err}");
+    assert!(err.contains("training InvertedPendulum-v5 with ddpg from step 0 to 3000"), "{err}");
+    assert_eq!(err.matches(": evaluation ").count(), 3, "a line per evaluation:\n{err}");
+    assert!(
+        err.lines().filter(|l| l.contains("steps/s") && l.contains("ETA")).count() >= 2,
+        "timed progress lines:\n{err}"
+    );
+}

@@ -69,6 +69,8 @@ pub struct Progress {
     pub latest_return: Option<f64>,
     pub mean_return: Option<f64>,
     pub steps_per_second: f64,
+    /// The latest evaluation: (step, mean, std).
+    pub last_eval: Option<(u64, f64, f64)>,
 }
 
 /// Mixes a seed with a purpose and an index into an independent stream seed.
@@ -182,6 +184,7 @@ pub struct Trainer<'a> {
     metrics: Vec<Option<f64>>,
     recent_returns: std::collections::VecDeque<f64>,
     last_eval: Option<(f64, f64)>,
+    last_eval_step: Option<u64>,
     /// Seconds trained before this process took over (from the checkpoint).
     wall_time_before: f64,
 }
@@ -201,6 +204,7 @@ impl<'a> Trainer<'a> {
             metrics: vec![None; n],
             recent_returns: Default::default(),
             last_eval: None,
+            last_eval_step: None,
             wall_time_before: 0.0,
         })
     }
@@ -386,6 +390,7 @@ impl<'a> Trainer<'a> {
             if self.config.run.eval_every > 0 && self.step.is_multiple_of(self.config.run.eval_every) {
                 let (mean, std) = self.evaluate(self.config.run.eval_episodes)?;
                 self.last_eval = Some((mean, std));
+                self.last_eval_step = Some(self.step);
                 evals.row(&[
                     self.step.to_string(),
                     cell(Some(mean)),
@@ -446,6 +451,7 @@ impl<'a> Trainer<'a> {
                     latest_return: self.recent_returns.back().copied(),
                     mean_return: mean,
                     steps_per_second: sps(&start, self.step - start_step),
+                    last_eval: self.last_eval_step.zip(self.last_eval).map(|(at, (m, sd))| (at, m, sd)),
                 });
             }
         }
