@@ -102,6 +102,13 @@ fn smoothed(episodes: &[(u64, f64)]) -> Vec<(u64, f64)> {
     out
 }
 
+/// The best value of a [`smoothed`] curve over full windows of `SMOOTHING`
+/// episodes only (an early window of a few lucky episodes is not a
+/// 100-episode average); NaN when the run has fewer episodes.
+fn max_full_window_average(curve: &[(u64, f64)]) -> f64 {
+    curve.iter().skip(SMOOTHING - 1).map(|&(_, v)| v).fold(f64::NAN, f64::max)
+}
+
 /// The smoothed value at each grid step (that of the last episode ended by then).
 fn on_grid(curve: &[(u64, f64)], grid: &[u64]) -> Vec<Option<f64>> {
     grid.iter().map(|&x| curve.iter().take_while(|(s, _)| *s <= x).last().map(|&(_, v)| v)).collect()
@@ -174,7 +181,7 @@ pub fn report(dir: &Path) -> Result<ReportSummary> {
         let grid: Vec<u64> = (1..=GRID).map(|k| total * k as u64 / GRID as u64).collect();
         let late: Vec<f64> = episodes.iter().filter(|(s, _)| *s as f64 > 0.9 * total as f64).map(|&(_, r)| r).collect();
         let last_tenth = if late.is_empty() { f64::NAN } else { late.iter().sum::<f64>() / late.len() as f64 };
-        let max_average = curve.iter().map(|&(_, v)| v).fold(f64::NEG_INFINITY, f64::max);
+        let max_average = max_full_window_average(&curve);
         panels.entry(spec.panel.clone()).or_default().entry(spec.series.clone()).or_default().seeds.push(SeedResult {
             grid_values: on_grid(&curve, &grid),
             max_average,
@@ -191,7 +198,7 @@ pub fn report(dir: &Path) -> Result<ReportSummary> {
 
     // Tables.
     let mut md = format!(
-        "# Suite `{}`{}\n\nMean +- half a standard deviation over seeds. Max average return: the best mean of 100 consecutive training episodes. Last 10%: the mean training return over the last 10% of steps.\n\n",
+        "# Suite `{}`{}\n\nMean +- half a standard deviation over seeds. Max average return: the best mean of 100 consecutive training episodes (full windows only). Last 10%: the mean training return over the last 10% of steps. \"no data\": no seed has the statistic yet.\n\n",
         info.suite,
         if info.quick { " (quick form: short runs, one seed; not comparable with the published numbers)" } else { "" }
     );
@@ -201,18 +208,30 @@ pub fn report(dir: &Path) -> Result<ReportSummary> {
     );
     for (panel, series) in &order {
         let Some(s) = panels.get(panel).and_then(|p| p.get(series)) else { continue };
-        let (mx, mx_h) = mean_half_std(&s.seeds.iter().map(|r| r.max_average).collect::<Vec<_>>());
-        let lasts: Vec<f64> = s.seeds.iter().map(|r| r.last_tenth).filter(|v| v.is_finite()).collect();
+        let finite = |v: Vec<f64>| -> Vec<f64> { v.into_iter().filter(|x| x.is_finite()).collect() };
+        let maxes = finite(s.seeds.iter().map(|r| r.max_average).collect());
+        let (mx, mx_h) = if maxes.is_empty() { (f64::NAN, f64::NAN) } else { mean_half_std(&maxes) };
+        let lasts = finite(s.seeds.iter().map(|r| r.last_tenth).collect());
         let (lt, lt_h) = if lasts.is_empty() { (f64::NAN, f64::NAN) } else { mean_half_std(&lasts) };
+        // "no data" rather than NaN where no seed has the statistic yet.
+        let cell = |m: f64, h: f64| if m.is_finite() { format!("{m:.0} +- {h:.0}") } else { "no data".to_string() };
         let published = PUBLISHED.iter().find(|(su, p, se, _, _)| *su == info.suite && p == panel && se == series);
         let (pv, pm) = published.map_or((String::from("-"), ""), |&(_, _, _, v, m)| (format!("{v:.0}"), m));
         md.push_str(&format!(
-            "| {panel} | {series} | {} | {mx:.0} +- {mx_h:.0} | {lt:.0} +- {lt_h:.0} | {pv} | {pm} |\n",
-            s.seeds.len()
-        ));
-        csv.push_str(&format!(
-            "{panel},{series},{},{mx:.1},{mx_h:.1},{lt:.1},{lt_h:.1},{},{pm}\n",
+            "| {panel} | {series} | {} | {} | {} | {pv} | {pm} |\n",
             s.seeds.len(),
+            cell(mx, mx_h),
+            cell(lt, lt_h)
+        ));
+        // Empty CSV cells where there is no data.
+        let num = |v: f64| if v.is_finite() { format!("{v:.1}") } else { String::new() };
+        csv.push_str(&format!(
+            "{panel},{series},{},{},{},{},{},{},{pm}\n",
+            s.seeds.len(),
+            num(mx),
+            num(mx_h),
+            num(lt),
+            num(lt_h),
             published.map_or(String::new(), |p| p.3.to_string())
         ));
     }
@@ -376,6 +395,16 @@ impl Plot<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn max_average_counts_only_full_windows() {
+        // A lucky first episode would win a running mean of one; it does not count.
+        let mut eps: Vec<(u64, f64)> = vec![(10, 1000.0)];
+        eps.extend((2..=150).map(|i| (i * 10, 1.0)));
+        let best = max_full_window_average(&smoothed(&eps));
+        assert!((best - (1000.0 + 99.0) / 100.0).abs() < 1e-9, "{best}");
+        assert!(max_full_window_average(&smoothed(&eps[..99])).is_nan(), "99 episodes hold no full window");
+    }
 
     #[test]
     fn smoothing_and_grid_sampling() {
