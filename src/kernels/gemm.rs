@@ -53,7 +53,10 @@ pub fn gemm(m: usize, n: usize, k: usize, a: Strided<'_>, b: Strided<'_>, c: &mu
     // A transposed op(B) is packed before use; where op(A) is the smaller
     // operand, compute C^T = op(B)^T op(A)^T instead, which packs op(A).
     // Every output is the same sum in the same order either way.
-    let swap = b.rs == 1 && b.cs != 1 && m < n;
+    // Likewise a narrow output (a critic head, an action layer) over a
+    // transposed op(A): C^T's rows are op(A)'s contiguous columns, so the
+    // wide dimension fills the vectors and nothing is packed.
+    let swap = (b.rs == 1 && b.cs != 1 && m < n) || (n < 16 && n < m && a.rs == 1 && a.cs != 1);
     let (m, n, a, b) = if swap {
         (n, m, Strided { data: b.data, rs: b.cs, cs: b.rs }, Strided { data: a.data, rs: a.cs, cs: a.rs })
     } else {
@@ -501,7 +504,17 @@ mod tests {
 
     #[test]
     fn transposed_operands_read_through_their_strides() {
-        for (m, n, k) in [(5, 11, 7), (11, 5, 7), (3, 70, 9), (64, 200, 33), (30, 20, 1), (20, 2, 6)] {
+        for (m, n, k) in [
+            (5, 11, 7),
+            (11, 5, 7),
+            (3, 70, 9),
+            (64, 200, 33),
+            (30, 20, 1),
+            (20, 2, 6),
+            (256, 1, 40),
+            (70, 12, 33),
+            (40, 15, 9),
+        ] {
             transposed_case(m, n, k);
         }
     }
