@@ -5,7 +5,8 @@
 //!
 //! The x86-64 baseline runs its fused multiply-adds in software (about 50x
 //! slower), so it trains a shorter prefix, through pre-training's VAE and
-//! return-model updates, and is compared with the same rows of the others.
+//! return-model updates, with 1 and 2 threads, and is compared with the same
+//! rows of the others.
 //! It also runs with glibc's FMA variants switched off (GLIBC_TUNABLES), as
 //! on a CPU without FMA, so the physics' C library is covered too.
 
@@ -100,18 +101,21 @@ fn every_cpu_level_and_thread_count_gives_the_same_bits() {
     }
     // The baseline, with glibc's FMA and AVX variants off as on an old CPU.
     let tunables = [("GLIBC_TUNABLES", "glibc.cpu.hwcaps=-AVX2,-FMA,-AVX512F,-AVX512VL,-AVX512BW,-AVX512DQ")];
-    let baseline = train("baseline", "baseline", 2, BASELINE_STEPS, &tunables);
-    let got = metrics(&baseline);
-    assert!(
-        got.iter().any(|row| row.split(',').nth(5).is_some_and(|vae| !vae.is_empty())),
-        "the baseline prefix trains the VAE: {got:?}"
-    );
-    assert_eq!(got[..], want[..got.len()], "the baseline differs from {reference_name} in metrics.csv");
-    let evals = String::from_utf8(file(&reference, "eval.csv")).unwrap();
-    let prefix: String = evals
-        .lines()
-        .take(String::from_utf8(file(&baseline, "eval.csv")).unwrap().lines().count())
-        .map(|l| format!("{l}\n"))
-        .collect();
-    assert_eq!(String::from_utf8(file(&baseline, "eval.csv")).unwrap(), prefix, "the baseline's evaluations");
+    for threads in [1, 2] {
+        let baseline = train(&format!("baseline-{threads}"), "baseline", threads, BASELINE_STEPS, &tunables);
+        let got = metrics(&baseline);
+        assert!(
+            got.iter().any(|row| row.split(',').nth(5).is_some_and(|vae| !vae.is_empty())),
+            "the baseline prefix trains the VAE: {got:?}"
+        );
+        assert_eq!(
+            got[..],
+            want[..got.len()],
+            "the baseline with {threads} threads differs from {reference_name} in metrics.csv"
+        );
+        let evals = String::from_utf8(file(&reference, "eval.csv")).unwrap();
+        let own = String::from_utf8(file(&baseline, "eval.csv")).unwrap();
+        let prefix: String = evals.lines().take(own.lines().count()).map(|l| format!("{l}\n")).collect();
+        assert_eq!(own, prefix, "the baseline's evaluations with {threads} threads");
+    }
 }
