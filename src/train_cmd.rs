@@ -22,7 +22,12 @@ use crate::run::{RunDir, checkpoint};
 
 /// The executor `device` resolves to, laid out for `graph`.
 pub fn executor(device: DeviceChoice, graph: &Graph) -> crate::Result<Box<dyn Executor>> {
-    Ok(match gpu::resolve(device, &gpu::list_adapters())? {
+    executor_on(device, &gpu::resolve(device, &gpu::list_adapters())?, graph)
+}
+
+/// The executor for `device`, already resolved to `resolved`.
+fn executor_on(device: DeviceChoice, resolved: &Resolved, graph: &Graph) -> crate::Result<Box<dyn Executor>> {
+    Ok(match resolved {
         Resolved::NativeCpu => Box::new(CpuExecutor::new(graph)),
         Resolved::Adapter(..) => Box::new(GpuExecutor::new(GpuContext::new(device)?, graph)?),
     })
@@ -31,8 +36,10 @@ pub fn executor(device: DeviceChoice, graph: &Graph) -> crate::Result<Box<dyn Ex
 /// The agent the config names, on `device`.
 pub fn agent(config: &RunConfig, device: DeviceChoice) -> Result<Box<dyn Agent>> {
     let make = move |g: &Graph| {
-        check_fits_memory(config, g, device)?;
-        executor(device, g)
+        // One adapter enumeration serves the memory check and the executor.
+        let resolved = gpu::resolve(device, &gpu::list_adapters())?;
+        check_fits_memory(config, g, &resolved)?;
+        executor_on(device, &resolved, g)
     };
     Ok(match config.algo.as_str() {
         "vdfp" => Box::new(VdfpAgent::new(config, &make)?),
@@ -49,9 +56,9 @@ pub fn agent(config: &RunConfig, device: DeviceChoice) -> Result<Box<dyn Agent>>
 /// in (the host's available memory for the CPU twins, the adapter's largest
 /// buffer for wgpu), before anything is allocated, naming the bytes, the
 /// largest tensors and the config's size keys.
-fn check_fits_memory(config: &RunConfig, graph: &Graph, device: DeviceChoice) -> crate::Result<()> {
+fn check_fits_memory(config: &RunConfig, graph: &Graph, resolved: &Resolved) -> crate::Result<()> {
     let needed = (graph.f32_len() as u64 + graph.u32_len() as u64) * 4;
-    let (limit, what) = match gpu::resolve(device, &gpu::list_adapters())? {
+    let (limit, what) = match resolved {
         Resolved::NativeCpu => match available_memory() {
             Some(bytes) => (bytes, "the memory available on this machine"),
             None => return Ok(()),

@@ -357,6 +357,9 @@ impl<'a> Trainer<'a> {
         let mut last_checkpoint = self.step;
         let mut interrupted = false;
         let sps = |s: &Instant, steps: u64| steps as f64 / s.elapsed().as_secs_f64().max(1e-9);
+        // Training seconds so far, across resumes.
+        let wall_before = self.wall_time_before;
+        let wall_time = || wall_before + start.elapsed().as_secs_f64();
 
         while self.step < total {
             let mut noise = StdRng::seed_from_u64(stream_seed(self.config.seed, PURPOSE_EXPLORE, self.step));
@@ -422,7 +425,7 @@ impl<'a> Trainer<'a> {
                     ];
                     row.extend(self.metrics.iter().map(|&m| cell(m)));
                     row.push(format!("{:.1}", sps(&start, self.step - start_step)));
-                    row.push(format!("{:.3}", self.wall_time_before + start.elapsed().as_secs_f64()));
+                    row.push(format!("{:.3}", wall_time()));
                     metrics.row(&row)?;
                     obs = done.next_obs.iter().map(|&x| x as f32).collect();
                     let every = self.config.run.checkpoint_every;
@@ -431,7 +434,7 @@ impl<'a> Trainer<'a> {
                     if due || stopping {
                         metrics.flush()?;
                         evals.flush()?;
-                        let ckpt = self.checkpoint(self.wall_time_before + start.elapsed().as_secs_f64())?;
+                        let ckpt = self.checkpoint(wall_time())?;
                         checkpoint::save(&run.path, &ckpt)?;
                         last_checkpoint = self.step;
                     }
@@ -459,7 +462,7 @@ impl<'a> Trainer<'a> {
         evals.flush()?;
         if !interrupted && last_checkpoint != self.step {
             // The end of the run: checkpoint the final state (a partial episode is dropped).
-            let ckpt = self.checkpoint(self.wall_time_before + start.elapsed().as_secs_f64())?;
+            let ckpt = self.checkpoint(wall_time())?;
             checkpoint::save(&run.path, &ckpt)?;
         }
         runner.stop()?;

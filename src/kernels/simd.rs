@@ -87,6 +87,11 @@ pub fn parse_level(value: Option<&str>) -> Result<Level, String> {
     Ok(level)
 }
 
+/// The level `VDFP_CPU_LEVEL` names on this CPU (the widest when unset).
+fn env_level() -> Result<Level, String> {
+    parse_level(std::env::var(LEVEL_VAR).ok().as_deref())
+}
+
 /// Reads `VDFP_CPU_LEVEL` once for the whole process (every thread of it);
 /// an unknown level, or one this CPU lacks, is an error. Later calls return
 /// the level the first one set.
@@ -94,15 +99,14 @@ pub fn configure_from_env() -> Result<Level, String> {
     if let Some(&level) = CONFIGURED.get() {
         return Ok(level);
     }
-    let level = parse_level(std::env::var(LEVEL_VAR).ok().as_deref())?;
+    let level = env_level()?;
     Ok(*CONFIGURED.get_or_init(|| level))
 }
 
 /// The extension the twins run with on this thread: the configured level,
 /// or the one [`with_level`] forces where the CPU has it (never a wider one).
 pub fn level() -> Level {
-    let configured = *CONFIGURED
-        .get_or_init(|| parse_level(std::env::var(LEVEL_VAR).ok().as_deref()).unwrap_or_else(|e| panic!("{e}")));
+    let configured = *CONFIGURED.get_or_init(|| env_level().unwrap_or_else(|e| panic!("{e}")));
     FORCED.with(Cell::get).map_or(configured, |forced| forced.min(native()))
 }
 
