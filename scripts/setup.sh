@@ -9,13 +9,24 @@
 #      `mujoco==3.17.0` wheel on PyPI, into .deps/mujoco (git-ignored), where
 #      .cargo/config.toml points mujoco-rs at it and build.rs adds an rpath;
 #   3. the MuJoCo task XML files from the `gymnasium==1.2.2` wheel, checked
-#      against scripts/gymnasium-assets.sha256, into .deps/gymnasium-assets.
+#      against scripts/gymnasium-assets.sha256, into .deps/gymnasium-assets;
+#   4. for evaluation videos: Mesa's EGL and OpenGL (headless rendering) and ffmpeg;
+#   5. with --tests: a Python environment in .deps/testenv holding the readers
+#      the tests check outputs with (scripts/test-requirements.txt).
 #
 # Variables:
 #   VDFP_MUJOCO_DIR   use an existing MuJoCo 3.17.0 (a folder with lib/libmujoco.so or .dylib
 #                     and include/mujoco/) instead of downloading the wheel.
 #   VDFP_SKIP_APT=1   do not touch system packages (e.g. macOS, or no root).
 set -euo pipefail
+
+WITH_TESTS=0
+for arg in "$@"; do
+    case "$arg" in
+        --tests) WITH_TESTS=1 ;;
+        *) printf '[setup] error: unknown option %s (known: --tests)\n' "$arg" >&2; exit 2 ;;
+    esac
+done
 
 MUJOCO_VERSION=3.17.0
 GYMNASIUM_VERSION=1.2.2
@@ -36,7 +47,8 @@ install_system_packages() {
     command -v apt-get >/dev/null || { log "no apt-get: install a Vulkan loader and driver yourself"; return; }
     local mesa_major
     mesa_major=$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null | sed -E 's/^([0-9]+:)?([0-9]+).*/\2/' || true)
-    if [ -n "$mesa_major" ] && [ "$mesa_major" -ge 25 ] && dpkg -s libvulkan1 >/dev/null 2>&1 && python3 -m pip --version >/dev/null 2>&1 && command -v strace >/dev/null; then
+    if [ -n "$mesa_major" ] && [ "$mesa_major" -ge 25 ] && dpkg -s libvulkan1 >/dev/null 2>&1 && python3 -m pip --version >/dev/null 2>&1 && command -v strace >/dev/null \
+        && command -v ffmpeg >/dev/null && dpkg -s libegl-mesa0 libgl1-mesa-dri python3-venv >/dev/null 2>&1; then
         log "Mesa $mesa_major lavapipe and the Vulkan loader are installed"
         return
     fi
@@ -56,6 +68,10 @@ install_system_packages() {
         mesa-vulkan-drivers libvulkan1 >/dev/null
     # strace: the tests check that checkpoints and run files are synced to disk.
     as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq strace >/dev/null
+    # Evaluation videos: MuJoCo renders through EGL (Mesa's software driver without a GPU); ffmpeg encodes.
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${apt_target[@]}" \
+        libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg python3-venv >/dev/null
     if ! python3 -m pip --version >/dev/null 2>&1; then
         as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-pip ca-certificates >/dev/null
     fi
@@ -130,6 +146,19 @@ PY
     log "Gymnasium assets installed and verified in $dest"
 }
 
+install_test_python() {
+    local env="$DEPS/testenv" reqs="$ROOT/scripts/test-requirements.txt"
+    if [ -x "$env/bin/python" ] && cmp -s "$reqs" "$env/requirements.txt"; then
+        log "the test environment in $env is up to date"
+        return
+    fi
+    log "making the test environment in $env (scripts/test-requirements.txt)"
+    rm -rf "$env"
+    python3 -m venv "$env" || die "python3 -m venv failed (Debian: apt-get install python3-venv)"
+    "$env/bin/pip" install --quiet -r "$reqs" || die "could not install scripts/test-requirements.txt"
+    cp "$reqs" "$env/requirements.txt"
+}
+
 check_rust() {
     command -v cargo >/dev/null || die "cargo not found: install Rust 1.95+ from https://rustup.rs"
 }
@@ -137,5 +166,6 @@ check_rust() {
 install_system_packages
 install_mujoco
 install_gymnasium_assets
+[ "$WITH_TESTS" = 1 ] && install_test_python
 check_rust
 log "done"

@@ -2,7 +2,7 @@
 # Sets everything up (idempotent) and runs the whole test suite.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
-bash scripts/setup.sh
+bash scripts/setup.sh --tests
 cargo test --release "$@"
 # The Slurm path of `vdfp-gpu sweep` against a real single-node cluster (root; CI sets it).
 if [ "${VDFP_SLURM_CHECK:-0}" = 1 ]; then

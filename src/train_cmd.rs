@@ -406,6 +406,7 @@ pub fn bench_train(
         config.vdfp.return_every
     );
     println!("|---|---|---|---|---|---|---|---|---|");
+    let mut loop_per_episode = None;
     for choice in crate::cli::bench_devices(device)? {
         let mut vdfp = VdfpAgent::new(&config, &move |g: &Graph| executor(choice, g))?;
         let name = vdfp.executor().describe();
@@ -426,8 +427,50 @@ pub fn bench_train(
             ms(t.env_step),
             t.loop_steps_per_second()
         );
+        loop_per_episode = Some(1000.0 / t.loop_steps_per_second());
     }
+    print_logging_cost(crate::algo::vdfp::METRICS.len(), seconds, loop_per_episode)?;
     print_profiles(&profiles);
+    Ok(())
+}
+
+/// What a run's logs cost: one episode's row of `metrics.csv` (written and
+/// handed to the OS) and its TensorBoard event, each beside the loop's time
+/// per 1000-step episode (the last executor timed).
+fn print_logging_cost(metrics: usize, seconds: f64, loop_per_episode: Option<f64>) -> Result<()> {
+    let dir = std::env::temp_dir().join(format!("vdfp-bench-logs-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let names: Vec<String> = (0..metrics + 4).map(|i| format!("losses/metric_{i}")).collect();
+    let columns: Vec<&str> = names.iter().map(String::as_str).collect();
+    let mut csv = crate::run::CsvLog::open(&dir.join("metrics.csv"), &columns, None)?;
+    let mut events = crate::run::tensorboard::EventWriter::create(&dir, None)?;
+    let values: Vec<Option<f64>> = (0..columns.len()).map(|i| Some(1234.5678 + i as f64)).collect();
+    let timed = |f: &mut dyn FnMut(u64) -> Result<()>| -> Result<f64> {
+        let start = std::time::Instant::now();
+        let mut n = 0u64;
+        while start.elapsed().as_secs_f64() < seconds.min(1.0) || n < 3 {
+            f(n)?;
+            n += 1;
+        }
+        Ok(start.elapsed().as_secs_f64() / n as f64)
+    };
+    let t_csv = timed(&mut |_| Ok(csv.row(&values.iter().map(|&v| crate::run::cell(v)).collect::<Vec<_>>())?))?;
+    let t_events = timed(&mut |step| {
+        events.scalars(step, columns.iter().copied().zip(values.iter().copied()))?;
+        Ok(events.flush()?)
+    })?;
+    let _ = std::fs::remove_dir_all(&dir);
+    let share = |t: f64| {
+        loop_per_episode.map_or(String::new(), |l| format!(" ({:.4}% of a 1000-step episode's loop)", 100.0 * t / l))
+    };
+    println!(
+        "\nLogs per episode ({} scalars): metrics.csv row {:.1} us{}, TensorBoard event {:.1} us{}",
+        columns.len(),
+        t_csv * 1e6,
+        share(t_csv),
+        t_events * 1e6,
+        share(t_events)
+    );
     Ok(())
 }
 

@@ -29,6 +29,7 @@ use crate::config::RunConfig;
 use crate::env::{EnvRunner, EnvSpec, Task, TaskKind, TaskParams};
 use crate::nn::executor::Executor;
 use crate::run::checkpoint::{self, Checkpoint, NamedTensor, TrainerState};
+use crate::run::tensorboard::EventWriter;
 use crate::run::{CsvLog, EVAL_COLUMNS, RunDir, cell};
 
 /// Why training stopped early, or how it failed.
@@ -343,6 +344,9 @@ impl<'a> Trainer<'a> {
         columns.extend_from_slice(&["charts/SPS", "wall_time"]);
         let mut metrics = CsvLog::open(&run.metrics_path(), &columns, resumed_at)?;
         let mut evals = CsvLog::open(&run.eval_path(), &EVAL_COLUMNS, resumed_at)?;
+        let mut events = EventWriter::create(&run.path, resumed_at)?;
+        // TensorBoard's scalars: the CSV columns but the step (the event's own) and wall_time.
+        let metric_tags: Vec<&str> = columns[1..columns.len() - 1].to_vec();
         let total = self.config.total_steps;
         let spec = EnvSpec { kind: self.kind, params: self.params.clone(), delay: self.config.env.delay };
         let mut runner =
@@ -400,6 +404,9 @@ impl<'a> Trainer<'a> {
                     cell(Some(std)),
                     self.config.run.eval_episodes.to_string(),
                 ])?;
+                let episodes = Some(self.config.run.eval_episodes as f64);
+                events.scalars(self.step, EVAL_COLUMNS[1..].iter().copied().zip([Some(mean), Some(std), episodes]))?;
+                events.flush()?;
             }
 
             match outcome.finished {
@@ -424,9 +431,17 @@ impl<'a> Trainer<'a> {
                         done.length.to_string(),
                     ];
                     row.extend(self.metrics.iter().map(|&m| cell(m)));
-                    row.push(format!("{:.1}", sps(&start, self.step - start_step)));
+                    let steps_per_second = format!("{:.1}", sps(&start, self.step - start_step));
+                    let logged_sps = steps_per_second.parse::<f64>().ok();
+                    row.push(steps_per_second);
                     row.push(format!("{:.3}", wall_time()));
                     metrics.row(&row)?;
+                    let values = [Some(self.episode as f64), Some(done.episodic_return), Some(done.length as f64)]
+                        .into_iter()
+                        .chain(self.metrics.iter().copied())
+                        .chain([logged_sps]);
+                    events.scalars(self.step, metric_tags.iter().copied().zip(values))?;
+                    events.flush()?;
                     obs = done.next_obs.iter().map(|&x| x as f32).collect();
                     let every = self.config.run.checkpoint_every;
                     let due = every > 0 && self.step - last_checkpoint >= every;

@@ -38,7 +38,7 @@ use crate::nn::graph::Graph;
 use crate::run::checkpoint::NamedTensor;
 
 /// Metric columns: losses, then diagnostics (predicted vs actual returns of U, action saturation).
-const METRICS: [&str; 8] = [
+pub const METRICS: [&str; 8] = [
     "losses/return",
     "losses/vae",
     "losses/reconstruction",

@@ -2,12 +2,13 @@
 //! resolved `config.toml`, `metrics.csv` (one row per training episode:
 //! step, episode, `charts/episodic_return`, `charts/episodic_length`, the
 //! algorithm's losses and diagnostics, `charts/SPS`, `wall_time`),
-//! `eval.csv` (one row per evaluation) and `checkpoint/` (see
-//! [`checkpoint`]).
+//! `eval.csv` (one row per evaluation), TensorBoard's event files with the
+//! same scalars (see [`tensorboard`]) and `checkpoint/` (see [`checkpoint`]).
 
 pub mod checkpoint;
 pub mod lock;
 pub mod provenance;
+pub mod tensorboard;
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, BufWriter, Write};

@@ -66,7 +66,7 @@ impl RunEntry {
             cpu_model: cpu_model(),
             cpu_level: crate::kernels::simd::level().name().into(),
             threads: rayon::current_num_threads(),
-            host: std::fs::read_to_string("/etc/hostname").map(|s| s.trim().to_string()).unwrap_or_default(),
+            host: host_name(),
             started: rfc3339_utc(unix_time),
             unix_time,
         }
@@ -121,6 +121,13 @@ pub fn rfc3339_utc(unix: u64) -> String {
     let month = if mp < 10 { mp + 3 } else { mp - 9 };
     let year = yoe + era * 400 + i64::from(month <= 2);
     format!("{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z", secs / 3600, secs / 60 % 60, secs % 60)
+}
+
+/// This machine's name (empty where it cannot be read).
+pub fn host_name() -> String {
+    let name = std::fs::read_to_string("/etc/hostname").map(|s| s.trim().to_string()).unwrap_or_default();
+    // It goes into file names too (TensorBoard's event files).
+    name.chars().filter(|c| c.is_ascii_alphanumeric() || "-_.".contains(*c)).collect()
 }
 
 #[cfg(test)]
