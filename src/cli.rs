@@ -63,9 +63,10 @@ pub enum Command {
         #[arg(long, default_value_t = 30.0, value_parser = positive_seconds, allow_hyphen_values = true)]
         progress_every: f64,
     },
-    /// Run a suite of the paper's experiments (main, ablation, delay1, delay2, smoke), here or on Slurm.
+    /// Run a suite of the paper's experiments (main, ablation, delay1, delay2, smoke) or a grid file of your own, here or on Slurm.
     Sweep {
-        /// The suite.
+        /// The suite, or a grid file (GRID.toml: `base`, `seeds`, `[set]`, `[grid]`; see docs/sweeps.md).
+        #[arg(value_name = "SUITE|GRID.toml")]
         suite: String,
         /// One seed and short schedules: minutes on a laptop.
         #[arg(long)]
@@ -102,10 +103,13 @@ pub enum Command {
         #[arg(long)]
         list: bool,
     },
-    /// Learning-curve plots (PNG, SVG) and result tables (Markdown, CSV) of a sweep folder.
+    /// Learning curves (PNG, SVG) and result tables with confidence intervals (Markdown, CSV) of runs.
     Report {
-        /// The sweep folder.
+        /// A sweep folder (a suite's or a grid's), or any folder holding run folders.
         dir: PathBuf,
+        /// Resolution of the PNGs (the SVGs are drawn at 100).
+        #[arg(long, default_value_t = 150, value_parser = clap::value_parser!(u32).range(25..=1200))]
+        dpi: u32,
     },
     /// Evaluate a run's checkpoint with the deterministic policy.
     Eval {
@@ -234,7 +238,8 @@ pub fn run(cli: Cli) -> Result<()> {
             index,
             list,
         } => {
-            let sweep = crate::sweep::Sweep::open(&out, &suite, quick)?;
+            let source = crate::sweep::SweepSource::parse(&suite, quick)?;
+            let sweep = crate::sweep::Sweep::open_source(&out, source)?;
             let device = device.to_string();
             if list {
                 for i in 0..sweep.runs.len() {
@@ -251,8 +256,8 @@ pub fn run(cli: Cli) -> Result<()> {
                 (None, false) => sweep.run_local(jobs as usize, &device),
             }
         }
-        Command::Report { dir } => {
-            let summary = crate::report::report(&dir)?;
+        Command::Report { dir, dpi } => {
+            let summary = crate::report::report(&dir, &crate::report::ReportOptions { dpi })?;
             for l in &summary.left_out {
                 eprintln!("left out: {l}");
             }

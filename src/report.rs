@@ -1,37 +1,47 @@
-//! `vdfp-gpu report DIR`: learning curves and tables of a finished or
-//! partial sweep, like the paper's figures and tables.
+//! `vdfp-gpu report DIR`: learning curves and result tables of runs, like
+//! the paper's figures and tables, for a suite's sweep folder, a grid's, or
+//! any folder of run folders.
+//!
+//! Grouping: a suite's runs are grouped by its panels (task, and delay) and
+//! series (algorithm or ablation variant). Other runs are grouped by the
+//! config keys that differ between them, seeds aside: `env.*` keys make the
+//! panels, the others the series, each labelled by its keys' values.
 //!
 //! Curves: per run, the training episodes' returns smoothed over the last 100
-//! episodes, sampled on a common step grid; per series, the mean over seeds
-//! with a band of half a standard deviation. One panel per task (and delay),
-//! one colour per series. Tables: max average return (the best 100-episode
-//! average) and the mean return over the last 10% of steps, each mean +- half
-//! std over seeds, with the authors' published numbers
-//! (`shared/notes/reference.md`) beside ours where the rows match. Runs
-//! whose metrics are missing or unreadable are listed and left out.
+//! episodes on a common step grid, and the evaluations' mean returns; per
+//! series, the mean over seeds with a band of half a standard deviation (the
+//! paper's band). Tables: per series, the max average return (the best
+//! 100-episode average, full windows only), the mean training return over
+//! the last 10% of steps, and the last evaluation, each as a mean and an
+//! interquartile mean over seeds with percentile-bootstrap 95% confidence
+//! intervals (as rliable recommends), and the authors' published numbers
+//! beside ours where a suite's rows match. Runs whose metrics are missing
+//! or unreadable are listed and left out.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use plotters::coord::Shift;
+use plotters::element::DashedPathElement;
 use plotters::prelude::*;
+use rand::{Rng, SeedableRng};
 
-use crate::sweep::{RunState, Sweep, SweepInfo};
+use crate::sweep::{RunState, Sweep, SweepInfo, SweepSource};
 
 /// The authors' published figures (their 5-seed means on the -v1 tasks):
 /// (suite, panel, series, value, what it is).
 const PUBLISHED: &[(&str, &str, &str, f64, &str)] = &[
-    ("main", "HalfCheetah-v5", "vdfp", 5805.0, "mean training return over 900k-1M"),
-    ("main", "HalfCheetah-v5", "ddpg", 4595.0, "mean training return over 900k-1M"),
-    ("main", "HalfCheetah-v5", "ddsr", 4228.0, "mean training return over 900k-1M"),
-    ("main", "HalfCheetah-v5", "ppo", 2377.0, "mean training return over 900k-1M"),
-    ("main", "HalfCheetah-v5", "a2c", 196.0, "mean training return over 900k-1M"),
-    ("main", "Walker2d-v5", "vdfp", 2382.0, "mean training return over 900k-1M"),
-    ("main", "Walker2d-v5", "ddpg", 1163.0, "mean training return over 900k-1M"),
-    ("main", "Walker2d-v5", "ddsr", 1245.0, "mean training return over 900k-1M"),
-    ("main", "Walker2d-v5", "ppo", 1334.0, "mean training return over 900k-1M"),
-    ("main", "Walker2d-v5", "a2c", 298.0, "mean training return over 900k-1M"),
+    ("main", "HalfCheetah-v5", "VDFP", 5805.0, "mean training return over 900k-1M"),
+    ("main", "HalfCheetah-v5", "DDPG", 4595.0, "mean training return over 900k-1M"),
+    ("main", "HalfCheetah-v5", "DDSR", 4228.0, "mean training return over 900k-1M"),
+    ("main", "HalfCheetah-v5", "PPO", 2377.0, "mean training return over 900k-1M"),
+    ("main", "HalfCheetah-v5", "A2C", 196.0, "mean training return over 900k-1M"),
+    ("main", "Walker2d-v5", "VDFP", 2382.0, "mean training return over 900k-1M"),
+    ("main", "Walker2d-v5", "DDPG", 1163.0, "mean training return over 900k-1M"),
+    ("main", "Walker2d-v5", "DDSR", 1245.0, "mean training return over 900k-1M"),
+    ("main", "Walker2d-v5", "PPO", 1334.0, "mean training return over 900k-1M"),
+    ("main", "Walker2d-v5", "A2C", 298.0, "mean training return over 900k-1M"),
     ("ablation", "HalfCheetah-v5", "VDFP", 5818.6, "max average return"),
     ("ablation", "HalfCheetah-v5", "VDFP_LSTM", 5197.0, "max average return"),
     ("ablation", "HalfCheetah-v5", "VDFP_MLP", 2029.0, "max average return"),
@@ -41,49 +51,73 @@ const PUBLISHED: &[(&str, &str, &str, f64, &str)] = &[
     ("ablation", "HalfCheetah-v5", "beta=10", 3933.3, "max average return"),
     ("ablation", "HalfCheetah-v5", "c=inf", 4752.8, "max average return"),
     ("ablation", "HalfCheetah-v5", "c=0", 5712.6, "max average return"),
-    ("delay1", "HalfCheetah-v5 d=16", "vdfp", 4793.0, "return at 1M"),
-    ("delay1", "HalfCheetah-v5 d=32", "vdfp", 4567.0, "return at 1M"),
-    ("delay1", "HalfCheetah-v5 d=64", "vdfp", 3604.0, "return at 1M"),
-    ("delay1", "HalfCheetah-v5 d=128", "vdfp", 2409.0, "return at 1M"),
-    ("delay1", "HalfCheetah-v5 d=16", "ddpg", 2556.0, "return at 1M"),
-    ("delay1", "HalfCheetah-v5 d=32", "ddpg", 1533.0, "return at 1M"),
-    ("delay1", "HalfCheetah-v5 d=64", "ddpg", 1160.0, "return at 1M"),
-    ("delay1", "HalfCheetah-v5 d=128", "ddpg", 863.0, "return at 1M"),
-    ("delay1", "Walker2d-v5 d=16", "vdfp", 1922.0, "return at 1M"),
-    ("delay1", "Walker2d-v5 d=32", "vdfp", 1628.0, "return at 1M"),
-    ("delay1", "Walker2d-v5 d=64", "vdfp", 1593.0, "return at 1M"),
-    ("delay1", "Walker2d-v5 d=128", "vdfp", 541.0, "return at 1M"),
-    ("delay1", "Walker2d-v5 d=16", "ddpg", 757.0, "return at 1M"),
-    ("delay1", "Walker2d-v5 d=32", "ddpg", 585.0, "return at 1M"),
-    ("delay1", "Walker2d-v5 d=64", "ddpg", 392.0, "return at 1M"),
-    ("delay1", "Walker2d-v5 d=128", "ddpg", 309.0, "return at 1M"),
+    ("delay1", "HalfCheetah-v5 d=16", "VDFP", 4793.0, "return at 1M"),
+    ("delay1", "HalfCheetah-v5 d=32", "VDFP", 4567.0, "return at 1M"),
+    ("delay1", "HalfCheetah-v5 d=64", "VDFP", 3604.0, "return at 1M"),
+    ("delay1", "HalfCheetah-v5 d=128", "VDFP", 2409.0, "return at 1M"),
+    ("delay1", "HalfCheetah-v5 d=16", "DDPG", 2556.0, "return at 1M"),
+    ("delay1", "HalfCheetah-v5 d=32", "DDPG", 1533.0, "return at 1M"),
+    ("delay1", "HalfCheetah-v5 d=64", "DDPG", 1160.0, "return at 1M"),
+    ("delay1", "HalfCheetah-v5 d=128", "DDPG", 863.0, "return at 1M"),
+    ("delay1", "Walker2d-v5 d=16", "VDFP", 1922.0, "return at 1M"),
+    ("delay1", "Walker2d-v5 d=32", "VDFP", 1628.0, "return at 1M"),
+    ("delay1", "Walker2d-v5 d=64", "VDFP", 1593.0, "return at 1M"),
+    ("delay1", "Walker2d-v5 d=128", "VDFP", 541.0, "return at 1M"),
+    ("delay1", "Walker2d-v5 d=16", "DDPG", 757.0, "return at 1M"),
+    ("delay1", "Walker2d-v5 d=32", "DDPG", 585.0, "return at 1M"),
+    ("delay1", "Walker2d-v5 d=64", "DDPG", 392.0, "return at 1M"),
+    ("delay1", "Walker2d-v5 d=128", "DDPG", 309.0, "return at 1M"),
 ];
 
 /// Episodes averaged by the smoothed curves (as the paper's plots).
 const SMOOTHING: usize = 100;
 /// Points of the common step grid.
 const GRID: usize = 100;
+/// Bootstrap resamples of the seeds for each confidence interval.
+pub const RESAMPLES: usize = 10_000;
+
+/// An algorithm's name as the paper writes it.
+pub fn paper_name(algo: &str) -> String {
+    match algo {
+        "vdfp" | "ddpg" | "ddsr" | "ppo" | "a2c" | "td3" | "sac" => algo.to_uppercase(),
+        other => other.to_string(),
+    }
+}
 
 /// One run's training episodes: (env step at its end, return).
 pub fn read_episodes(path: &Path) -> std::result::Result<Vec<(u64, f64)>, String> {
+    let rows = read_columns(path, "charts/episodic_return")?;
+    if rows.is_empty() {
+        return Err(format!("{}: no episodes logged yet", path.display()));
+    }
+    Ok(rows)
+}
+
+/// One run's evaluations: (step, mean return); empty when it has none.
+pub fn read_evaluations(path: &Path) -> std::result::Result<Vec<(u64, f64)>, String> {
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    read_columns(path, "eval/mean_return")
+}
+
+/// The step and one column of a CSV log, every row finite.
+fn read_columns(path: &Path, column: &str) -> std::result::Result<Vec<(u64, f64)>, String> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().ok_or_else(|| format!("{}: empty", path.display()))?.split(',').collect();
     let col = |name: &str| {
         header.iter().position(|h| *h == name).ok_or_else(|| format!("{}: no {name} column", path.display()))
     };
-    let (step_col, ret_col) = (col("step")?, col("charts/episodic_return")?);
+    let (step_col, value_col) = (col("step")?, col(column)?);
     let mut out = Vec::new();
     for (n, line) in lines.enumerate() {
         let cells: Vec<&str> = line.split(',').collect();
         let parse = |c: usize| -> Option<f64> { cells.get(c)?.parse::<f64>().ok().filter(|v| v.is_finite()) };
-        match (parse(step_col), parse(ret_col)) {
+        match (parse(step_col), parse(value_col)) {
             (Some(s), Some(r)) => out.push((s as u64, r)),
             _ => return Err(format!("{}: line {} is not a step and a finite return: {line:?}", path.display(), n + 2)),
         }
-    }
-    if out.is_empty() {
-        return Err(format!("{}: no episodes logged yet", path.display()));
     }
     Ok(out)
 }
@@ -114,24 +148,74 @@ fn on_grid(curve: &[(u64, f64)], grid: &[u64]) -> Vec<Option<f64>> {
     grid.iter().map(|&x| curve.iter().take_while(|(s, _)| *s <= x).last().map(|&(_, v)| v)).collect()
 }
 
-fn mean_half_std(values: &[f64]) -> (f64, f64) {
-    let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    let std = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
-    (mean, 0.5 * std)
+fn mean(values: &[f64]) -> f64 {
+    values.iter().sum::<f64>() / values.len() as f64
 }
 
-/// One seed's summary figures.
+fn mean_half_std(values: &[f64]) -> (f64, f64) {
+    let m = mean(values);
+    let std = (values.iter().map(|v| (v - m).powi(2)).sum::<f64>() / values.len() as f64).sqrt();
+    (m, 0.5 * std)
+}
+
+/// The interquartile mean: the mean of what is left when a quarter of the
+/// values (rounded down) is cut from each end, as `scipy.stats.trim_mean(x, 0.25)`.
+pub fn interquartile_mean(values: &[f64]) -> f64 {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let cut = sorted.len() / 4;
+    mean(&sorted[cut..sorted.len() - cut])
+}
+
+/// A statistic over seeds, with its percentile-bootstrap 95% interval.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Estimate {
+    pub value: f64,
+    /// None with fewer than two seeds.
+    pub ci: Option<(f64, f64)>,
+}
+
+/// `statistic` of `values` and its 95% interval from [`RESAMPLES`] resamples
+/// of the seeds with replacement (a fixed stream: the same report every time).
+pub fn bootstrap(values: &[f64], statistic: fn(&[f64]) -> f64) -> Option<Estimate> {
+    if values.is_empty() {
+        return None;
+    }
+    let value = statistic(values);
+    if values.len() < 2 {
+        return Some(Estimate { value, ci: None });
+    }
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let mut sample = vec![0.0; values.len()];
+    let mut stats: Vec<f64> = (0..RESAMPLES)
+        .map(|_| {
+            for slot in sample.iter_mut() {
+                *slot = values[rng.random_range(0..values.len())];
+            }
+            statistic(&sample)
+        })
+        .collect();
+    stats.sort_by(f64::total_cmp);
+    let at = |q: f64| stats[((q * (RESAMPLES - 1) as f64).round() as usize).min(RESAMPLES - 1)];
+    Some(Estimate { value, ci: Some((at(0.025), at(0.975))) })
+}
+
+/// One seed's results.
 struct SeedResult {
-    grid_values: Vec<Option<f64>>,
+    curve: Vec<Option<f64>>,
+    evaluations: Vec<(u64, f64)>,
     max_average: f64,
     last_tenth: f64,
+    final_evaluation: f64,
 }
 
-/// A series of a panel: its seeds.
-#[derive(Default)]
-struct Series {
-    seeds: Vec<SeedResult>,
+/// A run to report on: where it is and how it is grouped.
+struct RunEntry {
+    name: String,
+    panel: String,
+    series: String,
+    /// None: not started.
+    folder: Option<PathBuf>,
 }
 
 /// What `report` wrote and what it left out.
@@ -141,136 +225,317 @@ pub struct ReportSummary {
     pub runs_used: usize,
 }
 
-/// Writes `DIR/report/`: `curves.png`, `curves.svg`, `results.md`, `results.csv`.
-pub fn report(dir: &Path) -> Result<ReportSummary> {
-    let info_path = dir.join("sweep.json");
-    let text = std::fs::read_to_string(&info_path)
-        .with_context(|| format!("{} is not a sweep folder (no readable sweep.json)", dir.display()))?;
-    let info: SweepInfo = serde_json::from_str(&text).with_context(|| format!("{} is corrupt", info_path.display()))?;
-    let sweep = Sweep::open(dir, &info.suite, info.quick)?;
-    let mut panels: BTreeMap<String, BTreeMap<String, Series>> = BTreeMap::new();
+/// Report settings.
+#[derive(Clone, Copy, Debug)]
+pub struct ReportOptions {
+    /// The PNGs' resolution (100: the SVGs' size in pixels).
+    pub dpi: u32,
+}
+
+impl Default for ReportOptions {
+    fn default() -> Self {
+        ReportOptions { dpi: 150 }
+    }
+}
+
+/// Writes `DIR/report/`: `training.{png,svg}`, `evaluation.{png,svg}`, `results.md`, `results.csv`.
+pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
+    if !(25..=1200).contains(&options.dpi) {
+        bail!("--dpi {} is out of range: give 25 to 1200", options.dpi);
+    }
+    let (title, suite_name, entries) = collect(dir)?;
+    let mut panels: BTreeMap<String, BTreeMap<String, Vec<SeedResult>>> = BTreeMap::new();
     let mut order: Vec<(String, String)> = Vec::new();
     let mut left_out = Vec::new();
+    let mut runs = Vec::new();
     let mut total_steps = 0u64;
-    for (i, spec) in sweep.runs.iter().enumerate() {
-        let total = spec.config()?.total_steps;
-        total_steps = total_steps.max(total);
-        if !order.iter().any(|(p, s)| *p == spec.panel && *s == spec.series) {
-            order.push((spec.panel.clone(), spec.series.clone()));
-        }
-        let run = match sweep.state(i)? {
-            RunState::NotStarted => {
-                left_out.push(format!("{}: not started", spec.name));
-                continue;
-            }
-            // A corrupt checkpoint still leaves the metrics readable; say so.
-            RunState::Corrupt(r, why) => {
-                eprintln!("note: {}: {why}", spec.name);
-                r
-            }
-            RunState::Finished(r) | RunState::Interrupted(r, _) | RunState::NoCheckpoint(r) => r,
+    for entry in entries {
+        let Some(folder) = entry.folder else {
+            left_out.push(format!("{}: not started", entry.name));
+            continue;
         };
-        let episodes = match read_episodes(&run.join("metrics.csv")) {
-            Ok(e) => e,
+        let total = match crate::run::RunDir::open(&folder) {
+            Ok((_, config)) => config.total_steps,
             Err(e) => {
-                left_out.push(format!("{}: {e}", spec.name));
+                left_out.push(format!("{}: {e}", entry.name));
                 continue;
             }
         };
-        let curve = smoothed(&episodes);
-        let grid: Vec<u64> = (1..=GRID).map(|k| total * k as u64 / GRID as u64).collect();
-        let late: Vec<f64> = episodes.iter().filter(|(s, _)| *s as f64 > 0.9 * total as f64).map(|&(_, r)| r).collect();
-        let last_tenth = if late.is_empty() { f64::NAN } else { late.iter().sum::<f64>() / late.len() as f64 };
-        let max_average = max_full_window_average(&curve);
-        panels.entry(spec.panel.clone()).or_default().entry(spec.series.clone()).or_default().seeds.push(SeedResult {
-            grid_values: on_grid(&curve, &grid),
-            max_average,
-            last_tenth,
-        });
+        let read = read_episodes(&folder.join("metrics.csv"))
+            .and_then(|episodes| Ok((episodes, read_evaluations(&folder.join("eval.csv"))?)));
+        match read {
+            Ok((episodes, evaluations)) => {
+                if !order.iter().any(|(p, s)| *p == entry.panel && *s == entry.series) {
+                    order.push((entry.panel.clone(), entry.series.clone()));
+                }
+                total_steps = total_steps.max(total);
+                runs.push((entry.panel, entry.series, total, episodes, evaluations));
+            }
+            Err(e) => left_out.push(format!("{}: {e}", entry.name)),
+        }
     }
-    let runs_used: usize = panels.values().flat_map(|p| p.values()).map(|s| s.seeds.len()).sum();
-    if runs_used == 0 {
+    if runs.is_empty() {
         bail!("no run of {} has readable metrics yet:\n  {}", dir.display(), left_out.join("\n  "));
+    }
+    let grid: Vec<u64> = (1..=GRID).map(|k| total_steps * k as u64 / GRID as u64).collect();
+    let runs_used = runs.len();
+    for (panel, series, total, episodes, evaluations) in runs {
+        let curve = smoothed(&episodes);
+        let late: Vec<f64> = episodes.iter().filter(|(s, _)| *s as f64 > 0.9 * total as f64).map(|&(_, r)| r).collect();
+        panels.entry(panel).or_default().entry(series).or_default().push(SeedResult {
+            curve: on_grid(&curve, &grid),
+            max_average: max_full_window_average(&curve),
+            last_tenth: if late.is_empty() { f64::NAN } else { mean(&late) },
+            final_evaluation: evaluations.last().map_or(f64::NAN, |&(_, v)| v),
+            evaluations,
+        });
     }
     let out = dir.join("report");
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let mut files = Vec::new();
-
-    // Tables.
-    let mut md = format!(
-        "# Suite `{}`{}\n\nMean +- half a standard deviation over seeds. Max average return: the best mean of 100 consecutive training episodes (full windows only). Last 10%: the mean training return over the last 10% of steps. \"no data\": no seed has the statistic yet.\n\n",
-        info.suite,
-        if info.quick { " (quick form: short runs, one seed; not comparable with the published numbers)" } else { "" }
-    );
-    md.push_str("| panel | series | seeds | max average return | last 10% | published | published figure |\n|---|---|---:|---:|---:|---:|---|\n");
-    let mut csv = String::from(
-        "panel,series,seeds,max_average_return,max_average_return_half_std,last_tenth_return,last_tenth_return_half_std,published,published_metric\n",
-    );
-    for (panel, series) in &order {
-        let Some(s) = panels.get(panel).and_then(|p| p.get(series)) else { continue };
-        let finite = |v: Vec<f64>| -> Vec<f64> { v.into_iter().filter(|x| x.is_finite()).collect() };
-        let maxes = finite(s.seeds.iter().map(|r| r.max_average).collect());
-        let (mx, mx_h) = if maxes.is_empty() { (f64::NAN, f64::NAN) } else { mean_half_std(&maxes) };
-        let lasts = finite(s.seeds.iter().map(|r| r.last_tenth).collect());
-        let (lt, lt_h) = if lasts.is_empty() { (f64::NAN, f64::NAN) } else { mean_half_std(&lasts) };
-        // "no data" rather than NaN where no seed has the statistic yet.
-        let cell = |m: f64, h: f64| if m.is_finite() { format!("{m:.0} +- {h:.0}") } else { "no data".to_string() };
-        let published = PUBLISHED.iter().find(|(su, p, se, _, _)| *su == info.suite && p == panel && se == series);
-        let (pv, pm) = published.map_or((String::from("-"), ""), |&(_, _, _, v, m)| (format!("{v:.0}"), m));
-        md.push_str(&format!(
-            "| {panel} | {series} | {} | {} | {} | {pv} | {pm} |\n",
-            s.seeds.len(),
-            cell(mx, mx_h),
-            cell(lt, lt_h)
-        ));
-        // Empty CSV cells where there is no data.
-        let num = |v: f64| if v.is_finite() { format!("{v:.1}") } else { String::new() };
-        csv.push_str(&format!(
-            "{panel},{series},{},{},{},{},{},{},{pm}\n",
-            s.seeds.len(),
-            num(mx),
-            num(mx_h),
-            num(lt),
-            num(lt_h),
-            published.map_or(String::new(), |p| p.3.to_string())
-        ));
-    }
-    if !left_out.is_empty() {
-        md.push_str(&format!("\nLeft out ({}):\n\n", left_out.len()));
-        for l in &left_out {
-            md.push_str(&format!("- {l}\n"));
-        }
-    }
+    let (md, csv) = tables(&title, suite_name.as_deref(), &order, &panels, &left_out);
     for (name, text) in [("results.md", &md), ("results.csv", &csv)] {
         let path = out.join(name);
         crate::run::atomic_write(&path, text.as_bytes())?;
         files.push(path);
     }
 
-    // Curves.
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
     let series_names = first_appearances(order.iter().map(|(_, s)| s));
     let panel_names = first_appearances(order.iter().map(|(p, _)| p));
-    let cols = panel_names.len().min(if panel_names.len() > 4 { 4 } else { 2 });
-    let rows = panel_names.len().div_ceil(cols);
-    let size = (560 * cols as u32, 420 * rows as u32 + 40);
-    let grid: Vec<u64> = (1..=GRID).map(|k| total_steps * k as u64 / GRID as u64).collect();
-    let plot = Plot {
-        title: format!("suite {}{}", info.suite, if info.quick { " (quick)" } else { "" }),
-        panels: &panels,
-        panel_names: &panel_names,
-        series_names: &series_names,
-        grid: &grid,
-        cols,
-    };
-    let png = out.join("curves.png");
-    plot.draw(BitMapBackend::new(&png, size).into_drawing_area())
-        .with_context(|| format!("drawing {}", png.display()))?;
-    let svg = out.join("curves.svg");
-    plot.draw(SVGBackend::new(&svg, size).into_drawing_area()).with_context(|| format!("drawing {}", svg.display()))?;
-    files.push(png);
-    files.push(svg);
+    for kind in [CurveKind::Training, CurveKind::Evaluation] {
+        let plot = Plot {
+            title: &title,
+            kind,
+            panels: &panels,
+            panel_names: &panel_names,
+            series_names: &series_names,
+            grid: &grid,
+        };
+        for (ext, scale) in [("png", options.dpi as f64 / 100.0), ("svg", 1.0)] {
+            let path = out.join(format!("{}.{ext}", kind.file_stem()));
+            let size = plot.size(scale);
+            let drawn = if ext == "png" {
+                plot.draw(BitMapBackend::new(&path, size).into_drawing_area(), scale)
+            } else {
+                plot.draw(SVGBackend::new(&path, size).into_drawing_area(), scale)
+            };
+            drawn.with_context(|| format!("drawing {}", path.display()))?;
+            files.push(path);
+        }
+    }
     Ok(ReportSummary { files, left_out, runs_used })
+}
+
+/// The runs under `dir`, grouped: (title, suite name for published rows, runs).
+fn collect(dir: &Path) -> Result<(String, Option<String>, Vec<RunEntry>)> {
+    let info_path = dir.join("sweep.json");
+    if info_path.exists() {
+        let text = std::fs::read_to_string(&info_path).with_context(|| format!("reading {}", info_path.display()))?;
+        let info: SweepInfo =
+            serde_json::from_str(&text).with_context(|| format!("{} is corrupt", info_path.display()))?;
+        if info.grid_text.is_none() {
+            let sweep = Sweep::open_source(dir, SweepSource::Suite { name: info.suite.clone(), quick: info.quick })?;
+            let mut entries = Vec::new();
+            for (i, spec) in sweep.runs.iter().enumerate() {
+                let folder = match sweep.state(i)? {
+                    RunState::NotStarted => None,
+                    // A corrupt checkpoint still leaves the metrics readable; say so.
+                    RunState::Corrupt(r, why) => {
+                        eprintln!("note: {}: {why}", spec.name);
+                        Some(r)
+                    }
+                    RunState::Finished(r) | RunState::Interrupted(r, _) | RunState::NoCheckpoint(r) => Some(r),
+                };
+                entries.push(RunEntry {
+                    name: spec.name.clone(),
+                    panel: spec.panel.clone(),
+                    series: paper_name(&spec.series),
+                    folder,
+                });
+            }
+            let quick = if info.quick { " (quick form: short runs, one seed)" } else { "" };
+            return Ok((
+                format!("suite {}{quick}", info.suite),
+                Some(info.suite.clone()).filter(|_| !info.quick),
+                entries,
+            ));
+        }
+        // A grid's runs are grouped by what differs, as any folder of runs.
+        let name = Path::new(&info.suite).file_name().map_or(info.suite.clone(), |n| n.to_string_lossy().into());
+        let mut entries = grouped(&run_folders(&dir.join("runs")))?;
+        for run in &info.runs {
+            if run_folders(&dir.join("runs").join(run)).is_empty() {
+                entries.push(RunEntry { name: run.clone(), panel: String::new(), series: String::new(), folder: None });
+            }
+        }
+        return Ok((format!("grid {name}"), None, entries));
+    }
+    let folders = run_folders(dir);
+    if folders.is_empty() {
+        bail!("{} holds no run folders (folders with a config.toml) and is not a sweep folder", dir.display());
+    }
+    Ok((format!("runs in {}", dir.display()), None, grouped(&folders)?))
+}
+
+/// Run folders (a config.toml in them) under `dir`, four levels deep at most, sorted.
+fn run_folders(dir: &Path) -> Vec<PathBuf> {
+    fn walk(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
+        if dir.join("config.toml").is_file() {
+            out.push(dir.to_path_buf());
+            return;
+        }
+        if depth == 0 {
+            return;
+        }
+        let Ok(entries) = std::fs::read_dir(dir) else { return };
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if entry.path().is_dir() && !name.starts_with('.') && name != "report" && name != "abandoned" {
+                walk(&entry.path(), depth - 1, out);
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(dir, 4, &mut out);
+    out.sort();
+    out
+}
+
+/// Runs grouped by the config keys that differ between them (seed and run folder aside).
+fn grouped(folders: &[PathBuf]) -> Result<Vec<RunEntry>> {
+    let mut flat: Vec<BTreeMap<String, String>> = Vec::new();
+    for folder in folders {
+        let path = folder.join("config.toml");
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let value: toml::Value = text.parse().with_context(|| format!("{} is not valid TOML", path.display()))?;
+        let mut keys = BTreeMap::new();
+        flatten("", &value, &mut keys);
+        flat.push(keys);
+    }
+    let all: std::collections::BTreeSet<&String> = flat.iter().flat_map(|k| k.keys()).collect();
+    let differing: Vec<&String> = all
+        .into_iter()
+        .filter(|k| !matches!(k.as_str(), "seed" | "run.dir"))
+        .filter(|k| flat.iter().any(|f| f.get(*k) != flat[0].get(*k)))
+        .collect();
+    let label = |keys: &BTreeMap<String, String>, pick: &dyn Fn(&str) -> bool| -> Vec<String> {
+        differing
+            .iter()
+            .filter(|k| pick(k))
+            .map(|k| format!("{k}={}", keys.get(*k).map_or("(unset)", String::as_str)))
+            .collect()
+    };
+    Ok(folders
+        .iter()
+        .zip(&flat)
+        .map(|(folder, keys)| {
+            let task = keys.get("env.task").cloned().unwrap_or_else(|| "task?".into());
+            let env_keys = label(keys, &|k| k.starts_with("env.") && k != "env.task");
+            let panel = std::iter::once(task).chain(env_keys).collect::<Vec<_>>().join(" ");
+            let algo = paper_name(keys.get("algo").map_or("vdfp", String::as_str));
+            let others = label(keys, &|k| !k.starts_with("env.") && k != "algo");
+            let series = if others.is_empty() { algo } else { format!("{algo} {}", others.join(", ")) };
+            RunEntry { name: folder.display().to_string(), panel, series, folder: Some(folder.clone()) }
+        })
+        .collect())
+}
+
+fn flatten(prefix: &str, value: &toml::Value, out: &mut BTreeMap<String, String>) {
+    match value {
+        toml::Value::Table(table) => {
+            for (k, v) in table {
+                flatten(&if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, v, out);
+            }
+        }
+        toml::Value::String(s) => {
+            out.insert(prefix.to_string(), s.clone());
+        }
+        other => {
+            out.insert(prefix.to_string(), other.to_string());
+        }
+    }
+}
+
+/// `results.md` and `results.csv`.
+fn tables(
+    title: &str,
+    suite: Option<&str>,
+    order: &[(String, String)],
+    panels: &BTreeMap<String, BTreeMap<String, Vec<SeedResult>>>,
+    left_out: &[String],
+) -> (String, String) {
+    let mut md = format!(
+        "# Results: {title}\n\n\
+         Per series, over its seeds: the mean and the interquartile mean (IQM: the mean of the middle 50%), \
+         each with a 95% confidence interval in brackets (percentile bootstrap, {RESAMPLES} resamples of the seeds; \
+         none with one seed). Max average return: the best mean of 100 consecutive training episodes (full windows only). \
+         Last 10%: the mean training return over the last 10% of steps. Last evaluation: the deterministic policy's \
+         mean return at the last evaluation. \"no data\": no seed has the statistic yet.\n\n"
+    );
+    md.push_str("| panel | series | seeds | max average return | IQM | last 10% | last evaluation | published | published figure |\n|---|---|---:|---:|---:|---:|---:|---:|---|\n");
+    let mut csv = String::from(
+        "panel,series,seeds,statistic,mean,mean_ci_low,mean_ci_high,iqm,iqm_ci_low,iqm_ci_high,published,published_metric\n",
+    );
+    let cell = |e: Option<Estimate>| match e {
+        None => "no data".to_string(),
+        Some(Estimate { value, ci: None }) => format!("{value:.0}"),
+        Some(Estimate { value, ci: Some((lo, hi)) }) => format!("{value:.0} [{lo:.0}, {hi:.0}]"),
+    };
+    for (panel, series) in order {
+        let Some(seeds) = panels.get(panel).and_then(|p| p.get(series)) else { continue };
+        let finite =
+            |f: fn(&SeedResult) -> f64| -> Vec<f64> { seeds.iter().map(f).filter(|x| x.is_finite()).collect() };
+        let stats = [
+            ("max_average_return", finite(|r| r.max_average)),
+            ("last_tenth_return", finite(|r| r.last_tenth)),
+            ("last_evaluation", finite(|r| r.final_evaluation)),
+        ];
+        let published =
+            suite.and_then(|su| PUBLISHED.iter().find(|(s, p, se, _, _)| *s == su && p == panel && se == series));
+        let (pv, pm) = published.map_or((String::from("-"), ""), |&(_, _, _, v, m)| (format!("{v:.0}"), m));
+        md.push_str(&format!(
+            "| {panel} | {series} | {} | {} | {} | {} | {} | {pv} | {pm} |\n",
+            seeds.len(),
+            cell(bootstrap(&stats[0].1, mean)),
+            cell(bootstrap(&stats[0].1, interquartile_mean)),
+            cell(bootstrap(&stats[1].1, mean)),
+            cell(bootstrap(&stats[2].1, mean)),
+        ));
+        let num = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.1}"));
+        for (name, values) in &stats {
+            let (m, iqm) = (bootstrap(values, mean), bootstrap(values, interquartile_mean));
+            let parts = |e: Option<Estimate>| {
+                [
+                    num(e.map(|e| e.value)),
+                    num(e.and_then(|e| e.ci).map(|c| c.0)),
+                    num(e.and_then(|e| e.ci).map(|c| c.1)),
+                ]
+                .join(",")
+            };
+            csv.push_str(&format!(
+                "{},{},{},{name},{},{},{},{pm}\n",
+                csv_field(panel),
+                csv_field(series),
+                seeds.len(),
+                parts(m),
+                parts(iqm),
+                published.map_or(String::new(), |p| p.3.to_string())
+            ));
+        }
+    }
+    if !left_out.is_empty() {
+        md.push_str(&format!("\nLeft out ({}):\n\n", left_out.len()));
+        for l in left_out {
+            md.push_str(&format!("- {l}\n"));
+        }
+    }
+    (md, csv)
+}
+
+/// A CSV field, quoted where it holds a comma or a quote.
+fn csv_field(text: &str) -> String {
+    if text.contains([',', '"']) { format!("\"{}\"", text.replace('"', "\"\"")) } else { text.to_string() }
 }
 
 /// The distinct values, in the order they first appear.
@@ -298,94 +563,183 @@ const COLOURS: [RGBColor; 9] = [
     RGBColor(128, 128, 128),
 ];
 
+#[derive(Clone, Copy, PartialEq)]
+enum CurveKind {
+    Training,
+    Evaluation,
+}
+
+impl CurveKind {
+    fn file_stem(self) -> &'static str {
+        match self {
+            CurveKind::Training => "training",
+            CurveKind::Evaluation => "evaluation",
+        }
+    }
+
+    fn y_label(self) -> &'static str {
+        match self {
+            CurveKind::Training => "average return (last 100 episodes)",
+            CurveKind::Evaluation => "evaluation return",
+        }
+    }
+
+    fn caption(self) -> [&'static str; 2] {
+        let band = "Line: the mean over seeds; band: \u{b1} half a standard deviation over seeds.";
+        match self {
+            CurveKind::Training => ["Training episodes' returns, each averaged over the last 100 episodes.", band],
+            CurveKind::Evaluation => ["The deterministic policy's mean return at each evaluation.", band],
+        }
+    }
+}
+
+/// Panel width and height, and the legend column's width, in pixels at scale 1.
+const PANEL: (f64, f64) = (520.0, 390.0);
+const LEGEND: f64 = 230.0;
+const HEADER: f64 = 84.0;
+
+/// A curve's point: (step, mean over seeds, half a standard deviation).
+type BandPoint = (f64, f64, f64);
+
 struct Plot<'a> {
-    title: String,
-    panels: &'a BTreeMap<String, BTreeMap<String, Series>>,
+    title: &'a str,
+    kind: CurveKind,
+    panels: &'a BTreeMap<String, BTreeMap<String, Vec<SeedResult>>>,
     panel_names: &'a [String],
     series_names: &'a [String],
     grid: &'a [u64],
-    cols: usize,
 }
 
 impl Plot<'_> {
-    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>) -> Result<()>
+    fn cols(&self) -> usize {
+        self.panel_names.len().clamp(1, if self.panel_names.len() > 4 { 4 } else { 2 })
+    }
+
+    fn size(&self, scale: f64) -> (u32, u32) {
+        let (cols, rows) = (self.cols(), self.panel_names.len().div_ceil(self.cols()));
+        let w = PANEL.0 * cols as f64 + LEGEND;
+        let h = PANEL.1 * rows as f64 + HEADER;
+        ((w * scale).round() as u32, (h * scale).round() as u32)
+    }
+
+    /// Each series' (index, points) in a panel.
+    fn lines(&self, series: &BTreeMap<String, Vec<SeedResult>>) -> Vec<(usize, Vec<BandPoint>)> {
+        let mut out = Vec::new();
+        for (i, name) in self.series_names.iter().enumerate() {
+            let Some(seeds) = series.get(name) else { continue };
+            let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+            match self.kind {
+                CurveKind::Training => {
+                    for (k, &x) in self.grid.iter().enumerate() {
+                        by_step.entry(x).or_default().extend(seeds.iter().filter_map(|r| r.curve[k]));
+                    }
+                }
+                CurveKind::Evaluation => {
+                    for r in seeds {
+                        for &(step, v) in &r.evaluations {
+                            by_step.entry(step).or_default().push(v);
+                        }
+                    }
+                }
+            }
+            let pts: Vec<BandPoint> = by_step
+                .into_iter()
+                .filter(|(_, v)| !v.is_empty())
+                .map(|(x, v)| {
+                    let (m, h) = mean_half_std(&v);
+                    (x as f64, m, h)
+                })
+                .collect();
+            out.push((i, pts));
+        }
+        out
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, Shift>, scale: f64) -> Result<()>
     where
         DB::ErrorType: 'static,
     {
         let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow::anyhow!("{e:?}");
+        let px = |v: f64| (v * scale).round() as i32;
+        let font = |size: f64| ("sans-serif", size * scale);
         root.fill(&WHITE).map_err(err)?;
-        let root = root.titled(&self.title, ("sans-serif", 24)).map_err(err)?;
-        let rows = self.panel_names.len().div_ceil(self.cols);
-        let areas = root.split_evenly((rows, self.cols));
+        let (header, body) = root.split_vertically(px(HEADER));
+        let title = format!("{}: {}", self.title, self.kind.file_stem());
+        header.draw(&Text::new(title, (px(16.0), px(10.0)), font(22.0))).map_err(err)?;
+        for (i, line) in self.kind.caption().iter().enumerate() {
+            header.draw(&Text::new(*line, (px(16.0), px(40.0 + 18.0 * i as f64)), font(13.0))).map_err(err)?;
+        }
+        let (plots, legend) = body.split_horizontally(body.dim_in_pixel().0 as i32 - px(LEGEND));
+        // The legend, outside the panels: one entry per series, colour and dash as drawn.
+        legend.draw(&Text::new("series", (px(10.0), px(14.0)), font(14.0))).map_err(err)?;
+        for (i, name) in self.series_names.iter().enumerate() {
+            let y = px(44.0 + 22.0 * i as f64);
+            let style = COLOURS[i % COLOURS.len()].stroke_width(px(3.0).max(1) as u32);
+            let segment = vec![(px(10.0), y), (px(40.0), y)];
+            if i % 2 == 1 {
+                legend.draw(&DashedPathElement::new(segment, px(6.0), px(4.0), style)).map_err(err)?;
+            } else {
+                legend.draw(&PathElement::new(segment, style)).map_err(err)?;
+            }
+            legend.draw(&Text::new(name.as_str(), (px(48.0), y - px(8.0)), font(13.0))).map_err(err)?;
+        }
+        let cols = self.cols();
+        let rows = self.panel_names.len().div_ceil(cols);
+        let areas = plots.split_evenly((rows, cols));
         for (panel, area) in self.panel_names.iter().zip(areas) {
-            let Some(series) = self.panels.get(panel) else {
-                area.draw(&Text::new(format!("{panel}: no readable runs"), (20, 40), ("sans-serif", 16)))
-                    .map_err(err)?;
-                continue;
-            };
-            // Mean and half-std band per grid point, over the seeds that have a value there.
-            let mut lines = Vec::new();
+            let lines = self.panels.get(panel).map(|s| self.lines(s)).unwrap_or_default();
             let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-            // In the suite's order (the legend's order too).
-            for (name, s) in self.series_names.iter().filter_map(|n| series.get_key_value(n)) {
-                let mut pts = Vec::new();
-                for (k, &x) in self.grid.iter().enumerate() {
-                    let vals: Vec<f64> = s.seeds.iter().filter_map(|r| r.grid_values[k]).collect();
-                    if vals.is_empty() {
-                        continue;
-                    }
-                    let (m, h) = mean_half_std(&vals);
+            for (_, pts) in &lines {
+                for &(_, m, h) in pts {
                     lo = lo.min(m - h);
                     hi = hi.max(m + h);
-                    pts.push((x as f64, m, h));
                 }
-                lines.push((name, pts));
             }
             if !lo.is_finite() {
-                lo = 0.0;
-                hi = 1.0;
+                let what = if self.kind == CurveKind::Evaluation { "no evaluations" } else { "no readable runs" };
+                area.draw(&Text::new(format!("{panel}: {what}"), (px(20.0), px(40.0)), font(16.0))).map_err(err)?;
+                continue;
             }
             let pad = ((hi - lo) * 0.05).max(1.0);
             let x_max = *self.grid.last().unwrap_or(&1) as f64;
             let mut chart = ChartBuilder::on(&area)
-                .caption(panel, ("sans-serif", 20))
-                .margin(12)
-                .x_label_area_size(40)
-                .y_label_area_size(64)
+                .caption(panel, font(18.0))
+                .margin(px(12.0))
+                .x_label_area_size(px(40.0))
+                .y_label_area_size(px(64.0))
                 .build_cartesian_2d(0.0..x_max, (lo - pad)..(hi + pad))
                 .map_err(err)?;
             chart
                 .configure_mesh()
                 .x_desc("environment steps")
-                .y_desc("average return (last 100 episodes)")
+                .y_desc(self.kind.y_label())
                 .x_label_formatter(&|x| if x_max >= 1e5 { format!("{:.0}k", x / 1000.0) } else { format!("{x:.0}") })
-                .label_style(("sans-serif", 13))
-                .axis_desc_style(("sans-serif", 14))
+                .label_style(font(12.0))
+                .axis_desc_style(font(13.0))
                 .light_line_style(WHITE.mix(0.0))
                 .draw()
                 .map_err(err)?;
-            for (name, pts) in &lines {
-                let i = self.series_names.iter().position(|n| n == *name).unwrap_or(0);
+            for (i, pts) in &lines {
                 let colour = COLOURS[i % COLOURS.len()];
                 if pts.len() > 1 {
                     let mut band: Vec<(f64, f64)> = pts.iter().map(|&(x, m, h)| (x, m + h)).collect();
                     band.extend(pts.iter().rev().map(|&(x, m, h)| (x, m - h)));
-                    chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.18).filled()))).map_err(err)?;
+                    chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.15).filled()))).map_err(err)?;
                 }
-                chart
-                    .draw_series(LineSeries::new(pts.iter().map(|&(x, m, _)| (x, m)), colour.stroke_width(2)))
-                    .map_err(err)?
-                    .label(name.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(3)));
+                let style = colour.stroke_width(px(2.0).max(1) as u32);
+                let points = pts.iter().map(|&(x, m, _)| (x, m));
+                // Every other series dashed: lines that run together (PPO and A2C) stay apart.
+                if i % 2 == 1 {
+                    chart.draw_series(DashedLineSeries::new(points, px(6.0), px(4.0), style)).map_err(err)?;
+                } else {
+                    chart.draw_series(LineSeries::new(points, style)).map_err(err)?;
+                }
+                if pts.len() == 1 {
+                    chart
+                        .draw_series(pts.iter().map(|&(x, m, _)| Circle::new((x, m), px(3.0), style.filled())))
+                        .map_err(err)?;
+                }
             }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperLeft)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK.mix(0.3))
-                .label_font(("sans-serif", 13))
-                .draw()
-                .map_err(err)?;
         }
         root.present().map_err(err)?;
         Ok(())
@@ -416,5 +770,26 @@ mod tests {
         let g = on_grid(&s, &[5, 10, 15, 2500]);
         assert_eq!(g, vec![None, Some(1.0), Some(1.0), Some(s[249].1)]);
         assert_eq!(mean_half_std(&[1.0, 3.0]), (2.0, 0.5));
+    }
+
+    #[test]
+    fn interquartile_mean_cuts_a_quarter_from_each_end() {
+        // scipy.stats.trim_mean([1, 2, 3, 4, 5, 6, 7, 100], 0.25) = mean(3, 4, 5, 6) = 4.5
+        assert_eq!(interquartile_mean(&[100.0, 2.0, 7.0, 1.0, 3.0, 6.0, 5.0, 4.0]), 4.5);
+        assert_eq!(interquartile_mean(&[1.0, 2.0, 9.0]), 4.0, "fewer than 4: nothing cut");
+    }
+
+    #[test]
+    fn bootstrap_intervals_hold_the_estimate_and_narrow_with_more_seeds() {
+        assert_eq!(bootstrap(&[], mean), None);
+        assert_eq!(bootstrap(&[3.0], mean), Some(Estimate { value: 3.0, ci: None }));
+        let few: Vec<f64> = (0..5).map(|i| (i * 37 % 11) as f64).collect();
+        let many: Vec<f64> = (0..80).map(|i| (i * 37 % 11) as f64).collect();
+        let (a, b) = (bootstrap(&few, mean).unwrap(), bootstrap(&many, mean).unwrap());
+        let (lo, hi) = a.ci.unwrap();
+        assert!(lo <= a.value && a.value <= hi && lo < hi, "{a:?}");
+        let width = |e: Estimate| e.ci.unwrap().1 - e.ci.unwrap().0;
+        assert!(width(b) < width(a) / 2.0, "{a:?} {b:?}");
+        assert_eq!(bootstrap(&few, mean), bootstrap(&few, mean), "the same report every time");
     }
 }

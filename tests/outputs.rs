@@ -10,6 +10,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 const QUICK: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/quick.toml");
+const TINY_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml");
 
 fn vdfp(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu")).args(args).output().expect("run vdfp-gpu");
@@ -94,5 +95,93 @@ fn event_files_equal_the_csvs_in_tensorboards_reader_across_a_crash_and_resume()
     assert_eq!(events.len(), 2, "one event file per start");
     let said = python_check("tensorboard_matches_csv.py", &[run.to_str().unwrap()]);
     assert!(said.contains("match"), "{said}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_users_two_by_two_grid_with_two_seeds_runs_resumes_refuses_changes_and_reports() {
+    let dir = scratch("grid");
+    let grid = dir.join("grid.toml");
+    let text = format!(
+        "base = {:?}\nseeds = [1, 2]\n[set]\nalgo = \"ddpg\"\ntotal_steps = 400\nddpg.random_steps = 100\n[grid]\nddpg.lr_actor = [1e-4, 3e-4]\n\"ddpg.batch_size\" = [16, 32]\n",
+        TINY_CONFIG
+    );
+    std::fs::write(&grid, &text).unwrap();
+    let out = dir.join("sweep");
+    let args = ["sweep", grid.to_str().unwrap(), "--out", out.to_str().unwrap(), "--device", "cpu", "--jobs", "2"];
+    let (ok, said, err) = vdfp(&args);
+    assert!(ok && said.contains("8 of 8 runs to do"), "{said}{err}");
+    let (ok, said, err) = vdfp(&args);
+    assert!(ok && said.contains("0 of 8 runs to do"), "finished runs are skipped: {said}{err}");
+
+    let (ok, said, err) = vdfp(&["report", out.to_str().unwrap()]);
+    assert!(ok && said.contains("report of 8 runs (0 left out)"), "{said}{err}");
+    let md = std::fs::read_to_string(out.join("report/results.md")).unwrap();
+    for series in [
+        "DDPG ddpg.batch_size=16, ddpg.lr_actor=0.0001",
+        "DDPG ddpg.batch_size=16, ddpg.lr_actor=0.0003",
+        "DDPG ddpg.batch_size=32, ddpg.lr_actor=0.0001",
+        "DDPG ddpg.batch_size=32, ddpg.lr_actor=0.0003",
+    ] {
+        assert!(md.contains(&format!("| InvertedPendulum-v5 | {series} | 2 |")), "{series}:\n{md}");
+    }
+    for f in ["training.png", "training.svg", "evaluation.png", "evaluation.svg", "results.csv"] {
+        assert!(std::fs::metadata(out.join("report").join(f)).unwrap().len() > 100, "{f}");
+    }
+
+    // On Slurm: one array task per run, each running `sweep GRID --index i`.
+    let bin = dir.join("fake-bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    std::fs::write(bin.join("sbatch"), "#!/bin/sh\necho 4242\n").unwrap();
+    assert!(Command::new("chmod").args(["+x", bin.join("sbatch").to_str().unwrap()]).status().unwrap().success());
+    let on_slurm = dir.join("slurm");
+    let path = format!("{}:{}", bin.display(), std::env::var("PATH").unwrap());
+    let out_slurm = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+        .args(["sweep", grid.to_str().unwrap(), "--out", on_slurm.to_str().unwrap(), "--device", "cpu", "--slurm"])
+        .env("PATH", &path)
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out_slurm.stdout).contains("submitted job array 4242"), "{out_slurm:?}");
+    let script = std::fs::read_to_string(on_slurm.join("slurm-array.sh")).unwrap();
+    assert!(script.contains("#SBATCH --array=0,1,2,3,4,5,6,7") && script.contains("grid.toml"), "{script}");
+    let task =
+        Command::new("bash").arg(on_slurm.join("slurm-array.sh")).env("SLURM_ARRAY_TASK_ID", "5").output().unwrap();
+    assert!(task.status.success(), "{task:?}");
+    let (_, listed, _) = vdfp(&["sweep", grid.to_str().unwrap(), "--out", on_slurm.to_str().unwrap(), "--list"]);
+    assert_eq!(listed.matches("Finished").count(), 1, "array task 5 ran its run:\n{listed}");
+
+    // The grid file changed under a started sweep: refused, nothing run.
+    std::fs::write(&grid, text.replace("[16, 32]", "[16, 64]")).unwrap();
+    let (ok, _, err) = vdfp(&args);
+    assert!(!ok && err.contains("another version of the grid file"), "{err}");
+    // A misspelt key names the nearest one before anything runs.
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, format!("base = {TINY_CONFIG:?}\n[grid]\nddpg.lr_actr = [1e-4, 3e-4]\n")).unwrap();
+    let (ok, _, err) = vdfp(&["sweep", bad.to_str().unwrap(), "--out", dir.join("bad").to_str().unwrap()]);
+    assert!(!ok && err.contains("did you mean ddpg.lr_actor"), "{err}");
+    assert!(!dir.join("bad").exists(), "a refused grid creates no sweep folder");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_report_on_a_folder_of_plain_runs_groups_them_by_what_differs() {
+    let dir = scratch("plain-report");
+    let run_dir = format!("run.dir=\"{}\"", dir.join("runs").display());
+    for (algo, seed) in [("ddpg", "seed=1"), ("ddpg", "seed=2"), ("ppo", "seed=1")] {
+        let mut args = train_args(TINY_CONFIG, algo, "total_steps=400", &run_dir);
+        args.extend(["--set", seed, "--set", "ddpg.random_steps=100", "--set", "ppo.min_steps_per_update=256"]);
+        let (ok, _, err) = vdfp(&args);
+        assert!(ok, "{err}");
+    }
+    let (ok, said, err) = vdfp(&["report", dir.to_str().unwrap(), "--dpi", "80"]);
+    assert!(ok && said.contains("report of 3 runs (0 left out)"), "{said}{err}");
+    let md = std::fs::read_to_string(dir.join("report/results.md")).unwrap();
+    assert!(
+        md.contains("| InvertedPendulum-v5 | DDPG | 2 |") && md.contains("| InvertedPendulum-v5 | PPO | 1 |"),
+        "{md}"
+    );
+    assert!(md.contains("10000 resamples") && !md.contains("NaN"), "{md}");
+    let png = std::fs::read(dir.join("report/training.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -79,11 +79,11 @@ fn a_sweep_runs_skips_finished_runs_resumes_interrupted_ones_and_reports() {
         "{out}{err}"
     );
     let md = std::fs::read_to_string(dir.join("report/results.md")).unwrap();
-    assert!(md.contains("Left out (1)") && md.contains("| InvertedPendulum-v5 | ddpg | 1 |"), "{md}");
-    for f in ["curves.png", "curves.svg", "results.csv"] {
+    assert!(md.contains("Left out (1)") && md.contains("| InvertedPendulum-v5 | DDPG | 1 |"), "{md}");
+    for f in ["training.png", "training.svg", "evaluation.png", "evaluation.svg", "results.csv"] {
         assert!(std::fs::metadata(dir.join("report").join(f)).unwrap().len() > 100, "{f}");
     }
-    let png = std::fs::read(dir.join("report/curves.png")).unwrap();
+    let png = std::fs::read(dir.join("report/training.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     // Missing metrics likewise.
     std::fs::remove_file(&metrics).unwrap();
@@ -109,8 +109,9 @@ fn sweep_refuses_unknown_suites_and_folders_of_another_suite_or_version() {
     std::fs::write(&info, text).unwrap();
     let (ok, _, err) = vdfp(&["sweep", "smoke", "--out", dir.to_str().unwrap()], &[]);
     assert!(!ok && err.contains("written by vdfp-gpu 0.0.0-old"), "{err}");
-    let (ok, _, err) = vdfp(&["report", "/tmp"], &[]);
-    assert!(!ok && err.contains("not a sweep folder"), "{err}");
+    let empty = scratch("no-runs");
+    let (ok, _, err) = vdfp(&["report", empty.to_str().unwrap()], &[]);
+    assert!(!ok && err.contains("holds no run folders"), "{err}");
 }
 
 #[test]

@@ -1,8 +1,9 @@
-//! `vdfp-gpu sweep`: a suite's runs as separate `vdfp-gpu train` processes,
-//! on this machine (`--jobs` at once) or as one Slurm job array.
+//! `vdfp-gpu sweep`: a suite's runs, or a grid file's (see [`grid`]), as
+//! separate `vdfp-gpu train` processes, on this machine (`--jobs` at once) or
+//! as one Slurm job array.
 //!
-//! A sweep folder holds `sweep.json` (suite, quick or full, the version that
-//! wrote it and the run names), `runs/<run name>/` (each run's parent
+//! A sweep folder holds `sweep.json` (suite or grid file, quick or full, the
+//! version that wrote it and the run names), `runs/<run name>/` (each run's parent
 //! folder: the run folder `train` creates lies inside it), `logs/`, and
 //! `abandoned/` (runs that stopped before their first checkpoint, kept when
 //! they are started over).
@@ -10,6 +11,7 @@
 //! from their checkpoints, so an interrupted sweep, a failed run or a failed
 //! array task is redone by running the same command again.
 
+pub mod grid;
 pub mod suite;
 
 use std::path::{Path, PathBuf};
@@ -24,10 +26,63 @@ pub use suite::{RunSpec, SUITES, suite};
 /// What `sweep.json` records.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SweepInfo {
+    /// The suite's name, or the grid file's absolute path.
     pub suite: String,
     pub quick: bool,
     pub version: String,
     pub runs: Vec<String>,
+    /// A grid sweep's grid file, as it was when the sweep started.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grid_text: Option<String>,
+}
+
+/// What a sweep runs: a named suite (full or quick) or a grid file.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SweepSource {
+    Suite { name: String, quick: bool },
+    Grid(PathBuf),
+}
+
+impl SweepSource {
+    /// `sweep`'s argument: a grid file where it names a `.toml` file or an existing file, else a suite.
+    pub fn parse(arg: &str, quick: bool) -> Result<Self> {
+        let path = Path::new(arg);
+        if arg.ends_with(".toml") || path.is_file() {
+            if quick {
+                bail!(
+                    "--quick shortens the paper's suites; a grid sets its own schedule (e.g. [set] total_steps = ...)"
+                );
+            }
+            let abs = std::fs::canonicalize(path).with_context(|| format!("grid file {arg}"))?;
+            return Ok(SweepSource::Grid(abs));
+        }
+        Ok(SweepSource::Suite { name: arg.to_string(), quick })
+    }
+
+    /// The word `sweep` takes for it again (in Slurm scripts).
+    pub fn argument(&self) -> String {
+        match self {
+            SweepSource::Suite { name, .. } => name.clone(),
+            SweepSource::Grid(path) => path.display().to_string(),
+        }
+    }
+
+    /// A name for job names: the suite's, or the grid file's stem.
+    pub fn short_name(&self) -> String {
+        match self {
+            SweepSource::Suite { name, .. } => name.clone(),
+            SweepSource::Grid(path) => path
+                .file_stem()
+                .map(|s| {
+                    s.to_string_lossy().chars().filter(|c| c.is_ascii_alphanumeric() || "-_.".contains(*c)).collect()
+                })
+                .unwrap_or_else(|| "grid".into()),
+        }
+    }
+
+    fn quick(&self) -> bool {
+        matches!(self, SweepSource::Suite { quick: true, .. })
+    }
 }
 
 /// How a suite's run stands in its sweep folder.
@@ -58,19 +113,35 @@ pub struct SlurmOptions {
 /// A sweep folder of one suite.
 pub struct Sweep {
     pub dir: PathBuf,
+    pub source: SweepSource,
     pub info: SweepInfo,
     pub runs: Vec<RunSpec>,
 }
 
 impl Sweep {
-    /// Opens `dir` for `suite` (creating it), refusing a folder written for another suite, form or version.
+    /// Opens `dir` for a suite (creating it), refusing a folder written for another suite, form or version.
     pub fn open(dir: &Path, suite_name: &str, quick: bool) -> Result<Self> {
-        let runs = suite(suite_name, quick).map_err(anyhow::Error::msg)?;
+        Self::open_source(dir, SweepSource::Suite { name: suite_name.into(), quick })
+    }
+
+    /// Opens `dir` for a suite or a grid (creating it), refusing a folder
+    /// written for another suite, form, grid or version.
+    pub fn open_source(dir: &Path, source: SweepSource) -> Result<Self> {
+        let (runs, grid_text) = match &source {
+            SweepSource::Suite { name, quick } => (suite(name, *quick).map_err(anyhow::Error::msg)?, None),
+            SweepSource::Grid(path) => {
+                let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+                (grid::grid(path).map_err(anyhow::Error::msg)?, Some(text))
+            }
+        };
+        let (suite_name, quick) = (source.argument(), source.quick());
+        let suite_name = suite_name.as_str();
         let info = SweepInfo {
             suite: suite_name.into(),
             quick,
             version: env!("CARGO_PKG_VERSION").into(),
             runs: runs.iter().map(|r| r.name.clone()).collect(),
+            grid_text,
         };
         let path = dir.join("sweep.json");
         if path.exists() {
@@ -86,6 +157,12 @@ impl Sweep {
                     found.suite,
                     form(quick),
                     suite_name
+                );
+            }
+            if found.grid_text != info.grid_text {
+                bail!(
+                    "{} was started from another version of the grid file {suite_name}: use another --out folder, or restore the file",
+                    dir.display()
                 );
             }
             if found.version != info.version || found.runs != info.runs {
@@ -104,7 +181,7 @@ impl Sweep {
         for sub in ["runs", "logs"] {
             std::fs::create_dir_all(dir.join(sub)).with_context(|| format!("creating {}", dir.join(sub).display()))?;
         }
-        Ok(Sweep { dir: dir.to_path_buf(), info, runs })
+        Ok(Sweep { dir: dir.to_path_buf(), source, info, runs })
     }
 
     /// The folder `train` puts run `i`'s run folder in.
@@ -312,7 +389,7 @@ impl Sweep {
         // Paths go on sbatch's command line (no parsing) and, quoted, into
         // the script, so spaces and any other characters in them are safe.
         let mut script = String::from("#!/bin/bash\n");
-        script.push_str(&format!("#SBATCH --job-name=vdfp-{}\n#SBATCH --array={indices}\n", self.info.suite));
+        script.push_str(&format!("#SBATCH --job-name=vdfp-{}\n#SBATCH --array={indices}\n", self.source.short_name()));
         // SIGTERM two minutes before the time limit: the run checkpoints and stops, and the next submission resumes it.
         script.push_str("#SBATCH --signal=TERM@120\n");
         if let Some(p) = &opts.partition {
@@ -331,7 +408,7 @@ impl Sweep {
         script.push_str(&format!(
             "exec {} sweep {}{quick} --out {} --device {device} --index \"$SLURM_ARRAY_TASK_ID\"\n",
             shell_quote(&exe.display().to_string()),
-            shell_quote(&self.info.suite),
+            shell_quote(&self.source.argument()),
             shell_quote(&dir.display().to_string())
         ));
         let path = dir.join("slurm-array.sh");

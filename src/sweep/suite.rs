@@ -19,15 +19,15 @@ pub struct RunSpec {
     /// The series inside the panel (algorithm or ablation variant).
     pub series: String,
     pub seed: u64,
-    /// The base config's name (under configs/) and text.
-    pub base: (&'static str, &'static str),
+    /// The base config's name (a file under configs/, or a grid's base path) and text.
+    pub base: (String, String),
     pub sets: Vec<String>,
 }
 
 impl RunSpec {
     /// The run's full config, as `vdfp-gpu train` would resolve it.
     pub fn config(&self) -> Result<RunConfig, crate::config::ConfigError> {
-        RunConfig::load(Some(self.base), &self.sets)
+        RunConfig::load(Some((&self.base.0, &self.base.1)), &self.sets)
     }
 }
 
@@ -60,8 +60,9 @@ configs!(
     "walker2d_delay2_d128.toml",
 );
 
-fn base(name: &str) -> (&'static str, &'static str) {
-    *CONFIGS.iter().find(|(n, _)| *n == name).unwrap_or_else(|| panic!("{name} is embedded"))
+fn base(name: &str) -> (String, String) {
+    let (name, text) = CONFIGS.iter().find(|(n, _)| *n == name).unwrap_or_else(|| panic!("{name} is embedded"));
+    (name.to_string(), text.to_string())
 }
 
 /// Settings that shrink a run to a quick look: few steps, short random and
