@@ -111,13 +111,43 @@ pub enum Command {
         #[arg(long, default_value_t = 150, value_parser = clap::value_parser!(u32).range(25..=1200))]
         dpi: u32,
     },
-    /// Evaluate a run's checkpoint with the deterministic policy.
+    /// Evaluate a run's checkpoint with the deterministic policy (and record a video of it).
     Eval {
         /// The run folder.
         run: PathBuf,
         #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..))]
         episodes: u32,
         #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+        device: DeviceChoice,
+        /// Render the episodes into this file: H.264 `.mp4`, or `.gif`.
+        #[arg(long)]
+        video: Option<PathBuf>,
+        /// Video frame width in pixels.
+        #[arg(long, default_value_t = 480, requires = "video")]
+        width: u32,
+        /// Video frame height in pixels.
+        #[arg(long, default_value_t = 480, requires = "video")]
+        height: u32,
+        /// Frames per second (default: the task's control frequency, one frame per env step).
+        #[arg(long, requires = "video")]
+        fps: Option<f64>,
+    },
+    /// Export a run's deterministic actor as an ONNX model (observation -> action in the control range).
+    Export {
+        /// The run folder.
+        run: PathBuf,
+        /// The ONNX file to write.
+        #[arg(long)]
+        onnx: PathBuf,
+    },
+    /// Act with a run's deterministic policy: JSON-lines observations in, `{"action": [...]}` lines out.
+    Act {
+        /// The run folder.
+        run: PathBuf,
+        /// Observations, one JSON array per line (`-`: standard input).
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
         device: DeviceChoice,
     },
 }
@@ -222,7 +252,12 @@ pub fn run(cli: Cli) -> Result<()> {
                 progress_every,
             )
         }
-        Command::Eval { run, episodes, device } => crate::train_cmd::eval(&run, episodes, device),
+        Command::Eval { run, episodes, device, video, width, height, fps } => {
+            let options = crate::video::VideoOptions { width, height, fps };
+            crate::train_cmd::eval(&run, episodes, device, video.as_deref().map(|v| (v, options)))
+        }
+        Command::Export { run, onnx } => crate::export::export_onnx(&run, &onnx),
+        Command::Act { run, input, device } => crate::train_cmd::act(&run, &input, device),
         Command::Sweep {
             suite,
             quick,

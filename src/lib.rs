@@ -24,6 +24,7 @@ pub mod cli;
 pub mod config;
 pub mod env;
 pub mod error;
+pub mod export;
 pub mod gpu;
 pub mod kernels;
 pub mod nn;
@@ -31,6 +32,7 @@ pub mod report;
 pub mod run;
 pub mod sweep;
 pub mod train_cmd;
+pub mod video;
 
 pub use error::{Error, Result};
 

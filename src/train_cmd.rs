@@ -278,9 +278,29 @@ pub fn train(
         config.total_steps,
         config.total_steps.saturating_sub(trainer.step())
     );
+    let to_go = config.total_steps.saturating_sub(trainer.step());
+    // A resumed run estimates from its own last logged rate; a new one once it has run a little.
+    let past_rate = last_logged_rate(&run.metrics_path());
+    match past_rate {
+        Some(rate) if to_go > 0 => {
+            eprintln!(
+                "estimated time: {} (at the {rate:.0} steps/s this run last logged)",
+                duration_text(to_go as f64 / rate)
+            )
+        }
+        _ if to_go > 0 => eprintln!("estimated time: printed after the first 1% of the steps"),
+        _ => {}
+    }
+    let (first_step, estimate_after) = (trainer.step(), (to_go / 100).max(100));
+    let mut estimated = past_rate.is_some();
     let mut last_line = std::time::Instant::now();
     let mut last_eval_shown = None;
     let result = trainer.train(&run, &stop, |p| {
+        if !estimated && p.step - first_step >= estimate_after && p.step < p.total {
+            estimated = true;
+            let left = (p.total - p.step) as f64 / p.steps_per_second.max(1e-9);
+            eprintln!("estimated time to go: {} (at {:.0} steps/s so far)", duration_text(left), p.steps_per_second);
+        }
         let fmt = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
         let msg = format!(
             "{} | {:.0} steps/s | return latest {} mean(100) {}",
@@ -308,6 +328,15 @@ pub fn train(
     });
     bar.finish_and_clear();
     finish(result, &run, &resume_hint)
+}
+
+/// The `charts/SPS` of a run's last `metrics.csv` row, if there is one.
+fn last_logged_rate(metrics: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(metrics).ok()?;
+    let mut lines = text.lines();
+    let col = lines.next()?.split(',').position(|h| h == "charts/SPS")?;
+    let rate: f64 = lines.last()?.split(',').nth(col)?.parse().ok()?;
+    (rate.is_finite() && rate > 0.0).then_some(rate)
 }
 
 /// Seconds as `1h02m`, `3m05s` or `12s`.
@@ -370,18 +399,78 @@ fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir, resume_hint: &
     Ok(())
 }
 
-pub fn eval(path: &Path, episodes: u32, device: DeviceChoice) -> Result<()> {
+/// A run's checkpoint loaded into a trainer, with its config and step.
+fn load_run(path: &Path, device: DeviceChoice, what: &str) -> Result<(Trainer<'static>, RunConfig, u64)> {
     let (run, config) = RunDir::open(path)?;
     let ckpt = checkpoint::load(&run.path)?;
-    check_same_model_config(&run, &config, &ckpt, "evaluate")?;
+    check_same_model_config(&run, &config, &ckpt, what)?;
     let step = ckpt.state.step;
     let mut trainer = Trainer::new(&config, agent(&config, device)?)?;
     trainer.restore(ckpt, &run.path.display().to_string())?;
-    let (mean, std) = trainer.evaluate(episodes)?;
+    Ok((trainer, config, step))
+}
+
+/// `vdfp-gpu eval`: the deterministic policy's mean return, and a video of it when asked.
+pub fn eval(
+    path: &Path,
+    episodes: u32,
+    device: DeviceChoice,
+    video: Option<(&Path, crate::video::VideoOptions)>,
+) -> Result<()> {
+    let (mut trainer, config, step) = load_run(path, device, "evaluate")?;
+    let (mean, std) = match video {
+        None => trainer.evaluate(episodes)?,
+        Some((file, options)) => {
+            let (kind, params) = config.task()?;
+            let mut recorder = crate::video::Recorder::new(kind, params, file, options)?;
+            let result = trainer.evaluate_watched(episodes, &mut |task| {
+                recorder.frame(task).map_err(|e| crate::algo::trainer::TrainError::Watch(format!("{e:#}")))
+            })?;
+            let frames = recorder.finish()?;
+            println!("wrote {} ({frames} frames, {episodes} episodes)", file.display());
+            result
+        }
+    };
     println!(
         "{}: checkpoint at step {step}, {episodes} episodes: mean return {mean:.2}, std {std:.2}",
         config.env.task
     );
+    Ok(())
+}
+
+/// `vdfp-gpu act`: one action per observation line (a JSON array), as `{"action": [...]}` lines.
+pub fn act(path: &Path, input: &Path, device: DeviceChoice) -> Result<()> {
+    use std::io::{BufRead, Write};
+    let (mut trainer, config, _) = load_run(path, device, "act with")?;
+    let (kind, params) = config.task()?;
+    let width = crate::env::Task::new(kind, params.clone(), 0)?.obs_dim();
+    let time = if params.time_feature { " (the observation, then the time feature t/1000)" } else { "" };
+    let reader: Box<dyn std::io::BufRead> = if input == Path::new("-") {
+        Box::new(std::io::BufReader::new(std::io::stdin()))
+    } else {
+        let file = std::fs::File::open(input).with_context(|| format!("opening {}", input.display()))?;
+        Box::new(std::io::BufReader::new(file))
+    };
+    let stdout = std::io::stdout();
+    let mut out = std::io::BufWriter::new(stdout.lock());
+    for (n, line) in reader.lines().enumerate() {
+        let line = line.with_context(|| format!("reading {}", input.display()))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let obs: Vec<f64> = serde_json::from_str(&line)
+            .with_context(|| format!("{} line {}: expected a JSON array of numbers", input.display(), n + 1))?;
+        if obs.len() != width {
+            bail!("{} line {}: {} values, but this policy takes {width}{time}", input.display(), n + 1, obs.len());
+        }
+        if let Some(v) = obs.iter().find(|v| !v.is_finite()) {
+            bail!("{} line {}: {v} is not a finite number", input.display(), n + 1);
+        }
+        let obs32: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
+        let action = trainer.deterministic_action(&obs32)?;
+        writeln!(out, "{}", serde_json::json!({ "action": action }))?;
+    }
+    out.flush()?;
     Ok(())
 }
 

@@ -207,6 +207,7 @@ fn a_redirected_run_logs_progress_lines() {
     let (ok, _, err) = vdfp(&args);
     assert!(ok, "{err}");
     assert!(err.contains("training InvertedPendulum-v5 with ddpg from step 0 to 3000"), "{err}");
+    assert!(err.contains("estimated time to go: ") && err.contains("steps/s so far"), "{err}");
     assert_eq!(err.matches(": evaluation ").count(), 3, "a line per evaluation:\n{err}");
     assert!(
         err.lines().filter(|l| l.contains("steps/s") && l.contains("ETA")).count() >= 2,

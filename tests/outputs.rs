@@ -185,3 +185,95 @@ fn a_report_on_a_folder_of_plain_runs_groups_them_by_what_differs() {
     assert_eq!(&png[1..4], b"PNG");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A short run of `algo` on the tiny config (InvertedPendulum-v5, control range [-3, 3]).
+fn tiny_run(dir: &Path, algo: &str) -> PathBuf {
+    let parent = dir.join(algo);
+    let run_dir = format!("run.dir=\"{}\"", parent.display());
+    let mut args = train_args(TINY_CONFIG, algo, "total_steps=300", &run_dir);
+    for set in ["ddpg.random_steps=100", "ddsr.random_steps=100", "td3.random_steps=100", "sac.random_steps=100"] {
+        args.extend(["--set", set]);
+    }
+    args.extend(["--set", "ppo.min_steps_per_update=256", "--set", "a2c.min_steps_per_update=256"]);
+    let (ok, _, err) = vdfp(&args);
+    assert!(ok, "{algo}: {err}");
+    run_folder(&parent)
+}
+
+#[test]
+fn every_algorithms_onnx_actor_gives_acts_actions_in_onnx_runtime() {
+    let dir = scratch("onnx");
+    for algo in ["vdfp", "ddpg", "ddsr", "td3", "sac", "ppo", "a2c"] {
+        let run = tiny_run(&dir, algo);
+        let model = dir.join(format!("{algo}.onnx"));
+        let (ok, said, err) = vdfp(&["export", run.to_str().unwrap(), "--onnx", model.to_str().unwrap()]);
+        assert!(ok && said.contains("control range"), "{algo}: {said}{err}");
+        let obs = dir.join(format!("{algo}.jsonl"));
+        let onnx = python_check("onnx_actions.py", &[model.to_str().unwrap(), obs.to_str().unwrap(), "40"]);
+        let (ok, acted, err) = vdfp(&["act", run.to_str().unwrap(), "--input", obs.to_str().unwrap()]);
+        assert!(ok, "{algo}: {err}");
+        let onnx: Vec<Vec<f64>> = onnx.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        let acted: Vec<Vec<f64>> = acted
+            .lines()
+            .map(|l| {
+                serde_json::from_value(serde_json::from_str::<serde_json::Value>(l).unwrap()["action"].clone()).unwrap()
+            })
+            .collect();
+        assert_eq!(onnx.len(), 40, "{algo}");
+        assert_eq!(acted.len(), 40, "{algo}");
+        let mut spread = 0.0f64;
+        for (a, b) in onnx.iter().zip(&acted) {
+            assert_eq!(a.len(), b.len(), "{algo}");
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() <= 1e-5, "{algo}: ONNX {x} vs act {y}");
+                assert!((-3.0..=3.0).contains(y), "{algo}: {y} outside the control range");
+                spread = spread.max((y - acted[0][0]).abs());
+            }
+        }
+        assert!(spread > 1e-4, "{algo}: the actions do not depend on the observation");
+    }
+    // A wrong observation width is refused with the width the policy takes.
+    let run = run_folder(&dir.join("ddpg"));
+    let bad = dir.join("bad.jsonl");
+    std::fs::write(&bad, "[0.1, 0.2]\n").unwrap();
+    let (ok, _, err) = vdfp(&["act", run.to_str().unwrap(), "--input", bad.to_str().unwrap()]);
+    assert!(!ok && err.contains("2 values, but this policy takes 5") && err.contains("time feature"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn an_evaluation_video_decodes_in_imageio_and_moves() {
+    let dir = scratch("video");
+    let run = tiny_run(&dir, "ddpg");
+    for (name, w, h) in [("eval.mp4", "96", "64"), ("eval.gif", "64", "48")] {
+        let file = dir.join(name);
+        let (ok, said, err) = vdfp(&[
+            "eval",
+            run.to_str().unwrap(),
+            "--device",
+            "cpu",
+            "--episodes",
+            "2",
+            "--video",
+            file.to_str().unwrap(),
+            "--width",
+            w,
+            "--height",
+            h,
+        ]);
+        assert!(ok, "{err}");
+        // One frame after each reset and each step.
+        let frames: &str =
+            said.split("wrote ").nth(1).and_then(|s| s.split(" (").nth(1)).unwrap().split(' ').next().unwrap();
+        let checked = python_check("video_frames.py", &[file.to_str().unwrap(), frames, w, h]);
+        assert!(checked.contains("frames"), "{checked}");
+    }
+    // Bad requests fail before any rendering, leaving no file.
+    let odd = dir.join("odd.mp4");
+    let (ok, _, err) = vdfp(&["eval", run.to_str().unwrap(), "--video", odd.to_str().unwrap(), "--width", "95"]);
+    assert!(!ok && err.contains("even width"), "{err}");
+    let (ok, _, err) = vdfp(&["eval", run.to_str().unwrap(), "--video", dir.join("x.avi").to_str().unwrap()]);
+    assert!(!ok && err.contains(".mp4 (H.264) or .gif"), "{err}");
+    assert!(!odd.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -49,6 +49,9 @@ pub enum TrainError {
     Run(#[from] crate::run::RunError),
     #[error("cannot resume {run}: {message}")]
     Resume { run: String, message: String },
+    /// What watched an evaluation failed (a video's renderer or encoder).
+    #[error("{0}")]
+    Watch(String),
 }
 
 /// What a finished (or interrupted) run reports.
@@ -299,17 +302,36 @@ impl<'a> Trainer<'a> {
     }
 
     /// Runs `episodes` deterministic-policy episodes; returns (mean, std) of their returns.
+    /// The deterministic policy's action for `obs`, in the task's control range.
+    pub fn deterministic_action(&mut self, obs: &[f32]) -> Result<Vec<f64>, TrainError> {
+        let action: Vec<f64> = self.agent.policy(obs)?.iter().map(|&a| a as f64).collect();
+        let bounds = Task::new(self.kind, self.params.clone(), 0)?.action_bounds().to_vec();
+        Ok(to_control(&action, &bounds))
+    }
+
     pub fn evaluate(&mut self, episodes: u32) -> Result<(f64, f64), TrainError> {
+        self.evaluate_watched(episodes, &mut |_| Ok(()))
+    }
+
+    /// [`evaluate`](Self::evaluate), calling `watch` with the task after each
+    /// reset and each step (to render it).
+    pub fn evaluate_watched(
+        &mut self,
+        episodes: u32,
+        watch: &mut dyn FnMut(&mut Task) -> Result<(), TrainError>,
+    ) -> Result<(f64, f64), TrainError> {
         let mut task = Task::new(self.kind, self.params.clone(), 0)?;
         let mut returns = Vec::new();
         for e in 0..episodes {
             task.seed(stream_seed(self.config.seed, PURPOSE_EVAL, self.evaluations * 1000 + e as u64));
             let mut obs = task.reset();
+            watch(&mut task)?;
             let mut total = 0.0;
             loop {
                 let obs32: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
                 let action: Vec<f64> = self.agent.policy(&obs32)?.iter().map(|&a| a as f64).collect();
                 let step = task.step(&to_control(&action, task.action_bounds()))?;
+                watch(&mut task)?;
                 total += step.reward;
                 if step.done() {
                     break;

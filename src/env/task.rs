@@ -306,6 +306,16 @@ pub struct Task {
 impl Task {
     /// Loads the task's model from [`assets_dir`] with the given settings.
     pub fn new(kind: TaskKind, params: TaskParams, seed: u64) -> Result<Self, EnvError> {
+        Task::load(kind, params, seed, None)
+    }
+
+    /// The task with an offscreen framebuffer of at least `width` x `height`
+    /// pixels (MuJoCo renders no larger than the model's `offwidth` and `offheight`).
+    pub fn for_rendering(kind: TaskKind, params: TaskParams, width: u32, height: u32) -> Result<Self, EnvError> {
+        Task::load(kind, params, 0, Some((width, height)))
+    }
+
+    fn load(kind: TaskKind, params: TaskParams, seed: u64, offscreen: Option<(u32, u32)>) -> Result<Self, EnvError> {
         super::install_warning_handler();
         let path = assets_dir().join(kind.xml_file());
         if !path.is_file() {
@@ -316,8 +326,14 @@ impl Task {
                         .into(),
             });
         }
-        let model =
+        let mut model =
             MjModel::from_xml(&path).map_err(|e| EnvError::Model { path: path.clone(), message: e.to_string() })?;
+        if let Some((width, height)) = offscreen {
+            // SAFETY: plain integers of the model's visual settings, written before anything reads them.
+            let global = unsafe { &mut model.ffi_mut().vis.global };
+            global.offwidth = global.offwidth.max(width as i32);
+            global.offheight = global.offheight.max(height as i32);
+        }
         let model = Arc::new(model);
         let data = MjData::new(model.clone());
         let init_qpos = data.qpos().to_vec();
@@ -420,6 +436,25 @@ impl Task {
         self.data.reset();
         self.write_state(&qpos, &qvel);
         self.observation()
+    }
+
+    /// The simulation's positions and velocities.
+    pub fn state(&self) -> (&[f64], &[f64]) {
+        (self.data.qpos(), self.data.qvel())
+    }
+
+    pub fn model(&self) -> &MjModel {
+        self.data.model()
+    }
+
+    /// The model's spatial extent (MuJoCo's `stat.extent`), for placing a camera.
+    pub fn extent(&self) -> f64 {
+        self.data.model().ffi().stat.extent
+    }
+
+    /// The simulation itself (for the renderer).
+    pub fn data_mut(&mut self) -> &mut MjData<Arc<MjModel>> {
+        &mut self.data
     }
 
     /// Starts an episode from the given state, without noise (for replays and
