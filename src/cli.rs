@@ -110,6 +110,9 @@ pub enum Command {
         /// Resolution of the PNGs (the SVGs are drawn at 100).
         #[arg(long, default_value_t = 150, value_parser = clap::value_parser!(u32).range(25..=1200))]
         dpi: u32,
+        /// How runs outside a suite form series: by the config keys that differ, or by the folder they sit in.
+        #[arg(long, value_enum, default_value_t = crate::report::GroupBy::Config)]
+        group_by: crate::report::GroupBy,
     },
     /// Evaluate a run's checkpoint with the deterministic policy (and record a video of it).
     Eval {
@@ -291,8 +294,8 @@ pub fn run(cli: Cli) -> Result<()> {
                 (None, false) => sweep.run_local(jobs as usize, &device),
             }
         }
-        Command::Report { dir, dpi } => {
-            let summary = crate::report::report(&dir, &crate::report::ReportOptions { dpi })?;
+        Command::Report { dir, dpi, group_by } => {
+            let summary = crate::report::report(&dir, &crate::report::ReportOptions { dpi, group_by })?;
             for l in &summary.left_out {
                 eprintln!("left out: {l}");
             }

@@ -225,16 +225,26 @@ pub struct ReportSummary {
     pub runs_used: usize,
 }
 
+/// How runs that are not a suite's are grouped into series.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum GroupBy {
+    /// By the config keys that differ between runs.
+    Config,
+    /// By the folder each run folder sits in (`vdfp/default/seed1` is in series `vdfp/default`).
+    Folder,
+}
+
 /// Report settings.
 #[derive(Clone, Copy, Debug)]
 pub struct ReportOptions {
     /// The PNGs' resolution (100: the SVGs' size in pixels).
     pub dpi: u32,
+    pub group_by: GroupBy,
 }
 
 impl Default for ReportOptions {
     fn default() -> Self {
-        ReportOptions { dpi: 150 }
+        ReportOptions { dpi: 150, group_by: GroupBy::Config }
     }
 }
 
@@ -243,7 +253,7 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
     if !(25..=1200).contains(&options.dpi) {
         bail!("--dpi {} is out of range: give 25 to 1200", options.dpi);
     }
-    let (title, suite_name, entries) = collect(dir)?;
+    let (title, suite_name, entries) = collect(dir, options.group_by)?;
     let mut panels: BTreeMap<String, BTreeMap<String, Vec<SeedResult>>> = BTreeMap::new();
     let mut order: Vec<(String, String)> = Vec::new();
     let mut left_out = Vec::new();
@@ -328,7 +338,7 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
 }
 
 /// The runs under `dir`, grouped: (title, suite name for published rows, runs).
-fn collect(dir: &Path) -> Result<(String, Option<String>, Vec<RunEntry>)> {
+fn collect(dir: &Path, group_by: GroupBy) -> Result<(String, Option<String>, Vec<RunEntry>)> {
     let info_path = dir.join("sweep.json");
     if info_path.exists() {
         let text = std::fs::read_to_string(&info_path).with_context(|| format!("reading {}", info_path.display()))?;
@@ -363,7 +373,7 @@ fn collect(dir: &Path) -> Result<(String, Option<String>, Vec<RunEntry>)> {
         }
         // A grid's runs are grouped by what differs, as any folder of runs.
         let name = Path::new(&info.suite).file_name().map_or(info.suite.clone(), |n| n.to_string_lossy().into());
-        let mut entries = grouped(&run_folders(&dir.join("runs")))?;
+        let mut entries = grouped(&dir.join("runs"), &run_folders(&dir.join("runs")), group_by)?;
         for run in &info.runs {
             if run_folders(&dir.join("runs").join(run)).is_empty() {
                 entries.push(RunEntry { name: run.clone(), panel: String::new(), series: String::new(), folder: None });
@@ -375,7 +385,7 @@ fn collect(dir: &Path) -> Result<(String, Option<String>, Vec<RunEntry>)> {
     if folders.is_empty() {
         bail!("{} holds no run folders (folders with a config.toml) and is not a sweep folder", dir.display());
     }
-    Ok((format!("runs in {}", dir.display()), None, grouped(&folders)?))
+    Ok((format!("runs in {}", dir.display()), None, grouped(dir, &folders, group_by)?))
 }
 
 /// Run folders (a config.toml in them) under `dir`, four levels deep at most, sorted.
@@ -402,8 +412,9 @@ fn run_folders(dir: &Path) -> Vec<PathBuf> {
     out
 }
 
-/// Runs grouped by the config keys that differ between them (seed and run folder aside).
-fn grouped(folders: &[PathBuf]) -> Result<Vec<RunEntry>> {
+/// Runs grouped into panels by task and into series by the config keys that
+/// differ between them (seed and run folder aside), or by the folder they sit in under `root`.
+fn grouped(root: &Path, folders: &[PathBuf], group_by: GroupBy) -> Result<Vec<RunEntry>> {
     let mut flat: Vec<BTreeMap<String, String>> = Vec::new();
     for folder in folders {
         let path = folder.join("config.toml");
@@ -413,16 +424,26 @@ fn grouped(folders: &[PathBuf]) -> Result<Vec<RunEntry>> {
         flatten("", &value, &mut keys);
         flat.push(keys);
     }
+    // A key counts for a run if it is a top-level one, the task's, or its own algorithm's section's
+    // (a DDPG run's `vdfp.*` keys do not describe it); `run.*` is logging and places.
+    let algo_of = |keys: &BTreeMap<String, String>| keys.get("algo").cloned().unwrap_or_else(|| "vdfp".into());
+    let relevant = |key: &str, algo: &str| {
+        key != "seed" && (!key.contains('.') || key.starts_with("env.") || key.starts_with(&format!("{algo}.")))
+    };
     let all: std::collections::BTreeSet<&String> = flat.iter().flat_map(|k| k.keys()).collect();
     let differing: Vec<&String> = all
         .into_iter()
-        .filter(|k| !matches!(k.as_str(), "seed" | "run.dir"))
-        .filter(|k| flat.iter().any(|f| f.get(*k) != flat[0].get(*k)))
+        .filter(|k| {
+            let mut values = flat.iter().filter(|f| relevant(k, &algo_of(f))).map(|f| f.get(*k));
+            let first = values.next();
+            values.any(|v| Some(v) != first)
+        })
         .collect();
     let label = |keys: &BTreeMap<String, String>, pick: &dyn Fn(&str) -> bool| -> Vec<String> {
+        let algo = algo_of(keys);
         differing
             .iter()
-            .filter(|k| pick(k))
+            .filter(|k| pick(k) && relevant(k, &algo))
             .map(|k| format!("{k}={}", keys.get(*k).map_or("(unset)", String::as_str)))
             .collect()
     };
@@ -435,7 +456,12 @@ fn grouped(folders: &[PathBuf]) -> Result<Vec<RunEntry>> {
             let panel = std::iter::once(task).chain(env_keys).collect::<Vec<_>>().join(" ");
             let algo = paper_name(keys.get("algo").map_or("vdfp", String::as_str));
             let others = label(keys, &|k| !k.starts_with("env.") && k != "algo");
-            let series = if others.is_empty() { algo } else { format!("{algo} {}", others.join(", ")) };
+            let parent = folder.parent().and_then(|p| p.strip_prefix(root).ok()).map(|p| p.display().to_string());
+            let series = match (group_by, parent) {
+                (GroupBy::Folder, Some(parent)) if !parent.is_empty() => parent,
+                _ if others.is_empty() => algo,
+                _ => format!("{algo} {}", others.join(", ")),
+            };
             RunEntry { name: folder.display().to_string(), panel, series, folder: Some(folder.clone()) }
         })
         .collect())
@@ -615,9 +641,15 @@ impl Plot<'_> {
         self.panel_names.len().clamp(1, if self.panel_names.len() > 4 { 4 } else { 2 })
     }
 
+    /// The legend column's width at scale 1: room for the longest series name.
+    fn legend_width(&self) -> f64 {
+        let longest = self.series_names.iter().map(|s| s.chars().count()).max().unwrap_or(0);
+        LEGEND.max(60.0 + 7.5 * longest as f64)
+    }
+
     fn size(&self, scale: f64) -> (u32, u32) {
         let (cols, rows) = (self.cols(), self.panel_names.len().div_ceil(self.cols()));
-        let w = PANEL.0 * cols as f64 + LEGEND;
+        let w = PANEL.0 * cols as f64 + self.legend_width();
         let h = PANEL.1 * rows as f64 + HEADER;
         ((w * scale).round() as u32, (h * scale).round() as u32)
     }
@@ -669,7 +701,7 @@ impl Plot<'_> {
         for (i, line) in self.kind.caption().iter().enumerate() {
             header.draw(&Text::new(*line, (px(16.0), px(40.0 + 18.0 * i as f64)), font(13.0))).map_err(err)?;
         }
-        let (plots, legend) = body.split_horizontally(body.dim_in_pixel().0 as i32 - px(LEGEND));
+        let (plots, legend) = body.split_horizontally(body.dim_in_pixel().0 as i32 - px(self.legend_width()));
         // The legend, outside the panels: one entry per series, colour and dash as drawn.
         legend.draw(&Text::new("series", (px(10.0), px(14.0)), font(14.0))).map_err(err)?;
         for (i, name) in self.series_names.iter().enumerate() {
@@ -714,6 +746,7 @@ impl Plot<'_> {
                 .x_desc("environment steps")
                 .y_desc(self.kind.y_label())
                 .x_label_formatter(&|x| if x_max >= 1e5 { format!("{:.0}k", x / 1000.0) } else { format!("{x:.0}") })
+                .y_label_formatter(&|y| format!("{y:.0}"))
                 .label_style(font(12.0))
                 .axis_desc_style(font(13.0))
                 .light_line_style(WHITE.mix(0.0))

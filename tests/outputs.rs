@@ -183,6 +183,11 @@ fn a_report_on_a_folder_of_plain_runs_groups_them_by_what_differs() {
     assert!(md.contains("10000 resamples") && !md.contains("NaN"), "{md}");
     let png = std::fs::read(dir.join("report/training.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
+    // By folder instead: every run sits in runs/.
+    let (ok, said, err) = vdfp(&["report", dir.to_str().unwrap(), "--group-by", "folder"]);
+    assert!(ok, "{said}{err}");
+    let md = std::fs::read_to_string(dir.join("report/results.md")).unwrap();
+    assert!(md.contains("| InvertedPendulum-v5 | runs | 3 |"), "{md}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# Regenerates every figure and table of RESULTS.md from the runs under
+# results/: `vdfp-gpu report` on each experiment folder, writing its
+# report/ folder (training and evaluation curves as PNG and SVG, results.md
+# and results.csv with bootstrap confidence intervals).
+#   VDFP_GPU   the vdfp-gpu binary (default: target/release/vdfp-gpu, built if missing)
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+BIN="${VDFP_GPU:-target/release/vdfp-gpu}"
+[ -x "$BIN" ] || cargo build --release
+report() { "$BIN" report "$@"; }
+# The main figure, ablation and delay panels: runs grouped by what their configs change (task, algorithm).
+for dir in results/main results/ablation results/delay1 results/delay2; do
+    if [ -d "$dir" ]; then report "$dir"; fi
+done
+# The 200k study and the quick task: one series per folder (variants recorded by earlier versions).
+report results/halfcheetah_200k --group-by folder
+report results/quick/invertedpendulum --group-by folder
