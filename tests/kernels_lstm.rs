@@ -11,12 +11,12 @@ mod common;
 use common::*;
 use rand::{Rng, SeedableRng};
 use vdfp_gpu::gpu::{DeviceChoice, GpuContext, Program as GpuProgram};
-use vdfp_gpu::kernels::lstm::{self, LstmStep};
+use vdfp_gpu::kernels::lstm::{self, LstmLengths, LstmStep};
 use vdfp_gpu::kernels::optim::AdamConfig;
 use vdfp_gpu::nn::cpu_executor::CpuExecutor;
 use vdfp_gpu::nn::executor::Executor;
 use vdfp_gpu::nn::gpu_executor::GpuExecutor;
-use vdfp_gpu::nn::graph::{Graph, Op, Program, T};
+use vdfp_gpu::nn::graph::{Graph, Op, Program, T, U};
 use vdfp_gpu::nn::layers::{ParamSet, ParamSetBuilder};
 use vdfp_gpu::nn::lstm::{Lstm, LstmActs, lstm_params};
 
@@ -70,6 +70,46 @@ fn cell_kernels_match_twins() {
     );
 }
 
+#[test]
+fn true_length_kernels_match_twins() {
+    let mut r = rng("lstm_lengths");
+    let g = gpu();
+    for &(batch, hidden, steps, window, pad) in
+        &[(1, 1, 1, 1, 0), (5, 3, 4, 4, 1), (9, 7, 16, 64, 0), (64, 100, 64, 64, 64)]
+    {
+        let stride = batch * hidden + pad;
+        let shape = LstmLengths { batch, hidden, steps, window, stride };
+        let lengths: Vec<u32> = (0..batch).map(|_| r.random_range(0..=window as u32)).collect();
+        let h_all = random_vec(&mut r, (steps - 1) * stride + batch * hidden, 1.0);
+        let d_out = random_vec(&mut r, batch * hidden, 1.0);
+        let dh0 = random_vec(&mut r, batch * hidden, 1.0);
+        let tl = g.ctx.tensor_from_u32("lengths", &lengths).unwrap();
+        let (th, tdo) = (upload(&h_all), upload(&d_out));
+        let tout = poisoned(batch * hidden);
+        let mut want = vec![0.0; batch * hidden];
+        lstm::cpu::select_last(&h_all, &lengths, &mut want, shape);
+        let mut p = GpuProgram::new();
+        p.push(lstm::select_last(g, &th, &tl, &tout, shape).unwrap());
+        g.run(&p).unwrap();
+        assert_eq!(download(&tout), want, "select_last {shape:?}");
+        for &len in &lengths {
+            let t = shape.last_step(len);
+            assert!(t < steps && (len as usize * steps).div_ceil(window).max(1) == t + 1);
+        }
+        for t in [0, steps - 1] {
+            for accumulate in [false, true] {
+                let tdh = upload(&dh0);
+                let mut p = GpuProgram::new();
+                p.push(lstm::inject_grad(g, &tdo, &tl, &tdh, shape, t, accumulate).unwrap());
+                g.run(&p).unwrap();
+                let mut want = dh0.clone();
+                lstm::cpu::inject_grad(&d_out, &lengths, &mut want, shape, t, accumulate);
+                assert_eq!(download(&tdh), want, "inject_grad {shape:?} t {t} accumulate {accumulate}");
+            }
+        }
+    }
+}
+
 /// One LSTM layer over `[batch, steps, inputs]`, a loss `sum(h_T * weights)` (as MSE against a target) and the backward pass.
 struct LayerProgram {
     graph: Graph,
@@ -78,10 +118,14 @@ struct LayerProgram {
     dx: T,
     target: T,
     loss: T,
+    out: T,
+    lengths: Option<U>,
+    steps: usize,
     program: Program,
 }
 
-fn layer(batch: usize, steps: usize, inputs: usize, hidden: usize) -> LayerProgram {
+/// With `true_lengths`, the layer stops at each row's length (uploaded by `fill`).
+fn layer_with(batch: usize, steps: usize, inputs: usize, hidden: usize, true_lengths: bool) -> LayerProgram {
     let mut g = Graph::new();
     let mut bld = ParamSetBuilder::new("lstm_test");
     let idx = lstm_params(&mut bld, "lstm", inputs, hidden);
@@ -94,12 +138,21 @@ fn layer(batch: usize, steps: usize, inputs: usize, hidden: usize) -> LayerProgr
         g.tensor("target", batch * hidden),
         g.tensor("loss", 1),
     );
-    let acts = LstmActs::new(&mut g, "lstm", &l, batch, steps, out);
+    let lengths = true_lengths.then(|| g.u32_tensor(batch));
+    let acts = match lengths {
+        Some(u) => LstmActs::with_lengths(&mut g, "lstm", &l, batch, steps, steps, u, out),
+        None => LstmActs::new(&mut g, "lstm", &l, batch, steps, out),
+    };
     let mut program = Program::new("lstm_layer");
     acts.forward(&mut program, &l, x);
     program.push(Op::MseLoss { pred: out, target, grad: dout, loss, weight: 1.0 });
     acts.backward(&mut program, &l, x, dout, Some(dx));
-    LayerProgram { graph: g, set, x, dx, target, loss, program }
+    LayerProgram { graph: g, set, x, dx, target, loss, out, lengths, steps, program }
+}
+
+/// Row b's length in [`layer_with`]'s layers: every length from 1 to `steps` appears.
+fn row_length(b: usize, steps: usize) -> usize {
+    1 + (b * 5) % steps
 }
 
 fn fill(exec: &mut dyn Executor, lp: &LayerProgram, seed: u64) {
@@ -112,12 +165,22 @@ fn fill(exec: &mut dyn Executor, lp: &LayerProgram, seed: u64) {
         let v: Vec<f32> = (0..t.len).map(|_| r.random_range(-1.0..1.0)).collect();
         exec.upload(t, &v).unwrap();
     }
+    if let Some(u) = lp.lengths {
+        let lengths: Vec<u32> = (0..u.len).map(|b| row_length(b, lp.steps) as u32).collect();
+        exec.upload_u32(u, &lengths).unwrap();
+    }
 }
 
 #[test]
 fn a_layer_through_time_on_the_fallback_adapter_matches_the_cpu_twins() {
-    for &(batch, steps, inputs, hidden) in &[(1, 1, 3, 2), (5, 12, 7, 9), (64, 64, 24, 100)] {
-        let lp = layer(batch, steps, inputs, hidden);
+    for &(batch, steps, inputs, hidden, lengths) in &[
+        (1, 1, 3, 2, false),
+        (5, 12, 7, 9, false),
+        (64, 64, 24, 100, false),
+        (5, 12, 7, 9, true),
+        (64, 64, 24, 100, true),
+    ] {
+        let lp = layer_with(batch, steps, inputs, hidden, lengths);
         let mut cpu = CpuExecutor::new(&lp.graph);
         let ctx =
             GpuContext::new(DeviceChoice::CpuAdapter).expect("the fallback adapter (lavapipe) is needed for this test");
@@ -126,7 +189,7 @@ fn a_layer_through_time_on_the_fallback_adapter_matches_the_cpu_twins() {
         fill(&mut gpu_exec, &lp, 4);
         cpu.run(&lp.program).unwrap();
         gpu_exec.run(&lp.program).unwrap();
-        let what = format!("batch {batch} steps {steps}");
+        let what = format!("batch {batch} steps {steps} true lengths {lengths}");
         assert_close(&format!("{what} loss"), &gpu_exec.download(lp.loss).unwrap(), cpu.get(lp.loss), 1e-6, 1e-4);
         assert_close(&format!("{what} dx"), &gpu_exec.download(lp.dx).unwrap(), cpu.get(lp.dx), 1e-6, 1e-3);
         for (name, &g) in ["dW_x", "dW_h", "dbias"].iter().zip(&lp.set.grads) {
@@ -137,8 +200,8 @@ fn a_layer_through_time_on_the_fallback_adapter_matches_the_cpu_twins() {
 
 #[test]
 fn a_layers_gradients_match_finite_differences() {
-    for &(batch, steps) in &[(3, 1), (3, 6)] {
-        let lp = layer(batch, steps, 4, 5);
+    for &(batch, steps, lengths) in &[(3, 1, false), (3, 6, false), (4, 6, true)] {
+        let lp = layer_with(batch, steps, 4, 5, lengths);
         let mut exec = CpuExecutor::new(&lp.graph);
         fill(&mut exec, &lp, 9);
         let mut r = rand::rngs::StdRng::seed_from_u64(steps as u64);
@@ -156,4 +219,36 @@ fn a_layers_gradients_match_finite_differences() {
         let n = check_gradient("lstm dx", &x, &dx, 1e-2, 2e-3, f, |_, _, _| false);
         assert_eq!(n, x.len());
     }
+}
+
+#[test]
+fn with_true_lengths_the_padding_after_a_rows_end_changes_nothing() {
+    // Zero padding past an episode's end is what the authors' LSTM never sees:
+    // overwrite it with noise, and a row's output and every gradient stay the
+    // same bits. Run through the padding (the old behaviour), they do not.
+    let (batch, steps, inputs, hidden) = (6, 9, 4, 5);
+    let run = |lp: &LayerProgram, noise: bool| -> (Vec<f32>, Vec<Vec<f32>>) {
+        let mut exec = CpuExecutor::new(&lp.graph);
+        fill(&mut exec, lp, 21);
+        if noise {
+            let mut x = exec.get(lp.x).to_vec();
+            let mut r = rand::rngs::StdRng::seed_from_u64(5);
+            for b in 0..batch {
+                for t in row_length(b, steps)..steps {
+                    for v in &mut x[(b * steps + t) * inputs..(b * steps + t + 1) * inputs] {
+                        *v = r.random_range(-3.0..3.0);
+                    }
+                }
+            }
+            exec.set(lp.x, &x).unwrap();
+        }
+        exec.run(&lp.program).unwrap();
+        (exec.get(lp.out).to_vec(), lp.set.grads.iter().map(|&g| exec.get(g).to_vec()).collect())
+    };
+    let lp = layer_with(batch, steps, inputs, hidden, true);
+    assert!((0..batch).any(|b| row_length(b, steps) < steps), "some rows end early");
+    assert_eq!(run(&lp, false), run(&lp, true), "true lengths: the padding is never read");
+    // A row that ends at step k gives the full-sequence layer's output on its first k steps.
+    let short = layer_with(batch, steps, inputs, hidden, false);
+    assert_ne!(run(&short, false).0, run(&short, true).0, "through the padding, the output depends on it");
 }

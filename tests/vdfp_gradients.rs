@@ -79,6 +79,9 @@ fn model_and_inputs(
     }
     let r: Vec<f32> = (0..io.returns.len).map(|_| rng.random_range(-2.0..2.0)).collect();
     exec.set(io.returns, &r).unwrap();
+    // Windows of every length, as at episode ends (the LSTM stops at each).
+    let lengths: Vec<u32> = (0..io.window_lengths.len).map(|_| rng.random_range(1..=window as u32)).collect();
+    vdfp_gpu::nn::executor::Executor::upload_u32(&mut exec, io.window_lengths, &lengths).unwrap();
     (model, exec)
 }
 

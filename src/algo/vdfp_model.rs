@@ -255,11 +255,22 @@ struct RepActs {
 
 impl RepActs {
     /// `c` values per window out of the encoder, `m` out of the code layer.
-    fn new(g: &mut Graph, prefix: &str, rep: &Representation, dims: VdfpDims, c: usize, m: usize) -> Self {
+    /// `lengths`: the valid steps of each of the batch's windows (the LSTM stops at them).
+    fn new(
+        g: &mut Graph,
+        prefix: &str,
+        rep: &Representation,
+        dims: VdfpDims,
+        (c, m): (usize, usize),
+        lengths: crate::nn::graph::U,
+    ) -> Self {
         let (b, f) = (dims.batch, dims.features());
         let conv_out = g.tensor(format!("{prefix}.conv_out"), b * c);
         let lstm = match &rep.encoder {
-            Encoder::Lstm(l) => Some(LstmActs::new(g, &format!("{prefix}.lstm"), l, b, 64.min(dims.window), conv_out)),
+            Encoder::Lstm(l) => {
+                let steps = 64.min(dims.window);
+                Some(LstmActs::with_lengths(g, &format!("{prefix}.lstm"), l, b, steps, dims.window, lengths, conv_out))
+            }
             Encoder::Conv { .. } => None,
         };
         let argmax = g.u32_tensor(b * c);
@@ -417,8 +428,8 @@ impl VdfpModel {
         let clip = LogSigmaClip { lo: cfg.log_sigma_min as f32, hi: cfg.log_sigma_max as f32 };
 
         // ---- representation activations: this step's, and the prefetched next batch's ----
-        let acts = RepActs::new(&mut g, "rep", &rep, dims, c, m);
-        let next_acts = RepActs::new(&mut g, "next_rep", &rep, dims, c, m);
+        let acts = RepActs::new(&mut g, "rep", &rep, dims, (c, m), io.window_lengths);
+        let next_acts = RepActs::new(&mut g, "next_rep", &rep, dims, (c, m), io.next_window_lengths);
         let du = g.tensor("ret.du", b);
         let ret_acts = rep.u.acts(&mut g, "ret", b, io.predicted_returns);
 

@@ -43,6 +43,8 @@ shaders!(
     "elementwise/add_exp_scaled",
     "lstm/cell_forward",
     "lstm/cell_backward",
+    "lstm/select_last",
+    "lstm/inject_grad",
     "loss/mse_loss",
     "loss/kl_normal",
     "loss/reparam_forward",

@@ -6,7 +6,13 @@
 //!   steps) and this step's recurrent projection (`h_{t-1} W_h`);
 //! - `lstm/cell_backward`: back through step t to the gates' pre-activations
 //!   (per step, and into the all-steps gradient the input weights need) and
-//!   to the previous cell state.
+//!   to the previous cell state;
+//! - `lstm/select_last` and `lstm/inject_grad`: the layer's output at each
+//!   row's true last step (windows end early at an episode's end, zero
+//!   padded after; the authors' `dynamic_rnn` stops at each sequence's
+//!   length), and its gradient entering there. An LSTM is causal, so the
+//!   padding after a row's last step changes neither its output nor its
+//!   gradients.
 //!
 //! The matmuls around them are `linear/matmul`; the forward and backward
 //! through time are lists of these ops (see `algo::vdfp_model`). Gates are
@@ -50,6 +56,110 @@ impl LstmStep {
         }
         Ok(())
     }
+}
+
+/// A layer's sequences with true lengths: each row's window has `lengths[b]`
+/// valid steps of `window`, and the layer's `steps` cover the window in equal
+/// parts. Step t's states start at `t * stride` of the all-steps tensor
+/// (`stride` >= batch * hidden, so that each step's view stays aligned).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LstmLengths {
+    pub batch: usize,
+    pub hidden: usize,
+    pub steps: usize,
+    pub window: usize,
+    pub stride: usize,
+}
+
+impl LstmLengths {
+    /// The step holding the last of `len` valid window steps (step 0 for an empty window).
+    pub fn last_step(&self, len: u32) -> usize {
+        (len as usize * self.steps).div_ceil(self.window).clamp(1, self.steps) - 1
+    }
+
+    fn check(&self, kernel: &'static str, h_all: usize, lengths: usize, per_row: &[&GpuTensor]) -> Result<()> {
+        let (b, h, n) = (self.batch, self.hidden, self.steps);
+        let ok = b > 0
+            && h > 0
+            && n > 0
+            && self.window > 0
+            && self.stride >= b * h
+            && h_all == (n - 1) * self.stride + b * h
+            && lengths == b
+            && per_row.iter().all(|x| x.len == b * h);
+        if !ok {
+            return Err(shape_error(
+                kernel,
+                "h_all holds steps of [batch, hidden] every `stride`, lengths is [batch] (u32), the rest [batch, hidden]",
+                format!("{self:?}"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct LengthParams {
+    batch: u32,
+    hidden: u32,
+    steps: u32,
+    window: u32,
+    t: u32,
+    accumulate: u32,
+    stride: u32,
+    _pad: u32,
+}
+
+impl LengthParams {
+    fn new(shape: LstmLengths, t: usize, accumulate: bool) -> Self {
+        LengthParams {
+            batch: shape.batch as u32,
+            hidden: shape.hidden as u32,
+            steps: shape.steps as u32,
+            window: shape.window as u32,
+            t: t as u32,
+            accumulate: accumulate as u32,
+            stride: shape.stride as u32,
+            _pad: 0,
+        }
+    }
+}
+
+/// GPU: `out` = every row's hidden state at its true last step.
+pub fn select_last(
+    gpu: &Gpu,
+    h_all: &GpuTensor,
+    lengths: &GpuTensor,
+    out: &GpuTensor,
+    shape: LstmLengths,
+) -> Result<Dispatch> {
+    shape.check("lstm/select_last", h_all.len, lengths.len, &[out])?;
+    let kernel = gpu.kernel("lstm/select_last", &[])?;
+    let params = LengthParams::new(shape, 0, false);
+    let grid = gpu.grid_1d(shape.batch * shape.hidden, kernel.reflection.workgroup_size[0]);
+    gpu.dispatch(&kernel, &params, &[h_all, lengths, out], grid)
+}
+
+/// GPU: `dh` = (or += with `accumulate`) `d_out` in the rows whose last step is `t`, 0 elsewhere.
+pub fn inject_grad(
+    gpu: &Gpu,
+    d_out: &GpuTensor,
+    lengths: &GpuTensor,
+    dh: &GpuTensor,
+    shape: LstmLengths,
+    t: usize,
+    accumulate: bool,
+) -> Result<Dispatch> {
+    let all_steps = (shape.steps - 1) * shape.stride + shape.batch * shape.hidden;
+    shape.check("lstm/inject_grad", all_steps, lengths.len, &[d_out, dh])?;
+    if t >= shape.steps {
+        return Err(shape_error("lstm/inject_grad", "t < steps", format!("t {t}, {shape:?}")));
+    }
+    let kernel = gpu.kernel("lstm/inject_grad", &[])?;
+    let params = LengthParams::new(shape, t, accumulate);
+    let grid = gpu.grid_1d(shape.batch * shape.hidden, kernel.reflection.workgroup_size[0]);
+    gpu.dispatch(&kernel, &params, &[d_out, lengths, dh], grid)
 }
 
 #[repr(C)]
@@ -135,7 +245,26 @@ pub fn cell_backward(
 
 /// CPU twins.
 pub mod cpu {
-    use super::LstmStep;
+    use super::{LstmLengths, LstmStep};
+
+    pub fn select_last(h_all: &[f32], lengths: &[u32], out: &mut [f32], shape: LstmLengths) {
+        let hid = shape.hidden;
+        for (b, &len) in lengths.iter().enumerate().take(shape.batch) {
+            let from = shape.last_step(len) * shape.stride + b * hid;
+            out[b * hid..(b + 1) * hid].copy_from_slice(&h_all[from..from + hid]);
+        }
+    }
+
+    pub fn inject_grad(d_out: &[f32], lengths: &[u32], dh: &mut [f32], shape: LstmLengths, t: usize, accumulate: bool) {
+        let hid = shape.hidden;
+        for (b, &len) in lengths.iter().enumerate().take(shape.batch) {
+            let here = shape.last_step(len) == t;
+            for k in b * hid..(b + 1) * hid {
+                let v = if here { d_out[k] } else { 0.0 };
+                dh[k] = if accumulate { dh[k] + v } else { v };
+            }
+        }
+    }
 
     use crate::kernels::math::sigmoid;
 

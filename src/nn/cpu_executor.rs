@@ -335,6 +335,12 @@ unsafe fn run_op(arena: Arena, op: &Op) -> Result<()> {
                 step,
             )
         }
+        Op::LstmSelectLast { h_all, lengths, out, shape } => {
+            lstm::cpu::select_last(r(h_all), ur(lengths), w(out), shape)
+        }
+        Op::LstmInjectGrad { d_out, lengths, dh, shape, t, accumulate } => {
+            lstm::cpu::inject_grad(r(d_out), ur(lengths), w(dh), shape, t, accumulate)
+        }
         Op::AddExpScaled { a, b, log_s, out, k } => {
             elementwise::cpu::add_exp_scaled(r(a), r(b), r(log_s)[0], w(out), k)
         }

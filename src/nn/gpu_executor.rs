@@ -183,6 +183,12 @@ impl GpuExecutor {
                         *step,
                     )?
                 }
+                Op::LstmSelectLast { h_all, lengths, out: o, shape } => {
+                    lstm::select_last(g, &v(*h_all), &self.view_u32(*lengths), &v(*o), *shape)?
+                }
+                Op::LstmInjectGrad { d_out, lengths, dh, shape, t, accumulate } => {
+                    lstm::inject_grad(g, &v(*d_out), &self.view_u32(*lengths), &v(*dh), *shape, *t, *accumulate)?
+                }
                 Op::AddExpScaled { a, b, log_s, out: o, k } => {
                     elementwise::add_exp_scaled(g, &v(*a), &v(*b), &v(*log_s), &v(*o), *k)?
                 }

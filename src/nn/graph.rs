@@ -18,7 +18,7 @@ use crate::kernels::conv::ConvBank;
 use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::elementwise::CopyCols;
 use crate::kernels::loss::LogSigmaClip;
-use crate::kernels::lstm::LstmStep;
+use crate::kernels::lstm::{LstmLengths, LstmStep};
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::replay::GatherShape;
 use crate::kernels::rng::{Distribution, RngKey};
@@ -327,6 +327,22 @@ pub enum Op {
         dc_prev: T,
         step: LstmStep,
     },
+    /// `out` = each row's hidden state at its true last step (`h_all` is [steps, batch, hidden]).
+    LstmSelectLast {
+        h_all: T,
+        lengths: U,
+        out: T,
+        shape: LstmLengths,
+    },
+    /// `dh` = (or += with `accumulate`) `d_out` in the rows whose last step is `t`.
+    LstmInjectGrad {
+        d_out: T,
+        lengths: U,
+        dh: T,
+        shape: LstmLengths,
+        t: usize,
+        accumulate: bool,
+    },
     AddExpScaled {
         a: T,
         b: T,
@@ -421,6 +437,8 @@ impl Op {
             Op::GatherWindows { .. } => "replay/gather_windows",
             Op::LstmCellForward { .. } => "lstm/cell_forward",
             Op::LstmCellBackward { .. } => "lstm/cell_backward",
+            Op::LstmSelectLast { .. } => "lstm/select_last",
+            Op::LstmInjectGrad { .. } => "lstm/inject_grad",
             Op::AddExpScaled { .. } => "elementwise/add_exp_scaled",
             Op::SquashedGaussianForward { .. } => "policy/squashed_gaussian_forward",
             Op::SquashedGaussianBackward { .. } => "policy/squashed_gaussian_backward",
@@ -472,6 +490,7 @@ impl Op {
             Op::ConvForward { argmax, .. } => (vec![], vec![argmax]),
             Op::ConvBackwardFilter { argmax, .. } | Op::ConvBackwardInput { argmax, .. } => (vec![argmax], vec![]),
             Op::GatherWindows { starts, lengths, .. } => (vec![starts, lengths], vec![]),
+            Op::LstmSelectLast { lengths, .. } | Op::LstmInjectGrad { lengths, .. } => (vec![lengths], vec![]),
             _ => (vec![], vec![]),
         }
     }
@@ -527,6 +546,9 @@ impl Op {
             Op::LstmCellBackward { gates, c_prev, c, dh, dc_next, dgates, dgates_all, dc_prev, .. } => {
                 (vec![gates, c_prev, c, dh, dc_next], vec![dgates, dgates_all, dc_prev])
             }
+            Op::LstmSelectLast { h_all, out, .. } => (vec![h_all], vec![out]),
+            // As a matmul's `accumulate`: the written tensor's own earlier value is read in place.
+            Op::LstmInjectGrad { d_out, dh, .. } => (vec![d_out], vec![dh]),
             Op::AddExpScaled { a, b, log_s, out, .. } => (vec![a, b, log_s], vec![out]),
             Op::SquashedGaussianForward { head, action, eps, logp, .. } => (vec![head], vec![action, eps, logp]),
             Op::SquashedGaussianBackward { head, eps, action, daction, dlogp, dhead, .. } => {

@@ -2,12 +2,15 @@
 //! step in one matmul, then per step the recurrent matmul and
 //! `lstm/cell_forward`; backward through time per step (`lstm/cell_backward`
 //! and two matmuls), then the input weights' gradient over all steps in one
-//! matmul. The layer's output is the last step's hidden state.
+//! matmul. The layer's output is the last step's hidden state, or with true
+//! lengths each row's hidden state at its own last valid step (the padding
+//! after it then changes nothing, as with TensorFlow's `dynamic_rnn` and
+//! `sequence_length`).
 
-use super::graph::{Graph, Op, Program, T};
+use super::graph::{Graph, Op, Program, T, U};
 use super::layers::{Init, ParamSet, ParamSetBuilder};
 use crate::kernels::dense::{Activation, MatmulShape};
-use crate::kernels::lstm::LstmStep;
+use crate::kernels::lstm::{LstmLengths, LstmStep};
 
 /// TensorFlow's default `forget_bias` of its LSTM cells.
 pub const FORGET_BIAS: f32 = 1.0;
@@ -66,8 +69,12 @@ pub struct LstmActs {
     zeros_state: T,
     gates: Vec<T>,
     c: Vec<T>,
-    /// Hidden states of steps 0..steps-1 (the last is the layer's output, given by the caller).
+    /// Hidden states of steps 0..steps-1: without lengths the last is the
+    /// layer's output (given by the caller); with lengths they are views of one
+    /// `[steps, batch, hidden]` tensor.
     h: Vec<T>,
+    /// True lengths: the rows' valid window steps, the shape, and the output and all-steps states.
+    lengths: Option<(U, LstmLengths, T, T)>,
     dgates: T,
     dgates_all: T,
     dh: T,
@@ -77,14 +84,56 @@ pub struct LstmActs {
 impl LstmActs {
     /// `out` (`[batch, hidden]`) receives the last hidden state.
     pub fn new(g: &mut Graph, prefix: &str, l: &Lstm, batch: usize, steps: usize, out: T) -> Self {
+        Self::build(g, prefix, l, batch, steps, out, None)
+    }
+
+    /// `out` receives each row's hidden state at its last valid step: row b's
+    /// window holds `lengths[b]` valid steps of `window`, which the `steps`
+    /// cover in equal parts.
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_lengths(
+        g: &mut Graph,
+        prefix: &str,
+        l: &Lstm,
+        batch: usize,
+        steps: usize,
+        window: usize,
+        lengths: U,
+        out: T,
+    ) -> Self {
+        Self::build(g, prefix, l, batch, steps, out, Some((lengths, window)))
+    }
+
+    fn build(
+        g: &mut Graph,
+        prefix: &str,
+        l: &Lstm,
+        batch: usize,
+        steps: usize,
+        out: T,
+        lengths: Option<(U, usize)>,
+    ) -> Self {
         let (gate_len, state_len) = (batch * 4 * l.hidden, batch * l.hidden);
         let mut per_step = |what: &str, len: usize| -> Vec<T> {
             (0..steps).map(|t| g.tensor(format!("{prefix}.{what}{t}"), len)).collect()
         };
         let gates = per_step("gates", gate_len);
         let c = per_step("c", state_len);
-        let mut h = per_step("h", state_len);
-        *h.last_mut().expect("at least one step") = out;
+        let (h, lengths) = match lengths {
+            None => {
+                let mut h = per_step("h", state_len);
+                *h.last_mut().expect("at least one step") = out;
+                (h, None)
+            }
+            Some((lengths, window)) => {
+                // Each step's view aligned as every tensor is.
+                let stride = state_len.next_multiple_of(super::graph::ALIGN);
+                let h_all = g.tensor(format!("{prefix}.h_all"), (steps - 1) * stride + state_len);
+                let h = (0..steps).map(|t| T { offset: h_all.offset + t * stride, len: state_len }).collect();
+                let shape = LstmLengths { batch, hidden: l.hidden, steps, window, stride };
+                (h, Some((lengths, shape, out, h_all)))
+            }
+        };
         LstmActs {
             batch,
             steps,
@@ -95,6 +144,7 @@ impl LstmActs {
             gates,
             c,
             h,
+            lengths,
             dgates: g.tensor(format!("{prefix}.dgates"), gate_len),
             dgates_all: g.tensor(format!("{prefix}.dgates_all"), batch * steps * 4 * l.hidden),
             dh: g.tensor(format!("{prefix}.dh"), state_len),
@@ -146,6 +196,9 @@ impl LstmActs {
                 forget_bias: FORGET_BIAS,
             });
         }
+        if let Some((lengths, shape, out, h_all)) = self.lengths {
+            p.push(Op::LstmSelectLast { h_all, lengths, out, shape });
+        }
     }
 
     /// Backward from `d_out` (the gradient of the last hidden state): writes
@@ -156,7 +209,11 @@ impl LstmActs {
             p.push(Op::Fill { out: l.dw_h, value: 0.0 });
         }
         for t in (0..n).rev() {
-            let dh = if t == n - 1 { d_out } else { self.dh };
+            // With true lengths the output's gradient enters each row at its own last step.
+            if let Some((lengths, shape, _, _)) = self.lengths {
+                p.push(Op::LstmInjectGrad { d_out, lengths, dh: self.dh, shape, t, accumulate: t < n - 1 });
+            }
+            let dh = if t == n - 1 && self.lengths.is_none() { d_out } else { self.dh };
             let (dc_next, dc_prev) = if t == n - 1 {
                 (self.zeros_state, self.dc[0])
             } else {

@@ -91,7 +91,8 @@ const DELAY_ALGOS: [&str; 4] = ["vdfp", "ddpg", "ppo", "ddsr"];
 /// The ablation table's rows: (label, overrides).
 pub const ABLATIONS: [(&str, &[&str]); 9] = [
     ("VDFP", &[]),
-    ("VDFP_LSTM", &["vdfp.representation=\"lstm\""]),
+    // As the authors' LSTM variant: no dropout (and the LSTM stops at each window's true length).
+    ("VDFP_LSTM", &["vdfp.representation=\"lstm\"", "vdfp.dropout=false"]),
     ("VDFP_MLP", &["vdfp.predictor=\"mlp\""]),
     ("VDFP_Concat", &["vdfp.conditioning=\"concat\""]),
     ("VDFP_ReLU", &["vdfp.return_hidden=50"]),
@@ -238,5 +239,8 @@ mod tests {
                 .starts_with("lag:"))
         );
         assert!(suite("nope", false).unwrap_err().contains("main, ablation"));
+        let lstm = suite("ablation", false).unwrap().into_iter().find(|r| r.series == "VDFP_LSTM").unwrap();
+        let c = lstm.config().unwrap();
+        assert!(!c.vdfp.dropout, "the authors' LSTM variant has no dropout");
     }
 }
