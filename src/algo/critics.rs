@@ -2,8 +2,9 @@
 //! plus targets): an MLP with ReLU hidden layers and a linear output,
 //! PyTorch-default initialised like both algorithms' reference code.
 
-use super::ddpg::copy;
 use crate::kernels::dense::Activation;
+use crate::kernels::elementwise::CopyCols;
+use crate::nn::autodiff::Tape;
 use crate::nn::graph::{Graph, Op, Program, T};
 use crate::nn::layers::{Dense, DenseIndex, InitScheme, ParamSetBuilder, mlp_backward, mlp_builder, mlp_forward};
 
@@ -48,11 +49,18 @@ impl QNet {
         *acts.d.last().expect("layers")
     }
 
+    /// Q(s, a) of a batch of `rows`, recorded on a tape (its backward pass is derived).
+    pub fn q_on(&self, t: &mut Tape, name: &str, s: T, a: T, rows: usize) -> T {
+        let act = self.layers[0].inputs - s.len / rows;
+        let x = t.concat(&format!("{name}.x"), &[(s, s.len / rows), (a, act)], rows);
+        t.mlp(name, &self.layers, x, rows, Activation::Identity)
+    }
+
     /// Concatenates `s` and `a` into the input, then runs the layers.
     #[allow(clippy::too_many_arguments)]
     pub fn forward(&self, p: &mut Program, acts: &QActs, s: T, a: T, b: usize, obs: usize, act: usize) {
-        p.push(Op::CopyCols { src: s, dst: acts.x, shape: copy(b, obs, (obs, 0), (obs + act, 0)) });
-        p.push(Op::CopyCols { src: a, dst: acts.x, shape: copy(b, act, (act, 0), (obs + act, obs)) });
+        p.push(Op::CopyCols { src: s, dst: acts.x, shape: CopyCols::block(b, obs, (obs, 0), (obs + act, 0)) });
+        p.push(Op::CopyCols { src: a, dst: acts.x, shape: CopyCols::block(b, act, (act, 0), (obs + act, obs)) });
         mlp_forward(p, &self.layers, acts.x, &acts.h, b, Activation::Identity);
     }
 

@@ -24,11 +24,12 @@ use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, Tran
 use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::dense::Activation;
-use crate::kernels::elementwise::{Cols, CopyCols};
+use crate::kernels::elementwise::CopyCols;
 use crate::kernels::optim::AdamConfig;
+use crate::nn::autodiff::Tape;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, InitScheme, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward};
+use crate::nn::layers::{Dense, InitScheme, ParamSet, ParamSetBuilder, actor_builder};
 
 /// DDPG's settings (the paper's Appendix B values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -98,91 +99,17 @@ struct Critic {
     out: Dense,
 }
 
-/// One critic pass's activations.
-struct CriticActs {
-    h1: T,
-    x2: T,
-    h2: T,
-    q: T,
-    dq: T,
-    dh2: T,
-    h2_dz: T,
-    dx2: T,
-    dh1: T,
-    h1_dz: T,
-}
-
-impl CriticActs {
-    fn new(g: &mut Graph, prefix: &str, b: usize, c: &Critic) -> Self {
-        let mut t = |n: &str, len: usize| g.tensor(format!("{prefix}.{n}"), len);
-        let (w1, w2x) = (c.state.outputs, c.hidden.inputs);
-        CriticActs {
-            h1: t("h1", b * w1),
-            x2: t("x2", b * w2x),
-            h2: t("h2", b * c.hidden.outputs),
-            q: t("q", b),
-            dq: t("dq", b),
-            dh2: t("dh2", b * c.hidden.outputs),
-            h2_dz: t("h2_dz", b * c.hidden.outputs),
-            dx2: t("dx2", b * w2x),
-            dh1: t("dh1", b * w1),
-            h1_dz: t("h1_dz", b * w1),
-        }
-    }
-}
-
-pub(crate) fn copy(rows: usize, cols: usize, src: (usize, usize), dst: (usize, usize)) -> CopyCols {
-    CopyCols {
-        rows,
-        cols,
-        src: Cols { stride: src.0, offset: src.1 },
-        dst: Cols { stride: dst.0, offset: dst.1 },
-        accumulate: false,
-    }
-}
-
 impl Critic {
-    fn forward(&self, p: &mut Program, acts: &CriticActs, s: T, a: T, b: usize, act_dim: usize) {
-        let w1 = self.state.outputs;
-        self.state.forward(p, s, acts.h1, b, Activation::Relu);
-        p.push(Op::CopyCols { src: acts.h1, dst: acts.x2, shape: copy(b, w1, (w1, 0), (w1 + act_dim, 0)) });
-        p.push(Op::CopyCols { src: a, dst: acts.x2, shape: copy(b, act_dim, (act_dim, 0), (w1 + act_dim, w1)) });
-        self.hidden.forward(p, acts.x2, acts.h2, b, Activation::Relu);
-        self.out.forward(p, acts.h2, acts.q, b, Activation::Identity);
-    }
-
-    /// Backward from `acts.dq` into `acts.dx2` (the gradient of `[h1, a]`); `param_grads` also writes the critic's gradients.
-    fn backward(&self, p: &mut Program, acts: &CriticActs, s: T, b: usize, param_grads: bool) {
-        self.out.backward(
-            p,
-            acts.h2,
-            acts.q,
-            acts.dq,
-            None,
-            b,
-            Activation::Identity,
-            param_grads,
-            false,
-            Some((acts.dh2, false)),
+    /// Q(s, a) of a batch of `rows`.
+    fn q(&self, t: &mut Tape, name: &str, s: T, a: T, rows: usize) -> T {
+        let h1 = t.dense(&format!("{name}.h1"), &self.state, s, rows, Activation::Relu);
+        let x2 = t.concat(
+            &format!("{name}.x2"),
+            &[(h1, self.state.outputs), (a, self.hidden.inputs - self.state.outputs)],
+            rows,
         );
-        self.hidden.backward(
-            p,
-            acts.x2,
-            acts.h2,
-            acts.dh2,
-            Some(acts.h2_dz),
-            b,
-            Activation::Relu,
-            param_grads,
-            false,
-            Some((acts.dx2, false)),
-        );
-        if param_grads {
-            let w1 = self.state.outputs;
-            let act_dim = self.hidden.inputs - w1;
-            p.push(Op::CopyCols { src: acts.dx2, dst: acts.dh1, shape: copy(b, w1, (w1 + act_dim, 0), (w1, 0)) });
-            self.state.backward(p, s, acts.h1, acts.dh1, Some(acts.h1_dz), b, Activation::Relu, true, false, None);
-        }
+        let h2 = t.dense(&format!("{name}.h2"), &self.hidden, x2, rows, Activation::Relu);
+        t.dense(&format!("{name}.q"), &self.out, h2, rows, Activation::Identity)
     }
 }
 
@@ -262,64 +189,33 @@ impl DdpgModel {
             loss_actor: g.tensor("out.loss_actor", 1),
             q_values: g.tensor("out.q_values", b),
         };
-        let tensors = |g: &mut Graph, prefix: &str, layers: &[Dense], rows: usize| -> Vec<T> {
-            layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.h{i}"), rows * l.outputs)).collect()
-        };
+        // act: the deterministic action.
+        let mut t = Tape::new(&mut g, "act");
+        let a = t.mlp("pi", &actor_layers, io.act_state, 1, Activation::Tanh);
+        t.constant(Op::CopyCols { src: a, dst: io.act_action, shape: CopyCols::all(act) });
+        let act_p = t.finish();
 
-        // act
-        let one = tensors(&mut g, "act", &actor_layers, 1);
-        let mut act_p = Program::new("act");
-        actor_forward(&mut act_p, &actor_layers, io.act_state, &one, 1);
-        act_p.push(Op::CopyCols {
-            src: *one.last().unwrap(),
-            dst: io.act_action,
-            shape: copy(1, act, (act, 0), (act, 0)),
-        });
+        // train_critic: y = r + gamma (1 - done) Q'(s', pi'(s')); minimise (Q(s, a) - y)^2.
+        let mut t = Tape::new(&mut g, "train_critic");
+        let next_pi = t.mlp("next_pi", &target_actor_layers, io.next_states, b, Activation::Tanh);
+        let q_next = crit_t.q(&mut t, "target", io.next_states, next_pi, b);
+        let y = t.new_tensor("y", b);
+        t.constant(Op::TdTarget { reward: io.rewards, done: io.dones, q_next, y, gamma: cfg.gamma as f32 });
+        let q = crit.q(&mut t, "online", io.states, io.actions, b);
+        t.constant(Op::CopyCols { src: q, dst: io.q_values, shape: CopyCols::all(b) });
+        t.mse_loss(q, y, io.loss_critic, 1.0);
+        t.backward(io.loss_critic, &[&critic]);
+        critic.adam_step(t.program());
+        let train_critic = t.finish();
 
-        // train_critic
-        let next_pi = tensors(&mut g, "critic_update.next_pi", &target_actor_layers, b);
-        let target_acts = CriticActs::new(&mut g, "critic_update.target", b, &crit_t);
-        let online_acts = CriticActs::new(&mut g, "critic_update.online", b, &crit);
-        let y = g.tensor("critic_update.y", b);
-        let mut train_critic = Program::new("train_critic");
-        actor_forward(&mut train_critic, &target_actor_layers, io.next_states, &next_pi, b);
-        crit_t.forward(&mut train_critic, &target_acts, io.next_states, *next_pi.last().unwrap(), b, act);
-        train_critic.push(Op::TdTarget {
-            reward: io.rewards,
-            done: io.dones,
-            q_next: target_acts.q,
-            y,
-            gamma: cfg.gamma as f32,
-        });
-        crit.forward(&mut train_critic, &online_acts, io.states, io.actions, b, act);
-        train_critic.push(Op::CopyCols { src: online_acts.q, dst: io.q_values, shape: copy(b, 1, (1, 0), (1, 0)) });
-        train_critic.push(Op::MseLoss {
-            pred: online_acts.q,
-            target: y,
-            grad: online_acts.dq,
-            loss: io.loss_critic,
-            weight: 1.0,
-        });
-        crit.backward(&mut train_critic, &online_acts, io.states, b, true);
-        critic.adam_step(&mut train_critic);
-
-        // train_actor
-        let pi_acts = tensors(&mut g, "actor_update.pi", &actor_layers, b);
-        let pi_dz = tensors(&mut g, "actor_update.dz", &actor_layers, b);
-        let pi_d = tensors(&mut g, "actor_update.d", &actor_layers, b);
-        let q_acts = CriticActs::new(&mut g, "actor_update.critic", b, &crit);
-        let mut train_actor = Program::new("train_actor");
-        actor_forward(&mut train_actor, &actor_layers, io.states, &pi_acts, b);
-        let pi = *pi_acts.last().unwrap();
-        crit.forward(&mut train_actor, &q_acts, io.states, pi, b, act);
-        train_actor.push(Op::SumAll { x: q_acts.q, out: io.loss_actor, scale: -1.0 / b as f32 });
-        train_actor.push(Op::Fill { out: q_acts.dq, value: -1.0 / b as f32 });
-        crit.backward(&mut train_actor, &q_acts, io.states, b, false);
-        let w1 = cfg.critic_state_hidden;
-        let d_pi = *pi_d.last().unwrap();
-        train_actor.push(Op::CopyCols { src: q_acts.dx2, dst: d_pi, shape: copy(b, act, (w1 + act, w1), (act, 0)) });
-        actor_backward(&mut train_actor, &actor_layers, io.states, &pi_acts, &pi_d, &pi_dz, b);
-        actor.adam_step(&mut train_actor);
+        // train_actor: maximise Q(s, pi(s)) through the critic.
+        let mut t = Tape::new(&mut g, "train_actor");
+        let pi = t.mlp("pi", &actor_layers, io.states, b, Activation::Tanh);
+        let q = crit.q(&mut t, "critic", io.states, pi, b);
+        t.sum_all(q, io.loss_actor, -1.0 / b as f32);
+        t.backward(io.loss_actor, &[&actor]);
+        actor.adam_step(t.program());
+        let train_actor = t.finish();
 
         // update_targets
         let mut update_targets = Program::new("update_targets");

@@ -23,12 +23,12 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::ddpg::copy;
 use super::trainer::{TrainError, mean_of};
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
 use crate::kernels::dense::{Activation, MatmulShape};
+use crate::kernels::elementwise::CopyCols;
 use crate::kernels::optim::AdamConfig;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
@@ -198,8 +198,12 @@ impl SrPass {
     fn forward(&self, p: &mut Program, net: &[Dense], phi: T, a: T, b: usize, act: usize) {
         let h0 = net[0].outputs;
         self.head.forward(p, &net[..1], phi, b, Activation::Relu);
-        p.push(Op::CopyCols { src: self.head.out(), dst: self.x, shape: copy(b, h0, (h0, 0), (h0 + act, 0)) });
-        p.push(Op::CopyCols { src: a, dst: self.x, shape: copy(b, act, (act, 0), (h0 + act, h0)) });
+        p.push(Op::CopyCols {
+            src: self.head.out(),
+            dst: self.x,
+            shape: CopyCols::block(b, h0, (h0, 0), (h0 + act, 0)),
+        });
+        p.push(Op::CopyCols { src: a, dst: self.x, shape: CopyCols::block(b, act, (act, 0), (h0 + act, h0)) });
         self.tail.forward(p, &net[1..], self.x, b, Activation::Identity);
     }
 
@@ -207,7 +211,11 @@ impl SrPass {
     fn backward_params(&self, p: &mut Program, net: &[Dense], phi: T, b: usize, act: usize) {
         let h0 = net[0].outputs;
         self.tail.backward(p, &net[1..], self.x, b, Activation::Identity, true, Some(self.dx));
-        p.push(Op::CopyCols { src: self.dx, dst: self.head.dout(), shape: copy(b, h0, (h0 + act, 0), (h0, 0)) });
+        p.push(Op::CopyCols {
+            src: self.dx,
+            dst: self.head.dout(),
+            shape: CopyCols::block(b, h0, (h0 + act, 0), (h0, 0)),
+        });
         self.head.backward(p, &net[..1], phi, b, Activation::Relu, true, None);
     }
 
@@ -215,7 +223,7 @@ impl SrPass {
     fn backward_to_action(&self, p: &mut Program, net: &[Dense], b: usize, act: usize, da: T) {
         let h0 = net[0].outputs;
         self.tail.backward(p, &net[1..], self.x, b, Activation::Identity, false, Some(self.dx));
-        p.push(Op::CopyCols { src: self.dx, dst: da, shape: copy(b, act, (h0 + act, h0), (act, 0)) });
+        p.push(Op::CopyCols { src: self.dx, dst: da, shape: CopyCols::block(b, act, (h0 + act, h0), (act, 0)) });
     }
 }
 
@@ -280,7 +288,11 @@ impl DdsrModel {
         let one = MlpPass::new(&mut g, "act", &actor_l, 1);
         let mut act_p = Program::new("act");
         one.forward(&mut act_p, &actor_l, io.act_state, 1, Activation::Tanh);
-        act_p.push(Op::CopyCols { src: one.out(), dst: io.act_action, shape: copy(1, act, (act, 0), (act, 0)) });
+        act_p.push(Op::CopyCols {
+            src: one.out(),
+            dst: io.act_action,
+            shape: CopyCols::block(1, act, (act, 0), (act, 0)),
+        });
 
         // train_features: phi(s), its reward prediction and its reconstruction of s.
         let (fphi, frec) =

@@ -25,7 +25,6 @@ use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
-use super::ddpg::copy;
 use super::trainer::{
     Agent, AgentState, EpisodeData, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, mean_of,
     save_param_sets, stream_seed,
@@ -34,6 +33,7 @@ use crate::config::{RunConfig, check};
 use crate::env::Task;
 use crate::error::Result;
 use crate::kernels::dense::Activation;
+use crate::kernels::elementwise::CopyCols;
 use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
@@ -205,7 +205,7 @@ impl PgModel {
             clip_fraction: g.tensor("out.clip_fraction", 1),
             log_std,
         };
-        let whole = |rows: usize, cols: usize| copy(rows, cols, (cols, 0), (cols, 0));
+        let whole = |rows: usize, cols: usize| CopyCols::block(rows, cols, (cols, 0), (cols, 0));
         let mean = |p: &mut Program, x: T, h: &[T], rows: usize| mlp_forward(p, &actor_l, x, h, rows, Activation::Tanh);
         let value =
             |p: &mut Program, x: T, h: &[T], rows: usize| mlp_forward(p, &critic_l, x, h, rows, Activation::Identity);

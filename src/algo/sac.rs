@@ -18,7 +18,6 @@
 use serde::{Deserialize, Serialize};
 
 use super::critics::{QActs, QNet, q_builder};
-use super::ddpg::copy;
 use super::trainer::{TrainError, mean_of};
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use crate::config::{RunConfig, check};
@@ -234,7 +233,7 @@ impl SacModel {
             logp: g.tensor("out.logp", b),
             ones: g.tensor("const.ones", b),
         };
-        let whole = |rows: usize, cols: usize| -> CopyCols { copy(rows, cols, (cols, 0), (cols, 0)) };
+        let whole = |rows: usize, cols: usize| -> CopyCols { CopyCols::block(rows, cols, (cols, 0), (cols, 0)) };
         let stream = |n: u32, slot: u32| RngKey { seed, stream: n, counter_slot: slot };
 
         // act: the mean action; sample: a drawn one (its own counter, bumped per call).
@@ -316,7 +315,8 @@ impl SacModel {
         });
         q1.backward(&mut train_actor, &a1, b, false, true);
         q2.backward(&mut train_actor, &a2, b, false, true);
-        let action_cols = |accumulate: bool| CopyCols { accumulate, ..copy(b, act, (obs + act, obs), (act, 0)) };
+        let action_cols =
+            |accumulate: bool| CopyCols { accumulate, ..CopyCols::block(b, act, (obs + act, obs), (act, 0)) };
         train_actor.push(Op::CopyCols { src: a1.dx, dst: daction, shape: action_cols(false) });
         train_actor.push(Op::CopyCols { src: a2.dx, dst: daction, shape: action_cols(true) });
         train_actor.push(Op::Fill { out: zeros, value: 0.0 });

@@ -13,17 +13,19 @@
 use serde::{Deserialize, Serialize};
 
 use super::critics::{QNet, q_builder};
-use super::ddpg::copy;
 use super::trainer::{TrainError, mean_of};
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
+use crate::kernels::dense::Activation;
+use crate::kernels::elementwise::CopyCols;
 use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
+use crate::nn::autodiff::Tape;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, InitScheme, ParamSet, actor_backward, actor_builder, actor_forward};
+use crate::nn::layers::{InitScheme, ParamSet, actor_builder};
 
 /// TD3's settings (its paper's values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -163,82 +165,64 @@ impl Td3Model {
             q_values: g.tensor("out.q_values", b),
             noise_log_sigma: g.tensor("const.noise_log_sigma", b * act),
         };
-        let hidden = |g: &mut Graph, prefix: &str, l: &[Dense], rows: usize| -> Vec<T> {
-            l.iter().enumerate().map(|(i, d)| g.tensor(format!("{prefix}.h{i}"), rows * d.outputs)).collect()
-        };
+        // act: the deterministic action.
+        let mut t = Tape::new(&mut g, "act");
+        let a = t.mlp("pi", &actor_l, io.act_state, 1, Activation::Tanh);
+        t.constant(Op::CopyCols { src: a, dst: io.act_action, shape: CopyCols::all(act) });
+        let act_p = t.finish();
 
-        let one = hidden(&mut g, "act", &actor_l, 1);
-        let mut act_p = Program::new("act");
-        actor_forward(&mut act_p, &actor_l, io.act_state, &one, 1);
-        act_p.push(Op::CopyCols {
-            src: *one.last().unwrap(),
-            dst: io.act_action,
-            shape: copy(1, act, (act, 0), (act, 0)),
-        });
-
-        // train_critics
+        // train_critics: y = r + gamma (1 - done) min(Q1', Q2')(s', clip(pi'(s') + clip(noise))),
+        // and each critic minimises (Q_i(s, a) - y)^2.
         let noise_slot = g.counter();
         let key = RngKey { seed, stream: 11, counter_slot: noise_slot };
-        let next_pi = hidden(&mut g, "critics.next_pi", &actor_t_l, b);
-        let zeros = g.tensor("critics.zeros", b * act);
-        let noise = g.tensor("critics.noise", b * act);
-        let eps = g.tensor("critics.eps", b * act);
-        let next_a = g.tensor("critics.next_a", b * act);
-        let (t1, t2) = (q1t.acts(&mut g, "critics.target1", b), q2t.acts(&mut g, "critics.target2", b));
-        let q_min = g.tensor("critics.q_min", b);
-        let y = g.tensor("critics.y", b);
-        let (o1, o2) = (q1.acts(&mut g, "critics.online1", b), q2.acts(&mut g, "critics.online2", b));
-        let wide = LogSigmaClip { lo: -20.0, hi: 20.0 };
-        let mut train_critics = Program::new("train_critics");
-        train_critics.push(Op::CounterIncrement { slot: noise_slot });
-        actor_forward(&mut train_critics, &actor_t_l, io.next_states, &next_pi, b);
+        let mut t = Tape::new(&mut g, "train_critics");
+        let (zeros, noise, eps, next_a, q_min, y) = (
+            t.new_tensor("zeros", b * act),
+            t.new_tensor("noise", b * act),
+            t.new_tensor("eps", b * act),
+            t.new_tensor("next_a", b * act),
+            t.new_tensor("q_min", b),
+            t.new_tensor("y", b),
+        );
+        t.constant(Op::CounterIncrement { slot: noise_slot });
+        let next_pi = t.mlp("next_pi", &actor_t_l, io.next_states, b, Activation::Tanh);
         // noise = policy_noise * clip(N(0, 1), -noise_clip / policy_noise, +...) = clip(N(0, policy_noise^2), -noise_clip, noise_clip)
-        train_critics.push(Op::ReparamForward {
+        t.constant(Op::ReparamForward {
             mu: zeros,
             log_sigma: io.noise_log_sigma,
             z: noise,
             eps,
             noise_clip: (cfg.noise_clip / cfg.policy_noise) as f32,
-            clip: wide,
+            clip: LogSigmaClip { lo: -20.0, hi: 20.0 },
             key,
         });
-        train_critics.push(Op::AddClamp { a: *next_pi.last().unwrap(), b: noise, out: next_a, lo: -1.0, hi: 1.0 });
-        q1t.forward(&mut train_critics, &t1, io.next_states, next_a, b, obs, act);
-        q2t.forward(&mut train_critics, &t2, io.next_states, next_a, b, obs, act);
-        train_critics.push(Op::Minimum { a: QNet::q(&t1), b: QNet::q(&t2), out: q_min });
-        train_critics.push(Op::TdTarget {
-            reward: io.rewards,
-            done: io.dones,
-            q_next: q_min,
-            y,
-            gamma: cfg.gamma as f32,
-        });
-        for (q, o, set, loss) in [(&q1, &o1, &critic1, io.loss_critic), (&q2, &o2, &critic2, io.loss_critic2)] {
-            q.forward(&mut train_critics, o, io.states, io.actions, b, obs, act);
-            train_critics.push(Op::MseLoss { pred: QNet::q(o), target: y, grad: QNet::dq(o), loss, weight: 1.0 });
-            q.backward(&mut train_critics, o, b, true, false);
-            set.adam_step(&mut train_critics);
+        t.constant(Op::AddClamp { a: next_pi, b: noise, out: next_a, lo: -1.0, hi: 1.0 });
+        let q1_next = q1t.q_on(&mut t, "target1", io.next_states, next_a, b);
+        let q2_next = q2t.q_on(&mut t, "target2", io.next_states, next_a, b);
+        t.constant(Op::Minimum { a: q1_next, b: q2_next, out: q_min });
+        t.constant(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: q_min, y, gamma: cfg.gamma as f32 });
+        let mut q1_online = None;
+        for (name, q, set, loss) in
+            [("online1", &q1, &critic1, io.loss_critic), ("online2", &q2, &critic2, io.loss_critic2)]
+        {
+            let q_sa = q.q_on(&mut t, name, io.states, io.actions, b);
+            t.mse_loss(q_sa, y, loss, 1.0);
+            t.backward(loss, &[set]);
+            set.adam_step(t.program());
+            q1_online.get_or_insert(q_sa);
         }
-        train_critics.push(Op::CopyCols { src: QNet::q(&o1), dst: io.q_values, shape: copy(b, 1, (1, 0), (1, 0)) });
+        let q1_sa = q1_online.expect("two critics");
+        t.constant(Op::CopyCols { src: q1_sa, dst: io.q_values, shape: CopyCols::all(b) });
+        let train_critics = t.finish();
 
-        // train_actor
-        let pi = hidden(&mut g, "actor_update.pi", &actor_l, b);
-        let pi_dz = hidden(&mut g, "actor_update.dz", &actor_l, b);
-        let pi_d = hidden(&mut g, "actor_update.d", &actor_l, b);
-        let qa = q1.acts(&mut g, "actor_update.q1", b);
-        let mut train_actor = Program::new("train_actor");
-        actor_forward(&mut train_actor, &actor_l, io.states, &pi, b);
-        q1.forward(&mut train_actor, &qa, io.states, *pi.last().unwrap(), b, obs, act);
-        train_actor.push(Op::SumAll { x: QNet::q(&qa), out: io.loss_actor, scale: -1.0 / b as f32 });
-        train_actor.push(Op::Fill { out: QNet::dq(&qa), value: -1.0 / b as f32 });
-        q1.backward(&mut train_actor, &qa, b, false, true);
-        train_actor.push(Op::CopyCols {
-            src: qa.dx,
-            dst: *pi_d.last().unwrap(),
-            shape: copy(b, act, (obs + act, obs), (act, 0)),
-        });
-        actor_backward(&mut train_actor, &actor_l, io.states, &pi, &pi_d, &pi_dz, b);
-        actor.adam_step(&mut train_actor);
+        // train_actor (every policy_delay critic updates): maximise Q1(s, pi(s)), then the soft target updates.
+        let mut t = Tape::new(&mut g, "train_actor");
+        let pi = t.mlp("pi", &actor_l, io.states, b, Activation::Tanh);
+        let q = q1.q_on(&mut t, "q1", io.states, pi, b);
+        t.sum_all(q, io.loss_actor, -1.0 / b as f32);
+        t.backward(io.loss_actor, &[&actor]);
+        actor.adam_step(t.program());
+        let mut train_actor = t.finish();
         let tau = cfg.tau as f32;
         for (src, dst) in [(&actor, &actor_target), (&critic1, &critic1_target), (&critic2, &critic2_target)] {
             train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });

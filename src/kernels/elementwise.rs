@@ -84,6 +84,18 @@ pub struct CopyCols {
 }
 
 impl CopyCols {
+    /// `cols` columns of `rows` rows, from the source's column `src.1` (rows
+    /// `src.0` wide) to the destination's column `dst.1` (rows `dst.0` wide).
+    pub fn block(rows: usize, cols: usize, src: (usize, usize), dst: (usize, usize)) -> Self {
+        CopyCols {
+            rows,
+            cols,
+            src: Cols { stride: src.0, offset: src.1 },
+            dst: Cols { stride: dst.0, offset: dst.1 },
+            accumulate: false,
+        }
+    }
+
     /// A plain copy of all `len` values.
     pub fn all(len: usize) -> Self {
         CopyCols {

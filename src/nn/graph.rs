@@ -34,7 +34,8 @@ pub struct T {
 }
 
 impl T {
-    fn end(&self) -> usize {
+    /// One past the tensor's last value.
+    pub fn end(&self) -> usize {
         self.offset + self.len
     }
 

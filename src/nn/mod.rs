@@ -1,6 +1,7 @@
 //! Networks as data: the tensor layout and op lists of a training step
 //! ([`graph`]) and layers and parameter sets built on them ([`layers`]).
 
+pub mod autodiff;
 pub mod cpu_executor;
 pub mod executor;
 pub mod gpu_executor;
