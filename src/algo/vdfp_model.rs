@@ -33,14 +33,13 @@ use super::vdfp_config::{ActorBatch, Conditioning, Predictor, RepresentationKind
 use crate::error::Result;
 use crate::kernels::conv::{ConvBank, aggregation_view};
 use crate::kernels::dense::Activation;
-use crate::kernels::elementwise::{Cols, CopyCols};
+use crate::kernels::elementwise::CopyCols;
 use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
+use crate::nn::autodiff::Tape;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{
-    Dense, MlpPass, ParamSet, ParamSetBuilder, actor_backward, actor_builder, actor_forward, mlp_builder,
-};
+use crate::nn::layers::{Dense, ParamSet, ParamSetBuilder, actor_builder, mlp_builder};
 use crate::nn::lstm::{Lstm, LstmActs, lstm_params};
 
 /// Sizes the networks are built for.
@@ -167,132 +166,6 @@ struct Representation {
 struct ReturnHead {
     hidden: Option<Dense>,
     out: Dense,
-}
-
-/// Activations of one pass through U.
-struct ReturnActs {
-    h: Option<(T, T, T)>, // (hidden output, its dz scratch, its gradient)
-    u: T,
-}
-
-impl ReturnHead {
-    fn acts(&self, g: &mut Graph, prefix: &str, b: usize, u: T) -> ReturnActs {
-        ReturnActs {
-            h: self.hidden.map(|l| {
-                (
-                    g.tensor(format!("{prefix}.u_h"), b * l.outputs),
-                    g.tensor(format!("{prefix}.u_dz"), b * l.outputs),
-                    g.tensor(format!("{prefix}.u_dh"), b * l.outputs),
-                )
-            }),
-            u,
-        }
-    }
-
-    fn forward(&self, p: &mut Program, x: T, acts: &ReturnActs, b: usize) {
-        let mut input = x;
-        if let (Some(l), Some((h, _, _))) = (self.hidden, acts.h) {
-            l.forward(p, x, h, b, Activation::Relu);
-            input = h;
-        }
-        self.out.forward(p, input, acts.u, b, Activation::Identity);
-    }
-
-    /// Backward from `du`; `param_grads` writes U's gradients; `dx` gets the input gradient.
-    #[allow(clippy::too_many_arguments)]
-    fn backward(&self, p: &mut Program, x: T, acts: &ReturnActs, du: T, b: usize, param_grads: bool, dx: T) {
-        match (self.hidden, acts.h) {
-            (Some(l), Some((h, dz, dh))) => {
-                self.out.backward(
-                    p,
-                    h,
-                    acts.u,
-                    du,
-                    None,
-                    b,
-                    Activation::Identity,
-                    param_grads,
-                    false,
-                    Some((dh, false)),
-                );
-                l.backward(p, x, h, dh, Some(dz), b, Activation::Relu, param_grads, false, Some((dx, false)));
-            }
-            _ => self.out.backward(
-                p,
-                x,
-                acts.u,
-                du,
-                None,
-                b,
-                Activation::Identity,
-                param_grads,
-                false,
-                Some((dx, false)),
-            ),
-        }
-    }
-}
-
-/// Activations of one representation pass (shared by the return and VAE programs).
-struct RepActs {
-    /// The LSTM's per-step states (its last hidden state is `conv_out`).
-    lstm: Option<LstmActs>,
-    aggregated: Option<T>,
-    agg_dz: Option<T>,
-    d_aggregated: Option<T>,
-    conv_out: T,
-    argmax: crate::nn::graph::U,
-    highway_h: T,
-    highway_y: T,
-    dropped: T,
-    code: T,
-    d_code: T,
-    d_dropped: T,
-    d_highway_y: T,
-    d_highway_h: T,
-    d_conv_out: T,
-}
-
-impl RepActs {
-    /// `c` values per window out of the encoder, `m` out of the code layer.
-    /// `lengths`: the valid steps of each of the batch's windows (the LSTM stops at them).
-    fn new(
-        g: &mut Graph,
-        prefix: &str,
-        rep: &Representation,
-        dims: VdfpDims,
-        (c, m): (usize, usize),
-        lengths: crate::nn::graph::U,
-    ) -> Self {
-        let (b, f) = (dims.batch, dims.features());
-        let conv_out = g.tensor(format!("{prefix}.conv_out"), b * c);
-        let lstm = match &rep.encoder {
-            Encoder::Lstm(l) => {
-                let steps = 64.min(dims.window);
-                Some(LstmActs::with_lengths(g, &format!("{prefix}.lstm"), l, b, steps, dims.window, lengths, conv_out))
-            }
-            Encoder::Conv { .. } => None,
-        };
-        let argmax = g.u32_tensor(b * c);
-        let mut t = |name: &str, len: usize| g.tensor(format!("{prefix}.{name}"), len);
-        RepActs {
-            lstm,
-            aggregated: rep.aggregation.map(|_| t("aggregated", b * 64 * f)),
-            agg_dz: rep.aggregation.map(|_| t("aggregated_dz", b * 64 * f)),
-            d_aggregated: rep.aggregation.map(|_| t("d_aggregated", b * 64 * f)),
-            conv_out,
-            argmax,
-            highway_h: t("highway_h", b * c),
-            highway_y: t("highway_y", b * c),
-            dropped: t("dropped", b * c),
-            code: t("code", b * m),
-            d_code: t("d_code", b * m),
-            d_dropped: t("d_dropped", b * c),
-            d_highway_y: t("d_highway_y", b * c),
-            d_highway_h: t("d_highway_h", b * c),
-            d_conv_out: t("d_conv_out", b * c),
-        }
-    }
 }
 
 impl VdfpModel {
@@ -427,146 +300,42 @@ impl VdfpModel {
         let gen_noise_key = RngKey { seed, stream: 3, counter_slot: rng_counters[2] };
         let clip = LogSigmaClip { lo: cfg.log_sigma_min as f32, hi: cfg.log_sigma_max as f32 };
 
-        // ---- representation activations: this step's, and the prefetched next batch's ----
-        let acts = RepActs::new(&mut g, "rep", &rep, dims, (c, m), io.window_lengths);
-        let next_acts = RepActs::new(&mut g, "next_rep", &rep, dims, (c, m), io.next_window_lengths);
-        let du = g.tensor("ret.du", b);
-        let ret_acts = rep.u.acts(&mut g, "ret", b, io.predicted_returns);
-
-        // ---- train_return: f and U on MSE to the truncated returns ----
-        let dropout_rate = if cfg.dropout { cfg.dropout_rate as f32 } else { 0.0 };
-        let mut train_return = Program::new("train_return");
-        if dropout_rate > 0.0 {
-            train_return.push(Op::CounterIncrement { slot: dropout_key.counter_slot });
+        // ---- train_return: U(f(window)) on MSE to the windows' truncated returns ----
+        let dropout = cfg.dropout.then_some((cfg.dropout_rate as f32, dropout_key)).filter(|d| d.0 > 0.0);
+        let mut t = Tape::new(&mut g, "train_return");
+        if dropout.is_some() {
+            t.constant(Op::CounterIncrement { slot: dropout_key.counter_slot });
         }
-        rep_forward(
-            &mut train_return,
-            &rep,
-            &acts,
-            io.windows,
-            dims,
-            (dropout_rate > 0.0).then_some((dropout_rate, dropout_key)),
-        )?;
-        rep.u.forward(&mut train_return, acts.code, &ret_acts, b);
-        train_return.push(Op::MseLoss {
-            pred: io.predicted_returns,
-            target: io.returns,
-            grad: du,
-            loss: io.loss_return,
-            weight: 1.0,
-        });
-        rep.u.backward(&mut train_return, acts.code, &ret_acts, du, b, true, acts.d_code);
-        let code_input = if dropout_rate > 0.0 { acts.dropped } else { acts.highway_y };
-        rep.code.backward(
-            &mut train_return,
-            code_input,
-            acts.code,
-            acts.d_code,
-            None,
-            b,
-            Activation::Identity,
-            true,
-            false,
-            Some((acts.d_dropped, false)),
-        );
-        let d_highway_y = if dropout_rate > 0.0 {
-            // Dropout's backward is the same mask (same key and counter) on the gradient.
-            train_return.push(Op::Dropout {
-                x: acts.d_dropped,
-                out: acts.d_highway_y,
-                rate: dropout_rate,
-                key: dropout_key,
-            });
-            acts.d_highway_y
-        } else {
-            acts.d_dropped
-        };
-        train_return.push(Op::HighwayBackward {
-            h: acts.highway_h,
-            x: acts.conv_out,
-            dy: d_highway_y,
-            dh: acts.d_highway_h,
-            dx: acts.d_conv_out,
-        });
-        rep.highway.backward(
-            &mut train_return,
-            acts.conv_out,
-            acts.highway_h,
-            acts.d_highway_h,
-            None,
-            b,
-            Activation::Identity,
-            true,
-            false,
-            Some((acts.d_conv_out, true)),
-        );
-        let conv_in = acts.aggregated.unwrap_or(io.windows);
-        let d_conv_in = acts.d_aggregated;
-        match (&rep.encoder, &acts.lstm) {
-            (Encoder::Conv { w, dw, db, bank, .. }, _) => {
-                train_return.push(Op::ConvBackwardFilter {
-                    bank: bank.clone(),
-                    x: conv_in,
-                    y: acts.conv_out,
-                    dy: acts.d_conv_out,
-                    argmax: acts.argmax,
-                    dw: *dw,
-                    dbias: *db,
-                    batch: b,
-                });
-                if let Some(dx) = d_conv_in {
-                    train_return.push(Op::ConvBackwardInput {
-                        bank: bank.clone(),
-                        w: *w,
-                        y: acts.conv_out,
-                        dy: acts.d_conv_out,
-                        argmax: acts.argmax,
-                        dx,
-                        batch: b,
-                    });
-                }
-            }
-            (Encoder::Lstm(l), Some(la)) => la.backward(&mut train_return, l, conv_in, acts.d_conv_out, d_conv_in),
-            (Encoder::Lstm(_), None) => unreachable!("LSTM activations are built with the LSTM"),
-        }
-        if let (Some(agg), Some(aggregated), Some(agg_dz), Some(d_aggregated)) =
-            (rep.aggregation, acts.aggregated, acts.agg_dz, acts.d_aggregated)
-        {
-            let (rows, _) = aggregation_view(b, dims.window, f)?;
-            agg.backward(
-                &mut train_return,
-                io.windows,
-                aggregated,
-                d_aggregated,
-                Some(agg_dz),
-                rows,
-                Activation::Relu,
-                true,
-                false,
-                None,
-            );
-        }
+        let code = t.new_tensor("code", b * m);
+        represent(&mut t, &rep, io.windows, io.window_lengths, code, dims, dropout)?;
+        predict_return(&mut t, &rep.u, code, io.predicted_returns, b);
+        t.mse_loss(io.predicted_returns, io.returns, io.loss_return, 1.0);
+        t.backward(io.loss_return, &[&return_model]);
         if optimizer {
-            return_model.adam_step(&mut train_return);
+            return_model.adam_step(t.program());
         }
+        let train_return = t.finish();
 
         // ---- train_vae: the CVAE (or the MLP predictor) on (s, a) -> m = f(window), no gradient into f ----
-        // Built as a head that provides the code m (computed here, or copied
-        // from the prefetch) and a body that trains on it.
-        let mut vae_head = Program::new("vae_head");
+        // A head gives the target code m (computed here, or copied from the
+        // prefetch), and a body trains on it.
+        let target_code = g.tensor("vae.target_code", b * m);
+        let mut t = Tape::new(&mut g, "vae_head");
         if cvae_layers.is_some() {
-            vae_head.push(Op::CounterIncrement { slot: vae_noise_key.counter_slot });
+            t.constant(Op::CounterIncrement { slot: vae_noise_key.counter_slot });
         }
-        let mut prefetched_head = vae_head.clone();
-        rep_forward(&mut vae_head, &rep, &acts, io.windows, dims, None)?;
+        let mut prefetched_head = t.program().clone();
+        represent(&mut t, &rep, io.windows, io.window_lengths, target_code, dims, None)?;
+        let vae_head = t.finish();
         let next_windows = g.tensor("next.windows", b * dims.window * f);
         let next_conditions = g.tensor("next.conditions", b * f);
         let next_states = g.tensor("next.states", b * s);
-        for (src, dst) in [(next_conditions, io.conditions), (next_states, io.states), (next_acts.code, acts.code)] {
+        let next_code = g.tensor("next.code", b * m);
+        for (src, dst) in [(next_conditions, io.conditions), (next_states, io.states), (next_code, target_code)] {
             prefetched_head.push(Op::CopyCols { src, dst, shape: CopyCols::all(src.len) });
         }
-        let mut prefetch_batch = Program::new("prefetch_batch");
-        prefetch_batch.push(Op::GatherWindows {
+        let mut t = Tape::new(&mut g, "prefetch_batch");
+        t.constant(Op::GatherWindows {
             steps: io.replay_steps,
             starts: io.next_window_starts,
             lengths: io.next_window_lengths,
@@ -575,145 +344,35 @@ impl VdfpModel {
             states: next_states,
             shape,
         });
-        rep_forward(&mut prefetch_batch, &rep, &next_acts, next_windows, dims, None)?;
-        let mut vae_body = Program::new("vae_body");
+        represent(&mut t, &rep, next_windows, io.next_window_lengths, next_code, dims, None)?;
+        let prefetch_batch = t.finish();
+
+        let mut t = Tape::new(&mut g, "vae_body");
         let mut decoder_layers = None;
         if let Some(layers) = &predictor_layers {
-            let pass = MlpPass::new(&mut g, "predictor", layers, b);
-            pass.forward(&mut vae_body, layers, io.conditions, b, Activation::Identity);
-            vae_body.push(Op::MseLoss {
-                pred: pass.out(),
-                target: acts.code,
-                grad: pass.dout(),
-                loss: io.loss_reconstruction,
-                weight: 1.0,
-            });
-            pass.backward(&mut vae_body, layers, io.conditions, b, Activation::Identity, true, None);
+            let predicted = t.mlp("predictor", layers, io.conditions, b, Activation::Identity);
+            t.mse_loss(predicted, target_code, io.loss_reconstruction, 1.0);
+            t.backward(io.loss_reconstruction, &[&vae]);
         }
         if let Some([e_cond, e_code, e_hidden, e_mu, e_ls, d_cond, d_latent, d_hidden, d_out]) = cvae_layers {
-            decoder_layers = Some([d_cond, d_latent, d_hidden, d_out]);
-            let vt = |g: &mut Graph, name: &str, len: usize| g.tensor(format!("vae.{name}"), len);
-            let e_a = vt(&mut g, "enc_a", b * enc_w);
-            let e_b = vt(&mut g, "enc_b", b * enc_w);
-            let e_h1 = vt(&mut g, "enc_h1", b * enc_w);
-            let e_h2 = vt(&mut g, "enc_h2", b * enc_h);
-            let mu = vt(&mut g, "mu", b * z);
-            let ls = vt(&mut g, "log_sigma", b * z);
-            let latent = vt(&mut g, "z", b * z);
-            let eps = vt(&mut g, "eps", b * z);
-            let dvae = DecoderActs::new(&mut g, "vae", b, dec_w, dec_h, m);
-            let d_e_a = vt(&mut g, "d_enc_a", b * enc_w);
-            let d_e_b = vt(&mut g, "d_enc_b", b * enc_w);
-            let d_e_h1 = vt(&mut g, "d_enc_h1", b * enc_w);
-            let d_e_h2 = vt(&mut g, "d_enc_h2", b * enc_h);
-            let e_h2_dz = vt(&mut g, "enc_h2_dz", b * enc_h);
-            let d_mu = vt(&mut g, "d_mu", b * z);
-            let d_ls = vt(&mut g, "d_log_sigma", b * z);
-            let grad_latent = vt(&mut g, "d_z", b * z);
-
-            let code = acts.code;
-            e_cond.forward(&mut vae_body, io.conditions, e_a, b, Activation::Identity);
-            e_code.forward(&mut vae_body, code, e_b, b, Activation::Identity);
-            condition_forward(&mut vae_body, cfg.conditioning, e_a, e_b, e_h1);
-            e_hidden.forward(&mut vae_body, e_h1, e_h2, b, Activation::Relu);
-            e_mu.forward(&mut vae_body, e_h2, mu, b, Activation::Identity);
-            e_ls.forward(&mut vae_body, e_h2, ls, b, Activation::Identity);
-            vae_body.push(Op::KlNormal {
-                mu,
-                log_sigma: ls,
-                dmu: d_mu,
-                dlog_sigma: d_ls,
-                loss: io.loss_kl,
-                rows: b,
-                clip,
-                weight: cfg.kl_weight as f32,
-            });
-            vae_body.push(Op::ReparamForward {
-                mu,
-                log_sigma: ls,
-                z: latent,
-                eps,
-                noise_clip: cfg.train_noise_clip as f32,
-                clip,
-                key: vae_noise_key,
-            });
-            decoder_forward(
-                &mut vae_body,
-                [d_cond, d_latent, d_hidden, d_out],
-                &dvae,
-                io.conditions,
-                latent,
-                b,
-                cfg.conditioning,
-            );
-            vae_body.push(Op::MseLoss {
-                pred: dvae.out,
-                target: code,
-                grad: dvae.d_out,
-                loss: io.loss_reconstruction,
-                weight: 1.0,
-            });
-            decoder_backward(
-                &mut vae_body,
-                [d_cond, d_latent, d_hidden, d_out],
-                &dvae,
-                io.conditions,
-                latent,
-                b,
-                cfg.conditioning,
-                true,
-                None,
-                Some(grad_latent),
-            );
-            vae_body.push(Op::ReparamBackward {
-                log_sigma: ls,
-                eps,
-                dz: grad_latent,
-                dmu: d_mu,
-                dlog_sigma: d_ls,
-                clip,
-                accumulate: true,
-            });
-            e_mu.backward(
-                &mut vae_body,
-                e_h2,
-                mu,
-                d_mu,
-                None,
-                b,
-                Activation::Identity,
-                true,
-                false,
-                Some((d_e_h2, false)),
-            );
-            e_ls.backward(
-                &mut vae_body,
-                e_h2,
-                ls,
-                d_ls,
-                None,
-                b,
-                Activation::Identity,
-                true,
-                false,
-                Some((d_e_h2, true)),
-            );
-            e_hidden.backward(
-                &mut vae_body,
-                e_h1,
-                e_h2,
-                d_e_h2,
-                Some(e_h2_dz),
-                b,
-                Activation::Relu,
-                true,
-                false,
-                Some((d_e_h1, false)),
-            );
-            condition_backward(&mut vae_body, cfg.conditioning, [e_a, e_b, e_h1], d_e_h1, d_e_a, d_e_b, b * enc_w);
-            e_cond.backward(&mut vae_body, io.conditions, e_a, d_e_a, None, b, Activation::Identity, true, false, None);
-            e_code.backward(&mut vae_body, code, e_b, d_e_b, None, b, Activation::Identity, true, false, None);
+            let decoder = [d_cond, d_latent, d_hidden, d_out];
+            decoder_layers = Some(decoder);
+            // Encoder q(z | s, a, m).
+            let e_a = t.dense("enc_a", &e_cond, io.conditions, b, Activation::Identity);
+            let e_b = t.dense("enc_b", &e_code, target_code, b, Activation::Identity);
+            let e_h1 = condition(&mut t, cfg.conditioning, "enc_h1", e_a, e_b);
+            let e_h2 = t.dense("enc_h2", &e_hidden, e_h1, b, Activation::Relu);
+            // log sigma before mu: the derived pass then writes mu's input gradient first, as it always has.
+            let log_sigma = t.dense("log_sigma", &e_ls, e_h2, b, Activation::Identity);
+            let mu = t.dense("mu", &e_mu, e_h2, b, Activation::Identity);
+            t.kl_normal(mu, log_sigma, io.loss_kl, b, clip, cfg.kl_weight as f32);
+            // Decoder p(m | s, a, z) on a reparameterised sample.
+            let latent = t.reparam("z", mu, log_sigma, cfg.train_noise_clip as f32, clip, vae_noise_key);
+            let decoded = decode(&mut t, "vae", decoder, io.conditions, latent, b, cfg.conditioning);
+            t.mse_loss(decoded, target_code, io.loss_reconstruction, 1.0);
+            t.backward_sum(&[io.loss_reconstruction, io.loss_kl], &[&vae]);
         }
+        let vae_body = t.finish();
 
         let mut vae_adam = Program::new("vae_adam");
         if optimizer {
@@ -725,150 +384,65 @@ impl VdfpModel {
             }
         }
 
-        // ---- actor programs ----
-        let actor_acts: Vec<T> =
-            actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.h{i}"), b * l.outputs)).collect();
-        let actor_dz: Vec<T> =
-            actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.dz{i}"), b * l.outputs)).collect();
-        let actor_d: Vec<T> =
-            actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("actor.d{i}"), b * l.outputs)).collect();
-        let one_acts: Vec<T> =
-            actor_layers.iter().enumerate().map(|(i, l)| g.tensor(format!("act.h{i}"), l.outputs)).collect();
-        let cond_pi = g.tensor("actor.condition", b * f);
-        let d_cond_pi = g.tensor("actor.d_condition", b * f);
-        let zeros_z = g.tensor("actor.zeros", b * z);
-        let gen_z = g.tensor("actor.z", b * z);
-        let gen_eps = g.tensor("actor.eps", b * z);
-        let dact = DecoderActs::new(&mut g, "actor_decoder", b, dec_w, dec_h, m);
-        let u_pred = g.tensor("actor.u", b);
-        let d_u_pred = g.tensor("actor.du", b);
+        // ---- act: the deterministic action ----
+        let mut t = Tape::new(&mut g, "act");
+        let action = t.mlp("pi", &actor_layers, io.act_state, 1, Activation::Tanh);
+        t.constant(Op::CopyCols { src: action, dst: io.act_action, shape: CopyCols::all(a) });
+        let act = t.finish();
 
-        let mut act = Program::new("act");
-        actor_forward(&mut act, &actor_layers, io.act_state, &one_acts, 1);
-        act.push(Op::CopyCols { src: *one_acts.last().unwrap(), dst: io.act_action, shape: CopyCols::all(a) });
-
-        let mut train_actor = Program::new("train_actor");
-        train_actor.push(Op::CounterIncrement { slot: gen_noise_key.counter_slot });
+        // ---- train_actor: maximise U of the future the predictor expects after (s, pi(s)) ----
+        let mut t = Tape::new(&mut g, "train_actor");
+        t.constant(Op::CounterIncrement { slot: gen_noise_key.counter_slot });
         // The states the actor trains on: the VAE batch's, or the first
         // steps of windows of its own (a one-step gather of those windows).
         let actor_states = match cfg.actor_batch {
             ActorBatch::Shared => io.states,
             ActorBatch::Separate => {
-                let states = g.tensor("actor.states", b * s);
-                let first_steps = g.tensor("actor.first_steps", b * f);
-                let conditions = g.tensor("actor.first_conditions", b * f);
-                let first_step = crate::kernels::replay::GatherShape { window: 1, ..shape };
-                train_actor.push(Op::GatherWindows {
+                let states = t.new_tensor("states", b * s);
+                let (first_steps, conditions) =
+                    (t.new_tensor("first_steps", b * f), t.new_tensor("first_conditions", b * f));
+                t.constant(Op::GatherWindows {
                     steps: io.replay_steps,
                     starts: io.actor_starts,
                     lengths: io.actor_lengths,
                     windows: first_steps,
                     conditions,
                     states,
-                    shape: first_step,
+                    shape: crate::kernels::replay::GatherShape { window: 1, ..shape },
                 });
                 states
             }
         };
-        actor_forward(&mut train_actor, &actor_layers, actor_states, &actor_acts, b);
-        let pi = *actor_acts.last().unwrap();
-        train_actor.push(Op::CopyCols {
-            src: pi,
-            dst: io.actor_actions,
-            shape: CopyCols {
-                rows: b,
-                cols: a,
-                src: Cols { stride: a, offset: 0 },
-                dst: Cols { stride: a, offset: 0 },
-                accumulate: false,
-            },
-        });
-        train_actor.push(Op::CopyCols {
-            src: actor_states,
-            dst: cond_pi,
-            shape: CopyCols {
-                rows: b,
-                cols: s,
-                src: Cols { stride: s, offset: 0 },
-                dst: Cols { stride: f, offset: 0 },
-                accumulate: false,
-            },
-        });
-        train_actor.push(Op::CopyCols {
-            src: pi,
-            dst: cond_pi,
-            shape: CopyCols {
-                rows: b,
-                cols: a,
-                src: Cols { stride: a, offset: 0 },
-                dst: Cols { stride: f, offset: s },
-                accumulate: false,
-            },
-        });
-        let actor_u_acts = rep.u.acts(&mut g, "actor", b, u_pred);
-        // The predicted future representation of (s, pi(s)), and where its gradient goes.
-        let (future, d_future) = match (&predictor_layers, decoder_layers) {
-            (Some(layers), _) => {
-                let pass = MlpPass::new(&mut g, "actor_predictor", layers, b);
-                pass.forward(&mut train_actor, layers, cond_pi, b, Activation::Identity);
-                (pass.out(), Some((pass, layers)))
-            }
-            (None, Some(dec)) => {
-                // Generative noise: z = clip(N(0, 1), -c, c), i.e. the reparameterised sample at mu = 0, sigma = 1.
-                train_actor.push(Op::ReparamForward {
-                    mu: zeros_z,
-                    log_sigma: zeros_z,
+        let pi = t.mlp("pi", &actor_layers, actor_states, b, Activation::Tanh);
+        t.constant(Op::CopyCols { src: pi, dst: io.actor_actions, shape: CopyCols::all(b * a) });
+        let cond_pi = t.concat("condition", &[(actor_states, s), (pi, a)], b);
+        let future = match (&predictor_layers, decoder_layers) {
+            (Some(layers), _) => t.mlp("predictor", layers, cond_pi, b, Activation::Identity),
+            (None, Some(decoder)) => {
+                // Generative noise: z = clip(N(0, 1), -c, c), the reparameterised sample at mu = 0, sigma = 1.
+                let (zeros, gen_z, gen_eps) =
+                    (t.new_tensor("zeros", b * z), t.new_tensor("z", b * z), t.new_tensor("eps", b * z));
+                t.constant(Op::ReparamForward {
+                    mu: zeros,
+                    log_sigma: zeros,
                     z: gen_z,
                     eps: gen_eps,
                     noise_clip: cfg.generative_noise_clip as f32,
                     clip,
                     key: gen_noise_key,
                 });
-                decoder_forward(&mut train_actor, dec, &dact, cond_pi, gen_z, b, cfg.conditioning);
-                (dact.out, None)
+                decode(&mut t, "actor", decoder, cond_pi, gen_z, b, cfg.conditioning)
             }
             (None, None) => unreachable!("one predictor is built"),
         };
-        rep.u.forward(&mut train_actor, future, &actor_u_acts, b);
-        train_actor.push(Op::SumAll { x: u_pred, out: io.loss_actor, scale: -1.0 / b as f32 });
-        train_actor.push(Op::Fill { out: d_u_pred, value: -1.0 / b as f32 });
-        match d_future {
-            Some((pass, layers)) => {
-                rep.u.backward(&mut train_actor, future, &actor_u_acts, d_u_pred, b, false, pass.dout());
-                pass.backward(&mut train_actor, layers, cond_pi, b, Activation::Identity, false, Some(d_cond_pi));
-            }
-            None => {
-                rep.u.backward(&mut train_actor, future, &actor_u_acts, d_u_pred, b, false, dact.d_out);
-                decoder_backward(
-                    &mut train_actor,
-                    decoder_layers.expect("the CVAE"),
-                    &dact,
-                    cond_pi,
-                    gen_z,
-                    b,
-                    cfg.conditioning,
-                    false,
-                    Some(d_cond_pi),
-                    None,
-                );
-            }
-        }
-        let d_pi = *actor_d.last().unwrap();
-        train_actor.push(Op::CopyCols {
-            src: d_cond_pi,
-            dst: d_pi,
-            shape: CopyCols {
-                rows: b,
-                cols: a,
-                src: Cols { stride: f, offset: s },
-                dst: Cols { stride: a, offset: 0 },
-                accumulate: false,
-            },
-        });
-        actor_backward(&mut train_actor, &actor_layers, actor_states, &actor_acts, &actor_d, &actor_dz, b);
+        let u_pred = t.new_tensor("u", b);
+        predict_return(&mut t, &rep.u, future, u_pred, b);
+        t.sum_all(u_pred, io.loss_actor, -1.0 / b as f32);
+        t.backward(io.loss_actor, &[&actor]);
         if optimizer {
-            actor.adam_step(&mut train_actor);
+            actor.adam_step(t.program());
         }
+        let train_actor = t.finish();
 
         let train_vae = Program::concat("train_vae", &[&vae_head, &vae_body]);
         let train_vae_prefetched = Program::concat("train_vae_prefetched", &[&prefetched_head, &vae_body]);
@@ -915,195 +489,82 @@ impl VdfpModel {
     }
 }
 
-fn rep_forward(
-    p: &mut Program,
+/// The representation f: a batch of windows (each `lengths[b]` valid
+/// steps, zero padding after) to its code `[batch, m]` in `code`: the
+/// aggregation layer where the window is longer than 64, the conv bank
+/// max-pooled over time (or the LSTM's last valid hidden state), the
+/// highway layer, dropout where given, and the code layer.
+fn represent(
+    t: &mut Tape,
     rep: &Representation,
-    acts: &RepActs,
     windows: T,
+    lengths: crate::nn::graph::U,
+    code: T,
     dims: VdfpDims,
     dropout: Option<(f32, RngKey)>,
 ) -> Result<()> {
-    let b = dims.batch;
-    let conv_in = match (rep.aggregation, acts.aggregated) {
-        (Some(agg), Some(aggregated)) => {
-            let (rows, _) = aggregation_view(b, dims.window, dims.features())?;
-            agg.forward(p, windows, aggregated, rows, Activation::Relu);
-            aggregated
+    let (b, f) = (dims.batch, dims.features());
+    let x = match rep.aggregation {
+        Some(agg) => {
+            let (rows, _) = aggregation_view(b, dims.window, f)?;
+            t.dense("aggregated", &agg, windows, rows, Activation::Relu)
         }
-        _ => windows,
+        None => windows,
     };
-    match (&rep.encoder, &acts.lstm) {
-        (Encoder::Conv { w, b: bias, bank, .. }, _) => p.push(Op::ConvForward {
-            bank: bank.clone(),
-            x: conv_in,
-            w: *w,
-            bias: *bias,
-            y: acts.conv_out,
-            argmax: acts.argmax,
-            batch: b,
-        }),
-        (Encoder::Lstm(l), Some(la)) => la.forward(p, l, conv_in),
-        (Encoder::Lstm(_), None) => unreachable!("LSTM activations are built with the LSTM"),
+    let encoded = match &rep.encoder {
+        Encoder::Conv { w, b: bias, dw, db, bank } => {
+            let y = t.new_tensor("conv_out", b * bank.filters());
+            t.conv(bank, (*w, *bias), (*dw, *db), x, y, b);
+            y
+        }
+        Encoder::Lstm(l) => {
+            let out = t.new_tensor("lstm_out", b * l.hidden);
+            let steps = 64.min(dims.window);
+            let acts = LstmActs::with_lengths(t.graph(), "lstm", l, b, steps, dims.window, lengths, out);
+            t.lstm(l, &acts, x, out);
+            out
+        }
+    };
+    let h = t.dense("highway_h", &rep.highway, encoded, b, Activation::Identity);
+    let mut y = t.highway("highway_y", h, encoded);
+    if let Some((rate, key)) = dropout {
+        y = t.dropout("dropped", y, rate, key);
     }
-    rep.highway.forward(p, acts.conv_out, acts.highway_h, b, Activation::Identity);
-    p.push(Op::HighwayForward { h: acts.highway_h, x: acts.conv_out, y: acts.highway_y });
-    let code_input = match dropout {
-        Some((rate, key)) => {
-            p.push(Op::Dropout { x: acts.highway_y, out: acts.dropped, rate, key });
-            acts.dropped
-        }
-        None => acts.highway_y,
-    };
-    rep.code.forward(p, code_input, acts.code, b, Activation::Identity);
+    t.dense_into(&rep.code, y, code, b, Activation::Identity);
     Ok(())
 }
 
-/// Activations of one decoder pass.
-struct DecoderActs {
-    a: T,
-    b: T,
-    h1: T,
-    h2: T,
-    out: T,
-    d_out: T,
-    d_h2: T,
-    h2_dz: T,
-    d_h1: T,
-    d_a: T,
-    d_b: T,
+/// U: the predicted return of a code, into `u`.
+fn predict_return(t: &mut Tape, head: &ReturnHead, code: T, u: T, b: usize) {
+    let x = match head.hidden {
+        Some(hidden) => t.dense("u_hidden", &hidden, code, b, Activation::Relu),
+        None => code,
+    };
+    t.dense_into(&head.out, x, u, b, Activation::Identity);
 }
 
-impl DecoderActs {
-    fn new(g: &mut Graph, prefix: &str, b: usize, width: usize, hidden: usize, m: usize) -> Self {
-        let mut t = |name: &str, len: usize| g.tensor(format!("{prefix}.dec_{name}"), len);
-        DecoderActs {
-            a: t("a", b * width),
-            b: t("b", b * width),
-            h1: t("h1", b * width),
-            h2: t("h2", b * hidden),
-            out: t("out", b * m),
-            d_out: t("d_out", b * m),
-            d_h2: t("d_h2", b * hidden),
-            h2_dz: t("h2_dz", b * hidden),
-            d_h1: t("d_h1", b * width),
-            d_a: t("d_a", b * width),
-            d_b: t("d_b", b * width),
-        }
-    }
-}
-
-/// `out = W_out relu(W_h (sigmoid(W_c cond) * relu(W_z z)))`.
-fn decoder_forward(
-    p: &mut Program,
-    layers: [Dense; 4],
-    acts: &DecoderActs,
+/// The decoder `out = W_out relu(W_h (cond branch (x) latent branch))`, `(x)` the conditioning.
+fn decode(
+    t: &mut Tape,
+    prefix: &str,
+    [cond_l, latent_l, hidden_l, out_l]: [Dense; 4],
     cond: T,
     z: T,
     b: usize,
     conditioning: Conditioning,
-) {
-    let [cond_l, latent_l, hidden_l, out_l] = layers;
-    cond_l.forward(p, cond, acts.a, b, Activation::Identity);
-    latent_l.forward(p, z, acts.b, b, Activation::Identity);
-    condition_forward(p, conditioning, acts.a, acts.b, acts.h1);
-    hidden_l.forward(p, acts.h1, acts.h2, b, Activation::Relu);
-    out_l.forward(p, acts.h2, acts.out, b, Activation::Identity);
+) -> T {
+    let a = t.dense(&format!("{prefix}.dec_a"), &cond_l, cond, b, Activation::Identity);
+    let zb = t.dense(&format!("{prefix}.dec_b"), &latent_l, z, b, Activation::Identity);
+    let h1 = condition(t, conditioning, &format!("{prefix}.dec_h1"), a, zb);
+    let h2 = t.dense(&format!("{prefix}.dec_h2"), &hidden_l, h1, b, Activation::Relu);
+    t.dense(&format!("{prefix}.dec_out"), &out_l, h2, b, Activation::Identity)
 }
 
-/// Backward from `acts.d_out`. With `param_grads` the decoder's own
-/// gradients are written; `d_cond` / `d_z` receive the input gradients.
-#[allow(clippy::too_many_arguments)]
-fn decoder_backward(
-    p: &mut Program,
-    layers: [Dense; 4],
-    acts: &DecoderActs,
-    cond: T,
-    z: T,
-    b: usize,
-    conditioning: Conditioning,
-    param_grads: bool,
-    d_cond: Option<T>,
-    d_z: Option<T>,
-) {
-    let [cond_l, latent_l, hidden_l, out_l] = layers;
-    out_l.backward(
-        p,
-        acts.h2,
-        acts.out,
-        acts.d_out,
-        None,
-        b,
-        Activation::Identity,
-        param_grads,
-        false,
-        Some((acts.d_h2, false)),
-    );
-    hidden_l.backward(
-        p,
-        acts.h1,
-        acts.h2,
-        acts.d_h2,
-        Some(acts.h2_dz),
-        b,
-        Activation::Relu,
-        param_grads,
-        false,
-        Some((acts.d_h1, false)),
-    );
-    condition_backward(p, conditioning, [acts.a, acts.b, acts.h1], acts.d_h1, acts.d_a, acts.d_b, acts.a.len);
-    cond_l.backward(
-        p,
-        cond,
-        acts.a,
-        acts.d_a,
-        None,
-        b,
-        Activation::Identity,
-        param_grads,
-        false,
-        d_cond.map(|t| (t, false)),
-    );
-    if param_grads || d_z.is_some() {
-        latent_l.backward(
-            p,
-            z,
-            acts.b,
-            acts.d_b,
-            None,
-            b,
-            Activation::Identity,
-            param_grads,
-            false,
-            d_z.map(|t| (t, false)),
-        );
-    }
-}
-
-/// Combines the condition branch `a` with the stream branch `b` into `out` (see [`Conditioning`]).
-fn condition_forward(p: &mut Program, conditioning: Conditioning, a: T, b: T, out: T) {
+/// Combines the condition branch `a` with the stream branch `b` (see [`Conditioning`]).
+fn condition(t: &mut Tape, conditioning: Conditioning, name: &str, a: T, b: T) -> T {
     match conditioning {
-        Conditioning::Pairwise => p.push(Op::PairwiseForward { a, b, out }),
+        Conditioning::Pairwise => t.pairwise(name, a, b),
         // relu(a + b): the two affine maps of a concatenated input, then ReLU.
-        Conditioning::Concat => p.push(Op::AddClamp { a, b, out, lo: 0.0, hi: f32::MAX }),
-    }
-}
-
-/// Gradients of [`condition_forward`] into `da` and `db` from `dout`; `[a, b, out]` are its tensors.
-fn condition_backward(
-    p: &mut Program,
-    conditioning: Conditioning,
-    [a, b, out]: [T; 3],
-    dout: T,
-    da: T,
-    db: T,
-    len: usize,
-) {
-    match conditioning {
-        Conditioning::Pairwise => p.push(Op::PairwiseBackward { a, b, dout, da, db }),
-        Conditioning::Concat => {
-            // Both branches get the same gradient: dout where the ReLU is on.
-            p.push(Op::ActivationBackward { y: out, dy: dout, dz: da, act: Activation::Relu });
-            p.push(Op::CopyCols { src: da, dst: db, shape: CopyCols::all(len) });
-        }
+        Conditioning::Concat => t.add_relu(name, a, b),
     }
 }

@@ -21,11 +21,16 @@
 //! then `dW`, `db` and `dx`.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 
-use super::graph::{Graph, Op, Program, T};
+use super::graph::{Graph, Op, Program, T, U};
 use super::layers::{Dense, ParamSet};
+use super::lstm::{Lstm, LstmActs};
+use crate::kernels::conv::ConvBank;
 use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::elementwise::CopyCols;
+use crate::kernels::loss::LogSigmaClip;
+use crate::kernels::rng::RngKey;
 
 /// A recorded forward op with a gradient rule.
 #[derive(Clone, Debug)]
@@ -38,15 +43,59 @@ enum Record {
     MseLoss { pred: T, grad: T, loss: T },
     /// `out = scale * sum(x)`.
     SumAll { x: T, out: T, scale: f32 },
+    /// The KL divergence of N(mu, exp(log_sigma)^2) from N(0, 1); the op writes both gradients.
+    KlNormal { mu: T, log_sigma: T, dmu: T, dlog_sigma: T, loss: T },
+    /// `out = a * b`, elementwise.
+    Pairwise { a: T, b: T, out: T },
+    /// `out = relu(a + b)`.
+    AddRelu { a: T, b: T, out: T },
+    /// `y = sigmoid(h) * x + (1 - sigmoid(h)) * ...`: the highway gate over `x` (see `Op::HighwayForward`).
+    Highway { h: T, x: T, y: T },
+    /// `out = dropout(x)` with a counter-keyed mask (its backward is the same mask).
+    Dropout { x: T, out: T, rate: f32, key: RngKey },
+    /// `z = mu + exp(log_sigma) * eps`.
+    Reparam { mu: T, log_sigma: T, z: T, eps: T, clip: LogSigmaClip },
+    /// The conv bank and its max-pool over time.
+    Conv { bank: Arc<ConvBank>, x: T, w: T, dw: T, db: T, y: T, argmax: U, batch: usize },
+    /// An LSTM layer through time (one rule for the whole layer).
+    Lstm { layer: Lstm, acts: Box<LstmActs>, x: T, out: T },
 }
 
 impl Record {
     fn output(&self) -> T {
         match *self {
-            Record::Dense { y, .. } => y,
+            Record::Dense { y, .. } | Record::Highway { y, .. } | Record::Conv { y, .. } => y,
             Record::CopyCols { dst, .. } => dst,
-            Record::MseLoss { loss, .. } => loss,
-            Record::SumAll { out, .. } => out,
+            Record::MseLoss { loss, .. } | Record::KlNormal { loss, .. } => loss,
+            Record::SumAll { out, .. }
+            | Record::Pairwise { out, .. }
+            | Record::AddRelu { out, .. }
+            | Record::Dropout { out, .. }
+            | Record::Lstm { out, .. } => out,
+            Record::Reparam { z, .. } => z,
+        }
+    }
+
+    /// The tensors the op reads that a gradient can flow into.
+    fn inputs(&self) -> Vec<T> {
+        match *self {
+            Record::Dense { x, .. } | Record::Conv { x, .. } | Record::Lstm { x, .. } => vec![x],
+            Record::CopyCols { src, .. } => vec![src],
+            Record::MseLoss { pred, .. } => vec![pred],
+            Record::SumAll { x, .. } | Record::Dropout { x, .. } => vec![x],
+            Record::KlNormal { mu, log_sigma, .. } | Record::Reparam { mu, log_sigma, .. } => vec![mu, log_sigma],
+            Record::Pairwise { a, b, .. } | Record::AddRelu { a, b, .. } => vec![a, b],
+            Record::Highway { h, x, .. } => vec![h, x],
+        }
+    }
+
+    /// The parameter tensor that decides whether the op's own parameters are trained.
+    fn weight(&self) -> Option<T> {
+        match *self {
+            Record::Dense { layer, .. } => Some(layer.w),
+            Record::Conv { w, .. } => Some(w),
+            Record::Lstm { layer, .. } => Some(layer.w_x),
+            _ => None,
         }
     }
 }
@@ -138,6 +187,72 @@ impl<'g> Tape<'g> {
         self.records.push(Record::SumAll { x, out, scale });
     }
 
+    /// `KL(N(mu, sigma^2) || N(0, 1))` into `loss`, weighted, with `log_sigma` clipped.
+    pub fn kl_normal(&mut self, mu: T, log_sigma: T, loss: T, rows: usize, clip: LogSigmaClip, weight: f32) {
+        let (dmu, dlog_sigma) = (self.tensor("d_mu", mu.len), self.tensor("d_log_sigma", log_sigma.len));
+        self.program.push(Op::KlNormal { mu, log_sigma, dmu, dlog_sigma, loss, rows, clip, weight });
+        self.records.push(Record::KlNormal { mu, log_sigma, dmu, dlog_sigma, loss });
+    }
+
+    /// `a * b`, elementwise.
+    pub fn pairwise(&mut self, name: &str, a: T, b: T) -> T {
+        let out = self.tensor(name, a.len);
+        self.program.push(Op::PairwiseForward { a, b, out });
+        self.records.push(Record::Pairwise { a, b, out });
+        out
+    }
+
+    /// `relu(a + b)`.
+    pub fn add_relu(&mut self, name: &str, a: T, b: T) -> T {
+        let out = self.tensor(name, a.len);
+        self.program.push(Op::AddClamp { a, b, out, lo: 0.0, hi: f32::MAX });
+        self.records.push(Record::AddRelu { a, b, out });
+        out
+    }
+
+    /// The highway layer's gate over `x`, with `h` its dense layer's output.
+    pub fn highway(&mut self, name: &str, h: T, x: T) -> T {
+        let y = self.tensor(name, x.len);
+        self.program.push(Op::HighwayForward { h, x, y });
+        self.records.push(Record::Highway { h, x, y });
+        y
+    }
+
+    /// Dropout at `rate`, its mask from `key`'s stream.
+    pub fn dropout(&mut self, name: &str, x: T, rate: f32, key: RngKey) -> T {
+        let out = self.tensor(name, x.len);
+        self.program.push(Op::Dropout { x, out, rate, key });
+        self.records.push(Record::Dropout { x, out, rate, key });
+        out
+    }
+
+    /// `z = mu + exp(log_sigma) * eps`, `eps` drawn from `key`'s stream and clipped to +-`noise_clip`.
+    pub fn reparam(&mut self, name: &str, mu: T, log_sigma: T, noise_clip: f32, clip: LogSigmaClip, key: RngKey) -> T {
+        let (z, eps) = (self.tensor(name, mu.len), self.tensor(&format!("{name}.eps"), mu.len));
+        self.program.push(Op::ReparamForward { mu, log_sigma, z, eps, noise_clip, clip, key });
+        self.records.push(Record::Reparam { mu, log_sigma, z, eps, clip });
+        z
+    }
+
+    /// The conv bank (weights `w`, biases `bias`, their gradients) over `batch` windows, max-pooled, into `y`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv(&mut self, bank: &Arc<ConvBank>, (w, bias): (T, T), (dw, db): (T, T), x: T, y: T, batch: usize) {
+        let argmax = self.graph.u32_tensor(y.len);
+        self.program.push(Op::ConvForward { bank: bank.clone(), x, w, bias, y, argmax, batch });
+        self.records.push(Record::Conv { bank: bank.clone(), x, w, dw, db, y, argmax, batch });
+    }
+
+    /// An LSTM layer through time over `x`, its output in the activations' output tensor.
+    pub fn lstm(&mut self, layer: &Lstm, acts: &LstmActs, x: T, out: T) {
+        acts.forward(&mut self.program, layer, x);
+        self.records.push(Record::Lstm { layer: *layer, acts: Box::new(acts.clone()), x, out });
+    }
+
+    /// The graph the tape allocates in (for activations a model lays out itself).
+    pub fn graph(&mut self) -> &mut Graph {
+        self.graph
+    }
+
     /// The program so far, for ops outside the tape's view (Adam, target updates).
     pub fn program(&mut self) -> &mut Program {
         &mut self.program
@@ -152,43 +267,55 @@ impl<'g> Tape<'g> {
     /// or [`sum_all`](Self::sum_all)) with respect to every parameter of `wrt`,
     /// into the sets' gradient tensors (written, not accumulated).
     pub fn backward(&mut self, loss: T, wrt: &[&ParamSet]) {
+        self.backward_sum(&[loss], wrt);
+    }
+
+    /// [`backward`](Self::backward) of the sum of several losses (e.g. a
+    /// reconstruction loss and a KL term, each written by its own op).
+    pub fn backward_sum(&mut self, losses: &[T], wrt: &[&ParamSet]) {
         let in_wrt = |t: T| wrt.iter().any(|set| set.span_param.offset <= t.offset && t.end() <= set.span_param.end());
         let stop_list = self.stopped.clone();
         let stopped = |t: T| stop_list.iter().any(|s| s.offset == t.offset && s.len == t.len);
         // Which tensors depend on the parameters, in recording order.
         let mut depends: Vec<T> = Vec::new();
-        let on_path = |depends: &Vec<T>, t: T| depends.iter().any(|d| d.offset == t.offset && d.len == t.len);
+        let on_path =
+            |depends: &Vec<T>, t: T| !stopped(t) && depends.iter().any(|d| d.offset == t.offset && d.len == t.len);
         for r in &self.records {
-            let hit = match *r {
-                Record::Dense { layer, x, .. } => in_wrt(layer.w) || on_path(&depends, x),
-                Record::CopyCols { src, .. } => on_path(&depends, src),
-                Record::MseLoss { pred, .. } => on_path(&depends, pred),
-                Record::SumAll { x, .. } => on_path(&depends, x),
-            };
+            let hit = r.weight().is_some_and(in_wrt) || r.inputs().iter().any(|&x| on_path(&depends, x));
             if hit && !stopped(r.output()) {
                 depends.push(r.output());
             }
         }
-        let seed = self.records.iter().rposition(|r| r.output() == loss).expect("the loss is a recorded op's output");
         // Gradient tensors, keyed by (offset, len): (the gradient, whether some op wrote it yet).
         let mut grads: HashMap<(usize, usize), (T, bool)> = HashMap::new();
         let key = |t: T| (t.offset, t.len);
-        match self.records[seed] {
-            Record::MseLoss { pred, grad, .. } => {
-                grads.insert(key(pred), (grad, true));
+        let mut last_seed = 0;
+        for &loss in losses {
+            let seed =
+                self.records.iter().rposition(|r| r.output() == loss).expect("each loss is a recorded op's output");
+            last_seed = last_seed.max(seed + 1);
+            match self.records[seed] {
+                Record::MseLoss { pred, grad, .. } => {
+                    grads.insert(key(pred), (grad, true));
+                }
+                Record::KlNormal { mu, log_sigma, dmu, dlog_sigma, .. } => {
+                    grads.insert(key(mu), (dmu, true));
+                    grads.insert(key(log_sigma), (dlog_sigma, true));
+                }
+                Record::SumAll { x, scale, .. } => {
+                    let dx = self.tensor("d_sum", x.len);
+                    self.program.push(Op::Fill { out: dx, value: scale });
+                    grads.insert(key(x), (dx, true));
+                }
+                _ => panic!("backward starts at an mse_loss, a kl_normal or a sum_all"),
             }
-            Record::SumAll { x, scale, .. } => {
-                let dx = self.tensor("d_sum", x.len);
-                self.program.push(Op::Fill { out: dx, value: scale });
-                grads.insert(key(x), (dx, true));
-            }
-            _ => panic!("backward starts at an mse_loss or a sum_all"),
         }
-        let records: Vec<Record> = self.records[..seed].to_vec();
+        let records: Vec<Record> = self.records[..last_seed].to_vec();
         for (n, r) in records.iter().enumerate().rev() {
             let Some(&(dy, true)) = grads.get(&key(r.output())) else { continue };
-            match *r {
-                Record::Dense { layer, x, y, rows, act } => {
+            let needs = |t: T| on_path(&depends, t);
+            match r {
+                &Record::Dense { layer, x, y, rows, act } => {
                     let dz = if act == Activation::Identity {
                         dy
                     } else {
@@ -224,7 +351,7 @@ impl<'g> Tape<'g> {
                         });
                         grads.insert(key(layer.dw), (layer.dw, true));
                     }
-                    if on_path(&depends, x) && !stopped(x) {
+                    if needs(x) {
                         let (dx, accumulate) = self.grad_of(&mut grads, x, n);
                         self.program.push(Op::Matmul {
                             a: dz,
@@ -243,8 +370,8 @@ impl<'g> Tape<'g> {
                         });
                     }
                 }
-                Record::CopyCols { src, shape, .. } => {
-                    if on_path(&depends, src) && !stopped(src) {
+                &Record::CopyCols { src, shape, .. } => {
+                    if needs(src) {
                         let (d_src, accumulate) = self.grad_of(&mut grads, src, n);
                         let covers_src = shape.cols == shape.src.stride && shape.rows * shape.cols == src.len;
                         if !accumulate && !covers_src {
@@ -260,11 +387,108 @@ impl<'g> Tape<'g> {
                         self.program.push(Op::CopyCols { src: dy, dst: d_src, shape: back });
                     }
                 }
-                Record::MseLoss { .. } | Record::SumAll { .. } => {
-                    panic!("a loss feeds a later op: backward from the last loss only")
+                &Record::Pairwise { a, b, .. } => {
+                    // The op writes both gradients; an input that needs none gets scratch.
+                    let (da, db) = (
+                        self.fresh_grad(&mut grads, a, needs(a), n, "a"),
+                        self.fresh_grad(&mut grads, b, needs(b), n, "b"),
+                    );
+                    self.program.push(Op::PairwiseBackward { a, b, dout: dy, da, db });
+                }
+                &Record::AddRelu { a, b, out } => {
+                    // Both branches get dy where the ReLU is on.
+                    let first = if needs(a) { a } else { b };
+                    let da = self.fresh_grad(&mut grads, first, true, n, "a");
+                    self.program.push(Op::ActivationBackward { y: out, dy, dz: da, act: Activation::Relu });
+                    if needs(a) && needs(b) {
+                        let db = self.fresh_grad(&mut grads, b, true, n, "b");
+                        self.program.push(Op::CopyCols { src: da, dst: db, shape: CopyCols::all(b.len) });
+                    }
+                }
+                &Record::Highway { h, x, .. } => {
+                    let (dh, dx) = (
+                        self.fresh_grad(&mut grads, h, needs(h), n, "h"),
+                        self.fresh_grad(&mut grads, x, needs(x), n, "x"),
+                    );
+                    self.program.push(Op::HighwayBackward { h, x, dy, dh, dx });
+                }
+                &Record::Dropout { x, rate, key: mask, .. } => {
+                    if needs(x) {
+                        let dx = self.fresh_grad(&mut grads, x, true, n, "x");
+                        // The same mask (the same key and counter) on the gradient.
+                        self.program.push(Op::Dropout { x: dy, out: dx, rate, key: mask });
+                    }
+                }
+                &Record::Reparam { mu, log_sigma, eps, clip, .. } => {
+                    // dmu += dz, dlog_sigma += dz * exp(log_sigma) * eps: both accumulate (or both write).
+                    let written = |t: T| grads.get(&key(t)).is_some_and(|g| g.1);
+                    let accumulate = written(mu) || written(log_sigma);
+                    let target = |tape: &mut Self, t: T, grads: &mut HashMap<(usize, usize), (T, bool)>| {
+                        let fresh = !grads.get(&key(t)).is_some_and(|g| g.1);
+                        let (g, _) = tape.grad_of(grads, t, n);
+                        if accumulate && fresh {
+                            tape.program.push(Op::Fill { out: g, value: 0.0 });
+                        }
+                        g
+                    };
+                    let dmu = target(self, mu, &mut grads);
+                    let dlog_sigma = target(self, log_sigma, &mut grads);
+                    self.program.push(Op::ReparamBackward {
+                        log_sigma,
+                        eps,
+                        dz: dy,
+                        dmu,
+                        dlog_sigma,
+                        clip,
+                        accumulate,
+                    });
+                }
+                Record::Conv { bank, x, w, dw, db, y, argmax, batch } => {
+                    let (x, w, dw, db, y, argmax, batch) = (*x, *w, *dw, *db, *y, *argmax, *batch);
+                    if in_wrt(w) {
+                        self.program.push(Op::ConvBackwardFilter {
+                            bank: bank.clone(),
+                            x,
+                            y,
+                            dy,
+                            argmax,
+                            dw,
+                            dbias: db,
+                            batch,
+                        });
+                    }
+                    if needs(x) {
+                        let dx = self.fresh_grad(&mut grads, x, true, n, "x");
+                        self.program.push(Op::ConvBackwardInput { bank: bank.clone(), w, y, dy, argmax, dx, batch });
+                    }
+                }
+                Record::Lstm { layer, acts, x, .. } => {
+                    let dx = needs(*x).then(|| self.fresh_grad(&mut grads, *x, true, n, "x"));
+                    acts.backward(&mut self.program, layer, *x, dy, dx);
+                }
+                Record::MseLoss { .. } | Record::SumAll { .. } | Record::KlNormal { .. } => {
+                    // A loss: its gradient is a seed (or it is not part of this backward pass).
                 }
             }
         }
+    }
+
+    /// A gradient tensor for an op that writes (never adds) its input gradient:
+    /// the input's own where it needs one and has none yet, scratch otherwise.
+    fn fresh_grad(
+        &mut self,
+        grads: &mut HashMap<(usize, usize), (T, bool)>,
+        t: T,
+        needed: bool,
+        n: usize,
+        what: &str,
+    ) -> T {
+        if !needed {
+            return self.tensor(&format!("scratch{n}.{what}"), t.len);
+        }
+        let (g, written) = self.grad_of(grads, t, n);
+        assert!(!written, "an op that writes its input gradient found it already written: feed that input once");
+        g
     }
 
     /// The gradient tensor of `t` (allocated on first use) and whether an op already wrote it.

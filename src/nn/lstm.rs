@@ -60,6 +60,7 @@ impl Lstm {
 }
 
 /// The activations of one pass over `[batch, steps, inputs]` and the scratch of its backward pass.
+#[derive(Clone, Debug)]
 pub struct LstmActs {
     batch: usize,
     steps: usize,
