@@ -1,6 +1,6 @@
 //! VDFP's hyperparameters, each with the paper's value (or, where the paper
 //! is silent, the authors' code's) as its default. See
-//! `shared/notes/reference.md` for where each comes from.
+//! `docs/reference.md` for where each comes from.
 
 use serde::{Deserialize, Serialize};
 

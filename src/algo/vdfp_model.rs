@@ -1,5 +1,5 @@
 //! VDFP's networks as graph programs (the paper's Table "VDFP critic" and the
-//! open details in `shared/notes/reference.md`):
+//! open details in `docs/reference.md`):
 //!
 //! - representation `f(window)`: for windows longer than 64 an aggregation
 //!   layer (dense + ReLU over 64 rows of `L/64` steps), then the conv bank
