@@ -125,6 +125,14 @@ impl CpuExecutor {
         program.ops.iter().try_for_each(|op| unsafe { run_op(arena, op) })
     }
 
+    /// Runs one op alone (for tests of what each op touches).
+    pub fn run_op(&mut self, op: &Op) -> Result<()> {
+        let _flush = denormals::FlushDenormals::on_this_thread();
+        let arena = self.arena();
+        // SAFETY: one op on this thread, the arenas borrowed mutably for it.
+        unsafe { run_op(arena, op) }
+    }
+
     fn run_profiled(&mut self, program: &Program) -> Result<()> {
         let arena = self.arena();
         for op in &program.ops {

@@ -651,18 +651,21 @@ impl Program {
     }
 }
 
-/// Everything an op reads and writes, in the three arenas.
-struct Footprint {
-    reads: Vec<T>,
-    writes: Vec<T>,
-    u32_reads: Vec<U>,
-    u32_writes: Vec<U>,
-    counter_reads: Vec<u32>,
-    counter_writes: Vec<u32>,
+/// Everything an op reads and writes, in the three arenas: what the CPU
+/// scheduler orders ops by and the GPU executor binds (`tests/op_footprints.rs`
+/// checks that every op touches no more).
+#[derive(Clone, Debug)]
+pub struct Footprint {
+    pub reads: Vec<T>,
+    pub writes: Vec<T>,
+    pub u32_reads: Vec<U>,
+    pub u32_writes: Vec<U>,
+    pub counter_reads: Vec<u32>,
+    pub counter_writes: Vec<u32>,
 }
 
 impl Footprint {
-    fn of(op: &Op) -> Self {
+    pub fn of(op: &Op) -> Self {
         let (reads, writes) = op.access();
         let (u32_reads, u32_writes) = op.u32_access();
         let (counter_reads, counter_writes) = op.counter_access();
