@@ -237,7 +237,7 @@ pub fn run(cli: Cli) -> Result<()> {
             if let Some(algo) = algo {
                 sets.insert(0, format!("algo=\"{algo}\""));
             }
-            crate::train_cmd::bench_train(&device, config.as_deref(), &sets, seconds, profile)
+            crate::bench::train::bench_train(&device, config.as_deref(), &sets, seconds, profile)
         }
         Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),
         Command::Env { what: EnvCommand::Rollout { task, seed, steps } } => env_rollout(&task, seed, steps),
@@ -342,28 +342,6 @@ fn mujoco_version_string() -> String {
     format!("{}.{}.{}", v / 1_000_000, (v / 1000) % 1000, v % 1000)
 }
 
-/// The executors `--device` names for a benchmark: `all` is every adapter kind found plus the CPU twins.
-pub fn bench_devices(device: &str) -> Result<Vec<DeviceChoice>> {
-    let adapters = gpu::list_adapters();
-    Ok(match device {
-        "all" => {
-            let mut c = Vec::new();
-            if adapters.iter().any(|a| a.is_hardware()) {
-                c.push(DeviceChoice::Gpu);
-            }
-            if adapters.iter().any(|a| a.is_cpu_adapter()) {
-                c.push(DeviceChoice::CpuAdapter);
-            }
-            c.push(DeviceChoice::Cpu);
-            c
-        }
-        other => vec![
-            <DeviceChoice as clap::ValueEnum>::from_str(other, true)
-                .map_err(|_| anyhow::anyhow!("unknown --device {other:?}: use all, auto, gpu, cpu-adapter or cpu"))?,
-        ],
-    })
-}
-
 fn bench_kernels(device: &str, quick: bool, filter: Option<&str>, budget: Duration) -> Result<()> {
     let cases: Vec<_> = bench::cases(quick)
         .into_iter()
@@ -373,7 +351,7 @@ fn bench_kernels(device: &str, quick: bool, filter: Option<&str>, budget: Durati
         anyhow::bail!("--filter {:?} matches no benchmark case", filter.unwrap_or_default());
     }
     let adapters = gpu::list_adapters();
-    let choices = bench_devices(device)?;
+    let choices = bench::bench_devices(device)?;
     let mut gpus = Vec::new();
     let mut twins = false;
     for choice in choices {

@@ -166,6 +166,19 @@ impl RunConfig {
         Ok(config)
     }
 
+    /// Defaults, then the config file at `file` if given, then each `--set`.
+    pub fn from_file_and_sets(file: Option<&std::path::Path>, sets: &[String]) -> anyhow::Result<Self> {
+        use anyhow::Context;
+        let text = match file {
+            Some(path) => Some((
+                path.display().to_string(),
+                std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?,
+            )),
+            None => None,
+        };
+        Ok(RunConfig::load(text.as_ref().map(|(n, t)| (n.as_str(), t.as_str())), sets)?)
+    }
+
     /// Range checks that serde cannot express.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let invalid = |message: String| ConfigError::Invalid { source_name: "config".into(), message };

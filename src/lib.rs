@@ -18,6 +18,7 @@
 // `!(x > 0.0)` is how our range checks reject NaN along with the out-of-range values.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod agents;
 pub mod algo;
 pub mod bench;
 pub mod cli;

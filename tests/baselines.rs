@@ -65,7 +65,7 @@ fn baselines_start_from_the_authors_initialisation() {
 /// the time feature, as the authors' script does; uniform collection stays a switch.
 #[test]
 fn ddpg_warms_up_with_its_policy_and_sees_the_time_feature() {
-    let make = |sets: &[&str]| vdfp_gpu::train_cmd::agent(&config(sets), DeviceChoice::Cpu).unwrap();
+    let make = |sets: &[&str]| vdfp_gpu::agents::agent(&config(sets), DeviceChoice::Cpu).unwrap();
     let agent = make(&["algo=\"ddpg\""]);
     assert_eq!(agent.exploration(0), Exploration::Gaussian(0.1));
     assert_eq!(agent.phase(0), "collect", "no updates before ddpg.random_steps");

@@ -4,11 +4,11 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use vdfp_gpu::agents::executor;
 use vdfp_gpu::algo::vdfp::VdfpAgent;
 use vdfp_gpu::config::RunConfig;
 use vdfp_gpu::gpu::DeviceChoice;
 use vdfp_gpu::nn::graph::Graph;
-use vdfp_gpu::train_cmd::executor;
 
 const TINY: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml");
 
@@ -789,7 +789,7 @@ fn tiny_from(extra: &[&str]) -> RunConfig {
 /// The same algorithm on the CPU twins and on the fallback adapter.
 fn agent_pair(extra: &[&str]) -> (Box<dyn vdfp_gpu::algo::trainer::Agent>, Box<dyn vdfp_gpu::algo::trainer::Agent>) {
     let config = tiny_from(extra);
-    let make = |device| vdfp_gpu::train_cmd::agent(&config, device).unwrap();
+    let make = |device| vdfp_gpu::agents::agent(&config, device).unwrap();
     (make(DeviceChoice::Cpu), make(DeviceChoice::CpuAdapter))
 }
 

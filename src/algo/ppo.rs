@@ -26,8 +26,8 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
 use super::trainer::{
-    Agent, AgentState, EpisodeData, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, mean_of,
-    save_param_sets, stream_seed,
+    Agent, AgentState, EpisodeData, Exploration, LoadError, PURPOSE_BATCH, TrainError, init_param_sets,
+    load_param_sets, mean_of, save_param_sets, saved_counter, stream_seed,
 };
 use crate::config::{RunConfig, check};
 use crate::env::Task;
@@ -40,7 +40,6 @@ use crate::kernels::rng::RngKey;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
 use crate::nn::layers::{Dense, Init, InitScheme, ParamSet, mlp_backward, mlp_builder, mlp_forward};
-use crate::run::checkpoint::NamedTensor;
 
 /// PPO's and A2C's settings (the paper's Appendix B as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -605,22 +604,17 @@ impl Agent for PolicyGradientAgent {
 
     fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
         let tensors = save_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic])?;
-        Ok((
+        Ok(AgentState {
             tensors,
-            self.rollout.tensors(),
-            serde_json::json!({ "updates": self.updates, "rollout_episodes": self.rollout.episodes }),
-        ))
+            replay: self.rollout.tensors(),
+            counters: serde_json::json!({ "updates": self.updates, "rollout_episodes": self.rollout.episodes }),
+        })
     }
 
-    fn load(
-        &mut self,
-        tensors: Vec<NamedTensor>,
-        replay: Vec<(String, Vec<f32>)>,
-        agent: serde_json::Value,
-    ) -> std::result::Result<(), String> {
-        load_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic], &tensors)?;
-        let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
-        self.updates = get("updates")?;
-        self.rollout.restore(replay, get("rollout_episodes")? as u32, self.obs, self.act)
+    fn load(&mut self, state: AgentState) -> std::result::Result<(), LoadError> {
+        load_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic], &state.tensors)?;
+        self.updates = saved_counter(&state.counters, "updates")?;
+        let episodes = saved_counter(&state.counters, "rollout_episodes")? as u32;
+        self.rollout.restore(state.replay, episodes, self.obs, self.act).map_err(LoadError::Replay)
     }
 }

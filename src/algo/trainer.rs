@@ -85,12 +85,11 @@ pub fn stream_seed(seed: u64, purpose: u64, index: u64) -> u64 {
     x ^ (x >> 29)
 }
 
+// Random-stream purposes (see `stream_seed`); VDFP's own are in `algo::vdfp`.
 pub const PURPOSE_EXPLORE: u64 = 1;
 pub const PURPOSE_BATCH: u64 = 2;
-pub const PURPOSE_RETURN_BATCH: u64 = 3;
 pub const PURPOSE_EVAL: u64 = 4;
 pub const PURPOSE_EPISODE: u64 = 5;
-pub const PURPOSE_ACTOR_BATCH: u64 = 6;
 pub const PURPOSE_INIT: u64 = 100;
 
 /// The config parts a checkpoint belongs to (everything but run-folder settings and the step budget).
@@ -120,9 +119,36 @@ pub struct EpisodeData<'a> {
     pub rewards: &'a [f64],
 }
 
-/// What an agent saves: parameters and optimiser state by name and shape,
-/// the replay store as named flat tensors, and its own counters.
-pub type AgentState = (Vec<NamedTensor>, Vec<(String, Vec<f32>)>, serde_json::Value);
+/// What an agent saves, and loads back from a checkpoint.
+pub struct AgentState {
+    /// Parameters and optimiser state by name and shape.
+    pub tensors: Vec<NamedTensor>,
+    /// The replay store as named flat tensors (each algorithm's own layout).
+    pub replay: Vec<(String, Vec<f32>)>,
+    /// The agent's own counters and layout, in `state.json`.
+    pub counters: serde_json::Value,
+}
+
+/// Why a checkpoint's agent state does not load into an agent.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    #[error("the checkpoint lacks tensor {0}")]
+    MissingTensor(String),
+    #[error("tensor {name} has {found} values, the model needs {needed}")]
+    WrongSize { name: String, found: usize, needed: usize },
+    #[error("state.json lacks agent.{0}")]
+    MissingCounter(String),
+    /// The replay store's tensors or layout do not fit this agent.
+    #[error("{0}")]
+    Replay(String),
+    #[error(transparent)]
+    Executor(#[from] crate::Error),
+}
+
+/// A whole-number counter of an agent's saved `state.json` entry.
+pub fn saved_counter(counters: &serde_json::Value, key: &str) -> Result<u64, LoadError> {
+    counters[key].as_u64().ok_or_else(|| LoadError::MissingCounter(key.to_string()))
+}
 
 /// What an algorithm provides to the shared loop.
 pub trait Agent {
@@ -168,12 +194,7 @@ pub trait Agent {
     /// Parameters and optimiser state by name, the replay store as named
     /// tensors, and the agent's own counters.
     fn save(&mut self) -> Result<AgentState, TrainError>;
-    fn load(
-        &mut self,
-        tensors: Vec<NamedTensor>,
-        replay: Vec<(String, Vec<f32>)>,
-        agent: serde_json::Value,
-    ) -> Result<(), String>;
+    fn load(&mut self, state: AgentState) -> Result<(), LoadError>;
 }
 
 /// The loop's own state, around an agent.
@@ -254,7 +275,8 @@ impl<'a> Trainer<'a> {
         if !(state.wall_time >= 0.0 && state.wall_time.is_finite()) {
             return Err(resume_err(format!("its state.json has wall_time {}", state.wall_time)));
         }
-        self.agent.load(ckpt.tensors, ckpt.replay, ckpt.state.agent).map_err(resume_err)?;
+        let state = AgentState { tensors: ckpt.tensors, replay: ckpt.replay, counters: ckpt.state.agent };
+        self.agent.load(state).map_err(|e| resume_err(e.to_string()))?;
         self.agent.executor().set_counters(&ckpt.state.counters)?;
         self.step = ckpt.state.step;
         self.episode = ckpt.state.episode;
@@ -268,7 +290,7 @@ impl<'a> Trainer<'a> {
     }
 
     fn checkpoint(&mut self, wall_time: f64) -> Result<Checkpoint, TrainError> {
-        let (tensors, replay, agent) = self.agent.save()?;
+        let AgentState { tensors, replay, counters: agent } = self.agent.save()?;
         let names = self.agent.metric_names();
         Ok(Checkpoint {
             state: TrainerState {
@@ -595,19 +617,19 @@ pub fn load_param_sets(
     exec: &mut dyn Executor,
     sets: &[&crate::nn::layers::ParamSet],
     tensors: &[NamedTensor],
-) -> Result<(), String> {
+) -> Result<(), LoadError> {
     let by_name: std::collections::HashMap<&str, &[f32]> =
         tensors.iter().map(|t| (t.name.as_str(), t.data.as_slice())).collect();
     for set in sets {
         for (name, _, t) in set.named_params() {
             for (suffix, which) in SAVED_VIEWS {
                 let key = format!("{name}{suffix}");
-                let values = by_name.get(key.as_str()).ok_or_else(|| format!("the checkpoint lacks tensor {key}"))?;
+                let values = by_name.get(key.as_str()).ok_or_else(|| LoadError::MissingTensor(key.clone()))?;
                 let target = moment_view(set, t, which);
                 if values.len() != target.len {
-                    return Err(format!("tensor {key} has {} values, the model needs {}", values.len(), target.len));
+                    return Err(LoadError::WrongSize { name: key, found: values.len(), needed: target.len });
                 }
-                exec.upload(target, values).map_err(|e| e.to_string())?;
+                exec.upload(target, values)?;
             }
         }
     }

@@ -9,8 +9,8 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use super::trainer::{
-    Agent, AgentState, Exploration, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets, save_param_sets,
-    stream_seed,
+    Agent, AgentState, Exploration, LoadError, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets,
+    save_param_sets, saved_counter, stream_seed,
 };
 use crate::config::RunConfig;
 use crate::env::Task;
@@ -248,29 +248,23 @@ impl OffPolicyCore {
         let (replay, len, next) = self.replay.export();
         agent["replay_len"] = len.into();
         agent["replay_next"] = next.into();
-        Ok((tensors, replay, agent))
+        Ok(AgentState { tensors, replay, counters: agent })
     }
 
     /// Restores what [`save`](Self::save) wrote.
-    pub fn load(
-        &mut self,
-        online: &[&ParamSet],
-        targets: &[&ParamSet],
-        tensors: Vec<NamedTensor>,
-        replay: Vec<(String, Vec<f32>)>,
-        agent: &serde_json::Value,
-    ) -> Result<(), String> {
+    pub fn load(&mut self, online: &[&ParamSet], targets: &[&ParamSet], state: AgentState) -> Result<(), LoadError> {
+        let AgentState { tensors, replay, counters: agent } = state;
         load_param_sets(self.exec.as_mut(), online, &tensors)?;
         let by_name: std::collections::HashMap<&str, &[f32]> =
             tensors.iter().map(|t| (t.name.as_str(), t.data.as_slice())).collect();
         for set in targets {
             for (name, _, t) in set.named_params() {
-                let v = by_name.get(name).ok_or_else(|| format!("the checkpoint lacks tensor {name}"))?;
-                self.exec.upload(t, v).map_err(|e| e.to_string())?;
+                let v = by_name.get(name).ok_or_else(|| LoadError::MissingTensor(name.to_string()))?;
+                self.exec.upload(t, v)?;
             }
         }
-        let get = |k: &str| agent[k].as_u64().ok_or_else(|| format!("state.json lacks agent.{k}"));
-        self.replay.import(replay, get("replay_len")? as usize, get("replay_next")? as usize)
+        let (len, next) = (saved_counter(&agent, "replay_len")?, saved_counter(&agent, "replay_next")?);
+        self.replay.import(replay, len as usize, next as usize).map_err(LoadError::Replay)
     }
 }
 
@@ -429,15 +423,11 @@ impl<M: OffPolicyModel> Agent for OffPolicyAgent<M> {
         self.core.save(&online, &targets, serde_json::json!({ "updates": self.updates }))
     }
 
-    fn load(
-        &mut self,
-        tensors: Vec<NamedTensor>,
-        replay: Vec<(String, Vec<f32>)>,
-        agent: serde_json::Value,
-    ) -> Result<(), String> {
+    fn load(&mut self, state: AgentState) -> Result<(), LoadError> {
         let (online, targets) = (self.model.online(), target_sets(&self.model));
-        self.core.load(&online, &targets, tensors, replay, &agent)?;
-        self.updates = agent["updates"].as_u64().ok_or("state.json lacks agent.updates")?;
+        let updates = saved_counter(&state.counters, "updates")?;
+        self.core.load(&online, &targets, state)?;
+        self.updates = updates;
         Ok(())
     }
 }

@@ -19,15 +19,14 @@
 //! N(0, 0.1) from the first step.
 
 use std::sync::Arc;
-use std::time::Instant;
 
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use super::replay::{EpisodeReplay, StoredEpisode, WindowIndices, ring_steps};
 use super::trainer::{
-    Agent, AgentState, EpisodeData, Exploration, PURPOSE_ACTOR_BATCH, PURPOSE_BATCH, PURPOSE_RETURN_BATCH, TrainError,
-    init_param_sets, load_param_sets, save_param_sets,
+    Agent, AgentState, EpisodeData, Exploration, LoadError, PURPOSE_BATCH, TrainError, init_param_sets,
+    load_param_sets, save_param_sets, saved_counter,
 };
 use super::vdfp_config::{ActorBatch, ReturnSchedule};
 use super::vdfp_model::{VdfpDims, VdfpModel};
@@ -35,7 +34,10 @@ use crate::config::RunConfig;
 use crate::env::{Task, TaskKind, TaskParams};
 use crate::nn::executor::Executor;
 use crate::nn::graph::Graph;
-use crate::run::checkpoint::NamedTensor;
+
+/// VDFP's own random-stream purposes (beside the loop's in `algo::trainer`).
+const PURPOSE_RETURN_BATCH: u64 = 3;
+const PURPOSE_ACTOR_BATCH: u64 = 6;
 
 /// Metric columns: losses, then diagnostics (predicted vs actual returns of U, action saturation).
 pub const METRICS: [&str; 8] = [
@@ -52,11 +54,11 @@ pub const METRICS: [&str; 8] = [
 /// VDFP's networks on an executor, its replay store and schedule.
 pub struct VdfpAgent {
     /// Shared so a step can hold the settings while it updates the agent (no per-step copy).
-    config: Arc<RunConfig>,
-    kind: TaskKind,
-    params: TaskParams,
-    model: VdfpModel,
-    exec: Box<dyn Executor>,
+    pub(crate) config: Arc<RunConfig>,
+    pub(crate) kind: TaskKind,
+    pub(crate) params: TaskParams,
+    pub(crate) model: VdfpModel,
+    pub(crate) exec: Box<dyn Executor>,
     replay: EpisodeReplay,
     batch: WindowIndices,
     /// The actor's own batch (`vdfp.actor_batch = "separate"`).
@@ -120,7 +122,7 @@ impl VdfpAgent {
     }
 
     /// Draws batch `index` of `purpose` and gathers it on the executor.
-    fn upload_batch(&mut self, purpose: u64, index: u64) -> Result<(), TrainError> {
+    pub(crate) fn upload_batch(&mut self, purpose: u64, index: u64) -> Result<(), TrainError> {
         self.upload_batch_positions(purpose, index)?;
         self.exec.run(&self.model.gather)?;
         Ok(())
@@ -160,7 +162,7 @@ impl VdfpAgent {
 
     /// Uploads where the actor's own batch for `step` lies, when
     /// `vdfp.actor_batch = "separate"` (`train_actor` gathers its states).
-    fn upload_actor_batch(&mut self, step: u64) -> Result<(), TrainError> {
+    pub(crate) fn upload_actor_batch(&mut self, step: u64) -> Result<(), TrainError> {
         if self.config.vdfp.actor_batch == ActorBatch::Shared {
             return Ok(());
         }
@@ -178,7 +180,7 @@ impl VdfpAgent {
     /// stored or the return model trained since (then this step gathers and
     /// encodes it itself, a "cold" step), and batch `step + 1` is prefetched
     /// during this one. Either way the step is one program.
-    fn train_step(&mut self, step: u64) -> Result<(), TrainError> {
+    pub(crate) fn train_step(&mut self, step: u64) -> Result<(), TrainError> {
         self.upload_actor_batch(step)?;
         if !self.config.vdfp.prefetch_batch {
             self.upload_batch(PURPOSE_BATCH, step)?;
@@ -221,7 +223,7 @@ impl VdfpAgent {
         Ok(self.exec.run(step)?)
     }
 
-    fn train_return_model(&mut self, index: u64) -> Result<(), TrainError> {
+    pub(crate) fn train_return_model(&mut self, index: u64) -> Result<(), TrainError> {
         if self.replay.windows() == 0 {
             // No episode has outlasted vdfp.min_window yet: wait for data.
             return Ok(());
@@ -344,143 +346,36 @@ impl Agent for VdfpAgent {
     fn save(&mut self) -> Result<AgentState, TrainError> {
         let tensors = save_param_sets(self.exec.as_mut(), &self.model.param_sets())?;
         let (offsets, next_offset) = self.replay.layout();
-        Ok((
+        Ok(AgentState {
             tensors,
-            self.replay.export(),
-            serde_json::json!({ "return_updates": self.return_updates, "replay_offsets": offsets, "replay_next_offset": next_offset }),
-        ))
+            replay: self.replay.export(),
+            counters: serde_json::json!({ "return_updates": self.return_updates, "replay_offsets": offsets, "replay_next_offset": next_offset }),
+        })
     }
 
-    fn load(
-        &mut self,
-        tensors: Vec<NamedTensor>,
-        replay: Vec<(String, Vec<f32>)>,
-        agent: serde_json::Value,
-    ) -> Result<(), String> {
+    fn load(&mut self, state: AgentState) -> Result<(), LoadError> {
+        let AgentState { tensors, replay, counters } = state;
         load_param_sets(self.exec.as_mut(), &self.model.param_sets(), &tensors)?;
-        let offsets: Vec<usize> = serde_json::from_value(agent["replay_offsets"].clone())
-            .map_err(|_| "state.json lacks agent.replay_offsets".to_string())?;
-        let next_offset =
-            agent["replay_next_offset"].as_u64().ok_or("state.json lacks agent.replay_next_offset")? as usize;
-        self.replay.import(replay, (offsets, next_offset))?;
+        let offsets: Vec<usize> = serde_json::from_value(counters["replay_offsets"].clone())
+            .map_err(|_| LoadError::MissingCounter("replay_offsets".into()))?;
+        let next_offset = saved_counter(&counters, "replay_next_offset")? as usize;
+        self.replay.import(replay, (offsets, next_offset)).map_err(LoadError::Replay)?;
         for episode in self.replay.stored() {
-            upload_episode(self.exec.as_mut(), &self.model, episode).map_err(|e| e.to_string())?;
+            upload_episode(self.exec.as_mut(), &self.model, episode)?;
         }
-        self.return_updates = agent["return_updates"].as_u64().ok_or("state.json lacks agent.return_updates")?;
+        self.return_updates = saved_counter(&counters, "return_updates")?;
         Ok(())
     }
 }
 
 /// Writes an episode's steps into the executor's ring at its offset.
-fn upload_episode(exec: &mut dyn Executor, model: &VdfpModel, episode: &StoredEpisode) -> Result<(), TrainError> {
+fn upload_episode(exec: &mut dyn Executor, model: &VdfpModel, episode: &StoredEpisode) -> crate::Result<()> {
     let (s, a) = (model.dims.obs, model.dims.act);
     let f = s + a;
     let ring = model.io.replay_steps;
     let span = crate::nn::graph::T { offset: ring.offset + episode.ring_offset * f, len: episode.len * f };
     exec.upload(span, &episode.interleaved(s, a))?;
     Ok(())
-}
-
-/// Seconds per call of each part of the post-pre-train loop, measured by
-/// [`VdfpAgent::bench_components`].
-#[derive(Clone, Debug)]
-pub struct ComponentTimes {
-    pub act: f64,
-    pub batch: f64,
-    /// Each alone (the VAE with its Adam step).
-    pub vae: f64,
-    pub actor: f64,
-    pub return_model: f64,
-    /// One post-pre-training step's device work as training runs it: the
-    /// batch, the VAE and actor updates (at once where the executor can, and
-    /// through the prefetch when it is on) and its share of the return-model
-    /// updates (`return_schedule`).
-    pub step_as_trained: f64,
-    pub env_step: f64,
-}
-
-impl ComponentTimes {
-    /// Env steps per second of the whole loop: device work per step plus
-    /// the part of the env step it does not hide (physics overlaps the updates).
-    pub fn loop_steps_per_second(&self) -> f64 {
-        1.0 / (self.act + self.step_as_trained.max(self.env_step))
-    }
-}
-
-impl VdfpAgent {
-    /// Times each program on this executor over `seconds` each, with the
-    /// replay store filled with synthetic episodes (values do not change the cost).
-    pub fn bench_components(&mut self, seconds: f64) -> Result<ComponentTimes, TrainError> {
-        let (s, a) = (self.model.dims.obs, self.model.dims.act);
-        self.fill_replay_synthetic(9);
-        let sync = |t: &mut Self| -> Result<(), TrainError> {
-            t.exec.download(t.model.io.loss_actor)?;
-            Ok(())
-        };
-        let time =
-            |t: &mut Self, f: &mut dyn FnMut(&mut Self, u64) -> Result<(), TrainError>| -> Result<f64, TrainError> {
-                f(t, 0)?; // warm-up (compiles GPU programs)
-                sync(t)?;
-                let start = Instant::now();
-                let mut n = 0u64;
-                while start.elapsed().as_secs_f64() < seconds || n < 3 {
-                    f(t, n)?;
-                    n += 1;
-                    if n.is_multiple_of(10) {
-                        sync(t)?;
-                    }
-                }
-                sync(t)?;
-                Ok(start.elapsed().as_secs_f64() / n as f64)
-            };
-        let obs = vec![0.1f32; s];
-        let act = time(self, &mut |t, _| t.policy(&obs).map(|_| ()))?;
-        let batch = time(self, &mut |t, i| t.upload_batch(PURPOSE_BATCH, i))?;
-        let vae = time(self, &mut |t, _| Ok(t.exec.run(&t.model.vae_step)?))?;
-        let actor = time(self, &mut |t, i| {
-            t.upload_actor_batch(i)?;
-            Ok(t.exec.run(&t.model.train_actor)?)
-        })?;
-        let return_model = time(self, &mut |t, _| Ok(t.exec.run(&t.model.train_return)?))?;
-        let every = self.config.vdfp.return_every;
-        let step_as_trained = match self.config.vdfp.return_schedule {
-            ReturnSchedule::Interleaved => time(self, &mut |t, i| {
-                t.train_step(i)?;
-                if (i + 1).is_multiple_of(every) {
-                    t.train_return_model(i)?;
-                }
-                Ok(())
-            })?,
-            ReturnSchedule::EpisodeEnd => {
-                // A step between episode ends, plus one episode end's share:
-                // its return updates and the refill of the step after them
-                // (timed as bursts, since a benchmark may not run an episode).
-                let episode = self.params.max_episode_steps as u64;
-                let per_episode = episode / every;
-                let between = time(self, &mut |t, i| t.train_step(i))?;
-                let burst = time(self, &mut |t, i| {
-                    for k in 0..per_episode {
-                        t.train_return_model(i * per_episode + k)?;
-                    }
-                    t.train_step(i)
-                })?;
-                between + (burst - between).max(0.0) / episode as f64
-            }
-        };
-        let mut task = Task::new(self.kind, self.params.clone(), 0)?;
-        task.reset();
-        let zero = vec![0.0; a];
-        let start = Instant::now();
-        let mut n = 0u64;
-        while start.elapsed().as_secs_f64() < seconds {
-            if task.step(&zero)?.done() {
-                task.reset();
-            }
-            n += 1;
-        }
-        let env_step = start.elapsed().as_secs_f64() / n as f64;
-        Ok(ComponentTimes { act, batch, vae, actor, return_model, step_as_trained, env_step })
-    }
 }
 
 impl VdfpAgent {

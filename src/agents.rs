@@ -1,0 +1,120 @@
+//! The library's factories: the executor a `--device` choice resolves to,
+//! and the agent a config names on it, after checking that its tensors fit.
+
+use anyhow::{Result, bail};
+
+use crate::algo::trainer::Agent;
+use crate::algo::vdfp::VdfpAgent;
+use crate::config::RunConfig;
+use crate::gpu::{self, DeviceChoice, GpuContext, Resolved};
+use crate::nn::cpu_executor::CpuExecutor;
+use crate::nn::executor::Executor;
+use crate::nn::gpu_executor::GpuExecutor;
+use crate::nn::graph::Graph;
+
+/// The executor `device` resolves to, laid out for `graph`.
+pub fn executor(device: DeviceChoice, graph: &Graph) -> crate::Result<Box<dyn Executor>> {
+    executor_on(device, &gpu::resolve(device, &gpu::list_adapters())?, graph)
+}
+
+/// The executor for `device`, already resolved to `resolved`.
+pub fn executor_on(device: DeviceChoice, resolved: &Resolved, graph: &Graph) -> crate::Result<Box<dyn Executor>> {
+    Ok(match resolved {
+        Resolved::NativeCpu => Box::new(CpuExecutor::new(graph)),
+        Resolved::Adapter(..) => Box::new(GpuExecutor::new(GpuContext::new(device)?, graph)?),
+    })
+}
+
+/// The agent the config names, on `device`.
+pub fn agent(config: &RunConfig, device: DeviceChoice) -> Result<Box<dyn Agent>> {
+    let make = move |g: &Graph| {
+        // One adapter enumeration serves the memory check and the executor.
+        let resolved = gpu::resolve(device, &gpu::list_adapters())?;
+        check_fits_memory(config, g, &resolved)?;
+        executor_on(device, &resolved, g)
+    };
+    Ok(match config.algo.as_str() {
+        "vdfp" => Box::new(VdfpAgent::new(config, &make)?),
+        "ddpg" => Box::new(crate::algo::ddpg::DdpgAgent::new(config, &make)?),
+        "ddsr" => Box::new(crate::algo::ddsr::DdsrAgent::new(config, &make)?),
+        "td3" => Box::new(crate::algo::td3::Td3Agent::new(config, &make)?),
+        "sac" => Box::new(crate::algo::sac::SacAgent::new(config, &make)?),
+        "ppo" | "a2c" => Box::new(crate::algo::ppo::PolicyGradientAgent::new(config, &make)?),
+        other => bail!("unknown algo {other:?}; known algorithms: {}", crate::config::ALGORITHMS.join(", ")),
+    })
+}
+
+/// Refuses a model whose tensors need more than the memory they would live
+/// in (the host's available memory for the CPU twins, the adapter's largest
+/// buffer for wgpu), before anything is allocated, naming the bytes, the
+/// largest tensors and the config's size keys.
+pub fn check_fits_memory(config: &RunConfig, graph: &Graph, resolved: &Resolved) -> crate::Result<()> {
+    let needed = (graph.f32_len() as u64 + graph.u32_len() as u64) * 4;
+    let (limit, what) = match resolved {
+        Resolved::NativeCpu => match available_memory() {
+            Some(bytes) => (bytes, "the memory available on this machine"),
+            None => return Ok(()),
+        },
+        Resolved::Adapter(_, a) => (a.max_buffer_size, "the adapter's largest buffer"),
+    };
+    if needed <= limit {
+        return Ok(());
+    }
+    let mut largest: Vec<&(String, crate::nn::graph::T)> = graph.named().iter().collect();
+    largest.sort_by_key(|(_, t)| std::cmp::Reverse(t.len));
+    let largest: Vec<String> =
+        largest.iter().take(3).map(|(name, t)| format!("{name} {}", bytes_text(t.len as u64 * 4))).collect();
+    Err(crate::Error::TooLarge(format!(
+        "the {} model's tensors need {}, more than {what} ({}); the largest are {}. Its sizes come from {}",
+        config.algo,
+        bytes_text(needed),
+        bytes_text(limit),
+        largest.join(", "),
+        size_keys(config).join(", ")
+    )))
+}
+
+/// The config's keys (with their values) that set tensor sizes: the
+/// algorithm's whole-number settings (batch, replay, window and layer sizes).
+fn size_keys(config: &RunConfig) -> Vec<String> {
+    let Ok(toml::Value::Table(root)) = toml::from_str::<toml::Value>(&config.to_toml()) else { return Vec::new() };
+    let Some(toml::Value::Table(section)) = root.get(&config.algo) else { return Vec::new() };
+    let is_size = |v: &toml::Value| match v {
+        toml::Value::Integer(n) => *n > 1,
+        toml::Value::Array(items) => !items.is_empty() && items.iter().all(|i| i.is_integer()),
+        _ => false,
+    };
+    let mut keys: Vec<(i64, String)> = section
+        .iter()
+        .filter(|(key, v)| {
+            is_size(v)
+                && !key.starts_with("min_")
+                && !key.ends_with("_steps")
+                && !key.ends_with("_every")
+                && !key.ends_with("_until")
+        })
+        .map(|(key, v)| {
+            let weight = match v {
+                toml::Value::Integer(n) => *n,
+                toml::Value::Array(items) => items.iter().filter_map(toml::Value::as_integer).sum(),
+                _ => 0,
+            };
+            (weight, format!("{}.{key} = {v}", config.algo))
+        })
+        .collect();
+    keys.sort_by_key(|(w, _)| std::cmp::Reverse(*w));
+    keys.into_iter().map(|(_, k)| k).collect()
+}
+
+/// `MemAvailable` from `/proc/meminfo`, in bytes (None where there is no such file).
+fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+fn bytes_text(bytes: u64) -> String {
+    let gib = bytes as f64 / (1u64 << 30) as f64;
+    if gib >= 1.0 { format!("{gib:.1} GiB") } else { format!("{:.1} MiB", bytes as f64 / (1u64 << 20) as f64) }
+}

@@ -1,0 +1,315 @@
+//! `vdfp-gpu bench train`: env steps per second of the training loop on
+//! each executor, the components it is made of, the logs' cost and (with
+//! `--profile`) where the CPU twins' time goes, op by op.
+
+use std::path::Path;
+
+use anyhow::Result;
+
+use crate::agents::{agent, executor};
+use std::time::Instant;
+
+use crate::algo::trainer::PURPOSE_BATCH;
+use crate::algo::trainer::{Agent, TrainError};
+use crate::algo::vdfp::VdfpAgent;
+use crate::algo::vdfp_config::ReturnSchedule;
+use crate::config::RunConfig;
+use crate::env::Task;
+use crate::nn::graph::Graph;
+
+pub fn bench_train(
+    device: &str,
+    config_file: Option<&Path>,
+    sets: &[String],
+    seconds: f64,
+    profile: bool,
+) -> Result<()> {
+    let config = RunConfig::from_file_and_sets(config_file, sets)?;
+    if config.algo != "vdfp" {
+        return bench_agent(device, &config, seconds, profile);
+    }
+    let mut profiles = Vec::new();
+    println!(
+        "VDFP post-pre-train loop, {} (L = {}, batch {}), {seconds} s per component\n",
+        config.env.task, config.vdfp.window, config.vdfp.batch_size
+    );
+    println!(
+        "| executor | act | batch gather+upload | VAE update | actor update | return update | one step as trained (batch, VAE + actor, return update every {}) | env step | loop steps/s |",
+        config.vdfp.return_every
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    let mut loop_per_episode = None;
+    for choice in super::bench_devices(device)? {
+        let mut vdfp = VdfpAgent::new(&config, &move |g: &Graph| executor(choice, g))?;
+        let name = vdfp.executor().describe();
+        let profiling = profile && vdfp.executor().start_profile();
+        let t = vdfp_components(&mut vdfp, seconds)?;
+        if profiling {
+            profiles.extend(vdfp.executor().profile().map(|p| (name.clone(), p.clone())));
+        }
+        let ms = |s: f64| format!("{:.3} ms", s * 1e3);
+        println!(
+            "| {name} | {} | {} | {} | {} | {} | {} | {} | {:.0} |",
+            ms(t.act),
+            ms(t.batch),
+            ms(t.vae),
+            ms(t.actor),
+            ms(t.return_model),
+            ms(t.step_as_trained),
+            ms(t.env_step),
+            t.loop_steps_per_second()
+        );
+        loop_per_episode = Some(1000.0 / t.loop_steps_per_second());
+    }
+    print_logging_cost(crate::algo::vdfp::METRICS.len(), seconds, loop_per_episode)?;
+    print_profiles(&profiles);
+    Ok(())
+}
+
+/// What a run's logs cost: one episode's row of `metrics.csv` (written and
+/// handed to the OS) and its TensorBoard event, each beside the loop's time
+/// per 1000-step episode (the last executor timed).
+fn print_logging_cost(metrics: usize, seconds: f64, loop_per_episode: Option<f64>) -> Result<()> {
+    let dir = std::env::temp_dir().join(format!("vdfp-bench-logs-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let names: Vec<String> = (0..metrics + 4).map(|i| format!("losses/metric_{i}")).collect();
+    let columns: Vec<&str> = names.iter().map(String::as_str).collect();
+    let mut csv = crate::run::CsvLog::open(&dir.join("metrics.csv"), &columns, None)?;
+    let mut events = crate::run::tensorboard::EventWriter::create(&dir, None)?;
+    let values: Vec<Option<f64>> = (0..columns.len()).map(|i| Some(1234.5678 + i as f64)).collect();
+    let timed = |f: &mut dyn FnMut(u64) -> Result<()>| -> Result<f64> {
+        let start = std::time::Instant::now();
+        let mut n = 0u64;
+        while start.elapsed().as_secs_f64() < seconds.min(1.0) || n < 3 {
+            f(n)?;
+            n += 1;
+        }
+        Ok(start.elapsed().as_secs_f64() / n as f64)
+    };
+    let t_csv = timed(&mut |_| Ok(csv.row(&values.iter().map(|&v| crate::run::cell(v)).collect::<Vec<_>>())?))?;
+    let t_events = timed(&mut |step| {
+        events.scalars(step, columns.iter().copied().zip(values.iter().copied()))?;
+        Ok(events.flush()?)
+    })?;
+    let _ = std::fs::remove_dir_all(&dir);
+    let share = |t: f64| {
+        loop_per_episode.map_or(String::new(), |l| format!(" ({:.4}% of a 1000-step episode's loop)", 100.0 * t / l))
+    };
+    println!(
+        "\nLogs per episode ({} scalars): metrics.csv row {:.1} us{}, TensorBoard event {:.1} us{}",
+        columns.len(),
+        t_csv * 1e6,
+        share(t_csv),
+        t_events * 1e6,
+        share(t_events)
+    );
+    Ok(())
+}
+
+/// The op profiles of `bench train --profile`: each program's ops by total
+/// time, with the time per call (one call of a program's op per program run).
+fn print_profiles(profiles: &[(String, crate::nn::cpu_executor::OpProfile)]) {
+    for (name, profile) in profiles {
+        println!("\nOp profile, {name} (all components of the run above):\n");
+        println!("| program | op | calls | ms per call | share of the program |");
+        println!("|---|---|---:|---:|---:|");
+        let rows = profile.rows();
+        let mut program_totals = std::collections::HashMap::new();
+        for (program, _, seconds, _) in &rows {
+            *program_totals.entry(*program).or_insert(0.0) += seconds;
+        }
+        for (program, op, seconds, calls) in rows.iter().filter(|r| r.2 / program_totals[r.0] >= 0.01) {
+            println!(
+                "| {program} | {op} | {calls} | {:.4} | {:.1}% |",
+                seconds / *calls as f64 * 1e3,
+                100.0 * seconds / program_totals[program]
+            );
+        }
+    }
+}
+
+/// `bench train` for the baselines: the action (drawn, as in training), the
+/// learning work per env step (for the off-policy agents one step's updates,
+/// batch gather and upload included, which overlap the env step; for PPO and
+/// A2C the rollout updates spread over the steps they follow, which do not
+/// overlap it) and the env step.
+fn bench_agent(device: &str, config: &RunConfig, seconds: f64, profile: bool) -> Result<()> {
+    let mut profiles = Vec::new();
+    use rand::{Rng, SeedableRng};
+    let (kind, params) = config.task()?;
+    let mut task = crate::env::Task::new(kind, params, 0)?;
+    let (obs, act) = (task.obs_dim(), task.action_dim());
+    let on_policy = matches!(config.algo.as_str(), "ppo" | "a2c");
+    println!("{} training loop after its random phase, {}, {seconds} s per component\n", config.algo, config.env.task);
+    println!(
+        "| executor | act | learning per env step ({}) | env step | loop steps/s |",
+        if on_policy { "rollout updates, after the step" } else { "updates, overlapping the step" }
+    );
+    println!("|---|---|---|---|---|");
+    let timed = |f: &mut dyn FnMut(u64) -> Result<()>| -> Result<f64> {
+        f(0)?;
+        let start = std::time::Instant::now();
+        let mut n = 0u64;
+        while start.elapsed().as_secs_f64() < seconds || n < 3 {
+            f(n)?;
+            n += 1;
+        }
+        Ok(start.elapsed().as_secs_f64() / n as f64)
+    };
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    let mut transition = move || -> (Vec<f32>, Vec<f32>, f64) {
+        (
+            (0..obs).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            (0..act).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            rng.random_range(-1.0..1.0),
+        )
+    };
+    for choice in super::bench_devices(device)? {
+        let mut agent = agent(config, choice)?;
+        let name = agent.executor().describe();
+        let profiling = profile && agent.executor().start_profile();
+        if !on_policy {
+            for i in 0..5000 {
+                let (s, a, r) = transition();
+                agent.observe(&s, &a, r, &s, i % 1000 == 999)?;
+            }
+        }
+        let state = vec![0.1f32; obs];
+        let t_act = timed(&mut |i| {
+            agent.sample_action(&state, i)?;
+            Ok(())
+        })?;
+        let base = 1u64 << 40; // far past any random phase
+        let episode = crate::algo::trainer::EpisodeData { states: &[], actions: &[], rewards: &[] };
+        let t_learn = timed(&mut |i| {
+            agent.updates(base + i)?;
+            let (s, a, r) = transition();
+            agent.observe(&s, &a, r, &s, false)?;
+            if i % 1000 == 999 {
+                agent.episode_end(base + i, crate::algo::trainer::EpisodeData { ..episode })?;
+            }
+            if i % 10 == 9 {
+                agent.read_metrics(base + i)?; // waits for queued GPU work
+            }
+            Ok(())
+        })?;
+        task.reset();
+        let zero = vec![0.0; act];
+        let t_env = timed(&mut |_| {
+            if task.step(&zero)?.done() {
+                task.reset();
+            }
+            Ok(())
+        })?;
+        let ms = |s: f64| format!("{:.3} ms", s * 1e3);
+        let step = if on_policy { t_act + t_learn + t_env } else { t_act + t_learn.max(t_env) };
+        println!("| {name} | {} | {} | {} | {:.0} |", ms(t_act), ms(t_learn), ms(t_env), 1.0 / step);
+        if profiling {
+            profiles.extend(agent.executor().profile().map(|p| (name.clone(), p.clone())));
+        }
+    }
+    print_profiles(&profiles);
+    Ok(())
+}
+
+/// Seconds per call of each part of the post-pre-train loop, measured by
+/// [`vdfp_components`].
+#[derive(Clone, Debug)]
+pub struct ComponentTimes {
+    pub act: f64,
+    pub batch: f64,
+    /// Each alone (the VAE with its Adam step).
+    pub vae: f64,
+    pub actor: f64,
+    pub return_model: f64,
+    /// One post-pre-training step's device work as training runs it: the
+    /// batch, the VAE and actor updates (at once where the executor can, and
+    /// through the prefetch when it is on) and its share of the return-model
+    /// updates (`return_schedule`).
+    pub step_as_trained: f64,
+    pub env_step: f64,
+}
+
+impl ComponentTimes {
+    /// Env steps per second of the whole loop: device work per step plus
+    /// the part of the env step it does not hide (physics overlaps the updates).
+    pub fn loop_steps_per_second(&self) -> f64 {
+        1.0 / (self.act + self.step_as_trained.max(self.env_step))
+    }
+}
+
+/// Times each program of a VDFP agent over `seconds` each, with the replay
+/// store filled with synthetic episodes (values do not change the cost).
+pub fn vdfp_components(agent: &mut VdfpAgent, seconds: f64) -> Result<ComponentTimes, TrainError> {
+    let this = agent;
+    let (s, a) = (this.model.dims.obs, this.model.dims.act);
+    this.fill_replay_synthetic(9);
+    let sync = |t: &mut VdfpAgent| -> Result<(), TrainError> {
+        t.exec.download(t.model.io.loss_actor)?;
+        Ok(())
+    };
+    let time = |t: &mut VdfpAgent,
+                f: &mut dyn FnMut(&mut VdfpAgent, u64) -> Result<(), TrainError>|
+     -> Result<f64, TrainError> {
+        f(t, 0)?; // warm-up (compiles GPU programs)
+        sync(t)?;
+        let start = Instant::now();
+        let mut n = 0u64;
+        while start.elapsed().as_secs_f64() < seconds || n < 3 {
+            f(t, n)?;
+            n += 1;
+            if n.is_multiple_of(10) {
+                sync(t)?;
+            }
+        }
+        sync(t)?;
+        Ok(start.elapsed().as_secs_f64() / n as f64)
+    };
+    let obs = vec![0.1f32; s];
+    let act = time(this, &mut |t, _| t.policy(&obs).map(|_| ()))?;
+    let batch = time(this, &mut |t, i| t.upload_batch(PURPOSE_BATCH, i))?;
+    let vae = time(this, &mut |t, _| Ok(t.exec.run(&t.model.vae_step)?))?;
+    let actor = time(this, &mut |t, i| {
+        t.upload_actor_batch(i)?;
+        Ok(t.exec.run(&t.model.train_actor)?)
+    })?;
+    let return_model = time(this, &mut |t, _| Ok(t.exec.run(&t.model.train_return)?))?;
+    let every = this.config.vdfp.return_every;
+    let step_as_trained = match this.config.vdfp.return_schedule {
+        ReturnSchedule::Interleaved => time(this, &mut |t, i| {
+            t.train_step(i)?;
+            if (i + 1).is_multiple_of(every) {
+                t.train_return_model(i)?;
+            }
+            Ok(())
+        })?,
+        ReturnSchedule::EpisodeEnd => {
+            // A step between episode ends, plus one episode end's share:
+            // its return updates and the refill of the step after them
+            // (timed as bursts, since a benchmark may not run an episode).
+            let episode = this.params.max_episode_steps as u64;
+            let per_episode = episode / every;
+            let between = time(this, &mut |t, i| t.train_step(i))?;
+            let burst = time(this, &mut |t, i| {
+                for k in 0..per_episode {
+                    t.train_return_model(i * per_episode + k)?;
+                }
+                t.train_step(i)
+            })?;
+            between + (burst - between).max(0.0) / episode as f64
+        }
+    };
+    let mut task = Task::new(this.kind, this.params.clone(), 0)?;
+    task.reset();
+    let zero = vec![0.0; a];
+    let start = Instant::now();
+    let mut n = 0u64;
+    while start.elapsed().as_secs_f64() < seconds {
+        if task.step(&zero)?.done() {
+            task.reset();
+        }
+        n += 1;
+    }
+    let env_step = start.elapsed().as_secs_f64() / n as f64;
+    Ok(ComponentTimes { act, batch, vae, actor, return_model, step_as_trained, env_step })
+}
