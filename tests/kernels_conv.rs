@@ -130,7 +130,7 @@ fn conv_bank_backward_matches_twin() {
         let tam = g.ctx.tensor_from_u32("argmax", &am).unwrap();
         let (tx, tw, ty, tdy) = (upload(&x), upload(&w), upload(&y), upload(&dy));
         let (tdw, tdb, tdx) = (poisoned(w.len()), poisoned(nf), poisoned(x.len()));
-        let mut p = vdfp_gpu::gpu::Program::new();
+        let mut p = vdfp_gpu::gpu::DispatchList::new();
         p.push(gbank.backward_filter(g, &tx, &ty, &tdy, &tam, &tdw, &tdb, batch).unwrap());
         p.push(gbank.backward_input(g, &tw, &ty, &tdy, &tam, &tdx, batch).unwrap());
         g.run(&p).unwrap();

@@ -130,7 +130,7 @@ fn dense_backward_gpu_matches_twin() {
             let (tx, tw, ty, tdy) = (upload(&x), upload(&w), upload(&y), upload(&dy));
             let (tdz, tdw, tdb, tdx) = (poisoned(dy.len()), poisoned(w.len()), poisoned(b.len()), poisoned(x.len()));
             let grads = DenseGrads { dz: &tdz, dw: &tdw, db: &tdb, dx: Some((&tdx, false)) };
-            let mut p = vdfp_gpu::gpu::Program::new();
+            let mut p = vdfp_gpu::gpu::DispatchList::new();
             p.extend(dense::dense_backward(g, &tx, &tw, &ty, &tdy, grads, shape, act).unwrap());
             g.run(&p).unwrap();
             let tol = |k: usize| 2e-6 * k as f32 + 1e-6;

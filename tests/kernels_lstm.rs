@@ -10,7 +10,7 @@
 mod common;
 use common::*;
 use rand::{Rng, SeedableRng};
-use vdfp_gpu::gpu::{DeviceChoice, GpuContext, Program as GpuProgram};
+use vdfp_gpu::gpu::{DeviceChoice, DispatchList as GpuProgram, GpuContext};
 use vdfp_gpu::kernels::lstm::{self, LstmLengths, LstmStep};
 use vdfp_gpu::kernels::optim::AdamConfig;
 use vdfp_gpu::nn::cpu_executor::CpuExecutor;

@@ -8,7 +8,7 @@
 
 mod common;
 use common::*;
-use vdfp_gpu::gpu::{DType, Program};
+use vdfp_gpu::gpu::{DType, DispatchList};
 use vdfp_gpu::kernels::elementwise::{self, Cols, CopyCols};
 use vdfp_gpu::kernels::loss::{self, LogSigmaClip};
 use vdfp_gpu::kernels::optim::{self, AdamConfig};
@@ -29,7 +29,7 @@ fn highway_and_pairwise_match_twins() {
         let (h, x, dy) = (random_vec(&mut r, n, 3.0), random_vec(&mut r, n, 1.0), random_vec(&mut r, n, 1.0));
         let (ty, tdh, tdx) = (poisoned(n), poisoned(n), poisoned(n));
         let (th, tx, tdy) = (upload(&h), upload(&x), upload(&dy));
-        let mut p = Program::new();
+        let mut p = DispatchList::new();
         p.push(elementwise::highway_forward(g, &th, &tx, &ty).unwrap());
         p.push(elementwise::highway_backward(g, &th, &tx, &tdy, &tdh, &tdx).unwrap());
         let (tout, tda, tdb) = (poisoned(n), poisoned(n), poisoned(n));
@@ -84,7 +84,7 @@ fn concat_and_split_round_trip_and_match_twin() {
     for rows in [1, 3, 64] {
         let (a, b) = (random_vec(&mut r, rows * 5, 1.0), random_vec(&mut r, rows * 3, 1.0));
         let (ta, tb, tcat) = (upload(&a), upload(&b), poisoned(rows * 8));
-        let mut p = Program::new();
+        let mut p = DispatchList::new();
         p.extend(elementwise::concat(g, &[&ta, &tb], &tcat, rows).unwrap());
         // Split back, the second part accumulating onto a copy of b (as a gradient would).
         let (ta2, tb2) = (poisoned(rows * 5), upload(&b));
@@ -193,7 +193,7 @@ fn dropout_matches_twin_and_replays_with_fresh_masks() {
     let c = counters(&[0]);
     let (tx, ty) = (upload(&x), poisoned(n));
     // One recorded step: bump the counter, then apply dropout. Replayed twice.
-    let mut p = Program::new();
+    let mut p = DispatchList::new();
     p.push(optim::counter_increment(g, &c, 0).unwrap());
     p.push(elementwise::dropout(g, &c, &tx, &ty, 0.2, key).unwrap());
     let mut previous = Vec::new();
@@ -311,7 +311,7 @@ fn reparam_matches_twin_with_every_clip() {
             let c = counters(&[11]);
             let (tz, teps, tdmu, tdls) = (poisoned(n), poisoned(n), upload(&vec![0.5; n]), upload(&vec![0.25; n]));
             let (tmu, tls) = (upload(&mu), upload(&ls));
-            let mut p = Program::new();
+            let mut p = DispatchList::new();
             p.push(loss::reparam_forward(g, &c, &tmu, &tls, &tz, &teps, noise_clip, clip, key).unwrap());
             p.push(loss::reparam_backward(g, &tls, &teps, &upload(&dz), &tdmu, &tdls, clip, true).unwrap());
             g.run(&p).unwrap();
@@ -361,7 +361,7 @@ fn adam_matches_hand_computed_values() {
     let g = gpu();
     let c = counters(&[0]);
     let (tp, tm, tv, tg) = (upload(&[1.0]), upload(&[0.0]), upload(&[0.0]), upload(&[0.0]));
-    let mut step = Program::new();
+    let mut step = DispatchList::new();
     step.push(optim::counter_increment(g, &c, 0).unwrap());
     step.push(optim::adam(g, &c, 0, &tg, &tp, &tm, &tv, cfg).unwrap());
     let (mut p, mut m, mut v) = ([1.0f32], [0.0f32], [0.0f32]);
@@ -393,7 +393,7 @@ fn adam_matches_twin_on_a_parameter_set() {
         off += l;
     }
     let c = counters(&[0]);
-    let mut p = Program::new();
+    let mut p = DispatchList::new();
     p.push(optim::counter_increment(g, &c, 0).unwrap());
     let mut state = Vec::new();
     for (v, &l) in views.iter().zip(&lens) {
@@ -428,7 +428,7 @@ fn reductions_and_fill_match_twins() {
         let init = random_vec(&mut r, cols, 1.0);
         let (tcol, tacc, tall) = (poisoned(cols), upload(&init), poisoned(1));
         let tx = upload(&x);
-        let mut p = Program::new();
+        let mut p = DispatchList::new();
         p.push(reduce::sum_rows(g, &tx, &tcol, rows, cols, 0.5, false).unwrap());
         p.push(reduce::sum_rows(g, &tx, &tacc, rows, cols, 1.0, true).unwrap());
         p.push(reduce::sum_all(g, &tx, &tall, 2.0, false).unwrap());
@@ -503,7 +503,7 @@ fn polyak_and_td_target_match_twins() {
         let done: Vec<f32> = (0..n).map(|i| (i % 3 == 0) as u32 as f32).collect();
         let (ts, tt) = (upload(&src), upload(&tgt));
         let (tr, td, tq, ty) = (upload(&rew), upload(&done), upload(&q), poisoned(n));
-        let mut p = Program::new();
+        let mut p = DispatchList::new();
         p.push(vdfp_gpu::kernels::optim::polyak(g, &ts, &tt, 0.05).unwrap());
         p.push(vdfp_gpu::kernels::loss::td_target(g, &tr, &td, &tq, &ty, 0.99).unwrap());
         g.run(&p).unwrap();
@@ -528,7 +528,7 @@ fn minimum_and_add_clamp_match_twins() {
     for &n in LENS {
         let (a, b) = (random_vec(&mut r, n, 2.0), random_vec(&mut r, n, 2.0));
         let (ta, tb, tmin, tsum) = (upload(&a), upload(&b), poisoned(n), poisoned(n));
-        let mut p = Program::new();
+        let mut p = DispatchList::new();
         p.push(elementwise::minimum(g, &ta, &tb, &tmin).unwrap());
         p.push(elementwise::add_clamp(g, &ta, &tb, &tsum, -1.0, 1.0).unwrap());
         g.run(&p).unwrap();
@@ -562,7 +562,7 @@ fn gather_windows_matches_twin() {
             (0..batch).map(|b| if b % 3 == 0 { r.random_range(1..=window as u32) } else { window as u32 }).collect();
         let (tw, tc, ts) = (poisoned(batch * window * features), poisoned(batch * features), poisoned(batch * obs));
         let (tst, tl) = (counters(&starts), counters(&lengths));
-        let mut p = Program::new();
+        let mut p = DispatchList::new();
         p.push(replay::gather_windows(g, &upload(&steps), &tst, &tl, &tw, &tc, &ts, shape).unwrap());
         g.run(&p).unwrap();
         let (mut w, mut c, mut s) =

@@ -10,7 +10,7 @@
 mod common;
 use common::*;
 use rand::Rng;
-use vdfp_gpu::gpu::Program;
+use vdfp_gpu::gpu::DispatchList;
 use vdfp_gpu::kernels::elementwise;
 use vdfp_gpu::kernels::loss::LogSigmaClip;
 use vdfp_gpu::kernels::policy;
@@ -49,7 +49,7 @@ fn squashed_gaussian_matches_twin() {
             let n = rows * cols;
             let (ta, te, tl, tdh) = (poisoned(n), poisoned(n), poisoned(rows), poisoned(2 * n));
             let (th, tda, tdl) = (upload(&head), upload(&da), upload(&dl));
-            let mut p = Program::new();
+            let mut p = DispatchList::new();
             p.push(policy::squashed_gaussian_forward(g, &c, &th, &ta, &te, &tl, rows, SAC_CLIP, sample, key).unwrap());
             p.push(policy::squashed_gaussian_backward(g, &th, &te, &ta, &tda, &tdl, &tdh, rows, SAC_CLIP).unwrap());
             g.run(&p).unwrap();
@@ -129,7 +129,7 @@ fn gaussian_log_prob_matches_twin_and_finite_differences() {
         );
         let (tl, tdm, tds) = (poisoned(rows), poisoned(n), poisoned(n));
         let (tmu, tls, tact, tdl) = (upload(&mu), upload(&ls), upload(&act), upload(&dl));
-        let mut p = Program::new();
+        let mut p = DispatchList::new();
         p.push(policy::gaussian_log_prob(g, &tmu, &tls, &tact, &tl, rows).unwrap());
         p.push(policy::gaussian_log_prob_backward(g, &tmu, &tls, &tact, &tdl, &tdm, &tds, rows).unwrap());
         g.run(&p).unwrap();
@@ -169,7 +169,7 @@ fn clipped_surrogate_matches_twin_finite_differences_and_its_definition() {
         for clip in [0.2f32, f32::INFINITY] {
             let (lp, old, adv) = (random_vec(&mut r, n, 0.5), random_vec(&mut r, n, 0.5), random_vec(&mut r, n, 2.0));
             let (td, tl, tc) = (poisoned(n), poisoned(1), poisoned(1));
-            let mut p = Program::new();
+            let mut p = DispatchList::new();
             p.push(
                 policy::clipped_surrogate(g, &upload(&lp), &upload(&old), &upload(&adv), &td, &tl, &tc, clip).unwrap(),
             );
@@ -215,7 +215,7 @@ fn entropy_temperature_matches_twin_and_finite_differences() {
         let logp = random_vec(&mut r, n, 5.0);
         let log_alpha: f32 = r.random_range(-3.0..1.0);
         let (tg, tl) = (poisoned(1), poisoned(1));
-        let mut p = Program::new();
+        let mut p = DispatchList::new();
         p.push(policy::entropy_temperature(g, &upload(&[log_alpha]), &upload(&logp), &tg, &tl, -6.0).unwrap());
         g.run(&p).unwrap();
         let (loss, grad) = policy::cpu::entropy_temperature(log_alpha, &logp, -6.0);
@@ -241,7 +241,7 @@ fn minimum_backward_and_add_exp_scaled_match_twins() {
         let (tda, tdb, tout) = (poisoned(n), poisoned(n), poisoned(n));
         let (ta, tb, tdo) = (upload(&a), upload(&b), upload(&dout));
         let log_s: f32 = r.random_range(-3.0..1.0);
-        let mut p = Program::new();
+        let mut p = DispatchList::new();
         p.push(elementwise::minimum_backward(g, &ta, &tb, &tdo, &tda, &tdb).unwrap());
         p.push(elementwise::add_exp_scaled(g, &ta, &tb, &upload(&[log_s]), &tout, -0.5).unwrap());
         g.run(&p).unwrap();

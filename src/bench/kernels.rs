@@ -9,14 +9,14 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use crate::error::Result;
-use crate::gpu::{DType, Gpu, GpuTensor, Program};
+use crate::gpu::{DType, DispatchList, Gpu, GpuTensor};
 use crate::kernels::conv::{self, ConvBank, ConvBankGpu};
 use crate::kernels::dense::{self, Activation, MatmulShape};
 use crate::kernels::elementwise;
 use crate::kernels::optim::{self, AdamConfig};
 
 /// Builds a case's GPU program (one dispatch) over freshly allocated buffers.
-pub type GpuBuilder = Box<dyn Fn(&Gpu) -> Result<Program>>;
+pub type GpuBuilder = Box<dyn Fn(&Gpu) -> Result<DispatchList>>;
 
 /// A kernel to time: work per call and how to build it on each executor.
 pub struct Case {
@@ -60,7 +60,7 @@ fn matmul_case(
         gpu: Box::new(move |g| {
             let (a, b, c) = (upload(g, m * k, 1)?, upload(g, k * n, 2)?, g.ctx.tensor("c", m * n, DType::F32)?);
             let bv = upload(g, n, 3)?;
-            let mut p = Program::new();
+            let mut p = DispatchList::new();
             p.push(dense::matmul(g, &a, &b, bias.then_some(&bv), &c, shape, act, false)?);
             Ok(p)
         }),
@@ -104,13 +104,13 @@ fn conv_case(batch: usize, pass: ConvPass) -> Case {
             let bias = upload(g, nf, 3)?;
             let y = g.ctx.tensor("y", batch * nf, DType::F32)?;
             let am = g.ctx.tensor("argmax", batch * nf, DType::U32)?;
-            let mut p = Program::new();
+            let mut p = DispatchList::new();
             p.push(gb.forward(g, &x, &w, &bias, &y, &am, batch)?);
             if pass == ConvPass::Forward {
                 return Ok(p);
             }
             g.run(&p)?; // y and argmax for the backward pass
-            let mut p = Program::new();
+            let mut p = DispatchList::new();
             let dy = upload(g, batch * nf, 4)?;
             if pass == ConvPass::Filter {
                 let (dw, db) = (g.ctx.tensor("dw", bank.weights(), DType::F32)?, g.ctx.tensor("db", nf, DType::F32)?);
@@ -161,7 +161,7 @@ fn adam_case(n: usize) -> Case {
                 g.ctx.tensor("m", n, DType::F32)?,
                 g.ctx.tensor("v", n, DType::F32)?,
             );
-            let mut prog = Program::new();
+            let mut prog = DispatchList::new();
             prog.push(optim::adam(g, &c, 0, &gr, &p, &m, &v, cfg)?);
             Ok(prog)
         }),
@@ -181,7 +181,7 @@ fn highway_case(n: usize) -> Case {
         bytes: Some(3.0 * 4.0 * n as f64),
         gpu: Box::new(move |g| {
             let (h, x, y) = (upload(g, n, 1)?, upload(g, n, 2)?, g.ctx.tensor("y", n, DType::F32)?);
-            let mut p = Program::new();
+            let mut p = DispatchList::new();
             p.push(elementwise::highway_forward(g, &h, &x, &y)?);
             Ok(p)
         }),
@@ -264,7 +264,7 @@ fn measurement(case: &Case, executor: String, seconds: f64) -> Measurement {
 
 /// Times a case on a wgpu device (per-dispatch time, `GPU_REPEAT` dispatches per submit).
 pub fn measure_gpu(gpu: &Gpu, case: &Case, budget: Duration) -> Result<Measurement> {
-    let mut program = Program::new();
+    let mut program = DispatchList::new();
     for _ in 0..GPU_REPEAT {
         let one = (case.gpu)(gpu)?;
         program.extend(one.dispatches);

@@ -8,5 +8,5 @@ pub mod shader;
 pub mod tensor;
 
 pub use context::{AdapterSummary, DeviceChoice, GpuContext, Resolved, list_adapters, resolve};
-pub use program::{Dispatch, Gpu, Kernel, Program};
+pub use program::{Dispatch, DispatchList, Gpu, Kernel};
 pub use tensor::{DType, GpuTensor};

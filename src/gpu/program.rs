@@ -1,4 +1,4 @@
-//! Pipelines built once, bind groups built once, and a [`Program`]: a fixed
+//! Pipelines built once, bind groups built once, and a [`DispatchList`]: a fixed
 //! list of kernel invocations recorded into one command encoder and submitted
 //! with one `submit`, step after step (the closest wgpu gets to CUDA graphs).
 
@@ -28,11 +28,11 @@ pub struct Dispatch {
 
 /// A fixed list of dispatches, replayed as one compute pass.
 #[derive(Default)]
-pub struct Program {
+pub struct DispatchList {
     pub dispatches: Vec<Dispatch>,
 }
 
-impl Program {
+impl DispatchList {
     pub fn new() -> Self {
         Self::default()
     }
@@ -237,13 +237,13 @@ impl Gpu {
     }
 
     /// Records `program` into one encoder, submits it once and waits.
-    pub fn run(&self, program: &Program) -> Result<()> {
+    pub fn run(&self, program: &DispatchList) -> Result<()> {
         self.submit(program)?;
         self.ctx.wait()
     }
 
     /// Records `program` into one encoder and submits it without waiting.
-    pub fn submit(&self, program: &Program) -> Result<()> {
+    pub fn submit(&self, program: &DispatchList) -> Result<()> {
         self.ctx.scoped("submitting a program", || {
             let mut encoder =
                 self.ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
@@ -254,7 +254,7 @@ impl Gpu {
 
     /// Runs a single dispatch (tests and benchmarks).
     pub fn run_one(&self, d: Dispatch) -> Result<()> {
-        let mut p = Program::new();
+        let mut p = DispatchList::new();
         p.push(d);
         self.run(&p)
     }

@@ -20,7 +20,8 @@ pub struct GpuExecutor {
     arena: GpuTensor,
     indices: GpuTensor,
     counters: GpuTensor,
-    compiled: HashMap<&'static str, (usize, gpu::Program)>,
+    /// Compiled programs by [`Program::id`].
+    compiled: HashMap<u64, gpu::DispatchList>,
     banks: Vec<(Arc<ConvBank>, ConvBankGpu)>,
 }
 
@@ -59,8 +60,8 @@ impl GpuExecutor {
         Ok(self.banks.len() - 1)
     }
 
-    fn compile(&mut self, program: &Program) -> Result<gpu::Program> {
-        let mut out = gpu::Program::new();
+    fn compile(&mut self, program: &Program) -> Result<gpu::DispatchList> {
+        let mut out = gpu::DispatchList::new();
         for op in &program.ops {
             let g = &self.gpu;
             let v = |t: T| self.view(t);
@@ -278,13 +279,11 @@ impl Executor for GpuExecutor {
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
-        let stale = self.compiled.get(program.name).is_none_or(|(n, _)| *n != program.ops.len());
-        if stale {
+        if !self.compiled.contains_key(&program.id()) {
             let compiled = self.compile(program)?;
-            self.compiled.insert(program.name, (program.ops.len(), compiled));
+            self.compiled.insert(program.id(), compiled);
         }
-        let (_, compiled) = &self.compiled[program.name];
-        self.gpu.submit(compiled)
+        self.gpu.submit(&self.compiled[&program.id()])
     }
 
     fn counters(&mut self) -> Result<Vec<u32>> {

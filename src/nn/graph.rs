@@ -578,6 +578,15 @@ pub struct Program {
     work: usize,
     /// Which ops must wait for which, built on first use (see [`OpGraph`]).
     graph: std::sync::OnceLock<OpGraph>,
+    /// Names this list of ops: a new one for every push, kept by clones (the
+    /// GPU executor's compiled programs are keyed by it).
+    id: u64,
+}
+
+/// A fresh program identity.
+fn next_program_id() -> u64 {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+    NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
 }
 
 /// The order a program's ops must keep: op `j` waits for an earlier op `i`
@@ -614,7 +623,7 @@ const SMALL_PROGRAM_WORK: usize = 100_000;
 
 impl Program {
     pub fn new(name: &'static str) -> Self {
-        Program { name, ops: Vec::new(), work: 0, graph: std::sync::OnceLock::new() }
+        Program { name, ops: Vec::new(), work: 0, graph: std::sync::OnceLock::new(), id: next_program_id() }
     }
 
     /// One program running `parts` in order: an executor that overlaps
@@ -625,6 +634,11 @@ impl Program {
             out.push(op.clone());
         }
         out
+    }
+
+    /// This list of ops' identity: equal only for the same program or its clones.
+    pub fn id(&self) -> u64 {
+        self.id
     }
 
     /// The ops' dependencies (computed once per program).
@@ -648,6 +662,7 @@ impl Program {
         self.work += op.work();
         self.ops.push(op);
         self.graph = std::sync::OnceLock::new();
+        self.id = next_program_id();
     }
 }
 
