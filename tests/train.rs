@@ -806,9 +806,13 @@ fn assert_agents_agree(
     let (sa, sb) = (a.sample_action(obs, step).unwrap(), b.sample_action(obs, step).unwrap());
     assert!((sa[0] - sb[0]).abs() < 1e-4, "{algo} step {step}: sampled actions {sa:?} vs {sb:?}");
     let (ma, mb) = (a.read_metrics(step).unwrap(), b.read_metrics(step).unwrap());
-    assert_eq!(ma.iter().map(Option::is_some).collect::<Vec<_>>(), mb.iter().map(Option::is_some).collect::<Vec<_>>());
-    for (x, y) in ma.iter().zip(&mb).filter_map(|(x, y)| Some((x.as_ref()?, y.as_ref()?))) {
-        assert!((x - y).abs() <= 1e-3 * (1.0 + x.abs()), "{algo} step {step}: metrics {ma:?} vs {mb:?}");
+    let known =
+        |m: &vdfp_gpu::algo::trainer::MetricsRecord| m.iter().map(|(s, v)| (s.name, v.is_some())).collect::<Vec<_>>();
+    assert_eq!(known(&ma), known(&mb));
+    for ((_, x), (_, y)) in ma.iter().zip(mb.iter()) {
+        if let (Some(x), Some(y)) = (x, y) {
+            assert!((x - y).abs() <= 1e-3 * (1.0 + x.abs()), "{algo} step {step}: metrics {ma:?} vs {mb:?}");
+        }
     }
 }
 
@@ -864,7 +868,7 @@ fn ppo_and_a2c_on_cpu_twins_and_fallback_adapter_agree_update_by_update() {
             }
         }
         let m = a.read_metrics(300).unwrap();
-        assert!(m[0].is_some() && m[1].is_some(), "{algo} updated: {m:?}");
+        assert!(m.get("losses/actor").is_some() && m.get("losses/value").is_some(), "{algo} updated: {m:?}");
     }
 }
 
@@ -908,7 +912,7 @@ fn ddpg_actor_update_raises_q_on_its_batch() {
     let mut losses = Vec::new();
     for _ in 0..20 {
         a.updates(7).unwrap(); // the same batch each time
-        losses.push(a.read_metrics(7).unwrap()[1].unwrap());
+        losses.push(a.read_metrics(7).unwrap().get("losses/actor").unwrap());
     }
     assert!(losses.last().unwrap() < &(losses[0] - 1e-4), "actor loss -mean Q did not fall: {losses:?}");
 }

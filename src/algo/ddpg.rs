@@ -18,7 +18,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::trainer::{TrainError, mean_of};
+use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
 pub use super::transitions::TransitionReplay;
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use crate::config::{RunConfig, check};
@@ -250,8 +250,11 @@ pub type DdpgAgent = OffPolicyAgent<DdpgModel>;
 
 impl OffPolicyModel for DdpgModel {
     const ALGO: &'static str = "ddpg";
-    const METRICS: &'static [&'static str] = &["losses/critic", "losses/actor", "diagnostics/q_mean"];
-    const LOSSES: usize = 2;
+    const METRICS: &'static [MetricSpec] = &[
+        MetricSpec::loss("losses/critic"),
+        MetricSpec::loss("losses/actor"),
+        MetricSpec::diagnostic("diagnostics/q_mean"),
+    ];
 
     fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
         DdpgModel::build(obs, act, &config.ddpg)
@@ -299,14 +302,13 @@ impl OffPolicyModel for DdpgModel {
         vec![&self.train_critic, &self.train_actor, &self.update_targets]
     }
 
-    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
-        if updates == 0 {
-            return Ok(vec![None; 3]);
+    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<MetricsRecord, TrainError> {
+        let mut m = MetricsRecord::empty(Self::METRICS);
+        if updates > 0 {
+            m.set("losses/critic", mean_of(exec, self.io.loss_critic)?);
+            m.set("losses/actor", mean_of(exec, self.io.loss_actor)?);
+            m.set("diagnostics/q_mean", mean_of(exec, self.io.q_values)?);
         }
-        Ok(vec![
-            Some(mean_of(exec, self.io.loss_critic)?),
-            Some(mean_of(exec, self.io.loss_actor)?),
-            Some(mean_of(exec, self.io.q_values)?),
-        ])
+        Ok(m)
     }
 }

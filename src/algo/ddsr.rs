@@ -23,7 +23,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::trainer::{TrainError, mean_of};
+use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
@@ -431,9 +431,13 @@ pub type DdsrAgent = OffPolicyAgent<DdsrModel>;
 
 impl OffPolicyModel for DdsrModel {
     const ALGO: &'static str = "ddsr";
-    const METRICS: &'static [&'static str] =
-        &["losses/sr", "losses/reward", "losses/reconstruction", "losses/actor", "diagnostics/q_mean"];
-    const LOSSES: usize = 4;
+    const METRICS: &'static [MetricSpec] = &[
+        MetricSpec::loss("losses/sr"),
+        MetricSpec::loss("losses/reward"),
+        MetricSpec::loss("losses/reconstruction"),
+        MetricSpec::loss("losses/actor"),
+        MetricSpec::diagnostic("diagnostics/q_mean"),
+    ];
 
     fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
         DdsrModel::build(obs, act, &config.ddsr)
@@ -485,14 +489,16 @@ impl OffPolicyModel for DdsrModel {
         vec![&self.train_features, &self.train_sr, &self.train_actor]
     }
 
-    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
-        if updates == 0 {
-            return Ok(vec![None; 5]);
+    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<MetricsRecord, TrainError> {
+        let mut m = MetricsRecord::empty(Self::METRICS);
+        if updates > 0 {
+            let io = self.io;
+            m.set("losses/sr", mean_of(exec, io.loss_sr)?);
+            m.set("losses/reward", mean_of(exec, io.loss_reward)?);
+            m.set("losses/reconstruction", mean_of(exec, io.loss_reconstruction)?);
+            m.set("losses/actor", mean_of(exec, io.loss_actor)?);
+            m.set("diagnostics/q_mean", mean_of(exec, io.q_values)?);
         }
-        let io = self.io;
-        [io.loss_sr, io.loss_reward, io.loss_reconstruction, io.loss_actor, io.q_values]
-            .into_iter()
-            .map(|t| Ok(Some(mean_of(exec, t)?)))
-            .collect()
+        Ok(m)
     }
 }

@@ -26,8 +26,8 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 
 use super::trainer::{
-    Agent, AgentState, EpisodeData, Exploration, LoadError, PURPOSE_BATCH, TrainError, init_param_sets,
-    load_param_sets, mean_of, save_param_sets, saved_counter, stream_seed,
+    Agent, AgentState, EpisodeData, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, TrainError,
+    init_param_sets, load_param_sets, mean_of, save_param_sets, saved_counter, stream_seed,
 };
 use crate::config::{RunConfig, check};
 use crate::env::Task;
@@ -404,7 +404,12 @@ pub fn gae(
     (adv, returns)
 }
 
-const METRICS: [&str; 4] = ["losses/actor", "losses/value", "diagnostics/clip_fraction", "diagnostics/action_std"];
+const METRICS: [MetricSpec; 4] = [
+    MetricSpec::loss("losses/actor"),
+    MetricSpec::loss("losses/value"),
+    MetricSpec::diagnostic("diagnostics/clip_fraction"),
+    MetricSpec::diagnostic("diagnostics/action_std"),
+];
 
 /// Per rollout step: the log-prob of its action, V(s) and V(s').
 type RolloutEvaluation = (Vec<f32>, Vec<f32>, Vec<f32>);
@@ -520,12 +525,8 @@ impl Agent for PolicyGradientAgent {
         self.algo
     }
 
-    fn metric_names(&self) -> &'static [&'static str] {
+    fn metrics(&self) -> &'static [MetricSpec] {
         &METRICS
-    }
-
-    fn is_loss(&self, index: usize) -> bool {
-        index < 2
     }
 
     fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
@@ -582,20 +583,18 @@ impl Agent for PolicyGradientAgent {
         Ok(())
     }
 
-    fn read_metrics(&mut self, _step: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
+    fn read_metrics(&mut self, _step: u64) -> std::result::Result<MetricsRecord, TrainError> {
         let io = self.model.io;
         let log_std = self.exec.download(io.log_std)?;
-        let std = log_std.iter().map(|&l| (l as f64).exp()).sum::<f64>() / log_std.len() as f64;
-        if self.updates == 0 {
-            return Ok(vec![None, None, None, Some(std)]);
+        let mut m = MetricsRecord::empty(&METRICS);
+        m.set("diagnostics/action_std", log_std.iter().map(|&l| (l as f64).exp()).sum::<f64>() / log_std.len() as f64);
+        if self.updates > 0 {
+            let exec = self.exec.as_mut();
+            m.set("losses/actor", mean_of(exec, io.loss_actor)?);
+            m.set("losses/value", mean_of(exec, io.loss_critic)?);
+            m.set("diagnostics/clip_fraction", mean_of(exec, io.clip_fraction)?);
         }
-        let exec = self.exec.as_mut();
-        Ok(vec![
-            Some(mean_of(exec, io.loss_actor)?),
-            Some(mean_of(exec, io.loss_critic)?),
-            Some(mean_of(exec, io.clip_fraction)?),
-            Some(std),
-        ])
+        Ok(m)
     }
 
     fn executor(&mut self) -> &mut dyn Executor {

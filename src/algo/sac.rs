@@ -18,7 +18,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::critics::{QActs, QNet, q_builder};
-use super::trainer::{TrainError, mean_of};
+use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
@@ -374,16 +374,15 @@ pub type SacAgent = OffPolicyAgent<SacModel>;
 
 impl OffPolicyModel for SacModel {
     const ALGO: &'static str = "sac";
-    const METRICS: &'static [&'static str] = &[
-        "losses/qf1",
-        "losses/qf2",
-        "losses/actor",
-        "losses/alpha",
-        "diagnostics/alpha",
-        "diagnostics/q_mean",
-        "diagnostics/entropy",
+    const METRICS: &'static [MetricSpec] = &[
+        MetricSpec::loss("losses/qf1"),
+        MetricSpec::loss("losses/qf2"),
+        MetricSpec::loss("losses/actor"),
+        MetricSpec::loss("losses/alpha"),
+        MetricSpec::diagnostic("diagnostics/alpha"),
+        MetricSpec::diagnostic("diagnostics/q_mean"),
+        MetricSpec::diagnostic("diagnostics/entropy"),
     ];
-    const LOSSES: usize = 4;
 
     fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
         SacModel::build(obs, act, &config.sac, (config.seed as u32) ^ 0x5ac)
@@ -442,20 +441,20 @@ impl OffPolicyModel for SacModel {
         vec![&self.train_critics, &self.train_actor]
     }
 
-    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
+    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<MetricsRecord, TrainError> {
         let io = self.io;
-        let mut out = vec![None; 7];
-        out[4] = Some(mean_of(exec, self.log_alpha)?.exp());
+        let mut m = MetricsRecord::empty(Self::METRICS);
+        m.set("diagnostics/alpha", mean_of(exec, self.log_alpha)?.exp());
         if updates > 0 {
-            out[0] = Some(mean_of(exec, io.loss_critic1)?);
-            out[1] = Some(mean_of(exec, io.loss_critic2)?);
-            out[2] = Some(mean_of(exec, io.loss_actor)?);
+            m.set("losses/qf1", mean_of(exec, io.loss_critic1)?);
+            m.set("losses/qf2", mean_of(exec, io.loss_critic2)?);
+            m.set("losses/actor", mean_of(exec, io.loss_actor)?);
             if self.autotune {
-                out[3] = Some(mean_of(exec, io.loss_alpha)?);
+                m.set("losses/alpha", mean_of(exec, io.loss_alpha)?);
             }
-            out[5] = Some(mean_of(exec, io.q_values)?);
-            out[6] = Some(-mean_of(exec, io.logp)?);
+            m.set("diagnostics/q_mean", mean_of(exec, io.q_values)?);
+            m.set("diagnostics/entropy", -mean_of(exec, io.logp)?);
         }
-        Ok(out)
+        Ok(m)
     }
 }

@@ -13,7 +13,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::critics::{QNet, q_builder};
-use super::trainer::{TrainError, mean_of};
+use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use crate::config::{RunConfig, check};
 use crate::error::Result;
@@ -249,9 +249,12 @@ pub type Td3Agent = OffPolicyAgent<Td3Model>;
 
 impl OffPolicyModel for Td3Model {
     const ALGO: &'static str = "td3";
-    const METRICS: &'static [&'static str] =
-        &["losses/critic1", "losses/critic2", "losses/actor", "diagnostics/q_mean"];
-    const LOSSES: usize = 3;
+    const METRICS: &'static [MetricSpec] = &[
+        MetricSpec::loss("losses/critic1"),
+        MetricSpec::loss("losses/critic2"),
+        MetricSpec::loss("losses/actor"),
+        MetricSpec::diagnostic("diagnostics/q_mean"),
+    ];
 
     fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
         Td3Model::build(obs, act, &config.td3, (config.seed as u32) ^ 0x7d3)
@@ -312,17 +315,17 @@ impl OffPolicyModel for Td3Model {
         }
     }
 
-    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<Vec<Option<f64>>, TrainError> {
+    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<MetricsRecord, TrainError> {
         let io = self.io;
-        let mut out = vec![None; 4];
+        let mut m = MetricsRecord::empty(Self::METRICS);
         if updates > 0 {
-            out[0] = Some(mean_of(exec, io.loss_critic)?);
-            out[1] = Some(mean_of(exec, io.loss_critic2)?);
-            out[3] = Some(mean_of(exec, io.q_values)?);
+            m.set("losses/critic1", mean_of(exec, io.loss_critic)?);
+            m.set("losses/critic2", mean_of(exec, io.loss_critic2)?);
+            m.set("diagnostics/q_mean", mean_of(exec, io.q_values)?);
         }
         if updates >= self.policy_delay {
-            out[2] = Some(mean_of(exec, io.loss_actor)?);
+            m.set("losses/actor", mean_of(exec, io.loss_actor)?);
         }
-        Ok(out)
+        Ok(m)
     }
 }

@@ -119,6 +119,59 @@ pub struct EpisodeData<'a> {
     pub rewards: &'a [f64],
 }
 
+/// Whether a metric is a loss (a non-finite one stops the run) or a diagnostic.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MetricKind {
+    Loss,
+    Diagnostic,
+}
+
+/// A metric an agent reports: its `metrics.csv` column and TensorBoard tag.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MetricSpec {
+    pub name: &'static str,
+    pub kind: MetricKind,
+}
+
+impl MetricSpec {
+    pub const fn loss(name: &'static str) -> Self {
+        MetricSpec { name, kind: MetricKind::Loss }
+    }
+
+    pub const fn diagnostic(name: &'static str) -> Self {
+        MetricSpec { name, kind: MetricKind::Diagnostic }
+    }
+}
+
+/// One reading of an agent's metrics, each value under its name (`None`: not known yet).
+#[derive(Clone, Debug)]
+pub struct MetricsRecord {
+    specs: &'static [MetricSpec],
+    values: Vec<Option<f64>>,
+}
+
+impl MetricsRecord {
+    /// A record of `specs` with no values yet.
+    pub fn empty(specs: &'static [MetricSpec]) -> Self {
+        MetricsRecord { specs, values: vec![None; specs.len()] }
+    }
+
+    /// Sets metric `name` (a name the agent does not report is a bug: it panics).
+    pub fn set(&mut self, name: &str, value: f64) {
+        let i = self.specs.iter().position(|s| s.name == name).unwrap_or_else(|| panic!("no metric named {name}"));
+        self.values[i] = Some(value);
+    }
+
+    pub fn get(&self, name: &str) -> Option<f64> {
+        self.specs.iter().position(|s| s.name == name).and_then(|i| self.values[i])
+    }
+
+    /// Every metric with its value, in the agent's order.
+    pub fn iter(&self) -> impl Iterator<Item = (&MetricSpec, Option<f64>)> {
+        self.specs.iter().zip(self.values.iter().copied())
+    }
+}
+
 /// What an agent saves, and loads back from a checkpoint.
 pub struct AgentState {
     /// Parameters and optimiser state by name and shape.
@@ -154,8 +207,8 @@ pub fn saved_counter(counters: &serde_json::Value, key: &str) -> Result<u64, Loa
 pub trait Agent {
     /// The config's `algo` name.
     fn algo(&self) -> &'static str;
-    /// Loss and diagnostic columns of `metrics.csv`, in order.
-    fn metric_names(&self) -> &'static [&'static str];
+    /// The losses and diagnostics it reports, in `metrics.csv`'s column order.
+    fn metrics(&self) -> &'static [MetricSpec];
     /// The deterministic policy.
     fn policy(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError>;
     fn exploration(&self, step: u64) -> Exploration;
@@ -185,10 +238,8 @@ pub trait Agent {
     fn episode_end(&mut self, _step: u64, _episode: EpisodeData<'_>) -> Result<(), TrainError> {
         Ok(())
     }
-    /// Reads the metrics back, in [`metric_names`](Self::metric_names) order (`None`: not trained yet).
-    fn read_metrics(&mut self, step: u64) -> Result<Vec<Option<f64>>, TrainError>;
-    /// Which metrics are losses (checked for NaN).
-    fn is_loss(&self, index: usize) -> bool;
+    /// Reads the metrics back.
+    fn read_metrics(&mut self, step: u64) -> Result<MetricsRecord, TrainError>;
     fn phase(&self, step: u64) -> &'static str;
     fn executor(&mut self) -> &mut dyn Executor;
     /// Parameters and optimiser state by name, the replay store as named
@@ -217,7 +268,7 @@ pub struct Trainer<'a> {
 impl<'a> Trainer<'a> {
     pub fn new(config: &RunConfig, agent: Box<dyn Agent + 'a>) -> Result<Self, TrainError> {
         let (kind, params) = config.task()?;
-        let n = agent.metric_names().len();
+        let n = agent.metrics().len();
         Ok(Trainer {
             config: config.clone(),
             kind,
@@ -282,7 +333,7 @@ impl<'a> Trainer<'a> {
         self.episode = ckpt.state.episode;
         self.evaluations = ckpt.state.evaluations;
         self.wall_time_before = ckpt.state.wall_time;
-        let names = self.agent.metric_names();
+        let names: Vec<&str> = self.agent.metrics().iter().map(|m| m.name).collect();
         for (slot, name) in self.metrics.iter_mut().zip(names) {
             *slot = ckpt.state.losses.iter().find(|(n, _)| n == name).and_then(|(_, v)| *v);
         }
@@ -291,7 +342,7 @@ impl<'a> Trainer<'a> {
 
     fn checkpoint(&mut self, wall_time: f64) -> Result<Checkpoint, TrainError> {
         let AgentState { tensors, replay, counters: agent } = self.agent.save()?;
-        let names = self.agent.metric_names();
+        let names: Vec<&str> = self.agent.metrics().iter().map(|m| m.name).collect();
         Ok(Checkpoint {
             state: TrainerState {
                 algo: self.config.algo.clone(),
@@ -310,12 +361,12 @@ impl<'a> Trainer<'a> {
     }
 
     fn read_metrics(&mut self, run: &str) -> Result<(), TrainError> {
-        let values = self.agent.read_metrics(self.step)?;
-        for (i, (slot, v)) in self.metrics.iter_mut().zip(values).enumerate() {
+        let record = self.agent.read_metrics(self.step)?;
+        for (slot, (spec, v)) in self.metrics.iter_mut().zip(record.iter()) {
             if let Some(x) = v {
                 *slot = Some(x);
-                if self.agent.is_loss(i) && !x.is_finite() {
-                    let loss = self.agent.metric_names()[i].to_string();
+                if spec.kind == MetricKind::Loss && !x.is_finite() {
+                    let loss = spec.name.to_string();
                     return Err(TrainError::NonFinite { loss, value: x, step: self.step, run: run.to_string() });
                 }
             }
@@ -384,7 +435,7 @@ impl<'a> Trainer<'a> {
                 .map_err(|message| TrainError::Resume { run: run_name.clone(), message })?;
         }
         let mut columns = vec!["step", "episode", "charts/episodic_return", "charts/episodic_length"];
-        columns.extend_from_slice(self.agent.metric_names());
+        columns.extend(self.agent.metrics().iter().map(|m| m.name));
         columns.extend_from_slice(&["charts/SPS", "wall_time"]);
         let mut metrics = CsvLog::open(&run.metrics_path(), &columns, resumed_at)?;
         let mut evals = CsvLog::open(&run.eval_path(), &EVAL_COLUMNS, resumed_at)?;

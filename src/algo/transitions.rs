@@ -9,8 +9,8 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 use super::trainer::{
-    Agent, AgentState, Exploration, LoadError, PURPOSE_BATCH, TrainError, init_param_sets, load_param_sets,
-    save_param_sets, saved_counter, stream_seed,
+    Agent, AgentState, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, TrainError, init_param_sets,
+    load_param_sets, save_param_sets, saved_counter, stream_seed,
 };
 use crate::config::RunConfig;
 use crate::env::Task;
@@ -287,8 +287,7 @@ pub trait OffPolicyModel: Sized {
     /// The config's `algo` name.
     const ALGO: &'static str;
     /// `metrics.csv` columns; the first [`LOSSES`](Self::LOSSES) are losses.
-    const METRICS: &'static [&'static str];
-    const LOSSES: usize;
+    const METRICS: &'static [MetricSpec];
 
     /// Builds the networks for the run's task (`obs`, `act`) and config.
     fn build(obs: usize, act: usize, config: &RunConfig) -> crate::error::Result<Self>;
@@ -312,8 +311,8 @@ pub trait OffPolicyModel: Sized {
     }
     /// The programs of update number `n` (0-based), in order.
     fn update_programs(&self, n: u64) -> Vec<&Program>;
-    /// The metrics after `updates` updates, in [`METRICS`](Self::METRICS) order.
-    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> Result<Vec<Option<f64>>, TrainError>;
+    /// The metrics after `updates` updates.
+    fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> Result<MetricsRecord, TrainError>;
 }
 
 /// A transition-replay algorithm on an executor.
@@ -355,12 +354,8 @@ impl<M: OffPolicyModel> Agent for OffPolicyAgent<M> {
         M::ALGO
     }
 
-    fn metric_names(&self) -> &'static [&'static str] {
+    fn metrics(&self) -> &'static [MetricSpec] {
         M::METRICS
-    }
-
-    fn is_loss(&self, index: usize) -> bool {
-        index < M::LOSSES
     }
 
     fn policy(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
@@ -410,7 +405,7 @@ impl<M: OffPolicyModel> Agent for OffPolicyAgent<M> {
         Ok(())
     }
 
-    fn read_metrics(&mut self, _step: u64) -> Result<Vec<Option<f64>>, TrainError> {
+    fn read_metrics(&mut self, _step: u64) -> Result<MetricsRecord, TrainError> {
         self.model.read_metrics(self.core.exec.as_mut(), self.updates)
     }
 

@@ -25,8 +25,8 @@ use rand::{Rng, SeedableRng};
 
 use super::replay::{EpisodeReplay, StoredEpisode, WindowIndices, ring_steps};
 use super::trainer::{
-    Agent, AgentState, EpisodeData, Exploration, LoadError, PURPOSE_BATCH, TrainError, init_param_sets,
-    load_param_sets, save_param_sets, saved_counter,
+    Agent, AgentState, EpisodeData, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, TrainError,
+    init_param_sets, load_param_sets, save_param_sets, saved_counter,
 };
 use super::vdfp_config::{ActorBatch, ReturnSchedule};
 use super::vdfp_model::{VdfpDims, VdfpModel};
@@ -40,15 +40,15 @@ const PURPOSE_RETURN_BATCH: u64 = 3;
 const PURPOSE_ACTOR_BATCH: u64 = 6;
 
 /// Metric columns: losses, then diagnostics (predicted vs actual returns of U, action saturation).
-pub const METRICS: [&str; 8] = [
-    "losses/return",
-    "losses/vae",
-    "losses/reconstruction",
-    "losses/kl",
-    "losses/actor",
-    "diagnostics/u_predicted_mean",
-    "diagnostics/u_target_mean",
-    "diagnostics/action_saturation",
+pub const METRICS: [MetricSpec; 8] = [
+    MetricSpec::loss("losses/return"),
+    MetricSpec::loss("losses/vae"),
+    MetricSpec::loss("losses/reconstruction"),
+    MetricSpec::loss("losses/kl"),
+    MetricSpec::loss("losses/actor"),
+    MetricSpec::diagnostic("diagnostics/u_predicted_mean"),
+    MetricSpec::diagnostic("diagnostics/u_target_mean"),
+    MetricSpec::diagnostic("diagnostics/action_saturation"),
 ];
 
 /// VDFP's networks on an executor, its replay store and schedule.
@@ -243,12 +243,8 @@ impl Agent for VdfpAgent {
         "vdfp"
     }
 
-    fn metric_names(&self) -> &'static [&'static str] {
+    fn metrics(&self) -> &'static [MetricSpec] {
         &METRICS
-    }
-
-    fn is_loss(&self, index: usize) -> bool {
-        index < 5
     }
 
     fn policy(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
@@ -313,28 +309,31 @@ impl Agent for VdfpAgent {
         Ok(())
     }
 
-    fn read_metrics(&mut self, step: u64) -> Result<Vec<Option<f64>>, TrainError> {
+    fn read_metrics(&mut self, step: u64) -> Result<MetricsRecord, TrainError> {
         let io = self.model.io;
-        let mut out = vec![None; METRICS.len()];
+        let mut out = MetricsRecord::empty(&METRICS);
         let v = &self.config.vdfp;
         let read1 = |exec: &mut dyn Executor, t| -> Result<f64, TrainError> { Ok(exec.download(t)?[0] as f64) };
         if self.return_updates > 0 {
-            out[0] = Some(read1(self.exec.as_mut(), io.loss_return)?);
+            out.set("losses/return", read1(self.exec.as_mut(), io.loss_return)?);
             let pred = self.exec.download(io.predicted_returns)?;
-            out[5] = Some(pred.iter().map(|&x| x as f64).sum::<f64>() / pred.len() as f64);
-            out[6] = Some(self.return_targets_mean);
+            out.set("diagnostics/u_predicted_mean", pred.iter().map(|&x| x as f64).sum::<f64>() / pred.len() as f64);
+            out.set("diagnostics/u_target_mean", self.return_targets_mean);
         }
         if step > v.collect_steps && self.replay.windows() > 0 {
             let rec = read1(self.exec.as_mut(), io.loss_reconstruction)?;
             let kl = read1(self.exec.as_mut(), io.loss_kl)?;
-            out[1] = Some(rec + kl);
-            out[2] = Some(rec);
-            out[3] = Some(kl);
+            out.set("losses/vae", rec + kl);
+            out.set("losses/reconstruction", rec);
+            out.set("losses/kl", kl);
         }
         if step > v.pretrain_until {
-            out[4] = Some(read1(self.exec.as_mut(), io.loss_actor)?);
+            out.set("losses/actor", read1(self.exec.as_mut(), io.loss_actor)?);
             let a = self.exec.download(io.actor_actions)?;
-            out[7] = Some(a.iter().filter(|x| x.abs() > 0.99).count() as f64 / a.len() as f64);
+            out.set(
+                "diagnostics/action_saturation",
+                a.iter().filter(|x| x.abs() > 0.99).count() as f64 / a.len() as f64,
+            );
         }
         Ok(out)
     }
