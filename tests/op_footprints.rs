@@ -10,7 +10,7 @@
 
 use rand::{Rng, SeedableRng};
 use vdfp_gpu::algo::vdfp_config::{Conditioning, Predictor, RepresentationKind, VdfpConfig};
-use vdfp_gpu::algo::vdfp_model::{VdfpDims, VdfpModel};
+use vdfp_gpu::algo::vdfp_model::{BatchSource, StepPlan, VdfpDims, VdfpModel};
 use vdfp_gpu::nn::cpu_executor::CpuExecutor;
 use vdfp_gpu::nn::executor::Executor;
 use vdfp_gpu::nn::graph::{Footprint, Graph, Program, T, U};
@@ -151,8 +151,8 @@ fn every_vdfp_op_touches_only_its_footprint() {
                 &model.act,
                 &model.gather,
                 &model.train_return,
-                &model.vae_then_actor_prefetched,
-                &model.vae_and_actor_cold,
+                model.step(StepPlan { batch: BatchSource::Prefetched, overlap: false }),
+                model.step(StepPlan { batch: BatchSource::Cold, overlap: true }),
             ],
         );
     }

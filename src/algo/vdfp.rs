@@ -29,7 +29,7 @@ use super::trainer::{
     init_param_sets, load_param_sets, save_param_sets, saved_counter,
 };
 use super::vdfp_config::{ActorBatch, ReturnSchedule};
-use super::vdfp_model::{VdfpDims, VdfpModel};
+use super::vdfp_model::{BatchSource, StepPlan, VdfpDims, VdfpModel};
 use crate::config::RunConfig;
 use crate::env::{Task, TaskKind, TaskParams};
 use crate::nn::executor::Executor;
@@ -193,14 +193,9 @@ impl VdfpAgent {
             self.upload_batch_positions(PURPOSE_BATCH, step)?;
         }
         self.upload_next_batch(step + 1)?;
-        let m = &self.model;
-        let program = match (warm, self.config.vdfp.overlap_actor_update) {
-            (true, false) => &m.vae_then_actor_prefetched,
-            (true, true) => &m.vae_and_actor_prefetched,
-            (false, false) => &m.vae_then_actor_cold,
-            (false, true) => &m.vae_and_actor_cold,
-        };
-        self.exec.run(program)?;
+        let batch = if warm { BatchSource::Prefetched } else { BatchSource::Cold };
+        let plan = StepPlan { batch, overlap: self.config.vdfp.overlap_actor_update };
+        self.exec.run(self.model.step(plan))?;
         self.prefetched = Some(step + 1);
         Ok(())
     }
@@ -218,9 +213,8 @@ impl VdfpAgent {
     /// One VAE and one actor update on the uploaded batch: in the paper's
     /// order, or overlapped (see `VdfpConfig::overlap_actor_update`).
     fn train_vae_and_actor(&mut self) -> Result<(), TrainError> {
-        let step =
-            if self.config.vdfp.overlap_actor_update { &self.model.vae_and_actor } else { &self.model.vae_then_actor };
-        Ok(self.exec.run(step)?)
+        let plan = StepPlan { batch: BatchSource::Gathered, overlap: self.config.vdfp.overlap_actor_update };
+        Ok(self.exec.run(self.model.step(plan))?)
     }
 
     pub(crate) fn train_return_model(&mut self, index: u64) -> Result<(), TrainError> {

@@ -20,11 +20,9 @@
 //!   the decoder into the actor only.
 //!
 //! Programs: `act` (one state), `gather`, `train_return`, `train_vae`,
-//! `vae_adam` and `train_actor`, and the concatenations a step runs
-//! (`vae_step`, `vae_then_actor`, `vae_and_actor`, and their `_prefetched`
-//! forms, which train on a batch `prefetch_batch` gathered and encoded in
-//! the step before, and `_cold` forms, which gather their own batch
-//! first). Host inputs are the batch tensors; outputs are the one-value
+//! `vae_adam`, `train_actor` and `prefetch_batch`, `vae_step` (a
+//! pre-training step) and one program per [`StepPlan`] (where the batch
+//! comes from, and whether the actor's update overlaps the VAE's). Host inputs are the batch tensors; outputs are the one-value
 //! loss tensors and the action.
 
 use std::sync::Arc;
@@ -115,34 +113,64 @@ pub struct VdfpModel {
     /// `train_vae` then the predictor's Adam step: a pre-training step.
     pub vae_step: Program,
     pub train_actor: Program,
-    /// `train_vae`, `vae_adam`, `train_actor` as one program: the paper's
-    /// step, in which the actor trains through the updated decoder (the
-    /// CPU twins still overlap what does not depend on that).
-    pub vae_then_actor: Program,
-    /// `train_vae`, `train_actor`, `vae_adam` as one program
-    /// (`overlap_actor_update`): the actor reads the decoder from before
-    /// this step's `vae_adam`, so the two backward passes, which touch
-    /// disjoint memory, can run at once.
-    pub vae_and_actor: Program,
     /// Gathers the batch named by `io.next_window_*` into buffers of its own
     /// and computes its code `f(window)` (no dropout): the VAE's target for
     /// the next step. f changes only in `train_return` and the windows only
     /// when an episode is stored, so while neither happens the prefetched
     /// code is exactly what the next step would compute itself.
     pub prefetch_batch: Program,
-    /// `vae_then_actor` / `vae_and_actor` on the prefetched batch (copied in
-    /// first), with `prefetch_batch` for the step after appended: on the CPU
-    /// twins its conv bank runs on the core the 64-row dense chain leaves idle.
-    pub vae_then_actor_prefetched: Program,
-    pub vae_and_actor_prefetched: Program,
-    /// A step whose batch was not prefetched (an episode was stored or f
-    /// trained since): `gather`, `vae_then_actor` / `vae_and_actor` on it,
-    /// and `prefetch_batch` for the step after, so that it too is one
-    /// program (one submit on a GPU).
-    pub vae_then_actor_cold: Program,
-    pub vae_and_actor_cold: Program,
+    /// One program per post-pre-training step plan (see [`StepPlan`]).
+    steps: Vec<(StepPlan, Program)>,
     /// Counters the RNG ops read; bumped at the start of each program that draws.
     pub rng_counters: [u32; 3],
+}
+
+/// Where a step's VAE batch comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BatchSource {
+    /// Uploaded and gathered before the step (`vdfp.prefetch_batch = false`).
+    Gathered,
+    /// Gathered and encoded by the step before (copied in first); the step
+    /// prefetches the next batch at its end, where on the CPU twins the
+    /// conv bank runs on the core the 64-row dense chain leaves idle.
+    Prefetched,
+    /// A step whose batch was not prefetched (an episode was stored or f
+    /// trained since): it gathers its own batch first and prefetches the
+    /// next one at its end, so that it too is one program (one submit on a GPU).
+    Cold,
+}
+
+/// A VAE-and-actor step: where its batch comes from, and whether the
+/// actor's update overlaps the VAE's (`vdfp.overlap_actor_update`: the actor
+/// reads the decoder from before this step's VAE update, so the two
+/// backward passes, which touch disjoint memory, can run at once) or
+/// follows it (the paper's order: the actor trains through the updated decoder).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StepPlan {
+    pub batch: BatchSource,
+    pub overlap: bool,
+}
+
+impl StepPlan {
+    pub const ALL: [StepPlan; 6] = [
+        StepPlan { batch: BatchSource::Gathered, overlap: false },
+        StepPlan { batch: BatchSource::Gathered, overlap: true },
+        StepPlan { batch: BatchSource::Prefetched, overlap: false },
+        StepPlan { batch: BatchSource::Prefetched, overlap: true },
+        StepPlan { batch: BatchSource::Cold, overlap: false },
+        StepPlan { batch: BatchSource::Cold, overlap: true },
+    ];
+
+    fn name(&self) -> &'static str {
+        match (self.batch, self.overlap) {
+            (BatchSource::Gathered, false) => "vae_then_actor",
+            (BatchSource::Gathered, true) => "vae_and_actor",
+            (BatchSource::Prefetched, false) => "vae_then_actor_prefetched",
+            (BatchSource::Prefetched, true) => "vae_and_actor_prefetched",
+            (BatchSource::Cold, false) => "vae_then_actor_cold",
+            (BatchSource::Cold, true) => "vae_and_actor_cold",
+        }
+    }
 }
 
 /// The window encoder before the highway layer.
@@ -446,19 +474,22 @@ impl VdfpModel {
 
         let train_vae = Program::concat("train_vae", &[&vae_head, &vae_body]);
         let train_vae_prefetched = Program::concat("train_vae_prefetched", &[&prefetched_head, &vae_body]);
-        let vae_then_actor_prefetched = Program::concat(
-            "vae_then_actor_prefetched",
-            &[&train_vae_prefetched, &vae_adam, &train_actor, &prefetch_batch],
-        );
-        let vae_and_actor_prefetched = Program::concat(
-            "vae_and_actor_prefetched",
-            &[&train_vae_prefetched, &train_actor, &vae_adam, &prefetch_batch],
-        );
+        let steps = StepPlan::ALL
+            .iter()
+            .map(|&plan| {
+                let (vae, tail): (&Program, &[&Program]) = match plan.batch {
+                    BatchSource::Gathered => (&train_vae, &[]),
+                    BatchSource::Prefetched => (&train_vae_prefetched, &[&prefetch_batch]),
+                    BatchSource::Cold => (&train_vae, &[&prefetch_batch]),
+                };
+                let head: &[&Program] = if plan.batch == BatchSource::Cold { &[&gather] } else { &[] };
+                let updates: [&Program; 3] =
+                    if plan.overlap { [vae, &train_actor, &vae_adam] } else { [vae, &vae_adam, &train_actor] };
+                let parts: Vec<&Program> = head.iter().copied().chain(updates).chain(tail.iter().copied()).collect();
+                (plan, Program::concat(plan.name(), &parts))
+            })
+            .collect();
         let vae_step = Program::concat("vae_step", &[&train_vae, &vae_adam]);
-        let vae_then_actor = Program::concat("vae_then_actor", &[&train_vae, &vae_adam, &train_actor]);
-        let vae_and_actor = Program::concat("vae_and_actor", &[&train_vae, &train_actor, &vae_adam]);
-        let vae_then_actor_cold = Program::concat("vae_then_actor_cold", &[&gather, &vae_then_actor, &prefetch_batch]);
-        let vae_and_actor_cold = Program::concat("vae_and_actor_cold", &[&gather, &vae_and_actor, &prefetch_batch]);
         Ok(VdfpModel {
             dims,
             graph: g,
@@ -472,15 +503,15 @@ impl VdfpModel {
             train_vae,
             vae_step,
             train_actor,
-            vae_then_actor,
-            vae_and_actor,
             prefetch_batch,
-            vae_then_actor_prefetched,
-            vae_and_actor_prefetched,
-            vae_then_actor_cold,
-            vae_and_actor_cold,
+            steps,
             rng_counters,
         })
+    }
+
+    /// The program of a VAE-and-actor step.
+    pub fn step(&self, plan: StepPlan) -> &Program {
+        &self.steps.iter().find(|(p, _)| *p == plan).expect("every plan is built").1
     }
 
     /// Every parameter set.
