@@ -93,6 +93,12 @@ fn event_files_equal_the_csvs_in_tensorboards_reader_across_a_crash_and_resume()
         .filter(|e| e.file_name().to_string_lossy().starts_with("events.out.tfevents."))
         .collect();
     assert_eq!(events.len(), 2, "one event file per start");
+    let mut names: Vec<String> = events.iter().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    assert!(
+        names[0].starts_with("events.out.tfevents.0000.") && names[1].starts_with("events.out.tfevents.0001."),
+        "{names:?}"
+    );
     let said = python_check("tensorboard_matches_csv.py", &[run.to_str().unwrap()]);
     assert!(said.contains("match"), "{said}");
     let _ = std::fs::remove_dir_all(&dir);

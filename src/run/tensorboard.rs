@@ -117,16 +117,23 @@ impl EventWriter {
     pub fn create(run_dir: &Path, resumed_at: Option<u64>) -> Result<Self, RunError> {
         let now = unix_time();
         let host = crate::run::provenance::host_name();
-        let mut n = 0;
-        // TensorBoard reads a folder's event files in name order: the time
-        // stamp orders a resume's file after the files before it.
+        // TensorBoard reads a folder's event files in name order, so each name
+        // starts with its start's sequence number in the folder (a resume in
+        // the same second as the start, or on a machine with another clock,
+        // still sorts after the files before it).
+        let earlier = std::fs::read_dir(run_dir)
+            .map_err(|e| io_error(run_dir, e))?
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().starts_with("events.out.tfevents."))
+            .count();
+        let mut seq = earlier;
         let path = loop {
-            let name = format!("events.out.tfevents.{:010}.{host}.{}.{n}", now as u64, std::process::id());
+            let name = format!("events.out.tfevents.{seq:04}.{:010}.{host}.{}", now as u64, std::process::id());
             let path = run_dir.join(name);
             if !path.exists() {
                 break path;
             }
-            n += 1;
+            seq += 1;
         };
         let file = File::create(&path).map_err(|e| io_error(&path, format!("cannot create the event file: {e}")))?;
         let mut writer = EventWriter { path, out: BufWriter::new(file) };
