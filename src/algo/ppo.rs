@@ -37,9 +37,10 @@ use crate::kernels::elementwise::CopyCols;
 use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
+use crate::nn::autodiff::Tape;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, Init, InitScheme, ParamSet, mlp_backward, mlp_builder, mlp_forward};
+use crate::nn::layers::{Dense, Init, InitScheme, ParamSet, mlp_builder, mlp_forward};
 
 /// PPO's and A2C's settings (the paper's Appendix B as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -251,58 +252,26 @@ impl PgModel {
         value(&mut evaluate, io.next_states, &en, b);
         evaluate.push(Op::CopyCols { src: *en.last().unwrap(), dst: io.next_values, shape: whole(b, 1) });
 
-        let (ph, pd, pdz) = (
-            layer_tensors(&mut g, "actor_update.h", &actor_l, b),
-            layer_tensors(&mut g, "actor_update.d", &actor_l, b),
-            layer_tensors(&mut g, "actor_update.dz", &actor_l, b),
-        );
-        let (dlogp, dls_rows) = (g.tensor("actor_update.dlogp", b), g.tensor("actor_update.dlog_std_rows", b * act));
-        let mut train_actor = Program::new("train_actor");
-        mean(&mut train_actor, io.states, &ph, b);
-        let mu = *ph.last().unwrap();
-        train_actor.push(Op::GaussianLogProb { mu, log_std, action: io.actions, logp: io.logp, rows: b });
+        // train_actor: the clipped surrogate (PPO) or the plain policy gradient (A2C: clip = inf)
+        // of the Gaussian policy's log-probabilities of the rollout's actions.
+        let mut t = Tape::new(&mut g, "train_actor");
+        let mu = t.mlp("mu", &actor_l, io.states, b, Activation::Tanh);
+        t.gaussian_log_prob(mu, (log_std, dlog_std), io.actions, io.logp, b);
         if refresh_old_logp {
-            train_actor.push(Op::CopyCols { src: io.logp, dst: io.logp_old, shape: whole(b, 1) });
+            t.constant(Op::CopyCols { src: io.logp, dst: io.logp_old, shape: whole(b, 1) });
         }
-        let clip = cfg.clip as f32;
-        train_actor.push(Op::ClippedSurrogate {
-            logp: io.logp,
-            logp_old: io.logp_old,
-            advantage: io.advantages,
-            dlogp,
-            loss: io.loss_actor,
-            clipped: io.clip_fraction,
-            clip,
-        });
-        train_actor.push(Op::GaussianLogProbBackward {
-            mu,
-            log_std,
-            action: io.actions,
-            dlogp,
-            dmu: *pd.last().unwrap(),
-            dlog_std_rows: dls_rows,
-            rows: b,
-        });
-        train_actor.push(Op::SumRows { x: dls_rows, out: dlog_std, rows: b, cols: act, scale: 1.0, accumulate: false });
-        mlp_backward(&mut train_actor, &actor_l, io.states, &ph, &pd, &pdz, b, Activation::Tanh, true, None);
-        actor.adam_step(&mut train_actor);
+        t.clipped_surrogate(io.logp, io.logp_old, io.advantages, io.loss_actor, io.clip_fraction, cfg.clip as f32);
+        t.backward(io.loss_actor, &[&actor]);
+        actor.adam_step(t.program());
+        let train_actor = t.finish();
 
-        let (vh, vd, vdz) = (
-            layer_tensors(&mut g, "critic_update.h", &critic_l, b),
-            layer_tensors(&mut g, "critic_update.d", &critic_l, b),
-            layer_tensors(&mut g, "critic_update.dz", &critic_l, b),
-        );
-        let mut train_critic = Program::new("train_critic");
-        value(&mut train_critic, io.states, &vh, b);
-        train_critic.push(Op::MseLoss {
-            pred: *vh.last().unwrap(),
-            target: io.returns,
-            grad: *vd.last().unwrap(),
-            loss: io.loss_critic,
-            weight: 1.0,
-        });
-        mlp_backward(&mut train_critic, &critic_l, io.states, &vh, &vd, &vdz, b, Activation::Identity, true, None);
-        critic.adam_step(&mut train_critic);
+        // train_critic: V on the MSE to the rollout's returns.
+        let mut t = Tape::new(&mut g, "train_critic");
+        let v = t.mlp("v", &critic_l, io.states, b, Activation::Identity);
+        t.mse_loss(v, io.returns, io.loss_critic, 1.0);
+        t.backward(io.loss_critic, &[&critic]);
+        critic.adam_step(t.program());
+        let train_critic = t.finish();
         Ok(PgModel { graph: g, io, actor, critic, act: act_p, sample: sample_p, evaluate, train_actor, train_critic })
     }
 }

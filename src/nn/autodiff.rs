@@ -59,6 +59,11 @@ enum Record {
     Conv { bank: Arc<ConvBank>, x: T, w: T, dw: T, db: T, y: T, argmax: U, batch: usize },
     /// An LSTM layer through time (one rule for the whole layer).
     Lstm { layer: Lstm, acts: Box<LstmActs>, x: T, out: T },
+    /// The log-density of `action` under N(mu, exp(log_std)^2) with a state-independent
+    /// `log_std` parameter (`[act]`, its gradient `dlog_std`).
+    GaussianLogProb { mu: T, log_std: T, dlog_std: T, action: T, logp: T, rows: usize },
+    /// PPO's clipped surrogate loss of `logp` against constants; the op writes `d loss / d logp`.
+    ClippedSurrogate { logp: T, dlogp: T, loss: T },
 }
 
 impl Record {
@@ -73,6 +78,8 @@ impl Record {
             | Record::Dropout { out, .. }
             | Record::Lstm { out, .. } => out,
             Record::Reparam { z, .. } => z,
+            Record::GaussianLogProb { logp, .. } => logp,
+            Record::ClippedSurrogate { loss, .. } => loss,
         }
     }
 
@@ -86,6 +93,8 @@ impl Record {
             Record::KlNormal { mu, log_sigma, .. } | Record::Reparam { mu, log_sigma, .. } => vec![mu, log_sigma],
             Record::Pairwise { a, b, .. } | Record::AddRelu { a, b, .. } => vec![a, b],
             Record::Highway { h, x, .. } => vec![h, x],
+            Record::GaussianLogProb { mu, .. } => vec![mu],
+            Record::ClippedSurrogate { logp, .. } => vec![logp],
         }
     }
 
@@ -95,6 +104,7 @@ impl Record {
             Record::Dense { layer, .. } => Some(layer.w),
             Record::Conv { w, .. } => Some(w),
             Record::Lstm { layer, .. } => Some(layer.w_x),
+            Record::GaussianLogProb { log_std, .. } => Some(log_std),
             _ => None,
         }
     }
@@ -248,6 +258,22 @@ impl<'g> Tape<'g> {
         self.records.push(Record::Lstm { layer: *layer, acts: Box::new(acts.clone()), x, out });
     }
 
+    /// `logp` = the log-density of `action` under N(mu, exp(log_std)^2) per row;
+    /// `log_std` is a parameter (`[act]`) whose gradient is `dlog_std`.
+    pub fn gaussian_log_prob(&mut self, mu: T, (log_std, dlog_std): (T, T), action: T, logp: T, rows: usize) {
+        self.program.push(Op::GaussianLogProb { mu, log_std, action, logp, rows });
+        self.records.push(Record::GaussianLogProb { mu, log_std, dlog_std, action, logp, rows });
+    }
+
+    /// PPO's clipped surrogate objective of `logp` (the ratio to `logp_old`,
+    /// times `advantage`, clipped at 1 +- `clip`) into `loss`, the share of
+    /// clipped rows into `clipped`.
+    pub fn clipped_surrogate(&mut self, logp: T, logp_old: T, advantage: T, loss: T, clipped: T, clip: f32) {
+        let dlogp = self.tensor("d_logp", logp.len);
+        self.program.push(Op::ClippedSurrogate { logp, logp_old, advantage, dlogp, loss, clipped, clip });
+        self.records.push(Record::ClippedSurrogate { logp, dlogp, loss });
+    }
+
     /// The graph the tape allocates in (for activations a model lays out itself).
     pub fn graph(&mut self) -> &mut Graph {
         self.graph
@@ -302,12 +328,15 @@ impl<'g> Tape<'g> {
                     grads.insert(key(mu), (dmu, true));
                     grads.insert(key(log_sigma), (dlog_sigma, true));
                 }
+                Record::ClippedSurrogate { logp, dlogp, .. } => {
+                    grads.insert(key(logp), (dlogp, true));
+                }
                 Record::SumAll { x, scale, .. } => {
                     let dx = self.tensor("d_sum", x.len);
                     self.program.push(Op::Fill { out: dx, value: scale });
                     grads.insert(key(x), (dx, true));
                 }
-                _ => panic!("backward starts at an mse_loss, a kl_normal or a sum_all"),
+                _ => panic!("backward starts at a loss: mse_loss, kl_normal, clipped_surrogate or sum_all"),
             }
         }
         let records: Vec<Record> = self.records[..last_seed].to_vec();
@@ -466,7 +495,34 @@ impl<'g> Tape<'g> {
                     let dx = needs(*x).then(|| self.fresh_grad(&mut grads, *x, true, n, "x"));
                     acts.backward(&mut self.program, layer, *x, dy, dx);
                 }
-                Record::MseLoss { .. } | Record::SumAll { .. } | Record::KlNormal { .. } => {
+                &Record::GaussianLogProb { mu, log_std, dlog_std, action, rows, .. } => {
+                    // The op writes d/d mu per row and d/d log_std per row; the parameter's gradient sums the rows.
+                    let dmu = self.fresh_grad(&mut grads, mu, needs(mu), n, "mu");
+                    let dlog_std_rows = self.tensor(&format!("dlog_std_rows{n}"), rows * log_std.len);
+                    self.program.push(Op::GaussianLogProbBackward {
+                        mu,
+                        log_std,
+                        action,
+                        dlogp: dy,
+                        dmu,
+                        dlog_std_rows,
+                        rows,
+                    });
+                    if in_wrt(log_std) {
+                        self.program.push(Op::SumRows {
+                            x: dlog_std_rows,
+                            out: dlog_std,
+                            rows,
+                            cols: log_std.len,
+                            scale: 1.0,
+                            accumulate: false,
+                        });
+                    }
+                }
+                Record::MseLoss { .. }
+                | Record::SumAll { .. }
+                | Record::KlNormal { .. }
+                | Record::ClippedSurrogate { .. } => {
                     // A loss: its gradient is a seed (or it is not part of this backward pass).
                 }
             }
