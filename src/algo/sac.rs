@@ -17,7 +17,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::critics::{QActs, QNet, q_builder};
+use super::critics::{QNet, q_builder};
 use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
 use crate::config::{RunConfig, check};
@@ -27,9 +27,10 @@ use crate::kernels::elementwise::CopyCols;
 use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
+use crate::nn::autodiff::Tape;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{Dense, Init, InitScheme, ParamSet, ParamSetBuilder, mlp_backward, mlp_builder, mlp_forward};
+use crate::nn::layers::{Dense, Init, InitScheme, ParamSet, ParamSetBuilder, mlp_builder, mlp_forward};
 
 /// SAC's settings (its paper's values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -248,98 +249,55 @@ impl SacModel {
         drawn.forward(&mut sample_p, &actor_l, io.act_state, 1, clip, true, stream(22, sample_slot));
         sample_p.push(Op::CopyCols { src: drawn.action, dst: io.sample_action, shape: whole(1, act) });
 
-        // train_critics
+        // train_critics: y = r + gamma (1 - done) (min Q'(s', a') - alpha log pi(a' | s')), a' ~ pi(s');
+        // each critic minimises (Q_i(s, a) - y)^2.
         let critic_slot = g.counter();
-        let next_pi = PolicyPass::new(&mut g, "critics.next_pi", &actor_l, b, act);
-        let (t1, t2) = (q1t.acts(&mut g, "critics.target1", b), q2t.acts(&mut g, "critics.target2", b));
-        let q_min = g.tensor("critics.q_min", b);
-        let soft = g.tensor("critics.soft_value", b);
-        let y = g.tensor("critics.y", b);
-        let (o1, o2) = (q1.acts(&mut g, "critics.online1", b), q2.acts(&mut g, "critics.online2", b));
-        let mut train_critics = Program::new("train_critics");
-        train_critics.push(Op::CounterIncrement { slot: critic_slot });
-        next_pi.forward(&mut train_critics, &actor_l, io.next_states, b, clip, true, stream(23, critic_slot));
-        q1t.forward(&mut train_critics, &t1, io.next_states, next_pi.action, b, obs, act);
-        q2t.forward(&mut train_critics, &t2, io.next_states, next_pi.action, b, obs, act);
-        train_critics.push(Op::Minimum { a: QNet::q(&t1), b: QNet::q(&t2), out: q_min });
-        train_critics.push(Op::AddExpScaled { a: q_min, b: next_pi.logp, log_s: log_alpha, out: soft, k: -1.0 });
-        train_critics.push(Op::TdTarget {
-            reward: io.rewards,
-            done: io.dones,
-            q_next: soft,
-            y,
-            gamma: cfg.gamma as f32,
-        });
-        for (q, o, set, loss) in [(&q1, &o1, &critic1, io.loss_critic1), (&q2, &o2, &critic2, io.loss_critic2)] {
-            q.forward(&mut train_critics, o, io.states, io.actions, b, obs, act);
-            train_critics.push(Op::MseLoss { pred: QNet::q(o), target: y, grad: QNet::dq(o), loss, weight: 1.0 });
-            q.backward(&mut train_critics, o, b, true, false);
-            set.adam_step(&mut train_critics);
+        let mut t = Tape::new(&mut g, "train_critics");
+        t.constant(Op::CounterIncrement { slot: critic_slot });
+        let head = t.mlp("next_pi", &actor_l, io.next_states, b, Activation::Identity);
+        let (next_a, next_logp) = t.squashed_gaussian("next_pi", head, b, clip, true, stream(23, critic_slot));
+        let q1_next = q1t.q_on(&mut t, "target1", io.next_states, next_a, b);
+        let q2_next = q2t.q_on(&mut t, "target2", io.next_states, next_a, b);
+        let (q_min, soft, y) = (t.new_tensor("q_min", b), t.new_tensor("soft_value", b), t.new_tensor("y", b));
+        t.constant(Op::Minimum { a: q1_next, b: q2_next, out: q_min });
+        t.constant(Op::AddExpScaled { a: q_min, b: next_logp, log_s: log_alpha, out: soft, k: -1.0 });
+        t.constant(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: soft, y, gamma: cfg.gamma as f32 });
+        let mut q1_online = None;
+        for (name, q, set, loss) in
+            [("online1", &q1, &critic1, io.loss_critic1), ("online2", &q2, &critic2, io.loss_critic2)]
+        {
+            let q_sa = q.q_on(&mut t, name, io.states, io.actions, b);
+            t.mse_loss(q_sa, y, loss, 1.0);
+            t.backward(loss, &[set]);
+            set.adam_step(t.program());
+            q1_online.get_or_insert(q_sa);
         }
-        train_critics.push(Op::CopyCols { src: QNet::q(&o1), dst: io.q_values, shape: whole(b, 1) });
+        t.constant(Op::CopyCols { src: q1_online.expect("two critics"), dst: io.q_values, shape: whole(b, 1) });
+        let train_critics = t.finish();
 
-        // train_actor
+        // train_actor: minimise mean(alpha log pi(a | s) - min Q(s, a)), a ~ pi(s) reparameterised;
+        // then the temperature and the soft target updates.
         let actor_slot = g.counter();
-        let pi = PolicyPass::new(&mut g, "actor_update.pi", &actor_l, b, act);
-        let pi_d: Vec<T> =
-            actor_l.iter().enumerate().map(|(i, l)| g.tensor(format!("actor_update.d{i}"), b * l.outputs)).collect();
-        let pi_dz: Vec<T> =
-            actor_l.iter().enumerate().map(|(i, l)| g.tensor(format!("actor_update.dz{i}"), b * l.outputs)).collect();
-        let (a1, a2): (QActs, QActs) = (q1.acts(&mut g, "actor_update.q1", b), q2.acts(&mut g, "actor_update.q2", b));
-        let (pq_min, dq_min, per_sample) = (
-            g.tensor("actor_update.q_min", b),
-            g.tensor("actor_update.dq_min", b),
-            g.tensor("actor_update.objective", b),
-        );
-        let (daction, dlogp, zeros) = (
-            g.tensor("actor_update.daction", b * act),
-            g.tensor("actor_update.dlogp", b),
-            g.tensor("actor_update.zeros", b),
-        );
-        let mut train_actor = Program::new("train_actor");
-        train_actor.push(Op::CounterIncrement { slot: actor_slot });
-        pi.forward(&mut train_actor, &actor_l, io.states, b, clip, true, stream(24, actor_slot));
-        q1.forward(&mut train_actor, &a1, io.states, pi.action, b, obs, act);
-        q2.forward(&mut train_actor, &a2, io.states, pi.action, b, obs, act);
-        train_actor.push(Op::Minimum { a: QNet::q(&a1), b: QNet::q(&a2), out: pq_min });
+        let mut t = Tape::new(&mut g, "train_actor");
+        t.constant(Op::CounterIncrement { slot: actor_slot });
+        let head = t.mlp("pi", &actor_l, io.states, b, Activation::Identity);
+        let (action, logp) = t.squashed_gaussian("pi", head, b, clip, true, stream(24, actor_slot));
+        let q1_pi = q1.q_on(&mut t, "q1", io.states, action, b);
+        let q2_pi = q2.q_on(&mut t, "q2", io.states, action, b);
+        let q_min = t.minimum("q_min", q1_pi, q2_pi);
         // loss = mean(alpha logp - min Q) = -(1/B) sum(min Q - alpha logp)
-        train_actor.push(Op::AddExpScaled { a: pq_min, b: pi.logp, log_s: log_alpha, out: per_sample, k: -1.0 });
-        train_actor.push(Op::SumAll { x: per_sample, out: io.loss_actor, scale: -1.0 / b as f32 });
-        train_actor.push(Op::Fill { out: dq_min, value: -1.0 / b as f32 });
-        train_actor.push(Op::MinimumBackward {
-            a: QNet::q(&a1),
-            b: QNet::q(&a2),
-            dout: dq_min,
-            da: QNet::dq(&a1),
-            db: QNet::dq(&a2),
-        });
-        q1.backward(&mut train_actor, &a1, b, false, true);
-        q2.backward(&mut train_actor, &a2, b, false, true);
-        let action_cols =
-            |accumulate: bool| CopyCols { accumulate, ..CopyCols::block(b, act, (obs + act, obs), (act, 0)) };
-        train_actor.push(Op::CopyCols { src: a1.dx, dst: daction, shape: action_cols(false) });
-        train_actor.push(Op::CopyCols { src: a2.dx, dst: daction, shape: action_cols(true) });
-        train_actor.push(Op::Fill { out: zeros, value: 0.0 });
-        train_actor.push(Op::AddExpScaled { a: zeros, b: io.ones, log_s: log_alpha, out: dlogp, k: 1.0 / b as f32 });
-        let dhead = *pi_d.last().expect("layers");
-        train_actor.push(Op::SquashedGaussianBackward {
-            head: pi.head(),
-            eps: pi.eps,
-            action: pi.action,
-            daction,
-            dlogp,
-            dhead,
-            rows: b,
-            clip,
-        });
-        mlp_backward(&mut train_actor, &actor_l, io.states, &pi.h, &pi_d, &pi_dz, b, Activation::Identity, true, None);
-        actor.adam_step(&mut train_actor);
-        train_actor.push(Op::CopyCols { src: pi.logp, dst: io.logp, shape: whole(b, 1) });
+        let objective = t.add_exp_scaled("objective", q_min, logp, log_alpha, -1.0);
+        t.sum_all(objective, io.loss_actor, -1.0 / b as f32);
+        t.backward(io.loss_actor, &[&actor]);
+        actor.adam_step(t.program());
+        t.constant(Op::CopyCols { src: logp, dst: io.logp, shape: whole(b, 1) });
+        let pi_logp = logp;
+        let mut train_actor = t.finish();
         if cfg.autotune {
             let target = cfg.target_entropy.unwrap_or(-(act as f64)) as f32;
             train_actor.push(Op::EntropyTemperature {
                 log_alpha,
-                logp: pi.logp,
+                logp: pi_logp,
                 dlog_alpha,
                 loss: io.loss_alpha,
                 target_entropy: target,

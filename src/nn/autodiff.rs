@@ -64,6 +64,13 @@ enum Record {
     GaussianLogProb { mu: T, log_std: T, dlog_std: T, action: T, logp: T, rows: usize },
     /// PPO's clipped surrogate loss of `logp` against constants; the op writes `d loss / d logp`.
     ClippedSurrogate { logp: T, dlogp: T, loss: T },
+    /// SAC's tanh-squashed Gaussian sample of a `[mu | log_std]` head: the
+    /// action and its log-probability (two outputs).
+    SquashedGaussian { head: T, action: T, eps: T, logp: T, rows: usize, clip: LogSigmaClip },
+    /// `out = min(a, b)`, elementwise.
+    Minimum { a: T, b: T, out: T },
+    /// `out = a + k exp(log_s) b`, `log_s` one value (SAC's temperature).
+    AddExpScaled { a: T, b: T, log_s: T, out: T, k: f32 },
 }
 
 impl Record {
@@ -80,6 +87,16 @@ impl Record {
             Record::Reparam { z, .. } => z,
             Record::GaussianLogProb { logp, .. } => logp,
             Record::ClippedSurrogate { loss, .. } => loss,
+            Record::SquashedGaussian { action, .. } => action,
+            Record::Minimum { out, .. } | Record::AddExpScaled { out, .. } => out,
+        }
+    }
+
+    /// Every tensor the op writes that a gradient can flow back from.
+    fn outputs(&self) -> Vec<T> {
+        match *self {
+            Record::SquashedGaussian { action, logp, .. } => vec![action, logp],
+            _ => vec![self.output()],
         }
     }
 
@@ -95,6 +112,8 @@ impl Record {
             Record::Highway { h, x, .. } => vec![h, x],
             Record::GaussianLogProb { mu, .. } => vec![mu],
             Record::ClippedSurrogate { logp, .. } => vec![logp],
+            Record::SquashedGaussian { head, .. } => vec![head],
+            Record::Minimum { a, b, .. } | Record::AddExpScaled { a, b, .. } => vec![a, b],
         }
     }
 
@@ -274,6 +293,45 @@ impl<'g> Tape<'g> {
         self.records.push(Record::ClippedSurrogate { logp, dlogp, loss });
     }
 
+    /// SAC's policy sample: the tanh-squashed Gaussian of a `[mu | log_std]`
+    /// head (`sample` false: the mean action), returning (action, log-probability).
+    #[allow(clippy::too_many_arguments)]
+    pub fn squashed_gaussian(
+        &mut self,
+        name: &str,
+        head: T,
+        rows: usize,
+        clip: LogSigmaClip,
+        sample: bool,
+        key: RngKey,
+    ) -> (T, T) {
+        let act = head.len / rows / 2;
+        let (action, eps, logp) = (
+            self.tensor(&format!("{name}.action"), rows * act),
+            self.tensor(&format!("{name}.eps"), rows * act),
+            self.tensor(&format!("{name}.logp"), rows),
+        );
+        self.program.push(Op::SquashedGaussianForward { head, action, eps, logp, rows, clip, sample, key });
+        self.records.push(Record::SquashedGaussian { head, action, eps, logp, rows, clip });
+        (action, logp)
+    }
+
+    /// `min(a, b)`, elementwise.
+    pub fn minimum(&mut self, name: &str, a: T, b: T) -> T {
+        let out = self.tensor(name, a.len);
+        self.program.push(Op::Minimum { a, b, out });
+        self.records.push(Record::Minimum { a, b, out });
+        out
+    }
+
+    /// `a + k exp(log_s) b` (`log_s` one value, a constant here).
+    pub fn add_exp_scaled(&mut self, name: &str, a: T, b: T, log_s: T, k: f32) -> T {
+        let out = self.tensor(name, a.len);
+        self.program.push(Op::AddExpScaled { a, b, log_s, out, k });
+        self.records.push(Record::AddExpScaled { a, b, log_s, out, k });
+        out
+    }
+
     /// The graph the tape allocates in (for activations a model lays out itself).
     pub fn graph(&mut self) -> &mut Graph {
         self.graph
@@ -309,7 +367,7 @@ impl<'g> Tape<'g> {
         for r in &self.records {
             let hit = r.weight().is_some_and(in_wrt) || r.inputs().iter().any(|&x| on_path(&depends, x));
             if hit && !stopped(r.output()) {
-                depends.push(r.output());
+                depends.extend(r.outputs());
             }
         }
         // Gradient tensors, keyed by (offset, len): (the gradient, whether some op wrote it yet).
@@ -341,6 +399,33 @@ impl<'g> Tape<'g> {
         }
         let records: Vec<Record> = self.records[..last_seed].to_vec();
         for (n, r) in records.iter().enumerate().rev() {
+            if let &Record::SquashedGaussian { head, action, eps, logp, rows, clip } = r {
+                let grad = |t: T| grads.get(&key(t)).filter(|g| g.1).map(|g| g.0);
+                if let (Some(_), _) | (_, Some(_)) = (grad(action), grad(logp)) {
+                    // The op takes both gradients: a missing one is zero.
+                    let or_zero = |tape: &mut Self, g: Option<T>, t: T, what: &str| {
+                        g.unwrap_or_else(|| {
+                            let z = tape.tensor(&format!("zero{n}.{what}"), t.len);
+                            tape.program.push(Op::Fill { out: z, value: 0.0 });
+                            z
+                        })
+                    };
+                    let daction = or_zero(self, grad(action), action, "action");
+                    let dlogp = or_zero(self, grad(logp), logp, "logp");
+                    let dhead = self.fresh_grad(&mut grads, head, on_path(&depends, head), n, "head");
+                    self.program.push(Op::SquashedGaussianBackward {
+                        head,
+                        eps,
+                        action,
+                        daction,
+                        dlogp,
+                        dhead,
+                        rows,
+                        clip,
+                    });
+                }
+                continue;
+            }
             let Some(&(dy, true)) = grads.get(&key(r.output())) else { continue };
             let needs = |t: T| on_path(&depends, t);
             match r {
@@ -519,6 +604,34 @@ impl<'g> Tape<'g> {
                         });
                     }
                 }
+                &Record::Minimum { a, b, .. } => {
+                    let (da, db) = (
+                        self.fresh_grad(&mut grads, a, needs(a), n, "a"),
+                        self.fresh_grad(&mut grads, b, needs(b), n, "b"),
+                    );
+                    self.program.push(Op::MinimumBackward { a, b, dout: dy, da, db });
+                }
+                &Record::AddExpScaled { a, b, log_s, k, .. } => {
+                    // d/da = dy (the same tensor, where a has no gradient yet); d/db = k exp(log_s) dy.
+                    if needs(a) {
+                        match grads.get(&key(a)) {
+                            Some(&(ga, true)) => {
+                                let shape = CopyCols { accumulate: true, ..CopyCols::all(a.len) };
+                                self.program.push(Op::CopyCols { src: dy, dst: ga, shape });
+                            }
+                            _ => {
+                                grads.insert(key(a), (dy, true));
+                            }
+                        }
+                    }
+                    if needs(b) {
+                        let zeros = self.tensor(&format!("zeros{n}"), b.len);
+                        self.program.push(Op::Fill { out: zeros, value: 0.0 });
+                        let db = self.fresh_grad(&mut grads, b, true, n, "b");
+                        self.program.push(Op::AddExpScaled { a: zeros, b: dy, log_s, out: db, k });
+                    }
+                }
+                Record::SquashedGaussian { .. } => unreachable!("handled above"),
                 Record::MseLoss { .. }
                 | Record::SumAll { .. }
                 | Record::KlNormal { .. }
