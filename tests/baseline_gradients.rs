@@ -175,14 +175,14 @@ fn ddsr_targets_use_phi_of_s_and_the_action_joins_at_the_second_layer() {
     let named =
         |name: &str| m.graph.named().iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("tensor {name}")).1;
     exec.run(&gradients_only(&m.train_sr)).unwrap();
-    let phi_s = exec.get(named("sr_update.phi.h1")).to_vec();
-    let phi_next = exec.get(named("sr_update.phi_next.h1")).to_vec();
+    let phi_s = exec.get(named("train_sr.phi.h1")).to_vec();
+    let phi_next = exec.get(named("train_sr.phi_next.h1")).to_vec();
     assert_ne!(phi_s, phi_next, "s and s' differ");
-    assert_eq!(exec.get(named("sr_update.y")), &phi_s[..], "the SR target of a terminal transition is phi(s)");
+    assert_eq!(exec.get(named("train_sr.y")), &phi_s[..], "the SR target of a terminal transition is phi(s)");
     exec.run(&gradients_only(&m.train_features)).unwrap();
     let w = exec.get(m.reward.params[0]).to_vec();
     let predicted: Vec<f32> = phi_s.chunks_exact(4).map(|row| row.iter().zip(&w).map(|(p, q)| p * q).sum()).collect();
-    for (got, want) in exec.get(named("features.r_pred")).iter().zip(&predicted) {
+    for (got, want) in exec.get(named("train_features.r_pred")).iter().zip(&predicted) {
         assert!((got - want).abs() < 1e-5, "the reward prediction is phi(s) . w: {got} against {want}");
     }
 }

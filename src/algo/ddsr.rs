@@ -30,6 +30,7 @@ use crate::error::Result;
 use crate::kernels::dense::{Activation, MatmulShape};
 use crate::kernels::elementwise::CopyCols;
 use crate::kernels::optim::AdamConfig;
+use crate::nn::autodiff::Tape;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
 use crate::nn::layers::{
@@ -166,65 +167,12 @@ fn sr_builder(name: &'static str, d: usize, act: usize, hidden: &[usize]) -> (Pa
     (bld, idx)
 }
 
-/// One pass of the SR network `m(phi, a)` (see [`sr_builder`]): its first
+/// The SR network `m(phi, a)` (see [`sr_builder`]) on a tape: its first
 /// layer on `phi`, then `[h0, a]` through the rest.
-struct SrPass {
-    head: MlpPass,
-    /// `[h0, a]`, and its gradient.
-    x: T,
-    dx: T,
-    tail: MlpPass,
-}
-
-impl SrPass {
-    fn new(g: &mut Graph, prefix: &str, net: &[Dense], b: usize) -> Self {
-        SrPass {
-            head: MlpPass::new(g, &format!("{prefix}.head"), &net[..1], b),
-            x: g.tensor(format!("{prefix}.x"), b * net[1].inputs),
-            dx: g.tensor(format!("{prefix}.dx"), b * net[1].inputs),
-            tail: MlpPass::new(g, &format!("{prefix}.tail"), &net[1..], b),
-        }
-    }
-
-    fn out(&self) -> T {
-        self.tail.out()
-    }
-
-    /// Where the gradient of the output goes before a backward pass.
-    fn dout(&self) -> T {
-        self.tail.dout()
-    }
-
-    fn forward(&self, p: &mut Program, net: &[Dense], phi: T, a: T, b: usize, act: usize) {
-        let h0 = net[0].outputs;
-        self.head.forward(p, &net[..1], phi, b, Activation::Relu);
-        p.push(Op::CopyCols {
-            src: self.head.out(),
-            dst: self.x,
-            shape: CopyCols::block(b, h0, (h0, 0), (h0 + act, 0)),
-        });
-        p.push(Op::CopyCols { src: a, dst: self.x, shape: CopyCols::block(b, act, (act, 0), (h0 + act, h0)) });
-        self.tail.forward(p, &net[1..], self.x, b, Activation::Identity);
-    }
-
-    /// From `dout`: every layer's parameter gradients (the SR's own update).
-    fn backward_params(&self, p: &mut Program, net: &[Dense], phi: T, b: usize, act: usize) {
-        let h0 = net[0].outputs;
-        self.tail.backward(p, &net[1..], self.x, b, Activation::Identity, true, Some(self.dx));
-        p.push(Op::CopyCols {
-            src: self.dx,
-            dst: self.head.dout(),
-            shape: CopyCols::block(b, h0, (h0 + act, 0), (h0, 0)),
-        });
-        self.head.backward(p, &net[..1], phi, b, Activation::Relu, true, None);
-    }
-
-    /// From `dout`: the gradient with respect to the action only, into `da` (the actor's update).
-    fn backward_to_action(&self, p: &mut Program, net: &[Dense], b: usize, act: usize, da: T) {
-        let h0 = net[0].outputs;
-        self.tail.backward(p, &net[1..], self.x, b, Activation::Identity, false, Some(self.dx));
-        p.push(Op::CopyCols { src: self.dx, dst: da, shape: CopyCols::block(b, act, (h0 + act, h0), (act, 0)) });
-    }
+fn successor(t: &mut Tape, name: &str, net: &[Dense], phi: T, a: T, b: usize) -> T {
+    let h0 = t.dense(&format!("{name}.h0"), &net[0], phi, b, Activation::Relu);
+    let x = t.concat(&format!("{name}.x"), &[(h0, net[0].outputs), (a, net[1].inputs - net[0].outputs)], b);
+    t.mlp(&format!("{name}.tail"), &net[1..], x, b, Activation::Identity)
 }
 
 impl DdsrModel {
@@ -294,66 +242,26 @@ impl DdsrModel {
             shape: CopyCols::block(1, act, (act, 0), (act, 0)),
         });
 
-        // train_features: phi(s), its reward prediction and its reconstruction of s.
-        let (fphi, frec) =
-            (MlpPass::new(&mut g, "features.phi", &rep_l, b), MlpPass::new(&mut g, "features.rec", &rec_l, b));
-        let (r_pred, dr) = (g.tensor("features.r_pred", b), g.tensor("features.dr", b));
-        let mut train_features = Program::new("train_features");
-        fphi.forward(&mut train_features, &rep_l, io.states, b, Activation::Identity);
-        dot_w(&mut train_features, fphi.out(), r_pred, b);
-        train_features.push(Op::MseLoss {
-            pred: r_pred,
-            target: io.rewards,
-            grad: dr,
-            loss: io.loss_reward,
-            weight: 1.0,
-        });
-        frec.forward(&mut train_features, &rec_l, fphi.out(), b, Activation::Identity);
-        train_features.push(Op::MseLoss {
-            pred: frec.out(),
-            target: io.states,
-            grad: frec.dout(),
-            loss: io.loss_reconstruction,
-            weight: 1.0,
-        });
-        // dw = phi^T dr; dphi = dr w^T + the reconstruction's input gradient.
-        train_features.push(Op::Matmul {
-            a: fphi.out(),
-            b: dr,
-            bias: None,
-            c: dw_reward,
-            shape: MatmulShape { m: d, n: 1, k: b, trans_a: true, trans_b: false },
-            act: Activation::Identity,
-            accumulate: false,
-        });
-        frec.backward(&mut train_features, &rec_l, fphi.out(), b, Activation::Identity, true, Some(fphi.dout()));
-        train_features.push(Op::Matmul {
-            a: dr,
-            b: w_reward,
-            bias: None,
-            c: fphi.dout(),
-            shape: MatmulShape { m: b, n: d, k: 1, trans_a: false, trans_b: true },
-            act: Activation::Identity,
-            accumulate: true,
-        });
-        fphi.backward(&mut train_features, &rep_l, io.states, b, Activation::Identity, true, None);
-        features.adam_step(&mut train_features);
-        reward.adam_step(&mut train_features);
+        // train_features: phi(s), its reward prediction phi(s) . w and its reconstruction of s.
+        let mut t = Tape::new(&mut g, "train_features");
+        let phi = t.mlp("phi", &rep_l, io.states, b, Activation::Identity);
+        let r_pred = t.linear("r_pred", (w_reward, dw_reward), phi, b, 1);
+        t.mse_loss(r_pred, io.rewards, io.loss_reward, 1.0);
+        let reconstructed = t.mlp("reconstruction", &rec_l, phi, b, Activation::Identity);
+        t.mse_loss(reconstructed, io.states, io.loss_reconstruction, 1.0);
+        t.backward_sum(&[io.loss_reward, io.loss_reconstruction], &[&features, &reward]);
+        features.adam_step(t.program());
+        reward.adam_step(t.program());
+        let train_features = t.finish();
 
-        // train_sr
-        let (sphi_next, sphi) =
-            (MlpPass::new(&mut g, "sr_update.phi_next", &rep_l, b), MlpPass::new(&mut g, "sr_update.phi", &rep_l, b));
-        let next_pi = MlpPass::new(&mut g, "sr_update.next_pi", &actor_t_l, b);
-        let (target, online) =
-            (SrPass::new(&mut g, "sr_update.target", &sr_t_l, b), SrPass::new(&mut g, "sr_update.online", &sr_l, b));
-        let (dones_wide, y) = (g.tensor("sr_update.dones_wide", b * d), g.tensor("sr_update.y", b * d));
-        // m(s, a) <- phi(s) + gamma (1 - done) m'(s', pi'(s')), as DSR and the authors have it.
-        let mut train_sr = Program::new("train_sr");
-        sphi.forward(&mut train_sr, &rep_l, io.states, b, Activation::Identity);
-        sphi_next.forward(&mut train_sr, &rep_l, io.next_states, b, Activation::Identity);
-        next_pi.forward(&mut train_sr, &actor_t_l, io.next_states, b, Activation::Tanh);
-        target.forward(&mut train_sr, &sr_t_l, sphi_next.out(), next_pi.out(), b, act);
-        train_sr.push(Op::Matmul {
+        // train_sr: m(s, a) <- phi(s) + gamma (1 - done) m'(s', pi'(s')), as DSR and the authors have it.
+        let mut t = Tape::new(&mut g, "train_sr");
+        let phi = t.mlp("phi", &rep_l, io.states, b, Activation::Identity);
+        let phi_next = t.mlp("phi_next", &rep_l, io.next_states, b, Activation::Identity);
+        let next_pi = t.mlp("next_pi", &actor_t_l, io.next_states, b, Activation::Tanh);
+        let m_next = successor(&mut t, "target", &sr_t_l, phi_next, next_pi, b);
+        let (dones_wide, y) = (t.new_tensor("dones_wide", b * d), t.new_tensor("y", b * d));
+        t.constant(Op::Matmul {
             a: io.dones,
             b: io.ones_row,
             bias: None,
@@ -362,49 +270,24 @@ impl DdsrModel {
             act: Activation::Identity,
             accumulate: false,
         });
-        train_sr.push(Op::TdTarget {
-            reward: sphi.out(),
-            done: dones_wide,
-            q_next: target.out(),
-            y,
-            gamma: cfg.gamma as f32,
-        });
-        online.forward(&mut train_sr, &sr_l, sphi.out(), io.actions, b, act);
-        train_sr.push(Op::MseLoss {
-            pred: online.out(),
-            target: y,
-            grad: online.dout(),
-            loss: io.loss_sr,
-            weight: 1.0,
-        });
-        online.backward_params(&mut train_sr, &sr_l, sphi.out(), b, act);
-        sr.adam_step(&mut train_sr);
-        dot_w(&mut train_sr, online.out(), io.q_values, b);
+        t.constant(Op::TdTarget { reward: phi, done: dones_wide, q_next: m_next, y, gamma: cfg.gamma as f32 });
+        let m = successor(&mut t, "online", &sr_l, phi, io.actions, b);
+        t.mse_loss(m, y, io.loss_sr, 1.0);
+        t.backward(io.loss_sr, &[&sr]);
+        sr.adam_step(t.program());
+        dot_w(t.program(), m, io.q_values, b);
+        let train_sr = t.finish();
 
-        // train_actor: -mean m(s, pi(s)) . w
-        let (aphi, pi) =
-            (MlpPass::new(&mut g, "actor_update.phi", &rep_l, b), MlpPass::new(&mut g, "actor_update.pi", &actor_l, b));
-        let apass = SrPass::new(&mut g, "actor_update.sr", &sr_l, b);
-        let (q, dq) = (g.tensor("actor_update.q", b), g.tensor("actor_update.dq", b));
-        let mut train_actor = Program::new("train_actor");
-        aphi.forward(&mut train_actor, &rep_l, io.states, b, Activation::Identity);
-        pi.forward(&mut train_actor, &actor_l, io.states, b, Activation::Tanh);
-        apass.forward(&mut train_actor, &sr_l, aphi.out(), pi.out(), b, act);
-        dot_w(&mut train_actor, apass.out(), q, b);
-        train_actor.push(Op::SumAll { x: q, out: io.loss_actor, scale: -1.0 / b as f32 });
-        train_actor.push(Op::Fill { out: dq, value: -1.0 / b as f32 });
-        train_actor.push(Op::Matmul {
-            a: dq,
-            b: w_reward,
-            bias: None,
-            c: apass.dout(),
-            shape: MatmulShape { m: b, n: d, k: 1, trans_a: false, trans_b: true },
-            act: Activation::Identity,
-            accumulate: false,
-        });
-        apass.backward_to_action(&mut train_actor, &sr_l, b, act, pi.dout());
-        pi.backward(&mut train_actor, &actor_l, io.states, b, Activation::Tanh, true, None);
-        actor.adam_step(&mut train_actor);
+        // train_actor: maximise Q(s, pi(s)) = m(phi(s), pi(s)) . w.
+        let mut t = Tape::new(&mut g, "train_actor");
+        let phi = t.mlp("phi", &rep_l, io.states, b, Activation::Identity);
+        let pi = t.mlp("pi", &actor_l, io.states, b, Activation::Tanh);
+        let m = successor(&mut t, "sr", &sr_l, phi, pi, b);
+        let q = t.linear("q", (w_reward, dw_reward), m, b, 1);
+        t.sum_all(q, io.loss_actor, -1.0 / b as f32);
+        t.backward(io.loss_actor, &[&actor]);
+        actor.adam_step(t.program());
+        let mut train_actor = t.finish();
         let tau = cfg.tau as f32;
         for (src, dst) in [(&actor, &actor_target), (&sr, &sr_target)] {
             train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });

@@ -37,6 +37,8 @@ use crate::kernels::rng::RngKey;
 enum Record {
     /// `y = act(x W + b)`.
     Dense { layer: Dense, x: T, y: T, rows: usize, act: Activation },
+    /// `y = x W`, `W` a `[inputs, outputs]` parameter without a bias.
+    Linear { w: T, dw: T, x: T, y: T, rows: usize, inputs: usize, outputs: usize },
     /// Columns of `src` copied into columns of `dst`.
     CopyCols { src: T, dst: T, shape: CopyCols },
     /// `loss = weight * mean((pred - target)^2)`; the op itself writes `grad` = d loss / d pred.
@@ -76,7 +78,9 @@ enum Record {
 impl Record {
     fn output(&self) -> T {
         match *self {
-            Record::Dense { y, .. } | Record::Highway { y, .. } | Record::Conv { y, .. } => y,
+            Record::Dense { y, .. } | Record::Linear { y, .. } | Record::Highway { y, .. } | Record::Conv { y, .. } => {
+                y
+            }
             Record::CopyCols { dst, .. } => dst,
             Record::MseLoss { loss, .. } | Record::KlNormal { loss, .. } => loss,
             Record::SumAll { out, .. }
@@ -103,7 +107,9 @@ impl Record {
     /// The tensors the op reads that a gradient can flow into.
     fn inputs(&self) -> Vec<T> {
         match *self {
-            Record::Dense { x, .. } | Record::Conv { x, .. } | Record::Lstm { x, .. } => vec![x],
+            Record::Dense { x, .. } | Record::Linear { x, .. } | Record::Conv { x, .. } | Record::Lstm { x, .. } => {
+                vec![x]
+            }
             Record::CopyCols { src, .. } => vec![src],
             Record::MseLoss { pred, .. } => vec![pred],
             Record::SumAll { x, .. } | Record::Dropout { x, .. } => vec![x],
@@ -121,6 +127,7 @@ impl Record {
     fn weight(&self) -> Option<T> {
         match *self {
             Record::Dense { layer, .. } => Some(layer.w),
+            Record::Linear { w, .. } => Some(w),
             Record::Conv { w, .. } => Some(w),
             Record::Lstm { layer, .. } => Some(layer.w_x),
             Record::GaussianLogProb { log_std, .. } => Some(log_std),
@@ -163,6 +170,23 @@ impl<'g> Tape<'g> {
     pub fn dense_into(&mut self, layer: &Dense, x: T, y: T, rows: usize, act: Activation) {
         layer.forward(&mut self.program, x, y, rows, act);
         self.records.push(Record::Dense { layer: *layer, x, y, rows, act });
+    }
+
+    /// `x W` of a `[rows, inputs]` input, `W` (`[inputs, outputs]`, gradient `dw`) a parameter without a bias.
+    pub fn linear(&mut self, name: &str, (w, dw): (T, T), x: T, rows: usize, outputs: usize) -> T {
+        let inputs = w.len / outputs;
+        let y = self.tensor(name, rows * outputs);
+        self.program.push(Op::Matmul {
+            a: x,
+            b: w,
+            bias: None,
+            c: y,
+            shape: MatmulShape::new(rows, outputs, inputs),
+            act: Activation::Identity,
+            accumulate: false,
+        });
+        self.records.push(Record::Linear { w, dw, x, y, rows, inputs, outputs });
+        y
     }
 
     /// A multilayer perceptron: ReLU hidden layers, `out` on the last one. Returns its output.
@@ -479,6 +503,33 @@ impl<'g> Tape<'g> {
                                 trans_a: false,
                                 trans_b: true,
                             },
+                            act: Activation::Identity,
+                            accumulate,
+                        });
+                    }
+                }
+                &Record::Linear { w, dw, x, rows, inputs, outputs, .. } => {
+                    if in_wrt(w) {
+                        let accumulate = grads.get(&key(dw)).is_some_and(|g| g.1);
+                        self.program.push(Op::Matmul {
+                            a: x,
+                            b: dy,
+                            bias: None,
+                            c: dw,
+                            shape: MatmulShape { m: inputs, n: outputs, k: rows, trans_a: true, trans_b: false },
+                            act: Activation::Identity,
+                            accumulate,
+                        });
+                        grads.insert(key(dw), (dw, true));
+                    }
+                    if needs(x) {
+                        let (dx, accumulate) = self.grad_of(&mut grads, x, n);
+                        self.program.push(Op::Matmul {
+                            a: dy,
+                            b: w,
+                            bias: None,
+                            c: dx,
+                            shape: MatmulShape { m: rows, n: inputs, k: outputs, trans_a: false, trans_b: true },
                             act: Activation::Identity,
                             accumulate,
                         });
