@@ -33,9 +33,7 @@ use crate::kernels::optim::AdamConfig;
 use crate::nn::autodiff::Tape;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
-use crate::nn::layers::{
-    Dense, DenseIndex, InitScheme, MlpPass, ParamSet, ParamSetBuilder, actor_builder, mlp_builder,
-};
+use crate::nn::layers::{Dense, DenseIndex, InitScheme, ParamSet, ParamSetBuilder, actor_builder, mlp_builder};
 
 /// DDSR's settings (the paper's Appendix B values as defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -233,14 +231,10 @@ impl DdsrModel {
             });
         };
 
-        let one = MlpPass::new(&mut g, "act", &actor_l, 1);
-        let mut act_p = Program::new("act");
-        one.forward(&mut act_p, &actor_l, io.act_state, 1, Activation::Tanh);
-        act_p.push(Op::CopyCols {
-            src: one.out(),
-            dst: io.act_action,
-            shape: CopyCols::block(1, act, (act, 0), (act, 0)),
-        });
+        let mut t = Tape::new(&mut g, "act");
+        let action = t.mlp("pi", &actor_l, io.act_state, 1, Activation::Tanh);
+        t.constant(Op::CopyCols { src: action, dst: io.act_action, shape: CopyCols::all(act) });
+        let act_p = t.finish();
 
         // train_features: phi(s), its reward prediction phi(s) . w and its reconstruction of s.
         let mut t = Tape::new(&mut g, "train_features");

@@ -335,63 +335,6 @@ impl Dense {
             accumulate: false,
         });
     }
-
-    /// Backward from `dy` (gradient of the output). `dz` is scratch for the
-    /// pre-activation gradient (unused for the identity). `param_grads`
-    /// writes (or with `accumulate_params`, adds to) `dW` and `db`; `dx`
-    /// writes or adds the input gradient.
-    #[allow(clippy::too_many_arguments)]
-    pub fn backward(
-        &self,
-        p: &mut Program,
-        x: T,
-        y: T,
-        dy: T,
-        dz: Option<T>,
-        batch: usize,
-        act: Activation,
-        param_grads: bool,
-        accumulate_params: bool,
-        dx: Option<(T, bool)>,
-    ) {
-        let dz = if act == Activation::Identity {
-            dy
-        } else {
-            let dz = dz.expect("a scratch tensor for dz");
-            p.push(Op::ActivationBackward { y, dy, dz, act });
-            dz
-        };
-        if param_grads {
-            p.push(Op::Matmul {
-                a: x,
-                b: dz,
-                bias: None,
-                c: self.dw,
-                shape: MatmulShape { m: self.inputs, n: self.outputs, k: batch, trans_a: true, trans_b: false },
-                act: Activation::Identity,
-                accumulate: accumulate_params,
-            });
-            p.push(Op::SumRows {
-                x: dz,
-                out: self.db,
-                rows: batch,
-                cols: self.outputs,
-                scale: 1.0,
-                accumulate: accumulate_params,
-            });
-        }
-        if let Some((dx, accumulate)) = dx {
-            p.push(Op::Matmul {
-                a: dz,
-                b: self.w,
-                bias: None,
-                c: dx,
-                shape: MatmulShape { m: batch, n: self.inputs, k: self.outputs, trans_a: false, trans_b: true },
-                act: Activation::Identity,
-                accumulate,
-            });
-        }
-    }
 }
 
 /// A multilayer perceptron `inputs -> hidden... -> outputs`: ReLU hidden
@@ -429,86 +372,6 @@ pub fn mlp_forward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], b: usize
     }
 }
 
-/// Backward pass of an [`mlp_builder`] network from `d.last()` (the gradient
-/// of its output); `d[i]` and `dz[i]` are scratch of layer i's output size.
-/// `param_grads` writes every layer's parameter gradients; `dx` also writes
-/// the input gradient.
-#[allow(clippy::too_many_arguments)]
-pub fn mlp_backward(
-    p: &mut Program,
-    layers: &[Dense],
-    x: T,
-    acts: &[T],
-    d: &[T],
-    dz: &[T],
-    b: usize,
-    out: Activation,
-    param_grads: bool,
-    dx: Option<T>,
-) {
-    for i in (0..layers.len()).rev() {
-        let input = if i == 0 { x } else { acts[i - 1] };
-        let input_grad = if i > 0 { Some((d[i - 1], false)) } else { dx.map(|t| (t, false)) };
-        layers[i].backward(
-            p,
-            input,
-            acts[i],
-            d[i],
-            Some(dz[i]),
-            b,
-            mlp_activation(i, layers.len(), out),
-            param_grads,
-            false,
-            input_grad,
-        );
-    }
-}
-
-/// The activations of one [`mlp_forward`] over `rows` rows and the scratch
-/// of its [`mlp_backward`] (`d[i]`, `dz[i]` of layer i's output size).
-pub struct MlpPass {
-    pub h: Vec<T>,
-    pub d: Vec<T>,
-    pub dz: Vec<T>,
-}
-
-impl MlpPass {
-    pub fn new(g: &mut Graph, prefix: &str, layers: &[Dense], rows: usize) -> Self {
-        let mut run = |what: &str| -> Vec<T> {
-            layers.iter().enumerate().map(|(i, l)| g.tensor(format!("{prefix}.{what}{i}"), rows * l.outputs)).collect()
-        };
-        MlpPass { h: run("h"), d: run("d"), dz: run("dz") }
-    }
-
-    /// The network's output.
-    pub fn out(&self) -> T {
-        *self.h.last().expect("layers")
-    }
-
-    /// Where the gradient of the output goes before the backward pass.
-    pub fn dout(&self) -> T {
-        *self.d.last().expect("layers")
-    }
-
-    pub fn forward(&self, p: &mut Program, layers: &[Dense], x: T, rows: usize, out: Activation) {
-        mlp_forward(p, layers, x, &self.h, rows, out);
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    pub fn backward(
-        &self,
-        p: &mut Program,
-        layers: &[Dense],
-        x: T,
-        rows: usize,
-        out: Activation,
-        param_grads: bool,
-        dx: Option<T>,
-    ) {
-        mlp_backward(p, layers, x, &self.h, &self.d, &self.dz, rows, out, param_grads, dx);
-    }
-}
-
 /// The deterministic actor of VDFP, DDPG and TD3, `s -> hidden... -> a`: an
 /// [`mlp_builder`] network with a tanh output.
 pub fn actor_builder(
@@ -519,17 +382,6 @@ pub fn actor_builder(
     scheme: InitScheme,
 ) -> (ParamSetBuilder, Vec<DenseIndex>) {
     mlp_builder(name, obs, act, hidden, scheme)
-}
-
-/// Forward pass of an [`actor_builder`] actor: `acts[i]` is layer i's output.
-pub fn actor_forward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], b: usize) {
-    mlp_forward(p, layers, x, acts, b, Activation::Tanh);
-}
-
-/// Backward pass of an actor from `d.last()` (the gradient of its action):
-/// writes every layer's parameter gradients.
-pub fn actor_backward(p: &mut Program, layers: &[Dense], x: T, acts: &[T], d: &[T], dz: &[T], b: usize) {
-    mlp_backward(p, layers, x, acts, d, dz, b, Activation::Tanh, true, None);
 }
 
 #[cfg(test)]
