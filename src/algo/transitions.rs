@@ -286,7 +286,7 @@ pub struct OffPolicySchedule {
 pub trait OffPolicyModel: Sized {
     /// The config's `algo` name.
     const ALGO: &'static str;
-    /// `metrics.csv` columns; the first [`LOSSES`](Self::LOSSES) are losses.
+    /// The losses and diagnostics it reports (`metrics.csv` columns).
     const METRICS: &'static [MetricSpec];
 
     /// Builds the networks for the run's task (`obs`, `act`) and config.
