@@ -81,6 +81,6 @@ log "submitting the smoke suite (quick) to Slurm, sweep folder $out"
 unfinished=$("$BIN" sweep smoke --quick --out "$out" --list | grep -vc Finished || true)
 [ "$unfinished" = 0 ] || { "$BIN" sweep smoke --quick --out "$out" --list; cat "$out"/logs/slurm-*.log || true; die "$unfinished runs did not finish"; }
 "$BIN" report "$out"
-grep -q "| InvertedPendulum-v5 | ppo | 2 |" "$out/report/results.md" || die "the report lacks the runs"
+grep -q "| InvertedPendulum-v5 | PPO | 2 |" "$out/report/results.md" || die "the report lacks the runs"
 ls "$out"/logs/slurm-*.log >/dev/null || die "no Slurm task logs"
 log "ok: every array task ran its run; report in $out/report"
