@@ -431,38 +431,61 @@ fn grouped(root: &Path, folders: &[PathBuf], group_by: GroupBy) -> Result<Vec<Ru
         key != "seed" && (!key.contains('.') || key.starts_with("env.") || key.starts_with(&format!("{algo}.")))
     };
     let all: std::collections::BTreeSet<&String> = flat.iter().flat_map(|k| k.keys()).collect();
-    let differing: Vec<&String> = all
-        .into_iter()
-        .filter(|k| {
-            let mut values = flat.iter().filter(|f| relevant(k, &algo_of(f))).map(|f| f.get(*k));
-            let first = values.next();
-            values.any(|v| Some(v) != first)
-        })
-        .collect();
-    let label = |keys: &BTreeMap<String, String>, pick: &dyn Fn(&str) -> bool| -> Vec<String> {
+    // Whether `key` takes more than one value among the runs `members` it counts for.
+    let differs_among = |key: &String, members: &[usize]| {
+        let mut values = members.iter().map(|&i| &flat[i]).filter(|f| relevant(key, &algo_of(f))).map(|f| f.get(key));
+        let first = values.next();
+        values.any(|v| Some(v) != first)
+    };
+    let label = |keys: &BTreeMap<String, String>, differing: &[&String]| -> Vec<String> {
         let algo = algo_of(keys);
         differing
             .iter()
-            .filter(|k| pick(k) && relevant(k, &algo))
+            .filter(|k| relevant(k, &algo))
             .map(|k| format!("{k}={}", keys.get(*k).map_or("(unset)", String::as_str)))
             .collect()
     };
+    // Panels: the task and the `env.*` keys that differ between any runs.
+    let everyone: Vec<usize> = (0..flat.len()).collect();
+    let env_keys: Vec<&String> = all
+        .iter()
+        .copied()
+        .filter(|k| k.starts_with("env.") && *k != "env.task" && differs_among(k, &everyone))
+        .collect();
+    let panels: Vec<String> = flat
+        .iter()
+        .map(|keys| {
+            let task = keys.get("env.task").cloned().unwrap_or_else(|| "task?".into());
+            std::iter::once(task).chain(label(keys, &env_keys)).collect::<Vec<_>>().join(" ")
+        })
+        .collect();
+    // Series: the other keys that differ within a panel (a task's own settings, such as
+    // its window, differ between panels and label none).
     Ok(folders
         .iter()
         .zip(&flat)
-        .map(|(folder, keys)| {
-            let task = keys.get("env.task").cloned().unwrap_or_else(|| "task?".into());
-            let env_keys = label(keys, &|k| k.starts_with("env.") && k != "env.task");
-            let panel = std::iter::once(task).chain(env_keys).collect::<Vec<_>>().join(" ");
+        .enumerate()
+        .map(|(i, (folder, keys))| {
+            let members: Vec<usize> = (0..flat.len()).filter(|&j| panels[j] == panels[i]).collect();
+            let series_keys: Vec<&String> = all
+                .iter()
+                .copied()
+                .filter(|k| !k.starts_with("env.") && *k != "algo" && differs_among(k, &members))
+                .collect();
             let algo = paper_name(keys.get("algo").map_or("vdfp", String::as_str));
-            let others = label(keys, &|k| !k.starts_with("env.") && k != "algo");
+            let others = label(keys, &series_keys);
             let parent = folder.parent().and_then(|p| p.strip_prefix(root).ok()).map(|p| p.display().to_string());
             let series = match (group_by, parent) {
                 (GroupBy::Folder, Some(parent)) if !parent.is_empty() => parent,
                 _ if others.is_empty() => algo,
                 _ => format!("{algo} {}", others.join(", ")),
             };
-            RunEntry { name: folder.display().to_string(), panel, series, folder: Some(folder.clone()) }
+            RunEntry {
+                name: folder.display().to_string(),
+                panel: panels[i].clone(),
+                series,
+                folder: Some(folder.clone()),
+            }
         })
         .collect())
 }
