@@ -173,19 +173,26 @@ fn a_users_two_by_two_grid_with_two_seeds_runs_resumes_refuses_changes_and_repor
 fn a_report_on_a_folder_of_plain_runs_groups_them_by_what_differs() {
     let dir = scratch("plain-report");
     let run_dir = format!("run.dir=\"{}\"", dir.join("runs").display());
-    for (algo, seed) in [("ddpg", "seed=1"), ("ddpg", "seed=2"), ("ppo", "seed=1")] {
+    // A run on another task with a setting of its own: a panel of its own, its setting labels nothing.
+    let other_task = ["env.task=\"InvertedDoublePendulum-v5\"", "ddpg.batch_size=32"];
+    for (algo, extra) in [("ddpg", &["seed=1"][..]), ("ddpg", &["seed=2"]), ("ppo", &["seed=1"]), ("ddpg", &other_task)]
+    {
         let mut args = train_args(TINY_CONFIG, algo, "total_steps=400", &run_dir);
-        args.extend(["--set", seed, "--set", "ddpg.random_steps=100", "--set", "ppo.min_steps_per_update=256"]);
+        args.extend(["--set", "ddpg.random_steps=100", "--set", "ppo.min_steps_per_update=256"]);
+        for set in extra {
+            args.extend(["--set", set]);
+        }
         let (ok, _, err) = vdfp(&args);
         assert!(ok, "{err}");
     }
     let (ok, said, err) = vdfp(&["report", dir.to_str().unwrap(), "--dpi", "80"]);
-    assert!(ok && said.contains("report of 3 runs (0 left out)"), "{said}{err}");
+    assert!(ok && said.contains("report of 4 runs (0 left out)"), "{said}{err}");
     let md = std::fs::read_to_string(dir.join("report/results.md")).unwrap();
     assert!(
         md.contains("| InvertedPendulum-v5 | DDPG | 2 |") && md.contains("| InvertedPendulum-v5 | PPO | 1 |"),
         "{md}"
     );
+    assert!(md.contains("| InvertedDoublePendulum-v5 | DDPG | 1 |"), "{md}");
     assert!(md.contains("10000 resamples") && !md.contains("NaN"), "{md}");
     let png = std::fs::read(dir.join("report/training.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
