@@ -263,13 +263,17 @@ pub struct Trainer<'a> {
     last_eval_step: Option<u64>,
     /// Seconds trained before this process took over (from the checkpoint).
     wall_time_before: f64,
+    /// The task's control range per action dimension.
+    action_bounds: Vec<[f64; 2]>,
 }
 
 impl<'a> Trainer<'a> {
     pub fn new(config: &RunConfig, agent: Box<dyn Agent + 'a>) -> Result<Self, TrainError> {
         let (kind, params) = config.task()?;
         let n = agent.metrics().len();
+        let action_bounds = Task::new(kind, params.clone(), 0)?.action_bounds().to_vec();
         Ok(Trainer {
+            action_bounds,
             config: config.clone(),
             kind,
             params,
@@ -374,14 +378,13 @@ impl<'a> Trainer<'a> {
         Ok(())
     }
 
-    /// Runs `episodes` deterministic-policy episodes; returns (mean, std) of their returns.
     /// The deterministic policy's action for `obs`, in the task's control range.
     pub fn deterministic_action(&mut self, obs: &[f32]) -> Result<Vec<f64>, TrainError> {
         let action: Vec<f64> = self.agent.policy(obs)?.iter().map(|&a| a as f64).collect();
-        let bounds = Task::new(self.kind, self.params.clone(), 0)?.action_bounds().to_vec();
-        Ok(to_control(&action, &bounds))
+        Ok(to_control(&action, &self.action_bounds))
     }
 
+    /// Runs `episodes` deterministic-policy episodes; returns (mean, std) of their returns.
     pub fn evaluate(&mut self, episodes: u32) -> Result<(f64, f64), TrainError> {
         self.evaluate_watched(episodes, &mut |_| Ok(()))
     }
@@ -446,7 +449,7 @@ impl<'a> Trainer<'a> {
         let spec = EnvSpec { kind: self.kind, params: self.params.clone(), delay: self.config.env.delay };
         let mut runner =
             EnvRunner::spawn_from(spec, 1, stream_seed(self.config.seed, PURPOSE_EPISODE, 0), self.episode)?;
-        let bounds: Vec<[f64; 2]> = Task::new(self.kind, self.params.clone(), 0)?.action_bounds().to_vec();
+        let bounds = self.action_bounds.clone();
         let mut obs: Vec<f32> = runner.initial_observations()[0].iter().map(|&x| x as f32).collect();
         let mut ep_states: Vec<f32> = Vec::new();
         let mut ep_actions: Vec<f32> = Vec::new();
