@@ -461,78 +461,28 @@ impl<'g> Tape<'g> {
                         self.program.push(Op::ActivationBackward { y, dy, dz, act });
                         dz
                     };
-                    if in_wrt(layer.w) {
-                        // A layer used twice adds its second gradient to the first.
-                        let accumulate = grads.get(&key(layer.dw)).is_some_and(|g| g.1);
-                        self.program.push(Op::Matmul {
-                            a: x,
-                            b: dz,
-                            bias: None,
-                            c: layer.dw,
-                            shape: MatmulShape {
-                                m: layer.inputs,
-                                n: layer.outputs,
-                                k: rows,
-                                trans_a: true,
-                                trans_b: false,
-                            },
-                            act: Activation::Identity,
-                            accumulate,
-                        });
+                    let (w, dw, inputs, outputs) = (layer.w, layer.dw, layer.inputs, layer.outputs);
+                    if in_wrt(w) {
+                        let accumulate = self.weight_grad(&mut grads, x, dz, dw, (rows, inputs, outputs));
                         self.program.push(Op::SumRows {
                             x: dz,
                             out: layer.db,
                             rows,
-                            cols: layer.outputs,
+                            cols: outputs,
                             scale: 1.0,
                             accumulate,
                         });
-                        grads.insert(key(layer.dw), (layer.dw, true));
                     }
                     if needs(x) {
-                        let (dx, accumulate) = self.grad_of(&mut grads, x, n);
-                        self.program.push(Op::Matmul {
-                            a: dz,
-                            b: layer.w,
-                            bias: None,
-                            c: dx,
-                            shape: MatmulShape {
-                                m: rows,
-                                n: layer.inputs,
-                                k: layer.outputs,
-                                trans_a: false,
-                                trans_b: true,
-                            },
-                            act: Activation::Identity,
-                            accumulate,
-                        });
+                        self.input_grad(&mut grads, dz, w, x, (rows, inputs, outputs), n);
                     }
                 }
                 &Record::Linear { w, dw, x, rows, inputs, outputs, .. } => {
                     if in_wrt(w) {
-                        let accumulate = grads.get(&key(dw)).is_some_and(|g| g.1);
-                        self.program.push(Op::Matmul {
-                            a: x,
-                            b: dy,
-                            bias: None,
-                            c: dw,
-                            shape: MatmulShape { m: inputs, n: outputs, k: rows, trans_a: true, trans_b: false },
-                            act: Activation::Identity,
-                            accumulate,
-                        });
-                        grads.insert(key(dw), (dw, true));
+                        self.weight_grad(&mut grads, x, dy, dw, (rows, inputs, outputs));
                     }
                     if needs(x) {
-                        let (dx, accumulate) = self.grad_of(&mut grads, x, n);
-                        self.program.push(Op::Matmul {
-                            a: dy,
-                            b: w,
-                            bias: None,
-                            c: dx,
-                            shape: MatmulShape { m: rows, n: inputs, k: outputs, trans_a: false, trans_b: true },
-                            act: Activation::Identity,
-                            accumulate,
-                        });
+                        self.input_grad(&mut grads, dy, w, x, (rows, inputs, outputs), n);
                     }
                 }
                 &Record::CopyCols { src, shape, .. } => {
@@ -691,6 +641,52 @@ impl<'g> Tape<'g> {
                 }
             }
         }
+    }
+
+    /// `dW (+)= x^T dz` for a `[rows, inputs] x [inputs, outputs]` product; a
+    /// layer used twice adds its second gradient to the first. Returns whether it added.
+    fn weight_grad(
+        &mut self,
+        grads: &mut HashMap<(usize, usize), (T, bool)>,
+        x: T,
+        dz: T,
+        dw: T,
+        (rows, inputs, outputs): (usize, usize, usize),
+    ) -> bool {
+        let accumulate = grads.get(&(dw.offset, dw.len)).is_some_and(|g| g.1);
+        self.program.push(Op::Matmul {
+            a: x,
+            b: dz,
+            bias: None,
+            c: dw,
+            shape: MatmulShape { m: inputs, n: outputs, k: rows, trans_a: true, trans_b: false },
+            act: Activation::Identity,
+            accumulate,
+        });
+        grads.insert((dw.offset, dw.len), (dw, true));
+        accumulate
+    }
+
+    /// `dx (+)= dz W^T` into `x`'s gradient (written first, added after).
+    fn input_grad(
+        &mut self,
+        grads: &mut HashMap<(usize, usize), (T, bool)>,
+        dz: T,
+        w: T,
+        x: T,
+        (rows, inputs, outputs): (usize, usize, usize),
+        n: usize,
+    ) {
+        let (dx, accumulate) = self.grad_of(grads, x, n);
+        self.program.push(Op::Matmul {
+            a: dz,
+            b: w,
+            bias: None,
+            c: dx,
+            shape: MatmulShape { m: rows, n: inputs, k: outputs, trans_a: false, trans_b: true },
+            act: Activation::Identity,
+            accumulate,
+        });
     }
 
     /// A gradient tensor for an op that writes (never adds) its input gradient:
