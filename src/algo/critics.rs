@@ -5,7 +5,7 @@
 use crate::kernels::dense::Activation;
 use crate::nn::autodiff::Tape;
 use crate::nn::graph::T;
-use crate::nn::layers::{Dense, DenseIndex, InitScheme, ParamSetBuilder, mlp_builder};
+use crate::nn::layers::{Dense, DenseIndex, InitScheme, ParamSet, ParamSetBuilder, mlp_builder};
 
 /// A Q network over the concatenation `[s, a]`.
 pub struct QNet {
@@ -13,6 +13,26 @@ pub struct QNet {
 }
 
 impl QNet {
+    /// Trains two critics on the same target `y`: each Q_i(s, a) on its MSE (into
+    /// `loss_i`), its gradient and its Adam step. Returns the first critic's Q(s, a).
+    pub fn fit_pair(
+        t: &mut Tape,
+        critics: [(&QNet, &ParamSet, T); 2],
+        (states, actions): (T, T),
+        y: T,
+        rows: usize,
+    ) -> T {
+        let mut first = None;
+        for (i, (q, set, loss)) in critics.into_iter().enumerate() {
+            let q_sa = q.q_on(t, &format!("online{}", i + 1), states, actions, rows);
+            t.mse_loss(q_sa, y, loss, 1.0);
+            t.backward(loss, &[set]);
+            set.adam_step(t.program());
+            first.get_or_insert(q_sa);
+        }
+        first.expect("two critics")
+    }
+
     /// Q(s, a) of a batch of `rows`, recorded on a tape (its backward pass is derived).
     pub fn q_on(&self, t: &mut Tape, name: &str, s: T, a: T, rows: usize) -> T {
         let act = self.layers[0].inputs - s.len / rows;

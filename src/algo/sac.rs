@@ -262,17 +262,9 @@ impl SacModel {
         t.constant(Op::Minimum { a: q1_next, b: q2_next, out: q_min });
         t.constant(Op::AddExpScaled { a: q_min, b: next_logp, log_s: log_alpha, out: soft, k: -1.0 });
         t.constant(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: soft, y, gamma: cfg.gamma as f32 });
-        let mut q1_online = None;
-        for (name, q, set, loss) in
-            [("online1", &q1, &critic1, io.loss_critic1), ("online2", &q2, &critic2, io.loss_critic2)]
-        {
-            let q_sa = q.q_on(&mut t, name, io.states, io.actions, b);
-            t.mse_loss(q_sa, y, loss, 1.0);
-            t.backward(loss, &[set]);
-            set.adam_step(t.program());
-            q1_online.get_or_insert(q_sa);
-        }
-        t.constant(Op::CopyCols { src: q1_online.expect("two critics"), dst: io.q_values, shape: whole(b, 1) });
+        let critics = [(&q1, &critic1, io.loss_critic1), (&q2, &critic2, io.loss_critic2)];
+        let q1_sa = QNet::fit_pair(&mut t, critics, (io.states, io.actions), y, b);
+        t.constant(Op::CopyCols { src: q1_sa, dst: io.q_values, shape: whole(b, 1) });
         let train_critics = t.finish();
 
         // train_actor: minimise mean(alpha log pi(a | s) - min Q(s, a)), a ~ pi(s) reparameterised;

@@ -201,17 +201,8 @@ impl Td3Model {
         let q2_next = q2t.q_on(&mut t, "target2", io.next_states, next_a, b);
         t.constant(Op::Minimum { a: q1_next, b: q2_next, out: q_min });
         t.constant(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: q_min, y, gamma: cfg.gamma as f32 });
-        let mut q1_online = None;
-        for (name, q, set, loss) in
-            [("online1", &q1, &critic1, io.loss_critic), ("online2", &q2, &critic2, io.loss_critic2)]
-        {
-            let q_sa = q.q_on(&mut t, name, io.states, io.actions, b);
-            t.mse_loss(q_sa, y, loss, 1.0);
-            t.backward(loss, &[set]);
-            set.adam_step(t.program());
-            q1_online.get_or_insert(q_sa);
-        }
-        let q1_sa = q1_online.expect("two critics");
+        let critics = [(&q1, &critic1, io.loss_critic), (&q2, &critic2, io.loss_critic2)];
+        let q1_sa = QNet::fit_pair(&mut t, critics, (io.states, io.actions), y, b);
         t.constant(Op::CopyCols { src: q1_sa, dst: io.q_values, shape: CopyCols::all(b) });
         let train_critics = t.finish();
 
