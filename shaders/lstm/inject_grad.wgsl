@@ -2,19 +2,13 @@
 //   v = (t == last(lengths[b])) ? d_out[b, k] : 0
 //   dh[b, k] = v, or dh[b, k] += v with accumulate
 // so the output's gradient enters each row at its own last step (see
-// select_last for last()).
+// common/lstm_lengths.wgsl for last_step).
 #include "common/index.wgsl"
+#include "common/lstm_lengths.wgsl"
 
-struct Params { batch: u32, hidden: u32, steps: u32, window: u32, t: u32, accumulate: u32, stride: u32, _p0: u32 }
-@group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> d_out: array<f32>;
 @group(0) @binding(2) var<storage, read> lengths: array<u32>;
 @group(0) @binding(3) var<storage, read_write> dh: array<f32>;
-
-fn last_step(len: u32) -> u32 {
-    let covered = (len * params.steps + params.window - 1u) / params.window;
-    return clamp(covered, 1u, params.steps) - 1u;
-}
 
 @compute @workgroup_size({{WG}})
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {

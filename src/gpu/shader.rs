@@ -70,6 +70,7 @@ shaders!(
 const COMMON: &[ShaderDef] = &[
     ShaderDef { name: "common/rng.wgsl", source: include_str!("../../shaders/common/rng.wgsl") },
     ShaderDef { name: "common/index.wgsl", source: include_str!("../../shaders/common/index.wgsl") },
+    ShaderDef { name: "common/lstm_lengths.wgsl", source: include_str!("../../shaders/common/lstm_lengths.wgsl") },
     ShaderDef {
         name: "common/matmul_epilogue.wgsl",
         source: include_str!("../../shaders/common/matmul_epilogue.wgsl"),
