@@ -8,6 +8,8 @@
 //! - its declared writes come out the same bits when everything outside its
 //!   footprint (reads and writes) is poisoned first, so it reads nothing else.
 
+mod common;
+use common::small_vdfp;
 use rand::{Rng, SeedableRng};
 use vdfp_gpu::algo::vdfp_config::{Conditioning, Predictor, RepresentationKind, VdfpConfig};
 use vdfp_gpu::algo::vdfp_model::{BatchSource, StepPlan, VdfpDims, VdfpModel};
@@ -97,25 +99,6 @@ fn executor(graph: &Graph, sets: &[&ParamSet], seed: u64) -> CpuExecutor {
         }
     }
     exec
-}
-
-fn small_vdfp(window: usize) -> VdfpConfig {
-    VdfpConfig {
-        window,
-        predictor_hidden: vec![9, 6],
-        lstm_hidden: 6,
-        batch_size: 5,
-        code_size: 7,
-        latent_size: 4,
-        conv_heights: vec![1, 3, 64],
-        conv_filters: vec![3, 2, 2],
-        encoder_width: 9,
-        encoder_hidden: 6,
-        decoder_width: 8,
-        decoder_hidden: 10,
-        actor_hidden: vec![8, 6],
-        ..VdfpConfig::default()
-    }
 }
 
 #[test]

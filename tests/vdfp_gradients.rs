@@ -21,28 +21,15 @@ fn small_config(
     representation: RepresentationKind,
 ) -> VdfpConfig {
     VdfpConfig {
-        window,
         conditioning,
         return_hidden,
         predictor,
-        predictor_hidden: vec![9, 6],
         representation,
-        lstm_hidden: 6,
-        batch_size: 5,
-        code_size: 7,
-        latent_size: 4,
-        conv_heights: vec![1, 3, 64],
-        conv_filters: vec![3, 2, 2],
-        encoder_width: 9,
-        encoder_hidden: 6,
-        decoder_width: 8,
-        decoder_hidden: 10,
-        actor_hidden: vec![8, 6],
         // A KL weight of 1000 would make the loss large enough that f32 finite
         // differences lose the reconstruction term; the wiring is the same.
         kl_weight: 1.0,
         // Dropout and noise are reproduced exactly by resetting the counters before each run.
-        ..VdfpConfig::default()
+        ..common::small_vdfp(window)
     }
 }
 

@@ -126,3 +126,24 @@ pub fn check_gradient(
 pub fn dot(out: &[f32], weights: &[f32]) -> f64 {
     out.iter().zip(weights).map(|(&o, &w)| o as f64 * w as f64).sum()
 }
+
+/// VDFP with every layer a few units wide and a short window of `window`:
+/// the whole model's programs in milliseconds, every ablation still buildable.
+pub fn small_vdfp(window: usize) -> vdfp_gpu::algo::vdfp_config::VdfpConfig {
+    vdfp_gpu::algo::vdfp_config::VdfpConfig {
+        window,
+        predictor_hidden: vec![9, 6],
+        lstm_hidden: 6,
+        batch_size: 5,
+        code_size: 7,
+        latent_size: 4,
+        conv_heights: vec![1, 3, 64],
+        conv_filters: vec![3, 2, 2],
+        encoder_width: 9,
+        encoder_hidden: 6,
+        decoder_width: 8,
+        decoder_hidden: 10,
+        actor_hidden: vec![8, 6],
+        ..Default::default()
+    }
+}
