@@ -60,25 +60,6 @@ impl Actor {
         self.layers[0].2
     }
 
-    /// The action in [-1, 1] per dimension, in f64 (a reference for tests).
-    pub fn forward(&self, observation: &[f32]) -> Vec<f64> {
-        let mut x: Vec<f64> = observation.iter().map(|&v| v as f64).collect();
-        for (i, (w, b, inputs, outputs)) in self.layers.iter().enumerate() {
-            let mut y: Vec<f64> = b.iter().map(|&v| v as f64).collect();
-            for (k, &xk) in x.iter().enumerate().take(*inputs) {
-                for (j, yj) in y.iter_mut().enumerate() {
-                    *yj += xk * w[k * outputs + j] as f64;
-                }
-            }
-            if i + 1 < self.layers.len() {
-                y.iter_mut().for_each(|v| *v = v.max(0.0));
-            }
-            x = y;
-        }
-        x.truncate(self.actions);
-        x.iter().map(|v| v.tanh()).collect()
-    }
-
     /// The ONNX model: `observation` [N, inputs] -> `action` [N, actions] in `bounds`.
     pub fn onnx(&self, bounds: &[[f64; 2]], doc: &str) -> Vec<u8> {
         let mut nodes = Vec::new();

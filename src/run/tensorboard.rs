@@ -151,10 +151,6 @@ impl EventWriter {
         Ok(writer)
     }
 
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
     fn write(&mut self, event: &Event) -> Result<(), RunError> {
         self.out.write_all(&tf_record(&event.encode_to_vec())).map_err(|e| io_error(&self.path, e))
     }
