@@ -15,7 +15,7 @@ use vdfp_gpu::algo::vdfp_config::{Conditioning, Predictor, RepresentationKind, V
 use vdfp_gpu::algo::vdfp_model::{BatchSource, StepPlan, VdfpDims, VdfpModel};
 use vdfp_gpu::nn::cpu_executor::CpuExecutor;
 use vdfp_gpu::nn::executor::Executor;
-use vdfp_gpu::nn::graph::{Footprint, Graph, Program, T, U};
+use vdfp_gpu::nn::graph::{Graph, Program, T, U};
 use vdfp_gpu::nn::layers::ParamSet;
 
 fn inside(t: &[T], i: usize) -> bool {
@@ -32,7 +32,7 @@ fn check_programs(exec: &mut CpuExecutor, programs: &[&Program]) -> usize {
     for program in programs {
         for (n, op) in program.ops.iter().enumerate() {
             let what = format!("{} op {n} ({})", program.name, op.name());
-            let fp = Footprint::of(op);
+            let fp = op.footprint();
             let before = exec.clone();
             // The same state, poisoned everywhere the op must not look.
             let mut poisoned = exec.clone();

@@ -3,7 +3,7 @@
 //! ops at the same time (see [`OpGraph`]).
 
 use crate::error::{Result, shape_error};
-use crate::kernels::{conv, denormals, dense, elementwise, loss, lstm, optim, policy, reduce, replay, rng};
+use crate::kernels::denormals;
 
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
@@ -41,9 +41,10 @@ impl OpProfile {
 }
 
 /// The executor's three arenas as raw parts, so that independent ops of a
-/// program can run on two threads at once.
+/// program can run on two threads at once. An op's CPU call gets its
+/// operands from here as slices (see [`Op::run_cpu`]).
 #[derive(Clone, Copy)]
-struct Arena {
+pub(super) struct Arena {
     data: *mut f32,
     data_len: usize,
     indices: *mut u32,
@@ -57,6 +58,62 @@ struct Arena {
 // disjoint memory.
 unsafe impl Send for Arena {}
 unsafe impl Sync for Arena {}
+
+impl Arena {
+    fn check(&self, t: T) {
+        assert!(t.offset + t.len <= self.data_len, "tensor {t:?} outside the arena of {}", self.data_len);
+    }
+
+    fn check_u32(&self, u: U) {
+        assert!(u.offset + u.len <= self.indices_len, "u32 tensor {u:?} outside the arena of {}", self.indices_len);
+    }
+
+    fn check_slot(&self, slot: u32) {
+        assert!((slot as usize) < self.counters_len, "counter slot {slot} outside the {} counters", self.counters_len);
+    }
+
+    /// # Safety
+    /// No one writes `t` while the slice lives.
+    pub(super) unsafe fn read<'a>(&self, t: T) -> &'a [f32] {
+        self.check(t);
+        unsafe { std::slice::from_raw_parts(self.data.add(t.offset), t.len) }
+    }
+
+    /// # Safety
+    /// No one else reads or writes `t` while the slice lives.
+    pub(super) unsafe fn write<'a>(&self, t: T) -> &'a mut [f32] {
+        self.check(t);
+        unsafe { std::slice::from_raw_parts_mut(self.data.add(t.offset), t.len) }
+    }
+
+    /// # Safety
+    /// No one writes `u` while the slice lives.
+    pub(super) unsafe fn read_u32<'a>(&self, u: U) -> &'a [u32] {
+        self.check_u32(u);
+        unsafe { std::slice::from_raw_parts(self.indices.add(u.offset), u.len) }
+    }
+
+    /// # Safety
+    /// No one else reads or writes `u` while the slice lives.
+    pub(super) unsafe fn write_u32<'a>(&self, u: U) -> &'a mut [u32] {
+        self.check_u32(u);
+        unsafe { std::slice::from_raw_parts_mut(self.indices.add(u.offset), u.len) }
+    }
+
+    /// # Safety
+    /// No one writes the slot meanwhile.
+    pub(super) unsafe fn counter(&self, slot: u32) -> u32 {
+        self.check_slot(slot);
+        unsafe { *self.counters.add(slot as usize) }
+    }
+
+    /// # Safety
+    /// No one else reads or writes the slot while the reference lives.
+    pub(super) unsafe fn counter_mut<'a>(&self, slot: u32) -> &'a mut u32 {
+        self.check_slot(slot);
+        unsafe { &mut *self.counters.add(slot as usize) }
+    }
+}
 
 impl CpuExecutor {
     pub fn new(graph: &Graph) -> Self {
@@ -218,189 +275,11 @@ fn run_from<'s>(s: &rayon::Scope<'s>, schedule: &'s Schedule<'s>, first: usize) 
     }
 }
 
-/// Runs one op with its CPU twin.
+/// Runs one op with its CPU twin (see [`Op::run_cpu`]).
 ///
 /// # Safety
-/// `arena` must point at live arenas of the stated lengths, and no other
-/// thread may touch what this op writes, nor write what it reads, while it
-/// runs (one op at a time, or ops the program's [`OpGraph`] leaves free to
-/// overlap).
+/// As [`Op::run_cpu`]: the arenas are live, and no other thread touches what
+/// this op writes, nor writes what it reads, while it runs.
 unsafe fn run_op(arena: Arena, op: &Op) -> Result<()> {
-    let Arena { data, data_len, indices, indices_len, counters, counters_len } = arena;
-    let check = |t: &T| assert!(t.offset + t.len <= data_len, "tensor {t:?} outside the arena of {data_len}");
-    let check_u =
-        |u: &U| assert!(u.offset + u.len <= indices_len, "u32 tensor {u:?} outside the arena of {indices_len}");
-    let check_slot =
-        |slot: u32| assert!((slot as usize) < counters_len, "counter slot {slot} outside the {counters_len} counters");
-    // SAFETY: every range is inside its arena (checked at each use), and
-    // Program::push has checked that written ranges overlap no other operand
-    // of the same op, so no &mut aliases a & or another &mut.
-    let r = |t: T| -> &[f32] {
-        check(&t);
-        unsafe { std::slice::from_raw_parts(data.add(t.offset), t.len) }
-    };
-    let w = |t: T| -> &mut [f32] {
-        check(&t);
-        unsafe { std::slice::from_raw_parts_mut(data.add(t.offset), t.len) }
-    };
-    let ur = |u: U| -> &[u32] {
-        check_u(&u);
-        unsafe { std::slice::from_raw_parts(indices.add(u.offset), u.len) }
-    };
-    let uw = |u: U| -> &mut [u32] {
-        check_u(&u);
-        unsafe { std::slice::from_raw_parts_mut(indices.add(u.offset), u.len) }
-    };
-    let counter = |slot: u32| -> u32 {
-        check_slot(slot);
-        unsafe { *counters.add(slot as usize) }
-    };
-    let increment = |slot: u32| {
-        check_slot(slot);
-        unsafe {
-            let c = counters.add(slot as usize);
-            *c = (*c).wrapping_add(1);
-        }
-    };
-    match op.clone() {
-        Op::Matmul { a, b, bias, c, shape, act, accumulate } => {
-            dense::cpu::matmul(r(a), r(b), bias.map(r), w(c), shape, act, accumulate)?
-        }
-        Op::ActivationBackward { y, dy, dz, act } => dense::cpu::activation_backward(r(y), r(dy), w(dz), act),
-        Op::SumRows { x, out, rows, cols, scale, accumulate } => {
-            reduce::cpu::sum_rows(r(x), w(out), rows, cols, scale, accumulate)
-        }
-        Op::SumAll { x, out, scale } => w(out)[0] = reduce::cpu::sum_all(r(x), scale),
-        Op::Fill { out, value } => reduce::cpu::fill(w(out), value),
-        Op::ConvForward { bank, x, w: wt, bias, y, argmax, batch } => {
-            conv::cpu::conv_bank_forward(&bank, r(x), r(wt), r(bias), w(y), uw(argmax), batch)?
-        }
-        Op::ConvBackwardFilter { bank, x, y, dy, argmax, dw, dbias, batch } => {
-            conv::cpu::conv_bank_backward_filter(&bank, r(x), r(y), r(dy), ur(argmax), w(dw), w(dbias), batch)?
-        }
-        Op::ConvBackwardInput { bank, w: wt, y, dy, argmax, dx, batch } => {
-            conv::cpu::conv_bank_backward_input(&bank, r(wt), r(y), r(dy), ur(argmax), w(dx), batch)?
-        }
-        Op::HighwayForward { h, x, y } => elementwise::cpu::highway_forward(r(h), r(x), w(y)),
-        Op::HighwayBackward { h, x, dy, dh, dx } => elementwise::cpu::highway_backward(r(h), r(x), r(dy), w(dh), w(dx)),
-        Op::PairwiseForward { a, b, out } => elementwise::cpu::pairwise_forward(r(a), r(b), w(out)),
-        Op::PairwiseBackward { a, b, dout, da, db } => {
-            elementwise::cpu::pairwise_backward(r(a), r(b), r(dout), w(da), w(db))
-        }
-        Op::CopyCols { src, dst, shape } => elementwise::cpu::copy_cols(r(src), w(dst), shape)?,
-        Op::Dropout { x, out, rate, key } => {
-            elementwise::cpu::dropout(r(x), w(out), rate, key, counter(key.counter_slot))
-        }
-        Op::MseLoss { pred, target, grad, loss, weight } => {
-            w(loss)[0] = loss::cpu::mse_loss(r(pred), r(target), w(grad), weight)
-        }
-        Op::KlNormal { mu, log_sigma, dmu, dlog_sigma, loss, rows, clip, weight } => {
-            w(loss)[0] = loss::cpu::kl_normal(r(mu), r(log_sigma), w(dmu), w(dlog_sigma), rows, clip, weight)
-        }
-        Op::ReparamForward { mu, log_sigma, z, eps, noise_clip, clip, key } => loss::cpu::reparam_forward(
-            r(mu),
-            r(log_sigma),
-            w(z),
-            w(eps),
-            noise_clip,
-            clip,
-            key,
-            counter(key.counter_slot),
-        ),
-        Op::ReparamBackward { log_sigma, eps, dz, dmu, dlog_sigma, clip, accumulate } => {
-            loss::cpu::reparam_backward(r(log_sigma), r(eps), r(dz), w(dmu), w(dlog_sigma), clip, accumulate)
-        }
-        Op::RngFill { out, key, dist } => rng::cpu::rng_fill(w(out), key, counter(key.counter_slot), dist),
-        Op::Adam { counter_slot, grad, param, m, v, cfg } => {
-            optim::cpu::adam(counter(counter_slot), r(grad), w(param), w(m), w(v), cfg)
-        }
-        Op::CounterIncrement { slot } => increment(slot),
-        Op::Polyak { source, target, tau } => optim::cpu::polyak(r(source), w(target), tau),
-        Op::TdTarget { reward, done, q_next, y, gamma } => {
-            loss::cpu::td_target(r(reward), r(done), r(q_next), w(y), gamma)
-        }
-        Op::Minimum { a, b, out } => elementwise::cpu::minimum(r(a), r(b), w(out)),
-        Op::AddClamp { a, b, out, lo, hi } => elementwise::cpu::add_clamp(r(a), r(b), w(out), lo, hi),
-        Op::MinimumBackward { a, b, dout, da, db } => {
-            elementwise::cpu::minimum_backward(r(a), r(b), r(dout), w(da), w(db))
-        }
-        Op::GatherWindows { steps, starts, lengths, windows, conditions, states, shape } => {
-            replay::cpu::gather_windows(r(steps), ur(starts), ur(lengths), w(windows), w(conditions), w(states), shape)
-        }
-        Op::LstmCellForward { pre_x, hw, c_prev, gates, c, h, step, forget_bias } => {
-            lstm::cpu::cell_forward(r(pre_x), r(hw), r(c_prev), w(gates), w(c), w(h), step, forget_bias)
-        }
-        Op::LstmCellBackward { gates, c_prev, c, dh, dc_next, dgates, dgates_all, dc_prev, step } => {
-            lstm::cpu::cell_backward(
-                r(gates),
-                r(c_prev),
-                r(c),
-                r(dh),
-                r(dc_next),
-                w(dgates),
-                w(dgates_all),
-                w(dc_prev),
-                step,
-            )
-        }
-        Op::LstmSelectLast { h_all, lengths, out, shape } => {
-            lstm::cpu::select_last(r(h_all), ur(lengths), w(out), shape)
-        }
-        Op::LstmInjectGrad { d_out, lengths, dh, shape, t, accumulate } => {
-            lstm::cpu::inject_grad(r(d_out), ur(lengths), w(dh), shape, t, accumulate)
-        }
-        Op::AddExpScaled { a, b, log_s, out, k } => {
-            elementwise::cpu::add_exp_scaled(r(a), r(b), r(log_s)[0], w(out), k)
-        }
-        Op::SquashedGaussianForward { head, action, eps, logp, rows, clip, sample, key } => {
-            policy::cpu::squashed_gaussian_forward(
-                r(head),
-                w(action),
-                w(eps),
-                w(logp),
-                rows,
-                clip,
-                sample,
-                key,
-                counter(key.counter_slot),
-            )
-        }
-        Op::SquashedGaussianBackward { head, eps, action, daction, dlogp, dhead, rows, clip } => {
-            policy::cpu::squashed_gaussian_backward(
-                r(head),
-                r(eps),
-                r(action),
-                r(daction),
-                r(dlogp),
-                w(dhead),
-                rows,
-                clip,
-            )
-        }
-        Op::GaussianLogProb { mu, log_std, action, logp, rows } => {
-            policy::cpu::gaussian_log_prob(r(mu), r(log_std), r(action), w(logp), rows)
-        }
-        Op::GaussianLogProbBackward { mu, log_std, action, dlogp, dmu, dlog_std_rows, rows } => {
-            policy::cpu::gaussian_log_prob_backward(
-                r(mu),
-                r(log_std),
-                r(action),
-                r(dlogp),
-                w(dmu),
-                w(dlog_std_rows),
-                rows,
-            )
-        }
-        Op::ClippedSurrogate { logp, logp_old, advantage, dlogp, loss, clipped, clip } => {
-            let (l, c) = policy::cpu::clipped_surrogate(r(logp), r(logp_old), r(advantage), w(dlogp), clip);
-            w(loss)[0] = l;
-            w(clipped)[0] = c;
-        }
-        Op::EntropyTemperature { log_alpha, logp, dlog_alpha, loss, target_entropy } => {
-            let (l, g) = policy::cpu::entropy_temperature(r(log_alpha)[0], r(logp), target_entropy);
-            w(loss)[0] = l;
-            w(dlog_alpha)[0] = g;
-        }
-    }
-    Ok(())
+    unsafe { op.run_cpu(&arena) }
 }

@@ -8,3 +8,4 @@ pub mod gpu_executor;
 pub mod graph;
 pub mod layers;
 pub mod lstm;
+pub mod ops;
