@@ -7,12 +7,7 @@
 use serde::{Deserialize, Serialize};
 use toml::Value;
 
-use crate::algo::ddpg::DdpgConfig;
-use crate::algo::ddsr::DdsrConfig;
-use crate::algo::ppo::PolicyGradientConfig;
-use crate::algo::sac::SacConfig;
-use crate::algo::td3::Td3Config;
-use crate::algo::vdfp_config::VdfpConfig;
+use crate::algo::config::{DdpgConfig, DdsrConfig, PolicyGradientConfig, SacConfig, Td3Config, VdfpConfig};
 use crate::env::{RewardDelay, TaskKind, TaskOverrides, TaskParams};
 
 /// Algorithms `algo` may name.
@@ -323,50 +318,5 @@ fn merge(base: &mut Value, top: Value) {
             }
         }
         (slot, v) => *slot = v,
-    }
-}
-
-/// Range checks shared by every section's `validate`; each message names `section.key`.
-pub mod check {
-    /// Every value finite and above 0.
-    pub fn positive(section: &str, pairs: &[(&str, f64)]) -> Result<(), String> {
-        match pairs.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
-            Some((key, v)) => Err(format!("{section}.{key} must be a positive number, got {v}")),
-            None => Ok(()),
-        }
-    }
-
-    /// Every value at least 0 (infinity allowed).
-    pub fn non_negative(section: &str, pairs: &[(&str, f64)]) -> Result<(), String> {
-        match pairs.iter().find(|(_, v)| !(*v >= 0.0)) {
-            Some((key, v)) => Err(format!("{section}.{key} must not be negative, got {v}")),
-            None => Ok(()),
-        }
-    }
-
-    /// Every value in (0, 1] (rates, discounts).
-    pub fn unit_interval(section: &str, pairs: &[(&str, f64)]) -> Result<(), String> {
-        match pairs.iter().find(|(_, v)| !(*v > 0.0 && *v <= 1.0)) {
-            Some((key, v)) => Err(format!("{section}.{key} must be in (0, 1], got {v}")),
-            None => Ok(()),
-        }
-    }
-
-    /// Every count at least 1.
-    pub fn at_least_one(section: &str, pairs: &[(&str, usize)]) -> Result<(), String> {
-        match pairs.iter().find(|(_, v)| *v == 0) {
-            Some((key, _)) => Err(format!("{section}.{key} must be at least 1")),
-            None => Ok(()),
-        }
-    }
-
-    /// Every list of layer widths non-empty, every width at least 1.
-    pub fn widths(section: &str, pairs: &[(&str, &[usize])]) -> Result<(), String> {
-        match pairs.iter().find(|(_, w)| w.is_empty() || w.contains(&0)) {
-            Some((key, w)) => {
-                Err(format!("{section}.{key} must list at least one layer width, each at least 1, got {w:?}"))
-            }
-            None => Ok(()),
-        }
     }
 }

@@ -6,9 +6,10 @@
 //! squashed sample, DDSR's reward vector and SR chain, PPO's log-std).
 
 use rand::{Rng, SeedableRng};
-use vdfp_gpu::algo::ddsr::{DdsrConfig, DdsrModel};
-use vdfp_gpu::algo::ppo::{PgModel, PolicyGradientConfig};
-use vdfp_gpu::algo::sac::{SacConfig, SacModel};
+use vdfp_gpu::algo::config::{DdsrConfig, PolicyGradientConfig, SacConfig};
+use vdfp_gpu::algo::ddsr::DdsrModel;
+use vdfp_gpu::algo::ppo::PgModel;
+use vdfp_gpu::algo::sac::SacModel;
 use vdfp_gpu::nn::cpu_executor::CpuExecutor;
 use vdfp_gpu::nn::graph::{Graph, Op, Program, T};
 use vdfp_gpu::nn::layers::ParamSet;

@@ -11,7 +11,8 @@
 mod common;
 use common::small_vdfp;
 use rand::{Rng, SeedableRng};
-use vdfp_gpu::algo::vdfp_config::{Conditioning, Predictor, RepresentationKind, VdfpConfig};
+use vdfp_gpu::algo::config;
+use vdfp_gpu::algo::config::vdfp::{Conditioning, Predictor, RepresentationKind, VdfpConfig};
 use vdfp_gpu::algo::vdfp_model::{BatchSource, StepPlan, VdfpDims, VdfpModel};
 use vdfp_gpu::nn::cpu_executor::CpuExecutor;
 use vdfp_gpu::nn::executor::Executor;
@@ -149,7 +150,7 @@ fn every_baseline_op_touches_only_its_footprint() {
     let small = |h: usize| vec![h, h - 2];
     let mut total = 0;
 
-    let cfg = ddpg::DdpgConfig {
+    let cfg = config::DdpgConfig {
         actor_hidden: small(9),
         critic_state_hidden: 7,
         critic_hidden: 5,
@@ -160,23 +161,25 @@ fn every_baseline_op_touches_only_its_footprint() {
     let mut exec = executor(&m.graph, &[&m.actor, &m.critic, &m.actor_target, &m.critic_target], 2);
     total += check_programs(&mut exec, &[&m.act, &m.train_critic, &m.train_actor, &m.update_targets]);
 
-    let cfg = td3::Td3Config { actor_hidden: small(9), critic_hidden: small(8), batch_size: 4, ..Default::default() };
+    let cfg =
+        config::Td3Config { actor_hidden: small(9), critic_hidden: small(8), batch_size: 4, ..Default::default() };
     let m = td3::Td3Model::build(obs, act, &cfg, 5).unwrap();
     let mut exec = executor(&m.graph, &[&m.actor, &m.critic1, &m.critic2], 3);
     total += check_programs(&mut exec, &[&m.act, &m.train_critics, &m.train_actor]);
 
-    let cfg = sac::SacConfig { actor_hidden: small(9), critic_hidden: small(8), batch_size: 4, ..Default::default() };
+    let cfg =
+        config::SacConfig { actor_hidden: small(9), critic_hidden: small(8), batch_size: 4, ..Default::default() };
     let m = sac::SacModel::build(obs, act, &cfg, 5).unwrap();
     let mut exec = executor(&m.graph, &[&m.actor], 4);
     total += check_programs(&mut exec, &[&m.act, &m.sample, &m.train_critics, &m.train_actor]);
 
-    let cfg = ddsr::DdsrConfig { batch_size: 4, ..Default::default() };
+    let cfg = config::DdsrConfig { batch_size: 4, ..Default::default() };
     let m = ddsr::DdsrModel::build(obs, act, &cfg).unwrap();
     let mut exec = executor(&m.graph, &[&m.actor, &m.actor_target], 5);
     total += check_programs(&mut exec, &[&m.act, &m.train_features, &m.train_sr, &m.train_actor]);
 
     for refresh in [false, true] {
-        let cfg = ppo::PolicyGradientConfig {
+        let cfg = config::PolicyGradientConfig {
             batch_size: 4,
             actor_hidden: small(9),
             critic_hidden: small(8),

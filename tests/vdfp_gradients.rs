@@ -6,7 +6,7 @@
 //! accumulation, the gradient paths through U and the decoder).
 
 use rand::{Rng, SeedableRng};
-use vdfp_gpu::algo::vdfp_config::{Conditioning, Predictor, RepresentationKind, VdfpConfig};
+use vdfp_gpu::algo::config::vdfp::{Conditioning, Predictor, RepresentationKind, VdfpConfig};
 use vdfp_gpu::algo::vdfp_model::{VdfpDims, VdfpModel};
 use vdfp_gpu::nn::cpu_executor::CpuExecutor;
 

@@ -1,11 +1,13 @@
 //! The algorithms. [`trainer`] is the one training loop; each algorithm is
-//! an [`trainer::Agent`] that reads top to bottom: its settings, its networks
-//! as graph programs, its replay store and its per-step schedule.
-//! - VDFP: [`vdfp`] (agent), [`vdfp_model`] (networks), [`vdfp_config`], [`replay`] (episodes);
+//! an [`trainer::Agent`] that reads top to bottom: its networks as graph
+//! programs, its replay store and its per-step schedule. Each algorithm's
+//! settings are its section of the run config, in [`config`].
+//! - VDFP: [`vdfp`] (agent), [`vdfp_model`] (networks), [`replay`] (episodes);
 //! - DDPG: [`ddpg`]; DDSR: [`ddsr`]; TD3: [`td3`]; SAC: [`sac`]; all on [`transitions`] (transition replay and
 //!   shared jobs); TD3's and SAC's Q networks: [`critics`];
 //! - PPO and A2C: [`ppo`] (on-policy, from rollouts).
 
+pub mod config;
 pub mod critics;
 pub mod ddpg;
 pub mod ddsr;
@@ -16,5 +18,4 @@ pub mod td3;
 pub mod trainer;
 pub mod transitions;
 pub mod vdfp;
-pub mod vdfp_config;
 pub mod vdfp_model;

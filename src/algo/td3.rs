@@ -10,12 +10,11 @@
 //! target critics, TD target, both critics' MSE and Adam), `train_actor`
 //! (-mean Q1(s, pi(s)), Adam, then the three soft target updates).
 
-use serde::{Deserialize, Serialize};
-
+use super::config::{Td3Config, Warmup};
 use super::critics::{QNet, q_builder};
 use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
-use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs, Warmup};
-use crate::config::{RunConfig, check};
+use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
+use crate::config::RunConfig;
 use crate::error::Result;
 use crate::kernels::dense::Activation;
 use crate::kernels::elementwise::CopyCols;
@@ -26,72 +25,6 @@ use crate::nn::autodiff::Tape;
 use crate::nn::executor::Executor;
 use crate::nn::graph::{Graph, Op, Program, T};
 use crate::nn::layers::{InitScheme, ParamSet, actor_builder};
-
-/// TD3's settings (its paper's values as defaults).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct Td3Config {
-    pub actor_hidden: Vec<usize>,
-    pub critic_hidden: Vec<usize>,
-    pub lr_actor: f64,
-    pub lr_critic: f64,
-    pub tau: f64,
-    pub gamma: f64,
-    pub batch_size: usize,
-    pub replay_size: usize,
-    pub exploration_noise: f64,
-    /// Std of the target policy smoothing noise, and its clip.
-    pub policy_noise: f64,
-    pub noise_clip: f64,
-    /// Critic updates per actor (and target) update.
-    pub policy_delay: u64,
-    pub random_steps: u64,
-}
-
-impl Default for Td3Config {
-    fn default() -> Self {
-        Td3Config {
-            actor_hidden: vec![256, 256],
-            critic_hidden: vec![256, 256],
-            lr_actor: 3e-4,
-            lr_critic: 3e-4,
-            tau: 0.005,
-            gamma: 0.99,
-            batch_size: 256,
-            replay_size: 1_000_000,
-            exploration_noise: 0.1,
-            policy_noise: 0.2,
-            noise_clip: 0.5,
-            policy_delay: 2,
-            random_steps: 25_000,
-        }
-    }
-}
-
-impl Td3Config {
-    pub fn validate(&self) -> std::result::Result<(), String> {
-        check::positive(
-            "td3",
-            &[
-                ("lr_actor", self.lr_actor),
-                ("lr_critic", self.lr_critic),
-                ("policy_noise", self.policy_noise),
-                ("noise_clip", self.noise_clip),
-            ],
-        )?;
-        check::unit_interval("td3", &[("tau", self.tau), ("gamma", self.gamma)])?;
-        check::at_least_one(
-            "td3",
-            &[
-                ("batch_size", self.batch_size),
-                ("replay_size", self.replay_size),
-                ("policy_delay", self.policy_delay as usize),
-            ],
-        )?;
-        check::widths("td3", &[("actor_hidden", &self.actor_hidden), ("critic_hidden", &self.critic_hidden)])?;
-        check::non_negative("td3", &[("exploration_noise", self.exploration_noise)])
-    }
-}
 
 /// Host-facing tensors.
 #[derive(Clone, Copy, Debug)]

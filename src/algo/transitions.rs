@@ -8,6 +8,7 @@
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
+use super::config::Warmup;
 use super::trainer::{
     Agent, AgentState, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, TrainError, init_param_sets,
     load_param_sets, save_param_sets, saved_counter, stream_seed,
@@ -140,17 +141,6 @@ pub struct TransitionInputs {
     pub rewards: T,
     pub next_states: T,
     pub dones: T,
-}
-
-/// How an off-policy agent acts during its first `random_steps` steps,
-/// before it learns.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Warmup {
-    /// Uniformly random actions (TD3's and SAC's reference code).
-    Uniform,
-    /// The untrained policy plus its exploration noise (the VDFP authors' DDPG).
-    Policy,
 }
 
 /// Executor, replay and the schedule knobs shared by DDPG and TD3.

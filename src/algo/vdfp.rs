@@ -23,12 +23,12 @@ use std::sync::Arc;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
+use super::config::vdfp::{ActorBatch, ReturnSchedule};
 use super::replay::{EpisodeReplay, StoredEpisode, WindowIndices, ring_steps};
 use super::trainer::{
     Agent, AgentState, EpisodeData, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, TrainError,
     init_param_sets, load_param_sets, save_param_sets, saved_counter,
 };
-use super::vdfp_config::{ActorBatch, ReturnSchedule};
 use super::vdfp_model::{BatchSource, StepPlan, VdfpDims, VdfpModel};
 use crate::config::RunConfig;
 use crate::env::{Task, TaskKind, TaskParams};

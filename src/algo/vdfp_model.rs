@@ -27,7 +27,7 @@
 
 use std::sync::Arc;
 
-use super::vdfp_config::{ActorBatch, Conditioning, Predictor, RepresentationKind, VdfpConfig};
+use super::config::vdfp::{ActorBatch, Conditioning, Predictor, RepresentationKind, VdfpConfig};
 use crate::error::Result;
 use crate::kernels::conv::{ConvBank, aggregation_view};
 use crate::kernels::dense::Activation;

@@ -9,10 +9,10 @@ use anyhow::Result;
 use crate::agents::{agent, executor};
 use std::time::Instant;
 
+use crate::algo::config::vdfp::ReturnSchedule;
 use crate::algo::trainer::PURPOSE_BATCH;
 use crate::algo::trainer::{Agent, TrainError};
 use crate::algo::vdfp::VdfpAgent;
-use crate::algo::vdfp_config::ReturnSchedule;
 use crate::config::RunConfig;
 use crate::env::Task;
 use crate::nn::graph::Graph;

@@ -8,7 +8,8 @@ use crate::kernels::denormals;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 
-use super::graph::{Graph, Op, OpGraph, Program, T, U};
+use super::graph::{Graph, Op, OpGraph, Program, T};
+use super::operands::CpuArena;
 
 /// Runs programs with the kernels' CPU twins, on host memory laid out as the graph says.
 #[derive(Clone)]
@@ -37,81 +38,6 @@ impl OpProfile {
         let mut rows: Vec<_> = self.entries.iter().map(|((p, o), &(s, n))| (*p, o.clone(), s, n)).collect();
         rows.sort_by(|a, b| b.2.total_cmp(&a.2));
         rows
-    }
-}
-
-/// The executor's three arenas as raw parts, so that independent ops of a
-/// program can run on two threads at once. An op's CPU call gets its
-/// operands from here as slices (see [`Op::run_cpu`]).
-#[derive(Clone, Copy)]
-pub(super) struct Arena {
-    data: *mut f32,
-    data_len: usize,
-    indices: *mut u32,
-    indices_len: usize,
-    counters: *mut u32,
-    counters_len: usize,
-}
-
-// SAFETY: an Arena is only shared between threads by `run_overlapped`, which
-// runs at the same time only ops that the program's OpGraph shows to touch
-// disjoint memory.
-unsafe impl Send for Arena {}
-unsafe impl Sync for Arena {}
-
-impl Arena {
-    fn check(&self, t: T) {
-        assert!(t.offset + t.len <= self.data_len, "tensor {t:?} outside the arena of {}", self.data_len);
-    }
-
-    fn check_u32(&self, u: U) {
-        assert!(u.offset + u.len <= self.indices_len, "u32 tensor {u:?} outside the arena of {}", self.indices_len);
-    }
-
-    fn check_slot(&self, slot: u32) {
-        assert!((slot as usize) < self.counters_len, "counter slot {slot} outside the {} counters", self.counters_len);
-    }
-
-    /// # Safety
-    /// No one writes `t` while the slice lives.
-    pub(super) unsafe fn read<'a>(&self, t: T) -> &'a [f32] {
-        self.check(t);
-        unsafe { std::slice::from_raw_parts(self.data.add(t.offset), t.len) }
-    }
-
-    /// # Safety
-    /// No one else reads or writes `t` while the slice lives.
-    pub(super) unsafe fn write<'a>(&self, t: T) -> &'a mut [f32] {
-        self.check(t);
-        unsafe { std::slice::from_raw_parts_mut(self.data.add(t.offset), t.len) }
-    }
-
-    /// # Safety
-    /// No one writes `u` while the slice lives.
-    pub(super) unsafe fn read_u32<'a>(&self, u: U) -> &'a [u32] {
-        self.check_u32(u);
-        unsafe { std::slice::from_raw_parts(self.indices.add(u.offset), u.len) }
-    }
-
-    /// # Safety
-    /// No one else reads or writes `u` while the slice lives.
-    pub(super) unsafe fn write_u32<'a>(&self, u: U) -> &'a mut [u32] {
-        self.check_u32(u);
-        unsafe { std::slice::from_raw_parts_mut(self.indices.add(u.offset), u.len) }
-    }
-
-    /// # Safety
-    /// No one writes the slot meanwhile.
-    pub(super) unsafe fn counter(&self, slot: u32) -> u32 {
-        self.check_slot(slot);
-        unsafe { *self.counters.add(slot as usize) }
-    }
-
-    /// # Safety
-    /// No one else reads or writes the slot while the reference lives.
-    pub(super) unsafe fn counter_mut<'a>(&self, slot: u32) -> &'a mut u32 {
-        self.check_slot(slot);
-        unsafe { &mut *self.counters.add(slot as usize) }
     }
 }
 
@@ -146,8 +72,8 @@ impl CpuExecutor {
         Ok(())
     }
 
-    fn arena(&mut self) -> Arena {
-        Arena {
+    fn arena(&mut self) -> CpuArena {
+        CpuArena {
             data: self.data.as_mut_ptr(),
             data_len: self.data.len(),
             indices: self.indices.as_mut_ptr(),
@@ -208,7 +134,7 @@ impl CpuExecutor {
 /// A program in flight on the pool: how many unfinished ops each op still
 /// waits for, and the first error.
 struct Schedule<'a> {
-    arena: Arena,
+    arena: CpuArena,
     ops: &'a [Op],
     graph: &'a OpGraph,
     waiting: Vec<AtomicU32>,
@@ -220,7 +146,7 @@ struct Schedule<'a> {
 /// every earlier op it conflicts with has finished, on whichever worker is
 /// free. In a backward pass, for example, a layer's weight gradient runs
 /// beside the next layer's input gradient.
-fn run_overlapped(arena: Arena, program: &Program) -> Result<()> {
+fn run_overlapped(arena: CpuArena, program: &Program) -> Result<()> {
     let graph = program.op_graph();
     let schedule = Schedule {
         arena,
@@ -280,6 +206,6 @@ fn run_from<'s>(s: &rayon::Scope<'s>, schedule: &'s Schedule<'s>, first: usize) 
 /// # Safety
 /// As [`Op::run_cpu`]: the arenas are live, and no other thread touches what
 /// this op writes, nor writes what it reads, while it runs.
-unsafe fn run_op(arena: Arena, op: &Op) -> Result<()> {
+unsafe fn run_op(arena: CpuArena, op: &Op) -> Result<()> {
     unsafe { op.run_cpu(&arena) }
 }

@@ -1,5 +1,5 @@
 //! Executors run [`Program`]s over a [`Graph`](super::graph::Graph)'s tensors: the native CPU
-//! twins ([`CpuExecutor`]) or a wgpu adapter ([`super::gpu_executor::GpuExecutor`]).
+//! twins ([`CpuExecutor`]) or a wgpu adapter (`GpuExecutor`).
 //! Training code talks to this trait only, so one training loop serves every
 //! executor.
 

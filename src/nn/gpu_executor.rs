@@ -10,9 +10,9 @@ use std::sync::Arc;
 
 use super::executor::Executor;
 use super::graph::{Graph, Program, T, U};
+use super::operands::{ConvBanks, GpuOpContext, f32_view, u32_view};
 use crate::error::Result;
 use crate::gpu::{self, DType, Gpu, GpuContext, GpuTensor};
-use crate::kernels::conv::{ConvBank, ConvBankGpu};
 
 pub struct GpuExecutor {
     gpu: Gpu,
@@ -54,64 +54,6 @@ impl GpuExecutor {
             out.push(op.gpu_dispatch(&mut ctx)?);
         }
         Ok(out)
-    }
-}
-
-/// What an op's GPU call sees (see [`Op::gpu_dispatch`](super::ops::Op)):
-/// the device, the step counters, views of the arenas, and the conv banks'
-/// compiled kernels.
-pub struct GpuOpContext<'a> {
-    pub gpu: &'a Gpu,
-    pub counters: &'a GpuTensor,
-    pub banks: &'a mut ConvBanks,
-    arena: &'a GpuTensor,
-    indices: &'a GpuTensor,
-}
-
-impl GpuOpContext<'_> {
-    /// The f32 tensor `t` as a view of the arena buffer.
-    pub fn view(&self, t: T) -> GpuTensor {
-        f32_view(self.arena, t)
-    }
-
-    /// The u32 tensor `u` as a view of the index buffer.
-    pub fn view_u32(&self, u: U) -> GpuTensor {
-        u32_view(self.indices, u)
-    }
-}
-
-fn f32_view(arena: &GpuTensor, t: T) -> GpuTensor {
-    GpuTensor {
-        buffer: arena.buffer.clone(),
-        offset: arena.offset + t.offset as u64 * 4,
-        len: t.len,
-        dtype: DType::F32,
-    }
-}
-
-fn u32_view(indices: &GpuTensor, u: U) -> GpuTensor {
-    GpuTensor {
-        buffer: indices.buffer.clone(),
-        offset: indices.offset + u.offset as u64 * 4,
-        len: u.len,
-        dtype: DType::U32,
-    }
-}
-
-/// Each conv bank's kernels, built once per distinct bank.
-#[derive(Default)]
-pub struct ConvBanks(Vec<(Arc<ConvBank>, ConvBankGpu)>);
-
-impl ConvBanks {
-    pub fn get(&mut self, gpu: &Gpu, bank: &Arc<ConvBank>) -> Result<&ConvBankGpu> {
-        let i = match self.0.iter().position(|(b, _)| Arc::ptr_eq(b, bank) || **b == **bank) {
-            Some(i) => i,
-            None => {
-                self.0.push((bank.clone(), ConvBankGpu::new(gpu, (**bank).clone())?));
-                self.0.len() - 1
-            }
-        };
-        Ok(&self.0[i].1)
     }
 }
 

@@ -13,41 +13,11 @@
 //! both executors draw the same numbers. Ops are declared once, in the op
 //! table of [`super::ops`].
 
-pub use super::ops::Op;
+pub use super::ops::{Footprint, Op};
+pub use super::tensor::{T, U};
 
 /// Tensor offsets are multiples of this many floats (256 bytes).
 pub const ALIGN: usize = 64;
-
-/// An f32 tensor: a range of the graph's arena.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub struct T {
-    pub offset: usize,
-    pub len: usize,
-}
-
-impl T {
-    /// One past the tensor's last value.
-    pub fn end(&self) -> usize {
-        self.offset + self.len
-    }
-
-    fn overlaps(&self, other: &T) -> bool {
-        self.offset < other.end() && other.offset < self.end()
-    }
-}
-
-/// A u32 tensor (arg-max indices): a range of the graph's u32 arena.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub struct U {
-    pub offset: usize,
-    pub len: usize,
-}
-
-impl U {
-    fn overlaps(&self, other: &U) -> bool {
-        self.offset < other.offset + other.len && other.offset < self.offset + self.len
-    }
-}
 
 /// The layout of every tensor of a model.
 #[derive(Clone, Debug, Default)]
@@ -240,36 +210,5 @@ impl Program {
         self.ops.push(op);
         self.graph = std::sync::OnceLock::new();
         self.id = next_program_id();
-    }
-}
-
-/// Everything an op reads and writes, in the three arenas: what the CPU
-/// scheduler orders ops by and the GPU executor binds. [`Op::footprint`]
-/// derives it from the op table's field roles (`tests/op_footprints.rs`
-/// checks that every op touches no more).
-#[derive(Clone, Debug, Default)]
-pub struct Footprint {
-    pub reads: Vec<T>,
-    pub writes: Vec<T>,
-    pub u32_reads: Vec<U>,
-    pub u32_writes: Vec<U>,
-    pub counter_reads: Vec<u32>,
-    pub counter_writes: Vec<u32>,
-}
-
-impl Footprint {
-    /// Whether either writes something the other reads or writes.
-    fn conflicts(&self, other: &Footprint) -> bool {
-        self.writes_into(other) || other.writes_into(self)
-    }
-
-    /// Whether `self` writes something `other` reads or writes.
-    fn writes_into(&self, other: &Footprint) -> bool {
-        let f32_touched = || other.reads.iter().chain(&other.writes);
-        let u32_touched = || other.u32_reads.iter().chain(&other.u32_writes);
-        let counters_touched = || other.counter_reads.iter().chain(&other.counter_writes);
-        self.writes.iter().any(|w| f32_touched().any(|t| w.overlaps(t)))
-            || self.u32_writes.iter().any(|w| u32_touched().any(|t| w.overlaps(t)))
-            || self.counter_writes.iter().any(|w| counters_touched().any(|t| t == w))
     }
 }

@@ -8,4 +8,6 @@ pub mod gpu_executor;
 pub mod graph;
 pub mod layers;
 pub mod lstm;
+pub mod operands;
 pub mod ops;
+pub mod tensor;

@@ -24,9 +24,8 @@
 
 use std::sync::Arc;
 
-use super::cpu_executor::Arena;
-use super::gpu_executor::GpuOpContext;
-use super::graph::{Footprint, T, U};
+use super::operands::{CpuArena, GpuOpContext, KeyAt};
+use super::tensor::{T, U};
 use crate::error::Result;
 use crate::gpu::Dispatch;
 use crate::kernels::conv::ConvBank;
@@ -38,13 +37,6 @@ use crate::kernels::optim::AdamConfig;
 use crate::kernels::replay::GatherShape;
 use crate::kernels::rng::{Distribution, RngKey};
 use crate::kernels::{conv, dense, elementwise, loss, lstm, optim, policy, reduce, replay, rng};
-
-/// A random stream's key with its counter's current value: what a CPU twin draws from.
-#[derive(Clone, Copy, Debug)]
-pub struct KeyAt {
-    pub key: RngKey,
-    pub counter: u32,
-}
 
 /// The type of a field with this role.
 #[rustfmt::skip]
@@ -144,7 +136,7 @@ macro_rules! op_table {
             /// touch what this op writes, nor write what it reads, while it
             /// runs (one op at a time, or ops the program's
             /// [`OpGraph`](super::graph::OpGraph) leaves free to overlap).
-            pub(super) unsafe fn run_cpu(&self, arena: &Arena) -> Result<()> {
+            pub(super) unsafe fn run_cpu(&self, arena: &CpuArena) -> Result<()> {
                 match self.clone() {
                     $( Op::$name { $( $field, )* } => {
                         $( let $field = op_cpu_arg!(arena, $role $field); )*
@@ -380,4 +372,35 @@ op_table! {
         dlog_alpha[0] = g;
     }
     gpu(k) => { policy::entropy_temperature(k.gpu, &log_alpha, &logp, &dlog_alpha, &loss, target_entropy)? }
+}
+
+/// Everything an op reads and writes, in the three arenas: what the CPU
+/// scheduler orders ops by and the GPU executor binds. [`Op::footprint`]
+/// derives it from the op table's field roles (`tests/op_footprints.rs`
+/// checks that every op touches no more).
+#[derive(Clone, Debug, Default)]
+pub struct Footprint {
+    pub reads: Vec<T>,
+    pub writes: Vec<T>,
+    pub u32_reads: Vec<U>,
+    pub u32_writes: Vec<U>,
+    pub counter_reads: Vec<u32>,
+    pub counter_writes: Vec<u32>,
+}
+
+impl Footprint {
+    /// Whether either writes something the other reads or writes.
+    pub(super) fn conflicts(&self, other: &Footprint) -> bool {
+        self.writes_into(other) || other.writes_into(self)
+    }
+
+    /// Whether `self` writes something `other` reads or writes.
+    fn writes_into(&self, other: &Footprint) -> bool {
+        let f32_touched = || other.reads.iter().chain(&other.writes);
+        let u32_touched = || other.u32_reads.iter().chain(&other.u32_writes);
+        let counters_touched = || other.counter_reads.iter().chain(&other.counter_writes);
+        self.writes.iter().any(|w| f32_touched().any(|t| w.overlaps(t)))
+            || self.u32_writes.iter().any(|w| u32_touched().any(|t| w.overlaps(t)))
+            || self.counter_writes.iter().any(|w| counters_touched().any(|t| t == w))
+    }
 }

@@ -129,8 +129,8 @@ pub fn dot(out: &[f32], weights: &[f32]) -> f64 {
 
 /// VDFP with every layer a few units wide and a short window of `window`:
 /// the whole model's programs in milliseconds, every ablation still buildable.
-pub fn small_vdfp(window: usize) -> vdfp_gpu::algo::vdfp_config::VdfpConfig {
-    vdfp_gpu::algo::vdfp_config::VdfpConfig {
+pub fn small_vdfp(window: usize) -> vdfp_gpu::algo::config::vdfp::VdfpConfig {
+    vdfp_gpu::algo::config::vdfp::VdfpConfig {
         window,
         predictor_hidden: vec![9, 6],
         lstm_hidden: 6,

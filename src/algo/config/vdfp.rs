@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::check;
+use super::check;
 use crate::nn::layers::InitScheme;
 
 /// How the CVAE combines the condition (s, a) with its stream (m in the
