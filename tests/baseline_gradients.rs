@@ -80,8 +80,9 @@ fn sac_programs_match_finite_differences() {
     let m = SacModel::build(OBS, ACT, &cfg, 5).unwrap();
     let io = m.io;
     let sets = [&m.actor, &m.critic1, &m.critic2, &m.critic1_target, &m.critic2_target];
-    let mut exec = executor(&m.graph, &sets, &[io.states, io.actions, io.rewards, io.next_states], 21);
-    dones(&mut exec, io.dones);
+    let mut exec =
+        executor(&m.graph, &sets, &[io.batch.states, io.batch.actions, io.batch.rewards, io.batch.next_states], 21);
+    dones(&mut exec, io.batch.dones);
     exec.set(io.ones, &[1.0; BATCH]).unwrap();
     exec.set(m.log_alpha, &[(0.3f32).ln()]).unwrap();
     check(&mut exec, &m.train_critics, &[io.loss_critic1, io.loss_critic2], &m.critic1, 1);
@@ -104,8 +105,9 @@ fn ddsr_programs_match_finite_differences() {
     let m = DdsrModel::build(OBS, ACT, &cfg).unwrap();
     let io = m.io;
     let sets = [&m.actor, &m.actor_target, &m.features, &m.reward, &m.sr, &m.sr_target];
-    let mut exec = executor(&m.graph, &sets, &[io.states, io.actions, io.rewards, io.next_states], 22);
-    dones(&mut exec, io.dones);
+    let mut exec =
+        executor(&m.graph, &sets, &[io.batch.states, io.batch.actions, io.batch.rewards, io.batch.next_states], 22);
+    dones(&mut exec, io.batch.dones);
     exec.set(io.ones_row, &[1.0; 4]).unwrap();
     let features = [io.loss_reward, io.loss_reconstruction];
     check(&mut exec, &m.train_features, &features, &m.features, 1);
@@ -170,8 +172,9 @@ fn ddsr_targets_use_phi_of_s_and_the_action_joins_at_the_second_layer() {
     assert_eq!(shape("sr.hidden1.weight"), [9 + ACT, 5], "the action joins at the second");
     let io = m.io;
     let sets = [&m.actor, &m.actor_target, &m.features, &m.reward, &m.sr, &m.sr_target];
-    let mut exec = executor(&m.graph, &sets, &[io.states, io.actions, io.rewards, io.next_states], 31);
-    exec.set(io.dones, &[1.0; BATCH]).unwrap();
+    let mut exec =
+        executor(&m.graph, &sets, &[io.batch.states, io.batch.actions, io.batch.rewards, io.batch.next_states], 31);
+    exec.set(io.batch.dones, &[1.0; BATCH]).unwrap();
     exec.set(io.ones_row, &[1.0; 4]).unwrap();
     let named =
         |name: &str| m.graph.named().iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("tensor {name}")).1;

@@ -55,11 +55,8 @@ impl Critic {
 /// Host-facing tensors.
 #[derive(Clone, Copy, Debug)]
 pub struct DdpgIo {
-    pub states: T,
-    pub actions: T,
-    pub rewards: T,
-    pub next_states: T,
-    pub dones: T,
+    /// The replay batch.
+    pub batch: TransitionInputs,
     pub act_state: T,
     pub act_action: T,
     pub loss_critic: T,
@@ -117,11 +114,7 @@ impl DdpgModel {
         };
 
         let io = DdpgIo {
-            states: g.tensor("in.states", b * obs),
-            actions: g.tensor("in.actions", b * act),
-            rewards: g.tensor("in.rewards", b),
-            next_states: g.tensor("in.next_states", b * obs),
-            dones: g.tensor("in.dones", b),
+            batch: TransitionInputs::allocate(&mut g, b, obs, act),
             act_state: g.tensor("in.act_state", obs),
             act_action: g.tensor("out.act_action", act),
             loss_critic: g.tensor("out.loss_critic", 1),
@@ -136,11 +129,11 @@ impl DdpgModel {
 
         // train_critic: y = r + gamma (1 - done) Q'(s', pi'(s')); minimise (Q(s, a) - y)^2.
         let mut t = Tape::new(&mut g, "train_critic");
-        let next_pi = t.mlp("next_pi", &target_actor_layers, io.next_states, b, Activation::Tanh);
-        let q_next = crit_t.q(&mut t, "target", io.next_states, next_pi, b);
+        let next_pi = t.mlp("next_pi", &target_actor_layers, io.batch.next_states, b, Activation::Tanh);
+        let q_next = crit_t.q(&mut t, "target", io.batch.next_states, next_pi, b);
         let y = t.new_tensor("y", b);
-        t.constant(Op::TdTarget { reward: io.rewards, done: io.dones, q_next, y, gamma: cfg.gamma as f32 });
-        let q = crit.q(&mut t, "online", io.states, io.actions, b);
+        t.constant(Op::TdTarget { reward: io.batch.rewards, done: io.batch.dones, q_next, y, gamma: cfg.gamma as f32 });
+        let q = crit.q(&mut t, "online", io.batch.states, io.batch.actions, b);
         t.constant(Op::CopyCols { src: q, dst: io.q_values, shape: CopyCols::all(b) });
         t.mse_loss(q, y, io.loss_critic, 1.0);
         t.backward(io.loss_critic, &[&critic]);
@@ -149,8 +142,8 @@ impl DdpgModel {
 
         // train_actor: maximise Q(s, pi(s)) through the critic.
         let mut t = Tape::new(&mut g, "train_actor");
-        let pi = t.mlp("pi", &actor_layers, io.states, b, Activation::Tanh);
-        let q = crit.q(&mut t, "critic", io.states, pi, b);
+        let pi = t.mlp("pi", &actor_layers, io.batch.states, b, Activation::Tanh);
+        let q = crit.q(&mut t, "critic", io.batch.states, pi, b);
         t.sum_all(q, io.loss_actor, -1.0 / b as f32);
         t.backward(io.loss_actor, &[&actor]);
         actor.adam_step(t.program());
@@ -215,14 +208,7 @@ impl OffPolicyModel for DdpgModel {
     }
 
     fn inputs(&self) -> TransitionInputs {
-        let io = self.io;
-        TransitionInputs {
-            states: io.states,
-            actions: io.actions,
-            rewards: io.rewards,
-            next_states: io.next_states,
-            dones: io.dones,
-        }
+        self.io.batch
     }
 
     fn act(&self) -> (&Program, T, T) {

@@ -37,11 +37,8 @@ use crate::nn::layers::{Dense, DenseIndex, InitScheme, ParamSet, ParamSetBuilder
 /// Host-facing tensors.
 #[derive(Clone, Copy, Debug)]
 pub struct DdsrIo {
-    pub states: T,
-    pub actions: T,
-    pub rewards: T,
-    pub next_states: T,
-    pub dones: T,
+    /// The replay batch.
+    pub batch: TransitionInputs,
     pub act_state: T,
     pub act_action: T,
     pub loss_sr: T,
@@ -123,11 +120,7 @@ impl DdsrModel {
         let (sr_l, sr_t_l) = (sr.dense_layers(&s_idx), sr_target.dense_layers(&st_idx));
 
         let io = DdsrIo {
-            states: g.tensor("in.states", b * obs),
-            actions: g.tensor("in.actions", b * act),
-            rewards: g.tensor("in.rewards", b),
-            next_states: g.tensor("in.next_states", b * obs),
-            dones: g.tensor("in.dones", b),
+            batch: TransitionInputs::allocate(&mut g, b, obs, act),
             act_state: g.tensor("in.act_state", obs),
             act_action: g.tensor("out.act_action", act),
             loss_sr: g.tensor("out.loss_sr", 1),
@@ -157,11 +150,11 @@ impl DdsrModel {
 
         // train_features: phi(s), its reward prediction phi(s) . w and its reconstruction of s.
         let mut t = Tape::new(&mut g, "train_features");
-        let phi = t.mlp("phi", &rep_l, io.states, b, Activation::Identity);
+        let phi = t.mlp("phi", &rep_l, io.batch.states, b, Activation::Identity);
         let r_pred = t.linear("r_pred", (w_reward, dw_reward), phi, b, 1);
-        t.mse_loss(r_pred, io.rewards, io.loss_reward, 1.0);
+        t.mse_loss(r_pred, io.batch.rewards, io.loss_reward, 1.0);
         let reconstructed = t.mlp("reconstruction", &rec_l, phi, b, Activation::Identity);
-        t.mse_loss(reconstructed, io.states, io.loss_reconstruction, 1.0);
+        t.mse_loss(reconstructed, io.batch.states, io.loss_reconstruction, 1.0);
         t.backward_sum(&[io.loss_reward, io.loss_reconstruction], &[&features, &reward]);
         features.adam_step(t.program());
         reward.adam_step(t.program());
@@ -169,13 +162,13 @@ impl DdsrModel {
 
         // train_sr: m(s, a) <- phi(s) + gamma (1 - done) m'(s', pi'(s')), as DSR and the authors have it.
         let mut t = Tape::new(&mut g, "train_sr");
-        let phi = t.mlp("phi", &rep_l, io.states, b, Activation::Identity);
-        let phi_next = t.mlp("phi_next", &rep_l, io.next_states, b, Activation::Identity);
-        let next_pi = t.mlp("next_pi", &actor_t_l, io.next_states, b, Activation::Tanh);
+        let phi = t.mlp("phi", &rep_l, io.batch.states, b, Activation::Identity);
+        let phi_next = t.mlp("phi_next", &rep_l, io.batch.next_states, b, Activation::Identity);
+        let next_pi = t.mlp("next_pi", &actor_t_l, io.batch.next_states, b, Activation::Tanh);
         let m_next = successor(&mut t, "target", &sr_t_l, phi_next, next_pi, b);
         let (dones_wide, y) = (t.new_tensor("dones_wide", b * d), t.new_tensor("y", b * d));
         t.constant(Op::Matmul {
-            a: io.dones,
+            a: io.batch.dones,
             b: io.ones_row,
             bias: None,
             c: dones_wide,
@@ -184,7 +177,7 @@ impl DdsrModel {
             accumulate: false,
         });
         t.constant(Op::TdTarget { reward: phi, done: dones_wide, q_next: m_next, y, gamma: cfg.gamma as f32 });
-        let m = successor(&mut t, "online", &sr_l, phi, io.actions, b);
+        let m = successor(&mut t, "online", &sr_l, phi, io.batch.actions, b);
         t.mse_loss(m, y, io.loss_sr, 1.0);
         t.backward(io.loss_sr, &[&sr]);
         sr.adam_step(t.program());
@@ -193,8 +186,8 @@ impl DdsrModel {
 
         // train_actor: maximise Q(s, pi(s)) = m(phi(s), pi(s)) . w.
         let mut t = Tape::new(&mut g, "train_actor");
-        let phi = t.mlp("phi", &rep_l, io.states, b, Activation::Identity);
-        let pi = t.mlp("pi", &actor_l, io.states, b, Activation::Tanh);
+        let phi = t.mlp("phi", &rep_l, io.batch.states, b, Activation::Identity);
+        let pi = t.mlp("pi", &actor_l, io.batch.states, b, Activation::Tanh);
         let m = successor(&mut t, "sr", &sr_l, phi, pi, b);
         let q = t.linear("q", (w_reward, dw_reward), m, b, 1);
         t.sum_all(q, io.loss_actor, -1.0 / b as f32);
@@ -255,14 +248,7 @@ impl OffPolicyModel for DdsrModel {
     }
 
     fn inputs(&self) -> TransitionInputs {
-        let io = self.io;
-        TransitionInputs {
-            states: io.states,
-            actions: io.actions,
-            rewards: io.rewards,
-            next_states: io.next_states,
-            dones: io.dones,
-        }
+        self.io.batch
     }
 
     fn act(&self) -> (&Program, T, T) {

@@ -34,11 +34,8 @@ use crate::nn::layers::{Dense, Init, InitScheme, ParamSet, ParamSetBuilder, mlp_
 /// Host-facing tensors.
 #[derive(Clone, Copy, Debug)]
 pub struct SacIo {
-    pub states: T,
-    pub actions: T,
-    pub rewards: T,
-    pub next_states: T,
-    pub dones: T,
+    /// The replay batch.
+    pub batch: TransitionInputs,
     pub act_state: T,
     pub act_action: T,
     pub sample_action: T,
@@ -143,11 +140,7 @@ impl SacModel {
             sets.try_into().ok().expect("four critics");
 
         let io = SacIo {
-            states: g.tensor("in.states", b * obs),
-            actions: g.tensor("in.actions", b * act),
-            rewards: g.tensor("in.rewards", b),
-            next_states: g.tensor("in.next_states", b * obs),
-            dones: g.tensor("in.dones", b),
+            batch: TransitionInputs::allocate(&mut g, b, obs, act),
             act_state: g.tensor("in.act_state", obs),
             act_action: g.tensor("out.act_action", act),
             sample_action: g.tensor("out.sample_action", act),
@@ -179,16 +172,22 @@ impl SacModel {
         let critic_slot = g.counter();
         let mut t = Tape::new(&mut g, "train_critics");
         t.constant(Op::CounterIncrement { slot: critic_slot });
-        let head = t.mlp("next_pi", &actor_l, io.next_states, b, Activation::Identity);
+        let head = t.mlp("next_pi", &actor_l, io.batch.next_states, b, Activation::Identity);
         let (next_a, next_logp) = t.squashed_gaussian("next_pi", head, b, clip, true, stream(23, critic_slot));
-        let q1_next = q1t.q_on(&mut t, "target1", io.next_states, next_a, b);
-        let q2_next = q2t.q_on(&mut t, "target2", io.next_states, next_a, b);
+        let q1_next = q1t.q_on(&mut t, "target1", io.batch.next_states, next_a, b);
+        let q2_next = q2t.q_on(&mut t, "target2", io.batch.next_states, next_a, b);
         let (q_min, soft, y) = (t.new_tensor("q_min", b), t.new_tensor("soft_value", b), t.new_tensor("y", b));
         t.constant(Op::Minimum { a: q1_next, b: q2_next, out: q_min });
         t.constant(Op::AddExpScaled { a: q_min, b: next_logp, log_s: log_alpha, out: soft, k: -1.0 });
-        t.constant(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: soft, y, gamma: cfg.gamma as f32 });
+        t.constant(Op::TdTarget {
+            reward: io.batch.rewards,
+            done: io.batch.dones,
+            q_next: soft,
+            y,
+            gamma: cfg.gamma as f32,
+        });
         let critics = [(&q1, &critic1, io.loss_critic1), (&q2, &critic2, io.loss_critic2)];
-        let q1_sa = QNet::fit_pair(&mut t, critics, (io.states, io.actions), y, b);
+        let q1_sa = QNet::fit_pair(&mut t, critics, (io.batch.states, io.batch.actions), y, b);
         t.constant(Op::CopyCols { src: q1_sa, dst: io.q_values, shape: whole(b, 1) });
         let train_critics = t.finish();
 
@@ -197,10 +196,10 @@ impl SacModel {
         let actor_slot = g.counter();
         let mut t = Tape::new(&mut g, "train_actor");
         t.constant(Op::CounterIncrement { slot: actor_slot });
-        let head = t.mlp("pi", &actor_l, io.states, b, Activation::Identity);
+        let head = t.mlp("pi", &actor_l, io.batch.states, b, Activation::Identity);
         let (action, logp) = t.squashed_gaussian("pi", head, b, clip, true, stream(24, actor_slot));
-        let q1_pi = q1.q_on(&mut t, "q1", io.states, action, b);
-        let q2_pi = q2.q_on(&mut t, "q2", io.states, action, b);
+        let q1_pi = q1.q_on(&mut t, "q1", io.batch.states, action, b);
+        let q2_pi = q2.q_on(&mut t, "q2", io.batch.states, action, b);
         let q_min = t.minimum("q_min", q1_pi, q2_pi);
         // loss = mean(alpha logp - min Q) = -(1/B) sum(min Q - alpha logp)
         let objective = t.add_exp_scaled("objective", q_min, logp, log_alpha, -1.0);
@@ -279,14 +278,7 @@ impl OffPolicyModel for SacModel {
     }
 
     fn inputs(&self) -> TransitionInputs {
-        let io = self.io;
-        TransitionInputs {
-            states: io.states,
-            actions: io.actions,
-            rewards: io.rewards,
-            next_states: io.next_states,
-            dones: io.dones,
-        }
+        self.io.batch
     }
 
     fn act(&self) -> (&Program, T, T) {

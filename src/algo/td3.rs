@@ -29,11 +29,8 @@ use crate::nn::layers::{InitScheme, ParamSet, actor_builder};
 /// Host-facing tensors.
 #[derive(Clone, Copy, Debug)]
 pub struct Td3Io {
-    pub states: T,
-    pub actions: T,
-    pub rewards: T,
-    pub next_states: T,
-    pub dones: T,
+    /// The replay batch.
+    pub batch: TransitionInputs,
     pub act_state: T,
     pub act_action: T,
     pub loss_critic: T,
@@ -85,11 +82,7 @@ impl Td3Model {
         let q2t = QNet { layers: critic2_target.dense_layers(&c2t_idx) };
 
         let io = Td3Io {
-            states: g.tensor("in.states", b * obs),
-            actions: g.tensor("in.actions", b * act),
-            rewards: g.tensor("in.rewards", b),
-            next_states: g.tensor("in.next_states", b * obs),
-            dones: g.tensor("in.dones", b),
+            batch: TransitionInputs::allocate(&mut g, b, obs, act),
             act_state: g.tensor("in.act_state", obs),
             act_action: g.tensor("out.act_action", act),
             loss_critic: g.tensor("out.loss_critic1", 1),
@@ -118,7 +111,7 @@ impl Td3Model {
             t.new_tensor("y", b),
         );
         t.constant(Op::CounterIncrement { slot: noise_slot });
-        let next_pi = t.mlp("next_pi", &actor_t_l, io.next_states, b, Activation::Tanh);
+        let next_pi = t.mlp("next_pi", &actor_t_l, io.batch.next_states, b, Activation::Tanh);
         // noise = policy_noise * clip(N(0, 1), -noise_clip / policy_noise, +...) = clip(N(0, policy_noise^2), -noise_clip, noise_clip)
         t.constant(Op::ReparamForward {
             mu: zeros,
@@ -130,19 +123,25 @@ impl Td3Model {
             key,
         });
         t.constant(Op::AddClamp { a: next_pi, b: noise, out: next_a, lo: -1.0, hi: 1.0 });
-        let q1_next = q1t.q_on(&mut t, "target1", io.next_states, next_a, b);
-        let q2_next = q2t.q_on(&mut t, "target2", io.next_states, next_a, b);
+        let q1_next = q1t.q_on(&mut t, "target1", io.batch.next_states, next_a, b);
+        let q2_next = q2t.q_on(&mut t, "target2", io.batch.next_states, next_a, b);
         t.constant(Op::Minimum { a: q1_next, b: q2_next, out: q_min });
-        t.constant(Op::TdTarget { reward: io.rewards, done: io.dones, q_next: q_min, y, gamma: cfg.gamma as f32 });
+        t.constant(Op::TdTarget {
+            reward: io.batch.rewards,
+            done: io.batch.dones,
+            q_next: q_min,
+            y,
+            gamma: cfg.gamma as f32,
+        });
         let critics = [(&q1, &critic1, io.loss_critic), (&q2, &critic2, io.loss_critic2)];
-        let q1_sa = QNet::fit_pair(&mut t, critics, (io.states, io.actions), y, b);
+        let q1_sa = QNet::fit_pair(&mut t, critics, (io.batch.states, io.batch.actions), y, b);
         t.constant(Op::CopyCols { src: q1_sa, dst: io.q_values, shape: CopyCols::all(b) });
         let train_critics = t.finish();
 
         // train_actor (every policy_delay critic updates): maximise Q1(s, pi(s)), then the soft target updates.
         let mut t = Tape::new(&mut g, "train_actor");
-        let pi = t.mlp("pi", &actor_l, io.states, b, Activation::Tanh);
-        let q = q1.q_on(&mut t, "q1", io.states, pi, b);
+        let pi = t.mlp("pi", &actor_l, io.batch.states, b, Activation::Tanh);
+        let q = q1.q_on(&mut t, "q1", io.batch.states, pi, b);
         t.sum_all(q, io.loss_actor, -1.0 / b as f32);
         t.backward(io.loss_actor, &[&actor]);
         actor.adam_step(t.program());
@@ -200,14 +199,7 @@ impl OffPolicyModel for Td3Model {
     }
 
     fn inputs(&self) -> TransitionInputs {
-        let io = self.io;
-        TransitionInputs {
-            states: io.states,
-            actions: io.actions,
-            rewards: io.rewards,
-            next_states: io.next_states,
-            dones: io.dones,
-        }
+        self.io.batch
     }
 
     fn act(&self) -> (&Program, T, T) {

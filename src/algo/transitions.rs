@@ -143,6 +143,19 @@ pub struct TransitionInputs {
     pub dones: T,
 }
 
+impl TransitionInputs {
+    /// A batch of `batch` transitions of a task with `obs` observations and `act` actions.
+    pub fn allocate(g: &mut Graph, batch: usize, obs: usize, act: usize) -> Self {
+        TransitionInputs {
+            states: g.tensor("in.states", batch * obs),
+            actions: g.tensor("in.actions", batch * act),
+            rewards: g.tensor("in.rewards", batch),
+            next_states: g.tensor("in.next_states", batch * obs),
+            dones: g.tensor("in.dones", batch),
+        }
+    }
+}
+
 /// Executor, replay and the schedule knobs shared by DDPG and TD3.
 pub struct OffPolicyCore {
     pub exec: Box<dyn Executor>,
