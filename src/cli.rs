@@ -209,9 +209,15 @@ pub enum BenchCommand {
         /// Seconds per component and executor (a positive number).
         #[arg(long, default_value_t = 2.0, value_parser = positive_seconds, allow_hyphen_values = true)]
         seconds: f64,
+        /// Seconds of the real `train` loop per executor (a positive number).
+        #[arg(long, default_value_t = 20.0, value_parser = positive_seconds, allow_hyphen_values = true)]
+        loop_seconds: f64,
         /// Also time every op of the CPU twins and print where the time goes.
         #[arg(long)]
         profile: bool,
+        /// Print only the real loop's figures, one JSON object per executor and line.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -233,11 +239,21 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Bench { what: BenchCommand::Kernels { device, quick, budget_ms, filter } } => {
             bench_kernels(&device, quick, filter.as_deref(), Duration::from_millis(budget_ms))
         }
-        Command::Bench { what: BenchCommand::Train { device, algo, config, mut sets, seconds, profile } } => {
+        Command::Bench {
+            what: BenchCommand::Train { device, algo, config, mut sets, seconds, loop_seconds, profile, json },
+        } => {
             if let Some(algo) = algo {
                 sets.insert(0, format!("algo=\"{algo}\""));
             }
-            crate::bench::train::bench_train(&device, config.as_deref(), &sets, seconds, profile)
+            crate::bench::train::bench_train(&crate::bench::train::BenchTrainOptions {
+                device: &device,
+                config_file: config.as_deref(),
+                sets: &sets,
+                seconds,
+                loop_seconds,
+                profile,
+                json,
+            })
         }
         Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),
         Command::Env { what: EnvCommand::Rollout { task, seed, steps } } => env_rollout(&task, seed, steps),

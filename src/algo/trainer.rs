@@ -75,6 +75,8 @@ pub struct Progress {
     pub steps_per_second: f64,
     /// The latest evaluation: (step, mean, std).
     pub last_eval: Option<(u64, f64, f64)>,
+    /// The executor's running totals (for `bench train`'s counts per step).
+    pub counts: crate::nn::counts::ExecutorCounts,
 }
 
 /// Mixes a seed with a purpose and an index into an independent stream seed.
@@ -246,6 +248,13 @@ pub trait Agent {
     /// tensors, and the agent's own counters.
     fn save(&mut self) -> Result<AgentState, TrainError>;
     fn load(&mut self, state: AgentState) -> Result<(), LoadError>;
+    /// For benchmarks of the steady loop: fills the replay store with
+    /// synthetic data and returns the first step of the agent's steady
+    /// phase (past any random collection and pre-training), where the loop
+    /// can start.
+    fn prefill_for_benchmark(&mut self) -> Result<u64, TrainError> {
+        Ok(0)
+    }
 }
 
 /// The loop's own state, around an agent.
@@ -291,6 +300,12 @@ impl<'a> Trainer<'a> {
 
     pub fn step(&self) -> u64 {
         self.step
+    }
+
+    /// Starts a fresh trainer at `step` instead of 0 (benchmarks of the
+    /// steady loop, after [`Agent::prefill_for_benchmark`]).
+    pub fn start_at(&mut self, step: u64) {
+        self.step = step;
     }
 
     /// Loads a checkpoint taken by a run with the same config.
@@ -568,6 +583,7 @@ impl<'a> Trainer<'a> {
                     mean_return: mean,
                     steps_per_second: sps(&start, self.step - start_step),
                     last_eval: self.last_eval_step.zip(self.last_eval).map(|(at, (m, sd))| (at, m, sd)),
+                    counts: self.agent.executor().counts(),
                 });
             }
         }

@@ -412,6 +412,21 @@ impl<M: OffPolicyModel> Agent for OffPolicyAgent<M> {
         self.model.read_metrics(self.core.exec.as_mut(), self.updates)
     }
 
+    /// Random transitions, as many as the random phase would have stored.
+    fn prefill_for_benchmark(&mut self) -> Result<u64, TrainError> {
+        use rand::{Rng, SeedableRng};
+        let (obs, act) = (self.model.inputs().states.len, self.model.inputs().actions.len);
+        let (obs, act) = (obs / self.core.batch_size, act / self.core.batch_size);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let n = self.core.random_steps.max(self.core.batch_size as u64);
+        let mut random = |len: usize| -> Vec<f32> { (0..len).map(|_| rng.random_range(-1.0..1.0)).collect() };
+        for i in 0..n {
+            let (s, a, next) = (random(obs), random(act), random(obs));
+            self.core.replay.push(&s, &a, 0.1, &next, i % 1000 == 999);
+        }
+        Ok(self.core.random_steps)
+    }
+
     fn executor(&mut self) -> &mut dyn Executor {
         self.core.exec.as_mut()
     }

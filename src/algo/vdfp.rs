@@ -359,6 +359,12 @@ impl Agent for VdfpAgent {
         self.return_updates = saved_counter(&counters, "return_updates")?;
         Ok(())
     }
+
+    /// Synthetic episodes (see [`VdfpAgent::fill_replay_synthetic`]); the steady loop starts after pre-training.
+    fn prefill_for_benchmark(&mut self) -> Result<u64, TrainError> {
+        self.fill_replay_synthetic(9);
+        Ok(self.config.vdfp.pretrain_until)
+    }
 }
 
 /// Writes an episode's steps into the executor's ring at its offset.

@@ -1,13 +1,24 @@
-//! `vdfp-gpu bench train`: env steps per second of the training loop on
-//! each executor, the components it is made of, the logs' cost and (with
-//! `--profile`) where the CPU twins' time goes, op by op.
+//! `vdfp-gpu bench train`: env steps per second of the `train` loop itself
+//! on each executor (wall clock, past pre-training, with the config's
+//! evaluation, logs and checkpoints) and what each env step dispatches,
+//! submits, uploads and reads back; then the components the loop is made
+//! of, the logs' cost and (with `--profile`) where the CPU twins' time goes,
+//! op by op. `--json` prints the loop's figures as one JSON object per
+//! executor and nothing else.
 
 use std::path::Path;
 
 use anyhow::Result;
 
-use crate::agents::{agent, executor};
+use serde::Serialize;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
+
+use crate::agents::{agent, executor};
+use crate::algo::trainer::Trainer;
+use crate::gpu::DeviceChoice;
+use crate::nn::counts::ExecutorCounts;
+use crate::run::RunDir;
 
 use crate::algo::config::vdfp::ReturnSchedule;
 use crate::algo::trainer::PURPOSE_BATCH;
@@ -17,14 +28,34 @@ use crate::config::RunConfig;
 use crate::env::Task;
 use crate::nn::graph::Graph;
 
-pub fn bench_train(
-    device: &str,
-    config_file: Option<&Path>,
-    sets: &[String],
-    seconds: f64,
-    profile: bool,
-) -> Result<()> {
+/// What `bench train` measures and prints.
+pub struct BenchTrainOptions<'a> {
+    pub device: &'a str,
+    pub config_file: Option<&'a Path>,
+    pub sets: &'a [String],
+    /// Seconds per component and executor.
+    pub seconds: f64,
+    /// Seconds of the real loop per executor.
+    pub loop_seconds: f64,
+    pub profile: bool,
+    /// Only the real loop's figures, as JSON lines.
+    pub json: bool,
+}
+
+pub fn bench_train(options: &BenchTrainOptions) -> Result<()> {
+    let BenchTrainOptions { device, config_file, sets, seconds, loop_seconds, profile, json } = *options;
     let config = RunConfig::from_file_and_sets(config_file, sets)?;
+    let timings: Vec<LoopTiming> = super::bench_devices(device)?
+        .into_iter()
+        .map(|d| time_train_loop(&config, d, loop_seconds))
+        .collect::<Result<_>>()?;
+    if json {
+        for t in &timings {
+            println!("{}", serde_json::to_string(t)?);
+        }
+        return Ok(());
+    }
+    print_loop_table(&config, loop_seconds, &timings);
     if config.algo != "vdfp" {
         return bench_agent(device, &config, seconds, profile);
     }
@@ -64,6 +95,108 @@ pub fn bench_train(
     print_logging_cost(crate::algo::vdfp::METRICS.len(), seconds, loop_per_episode)?;
     print_profiles(&profiles);
     Ok(())
+}
+
+/// The `train` loop on one executor: env steps per second by wall clock
+/// and the executor's work per env step, over the same steps.
+#[derive(Clone, Debug, Serialize)]
+pub struct LoopTiming {
+    pub executor: String,
+    pub adapter: Option<String>,
+    pub algo: String,
+    pub task: String,
+    /// Runs trained by the process (one; many-seed runs are not built yet).
+    pub seeds: u32,
+    pub steps: u64,
+    pub seconds: f64,
+    pub steps_per_s: f64,
+    pub dispatches_per_step: f64,
+    pub compute_passes_per_step: f64,
+    pub submits_per_step: f64,
+    pub uploads_per_step: f64,
+    pub upload_bytes_per_step: f64,
+    pub readbacks_per_step: f64,
+    pub readback_bytes_per_step: f64,
+}
+
+/// Times the `train` loop for `seconds` on `device`: the agent's replay
+/// pre-filled with synthetic data, the loop started at its steady phase
+/// (past random collection and pre-training), in a scratch run folder, with
+/// the config's evaluation, logging and checkpoints. The first tenth of the
+/// time (GPU program compiles) is not counted.
+pub fn time_train_loop(config: &RunConfig, device: DeviceChoice, seconds: f64) -> Result<LoopTiming> {
+    let mut agent = agent(config, device)?;
+    let (executor, adapter) = (agent.executor().describe(), agent.executor().adapter());
+    let start_step = agent.prefill_for_benchmark()?;
+    let mut config = config.clone();
+    config.total_steps = start_step + 1_000_000_000;
+    let scratch = std::env::temp_dir().join(format!("vdfp-gpu-bench-loop-{}", std::process::id()));
+    config.run.dir = scratch.display().to_string();
+    let run = RunDir::create(&config)?;
+    let mut trainer = Trainer::new(&config, agent)?;
+    trainer.start_at(start_step);
+    let stop = AtomicBool::new(false);
+    let began = Instant::now();
+    let mut first: Option<(Instant, u64, ExecutorCounts)> = None;
+    let mut last: Option<(Instant, u64, ExecutorCounts)> = None;
+    let result = trainer.train(&run, &stop, |p| {
+        let now = Instant::now();
+        match first {
+            None if (now - began).as_secs_f64() >= seconds / 10.0 => first = Some((now, p.step, p.counts)),
+            Some((t0, ..)) if last.is_none() && (now - t0).as_secs_f64() >= seconds => {
+                last = Some((now, p.step, p.counts));
+                stop.store(true, Ordering::Relaxed);
+            }
+            _ => {}
+        }
+    });
+    let _ = std::fs::remove_dir_all(&scratch);
+    result?;
+    let ((t0, s0, c0), (t1, s1, c1)) = first.zip(last).expect("the loop ran until the deadline");
+    let steps = s1 - s0;
+    let counts = c1.since(&c0);
+    let per_step = |x: u64| x as f64 / steps as f64;
+    let elapsed = (t1 - t0).as_secs_f64();
+    Ok(LoopTiming {
+        executor,
+        adapter,
+        algo: config.algo.clone(),
+        task: config.env.task.clone(),
+        seeds: 1,
+        steps,
+        seconds: elapsed,
+        steps_per_s: steps as f64 / elapsed,
+        dispatches_per_step: per_step(counts.dispatches),
+        compute_passes_per_step: per_step(counts.compute_passes),
+        submits_per_step: per_step(counts.submits),
+        uploads_per_step: per_step(counts.uploads),
+        upload_bytes_per_step: per_step(counts.upload_bytes),
+        readbacks_per_step: per_step(counts.readbacks),
+        readback_bytes_per_step: per_step(counts.readback_bytes),
+    })
+}
+
+fn print_loop_table(config: &RunConfig, seconds: f64, timings: &[LoopTiming]) {
+    println!(
+        "{} `train` loop, {}, {seconds} s per executor after pre-training (evaluation every {} steps)\n",
+        config.algo, config.env.task, config.run.eval_every
+    );
+    println!("| executor | steps/s | dispatches/step | submits/step | uploads/step (bytes) | readbacks/step (bytes) |");
+    println!("|---|---|---|---|---|---|");
+    for t in timings {
+        println!(
+            "| {} | {:.0} | {:.1} | {:.2} | {:.2} ({:.0}) | {:.2} ({:.0}) |",
+            t.executor,
+            t.steps_per_s,
+            t.dispatches_per_step,
+            t.submits_per_step,
+            t.uploads_per_step,
+            t.upload_bytes_per_step,
+            t.readbacks_per_step,
+            t.readback_bytes_per_step
+        );
+    }
+    println!();
 }
 
 /// What a run's logs cost: one episode's row of `metrics.csv` (written and

@@ -8,6 +8,7 @@ use crate::kernels::denormals;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 
+use super::counts::ExecutorCounts;
 use super::graph::{Graph, Op, OpGraph, Program, T};
 use super::operands::CpuArena;
 
@@ -23,6 +24,8 @@ pub struct CpuExecutor {
     /// off, ops run one by one in program order. Either way gives the same
     /// bits.
     pub overlap_ops: bool,
+    /// What has run and moved through the [`Executor`](super::executor::Executor) interface.
+    pub counts: ExecutorCounts,
 }
 
 /// Time spent per (program, op, shape), for finding the CPU twins' hot spots.
@@ -49,6 +52,7 @@ impl CpuExecutor {
             counters: vec![0; graph.counters() as usize],
             profile: None,
             overlap_ops: true,
+            counts: ExecutorCounts::default(),
         }
     }
 

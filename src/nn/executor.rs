@@ -3,6 +3,7 @@
 //! Training code talks to this trait only, so one training loop serves every
 //! executor.
 
+use super::counts::ExecutorCounts;
 use super::cpu_executor::{CpuExecutor, OpProfile};
 use super::graph::{Program, T, U};
 use crate::error::{Result, shape_error};
@@ -34,6 +35,8 @@ pub trait Executor {
     fn profile(&self) -> Option<&OpProfile> {
         None
     }
+    /// What the executor has run and moved so far.
+    fn counts(&self) -> ExecutorCounts;
 }
 
 impl Executor for CpuExecutor {
@@ -42,10 +45,12 @@ impl Executor for CpuExecutor {
     }
 
     fn upload(&mut self, t: T, values: &[f32]) -> Result<()> {
+        self.counts.upload(values.len());
         self.set(t, values)
     }
 
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
+        self.counts.readback(t.len);
         Ok(self.get(t).to_vec())
     }
 
@@ -57,19 +62,23 @@ impl Executor for CpuExecutor {
                 format!("{u:?}"),
             ));
         }
+        self.counts.upload(values.len());
         self.indices[u.offset..u.offset + u.len].copy_from_slice(values);
         Ok(())
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
+        self.counts.program(program.ops.len());
         CpuExecutor::run(self, program)
     }
 
     fn counters(&mut self) -> Result<Vec<u32>> {
+        self.counts.readback(self.counters.len());
         Ok(self.counters.clone())
     }
 
     fn set_counters(&mut self, counters: &[u32]) -> Result<()> {
+        self.counts.upload(counters.len());
         self.counters.copy_from_slice(counters);
         Ok(())
     }
@@ -81,5 +90,9 @@ impl Executor for CpuExecutor {
 
     fn profile(&self) -> Option<&OpProfile> {
         self.profile.as_ref()
+    }
+
+    fn counts(&self) -> ExecutorCounts {
+        self.counts
     }
 }

@@ -8,6 +8,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
+use super::counts::ExecutorCounts;
 use super::executor::Executor;
 use super::graph::{Graph, Program, T, U};
 use super::operands::{ConvBanks, GpuOpContext, f32_view, u32_view};
@@ -22,6 +23,7 @@ pub struct GpuExecutor {
     /// Compiled programs by [`Program::id`].
     compiled: HashMap<u64, gpu::DispatchList>,
     banks: ConvBanks,
+    counts: ExecutorCounts,
 }
 
 impl GpuExecutor {
@@ -30,7 +32,15 @@ impl GpuExecutor {
         let arena = gpu.ctx.tensor("graph arena", graph.f32_len().max(1), DType::F32)?;
         let indices = gpu.ctx.tensor("graph indices", graph.u32_len().max(1), DType::U32)?;
         let counters = gpu.ctx.tensor("step counters", (graph.counters() as usize).max(1), DType::U32)?;
-        Ok(GpuExecutor { gpu, arena, indices, counters, compiled: HashMap::new(), banks: ConvBanks::default() })
+        Ok(GpuExecutor {
+            gpu,
+            arena,
+            indices,
+            counters,
+            compiled: HashMap::new(),
+            banks: ConvBanks::default(),
+            counts: ExecutorCounts::default(),
+        })
     }
 
     fn view(&self, t: T) -> GpuTensor {
@@ -67,14 +77,17 @@ impl Executor for GpuExecutor {
     }
 
     fn upload(&mut self, t: T, values: &[f32]) -> Result<()> {
+        self.counts.upload(values.len());
         self.gpu.ctx.write(&self.view(t), values)
     }
 
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
+        self.counts.readback(t.len);
         self.gpu.ctx.read(&self.view(t))
     }
 
     fn upload_u32(&mut self, u: U, values: &[u32]) -> Result<()> {
+        self.counts.upload(values.len());
         self.gpu.ctx.write_u32(&self.view_u32(u), values)
     }
 
@@ -83,10 +96,13 @@ impl Executor for GpuExecutor {
             let compiled = self.compile(program)?;
             self.compiled.insert(program.id(), compiled);
         }
-        self.gpu.submit(&self.compiled[&program.id()])
+        let compiled = &self.compiled[&program.id()];
+        self.counts.program(compiled.dispatches.len());
+        self.gpu.submit(compiled)
     }
 
     fn counters(&mut self) -> Result<Vec<u32>> {
+        self.counts.readback(self.counters.len);
         self.gpu.ctx.read_u32(&self.counters)
     }
 
@@ -94,6 +110,11 @@ impl Executor for GpuExecutor {
         if counters.is_empty() {
             return Ok(());
         }
+        self.counts.upload(counters.len());
         self.gpu.ctx.write_u32(&self.counters, counters)
+    }
+
+    fn counts(&self) -> ExecutorCounts {
+        self.counts
     }
 }

@@ -2,6 +2,7 @@
 //! ([`graph`]) and layers and parameter sets built on them ([`layers`]).
 
 pub mod autodiff;
+pub mod counts;
 pub mod cpu_executor;
 pub mod executor;
 pub mod gpu_executor;

@@ -1,0 +1,54 @@
+//! What an executor has done since it was made: programs submitted, kernel
+//! dispatches and compute passes recorded, host uploads and readbacks with
+//! their bytes. `bench train` divides the counts over the env steps it
+//! timed, so a change to a step's shape shows up as a number.
+
+use serde::Serialize;
+
+/// Running totals of an executor's work (see the module docs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct ExecutorCounts {
+    /// Programs run: one queue submit each on a wgpu adapter.
+    pub submits: u64,
+    /// Compute passes recorded (one per program on wgpu; the CPU twins count one per program too).
+    pub compute_passes: u64,
+    /// Kernel dispatches (ops, on the CPU twins).
+    pub dispatches: u64,
+    pub uploads: u64,
+    pub upload_bytes: u64,
+    /// Reads back to the host (each one waits for the work before it on a GPU).
+    pub readbacks: u64,
+    pub readback_bytes: u64,
+}
+
+impl ExecutorCounts {
+    /// A program of `dispatches` dispatches, submitted.
+    pub fn program(&mut self, dispatches: usize) {
+        self.submits += 1;
+        self.compute_passes += 1;
+        self.dispatches += dispatches as u64;
+    }
+
+    pub fn upload(&mut self, values: usize) {
+        self.uploads += 1;
+        self.upload_bytes += 4 * values as u64;
+    }
+
+    pub fn readback(&mut self, values: usize) {
+        self.readbacks += 1;
+        self.readback_bytes += 4 * values as u64;
+    }
+
+    /// What happened between `earlier` and `self`.
+    pub fn since(&self, earlier: &ExecutorCounts) -> ExecutorCounts {
+        ExecutorCounts {
+            submits: self.submits - earlier.submits,
+            compute_passes: self.compute_passes - earlier.compute_passes,
+            dispatches: self.dispatches - earlier.dispatches,
+            uploads: self.uploads - earlier.uploads,
+            upload_bytes: self.upload_bytes - earlier.upload_bytes,
+            readbacks: self.readbacks - earlier.readbacks,
+            readback_bytes: self.readback_bytes - earlier.readback_bytes,
+        }
+    }
+}

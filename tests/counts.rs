@@ -1,0 +1,97 @@
+//! Executors count what they run and move (`nn::counts`), and `bench train
+//! --json` reports the real loop's figures per env step from those counts.
+
+use std::process::Command;
+
+use vdfp_gpu::agents::agent;
+use vdfp_gpu::config::RunConfig;
+use vdfp_gpu::env::Task;
+use vdfp_gpu::gpu::DeviceChoice;
+use vdfp_gpu::kernels::dense::{Activation, MatmulShape};
+use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+use vdfp_gpu::nn::executor::Executor;
+use vdfp_gpu::nn::graph::{Graph, Op, Program};
+
+#[test]
+fn the_cpu_executor_counts_programs_ops_and_transfers() {
+    let mut g = Graph::new();
+    let (a, b, c) = (g.tensor("a", 6), g.tensor("b", 12), g.tensor("c", 8));
+    let mut p = Program::new("two ops");
+    let shape = MatmulShape { m: 2, n: 4, k: 3, trans_a: false, trans_b: false };
+    p.push(Op::Matmul { a, b, bias: None, c, shape, act: Activation::Relu, accumulate: false });
+    p.push(Op::Fill { out: a, value: 1.0 });
+    let mut exec: Box<dyn Executor> = Box::new(CpuExecutor::new(&g));
+    exec.upload(b, &[0.5; 12]).unwrap();
+    exec.run(&p).unwrap();
+    exec.run(&p).unwrap();
+    exec.download(c).unwrap();
+    let n = exec.counts();
+    assert_eq!((n.submits, n.compute_passes, n.dispatches), (2, 2, 4));
+    assert_eq!((n.uploads, n.upload_bytes, n.readbacks, n.readback_bytes), (1, 48, 1, 32));
+}
+
+fn quick(sets: &[&str]) -> RunConfig {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/quick.toml")).unwrap();
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    RunConfig::load(Some(("quick.toml", &text)), &sets).unwrap()
+}
+
+/// Every op is one dispatch on wgpu and one twin call on the CPU, and both
+/// move the same bytes, so the same steps give the same counts on both.
+#[test]
+fn the_cpu_twins_and_lavapipe_count_the_same_work_for_the_same_steps() {
+    for algo in ["vdfp", "ddpg", "sac"] {
+        let config = quick(&[&format!("algo=\"{algo}\"")]);
+        let (kind, params) = config.task().unwrap();
+        let obs = vec![0.1f32; Task::new(kind, params, 0).unwrap().obs_dim()];
+        let counts: Vec<_> = [DeviceChoice::Cpu, DeviceChoice::CpuAdapter]
+            .into_iter()
+            .map(|device| {
+                let mut agent = agent(&config, device).unwrap();
+                let start = agent.prefill_for_benchmark().unwrap();
+                let before = agent.executor().counts();
+                for step in start..start + 5 {
+                    agent.policy(&obs).unwrap();
+                    agent.updates(step).unwrap();
+                }
+                agent.read_metrics(start + 5).unwrap();
+                agent.executor().counts().since(&before)
+            })
+            .collect();
+        assert!(counts[0].dispatches > 0 && counts[0].submits >= 10, "{algo}: {:?}", counts[0]);
+        assert_eq!(counts[0], counts[1], "{algo}: CPU twins then lavapipe");
+    }
+}
+
+#[test]
+fn bench_train_json_reports_the_real_loop_per_executor() {
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/quick.toml");
+    let out = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+        .args(["bench", "train", "--device", "cpu", "--config", config, "--loop-seconds", "1", "--json"])
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert_eq!(lines.len(), 1, "one executor, one line: {stdout}");
+    let v: serde_json::Value = serde_json::from_str(lines[0]).unwrap();
+    for key in [
+        "executor",
+        "adapter",
+        "seeds",
+        "steps_per_s",
+        "dispatches_per_step",
+        "submits_per_step",
+        "upload_bytes_per_step",
+        "readback_bytes_per_step",
+    ] {
+        assert!(v.get(key).is_some(), "{key} missing from {v}");
+    }
+    assert!(v["executor"].as_str().unwrap().starts_with("native CPU twins"), "{v}");
+    assert!(v["steps"].as_u64().unwrap() >= 100 && v["steps_per_s"].as_f64().unwrap() > 0.0, "{v}");
+    // After pre-training a VDFP step runs a training program and acts: at least two submits and one readback.
+    assert!(v["submits_per_step"].as_f64().unwrap() >= 2.0, "{v}");
+    assert!(v["readback_bytes_per_step"].as_f64().unwrap() >= 4.0, "{v}");
+    assert!(v["dispatches_per_step"].as_f64().unwrap() > 10.0, "{v}");
+}
