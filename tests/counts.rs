@@ -8,6 +8,7 @@ use vdfp_gpu::config::RunConfig;
 use vdfp_gpu::env::Task;
 use vdfp_gpu::gpu::DeviceChoice;
 use vdfp_gpu::kernels::dense::{Activation, MatmulShape};
+use vdfp_gpu::nn::counts::ExecutorCounts;
 use vdfp_gpu::nn::cpu_executor::CpuExecutor;
 use vdfp_gpu::nn::executor::Executor;
 use vdfp_gpu::nn::graph::{Graph, Op, Program};
@@ -36,30 +37,36 @@ fn quick(sets: &[&str]) -> RunConfig {
     RunConfig::load(Some(("quick.toml", &text)), &sets).unwrap()
 }
 
-/// Every op is one dispatch on wgpu and one twin call on the CPU, and both
-/// move the same bytes, so the same steps give the same counts on both.
+/// The same steps submit the same programs and move the same bytes on both
+/// executors; on wgpu some runs of ops are one dispatch (`nn::fusion`), so
+/// it dispatches less, and with fusion off exactly as many as the twins.
 #[test]
 fn the_cpu_twins_and_lavapipe_count_the_same_work_for_the_same_steps() {
     for algo in ["vdfp", "ddpg", "sac"] {
         let config = quick(&[&format!("algo=\"{algo}\"")]);
         let (kind, params) = config.task().unwrap();
         let obs = vec![0.1f32; Task::new(kind, params, 0).unwrap().obs_dim()];
-        let counts: Vec<_> = [DeviceChoice::Cpu, DeviceChoice::CpuAdapter]
-            .into_iter()
-            .map(|device| {
-                let mut agent = agent(&config, device).unwrap();
-                let start = agent.prefill_for_benchmark().unwrap();
-                let before = agent.executor().counts();
-                for step in start..start + 5 {
-                    agent.policy(&obs).unwrap();
-                    agent.updates(step).unwrap();
-                }
-                agent.read_metrics(start + 5).unwrap();
-                agent.executor().counts().since(&before)
-            })
-            .collect();
+        let counts: Vec<_> =
+            [(DeviceChoice::Cpu, true), (DeviceChoice::CpuAdapter, true), (DeviceChoice::CpuAdapter, false)]
+                .into_iter()
+                .map(|(device, fuse)| {
+                    let mut agent = agent(&config, device).unwrap();
+                    agent.executor().set_fusion(fuse);
+                    let start = agent.prefill_for_benchmark().unwrap();
+                    let before = agent.executor().counts();
+                    for step in start..start + 5 {
+                        agent.policy(&obs).unwrap();
+                        agent.updates(step).unwrap();
+                    }
+                    agent.read_metrics(start + 5).unwrap();
+                    agent.executor().counts().since(&before)
+                })
+                .collect();
         assert!(counts[0].dispatches > 0 && counts[0].submits >= 10, "{algo}: {:?}", counts[0]);
-        assert_eq!(counts[0], counts[1], "{algo}: CPU twins then lavapipe");
+        assert_eq!(counts[0], counts[2], "{algo}: CPU twins, then lavapipe without fusion");
+        let fused = counts[1];
+        assert_eq!(ExecutorCounts { dispatches: counts[0].dispatches, ..fused }, counts[0], "{algo}: lavapipe fused");
+        assert!(fused.dispatches < counts[0].dispatches, "{algo}: fusion saves dispatches: {fused:?}");
     }
 }
 

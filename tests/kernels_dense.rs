@@ -231,3 +231,111 @@ fn shape_errors_name_the_kernel_and_shapes() {
     );
     assert!(g.ctx.tensor("empty", 0, vdfp_gpu::gpu::DType::F32).is_err());
 }
+
+/// A dense layer's backward run (the ops the tape emits for it) recorded by
+/// the GPU executor as one `linear/linear_backward` dispatch, against the CPU
+/// twins running its ops one by one: every subset of the parts the fusion
+/// takes, every activation, accumulation on and off, odd and paper shapes.
+#[test]
+fn the_fused_layer_backward_matches_its_ops_on_the_twins() {
+    use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+    use vdfp_gpu::nn::executor::Executor;
+    use vdfp_gpu::nn::gpu_executor::GpuExecutor;
+    use vdfp_gpu::nn::graph::{Graph, Op, Program};
+
+    let mut r = rng("linear_backward");
+    let shapes = [(1, 1, 1), (5, 3, 7), (33, 37, 65), (64, 200, 400), (64, 24, 200), (64, 100, 6), (7, 70, 1)];
+    // (activation op, weight grad, bias grad, input grad)
+    let parts = [
+        (true, true, true, true),
+        (true, false, false, true),
+        (true, true, true, false),
+        (false, true, true, true),
+        (false, true, true, false),
+        (false, false, true, true),
+        (true, true, false, true),
+    ];
+    let mut fused_runs = 0;
+    for &(rows, inputs, outputs) in &shapes {
+        for (case, &(with_act, with_dw, with_db, with_dx)) in parts.iter().enumerate() {
+            let act = [Activation::Relu, Activation::Tanh, Activation::Sigmoid][case % 3];
+            let (acc_dw, acc_db, acc_dx) = (case % 2 == 0, case % 3 == 1, case % 4 == 3);
+            let mut g = Graph::new();
+            let x = g.tensor("x", rows * inputs);
+            let w = g.tensor("w", inputs * outputs);
+            let y = g.tensor("y", rows * outputs);
+            let dy = g.tensor("dy", rows * outputs);
+            let dz = g.tensor("dz", rows * outputs);
+            let dw = g.tensor("dw", inputs * outputs);
+            let db = g.tensor("db", outputs);
+            let dx = g.tensor("dx", rows * inputs);
+            let grad = if with_act { dz } else { dy };
+            let mut p = Program::new("layer backward");
+            if with_act {
+                p.push(Op::ActivationBackward { y, dy, dz, act });
+            }
+            if with_dw {
+                let shape = MatmulShape { m: inputs, n: outputs, k: rows, trans_a: true, trans_b: false };
+                p.push(Op::Matmul {
+                    a: x,
+                    b: grad,
+                    bias: None,
+                    c: dw,
+                    shape,
+                    act: Activation::Identity,
+                    accumulate: acc_dw,
+                });
+            }
+            if with_db {
+                p.push(Op::SumRows { x: grad, out: db, rows, cols: outputs, scale: 0.5, accumulate: acc_db });
+            }
+            if with_dx {
+                let shape = MatmulShape { m: rows, n: inputs, k: outputs, trans_a: false, trans_b: true };
+                p.push(Op::Matmul {
+                    a: grad,
+                    b: w,
+                    bias: None,
+                    c: dx,
+                    shape,
+                    act: Activation::Identity,
+                    accumulate: acc_dx,
+                });
+            }
+            let mut cpu = CpuExecutor::new(&g);
+            let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+            for (name, t) in g.named() {
+                let accumulated = matches!(
+                    (name.as_str(), acc_dw, acc_db, acc_dx),
+                    ("dw", true, ..) | ("db", _, true, _) | ("dx", .., true)
+                );
+                let values = if ["dz", "dw", "db", "dx"].contains(&name.as_str()) && !accumulated {
+                    vec![f32::NAN; t.len]
+                } else {
+                    // A ReLU output is never negative; half its values are zero.
+                    let v = random_vec(&mut r, t.len, 1.0);
+                    if name == "y" && act == Activation::Relu { v.iter().map(|a| a.max(0.0)).collect() } else { v }
+                };
+                cpu.set(*t, &values).unwrap();
+                gpu_exec.upload(*t, &values).unwrap();
+            }
+            cpu.run(&p).unwrap();
+            gpu_exec.run(&p).unwrap();
+            let what = format!("rows {rows} inputs {inputs} outputs {outputs} parts {:?} {act:?}", parts[case]);
+            assert_eq!(gpu_exec.counts().dispatches, 1, "{what}: one dispatch for {} ops", p.ops.len());
+            fused_runs += 1;
+            let k = rows.max(outputs) as f32;
+            for (name, t, on) in [("dz", dz, with_act), ("dw", dw, with_dw), ("db", db, with_db), ("dx", dx, with_dx)] {
+                if on {
+                    assert_close(
+                        &format!("{what}: {name}"),
+                        &gpu_exec.download(t).unwrap(),
+                        cpu.get(t),
+                        2e-6 * k + 1e-6,
+                        1e-5,
+                    );
+                }
+            }
+        }
+    }
+    assert_eq!(fused_runs, shapes.len() * parts.len());
+}

@@ -28,6 +28,7 @@ shaders!(
     "linear/matmul_vec4",
     "linear/matmul_wide",
     "linear/activation_backward",
+    "linear/linear_backward",
     "conv/conv_bank_forward",
     "conv/conv_bank_backward_filter",
     "conv/conv_bank_backward_input",

@@ -190,6 +190,112 @@ pub fn activation_backward(
     gpu.dispatch(&kernel, &params, &[y, dy, dz], gpu.grid_1d(y.len, kernel.reflection.workgroup_size[0]))
 }
 
+/// One dense layer's backward pass as one dispatch (`linear/linear_backward`):
+/// `dz = dy * act'(y)`, then any of `dw (+)= x^T dz`, `db (+)= scale *
+/// sum_rows(dz)` and `dx (+)= dz w^T`. Which parts run is given by the
+/// optional fields; the tensors of an absent part are not touched.
+pub struct LinearBackward<'a> {
+    pub rows: usize,
+    pub inputs: usize,
+    pub outputs: usize,
+    /// The incoming gradient (the activation's output gradient, or dz itself
+    /// when `activation` is `None`).
+    pub dy: &'a GpuTensor,
+    /// (y, dz, act): the activation's output, where dz is written, and the activation.
+    pub activation: Option<(&'a GpuTensor, &'a GpuTensor, Activation)>,
+    /// (x, dw, accumulate)
+    pub weight_grad: Option<(&'a GpuTensor, &'a GpuTensor, bool)>,
+    /// (db, scale, accumulate)
+    pub bias_grad: Option<(&'a GpuTensor, f32, bool)>,
+    /// (w, dx, accumulate)
+    pub input_grad: Option<(&'a GpuTensor, &'a GpuTensor, bool)>,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct LinearBackwardParams {
+    rows: u32,
+    inputs: u32,
+    outputs: u32,
+    act: u32,
+    flags: u32,
+    dw_groups: u32,
+    dx_groups: u32,
+    dw_tiles_x: u32,
+    dx_tiles_x: u32,
+    db_scale: f32,
+    _pad: [u32; 2],
+}
+
+/// GPU [`LinearBackward`]: one dispatch, its workgroups split by role.
+pub fn linear_backward(gpu: &Gpu, lb: &LinearBackward) -> Result<Dispatch> {
+    let (rows, inputs, outputs) = (lb.rows, lb.inputs, lb.outputs);
+    let wrong = |what: &str, len: usize, want: usize| {
+        shape_error(
+            "linear/linear_backward",
+            format!("{what} has {len} values, {want} expected"),
+            format!("rows {rows} inputs {inputs} outputs {outputs}"),
+        )
+    };
+    let expect =
+        |what: &str, t: &GpuTensor, want: usize| if t.len == want { Ok(()) } else { Err(wrong(what, t.len, want)) };
+    expect("dy", lb.dy, rows * outputs)?;
+    if let Some((y, dz, _)) = lb.activation {
+        expect("y", y, rows * outputs)?;
+        expect("dz", dz, rows * outputs)?;
+    }
+    if let Some((x, dw, _)) = lb.weight_grad {
+        expect("x", x, rows * inputs)?;
+        expect("dw", dw, inputs * outputs)?;
+    }
+    if let Some((db, _, _)) = lb.bias_grad {
+        expect("db", db, outputs)?;
+    }
+    if let Some((w, dx, _)) = lb.input_grad {
+        expect("w", w, inputs * outputs)?;
+        expect("dx", dx, rows * inputs)?;
+    }
+    let tiles = |n: usize| n.div_ceil(32) as u32;
+    let dw_tiles_x = tiles(outputs);
+    let dx_tiles_x = tiles(inputs);
+    let dw_groups = if lb.weight_grad.is_some() { tiles(inputs) * dw_tiles_x } else { 0 };
+    let dx_groups = if lb.input_grad.is_some() { tiles(rows) * dx_tiles_x } else { 0 };
+    let columns = lb.bias_grad.is_some() || lb.activation.is_some();
+    let column_groups = if columns { outputs.div_ceil(64) as u32 } else { 0 };
+    let bit = |on: bool, b: u32| if on { 1u32 << b } else { 0 };
+    let flags = bit(lb.weight_grad.is_some(), 0)
+        | bit(lb.weight_grad.is_some_and(|w| w.2), 1)
+        | bit(lb.bias_grad.is_some(), 2)
+        | bit(lb.bias_grad.is_some_and(|b| b.2), 3)
+        | bit(lb.input_grad.is_some(), 4)
+        | bit(lb.input_grad.is_some_and(|d| d.2), 5)
+        | bit(lb.activation.is_some(), 6);
+    let params = LinearBackwardParams {
+        rows: rows as u32,
+        inputs: inputs as u32,
+        outputs: outputs as u32,
+        act: lb.activation.map_or(Activation::Identity, |a| a.2) as u32,
+        flags,
+        dw_groups,
+        dx_groups,
+        dw_tiles_x,
+        dx_tiles_x,
+        db_scale: lb.bias_grad.map_or(1.0, |b| b.1),
+        _pad: [0; 2],
+    };
+    // An absent part's bindings stand in with dy (never written: its flag is off).
+    let stand_in = lb.dy;
+    let x = lb.weight_grad.map_or(stand_in, |w| w.0);
+    let dw = lb.weight_grad.map_or(stand_in, |w| w.1);
+    let w = lb.input_grad.map_or(stand_in, |d| d.0);
+    let dx = lb.input_grad.map_or(stand_in, |d| d.1);
+    let y = lb.activation.map_or(stand_in, |a| a.0);
+    let dz = lb.activation.map_or(stand_in, |a| a.1);
+    let db = lb.bias_grad.map_or(stand_in, |b| b.0);
+    let kernel = gpu.kernel("linear/linear_backward", &[])?;
+    gpu.dispatch(&kernel, &params, &[x, w, y, lb.dy, dw, db, dx, dz], [dw_groups + dx_groups + column_groups, 1, 1])
+}
+
 /// Shapes of one dense layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct DenseShape {

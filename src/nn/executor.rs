@@ -37,6 +37,10 @@ pub trait Executor {
     }
     /// What the executor has run and moved so far.
     fn counts(&self) -> ExecutorCounts;
+    /// Whether programs compiled from now on record runs of ops as one
+    /// dispatch (`nn::fusion`; wgpu executors, on by default). The CPU twins
+    /// always run every op.
+    fn set_fusion(&mut self, _on: bool) {}
 }
 
 impl Executor for CpuExecutor {

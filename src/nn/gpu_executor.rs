@@ -10,6 +10,7 @@ use std::sync::Arc;
 
 use super::counts::ExecutorCounts;
 use super::executor::Executor;
+use super::fusion;
 use super::graph::{Graph, Program, T, U};
 use super::operands::{ConvBanks, GpuOpContext, f32_view, u32_view};
 use crate::error::Result;
@@ -24,6 +25,9 @@ pub struct GpuExecutor {
     compiled: HashMap<u64, gpu::DispatchList>,
     banks: ConvBanks,
     counts: ExecutorCounts,
+    /// Record runs of ops as one dispatch where `nn::fusion` can (on by
+    /// default; off, every op is its own dispatch).
+    fuse: bool,
 }
 
 impl GpuExecutor {
@@ -40,6 +44,7 @@ impl GpuExecutor {
             compiled: HashMap::new(),
             banks: ConvBanks::default(),
             counts: ExecutorCounts::default(),
+            fuse: true,
         })
     }
 
@@ -60,8 +65,18 @@ impl GpuExecutor {
             banks: &mut self.banks,
         };
         let mut out = gpu::DispatchList::new();
-        for op in &program.ops {
-            out.push(op.gpu_dispatch(&mut ctx)?);
+        let mut i = 0;
+        while i < program.ops.len() {
+            match self.fuse.then(|| fusion::linear_backward_run(&program.ops[i..])).flatten() {
+                Some(run) => {
+                    out.push(run.dispatch(&ctx)?);
+                    i += run.ops;
+                }
+                None => {
+                    out.push(program.ops[i].gpu_dispatch(&mut ctx)?);
+                    i += 1;
+                }
+            }
         }
         Ok(out)
     }
@@ -116,5 +131,9 @@ impl Executor for GpuExecutor {
 
     fn counts(&self) -> ExecutorCounts {
         self.counts
+    }
+
+    fn set_fusion(&mut self, on: bool) {
+        self.fuse = on;
     }
 }

@@ -5,6 +5,7 @@ pub mod autodiff;
 pub mod counts;
 pub mod cpu_executor;
 pub mod executor;
+pub mod fusion;
 pub mod gpu_executor;
 pub mod graph;
 pub mod layers;

@@ -1,0 +1,163 @@
+//! Runs of ops that a wgpu executor records as one dispatch. Programs stay as
+//! they are: the CPU twins run every op, in order, with the same bits and
+//! the same overlap of independent ops, and a fused dispatch computes what
+//! its ops compute (tested against them on fresh inputs). On a GPU each
+//! dispatch costs a launch and a barrier, so fewer and fuller ones are what
+//! a step needs there.
+//!
+//! Fused today: a dense layer's backward pass, the run the tape emits for it
+//! (any two or more, in this order, of `ActivationBackward`, the weight
+//! gradient `Matmul` (A transposed), the bias gradient `SumRows` and the
+//! input gradient `Matmul` (B transposed)), as `linear/linear_backward`.
+
+use super::graph::{Op, T};
+use super::operands::GpuOpContext;
+use crate::error::Result;
+use crate::gpu::Dispatch;
+use crate::kernels::dense::{self, Activation, LinearBackward};
+
+/// A dense layer's backward pass found in a program (see the module docs).
+#[derive(Clone, Debug, PartialEq)]
+pub struct LinearBackwardRun {
+    pub rows: usize,
+    pub inputs: usize,
+    pub outputs: usize,
+    /// The gradient the layer receives (the activation's `dy`, or the
+    /// gradient the matmuls read when there is no activation op).
+    pub dy: T,
+    /// (y, dz, act) of the `ActivationBackward`.
+    pub activation: Option<(T, T, Activation)>,
+    /// (x, dw, accumulate) of the weight-gradient matmul.
+    pub weight_grad: Option<(T, T, bool)>,
+    /// (db, scale, accumulate) of the `SumRows`.
+    pub bias_grad: Option<(T, f32, bool)>,
+    /// (w, dx, accumulate) of the input-gradient matmul.
+    pub input_grad: Option<(T, T, bool)>,
+    /// How many ops of the program it covers.
+    pub ops: usize,
+}
+
+/// The layer backward run that starts at `ops[0]`, if one does.
+pub fn linear_backward_run(ops: &[Op]) -> Option<LinearBackwardRun> {
+    let mut i = 0;
+    let mut activation = None;
+    // The gradient the layer's products read (dz), once known.
+    let mut grad: Option<T> = None;
+    let mut dy = None;
+    if let Some(Op::ActivationBackward { y, dy: incoming, dz, act }) = ops.first() {
+        activation = Some((*y, *dz, *act));
+        grad = Some(*dz);
+        dy = Some(*incoming);
+        i += 1;
+    }
+    let reads_grad = |t: &T, grad: &mut Option<T>| match grad {
+        Some(g) => g == t,
+        None => {
+            *grad = Some(*t);
+            true
+        }
+    };
+    let mut weight_grad = None;
+    let (mut rows, mut inputs, mut outputs) = (None, None, None);
+    if let Some(Op::Matmul { a, b, bias: None, c, shape, act: Activation::Identity, accumulate }) = ops.get(i)
+        && shape.trans_a
+        && !shape.trans_b
+        && reads_grad(b, &mut grad)
+    {
+        weight_grad = Some((*a, *c, *accumulate));
+        (rows, inputs, outputs) = (Some(shape.k), Some(shape.m), Some(shape.n));
+        i += 1;
+    }
+    let mut bias_grad = None;
+    if let Some(Op::SumRows { x, out, rows: r, cols, scale, accumulate }) = ops.get(i)
+        && rows.is_none_or(|n| n == *r)
+        && outputs.is_none_or(|n| n == *cols)
+        && reads_grad(x, &mut grad)
+    {
+        bias_grad = Some((*out, *scale, *accumulate));
+        (rows, outputs) = (Some(*r), Some(*cols));
+        i += 1;
+    }
+    let mut input_grad = None;
+    if let Some(Op::Matmul { a, b, bias: None, c, shape, act: Activation::Identity, accumulate }) = ops.get(i)
+        && !shape.trans_a
+        && shape.trans_b
+        && rows.is_none_or(|n| n == shape.m)
+        && inputs.is_none_or(|n| n == shape.n)
+        && outputs.is_none_or(|n| n == shape.k)
+        && reads_grad(a, &mut grad)
+    {
+        input_grad = Some((*b, *c, *accumulate));
+        (rows, inputs, outputs) = (Some(shape.m), Some(shape.n), Some(shape.k));
+        i += 1;
+    }
+    let (rows, outputs) = (rows?, outputs?);
+    // Without a product the inputs width is never used; any value keeps the shapes consistent.
+    let inputs = inputs.unwrap_or(1);
+    let grad = grad?;
+    if i < 2 || grad.len != rows * outputs {
+        return None;
+    }
+    let run = LinearBackwardRun {
+        rows,
+        inputs,
+        outputs,
+        dy: dy.unwrap_or(grad),
+        activation,
+        weight_grad,
+        bias_grad,
+        input_grad,
+        ops: i,
+    };
+    run.is_safe().then_some(run)
+}
+
+impl LinearBackwardRun {
+    /// Whether one dispatch may compute the ops at once: the dispatch reads
+    /// dy, y, x and w (dz it derives from dy and y wherever it needs it) while
+    /// it writes dz, dw, db and dx, so no written tensor may overlap a read
+    /// one or another written one.
+    fn is_safe(&self) -> bool {
+        let reads: Vec<T> =
+            [Some(self.dy), self.activation.map(|a| a.0), self.weight_grad.map(|w| w.0), self.input_grad.map(|d| d.0)]
+                .into_iter()
+                .flatten()
+                .collect();
+        let writes: Vec<T> = [
+            self.activation.map(|a| a.1),
+            self.weight_grad.map(|w| w.1),
+            self.bias_grad.map(|b| b.0),
+            self.input_grad.map(|d| d.1),
+        ]
+        .into_iter()
+        .flatten()
+        .collect();
+        writes
+            .iter()
+            .enumerate()
+            .all(|(i, w)| !reads.iter().any(|r| r.overlaps(w)) && !writes[i + 1..].iter().any(|o| o.overlaps(w)))
+    }
+
+    /// The run's one dispatch.
+    pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
+        let view = |t: T| ctx.view(t);
+        let dy = view(self.dy);
+        let activation = self.activation.map(|(y, dz, act)| (view(y), view(dz), act));
+        let weight_grad = self.weight_grad.map(|(x, dw, acc)| (view(x), view(dw), acc));
+        let bias_grad = self.bias_grad.map(|(db, scale, acc)| (view(db), scale, acc));
+        let input_grad = self.input_grad.map(|(w, dx, acc)| (view(w), view(dx), acc));
+        dense::linear_backward(
+            ctx.gpu,
+            &LinearBackward {
+                rows: self.rows,
+                inputs: self.inputs,
+                outputs: self.outputs,
+                dy: &dy,
+                activation: activation.as_ref().map(|(y, dz, act)| (y, dz, *act)),
+                weight_grad: weight_grad.as_ref().map(|(x, dw, acc)| (x, dw, *acc)),
+                bias_grad: bias_grad.as_ref().map(|(db, scale, acc)| (db, *scale, *acc)),
+                input_grad: input_grad.as_ref().map(|(w, dx, acc)| (w, dx, *acc)),
+            },
+        )
+    }
+}
