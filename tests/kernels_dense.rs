@@ -339,3 +339,76 @@ fn the_fused_layer_backward_matches_its_ops_on_the_twins() {
     }
     assert_eq!(fused_runs, shapes.len() * parts.len());
 }
+
+/// A chain of dense forward layers over a few rows (a policy's forward pass,
+/// with the copy of its output that follows) recorded as one
+/// `linear/mlp_forward` dispatch, against the twins running each op.
+#[test]
+fn the_fused_forward_chain_matches_its_ops_on_the_twins() {
+    use vdfp_gpu::kernels::elementwise::CopyCols;
+    use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+    use vdfp_gpu::nn::executor::Executor;
+    use vdfp_gpu::nn::gpu_executor::GpuExecutor;
+    use vdfp_gpu::nn::graph::{Graph, Op, Program};
+
+    let mut r = rng("mlp_forward");
+    // (rows, widths from input to output, with a trailing copy)
+    let cases: [(usize, &[usize], bool); 7] = [
+        (1, &[18, 200, 100, 6], true),
+        (1, &[1, 1], true),
+        (3, &[5, 7, 3], false),
+        (16, &[17, 400, 300, 1024, 2], false),
+        (2, &[1024, 65, 9], true),
+        (1, &[24, 3], true),
+        (5, &[33, 64, 1], true),
+    ];
+    for (case, &(rows, widths, with_copy)) in cases.iter().enumerate() {
+        let mut g = Graph::new();
+        let x = g.tensor("x", rows * widths[0]);
+        let mut p = Program::new("chain");
+        let mut input = x;
+        let mut outputs = Vec::new();
+        for (l, pair) in widths.windows(2).enumerate() {
+            let (k, n) = (pair[0], pair[1]);
+            let w = g.tensor(format!("w{l}"), k * n);
+            let bias = ((case + l) % 3 != 0).then(|| g.tensor(format!("b{l}"), n));
+            let c = g.tensor(format!("c{l}"), rows * n);
+            let act = Activation::ALL[(case + l) % 4];
+            let shape = MatmulShape { m: rows, n, k, trans_a: false, trans_b: false };
+            p.push(Op::Matmul { a: input, b: w, bias, c, shape, act, accumulate: false });
+            outputs.push(c);
+            input = c;
+        }
+        let last_n = *widths.last().unwrap();
+        let dst = g.tensor("dst", rows * (last_n + 3));
+        if with_copy {
+            let cols = last_n.div_ceil(2);
+            let mut shape = CopyCols::block(rows, cols, (last_n, last_n - cols), (last_n + 3, 2));
+            shape.accumulate = case % 2 == 1;
+            p.push(Op::CopyCols { src: input, dst, shape });
+        }
+        let mut cpu = CpuExecutor::new(&g);
+        let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+        for (name, t) in g.named() {
+            let values = if name.starts_with('c') { vec![f32::NAN; t.len] } else { random_vec(&mut r, t.len, 1.0) };
+            cpu.set(*t, &values).unwrap();
+            gpu_exec.upload(*t, &values).unwrap();
+        }
+        cpu.run(&p).unwrap();
+        gpu_exec.run(&p).unwrap();
+        let what = format!("rows {rows} widths {widths:?} copy {with_copy}");
+        let layers = widths.len() - 1;
+        let fused = layers <= 4 && p.ops.len() >= 2;
+        assert_eq!(gpu_exec.counts().dispatches, if fused { 1 } else { p.ops.len() as u64 }, "{what}");
+        let k = *widths.iter().max().unwrap() as f32;
+        for (i, t) in outputs.iter().chain(with_copy.then_some(&dst)).enumerate() {
+            assert_close(
+                &format!("{what}: output {i}"),
+                &gpu_exec.download(*t).unwrap(),
+                cpu.get(*t),
+                2e-6 * k + 1e-6,
+                1e-5,
+            );
+        }
+    }
+}

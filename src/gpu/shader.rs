@@ -29,6 +29,7 @@ shaders!(
     "linear/matmul_wide",
     "linear/activation_backward",
     "linear/linear_backward",
+    "linear/mlp_forward",
     "conv/conv_bank_forward",
     "conv/conv_bank_backward_filter",
     "conv/conv_bank_backward_input",

@@ -12,6 +12,7 @@
 use crate::error::{Result, shape_error};
 use crate::gpu::{Dispatch, Gpu, GpuTensor};
 use crate::kernels::reduce;
+use bytemuck::Zeroable;
 
 /// Activation fused into the matmul epilogue.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -294,6 +295,123 @@ pub fn linear_backward(gpu: &Gpu, lb: &LinearBackward) -> Result<Dispatch> {
     let db = lb.bias_grad.map_or(stand_in, |b| b.0);
     let kernel = gpu.kernel("linear/linear_backward", &[])?;
     gpu.dispatch(&kernel, &params, &[x, w, y, lb.dy, dw, db, dx, dz], [dw_groups + dx_groups + column_groups, 1, 1])
+}
+
+/// Most layers, rows and widths one `linear/mlp_forward` dispatch takes.
+pub const MLP_FORWARD_MAX_LAYERS: usize = 4;
+pub const MLP_FORWARD_MAX_ROWS: usize = 16;
+pub const MLP_FORWARD_MAX_WIDTH: usize = 1024;
+
+/// A chain of dense layers over a few rows as one dispatch
+/// (`linear/mlp_forward`). Every position is an offset in floats into
+/// `data`, one view of the arena range holding all the tensors.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MlpForward {
+    pub rows: usize,
+    pub x: usize,
+    pub layers: Vec<MlpLayer>,
+    pub copy: Option<MlpCopy>,
+}
+
+/// One layer of an [`MlpForward`]: `c = act(input w + bias)`, `w` is `[k, n]`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MlpLayer {
+    pub w: usize,
+    pub bias: Option<usize>,
+    pub c: usize,
+    pub k: usize,
+    pub n: usize,
+    pub act: Activation,
+}
+
+/// The last layer's columns `src_col..src_col + cols` copied (or added) to
+/// `dst + row * dst_stride`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MlpCopy {
+    pub cols: usize,
+    pub src_col: usize,
+    pub dst: usize,
+    pub dst_stride: usize,
+    pub accumulate: bool,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct MlpLayerParams {
+    w: u32,
+    bias: u32,
+    c: u32,
+    k: u32,
+    n: u32,
+    act: u32,
+    has_bias: u32,
+    _pad: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct MlpForwardParams {
+    rows: u32,
+    layers: u32,
+    x: u32,
+    copy_cols: u32,
+    copy_src_col: u32,
+    copy_dst: u32,
+    copy_dst_stride: u32,
+    copy_accumulate: u32,
+    layer: [MlpLayerParams; MLP_FORWARD_MAX_LAYERS],
+}
+
+/// GPU [`MlpForward`]: one workgroup per row.
+pub fn mlp_forward(gpu: &Gpu, data: &GpuTensor, mlp: &MlpForward) -> Result<Dispatch> {
+    let bad = |message: String| shape_error("linear/mlp_forward", message, format!("{mlp:?}"));
+    let n_layers = mlp.layers.len();
+    if n_layers == 0 || n_layers > MLP_FORWARD_MAX_LAYERS || mlp.rows == 0 || mlp.rows > MLP_FORWARD_MAX_ROWS {
+        return Err(bad(format!("1 to {MLP_FORWARD_MAX_LAYERS} layers over 1 to {MLP_FORWARD_MAX_ROWS} rows")));
+    }
+    let fits = |offset: usize, len: usize| offset + len <= data.len;
+    let mut width = mlp.layers[0].k;
+    if !fits(mlp.x, mlp.rows * width) {
+        return Err(bad("x past the bound range".into()));
+    }
+    let mut layer = [MlpLayerParams::zeroed(); MLP_FORWARD_MAX_LAYERS];
+    for (slot, l) in layer.iter_mut().zip(&mlp.layers) {
+        let widths_ok = l.k == width && l.n <= MLP_FORWARD_MAX_WIDTH && l.k <= MLP_FORWARD_MAX_WIDTH;
+        let inside = fits(l.w, l.k * l.n) && fits(l.c, mlp.rows * l.n) && l.bias.is_none_or(|b| fits(b, l.n));
+        if !widths_ok || !inside {
+            return Err(bad(format!("layer {l:?} does not chain or lies past the bound range")));
+        }
+        width = l.n;
+        *slot = MlpLayerParams {
+            w: l.w as u32,
+            bias: l.bias.unwrap_or(0) as u32,
+            c: l.c as u32,
+            k: l.k as u32,
+            n: l.n as u32,
+            act: l.act as u32,
+            has_bias: l.bias.is_some() as u32,
+            _pad: 0,
+        };
+    }
+    if let Some(c) = mlp.copy
+        && (c.src_col + c.cols > width || !fits(c.dst, (mlp.rows - 1) * c.dst_stride + c.cols))
+    {
+        return Err(bad(format!("copy {c:?} outside the last layer or the bound range")));
+    }
+    let copy = mlp.copy.unwrap_or(MlpCopy { cols: 0, src_col: 0, dst: 0, dst_stride: 0, accumulate: false });
+    let params = MlpForwardParams {
+        rows: mlp.rows as u32,
+        layers: n_layers as u32,
+        x: mlp.x as u32,
+        copy_cols: copy.cols as u32,
+        copy_src_col: copy.src_col as u32,
+        copy_dst: copy.dst as u32,
+        copy_dst_stride: copy.dst_stride as u32,
+        copy_accumulate: copy.accumulate as u32,
+        layer,
+    };
+    let kernel = gpu.kernel("linear/mlp_forward", &[])?;
+    gpu.dispatch(&kernel, &params, &[data], [mlp.rows as u32, 1, 1])
 }
 
 /// Shapes of one dense layer.

@@ -5,16 +5,21 @@
 //! dispatch costs a launch and a barrier, so fewer and fuller ones are what
 //! a step needs there.
 //!
-//! Fused today: a dense layer's backward pass, the run the tape emits for it
-//! (any two or more, in this order, of `ActivationBackward`, the weight
-//! gradient `Matmul` (A transposed), the bias gradient `SumRows` and the
-//! input gradient `Matmul` (B transposed)), as `linear/linear_backward`.
+//! Fused today:
+//! - a dense layer's backward pass, the run the tape emits for it (any two
+//!   or more, in this order, of `ActivationBackward`, the weight gradient
+//!   `Matmul` (A transposed), the bias gradient `SumRows` and the input
+//!   gradient `Matmul` (B transposed)), as `linear/linear_backward`;
+//! - a chain of dense forward `Matmul`s over at most 16 rows, each reading
+//!   the one before, with the `CopyCols` of the last one's output that may
+//!   follow (a policy's forward pass for a state), as `linear/mlp_forward`.
 
 use super::graph::{Op, T};
 use super::operands::GpuOpContext;
 use crate::error::Result;
 use crate::gpu::Dispatch;
-use crate::kernels::dense::{self, Activation, LinearBackward};
+use crate::kernels::dense::{self, Activation, LinearBackward, MlpCopy, MlpForward, MlpLayer};
+use crate::kernels::elementwise::CopyCols;
 
 /// A dense layer's backward pass found in a program (see the module docs).
 #[derive(Clone, Debug, PartialEq)]
@@ -159,5 +164,119 @@ impl LinearBackwardRun {
                 input_grad: input_grad.as_ref().map(|(w, dx, acc)| (w, dx, *acc)),
             },
         )
+    }
+}
+
+/// A chain of dense forward layers over a few rows (see the module docs).
+#[derive(Clone, Debug, PartialEq)]
+pub struct MlpForwardRun {
+    pub rows: usize,
+    pub x: T,
+    /// (w, bias, c, k, n, act) per layer.
+    pub layers: Vec<(T, Option<T>, T, usize, usize, Activation)>,
+    /// The `CopyCols` of the last layer's output that follows, and where to.
+    pub copy: Option<(T, CopyCols)>,
+    pub ops: usize,
+}
+
+/// The forward chain that starts at `ops[0]`, if one does.
+pub fn mlp_forward_run(ops: &[Op]) -> Option<MlpForwardRun> {
+    let mut layers = Vec::new();
+    let mut x = None;
+    let mut rows = None;
+    for op in ops.iter().take(dense::MLP_FORWARD_MAX_LAYERS) {
+        let Op::Matmul { a, b, bias, c, shape, act, accumulate: false } = op else { break };
+        let chains = match layers.last() {
+            None => true,
+            Some(&(_, _, prev_c, _, n, _)) => *a == prev_c && shape.k == n,
+        };
+        if shape.trans_a || shape.trans_b || !chains || rows.is_some_and(|r| r != shape.m) {
+            break;
+        }
+        if shape.m > dense::MLP_FORWARD_MAX_ROWS
+            || shape.k > dense::MLP_FORWARD_MAX_WIDTH
+            || shape.n > dense::MLP_FORWARD_MAX_WIDTH
+        {
+            break;
+        }
+        x.get_or_insert(*a);
+        rows = Some(shape.m);
+        layers.push((*b, *bias, *c, shape.k, shape.n, *act));
+    }
+    if layers.is_empty() {
+        return None;
+    }
+    let (rows, x) = (rows?, x?);
+    let mut used = layers.len();
+    let &(_, _, last_c, _, last_n, _) = layers.last().expect("not empty");
+    let mut copy = None;
+    if let Some(Op::CopyCols { src, dst, shape }) = ops.get(used)
+        && *src == last_c
+        && shape.rows == rows
+        && shape.src.stride == last_n
+    {
+        copy = Some((*dst, *shape));
+        used += 1;
+    }
+    let run = MlpForwardRun { rows, x, layers, copy, ops: used };
+    (used >= 2 && run.is_safe()).then_some(run)
+}
+
+impl MlpForwardRun {
+    fn reads(&self) -> Vec<T> {
+        let params = self.layers.iter().flat_map(|&(w, bias, ..)| std::iter::once(w).chain(bias));
+        std::iter::once(self.x).chain(params).collect()
+    }
+
+    fn writes(&self) -> Vec<T> {
+        self.layers.iter().map(|l| l.2).chain(self.copy.map(|c| c.0)).collect()
+    }
+
+    /// Whether no written tensor overlaps a read one (x, weights, biases) or
+    /// another written one: the dispatch reads each layer's input from its
+    /// own workgroup memory, so the chain's order needs no more.
+    fn is_safe(&self) -> bool {
+        let (reads, writes) = (self.reads(), self.writes());
+        writes
+            .iter()
+            .enumerate()
+            .all(|(i, w)| !reads.iter().any(|r| r.overlaps(w)) && !writes[i + 1..].iter().any(|o| o.overlaps(w)))
+    }
+
+    /// The arena range holding every tensor of the run.
+    fn range(&self) -> T {
+        let all: Vec<T> = self.reads().into_iter().chain(self.writes()).collect();
+        let lo = all.iter().map(|t| t.offset).min().expect("tensors");
+        let hi = all.iter().map(T::end).max().expect("tensors");
+        T { offset: lo, len: hi - lo }
+    }
+
+    /// Whether the adapter can bind the run's range as one storage buffer.
+    pub fn fits(&self, ctx: &GpuOpContext) -> bool {
+        self.range().len as u64 * 4 <= ctx.gpu.ctx.limits.max_storage_buffer_binding_size as u64
+    }
+
+    /// The run's one dispatch, over a view of the arena range that holds its tensors.
+    pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
+        let range = self.range();
+        let lo = range.offset;
+        let at = |t: T| t.offset - lo;
+        let mlp = MlpForward {
+            rows: self.rows,
+            x: at(self.x),
+            layers: self
+                .layers
+                .iter()
+                .map(|&(w, bias, c, k, n, act)| MlpLayer { w: at(w), bias: bias.map(at), c: at(c), k, n, act })
+                .collect(),
+            copy: self.copy.map(|(dst, shape)| MlpCopy {
+                cols: shape.cols,
+                src_col: shape.src.offset,
+                dst: at(dst) + shape.dst.offset,
+                dst_stride: shape.dst.stride,
+                accumulate: shape.accumulate,
+            }),
+        };
+        dense::mlp_forward(ctx.gpu, &ctx.view(range), &mlp)
     }
 }

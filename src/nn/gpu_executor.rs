@@ -67,15 +67,21 @@ impl GpuExecutor {
         let mut out = gpu::DispatchList::new();
         let mut i = 0;
         while i < program.ops.len() {
-            match self.fuse.then(|| fusion::linear_backward_run(&program.ops[i..])).flatten() {
-                Some(run) => {
-                    out.push(run.dispatch(&ctx)?);
-                    i += run.ops;
-                }
-                None => {
-                    out.push(program.ops[i].gpu_dispatch(&mut ctx)?);
-                    i += 1;
-                }
+            let rest = &program.ops[i..];
+            if self.fuse
+                && let Some(run) = fusion::linear_backward_run(rest)
+            {
+                out.push(run.dispatch(&ctx)?);
+                i += run.ops;
+            } else if self.fuse
+                && let Some(run) = fusion::mlp_forward_run(rest)
+                && run.fits(&ctx)
+            {
+                out.push(run.dispatch(&ctx)?);
+                i += run.ops;
+            } else {
+                out.push(program.ops[i].gpu_dispatch(&mut ctx)?);
+                i += 1;
             }
         }
         Ok(out)
