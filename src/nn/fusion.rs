@@ -253,7 +253,7 @@ impl MlpForwardRun {
 
     /// Whether the adapter can bind the run's range as one storage buffer.
     pub fn fits(&self, ctx: &GpuOpContext) -> bool {
-        self.range().len as u64 * 4 <= ctx.gpu.ctx.limits.max_storage_buffer_binding_size as u64
+        self.range().len as u64 * 4 <= ctx.gpu.ctx.limits.max_storage_buffer_binding_size
     }
 
     /// The run's one dispatch, over a view of the arena range that holds its tensors.
