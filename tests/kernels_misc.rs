@@ -596,3 +596,45 @@ fn gather_windows_matches_twin() {
         "obs > features"
     );
 }
+
+/// The counter increments a wgpu executor hoists to a program's start (one
+/// `optim/counter_increment_many`) leave every op reading the counter it
+/// would have read: random draws and the counters themselves match the twins.
+#[test]
+fn hoisted_counter_increments_keep_every_read_in_order() {
+    use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+    use vdfp_gpu::nn::executor::Executor;
+    use vdfp_gpu::nn::fusion::hoistable_increments;
+    use vdfp_gpu::nn::gpu_executor::GpuExecutor;
+    use vdfp_gpu::nn::graph::{Graph, Op, Program};
+
+    let mut g = Graph::new();
+    let (a, b, c, d) = (g.tensor("a", 70), g.tensor("b", 70), g.tensor("c", 70), g.tensor("d", 70));
+    let slots: Vec<u32> = (0..3).map(|_| g.counter()).collect();
+    let key = |slot: u32| RngKey { seed: 7, stream: slot + 1, counter_slot: slots[slot as usize] };
+    let mut p = Program::new("increments");
+    p.push(Op::Fill { out: a, value: 2.0 });
+    p.push(Op::CounterIncrement { slot: slots[0] }); // hoisted
+    p.push(Op::RngFill { out: b, key: key(0), dist: Distribution::Uniform });
+    p.push(Op::CounterIncrement { slot: slots[1] }); // hoisted
+    p.push(Op::CounterIncrement { slot: slots[0] }); // stays: b's draw read the counter before it
+    p.push(Op::RngFill { out: c, key: key(0), dist: Distribution::Normal });
+    p.push(Op::RngFill { out: d, key: key(2), dist: Distribution::Normal });
+    p.push(Op::CounterIncrement { slot: slots[2] }); // stays: d's draw reads it first
+    p.push(Op::RngFill { out: a, key: key(1), dist: Distribution::Uniform });
+    assert_eq!(hoistable_increments(&p.ops), vec![1, 3]);
+
+    let mut cpu = CpuExecutor::new(&g);
+    let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+    gpu_exec.set_counters(&[5, 0, 9]).unwrap();
+    cpu.set_counters(&[5, 0, 9]).unwrap();
+    for _ in 0..2 {
+        cpu.run(&p).unwrap();
+        gpu_exec.run(&p).unwrap();
+    }
+    assert_eq!(gpu_exec.counts().dispatches, 2 * (p.ops.len() as u64 - 1), "two increments in one dispatch");
+    assert_eq!(gpu_exec.counters().unwrap(), cpu.counters().unwrap());
+    for (name, t) in [("a", a), ("b", b), ("c", c), ("d", d)] {
+        assert_close(&format!("{name} after two runs"), &gpu_exec.download(t).unwrap(), cpu.get(t), 1e-6, 1e-5);
+    }
+}

@@ -62,6 +62,7 @@ shaders!(
     "replay/gather_windows",
     "optim/adam",
     "optim/counter_increment",
+    "optim/counter_increment_many",
     "optim/polyak",
     "reduce/fill",
     "reduce/sum_rows",

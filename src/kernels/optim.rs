@@ -115,6 +115,35 @@ pub fn counter_increment(gpu: &Gpu, counters: &GpuTensor, slot: u32) -> Result<D
     gpu.dispatch(&kernel, &CounterParams { slot, _pad: [0; 3] }, &[counters], [1, 1, 1])
 }
 
+/// Most counters one `optim/counter_increment_many` dispatch bumps.
+pub const COUNTER_INCREMENT_MAX: usize = 16;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct CounterManyParams {
+    count: u32,
+    _pad: [u32; 3],
+    slots: [u32; COUNTER_INCREMENT_MAX],
+}
+
+/// Adds one to each counter in `slots` (up to [`COUNTER_INCREMENT_MAX`]) in one dispatch.
+pub fn counter_increment_many(gpu: &Gpu, counters: &GpuTensor, slots: &[u32]) -> Result<Dispatch> {
+    if slots.is_empty() || slots.len() > COUNTER_INCREMENT_MAX {
+        return Err(shape_error(
+            "optim/counter_increment_many",
+            format!("1 to {COUNTER_INCREMENT_MAX} slots"),
+            format!("{slots:?}"),
+        ));
+    }
+    for &slot in slots {
+        crate::kernels::check_counter_slot("optim/counter_increment_many", counters, slot)?;
+    }
+    let mut params = CounterManyParams { count: slots.len() as u32, _pad: [0; 3], slots: [0; COUNTER_INCREMENT_MAX] };
+    params.slots[..slots.len()].copy_from_slice(slots);
+    let kernel = gpu.kernel("optim/counter_increment_many", &[])?;
+    gpu.dispatch(&kernel, &params, &[counters], [1, 1, 1])
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct PolyakParams {

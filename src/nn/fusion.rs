@@ -12,7 +12,11 @@
 //!   gradient `Matmul` (B transposed)), as `linear/linear_backward`;
 //! - a chain of dense forward `Matmul`s over at most 16 rows, each reading
 //!   the one before, with the `CopyCols` of the last one's output that may
-//!   follow (a policy's forward pass for a state), as `linear/mlp_forward`.
+//!   follow (a policy's forward pass for a state), as `linear/mlp_forward`;
+//! - the `CounterIncrement`s of a program whose counter no earlier op of
+//!   the program reads or writes, hoisted to its start as one
+//!   `optim/counter_increment_many` (an increment moves only past ops that
+//!   do not see its counter, so every op reads the value it would have).
 
 use super::graph::{Op, T};
 use super::operands::GpuOpContext;
@@ -279,4 +283,28 @@ impl MlpForwardRun {
         };
         dense::mlp_forward(ctx.gpu, &ctx.view(range), &mlp)
     }
+}
+
+/// The positions of the `CounterIncrement`s of `ops` that can move to the
+/// program's start (no earlier op reads or writes their counter, nor does an
+/// earlier increment of the same counter stay), at most
+/// [`COUNTER_INCREMENT_MAX`](crate::kernels::optim::COUNTER_INCREMENT_MAX).
+pub fn hoistable_increments(ops: &[Op]) -> Vec<usize> {
+    let mut touched = std::collections::HashSet::new();
+    let mut hoisted = Vec::new();
+    for (i, op) in ops.iter().enumerate() {
+        if let Op::CounterIncrement { slot } = op
+            && !touched.contains(slot)
+            && hoisted.len() < crate::kernels::optim::COUNTER_INCREMENT_MAX
+        {
+            hoisted.push(i);
+            // A second increment of the slot would now follow the first's
+            // readers: it must stay where it is.
+            touched.insert(*slot);
+            continue;
+        }
+        let fp = op.footprint();
+        touched.extend(fp.counter_reads.iter().chain(&fp.counter_writes).copied());
+    }
+    if hoisted.len() < 2 { Vec::new() } else { hoisted }
 }

@@ -11,10 +11,11 @@ use std::sync::Arc;
 use super::counts::ExecutorCounts;
 use super::executor::Executor;
 use super::fusion;
-use super::graph::{Graph, Program, T, U};
+use super::graph::{Graph, Op, Program, T, U};
 use super::operands::{ConvBanks, GpuOpContext, f32_view, u32_view};
 use crate::error::Result;
 use crate::gpu::{self, DType, Gpu, GpuContext, GpuTensor};
+use crate::kernels::optim;
 
 pub struct GpuExecutor {
     gpu: Gpu,
@@ -65,9 +66,23 @@ impl GpuExecutor {
             banks: &mut self.banks,
         };
         let mut out = gpu::DispatchList::new();
+        let hoisted = if self.fuse { fusion::hoistable_increments(&program.ops) } else { Vec::new() };
+        let ops: Vec<Op> = if hoisted.is_empty() {
+            program.ops.clone()
+        } else {
+            let slots: Vec<u32> = hoisted
+                .iter()
+                .map(|&i| match program.ops[i] {
+                    Op::CounterIncrement { slot } => slot,
+                    _ => unreachable!("hoistable_increments returns increments"),
+                })
+                .collect();
+            out.push(optim::counter_increment_many(ctx.gpu, ctx.counters, &slots)?);
+            program.ops.iter().enumerate().filter(|(i, _)| !hoisted.contains(i)).map(|(_, op)| op.clone()).collect()
+        };
         let mut i = 0;
-        while i < program.ops.len() {
-            let rest = &program.ops[i..];
+        while i < ops.len() {
+            let rest = &ops[i..];
             if self.fuse
                 && let Some(run) = fusion::linear_backward_run(rest)
             {
@@ -80,7 +95,7 @@ impl GpuExecutor {
                 out.push(run.dispatch(&ctx)?);
                 i += run.ops;
             } else {
-                out.push(program.ops[i].gpu_dispatch(&mut ctx)?);
+                out.push(ops[i].gpu_dispatch(&mut ctx)?);
                 i += 1;
             }
         }
