@@ -412,3 +412,64 @@ fn the_fused_forward_chain_matches_its_ops_on_the_twins() {
         }
     }
 }
+
+/// Two dense layers and their pairwise product (VDFP's conditioning)
+/// recorded as one `linear/pairwise_layers` dispatch, against the twins
+/// running the three ops; either layer may come first.
+#[test]
+fn the_fused_pairwise_layers_match_their_ops_on_the_twins() {
+    use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+    use vdfp_gpu::nn::executor::Executor;
+    use vdfp_gpu::nn::gpu_executor::GpuExecutor;
+    use vdfp_gpu::nn::graph::{Graph, Op, Program};
+
+    let mut r = rng("pairwise_layers");
+    // (rows, n, k of the sigmoid layer, k of the ReLU layer)
+    let cases = [(1, 1, 1, 1), (5, 7, 3, 9), (64, 400, 24, 100), (33, 37, 65, 2), (64, 200, 50, 24)];
+    for (case, &(rows, n, ka, kb)) in cases.iter().enumerate() {
+        let mut g = Graph::new();
+        let (xa, wa, ca) = (g.tensor("xa", rows * ka), g.tensor("wa", ka * n), g.tensor("ca", rows * n));
+        let (xb, wb, cb) = (g.tensor("xb", rows * kb), g.tensor("wb", kb * n), g.tensor("cb", rows * n));
+        let bias_a = (case % 2 == 0).then(|| g.tensor("bias_a", n));
+        let bias_b = (case % 3 != 1).then(|| g.tensor("bias_b", n));
+        let out = g.tensor("out", rows * n);
+        let layer = |x, w, bias, c, k| Op::Matmul {
+            a: x,
+            b: w,
+            bias,
+            c,
+            shape: MatmulShape { m: rows, n, k, trans_a: false, trans_b: false },
+            act: Activation::Identity,
+            accumulate: false,
+        };
+        let mut p = Program::new("pairwise layers");
+        let (first, second) = (layer(xa, wa, bias_a, ca, ka), layer(xb, wb, bias_b, cb, kb));
+        if case % 2 == 0 {
+            p.push(first);
+            p.push(second);
+        } else {
+            p.push(second);
+            p.push(first);
+        }
+        p.push(Op::PairwiseForward { a: ca, b: cb, out });
+        let mut cpu = CpuExecutor::new(&g);
+        let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+        for (name, t) in g.named() {
+            let values = if ["ca", "cb", "out"].contains(&name.as_str()) {
+                vec![f32::NAN; t.len]
+            } else {
+                random_vec(&mut r, t.len, 1.0)
+            };
+            cpu.set(*t, &values).unwrap();
+            gpu_exec.upload(*t, &values).unwrap();
+        }
+        cpu.run(&p).unwrap();
+        gpu_exec.run(&p).unwrap();
+        let what = format!("rows {rows} n {n} k {ka} and {kb}");
+        assert_eq!(gpu_exec.counts().dispatches, 1, "{what}");
+        let k = ka.max(kb) as f32;
+        for (name, t) in [("ca", ca), ("cb", cb), ("out", out)] {
+            assert_close(&format!("{what}: {name}"), &gpu_exec.download(t).unwrap(), cpu.get(t), 2e-6 * k + 1e-6, 1e-5);
+        }
+    }
+}

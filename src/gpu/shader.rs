@@ -30,6 +30,7 @@ shaders!(
     "linear/activation_backward",
     "linear/linear_backward",
     "linear/mlp_forward",
+    "linear/pairwise_layers",
     "conv/conv_bank_forward",
     "conv/conv_bank_backward_filter",
     "conv/conv_bank_backward_input",

@@ -414,6 +414,70 @@ pub fn mlp_forward(gpu: &Gpu, data: &GpuTensor, mlp: &MlpForward) -> Result<Disp
     gpu.dispatch(&kernel, &params, &[data], [mlp.rows as u32, 1, 1])
 }
 
+/// Two dense layers with identity activation and their pairwise product
+/// `sigmoid(ca) * relu(cb)` as one dispatch (`linear/pairwise_layers`). Every
+/// position is an offset in floats into `data`, one view of the arena range
+/// holding all the tensors; each layer is (x, w, bias, c, k).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PairwiseLayers {
+    pub rows: usize,
+    pub n: usize,
+    pub a: (usize, usize, Option<usize>, usize, usize),
+    pub b: (usize, usize, Option<usize>, usize, usize),
+    pub out: usize,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct PairwiseLayersParams {
+    rows: u32,
+    n: u32,
+    ka: u32,
+    kb: u32,
+    xa: u32,
+    wa: u32,
+    bias_a: u32,
+    ca: u32,
+    xb: u32,
+    wb: u32,
+    bias_b: u32,
+    cb: u32,
+    out: u32,
+    has_bias: u32,
+    _pad: [u32; 2],
+}
+
+/// GPU [`PairwiseLayers`].
+pub fn pairwise_layers(gpu: &Gpu, data: &GpuTensor, p: &PairwiseLayers) -> Result<Dispatch> {
+    let (rows, n) = (p.rows, p.n);
+    let fits = |offset: usize, len: usize| offset + len <= data.len;
+    let layer_fits = |(x, w, bias, c, k): (usize, usize, Option<usize>, usize, usize)| {
+        fits(x, rows * k) && fits(w, k * n) && bias.is_none_or(|b| fits(b, n)) && fits(c, rows * n) && k > 0
+    };
+    if rows == 0 || n == 0 || !layer_fits(p.a) || !layer_fits(p.b) || !fits(p.out, rows * n) {
+        return Err(shape_error("linear/pairwise_layers", "a tensor lies past the bound range", format!("{p:?}")));
+    }
+    let params = PairwiseLayersParams {
+        rows: rows as u32,
+        n: n as u32,
+        ka: p.a.4 as u32,
+        kb: p.b.4 as u32,
+        xa: p.a.0 as u32,
+        wa: p.a.1 as u32,
+        bias_a: p.a.2.unwrap_or(0) as u32,
+        ca: p.a.3 as u32,
+        xb: p.b.0 as u32,
+        wb: p.b.1 as u32,
+        bias_b: p.b.2.unwrap_or(0) as u32,
+        cb: p.b.3 as u32,
+        out: p.out as u32,
+        has_bias: p.a.2.is_some() as u32 | (p.b.2.is_some() as u32) << 1,
+        _pad: [0; 2],
+    };
+    let kernel = gpu.kernel("linear/pairwise_layers", &[])?;
+    gpu.dispatch(&kernel, &params, &[data], [n.div_ceil(32) as u32, rows.div_ceil(32) as u32, 1])
+}
+
 /// Shapes of one dense layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct DenseShape {

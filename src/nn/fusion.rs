@@ -13,6 +13,9 @@
 //! - a chain of dense forward `Matmul`s over at most 16 rows, each reading
 //!   the one before, with the `CopyCols` of the last one's output that may
 //!   follow (a policy's forward pass for a state), as `linear/mlp_forward`;
+//! - two dense layers with identity activation over the same rows and
+//!   columns and the `PairwiseForward` of their outputs (VDFP's
+//!   conditioning), as `linear/pairwise_layers`;
 //! - the `CounterIncrement`s of a program whose counter no earlier op of
 //!   the program reads or writes, hoisted to its start as one
 //!   `optim/counter_increment_many` (an increment moves only past ops that
@@ -22,7 +25,7 @@ use super::graph::{Op, T};
 use super::operands::GpuOpContext;
 use crate::error::Result;
 use crate::gpu::Dispatch;
-use crate::kernels::dense::{self, Activation, LinearBackward, MlpCopy, MlpForward, MlpLayer};
+use crate::kernels::dense::{self, Activation, LinearBackward, MlpCopy, MlpForward, MlpLayer, PairwiseLayers};
 use crate::kernels::elementwise::CopyCols;
 
 /// A dense layer's backward pass found in a program (see the module docs).
@@ -307,4 +310,88 @@ pub fn hoistable_increments(ops: &[Op]) -> Vec<usize> {
         touched.extend(fp.counter_reads.iter().chain(&fp.counter_writes).copied());
     }
     if hoisted.len() < 2 { Vec::new() } else { hoisted }
+}
+
+/// Two dense layers and their pairwise product (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PairwiseLayersRun {
+    pub rows: usize,
+    pub n: usize,
+    /// (x, w, bias, c, k) of the layer whose output goes through the sigmoid.
+    pub a: (T, T, Option<T>, T, usize),
+    /// The same of the layer whose output goes through the ReLU.
+    pub b: (T, T, Option<T>, T, usize),
+    pub out: T,
+}
+
+impl PairwiseLayersRun {
+    pub const OPS: usize = 3;
+
+    fn reads(&self) -> Vec<T> {
+        let (a, b) = (self.a, self.b);
+        [Some(a.0), Some(a.1), a.2, Some(b.0), Some(b.1), b.2].into_iter().flatten().collect()
+    }
+
+    fn writes(&self) -> [T; 3] {
+        [self.a.3, self.b.3, self.out]
+    }
+
+    fn range(&self) -> T {
+        let all: Vec<T> = self.reads().into_iter().chain(self.writes()).collect();
+        let lo = all.iter().map(|t| t.offset).min().expect("tensors");
+        let hi = all.iter().map(T::end).max().expect("tensors");
+        T { offset: lo, len: hi - lo }
+    }
+
+    /// Whether the adapter can bind the run's range as one storage buffer.
+    pub fn fits(&self, ctx: &GpuOpContext) -> bool {
+        self.range().len as u64 * 4 <= ctx.gpu.ctx.limits.max_storage_buffer_binding_size
+    }
+
+    pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
+        let range = self.range();
+        let at = |t: T| t.offset - range.offset;
+        let layer = |(x, w, bias, c, k): (T, T, Option<T>, T, usize)| (at(x), at(w), bias.map(at), at(c), k);
+        let p = PairwiseLayers { rows: self.rows, n: self.n, a: layer(self.a), b: layer(self.b), out: at(self.out) };
+        dense::pairwise_layers(ctx.gpu, &ctx.view(range), &p)
+    }
+}
+
+/// The two layers and pairwise product that start at `ops[0]`, if they do.
+pub fn pairwise_layers_run(ops: &[Op]) -> Option<PairwiseLayersRun> {
+    let layer = |op: &Op| match op {
+        Op::Matmul { a, b, bias, c, shape, act: Activation::Identity, accumulate: false }
+            if !shape.trans_a && !shape.trans_b =>
+        {
+            Some((*a, *b, *bias, *c, shape.k, shape.m, shape.n))
+        }
+        _ => None,
+    };
+    let first = layer(ops.first()?)?;
+    let second = layer(ops.get(1)?)?;
+    let Some(Op::PairwiseForward { a, b, out }) = ops.get(2) else { return None };
+    if (first.5, first.6) != (second.5, second.6) {
+        return None;
+    }
+    let (sig, relu) = if (*a, *b) == (first.3, second.3) {
+        (first, second)
+    } else if (*a, *b) == (second.3, first.3) {
+        (second, first)
+    } else {
+        return None;
+    };
+    let run = PairwiseLayersRun {
+        rows: first.5,
+        n: first.6,
+        a: (sig.0, sig.1, sig.2, sig.3, sig.4),
+        b: (relu.0, relu.1, relu.2, relu.3, relu.4),
+        out: *out,
+    };
+    // The second layer may not read what the first writes, and nothing written may overlap what is read.
+    let (reads, writes) = (run.reads(), run.writes());
+    let safe = writes
+        .iter()
+        .enumerate()
+        .all(|(i, w)| !reads.iter().any(|r| r.overlaps(w)) && !writes[i + 1..].iter().any(|o| o.overlaps(w)));
+    safe.then_some(run)
 }

@@ -89,6 +89,12 @@ impl GpuExecutor {
                 out.push(run.dispatch(&ctx)?);
                 i += run.ops;
             } else if self.fuse
+                && let Some(run) = fusion::pairwise_layers_run(rest)
+                && run.fits(&ctx)
+            {
+                out.push(run.dispatch(&ctx)?);
+                i += fusion::PairwiseLayersRun::OPS;
+            } else if self.fuse
                 && let Some(run) = fusion::mlp_forward_run(rest)
                 && run.fits(&ctx)
             {
