@@ -638,3 +638,91 @@ fn hoisted_counter_increments_keep_every_read_in_order() {
         assert_close(&format!("{name} after two runs"), &gpu_exec.download(t).unwrap(), cpu.get(t), 1e-6, 1e-5);
     }
 }
+
+/// Independent column copies in a row are one `elementwise/copy_cols_many`
+/// dispatch on wgpu, and match the twins; a copy that reads what an earlier
+/// one wrote starts a new dispatch.
+#[test]
+fn fused_column_copies_match_the_twins() {
+    use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+    use vdfp_gpu::nn::executor::Executor;
+    use vdfp_gpu::nn::gpu_executor::GpuExecutor;
+    use vdfp_gpu::nn::graph::{Graph, Op, Program};
+
+    let mut r = rng("copy_cols_many");
+    let mut g = Graph::new();
+    let (a, b, c) = (g.tensor("a", 64 * 24), g.tensor("b", 64 * 6), g.tensor("c", 7));
+    let (x, y, z) = (g.tensor("x", 64 * 30), g.tensor("y", 64 * 6), g.tensor("z", 9));
+    let mut p = Program::new("copies");
+    p.push(Op::CopyCols { src: a, dst: x, shape: CopyCols::block(64, 18, (24, 6), (30, 0)) });
+    let mut acc = CopyCols::block(64, 6, (6, 0), (6, 0));
+    acc.accumulate = true;
+    p.push(Op::CopyCols { src: b, dst: y, shape: acc });
+    p.push(Op::CopyCols { src: c, dst: z, shape: CopyCols::block(1, 7, (7, 0), (9, 2)) });
+    // Reads x, which the first copy wrote: a dispatch of its own.
+    p.push(Op::CopyCols { src: x, dst: a, shape: CopyCols::block(64, 5, (30, 1), (24, 19)) });
+    let mut cpu = CpuExecutor::new(&g);
+    let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+    for (_, t) in g.named() {
+        let values = random_vec(&mut r, t.len, 1.0);
+        cpu.set(*t, &values).unwrap();
+        gpu_exec.upload(*t, &values).unwrap();
+    }
+    cpu.run(&p).unwrap();
+    gpu_exec.run(&p).unwrap();
+    assert_eq!(gpu_exec.counts().dispatches, 2, "three copies at once, then the dependent one");
+    for (name, t) in [("a", a), ("x", x), ("y", y), ("z", z)] {
+        assert_eq!(gpu_exec.download(t).unwrap(), cpu.get(t), "{name}");
+    }
+}
+
+/// Adam steps in a row on disjoint parameter sets, each with its own
+/// settings and step counter, are one `optim/adam_many` dispatch on wgpu and
+/// match the twins over several steps.
+#[test]
+fn fused_adam_steps_match_the_twins() {
+    use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+    use vdfp_gpu::nn::executor::Executor;
+    use vdfp_gpu::nn::gpu_executor::GpuExecutor;
+    use vdfp_gpu::nn::graph::{Graph, Op, Program};
+
+    let mut r = rng("adam_many");
+    let mut g = Graph::new();
+    let mut p = Program::new("adam steps");
+    let lens = [1usize, 300, 4097];
+    let slots: Vec<u32> = lens.iter().map(|_| g.counter()).collect();
+    let mut sets = Vec::new();
+    for (i, &len) in lens.iter().enumerate() {
+        let t = |g: &mut Graph, what: &str| g.tensor(format!("{what}{i}"), len);
+        let (grad, param, m, v) = (t(&mut g, "grad"), t(&mut g, "param"), t(&mut g, "m"), t(&mut g, "v"));
+        sets.push((grad, param, m, v));
+    }
+    for &slot in &slots {
+        p.push(Op::CounterIncrement { slot });
+    }
+    for (i, &(grad, param, m, v)) in sets.iter().enumerate() {
+        let cfg = AdamConfig { lr: [1e-3, 3e-4, 1e-2][i], beta1: 0.9, beta2: [0.999, 0.99, 0.9][i], eps: 1e-8 };
+        p.push(Op::Adam { counter_slot: slots[i], grad, param, m, v, cfg });
+    }
+    let mut cpu = CpuExecutor::new(&g);
+    let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+    // Different step counts per set, so each reads its own counter.
+    cpu.set_counters(&[0, 4, 9]).unwrap();
+    gpu_exec.set_counters(&[0, 4, 9]).unwrap();
+    for (name, t) in g.named() {
+        let values = random_vec(&mut r, t.len, 1.0);
+        let values = if name.starts_with('v') { values.iter().map(|x| x * x).collect() } else { values };
+        cpu.set(*t, &values).unwrap();
+        gpu_exec.upload(*t, &values).unwrap();
+    }
+    for _ in 0..3 {
+        cpu.run(&p).unwrap();
+        gpu_exec.run(&p).unwrap();
+    }
+    assert_eq!(gpu_exec.counts().dispatches, 3 * 2, "the increments in one dispatch, the Adam steps in another");
+    for (i, &(_, param, m, v)) in sets.iter().enumerate() {
+        for (name, t) in [("param", param), ("m", m), ("v", v)] {
+            assert_close(&format!("set {i} {name}"), &gpu_exec.download(t).unwrap(), cpu.get(t), 1e-6, 1e-5);
+        }
+    }
+}

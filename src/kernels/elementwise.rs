@@ -160,6 +160,81 @@ pub fn copy_cols(gpu: &Gpu, src: &GpuTensor, dst: &GpuTensor, shape: CopyCols) -
     )
 }
 
+/// Most copies one `elementwise/copy_cols_many` dispatch makes.
+pub const COPY_COLS_MAX: usize = 4;
+
+#[repr(C)]
+#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+struct CopyEntry {
+    src: u32,
+    dst: u32,
+    rows: u32,
+    cols: u32,
+    src_stride: u32,
+    src_offset: u32,
+    dst_stride: u32,
+    dst_offset: u32,
+    accumulate: u32,
+    first: u32,
+    _pad: [u32; 2],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct CopyManyParams {
+    count: u32,
+    total: u32,
+    _pad: [u32; 2],
+    copies: [CopyEntry; COPY_COLS_MAX],
+}
+
+/// Independent column copies in one dispatch: each is (source offset,
+/// destination offset, shape) in floats into `data`, one view of the arena
+/// range that holds every tensor; (source length, destination length) check
+/// each shape.
+pub fn copy_cols_many(
+    gpu: &Gpu,
+    data: &GpuTensor,
+    copies: &[(usize, usize, CopyCols, usize, usize)],
+) -> Result<Dispatch> {
+    if copies.is_empty() || copies.len() > COPY_COLS_MAX {
+        return Err(shape_error(
+            "elementwise/copy_cols_many",
+            format!("1 to {COPY_COLS_MAX} copies"),
+            copies.len().to_string(),
+        ));
+    }
+    let mut entries = [CopyEntry::default(); COPY_COLS_MAX];
+    let mut total = 0usize;
+    for (entry, &(src, dst, shape, src_len, dst_len)) in entries.iter_mut().zip(copies) {
+        shape.validate(src_len, dst_len)?;
+        if src + src_len > data.len || dst + dst_len > data.len {
+            return Err(shape_error(
+                "elementwise/copy_cols_many",
+                "a tensor lies past the bound range",
+                format!("{shape:?}"),
+            ));
+        }
+        *entry = CopyEntry {
+            src: src as u32,
+            dst: dst as u32,
+            rows: shape.rows as u32,
+            cols: shape.cols as u32,
+            src_stride: shape.src.stride as u32,
+            src_offset: shape.src.offset as u32,
+            dst_stride: shape.dst.stride as u32,
+            dst_offset: shape.dst.offset as u32,
+            accumulate: shape.accumulate as u32,
+            first: total as u32,
+            _pad: [0; 2],
+        };
+        total += shape.rows * shape.cols;
+    }
+    let params = CopyManyParams { count: copies.len() as u32, total: total as u32, _pad: [0; 2], copies: entries };
+    let kernel = gpu.kernel("elementwise/copy_cols_many", &[])?;
+    gpu.dispatch(&kernel, &params, &[data], gpu.grid_1d(total, kernel.reflection.workgroup_size[0]))
+}
+
 /// Dispatches that concatenate `parts` (each `[rows, width_i]`) into `dst[rows, sum width_i]`.
 pub fn concat(gpu: &Gpu, parts: &[&GpuTensor], dst: &GpuTensor, rows: usize) -> Result<Vec<Dispatch>> {
     let widths: Vec<usize> = parts.iter().map(|p| p.len.checked_div(rows).unwrap_or(0)).collect();

@@ -101,6 +101,89 @@ pub fn adam(
     gpu.dispatch(&kernel, &params, &[counters, grad, param, m, v], gpu.grid_1d(n, kernel.reflection.workgroup_size[0]))
 }
 
+/// Most parameter sets one `optim/adam_many` dispatch updates.
+pub const ADAM_MAX_SETS: usize = 4;
+
+/// One parameter set of [`adam_many`]: its tensors as offsets in floats into
+/// the bound range, its length, step counter and settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AdamSet {
+    pub param: usize,
+    pub grad: usize,
+    pub m: usize,
+    pub v: usize,
+    pub len: usize,
+    pub counter_slot: u32,
+    pub cfg: AdamConfig,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+struct AdamSetParams {
+    param: u32,
+    grad: u32,
+    m: u32,
+    v: u32,
+    len: u32,
+    counter_slot: u32,
+    first: u32,
+    _pad0: u32,
+    lr: f32,
+    beta1: f32,
+    beta2: f32,
+    eps: f32,
+    log_beta1: f32,
+    log_beta2: f32,
+    _pad1: [f32; 2],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct AdamManyParams {
+    count: u32,
+    total: u32,
+    _pad: [u32; 2],
+    sets: [AdamSetParams; ADAM_MAX_SETS],
+}
+
+/// GPU Adam over several parameter sets in one dispatch; `data` is one view
+/// of the arena range holding every set's tensors.
+pub fn adam_many(gpu: &Gpu, counters: &GpuTensor, data: &GpuTensor, sets: &[AdamSet]) -> Result<Dispatch> {
+    if sets.is_empty() || sets.len() > ADAM_MAX_SETS {
+        return Err(shape_error("optim/adam_many", format!("1 to {ADAM_MAX_SETS} sets"), sets.len().to_string()));
+    }
+    let mut entries = [AdamSetParams::default(); ADAM_MAX_SETS];
+    let mut total = 0usize;
+    for (entry, s) in entries.iter_mut().zip(sets) {
+        s.cfg.validate()?;
+        crate::kernels::check_counter_slot("optim/adam_many", counters, s.counter_slot)?;
+        if [s.param, s.grad, s.m, s.v].iter().any(|&o| o + s.len > data.len) {
+            return Err(shape_error("optim/adam_many", "a tensor lies past the bound range", format!("{s:?}")));
+        }
+        *entry = AdamSetParams {
+            param: s.param as u32,
+            grad: s.grad as u32,
+            m: s.m as u32,
+            v: s.v as u32,
+            len: s.len as u32,
+            counter_slot: s.counter_slot,
+            first: total as u32,
+            _pad0: 0,
+            lr: s.cfg.lr,
+            beta1: s.cfg.beta1,
+            beta2: s.cfg.beta2,
+            eps: s.cfg.eps,
+            log_beta1: ln(s.cfg.beta1),
+            log_beta2: ln(s.cfg.beta2),
+            _pad1: [0.0; 2],
+        };
+        total += s.len;
+    }
+    let params = AdamManyParams { count: sets.len() as u32, total: total as u32, _pad: [0; 2], sets: entries };
+    let kernel = gpu.kernel("optim/adam_many", &[])?;
+    gpu.dispatch(&kernel, &params, &[counters, data], gpu.grid_1d(total, kernel.reflection.workgroup_size[0]))
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct CounterParams {

@@ -16,6 +16,10 @@
 //! - two dense layers with identity activation over the same rows and
 //!   columns and the `PairwiseForward` of their outputs (VDFP's
 //!   conditioning), as `linear/pairwise_layers`;
+//! - two to four independent `CopyCols` in a row, as
+//!   `elementwise/copy_cols_many`;
+//! - two to four `Adam` steps in a row on disjoint parameter sets, as
+//!   `optim/adam_many`;
 //! - the `CounterIncrement`s of a program whose counter no earlier op of
 //!   the program reads or writes, hoisted to its start as one
 //!   `optim/counter_increment_many` (an increment moves only past ops that
@@ -394,4 +398,110 @@ pub fn pairwise_layers_run(ops: &[Op]) -> Option<PairwiseLayersRun> {
         .enumerate()
         .all(|(i, w)| !reads.iter().any(|r| r.overlaps(w)) && !writes[i + 1..].iter().any(|o| o.overlaps(w)));
     safe.then_some(run)
+}
+
+/// Independent column copies in a row (see the module docs).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CopyColsRun {
+    /// (src, dst, shape) of each copy.
+    pub copies: Vec<(T, T, CopyCols)>,
+}
+
+impl CopyColsRun {
+    fn range(&self) -> T {
+        let all = self.copies.iter().flat_map(|&(s, d, _)| [s, d]);
+        let lo = all.clone().map(|t| t.offset).min().expect("copies");
+        let hi = all.map(|t| t.end()).max().expect("copies");
+        T { offset: lo, len: hi - lo }
+    }
+
+    /// Whether the adapter can bind the run's range as one storage buffer.
+    pub fn fits(&self, ctx: &GpuOpContext) -> bool {
+        self.range().len as u64 * 4 <= ctx.gpu.ctx.limits.max_storage_buffer_binding_size
+    }
+
+    pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
+        let range = self.range();
+        let at = |t: T| t.offset - range.offset;
+        let copies: Vec<_> = self.copies.iter().map(|&(s, d, shape)| (at(s), at(d), shape, s.len, d.len)).collect();
+        crate::kernels::elementwise::copy_cols_many(ctx.gpu, &ctx.view(range), &copies)
+    }
+}
+
+/// The independent copies that start at `ops[0]`, if at least two do: no
+/// copy's destination overlaps another's source or destination, so they may
+/// run at once.
+pub fn copy_cols_run(ops: &[Op]) -> Option<CopyColsRun> {
+    let mut copies: Vec<(T, T, CopyCols)> = Vec::new();
+    for op in ops.iter().take(crate::kernels::elementwise::COPY_COLS_MAX) {
+        let Op::CopyCols { src, dst, shape } = op else { break };
+        let clashes = copies.iter().any(|&(s, d, _)| dst.overlaps(&s) || dst.overlaps(&d) || src.overlaps(&d));
+        if clashes {
+            break;
+        }
+        copies.push((*src, *dst, *shape));
+    }
+    (copies.len() >= 2).then_some(CopyColsRun { copies })
+}
+
+/// Adam steps in a row on disjoint parameter sets (see the module docs).
+#[derive(Clone, Debug, PartialEq)]
+pub struct AdamRun {
+    /// (counter slot, grad, param, m, v, settings) of each step.
+    pub steps: Vec<(u32, T, T, T, T, crate::kernels::optim::AdamConfig)>,
+}
+
+impl AdamRun {
+    fn range(&self) -> T {
+        let all = self.steps.iter().flat_map(|&(_, g, p, m, v, _)| [g, p, m, v]);
+        let lo = all.clone().map(|t| t.offset).min().expect("steps");
+        let hi = all.map(|t| t.end()).max().expect("steps");
+        T { offset: lo, len: hi - lo }
+    }
+
+    /// Whether the adapter can bind the run's range as one storage buffer.
+    pub fn fits(&self, ctx: &GpuOpContext) -> bool {
+        self.range().len as u64 * 4 <= ctx.gpu.ctx.limits.max_storage_buffer_binding_size
+    }
+
+    pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
+        use crate::kernels::optim::{AdamSet, adam_many};
+        let range = self.range();
+        let at = |t: T| t.offset - range.offset;
+        let sets: Vec<AdamSet> = self
+            .steps
+            .iter()
+            .map(|&(counter_slot, grad, param, m, v, cfg)| AdamSet {
+                param: at(param),
+                grad: at(grad),
+                m: at(m),
+                v: at(v),
+                len: param.len,
+                counter_slot,
+                cfg,
+            })
+            .collect();
+        adam_many(ctx.gpu, ctx.counters, &ctx.view(range), &sets)
+    }
+}
+
+/// The Adam steps that start at `ops[0]`, if at least two do: no step
+/// writes what another reads or writes.
+pub fn adam_run(ops: &[Op]) -> Option<AdamRun> {
+    let mut steps: Vec<(u32, T, T, T, T, crate::kernels::optim::AdamConfig)> = Vec::new();
+    for op in ops.iter().take(crate::kernels::optim::ADAM_MAX_SETS) {
+        let Op::Adam { counter_slot, grad, param, m, v, cfg } = op else { break };
+        let touched = |&(_, g, p, mm, vv, _): &(u32, T, T, T, T, _)| [g, p, mm, vv];
+        let writes = [*param, *m, *v];
+        let clashes = steps.iter().any(|s| {
+            let other = touched(s);
+            writes.iter().any(|w| other.iter().any(|o| o.overlaps(w)))
+                || [s.2, s.3, s.4].iter().any(|w| [*grad, *param, *m, *v].iter().any(|o| o.overlaps(w)))
+        });
+        if clashes || param.len != grad.len {
+            break;
+        }
+        steps.push((*counter_slot, *grad, *param, *m, *v, *cfg));
+    }
+    (steps.len() >= 2).then_some(AdamRun { steps })
 }

@@ -95,6 +95,18 @@ impl GpuExecutor {
                 out.push(run.dispatch(&ctx)?);
                 i += fusion::PairwiseLayersRun::OPS;
             } else if self.fuse
+                && let Some(run) = fusion::copy_cols_run(rest)
+                && run.fits(&ctx)
+            {
+                out.push(run.dispatch(&ctx)?);
+                i += run.copies.len();
+            } else if self.fuse
+                && let Some(run) = fusion::adam_run(rest)
+                && run.fits(&ctx)
+            {
+                out.push(run.dispatch(&ctx)?);
+                i += run.steps.len();
+            } else if self.fuse
                 && let Some(run) = fusion::mlp_forward_run(rest)
                 && run.fits(&ctx)
             {
