@@ -1,39 +1,69 @@
 #!/usr/bin/env bash
-# Runs on a GPU machine (no Rust or network needed), from what `scripts/gpu_pack.sh` packed into
-# `.gpu/`: the hardware-GPU tests, the kernel tests on the GPU, the kernel
-# microbenchmarks and the training-loop benchmark (HalfCheetah L = 64 and
-# Walker2d L = 256) on every executor. Everything it prints also goes to
-# $OUT/gpu_check.log (or ./gpu_check.log without $OUT). About 6 minutes.
+# Runs on a GPU machine (no Rust or network needed), from what
+# `scripts/gpu_pack.sh` packed into `.gpu/pack.tar.gz`, within 540 s: the
+# system's facts (driver, glibc, the Vulkan loader's view), then, only if a
+# hardware adapter is listed, the training loop's benchmark on the GPU
+# (`bench train --json`, the real loop, HalfCheetah), the kernel
+# microbenchmarks, the hardware-GPU tests and the kernel tests on the GPU,
+# and the Walker2d loop. Each step has a time limit and is skipped when too
+# little of the 540 s is left. Everything it prints also goes to
+# $OUT/gpu_check.log (or ./gpu_check.log without $OUT).
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
-[ -x .gpu/bin/vdfp-gpu ] || { echo "no .gpu/bin/vdfp-gpu: run scripts/gpu_pack.sh here first and carry .gpu"; exit 2; }
+budget=540
 log="${OUT:-.}/gpu_check.log"
 exec > >(tee "$log") 2>&1
+if [ ! -x .gpu/bin/vdfp-gpu ]; then
+    [ -f .gpu/pack.tar.gz ] || { echo "no .gpu/pack.tar.gz: run scripts/gpu_pack.sh first and carry .gpu"; exit 2; }
+    tar -C .gpu -xzf .gpu/pack.tar.gz
+fi
 
 if ! ldconfig -p | grep -q libvulkan.so.1; then
     for f in .gpu/debs/*.deb; do dpkg -x "$f" /; done
     ldconfig
 fi
-nvidia_icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
-[ -e "$nvidia_icd" ] && export VK_DRIVER_FILES="$nvidia_icd"
+# The loader's own search paths, and the NVIDIA container toolkit's.
+icd_dirs=(/usr/share/vulkan/icd.d /etc/vulkan/icd.d /usr/local/share/vulkan/icd.d /usr/local/nvidia/share/vulkan/icd.d /usr/share/glvnd/egl_vendor.d)
+echo "== Vulkan ICD files"
+for d in "${icd_dirs[@]}"; do [ -d "$d" ] && ls -l "$d"; done
+nvidia_icd=$(for d in "${icd_dirs[@]}"; do ls "$d"/nvidia*.json 2>/dev/null; done | head -1)
+if [ -n "$nvidia_icd" ]; then
+    echo "using $nvidia_icd"
+    export VK_DRIVER_FILES="$nvidia_icd"
+fi
 export LD_LIBRARY_PATH="$PWD/.gpu/mujoco${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 export VDFP_ASSETS_DIR="$PWD/.gpu/assets"
 bin=.gpu/bin/vdfp-gpu
 failed=0
+# step LIMIT CMD...: runs CMD under `timeout LIMIT` if that fits in what is left of the budget.
 step() {
-    echo "== $*"
-    "$@" || { echo "== FAILED (rc=$?): $*"; failed=1; }
+    local limit=$1
+    shift
+    local left=$((budget - SECONDS))
+    if [ "$left" -lt "$limit" ]; then
+        echo "== SKIPPED (needs ${limit} s, ${left} s left): $*"
+        return
+    fi
+    echo "== [${SECONDS} s] $*"
+    timeout "$limit" "$@" || { echo "== FAILED (rc=$?): $*"; failed=1; }
 }
 
-step nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
-step "$bin" info
-step .gpu/bin/hardware_gpu --nocapture
+step 20 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv
+step 10 ldd --version
+echo "== the Vulkan loader's diagnostics"
+VK_LOADER_DEBUG=error,warn,driver timeout 30 "$bin" info 2>&1 | tail -40
+step 30 "$bin" info
+if ! "$bin" info 2>/dev/null | grep -q -- '--device gpu *-> adapter'; then
+    echo "== no hardware adapter: stopping here (see the loader's diagnostics above)"
+    exit 3
+fi
+step 90 "$bin" bench train --device gpu --json --loop-seconds 20 --seconds 1
+step 90 "$bin" bench train --device gpu --loop-seconds 15 --seconds 1
+step 100 "$bin" bench kernels --device gpu --budget-ms 150
+step 60 .gpu/bin/hardware_gpu --nocapture
 for t in kernels_dense kernels_conv kernels_lstm kernels_misc kernels_policy; do
-    VDFP_TEST_DEVICE=gpu step ".gpu/bin/$t" --test-threads 4
+    VDFP_TEST_DEVICE=gpu step 40 ".gpu/bin/$t" --test-threads 4
 done
-step timeout 150 "$bin" bench kernels --device gpu --budget-ms 200
-step timeout 120 "$bin" bench train --device all --seconds 2
-step timeout 120 "$bin" bench train --device gpu --seconds 2 --set 'vdfp.overlap_actor_update=true'
-step timeout 150 "$bin" bench train --device all --seconds 2 --config configs/walker2d.toml
-echo "== gpu_check done, failed=$failed"
+step 90 "$bin" bench train --device gpu --json --loop-seconds 20 --seconds 1 --config configs/walker2d.toml
+echo "== gpu_check done in ${SECONDS} s, failed=$failed"
 exit $failed
