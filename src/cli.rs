@@ -218,6 +218,10 @@ pub enum BenchCommand {
         /// Print only the real loop's figures, one JSON object per executor and line.
         #[arg(long)]
         json: bool,
+        /// Whether wgpu executors fuse runs of ops into one dispatch: `on`, `off`, or
+        /// each executor's default (`auto`: on for hardware GPUs, off for CPU adapters).
+        #[arg(long, default_value = "auto", value_parser = ["auto", "on", "off"])]
+        fusion: String,
     },
 }
 
@@ -240,7 +244,7 @@ pub fn run(cli: Cli) -> Result<()> {
             bench_kernels(&device, quick, filter.as_deref(), Duration::from_millis(budget_ms))
         }
         Command::Bench {
-            what: BenchCommand::Train { device, algo, config, mut sets, seconds, loop_seconds, profile, json },
+            what: BenchCommand::Train { device, algo, config, mut sets, seconds, loop_seconds, profile, json, fusion },
         } => {
             if let Some(algo) = algo {
                 sets.insert(0, format!("algo=\"{algo}\""));
@@ -253,6 +257,11 @@ pub fn run(cli: Cli) -> Result<()> {
                 loop_seconds,
                 profile,
                 json,
+                fusion: match fusion.as_str() {
+                    "on" => Some(true),
+                    "off" => Some(false),
+                    _ => None,
+                },
             })
         }
         Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),

@@ -42,12 +42,12 @@ fn quick(sets: &[&str]) -> RunConfig {
 /// it dispatches less, and with fusion off exactly as many as the twins.
 #[test]
 fn the_cpu_twins_and_lavapipe_count_the_same_work_for_the_same_steps() {
-    for algo in ["vdfp", "ddpg", "sac"] {
+    for algo in ["vdfp", "ddpg", "sac", "td3", "ddsr"] {
         let config = quick(&[&format!("algo=\"{algo}\"")]);
         let (kind, params) = config.task().unwrap();
         let obs = vec![0.1f32; Task::new(kind, params, 0).unwrap().obs_dim()];
-        let counts: Vec<_> =
-            [(DeviceChoice::Cpu, true), (DeviceChoice::CpuAdapter, true), (DeviceChoice::CpuAdapter, false)]
+        let runs: Vec<_> =
+            [(DeviceChoice::Cpu, false), (DeviceChoice::CpuAdapter, true), (DeviceChoice::CpuAdapter, false)]
                 .into_iter()
                 .map(|(device, fuse)| {
                     let mut agent = agent(&config, device).unwrap();
@@ -58,15 +58,29 @@ fn the_cpu_twins_and_lavapipe_count_the_same_work_for_the_same_steps() {
                         agent.policy(&obs).unwrap();
                         agent.updates(step).unwrap();
                     }
-                    agent.read_metrics(start + 5).unwrap();
-                    agent.executor().counts().since(&before)
+                    let metrics = agent.read_metrics(start + 5).unwrap();
+                    let action = agent.policy(&obs).unwrap();
+                    (agent.executor().counts().since(&before), metrics, action)
                 })
                 .collect();
+        let counts: Vec<_> = runs.iter().map(|r| r.0).collect();
         assert!(counts[0].dispatches > 0 && counts[0].submits >= 10, "{algo}: {:?}", counts[0]);
         assert_eq!(counts[0], counts[2], "{algo}: CPU twins, then lavapipe without fusion");
         let fused = counts[1];
         assert_eq!(ExecutorCounts { dispatches: counts[0].dispatches, ..fused }, counts[0], "{algo}: lavapipe fused");
         assert!(fused.dispatches < counts[0].dispatches, "{algo}: fusion saves dispatches: {fused:?}");
+        // The fused programs train as the twins do: the same losses and
+        // actions after five updates, within float rounding.
+        for run in &runs[1..] {
+            for (want, got) in runs[0].2.iter().zip(&run.2) {
+                assert!((want - got).abs() <= 1e-4, "{algo}: action {got} on lavapipe, {want} on the twins");
+            }
+            for ((spec, want), (_, got)) in runs[0].1.iter().zip(run.1.iter()) {
+                let (w, g) = (want.unwrap_or(0.0), got.unwrap_or(0.0));
+                let name = spec.name;
+                assert!((w - g).abs() <= 1e-3 * w.abs().max(1.0), "{algo}: {name} {g} on lavapipe, {w} on the twins");
+            }
+        }
     }
 }
 

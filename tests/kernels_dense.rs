@@ -303,6 +303,7 @@ fn the_fused_layer_backward_matches_its_ops_on_the_twins() {
             }
             let mut cpu = CpuExecutor::new(&g);
             let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+            gpu_exec.set_fusion(true);
             for (name, t) in g.named() {
                 let accumulated = matches!(
                     (name.as_str(), acc_dw, acc_db, acc_dx),
@@ -389,6 +390,7 @@ fn the_fused_forward_chain_matches_its_ops_on_the_twins() {
         }
         let mut cpu = CpuExecutor::new(&g);
         let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+        gpu_exec.set_fusion(true);
         for (name, t) in g.named() {
             let values = if name.starts_with('c') { vec![f32::NAN; t.len] } else { random_vec(&mut r, t.len, 1.0) };
             cpu.set(*t, &values).unwrap();
@@ -454,6 +456,7 @@ fn the_fused_pairwise_layers_match_their_ops_on_the_twins() {
         p.push(Op::PairwiseForward { a: ca, b: cb, out });
         let mut cpu = CpuExecutor::new(&g);
         let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+        gpu_exec.set_fusion(true);
         for (name, t) in g.named() {
             let values = if ["ca", "cb", "out"].contains(&name.as_str()) {
                 vec![f32::NAN; t.len]

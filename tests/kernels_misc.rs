@@ -626,6 +626,7 @@ fn hoisted_counter_increments_keep_every_read_in_order() {
 
     let mut cpu = CpuExecutor::new(&g);
     let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+    gpu_exec.set_fusion(true);
     gpu_exec.set_counters(&[5, 0, 9]).unwrap();
     cpu.set_counters(&[5, 0, 9]).unwrap();
     for _ in 0..2 {
@@ -663,6 +664,7 @@ fn fused_column_copies_match_the_twins() {
     p.push(Op::CopyCols { src: x, dst: a, shape: CopyCols::block(64, 5, (30, 1), (24, 19)) });
     let mut cpu = CpuExecutor::new(&g);
     let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+    gpu_exec.set_fusion(true);
     for (_, t) in g.named() {
         let values = random_vec(&mut r, t.len, 1.0);
         cpu.set(*t, &values).unwrap();
@@ -706,6 +708,7 @@ fn fused_adam_steps_match_the_twins() {
     }
     let mut cpu = CpuExecutor::new(&g);
     let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+    gpu_exec.set_fusion(true);
     // Different step counts per set, so each reads its own counter.
     cpu.set_counters(&[0, 4, 9]).unwrap();
     gpu_exec.set_counters(&[0, 4, 9]).unwrap();

@@ -40,14 +40,17 @@ pub struct BenchTrainOptions<'a> {
     pub profile: bool,
     /// Only the real loop's figures, as JSON lines.
     pub json: bool,
+    /// Whether wgpu executors fuse runs of ops into one dispatch
+    /// (`nn::fusion`); `None`: each executor's default.
+    pub fusion: Option<bool>,
 }
 
 pub fn bench_train(options: &BenchTrainOptions) -> Result<()> {
-    let BenchTrainOptions { device, config_file, sets, seconds, loop_seconds, profile, json } = *options;
+    let BenchTrainOptions { device, config_file, sets, seconds, loop_seconds, profile, json, fusion } = *options;
     let config = RunConfig::from_file_and_sets(config_file, sets)?;
     let timings: Vec<LoopTiming> = super::bench_devices(device)?
         .into_iter()
-        .map(|d| time_train_loop(&config, d, loop_seconds))
+        .map(|d| time_train_loop(&config, d, loop_seconds, fusion))
         .collect::<Result<_>>()?;
     if json {
         for t in &timings {
@@ -57,7 +60,7 @@ pub fn bench_train(options: &BenchTrainOptions) -> Result<()> {
     }
     print_loop_table(&config, loop_seconds, &timings);
     if config.algo != "vdfp" {
-        return bench_agent(device, &config, seconds, profile);
+        return bench_agent(device, &config, seconds, profile, fusion);
     }
     let mut profiles = Vec::new();
     println!(
@@ -72,6 +75,9 @@ pub fn bench_train(options: &BenchTrainOptions) -> Result<()> {
     let mut loop_per_episode = None;
     for choice in super::bench_devices(device)? {
         let mut vdfp = VdfpAgent::new(&config, &move |g: &Graph| executor(choice, g))?;
+        if let Some(on) = fusion {
+            vdfp.executor().set_fusion(on);
+        }
         let name = vdfp.executor().describe();
         let profiling = profile && vdfp.executor().start_profile();
         let t = vdfp_components(&mut vdfp, seconds)?;
@@ -107,6 +113,8 @@ pub struct LoopTiming {
     pub task: String,
     /// Runs trained by the process (one; many-seed runs are not built yet).
     pub seeds: u32,
+    /// Whether a wgpu executor fused runs of ops (`nn::fusion`).
+    pub fusion: bool,
     pub steps: u64,
     pub seconds: f64,
     pub steps_per_s: f64,
@@ -124,8 +132,17 @@ pub struct LoopTiming {
 /// (past random collection and pre-training), in a scratch run folder, with
 /// the config's evaluation, logging and checkpoints. The first tenth of the
 /// time (GPU program compiles) is not counted.
-pub fn time_train_loop(config: &RunConfig, device: DeviceChoice, seconds: f64) -> Result<LoopTiming> {
+pub fn time_train_loop(
+    config: &RunConfig,
+    device: DeviceChoice,
+    seconds: f64,
+    fusion: Option<bool>,
+) -> Result<LoopTiming> {
     let mut agent = agent(config, device)?;
+    if let Some(on) = fusion {
+        agent.executor().set_fusion(on);
+    }
+    let fusion = agent.executor().fusion();
     let (executor, adapter) = (agent.executor().describe(), agent.executor().adapter());
     let start_step = agent.prefill_for_benchmark()?;
     let mut config = config.clone();
@@ -163,6 +180,7 @@ pub fn time_train_loop(config: &RunConfig, device: DeviceChoice, seconds: f64) -
         algo: config.algo.clone(),
         task: config.env.task.clone(),
         seeds: 1,
+        fusion,
         steps,
         seconds: elapsed,
         steps_per_s: steps as f64 / elapsed,
@@ -185,8 +203,9 @@ fn print_loop_table(config: &RunConfig, seconds: f64, timings: &[LoopTiming]) {
     println!("|---|---|---|---|---|---|");
     for t in timings {
         println!(
-            "| {} | {:.0} | {:.1} | {:.2} | {:.2} ({:.0}) | {:.2} ({:.0}) |",
+            "| {} | {} | {:.0} | {:.1} | {:.2} | {:.2} ({:.0}) | {:.2} ({:.0}) |",
             t.executor,
+            if t.fusion { "on" } else { "off" },
             t.steps_per_s,
             t.dispatches_per_step,
             t.submits_per_step,
@@ -266,7 +285,7 @@ fn print_profiles(profiles: &[(String, crate::nn::cpu_executor::OpProfile)]) {
 /// batch gather and upload included, which overlap the env step; for PPO and
 /// A2C the rollout updates spread over the steps they follow, which do not
 /// overlap it) and the env step.
-fn bench_agent(device: &str, config: &RunConfig, seconds: f64, profile: bool) -> Result<()> {
+fn bench_agent(device: &str, config: &RunConfig, seconds: f64, profile: bool, fusion: Option<bool>) -> Result<()> {
     let mut profiles = Vec::new();
     use rand::{Rng, SeedableRng};
     let (kind, params) = config.task()?;
@@ -299,6 +318,9 @@ fn bench_agent(device: &str, config: &RunConfig, seconds: f64, profile: bool) ->
     };
     for choice in super::bench_devices(device)? {
         let mut agent = agent(config, choice)?;
+        if let Some(on) = fusion {
+            agent.executor().set_fusion(on);
+        }
         let name = agent.executor().describe();
         let profiling = profile && agent.executor().start_profile();
         if !on_policy {

@@ -38,9 +38,13 @@ pub trait Executor {
     /// What the executor has run and moved so far.
     fn counts(&self) -> ExecutorCounts;
     /// Whether programs compiled from now on record runs of ops as one
-    /// dispatch (`nn::fusion`; wgpu executors, on by default). The CPU twins
-    /// always run every op.
+    /// dispatch (`nn::fusion`; wgpu executors, by default on hardware GPUs
+    /// and off on CPU adapters). The CPU twins always run every op.
     fn set_fusion(&mut self, _on: bool) {}
+    /// Whether it fuses (see [`set_fusion`](Self::set_fusion)).
+    fn fusion(&self) -> bool {
+        false
+    }
 }
 
 impl Executor for CpuExecutor {

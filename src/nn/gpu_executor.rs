@@ -26,13 +26,17 @@ pub struct GpuExecutor {
     compiled: HashMap<u64, gpu::DispatchList>,
     banks: ConvBanks,
     counts: ExecutorCounts,
-    /// Record runs of ops as one dispatch where `nn::fusion` can (on by
-    /// default; off, every op is its own dispatch).
+    /// Record runs of ops as one dispatch where `nn::fusion` can. On by
+    /// default on hardware GPUs, where each dispatch costs a launch and a
+    /// barrier; off on CPU adapters (lavapipe), which run dispatches back to
+    /// back at little cost per dispatch and ran the fused kernels slower
+    /// (BENCHMARKS.md). Off, every op is its own dispatch.
     fuse: bool,
 }
 
 impl GpuExecutor {
     pub fn new(ctx: Arc<GpuContext>, graph: &Graph) -> Result<Self> {
+        let fuse = !ctx.adapter.is_cpu_adapter();
         let gpu = Gpu::for_arena(ctx);
         let arena = gpu.ctx.tensor("graph arena", graph.f32_len().max(1), DType::F32)?;
         let indices = gpu.ctx.tensor("graph indices", graph.u32_len().max(1), DType::U32)?;
@@ -45,7 +49,7 @@ impl GpuExecutor {
             compiled: HashMap::new(),
             banks: ConvBanks::default(),
             counts: ExecutorCounts::default(),
-            fuse: true,
+            fuse,
         })
     }
 
@@ -174,5 +178,9 @@ impl Executor for GpuExecutor {
 
     fn set_fusion(&mut self, on: bool) {
         self.fuse = on;
+    }
+
+    fn fusion(&self) -> bool {
+        self.fuse
     }
 }
