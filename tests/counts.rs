@@ -27,8 +27,13 @@ fn the_cpu_executor_counts_programs_ops_and_transfers() {
     exec.run(&p).unwrap();
     exec.download(c).unwrap();
     let n = exec.counts();
-    assert_eq!((n.submits, n.compute_passes, n.dispatches), (2, 2, 4));
+    // Two programs and a readback in a submit of its own.
+    assert_eq!((n.submits, n.compute_passes, n.dispatches), (3, 2, 4));
     assert_eq!((n.uploads, n.upload_bytes, n.readbacks, n.readback_bytes), (1, 48, 1, 32));
+    // A program and the readback of its result: one submit.
+    exec.run_and_download(&p, c).unwrap();
+    let m = exec.counts().since(&n);
+    assert_eq!((m.submits, m.compute_passes, m.dispatches, m.readbacks, m.readback_bytes), (1, 1, 2, 1, 32));
 }
 
 fn quick(sets: &[&str]) -> RunConfig {

@@ -412,14 +412,12 @@ impl Agent for PolicyGradientAgent {
 
     fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
         self.exec.upload(self.model.io.act_state, obs)?;
-        self.exec.run(&self.model.act)?;
-        Ok(self.exec.download(self.model.io.act_action)?)
+        Ok(self.exec.run_and_download(&self.model.act, self.model.io.act_action)?)
     }
 
     fn sample_action(&mut self, obs: &[f32], _step: u64) -> std::result::Result<Vec<f32>, TrainError> {
         self.exec.upload(self.model.io.act_state, obs)?;
-        self.exec.run(&self.model.sample)?;
-        Ok(self.exec.download(self.model.io.sample_action)?)
+        Ok(self.exec.run_and_download(&self.model.sample, self.model.io.sample_action)?)
     }
 
     fn exploration(&self, _step: u64) -> Exploration {

@@ -205,8 +205,7 @@ impl OffPolicyCore {
     /// Runs the `act` program on one observation.
     pub fn policy(&mut self, act: &Program, state: T, action: T, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
         self.exec.upload(state, obs)?;
-        self.exec.run(act)?;
-        Ok(self.exec.download(action)?)
+        Ok(self.exec.run_and_download(act, action)?)
     }
 
     /// Samples step `step`'s batch (the same on every executor for a seed) and uploads it.

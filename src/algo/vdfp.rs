@@ -243,8 +243,7 @@ impl Agent for VdfpAgent {
 
     fn policy(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
         self.exec.upload(self.model.io.act_state, obs)?;
-        self.exec.run(&self.model.act)?;
-        Ok(self.exec.download(self.model.io.act_action)?)
+        Ok(self.exec.run_and_download(&self.model.act, self.model.io.act_action)?)
     }
 
     fn exploration(&self, _step: u64) -> Exploration {

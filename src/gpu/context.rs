@@ -146,6 +146,9 @@ pub struct GpuContext {
     pub queue: wgpu::Queue,
     pub adapter: AdapterSummary,
     pub limits: wgpu::Limits,
+    /// Mappable buffers that readbacks copy into, reused across reads
+    /// instead of one created per read (see `tensor.rs`).
+    pub(crate) staging: std::sync::Mutex<Vec<wgpu::Buffer>>,
 }
 
 impl GpuContext {
@@ -178,7 +181,7 @@ impl GpuContext {
         // Errors are captured by error scopes where they can happen; anything
         // else is reported instead of aborting the process.
         device.on_uncaptured_error(Arc::new(|e: wgpu::Error| eprintln!("vdfp-gpu: uncaptured GPU error: {e}")));
-        Ok(Arc::new(GpuContext { device, queue, adapter: summary, limits }))
+        Ok(Arc::new(GpuContext { device, queue, adapter: summary, limits, staging: Default::default() }))
     }
 
     /// Runs `f` inside a validation + out-of-memory error scope and turns a

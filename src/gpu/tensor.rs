@@ -148,18 +148,23 @@ impl GpuContext {
     }
 
     fn read_bytes(&self, t: &GpuTensor) -> Result<Vec<u8>> {
+        self.submit_and_read(None, t)
+    }
+
+    /// Records `work` (if any) and the copy of `t` into a staging buffer in
+    /// one encoder, submits them at once, and returns `t`'s bytes: a
+    /// program and the readback of its result cost one submit.
+    pub fn submit_and_read(&self, work: Option<&crate::gpu::DispatchList>, t: &GpuTensor) -> Result<Vec<u8>> {
         let what = || format!("a tensor of {} elements", t.len);
-        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size: t.bytes(),
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
+        let staging = self.take_staging(t.bytes());
         let mut encoder = self.device.create_command_encoder(&Default::default());
+        if let Some(work) = work {
+            work.record(&mut encoder);
+        }
         encoder.copy_buffer_to_buffer(&t.buffer, t.offset, &staging, 0, t.bytes());
         self.queue.submit([encoder.finish()]);
         let (tx, rx) = std::sync::mpsc::channel();
-        staging.slice(..).map_async(wgpu::MapMode::Read, move |r| {
+        staging.slice(..t.bytes()).map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
         self.wait()?;
@@ -167,12 +172,40 @@ impl GpuContext {
             .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?
             .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
         let view = staging
-            .slice(..)
+            .slice(..t.bytes())
             .get_mapped_range()
             .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
         let bytes = view.to_vec();
         drop(view);
         staging.unmap();
+        self.return_staging(staging);
         Ok(bytes)
+    }
+
+    /// A staging buffer of at least `bytes`: a pooled one that fits, or a new
+    /// one rounded up to a power of two (from 4 KiB) so that later reads reuse it.
+    fn take_staging(&self, bytes: u64) -> wgpu::Buffer {
+        let mut pool = self.staging.lock().expect("no readback panicked holding the pool");
+        if let Some(i) = pool.iter().position(|b| b.size() >= bytes) {
+            return pool.swap_remove(i);
+        }
+        drop(pool);
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes.next_power_of_two().max(4096),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// Back into the pool, which keeps the largest few.
+    fn return_staging(&self, buffer: wgpu::Buffer) {
+        const KEEP: usize = 4;
+        let mut pool = self.staging.lock().expect("no readback panicked holding the pool");
+        pool.push(buffer);
+        if pool.len() > KEEP {
+            pool.sort_by_key(|b| std::cmp::Reverse(b.size()));
+            pool.truncate(KEEP);
+        }
     }
 }

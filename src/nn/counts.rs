@@ -8,7 +8,10 @@ use serde::Serialize;
 /// Running totals of an executor's work (see the module docs).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 pub struct ExecutorCounts {
-    /// Programs run: one queue submit each on a wgpu adapter.
+    /// Queue submits on a wgpu adapter: one per program run, and one per
+    /// readback but the one that follows its program in the same submit
+    /// (`run_and_download`). The CPU twins count what a wgpu executor would
+    /// submit for the same calls.
     pub submits: u64,
     /// Compute passes recorded (one per program on wgpu; the CPU twins count one per program too).
     pub compute_passes: u64,
@@ -34,7 +37,14 @@ impl ExecutorCounts {
         self.upload_bytes += 4 * values as u64;
     }
 
+    /// A readback in a submit of its own.
     pub fn readback(&mut self, values: usize) {
+        self.submits += 1;
+        self.readback_after_program(values);
+    }
+
+    /// A readback in the submit of the program before it.
+    pub fn readback_after_program(&mut self, values: usize) {
         self.readbacks += 1;
         self.readback_bytes += 4 * values as u64;
     }

@@ -23,6 +23,13 @@ pub trait Executor {
     fn upload_u32(&mut self, u: U, values: &[u32]) -> Result<()>;
     /// Runs a program (on a GPU: records and submits it; does not wait).
     fn run(&mut self, program: &Program) -> Result<()>;
+    /// Runs a program and reads `t` back after it (on a GPU: in one submit,
+    /// the program and the copy to a staging buffer together), as a policy's
+    /// action is read.
+    fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
+        self.run(program)?;
+        self.download(t)
+    }
     /// The step counters (RNG streams, Adam step counts).
     fn counters(&mut self) -> Result<Vec<u32>>;
     fn set_counters(&mut self, counters: &[u32]) -> Result<()>;
@@ -59,6 +66,13 @@ impl Executor for CpuExecutor {
 
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
         self.counts.readback(t.len);
+        Ok(self.get(t).to_vec())
+    }
+
+    fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
+        self.counts.program(program.ops.len());
+        CpuExecutor::run(self, program)?;
+        self.counts.readback_after_program(t.len);
         Ok(self.get(t).to_vec())
     }
 

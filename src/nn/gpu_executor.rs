@@ -61,6 +61,15 @@ impl GpuExecutor {
         u32_view(&self.indices, u)
     }
 
+    /// The program's dispatches, compiled on first use.
+    fn compiled(&mut self, program: &Program) -> Result<&gpu::DispatchList> {
+        if !self.compiled.contains_key(&program.id()) {
+            let compiled = self.compile(program)?;
+            self.compiled.insert(program.id(), compiled);
+        }
+        Ok(&self.compiled[&program.id()])
+    }
+
     fn compile(&mut self, program: &Program) -> Result<gpu::DispatchList> {
         let mut ctx = GpuOpContext {
             gpu: &self.gpu,
@@ -150,13 +159,18 @@ impl Executor for GpuExecutor {
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
-        if !self.compiled.contains_key(&program.id()) {
-            let compiled = self.compile(program)?;
-            self.compiled.insert(program.id(), compiled);
-        }
-        let compiled = &self.compiled[&program.id()];
-        self.counts.program(compiled.dispatches.len());
-        self.gpu.submit(compiled)
+        let dispatches = self.compiled(program)?.dispatches.len();
+        self.counts.program(dispatches);
+        self.gpu.submit(&self.compiled[&program.id()])
+    }
+
+    fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
+        let dispatches = self.compiled(program)?.dispatches.len();
+        self.counts.program(dispatches);
+        self.counts.readback_after_program(t.len);
+        let view = self.view(t);
+        let bytes = self.gpu.ctx.submit_and_read(Some(&self.compiled[&program.id()]), &view)?;
+        Ok(bytemuck::cast_slice(&bytes).to_vec())
     }
 
     fn counters(&mut self) -> Result<Vec<u32>> {
