@@ -27,8 +27,9 @@ fn the_cpu_executor_counts_programs_ops_and_transfers() {
     exec.run(&p).unwrap();
     exec.download(c).unwrap();
     let n = exec.counts();
-    // Two programs and a readback in a submit of its own.
-    assert_eq!((n.submits, n.compute_passes, n.dispatches), (3, 2, 4));
+    // Two programs and a readback in a submit of its own; the fill writes
+    // what the matmul read, so each program is two dependency levels.
+    assert_eq!((n.submits, n.compute_passes, n.dispatches, n.dependency_levels), (3, 2, 4, 4));
     assert_eq!((n.uploads, n.upload_bytes, n.readbacks, n.readback_bytes), (1, 48, 1, 32));
     // A program and the readback of its result: one submit.
     exec.run_and_download(&p, c).unwrap();
@@ -72,7 +73,13 @@ fn the_cpu_twins_and_lavapipe_count_the_same_work_for_the_same_steps() {
         assert!(counts[0].dispatches > 0 && counts[0].submits >= 10, "{algo}: {:?}", counts[0]);
         assert_eq!(counts[0], counts[2], "{algo}: CPU twins, then lavapipe without fusion");
         let fused = counts[1];
-        assert_eq!(ExecutorCounts { dispatches: counts[0].dispatches, ..fused }, counts[0], "{algo}: lavapipe fused");
+        let like_twins = ExecutorCounts {
+            dispatches: counts[0].dispatches,
+            dependency_levels: counts[0].dependency_levels,
+            ..fused
+        };
+        assert_eq!(like_twins, counts[0], "{algo}: lavapipe fused");
+        assert!(fused.dependency_levels <= counts[0].dependency_levels, "{algo}: a fused run is one level, no deeper");
         assert!(fused.dispatches < counts[0].dispatches, "{algo}: fusion saves dispatches: {fused:?}");
         // The fused programs train as the twins do: the same losses and
         // actions after five updates, within float rounding.
@@ -111,6 +118,8 @@ fn bench_train_json_reports_the_real_loop_per_executor() {
         "submits_per_step",
         "upload_bytes_per_step",
         "readback_bytes_per_step",
+        "barriers_per_step",
+        "exact_barriers_per_step",
     ] {
         assert!(v.get(key).is_some(), "{key} missing from {v}");
     }
@@ -120,4 +129,23 @@ fn bench_train_json_reports_the_real_loop_per_executor() {
     assert!(v["submits_per_step"].as_f64().unwrap() >= 2.0, "{v}");
     assert!(v["readback_bytes_per_step"].as_f64().unwrap() >= 4.0, "{v}");
     assert!(v["dispatches_per_step"].as_f64().unwrap() > 10.0, "{v}");
+    // Independent ops share a level: fewer exact barriers than dispatches.
+    let (barriers, exact) = (v["barriers_per_step"].as_f64().unwrap(), v["exact_barriers_per_step"].as_f64().unwrap());
+    assert!(exact > 0.0 && exact < barriers, "{v}");
+}
+
+/// A program's dependency depth counts the levels its ops fall into: ops
+/// that touch disjoint memory share one.
+#[test]
+fn dependency_depth_counts_levels_of_independent_ops() {
+    let mut g = Graph::new();
+    let (a, b, c, d) = (g.tensor("a", 4), g.tensor("b", 4), g.tensor("c", 4), g.tensor("d", 4));
+    let mut p = Program::new("levels");
+    p.push(Op::Fill { out: a, value: 1.0 }); // level 1
+    p.push(Op::Fill { out: b, value: 2.0 }); // level 1: independent of the first
+    p.push(Op::PairwiseForward { a, b, out: c }); // level 2: reads both
+    p.push(Op::Fill { out: d, value: 3.0 }); // level 1
+    p.push(Op::PairwiseForward { a: c, b: d, out: a }); // level 3: reads c, rewrites a
+    assert_eq!(p.op_graph().depth, 3);
+    assert_eq!(Program::new("empty").op_graph().depth, 0);
 }

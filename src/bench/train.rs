@@ -119,6 +119,12 @@ pub struct LoopTiming {
     pub seconds: f64,
     pub steps_per_s: f64,
     pub dispatches_per_step: f64,
+    /// Barriers as wgpu records them today: one between every two
+    /// dispatches of a pass (every binding is read-write into one buffer).
+    pub barriers_per_step: f64,
+    /// Barriers the step's dependencies need: one between every two levels
+    /// of a pass's dependency graph (`OpGraph::depth`).
+    pub exact_barriers_per_step: f64,
     pub compute_passes_per_step: f64,
     pub submits_per_step: f64,
     pub uploads_per_step: f64,
@@ -185,6 +191,8 @@ pub fn time_train_loop(
         seconds: elapsed,
         steps_per_s: steps as f64 / elapsed,
         dispatches_per_step: per_step(counts.dispatches),
+        barriers_per_step: per_step(counts.dispatches - counts.compute_passes),
+        exact_barriers_per_step: per_step(counts.dependency_levels - counts.compute_passes),
         compute_passes_per_step: per_step(counts.compute_passes),
         submits_per_step: per_step(counts.submits),
         uploads_per_step: per_step(counts.uploads),
@@ -199,15 +207,23 @@ fn print_loop_table(config: &RunConfig, seconds: f64, timings: &[LoopTiming]) {
         "{} `train` loop, {}, {seconds} s per executor after pre-training (evaluation every {} steps)\n",
         config.algo, config.env.task, config.run.eval_every
     );
-    println!("| executor | steps/s | dispatches/step | submits/step | uploads/step (bytes) | readbacks/step (bytes) |");
-    println!("|---|---|---|---|---|---|");
+    println!(
+        "| executor | GPU fusion | steps/s | dispatches/step | barriers/step (exact) | submits/step | uploads/step (bytes) | readbacks/step (bytes) |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
     for t in timings {
         println!(
-            "| {} | {} | {:.0} | {:.1} | {:.2} | {:.2} ({:.0}) | {:.2} ({:.0}) |",
+            "| {} | {} | {:.0} | {:.1} | {:.1} ({:.1}) | {:.2} | {:.2} ({:.0}) | {:.2} ({:.0}) |",
             t.executor,
-            if t.fusion { "on" } else { "off" },
+            match (&t.adapter, t.fusion) {
+                (None, _) => "-",
+                (Some(_), true) => "on",
+                (Some(_), false) => "off",
+            },
             t.steps_per_s,
             t.dispatches_per_step,
+            t.barriers_per_step,
+            t.exact_barriers_per_step,
             t.submits_per_step,
             t.uploads_per_step,
             t.upload_bytes_per_step,

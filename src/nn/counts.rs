@@ -17,6 +17,11 @@ pub struct ExecutorCounts {
     pub compute_passes: u64,
     /// Kernel dispatches (ops, on the CPU twins).
     pub dispatches: u64,
+    /// The programs' dependency depths summed (`OpGraph::depth`, over the
+    /// dispatches as recorded): with exact barriers a pass needs one fewer
+    /// barrier than its depth, where read-write bindings into one buffer
+    /// need one fewer than its dispatches.
+    pub dependency_levels: u64,
     pub uploads: u64,
     pub upload_bytes: u64,
     /// Reads back to the host (each one waits for the work before it on a GPU).
@@ -25,11 +30,12 @@ pub struct ExecutorCounts {
 }
 
 impl ExecutorCounts {
-    /// A program of `dispatches` dispatches, submitted.
-    pub fn program(&mut self, dispatches: usize) {
+    /// A program of `dispatches` dispatches in `depth` dependency levels, submitted.
+    pub fn program(&mut self, dispatches: usize, depth: usize) {
         self.submits += 1;
         self.compute_passes += 1;
         self.dispatches += dispatches as u64;
+        self.dependency_levels += depth as u64;
     }
 
     pub fn upload(&mut self, values: usize) {
@@ -55,6 +61,7 @@ impl ExecutorCounts {
             submits: self.submits - earlier.submits,
             compute_passes: self.compute_passes - earlier.compute_passes,
             dispatches: self.dispatches - earlier.dispatches,
+            dependency_levels: self.dependency_levels - earlier.dependency_levels,
             uploads: self.uploads - earlier.uploads,
             upload_bytes: self.upload_bytes - earlier.upload_bytes,
             readbacks: self.readbacks - earlier.readbacks,

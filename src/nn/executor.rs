@@ -70,7 +70,7 @@ impl Executor for CpuExecutor {
     }
 
     fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
-        self.counts.program(program.ops.len());
+        self.counts.program(program.ops.len(), program.op_graph().depth);
         CpuExecutor::run(self, program)?;
         self.counts.readback_after_program(t.len);
         Ok(self.get(t).to_vec())
@@ -90,7 +90,7 @@ impl Executor for CpuExecutor {
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
-        self.counts.program(program.ops.len());
+        self.counts.program(program.ops.len(), program.op_graph().depth);
         CpuExecutor::run(self, program)
     }
 

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use super::counts::ExecutorCounts;
 use super::executor::Executor;
 use super::fusion;
-use super::graph::{Graph, Op, Program, T, U};
+use super::graph::{Footprint, Graph, Op, OpGraph, Program, T, U};
 use super::operands::{ConvBanks, GpuOpContext, f32_view, u32_view};
 use crate::error::Result;
 use crate::gpu::{self, DType, Gpu, GpuContext, GpuTensor};
@@ -22,8 +22,9 @@ pub struct GpuExecutor {
     arena: GpuTensor,
     indices: GpuTensor,
     counters: GpuTensor,
-    /// Compiled programs by [`Program::id`].
-    compiled: HashMap<u64, gpu::DispatchList>,
+    /// Compiled programs by [`Program::id`], with their dependency depth
+    /// over the dispatches as recorded.
+    compiled: HashMap<u64, (gpu::DispatchList, usize)>,
     banks: ConvBanks,
     counts: ExecutorCounts,
     /// Record runs of ops as one dispatch where `nn::fusion` can. On by
@@ -61,16 +62,18 @@ impl GpuExecutor {
         u32_view(&self.indices, u)
     }
 
-    /// The program's dispatches, compiled on first use.
-    fn compiled(&mut self, program: &Program) -> Result<&gpu::DispatchList> {
+    /// The program's dispatches and their dependency depth, compiled on first use.
+    fn compiled(&mut self, program: &Program) -> Result<&(gpu::DispatchList, usize)> {
         if !self.compiled.contains_key(&program.id()) {
-            let compiled = self.compile(program)?;
-            self.compiled.insert(program.id(), compiled);
+            let (dispatches, footprints) = self.compile(program)?;
+            let depth = OpGraph::of_footprints(&footprints).depth;
+            self.compiled.insert(program.id(), (dispatches, depth));
         }
         Ok(&self.compiled[&program.id()])
     }
 
-    fn compile(&mut self, program: &Program) -> Result<gpu::DispatchList> {
+    /// The program's dispatches, each with the merged footprint of the ops it runs.
+    fn compile(&mut self, program: &Program) -> Result<(gpu::DispatchList, Vec<Footprint>)> {
         let mut ctx = GpuOpContext {
             gpu: &self.gpu,
             counters: &self.counters,
@@ -79,6 +82,14 @@ impl GpuExecutor {
             banks: &mut self.banks,
         };
         let mut out = gpu::DispatchList::new();
+        let mut footprints = Vec::new();
+        let merged = |ops: &[Op]| {
+            let mut fp = Footprint::default();
+            for op in ops {
+                fp.merge(op.footprint());
+            }
+            fp
+        };
         let hoisted = if self.fuse { fusion::hoistable_increments(&program.ops) } else { Vec::new() };
         let ops: Vec<Op> = if hoisted.is_empty() {
             program.ops.clone()
@@ -91,6 +102,7 @@ impl GpuExecutor {
                 })
                 .collect();
             out.push(optim::counter_increment_many(ctx.gpu, ctx.counters, &slots)?);
+            footprints.push(merged(&hoisted.iter().map(|&i| program.ops[i].clone()).collect::<Vec<_>>()));
             program.ops.iter().enumerate().filter(|(i, _)| !hoisted.contains(i)).map(|(_, op)| op.clone()).collect()
         };
         let mut i = 0;
@@ -100,37 +112,43 @@ impl GpuExecutor {
                 && let Some(run) = fusion::linear_backward_run(rest)
             {
                 out.push(run.dispatch(&ctx)?);
+                footprints.push(merged(&rest[..run.ops]));
                 i += run.ops;
             } else if self.fuse
                 && let Some(run) = fusion::pairwise_layers_run(rest)
                 && run.fits(&ctx)
             {
                 out.push(run.dispatch(&ctx)?);
+                footprints.push(merged(&rest[..fusion::PairwiseLayersRun::OPS]));
                 i += fusion::PairwiseLayersRun::OPS;
             } else if self.fuse
                 && let Some(run) = fusion::copy_cols_run(rest)
                 && run.fits(&ctx)
             {
                 out.push(run.dispatch(&ctx)?);
+                footprints.push(merged(&rest[..run.copies.len()]));
                 i += run.copies.len();
             } else if self.fuse
                 && let Some(run) = fusion::adam_run(rest)
                 && run.fits(&ctx)
             {
                 out.push(run.dispatch(&ctx)?);
+                footprints.push(merged(&rest[..run.steps.len()]));
                 i += run.steps.len();
             } else if self.fuse
                 && let Some(run) = fusion::mlp_forward_run(rest)
                 && run.fits(&ctx)
             {
                 out.push(run.dispatch(&ctx)?);
+                footprints.push(merged(&rest[..run.ops]));
                 i += run.ops;
             } else {
                 out.push(ops[i].gpu_dispatch(&mut ctx)?);
+                footprints.push(ops[i].footprint());
                 i += 1;
             }
         }
-        Ok(out)
+        Ok((out, footprints))
     }
 }
 
@@ -159,17 +177,17 @@ impl Executor for GpuExecutor {
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
-        let dispatches = self.compiled(program)?.dispatches.len();
-        self.counts.program(dispatches);
-        self.gpu.submit(&self.compiled[&program.id()])
+        let (dispatches, depth) = self.compiled(program).map(|(d, depth)| (d.dispatches.len(), *depth))?;
+        self.counts.program(dispatches, depth);
+        self.gpu.submit(&self.compiled[&program.id()].0)
     }
 
     fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
-        let dispatches = self.compiled(program)?.dispatches.len();
-        self.counts.program(dispatches);
+        let (dispatches, depth) = self.compiled(program).map(|(d, depth)| (d.dispatches.len(), *depth))?;
+        self.counts.program(dispatches, depth);
         self.counts.readback_after_program(t.len);
         let view = self.view(t);
-        let bytes = self.gpu.ctx.submit_and_read(Some(&self.compiled[&program.id()]), &view)?;
+        let bytes = self.gpu.ctx.submit_and_read(Some(&self.compiled[&program.id()].0), &view)?;
         Ok(bytemuck::cast_slice(&bytes).to_vec())
     }
 

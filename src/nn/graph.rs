@@ -146,13 +146,25 @@ pub struct OpGraph {
     pub waits_for: Vec<u32>,
     /// The later ops that wait for each op.
     pub dependents: Vec<Vec<u32>>,
+    /// The dependency depth: how many levels the steps fall into when each
+    /// runs one level after the latest step it waits for. Steps of one level
+    /// are independent, so a GPU pass needs a barrier only between levels
+    /// (`depth - 1` of them), against one between every two dispatches when
+    /// every binding is read-write into one buffer.
+    pub depth: usize,
 }
 
 impl OpGraph {
     fn of(ops: &[Op]) -> Self {
-        let footprints: Vec<Footprint> = ops.iter().map(Op::footprint).collect();
-        let mut graph = OpGraph { waits_for: vec![0; ops.len()], dependents: vec![Vec::new(); ops.len()] };
-        for j in 0..ops.len() {
+        Self::of_footprints(&ops.iter().map(Op::footprint).collect::<Vec<_>>())
+    }
+
+    /// The order of any list of steps, each with everything it touches (a
+    /// GPU dispatch that runs several ops has their footprints merged).
+    pub fn of_footprints(footprints: &[Footprint]) -> Self {
+        let n = footprints.len();
+        let mut graph = OpGraph { waits_for: vec![0; n], dependents: vec![Vec::new(); n], depth: 0 };
+        for j in 0..n {
             for i in 0..j {
                 if footprints[i].conflicts(&footprints[j]) {
                     graph.waits_for[j] += 1;
@@ -160,6 +172,15 @@ impl OpGraph {
                 }
             }
         }
+        // Dependencies only point forward, so one pass in order levels them.
+        let mut level = vec![0usize; n];
+        for i in 0..n {
+            level[i] += 1;
+            for &d in &graph.dependents[i] {
+                level[d as usize] = level[d as usize].max(level[i]);
+            }
+        }
+        graph.depth = level.into_iter().max().unwrap_or(0);
         graph
     }
 }

@@ -389,6 +389,16 @@ pub struct Footprint {
 }
 
 impl Footprint {
+    /// Everything `self` and `other` touch.
+    pub fn merge(&mut self, other: Footprint) {
+        self.reads.extend(other.reads);
+        self.writes.extend(other.writes);
+        self.u32_reads.extend(other.u32_reads);
+        self.u32_writes.extend(other.u32_writes);
+        self.counter_reads.extend(other.counter_reads);
+        self.counter_writes.extend(other.counter_writes);
+    }
+
     /// Whether either writes something the other reads or writes.
     pub(super) fn conflicts(&self, other: &Footprint) -> bool {
         self.writes_into(other) || other.writes_into(self)
