@@ -244,7 +244,18 @@ fn the_fused_layer_backward_matches_its_ops_on_the_twins() {
     use vdfp_gpu::nn::graph::{Graph, Op, Program};
 
     let mut r = rng("linear_backward");
-    let shapes = [(1, 1, 1), (5, 3, 7), (33, 37, 65), (64, 200, 400), (64, 24, 200), (64, 100, 6), (7, 70, 1)];
+    // Widths that are both multiples of 4 take the vec4 kernel (with rows past a 4-row tile too).
+    let shapes = [
+        (1, 1, 1),
+        (5, 3, 7),
+        (33, 37, 65),
+        (64, 200, 400),
+        (64, 24, 200),
+        (64, 100, 6),
+        (7, 70, 1),
+        (3, 8, 12),
+        (33, 36, 68),
+    ];
     // (activation op, weight grad, bias grad, input grad)
     let parts = [
         (true, true, true, true),
@@ -427,7 +438,16 @@ fn the_fused_pairwise_layers_match_their_ops_on_the_twins() {
 
     let mut r = rng("pairwise_layers");
     // (rows, n, k of the sigmoid layer, k of the ReLU layer)
-    let cases = [(1, 1, 1, 1), (5, 7, 3, 9), (64, 400, 24, 100), (33, 37, 65, 2), (64, 200, 50, 24)];
+    // All widths multiples of 4 take the vec4 kernel.
+    let cases = [
+        (1, 1, 1, 1),
+        (5, 7, 3, 9),
+        (64, 400, 24, 100),
+        (33, 37, 65, 2),
+        (64, 200, 50, 24),
+        (33, 12, 8, 4),
+        (2, 4, 4, 4),
+    ];
     for (case, &(rows, n, ka, kb)) in cases.iter().enumerate() {
         let mut g = Graph::new();
         let (xa, wa, ca) = (g.tensor("xa", rows * ka), g.tensor("wa", ka * n), g.tensor("ca", rows * n));

@@ -293,7 +293,9 @@ pub fn linear_backward(gpu: &Gpu, lb: &LinearBackward) -> Result<Dispatch> {
     let y = lb.activation.map_or(stand_in, |a| a.0);
     let dz = lb.activation.map_or(stand_in, |a| a.1);
     let db = lb.bias_grad.map_or(stand_in, |b| b.0);
-    let kernel = gpu.kernel("linear/linear_backward", &[])?;
+    // Both widths multiples of 4: every row of x, w, y and dy starts on a vec4.
+    let vec4 = inputs.is_multiple_of(4) && outputs.is_multiple_of(4);
+    let kernel = gpu.kernel(if vec4 { "linear/linear_backward_vec4" } else { "linear/linear_backward" }, &[])?;
     gpu.dispatch(&kernel, &params, &[x, w, y, lb.dy, dw, db, dx, dz], [dw_groups + dx_groups + column_groups, 1, 1])
 }
 
@@ -457,23 +459,37 @@ pub fn pairwise_layers(gpu: &Gpu, data: &GpuTensor, p: &PairwiseLayers) -> Resul
     if rows == 0 || n == 0 || !layer_fits(p.a) || !layer_fits(p.b) || !fits(p.out, rows * n) {
         return Err(shape_error("linear/pairwise_layers", "a tensor lies past the bound range", format!("{p:?}")));
     }
+    // Every width a multiple of 4 (and every tensor 256-byte aligned): the vec4 kernel, offsets in vec4s.
+    let vec4 = n.is_multiple_of(4) && p.a.4.is_multiple_of(4) && p.b.4.is_multiple_of(4);
+    let aligned = [p.a.0, p.a.1, p.a.3, p.b.0, p.b.1, p.b.3, p.out]
+        .iter()
+        .chain(p.a.2.iter())
+        .chain(p.b.2.iter())
+        .all(|o| o.is_multiple_of(4));
+    let vec4 = vec4 && aligned;
+    let unit = if vec4 { 4 } else { 1 };
+    let at = |o: usize| (o / unit) as u32;
     let params = PairwiseLayersParams {
         rows: rows as u32,
         n: n as u32,
         ka: p.a.4 as u32,
         kb: p.b.4 as u32,
-        xa: p.a.0 as u32,
-        wa: p.a.1 as u32,
-        bias_a: p.a.2.unwrap_or(0) as u32,
-        ca: p.a.3 as u32,
-        xb: p.b.0 as u32,
-        wb: p.b.1 as u32,
-        bias_b: p.b.2.unwrap_or(0) as u32,
-        cb: p.b.3 as u32,
-        out: p.out as u32,
+        xa: at(p.a.0),
+        wa: at(p.a.1),
+        bias_a: at(p.a.2.unwrap_or(0)),
+        ca: at(p.a.3),
+        xb: at(p.b.0),
+        wb: at(p.b.1),
+        bias_b: at(p.b.2.unwrap_or(0)),
+        cb: at(p.b.3),
+        out: at(p.out),
         has_bias: p.a.2.is_some() as u32 | (p.b.2.is_some() as u32) << 1,
         _pad: [0; 2],
     };
+    if vec4 {
+        let kernel = gpu.kernel("linear/pairwise_layers_vec4", &[])?;
+        return gpu.dispatch(&kernel, &params, &[data], [(n / 4).div_ceil(8) as u32, rows.div_ceil(32) as u32, 1]);
+    }
     let kernel = gpu.kernel("linear/pairwise_layers", &[])?;
     gpu.dispatch(&kernel, &params, &[data], [n.div_ceil(32) as u32, rows.div_ceil(32) as u32, 1])
 }
