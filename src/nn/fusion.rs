@@ -148,10 +148,7 @@ impl LinearBackwardRun {
         .into_iter()
         .flatten()
         .collect();
-        writes
-            .iter()
-            .enumerate()
-            .all(|(i, w)| !reads.iter().any(|r| r.overlaps(w)) && !writes[i + 1..].iter().any(|o| o.overlaps(w)))
+        writes_disjoint(&reads, &writes)
     }
 
     /// The run's one dispatch.
@@ -247,24 +244,12 @@ impl MlpForwardRun {
     /// another written one: the dispatch reads each layer's input from its
     /// own workgroup memory, so the chain's order needs no more.
     fn is_safe(&self) -> bool {
-        let (reads, writes) = (self.reads(), self.writes());
-        writes
-            .iter()
-            .enumerate()
-            .all(|(i, w)| !reads.iter().any(|r| r.overlaps(w)) && !writes[i + 1..].iter().any(|o| o.overlaps(w)))
+        writes_disjoint(&self.reads(), &self.writes())
     }
 
     /// The arena range holding every tensor of the run.
     fn range(&self) -> T {
-        let all: Vec<T> = self.reads().into_iter().chain(self.writes()).collect();
-        let lo = all.iter().map(|t| t.offset).min().expect("tensors");
-        let hi = all.iter().map(T::end).max().expect("tensors");
-        T { offset: lo, len: hi - lo }
-    }
-
-    /// Whether the adapter can bind the run's range as one storage buffer.
-    pub fn fits(&self, ctx: &GpuOpContext) -> bool {
-        self.range().len as u64 * 4 <= ctx.gpu.ctx.limits.max_storage_buffer_binding_size
+        span(self.reads().into_iter().chain(self.writes()))
     }
 
     /// The run's one dispatch, over a view of the arena range that holds its tensors.
@@ -341,15 +326,7 @@ impl PairwiseLayersRun {
     }
 
     fn range(&self) -> T {
-        let all: Vec<T> = self.reads().into_iter().chain(self.writes()).collect();
-        let lo = all.iter().map(|t| t.offset).min().expect("tensors");
-        let hi = all.iter().map(T::end).max().expect("tensors");
-        T { offset: lo, len: hi - lo }
-    }
-
-    /// Whether the adapter can bind the run's range as one storage buffer.
-    pub fn fits(&self, ctx: &GpuOpContext) -> bool {
-        self.range().len as u64 * 4 <= ctx.gpu.ctx.limits.max_storage_buffer_binding_size
+        span(self.reads().into_iter().chain(self.writes()))
     }
 
     pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
@@ -392,12 +369,7 @@ pub fn pairwise_layers_run(ops: &[Op]) -> Option<PairwiseLayersRun> {
         out: *out,
     };
     // The second layer may not read what the first writes, and nothing written may overlap what is read.
-    let (reads, writes) = (run.reads(), run.writes());
-    let safe = writes
-        .iter()
-        .enumerate()
-        .all(|(i, w)| !reads.iter().any(|r| r.overlaps(w)) && !writes[i + 1..].iter().any(|o| o.overlaps(w)));
-    safe.then_some(run)
+    writes_disjoint(&run.reads(), &run.writes()).then_some(run)
 }
 
 /// Independent column copies in a row (see the module docs).
@@ -409,15 +381,7 @@ pub struct CopyColsRun {
 
 impl CopyColsRun {
     fn range(&self) -> T {
-        let all = self.copies.iter().flat_map(|&(s, d, _)| [s, d]);
-        let lo = all.clone().map(|t| t.offset).min().expect("copies");
-        let hi = all.map(|t| t.end()).max().expect("copies");
-        T { offset: lo, len: hi - lo }
-    }
-
-    /// Whether the adapter can bind the run's range as one storage buffer.
-    pub fn fits(&self, ctx: &GpuOpContext) -> bool {
-        self.range().len as u64 * 4 <= ctx.gpu.ctx.limits.max_storage_buffer_binding_size
+        span(self.copies.iter().flat_map(|&(s, d, _)| [s, d]))
     }
 
     pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
@@ -435,8 +399,9 @@ pub fn copy_cols_run(ops: &[Op]) -> Option<CopyColsRun> {
     let mut copies: Vec<(T, T, CopyCols)> = Vec::new();
     for op in ops.iter().take(crate::kernels::elementwise::COPY_COLS_MAX) {
         let Op::CopyCols { src, dst, shape } = op else { break };
-        let clashes = copies.iter().any(|&(s, d, _)| dst.overlaps(&s) || dst.overlaps(&d) || src.overlaps(&d));
-        if clashes {
+        let reads: Vec<T> = copies.iter().map(|c| c.0).chain([*src]).collect();
+        let writes: Vec<T> = copies.iter().map(|c| c.1).chain([*dst]).collect();
+        if !writes_disjoint(&reads, &writes) {
             break;
         }
         copies.push((*src, *dst, *shape));
@@ -453,15 +418,7 @@ pub struct AdamRun {
 
 impl AdamRun {
     fn range(&self) -> T {
-        let all = self.steps.iter().flat_map(|&(_, g, p, m, v, _)| [g, p, m, v]);
-        let lo = all.clone().map(|t| t.offset).min().expect("steps");
-        let hi = all.map(|t| t.end()).max().expect("steps");
-        T { offset: lo, len: hi - lo }
-    }
-
-    /// Whether the adapter can bind the run's range as one storage buffer.
-    pub fn fits(&self, ctx: &GpuOpContext) -> bool {
-        self.range().len as u64 * 4 <= ctx.gpu.ctx.limits.max_storage_buffer_binding_size
+        span(self.steps.iter().flat_map(|&(_, g, p, m, v, _)| [g, p, m, v]))
     }
 
     pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
@@ -491,17 +448,56 @@ pub fn adam_run(ops: &[Op]) -> Option<AdamRun> {
     let mut steps: Vec<(u32, T, T, T, T, crate::kernels::optim::AdamConfig)> = Vec::new();
     for op in ops.iter().take(crate::kernels::optim::ADAM_MAX_SETS) {
         let Op::Adam { counter_slot, grad, param, m, v, cfg } = op else { break };
-        let touched = |&(_, g, p, mm, vv, _): &(u32, T, T, T, T, _)| [g, p, mm, vv];
-        let writes = [*param, *m, *v];
-        let clashes = steps.iter().any(|s| {
-            let other = touched(s);
-            writes.iter().any(|w| other.iter().any(|o| o.overlaps(w)))
-                || [s.2, s.3, s.4].iter().any(|w| [*grad, *param, *m, *v].iter().any(|o| o.overlaps(w)))
-        });
-        if clashes || param.len != grad.len {
+        let reads: Vec<T> = steps.iter().map(|s| s.1).chain([*grad]).collect();
+        let writes: Vec<T> = steps.iter().flat_map(|s| [s.2, s.3, s.4]).chain([*param, *m, *v]).collect();
+        if !writes_disjoint(&reads, &writes) || param.len != grad.len {
             break;
         }
         steps.push((*counter_slot, *grad, *param, *m, *v, *cfg));
     }
     (steps.len() >= 2).then_some(AdamRun { steps })
+}
+
+/// The one dispatch a wgpu executor records for the run of ops that starts
+/// at `ops[0]`, and how many ops it covers; `None` where no fusion applies
+/// (or the adapter cannot bind the run's arena range as one buffer).
+pub fn fused_dispatch(ops: &[Op], ctx: &GpuOpContext) -> Result<Option<(Dispatch, usize)>> {
+    if let Some(run) = linear_backward_run(ops) {
+        return Ok(Some((run.dispatch(ctx)?, run.ops)));
+    }
+    if let Some(run) = pairwise_layers_run(ops).filter(|r| bindable(ctx, r.range())) {
+        return Ok(Some((run.dispatch(ctx)?, PairwiseLayersRun::OPS)));
+    }
+    if let Some(run) = copy_cols_run(ops).filter(|r| bindable(ctx, r.range())) {
+        return Ok(Some((run.dispatch(ctx)?, run.copies.len())));
+    }
+    if let Some(run) = adam_run(ops).filter(|r| bindable(ctx, r.range())) {
+        return Ok(Some((run.dispatch(ctx)?, run.steps.len())));
+    }
+    if let Some(run) = mlp_forward_run(ops).filter(|r| bindable(ctx, r.range())) {
+        return Ok(Some((run.dispatch(ctx)?, run.ops)));
+    }
+    Ok(None)
+}
+
+/// Whether one dispatch may read `reads` while it writes `writes`: no
+/// written tensor overlaps a read one or another written one.
+fn writes_disjoint(reads: &[T], writes: &[T]) -> bool {
+    writes
+        .iter()
+        .enumerate()
+        .all(|(i, w)| !reads.iter().any(|r| r.overlaps(w)) && !writes[i + 1..].iter().any(|o| o.overlaps(w)))
+}
+
+/// The arena range from the first of `tensors` to the end of the last, which
+/// the range-bound fused kernels take as one storage binding.
+fn span(tensors: impl IntoIterator<Item = T>) -> T {
+    let (lo, hi) = tensors.into_iter().fold((usize::MAX, 0), |(lo, hi), t| (lo.min(t.offset), hi.max(t.end())));
+    assert!(lo <= hi, "a fused run has tensors");
+    T { offset: lo, len: hi - lo }
+}
+
+/// Whether the adapter can bind `range` as one storage buffer.
+fn bindable(ctx: &GpuOpContext, range: T) -> bool {
+    range.len as u64 * 4 <= ctx.gpu.ctx.limits.max_storage_buffer_binding_size
 }

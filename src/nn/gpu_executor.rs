@@ -83,7 +83,7 @@ impl GpuExecutor {
         };
         let mut out = gpu::DispatchList::new();
         let mut footprints = Vec::new();
-        let merged = |ops: &[Op]| {
+        let merged = |ops: &mut dyn Iterator<Item = &Op>| {
             let mut fp = Footprint::default();
             for op in ops {
                 fp.merge(op.footprint());
@@ -102,51 +102,19 @@ impl GpuExecutor {
                 })
                 .collect();
             out.push(optim::counter_increment_many(ctx.gpu, ctx.counters, &slots)?);
-            footprints.push(merged(&hoisted.iter().map(|&i| program.ops[i].clone()).collect::<Vec<_>>()));
+            footprints.push(merged(&mut hoisted.iter().map(|&i| &program.ops[i])));
             program.ops.iter().enumerate().filter(|(i, _)| !hoisted.contains(i)).map(|(_, op)| op.clone()).collect()
         };
         let mut i = 0;
         while i < ops.len() {
-            let rest = &ops[i..];
-            if self.fuse
-                && let Some(run) = fusion::linear_backward_run(rest)
-            {
-                out.push(run.dispatch(&ctx)?);
-                footprints.push(merged(&rest[..run.ops]));
-                i += run.ops;
-            } else if self.fuse
-                && let Some(run) = fusion::pairwise_layers_run(rest)
-                && run.fits(&ctx)
-            {
-                out.push(run.dispatch(&ctx)?);
-                footprints.push(merged(&rest[..fusion::PairwiseLayersRun::OPS]));
-                i += fusion::PairwiseLayersRun::OPS;
-            } else if self.fuse
-                && let Some(run) = fusion::copy_cols_run(rest)
-                && run.fits(&ctx)
-            {
-                out.push(run.dispatch(&ctx)?);
-                footprints.push(merged(&rest[..run.copies.len()]));
-                i += run.copies.len();
-            } else if self.fuse
-                && let Some(run) = fusion::adam_run(rest)
-                && run.fits(&ctx)
-            {
-                out.push(run.dispatch(&ctx)?);
-                footprints.push(merged(&rest[..run.steps.len()]));
-                i += run.steps.len();
-            } else if self.fuse
-                && let Some(run) = fusion::mlp_forward_run(rest)
-                && run.fits(&ctx)
-            {
-                out.push(run.dispatch(&ctx)?);
-                footprints.push(merged(&rest[..run.ops]));
-                i += run.ops;
-            } else {
-                out.push(ops[i].gpu_dispatch(&mut ctx)?);
-                footprints.push(ops[i].footprint());
-                i += 1;
-            }
+            let fused = if self.fuse { fusion::fused_dispatch(&ops[i..], &ctx)? } else { None };
+            let (dispatch, covered) = match fused {
+                Some(fused) => fused,
+                None => (ops[i].gpu_dispatch(&mut ctx)?, 1),
+            };
+            out.push(dispatch);
+            footprints.push(merged(&mut ops[i..i + covered].iter()));
+            i += covered;
         }
         Ok((out, footprints))
     }
