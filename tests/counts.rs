@@ -3,8 +3,10 @@
 
 use std::process::Command;
 
+mod common;
+use common::quick_config;
+
 use vdfp_gpu::agents::agent;
-use vdfp_gpu::config::RunConfig;
 use vdfp_gpu::env::Task;
 use vdfp_gpu::gpu::DeviceChoice;
 use vdfp_gpu::kernels::dense::{Activation, MatmulShape};
@@ -37,19 +39,13 @@ fn the_cpu_executor_counts_programs_ops_and_transfers() {
     assert_eq!((m.submits, m.compute_passes, m.dispatches, m.readbacks, m.readback_bytes), (1, 1, 2, 1, 32));
 }
 
-fn quick(sets: &[&str]) -> RunConfig {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/quick.toml")).unwrap();
-    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
-    RunConfig::load(Some(("quick.toml", &text)), &sets).unwrap()
-}
-
 /// The same steps submit the same programs and move the same bytes on both
 /// executors; on wgpu some runs of ops are one dispatch (`nn::fusion`), so
 /// it dispatches less, and with fusion off exactly as many as the twins.
 #[test]
 fn the_cpu_twins_and_lavapipe_count_the_same_work_for_the_same_steps() {
     for algo in ["vdfp", "ddpg", "sac", "td3", "ddsr"] {
-        let config = quick(&[&format!("algo=\"{algo}\"")]);
+        let config = quick_config(&[&format!("algo=\"{algo}\"")]);
         let (kind, params) = config.task().unwrap();
         let obs = vec![0.1f32; Task::new(kind, params, 0).unwrap().obs_dim()];
         let runs: Vec<_> =

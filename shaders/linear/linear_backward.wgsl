@@ -10,15 +10,6 @@
 // db and dz (each column's rows summed in order, as sum_rows does). Tiles
 // recompute dz from dy and y where they load it, so no workgroup waits for
 // another. Each invocation holds a 4 x 4 register tile, as linear/matmul does.
-struct Params {
-    rows: u32, inputs: u32, outputs: u32,
-    act: u32,          // 0 identity, 1 ReLU, 2 tanh, 3 sigmoid (derivative from the output y)
-    flags: u32,        // bit 0 dw, 1 dw +=, 2 db, 3 db +=, 4 dx, 5 dx +=, 6 write dz
-    dw_groups: u32, dx_groups: u32,
-    dw_tiles_x: u32, dx_tiles_x: u32,
-    db_scale: f32,
-    _p0: u32, _p1: u32,
-}
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read> w: array<f32>;
@@ -29,9 +20,8 @@ struct Params {
 @group(0) @binding(7) var<storage, read_write> dx: array<f32>;
 @group(0) @binding(8) var<storage, read_write> dz: array<f32>;
 
-fn has(bit: u32) -> bool {
-    return (params.flags & (1u << bit)) != 0u;
-}
+#include "common/linear_backward_params.wgsl"
+
 
 // dz at (row, column), from the incoming gradient and the activation's output.
 fn dz_at(r: u32, o: u32) -> f32 {

@@ -6,15 +6,6 @@
 //       outputs (from dy and y) as vec4s, 16 FMAs for 3 loads;
 //   dx tile (4 rows x 4 inputs): per 4 outputs, 4 rows of w and 4 rows of dz
 //       as vec4s, 64 FMAs for 12 loads.
-struct Params {
-    rows: u32, inputs: u32, outputs: u32,
-    act: u32,
-    flags: u32,        // bit 0 dw, 1 dw +=, 2 db, 3 db +=, 4 dx, 5 dx +=, 6 write dz
-    dw_groups: u32, dx_groups: u32,
-    dw_tiles_x: u32, dx_tiles_x: u32,
-    db_scale: f32,
-    _p0: u32, _p1: u32,
-}
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> w: array<vec4<f32>>;
@@ -25,9 +16,8 @@ struct Params {
 @group(0) @binding(7) var<storage, read_write> dx: array<f32>;
 @group(0) @binding(8) var<storage, read_write> dz: array<f32>;
 
-fn has(bit: u32) -> bool {
-    return (params.flags & (1u << bit)) != 0u;
-}
+#include "common/linear_backward_params.wgsl"
+
 
 // dz at row r, outputs 4q .. 4q + 3.
 fn dz4(r: u32, q: u32) -> vec4<f32> {

@@ -3,9 +3,7 @@
 // t is read from the counters buffer (incremented by counter_increment first).
 #include "common/index.wgsl"
 
-// log_beta1/2 = ln(beta) computed in f64 on the host: WGSL's pow (exp2 of
-// log2) is only accurate to ~2^-21 absolute in log2 near 1, which would make
-// the bias correction 1 - beta2^t (about 1e-3 early on) wrong in the 4th digit.
+// log_beta1/2 = ln(beta), computed in f64 on the host (see common/adam_bias.wgsl).
 struct Params { len: u32, counter_slot: u32, lr: f32, beta1: f32, beta2: f32, eps: f32, log_beta1: f32, log_beta2: f32 }
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> counters: array<u32>;
@@ -14,14 +12,7 @@ struct Params { len: u32, counter_slot: u32, lr: f32, beta1: f32, beta2: f32, ep
 @group(0) @binding(4) var<storage, read_write> m: array<f32>;
 @group(0) @binding(5) var<storage, read_write> v: array<f32>;
 
-// 1 - beta^t = -expm1(t ln beta), by its series where cancellation would bite.
-fn one_minus_pow(log_beta: f32, t: f32) -> f32 {
-    let x = t * log_beta;
-    if (x > -0.5) {
-        return -x * (1.0 + x / 2.0 * (1.0 + x / 3.0 * (1.0 + x / 4.0 * (1.0 + x / 5.0 * (1.0 + x / 6.0 * (1.0 + x / 7.0 * (1.0 + x / 8.0)))))));
-    }
-    return 1.0 - exp(x);
-}
+#include "common/adam_bias.wgsl"
 
 @compute @workgroup_size({{WG}})
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {

@@ -15,14 +15,7 @@ struct Params { count: u32, total: u32, _p0: u32, _p1: u32, sets: array<Set, 4> 
 @group(0) @binding(1) var<storage, read> counters: array<u32>;
 @group(0) @binding(2) var<storage, read_write> data: array<f32>;
 
-// As optim/adam: 1 - beta^t = -expm1(t ln beta), by its series where cancellation would bite.
-fn one_minus_pow(log_beta: f32, t: f32) -> f32 {
-    let x = t * log_beta;
-    if (x > -0.5) {
-        return -x * (1.0 + x / 2.0 * (1.0 + x / 3.0 * (1.0 + x / 4.0 * (1.0 + x / 5.0 * (1.0 + x / 6.0 * (1.0 + x / 7.0 * (1.0 + x / 8.0)))))));
-    }
-    return 1.0 - exp(x);
-}
+#include "common/adam_bias.wgsl"
 
 @compute @workgroup_size({{WG}})
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {

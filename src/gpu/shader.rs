@@ -83,6 +83,11 @@ const COMMON: &[ShaderDef] = &[
         name: "common/matmul_epilogue.wgsl",
         source: include_str!("../../shaders/common/matmul_epilogue.wgsl"),
     },
+    ShaderDef { name: "common/adam_bias.wgsl", source: include_str!("../../shaders/common/adam_bias.wgsl") },
+    ShaderDef {
+        name: "common/linear_backward_params.wgsl",
+        source: include_str!("../../shaders/common/linear_backward_params.wgsl"),
+    },
 ];
 
 /// Default workgroup size of 1-D kernels (a power of two: the reductions need it).

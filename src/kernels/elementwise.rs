@@ -7,6 +7,7 @@
 use crate::error::{Result, shape_error};
 use crate::gpu::{Dispatch, Gpu, GpuTensor};
 use crate::kernels::rng::{self, RngKey};
+use bytemuck::Zeroable;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -138,20 +139,26 @@ struct CopyParams {
     _pad: u32,
 }
 
+impl CopyParams {
+    fn of(shape: &CopyCols) -> Self {
+        CopyParams {
+            rows: shape.rows as u32,
+            cols: shape.cols as u32,
+            src_stride: shape.src.stride as u32,
+            src_offset: shape.src.offset as u32,
+            dst_stride: shape.dst.stride as u32,
+            dst_offset: shape.dst.offset as u32,
+            accumulate: shape.accumulate as u32,
+            _pad: 0,
+        }
+    }
+}
+
 /// GPU column copy.
 pub fn copy_cols(gpu: &Gpu, src: &GpuTensor, dst: &GpuTensor, shape: CopyCols) -> Result<Dispatch> {
     shape.validate(src.len, dst.len)?;
     let kernel = gpu.kernel("elementwise/copy_cols", &[])?;
-    let params = CopyParams {
-        rows: shape.rows as u32,
-        cols: shape.cols as u32,
-        src_stride: shape.src.stride as u32,
-        src_offset: shape.src.offset as u32,
-        dst_stride: shape.dst.stride as u32,
-        dst_offset: shape.dst.offset as u32,
-        accumulate: shape.accumulate as u32,
-        _pad: 0,
-    };
+    let params = CopyParams::of(&shape);
     gpu.dispatch(
         &kernel,
         &params,
@@ -163,20 +170,17 @@ pub fn copy_cols(gpu: &Gpu, src: &GpuTensor, dst: &GpuTensor, shape: CopyCols) -
 /// Most copies one `elementwise/copy_cols_many` dispatch makes.
 pub const COPY_COLS_MAX: usize = 4;
 
+/// One copy of `copy_cols_many`: its shape as `copy_cols` takes it (first:
+/// a uniform's nested struct starts on 16 bytes), where its tensors start in
+/// the bound range, and its first flattened index.
 #[repr(C)]
-#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct CopyEntry {
+    shape: CopyParams,
     src: u32,
     dst: u32,
-    rows: u32,
-    cols: u32,
-    src_stride: u32,
-    src_offset: u32,
-    dst_stride: u32,
-    dst_offset: u32,
-    accumulate: u32,
     first: u32,
-    _pad: [u32; 2],
+    _pad: u32,
 }
 
 #[repr(C)]
@@ -204,7 +208,7 @@ pub fn copy_cols_many(
             copies.len().to_string(),
         ));
     }
-    let mut entries = [CopyEntry::default(); COPY_COLS_MAX];
+    let mut entries = [CopyEntry::zeroed(); COPY_COLS_MAX];
     let mut total = 0usize;
     for (entry, &(src, dst, shape, src_len, dst_len)) in entries.iter_mut().zip(copies) {
         shape.validate(src_len, dst_len)?;
@@ -215,19 +219,8 @@ pub fn copy_cols_many(
                 format!("{shape:?}"),
             ));
         }
-        *entry = CopyEntry {
-            src: src as u32,
-            dst: dst as u32,
-            rows: shape.rows as u32,
-            cols: shape.cols as u32,
-            src_stride: shape.src.stride as u32,
-            src_offset: shape.src.offset as u32,
-            dst_stride: shape.dst.stride as u32,
-            dst_offset: shape.dst.offset as u32,
-            accumulate: shape.accumulate as u32,
-            first: total as u32,
-            _pad: [0; 2],
-        };
+        *entry =
+            CopyEntry { shape: CopyParams::of(&shape), src: src as u32, dst: dst as u32, first: total as u32, _pad: 0 };
         total += shape.rows * shape.cols;
     }
     let params = CopyManyParams { count: copies.len() as u32, total: total as u32, _pad: [0; 2], copies: entries };

@@ -127,6 +127,13 @@ pub fn dot(out: &[f32], weights: &[f32]) -> f64 {
     out.iter().zip(weights).map(|(&o, &w)| o as f64 * w as f64).sum()
 }
 
+/// `configs/quick.toml` with `sets` (each `KEY=VALUE`) over it.
+pub fn quick_config(sets: &[&str]) -> vdfp_gpu::config::RunConfig {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/quick.toml")).unwrap();
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    vdfp_gpu::config::RunConfig::load(Some(("quick.toml", &text)), &sets).unwrap()
+}
+
 /// VDFP with every layer a few units wide and a short window of `window`:
 /// the whole model's programs in milliseconds, every ablation still buildable.
 pub fn small_vdfp(window: usize) -> vdfp_gpu::algo::config::vdfp::VdfpConfig {
