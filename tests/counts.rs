@@ -145,3 +145,32 @@ fn dependency_depth_counts_levels_of_independent_ops() {
     assert_eq!(p.op_graph().depth, 3);
     assert_eq!(Program::new("empty").op_graph().depth, 0);
 }
+
+/// VDFP on HalfCheetah-v5 as configured by default, on wgpu with fusion:
+/// a step after pre-training (train, then act) records at most 44
+/// dispatches in at most 2 submits. An episode end's return-model updates
+/// add about 0.3 dispatches per step on average (`bench train` measures
+/// that), so a whole episode stays within 45 per step.
+#[test]
+fn a_fused_vdfp_step_on_halfcheetah_records_at_most_44_dispatches_in_2_submits() {
+    let config = vdfp_gpu::config::RunConfig::load(None, &[]).unwrap();
+    assert_eq!((config.algo.as_str(), config.env.task.as_str()), ("vdfp", "HalfCheetah-v5"), "the default config");
+    let (kind, params) = config.task().unwrap();
+    let obs = vec![0.1f32; Task::new(kind, params, 0).unwrap().obs_dim()];
+    let mut agent = agent(&config, DeviceChoice::CpuAdapter).unwrap();
+    agent.executor().set_fusion(true);
+    let start = agent.prefill_for_benchmark().unwrap();
+    // The first step compiles the programs.
+    agent.updates(start).unwrap();
+    agent.policy(&obs).unwrap();
+    let before = agent.executor().counts();
+    let steps = 4;
+    for step in start + 1..start + 1 + steps {
+        agent.updates(step).unwrap();
+        agent.policy(&obs).unwrap();
+    }
+    let n = agent.executor().counts().since(&before);
+    let per_step = |x: u64| x as f64 / steps as f64;
+    assert!(per_step(n.dispatches) <= 44.0, "{} dispatches per step: {n:?}", per_step(n.dispatches));
+    assert!(per_step(n.submits) <= 2.0, "{} submits per step: {n:?}", per_step(n.submits));
+}

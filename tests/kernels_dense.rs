@@ -364,34 +364,46 @@ fn the_fused_forward_chain_matches_its_ops_on_the_twins() {
     use vdfp_gpu::nn::graph::{Graph, Op, Program};
 
     let mut r = rng("mlp_forward");
-    // (rows, widths from input to output, with a trailing copy)
-    let cases: [(usize, &[usize], bool); 7] = [
-        (1, &[18, 200, 100, 6], true),
-        (1, &[1, 1], true),
-        (3, &[5, 7, 3], false),
-        (16, &[17, 400, 300, 1024, 2], false),
-        (2, &[1024, 65, 9], true),
-        (1, &[24, 3], true),
-        (5, &[33, 64, 1], true),
+    // (rows, input width, layers as (n, B transposed, sibling of the one
+    // before), a trailing copy). A sibling reads the layer before's input.
+    type Case<'a> = (usize, usize, &'a [(usize, bool, bool)], bool);
+    let cases: [Case; 11] = [
+        (1, 18, &[(200, false, false), (100, false, false), (6, false, false)], true),
+        (1, 1, &[(1, false, false)], true),
+        (3, 5, &[(7, false, false), (3, false, false)], false),
+        (16, 17, &[(400, false, false), (300, false, false), (1024, false, false), (2, false, false)], false),
+        (2, 1024, &[(65, false, false), (9, false, false)], true),
+        (1, 24, &[(3, false, false)], true),
+        (5, 33, &[(64, false, false), (1, false, false)], true),
+        // A batch, as VDFP's decoder and actor run.
+        (64, 24, &[(400, false, false), (300, false, false), (6, false, false)], true),
+        // An input-gradient chain (the first from a width-1 gradient), and
+        // a transposed layer between plain ones.
+        (64, 1, &[(100, true, false), (400, true, false)], false),
+        (7, 9, &[(31, false, false), (13, true, false), (5, false, false)], true),
+        // Sibling heads (a Gaussian's mean and log-sigma), one of them last.
+        (64, 400, &[(200, false, false), (50, false, false), (50, false, true)], false),
     ];
-    for (case, &(rows, widths, with_copy)) in cases.iter().enumerate() {
+    for (case, &(rows, input_width, layers, with_copy)) in cases.iter().enumerate() {
         let mut g = Graph::new();
-        let x = g.tensor("x", rows * widths[0]);
+        let x = g.tensor("x", rows * input_width);
         let mut p = Program::new("chain");
-        let mut input = x;
+        // (input, its width) of the layer before, and the current output.
+        let (mut prev_input, mut input, mut width) = ((x, input_width), x, input_width);
         let mut outputs = Vec::new();
-        for (l, pair) in widths.windows(2).enumerate() {
-            let (k, n) = (pair[0], pair[1]);
+        for (l, &(n, transposed, sibling)) in layers.iter().enumerate() {
+            let (a, k) = if sibling { prev_input } else { (input, width) };
             let w = g.tensor(format!("w{l}"), k * n);
             let bias = ((case + l) % 3 != 0).then(|| g.tensor(format!("b{l}"), n));
             let c = g.tensor(format!("c{l}"), rows * n);
             let act = Activation::ALL[(case + l) % 4];
-            let shape = MatmulShape { m: rows, n, k, trans_a: false, trans_b: false };
-            p.push(Op::Matmul { a: input, b: w, bias, c, shape, act, accumulate: false });
+            let shape = MatmulShape { m: rows, n, k, trans_a: false, trans_b: transposed };
+            p.push(Op::Matmul { a, b: w, bias, c, shape, act, accumulate: false });
             outputs.push(c);
-            input = c;
+            prev_input = (a, k);
+            (input, width) = (c, n);
         }
-        let last_n = *widths.last().unwrap();
+        let last_n = width;
         let dst = g.tensor("dst", rows * (last_n + 3));
         if with_copy {
             let cols = last_n.div_ceil(2);
@@ -409,11 +421,10 @@ fn the_fused_forward_chain_matches_its_ops_on_the_twins() {
         }
         cpu.run(&p).unwrap();
         gpu_exec.run(&p).unwrap();
-        let what = format!("rows {rows} widths {widths:?} copy {with_copy}");
-        let layers = widths.len() - 1;
-        let fused = layers <= 4 && p.ops.len() >= 2;
+        let what = format!("rows {rows} input {input_width} layers {layers:?} copy {with_copy}");
+        let fused = layers.len() <= 4 && p.ops.len() >= 2;
         assert_eq!(gpu_exec.counts().dispatches, if fused { 1 } else { p.ops.len() as u64 }, "{what}");
-        let k = *widths.iter().max().unwrap() as f32;
+        let k = layers.iter().map(|l| l.0).chain([input_width]).max().unwrap() as f32;
         for (i, t) in outputs.iter().chain(with_copy.then_some(&dst)).enumerate() {
             assert_close(
                 &format!("{what}: output {i}"),
@@ -423,6 +434,37 @@ fn the_fused_forward_chain_matches_its_ops_on_the_twins() {
                 1e-5,
             );
         }
+    }
+}
+
+/// Chains the fused forward kernel must leave to one dispatch per op: more
+/// rows than it takes, a layer that reads neither the output nor the input
+/// of the one before, and an accumulating matmul.
+#[test]
+fn forward_chains_the_fused_kernel_cannot_take_stay_separate() {
+    use vdfp_gpu::nn::executor::Executor;
+    use vdfp_gpu::nn::gpu_executor::GpuExecutor;
+    use vdfp_gpu::nn::graph::{Graph, Op, Program};
+
+    let (rows, k, n) = (vdfp_gpu::kernels::dense::MLP_FORWARD_MAX_ROWS + 1, 8, 8);
+    for broken in ["rows", "input", "accumulate"] {
+        let rows = if broken == "rows" { rows } else { 4 };
+        let mut g = Graph::new();
+        let x = g.tensor("x", rows * k);
+        let other = g.tensor("other", rows * k);
+        let (w0, w1) = (g.tensor("w0", k * n), g.tensor("w1", n * n));
+        let (c0, c1) = (g.tensor("c0", rows * n), g.tensor("c1", rows * n));
+        let shape = MatmulShape { m: rows, n, k, trans_a: false, trans_b: false };
+        let mut p = Program::new("not a chain");
+        p.push(Op::Matmul { a: x, b: w0, bias: None, c: c0, shape, act: Activation::Relu, accumulate: false });
+        let a = if broken == "input" { other } else { c0 };
+        let shape = MatmulShape { k: n, ..shape };
+        let accumulate = broken == "accumulate";
+        p.push(Op::Matmul { a, b: w1, bias: None, c: c1, shape, act: Activation::Identity, accumulate });
+        let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+        gpu_exec.set_fusion(true);
+        gpu_exec.run(&p).unwrap();
+        assert_eq!(gpu_exec.counts().dispatches, 2, "{broken}");
     }
 }
 

@@ -729,3 +729,78 @@ fn fused_adam_steps_match_the_twins() {
         }
     }
 }
+
+/// A KL and a reparameterised sample of the same mu and log-sigma (a CVAE's
+/// encoder output), in either order, are one `loss/kl_reparam` dispatch on
+/// wgpu and match the twins, noise included; a sample of other inputs
+/// stays a dispatch of its own.
+#[test]
+fn fused_kl_and_sample_match_the_twins() {
+    use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+    use vdfp_gpu::nn::executor::Executor;
+    use vdfp_gpu::nn::gpu_executor::GpuExecutor;
+    use vdfp_gpu::nn::graph::{Graph, Op, Program};
+
+    let mut r = rng("kl_reparam");
+    // (rows, cols, noise clip, sample first, sample of other inputs)
+    let cases = [
+        (64, 50, 2.0, false, false),
+        (3, 7, f32::INFINITY, true, false),
+        (1, 1, 0.0, false, false),
+        (64, 50, 2.0, false, true),
+    ];
+    for (rows, cols, noise_clip, sample_first, other_inputs) in cases {
+        let n = rows * cols;
+        let mut g = Graph::new();
+        let t = |g: &mut Graph, name: &str| g.tensor(name, n);
+        let (mu, log_sigma, other) = (t(&mut g, "mu"), t(&mut g, "log_sigma"), t(&mut g, "other"));
+        let (dmu, dlog_sigma, z, eps) = (t(&mut g, "dmu"), t(&mut g, "dlog_sigma"), t(&mut g, "z"), t(&mut g, "eps"));
+        let loss = g.tensor("loss", 1);
+        let slot = g.counter();
+        let clip = LogSigmaClip::PAPER;
+        let kl = Op::KlNormal { mu, log_sigma, dmu, dlog_sigma, loss, rows, clip, weight: 1000.0 };
+        let sample_mu = if other_inputs { other } else { mu };
+        let key = RngKey { seed: 31, stream: 2, counter_slot: slot };
+        let sample = Op::ReparamForward { mu: sample_mu, log_sigma, z, eps, noise_clip, clip, key };
+        let mut p = Program::new("kl and sample");
+        p.push(Op::CounterIncrement { slot });
+        if sample_first {
+            p.push(sample);
+            p.push(kl);
+        } else {
+            p.push(kl);
+            p.push(sample);
+        }
+        let mut cpu = CpuExecutor::new(&g);
+        let mut gpu_exec = GpuExecutor::new(gpu().ctx.clone(), &g).unwrap();
+        gpu_exec.set_fusion(true);
+        cpu.set_counters(&[11]).unwrap();
+        gpu_exec.set_counters(&[11]).unwrap();
+        for (name, t) in g.named() {
+            // log-sigma past both ends of the clip, so the gradient's mask is tested.
+            let scale = if name == "log_sigma" { 6.0 } else { 1.0 };
+            let values = random_vec(&mut r, t.len, scale);
+            cpu.set(*t, &values).unwrap();
+            gpu_exec.upload(*t, &values).unwrap();
+        }
+        for _ in 0..2 {
+            cpu.run(&p).unwrap();
+            gpu_exec.run(&p).unwrap();
+        }
+        let what =
+            format!("rows {rows} cols {cols} clip {noise_clip} sample first {sample_first} other {other_inputs}");
+        let per_run = if other_inputs { 3 } else { 2 };
+        assert_eq!(gpu_exec.counts().dispatches, 2 * per_run, "{what}");
+        for (name, t) in [("dmu", dmu), ("dlog_sigma", dlog_sigma), ("eps", eps), ("loss", loss)] {
+            assert_close(&format!("{what}: {name}"), &gpu_exec.download(t).unwrap(), cpu.get(t), 1e-5, 1e-5);
+        }
+        // z = mu + sigma eps cancels where sigma eps is large (log-sigma up
+        // to 6): its error is relative to the terms, not to z.
+        let (gz, cz, e) = (gpu_exec.download(z).unwrap(), cpu.get(z).to_vec(), cpu.get(eps).to_vec());
+        for (i, (&g, &c)) in gz.iter().zip(&cz).enumerate() {
+            let l = cpu.get(log_sigma)[i].clamp(clip.lo, clip.hi);
+            let terms = 1.0 + cpu.get(sample_mu)[i].abs() + l.exp() * e[i].abs();
+            assert!((g - c).abs() <= 1e-4 * terms, "{what}: z[{i}] {g} against {c}");
+        }
+    }
+}

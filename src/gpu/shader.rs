@@ -54,6 +54,7 @@ shaders!(
     "loss/mse_loss",
     "loss/kl_normal",
     "loss/reparam_forward",
+    "loss/kl_reparam",
     "loss/reparam_backward",
     "loss/td_target",
     "policy/squashed_gaussian_forward",

@@ -301,7 +301,7 @@ pub fn linear_backward(gpu: &Gpu, lb: &LinearBackward) -> Result<Dispatch> {
 
 /// Most layers, rows and widths one `linear/mlp_forward` dispatch takes.
 pub const MLP_FORWARD_MAX_LAYERS: usize = 4;
-pub const MLP_FORWARD_MAX_ROWS: usize = 16;
+pub const MLP_FORWARD_MAX_ROWS: usize = 64;
 pub const MLP_FORWARD_MAX_WIDTH: usize = 1024;
 
 /// A chain of dense layers over a few rows as one dispatch
@@ -315,7 +315,10 @@ pub struct MlpForward {
     pub copy: Option<MlpCopy>,
 }
 
-/// One layer of an [`MlpForward`]: `c = act(input w + bias)`, `w` is `[k, n]`.
+/// One layer of an [`MlpForward`]: `c = act(input w + bias)`, `w` is `[k, n]`,
+/// or `[n, k]` read transposed. The input is the previous layer's output
+/// (the chain's `x` for the first), or the previous layer's own input for a
+/// sibling (a second head on the same features).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MlpLayer {
     pub w: usize,
@@ -324,6 +327,8 @@ pub struct MlpLayer {
     pub k: usize,
     pub n: usize,
     pub act: Activation,
+    pub transposed: bool,
+    pub sibling: bool,
 }
 
 /// The last layer's columns `src_col..src_col + cols` copied (or added) to
@@ -347,7 +352,7 @@ struct MlpLayerParams {
     n: u32,
     act: u32,
     has_bias: u32,
-    _pad: u32,
+    flags: u32,
 }
 
 #[repr(C)]
@@ -373,12 +378,16 @@ pub fn mlp_forward(gpu: &Gpu, data: &GpuTensor, mlp: &MlpForward) -> Result<Disp
     }
     let fits = |offset: usize, len: usize| offset + len <= data.len;
     let mut width = mlp.layers[0].k;
-    if !fits(mlp.x, mlp.rows * width) {
-        return Err(bad("x past the bound range".into()));
+    // The width of the previous layer's input (a sibling's input).
+    let mut input_width = None;
+    if !fits(mlp.x, mlp.rows * width) || mlp.layers[0].sibling {
+        return Err(bad("x past the bound range, or a sibling first layer".into()));
     }
     let mut layer = [MlpLayerParams::zeroed(); MLP_FORWARD_MAX_LAYERS];
     for (slot, l) in layer.iter_mut().zip(&mlp.layers) {
-        let widths_ok = l.k == width && l.n <= MLP_FORWARD_MAX_WIDTH && l.k <= MLP_FORWARD_MAX_WIDTH;
+        let k_expected = if l.sibling { input_width.unwrap_or(0) } else { width };
+        input_width = Some(k_expected);
+        let widths_ok = l.k == k_expected && l.n <= MLP_FORWARD_MAX_WIDTH && l.k <= MLP_FORWARD_MAX_WIDTH;
         let inside = fits(l.w, l.k * l.n) && fits(l.c, mlp.rows * l.n) && l.bias.is_none_or(|b| fits(b, l.n));
         if !widths_ok || !inside {
             return Err(bad(format!("layer {l:?} does not chain or lies past the bound range")));
@@ -392,7 +401,7 @@ pub fn mlp_forward(gpu: &Gpu, data: &GpuTensor, mlp: &MlpForward) -> Result<Disp
             n: l.n as u32,
             act: l.act as u32,
             has_bias: l.bias.is_some() as u32,
-            _pad: 0,
+            flags: l.transposed as u32 | (l.sibling as u32) << 1,
         };
     }
     if let Some(c) = mlp.copy

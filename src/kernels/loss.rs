@@ -177,6 +177,82 @@ pub fn reparam_forward(
     )
 }
 
+/// `loss/kl_normal` and `loss/reparam_forward` over the same mu and
+/// log-sigma as one dispatch (`loss/kl_reparam`). Every position is an
+/// offset in floats into `data`, one view of the arena range holding all the
+/// tensors, each `[rows, cols]` but `loss` (one value).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct KlReparam {
+    pub rows: usize,
+    pub cols: usize,
+    pub mu: usize,
+    pub log_sigma: usize,
+    pub dmu: usize,
+    pub dlog_sigma: usize,
+    pub loss: usize,
+    pub z: usize,
+    pub eps: usize,
+    pub clip: LogSigmaClip,
+    pub weight: f32,
+    pub noise_clip: f32,
+    pub key: RngKey,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct KlReparamParams {
+    rows: u32,
+    cols: u32,
+    lo: f32,
+    hi: f32,
+    weight: f32,
+    noise_clip: f32,
+    seed: u32,
+    stream: u32,
+    counter_slot: u32,
+    mu: u32,
+    log_sigma: u32,
+    dmu: u32,
+    dlog_sigma: u32,
+    loss: u32,
+    z: u32,
+    eps: u32,
+}
+
+/// GPU [`KlReparam`]: one workgroup, as `loss/kl_normal` is.
+pub fn kl_reparam(gpu: &Gpu, counters: &GpuTensor, data: &GpuTensor, f: &KlReparam) -> Result<Dispatch> {
+    let n = f.rows * f.cols;
+    let inside = [f.mu, f.log_sigma, f.dmu, f.dlog_sigma, f.z, f.eps].iter().all(|&o| o + n <= data.len);
+    if n == 0 || !inside || f.loss >= data.len || f.noise_clip.is_nan() || f.noise_clip < 0.0 {
+        return Err(shape_error(
+            "loss/kl_reparam",
+            "non-empty [rows, cols] tensors inside the bound range and a noise clip >= 0",
+            format!("{f:?}, bound range {}", data.len),
+        ));
+    }
+    crate::kernels::check_counter_slot("loss/kl_reparam", counters, f.key.counter_slot)?;
+    let kernel = gpu.kernel("loss/kl_reparam", &[])?;
+    let params = KlReparamParams {
+        rows: f.rows as u32,
+        cols: f.cols as u32,
+        lo: f.clip.lo,
+        hi: f.clip.hi,
+        weight: f.weight,
+        noise_clip: noise_clip(f.noise_clip),
+        seed: f.key.seed,
+        stream: f.key.stream,
+        counter_slot: f.key.counter_slot,
+        mu: f.mu as u32,
+        log_sigma: f.log_sigma as u32,
+        dmu: f.dmu as u32,
+        dlog_sigma: f.dlog_sigma as u32,
+        loss: f.loss as u32,
+        z: f.z as u32,
+        eps: f.eps as u32,
+    };
+    gpu.dispatch(&kernel, &params, &[counters, data], [1, 1, 1])
+}
+
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct ReparamBackParams {

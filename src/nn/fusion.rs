@@ -10,9 +10,11 @@
 //!   or more, in this order, of `ActivationBackward`, the weight gradient
 //!   `Matmul` (A transposed), the bias gradient `SumRows` and the input
 //!   gradient `Matmul` (B transposed)), as `linear/linear_backward`;
-//! - a chain of dense forward `Matmul`s over at most 16 rows, each reading
-//!   the one before, with the `CopyCols` of the last one's output that may
-//!   follow (a policy's forward pass for a state), as `linear/mlp_forward`;
+//! - a chain of up to four `Matmul`s over at most 64 rows (a batch), each
+//!   reading the one before's output, or its input (a sibling head), with
+//!   B as stored or transposed (an input-gradient chain, `dx = dy W^T`),
+//!   and the `CopyCols` of the last one's output that may follow (a
+//!   policy's forward pass), as `linear/mlp_forward`;
 //! - two dense layers with identity activation over the same rows and
 //!   columns and the `PairwiseForward` of their outputs (VDFP's
 //!   conditioning), as `linear/pairwise_layers`;
@@ -20,6 +22,8 @@
 //!   `elementwise/copy_cols_many`;
 //! - two to four `Adam` steps in a row on disjoint parameter sets, as
 //!   `optim/adam_many`;
+//! - a `KlNormal` and a `ReparamForward` of the same mu and log-sigma (a
+//!   CVAE's encoder output), as `loss/kl_reparam`;
 //! - the `CounterIncrement`s of a program whose counter no earlier op of
 //!   the program reads or writes, hoisted to its start as one
 //!   `optim/counter_increment_many` (an increment moves only past ops that
@@ -180,25 +184,42 @@ impl LinearBackwardRun {
 pub struct MlpForwardRun {
     pub rows: usize,
     pub x: T,
-    /// (w, bias, c, k, n, act) per layer.
-    pub layers: Vec<(T, Option<T>, T, usize, usize, Activation)>,
+    pub layers: Vec<MlpRunLayer>,
     /// The `CopyCols` of the last layer's output that follows, and where to.
     pub copy: Option<(T, CopyCols)>,
     pub ops: usize,
 }
 
-/// The forward chain that starts at `ops[0]`, if one does.
+/// One `Matmul` of an [`MlpForwardRun`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MlpRunLayer {
+    pub input: T,
+    pub w: T,
+    pub bias: Option<T>,
+    pub c: T,
+    pub k: usize,
+    pub n: usize,
+    pub act: Activation,
+    /// `w` read transposed (`[n, k]`): an input-gradient chain.
+    pub transposed: bool,
+    /// Reads the previous layer's input rather than its output.
+    pub sibling: bool,
+}
+
+/// The forward chain that starts at `ops[0]`, if one does: each `Matmul`
+/// reads the one before's output, or the one before's input (a sibling head).
 pub fn mlp_forward_run(ops: &[Op]) -> Option<MlpForwardRun> {
-    let mut layers = Vec::new();
-    let mut x = None;
+    let mut layers: Vec<MlpRunLayer> = Vec::new();
     let mut rows = None;
     for op in ops.iter().take(dense::MLP_FORWARD_MAX_LAYERS) {
         let Op::Matmul { a, b, bias, c, shape, act, accumulate: false } = op else { break };
-        let chains = match layers.last() {
-            None => true,
-            Some(&(_, _, prev_c, _, n, _)) => *a == prev_c && shape.k == n,
+        let sibling = match layers.last() {
+            None => false,
+            Some(prev) if *a == prev.c && shape.k == prev.n => false,
+            Some(prev) if *a == prev.input && shape.k == prev.k => true,
+            Some(_) => break,
         };
-        if shape.trans_a || shape.trans_b || !chains || rows.is_some_and(|r| r != shape.m) {
+        if shape.trans_a || rows.is_some_and(|r| r != shape.m) {
             break;
         }
         if shape.m > dense::MLP_FORWARD_MAX_ROWS
@@ -207,16 +228,22 @@ pub fn mlp_forward_run(ops: &[Op]) -> Option<MlpForwardRun> {
         {
             break;
         }
-        x.get_or_insert(*a);
         rows = Some(shape.m);
-        layers.push((*b, *bias, *c, shape.k, shape.n, *act));
+        layers.push(MlpRunLayer {
+            input: *a,
+            w: *b,
+            bias: *bias,
+            c: *c,
+            k: shape.k,
+            n: shape.n,
+            act: *act,
+            transposed: shape.trans_b,
+            sibling,
+        });
     }
-    if layers.is_empty() {
-        return None;
-    }
-    let (rows, x) = (rows?, x?);
+    let (rows, x) = (rows?, layers.first()?.input);
     let mut used = layers.len();
-    let &(_, _, last_c, _, last_n, _) = layers.last().expect("not empty");
+    let (last_c, last_n) = layers.last().map(|l| (l.c, l.n)).expect("not empty");
     let mut copy = None;
     if let Some(Op::CopyCols { src, dst, shape }) = ops.get(used)
         && *src == last_c
@@ -232,12 +259,12 @@ pub fn mlp_forward_run(ops: &[Op]) -> Option<MlpForwardRun> {
 
 impl MlpForwardRun {
     fn reads(&self) -> Vec<T> {
-        let params = self.layers.iter().flat_map(|&(w, bias, ..)| std::iter::once(w).chain(bias));
+        let params = self.layers.iter().flat_map(|l| std::iter::once(l.w).chain(l.bias));
         std::iter::once(self.x).chain(params).collect()
     }
 
     fn writes(&self) -> Vec<T> {
-        self.layers.iter().map(|l| l.2).chain(self.copy.map(|c| c.0)).collect()
+        self.layers.iter().map(|l| l.c).chain(self.copy.map(|c| c.0)).collect()
     }
 
     /// Whether no written tensor overlaps a read one (x, weights, biases) or
@@ -263,7 +290,16 @@ impl MlpForwardRun {
             layers: self
                 .layers
                 .iter()
-                .map(|&(w, bias, c, k, n, act)| MlpLayer { w: at(w), bias: bias.map(at), c: at(c), k, n, act })
+                .map(|l| MlpLayer {
+                    w: at(l.w),
+                    bias: l.bias.map(at),
+                    c: at(l.c),
+                    k: l.k,
+                    n: l.n,
+                    act: l.act,
+                    transposed: l.transposed,
+                    sibling: l.sibling,
+                })
                 .collect(),
             copy: self.copy.map(|(dst, shape)| MlpCopy {
                 cols: shape.cols,
@@ -458,6 +494,86 @@ pub fn adam_run(ops: &[Op]) -> Option<AdamRun> {
     (steps.len() >= 2).then_some(AdamRun { steps })
 }
 
+/// A `KlNormal` and a `ReparamForward` in a row, in either order, over
+/// the same mu and log-sigma (a CVAE's encoder output), as one
+/// `loss/kl_reparam` dispatch.
+#[derive(Clone, Debug, PartialEq)]
+pub struct KlReparamRun {
+    pub mu: T,
+    pub log_sigma: T,
+    pub rows: usize,
+    /// (dmu, dlog_sigma, loss, weight) of the KL.
+    pub kl: (T, T, T, f32),
+    /// (z, eps, noise clip, key) of the sample.
+    pub sample: (T, T, f32, crate::kernels::rng::RngKey),
+    pub clip: crate::kernels::loss::LogSigmaClip,
+}
+
+impl KlReparamRun {
+    /// The ops `KlReparamRun` covers.
+    pub const OPS: usize = 2;
+
+    fn range(&self) -> T {
+        let (dmu, dls, loss, _) = self.kl;
+        let (z, eps, ..) = self.sample;
+        span([self.mu, self.log_sigma, dmu, dls, loss, z, eps])
+    }
+
+    pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
+        use crate::kernels::loss::{KlReparam, kl_reparam};
+        let range = self.range();
+        let at = |t: T| t.offset - range.offset;
+        let (dmu, dlog_sigma, loss, weight) = self.kl;
+        let (z, eps, noise_clip, key) = self.sample;
+        let fused = KlReparam {
+            rows: self.rows,
+            cols: self.mu.len / self.rows,
+            mu: at(self.mu),
+            log_sigma: at(self.log_sigma),
+            dmu: at(dmu),
+            dlog_sigma: at(dlog_sigma),
+            loss: at(loss),
+            z: at(z),
+            eps: at(eps),
+            clip: self.clip,
+            weight,
+            noise_clip,
+            key,
+        };
+        kl_reparam(ctx.gpu, ctx.counters, &ctx.view(range), &fused)
+    }
+}
+
+/// The KL and the sample that start at `ops[0]`, if they do: same mu,
+/// log-sigma and clip, and no written tensor overlapping another or an input.
+pub fn kl_reparam_run(ops: &[Op]) -> Option<KlReparamRun> {
+    let (kl, sample) = match ops {
+        [kl @ Op::KlNormal { .. }, sample @ Op::ReparamForward { .. }, ..]
+        | [sample @ Op::ReparamForward { .. }, kl @ Op::KlNormal { .. }, ..] => (kl, sample),
+        _ => return None,
+    };
+    let (
+        Op::KlNormal { mu, log_sigma, dmu, dlog_sigma, loss, rows, clip, weight },
+        Op::ReparamForward { mu: sample_mu, log_sigma: sample_log_sigma, z, eps, noise_clip, clip: sample_clip, key },
+    ) = (kl, sample)
+    else {
+        unreachable!("matched above")
+    };
+    let same_inputs = mu == sample_mu && log_sigma == sample_log_sigma && clip == sample_clip;
+    let shaped = *rows > 0
+        && mu.len.is_multiple_of(*rows)
+        && [*log_sigma, *dmu, *dlog_sigma, *z, *eps].iter().all(|t| t.len == mu.len);
+    let safe = writes_disjoint(&[*mu, *log_sigma], &[*dmu, *dlog_sigma, *loss, *z, *eps]);
+    (same_inputs && shaped && safe && loss.len == 1).then_some(KlReparamRun {
+        mu: *mu,
+        log_sigma: *log_sigma,
+        rows: *rows,
+        kl: (*dmu, *dlog_sigma, *loss, *weight),
+        sample: (*z, *eps, *noise_clip, *key),
+        clip: *clip,
+    })
+}
+
 /// The one dispatch a wgpu executor records for the run of ops that starts
 /// at `ops[0]`, and how many ops it covers; `None` where no fusion applies
 /// (or the adapter cannot bind the run's arena range as one buffer).
@@ -476,6 +592,9 @@ pub fn fused_dispatch(ops: &[Op], ctx: &GpuOpContext) -> Result<Option<(Dispatch
     }
     if let Some(run) = mlp_forward_run(ops).filter(|r| bindable(ctx, r.range())) {
         return Ok(Some((run.dispatch(ctx)?, run.ops)));
+    }
+    if let Some(run) = kl_reparam_run(ops).filter(|r| bindable(ctx, r.range())) {
+        return Ok(Some((run.dispatch(ctx)?, KlReparamRun::OPS)));
     }
     Ok(None)
 }

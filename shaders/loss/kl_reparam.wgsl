@@ -1,0 +1,50 @@
+// loss/kl_normal and loss/reparam_forward over the same mu and log-sigma in
+// one dispatch (see `nn::fusion`), each computing exactly what its own
+// kernel does:
+//   KL(N(mu, sigma) || N(0, I)) summed over the latent, averaged over the
+//   batch, with log-sigma clipped to [lo, hi] (kl_normal.wgsl), and its
+//   gradients dmu, dlog_sigma;
+//   z = mu + exp(clamp(log_sigma, lo, hi)) * clamp(normal(key, i), -clip, clip),
+//   with the noise stored in eps (reparam_forward.wgsl).
+// One workgroup, as kl_normal's sum is one workgroup's reduction; every
+// tensor is an offset into one bound range of the arena.
+#include "common/rng.wgsl"
+
+struct Params {
+    rows: u32, cols: u32, lo: f32, hi: f32,
+    weight: f32, noise_clip: f32, seed: u32, stream: u32,
+    counter_slot: u32, mu: u32, log_sigma: u32, dmu: u32,
+    dlog_sigma: u32, loss: u32, z: u32, eps: u32,
+}
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> counters: array<u32>;
+@group(0) @binding(2) var<storage, read_write> data: array<f32>;
+
+var<workgroup> partial: array<f32, {{WG}}>;
+
+@compute @workgroup_size({{WG}})
+fn main(@builtin(local_invocation_index) lid: u32) {
+    let len = params.rows * params.cols;
+    let scale = params.weight / f32(params.rows);
+    let counter = counters[params.counter_slot];
+    var acc = 0.0;
+    for (var i = lid; i < len; i += {{WG}}u) {
+        let raw = data[params.log_sigma + i];
+        let l = clamp(raw, params.lo, params.hi);
+        let var_ = exp(2.0 * l);
+        let m = data[params.mu + i];
+        acc += 0.5 * (m * m + var_ - 1.0 - 2.0 * l);
+        data[params.dmu + i] = scale * m;
+        data[params.dlog_sigma + i] = select(0.0, scale * (var_ - 1.0), raw >= params.lo && raw <= params.hi);
+        let e = clamp(rng_normal(params.seed, params.stream, counter, i), -params.noise_clip, params.noise_clip);
+        data[params.eps + i] = e;
+        data[params.z + i] = m + exp(l) * e;
+    }
+    partial[lid] = acc;
+    workgroupBarrier();
+    for (var stride = {{WG}}u / 2u; stride > 0u; stride /= 2u) {
+        if (lid < stride) { partial[lid] += partial[lid + stride]; }
+        workgroupBarrier();
+    }
+    if (lid == 0u) { data[params.loss] = scale * partial[0]; }
+}
