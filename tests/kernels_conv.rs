@@ -8,7 +8,7 @@
 
 mod common;
 use common::*;
-use vdfp_gpu::kernels::conv::{self, ConvBank, ConvBankGpu};
+use vdfp_gpu::kernels::conv::{self, ConvBank, ConvBankGpu, ConvForwardKernel};
 
 fn banks() -> Vec<(ConvBank, usize)> {
     vec![
@@ -81,32 +81,87 @@ fn conv_bank_forward_twin_matches_the_definition() {
     }
 }
 
+/// Both forward kernels against the twin, on the paper's bank and awkward
+/// ones: more positions than a workgroup has invocations, a window too
+/// large to stage in workgroup memory, group counts that are not multiples of 5.
 #[test]
 fn conv_bank_forward_matches_twin() {
     let mut r = rng("conv_forward");
     let g = gpu();
-    for (bank, batch) in banks() {
-        let x = random_vec(&mut r, batch * bank.time * bank.features, 1.0);
-        let w = random_vec(&mut r, bank.weights(), 0.5);
-        let bias = random_vec(&mut r, bank.filters(), 0.5);
-        let nf = bank.filters();
-        let (mut y, mut am) = (vec![0.0; batch * nf], vec![0u32; batch * nf]);
-        conv::cpu::conv_bank_forward(&bank, &x, &w, &bias, &mut y, &mut am, batch).unwrap();
-        let gbank = ConvBankGpu::new(g, bank.clone()).unwrap();
-        let (ty, tam) = (poisoned(batch * nf), poisoned_u32(batch * nf));
-        g.run_one(gbank.forward(g, &upload(&x), &upload(&w), &upload(&bias), &ty, &tam, batch).unwrap()).unwrap();
-        assert_close(&format!("conv forward {bank:?}"), &download(&ty), &y, 1e-4, 1e-5);
-        let gam = g.ctx.read_u32(&tam).unwrap();
-        for i in 0..batch * nf {
-            if gam[i] != am[i] {
-                let (b, f) = (i / nf, i % nf);
-                assert!(gam[i] as usize <= bank.time - bank.table()[f].0, "argmax {} out of range", gam[i]);
-                let gap =
-                    (preact(&bank, &x, &w, b, f, gam[i] as usize) - preact(&bank, &x, &w, b, f, am[i] as usize)).abs();
-                assert!(gap < 1e-4, "argmax differs at {i}: gpu {} cpu {} with a gap of {gap}", gam[i], am[i]);
+    let unstaged = (ConvBank { heights: vec![1, 9], counts: vec![3, 6], time: 60, features: 40 }, 3);
+    let cases: Vec<_> = banks().into_iter().chain(awkward_banks()).chain([unstaged]).collect();
+    for kernel in [ConvForwardKernel::PerWindow, ConvForwardKernel::Parallel] {
+        for (bank, batch) in &cases {
+            let (bank, batch) = (bank.clone(), *batch);
+            let x = random_vec(&mut r, batch * bank.time * bank.features, 1.0);
+            let w = random_vec(&mut r, bank.weights(), 0.5);
+            let bias = random_vec(&mut r, bank.filters(), 0.5);
+            let nf = bank.filters();
+            let (mut y, mut am) = (vec![0.0; batch * nf], vec![0u32; batch * nf]);
+            conv::cpu::conv_bank_forward(&bank, &x, &w, &bias, &mut y, &mut am, batch).unwrap();
+            let gbank = ConvBankGpu::new(g, bank.clone()).unwrap().with_forward_kernel(kernel);
+            let (ty, tam) = (poisoned(batch * nf), poisoned_u32(batch * nf));
+            g.run_one(gbank.forward(g, &upload(&x), &upload(&w), &upload(&bias), &ty, &tam, batch).unwrap()).unwrap();
+            assert_close(&format!("conv forward {kernel:?} {bank:?}"), &download(&ty), &y, 1e-4, 1e-5);
+            let gam = g.ctx.read_u32(&tam).unwrap();
+            for i in 0..batch * nf {
+                if gam[i] != am[i] {
+                    let (b, f) = (i / nf, i % nf);
+                    assert!(
+                        gam[i] as usize <= bank.time - bank.table()[f].0,
+                        "{kernel:?}: argmax {} out of range",
+                        gam[i]
+                    );
+                    let gap = (preact(&bank, &x, &w, b, f, gam[i] as usize)
+                        - preact(&bank, &x, &w, b, f, am[i] as usize))
+                    .abs();
+                    assert!(
+                        gap < 1e-4,
+                        "{kernel:?}: argmax differs at {i}: gpu {} cpu {} with a gap of {gap}",
+                        gam[i],
+                        am[i]
+                    );
+                }
             }
         }
     }
+}
+
+/// A window whose time steps are all alike gives every position the same
+/// pre-activation, bit for bit, in both GPU kernels (each position sums its
+/// products in the same order): both keep the first. (The twin's SIMD
+/// blocks and its tail sum in different orders, so its ties are not exact.)
+#[test]
+fn conv_bank_forward_keeps_the_first_of_tied_maxima() {
+    let mut r = rng("conv_forward_ties");
+    let g = gpu();
+    let bank = ConvBank::paper(24);
+    let batch = 3;
+    let row: Vec<f32> = random_vec(&mut r, bank.features, 1.0);
+    let x: Vec<f32> = (0..batch * bank.time).flat_map(|_| row.iter().copied()).collect();
+    let w = random_vec(&mut r, bank.weights(), 0.5);
+    // A large bias, so no output is clipped to zero by the ReLU.
+    let bias = vec![100.0; bank.filters()];
+    let nf = bank.filters();
+    for kernel in [ConvForwardKernel::PerWindow, ConvForwardKernel::Parallel] {
+        let gbank = ConvBankGpu::new(g, bank.clone()).unwrap().with_forward_kernel(kernel);
+        let (ty, tam) = (poisoned(batch * nf), poisoned_u32(batch * nf));
+        g.run_one(gbank.forward(g, &upload(&x), &upload(&w), &upload(&bias), &ty, &tam, batch).unwrap()).unwrap();
+        assert_eq!(g.ctx.read_u32(&tam).unwrap(), vec![0; batch * nf], "{kernel:?}");
+    }
+}
+
+/// The parallel kernel's longest invocation does a small part of the
+/// per-window kernel's on the paper's bank.
+#[test]
+fn the_parallel_forward_spreads_the_work_over_time_steps() {
+    let bank = ConvBank::paper(24);
+    let per_window = ConvForwardKernel::PerWindow.max_invocation_fmas(&bank);
+    let parallel = ConvForwardKernel::Parallel.max_invocation_fmas(&bank);
+    // PerWindow: filters of height 32, 33 positions rounded to 36, 5 at once: 5 * 36 * 32 * 24.
+    assert_eq!(per_window, 5 * 36 * 32 * 24);
+    // Parallel: one position of 5 filters of height 64.
+    assert_eq!(parallel, 5 * 64 * 24);
 }
 
 #[test]

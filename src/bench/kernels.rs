@@ -10,7 +10,7 @@ use rand::{Rng, SeedableRng};
 
 use crate::error::Result;
 use crate::gpu::{DType, DispatchList, Gpu, GpuTensor};
-use crate::kernels::conv::{self, ConvBank, ConvBankGpu};
+use crate::kernels::conv::{self, ConvBank, ConvBankGpu, ConvForwardKernel};
 use crate::kernels::dense::{self, Activation, MatmulShape};
 use crate::kernels::elementwise;
 use crate::kernels::optim::{self, AdamConfig};
@@ -77,7 +77,7 @@ fn matmul_case(
 /// Which pass of the convolution bank a case times.
 #[derive(Clone, Copy, PartialEq, Eq)]
 enum ConvPass {
-    Forward,
+    Forward(ConvForwardKernel),
     Filter,
     Input,
 }
@@ -85,12 +85,14 @@ enum ConvPass {
 fn conv_case(batch: usize, pass: ConvPass) -> Case {
     let bank = ConvBank::paper(24);
     // Backward passes touch each weight once per window (a multiply-add each).
-    let flops = if pass == ConvPass::Forward { bank.flops(batch) } else { 2.0 * (batch * bank.weights()) as f64 };
+    let flops =
+        if matches!(pass, ConvPass::Forward(_)) { bank.flops(batch) } else { 2.0 * (batch * bank.weights()) as f64 };
     let nf = bank.filters();
     let b2 = bank.clone();
     Case {
         kernel: match pass {
-            ConvPass::Forward => "conv_bank_forward",
+            ConvPass::Forward(ConvForwardKernel::PerWindow) => "conv_bank_forward",
+            ConvPass::Forward(ConvForwardKernel::Parallel) => "conv_bank_forward_parallel",
             ConvPass::Filter => "conv_bank_backward_filter",
             ConvPass::Input => "conv_bank_backward_input",
         },
@@ -98,7 +100,11 @@ fn conv_case(batch: usize, pass: ConvPass) -> Case {
         flops: Some(flops),
         bytes: None,
         gpu: Box::new(move |g| {
-            let gb = ConvBankGpu::new(g, bank.clone())?;
+            let forward_kernel = match pass {
+                ConvPass::Forward(kernel) => kernel,
+                _ => ConvForwardKernel::for_adapter(g.ctx.adapter.is_cpu_adapter()),
+            };
+            let gb = ConvBankGpu::new(g, bank.clone())?.with_forward_kernel(forward_kernel);
             let x = upload(g, batch * bank.time * bank.features, 1)?;
             let w = upload(g, bank.weights(), 2)?;
             let bias = upload(g, nf, 3)?;
@@ -106,7 +112,7 @@ fn conv_case(batch: usize, pass: ConvPass) -> Case {
             let am = g.ctx.tensor("argmax", batch * nf, DType::U32)?;
             let mut p = DispatchList::new();
             p.push(gb.forward(g, &x, &w, &bias, &y, &am, batch)?);
-            if pass == ConvPass::Forward {
+            if matches!(pass, ConvPass::Forward(_)) {
                 return Ok(p);
             }
             g.run(&p)?; // y and argmax for the backward pass
@@ -131,7 +137,7 @@ fn conv_case(batch: usize, pass: ConvPass) -> Case {
             let dy = random(batch * nf, 4);
             let (mut dw, mut db, mut dx) = (vec![0.0; bank.weights()], vec![0.0; nf], vec![0.0; x.len()]);
             Box::new(move || match pass {
-                ConvPass::Forward => {
+                ConvPass::Forward(_) => {
                     conv::cpu::conv_bank_forward(&bank, &x, &w, &bias, &mut y, &mut am, batch).expect("shape")
                 }
                 ConvPass::Filter => {
@@ -204,7 +210,8 @@ pub fn cases(quick: bool) -> Vec<Case> {
         matmul_case(200, 100, 64, true, false, Identity, "dense_backward_weight"),
         matmul_case(64, 200, 100, false, true, Identity, "dense_backward_input"),
         matmul_case(4096, 24, 96, false, false, Relu, "dense_forward (aggregation, L=256)"),
-        conv_case(64, ConvPass::Forward),
+        conv_case(64, ConvPass::Forward(ConvForwardKernel::PerWindow)),
+        conv_case(64, ConvPass::Forward(ConvForwardKernel::Parallel)),
         conv_case(64, ConvPass::Filter),
         conv_case(64, ConvPass::Input),
         adam_case(100_000),
@@ -212,7 +219,8 @@ pub fn cases(quick: bool) -> Vec<Case> {
     ];
     if !quick {
         out.push(matmul_case(1024, 1024, 1024, false, false, Identity, "dense_forward"));
-        out.push(conv_case(512, ConvPass::Forward));
+        out.push(conv_case(512, ConvPass::Forward(ConvForwardKernel::PerWindow)));
+        out.push(conv_case(512, ConvPass::Forward(ConvForwardKernel::Parallel)));
         out.push(adam_case(4_000_000));
     }
     out

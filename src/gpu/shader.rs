@@ -34,6 +34,7 @@ shaders!(
     "linear/pairwise_layers",
     "linear/pairwise_layers_vec4",
     "conv/conv_bank_forward",
+    "conv/conv_bank_forward_parallel",
     "conv/conv_bank_backward_filter",
     "conv/conv_bank_backward_input",
     "elementwise/highway_forward",

@@ -144,25 +144,86 @@ pub fn aggregation_view(batch: usize, window: usize, features: usize) -> Result<
     Ok((batch * 64, (window / 64) * features))
 }
 
-/// Filters of one height that one invocation of `conv/conv_bank_forward` computes together.
+/// Filters of one height that one invocation of either forward kernel computes together.
 const FORWARD_GROUP: usize = 5;
+
+/// The two shapes of the forward pass, same inputs and result.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ConvForwardKernel {
+    /// `conv/conv_bank_forward`: one invocation per (window, filter group)
+    /// loops over every time step, 4 at a time. Few, long invocations: what
+    /// a CPU adapter's SIMD lanes run best.
+    PerWindow,
+    /// `conv/conv_bank_forward_parallel`: one workgroup per (window, filter
+    /// group), one invocation per time step, the window staged in workgroup
+    /// memory and the max-pool a workgroup reduction. What a GPU runs best.
+    Parallel,
+}
+
+impl ConvForwardKernel {
+    /// Time steps one `PerWindow` invocation computes together.
+    const PER_WINDOW_STEPS: usize = 4;
+    /// Invocations per `Parallel` workgroup (the shader's `WG`).
+    const PARALLEL_WG: usize = 64;
+
+    /// The kernel an adapter gets by default: `PerWindow` on CPU adapters
+    /// (lavapipe ran it faster, BENCHMARKS.md), `Parallel` on GPUs.
+    pub fn for_adapter(cpu_adapter: bool) -> Self {
+        if cpu_adapter { ConvForwardKernel::PerWindow } else { ConvForwardKernel::Parallel }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ConvForwardKernel::PerWindow => "conv/conv_bank_forward",
+            ConvForwardKernel::Parallel => "conv/conv_bank_forward_parallel",
+        }
+    }
+
+    /// The most multiply-adds one invocation does over `bank` (counting
+    /// the filters and time steps it computes and then drops past a group's
+    /// or the window's end): the longest serial chain of work on a GPU.
+    pub fn max_invocation_fmas(self, bank: &ConvBank) -> usize {
+        let per_group = |h: usize| {
+            let positions = bank.time - h + 1;
+            let steps = match self {
+                ConvForwardKernel::PerWindow => positions.div_ceil(Self::PER_WINDOW_STEPS) * Self::PER_WINDOW_STEPS,
+                ConvForwardKernel::Parallel => positions.div_ceil(Self::PARALLEL_WG),
+            };
+            FORWARD_GROUP * steps * h * bank.features
+        };
+        bank.heights.iter().map(|&h| per_group(h)).max().unwrap_or(0)
+    }
+}
 
 /// GPU buffers of one bank: its filter tables live on the device.
 pub struct ConvBankGpu {
     pub bank: ConvBank,
     pub table: GpuTensor,
-    /// [`ConvBank::forward_groups`], for the forward kernel.
+    /// [`ConvBank::forward_groups`], for the forward kernels.
     forward_groups: GpuTensor,
     groups: usize,
+    forward_kernel: ConvForwardKernel,
 }
 
 impl ConvBankGpu {
+    /// The bank's tables on `gpu`, with the adapter's default forward kernel.
     pub fn new(gpu: &Gpu, bank: ConvBank) -> Result<Self> {
         bank.validate()?;
         let table = gpu.ctx.tensor_from_u32("conv bank table", &bank.table_u32())?;
         let groups = bank.forward_groups();
         let forward_groups = gpu.ctx.tensor_from_u32("conv bank forward groups", &groups.concat())?;
-        Ok(ConvBankGpu { bank, table, forward_groups, groups: groups.len() })
+        let forward_kernel = ConvForwardKernel::for_adapter(gpu.ctx.adapter.is_cpu_adapter());
+        Ok(ConvBankGpu { bank, table, forward_groups, groups: groups.len(), forward_kernel })
+    }
+
+    /// The same bank with the given forward kernel (tests and benchmarks run both).
+    pub fn with_forward_kernel(mut self, kernel: ConvForwardKernel) -> Self {
+        self.forward_kernel = kernel;
+        self
+    }
+
+    pub fn forward_kernel(&self) -> ConvForwardKernel {
+        self.forward_kernel
     }
 
     fn params(&self, batch: usize) -> ConvParams {
@@ -187,7 +248,7 @@ impl ConvBankGpu {
         batch: usize,
     ) -> Result<Dispatch> {
         self.bank.check_lengths(batch, x.len, w.len, bias.len, y.len, argmax.len)?;
-        let kernel = gpu.kernel("conv/conv_bank_forward", &[("WG", "64".into())])?;
+        let kernel = gpu.kernel(self.forward_kernel.name(), &[("WG", "64".into())])?;
         let p = self.params(batch);
         let params = ForwardParams {
             batch: p.batch,
@@ -197,8 +258,14 @@ impl ConvBankGpu {
             groups: self.groups as u32,
             _pad: [0; 3],
         };
-        let n = batch * self.groups;
-        gpu.dispatch(&kernel, &params, &[x, w, bias, &self.forward_groups, y, argmax], gpu.grid_1d(n, 64))
+        // PerWindow: one invocation per (window, group); Parallel: one workgroup.
+        let items = batch * self.groups;
+        let invocations = match self.forward_kernel {
+            ConvForwardKernel::PerWindow => items,
+            ConvForwardKernel::Parallel => items * ConvForwardKernel::PARALLEL_WG,
+        };
+        let grid = gpu.grid_1d(invocations, 64);
+        gpu.dispatch(&kernel, &params, &[x, w, bias, &self.forward_groups, y, argmax], grid)
     }
 
     /// GPU weight and bias gradients.
