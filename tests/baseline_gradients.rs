@@ -77,7 +77,7 @@ fn sac_config() -> SacConfig {
 #[test]
 fn sac_programs_match_finite_differences() {
     let cfg = sac_config();
-    let m = SacModel::build(OBS, ACT, &cfg, 5).unwrap();
+    let m = SacModel::build(OBS, ACT, &cfg, 5, 1).unwrap();
     let io = m.io;
     let sets = [&m.actor, &m.critic1, &m.critic2, &m.critic1_target, &m.critic2_target];
     let mut exec =
@@ -102,7 +102,7 @@ fn ddsr_programs_match_finite_differences() {
         batch_size: BATCH,
         ..DdsrConfig::default()
     };
-    let m = DdsrModel::build(OBS, ACT, &cfg).unwrap();
+    let m = DdsrModel::build(OBS, ACT, &cfg, 1).unwrap();
     let io = m.io;
     let sets = [&m.actor, &m.actor_target, &m.features, &m.reward, &m.sr, &m.sr_target];
     let mut exec =
@@ -126,7 +126,7 @@ fn ppo_programs_match_finite_differences() {
             clip,
             ..PolicyGradientConfig::ppo()
         };
-        let m = PgModel::build(OBS, ACT, &cfg, false, 9).unwrap();
+        let m = PgModel::build(OBS, ACT, &cfg, false, 9, 1).unwrap();
         let io = m.io;
         let mut exec = executor(&m.graph, &[&m.actor, &m.critic], &[io.states, io.advantages, io.returns], 23);
         let actions: Vec<f32> = (0..BATCH * ACT).map(|i| ((i as f32) * 0.7).sin() * 1.2).collect();
@@ -163,7 +163,7 @@ fn ddsr_targets_use_phi_of_s_and_the_action_joins_at_the_second_layer() {
         batch_size: BATCH,
         ..DdsrConfig::default()
     };
-    let m = DdsrModel::build(OBS, ACT, &cfg).unwrap();
+    let m = DdsrModel::build(OBS, ACT, &cfg, 1).unwrap();
     let shapes: Vec<(String, Vec<usize>)> =
         m.sr.named_params().map(|(name, shape, _)| (name.to_string(), shape.to_vec())).collect();
     let shape =

@@ -791,16 +791,20 @@ fn fused_kl_and_sample_match_the_twins() {
             format!("rows {rows} cols {cols} clip {noise_clip} sample first {sample_first} other {other_inputs}");
         let per_run = if other_inputs { 3 } else { 2 };
         assert_eq!(gpu_exec.counts().dispatches, 2 * per_run, "{what}");
-        for (name, t) in [("dmu", dmu), ("dlog_sigma", dlog_sigma), ("eps", eps), ("loss", loss)] {
-            assert_close(&format!("{what}: {name}"), &gpu_exec.download(t).unwrap(), cpu.get(t), 1e-5, 1e-5);
+        // exp and Box-Muller's log and cos differ in the last bits between
+        // the GPU and libm: 1e-4 relative where exp(2 log-sigma) is large.
+        assert_close(&format!("{what}: dmu"), &gpu_exec.download(dmu).unwrap(), cpu.get(dmu), 1e-5, 1e-5);
+        assert_close(&format!("{what}: eps"), &gpu_exec.download(eps).unwrap(), cpu.get(eps), 1e-5, 1e-5);
+        for (name, t) in [("dlog_sigma", dlog_sigma), ("loss", loss)] {
+            assert_close(&format!("{what}: {name}"), &gpu_exec.download(t).unwrap(), cpu.get(t), 1e-5, 1e-4);
         }
-        // z = mu + sigma eps cancels where sigma eps is large (log-sigma up
-        // to 6): its error is relative to the terms, not to z.
+        // z = mu + sigma eps: sigma (up to e^6) scales eps's error, and
+        // cancels against mu, so z's error is relative to the terms.
         let (gz, cz, e) = (gpu_exec.download(z).unwrap(), cpu.get(z).to_vec(), cpu.get(eps).to_vec());
         for (i, (&g, &c)) in gz.iter().zip(&cz).enumerate() {
-            let l = cpu.get(log_sigma)[i].clamp(clip.lo, clip.hi);
-            let terms = 1.0 + cpu.get(sample_mu)[i].abs() + l.exp() * e[i].abs();
-            assert!((g - c).abs() <= 1e-4 * terms, "{what}: z[{i}] {g} against {c}");
+            let sigma = cpu.get(log_sigma)[i].clamp(clip.lo, clip.hi).exp();
+            let bound = 1e-4 * (1.0 + cpu.get(sample_mu)[i].abs() + sigma * e[i].abs()) + 1e-5 * sigma;
+            assert!((g - c).abs() <= bound, "{what}: z[{i}] {g} against {c}");
         }
     }
 }

@@ -114,7 +114,7 @@ fn every_vdfp_op_touches_only_its_footprint() {
         (64, Conditioning::Pairwise, 0, Predictor::Cvae, Lstm),
     ] {
         let cfg = VdfpConfig { conditioning, return_hidden, predictor, representation, ..small_vdfp(window) };
-        let dims = VdfpDims { obs: 5, act: 2, window, batch: cfg.batch_size, replay_ring: 300 };
+        let dims = VdfpDims { obs: 5, act: 2, window, batch: cfg.batch_size, replay_ring: 300, eval_rows: 3 };
         let model = VdfpModel::build(dims, &cfg, 3).unwrap();
         let mut exec = executor(&model.graph, &model.param_sets(), 9);
         let mut rng = rand::rngs::StdRng::seed_from_u64(1);
@@ -133,6 +133,7 @@ fn every_vdfp_op_touches_only_its_footprint() {
             &mut exec,
             &[
                 &model.act,
+                &model.eval_act.as_ref().unwrap().program,
                 &model.gather,
                 &model.train_return,
                 model.step(StepPlan { batch: BatchSource::Prefetched, overlap: false }),
@@ -157,26 +158,30 @@ fn every_baseline_op_touches_only_its_footprint() {
         batch_size: 4,
         ..Default::default()
     };
-    let m = ddpg::DdpgModel::build(obs, act, &cfg).unwrap();
+    let m = ddpg::DdpgModel::build(obs, act, &cfg, 3).unwrap();
     let mut exec = executor(&m.graph, &[&m.actor, &m.critic, &m.actor_target, &m.critic_target], 2);
-    total += check_programs(&mut exec, &[&m.act, &m.train_critic, &m.train_actor, &m.update_targets]);
+    let eval = &m.eval_act.as_ref().unwrap().program;
+    total += check_programs(&mut exec, &[&m.act, eval, &m.train_critic, &m.train_actor, &m.update_targets]);
 
     let cfg =
         config::Td3Config { actor_hidden: small(9), critic_hidden: small(8), batch_size: 4, ..Default::default() };
-    let m = td3::Td3Model::build(obs, act, &cfg, 5).unwrap();
+    let m = td3::Td3Model::build(obs, act, &cfg, 5, 3).unwrap();
     let mut exec = executor(&m.graph, &[&m.actor, &m.critic1, &m.critic2], 3);
-    total += check_programs(&mut exec, &[&m.act, &m.train_critics, &m.train_actor]);
+    let eval = &m.eval_act.as_ref().unwrap().program;
+    total += check_programs(&mut exec, &[&m.act, eval, &m.train_critics, &m.train_actor]);
 
     let cfg =
         config::SacConfig { actor_hidden: small(9), critic_hidden: small(8), batch_size: 4, ..Default::default() };
-    let m = sac::SacModel::build(obs, act, &cfg, 5).unwrap();
+    let m = sac::SacModel::build(obs, act, &cfg, 5, 3).unwrap();
     let mut exec = executor(&m.graph, &[&m.actor], 4);
-    total += check_programs(&mut exec, &[&m.act, &m.sample, &m.train_critics, &m.train_actor]);
+    let eval = &m.eval_act.as_ref().unwrap().program;
+    total += check_programs(&mut exec, &[&m.act, eval, &m.sample, &m.train_critics, &m.train_actor]);
 
     let cfg = config::DdsrConfig { batch_size: 4, ..Default::default() };
-    let m = ddsr::DdsrModel::build(obs, act, &cfg).unwrap();
+    let m = ddsr::DdsrModel::build(obs, act, &cfg, 3).unwrap();
     let mut exec = executor(&m.graph, &[&m.actor, &m.actor_target], 5);
-    total += check_programs(&mut exec, &[&m.act, &m.train_features, &m.train_sr, &m.train_actor]);
+    let eval = &m.eval_act.as_ref().unwrap().program;
+    total += check_programs(&mut exec, &[&m.act, eval, &m.train_features, &m.train_sr, &m.train_actor]);
 
     for refresh in [false, true] {
         let cfg = config::PolicyGradientConfig {
@@ -185,9 +190,10 @@ fn every_baseline_op_touches_only_its_footprint() {
             critic_hidden: small(8),
             ..Default::default()
         };
-        let m = ppo::PgModel::build(obs, act, &cfg, refresh, 6).unwrap();
+        let m = ppo::PgModel::build(obs, act, &cfg, refresh, 6, 3).unwrap();
         let mut exec = executor(&m.graph, &[&m.actor], 6);
-        total += check_programs(&mut exec, &[&m.act, &m.sample, &m.evaluate, &m.train_actor, &m.train_critic]);
+        let eval = &m.eval_act.as_ref().unwrap().program;
+        total += check_programs(&mut exec, &[&m.act, eval, &m.sample, &m.evaluate, &m.train_actor, &m.train_critic]);
     }
     assert!(total > 150, "{total} ops checked");
 }

@@ -42,7 +42,7 @@ fn model_and_inputs(
     seed: u64,
 ) -> (VdfpModel, CpuExecutor) {
     let cfg = small_config(window, conditioning, return_hidden, predictor, representation);
-    let dims = VdfpDims { obs: 5, act: 2, window, batch: cfg.batch_size, replay_ring: 1 };
+    let dims = VdfpDims { obs: 5, act: 2, window, batch: cfg.batch_size, replay_ring: 1, eval_rows: 1 };
     let model = VdfpModel::build_with(dims, &cfg, 3, false).unwrap();
     let mut exec = CpuExecutor::new(&model.graph);
     for (i, set) in model.param_sets().into_iter().enumerate() {

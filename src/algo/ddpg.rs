@@ -16,6 +16,7 @@
 //! MSE, Adam), `train_actor` (-mean Q(s, pi(s)) through the critic, Adam),
 //! `update_targets` (two soft updates).
 
+use super::batched_policy::BatchedPolicy;
 use super::config::DdpgConfig;
 use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
 pub use super::transitions::TransitionReplay;
@@ -73,6 +74,7 @@ pub struct DdpgModel {
     pub actor_target: ParamSet,
     pub critic_target: ParamSet,
     pub act: Program,
+    pub eval_act: Option<BatchedPolicy>,
     pub train_critic: Program,
     pub train_actor: Program,
     pub update_targets: Program,
@@ -92,7 +94,8 @@ fn critic_builder(
 }
 
 impl DdpgModel {
-    pub fn build(obs: usize, act: usize, cfg: &DdpgConfig) -> Result<Self> {
+    /// `eval_rows`: the evaluation episodes that step in lockstep ([`BatchedPolicy`]).
+    pub fn build(obs: usize, act: usize, cfg: &DdpgConfig, eval_rows: usize) -> Result<Self> {
         let b = cfg.batch_size;
         let mut g = Graph::new();
         let (ab, a_idx) = actor_builder("actor", obs, act, &cfg.actor_hidden, InitScheme::Authors);
@@ -162,6 +165,8 @@ impl DdpgModel {
             tau: cfg.tau as f32,
         });
 
+        let eval_act = BatchedPolicy::mlp(&mut g, &actor_layers, obs, eval_rows);
+
         Ok(DdpgModel {
             graph: g,
             io,
@@ -170,6 +175,7 @@ impl DdpgModel {
             actor_target,
             critic_target,
             act: act_p,
+            eval_act,
             train_critic,
             train_actor,
             update_targets,
@@ -189,7 +195,7 @@ impl OffPolicyModel for DdpgModel {
     ];
 
     fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
-        DdpgModel::build(obs, act, &config.ddpg)
+        DdpgModel::build(obs, act, &config.ddpg, config.run.eval_episodes as usize)
     }
 
     fn schedule(config: &RunConfig) -> OffPolicySchedule {
@@ -209,6 +215,10 @@ impl OffPolicyModel for DdpgModel {
 
     fn inputs(&self) -> TransitionInputs {
         self.io.batch
+    }
+
+    fn eval_act(&self) -> Option<&BatchedPolicy> {
+        self.eval_act.as_ref()
     }
 
     fn act(&self) -> (&Program, T, T) {

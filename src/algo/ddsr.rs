@@ -21,6 +21,7 @@
 //! Programs: `act`, `train_features`, `train_sr`, `train_actor` (then the
 //! two soft target updates).
 
+use super::batched_policy::BatchedPolicy;
 use super::config::{DdsrConfig, Warmup};
 use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
@@ -61,6 +62,7 @@ pub struct DdsrModel {
     pub sr: ParamSet,
     pub sr_target: ParamSet,
     pub act: Program,
+    pub eval_act: Option<BatchedPolicy>,
     pub train_features: Program,
     pub train_sr: Program,
     pub train_actor: Program,
@@ -90,7 +92,8 @@ fn successor(t: &mut Tape, name: &str, net: &[Dense], phi: T, a: T, b: usize) ->
 }
 
 impl DdsrModel {
-    pub fn build(obs: usize, act: usize, cfg: &DdsrConfig) -> Result<Self> {
+    /// `eval_rows`: the evaluation episodes that step in lockstep ([`BatchedPolicy`]).
+    pub fn build(obs: usize, act: usize, cfg: &DdsrConfig, eval_rows: usize) -> Result<Self> {
         let (b, d) = (cfg.batch_size, cfg.representation_dim);
         let mut g = Graph::new();
         let adam = |x: f64| AdamConfig::with_lr(x as f32);
@@ -198,6 +201,7 @@ impl DdsrModel {
         for (src, dst) in [(&actor, &actor_target), (&sr, &sr_target)] {
             train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });
         }
+        let eval_act = BatchedPolicy::mlp(&mut g, &actor_l, obs, eval_rows);
         Ok(DdsrModel {
             graph: g,
             io,
@@ -208,6 +212,7 @@ impl DdsrModel {
             sr,
             sr_target,
             act: act_p,
+            eval_act,
             train_features,
             train_sr,
             train_actor,
@@ -229,7 +234,7 @@ impl OffPolicyModel for DdsrModel {
     ];
 
     fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
-        DdsrModel::build(obs, act, &config.ddsr)
+        DdsrModel::build(obs, act, &config.ddsr, config.run.eval_episodes as usize)
     }
 
     fn schedule(config: &RunConfig) -> OffPolicySchedule {
@@ -249,6 +254,10 @@ impl OffPolicyModel for DdsrModel {
 
     fn inputs(&self) -> TransitionInputs {
         self.io.batch
+    }
+
+    fn eval_act(&self) -> Option<&BatchedPolicy> {
+        self.eval_act.as_ref()
     }
 
     fn act(&self) -> (&Program, T, T) {

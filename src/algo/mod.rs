@@ -7,6 +7,7 @@
 //!   shared jobs); TD3's and SAC's Q networks: [`critics`];
 //! - PPO and A2C: [`ppo`] (on-policy, from rollouts).
 
+pub mod batched_policy;
 pub mod config;
 pub mod critics;
 pub mod ddpg;

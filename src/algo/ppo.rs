@@ -24,10 +24,11 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 
+use super::batched_policy::BatchedPolicy;
 use super::config::PolicyGradientConfig;
 use super::trainer::{
     Agent, AgentState, EpisodeData, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, TrainError,
-    init_param_sets, load_param_sets, mean_of, save_param_sets, saved_counter, stream_seed,
+    init_param_sets, load_param_sets, mean_of, policy_row_by_row, save_param_sets, saved_counter, stream_seed,
 };
 use crate::config::RunConfig;
 use crate::env::Task;
@@ -70,6 +71,8 @@ pub struct PgModel {
     pub actor: ParamSet,
     pub critic: ParamSet,
     pub act: Program,
+    /// The mean action over evaluation's lockstep episodes.
+    pub eval_act: Option<BatchedPolicy>,
     pub sample: Program,
     pub evaluate: Program,
     pub train_actor: Program,
@@ -88,6 +91,7 @@ impl PgModel {
         cfg: &PolicyGradientConfig,
         refresh_old_logp: bool,
         seed: u32,
+        eval_rows: usize,
     ) -> Result<Self> {
         let b = cfg.batch_size;
         let mut g = Graph::new();
@@ -184,7 +188,25 @@ impl PgModel {
         t.backward(io.loss_critic, &[&critic]);
         critic.adam_step(t.program());
         let train_critic = t.finish();
-        Ok(PgModel { graph: g, io, actor, critic, act: act_p, sample: sample_p, evaluate, train_actor, train_critic })
+        let eval_act = (eval_rows > 1).then(|| {
+            let states = g.tensor("in.eval_states", eval_rows * obs);
+            let h = layer_tensors(&mut g, "eval_act.h", &actor_l, eval_rows);
+            let mut program = Program::new("eval_act");
+            mean(&mut program, states, &h, eval_rows);
+            BatchedPolicy { program, states, actions: *h.last().expect("layers"), rows: eval_rows }
+        });
+        Ok(PgModel {
+            graph: g,
+            io,
+            actor,
+            critic,
+            act: act_p,
+            eval_act,
+            sample: sample_p,
+            evaluate,
+            train_actor,
+            train_critic,
+        })
     }
 }
 
@@ -320,7 +342,8 @@ impl PolicyGradientAgent {
             "a2c" => ("a2c", config.a2c.clone()),
             _ => ("ppo", config.ppo.clone()),
         };
-        let model = PgModel::build(obs, act, &cfg, algo == "a2c", (config.seed as u32) ^ 0x990)?;
+        let eval_rows = config.run.eval_episodes as usize;
+        let model = PgModel::build(obs, act, &cfg, algo == "a2c", (config.seed as u32) ^ 0x990, eval_rows)?;
         let mut exec = make_exec(&model.graph)?;
         init_param_sets(exec.as_mut(), &[&model.actor, &model.critic], config.seed)?;
         exec.upload(model.io.log_std, &vec![cfg.initial_log_std as f32; act])?;
@@ -413,6 +436,13 @@ impl Agent for PolicyGradientAgent {
     fn policy(&mut self, obs: &[f32]) -> std::result::Result<Vec<f32>, TrainError> {
         self.exec.upload(self.model.io.act_state, obs)?;
         Ok(self.exec.run_and_download(&self.model.act, self.model.io.act_action)?)
+    }
+
+    fn policy_rows(&mut self, obs: &[f32], rows: usize) -> std::result::Result<Vec<f32>, TrainError> {
+        match self.model.eval_act.as_ref().and_then(|b| b.run(self.exec.as_mut(), obs, rows)) {
+            Some(actions) => Ok(actions?),
+            None => policy_row_by_row(self, obs, rows),
+        }
     }
 
     fn sample_action(&mut self, obs: &[f32], _step: u64) -> std::result::Result<Vec<f32>, TrainError> {

@@ -15,6 +15,7 @@
 //! temperature loss and the critics' target updates). alpha enters every
 //! op as `log_alpha`, the trained parameter, so each use sees its current value.
 
+use super::batched_policy::BatchedPolicy;
 use super::config::{SacConfig, Warmup};
 use super::critics::{QNet, q_builder};
 use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
@@ -109,6 +110,7 @@ pub struct SacModel {
     pub temperature: ParamSet,
     pub log_alpha: T,
     pub act: Program,
+    pub eval_act: Option<BatchedPolicy>,
     pub sample: Program,
     pub train_critics: Program,
     pub train_actor: Program,
@@ -117,7 +119,8 @@ pub struct SacModel {
 }
 
 impl SacModel {
-    pub fn build(obs: usize, act: usize, cfg: &SacConfig, seed: u32) -> Result<Self> {
+    /// `eval_rows`: the evaluation episodes that step in lockstep ([`BatchedPolicy`]).
+    pub fn build(obs: usize, act: usize, cfg: &SacConfig, seed: u32, eval_rows: usize) -> Result<Self> {
         let b = cfg.batch_size;
         let mut g = Graph::new();
         let lr = |x: f64| AdamConfig::with_lr(x as f32);
@@ -224,6 +227,14 @@ impl SacModel {
         for (src, dst) in [(&critic1, &critic1_target), (&critic2, &critic2_target)] {
             train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });
         }
+        // The mean action for every evaluation episode at once.
+        let eval_act = (eval_rows > 1).then(|| {
+            let states = g.tensor("in.eval_states", eval_rows * obs);
+            let pass = PolicyPass::new(&mut g, "eval_act", &actor_l, eval_rows, act);
+            let mut program = Program::new("eval_act");
+            pass.forward(&mut program, &actor_l, states, eval_rows, clip, false, stream(21, 0));
+            BatchedPolicy { program, states, actions: pass.action, rows: eval_rows }
+        });
         Ok(SacModel {
             graph: g,
             io,
@@ -235,6 +246,7 @@ impl SacModel {
             temperature,
             log_alpha,
             act: act_p,
+            eval_act,
             sample: sample_p,
             train_critics,
             train_actor,
@@ -259,7 +271,7 @@ impl OffPolicyModel for SacModel {
     ];
 
     fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
-        SacModel::build(obs, act, &config.sac, (config.seed as u32) ^ 0x5ac)
+        SacModel::build(obs, act, &config.sac, (config.seed as u32) ^ 0x5ac, config.run.eval_episodes as usize)
     }
 
     fn schedule(config: &RunConfig) -> OffPolicySchedule {
@@ -279,6 +291,10 @@ impl OffPolicyModel for SacModel {
 
     fn inputs(&self) -> TransitionInputs {
         self.io.batch
+    }
+
+    fn eval_act(&self) -> Option<&BatchedPolicy> {
+        self.eval_act.as_ref()
     }
 
     fn act(&self) -> (&Program, T, T) {

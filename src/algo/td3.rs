@@ -10,6 +10,7 @@
 //! target critics, TD target, both critics' MSE and Adam), `train_actor`
 //! (-mean Q1(s, pi(s)), Adam, then the three soft target updates).
 
+use super::batched_policy::BatchedPolicy;
 use super::config::{Td3Config, Warmup};
 use super::critics::{QNet, q_builder};
 use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
@@ -51,6 +52,7 @@ pub struct Td3Model {
     pub critic1_target: ParamSet,
     pub critic2_target: ParamSet,
     pub act: Program,
+    pub eval_act: Option<BatchedPolicy>,
     pub train_critics: Program,
     pub train_actor: Program,
     /// Critic updates per actor (and target) update.
@@ -58,7 +60,8 @@ pub struct Td3Model {
 }
 
 impl Td3Model {
-    pub fn build(obs: usize, act: usize, cfg: &Td3Config, seed: u32) -> Result<Self> {
+    /// `eval_rows`: the evaluation episodes that step in lockstep ([`BatchedPolicy`]).
+    pub fn build(obs: usize, act: usize, cfg: &Td3Config, seed: u32, eval_rows: usize) -> Result<Self> {
         let b = cfg.batch_size;
         let mut g = Graph::new();
         let lr = |x: f64| AdamConfig::with_lr(x as f32);
@@ -150,6 +153,7 @@ impl Td3Model {
         for (src, dst) in [(&actor, &actor_target), (&critic1, &critic1_target), (&critic2, &critic2_target)] {
             train_actor.push(Op::Polyak { source: src.span_param, target: dst.span_param, tau });
         }
+        let eval_act = BatchedPolicy::mlp(&mut g, &actor_l, obs, eval_rows);
         Ok(Td3Model {
             graph: g,
             io,
@@ -160,6 +164,7 @@ impl Td3Model {
             critic1_target,
             critic2_target,
             act: act_p,
+            eval_act,
             train_critics,
             train_actor,
             policy_delay: cfg.policy_delay,
@@ -180,7 +185,7 @@ impl OffPolicyModel for Td3Model {
     ];
 
     fn build(obs: usize, act: usize, config: &RunConfig) -> Result<Self> {
-        Td3Model::build(obs, act, &config.td3, (config.seed as u32) ^ 0x7d3)
+        Td3Model::build(obs, act, &config.td3, (config.seed as u32) ^ 0x7d3, config.run.eval_episodes as usize)
     }
 
     fn schedule(config: &RunConfig) -> OffPolicySchedule {
@@ -200,6 +205,10 @@ impl OffPolicyModel for Td3Model {
 
     fn inputs(&self) -> TransitionInputs {
         self.io.batch
+    }
+
+    fn eval_act(&self) -> Option<&BatchedPolicy> {
+        self.eval_act.as_ref()
     }
 
     fn act(&self) -> (&Program, T, T) {

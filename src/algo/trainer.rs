@@ -213,6 +213,14 @@ pub trait Agent {
     fn metrics(&self) -> &'static [MetricSpec];
     /// The deterministic policy.
     fn policy(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError>;
+    /// The deterministic policy for `rows` states at once (`obs` row-major),
+    /// as evaluation's episodes step in lockstep: one batched forward where
+    /// the agent has a program for that many rows
+    /// ([`BatchedPolicy`](super::batched_policy::BatchedPolicy)), else one
+    /// state at a time. Either way each row's action is what `policy` gives.
+    fn policy_rows(&mut self, obs: &[f32], rows: usize) -> Result<Vec<f32>, TrainError> {
+        policy_row_by_row(self, obs, rows)
+    }
     fn exploration(&self, step: u64) -> Exploration;
     /// An action drawn from the agent's stochastic policy at `step` (for
     /// [`Exploration::Sampled`]); the loop clamps it into the action box when
@@ -257,6 +265,24 @@ pub trait Agent {
     }
 }
 
+/// The mean and (population) standard deviation of evaluation returns.
+fn mean_and_std(returns: &[f64]) -> (f64, f64) {
+    let n = returns.len() as f64;
+    let mean = returns.iter().sum::<f64>() / n;
+    let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
+    (mean, std)
+}
+
+/// [`Agent::policy_rows`] one state at a time.
+pub fn policy_row_by_row<A: Agent + ?Sized>(agent: &mut A, obs: &[f32], rows: usize) -> Result<Vec<f32>, TrainError> {
+    let width = obs.len() / rows.max(1);
+    let mut actions = Vec::new();
+    for state in obs.chunks(width.max(1)) {
+        actions.extend(agent.policy(state)?);
+    }
+    Ok(actions)
+}
+
 /// The loop's own state, around an agent.
 pub struct Trainer<'a> {
     pub config: RunConfig,
@@ -274,6 +300,8 @@ pub struct Trainer<'a> {
     wall_time_before: f64,
     /// The task's control range per action dimension.
     action_bounds: Vec<[f64; 2]>,
+    /// One task per evaluation episode, made on first use.
+    eval_tasks: Vec<Task>,
 }
 
 impl<'a> Trainer<'a> {
@@ -295,6 +323,7 @@ impl<'a> Trainer<'a> {
             last_eval: None,
             last_eval_step: None,
             wall_time_before: 0.0,
+            eval_tasks: Vec::new(),
         })
     }
 
@@ -399,13 +428,51 @@ impl<'a> Trainer<'a> {
         Ok(to_control(&action, &self.action_bounds))
     }
 
-    /// Runs `episodes` deterministic-policy episodes; returns (mean, std) of their returns.
+    /// Runs `episodes` deterministic-policy episodes; returns (mean, std) of
+    /// their returns. The episodes step in lockstep: one batched policy
+    /// forward for all of them per step (finished ones ride along, their
+    /// actions unused), the same episodes, actions and returns as running
+    /// them one after another.
     pub fn evaluate(&mut self, episodes: u32) -> Result<(f64, f64), TrainError> {
-        self.evaluate_watched(episodes, &mut |_| Ok(()))
+        let k = episodes as usize;
+        while self.eval_tasks.len() < k {
+            self.eval_tasks.push(Task::new(self.kind, self.params.clone(), 0)?);
+        }
+        let tasks = &mut self.eval_tasks[..k];
+        let mut obs: Vec<Vec<f64>> = Vec::with_capacity(k);
+        for (e, task) in tasks.iter_mut().enumerate() {
+            task.seed(stream_seed(self.config.seed, PURPOSE_EVAL, self.evaluations * 1000 + e as u64));
+            obs.push(task.reset());
+        }
+        let (obs_dim, act_dim) = (obs.first().map_or(0, Vec::len), self.action_bounds.len());
+        let mut states = vec![0.0f32; k * obs_dim];
+        let mut returns = vec![0.0; k];
+        let mut running = vec![true; k];
+        while running.iter().any(|&r| r) {
+            for (e, o) in obs.iter().enumerate().filter(|&(e, _)| running[e]) {
+                for (dst, &x) in states[e * obs_dim..(e + 1) * obs_dim].iter_mut().zip(o) {
+                    *dst = x as f32;
+                }
+            }
+            let actions = self.agent.policy_rows(&states, k)?;
+            for (e, task) in tasks.iter_mut().enumerate() {
+                if !running[e] {
+                    continue;
+                }
+                let action: Vec<f64> = actions[e * act_dim..(e + 1) * act_dim].iter().map(|&a| a as f64).collect();
+                let step = task.step(&to_control(&action, task.action_bounds()))?;
+                returns[e] += step.reward;
+                running[e] = !step.done();
+                obs[e] = step.obs;
+            }
+        }
+        self.evaluations += 1;
+        Ok(mean_and_std(&returns))
     }
 
-    /// [`evaluate`](Self::evaluate), calling `watch` with the task after each
-    /// reset and each step (to render it).
+    /// Runs `episodes` deterministic-policy episodes one after another,
+    /// calling `watch` with the task after each reset and each step (to
+    /// render it); the same episodes and returns as [`evaluate`](Self::evaluate).
     pub fn evaluate_watched(
         &mut self,
         episodes: u32,
@@ -432,10 +499,7 @@ impl<'a> Trainer<'a> {
             returns.push(total);
         }
         self.evaluations += 1;
-        let n = returns.len() as f64;
-        let mean = returns.iter().sum::<f64>() / n;
-        let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
-        Ok((mean, std))
+        Ok(mean_and_std(&returns))
     }
 
     /// Trains until `total_steps` (or until `stop` is raised, then up to the

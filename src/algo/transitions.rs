@@ -8,10 +8,11 @@
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
+use super::batched_policy::BatchedPolicy;
 use super::config::Warmup;
 use super::trainer::{
     Agent, AgentState, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, TrainError, init_param_sets,
-    load_param_sets, save_param_sets, saved_counter, stream_seed,
+    load_param_sets, policy_row_by_row, save_param_sets, saved_counter, stream_seed,
 };
 use crate::config::RunConfig;
 use crate::env::Task;
@@ -298,6 +299,10 @@ pub trait OffPolicyModel: Sized {
     fn inputs(&self) -> TransitionInputs;
     /// The deterministic policy: program, its state input, its action output.
     fn act(&self) -> (&Program, T, T);
+    /// The deterministic policy over evaluation's lockstep episodes, if built.
+    fn eval_act(&self) -> Option<&BatchedPolicy> {
+        None
+    }
     /// A stochastic policy's sampling program (state, action), if the
     /// algorithm explores with its own policy instead of Gaussian noise.
     fn sample(&self) -> Option<(&Program, T, T)> {
@@ -363,6 +368,13 @@ impl<M: OffPolicyModel> Agent for OffPolicyAgent<M> {
     fn policy(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
         let (program, state, action) = self.model.act();
         self.core.policy(program, state, action, obs)
+    }
+
+    fn policy_rows(&mut self, obs: &[f32], rows: usize) -> Result<Vec<f32>, TrainError> {
+        match self.model.eval_act().and_then(|b| b.run(self.core.exec.as_mut(), obs, rows)) {
+            Some(actions) => Ok(actions?),
+            None => policy_row_by_row(self, obs, rows),
+        }
     }
 
     fn sample_action(&mut self, obs: &[f32], _step: u64) -> Result<Vec<f32>, TrainError> {

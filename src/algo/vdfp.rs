@@ -27,7 +27,7 @@ use super::config::vdfp::{ActorBatch, ReturnSchedule};
 use super::replay::{EpisodeReplay, StoredEpisode, WindowIndices, ring_steps};
 use super::trainer::{
     Agent, AgentState, EpisodeData, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, TrainError,
-    init_param_sets, load_param_sets, save_param_sets, saved_counter,
+    init_param_sets, load_param_sets, policy_row_by_row, save_param_sets, saved_counter,
 };
 use super::vdfp_model::{BatchSource, StepPlan, VdfpDims, VdfpModel};
 use crate::config::RunConfig;
@@ -88,6 +88,7 @@ impl VdfpAgent {
             window: config.vdfp.window,
             batch: config.vdfp.batch_size,
             replay_ring: ring,
+            eval_rows: config.run.eval_episodes as usize,
         };
         let model = VdfpModel::build(dims, &config.vdfp, (config.seed as u32) ^ 0x7d1f)?;
         let mut exec = make_exec(&model.graph)?;
@@ -244,6 +245,13 @@ impl Agent for VdfpAgent {
     fn policy(&mut self, obs: &[f32]) -> Result<Vec<f32>, TrainError> {
         self.exec.upload(self.model.io.act_state, obs)?;
         Ok(self.exec.run_and_download(&self.model.act, self.model.io.act_action)?)
+    }
+
+    fn policy_rows(&mut self, obs: &[f32], rows: usize) -> Result<Vec<f32>, TrainError> {
+        match self.model.eval_act.as_ref().and_then(|b| b.run(self.exec.as_mut(), obs, rows)) {
+            Some(actions) => Ok(actions?),
+            None => policy_row_by_row(self, obs, rows),
+        }
     }
 
     fn exploration(&self, _step: u64) -> Exploration {

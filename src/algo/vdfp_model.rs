@@ -27,6 +27,7 @@
 
 use std::sync::Arc;
 
+use super::batched_policy::BatchedPolicy;
 use super::config::vdfp::{ActorBatch, Conditioning, Predictor, RepresentationKind, VdfpConfig};
 use crate::error::Result;
 use crate::kernels::conv::{ConvBank, aggregation_view};
@@ -49,6 +50,8 @@ pub struct VdfpDims {
     pub batch: usize,
     /// Steps in the replay's ring on the executor ([`super::replay::ring_steps`]).
     pub replay_ring: usize,
+    /// Evaluation episodes that step in lockstep ([`BatchedPolicy`]).
+    pub eval_rows: usize,
 }
 
 impl VdfpDims {
@@ -105,6 +108,7 @@ pub struct VdfpModel {
     pub vae: ParamSet,
     pub actor: ParamSet,
     pub act: Program,
+    pub eval_act: Option<BatchedPolicy>,
     /// Gathers the sampled windows, their conditions and states from the replay's ring.
     pub gather: Program,
     pub train_return: Program,
@@ -490,6 +494,7 @@ impl VdfpModel {
             })
             .collect();
         let vae_step = Program::concat("vae_step", &[&train_vae, &vae_adam]);
+        let eval_act = BatchedPolicy::mlp(&mut g, &actor_layers, s, dims.eval_rows);
         Ok(VdfpModel {
             dims,
             graph: g,
@@ -498,6 +503,7 @@ impl VdfpModel {
             vae,
             actor,
             act,
+            eval_act,
             gather,
             train_return,
             train_vae,
