@@ -222,7 +222,20 @@ pub enum BenchCommand {
         /// each executor's default (`auto`: on for hardware GPUs, off for CPU adapters).
         #[arg(long, default_value = "auto", value_parser = ["auto", "on", "off"])]
         fusion: String,
+        /// Whether wgpu executors record each program's next command buffer on a helper
+        /// thread while the GPU runs: `on`, `off`, or each executor's default (`auto`).
+        #[arg(long, default_value = "auto", value_parser = ["auto", "on", "off"])]
+        record_ahead: String,
     },
+}
+
+/// `on` and `off` as a choice, `auto` as none.
+fn on_off(choice: &str) -> Option<bool> {
+    match choice {
+        "on" => Some(true),
+        "off" => Some(false),
+        _ => None,
+    }
 }
 
 /// A duration in seconds: finite and above zero.
@@ -244,7 +257,19 @@ pub fn run(cli: Cli) -> Result<()> {
             bench_kernels(&device, quick, filter.as_deref(), Duration::from_millis(budget_ms))
         }
         Command::Bench {
-            what: BenchCommand::Train { device, algo, config, mut sets, seconds, loop_seconds, profile, json, fusion },
+            what:
+                BenchCommand::Train {
+                    device,
+                    algo,
+                    config,
+                    mut sets,
+                    seconds,
+                    loop_seconds,
+                    profile,
+                    json,
+                    fusion,
+                    record_ahead,
+                },
         } => {
             if let Some(algo) = algo {
                 sets.insert(0, format!("algo=\"{algo}\""));
@@ -257,11 +282,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 loop_seconds,
                 profile,
                 json,
-                fusion: match fusion.as_str() {
-                    "on" => Some(true),
-                    "off" => Some(false),
-                    _ => None,
-                },
+                gpu: crate::bench::train::GpuOptions { fusion: on_off(&fusion), record_ahead: on_off(&record_ahead) },
             })
         }
         Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),

@@ -65,7 +65,8 @@ fn the_cpu_twins_and_lavapipe_count_the_same_work_for_the_same_steps() {
                     (agent.executor().counts().since(&before), metrics, action)
                 })
                 .collect();
-        let counts: Vec<_> = runs.iter().map(|r| r.0).collect();
+        // Which submits a helper thread recorded ahead is lavapipe's own.
+        let counts: Vec<_> = runs.iter().map(|r| ExecutorCounts { recorded_ahead: 0, ..r.0 }).collect();
         assert!(counts[0].dispatches > 0 && counts[0].submits >= 10, "{algo}: {:?}", counts[0]);
         assert_eq!(counts[0], counts[2], "{algo}: CPU twins, then lavapipe without fusion");
         let fused = counts[1];
@@ -173,4 +174,43 @@ fn a_fused_vdfp_step_on_halfcheetah_records_at_most_44_dispatches_in_2_submits()
     let per_step = |x: u64| x as f64 / steps as f64;
     assert!(per_step(n.dispatches) <= 44.0, "{} dispatches per step: {n:?}", per_step(n.dispatches));
     assert!(per_step(n.submits) <= 2.0, "{} submits per step: {n:?}", per_step(n.submits));
+}
+
+/// Recording each program's next command buffer on a helper thread
+/// (`gpu::recorder`) changes what the host does, not what the GPU computes:
+/// the same losses and actions bit for bit as recording at each submit, with
+/// every submit after a program's first taking the buffer recorded ahead.
+#[test]
+fn recording_ahead_trains_bit_for_bit_as_recording_at_each_submit() {
+    for algo in ["vdfp", "sac"] {
+        let config = quick_config(&[&format!("algo=\"{algo}\"")]);
+        let (kind, params) = config.task().unwrap();
+        let obs = vec![0.1f32; Task::new(kind, params, 0).unwrap().obs_dim()];
+        let runs: Vec<_> = [false, true]
+            .into_iter()
+            .map(|ahead| {
+                let mut agent = agent(&config, DeviceChoice::CpuAdapter).unwrap();
+                agent.executor().set_record_ahead(ahead);
+                assert_eq!(agent.executor().record_ahead(), ahead);
+                let start = agent.prefill_for_benchmark().unwrap();
+                let before = agent.executor().counts();
+                let mut actions = Vec::new();
+                for step in start..start + 6 {
+                    actions.push(agent.policy(&obs).unwrap());
+                    agent.updates(step).unwrap();
+                }
+                let metrics = agent.read_metrics(start + 6).unwrap();
+                let values: Vec<Option<f64>> = metrics.iter().map(|(_, v)| v).collect();
+                (agent.executor().counts().since(&before), values, actions)
+            })
+            .collect();
+        let (at_submit, ahead) = (&runs[0], &runs[1]);
+        assert_eq!(ahead.1, at_submit.1, "{algo}: metrics");
+        assert_eq!(ahead.2, at_submit.2, "{algo}: actions");
+        assert_eq!(at_submit.0.recorded_ahead, 0, "{algo}");
+        // Each program's first run in the window may record inline; every later one was recorded ahead.
+        let programs = ahead.0.compute_passes;
+        assert!(ahead.0.recorded_ahead * 3 >= programs * 2, "{algo}: {:?}", ahead.0);
+        assert_eq!(ExecutorCounts { recorded_ahead: 0, ..ahead.0 }, at_submit.0, "{algo}: the same work otherwise");
+    }
 }

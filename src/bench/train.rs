@@ -40,17 +40,37 @@ pub struct BenchTrainOptions<'a> {
     pub profile: bool,
     /// Only the real loop's figures, as JSON lines.
     pub json: bool,
-    /// Whether wgpu executors fuse runs of ops into one dispatch
-    /// (`nn::fusion`); `None`: each executor's default.
+    /// How wgpu executors record programs; `None`s: each executor's default.
+    pub gpu: GpuOptions,
+}
+
+/// How a wgpu executor records programs, where a benchmark overrides its
+/// defaults (`None`: the executor's own).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct GpuOptions {
+    /// Runs of ops as one dispatch (`nn::fusion`).
     pub fusion: Option<bool>,
+    /// Each program's next command buffer recorded on a helper thread (`gpu::recorder`).
+    pub record_ahead: Option<bool>,
+}
+
+impl GpuOptions {
+    pub fn apply(&self, exec: &mut dyn crate::nn::executor::Executor) {
+        if let Some(on) = self.fusion {
+            exec.set_fusion(on);
+        }
+        if let Some(on) = self.record_ahead {
+            exec.set_record_ahead(on);
+        }
+    }
 }
 
 pub fn bench_train(options: &BenchTrainOptions) -> Result<()> {
-    let BenchTrainOptions { device, config_file, sets, seconds, loop_seconds, profile, json, fusion } = *options;
+    let BenchTrainOptions { device, config_file, sets, seconds, loop_seconds, profile, json, gpu } = *options;
     let config = RunConfig::from_file_and_sets(config_file, sets)?;
     let timings: Vec<LoopTiming> = super::bench_devices(device)?
         .into_iter()
-        .map(|d| time_train_loop(&config, d, loop_seconds, fusion))
+        .map(|d| time_train_loop(&config, d, loop_seconds, gpu))
         .collect::<Result<_>>()?;
     if json {
         for t in &timings {
@@ -60,7 +80,7 @@ pub fn bench_train(options: &BenchTrainOptions) -> Result<()> {
     }
     print_loop_table(&config, loop_seconds, &timings);
     if config.algo != "vdfp" {
-        return bench_agent(device, &config, seconds, profile, fusion);
+        return bench_agent(device, &config, seconds, profile, gpu);
     }
     let mut profiles = Vec::new();
     println!(
@@ -75,9 +95,7 @@ pub fn bench_train(options: &BenchTrainOptions) -> Result<()> {
     let mut loop_per_episode = None;
     for choice in super::bench_devices(device)? {
         let mut vdfp = VdfpAgent::new(&config, &move |g: &Graph| executor(choice, g))?;
-        if let Some(on) = fusion {
-            vdfp.executor().set_fusion(on);
-        }
+        gpu.apply(vdfp.executor());
         let name = vdfp.executor().describe();
         let profiling = profile && vdfp.executor().start_profile();
         let t = vdfp_components(&mut vdfp, seconds)?;
@@ -115,6 +133,8 @@ pub struct LoopTiming {
     pub seeds: u32,
     /// Whether a wgpu executor fused runs of ops (`nn::fusion`).
     pub fusion: bool,
+    /// Whether a wgpu executor recorded programs ahead (`gpu::recorder`).
+    pub record_ahead: bool,
     pub steps: u64,
     pub seconds: f64,
     pub steps_per_s: f64,
@@ -138,17 +158,10 @@ pub struct LoopTiming {
 /// (past random collection and pre-training), in a scratch run folder, with
 /// the config's evaluation, logging and checkpoints. The first tenth of the
 /// time (GPU program compiles) is not counted.
-pub fn time_train_loop(
-    config: &RunConfig,
-    device: DeviceChoice,
-    seconds: f64,
-    fusion: Option<bool>,
-) -> Result<LoopTiming> {
+pub fn time_train_loop(config: &RunConfig, device: DeviceChoice, seconds: f64, gpu: GpuOptions) -> Result<LoopTiming> {
     let mut agent = agent(config, device)?;
-    if let Some(on) = fusion {
-        agent.executor().set_fusion(on);
-    }
-    let fusion = agent.executor().fusion();
+    gpu.apply(agent.executor());
+    let (fusion, record_ahead) = (agent.executor().fusion(), agent.executor().record_ahead());
     let (executor, adapter) = (agent.executor().describe(), agent.executor().adapter());
     let start_step = agent.prefill_for_benchmark()?;
     let mut config = config.clone();
@@ -187,6 +200,7 @@ pub fn time_train_loop(
         task: config.env.task.clone(),
         seeds: 1,
         fusion,
+        record_ahead,
         steps,
         seconds: elapsed,
         steps_per_s: steps as f64 / elapsed,
@@ -208,17 +222,19 @@ fn print_loop_table(config: &RunConfig, seconds: f64, timings: &[LoopTiming]) {
         config.algo, config.env.task, config.run.eval_every
     );
     println!(
-        "| executor | GPU fusion | steps/s | dispatches/step | barriers/step (exact) | submits/step | uploads/step (bytes) | readbacks/step (bytes) |"
+        "| executor | GPU fusion, recording ahead | steps/s | dispatches/step | barriers/step (exact) | submits/step | uploads/step (bytes) | readbacks/step (bytes) |"
     );
     println!("|---|---|---|---|---|---|---|---|");
     for t in timings {
         println!(
             "| {} | {} | {:.0} | {:.1} | {:.1} ({:.1}) | {:.2} | {:.2} ({:.0}) | {:.2} ({:.0}) |",
             t.executor,
-            match (&t.adapter, t.fusion) {
-                (None, _) => "-",
-                (Some(_), true) => "on",
-                (Some(_), false) => "off",
+            match (&t.adapter, t.fusion, t.record_ahead) {
+                (None, ..) => "-",
+                (Some(_), true, true) => "on, on",
+                (Some(_), true, false) => "on, off",
+                (Some(_), false, true) => "off, on",
+                (Some(_), false, false) => "off, off",
             },
             t.steps_per_s,
             t.dispatches_per_step,
@@ -301,7 +317,7 @@ fn print_profiles(profiles: &[(String, crate::nn::cpu_executor::OpProfile)]) {
 /// batch gather and upload included, which overlap the env step; for PPO and
 /// A2C the rollout updates spread over the steps they follow, which do not
 /// overlap it) and the env step.
-fn bench_agent(device: &str, config: &RunConfig, seconds: f64, profile: bool, fusion: Option<bool>) -> Result<()> {
+fn bench_agent(device: &str, config: &RunConfig, seconds: f64, profile: bool, gpu: GpuOptions) -> Result<()> {
     let mut profiles = Vec::new();
     use rand::{Rng, SeedableRng};
     let (kind, params) = config.task()?;
@@ -334,9 +350,7 @@ fn bench_agent(device: &str, config: &RunConfig, seconds: f64, profile: bool, fu
     };
     for choice in super::bench_devices(device)? {
         let mut agent = agent(config, choice)?;
-        if let Some(on) = fusion {
-            agent.executor().set_fusion(on);
-        }
+        gpu.apply(agent.executor());
         let name = agent.executor().describe();
         let profiling = profile && agent.executor().start_profile();
         if !on_policy {

@@ -4,9 +4,10 @@
 
 pub mod context;
 pub mod program;
+pub mod recorder;
 pub mod shader;
 pub mod tensor;
 
 pub use context::{AdapterSummary, DeviceChoice, GpuContext, Resolved, list_adapters, resolve};
 pub use program::{Dispatch, DispatchList, Gpu, Kernel};
-pub use tensor::{DType, GpuTensor};
+pub use tensor::{DType, GpuTensor, Work};

@@ -41,6 +41,15 @@ impl GpuTensor {
 const STORAGE_USAGE: wgpu::BufferUsages =
     wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
 
+/// The work submitted with a readback ([`GpuContext::submit_and_read`]).
+pub enum Work<'a> {
+    Nothing,
+    /// A program, recorded into the readback's encoder.
+    Record(&'a crate::gpu::DispatchList),
+    /// A program's command buffer, recorded ahead ([`crate::gpu::recorder`]).
+    Recorded(wgpu::CommandBuffer),
+}
+
 impl GpuContext {
     /// A zero-filled storage buffer of `len` elements.
     pub fn tensor(&self, label: &str, len: usize, dtype: DType) -> Result<GpuTensor> {
@@ -148,21 +157,33 @@ impl GpuContext {
     }
 
     fn read_bytes(&self, t: &GpuTensor) -> Result<Vec<u8>> {
-        self.submit_and_read(None, t)
+        self.submit_and_read(Work::Nothing, t)
     }
 
-    /// Records `work` (if any) and the copy of `t` into a staging buffer in
-    /// one encoder, submits them at once, and returns `t`'s bytes: a
-    /// program and the readback of its result cost one submit.
-    pub fn submit_and_read(&self, work: Option<&crate::gpu::DispatchList>, t: &GpuTensor) -> Result<Vec<u8>> {
+    /// Submits `work` and the copy of `t` into a staging buffer at once,
+    /// and returns `t`'s bytes: a program and the readback of its result
+    /// cost one submit.
+    pub fn submit_and_read(&self, work: Work<'_>, t: &GpuTensor) -> Result<Vec<u8>> {
+        self.submit_and_read_then(work, t, || ())
+    }
+
+    /// [`submit_and_read`](Self::submit_and_read), calling `submitted`
+    /// between the submit and the wait for the bytes.
+    pub fn submit_and_read_then(&self, work: Work<'_>, t: &GpuTensor, submitted: impl FnOnce()) -> Result<Vec<u8>> {
         let what = || format!("a tensor of {} elements", t.len);
         let staging = self.take_staging(t.bytes());
         let mut encoder = self.device.create_command_encoder(&Default::default());
-        if let Some(work) = work {
-            work.record(&mut encoder);
-        }
+        let recorded = match work {
+            Work::Nothing => None,
+            Work::Record(list) => {
+                list.record(&mut encoder);
+                None
+            }
+            Work::Recorded(buffer) => Some(buffer),
+        };
         encoder.copy_buffer_to_buffer(&t.buffer, t.offset, &staging, 0, t.bytes());
-        self.queue.submit([encoder.finish()]);
+        self.queue.submit(recorded.into_iter().chain([encoder.finish()]));
+        submitted();
         let (tx, rx) = std::sync::mpsc::channel();
         staging.slice(..t.bytes()).map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);

@@ -13,6 +13,9 @@ pub struct ExecutorCounts {
     /// (`run_and_download`). The CPU twins count what a wgpu executor would
     /// submit for the same calls.
     pub submits: u64,
+    /// Of the program submits, those whose command buffer a helper thread
+    /// recorded ahead (`gpu::recorder`); the rest were recorded at the submit.
+    pub recorded_ahead: u64,
     /// Compute passes recorded (one per program on wgpu; the CPU twins count one per program too).
     pub compute_passes: u64,
     /// Kernel dispatches (ops, on the CPU twins).
@@ -59,6 +62,7 @@ impl ExecutorCounts {
     pub fn since(&self, earlier: &ExecutorCounts) -> ExecutorCounts {
         ExecutorCounts {
             submits: self.submits - earlier.submits,
+            recorded_ahead: self.recorded_ahead - earlier.recorded_ahead,
             compute_passes: self.compute_passes - earlier.compute_passes,
             dispatches: self.dispatches - earlier.dispatches,
             dependency_levels: self.dependency_levels - earlier.dependency_levels,

@@ -52,6 +52,14 @@ pub trait Executor {
     fn fusion(&self) -> bool {
         false
     }
+    /// Whether each program's next command buffer is recorded on a helper
+    /// thread after it is submitted (`gpu::recorder`; wgpu executors). The
+    /// CPU twins record nothing.
+    fn set_record_ahead(&mut self, _on: bool) {}
+    /// Whether it records ahead (see [`set_record_ahead`](Self::set_record_ahead)).
+    fn record_ahead(&self) -> bool {
+        false
+    }
 }
 
 impl Executor for CpuExecutor {

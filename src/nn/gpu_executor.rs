@@ -14,7 +14,8 @@ use super::fusion;
 use super::graph::{Footprint, Graph, Op, OpGraph, Program, T, U};
 use super::operands::{ConvBanks, GpuOpContext, f32_view, u32_view};
 use crate::error::Result;
-use crate::gpu::{self, DType, Gpu, GpuContext, GpuTensor};
+use crate::gpu::recorder::Recorder;
+use crate::gpu::{self, DType, Gpu, GpuContext, GpuTensor, Work};
 use crate::kernels::optim;
 
 pub struct GpuExecutor {
@@ -24,7 +25,13 @@ pub struct GpuExecutor {
     counters: GpuTensor,
     /// Compiled programs by [`Program::id`], with their dependency depth
     /// over the dispatches as recorded.
-    compiled: HashMap<u64, (gpu::DispatchList, usize)>,
+    compiled: HashMap<u64, (Arc<gpu::DispatchList>, usize)>,
+    /// Records each program's next command buffer on a helper thread after
+    /// it is submitted (`gpu::recorder`); `None`: recorded at each submit.
+    /// On by default: on a GPU it takes the recording off the host's path
+    /// between steps, and on lavapipe it measured neither faster nor slower
+    /// (BENCHMARKS.md).
+    recorder: Option<Recorder>,
     banks: ConvBanks,
     counts: ExecutorCounts,
     /// Record runs of ops as one dispatch where `nn::fusion` can. On by
@@ -42,12 +49,14 @@ impl GpuExecutor {
         let arena = gpu.ctx.tensor("graph arena", graph.f32_len().max(1), DType::F32)?;
         let indices = gpu.ctx.tensor("graph indices", graph.u32_len().max(1), DType::U32)?;
         let counters = gpu.ctx.tensor("step counters", (graph.counters() as usize).max(1), DType::U32)?;
+        let recorder = Some(Recorder::new(gpu.ctx.device.clone()));
         Ok(GpuExecutor {
             gpu,
             arena,
             indices,
             counters,
             compiled: HashMap::new(),
+            recorder,
             banks: ConvBanks::default(),
             counts: ExecutorCounts::default(),
             fuse,
@@ -63,13 +72,33 @@ impl GpuExecutor {
     }
 
     /// The program's dispatches and their dependency depth, compiled on first use.
-    fn compiled(&mut self, program: &Program) -> Result<&(gpu::DispatchList, usize)> {
+    fn compiled(&mut self, program: &Program) -> Result<&(Arc<gpu::DispatchList>, usize)> {
         if !self.compiled.contains_key(&program.id()) {
             let (dispatches, footprints) = self.compile(program)?;
             let depth = OpGraph::of_footprints(&footprints).depth;
-            self.compiled.insert(program.id(), (dispatches, depth));
+            self.compiled.insert(program.id(), (Arc::new(dispatches), depth));
         }
         Ok(&self.compiled[&program.id()])
+    }
+
+    /// The program's dispatches, counted, and its command buffer if one was
+    /// recorded ahead.
+    fn prepare_run(&mut self, program: &Program) -> Result<(Arc<gpu::DispatchList>, Option<wgpu::CommandBuffer>)> {
+        let (list, depth) = self.compiled(program).map(|(list, depth)| (Arc::clone(list), *depth))?;
+        self.counts.program(list.dispatches.len(), depth);
+        let recorded = match &mut self.recorder {
+            Some(recorder) => recorder.take(program.id())?,
+            None => None,
+        };
+        self.counts.recorded_ahead += recorded.is_some() as u64;
+        Ok((list, recorded))
+    }
+
+    /// After a submit: the program's next command buffer, recorded ahead.
+    fn record_next(&mut self, program: &Program, list: &Arc<gpu::DispatchList>) {
+        if let Some(recorder) = &mut self.recorder {
+            recorder.prepare(program.id(), list);
+        }
     }
 
     /// The program's dispatches, each with the merged footprint of the ops it runs.
@@ -145,17 +174,28 @@ impl Executor for GpuExecutor {
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
-        let (dispatches, depth) = self.compiled(program).map(|(d, depth)| (d.dispatches.len(), *depth))?;
-        self.counts.program(dispatches, depth);
-        self.gpu.submit(&self.compiled[&program.id()].0)
+        let (list, recorded) = self.prepare_run(program)?;
+        match recorded {
+            Some(buffer) => {
+                self.gpu.ctx.scoped("submitting a program", || self.gpu.ctx.queue.submit([buffer]))?;
+            }
+            None => self.gpu.submit(&list)?,
+        };
+        self.record_next(program, &list);
+        Ok(())
     }
 
     fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
-        let (dispatches, depth) = self.compiled(program).map(|(d, depth)| (d.dispatches.len(), *depth))?;
-        self.counts.program(dispatches, depth);
+        let (list, recorded) = self.prepare_run(program)?;
         self.counts.readback_after_program(t.len);
         let view = self.view(t);
-        let bytes = self.gpu.ctx.submit_and_read(Some(&self.compiled[&program.id()].0), &view)?;
+        let work = match recorded {
+            Some(buffer) => Work::Recorded(buffer),
+            None => Work::Record(&list),
+        };
+        // Submitted: the helper records the next run while this one computes.
+        let ctx = Arc::clone(&self.gpu.ctx);
+        let bytes = ctx.submit_and_read_then(work, &view, || self.record_next(program, &list))?;
         Ok(bytemuck::cast_slice(&bytes).to_vec())
     }
 
@@ -182,5 +222,15 @@ impl Executor for GpuExecutor {
 
     fn fusion(&self) -> bool {
         self.fuse
+    }
+
+    fn set_record_ahead(&mut self, on: bool) {
+        if on != self.recorder.is_some() {
+            self.recorder = on.then(|| Recorder::new(self.gpu.ctx.device.clone()));
+        }
+    }
+
+    fn record_ahead(&self) -> bool {
+        self.recorder.is_some()
     }
 }

@@ -1,0 +1,97 @@
+//! Command buffers recorded ahead of use, on a helper thread. wgpu cannot
+//! replay a command buffer, so every run of a program records its
+//! dispatches again (about a microsecond each on the host). The loop runs
+//! the same programs step after step, so after each submit the executor
+//! asks for that program's next command buffer, which the helper records
+//! while the GPU computes and the host waits for the action: the host's
+//! own path is then a submit.
+
+use std::collections::{HashMap, HashSet};
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, Sender, channel};
+use std::thread::JoinHandle;
+
+use crate::error::{Error, Result};
+use crate::gpu::DispatchList;
+
+type Recorded = (u64, std::result::Result<wgpu::CommandBuffer, String>);
+
+/// A helper thread that records [`DispatchList`]s into command buffers, keyed by program.
+pub struct Recorder {
+    jobs: Option<Sender<(u64, Arc<DispatchList>)>>,
+    done: Receiver<Recorded>,
+    /// Asked for and not yet received.
+    pending: HashSet<u64>,
+    ready: HashMap<u64, std::result::Result<wgpu::CommandBuffer, String>>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Recorder {
+    pub fn new(device: wgpu::Device) -> Self {
+        let (jobs, job_rx) = channel::<(u64, Arc<DispatchList>)>();
+        let (done_tx, done) = channel::<Recorded>();
+        let thread = std::thread::Builder::new()
+            .name("wgpu recorder".into())
+            .spawn(move || {
+                for (id, list) in job_rx {
+                    let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
+                    let mut encoder =
+                        device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
+                    list.record(&mut encoder);
+                    let buffer = encoder.finish();
+                    let recorded = match pollster::block_on(validation.pop()) {
+                        Some(e) => Err(e.to_string()),
+                        None => Ok(buffer),
+                    };
+                    if done_tx.send((id, recorded)).is_err() {
+                        break;
+                    }
+                }
+            })
+            .expect("spawning the wgpu recorder thread");
+        Recorder { jobs: Some(jobs), done, pending: HashSet::new(), ready: HashMap::new(), thread: Some(thread) }
+    }
+
+    /// Asks for program `id`'s next command buffer (once: a buffer asked
+    /// for and not yet taken is not recorded twice).
+    pub fn prepare(&mut self, id: u64, list: &Arc<DispatchList>) {
+        if self.pending.contains(&id) || self.ready.contains_key(&id) {
+            return;
+        }
+        if let Some(jobs) = &self.jobs
+            && jobs.send((id, Arc::clone(list))).is_ok()
+        {
+            self.pending.insert(id);
+        }
+    }
+
+    /// Program `id`'s command buffer if one was asked for, waiting for the
+    /// helper where it is still recording it.
+    pub fn take(&mut self, id: u64) -> Result<Option<wgpu::CommandBuffer>> {
+        while !self.ready.contains_key(&id) && self.pending.contains(&id) {
+            let Ok((got, recorded)) = self.done.recv() else {
+                // The helper is gone: record inline from now on.
+                self.pending.clear();
+                self.jobs = None;
+                return Ok(None);
+            };
+            self.pending.remove(&got);
+            self.ready.insert(got, recorded);
+        }
+        match self.ready.remove(&id) {
+            None => Ok(None),
+            Some(Ok(buffer)) => Ok(Some(buffer)),
+            Some(Err(message)) => Err(Error::Gpu { context: "recording a program ahead".into(), message }),
+        }
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        // Closing the job channel ends the helper's loop.
+        self.jobs = None;
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
