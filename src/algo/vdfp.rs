@@ -223,8 +223,8 @@ impl VdfpAgent {
             // No episode has outlasted vdfp.min_window yet: wait for data.
             return Ok(());
         }
-        self.upload_batch(PURPOSE_RETURN_BATCH, index)?;
-        self.exec.run(&self.model.train_return)?;
+        self.upload_batch_positions(PURPOSE_RETURN_BATCH, index)?;
+        self.exec.run(&self.model.gather_then_train_return)?;
         self.prefetched = None; // f changed: a prefetched code is stale
         self.return_targets_mean =
             self.batch.returns.iter().map(|&x| x as f64).sum::<f64>() / self.batch.returns.len().max(1) as f64;

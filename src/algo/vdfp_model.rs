@@ -112,6 +112,8 @@ pub struct VdfpModel {
     /// Gathers the sampled windows, their conditions and states from the replay's ring.
     pub gather: Program,
     pub train_return: Program,
+    /// `gather` then `train_return`: a return-model update on uploaded batch positions, one submit.
+    pub gather_then_train_return: Program,
     /// The predictor's loss and gradients (no optimiser step).
     pub train_vae: Program,
     /// `train_vae` then the predictor's Adam step: a pre-training step.
@@ -494,6 +496,7 @@ impl VdfpModel {
             })
             .collect();
         let vae_step = Program::concat("vae_step", &[&train_vae, &vae_adam]);
+        let gather_then_train_return = Program::concat("gather_then_train_return", &[&gather, &train_return]);
         let eval_act = BatchedPolicy::mlp(&mut g, &actor_layers, s, dims.eval_rows);
         Ok(VdfpModel {
             dims,
@@ -506,6 +509,7 @@ impl VdfpModel {
             eval_act,
             gather,
             train_return,
+            gather_then_train_return,
             train_vae,
             vae_step,
             train_actor,
