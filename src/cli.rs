@@ -62,6 +62,10 @@ pub enum Command {
         /// Seconds between plain progress lines (without a terminal or with --no-progress).
         #[arg(long, default_value_t = 30.0, value_parser = positive_seconds, allow_hyphen_values = true)]
         progress_every: f64,
+        /// Train these seeds of the config at once in this process, e.g. `1,2,3` or `1-8`: a group
+        /// folder holds one run folder per seed; `--resume` on it resumes them all.
+        #[arg(long, conflicts_with = "resume")]
+        seeds: Option<String>,
     },
     /// Run a suite of the paper's experiments (main, ablation, delay1, delay2, smoke) or a grid file of your own, here or on Slurm.
     Sweep {
@@ -287,19 +291,21 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),
         Command::Env { what: EnvCommand::Rollout { task, seed, steps } } => env_rollout(&task, seed, steps),
-        Command::Train { device, config, mut sets, resume, algo, print_config, no_progress, progress_every } => {
+        Command::Train { device, config, mut sets, resume, algo, print_config, no_progress, progress_every, seeds } => {
             if let Some(algo) = algo {
                 sets.insert(0, format!("algo=\"{algo}\""));
             }
-            crate::train_cmd::train(
+            let seeds = seeds.as_deref().map(crate::run::seeds::parse_seeds).transpose().map_err(anyhow::Error::msg)?;
+            crate::train_cmd::train(&crate::train_cmd::TrainOptions {
                 device,
-                config.as_deref(),
-                &sets,
-                resume.as_deref(),
+                config_file: config.as_deref(),
+                sets: &sets,
+                resume: resume.as_deref(),
                 print_config,
-                !no_progress,
+                progress: !no_progress,
                 progress_every,
-            )
+                seeds: seeds.as_deref(),
+            })
         }
         Command::Eval { run, episodes, device, video, width, height, fps } => {
             let options = crate::video::VideoOptions { width, height, fps };

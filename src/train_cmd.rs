@@ -14,46 +14,45 @@ use crate::config::RunConfig;
 use crate::gpu::DeviceChoice;
 use crate::run::lock::{FolderLock, RUN_LOCK};
 use crate::run::provenance::{self, RunEntry};
+use crate::run::seeds::SeedGroup;
 use crate::run::{RunDir, checkpoint};
 
-pub fn train(
-    device: DeviceChoice,
-    config_file: Option<&Path>,
-    sets: &[String],
-    resume: Option<&Path>,
-    print_config: bool,
-    progress: bool,
-    progress_every: f64,
-) -> Result<()> {
+/// What `vdfp-gpu train` was asked for.
+#[derive(Clone, Copy)]
+pub struct TrainOptions<'a> {
+    pub device: DeviceChoice,
+    pub config_file: Option<&'a Path>,
+    pub sets: &'a [String],
+    /// A run folder, or a seed group's, to continue.
+    pub resume: Option<&'a Path>,
+    pub print_config: bool,
+    /// A progress bar where standard error is a terminal.
+    pub progress: bool,
+    pub progress_every: f64,
+    /// Seeds to train at once in this process (`--seeds`).
+    pub seeds: Option<&'a [u64]>,
+}
+
+pub fn train(options: &TrainOptions) -> Result<()> {
+    let TrainOptions { device, config_file, sets, resume, print_config, progress, progress_every, seeds } = *options;
+    if let Some(path) = resume
+        && SeedGroup::is_group(path)
+    {
+        return resume_group(device, path, sets, progress_every);
+    }
+    if let Some(seeds) = seeds {
+        let config = RunConfig::from_file_and_sets(config_file, sets)?;
+        if print_config {
+            print!("{}", config.to_toml());
+            return Ok(());
+        }
+        return train_group(device, &config, seeds, progress_every);
+    }
     let mut lock = None;
     let (run, config, ckpt) = match resume {
         Some(path) => {
-            let (run, mut config) = RunDir::open(path)?;
-            // Before anything is read: a second process on the folder is refused here.
-            lock = Some(FolderLock::acquire(&run.path, RUN_LOCK, "train --resume")?);
-            for s in sets {
-                let (key, value) = s.split_once('=').unwrap_or((s, ""));
-                if key.trim() != "total_steps" {
-                    bail!(
-                        "--resume continues a run as it was configured; only --set total_steps=N may change, not {key:?}"
-                    );
-                }
-                config.total_steps = value
-                    .trim()
-                    .replace('_', "")
-                    .parse()
-                    .with_context(|| format!("--set {s}: total_steps must be a whole number"))?;
-            }
-            let ckpt = checkpoint::load(&run.path)?;
-            if ckpt.state.algo != config.algo {
-                bail!(
-                    "cannot resume {}: its checkpoint was written by algorithm {:?}, but its config.toml says {:?}",
-                    run.path.display(),
-                    ckpt.state.algo,
-                    config.algo
-                );
-            }
-            check_same_model_config(&run, &config, &ckpt, "resume")?;
+            let (run, config, ckpt, folder_lock) = open_for_resume(path, sets)?;
+            lock = Some(folder_lock);
             (Some(run), config, Some(ckpt))
         }
         None => (None, RunConfig::from_file_and_sets(config_file, sets)?, None),
@@ -73,42 +72,10 @@ pub fn train(
     };
     let _lock = lock;
     eprintln!("run folder: {}", run.path.display());
-    let mut trainer = Trainer::new(&config, agent)?;
-    let executor = trainer.agent.executor().describe();
-    eprintln!("executor: {executor}");
-    let resumed = ckpt.is_some();
-    if let Some(ckpt) = ckpt {
-        let at = ckpt.state.step;
-        trainer.restore(ckpt, &run.path.display().to_string())?;
-        eprintln!("resumed at step {at}");
-    }
-    let adapter = trainer.agent.executor().adapter();
-    provenance::append(
-        &run.path,
-        RunEntry::now(if resumed { "resume" } else { "start" }, trainer.step(), executor, adapter),
-    )?;
-    let resume_hint = resume_command(&run, device);
+    let mut trainer = start_trainer(&config, agent, &run, ckpt, "")?;
+    let resume_hint = resume_command(&run.path, device);
     let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    // First Ctrl-C, SIGTERM (Slurm's time limit) or SIGHUP: finish the
-    // episode, checkpoint, flush, exit. A second one: exit now (the last checkpoint stays).
-    let hint = resume_hint.clone();
-    // A run that a sweep started is stopped by the sweep or by the OS when the
-    // sweep dies, and the latter can deliver its signal more than once: there,
-    // every signal after the first is ignored (the run is already stopping).
-    let stop_once = std::env::var_os(crate::sweep::STOP_ONCE_VAR).is_some();
-    let _ = ctrlc::set_handler(move || {
-        if flag.swap(true, Ordering::SeqCst) {
-            if stop_once {
-                return;
-            }
-            eprintln!(
-                "\nsecond stop signal: exiting without a new checkpoint; resume from the last one with\n  {hint}"
-            );
-            std::process::exit(130);
-        }
-        eprintln!("\nstop signal: finishing this episode, then checkpointing (send it again to quit now)");
-    });
+    install_stop_handler(&stop, resume_hint.clone());
     if let Ok(text) = std::env::var("VDFP_PAUSE_AT_STEP") {
         // For tests of signals and locks: hold still at a given step (after
         // printing "paused") until a stop signal arrives.
@@ -126,9 +93,7 @@ pub fn train(
         };
         return finish(trainer.train(&run, &stop, pause), &run, &resume_hint);
     }
-    if let Ok(path) = std::env::var("VDFP_STOP_AFTER_STEP") {
-        // For tests: raise the stop flag at a given step, as Ctrl-C would.
-        let at: u64 = path.parse().context("VDFP_STOP_AFTER_STEP must be a step number")?;
+    if let Some(at) = stop_after_step()? {
         let flag = stop.clone();
         let bar_stop = move |p: &Progress| {
             if p.step >= at {
@@ -208,6 +173,204 @@ pub fn train(
     finish(result, &run, &resume_hint)
 }
 
+/// `train --seeds`: a group folder with a run folder per seed
+/// (`run::seeds`), the seeds trained at once on threads of this process.
+fn train_group(device: DeviceChoice, config: &RunConfig, seeds: &[u64], progress_every: f64) -> Result<()> {
+    if seeds.is_empty() {
+        bail!("--seeds needs at least one seed");
+    }
+    // The device and the model are checked before any folder is made.
+    drop(agent(config, device)?);
+    let (path, runs) = SeedGroup::create(config, seeds)?;
+    eprintln!("group folder: {} (seeds {seeds:?})", path.display());
+    let mut members = Vec::new();
+    for (seed_config, run) in runs {
+        let lock = FolderLock::acquire(&run.path, RUN_LOCK, "train --seeds")?;
+        members.push(Ok(GroupMember { config: seed_config, run, ckpt: None, lock }));
+    }
+    run_group(device, &path, seeds, members, progress_every)
+}
+
+/// `train --resume GROUP`: every seed of a group from its checkpoint (only
+/// `--set total_steps=N` may change). A seed whose folder cannot be resumed
+/// is reported and the others go on.
+fn resume_group(device: DeviceChoice, path: &Path, sets: &[String], progress_every: f64) -> Result<()> {
+    let group = SeedGroup::open(path)?;
+    eprintln!("group folder: {} (seeds {:?})", path.display(), group.seeds);
+    let members = group
+        .members(path)
+        .into_iter()
+        .map(|(_, run_path)| {
+            open_for_resume(&run_path, sets).map(|(run, config, ckpt, lock)| GroupMember {
+                config,
+                run,
+                ckpt: Some(ckpt),
+                lock,
+            })
+        })
+        .collect();
+    run_group(device, path, &group.seeds, members, progress_every)
+}
+
+/// One seed of a group, ready to train.
+struct GroupMember {
+    config: RunConfig,
+    run: RunDir,
+    ckpt: Option<checkpoint::Checkpoint>,
+    lock: FolderLock,
+}
+
+/// Trains the group's seeds, one thread each, until each finishes, fails or
+/// stops (a stop signal stops them all, each at its episode's end). A seed
+/// that fails (a diverged loss, a bad checkpoint) stops alone, with its
+/// message; the command fails once every seed is done if any did.
+fn run_group(
+    device: DeviceChoice,
+    path: &Path,
+    seeds: &[u64],
+    members: Vec<Result<GroupMember>>,
+    progress_every: f64,
+) -> Result<()> {
+    let hint = resume_command(path, device);
+    let stop = Arc::new(AtomicBool::new(false));
+    install_stop_handler(&stop, hint.clone());
+    let stop_after = stop_after_step()?;
+    let outcomes: Vec<(u64, Result<()>)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = seeds
+            .iter()
+            .zip(members)
+            .map(|(&seed, member)| {
+                let stop = &stop;
+                let hint = &hint;
+                scope.spawn(move || {
+                    let member = member?;
+                    let _lock = member.lock;
+                    let label = format!("[seed {seed}] ");
+                    let agent = agent(&member.config, device)?;
+                    let mut trainer = start_trainer(&member.config, agent, &member.run, member.ckpt, &label)?;
+                    let mut last_line = std::time::Instant::now();
+                    let result = trainer.train(&member.run, stop, |p| {
+                        if stop_after.is_some_and(|at| p.step >= at) {
+                            stop.store(true, Ordering::SeqCst);
+                        }
+                        if last_line.elapsed().as_secs_f64() >= progress_every {
+                            last_line = std::time::Instant::now();
+                            let eval = p.last_eval.map(|(_, m, _)| format!(" | evaluation {m:.1}")).unwrap_or_default();
+                            eprintln!(
+                                "{label}step {}/{}: {} | {:.0} steps/s{eval}",
+                                p.step, p.total, p.phase, p.steps_per_second
+                            );
+                        }
+                    });
+                    finish(result, &member.run, hint).map_err(|e| e.context(format!("seed {seed}")))
+                })
+            })
+            .collect();
+        seeds
+            .iter()
+            .copied()
+            .zip(handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("its thread panicked")))))
+            .collect()
+    });
+    let failed: Vec<String> =
+        outcomes.iter().filter_map(|(seed, r)| r.as_ref().err().map(|e| format!("seed {seed}: {e:#}"))).collect();
+    if failed.is_empty() {
+        return Ok(());
+    }
+    bail!("{} of {} seeds failed (the others ran to their end):\n  {}", failed.len(), seeds.len(), failed.join("\n  "))
+}
+
+/// `VDFP_STOP_AFTER_STEP` (tests): the step at which a stop is raised, as Ctrl-C would.
+fn stop_after_step() -> Result<Option<u64>> {
+    std::env::var("VDFP_STOP_AFTER_STEP")
+        .ok()
+        .map(|text| text.parse().context("VDFP_STOP_AFTER_STEP must be a step number"))
+        .transpose()
+}
+
+/// The trainer of `agent` in `run`, restored from `ckpt` if there is one,
+/// with the start (or resume) recorded in the run's provenance; `label`
+/// prefixes what it prints (a seed's, in a group of seeds).
+fn start_trainer(
+    config: &RunConfig,
+    agent: Box<dyn crate::algo::trainer::Agent>,
+    run: &RunDir,
+    ckpt: Option<checkpoint::Checkpoint>,
+    label: &str,
+) -> Result<Trainer<'static>> {
+    let mut trainer = Trainer::new(config, agent)?;
+    let executor = trainer.agent.executor().describe();
+    eprintln!("{label}executor: {executor}");
+    let resumed = ckpt.is_some();
+    if let Some(ckpt) = ckpt {
+        let at = ckpt.state.step;
+        trainer.restore(ckpt, &run.path.display().to_string())?;
+        eprintln!("{label}resumed at step {at}");
+    }
+    let adapter = trainer.agent.executor().adapter();
+    provenance::append(
+        &run.path,
+        RunEntry::now(if resumed { "resume" } else { "start" }, trainer.step(), executor, adapter),
+    )?;
+    Ok(trainer)
+}
+
+/// First Ctrl-C, SIGTERM (Slurm's time limit) or SIGHUP: raise `stop`, so
+/// that each run finishes its episode, checkpoints, flushes and exits. A
+/// second one: exit now (the last checkpoints stay; `hint` says how to resume).
+fn install_stop_handler(stop: &Arc<AtomicBool>, hint: String) {
+    let flag = stop.clone();
+    // A run that a sweep started is stopped by the sweep or by the OS when the
+    // sweep dies, and the latter can deliver its signal more than once: there,
+    // every signal after the first is ignored (the run is already stopping).
+    let stop_once = std::env::var_os(crate::sweep::STOP_ONCE_VAR).is_some();
+    let _ = ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            if stop_once {
+                return;
+            }
+            eprintln!(
+                "\nsecond stop signal: exiting without a new checkpoint; resume from the last one with\n  {hint}"
+            );
+            std::process::exit(130);
+        }
+        eprintln!("\nstop signal: finishing this episode, then checkpointing (send it again to quit now)");
+    });
+}
+
+/// Opens a run folder to continue it: its config (only `total_steps` may
+/// change through `sets`), its checkpoint, and the folder's lock.
+pub(crate) fn open_for_resume(
+    path: &Path,
+    sets: &[String],
+) -> Result<(RunDir, RunConfig, checkpoint::Checkpoint, FolderLock)> {
+    let (run, mut config) = RunDir::open(path)?;
+    // Before anything is read: a second process on the folder is refused here.
+    let lock = FolderLock::acquire(&run.path, RUN_LOCK, "train --resume")?;
+    for s in sets {
+        let (key, value) = s.split_once('=').unwrap_or((s, ""));
+        if key.trim() != "total_steps" {
+            bail!("--resume continues a run as it was configured; only --set total_steps=N may change, not {key:?}");
+        }
+        config.total_steps = value
+            .trim()
+            .replace('_', "")
+            .parse()
+            .with_context(|| format!("--set {s}: total_steps must be a whole number"))?;
+    }
+    let ckpt = checkpoint::load(&run.path)?;
+    if ckpt.state.algo != config.algo {
+        bail!(
+            "cannot resume {}: its checkpoint was written by algorithm {:?}, but its config.toml says {:?}",
+            run.path.display(),
+            ckpt.state.algo,
+            config.algo
+        );
+    }
+    check_same_model_config(&run, &config, &ckpt, "resume")?;
+    Ok((run, config, ckpt, lock))
+}
+
 /// The `charts/SPS` of a run's last `metrics.csv` row, if there is one.
 fn last_logged_rate(metrics: &Path) -> Option<f64> {
     let text = std::fs::read_to_string(metrics).ok()?;
@@ -242,13 +405,13 @@ fn check_same_model_config(run: &RunDir, config: &RunConfig, ckpt: &checkpoint::
 }
 
 /// The command line that continues `run`, quoted for a POSIX shell.
-fn resume_command(run: &RunDir, device: DeviceChoice) -> String {
+fn resume_command(path: &Path, device: DeviceChoice) -> String {
     let exe = std::env::args().next().unwrap_or_else(|| "vdfp-gpu".into());
     let device = if device == DeviceChoice::Auto { String::new() } else { format!(" --device {device}") };
     format!(
         "{} train --resume {}{device}",
         crate::sweep::shell_quote(&exe),
-        crate::sweep::shell_quote(&run.path.display().to_string())
+        crate::sweep::shell_quote(&path.display().to_string())
     )
 }
 

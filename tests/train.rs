@@ -934,3 +934,100 @@ fn pretraining_counts_the_multiples_of_ten_an_episode_crosses() {
         assert_eq!(agent.return_updates() - before, want, "an episode of {len} steps ending at step {end}");
     }
 }
+
+/// The run folders of a seed group, by seed (from its `seeds.json`).
+fn group_runs(group: &Path) -> Vec<(u64, PathBuf)> {
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(group.join("seeds.json")).unwrap()).unwrap();
+    let seeds = json["seeds"].as_array().unwrap().iter().map(|s| s.as_u64().unwrap());
+    seeds.zip(json["runs"].as_array().unwrap().iter().map(|r| group.join(r.as_str().unwrap()))).collect()
+}
+
+/// Whether two runs logged, evaluated and checkpointed the same bits.
+fn assert_same_run(a: &Path, b: &Path, what: &str) {
+    assert_eq!(comparable(&a.join("metrics.csv")), comparable(&b.join("metrics.csv")), "{what}: metrics");
+    assert_eq!(comparable(&a.join("eval.csv")), comparable(&b.join("eval.csv")), "{what}: evaluations");
+    let model = |run: &Path| std::fs::read(run.join("checkpoint/model.safetensors")).unwrap();
+    assert!(model(a) == model(b), "{what}: checkpoints differ");
+}
+
+/// `train --seeds 1,2,3` trains three runs in one process, each in its own
+/// folder with its own seed and bit for bit what training that seed alone
+/// gives, on the CPU twins and on lavapipe, through pre-training and
+/// episode ends; stopped and resumed as a group, the same again.
+#[test]
+fn a_seed_group_trains_each_seed_as_it_trains_alone_and_resumes_as_one() {
+    for device in ["cpu", "cpu-adapter"] {
+        let dir = scratch(&format!("seeds-{device}"));
+        let args = |d: &Path| {
+            vec![
+                "train".to_string(),
+                "--config".into(),
+                TINY.into(),
+                "--device".into(),
+                device.into(),
+                "--no-progress".into(),
+                "--set".into(),
+                format!("run.dir=\"{}\"", d.display()),
+            ]
+        };
+        let run = |extra: &[&str], d: &Path, envs: &[(&str, &str)]| {
+            let mut a = args(d);
+            a.extend(extra.iter().map(|s| s.to_string()));
+            let a: Vec<&str> = a.iter().map(String::as_str).collect();
+            vdfp(&a, envs)
+        };
+        let (ok, out, err) = run(&["--seeds", "1-3"], &dir.join("group"), &[]);
+        assert!(ok, "{err}");
+        assert_eq!(out.matches("finished at step 400").count(), 3, "{out}");
+        let group = only_run_in(&dir.join("group"));
+        let members = group_runs(&group);
+        assert_eq!(members.iter().map(|m| m.0).collect::<Vec<_>>(), vec![1, 2, 3]);
+        for (seed, member) in &members {
+            let config = std::fs::read_to_string(member.join("config.toml")).unwrap();
+            assert!(config.lines().any(|l| l == format!("seed = {seed}")), "seed {seed}'s config:\n{config}");
+            let alone = dir.join(format!("alone{seed}"));
+            let (ok, _, err) = run(&["--set", &format!("seed={seed}")], &alone, &[]);
+            assert!(ok, "{err}");
+            assert_same_run(&only_run_in(&alone), member, &format!("seed {seed} on {device}, in a group and alone"));
+        }
+        // Stopped at step 170 (each seed checkpoints at its episode's end), then resumed together.
+        let (ok, out, err) = run(&["--seeds", "1-3"], &dir.join("stopped"), &[("VDFP_STOP_AFTER_STEP", "170")]);
+        assert!(ok, "{err}");
+        assert_eq!(out.matches("stopped (checkpoint written)").count(), 3, "{out}");
+        let stopped = only_run_in(&dir.join("stopped"));
+        let (ok, out, err) = vdfp(&["train", "--resume", stopped.to_str().unwrap(), "--device", device], &[]);
+        assert!(ok, "{err}");
+        assert_eq!(out.matches("finished at step 400").count(), 3, "{out}");
+        for ((seed, resumed), (_, straight)) in group_runs(&stopped).iter().zip(&members) {
+            assert_same_run(straight, resumed, &format!("seed {seed} on {device}, resumed"));
+        }
+    }
+}
+
+/// A seed that cannot go on stops alone, with its message: the group's
+/// other seeds run to their end, and the command fails naming the seed.
+#[test]
+fn a_failing_seed_stops_alone_and_the_others_finish() {
+    let dir = scratch("seeds-failing");
+    let set_dir = format!("run.dir=\"{}\"", dir.display());
+    let base = ["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &set_dir, "--seeds", "1,2"];
+    let (ok, _, err) = vdfp(&base, &[("VDFP_STOP_AFTER_STEP", "170")]);
+    assert!(ok, "{err}");
+    let group = only_run_in(&dir);
+    let members = group_runs(&group);
+    // Seed 2's checkpoint is damaged.
+    let state = members[1].1.join("checkpoint/state.json");
+    std::fs::write(&state, "{ not json").unwrap();
+    let (ok, out, err) = vdfp(&["train", "--resume", group.to_str().unwrap(), "--device", "cpu"], &[]);
+    assert!(!ok, "a damaged seed fails the command: {out}");
+    assert!(err.contains("1 of 2 seeds failed") && err.contains("seed 2:"), "{err}");
+    assert!(out.contains("finished at step 400") && out.contains(members[0].1.to_str().unwrap()), "{out}");
+    // Bad seed lists are refused before anything is made.
+    for bad in ["3-1", "1,1", "x"] {
+        let mut args = base.to_vec();
+        *args.last_mut().unwrap() = bad;
+        let (ok, _, err) = vdfp(&args, &[]);
+        assert!(!ok && err.contains("--seeds"), "{bad}: {err}");
+    }
+}

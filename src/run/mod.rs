@@ -8,6 +8,7 @@
 pub mod checkpoint;
 pub mod lock;
 pub mod provenance;
+pub mod seeds;
 pub mod tensorboard;
 
 use std::fs::{File, OpenOptions};
