@@ -222,6 +222,10 @@ pub enum BenchCommand {
         /// Print only the real loop's figures, one JSON object per executor and line.
         #[arg(long)]
         json: bool,
+        /// Seeds whose real loops run at once in this process, as `train --seeds` runs them
+        /// (seeds 1 to K): the figures are their aggregate env steps/s and mean work per step.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+        seeds: u32,
         /// Whether wgpu executors fuse runs of ops into one dispatch: `on`, `off`, or
         /// each executor's default (`auto`: on for hardware GPUs, off for CPU adapters).
         #[arg(long, default_value = "auto", value_parser = ["auto", "on", "off"])]
@@ -271,6 +275,7 @@ pub fn run(cli: Cli) -> Result<()> {
                     loop_seconds,
                     profile,
                     json,
+                    seeds,
                     fusion,
                     record_ahead,
                 },
@@ -286,6 +291,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 loop_seconds,
                 profile,
                 json,
+                seeds,
                 gpu: crate::bench::train::GpuOptions { fusion: on_off(&fusion), record_ahead: on_off(&record_ahead) },
             })
         }

@@ -214,3 +214,35 @@ fn recording_ahead_trains_bit_for_bit_as_recording_at_each_submit() {
         assert_eq!(ExecutorCounts { recorded_ahead: 0, ..ahead.0 }, at_submit.0, "{algo}: the same work otherwise");
     }
 }
+
+/// `bench train --seeds 2` runs two seeds' loops at once, as `train
+/// --seeds` does, and reports their aggregate.
+#[test]
+fn bench_train_with_seeds_reports_the_aggregate_of_their_loops() {
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/quick.toml");
+    let out = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+        .args([
+            "bench",
+            "train",
+            "--device",
+            "cpu",
+            "--config",
+            config,
+            "--loop-seconds",
+            "1",
+            "--json",
+            "--seeds",
+            "2",
+        ])
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(stdout.lines().next().unwrap()).unwrap();
+    assert_eq!(v["seeds"], 2, "{v}");
+    assert!(v["steps"].as_u64().unwrap() >= 200 && v["steps_per_s"].as_f64().unwrap() > 0.0, "{v}");
+    assert!(v["submits_per_step"].as_f64().unwrap() >= 2.0, "per seed's step, not summed: {v}");
+    let zero = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu")).args(["bench", "train", "--seeds", "0"]).output().unwrap();
+    assert!(!zero.status.success(), "--seeds 0 is refused");
+}

@@ -40,6 +40,8 @@ pub struct BenchTrainOptions<'a> {
     pub profile: bool,
     /// Only the real loop's figures, as JSON lines.
     pub json: bool,
+    /// Seeds whose loops run at once (`train --seeds`).
+    pub seeds: u32,
     /// How wgpu executors record programs; `None`s: each executor's default.
     pub gpu: GpuOptions,
 }
@@ -66,11 +68,11 @@ impl GpuOptions {
 }
 
 pub fn bench_train(options: &BenchTrainOptions) -> Result<()> {
-    let BenchTrainOptions { device, config_file, sets, seconds, loop_seconds, profile, json, gpu } = *options;
+    let BenchTrainOptions { device, config_file, sets, seconds, loop_seconds, profile, json, seeds, gpu } = *options;
     let config = RunConfig::from_file_and_sets(config_file, sets)?;
     let timings: Vec<LoopTiming> = super::bench_devices(device)?
         .into_iter()
-        .map(|d| time_train_loop(&config, d, loop_seconds, gpu))
+        .map(|d| time_seed_loops(&config, d, loop_seconds, gpu, seeds))
         .collect::<Result<_>>()?;
     if json {
         for t in &timings {
@@ -129,7 +131,9 @@ pub struct LoopTiming {
     pub adapter: Option<String>,
     pub algo: String,
     pub task: String,
-    /// Runs trained by the process (one; many-seed runs are not built yet).
+    /// Seeds whose loops ran at once in the process (`train --seeds`);
+    /// with more than one, `steps_per_s` is their sum and the work per
+    /// step their mean.
     pub seeds: u32,
     /// Whether a wgpu executor fused runs of ops (`nn::fusion`).
     pub fusion: bool,
@@ -153,6 +157,53 @@ pub struct LoopTiming {
     pub readback_bytes_per_step: f64,
 }
 
+/// [`time_train_loop`] for seeds 1 to `seeds` at once, each on a thread of
+/// its own as `train --seeds` runs them: their env steps/s summed, their
+/// work per step averaged.
+pub fn time_seed_loops(
+    config: &RunConfig,
+    device: DeviceChoice,
+    seconds: f64,
+    gpu: GpuOptions,
+    seeds: u32,
+) -> Result<LoopTiming> {
+    if seeds <= 1 {
+        return time_train_loop(config, device, seconds, gpu);
+    }
+    let timings: Vec<LoopTiming> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (1..=seeds as u64)
+            .map(|seed| {
+                let mut seed_config = config.clone();
+                seed_config.seed = seed;
+                scope.spawn(move || time_train_loop(&seed_config, device, seconds, gpu))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a seed's loop panicked"))))
+            .collect::<Result<Vec<_>>>()
+    })?;
+    let k = timings.len() as f64;
+    let mean = |f: fn(&LoopTiming) -> f64| timings.iter().map(f).sum::<f64>() / k;
+    let first = timings[0].clone();
+    Ok(LoopTiming {
+        seeds,
+        steps: timings.iter().map(|t| t.steps).sum(),
+        seconds: mean(|t| t.seconds),
+        steps_per_s: timings.iter().map(|t| t.steps_per_s).sum(),
+        dispatches_per_step: mean(|t| t.dispatches_per_step),
+        barriers_per_step: mean(|t| t.barriers_per_step),
+        exact_barriers_per_step: mean(|t| t.exact_barriers_per_step),
+        compute_passes_per_step: mean(|t| t.compute_passes_per_step),
+        submits_per_step: mean(|t| t.submits_per_step),
+        uploads_per_step: mean(|t| t.uploads_per_step),
+        upload_bytes_per_step: mean(|t| t.upload_bytes_per_step),
+        readbacks_per_step: mean(|t| t.readbacks_per_step),
+        readback_bytes_per_step: mean(|t| t.readback_bytes_per_step),
+        ..first
+    })
+}
+
 /// Times the `train` loop for `seconds` on `device`: the agent's replay
 /// pre-filled with synthetic data, the loop started at its steady phase
 /// (past random collection and pre-training), in a scratch run folder, with
@@ -166,7 +217,8 @@ pub fn time_train_loop(config: &RunConfig, device: DeviceChoice, seconds: f64, g
     let start_step = agent.prefill_for_benchmark()?;
     let mut config = config.clone();
     config.total_steps = start_step + 1_000_000_000;
-    let scratch = std::env::temp_dir().join(format!("vdfp-gpu-bench-loop-{}", std::process::id()));
+    // One scratch folder per seed: loops of several seeds run at once.
+    let scratch = std::env::temp_dir().join(format!("vdfp-gpu-bench-loop-{}-seed{}", std::process::id(), config.seed));
     config.run.dir = scratch.display().to_string();
     let run = RunDir::create(&config)?;
     let mut trainer = Trainer::new(&config, agent)?;
