@@ -118,3 +118,18 @@ fn bytes_text(bytes: u64) -> String {
     let gib = bytes as f64 / (1u64 << 30) as f64;
     if gib >= 1.0 { format!("{gib:.1} GiB") } else { format!("{:.1} MiB", bytes as f64 / (1u64 << 20) as f64) }
 }
+
+/// Runs `f` on a thread pool of its own for one of `seeds` seeds trained
+/// at once: the process's threads shared out (at least one each), so that
+/// the CPU twins' ops of K seeds run side by side on separate cores instead
+/// of contending in one pool. The twins' bits do not depend on the thread
+/// count.
+pub fn in_seed_pool<R: Send>(seeds: usize, f: impl FnOnce() -> R + Send) -> Result<R> {
+    let threads = (rayon::current_num_threads() / seeds.max(1)).max(1);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("seed pool {i}"))
+        .build()
+        .map_err(|e| anyhow::anyhow!("cannot start a seed's {threads} threads: {e}"))?;
+    Ok(pool.install(f))
+}

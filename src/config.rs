@@ -23,6 +23,10 @@ pub struct RunConfig {
     /// Algorithm name (`vdfp`).
     pub algo: String,
     pub seed: u64,
+    /// Seeds to train at once in one process (`train --seeds`); empty: one
+    /// run of `seed`. Left out of a run's own `config.toml`.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub seeds: Vec<u64>,
     /// Env steps in all (collection and pre-training count).
     pub total_steps: u64,
     pub env: EnvConfig,
@@ -67,6 +71,7 @@ impl Default for RunConfig {
         RunConfig {
             algo: "vdfp".into(),
             seed: 1,
+            seeds: Vec::new(),
             total_steps: 1_000_000,
             env: EnvConfig::default(),
             vdfp: VdfpConfig::default(),
@@ -197,6 +202,7 @@ impl RunConfig {
         if self.run.log_every == 0 {
             return Err(invalid("run.log_every must be at least 1".into()));
         }
+        check_seed_list(&self.seeds).map_err(|e| invalid(format!("seeds: {e}")))?;
         if self.run.eval_every > 0 && self.run.eval_episodes == 0 {
             return Err(invalid("run.eval_episodes must be at least 1 when run.eval_every is set".into()));
         }
@@ -259,6 +265,23 @@ fn parse_toml(name: &str, text: &str) -> Result<Value, ConfigError> {
 
 /// Every key a config may hold, as a TOML tree of the defaults (with the
 /// optional task settings filled in so that their names are known).
+/// The most seeds one process trains at once (each with its own executor,
+/// replay and MuJoCo task).
+pub const MAX_SEEDS: usize = 64;
+
+/// A list of seeds to train at once: at most [`MAX_SEEDS`], none twice.
+pub fn check_seed_list(seeds: &[u64]) -> Result<(), String> {
+    if seeds.len() > MAX_SEEDS {
+        return Err(format!("{} seeds; at most {MAX_SEEDS} train in one process", seeds.len()));
+    }
+    for (i, seed) in seeds.iter().enumerate() {
+        if seeds[..i].contains(seed) {
+            return Err(format!("seed {seed} is given twice"));
+        }
+    }
+    Ok(())
+}
+
 fn schema() -> Value {
     let mut full = RunConfig::default();
     full.env.params = TaskOverrides {
@@ -276,6 +299,7 @@ fn schema() -> Value {
         time_feature: Some(true),
     };
     full.sac.target_entropy = Some(0.0);
+    full.seeds = vec![1];
     Value::try_from(full).expect("configs serialise")
 }
 

@@ -40,13 +40,13 @@ pub fn train(options: &TrainOptions) -> Result<()> {
     {
         return resume_group(device, path, sets, progress_every);
     }
-    if let Some(seeds) = seeds {
+    if resume.is_none() {
         let config = RunConfig::from_file_and_sets(config_file, sets)?;
-        if print_config {
-            print!("{}", config.to_toml());
-            return Ok(());
+        // `--seeds`, or `seeds = [...]` in the config: a group of runs.
+        let group_seeds = seeds.map(<[u64]>::to_vec).unwrap_or_else(|| config.seeds.clone());
+        if !group_seeds.is_empty() && !print_config {
+            return train_group(device, &config, &group_seeds, progress_every);
         }
-        return train_group(device, &config, seeds, progress_every);
     }
     let mut lock = None;
     let (run, config, ckpt) = match resume {
@@ -235,6 +235,7 @@ fn run_group(
     let stop = Arc::new(AtomicBool::new(false));
     install_stop_handler(&stop, hint.clone());
     let stop_after = stop_after_step()?;
+    let k = seeds.len();
     let outcomes: Vec<(u64, Result<()>)> = std::thread::scope(|scope| {
         let handles: Vec<_> = seeds
             .iter()
@@ -243,26 +244,9 @@ fn run_group(
                 let stop = &stop;
                 let hint = &hint;
                 scope.spawn(move || {
-                    let member = member?;
-                    let _lock = member.lock;
-                    let label = format!("[seed {seed}] ");
-                    let agent = agent(&member.config, device)?;
-                    let mut trainer = start_trainer(&member.config, agent, &member.run, member.ckpt, &label)?;
-                    let mut last_line = std::time::Instant::now();
-                    let result = trainer.train(&member.run, stop, |p| {
-                        if stop_after.is_some_and(|at| p.step >= at) {
-                            stop.store(true, Ordering::SeqCst);
-                        }
-                        if last_line.elapsed().as_secs_f64() >= progress_every {
-                            last_line = std::time::Instant::now();
-                            let eval = p.last_eval.map(|(_, m, _)| format!(" | evaluation {m:.1}")).unwrap_or_default();
-                            eprintln!(
-                                "{label}step {}/{}: {} | {:.0} steps/s{eval}",
-                                p.step, p.total, p.phase, p.steps_per_second
-                            );
-                        }
-                    });
-                    finish(result, &member.run, hint).map_err(|e| e.context(format!("seed {seed}")))
+                    crate::agents::in_seed_pool(k, || {
+                        train_member(member?, seed, device, stop, stop_after, progress_every, hint)
+                    })?
                 })
             })
             .collect();
@@ -278,6 +262,34 @@ fn run_group(
         return Ok(());
     }
     bail!("{} of {} seeds failed (the others ran to their end):\n  {}", failed.len(), seeds.len(), failed.join("\n  "))
+}
+
+/// One seed of a group, trained until it finishes, fails or stops.
+fn train_member(
+    member: GroupMember,
+    seed: u64,
+    device: DeviceChoice,
+    stop: &AtomicBool,
+    stop_after: Option<u64>,
+    progress_every: f64,
+    hint: &str,
+) -> Result<()> {
+    let _lock = member.lock;
+    let label = format!("[seed {seed}] ");
+    let agent = agent(&member.config, device)?;
+    let mut trainer = start_trainer(&member.config, agent, &member.run, member.ckpt, &label)?;
+    let mut last_line = std::time::Instant::now();
+    let result = trainer.train(&member.run, stop, |p| {
+        if stop_after.is_some_and(|at| p.step >= at) {
+            stop.store(true, Ordering::SeqCst);
+        }
+        if last_line.elapsed().as_secs_f64() >= progress_every {
+            last_line = std::time::Instant::now();
+            let eval = p.last_eval.map(|(_, m, _)| format!(" | evaluation {m:.1}")).unwrap_or_default();
+            eprintln!("{label}step {}/{}: {} | {:.0} steps/s{eval}", p.step, p.total, p.phase, p.steps_per_second);
+        }
+    });
+    finish(result, &member.run, hint).map_err(|e| e.context(format!("seed {seed}")))
 }
 
 /// `VDFP_STOP_AFTER_STEP` (tests): the step at which a stop is raised, as Ctrl-C would.

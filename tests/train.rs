@@ -1031,3 +1031,24 @@ fn a_failing_seed_stops_alone_and_the_others_finish() {
         assert!(!ok && err.contains("--seeds"), "{bad}: {err}");
     }
 }
+
+/// `seeds = [...]` in a config trains a group as `--seeds` does; each
+/// seed's own `config.toml` holds its seed and no list.
+#[test]
+fn seeds_in_a_config_train_a_group() {
+    let dir = scratch("seeds-config");
+    let set_dir = format!("run.dir=\"{}\"", dir.display());
+    let args =
+        ["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &set_dir, "--set", "seeds=[4, 2]"];
+    let (ok, out, err) = vdfp(&args, &[]);
+    assert!(ok, "{err}");
+    assert_eq!(out.matches("finished at step 400").count(), 2, "{out}");
+    let members = group_runs(&only_run_in(&dir));
+    assert_eq!(members.iter().map(|m| m.0).collect::<Vec<_>>(), vec![4, 2]);
+    for (seed, run) in members {
+        let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+        assert!(config.contains(&format!("seed = {seed}\n")) && !config.contains("seeds = "), "{config}");
+    }
+    let (ok, _, err) = vdfp(&["train", "--config", TINY, "--set", "seeds=[1, 1]", "--print-config"], &[]);
+    assert!(!ok && err.contains("seeds: seed 1 is given twice"), "{err}");
+}

@@ -175,7 +175,10 @@ pub fn time_seed_loops(
             .map(|seed| {
                 let mut seed_config = config.clone();
                 seed_config.seed = seed;
-                scope.spawn(move || time_train_loop(&seed_config, device, seconds, gpu))
+                let k = seeds as usize;
+                scope.spawn(move || {
+                    crate::agents::in_seed_pool(k, || time_train_loop(&seed_config, device, seconds, gpu))?
+                })
             })
             .collect();
         handles

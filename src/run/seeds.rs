@@ -37,22 +37,15 @@ pub fn parse_seeds(text: &str) -> Result<Vec<u64>, String> {
         if lo > hi {
             return Err(bad(part));
         }
-        for seed in lo..=hi {
-            if seeds.contains(&seed) {
-                return Err(format!("--seeds {text}: seed {seed} is given twice"));
-            }
-            seeds.push(seed);
+        // A range far past the limit is refused before it is spelled out.
+        if hi - lo >= crate::config::MAX_SEEDS as u64 {
+            return Err(format!("--seeds {text}: at most {} seeds train in one process", crate::config::MAX_SEEDS));
         }
+        seeds.extend(lo..=hi);
     }
-    if seeds.len() > MAX_SEEDS {
-        return Err(format!("--seeds {text}: {} seeds; at most {MAX_SEEDS} train in one process", seeds.len()));
-    }
+    crate::config::check_seed_list(&seeds).map_err(|e| format!("--seeds {text}: {e}"))?;
     Ok(seeds)
 }
-
-/// The most seeds one process trains (each has its own executor, replay
-/// and MuJoCo task).
-pub const MAX_SEEDS: usize = 64;
 
 impl SeedGroup {
     /// Whether `path` is a seed group's folder.
@@ -81,6 +74,7 @@ impl SeedGroup {
         for &seed in seeds {
             let mut seed_config = config.clone();
             seed_config.seed = seed;
+            seed_config.seeds.clear();
             seed_config.run.dir = path.display().to_string();
             let run = RunDir::create(&seed_config)?;
             runs.push((seed_config, run));
