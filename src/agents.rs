@@ -27,38 +27,63 @@ pub fn executor_on(device: DeviceChoice, resolved: &Resolved, graph: &Graph) -> 
 
 /// The agent the config names, on `device`.
 pub fn agent(config: &RunConfig, device: DeviceChoice) -> Result<Box<dyn Agent>> {
-    let make = move |g: &Graph| {
+    agent_of_group(config, device, 1).map(|(agent, _)| agent)
+}
+
+/// The agent the config names, on `device`, as one of `seeds` seeds that
+/// train at once in this process, and the bytes of its tensors (arena and
+/// replay). On the CPU twins the seeds' tensors must fit the host's memory
+/// together.
+pub fn agent_of_group(config: &RunConfig, device: DeviceChoice, seeds: usize) -> Result<(Box<dyn Agent>, u64)> {
+    let bytes = std::cell::Cell::new(0);
+    let make = |g: &Graph| {
         // One adapter enumeration serves the memory check and the executor.
         let resolved = gpu::resolve(device, &gpu::list_adapters())?;
-        check_fits_memory(config, g, &resolved)?;
+        bytes.set(check_fits_memory(config, g, &resolved, seeds)?);
         executor_on(device, &resolved, g)
     };
+    let agent = agent_from(config, &make)?;
+    Ok((agent, bytes.get()))
+}
+
+/// The agent the config names, its executor made by `make`.
+fn agent_from(config: &RunConfig, make: &dyn Fn(&Graph) -> crate::Result<Box<dyn Executor>>) -> Result<Box<dyn Agent>> {
     Ok(match config.algo.as_str() {
-        "vdfp" => Box::new(VdfpAgent::new(config, &make)?),
-        "ddpg" => Box::new(crate::algo::ddpg::DdpgAgent::new(config, &make)?),
-        "ddsr" => Box::new(crate::algo::ddsr::DdsrAgent::new(config, &make)?),
-        "td3" => Box::new(crate::algo::td3::Td3Agent::new(config, &make)?),
-        "sac" => Box::new(crate::algo::sac::SacAgent::new(config, &make)?),
-        "ppo" | "a2c" => Box::new(crate::algo::ppo::PolicyGradientAgent::new(config, &make)?),
+        "vdfp" => Box::new(VdfpAgent::new(config, make)?),
+        "ddpg" => Box::new(crate::algo::ddpg::DdpgAgent::new(config, make)?),
+        "ddsr" => Box::new(crate::algo::ddsr::DdsrAgent::new(config, make)?),
+        "td3" => Box::new(crate::algo::td3::Td3Agent::new(config, make)?),
+        "sac" => Box::new(crate::algo::sac::SacAgent::new(config, make)?),
+        "ppo" | "a2c" => Box::new(crate::algo::ppo::PolicyGradientAgent::new(config, make)?),
         other => bail!("unknown algo {other:?}; known algorithms: {}", crate::config::ALGORITHMS.join(", ")),
     })
 }
 
 /// Refuses a model whose tensors need more than the memory they would live
-/// in (the host's available memory for the CPU twins, the adapter's largest
-/// buffer for wgpu), before anything is allocated, naming the bytes, the
-/// largest tensors and the config's size keys.
-pub fn check_fits_memory(config: &RunConfig, graph: &Graph, resolved: &Resolved) -> crate::Result<()> {
-    let needed = (graph.f32_len() as u64 + graph.u32_len() as u64) * 4;
-    let (limit, what) = match resolved {
+/// in (the host's available memory for the CPU twins, `seeds` copies of
+/// them for a group of seeds; the adapter's largest buffer for wgpu, where
+/// each seed has its own), before anything is allocated, naming the bytes,
+/// the largest tensors and the config's size keys. Returns one seed's bytes.
+pub fn check_fits_memory(config: &RunConfig, graph: &Graph, resolved: &Resolved, seeds: usize) -> crate::Result<u64> {
+    let per_seed = (graph.f32_len() as u64 + graph.u32_len() as u64) * 4;
+    let (needed, limit, what) = match resolved {
         Resolved::NativeCpu => match available_memory() {
-            Some(bytes) => (bytes, "the memory available on this machine"),
-            None => return Ok(()),
+            Some(bytes) => (per_seed * seeds as u64, bytes, "the memory available on this machine"),
+            None => return Ok(per_seed),
         },
-        Resolved::Adapter(_, a) => (a.max_buffer_size, "the adapter's largest buffer"),
+        Resolved::Adapter(_, a) => (per_seed, a.max_buffer_size, "the adapter's largest buffer"),
     };
     if needed <= limit {
-        return Ok(());
+        return Ok(per_seed);
+    }
+    if seeds > 1 && per_seed <= limit {
+        return Err(crate::Error::TooLarge(format!(
+            "{seeds} seeds of the {} model need {} ({} each), more than {what} ({}); train fewer seeds at once",
+            config.algo,
+            bytes_text(needed),
+            bytes_text(per_seed),
+            bytes_text(limit)
+        )));
     }
     let mut largest: Vec<&(String, crate::nn::graph::T)> = graph.named().iter().collect();
     largest.sort_by_key(|(_, t)| std::cmp::Reverse(t.len));
@@ -67,7 +92,7 @@ pub fn check_fits_memory(config: &RunConfig, graph: &Graph, resolved: &Resolved)
     Err(crate::Error::TooLarge(format!(
         "the {} model's tensors need {}, more than {what} ({}); the largest are {}. Its sizes come from {}",
         config.algo,
-        bytes_text(needed),
+        bytes_text(per_seed),
         bytes_text(limit),
         largest.join(", "),
         size_keys(config).join(", ")
@@ -114,7 +139,7 @@ fn available_memory() -> Option<u64> {
     Some(kib * 1024)
 }
 
-fn bytes_text(bytes: u64) -> String {
+pub fn bytes_text(bytes: u64) -> String {
     let gib = bytes as f64 / (1u64 << 30) as f64;
     if gib >= 1.0 { format!("{gib:.1} GiB") } else { format!("{:.1} MiB", bytes as f64 / (1u64 << 20) as f64) }
 }

@@ -179,8 +179,15 @@ fn train_group(device: DeviceChoice, config: &RunConfig, seeds: &[u64], progress
     if seeds.is_empty() {
         bail!("--seeds needs at least one seed");
     }
-    // The device and the model are checked before any folder is made.
-    drop(agent(config, device)?);
+    // The device, the model and the seeds' memory are checked before any folder is made.
+    let (probe, per_seed) = crate::agents::agent_of_group(config, device, seeds.len())?;
+    drop(probe);
+    eprintln!(
+        "memory: {} per seed (parameters, optimiser state, activations and replay), {} for {} seeds",
+        crate::agents::bytes_text(per_seed),
+        crate::agents::bytes_text(per_seed * seeds.len() as u64),
+        seeds.len()
+    );
     let (path, runs) = SeedGroup::create(config, seeds)?;
     eprintln!("group folder: {} (seeds {seeds:?})", path.display());
     let mut members = Vec::new();

@@ -1052,3 +1052,33 @@ fn seeds_in_a_config_train_a_group() {
     let (ok, _, err) = vdfp(&["train", "--config", TINY, "--set", "seeds=[1, 1]", "--print-config"], &[]);
     assert!(!ok && err.contains("seeds: seed 1 is given twice"), "{err}");
 }
+
+/// Seeds that fit the host's memory one by one but not together are
+/// refused before anything is made, naming the seeds, the bytes and the
+/// limit; a group that fits says what each seed takes.
+#[test]
+fn a_seed_group_larger_than_memory_is_refused_naming_the_seeds() {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").unwrap();
+    let kib: u64 = meminfo
+        .lines()
+        .find(|l| l.starts_with("MemAvailable:"))
+        .unwrap()
+        .split_whitespace()
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap();
+    // VDFP's replay ring lives with its tensors: about 0.4 of the memory per
+    // seed at 24 bytes per stored step (InvertedPendulum: 5 observations with
+    // the time feature, 1 action), 1.25 ring steps per stored window.
+    let windows = (kib * 1024) as f64 * 0.4 / 24.0 / 1.25;
+    let dir = scratch("seeds-memory");
+    let set_dir = format!("run.dir=\"{}\"", dir.display());
+    let replay = format!("vdfp.replay_windows={}", windows as u64);
+    let args = ["train", "--config", TINY, "--device", "cpu", "--set", &set_dir, "--set", &replay, "--seeds", "1-3"];
+    let (ok, _, err) = vdfp(&args, &[]);
+    assert!(!ok && err.contains("3 seeds of the vdfp model need") && err.contains("train fewer seeds"), "{err}");
+    assert_eq!(std::fs::read_dir(&dir).map(|d| d.count()).unwrap_or(0), 0, "nothing was made");
+    let (ok, _, err) = vdfp(&["train", "--config", TINY, "--device", "cpu", "--set", &set_dir, "--seeds", "1,2"], &[]);
+    assert!(ok && err.contains("per seed") && err.contains("for 2 seeds"), "{err}");
+}
