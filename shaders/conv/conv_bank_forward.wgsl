@@ -18,28 +18,13 @@
 // past the last time step the last one is (an equal value never replaces the
 // first maximum, so argmax is unchanged).
 #include "common/index.wgsl"
-
-struct Params { batch: u32, time: u32, features: u32, filters: u32, groups: u32, _p0: u32, _p1: u32, _p2: u32 }
-@group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> w: array<f32>;
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
-// (height, weight offset of the first filter, index of the first filter, filters in the group)
-@group(0) @binding(4) var<storage, read> groups: array<vec4<u32>>;
-@group(0) @binding(5) var<storage, read_write> y: array<f32>;
-@group(0) @binding(6) var<storage, read_write> argmax: array<u32>;
+#include "common/conv_forward_groups.wgsl"
 
 // Keeps the first maximum over the 4 time steps from t0 of one filter.
 fn pool(z: vec4<f32>, t0: u32, last: u32, best: ptr<function, f32>, best_t: ptr<function, u32>) {
     for (var q = 0u; q < 4u; q++) {
         if (z[q] > *best) { *best = z[q]; *best_t = min(t0 + q, last); }
     }
-}
-
-fn store(b: u32, f: u32, best: f32, best_t: u32) {
-    let out = b * params.filters + f;
-    y[out] = max(best + bias[f], 0.0);
-    argmax[out] = best_t;
 }
 
 @compute @workgroup_size({{WG}})
@@ -56,12 +41,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let positions = params.time - height + 1u;
     let last = positions - 1u;
     let x_base = b * params.time * fs;
-    // Weight offsets of the group's 5 filters (the last one repeated past `count`).
-    let w0 = group.y;
-    let w1 = group.y + min(1u, count - 1u) * span;
-    let w2 = group.y + min(2u, count - 1u) * span;
-    let w3 = group.y + min(3u, count - 1u) * span;
-    let w4 = group.y + min(4u, count - 1u) * span;
+    let offsets = group_weight_offsets(group, span);
+    let w0 = offsets[0]; let w1 = offsets[1]; let w2 = offsets[2]; let w3 = offsets[3]; let w4 = offsets[4];
 
     // The running maximum of each filter and its first time step.
     var best0 = -3.4028235e38; var best1 = best0; var best2 = best0; var best3 = best0; var best4 = best0;

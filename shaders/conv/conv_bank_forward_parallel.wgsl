@@ -10,15 +10,7 @@
 // combine to the larger value, and on a tie to the smaller t.
 // The most work one invocation does is 5 * h * F FMAs per position it owns,
 // against 5 * (T - h + 1) * h * F in conv_bank_forward.wgsl.
-struct Params { batch: u32, time: u32, features: u32, filters: u32, groups: u32, _p0: u32, _p1: u32, _p2: u32 }
-@group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read> w: array<f32>;
-@group(0) @binding(3) var<storage, read> bias: array<f32>;
-// (height, weight offset of the first filter, index of the first filter, filters in the group)
-@group(0) @binding(4) var<storage, read> groups: array<vec4<u32>>;
-@group(0) @binding(5) var<storage, read_write> y: array<f32>;
-@group(0) @binding(6) var<storage, read_write> argmax: array<u32>;
+#include "common/conv_forward_groups.wgsl"
 
 const WG: u32 = 64u;
 const FILTERS: u32 = 5u;
@@ -52,12 +44,8 @@ fn main(
     let span = height * fs;
     let positions = params.time - height + 1u;
     let x_base = b * params.time * fs;
-    // Weight offsets of the group's 5 filters (the last one repeated past `count`).
-    let w0 = group.y;
-    let w1 = group.y + min(1u, count - 1u) * span;
-    let w2 = group.y + min(2u, count - 1u) * span;
-    let w3 = group.y + min(3u, count - 1u) * span;
-    let w4 = group.y + min(4u, count - 1u) * span;
+    let offsets = group_weight_offsets(group, span);
+    let w0 = offsets[0]; let w1 = offsets[1]; let w2 = offsets[2]; let w3 = offsets[3]; let w4 = offsets[4];
 
     let staged = params.time * fs <= STAGE;
     if (staged) {
@@ -115,8 +103,6 @@ fn main(
         workgroupBarrier();
     }
     if (lid < count) {
-        let out = b * params.filters + f0 + lid;
-        y[out] = max(best_value[lid * WG] + bias[f0 + lid], 0.0);
-        argmax[out] = best_at[lid * WG];
+        store(b, f0 + lid, best_value[lid * WG], best_at[lid * WG]);
     }
 }

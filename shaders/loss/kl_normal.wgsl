@@ -3,6 +3,8 @@
 // clip_by_value):   l = clip(log_sigma), sigma^2 = exp(2 l)
 //   loss[0] = weight / rows * sum 0.5 (mu^2 + sigma^2 - 1 - 2 l)
 //   dmu = weight * mu / rows,   dlog_sigma = weight * (sigma^2 - 1) / rows * [lo <= log_sigma <= hi]
+#include "common/kl_element.wgsl"
+
 struct Params { rows: u32, cols: u32, lo: f32, hi: f32, weight: f32, _p0: u32, _p1: u32, _p2: u32 }
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> mu: array<f32>;
@@ -19,13 +21,10 @@ fn main(@builtin(local_invocation_index) lid: u32) {
     let scale = params.weight / f32(params.rows);
     var acc = 0.0;
     for (var i = lid; i < len; i += {{WG}}u) {
-        let raw = log_sigma[i];
-        let l = clamp(raw, params.lo, params.hi);
-        let var_ = exp(2.0 * l);
-        let m = mu[i];
-        acc += 0.5 * (m * m + var_ - 1.0 - 2.0 * l);
-        dmu[i] = scale * m;
-        dlog_sigma[i] = select(0.0, scale * (var_ - 1.0), raw >= params.lo && raw <= params.hi);
+        let kl = kl_element(mu[i], log_sigma[i], params.lo, params.hi, scale);
+        acc += kl.term;
+        dmu[i] = kl.dmu;
+        dlog_sigma[i] = kl.dlog_sigma;
     }
     partial[lid] = acc;
     workgroupBarrier();

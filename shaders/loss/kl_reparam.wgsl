@@ -9,6 +9,7 @@
 // One workgroup, as kl_normal's sum is one workgroup's reduction; every
 // tensor is an offset into one bound range of the arena.
 #include "common/rng.wgsl"
+#include "common/kl_element.wgsl"
 
 struct Params {
     rows: u32, cols: u32, lo: f32, hi: f32,
@@ -29,16 +30,15 @@ fn main(@builtin(local_invocation_index) lid: u32) {
     let counter = counters[params.counter_slot];
     var acc = 0.0;
     for (var i = lid; i < len; i += {{WG}}u) {
-        let raw = data[params.log_sigma + i];
-        let l = clamp(raw, params.lo, params.hi);
-        let var_ = exp(2.0 * l);
         let m = data[params.mu + i];
-        acc += 0.5 * (m * m + var_ - 1.0 - 2.0 * l);
-        data[params.dmu + i] = scale * m;
-        data[params.dlog_sigma + i] = select(0.0, scale * (var_ - 1.0), raw >= params.lo && raw <= params.hi);
+        let raw = data[params.log_sigma + i];
+        let kl = kl_element(m, raw, params.lo, params.hi, scale);
+        acc += kl.term;
+        data[params.dmu + i] = kl.dmu;
+        data[params.dlog_sigma + i] = kl.dlog_sigma;
         let e = clamp(rng_normal(params.seed, params.stream, counter, i), -params.noise_clip, params.noise_clip);
         data[params.eps + i] = e;
-        data[params.z + i] = m + exp(l) * e;
+        data[params.z + i] = m + exp(clamp(raw, params.lo, params.hi)) * e;
     }
     partial[lid] = acc;
     workgroupBarrier();

@@ -86,6 +86,11 @@ const COMMON: &[ShaderDef] = &[
         source: include_str!("../../shaders/common/matmul_epilogue.wgsl"),
     },
     ShaderDef { name: "common/adam_bias.wgsl", source: include_str!("../../shaders/common/adam_bias.wgsl") },
+    ShaderDef { name: "common/kl_element.wgsl", source: include_str!("../../shaders/common/kl_element.wgsl") },
+    ShaderDef {
+        name: "common/conv_forward_groups.wgsl",
+        source: include_str!("../../shaders/common/conv_forward_groups.wgsl"),
+    },
     ShaderDef {
         name: "common/linear_backward_params.wgsl",
         source: include_str!("../../shaders/common/linear_backward_params.wgsl"),

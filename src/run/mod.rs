@@ -33,6 +33,17 @@ pub enum RunError {
     Locked { path: PathBuf, message: String },
 }
 
+/// `parent/base`, or `parent/base-1`, `-2`, ... where that exists already.
+pub(crate) fn unused_path(parent: &Path, base: &str) -> PathBuf {
+    let mut path = parent.join(base);
+    let mut n = 1;
+    while path.exists() {
+        path = parent.join(format!("{base}-{n}"));
+        n += 1;
+    }
+    path
+}
+
 pub(crate) fn io_error(path: &Path, e: impl std::fmt::Display) -> RunError {
     RunError::Io { path: path.to_path_buf(), message: e.to_string() }
 }
@@ -51,13 +62,7 @@ impl RunDir {
         let parent = PathBuf::from(&config.run.dir);
         std::fs::create_dir_all(&parent)
             .map_err(|e| io_error(&parent, format!("cannot create the runs folder: {e}")))?;
-        let base = format!("{}__{}__{}__{}", config.env.task, config.algo, config.seed, stamp);
-        let mut path = parent.join(&base);
-        let mut n = 1;
-        while path.exists() {
-            path = parent.join(format!("{base}-{n}"));
-            n += 1;
-        }
+        let path = unused_path(&parent, &format!("{}__{}__{}__{}", config.env.task, config.algo, config.seed, stamp));
         std::fs::create_dir(&path).map_err(|e| io_error(&path, format!("cannot create the run folder: {e}")))?;
         let dir = RunDir { path };
         dir.write_config(config)?;

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::{RunDir, RunError, io_error};
+use super::{RunDir, RunError, io_error, unused_path};
 use crate::config::RunConfig;
 
 /// The file that makes a folder a seed group.
@@ -62,13 +62,7 @@ impl SeedGroup {
         std::fs::create_dir_all(&parent)
             .map_err(|e| io_error(&parent, format!("cannot create the runs folder: {e}")))?;
         let (first, last) = (seeds.first().copied().unwrap_or(0), seeds.last().copied().unwrap_or(0));
-        let base = format!("{}__{}__seeds{first}-{last}__{stamp}", config.env.task, config.algo);
-        let mut path = parent.join(&base);
-        let mut n = 1;
-        while path.exists() {
-            path = parent.join(format!("{base}-{n}"));
-            n += 1;
-        }
+        let path = unused_path(&parent, &format!("{}__{}__seeds{first}-{last}__{stamp}", config.env.task, config.algo));
         std::fs::create_dir(&path).map_err(|e| io_error(&path, format!("cannot create the group folder: {e}")))?;
         let mut runs = Vec::new();
         for &seed in seeds {
