@@ -957,10 +957,21 @@ fn assert_same_run(a: &Path, b: &Path, what: &str) {
 /// episode ends; stopped and resumed as a group, the same again.
 #[test]
 fn a_seed_group_trains_each_seed_as_it_trains_alone_and_resumes_as_one() {
-    for device in ["cpu", "cpu-adapter"] {
-        let dir = scratch(&format!("seeds-{device}"));
+    // VDFP on both executors, and every baseline on the CPU twins.
+    let cases = [
+        ("vdfp", &[][..], "cpu"),
+        ("vdfp", &[][..], "cpu-adapter"),
+        ("ddpg", &TINY_DDPG[..], "cpu"),
+        ("td3", &TINY_TD3[..], "cpu"),
+        ("sac", &TINY_SAC[..], "cpu"),
+        ("ddsr", &TINY_DDSR[..], "cpu"),
+        ("ppo", &TINY_PPO[..], "cpu"),
+        ("a2c", &TINY_A2C[..], "cpu"),
+    ];
+    for (algo, extra, device) in cases {
+        let dir = scratch(&format!("seeds-{algo}-{device}"));
         let args = |d: &Path| {
-            vec![
+            let mut a = vec![
                 "train".to_string(),
                 "--config".into(),
                 TINY.into(),
@@ -969,7 +980,9 @@ fn a_seed_group_trains_each_seed_as_it_trains_alone_and_resumes_as_one() {
                 "--no-progress".into(),
                 "--set".into(),
                 format!("run.dir=\"{}\"", d.display()),
-            ]
+            ];
+            a.extend(extra.iter().map(|s| s.to_string()));
+            a
         };
         let run = |extra: &[&str], d: &Path, envs: &[(&str, &str)]| {
             let mut a = args(d);
@@ -989,7 +1002,11 @@ fn a_seed_group_trains_each_seed_as_it_trains_alone_and_resumes_as_one() {
             let alone = dir.join(format!("alone{seed}"));
             let (ok, _, err) = run(&["--set", &format!("seed={seed}")], &alone, &[]);
             assert!(ok, "{err}");
-            assert_same_run(&only_run_in(&alone), member, &format!("seed {seed} on {device}, in a group and alone"));
+            assert_same_run(
+                &only_run_in(&alone),
+                member,
+                &format!("{algo} seed {seed} on {device}, in a group and alone"),
+            );
         }
         // Stopped at step 170 (each seed checkpoints at its episode's end), then resumed together.
         let (ok, out, err) = run(&["--seeds", "1-3"], &dir.join("stopped"), &[("VDFP_STOP_AFTER_STEP", "170")]);
@@ -1000,7 +1017,7 @@ fn a_seed_group_trains_each_seed_as_it_trains_alone_and_resumes_as_one() {
         assert!(ok, "{err}");
         assert_eq!(out.matches("finished at step 400").count(), 3, "{out}");
         for ((seed, resumed), (_, straight)) in group_runs(&stopped).iter().zip(&members) {
-            assert_same_run(straight, resumed, &format!("seed {seed} on {device}, resumed"));
+            assert_same_run(straight, resumed, &format!("{algo} seed {seed} on {device}, resumed"));
         }
     }
 }

@@ -510,6 +510,10 @@ impl Agent for PolicyGradientAgent {
         self.exec.as_mut()
     }
 
+    fn graph(&self) -> &Graph {
+        &self.model.graph
+    }
+
     fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
         let tensors = save_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic])?;
         Ok(AgentState {

@@ -205,6 +205,9 @@ pub fn saved_counter(counters: &serde_json::Value, key: &str) -> Result<u64, Loa
     counters[key].as_u64().ok_or_else(|| LoadError::MissingCounter(key.to_string()))
 }
 
+/// The name prefix of a graph's output tensors (what the host reads back).
+pub const OUTPUT_PREFIX: &str = "out.";
+
 /// What an algorithm provides to the shared loop.
 pub trait Agent {
     /// The config's `algo` name.
@@ -252,6 +255,9 @@ pub trait Agent {
     fn read_metrics(&mut self, step: u64) -> Result<MetricsRecord, TrainError>;
     fn phase(&self, step: u64) -> &'static str;
     fn executor(&mut self) -> &mut dyn Executor;
+    /// The tensor layout its executor holds (its `out.*` tensors are what
+    /// the metrics read back, checkpointed by the loop).
+    fn graph(&self) -> &crate::nn::graph::Graph;
     /// Parameters and optimiser state by name, the replay store as named
     /// tensors, and the agent's own counters.
     fn save(&mut self) -> Result<AgentState, TrainError>;
@@ -374,8 +380,25 @@ impl<'a> Trainer<'a> {
         if !(state.wall_time >= 0.0 && state.wall_time.is_finite()) {
             return Err(resume_err(format!("its state.json has wall_time {}", state.wall_time)));
         }
-        let state = AgentState { tensors: ckpt.tensors, replay: ckpt.replay, counters: ckpt.state.agent };
+        let (outputs, tensors): (Vec<_>, Vec<_>) =
+            ckpt.tensors.into_iter().partition(|t| t.name.starts_with(OUTPUT_PREFIX));
+        let state = AgentState { tensors, replay: ckpt.replay, counters: ckpt.state.agent };
         self.agent.load(state).map_err(|e| resume_err(e.to_string()))?;
+        // The outputs the metrics read: a loss of sparse updates reports its
+        // last value until the next one, as in a run that never stopped.
+        // (Checkpoints from before they were kept have none.)
+        for (name, t) in self.graph_outputs() {
+            if let Some(saved) = outputs.iter().find(|o| o.name == name) {
+                if saved.data.len() != t.len {
+                    return Err(resume_err(format!(
+                        "its output {name} holds {} values, the model's {}",
+                        saved.data.len(),
+                        t.len
+                    )));
+                }
+                self.agent.executor().upload(t, &saved.data)?;
+            }
+        }
         self.agent.executor().set_counters(&ckpt.state.counters)?;
         self.step = ckpt.state.step;
         self.episode = ckpt.state.episode;
@@ -388,8 +411,18 @@ impl<'a> Trainer<'a> {
         Ok(())
     }
 
+    /// The graph's `out.*` tensors: losses and diagnostics the metrics read
+    /// back, and actions.
+    fn graph_outputs(&self) -> Vec<(String, crate::nn::graph::T)> {
+        self.agent.graph().named().iter().filter(|(name, _)| name.starts_with(OUTPUT_PREFIX)).cloned().collect()
+    }
+
     fn checkpoint(&mut self, wall_time: f64) -> Result<Checkpoint, TrainError> {
-        let AgentState { tensors, replay, counters: agent } = self.agent.save()?;
+        let AgentState { mut tensors, replay, counters: agent } = self.agent.save()?;
+        for (name, t) in self.graph_outputs() {
+            let data = self.agent.executor().download(t)?;
+            tensors.push(crate::run::checkpoint::NamedTensor { name, shape: vec![t.len], data });
+        }
         let names: Vec<&str> = self.agent.metrics().iter().map(|m| m.name).collect();
         Ok(Checkpoint {
             state: TrainerState {

@@ -442,6 +442,10 @@ impl<M: OffPolicyModel> Agent for OffPolicyAgent<M> {
         self.core.exec.as_mut()
     }
 
+    fn graph(&self) -> &Graph {
+        self.model.graph()
+    }
+
     fn save(&mut self) -> Result<AgentState, TrainError> {
         let (online, targets) = (self.model.online(), target_sets(&self.model));
         self.core.save(&online, &targets, serde_json::json!({ "updates": self.updates }))

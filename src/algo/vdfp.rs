@@ -343,13 +343,23 @@ impl Agent for VdfpAgent {
         self.exec.as_mut()
     }
 
+    fn graph(&self) -> &Graph {
+        &self.model.graph
+    }
+
     fn save(&mut self) -> Result<AgentState, TrainError> {
         let tensors = save_param_sets(self.exec.as_mut(), &self.model.param_sets())?;
         let (offsets, next_offset) = self.replay.layout();
         Ok(AgentState {
             tensors,
             replay: self.replay.export(),
-            counters: serde_json::json!({ "return_updates": self.return_updates, "replay_offsets": offsets, "replay_next_offset": next_offset }),
+            counters: serde_json::json!({
+                "return_updates": self.return_updates,
+                "replay_offsets": offsets,
+                "replay_next_offset": next_offset,
+                // What the return-target metric reports until the next update.
+                "return_targets_mean": self.return_targets_mean,
+            }),
         })
     }
 
@@ -364,6 +374,8 @@ impl Agent for VdfpAgent {
             upload_episode(self.exec.as_mut(), &self.model, episode)?;
         }
         self.return_updates = saved_counter(&counters, "return_updates")?;
+        // Absent from checkpoints written before it was kept.
+        self.return_targets_mean = counters.get("return_targets_mean").and_then(|v| v.as_f64()).unwrap_or(0.0);
         Ok(())
     }
 
