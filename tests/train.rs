@@ -1099,3 +1099,35 @@ fn a_seed_group_larger_than_memory_is_refused_naming_the_seeds() {
     let (ok, _, err) = vdfp(&["train", "--config", TINY, "--device", "cpu", "--set", &set_dir, "--seeds", "1,2"], &[]);
     assert!(ok && err.contains("per seed") && err.contains("for 2 seeds"), "{err}");
 }
+
+/// With the metrics read at every step, the rows right after a resume show
+/// whether the losses that only some steps update (VDFP's return model,
+/// at episode ends) survived the checkpoint: they log what a run that never
+/// stopped logs, not a fresh executor's zeros.
+#[test]
+fn a_resumed_run_logs_its_sparsely_updated_losses_as_before() {
+    let dir = scratch("resume-sparse-losses");
+    let run = |sub: &str, envs: &[(&str, &str)]| {
+        let set_dir = format!("run.dir=\"{}\"", dir.join(sub).display());
+        let args = [
+            "train",
+            "--config",
+            TINY,
+            "--device",
+            "cpu",
+            "--no-progress",
+            "--set",
+            "run.log_every=1",
+            "--set",
+            &set_dir,
+        ];
+        let (ok, _, err) = vdfp(&args, envs);
+        assert!(ok, "{err}");
+        only_run_in(&dir.join(sub))
+    };
+    let straight = run("straight", &[]);
+    let stopped = run("stopped", &[("VDFP_STOP_AFTER_STEP", "200")]);
+    let (ok, _, err) = vdfp(&["train", "--resume", stopped.to_str().unwrap(), "--device", "cpu", "--no-progress"], &[]);
+    assert!(ok, "{err}");
+    assert_eq!(comparable(&straight.join("metrics.csv")), comparable(&stopped.join("metrics.csv")));
+}
