@@ -19,6 +19,9 @@ arguments (`ctrl_cost_weight`, `healthy_z_range`, `reset_noise_scale`,
 `frame_skip`, ...) and `time_feature`; each algorithm has its own section,
 read when `algo` names it; `[run]` sets logging, evaluation and
 checkpoints. What each algorithm's settings mean: [algorithms.md](algorithms.md).
+One key is left out below because it is empty by default: `seeds = [1, 2, 3]`
+trains those seeds at once in one process, as `train --seeds` does
+([training.md](training.md)).
 
 Every key and its default (`vdfp-gpu train --print-config`; regenerate
 this page with `bash scripts/config_reference.sh`):
