@@ -314,23 +314,36 @@ impl Agent for VdfpAgent {
         let io = self.model.io;
         let mut out = MetricsRecord::empty(&METRICS);
         let v = &self.config.vdfp;
-        let read1 = |exec: &mut dyn Executor, t| -> Result<f64, TrainError> { Ok(exec.download(t)?[0] as f64) };
-        if self.return_updates > 0 {
-            out.set("losses/return", read1(self.exec.as_mut(), io.loss_return)?);
-            let pred = self.exec.download(io.predicted_returns)?;
-            out.set("diagnostics/u_predicted_mean", pred.iter().map(|&x| x as f64).sum::<f64>() / pred.len() as f64);
+        let (returns, vae, actor) =
+            (self.return_updates > 0, step > v.collect_steps && self.replay.windows() > 0, step > v.pretrain_until);
+        // Every tensor this step reports, read back in one submit.
+        let mut wanted = Vec::new();
+        if returns {
+            wanted.extend([io.loss_return, io.predicted_returns]);
+        }
+        if vae {
+            wanted.extend([io.loss_reconstruction, io.loss_kl]);
+        }
+        if actor {
+            wanted.extend([io.loss_actor, io.actor_actions]);
+        }
+        let mut values = self.exec.download_many(&wanted)?.into_iter();
+        let mut next = || values.next().expect("one readback per wanted tensor");
+        let mean = |x: &[f32]| x.iter().map(|&x| x as f64).sum::<f64>() / x.len().max(1) as f64;
+        if returns {
+            out.set("losses/return", next()[0] as f64);
+            out.set("diagnostics/u_predicted_mean", mean(&next()));
             out.set("diagnostics/u_target_mean", self.return_targets_mean);
         }
-        if step > v.collect_steps && self.replay.windows() > 0 {
-            let rec = read1(self.exec.as_mut(), io.loss_reconstruction)?;
-            let kl = read1(self.exec.as_mut(), io.loss_kl)?;
+        if vae {
+            let (rec, kl) = (next()[0] as f64, next()[0] as f64);
             out.set("losses/vae", rec + kl);
             out.set("losses/reconstruction", rec);
             out.set("losses/kl", kl);
         }
-        if step > v.pretrain_until {
-            out.set("losses/actor", read1(self.exec.as_mut(), io.loss_actor)?);
-            let a = self.exec.download(io.actor_actions)?;
+        if actor {
+            out.set("losses/actor", next()[0] as f64);
+            let a = next();
             out.set(
                 "diagnostics/action_saturation",
                 a.iter().filter(|x| x.abs() > 0.99).count() as f64 / a.len() as f64,

@@ -156,6 +156,46 @@ impl GpuContext {
         Ok(bytemuck::cast_slice(&self.read_bytes(t)?).to_vec())
     }
 
+    /// Copies several views back in one submit and one wait.
+    pub fn read_many(&self, ts: &[GpuTensor]) -> Result<Vec<Vec<f32>>> {
+        let what = || format!("{} tensors", ts.len());
+        let total: u64 = ts.iter().map(GpuTensor::bytes).sum();
+        if total == 0 {
+            return Ok(ts.iter().map(|_| Vec::new()).collect());
+        }
+        let staging = self.take_staging(total);
+        let mut encoder = self.device.create_command_encoder(&Default::default());
+        let mut at = 0;
+        for t in ts {
+            encoder.copy_buffer_to_buffer(&t.buffer, t.offset, &staging, at, t.bytes());
+            at += t.bytes();
+        }
+        self.queue.submit([encoder.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.slice(..total).map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait()?;
+        rx.recv()
+            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?
+            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
+        let view = staging
+            .slice(..total)
+            .get_mapped_range()
+            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
+        let mut out = Vec::with_capacity(ts.len());
+        let mut at = 0usize;
+        for t in ts {
+            let bytes = t.bytes() as usize;
+            out.push(bytemuck::cast_slice(&view[at..at + bytes]).to_vec());
+            at += bytes;
+        }
+        drop(view);
+        staging.unmap();
+        self.return_staging(staging);
+        Ok(out)
+    }
+
     fn read_bytes(&self, t: &GpuTensor) -> Result<Vec<u8>> {
         self.submit_and_read(Work::Nothing, t)
     }

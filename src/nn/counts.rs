@@ -52,6 +52,14 @@ impl ExecutorCounts {
         self.readback_after_program(values);
     }
 
+    /// Several readbacks in one submit of their own.
+    pub fn readbacks_in_one_submit(&mut self, values: impl IntoIterator<Item = usize>) {
+        self.submits += 1;
+        for n in values {
+            self.readback_after_program(n);
+        }
+    }
+
     /// A readback in the submit of the program before it.
     pub fn readback_after_program(&mut self, values: usize) {
         self.readbacks += 1;

@@ -19,6 +19,9 @@ pub trait Executor {
     fn upload(&mut self, t: T, values: &[f32]) -> Result<()>;
     /// Reads a tensor back, waiting for the programs before it.
     fn download(&mut self, t: T) -> Result<Vec<f32>>;
+    /// Reads several tensors back in one submit and one wait (a run's
+    /// metrics), each as [`download`](Self::download) would.
+    fn download_many(&mut self, ts: &[T]) -> Result<Vec<Vec<f32>>>;
     /// Writes host values into a u32 tensor (indices), ordered before the next program.
     fn upload_u32(&mut self, u: U, values: &[u32]) -> Result<()>;
     /// Runs a program (on a GPU: records and submits it; does not wait).
@@ -75,6 +78,11 @@ impl Executor for CpuExecutor {
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
         self.counts.readback(t.len);
         Ok(self.get(t).to_vec())
+    }
+
+    fn download_many(&mut self, ts: &[T]) -> Result<Vec<Vec<f32>>> {
+        self.counts.readbacks_in_one_submit(ts.iter().map(|t| t.len));
+        Ok(ts.iter().map(|&t| self.get(t).to_vec()).collect())
     }
 
     fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {

@@ -168,6 +168,12 @@ impl Executor for GpuExecutor {
         self.gpu.ctx.read(&self.view(t))
     }
 
+    fn download_many(&mut self, ts: &[T]) -> Result<Vec<Vec<f32>>> {
+        self.counts.readbacks_in_one_submit(ts.iter().map(|t| t.len));
+        let views: Vec<GpuTensor> = ts.iter().map(|&t| self.view(t)).collect();
+        self.gpu.ctx.read_many(&views)
+    }
+
     fn upload_u32(&mut self, u: U, values: &[u32]) -> Result<()> {
         self.counts.upload(values.len());
         self.gpu.ctx.write_u32(&self.view_u32(u), values)
