@@ -37,6 +37,33 @@ fn the_cpu_executor_counts_programs_ops_and_transfers() {
     exec.run_and_download(&p, c).unwrap();
     let m = exec.counts().since(&n);
     assert_eq!((m.submits, m.compute_passes, m.dispatches, m.readbacks, m.readback_bytes), (1, 1, 2, 1, 32));
+    // Several tensors read back together: one submit.
+    let before = exec.counts();
+    let values = exec.download_many(&[b, c]).unwrap();
+    assert_eq!(values, vec![vec![0.5; 12], exec.download(c).unwrap()]);
+    let k = exec.counts().since(&before);
+    assert_eq!(
+        (k.submits, k.readbacks, k.readback_bytes),
+        (2, 3, 48 + 32 + 32),
+        "the pair in one submit, then c alone"
+    );
+}
+
+/// `download_many` on lavapipe reads what the twins hold, in one submit.
+#[test]
+fn lavapipe_reads_several_tensors_back_in_one_submit() {
+    use vdfp_gpu::nn::gpu_executor::GpuExecutor;
+    let mut g = Graph::new();
+    let ts: Vec<_> = [1usize, 7, 300, 64].iter().enumerate().map(|(i, &n)| g.tensor(format!("t{i}"), n)).collect();
+    let mut exec = GpuExecutor::new(common::gpu().ctx.clone(), &g).unwrap();
+    let values: Vec<Vec<f32>> = ts.iter().map(|t| (0..t.len).map(|i| i as f32 * 0.5 - 3.0).collect()).collect();
+    for (t, v) in ts.iter().zip(&values) {
+        exec.upload(*t, v).unwrap();
+    }
+    let before = exec.counts();
+    assert_eq!(exec.download_many(&ts).unwrap(), values);
+    let k = exec.counts().since(&before);
+    assert_eq!((k.submits, k.readbacks), (1, 4));
 }
 
 /// The same steps submit the same programs and move the same bytes on both
