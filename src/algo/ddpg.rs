@@ -18,7 +18,7 @@
 
 use super::batched_policy::BatchedPolicy;
 use super::config::DdpgConfig;
-use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
+use super::trainer::{MetricSpec, MetricsRecord, TrainError, means_of};
 pub use super::transitions::TransitionReplay;
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
 use crate::config::RunConfig;
@@ -240,9 +240,11 @@ impl OffPolicyModel for DdpgModel {
     fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<MetricsRecord, TrainError> {
         let mut m = MetricsRecord::empty(Self::METRICS);
         if updates > 0 {
-            m.set("losses/critic", mean_of(exec, self.io.loss_critic)?);
-            m.set("losses/actor", mean_of(exec, self.io.loss_actor)?);
-            m.set("diagnostics/q_mean", mean_of(exec, self.io.q_values)?);
+            let io = self.io;
+            let [critic, actor, q] = means_of(exec, [io.loss_critic, io.loss_actor, io.q_values])?;
+            m.set("losses/critic", critic);
+            m.set("losses/actor", actor);
+            m.set("diagnostics/q_mean", q);
         }
         Ok(m)
     }

@@ -23,7 +23,7 @@
 
 use super::batched_policy::BatchedPolicy;
 use super::config::{DdsrConfig, Warmup};
-use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
+use super::trainer::{MetricSpec, MetricsRecord, TrainError, means_of};
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
 use crate::config::RunConfig;
 use crate::error::Result;
@@ -284,11 +284,13 @@ impl OffPolicyModel for DdsrModel {
         let mut m = MetricsRecord::empty(Self::METRICS);
         if updates > 0 {
             let io = self.io;
-            m.set("losses/sr", mean_of(exec, io.loss_sr)?);
-            m.set("losses/reward", mean_of(exec, io.loss_reward)?);
-            m.set("losses/reconstruction", mean_of(exec, io.loss_reconstruction)?);
-            m.set("losses/actor", mean_of(exec, io.loss_actor)?);
-            m.set("diagnostics/q_mean", mean_of(exec, io.q_values)?);
+            let [sr, reward, reconstruction, actor, q] =
+                means_of(exec, [io.loss_sr, io.loss_reward, io.loss_reconstruction, io.loss_actor, io.q_values])?;
+            m.set("losses/sr", sr);
+            m.set("losses/reward", reward);
+            m.set("losses/reconstruction", reconstruction);
+            m.set("losses/actor", actor);
+            m.set("diagnostics/q_mean", q);
         }
         Ok(m)
     }

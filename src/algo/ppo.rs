@@ -28,7 +28,7 @@ use super::batched_policy::BatchedPolicy;
 use super::config::PolicyGradientConfig;
 use super::trainer::{
     Agent, AgentState, EpisodeData, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, TrainError,
-    init_param_sets, load_param_sets, mean_of, policy_row_by_row, save_param_sets, saved_counter, stream_seed,
+    init_param_sets, load_param_sets, means_of, policy_row_by_row, save_param_sets, saved_counter, stream_seed,
 };
 use crate::config::RunConfig;
 use crate::env::Task;
@@ -499,9 +499,10 @@ impl Agent for PolicyGradientAgent {
         m.set("diagnostics/action_std", log_std.iter().map(|&l| (l as f64).exp()).sum::<f64>() / log_std.len() as f64);
         if self.updates > 0 {
             let exec = self.exec.as_mut();
-            m.set("losses/actor", mean_of(exec, io.loss_actor)?);
-            m.set("losses/value", mean_of(exec, io.loss_critic)?);
-            m.set("diagnostics/clip_fraction", mean_of(exec, io.clip_fraction)?);
+            let [actor, value, clip_fraction] = means_of(exec, [io.loss_actor, io.loss_critic, io.clip_fraction])?;
+            m.set("losses/actor", actor);
+            m.set("losses/value", value);
+            m.set("diagnostics/clip_fraction", clip_fraction);
         }
         Ok(m)
     }

@@ -18,7 +18,7 @@
 use super::batched_policy::BatchedPolicy;
 use super::config::{SacConfig, Warmup};
 use super::critics::{QNet, q_builder};
-use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
+use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of, means_of};
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
 use crate::config::RunConfig;
 use crate::error::Result;
@@ -329,14 +329,16 @@ impl OffPolicyModel for SacModel {
         let mut m = MetricsRecord::empty(Self::METRICS);
         m.set("diagnostics/alpha", mean_of(exec, self.log_alpha)?.exp());
         if updates > 0 {
-            m.set("losses/qf1", mean_of(exec, io.loss_critic1)?);
-            m.set("losses/qf2", mean_of(exec, io.loss_critic2)?);
-            m.set("losses/actor", mean_of(exec, io.loss_actor)?);
+            let [qf1, qf2, actor, alpha, q, logp] =
+                means_of(exec, [io.loss_critic1, io.loss_critic2, io.loss_actor, io.loss_alpha, io.q_values, io.logp])?;
+            m.set("losses/qf1", qf1);
+            m.set("losses/qf2", qf2);
+            m.set("losses/actor", actor);
             if self.autotune {
-                m.set("losses/alpha", mean_of(exec, io.loss_alpha)?);
+                m.set("losses/alpha", alpha);
             }
-            m.set("diagnostics/q_mean", mean_of(exec, io.q_values)?);
-            m.set("diagnostics/entropy", -mean_of(exec, io.logp)?);
+            m.set("diagnostics/q_mean", q);
+            m.set("diagnostics/entropy", -logp);
         }
         Ok(m)
     }

@@ -13,7 +13,7 @@
 use super::batched_policy::BatchedPolicy;
 use super::config::{Td3Config, Warmup};
 use super::critics::{QNet, q_builder};
-use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of};
+use super::trainer::{MetricSpec, MetricsRecord, TrainError, mean_of, means_of};
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
 use crate::config::RunConfig;
 use crate::error::Result;
@@ -244,9 +244,10 @@ impl OffPolicyModel for Td3Model {
         let io = self.io;
         let mut m = MetricsRecord::empty(Self::METRICS);
         if updates > 0 {
-            m.set("losses/critic1", mean_of(exec, io.loss_critic)?);
-            m.set("losses/critic2", mean_of(exec, io.loss_critic2)?);
-            m.set("diagnostics/q_mean", mean_of(exec, io.q_values)?);
+            let [critic1, critic2, q] = means_of(exec, [io.loss_critic, io.loss_critic2, io.q_values])?;
+            m.set("losses/critic1", critic1);
+            m.set("losses/critic2", critic2);
+            m.set("diagnostics/q_mean", q);
         }
         if updates >= self.policy_delay {
             m.set("losses/actor", mean_of(exec, io.loss_actor)?);

@@ -751,8 +751,14 @@ pub fn moment_view(set: &crate::nn::layers::ParamSet, t: crate::nn::graph::T, wh
 
 /// The mean of a tensor read back from the executor.
 pub fn mean_of(exec: &mut dyn Executor, t: crate::nn::graph::T) -> Result<f64, TrainError> {
-    let v = exec.download(t)?;
-    Ok(v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64)
+    let [mean] = means_of(exec, [t])?;
+    Ok(mean)
+}
+
+/// The means of several tensors, read back in one submit (a log row's metrics).
+pub fn means_of<const N: usize>(exec: &mut dyn Executor, ts: [crate::nn::graph::T; N]) -> Result<[f64; N], TrainError> {
+    let values = exec.download_many(&ts)?;
+    Ok(std::array::from_fn(|i| values[i].iter().map(|&x| x as f64).sum::<f64>() / values[i].len().max(1) as f64))
 }
 
 /// The tensors a checkpoint keeps of each parameter: suffix of its name and
