@@ -158,42 +158,9 @@ impl GpuContext {
 
     /// Copies several views back in one submit and one wait.
     pub fn read_many(&self, ts: &[GpuTensor]) -> Result<Vec<Vec<f32>>> {
-        let what = || format!("{} tensors", ts.len());
-        let total: u64 = ts.iter().map(GpuTensor::bytes).sum();
-        if total == 0 {
-            return Ok(ts.iter().map(|_| Vec::new()).collect());
-        }
-        let staging = self.take_staging(total);
-        let mut encoder = self.device.create_command_encoder(&Default::default());
-        let mut at = 0;
-        for t in ts {
-            encoder.copy_buffer_to_buffer(&t.buffer, t.offset, &staging, at, t.bytes());
-            at += t.bytes();
-        }
-        self.queue.submit([encoder.finish()]);
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.slice(..total).map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.wait()?;
-        rx.recv()
-            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?
-            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
-        let view = staging
-            .slice(..total)
-            .get_mapped_range()
-            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
-        let mut out = Vec::with_capacity(ts.len());
-        let mut at = 0usize;
-        for t in ts {
-            let bytes = t.bytes() as usize;
-            out.push(bytemuck::cast_slice(&view[at..at + bytes]).to_vec());
-            at += bytes;
-        }
-        drop(view);
-        staging.unmap();
-        self.return_staging(staging);
-        Ok(out)
+        let views: Vec<&GpuTensor> = ts.iter().collect();
+        let bytes = self.submit_and_read_all(Work::Nothing, &views, || ())?;
+        Ok(bytes.iter().map(|b| bytemuck::pod_collect_to_vec(b)).collect())
     }
 
     fn read_bytes(&self, t: &GpuTensor) -> Result<Vec<u8>> {
@@ -210,8 +177,20 @@ impl GpuContext {
     /// [`submit_and_read`](Self::submit_and_read), calling `submitted`
     /// between the submit and the wait for the bytes.
     pub fn submit_and_read_then(&self, work: Work<'_>, t: &GpuTensor, submitted: impl FnOnce()) -> Result<Vec<u8>> {
-        let what = || format!("a tensor of {} elements", t.len);
-        let staging = self.take_staging(t.bytes());
+        let mut bytes = self.submit_and_read_all(work, &[t], submitted)?;
+        Ok(bytes.pop().expect("one tensor read"))
+    }
+
+    /// Submits `work` and the copies of `ts`, one after another, into one
+    /// staging buffer, calls `submitted`, waits once and returns each
+    /// tensor's bytes.
+    fn submit_and_read_all(&self, work: Work<'_>, ts: &[&GpuTensor], submitted: impl FnOnce()) -> Result<Vec<Vec<u8>>> {
+        let what = || match ts {
+            [t] => format!("a tensor of {} elements", t.len),
+            _ => format!("{} tensors", ts.len()),
+        };
+        let total: u64 = ts.iter().map(|t| t.bytes()).sum();
+        let staging = self.take_staging(total);
         let mut encoder = self.device.create_command_encoder(&Default::default());
         let recorded = match work {
             Work::Nothing => None,
@@ -221,11 +200,19 @@ impl GpuContext {
             }
             Work::Recorded(buffer) => Some(buffer),
         };
-        encoder.copy_buffer_to_buffer(&t.buffer, t.offset, &staging, 0, t.bytes());
+        let mut at = 0;
+        for t in ts {
+            encoder.copy_buffer_to_buffer(&t.buffer, t.offset, &staging, at, t.bytes());
+            at += t.bytes();
+        }
         self.queue.submit(recorded.into_iter().chain([encoder.finish()]));
         submitted();
+        if total == 0 {
+            self.return_staging(staging);
+            return Ok(ts.iter().map(|_| Vec::new()).collect());
+        }
         let (tx, rx) = std::sync::mpsc::channel();
-        staging.slice(..t.bytes()).map_async(wgpu::MapMode::Read, move |r| {
+        staging.slice(..total).map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
         self.wait()?;
@@ -233,14 +220,20 @@ impl GpuContext {
             .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?
             .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
         let view = staging
-            .slice(..t.bytes())
+            .slice(..total)
             .get_mapped_range()
             .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
-        let bytes = view.to_vec();
+        let mut out = Vec::with_capacity(ts.len());
+        let mut at = 0usize;
+        for t in ts {
+            let n = t.bytes() as usize;
+            out.push(view[at..at + n].to_vec());
+            at += n;
+        }
         drop(view);
         staging.unmap();
         self.return_staging(staging);
-        Ok(bytes)
+        Ok(out)
     }
 
     /// A staging buffer of at least `bytes`: a pooled one that fits, or a new
