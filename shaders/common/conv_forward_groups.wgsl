@@ -11,6 +11,27 @@ struct Params { batch: u32, time: u32, features: u32, filters: u32, groups: u32,
 @group(0) @binding(5) var<storage, read_write> y: array<f32>;
 @group(0) @binding(6) var<storage, read_write> argmax: array<u32>;
 
+// One work item of both kernels: window `b` and a group of up to 5 filters
+// of one height, from the item's index (group-major, windows fastest).
+struct GroupItem {
+    b: u32, f0: u32, count: u32,
+    span: u32,       // weights per filter: height * features
+    positions: u32,  // time steps the filters slide over
+    x_base: u32,     // the window's first value in x
+    w: array<u32, 5>,
+}
+
+fn group_item(item: u32) -> GroupItem {
+    let group = groups[item / params.batch];
+    let b = item % params.batch;
+    let height = group.x;
+    let span = height * params.features;
+    return GroupItem(
+        b, group.z, group.w, span, params.time - height + 1u, b * params.time * params.features,
+        group_weight_offsets(group, span),
+    );
+}
+
 // Weight offsets of a group's 5 filters of `span` weights each, the last
 // one repeated past the group's count (computed again, not stored).
 fn group_weight_offsets(group: vec4<u32>, span: u32) -> array<u32, 5> {

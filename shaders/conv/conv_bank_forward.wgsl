@@ -31,18 +31,12 @@ fn pool(z: vec4<f32>, t0: u32, last: u32, best: ptr<function, f32>, best_t: ptr<
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) num_groups: vec3<u32>) {
     let idx = linear_index(gid, num_groups);
     if (idx >= params.batch * params.groups) { return; }
-    let group = groups[idx / params.batch];
-    let b = idx % params.batch;
-    let height = group.x;
-    let f0 = group.z;
-    let count = group.w;
+    let it = group_item(idx);
+    let b = it.b; let f0 = it.f0; let count = it.count; let span = it.span; let positions = it.positions;
     let fs = params.features;
-    let span = height * fs;
-    let positions = params.time - height + 1u;
     let last = positions - 1u;
-    let x_base = b * params.time * fs;
-    let offsets = group_weight_offsets(group, span);
-    let w0 = offsets[0]; let w1 = offsets[1]; let w2 = offsets[2]; let w3 = offsets[3]; let w4 = offsets[4];
+    let x_base = it.x_base;
+    let w0 = it.w[0]; let w1 = it.w[1]; let w2 = it.w[2]; let w3 = it.w[3]; let w4 = it.w[4];
 
     // The running maximum of each filter and its first time step.
     var best0 = -3.4028235e38; var best1 = best0; var best2 = best0; var best3 = best0; var best4 = best0;

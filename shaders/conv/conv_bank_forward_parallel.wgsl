@@ -35,17 +35,11 @@ fn main(
 ) {
     let item = wid.x + wid.y * num_groups.x;
     if (item >= params.batch * params.groups) { return; }
-    let group = groups[item / params.batch];
-    let b = item % params.batch;
-    let height = group.x;
-    let f0 = group.z;
-    let count = group.w;
+    let it = group_item(item);
+    let b = it.b; let f0 = it.f0; let count = it.count; let span = it.span; let positions = it.positions;
     let fs = params.features;
-    let span = height * fs;
-    let positions = params.time - height + 1u;
-    let x_base = b * params.time * fs;
-    let offsets = group_weight_offsets(group, span);
-    let w0 = offsets[0]; let w1 = offsets[1]; let w2 = offsets[2]; let w3 = offsets[3]; let w4 = offsets[4];
+    let x_base = it.x_base;
+    let w0 = it.w[0]; let w1 = it.w[1]; let w2 = it.w[2]; let w3 = it.w[3]; let w4 = it.w[4];
 
     let staged = params.time * fs <= STAGE;
     if (staged) {
