@@ -13,6 +13,7 @@ use vdfp_gpu::kernels::dense::{Activation, MatmulShape};
 use vdfp_gpu::nn::counts::ExecutorCounts;
 use vdfp_gpu::nn::cpu_executor::CpuExecutor;
 use vdfp_gpu::nn::executor::Executor;
+use vdfp_gpu::nn::gpu_executor::GpuExecutor;
 use vdfp_gpu::nn::graph::{Graph, Op, Program};
 
 #[test]
@@ -92,8 +93,16 @@ fn the_cpu_twins_and_lavapipe_count_the_same_work_for_the_same_steps() {
                     (agent.executor().counts().since(&before), metrics, action)
                 })
                 .collect();
-        // Which submits a helper thread recorded ahead is lavapipe's own.
-        let counts: Vec<_> = runs.iter().map(|r| ExecutorCounts { recorded_ahead: 0, ..r.0 }).collect();
+        // On wgpu each dependency level is a compute pass (a command buffer)
+        // of its own, with a barrier where wgpu needs one.
+        for run in &runs[1..] {
+            assert_eq!(run.0.compute_passes, run.0.dependency_levels, "{algo}: {:?}", run.0);
+            assert!(run.0.barriers > 0 && run.0.barriers <= run.0.dispatches, "{algo}: {:?}", run.0);
+        }
+        // Which submits a helper thread recorded ahead, and how programs are
+        // cut into passes with barriers, is lavapipe's own.
+        let counts: Vec<_> =
+            runs.iter().map(|r| ExecutorCounts { recorded_ahead: 0, compute_passes: 0, barriers: 0, ..r.0 }).collect();
         assert!(counts[0].dispatches > 0 && counts[0].submits >= 10, "{algo}: {:?}", counts[0]);
         assert_eq!(counts[0], counts[2], "{algo}: CPU twins, then lavapipe without fusion");
         let fused = counts[1];
@@ -153,9 +162,40 @@ fn bench_train_json_reports_the_real_loop_per_executor() {
     assert!(v["submits_per_step"].as_f64().unwrap() >= 2.0, "{v}");
     assert!(v["readback_bytes_per_step"].as_f64().unwrap() >= 4.0, "{v}");
     assert!(v["dispatches_per_step"].as_f64().unwrap() > 10.0, "{v}");
-    // Independent ops share a level: fewer exact barriers than dispatches.
+    // Independent ops share a level: fewer barriers needed than dispatches
+    // (and the CPU twins record none).
     let (barriers, exact) = (v["barriers_per_step"].as_f64().unwrap(), v["exact_barriers_per_step"].as_f64().unwrap());
-    assert!(exact > 0.0 && exact < barriers, "{v}");
+    assert!(exact > 0.0 && exact < v["dispatches_per_step"].as_f64().unwrap() && barriers == 0.0, "{v}");
+}
+
+/// On wgpu a program is recorded level by level, a command buffer per
+/// level, with each tensor in a buffer of its own: a barrier where a level
+/// reads what the one before wrote (or writes what an earlier one read),
+/// none between the dispatches of a level.
+#[test]
+fn lavapipe_puts_a_barrier_only_between_dependency_levels() {
+    let mut g = Graph::new();
+    let [a, b, c, d, e] = ["a", "b", "c", "d", "e"].map(|name| g.tensor(name, 4));
+    let mut p = Program::new("levels");
+    p.push(Op::Fill { out: a, value: 1.0 }); // level 1
+    p.push(Op::Fill { out: d, value: 3.0 }); // level 1
+    p.push(Op::PairwiseForward { a, b, out: c }); // level 2
+    p.push(Op::PairwiseForward { a, b: d, out: e }); // level 2
+    let mut exec = GpuExecutor::new(common::gpu().ctx.clone(), &g).unwrap();
+    exec.set_fusion(false);
+    exec.run(&p).unwrap();
+    let before = exec.counts();
+    exec.run(&p).unwrap();
+    let n = exec.counts().since(&before);
+    assert_eq!((n.dispatches, n.dependency_levels, n.compute_passes), (4, 2, 2), "{n:?}");
+    // Before level 1 (it rewrites a and d, which the last run's level 2
+    // read) and before level 2 (it reads them): two, where one buffer for
+    // every tensor puts one before each of the four dispatches.
+    assert_eq!(n.barriers, 2, "{n:?}");
+    // sigmoid(a) * relu(b): b is never written (zero); d is 3.
+    assert_eq!(exec.download(c).unwrap(), vec![0.0; 4]);
+    let want = 3.0 / (1.0 + (-1.0f32).exp());
+    assert!(exec.download(e).unwrap().iter().all(|v| (v - want).abs() < 1e-6));
 }
 
 /// A program's dependency depth counts the levels its ops fall into: ops
@@ -201,6 +241,12 @@ fn a_fused_vdfp_step_on_halfcheetah_records_at_most_44_dispatches_in_2_submits()
     let per_step = |x: u64| x as f64 / steps as f64;
     assert!(per_step(n.dispatches) <= 44.0, "{} dispatches per step: {n:?}", per_step(n.dispatches));
     assert!(per_step(n.submits) <= 2.0, "{} submits per step: {n:?}", per_step(n.submits));
+    // A barrier where a dependency level begins, and between two dispatches
+    // of one level only where they write one region: the encoder's two
+    // heads' backward passes, whose weight gradients lie in one parameter
+    // set's gradient region (Adam reads it as one tensor), twice a step.
+    assert!(n.barriers <= n.dependency_levels + 2 * steps, "{n:?}");
+    assert!(n.barriers + 10 * steps < n.dispatches, "{n:?}");
 }
 
 /// Recording each program's next command buffer on a helper thread
@@ -236,7 +282,7 @@ fn recording_ahead_trains_bit_for_bit_as_recording_at_each_submit() {
         assert_eq!(ahead.2, at_submit.2, "{algo}: actions");
         assert_eq!(at_submit.0.recorded_ahead, 0, "{algo}");
         // Each program's first run in the window may record inline; every later one was recorded ahead.
-        let programs = ahead.0.compute_passes;
+        let programs = ahead.0.programs;
         assert!(ahead.0.recorded_ahead * 3 >= programs * 2, "{algo}: {:?}", ahead.0);
         assert_eq!(ExecutorCounts { recorded_ahead: 0, ..ahead.0 }, at_submit.0, "{algo}: the same work otherwise");
     }

@@ -166,6 +166,27 @@ fn concat_and_split_round_trip_and_match_twin() {
 }
 
 #[test]
+fn copy_u32_matches_twin_and_rejects_mismatched_lengths() {
+    use rand::Rng;
+    let mut r = rng("copy_u32");
+    let g = gpu();
+    for &n in LENS {
+        let src: Vec<u32> = (0..n).map(|_| r.random::<u32>()).collect();
+        let (ts, td) =
+            (g.ctx.tensor_from_u32("src", &src).unwrap(), g.ctx.tensor_from_u32("dst", &vec![7; n]).unwrap());
+        g.run_one(elementwise::copy_u32(g, &ts, &td).unwrap()).unwrap();
+        let mut want = vec![7; n];
+        elementwise::cpu::copy_u32(&src, &mut want).unwrap();
+        assert_eq!(g.ctx.read_u32(&td).unwrap(), want, "n={n}");
+        assert_eq!(want, src);
+    }
+    let (a, b) = (g.ctx.tensor_from_u32("a", &[1, 2, 3]).unwrap(), g.ctx.tensor_from_u32("b", &[0; 4]).unwrap());
+    let err = elementwise::copy_u32(g, &a, &b).err().expect("lengths differ").to_string();
+    assert!(err.contains("elementwise/copy_u32"), "{err}");
+    assert!(elementwise::cpu::copy_u32(&[1, 2, 3], &mut [0; 4]).is_err());
+}
+
+#[test]
 fn rng_kernel_draws_the_twins_numbers() {
     let g = gpu();
     let key = RngKey { seed: 1234, stream: 7, counter_slot: 1 };

@@ -181,6 +181,40 @@ fn prefetching_the_next_batch_gives_the_same_bits_as_not() {
     }
 }
 
+/// Several return-model updates in one submit (an episode end's, each
+/// batch in an upload slot of its own) train exactly as one submit per
+/// update, on the twins and on lavapipe: the same parameters bit for bit.
+#[test]
+fn return_updates_batched_in_one_submit_match_one_submit_each() {
+    use vdfp_gpu::algo::trainer::Agent;
+    use vdfp_gpu::algo::vdfp_model::RETURN_UPDATES_PER_SUBMIT;
+    let indices: Vec<u64> = (0..RETURN_UPDATES_PER_SUBMIT as u64 + 5).map(|i| 7 * i + 3).collect();
+    for device in [DeviceChoice::Cpu, DeviceChoice::CpuAdapter] {
+        let run = |batched: bool| {
+            let config = tiny(&[]);
+            let mut agent = VdfpAgent::new(&config, &|g: &Graph| executor(device, g)).unwrap();
+            agent.fill_replay_synthetic(5);
+            let before = agent.executor().counts();
+            if batched {
+                agent.train_return_models(&indices).unwrap();
+            } else {
+                for &i in &indices {
+                    agent.train_return_models(&[i]).unwrap();
+                }
+            }
+            let submits = agent.executor().counts().since(&before).submits;
+            (agent.parameters().unwrap(), agent.return_updates(), submits)
+        };
+        let ((batched, n_batched, submits_batched), (single, n_single, submits_single)) = (run(true), run(false));
+        assert_eq!((n_batched, n_single), (indices.len() as u64, indices.len() as u64));
+        // One submit per RETURN_UPDATES_PER_SUBMIT updates, against one each.
+        assert_eq!((submits_batched, submits_single), (2, indices.len() as u64), "{device:?}");
+        for ((name, x), (_, y)) in batched.iter().zip(&single) {
+            assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "{device:?}: {name} differs");
+        }
+    }
+}
+
 /// Both return schedules run one return-model update per `return_every`
 /// training steps; the episode-end one runs an episode's share when it is
 /// stored, so none has run mid-episode and all have after it.

@@ -7,19 +7,24 @@
 //   z = mu + exp(clamp(log_sigma, lo, hi)) * clamp(normal(key, i), -clip, clip),
 //   with the noise stored in eps (reparam_forward.wgsl).
 // One workgroup, as kl_normal's sum is one workgroup's reduction; every
-// tensor is an offset into one bound range of the arena.
+// tensor has its own binding.
 #include "common/rng.wgsl"
 #include "common/kl_element.wgsl"
 
 struct Params {
     rows: u32, cols: u32, lo: f32, hi: f32,
     weight: f32, noise_clip: f32, seed: u32, stream: u32,
-    counter_slot: u32, mu: u32, log_sigma: u32, dmu: u32,
-    dlog_sigma: u32, loss: u32, z: u32, eps: u32,
+    counter_slot: u32, _p0: u32, _p1: u32, _p2: u32,
 }
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> counters: array<u32>;
-@group(0) @binding(2) var<storage, read_write> data: array<f32>;
+@group(0) @binding(2) var<storage, read> mu: array<f32>;
+@group(0) @binding(3) var<storage, read> log_sigma: array<f32>;
+@group(0) @binding(4) var<storage, read_write> dmu: array<f32>;
+@group(0) @binding(5) var<storage, read_write> dlog_sigma: array<f32>;
+@group(0) @binding(6) var<storage, read_write> loss: array<f32>;
+@group(0) @binding(7) var<storage, read_write> z: array<f32>;
+@group(0) @binding(8) var<storage, read_write> eps: array<f32>;
 
 var<workgroup> partial: array<f32, {{WG}}>;
 
@@ -30,15 +35,15 @@ fn main(@builtin(local_invocation_index) lid: u32) {
     let counter = counters[params.counter_slot];
     var acc = 0.0;
     for (var i = lid; i < len; i += {{WG}}u) {
-        let m = data[params.mu + i];
-        let raw = data[params.log_sigma + i];
+        let m = mu[i];
+        let raw = log_sigma[i];
         let kl = kl_element(m, raw, params.lo, params.hi, scale);
         acc += kl.term;
-        data[params.dmu + i] = kl.dmu;
-        data[params.dlog_sigma + i] = kl.dlog_sigma;
+        dmu[i] = kl.dmu;
+        dlog_sigma[i] = kl.dlog_sigma;
         let e = clamp(rng_normal(params.seed, params.stream, counter, i), -params.noise_clip, params.noise_clip);
-        data[params.eps + i] = e;
-        data[params.z + i] = m + exp(clamp(raw, params.lo, params.hi)) * e;
+        eps[i] = e;
+        z[i] = m + exp(clamp(raw, params.lo, params.hi)) * e;
     }
     partial[lid] = acc;
     workgroupBarrier();
@@ -46,5 +51,5 @@ fn main(@builtin(local_invocation_index) lid: u32) {
         if (lid < stride) { partial[lid] += partial[lid + stride]; }
         workgroupBarrier();
     }
-    if (lid == 0u) { data[params.loss] = scale * partial[0]; }
+    if (lid == 0u) { loss[0] = scale * partial[0]; }
 }

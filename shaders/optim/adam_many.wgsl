@@ -1,11 +1,11 @@
 // optim/adam over up to four parameter sets in one dispatch (see
 // `nn::fusion`): invocation i updates the set whose range of the flattened
-// parameters holds it, with that set's settings and step counter. Tensors
-// are offsets into one bound range of the arena.
+// parameters holds it, with that set's settings and step counter. Each set's
+// parameters, gradient and moments are bindings of their own; a dispatch of
+// fewer sets binds its first set's tensors in the unused slots.
 #include "common/index.wgsl"
 
 struct Set {
-    param: u32, grad: u32, m: u32, v: u32,
     len: u32, counter_slot: u32, first: u32, _p0: u32,
     lr: f32, beta1: f32, beta2: f32, eps: f32,
     log_beta1: f32, log_beta2: f32, _p1: f32, _p2: f32,
@@ -13,9 +13,16 @@ struct Set {
 struct Params { count: u32, total: u32, _p0: u32, _p1: u32, sets: array<Set, 4> }
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> counters: array<u32>;
-@group(0) @binding(2) var<storage, read_write> data: array<f32>;
+#include "common/adam_bindings.wgsl" K=0 B0=2 B1=3 B2=4 B3=5
+#include "common/adam_bindings.wgsl" K=1 B0=6 B1=7 B2=8 B3=9
+#include "common/adam_bindings.wgsl" K=2 B0=10 B1=11 B2=12 B3=13
+#include "common/adam_bindings.wgsl" K=3 B0=14 B1=15 B2=16 B3=17
 
 #include "common/adam_bias.wgsl"
+#include "common/adam_set.wgsl" K=0
+#include "common/adam_set.wgsl" K=1
+#include "common/adam_set.wgsl" K=2
+#include "common/adam_set.wgsl" K=3
 
 @compute @workgroup_size({{WG}})
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
@@ -28,12 +35,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let s = params.sets[k];
     let e = i - s.first;
     let t = f32(max(counters[s.counter_slot], 1u));
-    let g = data[s.grad + e];
-    let m_new = s.beta1 * data[s.m + e] + (1.0 - s.beta1) * g;
-    let v_new = s.beta2 * data[s.v + e] + (1.0 - s.beta2) * g * g;
-    data[s.m + e] = m_new;
-    data[s.v + e] = v_new;
-    let m_hat = m_new / one_minus_pow(s.log_beta1, t);
-    let v_hat = v_new / one_minus_pow(s.log_beta2, t);
-    data[s.param + e] = data[s.param + e] - s.lr * m_hat / (sqrt(v_hat) + s.eps);
+    switch k {
+        case 0u: { adam_set_0(s, e, t); }
+        case 1u: { adam_set_1(s, e, t); }
+        case 2u: { adam_set_2(s, e, t); }
+        default: { adam_set_3(s, e, t); }
+    }
 }

@@ -29,7 +29,7 @@ use super::trainer::{
     Agent, AgentState, EpisodeData, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, TrainError,
     init_param_sets, load_param_sets, policy_row_by_row, save_param_sets, saved_counter,
 };
-use super::vdfp_model::{BatchSource, StepPlan, VdfpDims, VdfpModel};
+use super::vdfp_model::{BatchSource, RETURN_UPDATES_PER_SUBMIT, StepPlan, VdfpDims, VdfpModel};
 use crate::config::RunConfig;
 use crate::env::{Task, TaskKind, TaskParams};
 use crate::nn::executor::Executor;
@@ -219,16 +219,30 @@ impl VdfpAgent {
     }
 
     pub(crate) fn train_return_model(&mut self, index: u64) -> Result<(), TrainError> {
-        if self.replay.windows() == 0 {
+        self.train_return_models(&[index])
+    }
+
+    /// Return-model updates on batches `indices`, in order, up to
+    /// `RETURN_UPDATES_PER_SUBMIT` in one submit: each batch uploaded to a
+    /// slot of its own (see `VdfpModel::return_updates`).
+    pub fn train_return_models(&mut self, indices: &[u64]) -> Result<(), TrainError> {
+        if self.replay.windows() == 0 || indices.is_empty() {
             // No episode has outlasted vdfp.min_window yet: wait for data.
             return Ok(());
         }
-        self.upload_batch_positions(PURPOSE_RETURN_BATCH, index)?;
-        self.exec.run(&self.model.gather_then_train_return)?;
-        self.prefetched = None; // f changed: a prefetched code is stale
-        self.return_targets_mean =
-            self.batch.returns.iter().map(|&x| x as f64).sum::<f64>() / self.batch.returns.len().max(1) as f64;
-        self.return_updates += 1;
+        for chunk in indices.chunks(RETURN_UPDATES_PER_SUBMIT) {
+            for (slot, &index) in self.model.return_slots.clone().iter().zip(chunk) {
+                self.sample_batch(PURPOSE_RETURN_BATCH, index);
+                self.exec.upload_u32(slot.starts, &self.batch.starts)?;
+                self.exec.upload_u32(slot.lengths, &self.batch.lengths)?;
+                self.exec.upload(slot.returns, &self.batch.returns)?;
+                self.return_targets_mean =
+                    self.batch.returns.iter().map(|&x| x as f64).sum::<f64>() / self.batch.returns.len().max(1) as f64;
+            }
+            self.exec.run(&self.model.return_updates[chunk.len() - 1])?;
+            self.prefetched = None; // f changed: a prefetched code is stale
+            self.return_updates += chunk.len() as u64;
+        }
         Ok(())
     }
 }
@@ -296,16 +310,15 @@ impl Agent for VdfpAgent {
             // episode's steps, as the authors count them (not len / every).
             let first = step - episode.rewards.len() as u64;
             let updates = (first + 1..=step).filter(|s| s.is_multiple_of(v.pretrain_return_every)).count() as u64;
-            for k in 0..updates {
-                self.train_return_model(step * 1000 + k)?;
-            }
+            let indices: Vec<u64> = (0..updates).map(|k| step * 1000 + k).collect();
+            self.train_return_models(&indices)?;
         } else if v.return_schedule == ReturnSchedule::EpisodeEnd {
             // The updates the interleaved schedule would run on this
             // episode's steps (the same batch indices), now that it is stored.
             let first = step - episode.rewards.len() as u64;
-            for s in (first.max(v.pretrain_until)..step).filter(|s| s.is_multiple_of(v.return_every)) {
-                self.train_return_model(s)?;
-            }
+            let indices: Vec<u64> =
+                (first.max(v.pretrain_until)..step).filter(|s| s.is_multiple_of(v.return_every)).collect();
+            self.train_return_models(&indices)?;
         }
         Ok(())
     }

@@ -37,7 +37,7 @@ use crate::kernels::loss::LogSigmaClip;
 use crate::kernels::optim::AdamConfig;
 use crate::kernels::rng::RngKey;
 use crate::nn::autodiff::Tape;
-use crate::nn::graph::{Graph, Op, Program, T};
+use crate::nn::graph::{Graph, Op, Program, T, U};
 use crate::nn::layers::{Dense, ParamSet, ParamSetBuilder, actor_builder, mlp_builder};
 use crate::nn::lstm::{Lstm, LstmActs, lstm_params};
 
@@ -98,6 +98,17 @@ pub struct VdfpIo {
     pub actor_actions: T,
 }
 
+/// Most return-model updates one submit runs (see `VdfpModel::return_updates`).
+pub const RETURN_UPDATES_PER_SUBMIT: usize = 20;
+
+/// Where one return-model update's batch is uploaded.
+#[derive(Clone, Copy, Debug)]
+pub struct ReturnSlot {
+    pub starts: U,
+    pub lengths: U,
+    pub returns: T,
+}
+
 /// The graph, its programs and the parameter sets.
 pub struct VdfpModel {
     pub dims: VdfpDims,
@@ -112,8 +123,14 @@ pub struct VdfpModel {
     /// Gathers the sampled windows, their conditions and states from the replay's ring.
     pub gather: Program,
     pub train_return: Program,
-    /// `gather` then `train_return`: a return-model update on uploaded batch positions, one submit.
-    pub gather_then_train_return: Program,
+    /// Upload slots for the batches of several return-model updates in one
+    /// submit (an episode end's): uploads to one tensor all land before the
+    /// next submit, so each update of a submit needs a slot of its own.
+    pub return_slots: Vec<ReturnSlot>,
+    /// `return_updates[k - 1]` runs k return-model updates, update i on
+    /// `return_slots[i]`'s batch: its lengths and returns copied to where
+    /// `train_return` reads them, its windows gathered, then `train_return`.
+    pub return_updates: Vec<Program>,
     /// The predictor's loss and gradients (no optimiser step).
     pub train_vae: Program,
     /// `train_vae` then the predictor's Adam step: a pre-training step.
@@ -496,7 +513,32 @@ impl VdfpModel {
             })
             .collect();
         let vae_step = Program::concat("vae_step", &[&train_vae, &vae_adam]);
-        let gather_then_train_return = Program::concat("gather_then_train_return", &[&gather, &train_return]);
+        let return_slots: Vec<ReturnSlot> = (0..RETURN_UPDATES_PER_SUBMIT)
+            .map(|i| ReturnSlot {
+                starts: g.u32_tensor(b),
+                lengths: g.u32_tensor(b),
+                returns: g.tensor(format!("in.return_slot{i}.returns"), b),
+            })
+            .collect();
+        let slot_update = |slot: &ReturnSlot| {
+            let mut p = Program::new("return update on a slot");
+            p.push(Op::CopyU32 { src: slot.lengths, dst: io.window_lengths });
+            p.push(Op::CopyCols { src: slot.returns, dst: io.returns, shape: CopyCols::all(b) });
+            p.push(Op::GatherWindows {
+                steps: io.replay_steps,
+                starts: slot.starts,
+                lengths: slot.lengths,
+                windows: io.windows,
+                conditions: io.conditions,
+                states: io.states,
+                shape,
+            });
+            Program::concat("return update on a slot", &[&p, &train_return])
+        };
+        let slot_updates: Vec<Program> = return_slots.iter().map(slot_update).collect();
+        let return_updates = (1..=RETURN_UPDATES_PER_SUBMIT)
+            .map(|k| Program::concat("return_updates", &slot_updates[..k].iter().collect::<Vec<_>>()))
+            .collect();
         let eval_act = BatchedPolicy::mlp(&mut g, &actor_layers, s, dims.eval_rows);
         Ok(VdfpModel {
             dims,
@@ -509,7 +551,8 @@ impl VdfpModel {
             eval_act,
             gather,
             train_return,
-            gather_then_train_return,
+            return_slots,
+            return_updates,
             train_vae,
             vae_step,
             train_actor,

@@ -143,11 +143,12 @@ pub struct LoopTiming {
     pub seconds: f64,
     pub steps_per_s: f64,
     pub dispatches_per_step: f64,
-    /// Barriers as wgpu records them today: one between every two
-    /// dispatches of a pass (every binding is read-write into one buffer).
+    /// Barrier points as a wgpu executor records the step, by wgpu's rules
+    /// from each dispatch's bindings (`DispatchList::barrier_points`); none
+    /// on the CPU twins.
     pub barriers_per_step: f64,
-    /// Barriers the step's dependencies need: one between every two levels
-    /// of a pass's dependency graph (`OpGraph::depth`).
+    /// Barriers the step's dependencies need: one before every level of a
+    /// program's dependency graph but the first (`OpGraph::depth`).
     pub exact_barriers_per_step: f64,
     pub compute_passes_per_step: f64,
     pub submits_per_step: f64,
@@ -260,8 +261,8 @@ pub fn time_train_loop(config: &RunConfig, device: DeviceChoice, seconds: f64, g
         seconds: elapsed,
         steps_per_s: steps as f64 / elapsed,
         dispatches_per_step: per_step(counts.dispatches),
-        barriers_per_step: per_step(counts.dispatches - counts.compute_passes),
-        exact_barriers_per_step: per_step(counts.dependency_levels - counts.compute_passes),
+        barriers_per_step: per_step(counts.barriers),
+        exact_barriers_per_step: per_step(counts.dependency_levels - counts.programs),
         compute_passes_per_step: per_step(counts.compute_passes),
         submits_per_step: per_step(counts.submits),
         uploads_per_step: per_step(counts.uploads),

@@ -1,6 +1,16 @@
 //! Pipelines built once, bind groups built once, and a [`DispatchList`]: a fixed
-//! list of kernel invocations recorded into one command encoder and submitted
+//! list of kernel invocations recorded into command buffers and submitted
 //! with one `submit`, step after step (the closest wgpu gets to CUDA graphs).
+//!
+//! Barriers: wgpu tracks each buffer's use, and before a dispatch it puts a
+//! barrier wherever a buffer bound there was written earlier in the command
+//! buffer, or is written there after an earlier use. A barrier waits for
+//! all the work before it, so within one command buffer a level of
+//! independent dispatches whose inputs were written earlier would still run
+//! one at a time. A list ordered by dependency level is therefore recorded
+//! as one command buffer per level: wgpu resolves a command buffer's first
+//! use of each buffer at the submit, in one barrier before it, so a level
+//! costs one barrier and its dispatches run together.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -14,6 +24,8 @@ use crate::gpu::{GpuContext, GpuTensor};
 /// A compiled kernel: pipeline, bind group layout and what naga said about it.
 pub struct Kernel {
     pub name: &'static str,
+    /// The defines it was composed with.
+    pub defines: Vec<(String, String)>,
     pub pipeline: wgpu::ComputePipeline,
     pub layout: wgpu::BindGroupLayout,
     pub reflection: Reflection,
@@ -24,12 +36,21 @@ pub struct Dispatch {
     pub kernel: Arc<Kernel>,
     pub bind_group: wgpu::BindGroup,
     pub workgroups: [u32; 3],
+    /// The storage buffers it binds, each once: (identity, written).
+    pub uses: Vec<(BufferId, bool)>,
 }
 
-/// A fixed list of dispatches, replayed as one compute pass.
+/// A buffer's identity (its allocation's address), for barrier accounting.
+pub type BufferId = usize;
+
+/// A fixed list of dispatches, replayed in one submit.
 #[derive(Default)]
 pub struct DispatchList {
     pub dispatches: Vec<Dispatch>,
+    /// Where each dependency level starts in `dispatches` (ascending, from 0),
+    /// each recorded as a command buffer of its own; empty: one command
+    /// buffer for the whole list.
+    pub level_starts: Vec<usize>,
 }
 
 impl DispatchList {
@@ -47,16 +68,84 @@ impl DispatchList {
         self
     }
 
-    /// Records every dispatch, in order, into one compute pass of `encoder`.
-    /// wgpu orders storage writes between dispatches of a pass.
-    pub fn record(&self, encoder: &mut wgpu::CommandEncoder) {
-        let mut pass =
-            encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("program"), timestamp_writes: None });
-        for d in &self.dispatches {
-            pass.set_pipeline(&d.kernel.pipeline);
-            pass.set_bind_group(0, &d.bind_group, &[]);
-            pass.dispatch_workgroups(d.workgroups[0], d.workgroups[1], d.workgroups[2]);
+    /// `dispatches` ordered by their dependency `levels` (one per dispatch;
+    /// a dispatch's level is above every level it waits for), stably within
+    /// a level, with a command buffer per level.
+    pub fn by_level(dispatches: Vec<Dispatch>, levels: &[usize]) -> Self {
+        assert_eq!(dispatches.len(), levels.len(), "a level per dispatch");
+        let mut order: Vec<(usize, Dispatch)> = levels.iter().copied().zip(dispatches).collect();
+        order.sort_by_key(|(level, _)| *level);
+        let level_starts = (0..order.len()).filter(|&i| i == 0 || order[i].0 != order[i - 1].0).collect();
+        DispatchList { dispatches: order.into_iter().map(|(_, d)| d).collect(), level_starts }
+    }
+
+    /// The dispatches of each command buffer, in order.
+    fn command_buffers(&self) -> impl Iterator<Item = &[Dispatch]> {
+        let starts: &[usize] = if self.level_starts.is_empty() { &[0] } else { &self.level_starts };
+        let ends = starts.iter().skip(1).copied().chain([self.dispatches.len()]);
+        starts.iter().zip(ends).map(|(&a, b)| &self.dispatches[a..b]).filter(|ds| !ds.is_empty())
+    }
+
+    /// Records the list: one command buffer per level, one compute pass each.
+    /// wgpu orders storage writes between dispatches of a pass, and between
+    /// command buffers of a submit.
+    pub fn record(&self, device: &wgpu::Device) -> Vec<wgpu::CommandBuffer> {
+        self.command_buffers()
+            .map(|dispatches| {
+                let mut encoder =
+                    device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("level") });
+                {
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some("level"),
+                        timestamp_writes: None,
+                    });
+                    for d in dispatches {
+                        pass.set_pipeline(&d.kernel.pipeline);
+                        pass.set_bind_group(0, &d.bind_group, &[]);
+                        pass.dispatch_workgroups(d.workgroups[0], d.workgroups[1], d.workgroups[2]);
+                    }
+                }
+                encoder.finish()
+            })
+            .collect()
+    }
+
+    /// How many command buffers [`record`](Self::record) makes.
+    pub fn command_buffer_count(&self) -> usize {
+        self.command_buffers().count()
+    }
+
+    /// The barrier points one run of the list has, replayed step after
+    /// step, by wgpu's rules (see the module docs): a barrier before a
+    /// command buffer where a buffer it uses first was written by the run
+    /// before it, or is written after an earlier use; and one before a
+    /// dispatch where a buffer it binds was written earlier in the same
+    /// command buffer, or is written after an earlier use there. Read-only
+    /// use after read-only use needs none.
+    pub fn barrier_points(&self) -> usize {
+        // Uses after the previous command buffers (after a run before this one, at first).
+        let mut device: HashMap<BufferId, bool> = HashMap::new();
+        let mut points = 0;
+        // Before the first run nothing is known: the steady state is the second run's.
+        for _run in 0..2 {
+            points = 0;
+            for dispatches in self.command_buffers() {
+                let mut first: HashMap<BufferId, bool> = HashMap::new();
+                let mut last: HashMap<BufferId, bool> = HashMap::new();
+                for d in dispatches {
+                    let hazard = d.uses.iter().any(|(b, w)| last.get(b).is_some_and(|&was_w| was_w || *w));
+                    points += hazard as usize;
+                    for &(b, w) in &d.uses {
+                        first.entry(b).or_insert(w);
+                        last.insert(b, w);
+                    }
+                }
+                let hazard = first.iter().any(|(b, w)| device.get(b).is_some_and(|&was_w| was_w || *w));
+                points += hazard as usize;
+                device.extend(last);
+            }
         }
+        points
     }
 }
 
@@ -64,30 +153,15 @@ impl DispatchList {
 pub struct Gpu {
     pub ctx: Arc<GpuContext>,
     cache: Mutex<HashMap<String, Arc<Kernel>>>,
-    /// Compile every storage binding as `read_write` (see [`Gpu::for_arena`]).
-    all_read_write: bool,
 }
 
 impl Gpu {
     pub fn new(ctx: Arc<GpuContext>) -> Self {
-        Gpu { ctx, cache: Mutex::new(HashMap::new()), all_read_write: false }
-    }
-
-    /// A `Gpu` whose kernels bind views of one shared buffer: WebGPU forbids
-    /// binding one buffer read-only and read-write in the same dispatch, but
-    /// allows several read-write bindings, so every storage binding is
-    /// compiled `read_write` (the kernels themselves are unchanged).
-    pub fn for_arena(ctx: Arc<GpuContext>) -> Self {
-        Gpu { ctx, cache: Mutex::new(HashMap::new()), all_read_write: true }
+        Gpu { ctx, cache: Mutex::new(HashMap::new()) }
     }
 
     /// The compiled kernel `name` with `defines`, compiled on first use.
     pub fn kernel(&self, name: &'static str, defines: &[(&str, String)]) -> Result<Arc<Kernel>> {
-        let mut defines = defines.to_vec();
-        if self.all_read_write {
-            defines.push((shader::ALL_READ_WRITE, "1".into()));
-        }
-        let defines = &defines[..];
         let key = format!("{name}{defines:?}");
         if let Some(k) = self.cache.lock().expect("pipeline cache").get(&key) {
             return Ok(k.clone());
@@ -155,16 +229,39 @@ impl Gpu {
                 compilation_options: Default::default(),
                 cache: None,
             });
-            Kernel { name: def.name, pipeline, layout, reflection }
+            Kernel {
+                name: def.name,
+                defines: defines.iter().map(|(k, v)| (k.to_string(), v.clone())).collect(),
+                pipeline,
+                layout,
+                reflection,
+            }
         })?;
         let kernel = Arc::new(kernel);
         self.cache.lock().expect("pipeline cache").insert(key, kernel.clone());
         Ok(kernel)
     }
 
+    /// `kernel` with every storage binding compiled `read_write`: WebGPU
+    /// forbids binding one buffer read-only and read-write in one dispatch
+    /// but allows several read-write bindings, so a dispatch that reads one
+    /// part of a buffer and writes another (an LSTM step over one sequence
+    /// tensor) binds this variant.
+    fn all_read_write(&self, kernel: &Arc<Kernel>) -> Result<Arc<Kernel>> {
+        let mut defines: Vec<(&str, String)> = kernel.defines.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
+        if defines.iter().any(|(k, _)| *k == shader::ALL_READ_WRITE) {
+            return Ok(kernel.clone());
+        }
+        defines.push((shader::ALL_READ_WRITE, "1".into()));
+        self.kernel(kernel.name, &defines)
+    }
+
     /// Builds one dispatch: `params` goes to binding 0 (a uniform made here, once),
     /// `buffers` to bindings 1.. in order. Checks the uniform's size and the
     /// number and access of the buffers against the shader's reflection.
+    /// Each buffer is bound as the shader declares it (read-only where it
+    /// only reads), but where one buffer is bound both ways the dispatch
+    /// takes the kernel's all-read-write variant.
     pub fn dispatch<P: bytemuck::Pod>(
         &self,
         kernel: &Arc<Kernel>,
@@ -205,6 +302,22 @@ impl Gpu {
                 limit: max as u64,
             });
         }
+        let writes = |kernel: &Kernel, i: usize| {
+            matches!(kernel.reflection.bindings[i + 1], BindingKind::Storage { read_only: false })
+        };
+        let same = |a: &GpuTensor, b: &GpuTensor| Arc::ptr_eq(&a.buffer, &b.buffer);
+        let mixed = buffers.iter().enumerate().any(|(i, a)| {
+            buffers.iter().enumerate().any(|(j, b)| same(a, b) && writes(kernel, i) && !writes(kernel, j))
+        });
+        let kernel = if mixed { &self.all_read_write(kernel)? } else { kernel };
+        let mut uses: Vec<(BufferId, bool)> = Vec::new();
+        for (i, t) in buffers.iter().enumerate() {
+            let id = Arc::as_ptr(&t.buffer) as BufferId;
+            match uses.iter_mut().find(|(b, _)| *b == id) {
+                Some((_, w)) => *w |= writes(kernel, i),
+                None => uses.push((id, writes(kernel, i))),
+            }
+        }
         let device = &self.ctx.device;
         self.ctx.scoped(&format!("binding buffers of {name}"), || {
             let uniform = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -224,7 +337,7 @@ impl Gpu {
                 layout: &kernel.layout,
                 entries: &entries,
             });
-            Dispatch { kernel: kernel.clone(), bind_group, workgroups }
+            Dispatch { kernel: kernel.clone(), bind_group, workgroups, uses }
         })
     }
 
@@ -242,13 +355,10 @@ impl Gpu {
         self.ctx.wait()
     }
 
-    /// Records `program` into one encoder and submits it without waiting.
+    /// Records `program` and submits it without waiting.
     pub fn submit(&self, program: &DispatchList) -> Result<()> {
         self.ctx.scoped("submitting a program", || {
-            let mut encoder =
-                self.ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
-            program.record(&mut encoder);
-            self.ctx.queue.submit([encoder.finish()]);
+            self.ctx.queue.submit(program.record(&self.ctx.device));
         })
     }
 

@@ -14,7 +14,7 @@ use std::thread::JoinHandle;
 use crate::error::{Error, Result};
 use crate::gpu::DispatchList;
 
-type Recorded = (u64, std::result::Result<wgpu::CommandBuffer, String>);
+type Recorded = (u64, std::result::Result<Vec<wgpu::CommandBuffer>, String>);
 
 /// A helper thread that records [`DispatchList`]s into command buffers, keyed by program.
 pub struct Recorder {
@@ -22,7 +22,7 @@ pub struct Recorder {
     done: Receiver<Recorded>,
     /// Asked for and not yet received.
     pending: HashSet<u64>,
-    ready: HashMap<u64, std::result::Result<wgpu::CommandBuffer, String>>,
+    ready: HashMap<u64, std::result::Result<Vec<wgpu::CommandBuffer>, String>>,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -35,10 +35,7 @@ impl Recorder {
             .spawn(move || {
                 for (id, list) in job_rx {
                     let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
-                    let mut encoder =
-                        device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("step") });
-                    list.record(&mut encoder);
-                    let buffer = encoder.finish();
+                    let buffer = list.record(&device);
                     let recorded = match pollster::block_on(validation.pop()) {
                         Some(e) => Err(e.to_string()),
                         None => Ok(buffer),
@@ -65,9 +62,9 @@ impl Recorder {
         }
     }
 
-    /// Program `id`'s command buffer if one was asked for, waiting for the
-    /// helper where it is still recording it.
-    pub fn take(&mut self, id: u64) -> Result<Option<wgpu::CommandBuffer>> {
+    /// Program `id`'s command buffers if they were asked for, waiting for the
+    /// helper where it is still recording them.
+    pub fn take(&mut self, id: u64) -> Result<Option<Vec<wgpu::CommandBuffer>>> {
         while !self.ready.contains_key(&id) && self.pending.contains(&id) {
             let Ok((got, recorded)) = self.done.recv() else {
                 // The helper is gone: record inline from now on.

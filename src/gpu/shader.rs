@@ -43,6 +43,7 @@ shaders!(
     "elementwise/pairwise_backward",
     "elementwise/copy_cols",
     "elementwise/copy_cols_many",
+    "elementwise/copy_u32",
     "elementwise/dropout",
     "elementwise/minimum",
     "elementwise/add_clamp",
@@ -91,6 +92,18 @@ const COMMON: &[ShaderDef] = &[
         name: "common/conv_forward_groups.wgsl",
         source: include_str!("../../shaders/common/conv_forward_groups.wgsl"),
     },
+    ShaderDef { name: "common/mlp_layer.wgsl", source: include_str!("../../shaders/common/mlp_layer.wgsl") },
+    ShaderDef { name: "common/adam_set.wgsl", source: include_str!("../../shaders/common/adam_set.wgsl") },
+    ShaderDef { name: "common/adam_bindings.wgsl", source: include_str!("../../shaders/common/adam_bindings.wgsl") },
+    ShaderDef { name: "common/copy_cols_slot.wgsl", source: include_str!("../../shaders/common/copy_cols_slot.wgsl") },
+    ShaderDef {
+        name: "common/pairwise_product.wgsl",
+        source: include_str!("../../shaders/common/pairwise_product.wgsl"),
+    },
+    ShaderDef {
+        name: "common/pairwise_product_vec4.wgsl",
+        source: include_str!("../../shaders/common/pairwise_product_vec4.wgsl"),
+    },
     ShaderDef {
         name: "common/linear_backward_params.wgsl",
         source: include_str!("../../shaders/common/linear_backward_params.wgsl"),
@@ -111,19 +124,30 @@ pub fn kernel_def(name: &str) -> Result<ShaderDef> {
 
 /// Resolves includes and fills placeholders. `WG` defaults to [`WORKGROUP_SIZE`];
 /// `defines` adds or overrides others. Any placeholder left unfilled is an error.
-/// Define that turns every `var<storage, read>` into `read_write` (for kernels over one arena buffer).
+/// Define that turns every `var<storage, read>` into `read_write` (for a dispatch that binds one buffer both ways).
 pub const ALL_READ_WRITE: &str = "ALL_READ_WRITE";
 
 pub fn compose(def: &ShaderDef, defines: &[(&str, String)]) -> Result<String> {
     let mut text = String::with_capacity(def.source.len() + 2048);
     for line in def.source.lines() {
         if let Some(rest) = line.trim().strip_prefix("#include") {
-            let path = rest.trim().trim_matches('"');
+            // `#include "common/x.wgsl" K=v ...`: the file, with `{{K}}` filled by v
+            // (a template included once per slot, as for kernels with one binding per slot).
+            let mut words = rest.split_whitespace();
+            let path = words.next().unwrap_or("").trim_matches('"');
             let common = COMMON
                 .iter()
                 .find(|c| c.name == path)
                 .ok_or_else(|| Error::Shader { name: def.name.into(), message: format!("unknown include {path:?}") })?;
-            text.push_str(common.source);
+            let mut source = common.source.to_string();
+            for word in words {
+                let (key, value) = word.split_once('=').ok_or_else(|| Error::Shader {
+                    name: def.name.into(),
+                    message: format!("include argument {word:?} of {path:?} is not KEY=value"),
+                })?;
+                source = source.replace(&format!("{{{{{key}}}}}"), value);
+            }
+            text.push_str(&source);
         } else {
             text.push_str(line);
         }

@@ -46,8 +46,8 @@ pub enum Work<'a> {
     Nothing,
     /// A program, recorded into the readback's encoder.
     Record(&'a crate::gpu::DispatchList),
-    /// A program's command buffer, recorded ahead ([`crate::gpu::recorder`]).
-    Recorded(wgpu::CommandBuffer),
+    /// A program's command buffers, recorded ahead ([`crate::gpu::recorder`]).
+    Recorded(Vec<wgpu::CommandBuffer>),
 }
 
 impl GpuContext {
@@ -193,12 +193,9 @@ impl GpuContext {
         let staging = self.take_staging(total);
         let mut encoder = self.device.create_command_encoder(&Default::default());
         let recorded = match work {
-            Work::Nothing => None,
-            Work::Record(list) => {
-                list.record(&mut encoder);
-                None
-            }
-            Work::Recorded(buffer) => Some(buffer),
+            Work::Nothing => Vec::new(),
+            Work::Record(list) => list.record(&self.device),
+            Work::Recorded(buffers) => buffers,
         };
         let mut at = 0;
         for t in ts {

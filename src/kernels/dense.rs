@@ -305,25 +305,24 @@ pub const MLP_FORWARD_MAX_ROWS: usize = 64;
 pub const MLP_FORWARD_MAX_WIDTH: usize = 1024;
 
 /// A chain of dense layers over a few rows as one dispatch
-/// (`linear/mlp_forward`). Every position is an offset in floats into
-/// `data`, one view of the arena range holding all the tensors.
-#[derive(Clone, Debug, PartialEq)]
-pub struct MlpForward {
+/// (`linear/mlp_forward`), each tensor bound on its own.
+#[derive(Clone, Debug)]
+pub struct MlpForward<'a> {
     pub rows: usize,
-    pub x: usize,
-    pub layers: Vec<MlpLayer>,
-    pub copy: Option<MlpCopy>,
+    pub x: &'a GpuTensor,
+    pub layers: Vec<MlpLayer<'a>>,
+    pub copy: Option<MlpCopy<'a>>,
 }
 
 /// One layer of an [`MlpForward`]: `c = act(input w + bias)`, `w` is `[k, n]`,
 /// or `[n, k]` read transposed. The input is the previous layer's output
 /// (the chain's `x` for the first), or the previous layer's own input for a
 /// sibling (a second head on the same features).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct MlpLayer {
-    pub w: usize,
-    pub bias: Option<usize>,
-    pub c: usize,
+#[derive(Clone, Copy, Debug)]
+pub struct MlpLayer<'a> {
+    pub w: &'a GpuTensor,
+    pub bias: Option<&'a GpuTensor>,
+    pub c: &'a GpuTensor,
     pub k: usize,
     pub n: usize,
     pub act: Activation,
@@ -332,12 +331,13 @@ pub struct MlpLayer {
 }
 
 /// The last layer's columns `src_col..src_col + cols` copied (or added) to
-/// `dst + row * dst_stride`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct MlpCopy {
+/// `dst[row * dst_stride + dst_col..]`.
+#[derive(Clone, Copy, Debug)]
+pub struct MlpCopy<'a> {
     pub cols: usize,
     pub src_col: usize,
-    pub dst: usize,
+    pub dst: &'a GpuTensor,
+    pub dst_col: usize,
     pub dst_stride: usize,
     pub accumulate: bool,
 }
@@ -345,14 +345,12 @@ pub struct MlpCopy {
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct MlpLayerParams {
-    w: u32,
-    bias: u32,
-    c: u32,
     k: u32,
     n: u32,
     act: u32,
     has_bias: u32,
     flags: u32,
+    _pad: [u32; 3],
 }
 
 #[repr(C)]
@@ -360,83 +358,96 @@ struct MlpLayerParams {
 struct MlpForwardParams {
     rows: u32,
     layers: u32,
-    x: u32,
     copy_cols: u32,
     copy_src_col: u32,
-    copy_dst: u32,
+    copy_dst_col: u32,
     copy_dst_stride: u32,
     copy_accumulate: u32,
+    _pad: u32,
     layer: [MlpLayerParams; MLP_FORWARD_MAX_LAYERS],
 }
 
 /// GPU [`MlpForward`]: one workgroup per row.
-pub fn mlp_forward(gpu: &Gpu, data: &GpuTensor, mlp: &MlpForward) -> Result<Dispatch> {
+pub fn mlp_forward(gpu: &Gpu, mlp: &MlpForward) -> Result<Dispatch> {
     let bad = |message: String| shape_error("linear/mlp_forward", message, format!("{mlp:?}"));
     let n_layers = mlp.layers.len();
     if n_layers == 0 || n_layers > MLP_FORWARD_MAX_LAYERS || mlp.rows == 0 || mlp.rows > MLP_FORWARD_MAX_ROWS {
         return Err(bad(format!("1 to {MLP_FORWARD_MAX_LAYERS} layers over 1 to {MLP_FORWARD_MAX_ROWS} rows")));
     }
-    let fits = |offset: usize, len: usize| offset + len <= data.len;
+    let holds = |t: &GpuTensor, len: usize| len <= t.len;
     let mut width = mlp.layers[0].k;
     // The width of the previous layer's input (a sibling's input).
     let mut input_width = None;
-    if !fits(mlp.x, mlp.rows * width) || mlp.layers[0].sibling {
-        return Err(bad("x past the bound range, or a sibling first layer".into()));
+    if !holds(mlp.x, mlp.rows * width) || mlp.layers[0].sibling {
+        return Err(bad("x shorter than [rows, k], or a sibling first layer".into()));
     }
     let mut layer = [MlpLayerParams::zeroed(); MLP_FORWARD_MAX_LAYERS];
     for (slot, l) in layer.iter_mut().zip(&mlp.layers) {
         let k_expected = if l.sibling { input_width.unwrap_or(0) } else { width };
         input_width = Some(k_expected);
         let widths_ok = l.k == k_expected && l.n <= MLP_FORWARD_MAX_WIDTH && l.k <= MLP_FORWARD_MAX_WIDTH;
-        let inside = fits(l.w, l.k * l.n) && fits(l.c, mlp.rows * l.n) && l.bias.is_none_or(|b| fits(b, l.n));
-        if !widths_ok || !inside {
-            return Err(bad(format!("layer {l:?} does not chain or lies past the bound range")));
+        let sized = holds(l.w, l.k * l.n) && holds(l.c, mlp.rows * l.n) && l.bias.is_none_or(|b| holds(b, l.n));
+        if !widths_ok || !sized {
+            return Err(bad(format!("layer {l:?} does not chain or a tensor is too short")));
         }
         width = l.n;
         *slot = MlpLayerParams {
-            w: l.w as u32,
-            bias: l.bias.unwrap_or(0) as u32,
-            c: l.c as u32,
             k: l.k as u32,
             n: l.n as u32,
             act: l.act as u32,
             has_bias: l.bias.is_some() as u32,
             flags: l.transposed as u32 | (l.sibling as u32) << 1,
+            _pad: [0; 3],
         };
     }
     if let Some(c) = mlp.copy
-        && (c.src_col + c.cols > width || !fits(c.dst, (mlp.rows - 1) * c.dst_stride + c.cols))
+        && (c.src_col + c.cols > width || !holds(c.dst, (mlp.rows - 1) * c.dst_stride + c.dst_col + c.cols))
     {
-        return Err(bad(format!("copy {c:?} outside the last layer or the bound range")));
+        return Err(bad(format!("copy {c:?} outside the last layer or its destination")));
     }
-    let copy = mlp.copy.unwrap_or(MlpCopy { cols: 0, src_col: 0, dst: 0, dst_stride: 0, accumulate: false });
+    let last = mlp.layers[n_layers - 1];
+    let (copy_cols, copy_src_col, copy_dst_col, copy_dst_stride, copy_accumulate, copy_dst) = match mlp.copy {
+        Some(c) => (c.cols, c.src_col, c.dst_col, c.dst_stride, c.accumulate, c.dst),
+        // No copy: the last output stands in for the destination, unwritten.
+        None => (0, 0, 0, 0, false, last.c),
+    };
     let params = MlpForwardParams {
         rows: mlp.rows as u32,
         layers: n_layers as u32,
-        x: mlp.x as u32,
-        copy_cols: copy.cols as u32,
-        copy_src_col: copy.src_col as u32,
-        copy_dst: copy.dst as u32,
-        copy_dst_stride: copy.dst_stride as u32,
-        copy_accumulate: copy.accumulate as u32,
+        copy_cols: copy_cols as u32,
+        copy_src_col: copy_src_col as u32,
+        copy_dst_col: copy_dst_col as u32,
+        copy_dst_stride: copy_dst_stride as u32,
+        copy_accumulate: copy_accumulate as u32,
+        _pad: 0,
         layer,
     };
+    // Unused layer slots bind the first layer's tensors, and a missing bias
+    // its layer's weights: the kernel reads neither.
+    let mut buffers = vec![mlp.x];
+    for i in 0..MLP_FORWARD_MAX_LAYERS {
+        let l = mlp.layers.get(i).unwrap_or(&mlp.layers[0]);
+        buffers.extend([l.w, l.bias.unwrap_or(l.w), l.c]);
+    }
+    buffers.push(copy_dst);
     let kernel = gpu.kernel("linear/mlp_forward", &[])?;
-    gpu.dispatch(&kernel, &params, &[data], [mlp.rows as u32, 1, 1])
+    gpu.dispatch(&kernel, &params, &buffers, [mlp.rows as u32, 1, 1])
 }
 
 /// Two dense layers with identity activation and their pairwise product
-/// `sigmoid(ca) * relu(cb)` as one dispatch (`linear/pairwise_layers`). Every
-/// position is an offset in floats into `data`, one view of the arena range
-/// holding all the tensors; each layer is (x, w, bias, c, k).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct PairwiseLayers {
+/// `sigmoid(ca) * relu(cb)` as one dispatch (`linear/pairwise_layers`), each
+/// tensor bound on its own; each layer is (x, w, bias, c, k).
+#[derive(Clone, Copy, Debug)]
+pub struct PairwiseLayers<'a> {
     pub rows: usize,
     pub n: usize,
-    pub a: (usize, usize, Option<usize>, usize, usize),
-    pub b: (usize, usize, Option<usize>, usize, usize),
-    pub out: usize,
+    pub a: PairwiseLayer<'a>,
+    pub b: PairwiseLayer<'a>,
+    pub out: &'a GpuTensor,
 }
+
+/// (x, w, bias, c, k) of one layer of [`PairwiseLayers`].
+pub type PairwiseLayer<'a> = (&'a GpuTensor, &'a GpuTensor, Option<&'a GpuTensor>, &'a GpuTensor, usize);
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -445,62 +456,38 @@ struct PairwiseLayersParams {
     n: u32,
     ka: u32,
     kb: u32,
-    xa: u32,
-    wa: u32,
-    bias_a: u32,
-    ca: u32,
-    xb: u32,
-    wb: u32,
-    bias_b: u32,
-    cb: u32,
-    out: u32,
     has_bias: u32,
-    _pad: [u32; 2],
+    _pad: [u32; 3],
 }
 
 /// GPU [`PairwiseLayers`].
-pub fn pairwise_layers(gpu: &Gpu, data: &GpuTensor, p: &PairwiseLayers) -> Result<Dispatch> {
+pub fn pairwise_layers(gpu: &Gpu, p: &PairwiseLayers) -> Result<Dispatch> {
     let (rows, n) = (p.rows, p.n);
-    let fits = |offset: usize, len: usize| offset + len <= data.len;
-    let layer_fits = |(x, w, bias, c, k): (usize, usize, Option<usize>, usize, usize)| {
-        fits(x, rows * k) && fits(w, k * n) && bias.is_none_or(|b| fits(b, n)) && fits(c, rows * n) && k > 0
+    let layer_fits = |(x, w, bias, c, k): PairwiseLayer| {
+        x.len == rows * k && w.len == k * n && bias.is_none_or(|b| b.len == n) && c.len == rows * n && k > 0
     };
-    if rows == 0 || n == 0 || !layer_fits(p.a) || !layer_fits(p.b) || !fits(p.out, rows * n) {
-        return Err(shape_error("linear/pairwise_layers", "a tensor lies past the bound range", format!("{p:?}")));
+    if rows == 0 || n == 0 || !layer_fits(p.a) || !layer_fits(p.b) || p.out.len != rows * n {
+        return Err(shape_error("linear/pairwise_layers", "tensors of the layers' shapes", format!("{p:?}")));
     }
-    // Every width a multiple of 4 (and every tensor 256-byte aligned): the vec4 kernel, offsets in vec4s.
-    let vec4 = n.is_multiple_of(4) && p.a.4.is_multiple_of(4) && p.b.4.is_multiple_of(4);
-    let aligned = [p.a.0, p.a.1, p.a.3, p.b.0, p.b.1, p.b.3, p.out]
-        .iter()
-        .chain(p.a.2.iter())
-        .chain(p.b.2.iter())
-        .all(|o| o.is_multiple_of(4));
-    let vec4 = vec4 && aligned;
-    let unit = if vec4 { 4 } else { 1 };
-    let at = |o: usize| (o / unit) as u32;
     let params = PairwiseLayersParams {
         rows: rows as u32,
         n: n as u32,
         ka: p.a.4 as u32,
         kb: p.b.4 as u32,
-        xa: at(p.a.0),
-        wa: at(p.a.1),
-        bias_a: at(p.a.2.unwrap_or(0)),
-        ca: at(p.a.3),
-        xb: at(p.b.0),
-        wb: at(p.b.1),
-        bias_b: at(p.b.2.unwrap_or(0)),
-        cb: at(p.b.3),
-        out: at(p.out),
         has_bias: p.a.2.is_some() as u32 | (p.b.2.is_some() as u32) << 1,
-        _pad: [0; 2],
+        _pad: [0; 3],
     };
-    if vec4 {
+    // A missing bias binds the layer's weights, which the kernel then does not read.
+    let (xa, wa, ba, ca, _) = p.a;
+    let (xb, wb, bb, cb, _) = p.b;
+    let buffers = [xa, wa, ba.unwrap_or(wa), xb, wb, bb.unwrap_or(wb), ca, cb, p.out];
+    // Every width a multiple of 4 (and every view 256-byte aligned): the vec4 kernel.
+    if n.is_multiple_of(4) && p.a.4.is_multiple_of(4) && p.b.4.is_multiple_of(4) {
         let kernel = gpu.kernel("linear/pairwise_layers_vec4", &[])?;
-        return gpu.dispatch(&kernel, &params, &[data], [(n / 4).div_ceil(8) as u32, rows.div_ceil(32) as u32, 1]);
+        return gpu.dispatch(&kernel, &params, &buffers, [(n / 4).div_ceil(8) as u32, rows.div_ceil(32) as u32, 1]);
     }
     let kernel = gpu.kernel("linear/pairwise_layers", &[])?;
-    gpu.dispatch(&kernel, &params, &[data], [n.div_ceil(32) as u32, rows.div_ceil(32) as u32, 1])
+    gpu.dispatch(&kernel, &params, &buffers, [n.div_ceil(32) as u32, rows.div_ceil(32) as u32, 1])
 }
 
 /// Shapes of one dense layer.

@@ -167,20 +167,22 @@ pub fn copy_cols(gpu: &Gpu, src: &GpuTensor, dst: &GpuTensor, shape: CopyCols) -
     )
 }
 
+/// GPU `dst = src` over u32 tensors of one length.
+pub fn copy_u32(gpu: &Gpu, src: &GpuTensor, dst: &GpuTensor) -> Result<Dispatch> {
+    same_len(gpu, "elementwise/copy_u32", &[src, dst])
+}
+
 /// Most copies one `elementwise/copy_cols_many` dispatch makes.
 pub const COPY_COLS_MAX: usize = 4;
 
 /// One copy of `copy_cols_many`: its shape as `copy_cols` takes it (first:
-/// a uniform's nested struct starts on 16 bytes), where its tensors start in
-/// the bound range, and its first flattened index.
+/// a uniform's nested struct starts on 16 bytes) and its first flattened index.
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct CopyEntry {
     shape: CopyParams,
-    src: u32,
-    dst: u32,
     first: u32,
-    _pad: u32,
+    _pad: [u32; 3],
 }
 
 #[repr(C)]
@@ -192,15 +194,8 @@ struct CopyManyParams {
     copies: [CopyEntry; COPY_COLS_MAX],
 }
 
-/// Independent column copies in one dispatch: each is (source offset,
-/// destination offset, shape) in floats into `data`, one view of the arena
-/// range that holds every tensor; (source length, destination length) check
-/// each shape.
-pub fn copy_cols_many(
-    gpu: &Gpu,
-    data: &GpuTensor,
-    copies: &[(usize, usize, CopyCols, usize, usize)],
-) -> Result<Dispatch> {
+/// Independent column copies in one dispatch: each is (source, destination, shape).
+pub fn copy_cols_many(gpu: &Gpu, copies: &[(&GpuTensor, &GpuTensor, CopyCols)]) -> Result<Dispatch> {
     if copies.is_empty() || copies.len() > COPY_COLS_MAX {
         return Err(shape_error(
             "elementwise/copy_cols_many",
@@ -210,22 +205,17 @@ pub fn copy_cols_many(
     }
     let mut entries = [CopyEntry::zeroed(); COPY_COLS_MAX];
     let mut total = 0usize;
-    for (entry, &(src, dst, shape, src_len, dst_len)) in entries.iter_mut().zip(copies) {
-        shape.validate(src_len, dst_len)?;
-        if src + src_len > data.len || dst + dst_len > data.len {
-            return Err(shape_error(
-                "elementwise/copy_cols_many",
-                "a tensor lies past the bound range",
-                format!("{shape:?}"),
-            ));
-        }
-        *entry =
-            CopyEntry { shape: CopyParams::of(&shape), src: src as u32, dst: dst as u32, first: total as u32, _pad: 0 };
+    for (entry, &(src, dst, shape)) in entries.iter_mut().zip(copies) {
+        shape.validate(src.len, dst.len)?;
+        *entry = CopyEntry { shape: CopyParams::of(&shape), first: total as u32, _pad: [0; 3] };
         total += shape.rows * shape.cols;
     }
     let params = CopyManyParams { count: copies.len() as u32, total: total as u32, _pad: [0; 2], copies: entries };
     let kernel = gpu.kernel("elementwise/copy_cols_many", &[])?;
-    gpu.dispatch(&kernel, &params, &[data], gpu.grid_1d(total, kernel.reflection.workgroup_size[0]))
+    // Unused slots bind the first copy's tensors again; no invocation reaches them.
+    let buffers: Vec<&GpuTensor> =
+        (0..COPY_COLS_MAX).map(|i| copies.get(i).unwrap_or(&copies[0])).flat_map(|c| [c.0, c.1]).collect();
+    gpu.dispatch(&kernel, &params, &buffers, gpu.grid_1d(total, kernel.reflection.workgroup_size[0]))
 }
 
 /// Dispatches that concatenate `parts` (each `[rows, width_i]`) into `dst[rows, sum width_i]`.
@@ -462,6 +452,18 @@ pub mod cpu {
                 *db = if bv > 0.0 { g * s } else { 0.0 };
             }
         }
+    }
+
+    pub fn copy_u32(src: &[u32], dst: &mut [u32]) -> Result<()> {
+        if src.len() != dst.len() {
+            return Err(shape_error(
+                "elementwise/copy_u32",
+                "tensors of one length",
+                format!("{} -> {}", src.len(), dst.len()),
+            ));
+        }
+        dst.copy_from_slice(src);
+        Ok(())
     }
 
     pub fn copy_cols(src: &[f32], dst: &mut [f32], shape: CopyCols) -> Result<()> {

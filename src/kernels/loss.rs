@@ -178,20 +178,19 @@ pub fn reparam_forward(
 }
 
 /// `loss/kl_normal` and `loss/reparam_forward` over the same mu and
-/// log-sigma as one dispatch (`loss/kl_reparam`). Every position is an
-/// offset in floats into `data`, one view of the arena range holding all the
-/// tensors, each `[rows, cols]` but `loss` (one value).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct KlReparam {
+/// log-sigma as one dispatch (`loss/kl_reparam`): every tensor `[rows, cols]`
+/// but `loss` (one value), each bound on its own.
+#[derive(Clone, Copy, Debug)]
+pub struct KlReparam<'a> {
     pub rows: usize,
     pub cols: usize,
-    pub mu: usize,
-    pub log_sigma: usize,
-    pub dmu: usize,
-    pub dlog_sigma: usize,
-    pub loss: usize,
-    pub z: usize,
-    pub eps: usize,
+    pub mu: &'a GpuTensor,
+    pub log_sigma: &'a GpuTensor,
+    pub dmu: &'a GpuTensor,
+    pub dlog_sigma: &'a GpuTensor,
+    pub loss: &'a GpuTensor,
+    pub z: &'a GpuTensor,
+    pub eps: &'a GpuTensor,
     pub clip: LogSigmaClip,
     pub weight: f32,
     pub noise_clip: f32,
@@ -210,24 +209,18 @@ struct KlReparamParams {
     seed: u32,
     stream: u32,
     counter_slot: u32,
-    mu: u32,
-    log_sigma: u32,
-    dmu: u32,
-    dlog_sigma: u32,
-    loss: u32,
-    z: u32,
-    eps: u32,
+    _pad: [u32; 3],
 }
 
 /// GPU [`KlReparam`]: one workgroup, as `loss/kl_normal` is.
-pub fn kl_reparam(gpu: &Gpu, counters: &GpuTensor, data: &GpuTensor, f: &KlReparam) -> Result<Dispatch> {
+pub fn kl_reparam(gpu: &Gpu, counters: &GpuTensor, f: &KlReparam) -> Result<Dispatch> {
     let n = f.rows * f.cols;
-    let inside = [f.mu, f.log_sigma, f.dmu, f.dlog_sigma, f.z, f.eps].iter().all(|&o| o + n <= data.len);
-    if n == 0 || !inside || f.loss >= data.len || f.noise_clip.is_nan() || f.noise_clip < 0.0 {
+    let shaped = [f.mu, f.log_sigma, f.dmu, f.dlog_sigma, f.z, f.eps].iter().all(|t| t.len == n);
+    if n == 0 || !shaped || f.loss.len != 1 || f.noise_clip.is_nan() || f.noise_clip < 0.0 {
         return Err(shape_error(
             "loss/kl_reparam",
-            "non-empty [rows, cols] tensors inside the bound range and a noise clip >= 0",
-            format!("{f:?}, bound range {}", data.len),
+            "non-empty [rows, cols] tensors, a one-value loss and a noise clip >= 0",
+            format!("{f:?}"),
         ));
     }
     crate::kernels::check_counter_slot("loss/kl_reparam", counters, f.key.counter_slot)?;
@@ -242,15 +235,9 @@ pub fn kl_reparam(gpu: &Gpu, counters: &GpuTensor, data: &GpuTensor, f: &KlRepar
         seed: f.key.seed,
         stream: f.key.stream,
         counter_slot: f.key.counter_slot,
-        mu: f.mu as u32,
-        log_sigma: f.log_sigma as u32,
-        dmu: f.dmu as u32,
-        dlog_sigma: f.dlog_sigma as u32,
-        loss: f.loss as u32,
-        z: f.z as u32,
-        eps: f.eps as u32,
+        _pad: [0; 3],
     };
-    gpu.dispatch(&kernel, &params, &[counters, data], [1, 1, 1])
+    gpu.dispatch(&kernel, &params, &[counters, f.mu, f.log_sigma, f.dmu, f.dlog_sigma, f.loss, f.z, f.eps], [1, 1, 1])
 }
 
 #[repr(C)]

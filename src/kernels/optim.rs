@@ -104,15 +104,14 @@ pub fn adam(
 /// Most parameter sets one `optim/adam_many` dispatch updates.
 pub const ADAM_MAX_SETS: usize = 4;
 
-/// One parameter set of [`adam_many`]: its tensors as offsets in floats into
-/// the bound range, its length, step counter and settings.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct AdamSet {
-    pub param: usize,
-    pub grad: usize,
-    pub m: usize,
-    pub v: usize,
-    pub len: usize,
+/// One parameter set of [`adam_many`]: its tensors (each bound on its own),
+/// step counter and settings.
+#[derive(Clone, Copy, Debug)]
+pub struct AdamSet<'a> {
+    pub param: &'a GpuTensor,
+    pub grad: &'a GpuTensor,
+    pub m: &'a GpuTensor,
+    pub v: &'a GpuTensor,
     pub counter_slot: u32,
     pub cfg: AdamConfig,
 }
@@ -120,10 +119,6 @@ pub struct AdamSet {
 #[repr(C)]
 #[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
 struct AdamSetParams {
-    param: u32,
-    grad: u32,
-    m: u32,
-    v: u32,
     len: u32,
     counter_slot: u32,
     first: u32,
@@ -146,9 +141,8 @@ struct AdamManyParams {
     sets: [AdamSetParams; ADAM_MAX_SETS],
 }
 
-/// GPU Adam over several parameter sets in one dispatch; `data` is one view
-/// of the arena range holding every set's tensors.
-pub fn adam_many(gpu: &Gpu, counters: &GpuTensor, data: &GpuTensor, sets: &[AdamSet]) -> Result<Dispatch> {
+/// GPU Adam over several parameter sets in one dispatch.
+pub fn adam_many(gpu: &Gpu, counters: &GpuTensor, sets: &[AdamSet]) -> Result<Dispatch> {
     if sets.is_empty() || sets.len() > ADAM_MAX_SETS {
         return Err(shape_error("optim/adam_many", format!("1 to {ADAM_MAX_SETS} sets"), sets.len().to_string()));
     }
@@ -157,15 +151,16 @@ pub fn adam_many(gpu: &Gpu, counters: &GpuTensor, data: &GpuTensor, sets: &[Adam
     for (entry, s) in entries.iter_mut().zip(sets) {
         s.cfg.validate()?;
         crate::kernels::check_counter_slot("optim/adam_many", counters, s.counter_slot)?;
-        if [s.param, s.grad, s.m, s.v].iter().any(|&o| o + s.len > data.len) {
-            return Err(shape_error("optim/adam_many", "a tensor lies past the bound range", format!("{s:?}")));
+        let len = s.param.len;
+        if [s.grad, s.m, s.v].iter().any(|t| t.len != len) {
+            return Err(shape_error(
+                "optim/adam_many",
+                "parameters, gradient and moments of one length",
+                format!("{s:?}"),
+            ));
         }
         *entry = AdamSetParams {
-            param: s.param as u32,
-            grad: s.grad as u32,
-            m: s.m as u32,
-            v: s.v as u32,
-            len: s.len as u32,
+            len: len as u32,
             counter_slot: s.counter_slot,
             first: total as u32,
             _pad0: 0,
@@ -177,11 +172,17 @@ pub fn adam_many(gpu: &Gpu, counters: &GpuTensor, data: &GpuTensor, sets: &[Adam
             log_beta2: ln(s.cfg.beta2),
             _pad1: [0.0; 2],
         };
-        total += s.len;
+        total += len;
     }
     let params = AdamManyParams { count: sets.len() as u32, total: total as u32, _pad: [0; 2], sets: entries };
     let kernel = gpu.kernel("optim/adam_many", &[])?;
-    gpu.dispatch(&kernel, &params, &[counters, data], gpu.grid_1d(total, kernel.reflection.workgroup_size[0]))
+    // Unused slots bind the first set again; no invocation reaches them.
+    let mut buffers = vec![counters];
+    for i in 0..ADAM_MAX_SETS {
+        let s = sets.get(i).unwrap_or(&sets[0]);
+        buffers.extend([s.param, s.grad, s.m, s.v]);
+    }
+    gpu.dispatch(&kernel, &params, &buffers, gpu.grid_1d(total, kernel.reflection.workgroup_size[0]))
 }
 
 #[repr(C)]

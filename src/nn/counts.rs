@@ -16,15 +16,22 @@ pub struct ExecutorCounts {
     /// Of the program submits, those whose command buffer a helper thread
     /// recorded ahead (`gpu::recorder`); the rest were recorded at the submit.
     pub recorded_ahead: u64,
-    /// Compute passes recorded (one per program on wgpu; the CPU twins count one per program too).
+    /// Programs run.
+    pub programs: u64,
+    /// Compute passes recorded: on wgpu one per dependency level of each
+    /// program (a command buffer each; see `gpu::program`); the CPU twins
+    /// count one per program.
     pub compute_passes: u64,
     /// Kernel dispatches (ops, on the CPU twins).
     pub dispatches: u64,
     /// The programs' dependency depths summed (`OpGraph::depth`, over the
-    /// dispatches as recorded): with exact barriers a pass needs one fewer
-    /// barrier than its depth, where read-write bindings into one buffer
-    /// need one fewer than its dispatches.
+    /// dispatches as recorded): the barriers the dependencies need, one
+    /// before each level of a program but the first.
     pub dependency_levels: u64,
+    /// Barrier points of the programs as a wgpu executor records them, by
+    /// wgpu's rules from each dispatch's bindings
+    /// (`DispatchList::barrier_points`); the CPU twins have none.
+    pub barriers: u64,
     pub uploads: u64,
     pub upload_bytes: u64,
     /// Reads back to the host (each one waits for the work before it on a GPU).
@@ -33,12 +40,21 @@ pub struct ExecutorCounts {
 }
 
 impl ExecutorCounts {
-    /// A program of `dispatches` dispatches in `depth` dependency levels, submitted.
+    /// A program of `dispatches` dispatches in `depth` dependency levels,
+    /// submitted, in one compute pass unless [`recorded`](Self::recorded) says otherwise.
     pub fn program(&mut self, dispatches: usize, depth: usize) {
         self.submits += 1;
+        self.programs += 1;
         self.compute_passes += 1;
         self.dispatches += dispatches as u64;
         self.dependency_levels += depth as u64;
+    }
+
+    /// The program just counted was recorded as `passes` compute passes with
+    /// `barriers` barrier points (wgpu executors).
+    pub fn recorded(&mut self, passes: usize, barriers: usize) {
+        self.compute_passes += passes as u64 - 1;
+        self.barriers += barriers as u64;
     }
 
     pub fn upload(&mut self, values: usize) {
@@ -71,9 +87,11 @@ impl ExecutorCounts {
         ExecutorCounts {
             submits: self.submits - earlier.submits,
             recorded_ahead: self.recorded_ahead - earlier.recorded_ahead,
+            programs: self.programs - earlier.programs,
             compute_passes: self.compute_passes - earlier.compute_passes,
             dispatches: self.dispatches - earlier.dispatches,
             dependency_levels: self.dependency_levels - earlier.dependency_levels,
+            barriers: self.barriers - earlier.barriers,
             uploads: self.uploads - earlier.uploads,
             upload_bytes: self.upload_bytes - earlier.upload_bytes,
             readbacks: self.readbacks - earlier.readbacks,

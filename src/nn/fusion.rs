@@ -158,11 +158,11 @@ impl LinearBackwardRun {
     /// The run's one dispatch.
     pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
         let view = |t: T| ctx.view(t);
-        let dy = view(self.dy);
-        let activation = self.activation.map(|(y, dz, act)| (view(y), view(dz), act));
-        let weight_grad = self.weight_grad.map(|(x, dw, acc)| (view(x), view(dw), acc));
-        let bias_grad = self.bias_grad.map(|(db, scale, acc)| (view(db), scale, acc));
-        let input_grad = self.input_grad.map(|(w, dx, acc)| (view(w), view(dx), acc));
+        let dy = view(self.dy)?;
+        let activation = self.activation.map(|(y, dz, act)| Result::Ok((view(y)?, view(dz)?, act))).transpose()?;
+        let weight_grad = self.weight_grad.map(|(x, dw, acc)| Result::Ok((view(x)?, view(dw)?, acc))).transpose()?;
+        let bias_grad = self.bias_grad.map(|(db, scale, acc)| Result::Ok((view(db)?, scale, acc))).transpose()?;
+        let input_grad = self.input_grad.map(|(w, dx, acc)| Result::Ok((view(w)?, view(dx)?, acc))).transpose()?;
         dense::linear_backward(
             ctx.gpu,
             &LinearBackward {
@@ -274,26 +274,26 @@ impl MlpForwardRun {
         writes_disjoint(&self.reads(), &self.writes())
     }
 
-    /// The arena range holding every tensor of the run.
-    fn range(&self) -> T {
-        span(self.reads().into_iter().chain(self.writes()))
-    }
-
-    /// The run's one dispatch, over a view of the arena range that holds its tensors.
+    /// The run's one dispatch.
     pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
-        let range = self.range();
-        let lo = range.offset;
-        let at = |t: T| t.offset - lo;
+        let x = ctx.view(self.x)?;
+        let views = self
+            .layers
+            .iter()
+            .map(|l| Ok((ctx.view(l.w)?, l.bias.map(|b| ctx.view(b)).transpose()?, ctx.view(l.c)?)))
+            .collect::<Result<Vec<_>>>()?;
+        let copy_dst = self.copy.map(|(dst, _)| ctx.view(dst)).transpose()?;
         let mlp = MlpForward {
             rows: self.rows,
-            x: at(self.x),
+            x: &x,
             layers: self
                 .layers
                 .iter()
-                .map(|l| MlpLayer {
-                    w: at(l.w),
-                    bias: l.bias.map(at),
-                    c: at(l.c),
+                .zip(&views)
+                .map(|(l, (w, bias, c))| MlpLayer {
+                    w,
+                    bias: bias.as_ref(),
+                    c,
                     k: l.k,
                     n: l.n,
                     act: l.act,
@@ -301,15 +301,16 @@ impl MlpForwardRun {
                     sibling: l.sibling,
                 })
                 .collect(),
-            copy: self.copy.map(|(dst, shape)| MlpCopy {
+            copy: self.copy.zip(copy_dst.as_ref()).map(|((_, shape), dst)| MlpCopy {
                 cols: shape.cols,
                 src_col: shape.src.offset,
-                dst: at(dst) + shape.dst.offset,
+                dst,
+                dst_col: shape.dst.offset,
                 dst_stride: shape.dst.stride,
                 accumulate: shape.accumulate,
             }),
         };
-        dense::mlp_forward(ctx.gpu, &ctx.view(range), &mlp)
+        dense::mlp_forward(ctx.gpu, &mlp)
     }
 }
 
@@ -361,16 +362,19 @@ impl PairwiseLayersRun {
         [self.a.3, self.b.3, self.out]
     }
 
-    fn range(&self) -> T {
-        span(self.reads().into_iter().chain(self.writes()))
-    }
-
     pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
-        let range = self.range();
-        let at = |t: T| t.offset - range.offset;
-        let layer = |(x, w, bias, c, k): (T, T, Option<T>, T, usize)| (at(x), at(w), bias.map(at), at(c), k);
-        let p = PairwiseLayers { rows: self.rows, n: self.n, a: layer(self.a), b: layer(self.b), out: at(self.out) };
-        dense::pairwise_layers(ctx.gpu, &ctx.view(range), &p)
+        let (a, b) = (self.a, self.b);
+        let [xa, wa, ca, xb, wb, cb, out] = [a.0, a.1, a.3, b.0, b.1, b.3, self.out].map(|t| ctx.view(t));
+        let (bias_a, bias_b) = (a.2.map(|t| ctx.view(t)).transpose()?, b.2.map(|t| ctx.view(t)).transpose()?);
+        let (xa, wa, ca, xb, wb, cb, out) = (xa?, wa?, ca?, xb?, wb?, cb?, out?);
+        let p = PairwiseLayers {
+            rows: self.rows,
+            n: self.n,
+            a: (&xa, &wa, bias_a.as_ref(), &ca, a.4),
+            b: (&xb, &wb, bias_b.as_ref(), &cb, b.4),
+            out: &out,
+        };
+        dense::pairwise_layers(ctx.gpu, &p)
     }
 }
 
@@ -416,15 +420,14 @@ pub struct CopyColsRun {
 }
 
 impl CopyColsRun {
-    fn range(&self) -> T {
-        span(self.copies.iter().flat_map(|&(s, d, _)| [s, d]))
-    }
-
     pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
-        let range = self.range();
-        let at = |t: T| t.offset - range.offset;
-        let copies: Vec<_> = self.copies.iter().map(|&(s, d, shape)| (at(s), at(d), shape, s.len, d.len)).collect();
-        crate::kernels::elementwise::copy_cols_many(ctx.gpu, &ctx.view(range), &copies)
+        let views = self
+            .copies
+            .iter()
+            .map(|&(s, d, shape)| Ok((ctx.view(s)?, ctx.view(d)?, shape)))
+            .collect::<Result<Vec<_>>>()?;
+        let copies: Vec<_> = views.iter().map(|(s, d, shape)| (s, d, *shape)).collect();
+        crate::kernels::elementwise::copy_cols_many(ctx.gpu, &copies)
     }
 }
 
@@ -453,28 +456,27 @@ pub struct AdamRun {
 }
 
 impl AdamRun {
-    fn range(&self) -> T {
-        span(self.steps.iter().flat_map(|&(_, g, p, m, v, _)| [g, p, m, v]))
-    }
-
     pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
         use crate::kernels::optim::{AdamSet, adam_many};
-        let range = self.range();
-        let at = |t: T| t.offset - range.offset;
-        let sets: Vec<AdamSet> = self
+        let views = self
             .steps
             .iter()
-            .map(|&(counter_slot, grad, param, m, v, cfg)| AdamSet {
-                param: at(param),
-                grad: at(grad),
-                m: at(m),
-                v: at(v),
-                len: param.len,
-                counter_slot,
-                cfg,
+            .map(|&(slot, grad, param, m, v, cfg)| {
+                Ok(([ctx.view(param)?, ctx.view(grad)?, ctx.view(m)?, ctx.view(v)?], slot, cfg))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let sets: Vec<AdamSet> = views
+            .iter()
+            .map(|([param, grad, m, v], counter_slot, cfg)| AdamSet {
+                param,
+                grad,
+                m,
+                v,
+                counter_slot: *counter_slot,
+                cfg: *cfg,
             })
             .collect();
-        adam_many(ctx.gpu, ctx.counters, &ctx.view(range), &sets)
+        adam_many(ctx.gpu, ctx.counters, &sets)
     }
 }
 
@@ -513,34 +515,28 @@ impl KlReparamRun {
     /// The ops `KlReparamRun` covers.
     pub const OPS: usize = 2;
 
-    fn range(&self) -> T {
-        let (dmu, dls, loss, _) = self.kl;
-        let (z, eps, ..) = self.sample;
-        span([self.mu, self.log_sigma, dmu, dls, loss, z, eps])
-    }
-
     pub fn dispatch(&self, ctx: &GpuOpContext) -> Result<Dispatch> {
         use crate::kernels::loss::{KlReparam, kl_reparam};
-        let range = self.range();
-        let at = |t: T| t.offset - range.offset;
         let (dmu, dlog_sigma, loss, weight) = self.kl;
         let (z, eps, noise_clip, key) = self.sample;
+        let [mu, log_sigma, dmu, dlog_sigma, loss, z, eps] =
+            [self.mu, self.log_sigma, dmu, dlog_sigma, loss, z, eps].map(|t| ctx.view(t));
         let fused = KlReparam {
             rows: self.rows,
             cols: self.mu.len / self.rows,
-            mu: at(self.mu),
-            log_sigma: at(self.log_sigma),
-            dmu: at(dmu),
-            dlog_sigma: at(dlog_sigma),
-            loss: at(loss),
-            z: at(z),
-            eps: at(eps),
+            mu: &mu?,
+            log_sigma: &log_sigma?,
+            dmu: &dmu?,
+            dlog_sigma: &dlog_sigma?,
+            loss: &loss?,
+            z: &z?,
+            eps: &eps?,
             clip: self.clip,
             weight,
             noise_clip,
             key,
         };
-        kl_reparam(ctx.gpu, ctx.counters, &ctx.view(range), &fused)
+        kl_reparam(ctx.gpu, ctx.counters, &fused)
     }
 }
 
@@ -575,25 +571,24 @@ pub fn kl_reparam_run(ops: &[Op]) -> Option<KlReparamRun> {
 }
 
 /// The one dispatch a wgpu executor records for the run of ops that starts
-/// at `ops[0]`, and how many ops it covers; `None` where no fusion applies
-/// (or the adapter cannot bind the run's arena range as one buffer).
+/// at `ops[0]`, and how many ops it covers; `None` where no fusion applies.
 pub fn fused_dispatch(ops: &[Op], ctx: &GpuOpContext) -> Result<Option<(Dispatch, usize)>> {
     if let Some(run) = linear_backward_run(ops) {
         return Ok(Some((run.dispatch(ctx)?, run.ops)));
     }
-    if let Some(run) = pairwise_layers_run(ops).filter(|r| bindable(ctx, r.range())) {
+    if let Some(run) = pairwise_layers_run(ops) {
         return Ok(Some((run.dispatch(ctx)?, PairwiseLayersRun::OPS)));
     }
-    if let Some(run) = copy_cols_run(ops).filter(|r| bindable(ctx, r.range())) {
+    if let Some(run) = copy_cols_run(ops) {
         return Ok(Some((run.dispatch(ctx)?, run.copies.len())));
     }
-    if let Some(run) = adam_run(ops).filter(|r| bindable(ctx, r.range())) {
+    if let Some(run) = adam_run(ops) {
         return Ok(Some((run.dispatch(ctx)?, run.steps.len())));
     }
-    if let Some(run) = mlp_forward_run(ops).filter(|r| bindable(ctx, r.range())) {
+    if let Some(run) = mlp_forward_run(ops) {
         return Ok(Some((run.dispatch(ctx)?, run.ops)));
     }
-    if let Some(run) = kl_reparam_run(ops).filter(|r| bindable(ctx, r.range())) {
+    if let Some(run) = kl_reparam_run(ops) {
         return Ok(Some((run.dispatch(ctx)?, KlReparamRun::OPS)));
     }
     Ok(None)
@@ -606,17 +601,4 @@ fn writes_disjoint(reads: &[T], writes: &[T]) -> bool {
         .iter()
         .enumerate()
         .all(|(i, w)| !reads.iter().any(|r| r.overlaps(w)) && !writes[i + 1..].iter().any(|o| o.overlaps(w)))
-}
-
-/// The arena range from the first of `tensors` to the end of the last, which
-/// the range-bound fused kernels take as one storage binding.
-fn span(tensors: impl IntoIterator<Item = T>) -> T {
-    let (lo, hi) = tensors.into_iter().fold((usize::MAX, 0), |(lo, hi), t| (lo.min(t.offset), hi.max(t.end())));
-    assert!(lo <= hi, "a fused run has tensors");
-    T { offset: lo, len: hi - lo }
-}
-
-/// Whether the adapter can bind `range` as one storage buffer.
-fn bindable(ctx: &GpuOpContext, range: T) -> bool {
-    range.len as u64 * 4 <= ctx.gpu.ctx.limits.max_storage_buffer_binding_size
 }

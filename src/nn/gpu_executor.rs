@@ -1,6 +1,7 @@
 //! Programs on a wgpu adapter. The graph's f32 arena is one storage buffer
-//! (and its u32 arena, and the step counters, one each); every tensor is a
-//! view into it at its 256-byte-aligned offset. Each [`Program`] is compiled
+//! per region (a tensor, or tensors bound together; see `Graph::regions`),
+//! and so is its u32 arena; the step counters are one buffer. Every tensor
+//! is a view into its region's buffer. Each [`Program`] is compiled
 //! once, on first use, into the kernels' dispatches with their bind groups
 //! (see `gpu::program`), then replayed: one encoder, one compute pass, one
 //! submit per run.
@@ -12,7 +13,7 @@ use super::counts::ExecutorCounts;
 use super::executor::Executor;
 use super::fusion;
 use super::graph::{Footprint, Graph, Op, OpGraph, Program, T, U};
-use super::operands::{ConvBanks, GpuOpContext, f32_view, u32_view};
+use super::operands::{ArenaBuffers, ConvBanks, GpuOpContext};
 use crate::error::Result;
 use crate::gpu::recorder::Recorder;
 use crate::gpu::{self, DType, Gpu, GpuContext, GpuTensor, Work};
@@ -20,12 +21,12 @@ use crate::kernels::optim;
 
 pub struct GpuExecutor {
     gpu: Gpu,
-    arena: GpuTensor,
-    indices: GpuTensor,
+    arena: ArenaBuffers,
+    indices: ArenaBuffers,
     counters: GpuTensor,
     /// Compiled programs by [`Program::id`], with their dependency depth
-    /// over the dispatches as recorded.
-    compiled: HashMap<u64, (Arc<gpu::DispatchList>, usize)>,
+    /// over the dispatches as recorded and their barrier points.
+    compiled: HashMap<u64, Compiled>,
     /// Records each program's next command buffer on a helper thread after
     /// it is submitted (`gpu::recorder`); `None`: recorded at each submit.
     /// On by default: on a GPU it takes the recording off the host's path
@@ -42,12 +43,25 @@ pub struct GpuExecutor {
     fuse: bool,
 }
 
+/// A program as the executor records it.
+struct Compiled {
+    /// The dispatches, ordered by dependency level, a command buffer per level.
+    list: Arc<gpu::DispatchList>,
+    /// The dependency depth over the dispatches.
+    depth: usize,
+    /// Barrier points per run ([`gpu::DispatchList::barrier_points`]).
+    barriers: usize,
+}
+
 impl GpuExecutor {
     pub fn new(ctx: Arc<GpuContext>, graph: &Graph) -> Result<Self> {
         let fuse = !ctx.adapter.is_cpu_adapter();
-        let gpu = Gpu::for_arena(ctx);
-        let arena = gpu.ctx.tensor("graph arena", graph.f32_len().max(1), DType::F32)?;
-        let indices = gpu.ctx.tensor("graph indices", graph.u32_len().max(1), DType::U32)?;
+        let gpu = Gpu::new(ctx);
+        let ranges = |rs: Vec<(usize, usize)>| if rs.is_empty() { vec![(0, 1)] } else { rs };
+        let f32_regions = ranges(graph.regions().iter().map(|t| (t.offset, t.len)).collect());
+        let u32_regions = ranges(graph.u32_regions().iter().map(|u| (u.offset, u.len)).collect());
+        let arena = ArenaBuffers::new(&gpu.ctx, "graph arena", &f32_regions, DType::F32)?;
+        let indices = ArenaBuffers::new(&gpu.ctx, "graph indices", &u32_regions, DType::U32)?;
         let counters = gpu.ctx.tensor("step counters", (graph.counters() as usize).max(1), DType::U32)?;
         let recorder = Some(Recorder::new(gpu.ctx.device.clone()));
         Ok(GpuExecutor {
@@ -63,29 +77,34 @@ impl GpuExecutor {
         })
     }
 
-    fn view(&self, t: T) -> GpuTensor {
-        f32_view(&self.arena, t)
+    fn view(&self, t: T) -> Result<GpuTensor> {
+        self.arena.view(t.offset, t.len)
     }
 
-    fn view_u32(&self, u: U) -> GpuTensor {
-        u32_view(&self.indices, u)
+    fn view_u32(&self, u: U) -> Result<GpuTensor> {
+        self.indices.view(u.offset, u.len)
     }
 
-    /// The program's dispatches and their dependency depth, compiled on first use.
-    fn compiled(&mut self, program: &Program) -> Result<&(Arc<gpu::DispatchList>, usize)> {
+    /// The program as recorded, compiled on first use: its dispatches in
+    /// dependency levels, independent ones together.
+    fn compiled(&mut self, program: &Program) -> Result<&Compiled> {
         if !self.compiled.contains_key(&program.id()) {
             let (dispatches, footprints) = self.compile(program)?;
-            let depth = OpGraph::of_footprints(&footprints).depth;
-            self.compiled.insert(program.id(), (Arc::new(dispatches), depth));
+            let order = OpGraph::of_footprints(&footprints);
+            let list = gpu::DispatchList::by_level(dispatches, &order.levels);
+            let barriers = list.barrier_points();
+            self.compiled.insert(program.id(), Compiled { list: Arc::new(list), depth: order.depth, barriers });
         }
         Ok(&self.compiled[&program.id()])
     }
 
-    /// The program's dispatches, counted, and its command buffer if one was
-    /// recorded ahead.
-    fn prepare_run(&mut self, program: &Program) -> Result<(Arc<gpu::DispatchList>, Option<wgpu::CommandBuffer>)> {
-        let (list, depth) = self.compiled(program).map(|(list, depth)| (Arc::clone(list), *depth))?;
+    /// The program's dispatches, counted, and its command buffers if they
+    /// were recorded ahead.
+    fn prepare_run(&mut self, program: &Program) -> Result<(Arc<gpu::DispatchList>, Option<Vec<wgpu::CommandBuffer>>)> {
+        let compiled = self.compiled(program)?;
+        let (list, depth, barriers) = (Arc::clone(&compiled.list), compiled.depth, compiled.barriers);
         self.counts.program(list.dispatches.len(), depth);
+        self.counts.recorded(list.command_buffer_count(), barriers);
         let recorded = match &mut self.recorder {
             Some(recorder) => recorder.take(program.id())?,
             None => None,
@@ -101,8 +120,8 @@ impl GpuExecutor {
         }
     }
 
-    /// The program's dispatches, each with the merged footprint of the ops it runs.
-    fn compile(&mut self, program: &Program) -> Result<(gpu::DispatchList, Vec<Footprint>)> {
+    /// The program's dispatches in program order, each with the merged footprint of the ops it runs.
+    fn compile(&mut self, program: &Program) -> Result<(Vec<gpu::Dispatch>, Vec<Footprint>)> {
         let mut ctx = GpuOpContext {
             gpu: &self.gpu,
             counters: &self.counters,
@@ -110,7 +129,7 @@ impl GpuExecutor {
             indices: &self.indices,
             banks: &mut self.banks,
         };
-        let mut out = gpu::DispatchList::new();
+        let mut out = Vec::new();
         let mut footprints = Vec::new();
         let merged = |ops: &mut dyn Iterator<Item = &Op>| {
             let mut fp = Footprint::default();
@@ -160,30 +179,30 @@ impl Executor for GpuExecutor {
 
     fn upload(&mut self, t: T, values: &[f32]) -> Result<()> {
         self.counts.upload(values.len());
-        self.gpu.ctx.write(&self.view(t), values)
+        self.gpu.ctx.write(&self.view(t)?, values)
     }
 
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
         self.counts.readback(t.len);
-        self.gpu.ctx.read(&self.view(t))
+        self.gpu.ctx.read(&self.view(t)?)
     }
 
     fn download_many(&mut self, ts: &[T]) -> Result<Vec<Vec<f32>>> {
         self.counts.readbacks_in_one_submit(ts.iter().map(|t| t.len));
-        let views: Vec<GpuTensor> = ts.iter().map(|&t| self.view(t)).collect();
+        let views = ts.iter().map(|&t| self.view(t)).collect::<Result<Vec<GpuTensor>>>()?;
         self.gpu.ctx.read_many(&views)
     }
 
     fn upload_u32(&mut self, u: U, values: &[u32]) -> Result<()> {
         self.counts.upload(values.len());
-        self.gpu.ctx.write_u32(&self.view_u32(u), values)
+        self.gpu.ctx.write_u32(&self.view_u32(u)?, values)
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
         let (list, recorded) = self.prepare_run(program)?;
         match recorded {
-            Some(buffer) => {
-                self.gpu.ctx.scoped("submitting a program", || self.gpu.ctx.queue.submit([buffer]))?;
+            Some(buffers) => {
+                self.gpu.ctx.scoped("submitting a program", || self.gpu.ctx.queue.submit(buffers))?;
             }
             None => self.gpu.submit(&list)?,
         };
@@ -194,9 +213,9 @@ impl Executor for GpuExecutor {
     fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
         let (list, recorded) = self.prepare_run(program)?;
         self.counts.readback_after_program(t.len);
-        let view = self.view(t);
+        let view = self.view(t)?;
         let work = match recorded {
-            Some(buffer) => Work::Recorded(buffer),
+            Some(buffers) => Work::Recorded(buffers),
             None => Work::Record(&list),
         };
         // Submitted: the helper records the next run while this one computes.

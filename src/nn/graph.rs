@@ -23,6 +23,10 @@ pub const ALIGN: usize = 64;
 #[derive(Clone, Debug, Default)]
 pub struct Graph {
     names: Vec<(String, T)>,
+    /// Ranges of several tensors that ops address as one (a parameter set's
+    /// parameters, gradients or moments, for one Adam op).
+    bound_together: Vec<T>,
+    u32_tensors: Vec<U>,
     f32_len: usize,
     u32_len: usize,
     counters: u32,
@@ -46,7 +50,9 @@ impl Graph {
     pub fn u32_tensor(&mut self, len: usize) -> U {
         let offset = self.u32_len.next_multiple_of(ALIGN);
         self.u32_len = offset + len;
-        U { offset, len }
+        let u = U { offset, len };
+        self.u32_tensors.push(u);
+        u
     }
 
     /// A new step counter slot (for Adam's step count or a random stream).
@@ -59,6 +65,27 @@ impl Graph {
     /// (a parameter set allocated in one run, for one Adam op).
     pub fn span(first: T, last: T) -> T {
         T { offset: first.offset, len: last.end() - first.offset }
+    }
+
+    /// `span` (of tensors allocated in one run), recorded as one range that
+    /// ops may address as one tensor: it stays in one region (see [`regions`](Self::regions)).
+    pub fn bind_together(&mut self, span: T) -> T {
+        self.bound_together.push(span);
+        span
+    }
+
+    /// The f32 arena cut into the finest ranges that every op operand lies
+    /// inside one of: each tensor alone, except tensors bound together,
+    /// which share the range of their span. In offset order, disjoint. A
+    /// wgpu executor gives each region its own buffer, so that dispatches on
+    /// different tensors need no barrier between them.
+    pub fn regions(&self) -> Vec<T> {
+        merged_ranges(self.names.iter().map(|(_, t)| *t).chain(self.bound_together.iter().copied()))
+    }
+
+    /// The u32 arena's regions: each u32 tensor alone.
+    pub fn u32_regions(&self) -> Vec<U> {
+        self.u32_tensors.clone()
     }
 
     pub fn f32_len(&self) -> usize {
@@ -77,6 +104,21 @@ impl Graph {
     pub fn named(&self) -> &[(String, T)] {
         &self.names
     }
+}
+
+/// The union of `ranges` as disjoint ranges in offset order: ranges that
+/// overlap become one (ranges that only touch stay apart).
+fn merged_ranges(ranges: impl IntoIterator<Item = T>) -> Vec<T> {
+    let mut sorted: Vec<T> = ranges.into_iter().collect();
+    sorted.sort_by_key(|t| (t.offset, std::cmp::Reverse(t.len)));
+    let mut out: Vec<T> = Vec::new();
+    for t in sorted {
+        match out.last_mut() {
+            Some(last) if t.offset < last.end() => last.len = last.len.max(t.end() - last.offset),
+            _ => out.push(t),
+        }
+    }
+    out
 }
 
 impl Op {
@@ -148,10 +190,11 @@ pub struct OpGraph {
     pub dependents: Vec<Vec<u32>>,
     /// The dependency depth: how many levels the steps fall into when each
     /// runs one level after the latest step it waits for. Steps of one level
-    /// are independent, so a GPU pass needs a barrier only between levels
-    /// (`depth - 1` of them), against one between every two dispatches when
-    /// every binding is read-write into one buffer.
+    /// are independent, so a GPU needs a barrier only between levels
+    /// (`depth - 1` of them within a program).
     pub depth: usize,
+    /// Each step's level, from 1: one above the highest level it waits for.
+    pub levels: Vec<usize>,
 }
 
 impl OpGraph {
@@ -163,7 +206,8 @@ impl OpGraph {
     /// GPU dispatch that runs several ops has their footprints merged).
     pub fn of_footprints(footprints: &[Footprint]) -> Self {
         let n = footprints.len();
-        let mut graph = OpGraph { waits_for: vec![0; n], dependents: vec![Vec::new(); n], depth: 0 };
+        let mut graph =
+            OpGraph { waits_for: vec![0; n], dependents: vec![Vec::new(); n], depth: 0, levels: Vec::new() };
         for j in 0..n {
             for i in 0..j {
                 if footprints[i].conflicts(&footprints[j]) {
@@ -180,7 +224,8 @@ impl OpGraph {
                 level[d as usize] = level[d as usize].max(level[i]);
             }
         }
-        graph.depth = level.into_iter().max().unwrap_or(0);
+        graph.depth = level.iter().copied().max().unwrap_or(0);
+        graph.levels = level;
         graph
     }
 }

@@ -198,14 +198,15 @@ impl ParamSetBuilder {
         let grads = tensors(graph, ".grad");
         let m = tensors(graph, ".adam_m");
         let v = tensors(graph, ".adam_v");
-        let span = |ts: &[T]| Graph::span(ts[0], *ts.last().unwrap());
+        let mut span = |ts: &[T]| graph.bind_together(Graph::span(ts[0], *ts.last().unwrap()));
+        let (span_param, span_grad, span_m, span_v) = (span(&params), span(&grads), span(&m), span(&v));
         ParamSet {
             name: self.name,
             specs: self.specs,
-            span_param: span(&params),
-            span_grad: span(&grads),
-            span_m: span(&m),
-            span_v: span(&v),
+            span_param,
+            span_grad,
+            span_m,
+            span_v,
             params,
             grads,
             adam,

@@ -6,8 +6,8 @@
 use std::sync::Arc;
 
 use super::tensor::{T, U};
-use crate::error::Result;
-use crate::gpu::{DType, Gpu, GpuTensor};
+use crate::error::{Result, shape_error};
+use crate::gpu::{DType, Gpu, GpuContext, GpuTensor};
 use crate::kernels::conv::{ConvBank, ConvBankGpu};
 use crate::kernels::rng::RngKey;
 
@@ -100,37 +100,66 @@ pub struct GpuOpContext<'a> {
     pub gpu: &'a Gpu,
     pub counters: &'a GpuTensor,
     pub banks: &'a mut ConvBanks,
-    pub(super) arena: &'a GpuTensor,
-    pub(super) indices: &'a GpuTensor,
+    pub(super) arena: &'a ArenaBuffers,
+    pub(super) indices: &'a ArenaBuffers,
 }
 
 impl GpuOpContext<'_> {
-    /// The f32 tensor `t` as a view of the arena buffer.
-    pub fn view(&self, t: T) -> GpuTensor {
-        f32_view(self.arena, t)
+    /// The f32 tensor `t` as a view of its region's buffer.
+    pub fn view(&self, t: T) -> Result<GpuTensor> {
+        self.arena.view(t.offset, t.len)
     }
 
-    /// The u32 tensor `u` as a view of the index buffer.
-    pub fn view_u32(&self, u: U) -> GpuTensor {
-        u32_view(self.indices, u)
-    }
-}
-
-pub(super) fn f32_view(arena: &GpuTensor, t: T) -> GpuTensor {
-    GpuTensor {
-        buffer: arena.buffer.clone(),
-        offset: arena.offset + t.offset as u64 * 4,
-        len: t.len,
-        dtype: DType::F32,
+    /// The u32 tensor `u` as a view of its region's buffer.
+    pub fn view_u32(&self, u: U) -> Result<GpuTensor> {
+        self.indices.view(u.offset, u.len)
     }
 }
 
-pub(super) fn u32_view(indices: &GpuTensor, u: U) -> GpuTensor {
-    GpuTensor {
-        buffer: indices.buffer.clone(),
-        offset: indices.offset + u.offset as u64 * 4,
-        len: u.len,
-        dtype: DType::U32,
+/// An arena on a wgpu adapter: one storage buffer per region of the graph
+/// (see [`Graph::regions`](super::graph::Graph::regions)). wgpu tracks
+/// hazards per buffer, so dispatches on tensors of different regions need
+/// no barrier between them, where one buffer for the whole arena put one
+/// between every two dispatches.
+pub struct ArenaBuffers {
+    /// (start offset in the arena, the region's buffer), in offset order.
+    regions: Vec<(usize, GpuTensor)>,
+    dtype: DType,
+}
+
+impl ArenaBuffers {
+    /// One zero-filled buffer per region, each given as (offset, len) in elements.
+    pub fn new(ctx: &GpuContext, label: &str, regions: &[(usize, usize)], dtype: DType) -> Result<Self> {
+        let regions = regions
+            .iter()
+            .map(|&(offset, len)| Ok((offset, ctx.tensor(label, len.max(1), dtype)?)))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(ArenaBuffers { regions, dtype })
+    }
+
+    /// The region buffers, in offset order.
+    pub fn buffers(&self) -> impl Iterator<Item = &GpuTensor> {
+        self.regions.iter().map(|(_, t)| t)
+    }
+
+    /// The `len` elements from arena offset `offset` as a view of the one
+    /// region that holds them all; an error names a range that no region holds.
+    pub fn view(&self, offset: usize, len: usize) -> Result<GpuTensor> {
+        let i = self.regions.partition_point(|(start, _)| *start <= offset);
+        let held = i.checked_sub(1).map(|i| &self.regions[i]).filter(|(start, t)| offset + len <= start + t.len.max(1));
+        match held {
+            Some((start, region)) => Ok(GpuTensor {
+                buffer: region.buffer.clone(),
+                offset: region.offset + (offset - start) as u64 * 4,
+                len,
+                dtype: self.dtype,
+            }),
+            None => Err(shape_error(
+                "arena view",
+                format!("elements {offset}..{} lie in no single region of the arena", offset + len),
+                "a tensor crossing two tensors' regions (ops may address several tensors as one only where the graph binds them together)",
+            )),
+        }
     }
 }
 

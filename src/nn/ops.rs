@@ -86,11 +86,11 @@ macro_rules! op_cpu_arg {
 /// What the GPU call sees of a field with this role.
 #[rustfmt::skip]
 macro_rules! op_gpu_arg {
-    ($ctx:ident, read $f:ident) => { $ctx.view($f) };
-    ($ctx:ident, write $f:ident) => { $ctx.view($f) };
-    ($ctx:ident, read_opt $f:ident) => { $f.map(|t| $ctx.view(t)) };
-    ($ctx:ident, read_u32 $f:ident) => { $ctx.view_u32($f) };
-    ($ctx:ident, write_u32 $f:ident) => { $ctx.view_u32($f) };
+    ($ctx:ident, read $f:ident) => { $ctx.view($f)? };
+    ($ctx:ident, write $f:ident) => { $ctx.view($f)? };
+    ($ctx:ident, read_opt $f:ident) => { $f.map(|t| $ctx.view(t)).transpose()? };
+    ($ctx:ident, read_u32 $f:ident) => { $ctx.view_u32($f)? };
+    ($ctx:ident, write_u32 $f:ident) => { $ctx.view_u32($f)? };
     ($ctx:ident, counter $f:ident) => { $f };
     ($ctx:ident, counter_write $f:ident) => { $f };
     ($ctx:ident, key $f:ident) => { $f };
@@ -226,6 +226,10 @@ op_table! {
     CopyCols = "elementwise/copy_cols" { read src, write dst, param shape: CopyCols }
     cpu => { elementwise::cpu::copy_cols(src, dst, shape)? }
     gpu(k) => { elementwise::copy_cols(k.gpu, &src, &dst, shape)? }
+
+    CopyU32 = "elementwise/copy_u32" { read_u32 src, write_u32 dst }
+    cpu => { elementwise::cpu::copy_u32(src, dst)? }
+    gpu(k) => { elementwise::copy_u32(k.gpu, &src, &dst)? }
 
     Dropout = "elementwise/dropout" { read x, write out, param rate: f32, key key }
     cpu => { elementwise::cpu::dropout(x, out, rate, key.key, key.counter) }
