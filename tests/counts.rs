@@ -198,6 +198,39 @@ fn lavapipe_puts_a_barrier_only_between_dependency_levels() {
     assert!(exec.download(e).unwrap().iter().all(|v| (v - want).abs() < 1e-6));
 }
 
+/// A program run later rides with the next submit (a program's or a
+/// readback's), unless an upload into what it touches comes first, which
+/// submits it before the upload lands; both executors count the same.
+#[test]
+fn a_program_run_later_rides_with_the_next_submit() {
+    let mut g = Graph::new();
+    let [a, b, c] = ["a", "b", "c"].map(|name| g.tensor(name, 4));
+    let mut fill_b = Program::new("fill b");
+    fill_b.push(Op::Fill { out: b, value: 2.0 });
+    let mut product = Program::new("product");
+    product.push(Op::PairwiseForward { a, b, out: c });
+    let gpu: Box<dyn Executor> = Box::new(GpuExecutor::new(common::gpu().ctx.clone(), &g).unwrap());
+    for mut exec in [Box::new(CpuExecutor::new(&g)) as Box<dyn Executor>, gpu] {
+        exec.upload(a, &[0.0; 4]).unwrap();
+        let start = exec.counts();
+        exec.run_later(&fill_b).unwrap();
+        exec.run(&product).unwrap();
+        assert_eq!(exec.counts().since(&start).submits, 1, "{}", exec.describe());
+        // relu(2) * sigmoid(0)
+        assert_eq!(exec.download(c).unwrap(), vec![1.0; 4], "{}", exec.describe());
+        // An upload into b waits for the queued fill: the upload wins.
+        let before = exec.counts();
+        exec.run_later(&fill_b).unwrap();
+        exec.upload(a, &[0.0; 4]).unwrap(); // not touched by the fill: no submit
+        assert_eq!(exec.counts().since(&before).submits, 0, "{}", exec.describe());
+        exec.upload(b, &[4.0; 4]).unwrap();
+        assert_eq!(exec.counts().since(&before).submits, 1, "{}", exec.describe());
+        exec.run_later(&product).unwrap();
+        assert_eq!(exec.download(c).unwrap(), vec![2.0; 4], "{}", exec.describe());
+        assert_eq!(exec.counts().since(&before).submits, 2, "{}: the readback took the product", exec.describe());
+    }
+}
+
 /// A program's dependency depth counts the levels its ops fall into: ops
 /// that touch disjoint memory share one.
 #[test]

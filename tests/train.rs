@@ -181,9 +181,11 @@ fn prefetching_the_next_batch_gives_the_same_bits_as_not() {
     }
 }
 
-/// Several return-model updates in one submit (an episode end's, each
-/// batch in an upload slot of its own) train exactly as one submit per
+/// Several return-model updates in one program (an episode end's, each
+/// batch in an upload slot of its own) train exactly as one program per
 /// update, on the twins and on lavapipe: the same parameters bit for bit.
+/// Each program rides with the next submit, unless the next one's slot
+/// uploads need it done first.
 #[test]
 fn return_updates_batched_in_one_submit_match_one_submit_each() {
     use vdfp_gpu::algo::trainer::Agent;
@@ -207,8 +209,10 @@ fn return_updates_batched_in_one_submit_match_one_submit_each() {
         };
         let ((batched, n_batched, submits_batched), (single, n_single, submits_single)) = (run(true), run(false));
         assert_eq!((n_batched, n_single), (indices.len() as u64, indices.len() as u64));
-        // One submit per RETURN_UPDATES_PER_SUBMIT updates, against one each.
-        assert_eq!((submits_batched, submits_single), (2, indices.len() as u64), "{device:?}");
+        // Batched: the second program's uploads submit the first, and the
+        // parameters' readback takes the second. One each: every upload
+        // after the first submits the program before it.
+        assert_eq!((submits_batched, submits_single), (1, indices.len() as u64 - 1), "{device:?}");
         for ((name, x), (_, y)) in batched.iter().zip(&single) {
             assert!(x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits()), "{device:?}: {name} differs");
         }

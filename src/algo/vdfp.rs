@@ -223,8 +223,10 @@ impl VdfpAgent {
     }
 
     /// Return-model updates on batches `indices`, in order, up to
-    /// `RETURN_UPDATES_PER_SUBMIT` in one submit: each batch uploaded to a
-    /// slot of its own (see `VdfpModel::return_updates`).
+    /// `RETURN_UPDATES_PER_SUBMIT` in one program: each batch uploaded to a
+    /// slot of its own (see `VdfpModel::return_updates`). Nothing waits for
+    /// them, so on a GPU they ride with the next submit (`run_later`):
+    /// the next step's action, usually.
     pub fn train_return_models(&mut self, indices: &[u64]) -> Result<(), TrainError> {
         if self.replay.windows() == 0 || indices.is_empty() {
             // No episode has outlasted vdfp.min_window yet: wait for data.
@@ -239,7 +241,7 @@ impl VdfpAgent {
                 self.return_targets_mean =
                     self.batch.returns.iter().map(|&x| x as f64).sum::<f64>() / self.batch.returns.len().max(1) as f64;
             }
-            self.exec.run(&self.model.return_updates[chunk.len() - 1])?;
+            self.exec.run_later(&self.model.return_updates[chunk.len() - 1])?;
             self.prefetched = None; // f changed: a prefetched code is stale
             self.return_updates += chunk.len() as u64;
         }

@@ -158,8 +158,13 @@ impl GpuContext {
 
     /// Copies several views back in one submit and one wait.
     pub fn read_many(&self, ts: &[GpuTensor]) -> Result<Vec<Vec<f32>>> {
+        self.submit_and_read_many(Work::Nothing, ts)
+    }
+
+    /// Submits `work` and copies several views back after it, in one submit and one wait.
+    pub fn submit_and_read_many(&self, work: Work<'_>, ts: &[GpuTensor]) -> Result<Vec<Vec<f32>>> {
         let views: Vec<&GpuTensor> = ts.iter().collect();
-        let bytes = self.submit_and_read_all(Work::Nothing, &views, || ())?;
+        let bytes = self.submit_and_read_all(work, &views, || ())?;
         Ok(bytes.iter().map(|b| bytemuck::pod_collect_to_vec(b)).collect())
     }
 

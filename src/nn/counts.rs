@@ -5,6 +5,8 @@
 
 use serde::Serialize;
 
+use super::graph::{Footprint, T, U};
+
 /// Running totals of an executor's work (see the module docs).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 pub struct ExecutorCounts {
@@ -48,6 +50,17 @@ impl ExecutorCounts {
         self.compute_passes += 1;
         self.dispatches += dispatches as u64;
         self.dependency_levels += depth as u64;
+    }
+
+    /// A program queued to ride with the next submit (`Executor::run_later`).
+    pub fn queued_program(&mut self, dispatches: usize, depth: usize) {
+        self.program(dispatches, depth);
+        self.submits -= 1;
+    }
+
+    /// Queued programs submitted on their own (an upload needed them done first).
+    pub fn queue_submitted(&mut self) {
+        self.submits += 1;
     }
 
     /// The program just counted was recorded as `passes` compute passes with
@@ -97,5 +110,43 @@ impl ExecutorCounts {
             readbacks: self.readbacks - earlier.readbacks,
             readback_bytes: self.readback_bytes - earlier.readback_bytes,
         }
+    }
+}
+
+/// What the programs queued for the next submit touch
+/// (`Executor::run_later`): an upload into any of it must first submit
+/// them, since wgpu writes every upload before the next submit's work.
+#[derive(Clone, Debug, Default)]
+pub struct Queued {
+    footprint: Option<Footprint>,
+}
+
+impl Queued {
+    pub fn push(&mut self, footprint: &Footprint) {
+        self.footprint.get_or_insert_with(Footprint::default).merge(footprint.clone());
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.footprint.is_none()
+    }
+
+    /// Forgets the queue (it was submitted).
+    pub fn clear(&mut self) {
+        self.footprint = None;
+    }
+
+    /// Whether an upload into `t` must wait for the queue.
+    pub fn blocks(&self, t: T) -> bool {
+        self.footprint.as_ref().is_some_and(|q| Footprint { writes: vec![t], ..Default::default() }.conflicts(q))
+    }
+
+    /// Whether an upload into `u` must wait for the queue.
+    pub fn blocks_u32(&self, u: U) -> bool {
+        self.footprint.as_ref().is_some_and(|q| Footprint { u32_writes: vec![u], ..Default::default() }.conflicts(q))
+    }
+
+    /// Whether setting the step counters must wait for the queue.
+    pub fn blocks_counters(&self) -> bool {
+        self.footprint.as_ref().is_some_and(|q| !q.counter_reads.is_empty() || !q.counter_writes.is_empty())
     }
 }

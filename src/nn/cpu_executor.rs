@@ -8,7 +8,7 @@ use crate::kernels::denormals;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 
-use super::counts::ExecutorCounts;
+use super::counts::{ExecutorCounts, Queued};
 use super::graph::{Graph, Op, OpGraph, Program, T};
 use super::operands::CpuArena;
 
@@ -26,6 +26,9 @@ pub struct CpuExecutor {
     pub overlap_ops: bool,
     /// What has run and moved through the [`Executor`](super::executor::Executor) interface.
     pub counts: ExecutorCounts,
+    /// What programs queued by `run_later` touch, to count the submits a
+    /// wgpu executor would make for the same calls.
+    pub(super) queued: Queued,
 }
 
 /// Time spent per (program, op, shape), for finding the CPU twins' hot spots.
@@ -53,6 +56,7 @@ impl CpuExecutor {
             profile: None,
             overlap_ops: true,
             counts: ExecutorCounts::default(),
+            queued: Queued::default(),
         }
     }
 

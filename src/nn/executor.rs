@@ -24,8 +24,16 @@ pub trait Executor {
     fn download_many(&mut self, ts: &[T]) -> Result<Vec<Vec<f32>>>;
     /// Writes host values into a u32 tensor (indices), ordered before the next program.
     fn upload_u32(&mut self, u: U, values: &[u32]) -> Result<()>;
-    /// Runs a program (on a GPU: records and submits it; does not wait).
+    /// Runs a program (on a GPU: records and submits it, with any queued
+    /// by [`run_later`](Self::run_later) before it; does not wait).
     fn run(&mut self, program: &Program) -> Result<()>;
+    /// Runs a program that need not start at once (an episode end's
+    /// return-model updates): on a GPU it is queued to ride with the next
+    /// submit, a program's or a readback's, so it costs no submit of its
+    /// own; an upload into anything it touches submits it first. Results
+    /// are the same as [`run`](Self::run)'s. The CPU twins run it at once
+    /// and count what a wgpu executor would submit.
+    fn run_later(&mut self, program: &Program) -> Result<()>;
     /// Runs a program and reads `t` back after it (on a GPU: in one submit,
     /// the program and the copy to a staging buffer together), as a policy's
     /// action is read.
@@ -65,27 +73,46 @@ pub trait Executor {
     }
 }
 
+impl CpuExecutor {
+    /// Counts the submit of queued programs that an upload into `blocked` needs.
+    fn before_upload(&mut self, blocked: bool) {
+        if blocked {
+            self.counts.queue_submitted();
+            self.queued.clear();
+        }
+    }
+
+    /// A submit: queued programs ride with it.
+    fn submitted(&mut self) {
+        self.queued.clear();
+    }
+}
+
 impl Executor for CpuExecutor {
     fn describe(&self) -> String {
         format!("native CPU twins ({} threads, {})", rayon::current_num_threads(), crate::kernels::simd::level().name())
     }
 
     fn upload(&mut self, t: T, values: &[f32]) -> Result<()> {
+        self.before_upload(self.queued.blocks(t));
         self.counts.upload(values.len());
         self.set(t, values)
     }
 
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
+        self.submitted();
         self.counts.readback(t.len);
         Ok(self.get(t).to_vec())
     }
 
     fn download_many(&mut self, ts: &[T]) -> Result<Vec<Vec<f32>>> {
+        self.submitted();
         self.counts.readbacks_in_one_submit(ts.iter().map(|t| t.len));
         Ok(ts.iter().map(|&t| self.get(t).to_vec()).collect())
     }
 
     fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
+        self.submitted();
         self.counts.program(program.ops.len(), program.op_graph().depth);
         CpuExecutor::run(self, program)?;
         self.counts.readback_after_program(t.len);
@@ -100,22 +127,32 @@ impl Executor for CpuExecutor {
                 format!("{u:?}"),
             ));
         }
+        self.before_upload(self.queued.blocks_u32(u));
         self.counts.upload(values.len());
         self.indices[u.offset..u.offset + u.len].copy_from_slice(values);
         Ok(())
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
+        self.submitted();
         self.counts.program(program.ops.len(), program.op_graph().depth);
         CpuExecutor::run(self, program)
     }
 
+    fn run_later(&mut self, program: &Program) -> Result<()> {
+        self.counts.queued_program(program.ops.len(), program.op_graph().depth);
+        self.queued.push(program.footprint());
+        CpuExecutor::run(self, program)
+    }
+
     fn counters(&mut self) -> Result<Vec<u32>> {
+        self.submitted();
         self.counts.readback(self.counters.len());
         Ok(self.counters.clone())
     }
 
     fn set_counters(&mut self, counters: &[u32]) -> Result<()> {
+        self.before_upload(self.queued.blocks_counters());
         self.counts.upload(counters.len());
         self.counters.copy_from_slice(counters);
         Ok(())

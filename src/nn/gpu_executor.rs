@@ -9,7 +9,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use super::counts::ExecutorCounts;
+use super::counts::{ExecutorCounts, Queued};
 use super::executor::Executor;
 use super::fusion;
 use super::graph::{Footprint, Graph, Op, OpGraph, Program, T, U};
@@ -35,6 +35,10 @@ pub struct GpuExecutor {
     recorder: Option<Recorder>,
     banks: ConvBanks,
     counts: ExecutorCounts,
+    /// Command buffers of programs queued by `run_later`, submitted with the
+    /// next submit, and what those programs touch.
+    queued_buffers: Vec<wgpu::CommandBuffer>,
+    queued: Queued,
     /// Record runs of ops as one dispatch where `nn::fusion` can. On by
     /// default on hardware GPUs, where each dispatch costs a launch and a
     /// barrier; off on CPU adapters (lavapipe), which run dispatches back to
@@ -73,6 +77,8 @@ impl GpuExecutor {
             recorder,
             banks: ConvBanks::default(),
             counts: ExecutorCounts::default(),
+            queued_buffers: Vec::new(),
+            queued: Queued::default(),
             fuse,
         })
     }
@@ -98,19 +104,56 @@ impl GpuExecutor {
         Ok(&self.compiled[&program.id()])
     }
 
-    /// The program's dispatches, counted, and its command buffers if they
-    /// were recorded ahead.
-    fn prepare_run(&mut self, program: &Program) -> Result<(Arc<gpu::DispatchList>, Option<Vec<wgpu::CommandBuffer>>)> {
+    /// The program's command buffers, counted (as a submit of its own
+    /// unless `queued`): recorded ahead where they were, else now.
+    fn prepare_run(
+        &mut self,
+        program: &Program,
+        queued: bool,
+    ) -> Result<(Arc<gpu::DispatchList>, Vec<wgpu::CommandBuffer>)> {
         let compiled = self.compiled(program)?;
         let (list, depth, barriers) = (Arc::clone(&compiled.list), compiled.depth, compiled.barriers);
-        self.counts.program(list.dispatches.len(), depth);
+        if queued {
+            self.counts.queued_program(list.dispatches.len(), depth);
+        } else {
+            self.counts.program(list.dispatches.len(), depth);
+        }
         self.counts.recorded(list.command_buffer_count(), barriers);
         let recorded = match &mut self.recorder {
             Some(recorder) => recorder.take(program.id())?,
             None => None,
         };
         self.counts.recorded_ahead += recorded.is_some() as u64;
-        Ok((list, recorded))
+        let buffers = match recorded {
+            Some(buffers) => buffers,
+            None => self.gpu.ctx.scoped("recording a program", || list.record(&self.gpu.ctx.device))?,
+        };
+        Ok((list, buffers))
+    }
+
+    /// The queued programs' command buffers, to go first in the next submit.
+    fn take_queued(&mut self) -> Vec<wgpu::CommandBuffer> {
+        self.queued.clear();
+        std::mem::take(&mut self.queued_buffers)
+    }
+
+    /// Submits the queued programs on their own (an upload needs them done first).
+    fn submit_queued(&mut self) -> Result<()> {
+        if self.queued_buffers.is_empty() {
+            return Ok(());
+        }
+        let buffers = self.take_queued();
+        self.counts.queue_submitted();
+        self.gpu.ctx.scoped("submitting queued programs", || self.gpu.ctx.queue.submit(buffers))?;
+        Ok(())
+    }
+
+    /// The work a readback submits before its copies: the queued programs.
+    fn queued_work(&mut self) -> Work<'static> {
+        match self.take_queued() {
+            buffers if buffers.is_empty() => Work::Nothing,
+            buffers => Work::Recorded(buffers),
+        }
     }
 
     /// After a submit: the program's next command buffer, recorded ahead.
@@ -178,46 +221,55 @@ impl Executor for GpuExecutor {
     }
 
     fn upload(&mut self, t: T, values: &[f32]) -> Result<()> {
+        if self.queued.blocks(t) {
+            self.submit_queued()?;
+        }
         self.counts.upload(values.len());
         self.gpu.ctx.write(&self.view(t)?, values)
     }
 
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
         self.counts.readback(t.len);
-        self.gpu.ctx.read(&self.view(t)?)
+        let (work, view) = (self.queued_work(), self.view(t)?);
+        Ok(bytemuck::cast_slice(&self.gpu.ctx.submit_and_read(work, &view)?).to_vec())
     }
 
     fn download_many(&mut self, ts: &[T]) -> Result<Vec<Vec<f32>>> {
         self.counts.readbacks_in_one_submit(ts.iter().map(|t| t.len));
         let views = ts.iter().map(|&t| self.view(t)).collect::<Result<Vec<GpuTensor>>>()?;
-        self.gpu.ctx.read_many(&views)
+        let work = self.queued_work();
+        self.gpu.ctx.submit_and_read_many(work, &views)
     }
 
     fn upload_u32(&mut self, u: U, values: &[u32]) -> Result<()> {
+        if self.queued.blocks_u32(u) {
+            self.submit_queued()?;
+        }
         self.counts.upload(values.len());
         self.gpu.ctx.write_u32(&self.view_u32(u)?, values)
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
-        let (list, recorded) = self.prepare_run(program)?;
-        match recorded {
-            Some(buffers) => {
-                self.gpu.ctx.scoped("submitting a program", || self.gpu.ctx.queue.submit(buffers))?;
-            }
-            None => self.gpu.submit(&list)?,
-        };
+        let (list, buffers) = self.prepare_run(program, false)?;
+        let buffers: Vec<_> = self.take_queued().into_iter().chain(buffers).collect();
+        self.gpu.ctx.scoped("submitting a program", || self.gpu.ctx.queue.submit(buffers))?;
+        self.record_next(program, &list);
+        Ok(())
+    }
+
+    fn run_later(&mut self, program: &Program) -> Result<()> {
+        let (list, buffers) = self.prepare_run(program, true)?;
+        self.queued_buffers.extend(buffers);
+        self.queued.push(program.footprint());
         self.record_next(program, &list);
         Ok(())
     }
 
     fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
-        let (list, recorded) = self.prepare_run(program)?;
+        let (list, buffers) = self.prepare_run(program, false)?;
         self.counts.readback_after_program(t.len);
         let view = self.view(t)?;
-        let work = match recorded {
-            Some(buffers) => Work::Recorded(buffers),
-            None => Work::Record(&list),
-        };
+        let work = Work::Recorded(self.take_queued().into_iter().chain(buffers).collect());
         // Submitted: the helper records the next run while this one computes.
         let ctx = Arc::clone(&self.gpu.ctx);
         let bytes = ctx.submit_and_read_then(work, &view, || self.record_next(program, &list))?;
@@ -226,12 +278,16 @@ impl Executor for GpuExecutor {
 
     fn counters(&mut self) -> Result<Vec<u32>> {
         self.counts.readback(self.counters.len);
-        self.gpu.ctx.read_u32(&self.counters)
+        let work = self.queued_work();
+        Ok(bytemuck::cast_slice(&self.gpu.ctx.submit_and_read(work, &self.counters)?).to_vec())
     }
 
     fn set_counters(&mut self, counters: &[u32]) -> Result<()> {
         if counters.is_empty() {
             return Ok(());
+        }
+        if self.queued.blocks_counters() {
+            self.submit_queued()?;
         }
         self.counts.upload(counters.len());
         self.gpu.ctx.write_u32(&self.counters, counters)
@@ -257,5 +313,12 @@ impl Executor for GpuExecutor {
 
     fn record_ahead(&self) -> bool {
         self.recorder.is_some()
+    }
+}
+
+impl Drop for GpuExecutor {
+    /// Queued programs still run: nothing the caller asked for is dropped.
+    fn drop(&mut self) {
+        let _ = self.submit_queued();
     }
 }

@@ -167,6 +167,8 @@ pub struct Program {
     work: usize,
     /// Which ops must wait for which, built on first use (see [`OpGraph`]).
     graph: std::sync::OnceLock<OpGraph>,
+    /// Everything the ops touch, merged on first use.
+    footprint: std::sync::OnceLock<Footprint>,
     /// Names this list of ops: a new one for every push, kept by clones (the
     /// GPU executor's compiled programs are keyed by it).
     id: u64,
@@ -236,7 +238,14 @@ const SMALL_PROGRAM_WORK: usize = 100_000;
 
 impl Program {
     pub fn new(name: &'static str) -> Self {
-        Program { name, ops: Vec::new(), work: 0, graph: std::sync::OnceLock::new(), id: next_program_id() }
+        Program {
+            name,
+            ops: Vec::new(),
+            work: 0,
+            graph: std::sync::OnceLock::new(),
+            footprint: std::sync::OnceLock::new(),
+            id: next_program_id(),
+        }
     }
 
     /// One program running `parts` in order: an executor that overlaps
@@ -259,6 +268,17 @@ impl Program {
         self.graph.get_or_init(|| OpGraph::of(&self.ops))
     }
 
+    /// Everything the program's ops read and write (computed once per program).
+    pub fn footprint(&self) -> &Footprint {
+        self.footprint.get_or_init(|| {
+            let mut fp = Footprint::default();
+            for op in &self.ops {
+                fp.merge(op.footprint());
+            }
+            fp
+        })
+    }
+
     /// Whether the program is too small to be worth a thread hand-off.
     pub fn is_small(&self) -> bool {
         self.work < SMALL_PROGRAM_WORK
@@ -275,6 +295,7 @@ impl Program {
         self.work += op.work();
         self.ops.push(op);
         self.graph = std::sync::OnceLock::new();
+        self.footprint = std::sync::OnceLock::new();
         self.id = next_program_id();
     }
 }

@@ -404,7 +404,7 @@ impl Footprint {
     }
 
     /// Whether either writes something the other reads or writes.
-    pub(super) fn conflicts(&self, other: &Footprint) -> bool {
+    pub fn conflicts(&self, other: &Footprint) -> bool {
         self.writes_into(other) || other.writes_into(self)
     }
 
