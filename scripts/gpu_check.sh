@@ -3,8 +3,8 @@
 # `scripts/gpu_pack.sh` packed into `.gpu/pack.tar.gz`, within 540 s: the
 # system's facts (driver, glibc, the Vulkan loader's view), then, only if a
 # hardware adapter is listed, the training loop's benchmark on the GPU
-# (`bench train --json`, the real loop, HalfCheetah; then without fusion
-# and without recording ahead), the kernel
+# (`bench train --json`, the real loop, HalfCheetah; then without fusion,
+# without recording ahead and with one command buffer per program), the kernel
 # microbenchmarks, the hardware-GPU tests and the kernel tests on the GPU,
 # and the Walker2d loop. Each step has a time limit and is skipped when too
 # little of the 540 s is left. Everything it prints also goes to
@@ -59,9 +59,11 @@ if ! "$bin" info 2>/dev/null | grep -q -- '--device gpu *-> adapter'; then
     exit 3
 fi
 step 90 "$bin" bench train --device gpu --json --loop-seconds 20 --seconds 1
-# The same loop without fusion, and without recording ahead: what each buys on this GPU.
+# The same loop without fusion, without recording ahead, and with one command
+# buffer per program instead of one per dependency level: what each buys on this GPU.
 step 45 "$bin" bench train --device gpu --json --loop-seconds 10 --seconds 1 --fusion off
 step 45 "$bin" bench train --device gpu --json --loop-seconds 10 --seconds 1 --record-ahead off
+step 45 "$bin" bench train --device gpu --json --loop-seconds 10 --seconds 1 --level-passes off
 step 90 "$bin" bench train --device gpu --loop-seconds 15 --seconds 1
 step 100 "$bin" bench kernels --device gpu --budget-ms 150
 step 60 .gpu/bin/hardware_gpu --nocapture

@@ -234,6 +234,12 @@ pub enum BenchCommand {
         /// thread while the GPU runs: `on`, `off`, or each executor's default (`auto`).
         #[arg(long, default_value = "auto", value_parser = ["auto", "on", "off"])]
         record_ahead: String,
+        /// Whether wgpu executors record each dependency level of a program as a command
+        /// buffer of its own (a barrier only between levels), or the whole program as one:
+        /// `on`, `off`, or each executor's default (`auto`: on for hardware GPUs, off for
+        /// CPU adapters).
+        #[arg(long, default_value = "auto", value_parser = ["auto", "on", "off"])]
+        level_passes: String,
     },
 }
 
@@ -278,6 +284,7 @@ pub fn run(cli: Cli) -> Result<()> {
                     seeds,
                     fusion,
                     record_ahead,
+                    level_passes,
                 },
         } => {
             if let Some(algo) = algo {
@@ -292,7 +299,11 @@ pub fn run(cli: Cli) -> Result<()> {
                 profile,
                 json,
                 seeds,
-                gpu: crate::bench::train::GpuOptions { fusion: on_off(&fusion), record_ahead: on_off(&record_ahead) },
+                gpu: crate::bench::train::GpuOptions {
+                    fusion: on_off(&fusion),
+                    record_ahead: on_off(&record_ahead),
+                    level_passes: on_off(&level_passes),
+                },
             })
         }
         Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),

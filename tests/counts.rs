@@ -82,6 +82,7 @@ fn the_cpu_twins_and_lavapipe_count_the_same_work_for_the_same_steps() {
                 .map(|(device, fuse)| {
                     let mut agent = agent(&config, device).unwrap();
                     agent.executor().set_fusion(fuse);
+                    agent.executor().set_level_passes(true);
                     let start = agent.prefill_for_benchmark().unwrap();
                     let before = agent.executor().counts();
                     for step in start..start + 5 {
@@ -183,6 +184,8 @@ fn lavapipe_puts_a_barrier_only_between_dependency_levels() {
     p.push(Op::PairwiseForward { a, b: d, out: e }); // level 2
     let mut exec = GpuExecutor::new(common::gpu().ctx.clone(), &g).unwrap();
     exec.set_fusion(false);
+    assert!(!exec.level_passes(), "off by default on a CPU adapter");
+    exec.set_level_passes(true);
     exec.run(&p).unwrap();
     let before = exec.counts();
     exec.run(&p).unwrap();
@@ -192,6 +195,15 @@ fn lavapipe_puts_a_barrier_only_between_dependency_levels() {
     // read) and before level 2 (it reads them): two, where one buffer for
     // every tensor puts one before each of the four dispatches.
     assert_eq!(n.barriers, 2, "{n:?}");
+    // As one command buffer, in level order: a barrier before each level-2
+    // dispatch, since each reads what level 1 wrote in the same buffer.
+    let mut one = GpuExecutor::new(common::gpu().ctx.clone(), &g).unwrap();
+    one.set_fusion(false);
+    one.run(&p).unwrap();
+    let before = one.counts();
+    one.run(&p).unwrap();
+    let m = one.counts().since(&before);
+    assert_eq!((m.compute_passes, m.barriers), (1, 3), "{m:?}");
     // sigmoid(a) * relu(b): b is never written (zero); d is 3.
     assert_eq!(exec.download(c).unwrap(), vec![0.0; 4]);
     let want = 3.0 / (1.0 + (-1.0f32).exp());
@@ -259,7 +271,9 @@ fn a_fused_vdfp_step_on_halfcheetah_records_at_most_44_dispatches_in_2_submits()
     let (kind, params) = config.task().unwrap();
     let obs = vec![0.1f32; Task::new(kind, params, 0).unwrap().obs_dim()];
     let mut agent = agent(&config, DeviceChoice::CpuAdapter).unwrap();
+    // A hardware GPU's defaults.
     agent.executor().set_fusion(true);
+    agent.executor().set_level_passes(true);
     let start = agent.prefill_for_benchmark().unwrap();
     // The first step compiles the programs.
     agent.updates(start).unwrap();

@@ -751,6 +751,49 @@ fn fused_adam_steps_match_the_twins() {
     }
 }
 
+/// On an adapter that allows fewer storage buffers per stage than a fused
+/// kernel binds (WebGPU's minimum is 8; `optim/adam_many` binds 17), the
+/// ops it would fuse run one by one, with the twins' results.
+#[test]
+fn fused_kernels_over_the_adapters_binding_limit_fall_back_to_their_ops() {
+    use vdfp_gpu::gpu::{DeviceChoice, GpuContext};
+    use vdfp_gpu::nn::cpu_executor::CpuExecutor;
+    use vdfp_gpu::nn::executor::Executor;
+    use vdfp_gpu::nn::gpu_executor::GpuExecutor;
+    use vdfp_gpu::nn::graph::{Graph, Op, Program};
+
+    let mut g = Graph::new();
+    let slot = g.counter();
+    let mut p = Program::new("adam steps");
+    p.push(Op::CounterIncrement { slot });
+    let cfg = AdamConfig::with_lr(1e-3);
+    for i in 0..2 {
+        let t = |g: &mut Graph, what: &str| g.tensor(format!("{what}{i}"), 33);
+        let (grad, param, m, v) = (t(&mut g, "grad"), t(&mut g, "param"), t(&mut g, "m"), t(&mut g, "v"));
+        p.push(Op::Adam { counter_slot: slot, grad, param, m, v, cfg });
+    }
+    let small =
+        GpuContext::with_limits(DeviceChoice::CpuAdapter, |l| l.max_storage_buffers_per_shader_stage = 8).unwrap();
+    let err = vdfp_gpu::gpu::Gpu::new(small.clone()).kernel("optim/adam_many", &[]).err().expect("17 > 8").to_string();
+    assert!(err.contains("optim/adam_many") && err.contains("storage buffers"), "{err}");
+    let mut r = rng("binding limit");
+    let mut cpu = CpuExecutor::new(&g);
+    let mut gpu_exec = GpuExecutor::new(small, &g).unwrap();
+    gpu_exec.set_fusion(true);
+    for (name, t) in g.named() {
+        let values = random_vec(&mut r, t.len, 1.0);
+        let values = if name.starts_with('v') { values.iter().map(|x| x * x).collect() } else { values };
+        cpu.set(*t, &values).unwrap();
+        gpu_exec.upload(*t, &values).unwrap();
+    }
+    cpu.run(&p).unwrap();
+    gpu_exec.run(&p).unwrap();
+    assert_eq!(gpu_exec.counts().dispatches, 3, "the increment and each Adam step on its own");
+    for (name, t) in g.named() {
+        assert_close(name, &gpu_exec.download(*t).unwrap(), cpu.get(*t), 1e-6, 1e-5);
+    }
+}
+
 /// A KL and a reparameterised sample of the same mu and log-sigma (a CVAE's
 /// encoder output), in either order, are one `loss/kl_reparam` dispatch on
 /// wgpu and match the twins, noise included; a sample of other inputs

@@ -54,6 +54,8 @@ pub struct GpuOptions {
     pub fusion: Option<bool>,
     /// Each program's next command buffer recorded on a helper thread (`gpu::recorder`).
     pub record_ahead: Option<bool>,
+    /// A command buffer per dependency level (`gpu::program`).
+    pub level_passes: Option<bool>,
 }
 
 impl GpuOptions {
@@ -63,6 +65,9 @@ impl GpuOptions {
         }
         if let Some(on) = self.record_ahead {
             exec.set_record_ahead(on);
+        }
+        if let Some(on) = self.level_passes {
+            exec.set_level_passes(on);
         }
     }
 }
@@ -139,6 +144,8 @@ pub struct LoopTiming {
     pub fusion: bool,
     /// Whether a wgpu executor recorded programs ahead (`gpu::recorder`).
     pub record_ahead: bool,
+    /// Whether a wgpu executor recorded a command buffer per dependency level (`gpu::program`).
+    pub level_passes: bool,
     pub steps: u64,
     pub seconds: f64,
     pub steps_per_s: f64,
@@ -216,7 +223,8 @@ pub fn time_seed_loops(
 pub fn time_train_loop(config: &RunConfig, device: DeviceChoice, seconds: f64, gpu: GpuOptions) -> Result<LoopTiming> {
     let mut agent = agent(config, device)?;
     gpu.apply(agent.executor());
-    let (fusion, record_ahead) = (agent.executor().fusion(), agent.executor().record_ahead());
+    let (fusion, record_ahead, level_passes) =
+        (agent.executor().fusion(), agent.executor().record_ahead(), agent.executor().level_passes());
     let (executor, adapter) = (agent.executor().describe(), agent.executor().adapter());
     let start_step = agent.prefill_for_benchmark()?;
     let mut config = config.clone();
@@ -257,6 +265,7 @@ pub fn time_train_loop(config: &RunConfig, device: DeviceChoice, seconds: f64, g
         seeds: 1,
         fusion,
         record_ahead,
+        level_passes,
         steps,
         seconds: elapsed,
         steps_per_s: steps as f64 / elapsed,

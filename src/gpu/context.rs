@@ -155,6 +155,12 @@ impl GpuContext {
     /// Opens the adapter `choice` resolves to. Fails for a choice that
     /// resolves to the native CPU twins (they need no context).
     pub fn new(choice: DeviceChoice) -> Result<Arc<GpuContext>> {
+        Self::with_limits(choice, |_| {})
+    }
+
+    /// [`new`](Self::new), with the device's limits lowered by `lower` from
+    /// the adapter's own (a smaller adapter's, to check what runs there).
+    pub fn with_limits(choice: DeviceChoice, lower: impl FnOnce(&mut wgpu::Limits)) -> Result<Arc<GpuContext>> {
         let instance = instance();
         let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
         let summaries: Vec<_> = adapters.iter().map(AdapterSummary::of).collect();
@@ -163,13 +169,18 @@ impl GpuContext {
                 "--device {choice} resolves to the native CPU executor, which has no wgpu context; adapters: {}",
                 describe(&summaries)
             ))),
-            Resolved::Adapter(index, summary) => Self::open(&adapters[index], summary),
+            Resolved::Adapter(index, summary) => Self::open(&adapters[index], summary, lower),
         }
     }
 
-    fn open(adapter: &wgpu::Adapter, summary: AdapterSummary) -> Result<Arc<GpuContext>> {
+    fn open(
+        adapter: &wgpu::Adapter,
+        summary: AdapterSummary,
+        lower: impl FnOnce(&mut wgpu::Limits),
+    ) -> Result<Arc<GpuContext>> {
         // Ask for the adapter's own limits: big storage buffers for replay data.
-        let limits = adapter.limits();
+        let mut limits = adapter.limits();
+        lower(&mut limits);
         let desc = wgpu::DeviceDescriptor {
             label: Some("vdfp-gpu"),
             required_features: wgpu::Features::empty(),

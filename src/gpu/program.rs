@@ -70,12 +70,16 @@ impl DispatchList {
 
     /// `dispatches` ordered by their dependency `levels` (one per dispatch;
     /// a dispatch's level is above every level it waits for), stably within
-    /// a level, with a command buffer per level.
-    pub fn by_level(dispatches: Vec<Dispatch>, levels: &[usize]) -> Self {
+    /// a level, with a command buffer per level where `buffer_per_level`,
+    /// else one for the whole list.
+    pub fn by_level(dispatches: Vec<Dispatch>, levels: &[usize], buffer_per_level: bool) -> Self {
         assert_eq!(dispatches.len(), levels.len(), "a level per dispatch");
         let mut order: Vec<(usize, Dispatch)> = levels.iter().copied().zip(dispatches).collect();
         order.sort_by_key(|(level, _)| *level);
-        let level_starts = (0..order.len()).filter(|&i| i == 0 || order[i].0 != order[i - 1].0).collect();
+        let level_starts = match buffer_per_level {
+            true => (0..order.len()).filter(|&i| i == 0 || order[i].0 != order[i - 1].0).collect(),
+            false => Vec::new(),
+        };
         DispatchList { dispatches: order.into_iter().map(|(_, d)| d).collect(), level_starts }
     }
 
@@ -178,6 +182,15 @@ impl Gpu {
                 what: "workgroup invocations",
                 needed: invocations as u64,
                 limit: limits.max_compute_invocations_per_workgroup as u64,
+            });
+        }
+        let storage = reflection.bindings.iter().filter(|b| matches!(b, BindingKind::Storage { .. })).count() as u32;
+        if storage > limits.max_storage_buffers_per_shader_stage {
+            return Err(Error::Limit {
+                kernel: def.name,
+                what: "storage buffers in one shader stage",
+                needed: storage as u64,
+                limit: limits.max_storage_buffers_per_shader_stage as u64,
             });
         }
         if reflection.workgroup_memory > limits.max_compute_workgroup_storage_size {

@@ -71,6 +71,15 @@ pub trait Executor {
     fn record_ahead(&self) -> bool {
         false
     }
+    /// Whether programs compiled from now on record each dependency level
+    /// as a command buffer of its own, so that wgpu puts a barrier only
+    /// between levels (`gpu::program`; wgpu executors, by default on
+    /// hardware GPUs and off on CPU adapters), or a whole program as one.
+    fn set_level_passes(&mut self, _on: bool) {}
+    /// Whether it does (see [`set_level_passes`](Self::set_level_passes)).
+    fn level_passes(&self) -> bool {
+        false
+    }
 }
 
 impl CpuExecutor {

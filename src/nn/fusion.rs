@@ -573,25 +573,27 @@ pub fn kl_reparam_run(ops: &[Op]) -> Option<KlReparamRun> {
 /// The one dispatch a wgpu executor records for the run of ops that starts
 /// at `ops[0]`, and how many ops it covers; `None` where no fusion applies.
 pub fn fused_dispatch(ops: &[Op], ctx: &GpuOpContext) -> Result<Option<(Dispatch, usize)>> {
-    if let Some(run) = linear_backward_run(ops) {
-        return Ok(Some((run.dispatch(ctx)?, run.ops)));
+    let fused = if let Some(run) = linear_backward_run(ops) {
+        run.dispatch(ctx).map(|d| (d, run.ops))
+    } else if let Some(run) = pairwise_layers_run(ops) {
+        run.dispatch(ctx).map(|d| (d, PairwiseLayersRun::OPS))
+    } else if let Some(run) = copy_cols_run(ops) {
+        run.dispatch(ctx).map(|d| (d, run.copies.len()))
+    } else if let Some(run) = adam_run(ops) {
+        run.dispatch(ctx).map(|d| (d, run.steps.len()))
+    } else if let Some(run) = mlp_forward_run(ops) {
+        run.dispatch(ctx).map(|d| (d, run.ops))
+    } else if let Some(run) = kl_reparam_run(ops) {
+        run.dispatch(ctx).map(|d| (d, KlReparamRun::OPS))
+    } else {
+        return Ok(None);
+    };
+    match fused {
+        Ok(fused) => Ok(Some(fused)),
+        // A fused kernel over this adapter's limits (bindings per stage, say): the ops run one by one.
+        Err(crate::error::Error::Limit { .. }) => Ok(None),
+        Err(e) => Err(e),
     }
-    if let Some(run) = pairwise_layers_run(ops) {
-        return Ok(Some((run.dispatch(ctx)?, PairwiseLayersRun::OPS)));
-    }
-    if let Some(run) = copy_cols_run(ops) {
-        return Ok(Some((run.dispatch(ctx)?, run.copies.len())));
-    }
-    if let Some(run) = adam_run(ops) {
-        return Ok(Some((run.dispatch(ctx)?, run.steps.len())));
-    }
-    if let Some(run) = mlp_forward_run(ops) {
-        return Ok(Some((run.dispatch(ctx)?, run.ops)));
-    }
-    if let Some(run) = kl_reparam_run(ops) {
-        return Ok(Some((run.dispatch(ctx)?, KlReparamRun::OPS)));
-    }
-    Ok(None)
 }
 
 /// Whether one dispatch may read `reads` while it writes `writes`: no

@@ -45,6 +45,13 @@ pub struct GpuExecutor {
     /// back at little cost per dispatch and ran the fused kernels slower
     /// (BENCHMARKS.md). Off, every op is its own dispatch.
     fuse: bool,
+    /// Record each dependency level of a program as a command buffer of its
+    /// own (a barrier only between levels; `gpu::program`). On by default on
+    /// hardware GPUs; off on CPU adapters, which run dispatches one after
+    /// another whatever the barriers and pay for every command buffer
+    /// (BENCHMARKS.md). Off, a program is one command buffer, its
+    /// dispatches still in level order.
+    level_passes: bool,
 }
 
 /// A program as the executor records it.
@@ -60,6 +67,7 @@ struct Compiled {
 impl GpuExecutor {
     pub fn new(ctx: Arc<GpuContext>, graph: &Graph) -> Result<Self> {
         let fuse = !ctx.adapter.is_cpu_adapter();
+        let level_passes = fuse;
         let gpu = Gpu::new(ctx);
         let ranges = |rs: Vec<(usize, usize)>| if rs.is_empty() { vec![(0, 1)] } else { rs };
         let f32_regions = ranges(graph.regions().iter().map(|t| (t.offset, t.len)).collect());
@@ -80,6 +88,7 @@ impl GpuExecutor {
             queued_buffers: Vec::new(),
             queued: Queued::default(),
             fuse,
+            level_passes,
         })
     }
 
@@ -97,7 +106,7 @@ impl GpuExecutor {
         if !self.compiled.contains_key(&program.id()) {
             let (dispatches, footprints) = self.compile(program)?;
             let order = OpGraph::of_footprints(&footprints);
-            let list = gpu::DispatchList::by_level(dispatches, &order.levels);
+            let list = gpu::DispatchList::by_level(dispatches, &order.levels, self.level_passes);
             let barriers = list.barrier_points();
             self.compiled.insert(program.id(), Compiled { list: Arc::new(list), depth: order.depth, barriers });
         }
@@ -313,6 +322,14 @@ impl Executor for GpuExecutor {
 
     fn record_ahead(&self) -> bool {
         self.recorder.is_some()
+    }
+
+    fn set_level_passes(&mut self, on: bool) {
+        self.level_passes = on;
+    }
+
+    fn level_passes(&self) -> bool {
+        self.level_passes
     }
 }
 
