@@ -212,7 +212,8 @@ fn lavapipe_puts_a_barrier_only_between_dependency_levels() {
 
 /// A program run later rides with the next submit (a program's or a
 /// readback's), unless an upload into what it touches comes first, which
-/// submits it before the upload lands; both executors count the same.
+/// submits it before the upload lands; runs deferred until a readback ride
+/// with it; both executors count the same.
 #[test]
 fn a_program_run_later_rides_with_the_next_submit() {
     let mut g = Graph::new();
@@ -240,6 +241,15 @@ fn a_program_run_later_rides_with_the_next_submit() {
         exec.run_later(&product).unwrap();
         assert_eq!(exec.download(c).unwrap(), vec![2.0; 4], "{}", exec.describe());
         assert_eq!(exec.counts().since(&before).submits, 2, "{}: the readback took the product", exec.describe());
+        // Deferred until the next readback: two runs and the readback in one submit, then runs submit again.
+        let before = exec.counts();
+        exec.defer_until_readback();
+        exec.run(&fill_b).unwrap();
+        exec.run(&product).unwrap();
+        assert_eq!(exec.counts().since(&before).submits, 0, "{}", exec.describe());
+        assert_eq!(exec.download_many(&[c]).unwrap(), vec![vec![1.0; 4]], "{}", exec.describe());
+        exec.run(&product).unwrap();
+        assert_eq!(exec.counts().since(&before).submits, 2, "{}", exec.describe());
     }
 }
 

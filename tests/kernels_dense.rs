@@ -146,19 +146,25 @@ fn dense_backward_twin_matches_finite_differences() {
     let mut r = rng("dense_fd");
     let shape = DenseShape { batch: 3, inputs: 4, outputs: 5 };
     for act in Activation::ALL {
-        let x = random_vec(&mut r, 12, 1.0);
-        let w = random_vec(&mut r, 20, 1.0);
-        let b = random_vec(&mut r, 5, 1.0);
+        let pre = |x: &[f32], w: &[f32], b: &[f32]| {
+            let mut z = vec![0.0; 15];
+            dense::cpu::dense_forward(x, w, b, &mut z, shape, Activation::Identity).unwrap();
+            z
+        };
+        // Fresh inputs whose pre-activations all keep off zero by a margin
+        // no step below moves them across: one that lies near a ReLU's
+        // kink would skip every coordinate it depends on.
+        let (x, w, b) = loop {
+            let (x, w, b) = (random_vec(&mut r, 12, 1.0), random_vec(&mut r, 20, 1.0), random_vec(&mut r, 5, 1.0));
+            if pre(&x, &w, &b).iter().all(|z| z.abs() > 0.05) {
+                break (x, w, b);
+            }
+        };
         let dy = random_vec(&mut r, 15, 1.0);
         let forward = |x: &[f32], w: &[f32], b: &[f32]| {
             let mut y = vec![0.0; 15];
             dense::cpu::dense_forward(x, w, b, &mut y, shape, act).unwrap();
             dot(&y, &dy)
-        };
-        let pre = |x: &[f32], w: &[f32], b: &[f32]| {
-            let mut z = vec![0.0; 15];
-            dense::cpu::dense_forward(x, w, b, &mut z, shape, Activation::Identity).unwrap();
-            z
         };
         // A step that moves a ReLU pre-activation across zero is a kink, not a gradient.
         let z0 = pre(&x, &w, &b);

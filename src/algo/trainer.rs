@@ -591,6 +591,11 @@ impl<'a> Trainer<'a> {
                 return Err(TrainError::NonFiniteAction { value, step: self.step, run: run_name });
             }
             runner.send(vec![to_control(&action, &bounds)])?;
+            let logs = (self.step + 1).is_multiple_of(self.config.run.log_every) || self.step + 1 == total;
+            if logs {
+                // The metrics' readback at the step's end takes the step's training along: one submit.
+                self.agent.executor().defer_until_readback();
+            }
             self.agent.updates(self.step)?;
             let outcome = runner.receive()?.remove(0);
             let action32: Vec<f32> = action.iter().map(|&a| a as f32).collect();
@@ -601,7 +606,7 @@ impl<'a> Trainer<'a> {
             ep_rewards.push(outcome.reward);
             self.step += 1;
 
-            if self.step.is_multiple_of(self.config.run.log_every) || self.step == total {
+            if logs {
                 self.read_metrics(&run_name)?;
             }
             if self.config.run.eval_every > 0 && self.step.is_multiple_of(self.config.run.eval_every) {

@@ -42,11 +42,9 @@ const STORAGE_USAGE: wgpu::BufferUsages =
     wgpu::BufferUsages::STORAGE.union(wgpu::BufferUsages::COPY_SRC).union(wgpu::BufferUsages::COPY_DST);
 
 /// The work submitted with a readback ([`GpuContext::submit_and_read`]).
-pub enum Work<'a> {
+pub enum Work {
     Nothing,
-    /// A program, recorded into the readback's encoder.
-    Record(&'a crate::gpu::DispatchList),
-    /// A program's command buffers, recorded ahead ([`crate::gpu::recorder`]).
+    /// Command buffers to submit before the copies (programs, recorded ahead or just now).
     Recorded(Vec<wgpu::CommandBuffer>),
 }
 
@@ -162,7 +160,7 @@ impl GpuContext {
     }
 
     /// Submits `work` and copies several views back after it, in one submit and one wait.
-    pub fn submit_and_read_many(&self, work: Work<'_>, ts: &[GpuTensor]) -> Result<Vec<Vec<f32>>> {
+    pub fn submit_and_read_many(&self, work: Work, ts: &[GpuTensor]) -> Result<Vec<Vec<f32>>> {
         let views: Vec<&GpuTensor> = ts.iter().collect();
         let bytes = self.submit_and_read_all(work, &views, || ())?;
         Ok(bytes.iter().map(|b| bytemuck::pod_collect_to_vec(b)).collect())
@@ -175,13 +173,13 @@ impl GpuContext {
     /// Submits `work` and the copy of `t` into a staging buffer at once,
     /// and returns `t`'s bytes: a program and the readback of its result
     /// cost one submit.
-    pub fn submit_and_read(&self, work: Work<'_>, t: &GpuTensor) -> Result<Vec<u8>> {
+    pub fn submit_and_read(&self, work: Work, t: &GpuTensor) -> Result<Vec<u8>> {
         self.submit_and_read_then(work, t, || ())
     }
 
     /// [`submit_and_read`](Self::submit_and_read), calling `submitted`
     /// between the submit and the wait for the bytes.
-    pub fn submit_and_read_then(&self, work: Work<'_>, t: &GpuTensor, submitted: impl FnOnce()) -> Result<Vec<u8>> {
+    pub fn submit_and_read_then(&self, work: Work, t: &GpuTensor, submitted: impl FnOnce()) -> Result<Vec<u8>> {
         let mut bytes = self.submit_and_read_all(work, &[t], submitted)?;
         Ok(bytes.pop().expect("one tensor read"))
     }
@@ -189,7 +187,7 @@ impl GpuContext {
     /// Submits `work` and the copies of `ts`, one after another, into one
     /// staging buffer, calls `submitted`, waits once and returns each
     /// tensor's bytes.
-    fn submit_and_read_all(&self, work: Work<'_>, ts: &[&GpuTensor], submitted: impl FnOnce()) -> Result<Vec<Vec<u8>>> {
+    fn submit_and_read_all(&self, work: Work, ts: &[&GpuTensor], submitted: impl FnOnce()) -> Result<Vec<Vec<u8>>> {
         let what = || match ts {
             [t] => format!("a tensor of {} elements", t.len),
             _ => format!("{} tensors", ts.len()),
@@ -199,7 +197,6 @@ impl GpuContext {
         let mut encoder = self.device.create_command_encoder(&Default::default());
         let recorded = match work {
             Work::Nothing => Vec::new(),
-            Work::Record(list) => list.record(&self.device),
             Work::Recorded(buffers) => buffers,
         };
         let mut at = 0;

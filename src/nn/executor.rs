@@ -34,6 +34,12 @@ pub trait Executor {
     /// are the same as [`run`](Self::run)'s. The CPU twins run it at once
     /// and count what a wgpu executor would submit.
     fn run_later(&mut self, program: &Program) -> Result<()>;
+    /// Until the next readback, every [`run`](Self::run) is a
+    /// [`run_later`](Self::run_later): a step whose results are read back
+    /// at its end (a log row's metrics) costs one submit, the programs and
+    /// the readback together, where a GPU would otherwise start the programs
+    /// at once and submit the readback on its own.
+    fn defer_until_readback(&mut self);
     /// Runs a program and reads `t` back after it (on a GPU: in one submit,
     /// the program and the copy to a staging buffer together), as a policy's
     /// action is read.
@@ -95,6 +101,12 @@ impl CpuExecutor {
     fn submitted(&mut self) {
         self.queued.clear();
     }
+
+    /// A readback: queued programs ride with it, and runs stop being deferred.
+    fn read_back(&mut self) {
+        self.submitted();
+        self.defer_runs = false;
+    }
 }
 
 impl Executor for CpuExecutor {
@@ -109,19 +121,19 @@ impl Executor for CpuExecutor {
     }
 
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
-        self.submitted();
+        self.read_back();
         self.counts.readback(t.len);
         Ok(self.get(t).to_vec())
     }
 
     fn download_many(&mut self, ts: &[T]) -> Result<Vec<Vec<f32>>> {
-        self.submitted();
+        self.read_back();
         self.counts.readbacks_in_one_submit(ts.iter().map(|t| t.len));
         Ok(ts.iter().map(|&t| self.get(t).to_vec()).collect())
     }
 
     fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
-        self.submitted();
+        self.read_back();
         self.counts.program(program.ops.len(), program.op_graph().depth);
         CpuExecutor::run(self, program)?;
         self.counts.readback_after_program(t.len);
@@ -143,6 +155,9 @@ impl Executor for CpuExecutor {
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
+        if self.defer_runs {
+            return self.run_later(program);
+        }
         self.submitted();
         self.counts.program(program.ops.len(), program.op_graph().depth);
         CpuExecutor::run(self, program)
@@ -154,8 +169,12 @@ impl Executor for CpuExecutor {
         CpuExecutor::run(self, program)
     }
 
+    fn defer_until_readback(&mut self) {
+        self.defer_runs = true;
+    }
+
     fn counters(&mut self) -> Result<Vec<u32>> {
-        self.submitted();
+        self.read_back();
         self.counts.readback(self.counters.len());
         Ok(self.counters.clone())
     }

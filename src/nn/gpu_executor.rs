@@ -39,6 +39,8 @@ pub struct GpuExecutor {
     /// next submit, and what those programs touch.
     queued_buffers: Vec<wgpu::CommandBuffer>,
     queued: Queued,
+    /// Every run is queued until the next readback (`defer_until_readback`).
+    defer_runs: bool,
     /// Record runs of ops as one dispatch where `nn::fusion` can. On by
     /// default on hardware GPUs, where each dispatch costs a launch and a
     /// barrier; off on CPU adapters (lavapipe), which run dispatches back to
@@ -87,6 +89,7 @@ impl GpuExecutor {
             counts: ExecutorCounts::default(),
             queued_buffers: Vec::new(),
             queued: Queued::default(),
+            defer_runs: false,
             fuse,
             level_passes,
         })
@@ -158,7 +161,9 @@ impl GpuExecutor {
     }
 
     /// The work a readback submits before its copies: the queued programs.
-    fn queued_work(&mut self) -> Work<'static> {
+    /// Runs stop being deferred.
+    fn queued_work(&mut self) -> Work {
+        self.defer_runs = false;
         match self.take_queued() {
             buffers if buffers.is_empty() => Work::Nothing,
             buffers => Work::Recorded(buffers),
@@ -259,6 +264,9 @@ impl Executor for GpuExecutor {
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
+        if self.defer_runs {
+            return self.run_later(program);
+        }
         let (list, buffers) = self.prepare_run(program, false)?;
         let buffers: Vec<_> = self.take_queued().into_iter().chain(buffers).collect();
         self.gpu.ctx.scoped("submitting a program", || self.gpu.ctx.queue.submit(buffers))?;
@@ -274,7 +282,12 @@ impl Executor for GpuExecutor {
         Ok(())
     }
 
+    fn defer_until_readback(&mut self) {
+        self.defer_runs = true;
+    }
+
     fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
+        self.defer_runs = false;
         let (list, buffers) = self.prepare_run(program, false)?;
         self.counts.readback_after_program(t.len);
         let view = self.view(t)?;
