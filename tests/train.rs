@@ -61,6 +61,13 @@ fn cpu_twins_and_fallback_adapter_agree_step_by_step() {
     agree_step_by_step(&[], 200, 1e-3);
 }
 
+/// Lavapipe with a hardware GPU's defaults (fused runs of ops, a command
+/// buffer per dependency level) against the twins, as above.
+#[test]
+fn cpu_twins_and_fallback_adapter_with_a_gpus_defaults_agree_step_by_step() {
+    agree_step_by_step_on(&[], 100, 1e-3, true);
+}
+
 #[test]
 fn cpu_twins_and_fallback_adapter_agree_step_by_step_with_the_lstm_representation() {
     // 64 recurrent steps put more rounding into the code than the conv bank's max-pool,
@@ -306,10 +313,20 @@ fn a_separate_actor_batch_changes_the_actors_states_and_nothing_else() {
 /// VDFP with `sets` on both executors from the same seed and batches: parameters and losses agree
 /// after several steps (each tensor within `early_tol` of its norm up to step 10, 5e-2 after).
 fn agree_step_by_step(sets: &[&str], steps: u64, early_tol: f32) {
+    agree_step_by_step_on(sets, steps, early_tol, false)
+}
+
+/// [`agree_step_by_step`], lavapipe with a hardware GPU's defaults where `gpu_defaults`.
+fn agree_step_by_step_on(sets: &[&str], steps: u64, early_tol: f32, gpu_defaults: bool) {
+    use vdfp_gpu::algo::trainer::Agent;
     let config = tiny(sets);
     let mut a = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::Cpu, g)).unwrap();
     let mut b = VdfpAgent::new(&config, &|g: &Graph| executor(DeviceChoice::CpuAdapter, g))
         .expect("the fallback adapter (lavapipe) is needed for this test");
+    if gpu_defaults {
+        b.executor().set_fusion(true);
+        b.executor().set_level_passes(true);
+    }
     a.fill_replay_synthetic(5);
     b.fill_replay_synthetic(5);
     let checkpoints = [1u64, 10, 50, 100, 200];
