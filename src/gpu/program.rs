@@ -176,31 +176,14 @@ impl Gpu {
         let wg = reflection.workgroup_size;
         let limits = &self.ctx.limits;
         let invocations = wg[0] * wg[1] * wg[2];
-        if invocations > limits.max_compute_invocations_per_workgroup {
-            return Err(Error::Limit {
-                kernel: def.name,
-                what: "workgroup invocations",
-                needed: invocations as u64,
-                limit: limits.max_compute_invocations_per_workgroup as u64,
-            });
-        }
         let storage = reflection.bindings.iter().filter(|b| matches!(b, BindingKind::Storage { .. })).count() as u32;
-        if storage > limits.max_storage_buffers_per_shader_stage {
-            return Err(Error::Limit {
-                kernel: def.name,
-                what: "storage buffers in one shader stage",
-                needed: storage as u64,
-                limit: limits.max_storage_buffers_per_shader_stage as u64,
-            });
-        }
-        if reflection.workgroup_memory > limits.max_compute_workgroup_storage_size {
-            return Err(Error::Limit {
-                kernel: def.name,
-                what: "workgroup memory (bytes)",
-                needed: reflection.workgroup_memory as u64,
-                limit: limits.max_compute_workgroup_storage_size as u64,
-            });
-        }
+        let within = |what: &'static str, needed: u32, limit: u32| match needed > limit {
+            true => Err(Error::Limit { kernel: def.name, what, needed: needed as u64, limit: limit as u64 }),
+            false => Ok(()),
+        };
+        within("workgroup invocations", invocations, limits.max_compute_invocations_per_workgroup)?;
+        within("storage buffers in one shader stage", storage, limits.max_storage_buffers_per_shader_stage)?;
+        within("workgroup memory (bytes)", reflection.workgroup_memory, limits.max_compute_workgroup_storage_size)?;
         let entries: Vec<_> = reflection
             .bindings
             .iter()
