@@ -28,6 +28,14 @@ fn vdfp(args: &[&str], envs: &[(&str, &str)]) -> (bool, String, String) {
     (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
 }
 
+/// What every `train` on the tiny config starts with: the CPU twins, no progress bar.
+const TRAIN_TINY: [&str; 6] = ["train", "--config", TINY, "--device", "cpu", "--no-progress"];
+
+/// `vdfp-gpu train` on the tiny config ([`TRAIN_TINY`]) with `args` after.
+fn train_tiny(args: &[&str], envs: &[(&str, &str)]) -> (bool, String, String) {
+    vdfp(&[&TRAIN_TINY[..], args].concat(), envs)
+}
+
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("vdfp-train-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -512,8 +520,7 @@ fn checkpoints_record_layer_shapes_and_flat_ones_from_older_binaries_still_resum
     let (straight, stopped) = (dir.join("straight"), dir.join("stopped"));
     let run_into = |d: &Path, envs: &[(&str, &str)]| {
         let set_dir = format!("run.dir=\"{}\"", d.display());
-        let (ok, out, err) =
-            vdfp(&["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &set_dir], envs);
+        let (ok, out, err) = train_tiny(&["--set", &set_dir], envs);
         assert!(ok, "{out}{err}");
     };
     run_into(&straight, &[]);
@@ -566,23 +573,10 @@ fn a_nan_loss_stops_the_run_naming_the_loss_and_keeps_the_last_checkpoint() {
     for (algo, extra, blow_up) in cases {
         let dir = scratch(&format!("nan-{algo}"));
         let set_dir = format!("run.dir=\"{}\"", dir.display());
-        let mut args = vec![
-            "train",
-            "--config",
-            TINY,
-            "--device",
-            "cpu",
-            "--no-progress",
-            "--set",
-            &set_dir,
-            "--set",
-            "run.checkpoint_every=10",
-            "--set",
-            "run.log_every=10",
-        ];
+        let mut args = vec!["--set", &set_dir, "--set", "run.checkpoint_every=10", "--set", "run.log_every=10"];
         args.extend_from_slice(extra);
         args.extend_from_slice(&["--set", blow_up]);
-        let (ok, _, err) = vdfp(&args, &[]);
+        let (ok, _, err) = train_tiny(&args, &[]);
         assert!(!ok, "{algo}: the run went on");
         // Either a loss read-back or the next action sees the divergence first.
         assert!(
@@ -603,21 +597,8 @@ fn resume_refuses_folders_that_are_not_runs_or_whose_config_changed() {
     let (ok, _, err) = vdfp(&["train", "--resume", dir.to_str().unwrap(), "--device", "cpu"], &[]);
     assert!(!ok && err.contains("not a run folder"), "{err}");
 
-    let (ok, _, err) = vdfp(
-        &[
-            "train",
-            "--config",
-            TINY,
-            "--device",
-            "cpu",
-            "--no-progress",
-            "--set",
-            &format!("run.dir=\"{}\"", dir.display()),
-            "--set",
-            "total_steps=120",
-        ],
-        &[],
-    );
+    let (ok, _, err) =
+        train_tiny(&["--set", &format!("run.dir=\"{}\"", dir.display()), "--set", "total_steps=120"], &[]);
     assert!(ok, "{err}");
     let run = only_run_in(&dir);
     let (ok, _, err) =
@@ -652,15 +633,14 @@ fn config_differences_name_changed_added_and_removed_keys() {
 #[test]
 fn resume_refuses_a_checkpoint_written_by_another_algorithm() {
     let dir = scratch("other-algo");
-    let base = ["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", "total_steps=120"];
     let mut runs = Vec::new();
     for (name, extra) in [("ddpg", &TINY_DDPG[..]), ("sac", &TINY_SAC[..])] {
         let sub = dir.join(name);
         let set_dir = format!("run.dir=\"{}\"", sub.display());
-        let mut args = base.to_vec();
+        let mut args = vec!["--set", "total_steps=120"];
         args.extend_from_slice(extra);
         args.extend_from_slice(&["--set", &set_dir]);
-        let (ok, _, err) = vdfp(&args, &[]);
+        let (ok, _, err) = train_tiny(&args, &[]);
         assert!(ok, "{err}");
         runs.push(only_run_in(&sub));
     }
@@ -686,12 +666,6 @@ fn every_vdfp_ablation_trains_on_the_tiny_config() {
         let dir = scratch(&format!("ablation-{}", variant.join("-").replace(['"', '.', '='], "_")));
         let set_dir = format!("run.dir=\"{}\"", dir.display());
         let mut args = vec![
-            "train",
-            "--config",
-            TINY,
-            "--device",
-            "cpu",
-            "--no-progress",
             "--set",
             &set_dir,
             "--set",
@@ -704,7 +678,7 @@ fn every_vdfp_ablation_trains_on_the_tiny_config() {
         for s in variant {
             args.extend_from_slice(&["--set", s]);
         }
-        let (ok, _, err) = vdfp(&args, &[]);
+        let (ok, _, err) = train_tiny(&args, &[]);
         assert!(ok, "{variant:?}: {err}");
         let rows = comparable(&only_run_in(&dir).join("metrics.csv"));
         let last = rows.last().unwrap();
@@ -724,13 +698,8 @@ fn an_unwritable_runs_folder_is_a_clear_error() {
 fn ctrl_c_flushes_metrics_writes_a_checkpoint_and_exits_cleanly() {
     let dir = scratch("ctrlc");
     let child = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+        .args(TRAIN_TINY)
         .args([
-            "train",
-            "--config",
-            TINY,
-            "--device",
-            "cpu",
-            "--no-progress",
             "--set",
             &format!("run.dir=\"{}\"", dir.display()),
             "--set",
@@ -801,21 +770,8 @@ impl Drop for SmallDisk {
 #[test]
 fn a_full_disk_is_a_clear_error_and_the_checkpoint_survives() {
     let disk = SmallDisk::mount("full", 4 << 20);
-    let (ok, _, err) = vdfp(
-        &[
-            "train",
-            "--config",
-            TINY,
-            "--device",
-            "cpu",
-            "--no-progress",
-            "--set",
-            &format!("run.dir=\"{}\"", disk.0.display()),
-            "--set",
-            "total_steps=150",
-        ],
-        &[],
-    );
+    let (ok, _, err) =
+        train_tiny(&["--set", &format!("run.dir=\"{}\"", disk.0.display()), "--set", "total_steps=150"], &[]);
     assert!(ok, "{err}");
     let run = only_run_in(&disk.0);
     let before = std::fs::read(run.join("checkpoint/state.json")).unwrap();
@@ -1083,8 +1039,8 @@ fn a_seed_group_trains_each_seed_as_it_trains_alone_and_resumes_as_one() {
 fn a_failing_seed_stops_alone_and_the_others_finish() {
     let dir = scratch("seeds-failing");
     let set_dir = format!("run.dir=\"{}\"", dir.display());
-    let base = ["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &set_dir, "--seeds", "1,2"];
-    let (ok, _, err) = vdfp(&base, &[("VDFP_STOP_AFTER_STEP", "170")]);
+    let base = ["--set", &set_dir, "--seeds", "1,2"];
+    let (ok, _, err) = train_tiny(&base, &[("VDFP_STOP_AFTER_STEP", "170")]);
     assert!(ok, "{err}");
     let group = only_run_in(&dir);
     let members = group_runs(&group);
@@ -1099,7 +1055,7 @@ fn a_failing_seed_stops_alone_and_the_others_finish() {
     for bad in ["3-1", "1,1", "x"] {
         let mut args = base.to_vec();
         *args.last_mut().unwrap() = bad;
-        let (ok, _, err) = vdfp(&args, &[]);
+        let (ok, _, err) = train_tiny(&args, &[]);
         assert!(!ok && err.contains("--seeds"), "{bad}: {err}");
     }
 }
@@ -1110,9 +1066,7 @@ fn a_failing_seed_stops_alone_and_the_others_finish() {
 fn seeds_in_a_config_train_a_group() {
     let dir = scratch("seeds-config");
     let set_dir = format!("run.dir=\"{}\"", dir.display());
-    let args =
-        ["train", "--config", TINY, "--device", "cpu", "--no-progress", "--set", &set_dir, "--set", "seeds=[4, 2]"];
-    let (ok, out, err) = vdfp(&args, &[]);
+    let (ok, out, err) = train_tiny(&["--set", &set_dir, "--set", "seeds=[4, 2]"], &[]);
     assert!(ok, "{err}");
     assert_eq!(out.matches("finished at step 400").count(), 2, "{out}");
     let members = group_runs(&only_run_in(&dir));
@@ -1164,19 +1118,7 @@ fn a_resumed_run_logs_its_sparsely_updated_losses_as_before() {
     let dir = scratch("resume-sparse-losses");
     let run = |sub: &str, envs: &[(&str, &str)]| {
         let set_dir = format!("run.dir=\"{}\"", dir.join(sub).display());
-        let args = [
-            "train",
-            "--config",
-            TINY,
-            "--device",
-            "cpu",
-            "--no-progress",
-            "--set",
-            "run.log_every=1",
-            "--set",
-            &set_dir,
-        ];
-        let (ok, _, err) = vdfp(&args, envs);
+        let (ok, _, err) = train_tiny(&["--set", "run.log_every=1", "--set", &set_dir], envs);
         assert!(ok, "{err}");
         only_run_in(&dir.join(sub))
     };
