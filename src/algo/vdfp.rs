@@ -233,18 +233,20 @@ impl VdfpAgent {
             return Ok(());
         }
         for chunk in indices.chunks(RETURN_UPDATES_PER_SUBMIT) {
-            for (slot, &index) in self.model.return_slots.clone().iter().zip(chunk) {
+            for (i, &index) in chunk.iter().enumerate() {
+                let slot = self.model.return_slots[i];
                 self.sample_batch(PURPOSE_RETURN_BATCH, index);
                 self.exec.upload_u32(slot.starts, &self.batch.starts)?;
                 self.exec.upload_u32(slot.lengths, &self.batch.lengths)?;
                 self.exec.upload(slot.returns, &self.batch.returns)?;
-                self.return_targets_mean =
-                    self.batch.returns.iter().map(|&x| x as f64).sum::<f64>() / self.batch.returns.len().max(1) as f64;
             }
             self.exec.run_later(&self.model.return_updates[chunk.len() - 1])?;
             self.prefetched = None; // f changed: a prefetched code is stale
             self.return_updates += chunk.len() as u64;
         }
+        // The metric reports the last update's targets (the batch sampled last).
+        self.return_targets_mean =
+            self.batch.returns.iter().map(|&x| x as f64).sum::<f64>() / self.batch.returns.len().max(1) as f64;
         Ok(())
     }
 }

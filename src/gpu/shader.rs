@@ -77,38 +77,31 @@ shaders!(
     "reduce/sum_all",
 );
 
-/// Shared WGSL pieces that kernels `#include`.
-const COMMON: &[ShaderDef] = &[
-    ShaderDef { name: "common/rng.wgsl", source: include_str!("../../shaders/common/rng.wgsl") },
-    ShaderDef { name: "common/index.wgsl", source: include_str!("../../shaders/common/index.wgsl") },
-    ShaderDef { name: "common/lstm_lengths.wgsl", source: include_str!("../../shaders/common/lstm_lengths.wgsl") },
-    ShaderDef {
-        name: "common/matmul_epilogue.wgsl",
-        source: include_str!("../../shaders/common/matmul_epilogue.wgsl"),
-    },
-    ShaderDef { name: "common/adam_bias.wgsl", source: include_str!("../../shaders/common/adam_bias.wgsl") },
-    ShaderDef { name: "common/kl_element.wgsl", source: include_str!("../../shaders/common/kl_element.wgsl") },
-    ShaderDef {
-        name: "common/conv_forward_groups.wgsl",
-        source: include_str!("../../shaders/common/conv_forward_groups.wgsl"),
-    },
-    ShaderDef { name: "common/mlp_layer.wgsl", source: include_str!("../../shaders/common/mlp_layer.wgsl") },
-    ShaderDef { name: "common/adam_set.wgsl", source: include_str!("../../shaders/common/adam_set.wgsl") },
-    ShaderDef { name: "common/adam_bindings.wgsl", source: include_str!("../../shaders/common/adam_bindings.wgsl") },
-    ShaderDef { name: "common/copy_cols_slot.wgsl", source: include_str!("../../shaders/common/copy_cols_slot.wgsl") },
-    ShaderDef {
-        name: "common/pairwise_product.wgsl",
-        source: include_str!("../../shaders/common/pairwise_product.wgsl"),
-    },
-    ShaderDef {
-        name: "common/pairwise_product_vec4.wgsl",
-        source: include_str!("../../shaders/common/pairwise_product_vec4.wgsl"),
-    },
-    ShaderDef {
-        name: "common/linear_backward_params.wgsl",
-        source: include_str!("../../shaders/common/linear_backward_params.wgsl"),
-    },
-];
+macro_rules! common {
+    ($($path:literal),* $(,)?) => {
+        /// Shared WGSL pieces that kernels `#include`.
+        const COMMON: &[ShaderDef] = &[
+            $(ShaderDef { name: $path, source: include_str!(concat!("../../shaders/", $path)) }),*
+        ];
+    };
+}
+
+common!(
+    "common/rng.wgsl",
+    "common/index.wgsl",
+    "common/lstm_lengths.wgsl",
+    "common/matmul_epilogue.wgsl",
+    "common/adam_bias.wgsl",
+    "common/kl_element.wgsl",
+    "common/conv_forward_groups.wgsl",
+    "common/mlp_layer.wgsl",
+    "common/adam_set.wgsl",
+    "common/adam_bindings.wgsl",
+    "common/copy_cols_slot.wgsl",
+    "common/pairwise_product.wgsl",
+    "common/pairwise_product_vec4.wgsl",
+    "common/linear_backward_params.wgsl",
+);
 
 /// Default workgroup size of 1-D kernels (a power of two: the reductions need it).
 pub const WORKGROUP_SIZE: u32 = 256;

@@ -116,9 +116,12 @@ impl ExecutorCounts {
 /// What the programs queued for the next submit touch
 /// (`Executor::run_later`): an upload into any of it must first submit
 /// them, since wgpu writes every upload before the next submit's work.
+/// And whether runs queue too until the next readback
+/// (`Executor::defer_until_readback`).
 #[derive(Clone, Debug, Default)]
 pub struct Queued {
     footprint: Option<Footprint>,
+    deferring: bool,
 }
 
 impl Queued {
@@ -126,13 +129,25 @@ impl Queued {
         self.footprint.get_or_insert_with(Footprint::default).merge(footprint.clone());
     }
 
-    pub fn is_empty(&self) -> bool {
-        self.footprint.is_none()
+    /// Forgets the queue (it was submitted).
+    pub fn submitted(&mut self) {
+        self.footprint = None;
     }
 
-    /// Forgets the queue (it was submitted).
-    pub fn clear(&mut self) {
-        self.footprint = None;
+    /// A readback submitted the queue, and runs stop queuing.
+    pub fn read_back(&mut self) {
+        self.submitted();
+        self.deferring = false;
+    }
+
+    /// Runs queue until the next readback.
+    pub fn defer_until_readback(&mut self) {
+        self.deferring = true;
+    }
+
+    /// Whether a run now is to be queued.
+    pub fn deferring(&self) -> bool {
+        self.deferring
     }
 
     /// Whether an upload into `t` must wait for the queue.

@@ -29,8 +29,6 @@ pub struct CpuExecutor {
     /// What programs queued by `run_later` touch, to count the submits a
     /// wgpu executor would make for the same calls.
     pub(super) queued: Queued,
-    /// Runs count as queued until the next readback (`defer_until_readback`).
-    pub(super) defer_runs: bool,
 }
 
 /// Time spent per (program, op, shape), for finding the CPU twins' hot spots.
@@ -59,7 +57,6 @@ impl CpuExecutor {
             overlap_ops: true,
             counts: ExecutorCounts::default(),
             queued: Queued::default(),
-            defer_runs: false,
         }
     }
 

@@ -93,19 +93,8 @@ impl CpuExecutor {
     fn before_upload(&mut self, blocked: bool) {
         if blocked {
             self.counts.queue_submitted();
-            self.queued.clear();
+            self.queued.submitted();
         }
-    }
-
-    /// A submit: queued programs ride with it.
-    fn submitted(&mut self) {
-        self.queued.clear();
-    }
-
-    /// A readback: queued programs ride with it, and runs stop being deferred.
-    fn read_back(&mut self) {
-        self.submitted();
-        self.defer_runs = false;
     }
 }
 
@@ -121,19 +110,19 @@ impl Executor for CpuExecutor {
     }
 
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
-        self.read_back();
+        self.queued.read_back();
         self.counts.readback(t.len);
         Ok(self.get(t).to_vec())
     }
 
     fn download_many(&mut self, ts: &[T]) -> Result<Vec<Vec<f32>>> {
-        self.read_back();
+        self.queued.read_back();
         self.counts.readbacks_in_one_submit(ts.iter().map(|t| t.len));
         Ok(ts.iter().map(|&t| self.get(t).to_vec()).collect())
     }
 
     fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
-        self.read_back();
+        self.queued.read_back();
         self.counts.program(program.ops.len(), program.op_graph().depth);
         CpuExecutor::run(self, program)?;
         self.counts.readback_after_program(t.len);
@@ -155,10 +144,10 @@ impl Executor for CpuExecutor {
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
-        if self.defer_runs {
+        if self.queued.deferring() {
             return self.run_later(program);
         }
-        self.submitted();
+        self.queued.submitted();
         self.counts.program(program.ops.len(), program.op_graph().depth);
         CpuExecutor::run(self, program)
     }
@@ -170,11 +159,11 @@ impl Executor for CpuExecutor {
     }
 
     fn defer_until_readback(&mut self) {
-        self.defer_runs = true;
+        self.queued.defer_until_readback();
     }
 
     fn counters(&mut self) -> Result<Vec<u32>> {
-        self.read_back();
+        self.queued.read_back();
         self.counts.readback(self.counters.len());
         Ok(self.counters.clone())
     }

@@ -3,8 +3,8 @@
 //! and so is its u32 arena; the step counters are one buffer. Every tensor
 //! is a view into its region's buffer. Each [`Program`] is compiled
 //! once, on first use, into the kernels' dispatches with their bind groups
-//! (see `gpu::program`), then replayed: one encoder, one compute pass, one
-//! submit per run.
+//! (see `gpu::program`), ordered by dependency level, then replayed in one
+//! submit per run (or with the next submit: `Executor::run_later`).
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -39,8 +39,6 @@ pub struct GpuExecutor {
     /// next submit, and what those programs touch.
     queued_buffers: Vec<wgpu::CommandBuffer>,
     queued: Queued,
-    /// Every run is queued until the next readback (`defer_until_readback`).
-    defer_runs: bool,
     /// Record runs of ops as one dispatch where `nn::fusion` can. On by
     /// default on hardware GPUs, where each dispatch costs a launch and a
     /// barrier; off on CPU adapters (lavapipe), which run dispatches back to
@@ -50,15 +48,16 @@ pub struct GpuExecutor {
     /// Record each dependency level of a program as a command buffer of its
     /// own (a barrier only between levels; `gpu::program`). On by default on
     /// hardware GPUs; off on CPU adapters, which run dispatches one after
-    /// another whatever the barriers and pay for every command buffer
-    /// (BENCHMARKS.md). Off, a program is one command buffer, its
+    /// another whatever the barriers (it measured neither faster nor slower
+    /// there; BENCHMARKS.md). Off, a program is one command buffer, its
     /// dispatches still in level order.
     level_passes: bool,
 }
 
 /// A program as the executor records it.
 struct Compiled {
-    /// The dispatches, ordered by dependency level, a command buffer per level.
+    /// The dispatches, ordered by dependency level (a command buffer per
+    /// level where `level_passes` was on when it was compiled).
     list: Arc<gpu::DispatchList>,
     /// The dependency depth over the dispatches.
     depth: usize,
@@ -68,8 +67,8 @@ struct Compiled {
 
 impl GpuExecutor {
     pub fn new(ctx: Arc<GpuContext>, graph: &Graph) -> Result<Self> {
-        let fuse = !ctx.adapter.is_cpu_adapter();
-        let level_passes = fuse;
+        // Fusion and a command buffer per level pay on hardware GPUs (see the fields).
+        let hardware = !ctx.adapter.is_cpu_adapter();
         let gpu = Gpu::new(ctx);
         let ranges = |rs: Vec<(usize, usize)>| if rs.is_empty() { vec![(0, 1)] } else { rs };
         let f32_regions = ranges(graph.regions().iter().map(|t| (t.offset, t.len)).collect());
@@ -89,9 +88,8 @@ impl GpuExecutor {
             counts: ExecutorCounts::default(),
             queued_buffers: Vec::new(),
             queued: Queued::default(),
-            defer_runs: false,
-            fuse,
-            level_passes,
+            fuse: hardware,
+            level_passes: hardware,
         })
     }
 
@@ -145,7 +143,7 @@ impl GpuExecutor {
 
     /// The queued programs' command buffers, to go first in the next submit.
     fn take_queued(&mut self) -> Vec<wgpu::CommandBuffer> {
-        self.queued.clear();
+        self.queued.submitted();
         std::mem::take(&mut self.queued_buffers)
     }
 
@@ -163,7 +161,7 @@ impl GpuExecutor {
     /// The work a readback submits before its copies: the queued programs.
     /// Runs stop being deferred.
     fn queued_work(&mut self) -> Work {
-        self.defer_runs = false;
+        self.queued.read_back();
         match self.take_queued() {
             buffers if buffers.is_empty() => Work::Nothing,
             buffers => Work::Recorded(buffers),
@@ -188,13 +186,6 @@ impl GpuExecutor {
         };
         let mut out = Vec::new();
         let mut footprints = Vec::new();
-        let merged = |ops: &mut dyn Iterator<Item = &Op>| {
-            let mut fp = Footprint::default();
-            for op in ops {
-                fp.merge(op.footprint());
-            }
-            fp
-        };
         let hoisted = if self.fuse { fusion::hoistable_increments(&program.ops) } else { Vec::new() };
         let ops: Vec<Op> = if hoisted.is_empty() {
             program.ops.clone()
@@ -207,7 +198,7 @@ impl GpuExecutor {
                 })
                 .collect();
             out.push(optim::counter_increment_many(ctx.gpu, ctx.counters, &slots)?);
-            footprints.push(merged(&mut hoisted.iter().map(|&i| &program.ops[i])));
+            footprints.push(Footprint::of(hoisted.iter().map(|&i| &program.ops[i])));
             program.ops.iter().enumerate().filter(|(i, _)| !hoisted.contains(i)).map(|(_, op)| op.clone()).collect()
         };
         let mut i = 0;
@@ -218,7 +209,7 @@ impl GpuExecutor {
                 None => (ops[i].gpu_dispatch(&mut ctx)?, 1),
             };
             out.push(dispatch);
-            footprints.push(merged(&mut ops[i..i + covered].iter()));
+            footprints.push(Footprint::of(&ops[i..i + covered]));
             i += covered;
         }
         Ok((out, footprints))
@@ -264,7 +255,7 @@ impl Executor for GpuExecutor {
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
-        if self.defer_runs {
+        if self.queued.deferring() {
             return self.run_later(program);
         }
         let (list, buffers) = self.prepare_run(program, false)?;
@@ -283,11 +274,11 @@ impl Executor for GpuExecutor {
     }
 
     fn defer_until_readback(&mut self) {
-        self.defer_runs = true;
+        self.queued.defer_until_readback();
     }
 
     fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
-        self.defer_runs = false;
+        self.queued.read_back();
         let (list, buffers) = self.prepare_run(program, false)?;
         self.counts.readback_after_program(t.len);
         let view = self.view(t)?;

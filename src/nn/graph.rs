@@ -270,13 +270,7 @@ impl Program {
 
     /// Everything the program's ops read and write (computed once per program).
     pub fn footprint(&self) -> &Footprint {
-        self.footprint.get_or_init(|| {
-            let mut fp = Footprint::default();
-            for op in &self.ops {
-                fp.merge(op.footprint());
-            }
-            fp
-        })
+        self.footprint.get_or_init(|| Footprint::of(&self.ops))
     }
 
     /// Whether the program is too small to be worth a thread hand-off.

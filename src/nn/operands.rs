@@ -137,11 +137,6 @@ impl ArenaBuffers {
         Ok(ArenaBuffers { regions, dtype })
     }
 
-    /// The region buffers, in offset order.
-    pub fn buffers(&self) -> impl Iterator<Item = &GpuTensor> {
-        self.regions.iter().map(|(_, t)| t)
-    }
-
     /// The `len` elements from arena offset `offset` as a view of the one
     /// region that holds them all; an error names a range that no region holds.
     pub fn view(&self, offset: usize, len: usize) -> Result<GpuTensor> {

@@ -393,6 +393,15 @@ pub struct Footprint {
 }
 
 impl Footprint {
+    /// Everything `ops` touch together (a fused dispatch's, or a program's).
+    pub fn of<'a>(ops: impl IntoIterator<Item = &'a Op>) -> Footprint {
+        let mut fp = Footprint::default();
+        for op in ops {
+            fp.merge(op.footprint());
+        }
+        fp
+    }
+
     /// Everything `self` and `other` touch.
     pub fn merge(&mut self, other: Footprint) {
         self.reads.extend(other.reads);
