@@ -11,6 +11,8 @@ use crate::nn::cpu_executor::CpuExecutor;
 use crate::nn::executor::Executor;
 use crate::nn::gpu_executor::GpuExecutor;
 use crate::nn::graph::Graph;
+use crate::nn::seed_batch::SeedBatch;
+use std::sync::{Arc, Mutex};
 
 /// The executor `device` resolves to, laid out for `graph`.
 pub fn executor(device: DeviceChoice, graph: &Graph) -> crate::Result<Box<dyn Executor>> {
@@ -44,6 +46,60 @@ pub fn agent_of_group(config: &RunConfig, device: DeviceChoice, seeds: usize) ->
     };
     let agent = agent_from(config, &make)?;
     Ok((agent, bytes.get()))
+}
+
+/// The seeds of a group on one wgpu adapter, trained with one set of
+/// dispatches (`nn::seed_batch`): each seed's agent gets a member of one
+/// [`SeedBatch`], made when the first seed lays out its graph.
+pub struct SeedBatchSlot {
+    device: DeviceChoice,
+    seeds: usize,
+    batch: Mutex<Option<Arc<SeedBatch>>>,
+    /// Seeds that left before the batch was made.
+    left: Mutex<Vec<usize>>,
+}
+
+impl SeedBatchSlot {
+    pub fn new(device: DeviceChoice, seeds: usize) -> Self {
+        SeedBatchSlot { device, seeds, batch: Mutex::new(None), left: Mutex::new(Vec::new()) }
+    }
+
+    /// The agent of the group's seed `index` (0-based) for `config`.
+    pub fn agent(&self, config: &RunConfig, index: usize) -> Result<Box<dyn Agent>> {
+        agent_from(config, &|g| self.executor(index, g))
+    }
+
+    /// The executor of the group's seed `index` (0-based) for `graph`: its member of the batch.
+    pub fn executor(&self, index: usize, graph: &Graph) -> crate::Result<Box<dyn Executor>> {
+        let mut slot = self.batch.lock().unwrap_or_else(|p| p.into_inner());
+        let batch = match &*slot {
+            Some(batch) => Arc::clone(batch),
+            None => {
+                let batch = SeedBatch::new(GpuContext::new(self.device)?, graph, self.seeds)?;
+                for &seed in self.left.lock().unwrap_or_else(|p| p.into_inner()).iter() {
+                    batch.leave(seed);
+                }
+                *slot = Some(Arc::clone(&batch));
+                batch
+            }
+        };
+        Ok(Box::new(batch.member(index, graph)?))
+    }
+
+    /// Seed `index` trains no more (it finished, failed or never started):
+    /// the others stop waiting for it. Idempotent.
+    pub fn leave(&self, index: usize) {
+        let slot = self.batch.lock().unwrap_or_else(|p| p.into_inner());
+        match &*slot {
+            Some(batch) => batch.leave(index),
+            None => self.left.lock().unwrap_or_else(|p| p.into_inner()).push(index),
+        }
+    }
+
+    /// The batch, once a seed has made it.
+    pub fn batch(&self) -> Option<Arc<SeedBatch>> {
+        self.batch.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
 }
 
 /// The agent the config names, its executor made by `make`.

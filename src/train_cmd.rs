@@ -243,17 +243,32 @@ fn run_group(
     install_stop_handler(&stop, hint.clone());
     let stop_after = stop_after_step()?;
     let k = seeds.len();
+    // On a wgpu adapter the seeds share one set of dispatches; the CPU twins run each seed on its own cores.
+    let batch = match crate::gpu::resolve(device, &crate::gpu::list_adapters())? {
+        crate::gpu::Resolved::Adapter(..) if k > 1 => Some(crate::agents::SeedBatchSlot::new(device, k)),
+        _ => None,
+    };
     let outcomes: Vec<(u64, Result<()>)> = std::thread::scope(|scope| {
         let handles: Vec<_> = seeds
             .iter()
             .zip(members)
-            .map(|(&seed, member)| {
+            .enumerate()
+            .map(|(index, (&seed, member))| {
                 let stop = &stop;
                 let hint = &hint;
+                let batch = batch.as_ref();
                 scope.spawn(move || {
-                    crate::agents::in_seed_pool(k, || {
-                        train_member(member?, seed, device, stop, stop_after, progress_every, hint)
-                    })?
+                    let result = crate::agents::in_seed_pool(k, || {
+                        let agent = |config: &RunConfig| match batch {
+                            Some(slot) => slot.agent(config, index),
+                            None => agent(config, device),
+                        };
+                        train_member(member?, seed, &agent, stop, stop_after, progress_every, hint)
+                    });
+                    if let Some(slot) = batch {
+                        slot.leave(index);
+                    }
+                    result?
                 })
             })
             .collect();
@@ -275,7 +290,7 @@ fn run_group(
 fn train_member(
     member: GroupMember,
     seed: u64,
-    device: DeviceChoice,
+    agent: &dyn Fn(&RunConfig) -> Result<Box<dyn crate::algo::trainer::Agent>>,
     stop: &AtomicBool,
     stop_after: Option<u64>,
     progress_every: f64,
@@ -283,7 +298,7 @@ fn train_member(
 ) -> Result<()> {
     let _lock = member.lock;
     let label = format!("[seed {seed}] ");
-    let agent = agent(&member.config, device)?;
+    let agent = agent(&member.config)?;
     let mut trainer = start_trainer(&member.config, agent, &member.run, member.ckpt, &label)?;
     let mut last_line = std::time::Instant::now();
     let result = trainer.train(&member.run, stop, |p| {

@@ -71,3 +71,42 @@ fn placeholders_are_all_known() {
         }
     }
 }
+
+#[test]
+fn every_shader_has_a_seed_batched_variant_that_validates() {
+    for def in KERNELS {
+        for mut defines in variants(def.name) {
+            let plain = shader::compose(def, &defines).and_then(|w| shader::reflect(def.name, &w)).unwrap();
+            defines.push((shader::SEEDS, "1".into()));
+            let wgsl = shader::compose(def, &defines).unwrap_or_else(|e| panic!("{e}"));
+            let refl = shader::reflect(def.name, &wgsl).unwrap_or_else(|e| panic!("{}: {e}\n{wgsl}", def.name));
+            let n = plain.bindings.len();
+            assert_eq!(refl.bindings.len(), n + 1, "{}: one binding more, the offsets table", def.name);
+            assert_eq!(refl.bindings[0], BindingKind::Storage { read_only: true }, "{}: params per seed", def.name);
+            assert_eq!(refl.bindings[n], BindingKind::Storage { read_only: true }, "{}: the table", def.name);
+            assert_eq!(&refl.bindings[1..n], &plain.bindings[1..], "{}: the kernel's own bindings", def.name);
+            assert_eq!(&refl.element_strides[1..n], &plain.element_strides[1..], "{}", def.name);
+            assert_eq!(refl.workgroup_size, plain.workgroup_size, "{}", def.name);
+            // Every index into a storage binding goes through its seed's offset.
+            for line in wgsl
+                .lines()
+                .filter(|l| !l.contains("var<") && !l.contains("seed_offsets__[") && !l.contains("seed_params__["))
+            {
+                for (i, _) in line.match_indices('[') {
+                    let before = &line[..i];
+                    let name =
+                        before.rsplit(|c: char| !(c.is_alphanumeric() || c == '_' || c == '.')).next().unwrap_or("");
+                    if wgsl.contains(&format!("var<storage, read> {name}:"))
+                        || wgsl.contains(&format!("var<storage, read_write> {name}:"))
+                    {
+                        assert!(
+                            line[i..].starts_with(&format!("[seed_off_{name}__ + (")),
+                            "{}: {line:?} indexes {name} without its seed offset",
+                            def.name
+                        );
+                    }
+                }
+            }
+        }
+    }
+}

@@ -178,14 +178,29 @@ pub fn time_seed_loops(
     if seeds <= 1 {
         return time_train_loop(config, device, seconds, gpu);
     }
+    // On a wgpu adapter the seeds share one set of dispatches, as `train --seeds` runs them.
+    let batch = match crate::gpu::resolve(device, &crate::gpu::list_adapters())? {
+        crate::gpu::Resolved::Adapter(..) => Some(crate::agents::SeedBatchSlot::new(device, seeds as usize)),
+        crate::gpu::Resolved::NativeCpu => None,
+    };
     let timings: Vec<LoopTiming> = std::thread::scope(|scope| {
         let handles: Vec<_> = (1..=seeds as u64)
             .map(|seed| {
                 let mut seed_config = config.clone();
                 seed_config.seed = seed;
                 let k = seeds as usize;
+                let batch = batch.as_ref();
                 scope.spawn(move || {
-                    crate::agents::in_seed_pool(k, || time_train_loop(&seed_config, device, seconds, gpu))?
+                    let index = seed as usize - 1;
+                    let make = |c: &RunConfig| match batch {
+                        Some(slot) => slot.agent(c, index),
+                        None => agent(c, device),
+                    };
+                    let timing = crate::agents::in_seed_pool(k, || time_loop(&seed_config, seconds, gpu, &make));
+                    if let Some(slot) = batch {
+                        slot.leave(index);
+                    }
+                    timing?
                 })
             })
             .collect();
@@ -221,7 +236,17 @@ pub fn time_seed_loops(
 /// the config's evaluation, logging and checkpoints. The first tenth of the
 /// time (GPU program compiles) is not counted.
 pub fn time_train_loop(config: &RunConfig, device: DeviceChoice, seconds: f64, gpu: GpuOptions) -> Result<LoopTiming> {
-    let mut agent = agent(config, device)?;
+    time_loop(config, seconds, gpu, &|c| agent(c, device))
+}
+
+/// [`time_train_loop`] of the agent `make` makes.
+fn time_loop(
+    config: &RunConfig,
+    seconds: f64,
+    gpu: GpuOptions,
+    make: &dyn Fn(&RunConfig) -> Result<Box<dyn crate::algo::trainer::Agent>>,
+) -> Result<LoopTiming> {
+    let mut agent = make(config)?;
     gpu.apply(agent.executor());
     let (fusion, record_ahead, level_passes) =
         (agent.executor().fusion(), agent.executor().record_ahead(), agent.executor().level_passes());

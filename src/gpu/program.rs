@@ -38,6 +38,10 @@ pub struct Dispatch {
     pub workgroups: [u32; 3],
     /// The storage buffers it binds, each once: (identity, written).
     pub uses: Vec<(BufferId, bool)>,
+    /// What it was built from, so that dispatches of several seeds can be
+    /// merged into one ([`Gpu::merge_seeds`]): its params and its buffers.
+    pub params: Vec<u8>,
+    pub buffers: Vec<GpuTensor>,
 }
 
 /// A buffer's identity (its allocation's address), for barrier accounting.
@@ -333,7 +337,119 @@ impl Gpu {
                 layout: &kernel.layout,
                 entries: &entries,
             });
-            Dispatch { kernel: kernel.clone(), bind_group, workgroups, uses }
+            Dispatch {
+                kernel: kernel.clone(),
+                bind_group,
+                workgroups,
+                uses,
+                params: bytemuck::bytes_of(params).to_vec(),
+                buffers: buffers.iter().map(|&t| t.clone()).collect(),
+            }
+        })
+    }
+
+    /// One dispatch that does what `per_seed` do, one dispatch per seed of
+    /// the same kernel over its seed's copies of the same tensors: the
+    /// kernel's seed-batched variant ([`shader::seed_batched`]) with the
+    /// seeds as the grid's z. Each binding spans every seed's view (all in
+    /// one buffer, or the same view for all), and a table gives each seed's
+    /// offset within it; the seeds' params go in one storage buffer. Each
+    /// seed computes exactly what its own dispatch does.
+    pub fn merge_seeds(&self, per_seed: &[&Dispatch]) -> Result<Dispatch> {
+        let first = per_seed
+            .first()
+            .ok_or_else(|| Error::Shader { name: "merge_seeds".into(), message: "no dispatches to merge".into() })?;
+        let name = first.kernel.name;
+        let fail = |message: String| Error::Shader { name: name.into(), message: format!("merging seeds: {message}") };
+        let same_buffer = |a: &GpuTensor, b: &GpuTensor| Arc::ptr_eq(&a.buffer, &b.buffer);
+        for d in per_seed {
+            if !Arc::ptr_eq(&d.kernel, &first.kernel) || d.workgroups != first.workgroups {
+                return Err(fail(format!("{} and {} differ in kernel or grid", d.kernel.name, name)));
+            }
+            if d.buffers.len() != first.buffers.len() || d.params.len() != first.params.len() {
+                return Err(fail("the dispatches bind different things".into()));
+            }
+            if let Some(i) = (0..d.buffers.len()).find(|&i| !same_buffer(&d.buffers[i], &first.buffers[i])) {
+                return Err(fail(format!("binding {} lies in different buffers for different seeds", i + 1)));
+            }
+        }
+        if first.workgroups[2] != 1 {
+            return Err(fail("the kernel uses the grid's z itself".into()));
+        }
+        let mut defines: Vec<(&str, String)> =
+            first.kernel.defines.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
+        defines.push((shader::SEEDS, "1".into()));
+        let kernel = self.kernel(name, &defines)?;
+        let strides = &kernel.reflection.element_strides;
+        let params_stride = strides[0] as usize;
+        let mut params = vec![0u8; params_stride * per_seed.len()];
+        for (s, d) in per_seed.iter().enumerate() {
+            params[s * params_stride..s * params_stride + d.params.len()].copy_from_slice(&d.params);
+        }
+        // Each binding: the range from the lowest seed's view to the highest's end.
+        let bindings = first.buffers.len();
+        let mut views = Vec::with_capacity(bindings);
+        let mut offsets = vec![0u32; bindings * per_seed.len()];
+        for b in 0..bindings {
+            let lo = per_seed.iter().map(|d| d.buffers[b].offset).min().expect("seeds");
+            let hi = per_seed.iter().map(|d| d.buffers[b].offset + d.buffers[b].bytes()).max().expect("seeds");
+            let stride = strides[b + 1].max(4) as u64;
+            for (s, d) in per_seed.iter().enumerate() {
+                let rel = d.buffers[b].offset - lo;
+                if rel % stride != 0 {
+                    return Err(fail(format!("binding {} of a seed is not on a {stride}-byte element", b + 1)));
+                }
+                offsets[s * bindings + b] = (rel / stride) as u32;
+            }
+            views.push(GpuTensor {
+                buffer: first.buffers[b].buffer.clone(),
+                offset: lo,
+                len: ((hi - lo) / 4) as usize,
+                dtype: first.buffers[b].dtype,
+            });
+        }
+        let workgroups = [first.workgroups[0], first.workgroups[1], per_seed.len() as u32];
+        let max = self.ctx.limits.max_compute_workgroups_per_dimension;
+        if workgroups[2] > max {
+            return Err(Error::Limit {
+                kernel: name,
+                what: "seeds in one dispatch",
+                needed: workgroups[2] as u64,
+                limit: max as u64,
+            });
+        }
+        let device = &self.ctx.device;
+        self.ctx.scoped(&format!("binding buffers of {name} for {} seeds", per_seed.len()), || {
+            let storage = |label: &str, contents: &[u8]| {
+                device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: Some(label),
+                    contents,
+                    usage: wgpu::BufferUsages::STORAGE,
+                })
+            };
+            let params_buffer = storage("seed params", &params);
+            let table = storage("seed offsets", bytemuck::cast_slice(&offsets));
+            let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params_buffer.as_entire_binding() }];
+            entries.extend(
+                views
+                    .iter()
+                    .enumerate()
+                    .map(|(i, t)| wgpu::BindGroupEntry { binding: i as u32 + 1, resource: t.binding() }),
+            );
+            entries.push(wgpu::BindGroupEntry { binding: bindings as u32 + 1, resource: table.as_entire_binding() });
+            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(name),
+                layout: &kernel.layout,
+                entries: &entries,
+            });
+            Dispatch {
+                kernel: kernel.clone(),
+                bind_group,
+                workgroups,
+                uses: first.uses.clone(),
+                params,
+                buffers: views,
+            }
         })
     }
 

@@ -157,6 +157,9 @@ pub fn compose(def: &ShaderDef, defines: &[(&str, String)]) -> Result<String> {
     if defines.iter().any(|(k, _)| *k == ALL_READ_WRITE) {
         text = text.replace("var<storage, read>", "var<storage, read_write>");
     }
+    if defines.iter().any(|(k, _)| *k == SEEDS) {
+        text = seed_batched(def.name, &text)?;
+    }
     if let Some(pos) = text.find("{{") {
         let end = text[pos..].find("}}").map_or(text.len(), |e| pos + e + 2);
         return Err(Error::Shader {
@@ -165,6 +168,156 @@ pub fn compose(def: &ShaderDef, defines: &[(&str, String)]) -> Result<String> {
         });
     }
     Ok(text)
+}
+
+/// Define that makes a kernel's seed-batched variant ([`seed_batched`]).
+pub const SEEDS: &str = "SEEDS";
+
+/// A kernel's seed-batched variant: one dispatch runs it for several seeds,
+/// each on its own copy of every tensor, the seed being the workgroup's z.
+/// The composed source is rewritten, so that every kernel gets the variant
+/// without a line of its own:
+/// - `params` (binding 0) becomes one `Params` per seed, a storage array,
+///   copied at the start into a workgroup variable of the old name (which
+///   naga's uniformity analysis treats as uniform, as it did the uniform);
+/// - every index into a storage binding `x[i]` becomes `x[seed_off_x__ + (i)]`,
+///   the offset of this seed's copy within the bound range, read from a
+///   table bound last (`seed_offsets__`: for each seed, one offset per
+///   storage binding, in the binding's elements).
+///
+/// The kernel's own bindings keep their numbers; it must not use the
+/// workgroup grid's z itself.
+pub fn seed_batched(name: &str, text: &str) -> Result<String> {
+    let err =
+        |message: String| Error::Shader { name: name.into(), message: format!("seed-batched variant: {message}") };
+    // Storage bindings, by binding number, and the params uniform.
+    let mut storage: Vec<(u32, String)> = Vec::new();
+    let mut params_type = None;
+    let mut out = String::with_capacity(text.len() + 1024);
+    for line in text.lines() {
+        let decl = line.split("//").next().unwrap_or("");
+        if let Some(rest) = decl.split("var<uniform>").nth(1) {
+            let (var, ty) = rest.trim().trim_end_matches(';').split_once(':').ok_or_else(|| err(line.into()))?;
+            if var.trim() != "params" {
+                return Err(err(format!("the uniform must be `params`, found {:?}", var.trim())));
+            }
+            params_type = Some(ty.trim().to_string());
+            out.push_str(&format!(
+                "@group(0) @binding(0) var<storage, read> seed_params__: array<{0}>;\nvar<workgroup> params: {0};\n",
+                ty.trim()
+            ));
+            continue;
+        }
+        if let Some(rest) = decl.split("var<storage").nth(1) {
+            let binding = decl
+                .split("@binding(")
+                .nth(1)
+                .and_then(|b| b.split(')').next())
+                .and_then(|b| b.trim().parse::<u32>().ok())
+                .ok_or_else(|| err(format!("no binding number in {line:?}")))?;
+            let var = rest.split_once('>').map(|(_, v)| v).unwrap_or("").split(':').next().unwrap_or("").trim();
+            storage.push((binding, var.to_string()));
+        }
+        out.push_str(decl);
+        out.push('\n');
+    }
+    if params_type.is_none() {
+        return Err(err("binding 0 must be the `params` uniform".into()));
+    }
+    if storage.is_empty() {
+        return Err(err("the kernel binds no storage buffer".into()));
+    }
+    storage.sort();
+    let table_binding = storage.last().map_or(1, |(b, _)| b + 1);
+    let names: Vec<&str> = storage.iter().map(|(_, n)| n.as_str()).collect();
+    let mut text = rewrite_indexing(&out, &names);
+    // The table, the offsets and the prologue at the start of `main`.
+    let mut decls = format!("@group(0) @binding({table_binding}) var<storage, read> seed_offsets__: array<u32>;\n");
+    for n in &names {
+        decls.push_str(&format!("var<workgroup> seed_off_{n}__: u32;\n"));
+    }
+    text.push_str(&decls);
+    let main = text.find("fn main(").ok_or_else(|| err("no fn main".into()))?;
+    let open = main + "fn main".len();
+    let close = matching(&text, open, '(', ')').ok_or_else(|| err("unclosed fn main(".into()))?;
+    let args = text[open + 1..close].to_string();
+    let builtin = |which: &str| {
+        args.split(',')
+            .find(|a| a.contains(&format!("@builtin({which})")))
+            .map(|a| a.split(')').nth(1).unwrap_or("").split(':').next().unwrap_or("").trim().to_string())
+    };
+    let mut extra = Vec::new();
+    let wid = builtin("workgroup_id").unwrap_or_else(|| {
+        extra.push("@builtin(workgroup_id) seed_wid__: vec3<u32>");
+        "seed_wid__".into()
+    });
+    let lid = builtin("local_invocation_index").unwrap_or_else(|| {
+        extra.push("@builtin(local_invocation_index) seed_lid__: u32");
+        "seed_lid__".into()
+    });
+    let mut new_args = args.trim().trim_end_matches(',').to_string();
+    for e in extra {
+        if !new_args.is_empty() {
+            new_args.push_str(", ");
+        }
+        new_args.push_str(e);
+    }
+    text.replace_range(open + 1..close, &new_args);
+    let body = text[open..].find('{').ok_or_else(|| err("fn main has no body".into()))? + open + 1;
+    let mut prologue = format!("\n    if ({lid} == 0u) {{\n");
+    prologue.push_str(&format!("        params = seed_params__[{wid}.z];\n"));
+    for (i, n) in names.iter().enumerate() {
+        prologue.push_str(&format!("        seed_off_{n}__ = seed_offsets__[{wid}.z * {}u + {i}u];\n", names.len()));
+    }
+    prologue.push_str("    }\n    workgroupBarrier();\n");
+    text.insert_str(body, &prologue);
+    Ok(text)
+}
+
+/// `text` with every index into one of `names`, `x[i]`, made `x[seed_off_x__ + (i)]`
+/// (nested indices too).
+fn rewrite_indexing(text: &str, names: &[&str]) -> String {
+    let bytes = text.as_bytes();
+    let ident = |c: u8| c.is_ascii_alphanumeric() || c == b'_' || c == b'.';
+    let mut out = String::with_capacity(text.len() * 2);
+    let mut i = 0;
+    while i < text.len() {
+        let hit = (i == 0 || !ident(bytes[i - 1]))
+            .then(|| names.iter().find(|n| text[i..].starts_with(&format!("{n}["))))
+            .flatten();
+        match hit {
+            Some(n) => {
+                let open = i + n.len();
+                let close = matching(text, open, '[', ']').unwrap_or(text.len() - 1);
+                out.push_str(&format!("{n}[seed_off_{n}__ + ("));
+                out.push_str(&rewrite_indexing(&text[open + 1..close], names));
+                out.push_str(")]");
+                i = close + 1;
+            }
+            None => {
+                let c = text[i..].chars().next().expect("in bounds");
+                out.push(c);
+                i += c.len_utf8();
+            }
+        }
+    }
+    out
+}
+
+/// The position of the bracket closing the one at `open`.
+fn matching(text: &str, open: usize, left: char, right: char) -> Option<usize> {
+    let mut depth = 0usize;
+    for (i, c) in text[open..].char_indices() {
+        if c == left {
+            depth += 1;
+        } else if c == right {
+            depth -= 1;
+            if depth == 0 {
+                return Some(open + i);
+            }
+        }
+    }
+    None
 }
 
 /// What a binding of group 0 is, as the shader declares it.
@@ -184,6 +337,8 @@ pub struct Reflection {
     pub bindings: Vec<BindingKind>,
     /// Bytes of `var<workgroup>` memory.
     pub workgroup_memory: u32,
+    /// Each binding's array element stride in bytes (0 for a binding that is not an array).
+    pub element_strides: Vec<u32>,
 }
 
 /// Parses and validates composed WGSL with naga (no adapter needed) and
@@ -206,7 +361,7 @@ pub fn reflect(name: &str, wgsl: &str) -> Result<Reflection> {
     let mut layouter = naga::proc::Layouter::default();
     layouter.update(module.to_ctx()).map_err(|e| Error::Shader { name: name.into(), message: e.to_string() })?;
 
-    let mut bindings: Vec<(u32, BindingKind)> = Vec::new();
+    let mut bindings: Vec<(u32, BindingKind, u32)> = Vec::new();
     let mut workgroup_memory = 0u32;
     for (_, var) in module.global_variables.iter() {
         match var.space {
@@ -226,13 +381,17 @@ pub fn reflect(name: &str, wgsl: &str) -> Result<Reflection> {
                     }
                     _ => unreachable!(),
                 };
-                bindings.push((binding.binding, kind));
+                let stride = match module.types[var.ty].inner {
+                    naga::TypeInner::Array { stride, .. } => stride,
+                    _ => 0,
+                };
+                bindings.push((binding.binding, kind, stride));
             }
             _ => {}
         }
     }
-    bindings.sort_by_key(|(b, _)| *b);
-    for (i, (b, _)) in bindings.iter().enumerate() {
+    bindings.sort_by_key(|(b, _, _)| *b);
+    for (i, (b, _, _)) in bindings.iter().enumerate() {
         if *b as usize != i {
             return Err(Error::Shader {
                 name: name.into(),
@@ -242,7 +401,8 @@ pub fn reflect(name: &str, wgsl: &str) -> Result<Reflection> {
     }
     Ok(Reflection {
         workgroup_size: entry.workgroup_size,
-        bindings: bindings.into_iter().map(|(_, k)| k).collect(),
+        element_strides: bindings.iter().map(|(_, _, s)| *s).collect(),
+        bindings: bindings.into_iter().map(|(_, k, _)| k).collect(),
         workgroup_memory,
     })
 }

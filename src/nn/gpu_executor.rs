@@ -183,37 +183,48 @@ impl GpuExecutor {
             arena: &self.arena,
             indices: &self.indices,
             banks: &mut self.banks,
+            seed: 0,
         };
-        let mut out = Vec::new();
-        let mut footprints = Vec::new();
-        let hoisted = if self.fuse { fusion::hoistable_increments(&program.ops) } else { Vec::new() };
-        let ops: Vec<Op> = if hoisted.is_empty() {
-            program.ops.clone()
-        } else {
-            let slots: Vec<u32> = hoisted
-                .iter()
-                .map(|&i| match program.ops[i] {
-                    Op::CounterIncrement { slot } => slot,
-                    _ => unreachable!("hoistable_increments returns increments"),
-                })
-                .collect();
-            out.push(optim::counter_increment_many(ctx.gpu, ctx.counters, &slots)?);
-            footprints.push(Footprint::of(hoisted.iter().map(|&i| &program.ops[i])));
-            program.ops.iter().enumerate().filter(|(i, _)| !hoisted.contains(i)).map(|(_, op)| op.clone()).collect()
-        };
-        let mut i = 0;
-        while i < ops.len() {
-            let fused = if self.fuse { fusion::fused_dispatch(&ops[i..], &ctx)? } else { None };
-            let (dispatch, covered) = match fused {
-                Some(fused) => fused,
-                None => (ops[i].gpu_dispatch(&mut ctx)?, 1),
-            };
-            out.push(dispatch);
-            footprints.push(Footprint::of(&ops[i..i + covered]));
-            i += covered;
-        }
-        Ok((out, footprints))
+        compile_dispatches(&mut ctx, program, self.fuse)
     }
+}
+
+/// `program`'s dispatches over `ctx`'s views, in program order (fused where
+/// `fuse`), each with the merged footprint of the ops it runs.
+pub(super) fn compile_dispatches(
+    ctx: &mut GpuOpContext,
+    program: &Program,
+    fuse: bool,
+) -> Result<(Vec<gpu::Dispatch>, Vec<Footprint>)> {
+    let mut out = Vec::new();
+    let mut footprints = Vec::new();
+    let hoisted = if fuse { fusion::hoistable_increments(&program.ops) } else { Vec::new() };
+    let ops: Vec<Op> = if hoisted.is_empty() {
+        program.ops.clone()
+    } else {
+        let slots: Vec<u32> = hoisted
+            .iter()
+            .map(|&i| match program.ops[i] {
+                Op::CounterIncrement { slot } => slot,
+                _ => unreachable!("hoistable_increments returns increments"),
+            })
+            .collect();
+        out.push(optim::counter_increment_many(ctx.gpu, ctx.counters, &slots)?);
+        footprints.push(Footprint::of(hoisted.iter().map(|&i| &program.ops[i])));
+        program.ops.iter().enumerate().filter(|(i, _)| !hoisted.contains(i)).map(|(_, op)| op.clone()).collect()
+    };
+    let mut i = 0;
+    while i < ops.len() {
+        let fused = if fuse { fusion::fused_dispatch(&ops[i..], ctx)? } else { None };
+        let (dispatch, covered) = match fused {
+            Some(fused) => fused,
+            None => (ops[i].gpu_dispatch(ctx)?, 1),
+        };
+        out.push(dispatch);
+        footprints.push(Footprint::of(&ops[i..i + covered]));
+        i += covered;
+    }
+    Ok((out, footprints))
 }
 
 impl Executor for GpuExecutor {

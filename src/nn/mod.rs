@@ -12,4 +12,5 @@ pub mod layers;
 pub mod lstm;
 pub mod operands;
 pub mod ops;
+pub mod seed_batch;
 pub mod tensor;

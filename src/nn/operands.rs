@@ -102,17 +102,19 @@ pub struct GpuOpContext<'a> {
     pub banks: &'a mut ConvBanks,
     pub(super) arena: &'a ArenaBuffers,
     pub(super) indices: &'a ArenaBuffers,
+    /// Which seed's copy of the arenas the views are of (0 when there is one).
+    pub(super) seed: usize,
 }
 
 impl GpuOpContext<'_> {
     /// The f32 tensor `t` as a view of its region's buffer.
     pub fn view(&self, t: T) -> Result<GpuTensor> {
-        self.arena.view(t.offset, t.len)
+        self.arena.view_of_seed(t.offset, t.len, self.seed)
     }
 
     /// The u32 tensor `u` as a view of its region's buffer.
     pub fn view_u32(&self, u: U) -> Result<GpuTensor> {
-        self.indices.view(u.offset, u.len)
+        self.indices.view_of_seed(u.offset, u.len, self.seed)
     }
 }
 
@@ -121,31 +123,62 @@ impl GpuOpContext<'_> {
 /// hazards per buffer, so dispatches on tensors of different regions need
 /// no barrier between them, where one buffer for the whole arena put one
 /// between every two dispatches.
+///
+/// For a batch of seeds (`nn::seed_batch`) each region's buffer holds one
+/// copy per seed, one after another, each padded to 64 elements so that
+/// every seed's view of a tensor starts on a 256-byte boundary as one
+/// seed's does.
 pub struct ArenaBuffers {
-    /// (start offset in the arena, the region's buffer), in offset order.
-    regions: Vec<(usize, GpuTensor)>,
+    /// (start offset in the arena, the region's length, its buffer), in offset order.
+    regions: Vec<(usize, usize, GpuTensor)>,
     dtype: DType,
+    seeds: usize,
+}
+
+/// Elements between two seeds' copies of a region of `len` elements.
+fn seed_stride(len: usize) -> usize {
+    len.max(1).next_multiple_of(64)
 }
 
 impl ArenaBuffers {
     /// One zero-filled buffer per region, each given as (offset, len) in elements.
     pub fn new(ctx: &GpuContext, label: &str, regions: &[(usize, usize)], dtype: DType) -> Result<Self> {
+        Self::for_seeds(ctx, label, regions, dtype, 1)
+    }
+
+    /// [`new`](Self::new) with a copy of every region for each of `seeds` seeds.
+    pub fn for_seeds(
+        ctx: &GpuContext,
+        label: &str,
+        regions: &[(usize, usize)],
+        dtype: DType,
+        seeds: usize,
+    ) -> Result<Self> {
         let regions = regions
             .iter()
-            .map(|&(offset, len)| Ok((offset, ctx.tensor(label, len.max(1), dtype)?)))
+            .map(|&(offset, len)| {
+                let total = if seeds == 1 { len.max(1) } else { seed_stride(len) * seeds };
+                Ok((offset, len.max(1), ctx.tensor(label, total, dtype)?))
+            })
             .collect::<Result<Vec<_>>>()?;
-        Ok(ArenaBuffers { regions, dtype })
+        Ok(ArenaBuffers { regions, dtype, seeds })
     }
 
     /// The `len` elements from arena offset `offset` as a view of the one
     /// region that holds them all; an error names a range that no region holds.
     pub fn view(&self, offset: usize, len: usize) -> Result<GpuTensor> {
-        let i = self.regions.partition_point(|(start, _)| *start <= offset);
-        let held = i.checked_sub(1).map(|i| &self.regions[i]).filter(|(start, t)| offset + len <= start + t.len.max(1));
+        self.view_of_seed(offset, len, 0)
+    }
+
+    /// [`view`](Self::view) of seed `seed`'s copy.
+    pub fn view_of_seed(&self, offset: usize, len: usize, seed: usize) -> Result<GpuTensor> {
+        assert!(seed < self.seeds, "seed {seed} of an arena of {} seeds", self.seeds);
+        let i = self.regions.partition_point(|(start, _, _)| *start <= offset);
+        let held = i.checked_sub(1).map(|i| &self.regions[i]).filter(|(start, len_r, _)| offset + len <= start + len_r);
         match held {
-            Some((start, region)) => Ok(GpuTensor {
+            Some((start, len_r, region)) => Ok(GpuTensor {
                 buffer: region.buffer.clone(),
-                offset: region.offset + (offset - start) as u64 * 4,
+                offset: region.offset + (seed * seed_stride(*len_r) + offset - start) as u64 * 4,
                 len,
                 dtype: self.dtype,
             }),

@@ -97,6 +97,14 @@ macro_rules! op_gpu_arg {
     ($ctx:ident, param $f:ident) => { $f };
 }
 
+/// A field with this role as [`Op::structure`] keeps it: a random stream's
+/// key without the run's seed, everything else as it is.
+#[rustfmt::skip]
+macro_rules! op_structure {
+    (key $f:ident) => { RngKey { seed: 0, ..$f } };
+    ($role:ident $f:ident) => { $f };
+}
+
 /// Generates [`Op`] and its footprint, CPU and GPU methods from the table below.
 macro_rules! op_table {
     ($(
@@ -118,6 +126,15 @@ macro_rules! op_table {
             /// The kernel this op runs (for errors and profiles).
             pub fn name(&self) -> &'static str {
                 match self { $( Op::$name { .. } => $kernel, )* }
+            }
+
+            /// The op with every random stream's seed set to 0: two seeds'
+            /// programs with the same structure differ only in their streams'
+            /// seeds (what `nn::seed_batch` runs as one).
+            pub fn structure(&self) -> Op {
+                match self.clone() {
+                    $( Op::$name { $( $field, )* } => Op::$name { $( $field: op_structure!($role $field), )* }, )*
+                }
             }
 
             /// Everything the op reads and writes, in the three arenas.
