@@ -3,7 +3,8 @@
 # `scripts/gpu_pack.sh` packed into `.gpu/pack.tar.gz`, within 540 s: the
 # system's facts (driver, glibc, the Vulkan loader's view), then, only if a
 # hardware adapter is listed, the training loop's benchmark on the GPU
-# (`bench train --json`, the real loop, HalfCheetah; then without fusion,
+# (`bench train --json`, the real loop, HalfCheetah; then 4 and 16 seeds in
+# one set of dispatches; then without fusion,
 # without recording ahead and with one command buffer per program), the kernel
 # microbenchmarks, the hardware-GPU tests and the kernel tests on the GPU,
 # and the Walker2d loop. Each step has a time limit and is skipped when too
@@ -59,6 +60,9 @@ if ! "$bin" info 2>/dev/null | grep -q -- '--device gpu *-> adapter'; then
     exit 3
 fi
 step 90 "$bin" bench train --device gpu --json --loop-seconds 20 --seconds 1
+# Seeds in one set of dispatches: the aggregate env steps/s of 4 and 16 seeds against the one above.
+step 90 "$bin" bench train --device gpu --json --loop-seconds 15 --seconds 1 --seeds 4
+step 120 "$bin" bench train --device gpu --json --loop-seconds 15 --seconds 1 --seeds 16
 # The same loop without fusion, without recording ahead, and with one command
 # buffer per program instead of one per dependency level: what each buys on this GPU.
 step 45 "$bin" bench train --device gpu --json --loop-seconds 10 --seconds 1 --fusion off

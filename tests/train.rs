@@ -968,11 +968,18 @@ fn assert_same_run(a: &Path, b: &Path, what: &str) {
 /// episode ends; stopped and resumed as a group, the same again.
 #[test]
 fn a_seed_group_trains_each_seed_as_it_trains_alone_and_resumes_as_one() {
-    // VDFP on both executors, and every baseline on the CPU twins.
+    // Every algorithm on both executors.
     let cases = [
         ("vdfp", &[][..], "cpu"),
         ("vdfp", &[][..], "cpu-adapter"),
         ("ddpg", &TINY_DDPG[..], "cpu"),
+        // Every baseline in one set of dispatches too.
+        ("ddpg", &TINY_DDPG[..], "cpu-adapter"),
+        ("td3", &TINY_TD3[..], "cpu-adapter"),
+        ("sac", &TINY_SAC[..], "cpu-adapter"),
+        ("ddsr", &TINY_DDSR[..], "cpu-adapter"),
+        ("ppo", &TINY_PPO[..], "cpu-adapter"),
+        ("a2c", &TINY_A2C[..], "cpu-adapter"),
         ("td3", &TINY_TD3[..], "cpu"),
         ("sac", &TINY_SAC[..], "cpu"),
         ("ddsr", &TINY_DDSR[..], "cpu"),
@@ -1037,20 +1044,27 @@ fn a_seed_group_trains_each_seed_as_it_trains_alone_and_resumes_as_one() {
 /// other seeds run to their end, and the command fails naming the seed.
 #[test]
 fn a_failing_seed_stops_alone_and_the_others_finish() {
+    // On lavapipe the seeds share one set of dispatches, which the failed seed leaves.
+    for device in ["cpu", "cpu-adapter"] {
+        let dir = scratch(&format!("seeds-failing-{device}"));
+        let set_dir = format!("run.dir=\"{}\"", dir.display());
+        let args =
+            ["train", "--config", TINY, "--device", device, "--no-progress", "--set", &set_dir, "--seeds", "1,2"];
+        let (ok, _, err) = vdfp(&args, &[("VDFP_STOP_AFTER_STEP", "170")]);
+        assert!(ok, "{err}");
+        let group = only_run_in(&dir);
+        let members = group_runs(&group);
+        // Seed 2's checkpoint is damaged.
+        let state = members[1].1.join("checkpoint/state.json");
+        std::fs::write(&state, "{ not json").unwrap();
+        let (ok, out, err) = vdfp(&["train", "--resume", group.to_str().unwrap(), "--device", device], &[]);
+        assert!(!ok, "a damaged seed fails the command: {out}");
+        assert!(err.contains("1 of 2 seeds failed") && err.contains("seed 2:"), "{device}: {err}");
+        assert!(out.contains("finished at step 400") && out.contains(members[0].1.to_str().unwrap()), "{out}");
+    }
     let dir = scratch("seeds-failing");
     let set_dir = format!("run.dir=\"{}\"", dir.display());
     let base = ["--set", &set_dir, "--seeds", "1,2"];
-    let (ok, _, err) = train_tiny(&base, &[("VDFP_STOP_AFTER_STEP", "170")]);
-    assert!(ok, "{err}");
-    let group = only_run_in(&dir);
-    let members = group_runs(&group);
-    // Seed 2's checkpoint is damaged.
-    let state = members[1].1.join("checkpoint/state.json");
-    std::fs::write(&state, "{ not json").unwrap();
-    let (ok, out, err) = vdfp(&["train", "--resume", group.to_str().unwrap(), "--device", "cpu"], &[]);
-    assert!(!ok, "a damaged seed fails the command: {out}");
-    assert!(err.contains("1 of 2 seeds failed") && err.contains("seed 2:"), "{err}");
-    assert!(out.contains("finished at step 400") && out.contains(members[0].1.to_str().unwrap()), "{out}");
     // Bad seed lists are refused before anything is made.
     for bad in ["3-1", "1,1", "x"] {
         let mut args = base.to_vec();

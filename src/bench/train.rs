@@ -163,6 +163,12 @@ pub struct LoopTiming {
     pub upload_bytes_per_step: f64,
     pub readbacks_per_step: f64,
     pub readback_bytes_per_step: f64,
+    /// Seeds in one set of dispatches (`nn::seed_batch`, on wgpu): the
+    /// batch's dispatches per env step (all seeds together), and the share
+    /// of the seeds' time spent waiting in rounds for other seeds' host
+    /// work, over the whole loop. None for a single seed or the CPU twins.
+    pub batch_dispatches_per_step: Option<f64>,
+    pub seed_wait_share: Option<f64>,
 }
 
 /// [`time_train_loop`] for seeds 1 to `seeds` at once, each on a thread of
@@ -183,6 +189,7 @@ pub fn time_seed_loops(
         crate::gpu::Resolved::Adapter(..) => Some(crate::agents::SeedBatchSlot::new(device, seeds as usize)),
         crate::gpu::Resolved::NativeCpu => None,
     };
+    let began = std::time::Instant::now();
     let timings: Vec<LoopTiming> = std::thread::scope(|scope| {
         let handles: Vec<_> = (1..=seeds as u64)
             .map(|seed| {
@@ -212,6 +219,7 @@ pub fn time_seed_loops(
     let k = timings.len() as f64;
     let mean = |f: fn(&LoopTiming) -> f64| timings.iter().map(f).sum::<f64>() / k;
     let first = timings[0].clone();
+    let batch = batch.and_then(|slot| slot.batch()).map(|b| b.counts());
     Ok(LoopTiming {
         seeds,
         steps: timings.iter().map(|t| t.steps).sum(),
@@ -226,6 +234,9 @@ pub fn time_seed_loops(
         upload_bytes_per_step: mean(|t| t.upload_bytes_per_step),
         readbacks_per_step: mean(|t| t.readbacks_per_step),
         readback_bytes_per_step: mean(|t| t.readback_bytes_per_step),
+        batch_dispatches_per_step: batch
+            .map(|c| mean(|t| t.dispatches_per_step) * k * c.dispatches as f64 / c.seed_dispatches.max(1) as f64),
+        seed_wait_share: batch.map(|c| c.seed_wait_seconds / (k * began.elapsed().as_secs_f64())),
         ..first
     })
 }
@@ -303,6 +314,8 @@ fn time_loop(
         upload_bytes_per_step: per_step(counts.upload_bytes),
         readbacks_per_step: per_step(counts.readbacks),
         readback_bytes_per_step: per_step(counts.readback_bytes),
+        batch_dispatches_per_step: None,
+        seed_wait_share: None,
     })
 }
 

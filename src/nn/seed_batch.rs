@@ -24,6 +24,7 @@ use std::collections::hash_map::DefaultHasher;
 use std::collections::{HashMap, VecDeque};
 use std::hash::{Hash, Hasher};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::Instant;
 
 use super::counts::{ExecutorCounts, Queued};
 use super::executor::Executor;
@@ -89,15 +90,22 @@ pub struct BatchCounts {
     pub submits: u64,
     /// Dispatches recorded (one per kernel for all the seeds that ran it together).
     pub dispatches: u64,
+    /// Dispatches the seeds' programs have, summed over seeds (what they would record alone).
+    pub seed_dispatches: u64,
     /// Programs run for more than one seed at once, and for one alone.
     pub merged_programs: u64,
     pub solo_programs: u64,
+    /// Seconds the seeds waited for others in rounds, summed over seeds:
+    /// from a seed's arrival to the round's start (the host work of the
+    /// seeds that came later, an episode end's above all).
+    pub seed_wait_seconds: f64,
 }
 
 #[derive(Default)]
 struct Member {
     live: bool,
     request: Option<Request>,
+    arrived: Option<Instant>,
     result: Option<std::result::Result<Vec<Vec<f32>>, String>>,
 }
 
@@ -267,6 +275,7 @@ impl SeedBatch {
         let mut st = self.lock();
         let round = st.round;
         st.members[seed].request = Some(request);
+        st.members[seed].arrived = Some(Instant::now());
         st.waiting += 1;
         if st.waiting == st.live {
             self.run_round(&mut st);
@@ -280,6 +289,12 @@ impl SeedBatch {
 
     /// Runs every waiting seed's programs and readbacks in one submit and wakes them.
     fn run_round(&self, st: &mut State) {
+        let start = Instant::now();
+        for m in &mut st.members {
+            if let Some(arrived) = m.arrived.take() {
+                st.counts.seed_wait_seconds += (start - arrived).as_secs_f64();
+            }
+        }
         let requests: Vec<(usize, Request)> =
             st.members.iter_mut().enumerate().filter_map(|(s, m)| m.request.take().map(|r| (s, r))).collect();
         let outcome = self.submit_round(st, &requests);
@@ -327,6 +342,7 @@ impl SeedBatch {
                 st.counts.solo_programs += 1;
             }
             st.counts.dispatches += list.dispatches.len() as u64;
+            st.counts.seed_dispatches += (list.dispatches.len() * heads.len()) as u64;
             buffers.extend(self.gpu.ctx.scoped("recording a batch of seeds", || list.record(&self.gpu.ctx.device))?);
         }
         let views: Vec<GpuTensor> = requests.iter().flat_map(|(_, r)| r.reads.iter().cloned()).collect();
@@ -355,6 +371,7 @@ impl SeedBatch {
             let list = self.merged_list(&mut st, &[(seed, p.as_ref())])?;
             st.counts.solo_programs += 1;
             st.counts.dispatches += list.dispatches.len() as u64;
+            st.counts.seed_dispatches += list.dispatches.len() as u64;
             buffers.extend(list.record(&self.gpu.ctx.device));
         }
         st.counts.submits += 1;
