@@ -66,6 +66,11 @@ pub enum Command {
         /// folder holds one run folder per seed; `--resume` on it resumes them all.
         #[arg(long, conflicts_with = "resume")]
         seeds: Option<String>,
+        /// Train these runs at once in this process, as `--seeds` does (repeatable): each a config
+        /// file to start (its folder made in its `run.dir`) or a run folder to resume; they must
+        /// differ only in seed. What `sweep` runs for a group of seeds.
+        #[arg(long, value_name = "CONFIG|RUN", conflicts_with_all = ["resume", "seeds", "config"])]
+        together: Vec<PathBuf>,
     },
     /// Run a suite of the paper's experiments (main, ablation, delay1, delay2, smoke) or a grid file of your own, here or on Slurm.
     Sweep {
@@ -84,6 +89,10 @@ pub enum Command {
         /// Each run's `--device`.
         #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
         device: DeviceChoice,
+        /// Train runs that differ only in seed in one process (`train --together`), as on a GPU
+        /// by default, where they share one set of dispatches; elsewhere only with this flag.
+        #[arg(long, conflicts_with = "slurm")]
+        group_seeds: bool,
         /// Submit the unfinished runs to Slurm as one job array instead.
         #[arg(long)]
         slurm: bool,
@@ -308,7 +317,18 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Env { what: EnvCommand::Replay { task, input } } => env_replay(&task, &input),
         Command::Env { what: EnvCommand::Rollout { task, seed, steps } } => env_rollout(&task, seed, steps),
-        Command::Train { device, config, mut sets, resume, algo, print_config, no_progress, progress_every, seeds } => {
+        Command::Train {
+            device,
+            config,
+            mut sets,
+            resume,
+            algo,
+            print_config,
+            no_progress,
+            progress_every,
+            seeds,
+            together,
+        } => {
             if let Some(algo) = algo {
                 sets.insert(0, format!("algo=\"{algo}\""));
             }
@@ -322,6 +342,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 progress: !no_progress,
                 progress_every,
                 seeds: seeds.as_deref(),
+                together: &together,
             })
         }
         Command::Eval { run, episodes, device, video, width, height, fps } => {
@@ -344,9 +365,11 @@ pub fn run(cli: Cli) -> Result<()> {
             wait,
             index,
             list,
+            group_seeds,
         } => {
             let source = crate::sweep::SweepSource::parse(&suite, quick)?;
             let sweep = crate::sweep::Sweep::open_source(&out, source)?;
+            let device_choice = device;
             let device = device.to_string();
             if list {
                 for i in 0..sweep.runs.len() {
@@ -360,7 +383,14 @@ pub fn run(cli: Cli) -> Result<()> {
                     let opts = crate::sweep::SlurmOptions { partition, time, gpus_per_task, sbatch_args, wait };
                     sweep.submit_slurm(&opts, &device).map(|_| ())
                 }
-                (None, false) => sweep.run_local(jobs as usize, &device),
+                (None, false) => {
+                    // On a hardware GPU the seeds of one configuration fill it together.
+                    let on_gpu = matches!(
+                        crate::gpu::resolve(device_choice, &crate::gpu::list_adapters()),
+                        Ok(crate::gpu::Resolved::Adapter(_, a)) if a.device_type != wgpu::DeviceType::Cpu
+                    );
+                    sweep.run_local(jobs as usize, &device, group_seeds || on_gpu)
+                }
             }
         }
         Command::Report { dir, dpi, group_by } => {

@@ -2,7 +2,7 @@
 //! folder made (or reopened), the trainer driven with a progress bar and
 //! Ctrl-C handling.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -31,10 +31,17 @@ pub struct TrainOptions<'a> {
     pub progress_every: f64,
     /// Seeds to train at once in this process (`--seeds`).
     pub seeds: Option<&'a [u64]>,
+    /// Runs that differ only in seed to train at once in this process
+    /// (`--together`): each a config file to start or a run folder to resume.
+    pub together: &'a [PathBuf],
 }
 
 pub fn train(options: &TrainOptions) -> Result<()> {
-    let TrainOptions { device, config_file, sets, resume, print_config, progress, progress_every, seeds } = *options;
+    let TrainOptions { device, config_file, sets, resume, print_config, progress, progress_every, seeds, together } =
+        *options;
+    if !together.is_empty() {
+        return train_together(device, together, progress_every);
+    }
     if let Some(path) = resume
         && SeedGroup::is_group(path)
     {
@@ -195,7 +202,56 @@ fn train_group(device: DeviceChoice, config: &RunConfig, seeds: &[u64], progress
         let lock = FolderLock::acquire(&run.path, RUN_LOCK, "train --seeds")?;
         members.push(Ok(GroupMember { config: seed_config, run, ckpt: None, lock }));
     }
-    run_group(device, &path, seeds, members, progress_every)
+    run_group(device, resume_command(&path, device), seeds, members, progress_every)
+}
+
+/// `train --together A B ...`: runs that differ only in seed (each a config
+/// file to start, its folder made under its `run.dir`, or a run folder to
+/// resume) trained at once as a seed group's are, each in its own folder
+/// (what `sweep` runs for a group of seeds).
+fn train_together(device: DeviceChoice, paths: &[PathBuf], progress_every: f64) -> Result<()> {
+    let mut opened = Vec::new();
+    for path in paths {
+        opened.push(if path.is_dir() {
+            let (run, config, ckpt, lock) = open_for_resume(path, &[])?;
+            (config, Some(run), Some(ckpt), Some(lock))
+        } else {
+            (RunConfig::from_file_and_sets(Some(path), &[])?, None, None, None)
+        });
+    }
+    // The seeds must be all that differs (the run folders' places aside).
+    let without_seed = |c: &RunConfig| {
+        let mut c = c.clone();
+        c.seed = 0;
+        c.run.dir = String::new();
+        c.to_toml()
+    };
+    let first = without_seed(&opened[0].0);
+    if let Some(i) = opened.iter().position(|(c, ..)| without_seed(c) != first) {
+        bail!(
+            "--together trains runs that differ only in seed, but {} differs from {} in more",
+            paths[i].display(),
+            paths[0].display()
+        );
+    }
+    let seeds: Vec<u64> = opened.iter().map(|(c, ..)| c.seed).collect();
+    let (probe, _) = crate::agents::agent_of_group(&opened[0].0, device, seeds.len())?;
+    drop(probe);
+    let mut members = Vec::new();
+    for (config, run, ckpt, lock) in opened {
+        let (run, lock) = match (run, lock) {
+            (Some(run), Some(lock)) => (run, lock),
+            _ => {
+                let run = RunDir::create(&config)?;
+                let lock = FolderLock::acquire(&run.path, RUN_LOCK, "train --together")?;
+                (run, lock)
+            }
+        };
+        eprintln!("[seed {}] run folder: {}", config.seed, run.path.display());
+        members.push(Ok(GroupMember { config, run, ckpt, lock }));
+    }
+    let hint = "the same command again, with each started run's folder in its config's place".to_string();
+    run_group(device, hint, &seeds, members, progress_every)
 }
 
 /// `train --resume GROUP`: every seed of a group from its checkpoint (only
@@ -216,7 +272,7 @@ fn resume_group(device: DeviceChoice, path: &Path, sets: &[String], progress_eve
             })
         })
         .collect();
-    run_group(device, path, &group.seeds, members, progress_every)
+    run_group(device, resume_command(path, device), &group.seeds, members, progress_every)
 }
 
 /// One seed of a group, ready to train.
@@ -233,12 +289,11 @@ struct GroupMember {
 /// message; the command fails once every seed is done if any did.
 fn run_group(
     device: DeviceChoice,
-    path: &Path,
+    hint: String,
     seeds: &[u64],
     members: Vec<Result<GroupMember>>,
     progress_every: f64,
 ) -> Result<()> {
-    let hint = resume_command(path, device);
     let stop = Arc::new(AtomicBool::new(false));
     install_stop_handler(&stop, hint.clone());
     let stop_after = stop_after_step()?;

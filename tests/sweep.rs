@@ -141,3 +141,65 @@ fn slurm_submission_shows_a_missing_or_refusing_sbatch() {
     let (ok, out, err) = smoke(&dir, &["--slurm"], &[("PATH", &path)]);
     assert!(ok && out.contains("submitted job array 4242"), "{out}{err}");
 }
+
+/// A metrics file without its time columns, row by row.
+fn comparable(path: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let keep: Vec<usize> =
+        header.iter().enumerate().filter(|(_, h)| !matches!(**h, "charts/SPS" | "wall_time")).map(|(i, _)| i).collect();
+    lines
+        .map(|l| {
+            let cells: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&i| cells[i]).collect::<Vec<_>>().join(",")
+        })
+        .collect()
+}
+
+/// `sweep --group-seeds` trains the runs that differ only in seed in one
+/// process each (`train --together`), interrupted and resumed as a group,
+/// and every run ends with the bits it has in a sweep of one process per run.
+#[test]
+fn a_sweep_groups_runs_that_differ_only_in_seed_into_one_process() {
+    let (grouped, apart) = (scratch("grouped"), scratch("apart"));
+    let (ok, out, err) = smoke(&grouped, &["--group-seeds"], &[("VDFP_STOP_AFTER_STEP", "150")]);
+    assert!(ok, "{out}{err}");
+    assert!(out.contains("4 of 4 runs to do in 2 processes"), "{out}");
+    assert!(out.contains("started InvertedPendulum-v5__ddpg__seed1 + InvertedPendulum-v5__ddpg__seed2"), "{out}");
+    let (_, listing, _) = vdfp(&["sweep", "smoke", "--out", grouped.to_str().unwrap(), "--list"], &[]);
+    assert_eq!(listing.matches("Interrupted").count(), 4, "{listing}");
+    let (ok, out, err) = smoke(&grouped, &["--group-seeds"], &[]);
+    assert!(ok && out.contains("4 of 4 runs to do in 2 processes"), "{out}{err}");
+    let log = std::fs::read_to_string(grouped.join("logs/InvertedPendulum-v5__ppo__seed1.log")).unwrap();
+    assert!(log.contains("[seed 2] resumed at step") && log.matches("finished at step 400").count() == 2, "{log}");
+    let (ok, out, err) = smoke(&apart, &[], &[]);
+    assert!(ok && out.contains("4 of 4 runs to do,"), "{out}{err}");
+    let (grouped_runs, apart_runs) = (run_folders(&grouped), run_folders(&apart));
+    assert_eq!(grouped_runs.len(), 4);
+    for (g, a) in grouped_runs.iter().zip(&apart_runs) {
+        let what = g.parent().unwrap().file_name().unwrap().to_string_lossy();
+        assert_eq!(comparable(&g.join("metrics.csv")), comparable(&a.join("metrics.csv")), "{what}: metrics");
+        assert_eq!(
+            std::fs::read(g.join("eval.csv")).unwrap(),
+            std::fs::read(a.join("eval.csv")).unwrap(),
+            "{what}: evaluations"
+        );
+        let model = |r: &Path| std::fs::read(r.join("checkpoint/model.safetensors")).unwrap();
+        assert!(model(g) == model(a), "{what}: checkpoints");
+    }
+    // Runs that differ in more than their seed are refused together.
+    let (ok, _, err) = vdfp(
+        &[
+            "train",
+            "--device",
+            "cpu",
+            "--together",
+            grouped.join("runs/InvertedPendulum-v5__ddpg__seed1.toml").to_str().unwrap(),
+            "--together",
+            grouped.join("runs/InvertedPendulum-v5__ppo__seed1.toml").to_str().unwrap(),
+        ],
+        &[],
+    );
+    assert!(!ok && err.contains("differ only in seed"), "{err}");
+}

@@ -98,6 +98,22 @@ pub enum RunState {
     Corrupt(PathBuf, String),
 }
 
+/// What `train` starts a run from.
+enum Start {
+    /// Its run folder, to resume from its checkpoint.
+    Resume(PathBuf),
+    /// Its config file, to start.
+    Config(PathBuf),
+}
+
+/// `vdfp-gpu train --no-progress --device DEVICE`, this executable.
+fn train_exe(device: &str) -> Result<Command> {
+    let exe = std::env::current_exe().context("locating the vdfp-gpu executable")?;
+    let mut cmd = Command::new(exe);
+    cmd.args(["train", "--no-progress", "--device", device]);
+    Ok(cmd)
+}
+
 /// Slurm submission settings.
 #[derive(Clone, Debug, Default)]
 pub struct SlurmOptions {
@@ -220,13 +236,47 @@ impl Sweep {
 
     /// The `vdfp-gpu train` command line for run `i` (a resume where a checkpoint exists).
     fn train_command(&self, i: usize, device: &str) -> Result<Command> {
-        let exe = std::env::current_exe().context("locating the vdfp-gpu executable")?;
-        let mut cmd = Command::new(exe);
-        cmd.args(["train", "--no-progress", "--device", device]);
-        match self.state(i)? {
-            RunState::Interrupted(run, _) => {
-                cmd.arg("--resume").arg(run);
+        let mut cmd = train_exe(device)?;
+        match self.prepare(i)? {
+            Start::Resume(run) => cmd.arg("--resume").arg(run),
+            Start::Config(config) => cmd.arg("--config").arg(config),
+        };
+        Ok(cmd)
+    }
+
+    /// The `vdfp-gpu train --together` command line for runs `group`, which differ only in seed.
+    fn together_command(&self, group: &[usize], device: &str) -> Result<Command> {
+        let mut cmd = train_exe(device)?;
+        for &i in group {
+            match self.prepare(i)? {
+                Start::Resume(path) | Start::Config(path) => cmd.arg("--together").arg(path),
+            };
+        }
+        Ok(cmd)
+    }
+
+    /// The unfinished runs `todo` as the groups each process trains: runs
+    /// that differ only in seed together (at most 64) where `group_seeds`,
+    /// else one run each; in the order of each group's first run.
+    pub fn groups(&self, todo: &[usize], group_seeds: bool) -> Result<Vec<Vec<usize>>> {
+        let mut groups: Vec<(String, Vec<usize>)> = Vec::new();
+        for &i in todo {
+            let mut config = self.runs[i].config()?;
+            config.seed = 0;
+            let key = config.to_toml();
+            match groups.iter_mut().find(|(k, g)| group_seeds && *k == key && g.len() < 64) {
+                Some((_, g)) => g.push(i),
+                None => groups.push((key, vec![i])),
             }
+        }
+        Ok(groups.into_iter().map(|(_, g)| g).collect())
+    }
+
+    /// What `train` starts run `i` from: its checkpoint, or its config
+    /// (written for it, with a start that left no checkpoint moved aside).
+    fn prepare(&self, i: usize) -> Result<Start> {
+        match self.state(i)? {
+            RunState::Interrupted(run, _) => Ok(Start::Resume(run)),
             state => {
                 if let RunState::NoCheckpoint(run) = state {
                     // A run still training (from another sweep process or array task) is not touched.
@@ -251,10 +301,9 @@ impl Sweep {
                 let mut resolved = spec.config()?;
                 resolved.run.dir = self.parent(i).display().to_string();
                 crate::run::atomic_write(&config, resolved.to_toml().as_bytes())?;
-                cmd.arg("--config").arg(config);
+                Ok(Start::Config(config))
             }
         }
-        Ok(cmd)
     }
 
     /// Runs run `i` in this process's foreground (what a Slurm array task does).
@@ -277,6 +326,11 @@ impl Sweep {
         Ok(())
     }
 
+    /// The runs' names, joined.
+    fn names(&self, group: &[usize]) -> String {
+        group.iter().map(|&i| self.runs[i].name.as_str()).collect::<Vec<_>>().join(" + ")
+    }
+
     /// Indices of the runs not finished yet. Runs with a corrupt checkpoint
     /// are left out, each named on standard error.
     pub fn unfinished(&self) -> Result<Vec<usize>> {
@@ -295,7 +349,7 @@ impl Sweep {
     /// goes to its log. The runs stop with this process: each child is asked
     /// to stop (SIGTERM, which checkpoints) when the sweep is stopped by a
     /// signal, and the OS sends it SIGTERM if the sweep dies outright.
-    pub fn run_local(&self, jobs: usize, device: &str) -> Result<()> {
+    pub fn run_local(&self, jobs: usize, device: &str, group_seeds: bool) -> Result<()> {
         let _lock = self.lock()?;
         let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         let flag = stop.clone();
@@ -306,15 +360,20 @@ impl Sweep {
         });
         let todo = self.unfinished()?;
         let total = self.runs.len();
+        let groups = self.groups(&todo, group_seeds)?;
+        let together = match groups.len() < todo.len() {
+            true => format!(" in {} processes (runs that differ only in seed together)", groups.len()),
+            false => String::new(),
+        };
         println!(
-            "suite {} ({}): {} of {total} runs to do, {jobs} at a time; logs in {}",
+            "suite {} ({}): {} of {total} runs to do{together}, {jobs} at a time; logs in {}",
             self.info.suite,
             if self.info.quick { "quick" } else { "full" },
             todo.len(),
             self.dir.join("logs").display()
         );
-        let mut queue = todo.into_iter();
-        let mut running: Vec<(usize, Child)> = Vec::new();
+        let mut queue = groups.into_iter();
+        let mut running: Vec<(Vec<usize>, Child)> = Vec::new();
         let mut failed = Vec::new();
         let mut stopping = false;
         loop {
@@ -325,10 +384,20 @@ impl Sweep {
                 }
             }
             while !stopping && running.len() < jobs.max(1) {
-                let Some(i) = queue.next() else { break };
-                let mut cmd = self.train_command(i, device)?;
+                let Some(group) = queue.next() else { break };
+                let i = group[0];
+                let mut cmd = match group.len() {
+                    1 => self.train_command(i, device)?,
+                    _ => self.together_command(&group, device)?,
+                };
                 let log = std::fs::File::create(self.log(i))
                     .with_context(|| format!("creating {}", self.log(i).display()))?;
+                for &other in &group[1..] {
+                    let pointer =
+                        format!("trained in one process with {}: see {}\n", self.runs[i].name, self.log(i).display());
+                    std::fs::write(self.log(other), pointer)
+                        .with_context(|| format!("creating {}", self.log(other).display()))?;
+                }
                 stop_with_parent(&mut cmd);
                 let child = cmd
                     .stdout(log.try_clone()?)
@@ -336,21 +405,21 @@ impl Sweep {
                     .stdin(Stdio::null())
                     .spawn()
                     .context("starting vdfp-gpu train")?;
-                println!("started {}", self.runs[i].name);
-                running.push((i, child));
+                println!("started {}", self.names(&group));
+                running.push((group, child));
             }
             if running.is_empty() {
                 break;
             }
             std::thread::sleep(Duration::from_millis(200));
             let mut still = Vec::new();
-            for (i, mut child) in running {
+            for (group, mut child) in running {
                 match child.try_wait()? {
-                    None => still.push((i, child)),
-                    Some(status) if status.success() => println!("finished {}", self.runs[i].name),
+                    None => still.push((group, child)),
+                    Some(status) if status.success() => println!("finished {}", self.names(&group)),
                     Some(status) => {
-                        println!("FAILED {} ({status}); see {}", self.runs[i].name, self.log(i).display());
-                        failed.push(i);
+                        println!("FAILED {} ({status}); see {}", self.names(&group), self.log(group[0]).display());
+                        failed.extend(group);
                     }
                 }
             }
