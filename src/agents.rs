@@ -127,6 +127,22 @@ pub fn check_fits_memory(config: &RunConfig, graph: &Graph, resolved: &Resolved,
             Some(bytes) => (per_seed * seeds as u64, bytes, "the memory available on this machine"),
             None => return Ok(per_seed),
         },
+        Resolved::Adapter(_, a) if seeds > 1 => {
+            // A batch of seeds (`nn::seed_batch`) holds every seed's copy of a region in one buffer and binds them all.
+            let largest = graph.regions().iter().map(|t| t.len).chain(graph.u32_regions().iter().map(|u| u.len)).max();
+            let needed = (largest.unwrap_or(1).max(1).next_multiple_of(64) * seeds) as u64 * 4;
+            let limit = a.max_storage_buffer_binding_size.min(a.max_buffer_size);
+            if needed > limit {
+                return Err(crate::Error::TooLarge(format!(
+                    "{seeds} seeds of the {} model in one set of dispatches need {} for the copies of its largest \
+                     tensor, more than the adapter binds ({}); train fewer seeds at once",
+                    config.algo,
+                    bytes_text(needed),
+                    bytes_text(limit)
+                )));
+            }
+            (per_seed, a.max_buffer_size, "the adapter's largest buffer")
+        }
         Resolved::Adapter(_, a) => (per_seed, a.max_buffer_size, "the adapter's largest buffer"),
     };
     if needed <= limit {

@@ -1074,6 +1074,32 @@ fn a_failing_seed_stops_alone_and_the_others_finish() {
     }
 }
 
+/// On a wgpu adapter, seeds whose copies of the largest tensor exceed what
+/// the adapter binds in one dispatch are refused before any folder is
+/// made, naming the seeds and the limit.
+#[test]
+fn seeds_beyond_the_adapters_binding_limit_are_refused() {
+    let dir = scratch("seeds-binding-limit");
+    let set_dir = format!("run.dir=\"{}\"", dir.display());
+    let args = [
+        "train",
+        "--config",
+        TINY,
+        "--device",
+        "cpu-adapter",
+        "--set",
+        &set_dir,
+        "--set",
+        "vdfp.replay_windows=400000",
+        "--seeds",
+        "1-64",
+    ];
+    let (ok, _, err) = vdfp(&args, &[]);
+    assert!(!ok && err.contains("64 seeds of the vdfp model in one set of dispatches need"), "{err}");
+    assert!(err.contains("more than the adapter binds") && err.contains("train fewer seeds"), "{err}");
+    assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0, "no folder is made");
+}
+
 /// `seeds = [...]` in a config trains a group as `--seeds` does; each
 /// seed's own `config.toml` holds its seed and no list.
 #[test]
