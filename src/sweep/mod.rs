@@ -416,7 +416,18 @@ impl Sweep {
             for (group, mut child) in running {
                 match child.try_wait()? {
                     None => still.push((group, child)),
-                    Some(status) if status.success() => println!("finished {}", self.names(&group)),
+                    Some(status) if status.success() => {
+                        for &i in &group {
+                            // A run stopped by a signal exits cleanly too, at its checkpoint.
+                            match self.state(i)? {
+                                RunState::Finished(_) => println!("finished {}", self.runs[i].name),
+                                RunState::Interrupted(_, step) => {
+                                    println!("stopped {} at step {step}", self.runs[i].name)
+                                }
+                                state => println!("{}: {state:?}", self.runs[i].name),
+                            }
+                        }
+                    }
                     Some(status) => {
                         println!("FAILED {} ({status}); see {}", self.names(&group), self.log(group[0]).display());
                         failed.extend(group);
@@ -434,6 +445,11 @@ impl Sweep {
                 failed.len(),
                 self.dir.join("logs").display()
             );
+        }
+        let left = self.unfinished()?.len();
+        if left > 0 {
+            println!("{left} of {total} runs stopped before their end; run the same command again to resume them");
+            return Ok(());
         }
         println!(
             "all {total} runs of suite {} are finished; `vdfp-gpu report {}` makes the plots and tables",
