@@ -457,9 +457,8 @@ impl SeedExecutor {
 impl Executor for SeedExecutor {
     fn describe(&self) -> String {
         format!(
-            "wgpu adapter {} (seed {} of {} in one set of dispatches)",
+            "wgpu adapter {} (one of {} seeds in one set of dispatches)",
             self.batch.gpu.ctx.adapter.label(),
-            self.seed + 1,
             self.batch.seeds
         )
     }
