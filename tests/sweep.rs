@@ -3,6 +3,8 @@
 //! resumed, and the bad inputs (unknown suite, a folder of another suite or
 //! version, corrupt metrics, sbatch missing or refusing) as clear errors.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -142,21 +144,6 @@ fn slurm_submission_shows_a_missing_or_refusing_sbatch() {
     assert!(ok && out.contains("submitted job array 4242"), "{out}{err}");
 }
 
-/// A metrics file without its time columns, row by row.
-fn comparable(path: &Path) -> Vec<String> {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let keep: Vec<usize> =
-        header.iter().enumerate().filter(|(_, h)| !matches!(**h, "charts/SPS" | "wall_time")).map(|(i, _)| i).collect();
-    lines
-        .map(|l| {
-            let cells: Vec<&str> = l.split(',').collect();
-            keep.iter().map(|&i| cells[i]).collect::<Vec<_>>().join(",")
-        })
-        .collect()
-}
-
 /// `sweep --group-seeds` trains the runs that differ only in seed in one
 /// process each (`train --together`), interrupted and resumed as a group,
 /// and every run ends with the bits it has in a sweep of one process per run.
@@ -182,7 +169,11 @@ fn a_sweep_groups_runs_that_differ_only_in_seed_into_one_process() {
     assert_eq!(grouped_runs.len(), 4);
     for (g, a) in grouped_runs.iter().zip(&apart_runs) {
         let what = g.parent().unwrap().file_name().unwrap().to_string_lossy();
-        assert_eq!(comparable(&g.join("metrics.csv")), comparable(&a.join("metrics.csv")), "{what}: metrics");
+        assert_eq!(
+            common::comparable(&g.join("metrics.csv")),
+            common::comparable(&a.join("metrics.csv")),
+            "{what}: metrics"
+        );
         assert_eq!(
             std::fs::read(g.join("eval.csv")).unwrap(),
             std::fs::read(a.join("eval.csv")).unwrap(),

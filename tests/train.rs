@@ -1,6 +1,8 @@
 //! VDFP training end to end: the two executors agree step by step, a resumed
 //! run reproduces an uninterrupted one, and bad input or faults stop cleanly.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -47,21 +49,6 @@ fn only_run_in(dir: &Path) -> PathBuf {
     let runs: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
     assert_eq!(runs.len(), 1, "{runs:?}");
     runs[0].clone()
-}
-
-/// CSV rows without the columns that measure time.
-fn comparable(path: &Path) -> Vec<String> {
-    let text = std::fs::read_to_string(path).unwrap();
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    let keep: Vec<usize> =
-        header.iter().enumerate().filter(|(_, h)| !matches!(**h, "charts/SPS" | "wall_time")).map(|(i, _)| i).collect();
-    lines
-        .map(|l| {
-            let cells: Vec<&str> = l.split(',').collect();
-            keep.iter().map(|&i| cells[i]).collect::<Vec<_>>().join(",")
-        })
-        .collect()
 }
 
 #[test]
@@ -499,13 +486,13 @@ fn a_resumed_run_matches_one_that_never_stopped_on_both_executors() {
             assert!(ok, "{err}");
             assert!(err.contains("resumed at step") && out.contains("finished at step 400"), "{out}\n{err}");
             let a = only_run_in(&straight);
-            let (ma, mb) = (comparable(&a.join("metrics.csv")), comparable(&run.join("metrics.csv")));
+            let (ma, mb) = (common::comparable(&a.join("metrics.csv")), common::comparable(&run.join("metrics.csv")));
             assert!(ma.len() > 10, "too few episodes logged");
             assert!(ma.last().unwrap().split(',').nth(4).is_some_and(|c| !c.is_empty()), "{algo}: losses were logged");
             assert_eq!(ma, mb, "{algo} on {device}: metrics differ after resume");
             assert_eq!(
-                comparable(&a.join("eval.csv")),
-                comparable(&run.join("eval.csv")),
+                common::comparable(&a.join("eval.csv")),
+                common::comparable(&run.join("eval.csv")),
                 "{algo} on {device}: evaluations differ"
             );
             let (ok, out, err) = vdfp(&["eval", run.to_str().unwrap(), "--episodes", "2", "--device", device], &[]);
@@ -556,8 +543,8 @@ fn checkpoints_record_layer_shapes_and_flat_ones_from_older_binaries_still_resum
     assert!(ok && out.contains("finished at step 400"), "{out}{err}");
     let a = only_run_in(&straight);
     assert_eq!(
-        comparable(&a.join("metrics.csv")),
-        comparable(&run.join("metrics.csv")),
+        common::comparable(&a.join("metrics.csv")),
+        common::comparable(&run.join("metrics.csv")),
         "a flat checkpoint resumed differently"
     );
 }
@@ -680,7 +667,7 @@ fn every_vdfp_ablation_trains_on_the_tiny_config() {
         }
         let (ok, _, err) = train_tiny(&args, &[]);
         assert!(ok, "{variant:?}: {err}");
-        let rows = comparable(&only_run_in(&dir).join("metrics.csv"));
+        let rows = common::comparable(&only_run_in(&dir).join("metrics.csv"));
         let last = rows.last().unwrap();
         let actor_loss = last.split(',').nth(8).unwrap();
         assert!(actor_loss.parse::<f64>().is_ok_and(f64::is_finite), "{variant:?}: the actor trained: {last}");
@@ -956,8 +943,12 @@ fn group_runs(group: &Path) -> Vec<(u64, PathBuf)> {
 
 /// Whether two runs logged, evaluated and checkpointed the same bits.
 fn assert_same_run(a: &Path, b: &Path, what: &str) {
-    assert_eq!(comparable(&a.join("metrics.csv")), comparable(&b.join("metrics.csv")), "{what}: metrics");
-    assert_eq!(comparable(&a.join("eval.csv")), comparable(&b.join("eval.csv")), "{what}: evaluations");
+    assert_eq!(
+        common::comparable(&a.join("metrics.csv")),
+        common::comparable(&b.join("metrics.csv")),
+        "{what}: metrics"
+    );
+    assert_eq!(common::comparable(&a.join("eval.csv")), common::comparable(&b.join("eval.csv")), "{what}: evaluations");
     let model = |run: &Path| std::fs::read(run.join("checkpoint/model.safetensors")).unwrap();
     assert!(model(a) == model(b), "{what}: checkpoints differ");
 }
@@ -1166,5 +1157,5 @@ fn a_resumed_run_logs_its_sparsely_updated_losses_as_before() {
     let stopped = run("stopped", &[("VDFP_STOP_AFTER_STEP", "200")]);
     let (ok, _, err) = vdfp(&["train", "--resume", stopped.to_str().unwrap(), "--device", "cpu", "--no-progress"], &[]);
     assert!(ok, "{err}");
-    assert_eq!(comparable(&straight.join("metrics.csv")), comparable(&stopped.join("metrics.csv")));
+    assert_eq!(common::comparable(&straight.join("metrics.csv")), common::comparable(&stopped.join("metrics.csv")));
 }

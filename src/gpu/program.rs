@@ -157,6 +157,29 @@ impl DispatchList {
     }
 }
 
+/// `kernel`'s bind group: `params` at binding 0, `buffers` at 1.., and a
+/// seed-batched variant's offsets `table` after them.
+fn bind_group<'a>(
+    device: &wgpu::Device,
+    kernel: &Kernel,
+    params: &wgpu::Buffer,
+    buffers: impl Iterator<Item = &'a GpuTensor>,
+    table: Option<&wgpu::Buffer>,
+) -> wgpu::BindGroup {
+    let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params.as_entire_binding() }];
+    for (i, t) in buffers.enumerate() {
+        entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource: t.binding() });
+    }
+    if let Some(table) = table {
+        entries.push(wgpu::BindGroupEntry { binding: entries.len() as u32, resource: table.as_entire_binding() });
+    }
+    device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: Some(kernel.name),
+        layout: &kernel.layout,
+        entries: &entries,
+    })
+}
+
 /// Device plus pipeline cache: what kernel constructors need.
 pub struct Gpu {
     pub ctx: Arc<GpuContext>,
@@ -325,18 +348,7 @@ impl Gpu {
                 contents: bytemuck::bytes_of(params),
                 usage: wgpu::BufferUsages::UNIFORM,
             });
-            let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: uniform.as_entire_binding() }];
-            entries.extend(
-                buffers
-                    .iter()
-                    .enumerate()
-                    .map(|(i, t)| wgpu::BindGroupEntry { binding: i as u32 + 1, resource: t.binding() }),
-            );
-            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some(name),
-                layout: &kernel.layout,
-                entries: &entries,
-            });
+            let bind_group = bind_group(device, kernel, &uniform, buffers.iter().copied(), None);
             Dispatch {
                 kernel: kernel.clone(),
                 bind_group,
@@ -429,19 +441,7 @@ impl Gpu {
             };
             let params_buffer = storage("seed params", &params);
             let table = storage("seed offsets", bytemuck::cast_slice(&offsets));
-            let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params_buffer.as_entire_binding() }];
-            entries.extend(
-                views
-                    .iter()
-                    .enumerate()
-                    .map(|(i, t)| wgpu::BindGroupEntry { binding: i as u32 + 1, resource: t.binding() }),
-            );
-            entries.push(wgpu::BindGroupEntry { binding: bindings as u32 + 1, resource: table.as_entire_binding() });
-            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some(name),
-                layout: &kernel.layout,
-                entries: &entries,
-            });
+            let bind_group = bind_group(device, &kernel, &params_buffer, views.iter(), Some(&table));
             Dispatch {
                 kernel: kernel.clone(),
                 bind_group,

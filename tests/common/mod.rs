@@ -154,3 +154,20 @@ pub fn small_vdfp(window: usize) -> vdfp_gpu::algo::config::vdfp::VdfpConfig {
         ..Default::default()
     }
 }
+
+/// A run's CSV log (metrics or evaluations) without its time columns
+/// (`charts/SPS`, `wall_time`), row by row: what two runs of the same
+/// seed must agree on.
+pub fn comparable(path: &std::path::Path) -> Vec<String> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let keep: Vec<usize> =
+        header.iter().enumerate().filter(|(_, h)| !matches!(**h, "charts/SPS" | "wall_time")).map(|(i, _)| i).collect();
+    lines
+        .map(|l| {
+            let cells: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&i| cells[i]).collect::<Vec<_>>().join(",")
+        })
+        .collect()
+}
