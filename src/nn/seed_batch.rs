@@ -205,11 +205,6 @@ impl SeedBatch {
         self.lock().counts
     }
 
-    /// Seeds that have not left.
-    pub fn live(&self) -> usize {
-        self.lock().live
-    }
-
     fn lock(&self) -> MutexGuard<'_, State> {
         self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
