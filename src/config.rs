@@ -263,10 +263,8 @@ fn parse_toml(name: &str, text: &str) -> Result<Value, ConfigError> {
         .map_err(|e| ConfigError::Syntax { source_name: name.to_string(), message: e.to_string() })
 }
 
-/// Every key a config may hold, as a TOML tree of the defaults (with the
-/// optional task settings filled in so that their names are known).
-/// The most seeds one process trains at once (each with its own executor,
-/// replay and MuJoCo task).
+/// The most seeds one process trains at once (each with its own loop,
+/// replay and MuJoCo task; on a wgpu adapter, one set of dispatches).
 pub const MAX_SEEDS: usize = 64;
 
 /// A list of seeds to train at once: at most [`MAX_SEEDS`], none twice.
@@ -282,6 +280,8 @@ pub fn check_seed_list(seeds: &[u64]) -> Result<(), String> {
     Ok(())
 }
 
+/// Every key a config may hold, as a TOML tree of the defaults (with the
+/// optional task settings filled in so that their names are known).
 fn schema() -> Value {
     let mut full = RunConfig::default();
     full.env.params = TaskOverrides {
