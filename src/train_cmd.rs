@@ -237,7 +237,7 @@ fn train_together(device: DeviceChoice, paths: &[PathBuf], progress_every: f64) 
     let seeds: Vec<u64> = opened.iter().map(|(c, ..)| c.seed).collect();
     let (probe, _) = crate::agents::agent_of_group(&opened[0].0, device, seeds.len())?;
     drop(probe);
-    let mut members = Vec::new();
+    let mut members: Vec<Result<GroupMember>> = Vec::new();
     for (config, run, ckpt, lock) in opened {
         let (run, lock) = match (run, lock) {
             (Some(run), Some(lock)) => (run, lock),
@@ -250,7 +250,13 @@ fn train_together(device: DeviceChoice, paths: &[PathBuf], progress_every: f64) 
         eprintln!("[seed {}] run folder: {}", config.seed, run.path.display());
         members.push(Ok(GroupMember { config, run, ckpt, lock }));
     }
-    let hint = "the same command again, with each started run's folder in its config's place".to_string();
+    // Resuming: the same runs, each now from its folder.
+    let folders: Vec<String> = members
+        .iter()
+        .flatten()
+        .map(|m| format!("--together {}", crate::sweep::shell_quote(&m.run.path.display().to_string())))
+        .collect();
+    let hint = train_command_line(&folders.join(" "), device);
     run_group(device, hint, &seeds, members, progress_every)
 }
 
@@ -495,13 +501,14 @@ fn check_same_model_config(run: &RunDir, config: &RunConfig, ckpt: &checkpoint::
 
 /// The command line that continues `run`, quoted for a POSIX shell.
 fn resume_command(path: &Path, device: DeviceChoice) -> String {
+    train_command_line(&format!("--resume {}", crate::sweep::shell_quote(&path.display().to_string())), device)
+}
+
+/// `vdfp-gpu train ARGS` on `device`, as a shell line (this executable's name, the device unless auto).
+fn train_command_line(args: &str, device: DeviceChoice) -> String {
     let exe = std::env::args().next().unwrap_or_else(|| "vdfp-gpu".into());
     let device = if device == DeviceChoice::Auto { String::new() } else { format!(" --device {device}") };
-    format!(
-        "{} train --resume {}{device}",
-        crate::sweep::shell_quote(&exe),
-        crate::sweep::shell_quote(&path.display().to_string())
-    )
+    format!("{} train {args}{device}", crate::sweep::shell_quote(&exe))
 }
 
 fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir, resume_hint: &str) -> Result<()> {

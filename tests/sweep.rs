@@ -156,6 +156,8 @@ fn a_sweep_groups_runs_that_differ_only_in_seed_into_one_process() {
     assert!(out.contains("started InvertedPendulum-v5__ddpg__seed1 + InvertedPendulum-v5__ddpg__seed2"), "{out}");
     assert!(out.contains("stopped InvertedPendulum-v5__ppo__seed2 at step"), "a stopped run is not finished: {out}");
     assert!(out.contains("4 of 4 runs stopped before their end"), "{out}");
+    let log = std::fs::read_to_string(grouped.join("logs/InvertedPendulum-v5__ddpg__seed1.log")).unwrap();
+    assert!(log.contains("resume with:") && log.contains("train --together "), "the group's own resume line: {log}");
     let (_, listing, _) = vdfp(&["sweep", "smoke", "--out", grouped.to_str().unwrap(), "--list"], &[]);
     assert_eq!(listing.matches("Interrupted").count(), 4, "{listing}");
     let (ok, out, err) = smoke(&grouped, &["--group-seeds"], &[]);
