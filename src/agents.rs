@@ -102,6 +102,45 @@ impl SeedBatchSlot {
     }
 }
 
+/// Where the seeds of a group (`train --seeds`, `bench train --seeds`) get
+/// their agents: on a wgpu adapter, members of one [`SeedBatchSlot`]; on the
+/// CPU twins, each its own executor.
+pub struct SeedAgents {
+    device: DeviceChoice,
+    batch: Option<SeedBatchSlot>,
+}
+
+impl SeedAgents {
+    /// For `seeds` seeds on `device` (resolved here, once).
+    pub fn new(device: DeviceChoice, seeds: usize) -> crate::Result<Self> {
+        let batch = match gpu::resolve(device, &gpu::list_adapters())? {
+            Resolved::Adapter(..) if seeds > 1 => Some(SeedBatchSlot::new(device, seeds)),
+            _ => None,
+        };
+        Ok(SeedAgents { device, batch })
+    }
+
+    /// The agent of the group's seed `index` (0-based) for `config`.
+    pub fn agent(&self, config: &RunConfig, index: usize) -> Result<Box<dyn Agent>> {
+        match &self.batch {
+            Some(slot) => slot.agent(config, index),
+            None => agent(config, self.device),
+        }
+    }
+
+    /// Seed `index` trains no more: in a batch, the others stop waiting for it.
+    pub fn done(&self, index: usize) {
+        if let Some(slot) = &self.batch {
+            slot.leave(index);
+        }
+    }
+
+    /// The seeds' batch, where they share one.
+    pub fn batch(&self) -> Option<Arc<SeedBatch>> {
+        self.batch.as_ref().and_then(SeedBatchSlot::batch)
+    }
+}
+
 /// The agent the config names, its executor made by `make`.
 fn agent_from(config: &RunConfig, make: &dyn Fn(&Graph) -> crate::Result<Box<dyn Executor>>) -> Result<Box<dyn Agent>> {
     Ok(match config.algo.as_str() {
@@ -129,8 +168,7 @@ pub fn check_fits_memory(config: &RunConfig, graph: &Graph, resolved: &Resolved,
         },
         Resolved::Adapter(_, a) if seeds > 1 => {
             // A batch of seeds (`nn::seed_batch`) holds every seed's copy of a region in one buffer and binds them all.
-            let largest = graph.regions().iter().map(|t| t.len).chain(graph.u32_regions().iter().map(|u| u.len)).max();
-            let needed = (largest.unwrap_or(1).max(1).next_multiple_of(64) * seeds) as u64 * 4;
+            let needed = graph.arena_layout().largest_seed_buffer(seeds);
             let limit = a.max_storage_buffer_binding_size.min(a.max_buffer_size);
             if needed > limit {
                 return Err(crate::Error::TooLarge(format!(

@@ -219,6 +219,16 @@ impl RunConfig {
         Ok((kind, overrides.apply(kind)?))
     }
 
+    /// The config as TOML with its seed and its run folder's place set
+    /// aside: two runs with the same one differ only in seed (and train
+    /// together: `train --together`, `sweep --group-seeds`).
+    pub fn without_seed(&self) -> String {
+        let mut c = self.clone();
+        c.seed = 0;
+        c.run.dir = String::new();
+        c.to_toml()
+    }
+
     /// The resolved config as TOML (written into every run folder).
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("configs serialise")

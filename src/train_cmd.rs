@@ -220,14 +220,8 @@ fn train_together(device: DeviceChoice, paths: &[PathBuf], progress_every: f64) 
         });
     }
     // The seeds must be all that differs (the run folders' places aside).
-    let without_seed = |c: &RunConfig| {
-        let mut c = c.clone();
-        c.seed = 0;
-        c.run.dir = String::new();
-        c.to_toml()
-    };
-    let first = without_seed(&opened[0].0);
-    if let Some(i) = opened.iter().position(|(c, ..)| without_seed(c) != first) {
+    let first = opened[0].0.without_seed();
+    if let Some(i) = opened.iter().position(|(c, ..)| c.without_seed() != first) {
         bail!(
             "--together trains runs that differ only in seed, but {} differs from {} in more",
             paths[i].display(),
@@ -305,10 +299,7 @@ fn run_group(
     let stop_after = stop_after_step()?;
     let k = seeds.len();
     // On a wgpu adapter the seeds share one set of dispatches; the CPU twins run each seed on its own cores.
-    let batch = match crate::gpu::resolve(device, &crate::gpu::list_adapters())? {
-        crate::gpu::Resolved::Adapter(..) if k > 1 => Some(crate::agents::SeedBatchSlot::new(device, k)),
-        _ => None,
-    };
+    let agents = crate::agents::SeedAgents::new(device, k)?;
     let outcomes: Vec<(u64, Result<()>)> = std::thread::scope(|scope| {
         let handles: Vec<_> = seeds
             .iter()
@@ -317,18 +308,13 @@ fn run_group(
             .map(|(index, (&seed, member))| {
                 let stop = &stop;
                 let hint = &hint;
-                let batch = batch.as_ref();
+                let agents = &agents;
                 scope.spawn(move || {
                     let result = crate::agents::in_seed_pool(k, || {
-                        let agent = |config: &RunConfig| match batch {
-                            Some(slot) => slot.agent(config, index),
-                            None => agent(config, device),
-                        };
+                        let agent = |config: &RunConfig| agents.agent(config, index);
                         train_member(member?, seed, &agent, stop, stop_after, progress_every, hint)
                     });
-                    if let Some(slot) = batch {
-                        slot.leave(index);
-                    }
+                    agents.done(index);
                     result?
                 })
             })

@@ -185,10 +185,7 @@ pub fn time_seed_loops(
         return time_train_loop(config, device, seconds, gpu);
     }
     // On a wgpu adapter the seeds share one set of dispatches, as `train --seeds` runs them.
-    let batch = match crate::gpu::resolve(device, &crate::gpu::list_adapters())? {
-        crate::gpu::Resolved::Adapter(..) => Some(crate::agents::SeedBatchSlot::new(device, seeds as usize)),
-        crate::gpu::Resolved::NativeCpu => None,
-    };
+    let agents = crate::agents::SeedAgents::new(device, seeds as usize)?;
     let began = std::time::Instant::now();
     let timings: Vec<LoopTiming> = std::thread::scope(|scope| {
         let handles: Vec<_> = (1..=seeds as u64)
@@ -196,17 +193,12 @@ pub fn time_seed_loops(
                 let mut seed_config = config.clone();
                 seed_config.seed = seed;
                 let k = seeds as usize;
-                let batch = batch.as_ref();
+                let agents = &agents;
                 scope.spawn(move || {
                     let index = seed as usize - 1;
-                    let make = |c: &RunConfig| match batch {
-                        Some(slot) => slot.agent(c, index),
-                        None => agent(c, device),
-                    };
+                    let make = |c: &RunConfig| agents.agent(c, index);
                     let timing = crate::agents::in_seed_pool(k, || time_loop(&seed_config, seconds, gpu, &make));
-                    if let Some(slot) = batch {
-                        slot.leave(index);
-                    }
+                    agents.done(index);
                     timing?
                 })
             })
@@ -219,7 +211,7 @@ pub fn time_seed_loops(
     let k = timings.len() as f64;
     let mean = |f: fn(&LoopTiming) -> f64| timings.iter().map(f).sum::<f64>() / k;
     let first = timings[0].clone();
-    let batch = batch.and_then(|slot| slot.batch()).map(|b| b.counts());
+    let batch = agents.batch().map(|b| b.counts());
     Ok(LoopTiming {
         seeds,
         steps: timings.iter().map(|t| t.steps).sum(),

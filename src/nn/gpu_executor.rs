@@ -70,12 +70,10 @@ impl GpuExecutor {
         // Fusion and a command buffer per level pay on hardware GPUs (see the fields).
         let hardware = !ctx.adapter.is_cpu_adapter();
         let gpu = Gpu::new(ctx);
-        let ranges = |rs: Vec<(usize, usize)>| if rs.is_empty() { vec![(0, 1)] } else { rs };
-        let f32_regions = ranges(graph.regions().iter().map(|t| (t.offset, t.len)).collect());
-        let u32_regions = ranges(graph.u32_regions().iter().map(|u| (u.offset, u.len)).collect());
-        let arena = ArenaBuffers::new(&gpu.ctx, "graph arena", &f32_regions, DType::F32)?;
-        let indices = ArenaBuffers::new(&gpu.ctx, "graph indices", &u32_regions, DType::U32)?;
-        let counters = gpu.ctx.tensor("step counters", (graph.counters() as usize).max(1), DType::U32)?;
+        let layout = graph.arena_layout();
+        let arena = ArenaBuffers::new(&gpu.ctx, "graph arena", &layout.regions, DType::F32)?;
+        let indices = ArenaBuffers::new(&gpu.ctx, "graph indices", &layout.u32_regions, DType::U32)?;
+        let counters = gpu.ctx.tensor("step counters", layout.counters, DType::U32)?;
         let recorder = Some(Recorder::new(gpu.ctx.device.clone()));
         Ok(GpuExecutor {
             gpu,

@@ -83,6 +83,17 @@ impl Graph {
         merged_ranges(self.names.iter().map(|(_, t)| *t).chain(self.bound_together.iter().copied()))
     }
 
+    /// How the executors cut the arenas into buffers: the regions (one
+    /// empty region where there are none) and the step counters.
+    pub fn arena_layout(&self) -> super::operands::ArenaLayout {
+        let ranges = |rs: Vec<(usize, usize)>| if rs.is_empty() { vec![(0, 1)] } else { rs };
+        super::operands::ArenaLayout {
+            regions: ranges(self.regions().iter().map(|t| (t.offset, t.len)).collect()),
+            u32_regions: ranges(self.u32_regions().iter().map(|u| (u.offset, u.len)).collect()),
+            counters: (self.counters() as usize).max(1),
+        }
+    }
+
     /// The u32 arena's regions: each u32 tensor alone.
     pub fn u32_regions(&self) -> Vec<U> {
         self.u32_tensors.clone()

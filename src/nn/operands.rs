@@ -135,6 +135,25 @@ pub struct ArenaBuffers {
     seeds: usize,
 }
 
+/// How a graph's arenas are cut into buffers ([`Graph::arena_layout`](super::graph::Graph::arena_layout)): its f32 and u32 regions as
+/// (offset, len) in elements (one empty region where there are none) and
+/// its step counters. Two graphs with the same layout can share arenas.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ArenaLayout {
+    pub regions: Vec<(usize, usize)>,
+    pub u32_regions: Vec<(usize, usize)>,
+    pub counters: usize,
+}
+
+impl ArenaLayout {
+    /// Bytes of the largest buffer that `seeds` seeds' copies take
+    /// ([`ArenaBuffers::for_seeds`]), which a seed-batched dispatch binds whole.
+    pub fn largest_seed_buffer(&self, seeds: usize) -> u64 {
+        let regions = self.regions.iter().chain(&self.u32_regions).map(|r| r.1).chain([self.counters]);
+        (regions.map(seed_stride).max().unwrap_or(0) * seeds) as u64 * 4
+    }
+}
+
 /// Elements between two seeds' copies of a region of `len` elements.
 fn seed_stride(len: usize) -> usize {
     len.max(1).next_multiple_of(64)

@@ -30,7 +30,7 @@ use super::counts::{ExecutorCounts, Queued};
 use super::executor::Executor;
 use super::gpu_executor::compile_dispatches;
 use super::graph::{Graph, OpGraph, Program, T, U};
-use super::operands::{ArenaBuffers, ConvBanks, GpuOpContext};
+use super::operands::{ArenaBuffers, ArenaLayout, ConvBanks, GpuOpContext};
 use crate::error::{Error, Result};
 use crate::gpu::{DType, Dispatch, DispatchList, Gpu, GpuContext, GpuTensor, Work};
 
@@ -41,29 +41,10 @@ pub struct SeedBatch {
     arena: ArenaBuffers,
     indices: ArenaBuffers,
     counters: ArenaBuffers,
-    layout: GraphLayout,
+    layout: ArenaLayout,
     state: Mutex<State>,
     /// Wakes the seeds waiting on a round when it has run.
     round_done: Condvar,
-}
-
-/// What must be the same in every seed's graph for them to share arenas.
-#[derive(Clone, Debug, PartialEq, Eq)]
-struct GraphLayout {
-    regions: Vec<(usize, usize)>,
-    u32_regions: Vec<(usize, usize)>,
-    counters: usize,
-}
-
-impl GraphLayout {
-    fn of(graph: &Graph) -> Self {
-        let ranges = |rs: Vec<(usize, usize)>| if rs.is_empty() { vec![(0, 1)] } else { rs };
-        GraphLayout {
-            regions: ranges(graph.regions().iter().map(|t| (t.offset, t.len)).collect()),
-            u32_regions: ranges(graph.u32_regions().iter().map(|u| (u.offset, u.len)).collect()),
-            counters: (graph.counters() as usize).max(1),
-        }
-    }
 }
 
 struct State {
@@ -136,10 +117,9 @@ impl SeedBatch {
         // Fusion and a command buffer per level pay on hardware GPUs (as for `GpuExecutor`).
         let hardware = !ctx.adapter.is_cpu_adapter();
         let gpu = Gpu::new(ctx);
-        let layout = GraphLayout::of(graph);
+        let layout = graph.arena_layout();
         // Each region's buffer holds every seed's copy, and a merged dispatch binds them all.
-        let largest = layout.regions.iter().chain(&layout.u32_regions).map(|r| r.1).max().unwrap_or(1);
-        let needed = (largest.next_multiple_of(64) * seeds) as u64 * 4;
+        let needed = layout.largest_seed_buffer(seeds);
         let limit = gpu.ctx.limits.max_storage_buffer_binding_size.min(gpu.ctx.limits.max_buffer_size);
         if needed > limit {
             return Err(Error::TooLarge(format!(
@@ -183,7 +163,7 @@ impl SeedBatch {
                 message: format!("seed index {seed} in a batch of {}", self.seeds),
             });
         }
-        if GraphLayout::of(graph) != self.layout {
+        if graph.arena_layout() != self.layout {
             return Err(Error::Gpu {
                 context: "a batch of seeds".into(),
                 message: "a seed's graph is laid out differently from the others' (the seeds' configs differ)".into(),

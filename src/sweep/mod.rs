@@ -256,15 +256,14 @@ impl Sweep {
     }
 
     /// The unfinished runs `todo` as the groups each process trains: runs
-    /// that differ only in seed together (at most 64) where `group_seeds`,
-    /// else one run each; in the order of each group's first run.
+    /// that differ only in seed together (at most [`MAX_SEEDS`](crate::config::MAX_SEEDS))
+    /// where `group_seeds`, else one run each; in the order of each group's first run.
     pub fn groups(&self, todo: &[usize], group_seeds: bool) -> Result<Vec<Vec<usize>>> {
         let mut groups: Vec<(String, Vec<usize>)> = Vec::new();
         for &i in todo {
-            let mut config = self.runs[i].config()?;
-            config.seed = 0;
-            let key = config.to_toml();
-            match groups.iter_mut().find(|(k, g)| group_seeds && *k == key && g.len() < 64) {
+            let key = self.runs[i].config()?.without_seed();
+            let fits = |g: &Vec<usize>| g.len() < crate::config::MAX_SEEDS;
+            match groups.iter_mut().find(|(k, g)| group_seeds && *k == key && fits(g)) {
                 Some((_, g)) => g.push(i),
                 None => groups.push((key, vec![i])),
             }
