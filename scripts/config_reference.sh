@@ -19,9 +19,13 @@ arguments (`ctrl_cost_weight`, `healthy_z_range`, `reset_noise_scale`,
 `frame_skip`, ...) and `time_feature`; each algorithm has its own section,
 read when `algo` names it; `[run]` sets logging, evaluation and
 checkpoints. What each algorithm's settings mean: [algorithms.md](algorithms.md).
-One key is left out below because it is empty by default: `seeds = [1, 2, 3]`
-trains those seeds at once in one process, as `train --seeds` does
-([training.md](training.md)).
+Three keys are left out below because they are unset by default:
+`seeds = [1, 2, 3]` trains those seeds at once in one process, as
+`train --seeds` does ([training.md](training.md)); `run.stop_at_return =
+950.0` ends training at the first evaluation whose mean return reaches it,
+and the run then counts as finished (`configs/quick.toml` uses it); and
+`sac.target_entropy` replaces SAC's default entropy target of minus the
+action dimensions.
 
 Every key and its default (`vdfp-gpu train --print-config`; regenerate
 this page with `bash scripts/config_reference.sh`):

@@ -64,6 +64,10 @@ pub struct RunSettings {
     pub checkpoint_every: u64,
     /// Read losses back and log them every this many env steps.
     pub log_every: u64,
+    /// End training at the first evaluation whose mean return reaches this
+    /// (unset: train to `total_steps`), as a check that a task gets solved
+    /// does. The run then counts as finished.
+    pub stop_at_return: Option<f64>,
 }
 
 impl Default for RunConfig {
@@ -100,6 +104,7 @@ impl Default for RunSettings {
             eval_episodes: 10,
             checkpoint_every: 50_000,
             log_every: 1_000,
+            stop_at_return: None,
         }
     }
 }
@@ -206,6 +211,16 @@ impl RunConfig {
         if self.run.eval_every > 0 && self.run.eval_episodes == 0 {
             return Err(invalid("run.eval_episodes must be at least 1 when run.eval_every is set".into()));
         }
+        if let Some(target) = self.run.stop_at_return {
+            if !target.is_finite() {
+                return Err(invalid(format!("run.stop_at_return must be a finite return, not {target}")));
+            }
+            if self.run.eval_every == 0 {
+                return Err(invalid(
+                    "run.stop_at_return needs evaluations to watch: set run.eval_every as well".into(),
+                ));
+            }
+        }
         Ok(())
     }
 
@@ -309,6 +324,7 @@ fn schema() -> Value {
         time_feature: Some(true),
     };
     full.sac.target_entropy = Some(0.0);
+    full.run.stop_at_return = Some(0.0);
     full.seeds = vec![1];
     Value::try_from(full).expect("configs serialise")
 }

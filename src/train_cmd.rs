@@ -508,7 +508,11 @@ fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir, resume_hint: &
         }
     };
     let eval = summary.last_eval.map(|(m, s)| format!(", last evaluation {m:.1} +- {s:.1}")).unwrap_or_default();
-    let how = if summary.interrupted { "stopped (checkpoint written)" } else { "finished" };
+    let how = match (summary.interrupted, summary.reached_stop_return) {
+        (true, _) => "stopped (checkpoint written)",
+        (false, true) => "finished (an evaluation reached run.stop_at_return)",
+        (false, false) => "finished",
+    };
     println!(
         "{how} at step {} after {} episodes, {:.0} steps/s{eval}; run folder {}",
         summary.steps,

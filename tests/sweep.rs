@@ -199,3 +199,26 @@ fn a_sweep_groups_runs_that_differ_only_in_seed_into_one_process() {
     );
     assert!(!ok && err.contains("differ only in seed"), "{err}");
 }
+
+#[test]
+fn a_run_that_reached_its_stop_return_counts_as_finished_in_a_sweep() {
+    let dir = scratch("stop-at-return");
+    let tiny = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/tiny.toml");
+    let grid = dir.with_extension("toml");
+    // Every evaluation of InvertedPendulum reaches a return of 1.
+    let text = format!("base = {tiny:?}\nseeds = [1]\n[set]\n\"run.eval_every\" = 100\n\"run.stop_at_return\" = 1.0\n");
+    std::fs::write(&grid, text).unwrap();
+    let sweep = |extra: &[&str]| {
+        let mut args = vec!["sweep", grid.to_str().unwrap(), "--out", dir.to_str().unwrap(), "--device", "cpu"];
+        args.extend_from_slice(extra);
+        vdfp(&args, &[])
+    };
+    let (ok, out, err) = sweep(&[]);
+    assert!(ok && out.contains("1 of 1 runs to do"), "{out}{err}");
+    let log = std::fs::read_to_string(dir.join("logs/base__seed1.log")).unwrap();
+    assert!(log.contains("finished (an evaluation reached run.stop_at_return) at step 100"), "{log}");
+    let (_, listing, _) = sweep(&["--list"]);
+    assert!(listing.contains("Finished") && !listing.contains("Interrupted"), "{listing}");
+    let (ok, out, err) = sweep(&[]);
+    assert!(ok && out.contains("0 of 1 runs to do"), "{out}{err}");
+}

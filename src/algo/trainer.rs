@@ -14,7 +14,8 @@
 //! episode ([`Agent::episode_end`]). Losses are read back every `log_every`
 //! steps (a NaN or infinity stops the run naming the loss). The
 //! deterministic policy is evaluated on its own task every `eval_every`
-//! steps. Checkpoints are taken at the first episode end after every
+//! steps (and training ends at the first evaluation that reaches
+//! `stop_at_return`, where one is set). Checkpoints are taken at the first episode end after every
 //! `checkpoint_every` steps, so a resumed run starts at an episode boundary
 //! and, with every random number keyed on (seed, step) or (seed, episode),
 //! continues exactly as the uninterrupted run would.
@@ -60,6 +61,8 @@ pub struct TrainSummary {
     pub steps: u64,
     pub episodes: u64,
     pub interrupted: bool,
+    /// Training ended early because an evaluation reached `run.stop_at_return`.
+    pub reached_stop_return: bool,
     pub last_eval: Option<(f64, f64)>,
     pub steps_per_second: f64,
 }
@@ -302,6 +305,8 @@ pub struct Trainer<'a> {
     recent_returns: std::collections::VecDeque<f64>,
     last_eval: Option<(f64, f64)>,
     last_eval_step: Option<u64>,
+    /// An evaluation reached `run.stop_at_return`: no more training.
+    reached_stop_return: bool,
     /// Seconds trained before this process took over (from the checkpoint).
     wall_time_before: f64,
     /// The task's control range per action dimension.
@@ -328,6 +333,7 @@ impl<'a> Trainer<'a> {
             recent_returns: Default::default(),
             last_eval: None,
             last_eval_step: None,
+            reached_stop_return: false,
             wall_time_before: 0.0,
             eval_tasks: Vec::new(),
         })
@@ -404,6 +410,7 @@ impl<'a> Trainer<'a> {
         self.episode = ckpt.state.episode;
         self.evaluations = ckpt.state.evaluations;
         self.wall_time_before = ckpt.state.wall_time;
+        self.reached_stop_return = ckpt.state.reached_stop_return;
         let names: Vec<&str> = self.agent.metrics().iter().map(|m| m.name).collect();
         for (slot, name) in self.metrics.iter_mut().zip(names) {
             *slot = ckpt.state.losses.iter().find(|(n, _)| n == name).and_then(|(_, v)| *v);
@@ -435,6 +442,7 @@ impl<'a> Trainer<'a> {
                 evaluations: self.evaluations,
                 model_config: model_config(&self.config),
                 wall_time,
+                reached_stop_return: self.reached_stop_return,
             },
             tensors,
             replay,
@@ -535,8 +543,9 @@ impl<'a> Trainer<'a> {
         Ok(mean_and_std(&returns))
     }
 
-    /// Trains until `total_steps` (or until `stop` is raised, then up to the
-    /// end of the current episode, checkpointing there).
+    /// Trains until `total_steps`, or until an evaluation reaches
+    /// `run.stop_at_return` (or until `stop` is raised, then up to the end
+    /// of the current episode, checkpointing there).
     pub fn train(
         &mut self,
         run: &RunDir,
@@ -575,7 +584,7 @@ impl<'a> Trainer<'a> {
         let wall_before = self.wall_time_before;
         let wall_time = || wall_before + start.elapsed().as_secs_f64();
 
-        while self.step < total {
+        while self.step < total && !self.reached_stop_return {
             let mut noise = StdRng::seed_from_u64(stream_seed(self.config.seed, PURPOSE_EXPLORE, self.step));
             let action: Vec<f64> = match self.agent.exploration(self.step) {
                 Exploration::Gaussian(std) => {
@@ -613,6 +622,8 @@ impl<'a> Trainer<'a> {
                 let (mean, std) = self.evaluate(self.config.run.eval_episodes)?;
                 self.last_eval = Some((mean, std));
                 self.last_eval_step = Some(self.step);
+                // Stops after this step's episode-end work, as the last step of a run would.
+                self.reached_stop_return = self.config.run.stop_at_return.is_some_and(|target| mean >= target);
                 evals.row(&[
                     self.step.to_string(),
                     cell(Some(mean)),
@@ -674,7 +685,7 @@ impl<'a> Trainer<'a> {
                     }
                 }
             }
-            if self.step.is_multiple_of(100) || self.step == total {
+            if self.step.is_multiple_of(100) || self.step == total || self.reached_stop_return {
                 let mean = (!self.recent_returns.is_empty())
                     .then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64);
                 on_progress(&Progress {
@@ -701,6 +712,7 @@ impl<'a> Trainer<'a> {
             steps: self.step,
             episodes: self.episode,
             interrupted,
+            reached_stop_return: self.reached_stop_return,
             last_eval: self.last_eval,
             steps_per_second: sps(&start, self.step - start_step),
         })

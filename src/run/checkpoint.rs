@@ -61,6 +61,10 @@ pub struct TrainerState {
     /// Seconds of training before this checkpoint (`wall_time` continues from it on resume).
     #[serde(default)]
     pub wall_time: f64,
+    /// An evaluation reached `run.stop_at_return`: the run is finished
+    /// before `total_steps`.
+    #[serde(default)]
+    pub reached_stop_return: bool,
 }
 
 /// A named f32 tensor and the shape its safetensors entry records

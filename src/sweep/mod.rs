@@ -221,12 +221,13 @@ impl Sweep {
         if crate::run::checkpoint::find(&run).is_none() {
             return Ok(RunState::NoCheckpoint(run));
         }
-        let step = match crate::run::checkpoint::load_state(&run) {
-            Ok(state) => state.step,
+        let state = match crate::run::checkpoint::load_state(&run) {
+            Ok(state) => state,
             Err(e) => return Ok(RunState::Corrupt(run, e.to_string())),
         };
         let total = self.runs[i].config()?.total_steps;
-        Ok(if step >= total { RunState::Finished(run) } else { RunState::Interrupted(run, step) })
+        let finished = state.step >= total || state.reached_stop_return;
+        Ok(if finished { RunState::Finished(run) } else { RunState::Interrupted(run, state.step) })
     }
 
     /// Takes the sweep folder's lock: one `sweep` at a time drives it.
