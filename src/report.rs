@@ -148,6 +148,23 @@ fn on_grid(curve: &[(u64, f64)], grid: &[u64]) -> Vec<Option<f64>> {
     grid.iter().map(|&x| curve.iter().take_while(|(s, _)| *s <= x).last().map(|&(_, v)| v)).collect()
 }
 
+/// A run that ended at its `run.stop_at_return` (its last evaluation
+/// reached it) keeps that policy: its last evaluation stands for every later
+/// evaluation step up to `total_steps`, so that the mean over seeds at a late
+/// step is not the mean of the unsolved seeds alone.
+fn carry_solved_policy_forward(
+    evaluations: &mut Vec<(u64, f64)>,
+    (stop_at_return, eval_every): (Option<f64>, u64),
+    total: u64,
+) {
+    let (Some(target), Some(&(last_step, last))) = (stop_at_return, evaluations.last()) else { return };
+    if last < target || eval_every == 0 {
+        return;
+    }
+    let later = (last_step / eval_every + 1..=total / eval_every).map(|k| (k * eval_every, last));
+    evaluations.extend(later);
+}
+
 fn mean(values: &[f64]) -> f64 {
     values.iter().sum::<f64>() / values.len() as f64
 }
@@ -264,8 +281,8 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
             left_out.push(format!("{}: not started", entry.name));
             continue;
         };
-        let total = match crate::run::RunDir::open(&folder) {
-            Ok((_, config)) => config.total_steps,
+        let (total, stop) = match crate::run::RunDir::open(&folder) {
+            Ok((_, config)) => (config.total_steps, (config.run.stop_at_return, config.run.eval_every)),
             Err(e) => {
                 left_out.push(format!("{}: {e}", entry.name));
                 continue;
@@ -274,7 +291,8 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
         let read = read_episodes(&folder.join("metrics.csv"))
             .and_then(|episodes| Ok((episodes, read_evaluations(&folder.join("eval.csv"))?)));
         match read {
-            Ok((episodes, evaluations)) => {
+            Ok((episodes, mut evaluations)) => {
+                carry_solved_policy_forward(&mut evaluations, stop, total);
                 if !order.iter().any(|(p, s)| *p == entry.panel && *s == entry.series) {
                     order.push((entry.panel.clone(), entry.series.clone()));
                 }
@@ -805,6 +823,20 @@ impl Plot<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_run_that_reached_its_stop_return_keeps_its_last_evaluation_to_the_end() {
+        let evals = vec![(2000, 40.0), (4000, 960.0)];
+        let mut solved = evals.clone();
+        carry_solved_policy_forward(&mut solved, (Some(950.0), 2000), 10_000);
+        assert_eq!(solved, [(2000, 40.0), (4000, 960.0), (6000, 960.0), (8000, 960.0), (10_000, 960.0)]);
+        // Below its stop return (ended at total_steps, or interrupted), or with none: as recorded.
+        for stop in [(Some(970.0), 2000), (None, 2000)] {
+            let mut kept = evals.clone();
+            carry_solved_policy_forward(&mut kept, stop, 10_000);
+            assert_eq!(kept, evals);
+        }
+    }
 
     #[test]
     fn max_average_counts_only_full_windows() {
