@@ -1203,3 +1203,37 @@ fn a_run_ends_at_the_first_evaluation_that_reaches_stop_at_return_and_counts_as_
     let (ok, _, err) = train_tiny(&["--set", "run.eval_every=0", "--set", "run.stop_at_return=1"], &[]);
     assert!(!ok && err.contains("run.stop_at_return needs evaluations"), "{err}");
 }
+
+#[test]
+fn a_seed_that_reaches_its_stop_return_leaves_the_seed_batch_and_the_others_train_on_unchanged() {
+    // On the tiny config at step 100, seed 2 evaluates at 9.5 and seed 1 at
+    // 5.5: with a stop return of 8, seed 2 ends there and seed 1 goes on (to
+    // 25.5 at step 200), in one seed batch on the fallback adapter.
+    let on_adapter = |dir: &Path, seeds: &[&str]| {
+        let set_dir = format!("run.dir=\"{}\"", dir.display());
+        let sets = ["--set", &set_dir, "--set", "run.eval_every=100", "--set", "run.stop_at_return=8"];
+        vdfp(&[&TRAIN_TINY[..3], &["--device", "cpu-adapter", "--no-progress"], seeds, &sets].concat(), &[])
+    };
+    let (group, alone) = (scratch("stop-in-batch"), scratch("stop-alone"));
+    let (ok, out, err) = on_adapter(&group, &["--seeds", "1,2"]);
+    assert!(ok, "{err}");
+    let stopped = "finished (an evaluation reached run.stop_at_return) at step";
+    assert!(out.contains(&format!("{stopped} 100")) && out.contains(&format!("{stopped} 200")), "{out}");
+    let (ok, _, err) = on_adapter(&alone, &["--set", "seed=1"]);
+    assert!(ok, "{err}");
+    let seed_run = |seed: &str| {
+        std::fs::read_dir(only_run_in(&group))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| p.is_dir() && p.file_name().unwrap().to_string_lossy().contains(&format!("__{seed}__")))
+            .unwrap()
+    };
+    assert_eq!(common::comparable(&seed_run("2").join("eval.csv")).len(), 1, "seed 2 ends at its first evaluation");
+    for file in ["eval.csv", "metrics.csv"] {
+        assert_eq!(
+            common::comparable(&seed_run("1").join(file)),
+            common::comparable(&only_run_in(&alone).join(file)),
+            "{file}: seed 1 in the batch differs from seed 1 alone"
+        );
+    }
+}
