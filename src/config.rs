@@ -96,6 +96,13 @@ impl Default for EnvConfig {
     }
 }
 
+impl RunSettings {
+    /// Whether an evaluation's mean return ends training (`stop_at_return`).
+    pub fn stops_at(&self, mean_return: f64) -> bool {
+        self.stop_at_return.is_some_and(|target| mean_return >= target)
+    }
+}
+
 impl Default for RunSettings {
     fn default() -> Self {
         RunSettings {

@@ -152,16 +152,12 @@ fn on_grid(curve: &[(u64, f64)], grid: &[u64]) -> Vec<Option<f64>> {
 /// reached it) keeps that policy: its last evaluation stands for every later
 /// evaluation step up to `total_steps`, so that the mean over seeds at a late
 /// step is not the mean of the unsolved seeds alone.
-fn carry_solved_policy_forward(
-    evaluations: &mut Vec<(u64, f64)>,
-    (stop_at_return, eval_every): (Option<f64>, u64),
-    total: u64,
-) {
-    let (Some(target), Some(&(last_step, last))) = (stop_at_return, evaluations.last()) else { return };
-    if last < target || eval_every == 0 {
+fn carry_solved_policy_forward(evaluations: &mut Vec<(u64, f64)>, run: &crate::config::RunSettings, total: u64) {
+    let Some(&(last_step, last)) = evaluations.last() else { return };
+    if !run.stops_at(last) || run.eval_every == 0 {
         return;
     }
-    let later = (last_step / eval_every + 1..=total / eval_every).map(|k| (k * eval_every, last));
+    let later = (last_step / run.eval_every + 1..=total / run.eval_every).map(|k| (k * run.eval_every, last));
     evaluations.extend(later);
 }
 
@@ -281,8 +277,8 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
             left_out.push(format!("{}: not started", entry.name));
             continue;
         };
-        let (total, stop) = match crate::run::RunDir::open(&folder) {
-            Ok((_, config)) => (config.total_steps, (config.run.stop_at_return, config.run.eval_every)),
+        let (total, settings) = match crate::run::RunDir::open(&folder) {
+            Ok((_, config)) => (config.total_steps, config.run),
             Err(e) => {
                 left_out.push(format!("{}: {e}", entry.name));
                 continue;
@@ -292,7 +288,7 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
             .and_then(|episodes| Ok((episodes, read_evaluations(&folder.join("eval.csv"))?)));
         match read {
             Ok((episodes, mut evaluations)) => {
-                carry_solved_policy_forward(&mut evaluations, stop, total);
+                carry_solved_policy_forward(&mut evaluations, &settings, total);
                 if !order.iter().any(|(p, s)| *p == entry.panel && *s == entry.series) {
                     order.push((entry.panel.clone(), entry.series.clone()));
                 }
@@ -826,14 +822,16 @@ mod tests {
 
     #[test]
     fn a_run_that_reached_its_stop_return_keeps_its_last_evaluation_to_the_end() {
+        let settings =
+            |stop_at_return| crate::config::RunSettings { stop_at_return, eval_every: 2000, ..Default::default() };
         let evals = vec![(2000, 40.0), (4000, 960.0)];
         let mut solved = evals.clone();
-        carry_solved_policy_forward(&mut solved, (Some(950.0), 2000), 10_000);
+        carry_solved_policy_forward(&mut solved, &settings(Some(950.0)), 10_000);
         assert_eq!(solved, [(2000, 40.0), (4000, 960.0), (6000, 960.0), (8000, 960.0), (10_000, 960.0)]);
         // Below its stop return (ended at total_steps, or interrupted), or with none: as recorded.
-        for stop in [(Some(970.0), 2000), (None, 2000)] {
+        for stop in [Some(970.0), None] {
             let mut kept = evals.clone();
-            carry_solved_policy_forward(&mut kept, stop, 10_000);
+            carry_solved_policy_forward(&mut kept, &settings(stop), 10_000);
             assert_eq!(kept, evals);
         }
     }

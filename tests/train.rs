@@ -1164,12 +1164,9 @@ fn a_resumed_run_logs_its_sparsely_updated_losses_as_before() {
 fn a_run_ends_at_the_first_evaluation_that_reaches_stop_at_return_and_counts_as_finished() {
     // InvertedPendulum pays 1 per step survived: every evaluation reaches a
     // return of 1, and none reaches 1e9.
-    let read_state = |run: &Path| -> serde_json::Value {
-        serde_json::from_str(&std::fs::read_to_string(run.join("checkpoint/state.json")).unwrap()).unwrap()
-    };
-    let eval_steps = |run: &Path| -> Vec<String> {
-        let text = std::fs::read_to_string(run.join("eval.csv")).unwrap();
-        text.lines().skip(1).map(|l| l.split(',').next().unwrap().to_string()).collect()
+    let read_state = |run: &Path| vdfp_gpu::run::checkpoint::load_state(run).unwrap();
+    let eval_steps = |run: &Path| -> Vec<u64> {
+        vdfp_gpu::report::read_evaluations(&run.join("eval.csv")).unwrap().iter().map(|&(step, _)| step).collect()
     };
     let dir = scratch("stop-at-return");
     let set_dir = format!("run.dir=\"{}\"", dir.display());
@@ -1179,12 +1176,12 @@ fn a_run_ends_at_the_first_evaluation_that_reaches_stop_at_return_and_counts_as_
     assert!(out.contains("finished (an evaluation reached run.stop_at_return) at step 100"), "{out}");
     let run = only_run_in(&dir);
     let state = read_state(&run);
-    assert_eq!((state["step"].as_u64(), state["reached_stop_return"].as_bool()), (Some(100), Some(true)));
-    assert_eq!(eval_steps(&run), ["100"]);
+    assert_eq!((state.step, state.reached_stop_return), (100, true));
+    assert_eq!(eval_steps(&run), [100]);
     // A resume trains no further: the run is finished.
     let (ok, out, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--device", "cpu", "--no-progress"], &[]);
     assert!(ok && out.contains("at step 100"), "{out}{err}");
-    assert_eq!((read_state(&run)["step"].as_u64(), eval_steps(&run).len()), (Some(100), 1));
+    assert_eq!((read_state(&run).step, eval_steps(&run).len()), (100, 1));
 
     // A return no evaluation reaches trains to total_steps.
     let dir = scratch("stop-at-return-unreached");
@@ -1193,11 +1190,9 @@ fn a_run_ends_at_the_first_evaluation_that_reaches_stop_at_return_and_counts_as_
         train_tiny(&["--set", &set_dir, "--set", "run.eval_every=100", "--set", "run.stop_at_return=1e9"], &[]);
     assert!(ok && out.contains("finished at step 400"), "{out}{err}");
     let run = only_run_in(&dir);
-    assert_eq!(
-        (read_state(&run)["step"].as_u64(), read_state(&run)["reached_stop_return"].as_bool()),
-        (Some(400), Some(false))
-    );
-    assert_eq!(eval_steps(&run), ["100", "200", "300", "400"]);
+    let state = read_state(&run);
+    assert_eq!((state.step, state.reached_stop_return), (400, false));
+    assert_eq!(eval_steps(&run), [100, 200, 300, 400]);
 
     // Without evaluations there is nothing to watch.
     let (ok, _, err) = train_tiny(&["--set", "run.eval_every=0", "--set", "run.stop_at_return=1"], &[]);

@@ -15,10 +15,11 @@
 //! steps (a NaN or infinity stops the run naming the loss). The
 //! deterministic policy is evaluated on its own task every `eval_every`
 //! steps (and training ends at the first evaluation that reaches
-//! `stop_at_return`, where one is set). Checkpoints are taken at the first episode end after every
-//! `checkpoint_every` steps, so a resumed run starts at an episode boundary
-//! and, with every random number keyed on (seed, step) or (seed, episode),
-//! continues exactly as the uninterrupted run would.
+//! `stop_at_return`, where one is set). Checkpoints are taken at the first
+//! episode end after every `checkpoint_every` steps, so a resumed run starts
+//! at an episode boundary and, with every random number keyed on (seed,
+//! step) or (seed, episode), continues exactly as the uninterrupted run
+//! would.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -623,7 +624,7 @@ impl<'a> Trainer<'a> {
                 self.last_eval = Some((mean, std));
                 self.last_eval_step = Some(self.step);
                 // Stops after this step's episode-end work, as the last step of a run would.
-                self.reached_stop_return = self.config.run.stop_at_return.is_some_and(|target| mean >= target);
+                self.reached_stop_return = self.config.run.stops_at(mean);
                 evals.row(&[
                     self.step.to_string(),
                     cell(Some(mean)),
