@@ -9,10 +9,12 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 BIN="${VDFP_GPU:-target/release/vdfp-gpu}"
 [ -x "$BIN" ] || cargo build --release
 report() { "$BIN" report "$@"; }
-# The main figure, ablation and delay panels: runs grouped by what their configs change (task, algorithm).
-for dir in results/main results/ablation results/delay1 results/delay2; do
+# The main figure and delay panels: runs grouped by what their configs change (task, algorithm).
+for dir in results/main results/delay1 results/delay2; do
     if [ -d "$dir" ]; then report "$dir"; fi
 done
+# The ablation table: one series per variant folder; `vdfp` links to the main figure's VDFP runs.
+report results/ablation --group-by folder
 # The 200k study and the quick task: one series per folder (variants recorded by earlier versions).
 report results/halfcheetah_200k --group-by folder
 report results/quick/invertedpendulum --group-by folder
