@@ -126,6 +126,10 @@ pub enum Command {
         /// How runs outside a suite form series: by the config keys that differ, or by the folder they sit in.
         #[arg(long, value_enum, default_value_t = crate::report::GroupBy::Config)]
         group_by: crate::report::GroupBy,
+        /// Put the authors' published numbers beside runs outside a sweep folder: each run is
+        /// matched to the run of this suite with the same config, the seed aside.
+        #[arg(long, value_name = "SUITE", value_parser = clap::builder::PossibleValuesParser::new(crate::report::PUBLISHED_SUITES))]
+        published: Option<String>,
     },
     /// Evaluate a run's checkpoint with the deterministic policy (and record a video of it).
     Eval {
@@ -393,10 +397,13 @@ pub fn run(cli: Cli) -> Result<()> {
                 }
             }
         }
-        Command::Report { dir, dpi, group_by } => {
-            let summary = crate::report::report(&dir, &crate::report::ReportOptions { dpi, group_by })?;
+        Command::Report { dir, dpi, group_by, published } => {
+            let summary = crate::report::report(&dir, &crate::report::ReportOptions { dpi, group_by, published })?;
             for l in &summary.left_out {
                 eprintln!("left out: {l}");
+            }
+            for n in &summary.notes {
+                eprintln!("note: {n}");
             }
             println!("report of {} runs ({} left out):", summary.runs_used, summary.left_out.len());
             for f in &summary.files {

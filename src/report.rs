@@ -15,8 +15,10 @@
 //! the last 10% of steps, and the last evaluation, each as a mean and an
 //! interquartile mean over seeds with percentile-bootstrap 95% confidence
 //! intervals (as rliable recommends), and the authors' published numbers
-//! beside ours where a suite's rows match. Runs whose metrics are missing
-//! or unreadable are listed and left out.
+//! beside ours where a suite's rows match: a suite's sweep folder names its
+//! suite; other runs are compared with `--published SUITE`, which finds each
+//! run's counterpart in SUITE by its config (the seed aside). Runs whose
+//! metrics are missing or unreadable are listed and left out.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -29,9 +31,17 @@ use rand::{Rng, SeedableRng};
 
 use crate::sweep::{RunState, Sweep, SweepInfo, SweepSource};
 
-/// The authors' published figures (their 5-seed means on the -v1 tasks):
-/// (suite, panel, series, value, what it is).
-const PUBLISHED: &[(&str, &str, &str, f64, &str)] = &[
+/// One published figure: (suite, panel, series, value, what it is).
+type Published = (&'static str, &'static str, &'static str, f64, &'static str);
+
+/// A row of the tables, and a suite's run's place: (panel, series).
+type Row = (String, String);
+
+/// The suites the authors published numbers for (`report --published`).
+pub const PUBLISHED_SUITES: [&str; 4] = ["main", "ablation", "delay1", "delay2"];
+
+/// The authors' published figures (their 5-seed means on the -v1 tasks).
+const PUBLISHED: &[Published] = &[
     ("main", "HalfCheetah-v5", "VDFP", 5805.0, "mean training return over 900k-1M"),
     ("main", "HalfCheetah-v5", "DDPG", 4595.0, "mean training return over 900k-1M"),
     ("main", "HalfCheetah-v5", "DDSR", 4228.0, "mean training return over 900k-1M"),
@@ -68,6 +78,23 @@ const PUBLISHED: &[(&str, &str, &str, f64, &str)] = &[
     ("delay1", "Walker2d-v5 d=64", "DDPG", 392.0, "return at 1M"),
     ("delay1", "Walker2d-v5 d=128", "DDPG", 309.0, "return at 1M"),
 ];
+
+/// The authors' figure for a suite's (panel, series), where they published one.
+fn published(suite: &str, panel: &str, series: &str) -> Option<&'static Published> {
+    PUBLISHED.iter().find(|(s, p, se, _, _)| *s == suite && *p == panel && *se == series)
+}
+
+/// Each run of `suite` (full form) by its config with the seed set aside
+/// ([`RunConfig::without_seed`]): its (panel, series).
+fn suite_series_by_config(suite: &str) -> Result<BTreeMap<String, Row>> {
+    let specs = crate::sweep::suite::suite(suite, false).map_err(anyhow::Error::msg)?;
+    let mut by_config = BTreeMap::new();
+    for spec in specs {
+        let config = spec.config().with_context(|| format!("suite {suite}, run {}", spec.name))?;
+        by_config.insert(config.without_seed(), (spec.panel, paper_name(&spec.series)));
+    }
+    Ok(by_config)
+}
 
 /// Episodes averaged by the smoothed curves (as the paper's plots).
 const SMOOTHING: usize = 100;
@@ -235,6 +262,8 @@ struct RunEntry {
 pub struct ReportSummary {
     pub files: Vec<PathBuf>,
     pub left_out: Vec<String>,
+    /// Runs in the report that `--published` found no counterpart for.
+    pub notes: Vec<String>,
     pub runs_used: usize,
 }
 
@@ -248,16 +277,19 @@ pub enum GroupBy {
 }
 
 /// Report settings.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub struct ReportOptions {
     /// The PNGs' resolution (100: the SVGs' size in pixels).
     pub dpi: u32,
     pub group_by: GroupBy,
+    /// Compare runs outside a sweep folder with this suite's published
+    /// numbers (one of [`PUBLISHED_SUITES`]).
+    pub published: Option<String>,
 }
 
 impl Default for ReportOptions {
     fn default() -> Self {
-        ReportOptions { dpi: 150, group_by: GroupBy::Config }
+        ReportOptions { dpi: 150, group_by: GroupBy::Config, published: None }
     }
 }
 
@@ -267,8 +299,25 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
         bail!("--dpi {} is out of range: give 25 to 1200", options.dpi);
     }
     let (title, suite_name, entries) = collect(dir, options.group_by)?;
+    // Which suite's published numbers apply, and (outside a sweep folder) how runs find theirs.
+    let (published_suite, counterparts) = match (&suite_name, &options.published) {
+        (Some(own), Some(asked)) if own != asked => {
+            bail!("{} is a sweep of suite {own}; --published {asked} names another suite", dir.display())
+        }
+        (Some(own), _) => (Some(own.clone()), None),
+        (None, Some(asked)) => {
+            if !PUBLISHED_SUITES.contains(&asked.as_str()) {
+                bail!("--published {asked}: the authors published numbers for {}", PUBLISHED_SUITES.join(", "));
+            }
+            (Some(asked.clone()), Some(suite_series_by_config(asked)?))
+        }
+        (None, None) => (None, None),
+    };
+    // Per row (panel, series): its runs' counterparts in that suite (None: no counterpart).
+    let mut row_counterparts: BTreeMap<Row, Vec<Option<Row>>> = BTreeMap::new();
+    let mut notes = Vec::new();
     let mut panels: BTreeMap<String, BTreeMap<String, Vec<SeedResult>>> = BTreeMap::new();
-    let mut order: Vec<(String, String)> = Vec::new();
+    let mut order: Vec<Row> = Vec::new();
     let mut left_out = Vec::new();
     let mut runs = Vec::new();
     let mut total_steps = 0u64;
@@ -277,18 +326,34 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
             left_out.push(format!("{}: not started", entry.name));
             continue;
         };
-        let (total, settings) = match crate::run::RunDir::open(&folder) {
-            Ok((_, config)) => (config.total_steps, config.run),
+        let config = match crate::run::RunDir::open(&folder) {
+            Ok((_, config)) => config,
             Err(e) => {
                 left_out.push(format!("{}: {e}", entry.name));
                 continue;
             }
         };
+        let (total, settings) = (config.total_steps, &config.run);
         let read = read_episodes(&folder.join("metrics.csv"))
             .and_then(|episodes| Ok((episodes, read_evaluations(&folder.join("eval.csv"))?)));
         match read {
             Ok((episodes, mut evaluations)) => {
-                carry_solved_policy_forward(&mut evaluations, &settings, total);
+                carry_solved_policy_forward(&mut evaluations, settings, total);
+                let counterpart = match &counterparts {
+                    None => Some((entry.panel.clone(), entry.series.clone())),
+                    Some(by_config) => {
+                        let found = by_config.get(&config.without_seed()).cloned();
+                        if found.is_none() {
+                            notes.push(format!(
+                                "{}: no run of suite {} has its config (the seed aside); no published number",
+                                entry.name,
+                                published_suite.as_deref().unwrap_or_default()
+                            ));
+                        }
+                        found
+                    }
+                };
+                row_counterparts.entry((entry.panel.clone(), entry.series.clone())).or_default().push(counterpart);
                 if !order.iter().any(|(p, s)| *p == entry.panel && *s == entry.series) {
                     order.push((entry.panel.clone(), entry.series.clone()));
                 }
@@ -317,7 +382,19 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
     let out = dir.join("report");
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let mut files = Vec::new();
-    let (md, csv) = tables(&title, suite_name.as_deref(), &order, &panels, &left_out);
+    // A row compares with a published number where all its runs have the same counterpart.
+    let published_rows: BTreeMap<Row, &'static Published> = row_counterparts
+        .into_iter()
+        .filter_map(|(row, found)| {
+            let suite = published_suite.as_deref()?;
+            let first = found.first()?.as_ref()?;
+            if found.iter().any(|f| f.as_ref() != Some(first)) {
+                return None;
+            }
+            published(suite, &first.0, &first.1).map(|p| (row, p))
+        })
+        .collect();
+    let (md, csv) = tables(&title, &order, &panels, &published_rows, &left_out);
     for (name, text) in [("results.md", &md), ("results.csv", &csv)] {
         let path = out.join(name);
         crate::run::atomic_write(&path, text.as_bytes())?;
@@ -348,7 +425,7 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
             files.push(path);
         }
     }
-    Ok(ReportSummary { files, left_out, runs_used })
+    Ok(ReportSummary { files, left_out, notes, runs_used })
 }
 
 /// The runs under `dir`, grouped: (title, suite name for published rows, runs).
@@ -523,9 +600,9 @@ fn flatten(prefix: &str, value: &toml::Value, out: &mut BTreeMap<String, String>
 /// `results.md` and `results.csv`.
 fn tables(
     title: &str,
-    suite: Option<&str>,
-    order: &[(String, String)],
+    order: &[Row],
     panels: &BTreeMap<String, BTreeMap<String, Vec<SeedResult>>>,
+    published: &BTreeMap<Row, &'static Published>,
     left_out: &[String],
 ) -> (String, String) {
     let mut md = format!(
@@ -554,8 +631,7 @@ fn tables(
             ("last_tenth_return", finite(|r| r.last_tenth)),
             ("last_evaluation", finite(|r| r.final_evaluation)),
         ];
-        let published =
-            suite.and_then(|su| PUBLISHED.iter().find(|(s, p, se, _, _)| *s == su && p == panel && se == series));
+        let published = published.get(&(panel.clone(), series.clone())).copied();
         let (pv, pm) = published.map_or((String::from("-"), ""), |&(_, _, _, v, m)| (format!("{v:.0}"), m));
         md.push_str(&format!(
             "| {panel} | {series} | {} | {} | {} | {} | {} | {pv} | {pm} |\n",
@@ -834,6 +910,68 @@ mod tests {
             carry_solved_policy_forward(&mut kept, &settings(stop), 10_000);
             assert_eq!(kept, evals);
         }
+    }
+
+    /// A run folder holding `config` and 120 one-step episodes of `level`.
+    fn fake_run(folder: &Path, config: &crate::config::RunConfig, level: f64) {
+        std::fs::create_dir_all(folder).unwrap();
+        std::fs::write(folder.join("config.toml"), config.to_toml()).unwrap();
+        let mut metrics = String::from("step,charts/episodic_return\n");
+        for i in 1..=120u64 {
+            metrics.push_str(&format!("{},{}\n", i * 1000, level + i as f64));
+        }
+        std::fs::write(folder.join("metrics.csv"), metrics).unwrap();
+    }
+
+    #[test]
+    fn published_numbers_reach_runs_outside_a_sweep_by_their_config() {
+        let dir = std::env::temp_dir().join(format!("vdfp-report-published-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let specs = crate::sweep::suite::suite("main", false).unwrap();
+        let spec = |name: &str| specs.iter().find(|s| s.name == name).unwrap().config().unwrap();
+        // Two seeds of the main figure's HalfCheetah VDFP, one of its DDPG, and a DDPG
+        // with a setting the suite does not have (no counterpart).
+        fake_run(&dir.join("vdfp/seed1"), &spec("HalfCheetah-v5__vdfp__seed1"), 4000.0);
+        fake_run(&dir.join("vdfp/seed2"), &spec("HalfCheetah-v5__vdfp__seed2"), 5000.0);
+        fake_run(&dir.join("ddpg/seed1"), &spec("HalfCheetah-v5__ddpg__seed1"), 6000.0);
+        let mut tuned = spec("HalfCheetah-v5__ddpg__seed1");
+        tuned.ddpg.lr_actor *= 3.0;
+        fake_run(&dir.join("ddpg_tuned/seed1"), &tuned, 7000.0);
+        let options = |published: Option<&str>| ReportOptions {
+            dpi: 25,
+            group_by: GroupBy::Folder,
+            published: published.map(String::from),
+        };
+        let row = |md: &str, series: &str| {
+            md.lines().find(|l| l.starts_with(&format!("| HalfCheetah-v5 | {series} |"))).unwrap().to_string()
+        };
+        // Without --published, a plain folder has no suite to compare with.
+        report(&dir, &options(None)).unwrap();
+        let md = std::fs::read_to_string(dir.join("report/results.md")).unwrap();
+        assert!(row(&md, "vdfp").ends_with("| - |  |"), "{md}");
+        let summary = report(&dir, &options(Some("main"))).unwrap();
+        let md = std::fs::read_to_string(dir.join("report/results.md")).unwrap();
+        assert!(row(&md, "vdfp").contains("| 5805 | mean training return over 900k-1M |"), "{md}");
+        assert!(row(&md, "ddpg").contains("| 4595 |"), "{md}");
+        assert!(row(&md, "ddpg_tuned").ends_with("| - |  |"), "{md}");
+        assert_eq!(summary.notes.len(), 1, "{:?}", summary.notes);
+        assert!(summary.notes[0].contains("ddpg_tuned"), "{:?}", summary.notes);
+        let csv = std::fs::read_to_string(dir.join("report/results.csv")).unwrap();
+        assert!(
+            csv.lines().any(|l| l.starts_with("HalfCheetah-v5,vdfp,2,max_average_return,") && l.contains(",5805,"))
+        );
+        // The ablation suite's default is the same config: its own number, for its own statistic.
+        report(&dir, &options(Some("ablation"))).unwrap();
+        let md = std::fs::read_to_string(dir.join("report/results.md")).unwrap();
+        assert!(row(&md, "vdfp").contains("| 5819 | max average return |"), "{md}");
+        assert!(row(&md, "ddpg").ends_with("| - |  |"), "{md}");
+        // A series whose runs have different counterparts compares with none.
+        let mixed = dir.join("ddpg/seed9");
+        fake_run(&mixed, &spec("HalfCheetah-v5__vdfp__seed3"), 4500.0);
+        report(&dir, &options(Some("main"))).unwrap();
+        let md = std::fs::read_to_string(dir.join("report/results.md")).unwrap();
+        assert!(row(&md, "ddpg").ends_with("| - |  |"), "{md}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -91,6 +91,9 @@ fn a_sweep_runs_skips_finished_runs_resumes_interrupted_ones_and_reports() {
     std::fs::remove_file(&metrics).unwrap();
     let (ok, _, err) = vdfp(&["report", dir.to_str().unwrap()], &[]);
     assert!(ok && err.contains("metrics.csv"), "{err}");
+    // A sweep folder compares with its own suite's numbers, not another's.
+    let (ok, _, err) = vdfp(&["report", dir.to_str().unwrap(), "--published", "main"], &[]);
+    assert!(!ok && err.contains("is a sweep of suite smoke"), "{err}");
 }
 
 #[test]
