@@ -299,7 +299,12 @@ fn loss_twins_match_finite_differences() {
         loss::cpu::kl_normal(mu, ls, &mut vec![0.0; n], &mut vec![0.0; n], rows, clip, 3.0) as f64
     };
     check_gradient("kl mu", &mu, &dmu, 1e-2, 1e-3, |m| kl(m, &ls), |_, _, _| false);
-    check_gradient("kl log_sigma", &ls, &dls, 1e-3, 2e-3, |l| kl(&mu, l), |_, _, _| false);
+    // A log-sigma within h of a clip bound puts the clip's kink between the two
+    // differences, which then mix the slope with zero: such points are skipped.
+    let straddles_clip = |i: usize, plus: &[f32], minus: &[f32]| {
+        [clip.lo, clip.hi].iter().any(|&bound| (plus[i] > bound) != (minus[i] > bound))
+    };
+    check_gradient("kl log_sigma", &ls, &dls, 1e-3, 2e-3, |l| kl(&mu, l), straddles_clip);
 
     // Reparameterised sample: the noise is fixed by the key, so z is a smooth function of mu, log-sigma.
     let key = RngKey { seed: 5, stream: 1, counter_slot: 0 };
@@ -317,7 +322,7 @@ fn loss_twins_match_finite_differences() {
     let (mut gmu, mut gls) = (vec![0.0; n], vec![0.0; n]);
     loss::cpu::reparam_backward(&ls, &eps, &dz, &mut gmu, &mut gls, clip, false);
     check_gradient("reparam mu", &mu, &gmu, 1e-2, 1e-3, |m| dot(&sample(m, &ls).0, &dz), |_, _, _| false);
-    check_gradient("reparam log_sigma", &ls, &gls, 1e-3, 2e-3, |l| dot(&sample(&mu, l).0, &dz), |_, _, _| false);
+    check_gradient("reparam log_sigma", &ls, &gls, 1e-3, 2e-3, |l| dot(&sample(&mu, l).0, &dz), straddles_clip);
 }
 
 #[test]
