@@ -266,69 +266,84 @@ pub mod cpu {
         }
     }
 
-    use crate::kernels::math::sigmoid;
+    use crate::kernels::math::{sigmoid, tanh};
+    use crate::kernels::simd::simd_twin;
 
-    #[allow(clippy::too_many_arguments)]
-    pub fn cell_forward(
-        pre_x: &[f32],
-        hw: &[f32],
-        c_prev: &[f32],
-        gates: &mut [f32],
-        c: &mut [f32],
-        h: &mut [f32],
-        step: LstmStep,
-        forget_bias: f32,
-    ) {
-        let hid = step.hidden;
-        for b in 0..step.batch {
-            let (xb, hb) = ((b * step.steps + step.t) * 4 * hid, b * 4 * hid);
-            for k in 0..hid {
-                let z = |gate: usize| pre_x[xb + gate * hid + k] + hw[hb + gate * hid + k];
-                let (i, f, g, o) =
-                    (sigmoid(z(0)), sigmoid(z(1) + forget_bias), libm::tanhf(z(2).clamp(-20.0, 20.0)), sigmoid(z(3)));
-                let idx = b * hid + k;
-                let cell = f * c_prev[idx] + i * g;
-                for (gate, v) in [i, f, g, o].into_iter().enumerate() {
-                    gates[hb + gate * hid + k] = v;
+    simd_twin! {
+        /// Forward of step `step.t`; each row is sliced by gate (i, f, g, o)
+        /// so that the loop over the units vectorises.
+        #[allow(clippy::too_many_arguments)]
+        pub fn cell_forward(
+            pre_x: &[f32],
+            hw: &[f32],
+            c_prev: &[f32],
+            gates: &mut [f32],
+            c: &mut [f32],
+            h: &mut [f32],
+            step: LstmStep,
+            forget_bias: f32,
+        ) {
+            let hid = step.hidden;
+            for b in 0..step.batch {
+                let (xb, hb, sb) = ((b * step.steps + step.t) * 4 * hid, b * 4 * hid, b * hid);
+                let zx = &pre_x[xb..xb + 4 * hid];
+                let zh = &hw[hb..hb + 4 * hid];
+                let row_gates = &mut gates[hb..hb + 4 * hid];
+                let (gi, rest) = row_gates.split_at_mut(hid);
+                let (gf, rest) = rest.split_at_mut(hid);
+                let (gg, go) = rest.split_at_mut(hid);
+                let (c_prev, c, h) = (&c_prev[sb..sb + hid], &mut c[sb..sb + hid], &mut h[sb..sb + hid]);
+                for k in 0..hid {
+                    let i = sigmoid(zx[k] + zh[k]);
+                    let f = sigmoid(zx[hid + k] + zh[hid + k] + forget_bias);
+                    let g = tanh((zx[2 * hid + k] + zh[2 * hid + k]).clamp(-20.0, 20.0));
+                    let o = sigmoid(zx[3 * hid + k] + zh[3 * hid + k]);
+                    let cell = f * c_prev[k] + i * g;
+                    (gi[k], gf[k], gg[k], go[k]) = (i, f, g, o);
+                    c[k] = cell;
+                    h[k] = o * tanh(cell.clamp(-20.0, 20.0));
                 }
-                c[idx] = cell;
-                h[idx] = o * libm::tanhf(cell.clamp(-20.0, 20.0));
             }
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
-    pub fn cell_backward(
-        gates: &[f32],
-        c_prev: &[f32],
-        c: &[f32],
-        dh: &[f32],
-        dc_next: &[f32],
-        dgates: &mut [f32],
-        dgates_all: &mut [f32],
-        dc_prev: &mut [f32],
-        step: LstmStep,
-    ) {
-        let hid = step.hidden;
-        for b in 0..step.batch {
-            let (hb, ab) = (b * 4 * hid, (b * step.steps + step.t) * 4 * hid);
-            for k in 0..hid {
-                let idx = b * hid + k;
-                let (i, f, g, o) =
-                    (gates[hb + k], gates[hb + hid + k], gates[hb + 2 * hid + k], gates[hb + 3 * hid + k]);
-                let tc = libm::tanhf(c[idx].clamp(-20.0, 20.0));
-                let dc = dc_next[idx] + dh[idx] * o * (1.0 - tc * tc);
-                dc_prev[idx] = dc * f;
-                let dz = [
-                    dc * g * i * (1.0 - i),
-                    dc * c_prev[idx] * f * (1.0 - f),
-                    dc * i * (1.0 - g * g),
-                    dh[idx] * tc * o * (1.0 - o),
-                ];
-                for (gate, v) in dz.into_iter().enumerate() {
-                    dgates[hb + gate * hid + k] = v;
-                    dgates_all[ab + gate * hid + k] = v;
+    simd_twin! {
+        /// Backward of step `step.t`, sliced as [`cell_forward`] is.
+        #[allow(clippy::too_many_arguments)]
+        pub fn cell_backward(
+            gates: &[f32],
+            c_prev: &[f32],
+            c: &[f32],
+            dh: &[f32],
+            dc_next: &[f32],
+            dgates: &mut [f32],
+            dgates_all: &mut [f32],
+            dc_prev: &mut [f32],
+            step: LstmStep,
+        ) {
+            let hid = step.hidden;
+            for b in 0..step.batch {
+                let (hb, ab, sb) = (b * 4 * hid, (b * step.steps + step.t) * 4 * hid, b * hid);
+                let g4 = &gates[hb..hb + 4 * hid];
+                let (c_prev, c, dh, dc_next) =
+                    (&c_prev[sb..sb + hid], &c[sb..sb + hid], &dh[sb..sb + hid], &dc_next[sb..sb + hid]);
+                let dc_prev = &mut dc_prev[sb..sb + hid];
+                let row = &mut dgates[hb..hb + 4 * hid];
+                let (di, rest) = row.split_at_mut(hid);
+                let (df, rest) = rest.split_at_mut(hid);
+                let (dg, d_o) = rest.split_at_mut(hid);
+                for k in 0..hid {
+                    let (i, f, g, o) = (g4[k], g4[hid + k], g4[2 * hid + k], g4[3 * hid + k]);
+                    let tc = tanh(c[k].clamp(-20.0, 20.0));
+                    let dc = dc_next[k] + dh[k] * o * (1.0 - tc * tc);
+                    dc_prev[k] = dc * f;
+                    di[k] = dc * g * i * (1.0 - i);
+                    df[k] = dc * c_prev[k] * f * (1.0 - f);
+                    dg[k] = dc * i * (1.0 - g * g);
+                    d_o[k] = dh[k] * tc * o * (1.0 - o);
                 }
+                // The same gradients into step t's rows of the all-steps tensor.
+                dgates_all[ab..ab + 4 * hid].copy_from_slice(row);
             }
         }
     }

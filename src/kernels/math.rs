@@ -107,6 +107,24 @@ pub fn fma_exact(a: f32, b: f32, c: f32) -> f32 {
     f64::from_bits((bits + (step & even & inexact & finite)) as u64) as f32
 }
 
+/// `tanh(x)` to within 2 ulp (Cephes' `tanhf`: its odd polynomial
+/// below |x| = 0.625, `1 - 2 / (e^2|x| + 1)` above), computed branch-free on
+/// |x| with the sign copied back, so that loops over it vectorise where
+/// libm's `tanhf` is a scalar call. Saturates to +-1; NaN stays NaN.
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    let ax = x.abs();
+    let z = ax * ax;
+    let mut p = -5.704_988_7e-3f32;
+    p = p * z + 2.063_909e-2;
+    p = p * z - 5.373_971_6e-2;
+    p = p * z + 1.333_144_2e-1;
+    p = p * z - 3.333_328e-1;
+    let small = p * z * ax + ax;
+    let large = 1.0 - 2.0 / (exp(ax + ax) + 1.0);
+    (if ax < 0.625 { small } else { large }).copysign(x)
+}
+
 /// The logistic function `1 / (1 + e^-x)`.
 #[inline(always)]
 pub fn sigmoid(x: f32) -> f32 {
@@ -183,6 +201,29 @@ mod tests {
                 "fma({a:e}, {b:e}, {c:e}) = {ours:e}, libm says {reference:e}"
             );
         }
+    }
+
+    #[test]
+    fn tanh_is_within_2_ulp_and_keeps_signs_saturation_and_nan() {
+        let mut worst = 0.0f64;
+        let mut check = |x: f32| {
+            let reference = (x as f64).tanh();
+            let ulp = ((reference.abs() as f32).max(f32::MIN_POSITIVE) * f32::EPSILON) as f64;
+            worst = worst.max((tanh(x) as f64 - reference).abs() / ulp);
+        };
+        for i in -200_000..=200_000 {
+            check(i as f32 * 1e-4); // [-20, 20]
+            check(i as f32 * 1e-9); // near zero, where the polynomial answers
+        }
+        for x in [0.625f32, 0.625f32.next_down(), 0.625f32.next_up(), 1e-30, 1e-38, 9.0, 44.0, 1e30] {
+            check(x);
+            check(-x);
+        }
+        assert!(worst <= 2.0, "worst error {worst} ulp");
+        assert_eq!(tanh(0.0).to_bits(), 0.0f32.to_bits());
+        assert_eq!(tanh(-0.0).to_bits(), (-0.0f32).to_bits());
+        assert_eq!((tanh(1e30), tanh(-1e30), tanh(f32::INFINITY)), (1.0, -1.0, 1.0));
+        assert!(tanh(f32::NAN).is_nan());
     }
 
     #[test]

@@ -154,6 +154,7 @@ mod tests {
     use super::*;
     use crate::kernels::dense::{self, Activation, MatmulShape};
     use crate::kernels::elementwise::cpu as ew;
+    use crate::kernels::lstm::{LstmStep, cpu as lstm};
 
     /// Awkward values: both zeros, tiny and huge magnitudes, a length that
     /// leaves a remainder at every vector width.
@@ -200,6 +201,35 @@ mod tests {
                     dense::cpu::matmul(&a[..17], &b[..61], None, &mut y[..17 * 61], shape, act, false).unwrap();
                 });
             }
+            // An LSTM step (batch 3, 21 units, step 2 of 4).
+            let step = LstmStep { batch: 3, hidden: 21, steps: 4, t: 2 };
+            run(&mut |x, y| {
+                let (c, h) = y.split_at_mut(63);
+                lstm::cell_forward(
+                    &a[..1008],
+                    &b[..252],
+                    &g[..63],
+                    &mut x[..252],
+                    &mut c[..63],
+                    &mut h[..63],
+                    step,
+                    1.0,
+                )
+            });
+            run(&mut |x, y| {
+                let (dgates, dc_prev) = x.split_at_mut(300);
+                lstm::cell_backward(
+                    &a[..252],
+                    &b[..63],
+                    &g[..63],
+                    &a[300..363],
+                    &b[300..363],
+                    &mut dgates[..252],
+                    &mut y[..1008],
+                    &mut dc_prev[..63],
+                    step,
+                )
+            });
             out
         })
     }
