@@ -129,12 +129,14 @@ pub fn train(options: &TrainOptions) -> Result<()> {
         config.total_steps.saturating_sub(trainer.step())
     );
     let to_go = config.total_steps.saturating_sub(trainer.step());
+    // Estimates run to total_steps; with a stop return training may end sooner.
+    let bound = if config.run.stop_at_return.is_some() { "at most " } else { "" };
     // A resumed run estimates from its own last logged rate; a new one once it has run a little.
     let past_rate = last_logged_rate(&run.metrics_path());
     match past_rate {
         Some(rate) if to_go > 0 => {
             eprintln!(
-                "estimated time: {} (at the {rate:.0} steps/s this run last logged)",
+                "estimated time: {bound}{} (at the {rate:.0} steps/s this run last logged)",
                 duration_text(to_go as f64 / rate)
             )
         }
@@ -149,7 +151,11 @@ pub fn train(options: &TrainOptions) -> Result<()> {
         if !estimated && p.step - first_step >= estimate_after && p.step < p.total {
             estimated = true;
             let left = (p.total - p.step) as f64 / p.steps_per_second.max(1e-9);
-            eprintln!("estimated time to go: {} (at {:.0} steps/s so far)", duration_text(left), p.steps_per_second);
+            eprintln!(
+                "estimated time to go: {bound}{} (at {:.0} steps/s so far)",
+                duration_text(left),
+                p.steps_per_second
+            );
         }
         let fmt = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
         let msg = format!(
@@ -173,7 +179,7 @@ pub fn train(options: &TrainOptions) -> Result<()> {
         if last_line.elapsed().as_secs_f64() >= progress_every {
             last_line = std::time::Instant::now();
             let left = p.total.saturating_sub(p.step) as f64 / p.steps_per_second.max(1e-9);
-            eprintln!("step {}/{}: {msg} | ETA {}", p.step, p.total, duration_text(left));
+            eprintln!("step {}/{}: {msg} | ETA {bound}{}", p.step, p.total, duration_text(left));
         }
     });
     bar.finish_and_clear();

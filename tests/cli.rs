@@ -213,6 +213,19 @@ fn a_redirected_run_logs_progress_lines() {
         err.lines().filter(|l| l.contains("steps/s") && l.contains("ETA")).count() >= 2,
         "timed progress lines:\n{err}"
     );
+    // quick.toml stops at an evaluation of 950, so the estimates are bounds.
+    assert!(err.contains("estimated time to go: at most "), "{err}");
+    assert!(err.lines().filter(|l| l.contains("| ETA at most ")).count() >= 2, "timed progress lines:\n{err}");
+    // Without a stop return (the embedded default) they are not.
+    let unbounded: Vec<&str> = args
+        .iter()
+        .copied()
+        .filter(|&a| a != "--config" && a != config)
+        .chain(["--set", "env.task=\"InvertedPendulum-v5\""])
+        .collect();
+    let (ok, _, err) = vdfp(&unbounded);
+    assert!(ok, "{err}");
+    assert!(err.contains("estimated time to go: ") && !err.contains("at most"), "{err}");
 }
 
 /// docs/configuration.md lists every key with its default, as `--print-config` prints them.
