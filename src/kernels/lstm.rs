@@ -269,6 +269,15 @@ pub mod cpu {
     use crate::kernels::math::{sigmoid, tanh};
     use crate::kernels::simd::simd_twin;
 
+    /// One row of a gate tensor (`4 hidden` values) as its i, f, g and o parts.
+    #[inline(always)]
+    fn by_gate(row: &mut [f32], hid: usize) -> [&mut [f32]; 4] {
+        let (i, rest) = row.split_at_mut(hid);
+        let (f, rest) = rest.split_at_mut(hid);
+        let (g, o) = rest.split_at_mut(hid);
+        [i, f, g, &mut o[..hid]]
+    }
+
     simd_twin! {
         /// Forward of step `step.t`; each row is sliced by gate (i, f, g, o)
         /// so that the loop over the units vectorises.
@@ -288,10 +297,7 @@ pub mod cpu {
                 let (xb, hb, sb) = ((b * step.steps + step.t) * 4 * hid, b * 4 * hid, b * hid);
                 let zx = &pre_x[xb..xb + 4 * hid];
                 let zh = &hw[hb..hb + 4 * hid];
-                let row_gates = &mut gates[hb..hb + 4 * hid];
-                let (gi, rest) = row_gates.split_at_mut(hid);
-                let (gf, rest) = rest.split_at_mut(hid);
-                let (gg, go) = rest.split_at_mut(hid);
+                let [gi, gf, gg, go] = by_gate(&mut gates[hb..hb + 4 * hid], hid);
                 let (c_prev, c, h) = (&c_prev[sb..sb + hid], &mut c[sb..sb + hid], &mut h[sb..sb + hid]);
                 for k in 0..hid {
                     let i = sigmoid(zx[k] + zh[k]);
@@ -328,10 +334,7 @@ pub mod cpu {
                 let (c_prev, c, dh, dc_next) =
                     (&c_prev[sb..sb + hid], &c[sb..sb + hid], &dh[sb..sb + hid], &dc_next[sb..sb + hid]);
                 let dc_prev = &mut dc_prev[sb..sb + hid];
-                let row = &mut dgates[hb..hb + 4 * hid];
-                let (di, rest) = row.split_at_mut(hid);
-                let (df, rest) = rest.split_at_mut(hid);
-                let (dg, d_o) = rest.split_at_mut(hid);
+                let [di, df, dg, d_o] = by_gate(&mut dgates[hb..hb + 4 * hid], hid);
                 for k in 0..hid {
                     let (i, f, g, o) = (g4[k], g4[hid + k], g4[2 * hid + k], g4[3 * hid + k]);
                     let tc = tanh(c[k].clamp(-20.0, 20.0));
@@ -343,7 +346,7 @@ pub mod cpu {
                     d_o[k] = dh[k] * tc * o * (1.0 - o);
                 }
                 // The same gradients into step t's rows of the all-steps tensor.
-                dgates_all[ab..ab + 4 * hid].copy_from_slice(row);
+                dgates_all[ab..ab + 4 * hid].copy_from_slice(&dgates[hb..hb + 4 * hid]);
             }
         }
     }
