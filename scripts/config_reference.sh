@@ -19,6 +19,9 @@ arguments (`ctrl_cost_weight`, `healthy_z_range`, `reset_noise_scale`,
 `frame_skip`, ...) and `time_feature`; each algorithm has its own section,
 read when `algo` names it; `[run]` sets logging, evaluation and
 checkpoints. What each algorithm's settings mean: [algorithms.md](algorithms.md).
+`preset = "authors"` changes the defaults of the settings in which the
+authors' code differs from the paper (listed in algorithms.md, "Two
+presets"); keys you set yourself still win over it.
 Three keys are left out below because they are unset by default:
 `seeds = [1, 2, 3]` trains those seeds at once in one process, as
 `train --seeds` does ([training.md](training.md)); `run.stop_at_return =

@@ -22,6 +22,11 @@ pub const DEFAULT_CONFIG: &str = include_str!("../configs/default.toml");
 pub struct RunConfig {
     /// Algorithm name (`vdfp`).
     pub algo: String,
+    /// `standard` (the paper's text and each algorithm's usual form) or
+    /// `authors` (the settings in which the VDFP authors' code differs:
+    /// [`authors_preset`]). A preset only changes defaults: any key a config
+    /// file or `--set` gives explicitly wins over it.
+    pub preset: Preset,
     pub seed: u64,
     /// Seeds to train at once in one process (`train --seeds`); empty: one
     /// run of `seed`. Left out of a run's own `config.toml`.
@@ -38,6 +43,57 @@ pub struct RunConfig {
     pub ppo: PolicyGradientConfig,
     pub a2c: PolicyGradientConfig,
     pub run: RunSettings,
+}
+
+/// Which defaults a run starts from (the `preset` key).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// The paper's text, and the baselines in their usual form.
+    #[default]
+    Standard,
+    /// What the authors' public code (`bluecontra/AAAI2021-VDFP`) actually
+    /// ran, where it differs from the paper's text: see [`authors_preset`].
+    Authors,
+}
+
+impl Preset {
+    const NAMES: [&'static str; 2] = ["standard", "authors"];
+
+    fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "standard" => Some(Preset::Standard),
+            "authors" => Some(Preset::Authors),
+            _ => None,
+        }
+    }
+
+    /// The keys this preset sets, as a layer laid over the defaults and
+    /// under the user's own keys.
+    fn layer(self) -> Value {
+        match self {
+            Preset::Standard => Value::Table(toml::Table::new()),
+            Preset::Authors => authors_preset(),
+        }
+    }
+}
+
+/// `preset = "authors"`: the settings in which the authors' code differs
+/// from the paper's text (or from the standard algorithm), one section per
+/// algorithm; only the run's own algorithm's section matters. Each is an
+/// ordinary key, documented where it is declared.
+///
+/// VDFP: the actor draws its own batch (`train_actor` samples its own
+/// indices, where Algorithm 1 uses one mini-batch per step), and no dropout
+/// (`tf.layers.dropout` is called without `training=True`, so it never
+/// fires, where the paper applies dropout 0.2).
+pub fn authors_preset() -> Value {
+    let text = r#"
+[vdfp]
+actor_batch = "separate"
+dropout = false
+"#;
+    Value::Table(text.parse::<toml::Table>().expect("the authors' preset is valid TOML"))
 }
 
 /// Which task, its settings and the reward delay.
@@ -74,6 +130,7 @@ impl Default for RunConfig {
     fn default() -> Self {
         RunConfig {
             algo: "vdfp".into(),
+            preset: Preset::Standard,
             seed: 1,
             seeds: Vec::new(),
             total_steps: 1_000_000,
@@ -137,10 +194,13 @@ impl RunConfig {
         let mut merged = Value::try_from(RunConfig::default()).expect("configs serialise");
         merge(&mut merged, parse_toml("embedded default config", DEFAULT_CONFIG)?);
         let schema = schema();
+        // The user's own keys (file, then each --set), kept apart so that a
+        // preset can go under them.
+        let mut user = Value::Table(toml::Table::new());
         if let Some((name, text)) = file {
             let layer = parse_toml(name, text)?;
             check_keys(&layer, &schema, "", name)?;
-            merge(&mut merged, layer);
+            merge(&mut user, layer);
         }
         for text in sets {
             let (key, value) = text.split_once('=').ok_or_else(|| ConfigError::BadSet { text: text.clone() })?;
@@ -164,8 +224,23 @@ impl RunConfig {
             }
             *slot = value;
             check_keys(&layer, &schema, "", &format!("--set {text}"))?;
-            merge(&mut merged, layer);
+            merge(&mut user, layer);
         }
+        let preset = match user.get("preset").or_else(|| merged.get("preset")) {
+            Some(Value::String(name)) => Preset::from_name(name).ok_or_else(|| ConfigError::Invalid {
+                source_name: "config".into(),
+                message: format!("unknown preset {name:?}; presets: {}", Preset::NAMES.join(", ")),
+            })?,
+            Some(other) => {
+                return Err(ConfigError::Invalid {
+                    source_name: "config".into(),
+                    message: format!("preset must be a string ({}), got {other}", Preset::NAMES.join(" or ")),
+                });
+            }
+            None => Preset::Standard,
+        };
+        merge(&mut merged, preset.layer());
+        merge(&mut merged, user);
         // The path names the key a type error is in (serde alone says only what it expected).
         let config: RunConfig =
             serde_path_to_error::deserialize(merged).map_err(|e: serde_path_to_error::Error<toml::de::Error>| {
@@ -375,5 +450,45 @@ fn merge(base: &mut Value, top: Value) {
             }
         }
         (slot, v) => *slot = v,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algo::config::vdfp::ActorBatch;
+
+    #[test]
+    fn the_authors_preset_changes_defaults_and_explicit_keys_win() {
+        let standard = RunConfig::load(None, &[]).unwrap();
+        assert_eq!(standard.preset, Preset::Standard);
+        assert_eq!(standard.vdfp.actor_batch, ActorBatch::Shared);
+        assert!(standard.vdfp.dropout);
+
+        let authors = RunConfig::load(None, &["preset=authors".into()]).unwrap();
+        assert_eq!(authors.preset, Preset::Authors);
+        assert_eq!(authors.vdfp.actor_batch, ActorBatch::Separate);
+        assert!(!authors.vdfp.dropout);
+
+        // A key given explicitly wins over the preset, from a file or a --set, in either order.
+        let file = "preset = \"authors\"\n[vdfp]\ndropout = true\n";
+        let mixed = RunConfig::load(Some(("f.toml", file)), &[]).unwrap();
+        assert!(mixed.vdfp.dropout);
+        assert_eq!(mixed.vdfp.actor_batch, ActorBatch::Separate);
+        let mixed = RunConfig::load(None, &["vdfp.actor_batch=shared".into(), "preset=authors".into()]).unwrap();
+        assert_eq!(mixed.vdfp.actor_batch, ActorBatch::Shared);
+        assert!(!mixed.vdfp.dropout);
+
+        // A resolved config written out and read back is the same run (resume reads it so).
+        let again = RunConfig::load(Some(("config.toml", &authors.to_toml())), &[]).unwrap();
+        assert_eq!(again, authors);
+    }
+
+    #[test]
+    fn an_unknown_preset_names_the_known_ones() {
+        let err = RunConfig::load(None, &["preset=author".into()]).unwrap_err().to_string();
+        assert!(err.contains("unknown preset \"author\"") && err.contains("standard, authors"), "{err}");
+        let err = RunConfig::load(None, &["preset=1".into()]).unwrap_err().to_string();
+        assert!(err.contains("preset must be a string"), "{err}");
     }
 }

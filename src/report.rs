@@ -107,7 +107,11 @@ pub const RESAMPLES: usize = 10_000;
 pub fn paper_name(algo: &str) -> String {
     match algo {
         "vdfp" | "ddpg" | "ddsr" | "ppo" | "a2c" | "td3" | "sac" => algo.to_uppercase(),
-        other => other.to_string(),
+        other => match other.strip_suffix("_authors") {
+            // The main suite's series run as the authors' code ran them (`preset = "authors"`).
+            Some(base) => format!("{} (authors' code)", paper_name(base)),
+            None => other.to_string(),
+        },
     }
 }
 

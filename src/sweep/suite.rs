@@ -85,7 +85,27 @@ fn quick_sets(steps: u64) -> Vec<String> {
     .into()
 }
 
-const ALL_ALGOS: [&str; 7] = ["vdfp", "ddpg", "ddsr", "ppo", "a2c", "td3", "sac"];
+/// A suite series: its label and its overrides.
+type Series = (&'static str, &'static [&'static str]);
+
+/// The main figure's series, in groups in the order they joined the suite:
+/// each group's runs (both tasks, every seed) come after the earlier
+/// groups', so a run's `--index` never changes when a series is added.
+/// `_authors` series run an algorithm as the VDFP authors' code ran it
+/// (`preset = "authors"`).
+pub const MAIN_SERIES: [&[Series]; 2] = [
+    &[
+        ("vdfp", &["algo=\"vdfp\""]),
+        ("ddpg", &["algo=\"ddpg\""]),
+        ("ddsr", &["algo=\"ddsr\""]),
+        ("ppo", &["algo=\"ppo\""]),
+        ("a2c", &["algo=\"a2c\""]),
+        ("td3", &["algo=\"td3\""]),
+        ("sac", &["algo=\"sac\""]),
+    ],
+    &[("vdfp_authors", &["algo=\"vdfp\"", "preset=\"authors\""])],
+];
+
 const DELAY_ALGOS: [&str; 4] = ["vdfp", "ddpg", "ppo", "ddsr"];
 
 /// The ablation table's rows: (label, overrides).
@@ -117,17 +137,20 @@ pub fn suite(name: &str, quick: bool) -> Result<Vec<RunSpec>, String> {
     };
     match name {
         "main" => {
-            for (task, config) in [("HalfCheetah-v5", "halfcheetah.toml"), ("Walker2d-v5", "walker2d.toml")] {
-                for algo in ALL_ALGOS {
-                    for &seed in &seeds {
-                        add(
-                            task.into(),
-                            algo,
-                            config,
-                            &[format!("algo=\"{algo}\"")],
-                            seed,
-                            &schedule(if quick { 3_000 } else { 1_000_000 }),
-                        );
+            for group in MAIN_SERIES {
+                for (task, config) in [("HalfCheetah-v5", "halfcheetah.toml"), ("Walker2d-v5", "walker2d.toml")] {
+                    for (series, sets) in group {
+                        let extra: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+                        for &seed in &seeds {
+                            add(
+                                task.into(),
+                                series,
+                                config,
+                                &extra,
+                                seed,
+                                &schedule(if quick { 3_000 } else { 1_000_000 }),
+                            );
+                        }
                     }
                 }
             }
@@ -215,7 +238,26 @@ mod tests {
 
     #[test]
     fn suites_mirror_the_paper() {
-        assert_eq!(suite("main", false).unwrap().len(), 2 * 7 * 5);
+        let main = suite("main", false).unwrap();
+        assert_eq!(main.len(), 2 * 8 * 5);
+        // The indices RESULTS.md's commands name stay put as series are added.
+        for (index, name) in [
+            (0, "HalfCheetah-v5__vdfp__seed1"),
+            (5, "HalfCheetah-v5__ddpg__seed1"),
+            (35, "Walker2d-v5__vdfp__seed1"),
+            (65, "Walker2d-v5__sac__seed1"),
+            (70, "HalfCheetah-v5__vdfp_authors__seed1"),
+            (75, "Walker2d-v5__vdfp_authors__seed1"),
+        ] {
+            assert_eq!(main[index].name, name);
+        }
+        // The authors' arm differs from the standard VDFP only in the preset's keys.
+        let of = |series: &str| main.iter().find(|r| r.series == series && r.seed == 1).unwrap().config().unwrap();
+        let (standard, authors) = (of("vdfp"), of("vdfp_authors"));
+        assert_eq!(standard.vdfp.actor_batch, crate::algo::config::vdfp::ActorBatch::Shared);
+        assert_eq!(authors.vdfp.actor_batch, crate::algo::config::vdfp::ActorBatch::Separate);
+        assert!(standard.vdfp.dropout && !authors.vdfp.dropout);
+        assert_eq!(authors.algo, "vdfp");
         let d1 = suite("delay1", false).unwrap();
         assert_eq!(d1.len(), 2 * 4 * 4 * 5);
         // Window 256 except HalfCheetah with d <= 32, as the paper ran it.
