@@ -377,7 +377,7 @@ pub fn run(cli: Cli) -> Result<()> {
             let device = device.to_string();
             if list {
                 for i in 0..sweep.runs.len() {
-                    println!("{i:>4}  {:<48} {:?}", sweep.runs[i].name, sweep.state(i)?);
+                    crate::say!("{i:>4}  {:<48} {:?}", sweep.runs[i].name, sweep.state(i)?);
                 }
                 return Ok(());
             }
@@ -400,14 +400,14 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Report { dir, dpi, group_by, published } => {
             let summary = crate::report::report(&dir, &crate::report::ReportOptions { dpi, group_by, published })?;
             for l in &summary.left_out {
-                eprintln!("left out: {l}");
+                crate::note!("left out: {l}");
             }
             for n in &summary.notes {
-                eprintln!("note: {n}");
+                crate::note!("note: {n}");
             }
-            println!("report of {} runs ({} left out):", summary.runs_used, summary.left_out.len());
+            crate::say!("report of {} runs ({} left out):", summary.runs_used, summary.left_out.len());
             for f in &summary.files {
-                println!("  {}", f.display());
+                crate::say!("  {}", f.display());
             }
             Ok(())
         }
@@ -416,14 +416,14 @@ pub fn run(cli: Cli) -> Result<()> {
 
 fn info() -> Result<()> {
     let adapters = gpu::list_adapters();
-    println!("vdfp-gpu {}  (MuJoCo {})", env!("CARGO_PKG_VERSION"), mujoco_version_string());
+    crate::say!("vdfp-gpu {}  (MuJoCo {})", env!("CARGO_PKG_VERSION"), mujoco_version_string());
     if adapters.is_empty() {
-        println!("wgpu sees no adapters (install a Vulkan driver: scripts/setup.sh installs Mesa's lavapipe).");
+        crate::say!("wgpu sees no adapters (install a Vulkan driver: scripts/setup.sh installs Mesa's lavapipe).");
     }
     for (i, a) in adapters.iter().enumerate() {
-        println!("adapter {i}: {}", a.name);
-        println!("  backend {:?}, type {:?}, driver {} {}", a.backend, a.device_type, a.driver, a.driver_info);
-        println!(
+        crate::say!("adapter {i}: {}", a.name);
+        crate::say!("  backend {:?}, type {:?}, driver {} {}", a.backend, a.device_type, a.driver, a.driver_info);
+        crate::say!(
             "  limits: max buffer {} MiB, max storage binding {} MiB, {} workgroups/dim, {} invocations/workgroup, {} B workgroup memory",
             a.max_buffer_size >> 20,
             a.max_storage_buffer_binding_size >> 20,
@@ -438,7 +438,7 @@ fn info() -> Result<()> {
             Ok(Resolved::NativeCpu) => format!("native CPU twins ({} threads)", rayon::current_num_threads()),
             Err(_) => "unavailable".into(),
         };
-        println!("--device {choice:<12} -> {what}");
+        crate::say!("--device {choice:<12} -> {what}");
     }
     Ok(())
 }
@@ -473,16 +473,16 @@ fn bench_kernels(device: &str, quick: bool, filter: Option<&str>, budget: Durati
         for g in &gpus {
             let m = bench::measure_gpu(g, case, budget)
                 .with_context(|| format!("benchmarking {} {}", case.kernel, case.shape))?;
-            eprintln!("{:<36} {:<28} {:<40} {:>10.1} us", m.kernel, m.shape, m.executor, m.seconds * 1e6);
+            crate::note!("{:<36} {:<28} {:<40} {:>10.1} us", m.kernel, m.shape, m.executor, m.seconds * 1e6);
             rows.push(m);
         }
         if twins {
             let m = bench::measure_cpu(case, budget);
-            eprintln!("{:<36} {:<28} {:<40} {:>10.1} us", m.kernel, m.shape, m.executor, m.seconds * 1e6);
+            crate::note!("{:<36} {:<28} {:<40} {:>10.1} us", m.kernel, m.shape, m.executor, m.seconds * 1e6);
             rows.push(m);
         }
     }
-    println!("{}", bench::markdown(&rows));
+    crate::say!("{}", bench::markdown(&rows));
     Ok(())
 }
 
@@ -510,6 +510,6 @@ fn env_replay(task: &str, input: &Path) -> Result<()> {
 fn env_rollout(task: &str, seed: u64, steps: u64) -> Result<()> {
     let kind = TaskKind::from_name(task)?;
     let report = env::rollout::random_rollout(kind, seed, steps)?;
-    println!("{}", report.summary());
+    crate::say!("{}", report.summary());
     Ok(())
 }

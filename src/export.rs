@@ -178,7 +178,7 @@ pub fn export_onnx(run: &Path, file: &Path) -> Result<()> {
         actor.actions
     );
     crate::run::atomic_write(file, &actor.onnx(task.action_bounds(), &doc))?;
-    println!("{doc}\nwrote {}", file.display());
+    crate::say!("{doc}\nwrote {}", file.display());
     Ok(())
 }
 

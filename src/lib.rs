@@ -23,6 +23,7 @@ pub mod algo;
 pub mod bench;
 pub mod cli;
 pub mod config;
+pub mod console;
 pub mod env;
 pub mod error;
 pub mod export;

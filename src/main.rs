@@ -6,7 +6,7 @@ fn main() -> std::process::ExitCode {
     match vdfp_gpu::cli::run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            vdfp_gpu::note!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }
     }

@@ -447,7 +447,7 @@ fn collect(dir: &Path, group_by: GroupBy) -> Result<(String, Option<String>, Vec
                     RunState::NotStarted => None,
                     // A corrupt checkpoint still leaves the metrics readable; say so.
                     RunState::Corrupt(r, why) => {
-                        eprintln!("note: {}: {why}", spec.name);
+                        crate::note!("note: {}: {why}", spec.name);
                         Some(r)
                     }
                     RunState::Finished(r) | RunState::Interrupted(r, _) | RunState::NoCheckpoint(r) => Some(r),

@@ -65,7 +65,7 @@ pub fn train(options: &TrainOptions) -> Result<()> {
         None => (None, RunConfig::from_file_and_sets(config_file, sets)?, None),
     };
     if print_config {
-        print!("{}", config.to_toml());
+        crate::console::out(&config.to_toml());
         return Ok(());
     }
     let agent = agent(&config, device)?;
@@ -78,22 +78,24 @@ pub fn train(options: &TrainOptions) -> Result<()> {
         }
     };
     let _lock = lock;
-    eprintln!("run folder: {}", run.path.display());
+    crate::note!("run folder: {}", run.path.display());
     let mut trainer = start_trainer(&config, agent, &run, ckpt, "")?;
     let resume_hint = resume_command(&run.path, device);
     let stop = Arc::new(AtomicBool::new(false));
-    install_stop_handler(&stop, resume_hint.clone());
+    install_stop_handler(&stop, resume_hint.clone(), vec![run.path.clone()]);
     if let Ok(text) = std::env::var("VDFP_PAUSE_AT_STEP") {
         // For tests of signals and locks: hold still at a given step (after
-        // printing "paused") until a stop signal arrives.
+        // printing "paused") until a stop signal arrives; with
+        // VDFP_PAUSE_HOLD set, for good (until a second signal ends it).
         let at: u64 = text.parse().context("VDFP_PAUSE_AT_STEP must be a step number")?;
+        let hold = std::env::var_os("VDFP_PAUSE_HOLD").is_some();
         let flag = stop.clone();
         let mut paused = false;
         let pause = move |p: &Progress| {
             if p.step >= at && !paused {
                 paused = true;
-                eprintln!("paused at step {}", p.step);
-                while !flag.load(Ordering::SeqCst) {
+                crate::note!("paused at step {}", p.step);
+                while hold || !flag.load(Ordering::SeqCst) {
                     std::thread::sleep(std::time::Duration::from_millis(10));
                 }
             }
@@ -120,7 +122,7 @@ pub fn train(options: &TrainOptions) -> Result<()> {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_position(trainer.step());
-    eprintln!(
+    crate::note!(
         "training {} with {} from step {} to {} ({} steps to go)",
         config.env.task,
         config.algo,
@@ -135,12 +137,12 @@ pub fn train(options: &TrainOptions) -> Result<()> {
     let past_rate = last_logged_rate(&run.metrics_path());
     match past_rate {
         Some(rate) if to_go > 0 => {
-            eprintln!(
+            crate::note!(
                 "estimated time: {bound}{} (at the {rate:.0} steps/s this run last logged)",
                 duration_text(to_go as f64 / rate)
             )
         }
-        _ if to_go > 0 => eprintln!("estimated time: printed after the first 1% of the steps"),
+        _ if to_go > 0 => crate::note!("estimated time: printed after the first 1% of the steps"),
         _ => {}
     }
     let (first_step, estimate_after) = (trainer.step(), (to_go / 100).max(100));
@@ -151,7 +153,7 @@ pub fn train(options: &TrainOptions) -> Result<()> {
         if !estimated && p.step - first_step >= estimate_after && p.step < p.total {
             estimated = true;
             let left = (p.total - p.step) as f64 / p.steps_per_second.max(1e-9);
-            eprintln!(
+            crate::note!(
                 "estimated time to go: {bound}{} (at {:.0} steps/s so far)",
                 duration_text(left),
                 p.steps_per_second
@@ -174,12 +176,12 @@ pub fn train(options: &TrainOptions) -> Result<()> {
             && last_eval_shown != Some(at)
         {
             last_eval_shown = Some(at);
-            eprintln!("step {at}/{}: evaluation {mean:.1} +- {std:.1}", p.total);
+            crate::note!("step {at}/{}: evaluation {mean:.1} +- {std:.1}", p.total);
         }
         if last_line.elapsed().as_secs_f64() >= progress_every {
             last_line = std::time::Instant::now();
             let left = p.total.saturating_sub(p.step) as f64 / p.steps_per_second.max(1e-9);
-            eprintln!("step {}/{}: {msg} | ETA {bound}{}", p.step, p.total, duration_text(left));
+            crate::note!("step {}/{}: {msg} | ETA {bound}{}", p.step, p.total, duration_text(left));
         }
     });
     bar.finish_and_clear();
@@ -195,14 +197,14 @@ fn train_group(device: DeviceChoice, config: &RunConfig, seeds: &[u64], progress
     // The device, the model and the seeds' memory are checked before any folder is made.
     let (probe, per_seed) = crate::agents::agent_of_group(config, device, seeds.len())?;
     drop(probe);
-    eprintln!(
+    crate::note!(
         "memory: {} per seed (parameters, optimiser state, activations and replay), {} for {} seeds",
         crate::agents::bytes_text(per_seed),
         crate::agents::bytes_text(per_seed * seeds.len() as u64),
         seeds.len()
     );
     let (path, runs) = SeedGroup::create(config, seeds)?;
-    eprintln!("group folder: {} (seeds {seeds:?})", path.display());
+    crate::note!("group folder: {} (seeds {seeds:?})", path.display());
     let mut members = Vec::new();
     for (seed_config, run) in runs {
         let lock = FolderLock::acquire(&run.path, RUN_LOCK, "train --seeds")?;
@@ -247,7 +249,7 @@ fn train_together(device: DeviceChoice, paths: &[PathBuf], progress_every: f64) 
                 (run, lock)
             }
         };
-        eprintln!("[seed {}] run folder: {}", config.seed, run.path.display());
+        crate::note!("[seed {}] run folder: {}", config.seed, run.path.display());
         members.push(Ok(GroupMember { config, run, ckpt, lock }));
     }
     // Resuming: the same runs, each now from its folder.
@@ -265,7 +267,7 @@ fn train_together(device: DeviceChoice, paths: &[PathBuf], progress_every: f64) 
 /// is reported and the others go on.
 fn resume_group(device: DeviceChoice, path: &Path, sets: &[String], progress_every: f64) -> Result<()> {
     let group = SeedGroup::open(path)?;
-    eprintln!("group folder: {} (seeds {:?})", path.display(), group.seeds);
+    crate::note!("group folder: {} (seeds {:?})", path.display(), group.seeds);
     let members = group
         .members(path)
         .into_iter()
@@ -301,7 +303,8 @@ fn run_group(
     progress_every: f64,
 ) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
-    install_stop_handler(&stop, hint.clone());
+    let folders = members.iter().flatten().map(|m| m.run.path.clone()).collect();
+    install_stop_handler(&stop, hint.clone(), folders);
     let stop_after = stop_after_step()?;
     let k = seeds.len();
     // On a wgpu adapter the seeds share one set of dispatches; the CPU twins run each seed on its own cores.
@@ -361,7 +364,7 @@ fn train_member(
         if last_line.elapsed().as_secs_f64() >= progress_every {
             last_line = std::time::Instant::now();
             let eval = p.last_eval.map(|(_, m, _)| format!(" | evaluation {m:.1}")).unwrap_or_default();
-            eprintln!("{label}step {}/{}: {} | {:.0} steps/s{eval}", p.step, p.total, p.phase, p.steps_per_second);
+            crate::note!("{label}step {}/{}: {} | {:.0} steps/s{eval}", p.step, p.total, p.phase, p.steps_per_second);
         }
     });
     finish(result, &member.run, hint).map_err(|e| e.context(format!("seed {seed}")))
@@ -387,12 +390,12 @@ fn start_trainer(
 ) -> Result<Trainer<'static>> {
     let mut trainer = Trainer::new(config, agent)?;
     let executor = trainer.agent.executor().describe();
-    eprintln!("{label}executor: {executor}");
+    crate::note!("{label}executor: {executor}");
     let resumed = ckpt.is_some();
     if let Some(ckpt) = ckpt {
         let at = ckpt.state.step;
         trainer.restore(ckpt, &run.path.display().to_string())?;
-        eprintln!("{label}resumed at step {at}");
+        crate::note!("{label}resumed at step {at}");
     }
     let adapter = trainer.agent.executor().adapter();
     provenance::append(
@@ -402,26 +405,53 @@ fn start_trainer(
     Ok(trainer)
 }
 
+/// Signals this close after the first are the same request: GNU `timeout`
+/// and other supervisors signal the process and then its group, so one
+/// request arrives twice at once.
+const REPEAT_WINDOW: std::time::Duration = std::time::Duration::from_secs(2);
+
 /// First Ctrl-C, SIGTERM (Slurm's time limit) or SIGHUP: raise `stop`, so
-/// that each run finishes its episode, checkpoints, flushes and exits. A
-/// second one: exit now (the last checkpoints stay; `hint` says how to resume).
-fn install_stop_handler(stop: &Arc<AtomicBool>, hint: String) {
+/// that each run finishes its episode, checkpoints, flushes and exits. One
+/// more within [`REPEAT_WINDOW`] is the same request. One after that: exit
+/// now, naming the step each of `runs` resumes from (its last checkpoint
+/// stays as it was) and how to resume (`hint`).
+fn install_stop_handler(stop: &Arc<AtomicBool>, hint: String, runs: Vec<PathBuf>) {
     let flag = stop.clone();
     // A run that a sweep started is stopped by the sweep or by the OS when the
     // sweep dies, and the latter can deliver its signal more than once: there,
     // every signal after the first is ignored (the run is already stopping).
     let stop_once = std::env::var_os(crate::sweep::STOP_ONCE_VAR).is_some();
+    let first = std::sync::Mutex::new(None::<std::time::Instant>);
     let _ = ctrlc::set_handler(move || {
-        if flag.swap(true, Ordering::SeqCst) {
-            if stop_once {
-                return;
-            }
-            eprintln!(
-                "\nsecond stop signal: exiting without a new checkpoint; resume from the last one with\n  {hint}"
-            );
-            std::process::exit(130);
+        let mut first = first.lock().unwrap_or_else(|e| e.into_inner());
+        let Some(at) = *first else {
+            *first = Some(std::time::Instant::now());
+            flag.store(true, Ordering::SeqCst);
+            crate::note!("\nstop signal: finishing this episode, then checkpointing (send it again to quit now)");
+            return;
+        };
+        if stop_once || at.elapsed() < REPEAT_WINDOW {
+            return;
         }
-        eprintln!("\nstop signal: finishing this episode, then checkpointing (send it again to quit now)");
+        crate::note!("\nsecond stop signal: exiting now, without a new checkpoint");
+        let mut resumable = false;
+        for run in &runs {
+            match checkpoint::resume_step(run) {
+                Some(step) => {
+                    resumable = true;
+                    crate::note!("{}: its last checkpoint resumes from step {step}", run.display())
+                }
+                None => crate::note!(
+                    "{}: no checkpoint written yet; it starts over (train --config {})",
+                    run.display(),
+                    crate::sweep::shell_quote(&run.join("config.toml").display().to_string())
+                ),
+            }
+        }
+        if resumable {
+            crate::note!("resume with\n  {hint}");
+        }
+        std::process::exit(130);
     });
 }
 
@@ -508,7 +538,7 @@ fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir, resume_hint: &
         Ok(summary) => summary,
         Err(e) => {
             if checkpoint::find(&run.path).is_some() {
-                eprintln!("the last checkpoint is kept; after fixing the cause, resume it with\n  {resume_hint}");
+                crate::note!("the last checkpoint is kept; after fixing the cause, resume it with\n  {resume_hint}");
             }
             return Err(e.into());
         }
@@ -519,7 +549,7 @@ fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir, resume_hint: &
         (false, true) => "finished (an evaluation reached run.stop_at_return)",
         (false, false) => "finished",
     };
-    println!(
+    crate::say!(
         "{how} at step {} after {} episodes, {:.0} steps/s{eval}; run folder {}",
         summary.steps,
         summary.episodes,
@@ -527,7 +557,7 @@ fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir, resume_hint: &
         run.path.display()
     );
     if summary.interrupted {
-        println!("resume with:\n  {resume_hint}");
+        crate::say!("resume with:\n  {resume_hint}");
     }
     Ok(())
 }
@@ -560,11 +590,11 @@ pub fn eval(
                 recorder.frame(task).map_err(|e| crate::algo::trainer::TrainError::Watch(format!("{e:#}")))
             })?;
             let frames = recorder.finish()?;
-            println!("wrote {} ({frames} frames, {episodes} episodes)", file.display());
+            crate::say!("wrote {} ({frames} frames, {episodes} episodes)", file.display());
             result
         }
     };
-    println!(
+    crate::say!(
         "{}: checkpoint at step {step}, {episodes} episodes: mean return {mean:.2}, std {std:.2}",
         config.env.task
     );

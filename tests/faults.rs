@@ -524,3 +524,101 @@ fn a_corrupt_checkpoint_names_an_intact_checkpoint_old() {
         "{err}"
     );
 }
+
+/// The arguments of a short DDPG quick-config run into `dir`.
+fn quick_ddpg(dir: &Path, steps: u64, checkpoint_every: u64) -> Vec<String> {
+    [
+        "train",
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--config",
+        QUICK,
+        "--algo",
+        "ddpg",
+        "--set",
+        &format!("total_steps={steps}"),
+        "--set",
+        &format!("run.checkpoint_every={checkpoint_every}"),
+        "--set",
+        &format!("run.dir=\"{}\"", dir.display()),
+    ]
+    .map(String::from)
+    .into()
+}
+
+#[test]
+fn a_failed_write_to_stdout_or_stderr_never_costs_training() {
+    // A log on a full disk (/dev/full), then a closed pipe (`... | head`), on both streams.
+    for case in ["full", "closed"] {
+        let dir = scratch(&format!("log-{case}"));
+        let (out, err) = match case {
+            "full" => (
+                Stdio::from(std::fs::File::create("/dev/full").unwrap()),
+                Stdio::from(std::fs::File::create("/dev/full").unwrap()),
+            ),
+            _ => (Stdio::piped(), Stdio::piped()),
+        };
+        let mut child = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+            .args(quick_ddpg(&dir, 600, 0))
+            .stdout(out)
+            .stderr(err)
+            .spawn()
+            .unwrap();
+        // Closing the read ends before the run prints anything.
+        drop(child.stdout.take());
+        drop(child.stderr.take());
+        let status = child.wait().unwrap();
+        assert!(status.success(), "{case}: {status}");
+        let run = run_folder(&dir);
+        assert_eq!(state_json(&run)["step"].as_u64(), Some(600), "{case}: the final checkpoint is written");
+    }
+}
+
+#[test]
+fn a_repeated_stop_signal_is_one_request_and_quitting_now_names_the_resume_step() {
+    // GNU timeout signals the process, then its group: two SIGTERMs at once are one request.
+    let dir = scratch("signal-twice");
+    let args = quick_ddpg(&dir, 5000, 0);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let (child, rx) = start_paused(&args, 300);
+    signal(&child, "TERM");
+    signal(&child, "TERM");
+    let (ok, out) = finish(child, rx);
+    assert!(ok && out.contains("stopped (checkpoint written)"), "{out}");
+    let run = run_folder(&dir);
+    let step = state_json(&run)["step"].as_u64().unwrap();
+    let (ok, _, err) = vdfp(&["train", "--device", "cpu", "--no-progress", "--resume", run.to_str().unwrap()], &[]);
+    assert!(ok, "the checkpoint of step {step} resumes: {err}");
+
+    // A second signal later means quit now: the last checkpoint stays, and the message names its step.
+    for checkpoint_every in [100, 0] {
+        let dir = scratch(&format!("signal-quit-{checkpoint_every}"));
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"));
+        cmd.args(quick_ddpg(&dir, 5000, checkpoint_every)).env("VDFP_PAUSE_AT_STEP", "500").env("VDFP_PAUSE_HOLD", "1");
+        let mut child = cmd.stderr(Stdio::piped()).stdout(Stdio::null()).spawn().unwrap();
+        let mut stderr = BufReader::new(child.stderr.take().unwrap());
+        let mut line = String::new();
+        while !line.starts_with("paused at step") {
+            line.clear();
+            assert!(stderr.read_line(&mut line).unwrap() > 0, "never paused");
+        }
+        signal(&child, "TERM");
+        std::thread::sleep(Duration::from_millis(2500));
+        signal(&child, "TERM");
+        let mut rest = String::new();
+        std::io::Read::read_to_string(&mut stderr, &mut rest).unwrap();
+        let status = child.wait().unwrap();
+        assert_eq!(status.code(), Some(130), "{rest}");
+        let run = run_folder(&dir);
+        if checkpoint_every > 0 {
+            let step = state_json(&run)["step"].as_u64().unwrap();
+            assert!(rest.contains(&format!("resumes from step {step}")) && rest.contains("train --resume"), "{rest}");
+            let (ok, _, err) =
+                vdfp(&["train", "--device", "cpu", "--no-progress", "--resume", run.to_str().unwrap()], &[]);
+            assert!(ok, "{err}");
+        } else {
+            assert!(rest.contains("no checkpoint written yet") && !rest.contains("train --resume"), "{rest}");
+        }
+    }
+}

@@ -81,7 +81,7 @@ pub fn bench_train(options: &BenchTrainOptions) -> Result<()> {
         .collect::<Result<_>>()?;
     if json {
         for t in &timings {
-            println!("{}", serde_json::to_string(t)?);
+            crate::say!("{}", serde_json::to_string(t)?);
         }
         return Ok(());
     }
@@ -90,15 +90,17 @@ pub fn bench_train(options: &BenchTrainOptions) -> Result<()> {
         return bench_agent(device, &config, seconds, profile, gpu);
     }
     let mut profiles = Vec::new();
-    println!(
+    crate::say!(
         "VDFP post-pre-train loop, {} (L = {}, batch {}), {seconds} s per component\n",
-        config.env.task, config.vdfp.window, config.vdfp.batch_size
+        config.env.task,
+        config.vdfp.window,
+        config.vdfp.batch_size
     );
-    println!(
+    crate::say!(
         "| executor | act | batch gather+upload | VAE update | actor update | return update | one step as trained (batch, VAE + actor, return update every {}) | env step | loop steps/s |",
         config.vdfp.return_every
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    crate::say!("|---|---|---|---|---|---|---|---|---|");
     let mut loop_per_episode = None;
     for choice in super::bench_devices(device)? {
         let mut vdfp = VdfpAgent::new(&config, &move |g: &Graph| executor(choice, g))?;
@@ -110,7 +112,7 @@ pub fn bench_train(options: &BenchTrainOptions) -> Result<()> {
             profiles.extend(vdfp.executor().profile().map(|p| (name.clone(), p.clone())));
         }
         let ms = |s: f64| format!("{:.3} ms", s * 1e3);
-        println!(
+        crate::say!(
             "| {name} | {} | {} | {} | {} | {} | {} | {} | {:.0} |",
             ms(t.act),
             ms(t.batch),
@@ -312,16 +314,18 @@ fn time_loop(
 }
 
 fn print_loop_table(config: &RunConfig, seconds: f64, timings: &[LoopTiming]) {
-    println!(
+    crate::say!(
         "{} `train` loop, {}, {seconds} s per executor after pre-training (evaluation every {} steps)\n",
-        config.algo, config.env.task, config.run.eval_every
+        config.algo,
+        config.env.task,
+        config.run.eval_every
     );
-    println!(
+    crate::say!(
         "| executor | GPU fusion, recording ahead | steps/s | dispatches/step | barriers/step (exact) | submits/step | uploads/step (bytes) | readbacks/step (bytes) |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    crate::say!("|---|---|---|---|---|---|---|---|");
     for t in timings {
-        println!(
+        crate::say!(
             "| {} | {} | {:.0} | {:.1} | {:.1} ({:.1}) | {:.2} | {:.2} ({:.0}) | {:.2} ({:.0}) |",
             t.executor,
             match (&t.adapter, t.fusion, t.record_ahead) {
@@ -342,7 +346,7 @@ fn print_loop_table(config: &RunConfig, seconds: f64, timings: &[LoopTiming]) {
             t.readback_bytes_per_step
         );
     }
-    println!();
+    crate::say!();
 }
 
 /// What a run's logs cost: one episode's row of `metrics.csv` (written and
@@ -374,7 +378,7 @@ fn print_logging_cost(metrics: usize, seconds: f64, loop_per_episode: Option<f64
     let share = |t: f64| {
         loop_per_episode.map_or(String::new(), |l| format!(" ({:.4}% of a 1000-step episode's loop)", 100.0 * t / l))
     };
-    println!(
+    crate::say!(
         "\nLogs per episode ({} scalars): metrics.csv row {:.1} us{}, TensorBoard event {:.1} us{}",
         columns.len(),
         t_csv * 1e6,
@@ -389,16 +393,16 @@ fn print_logging_cost(metrics: usize, seconds: f64, loop_per_episode: Option<f64
 /// time, with the time per call (one call of a program's op per program run).
 fn print_profiles(profiles: &[(String, crate::nn::cpu_executor::OpProfile)]) {
     for (name, profile) in profiles {
-        println!("\nOp profile, {name} (all components of the run above):\n");
-        println!("| program | op | calls | ms per call | share of the program |");
-        println!("|---|---|---:|---:|---:|");
+        crate::say!("\nOp profile, {name} (all components of the run above):\n");
+        crate::say!("| program | op | calls | ms per call | share of the program |");
+        crate::say!("|---|---|---:|---:|---:|");
         let rows = profile.rows();
         let mut program_totals = std::collections::HashMap::new();
         for (program, _, seconds, _) in &rows {
             *program_totals.entry(*program).or_insert(0.0) += seconds;
         }
         for (program, op, seconds, calls) in rows.iter().filter(|r| r.2 / program_totals[r.0] >= 0.01) {
-            println!(
+            crate::say!(
                 "| {program} | {op} | {calls} | {:.4} | {:.1}% |",
                 seconds / *calls as f64 * 1e3,
                 100.0 * seconds / program_totals[program]
@@ -419,12 +423,16 @@ fn bench_agent(device: &str, config: &RunConfig, seconds: f64, profile: bool, gp
     let mut task = crate::env::Task::new(kind, params, 0)?;
     let (obs, act) = (task.obs_dim(), task.action_dim());
     let on_policy = matches!(config.algo.as_str(), "ppo" | "a2c");
-    println!("{} training loop after its random phase, {}, {seconds} s per component\n", config.algo, config.env.task);
-    println!(
+    crate::say!(
+        "{} training loop after its random phase, {}, {seconds} s per component\n",
+        config.algo,
+        config.env.task
+    );
+    crate::say!(
         "| executor | act | learning per env step ({}) | env step | loop steps/s |",
         if on_policy { "rollout updates, after the step" } else { "updates, overlapping the step" }
     );
-    println!("|---|---|---|---|---|");
+    crate::say!("|---|---|---|---|---|");
     let timed = |f: &mut dyn FnMut(u64) -> Result<()>| -> Result<f64> {
         f(0)?;
         let start = std::time::Instant::now();
@@ -483,7 +491,7 @@ fn bench_agent(device: &str, config: &RunConfig, seconds: f64, profile: bool, gp
         })?;
         let ms = |s: f64| format!("{:.3} ms", s * 1e3);
         let step = if on_policy { t_act + t_learn + t_env } else { t_act + t_learn.max(t_env) };
-        println!("| {name} | {} | {} | {} | {:.0} |", ms(t_act), ms(t_learn), ms(t_env), 1.0 / step);
+        crate::say!("| {name} | {} | {} | {} | {:.0} |", ms(t_act), ms(t_learn), ms(t_env), 1.0 / step);
         if profiling {
             profiles.extend(agent.executor().profile().map(|p| (name.clone(), p.clone())));
         }

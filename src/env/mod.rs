@@ -38,7 +38,7 @@ pub(crate) fn install_warning_handler() {
             let key = text.split(" Time =").next().unwrap_or(&text).to_string();
             let mut seen = SEEN.lock().unwrap_or_else(|e| e.into_inner());
             if !seen.contains(&key) {
-                eprintln!("MuJoCo warning: {text}");
+                crate::note!("MuJoCo warning: {text}");
                 seen.push(key);
             }
         }

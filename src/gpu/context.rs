@@ -191,7 +191,7 @@ impl GpuContext {
             .map_err(|source| Error::RequestDevice { adapter: summary.label(), source })?;
         // Errors are captured by error scopes where they can happen; anything
         // else is reported instead of aborting the process.
-        device.on_uncaptured_error(Arc::new(|e: wgpu::Error| eprintln!("vdfp-gpu: uncaptured GPU error: {e}")));
+        device.on_uncaptured_error(Arc::new(|e: wgpu::Error| crate::note!("vdfp-gpu: uncaptured GPU error: {e}")));
         Ok(Arc::new(GpuContext { device, queue, adapter: summary, limits, staging: Default::default() }))
     }
 

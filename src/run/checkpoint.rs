@@ -271,3 +271,12 @@ pub fn load_state(run: &Path) -> Result<TrainerState, RunError> {
     })?;
     read_verified(&dir).map(|v| v.state)
 }
+
+/// The step the run's checkpoint resumes from, read from its `state.json`
+/// alone (unverified: for messages, where reading the whole checkpoint would
+/// take too long).
+pub fn resume_step(run: &Path) -> Option<u64> {
+    let text = std::fs::read(find(run)?.join(FILES[2])).ok()?;
+    let state: serde_json::Value = serde_json::from_slice(&text).ok()?;
+    state.get("step")?.as_u64()
+}

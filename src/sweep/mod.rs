@@ -313,7 +313,7 @@ impl Sweep {
         }
         match self.state(i)? {
             RunState::Finished(_) => {
-                println!("{}: already finished", self.runs[i].name);
+                crate::say!("{}: already finished", self.runs[i].name);
                 return Ok(());
             }
             RunState::Corrupt(_, why) => bail!("{}: {why}", self.runs[i].name),
@@ -338,7 +338,7 @@ impl Sweep {
         for i in 0..self.runs.len() {
             match self.state(i)? {
                 RunState::Finished(_) => {}
-                RunState::Corrupt(_, why) => eprintln!("left out {}: {why}", self.runs[i].name),
+                RunState::Corrupt(_, why) => crate::note!("left out {}: {why}", self.runs[i].name),
                 _ => out.push(i),
             }
         }
@@ -355,7 +355,7 @@ impl Sweep {
         let flag = stop.clone();
         let _ = ctrlc::set_handler(move || {
             if !flag.swap(true, std::sync::atomic::Ordering::SeqCst) {
-                eprintln!("\nstop signal: asking every run to checkpoint and stop");
+                crate::note!("\nstop signal: asking every run to checkpoint and stop");
             }
         });
         let todo = self.unfinished()?;
@@ -365,7 +365,7 @@ impl Sweep {
             true => format!(" in {} processes (runs that differ only in seed together)", groups.len()),
             false => String::new(),
         };
-        println!(
+        crate::say!(
             "suite {} ({}): {} of {total} runs to do{together}, {jobs} at a time; logs in {}",
             self.info.suite,
             if self.info.quick { "quick" } else { "full" },
@@ -405,7 +405,7 @@ impl Sweep {
                     .stdin(Stdio::null())
                     .spawn()
                     .context("starting vdfp-gpu train")?;
-                println!("started {}", self.names(&group));
+                crate::say!("started {}", self.names(&group));
                 running.push((group, child));
             }
             if running.is_empty() {
@@ -420,16 +420,16 @@ impl Sweep {
                         for &i in &group {
                             // A run stopped by a signal exits cleanly too, at its checkpoint.
                             match self.state(i)? {
-                                RunState::Finished(_) => println!("finished {}", self.runs[i].name),
+                                RunState::Finished(_) => crate::say!("finished {}", self.runs[i].name),
                                 RunState::Interrupted(_, step) => {
-                                    println!("stopped {} at step {step}", self.runs[i].name)
+                                    crate::say!("stopped {} at step {step}", self.runs[i].name)
                                 }
-                                state => println!("{}: {state:?}", self.runs[i].name),
+                                state => crate::say!("{}: {state:?}", self.runs[i].name),
                             }
                         }
                     }
                     Some(status) => {
-                        println!("FAILED {} ({status}); see {}", self.names(&group), self.log(group[0]).display());
+                        crate::say!("FAILED {} ({status}); see {}", self.names(&group), self.log(group[0]).display());
                         failed.extend(group);
                     }
                 }
@@ -448,10 +448,10 @@ impl Sweep {
         }
         let left = self.unfinished()?.len();
         if left > 0 {
-            println!("{left} of {total} runs stopped before their end; run the same command again to resume them");
+            crate::say!("{left} of {total} runs stopped before their end; run the same command again to resume them");
             return Ok(());
         }
-        println!(
+        crate::say!(
             "all {total} runs of suite {} are finished; `vdfp-gpu report {}` makes the plots and tables",
             self.info.suite,
             self.dir.display()
@@ -465,7 +465,7 @@ impl Sweep {
         let _lock = self.lock()?;
         let todo = self.unfinished()?;
         if todo.is_empty() {
-            println!("all {} runs of suite {} are finished", self.runs.len(), self.info.suite);
+            crate::say!("all {} runs of suite {} are finished", self.runs.len(), self.info.suite);
             return Ok(None);
         }
         let exe = std::env::current_exe().context("locating the vdfp-gpu executable")?;
@@ -518,7 +518,7 @@ impl Sweep {
             bail!("sbatch {} failed{job}: {}", path.display(), stderr.trim());
         }
         let job = stdout.split(';').next().unwrap_or_default().to_string();
-        println!("submitted job array {job} ({} tasks: {indices}); script {}", todo.len(), path.display());
+        crate::say!("submitted job array {job} ({} tasks: {indices}); script {}", todo.len(), path.display());
         Ok(Some(job))
     }
 }
