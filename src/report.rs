@@ -37,6 +37,11 @@ type Published = (&'static str, &'static str, &'static str, f64, &'static str);
 /// A row of the tables, and a suite's run's place: (panel, series).
 type Row = (String, String);
 
+/// Below this many seeds a bootstrap interval over seeds is not meaningful
+/// (rliable's warning), and the tables mark it so.
+const MEANINGFUL_SEEDS: usize = 5;
+const FEW_SEEDS_MARK: &str = "(n<5)";
+
 /// The suites the authors published numbers for (`report --published`).
 pub const PUBLISHED_SUITES: [&str; 4] = ["main", "ablation", "delay1", "delay2"];
 
@@ -175,8 +180,15 @@ fn max_full_window_average(curve: &[(u64, f64)]) -> f64 {
 }
 
 /// The smoothed value at each grid step (that of the last episode ended by then).
-fn on_grid(curve: &[(u64, f64)], grid: &[u64]) -> Vec<Option<f64>> {
-    grid.iter().map(|&x| curve.iter().take_while(|(s, _)| *s <= x).last().map(|&(_, v)| v)).collect()
+fn on_grid(curve: &[(u64, f64)], grid: &[u64], trained: u64) -> Vec<Option<f64>> {
+    // Past the step the run trained to, it has no value (it is not drawn on as if flat).
+    let step = grid.first().map_or(1, |&g| g.max(1));
+    grid.iter()
+        .map(|&x| {
+            let reached = x <= trained.div_ceil(step) * step;
+            curve.iter().take_while(|(s, _)| *s <= x).last().map(|&(_, v)| v).filter(|_| reached)
+        })
+        .collect()
 }
 
 /// A run that ended at its `run.stop_at_return` (its last evaluation
@@ -297,6 +309,9 @@ impl Default for ReportOptions {
     }
 }
 
+/// One run's panel, series, the step it trained to, training episodes and evaluations.
+type RunCurves = (String, String, u64, Vec<(u64, f64)>, Vec<(u64, f64)>);
+
 /// Writes `DIR/report/`: `training.{png,svg}`, `evaluation.{png,svg}`, `results.md`, `results.csv`.
 pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
     if !(25..=1200).contains(&options.dpi) {
@@ -323,7 +338,9 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
     let mut panels: BTreeMap<String, BTreeMap<String, Vec<SeedResult>>> = BTreeMap::new();
     let mut order: Vec<Row> = Vec::new();
     let mut left_out = Vec::new();
-    let mut runs = Vec::new();
+    let mut runs: Vec<RunCurves> = Vec::new();
+    // (panel, series, config without its seed, seed) -> (index in runs, run name).
+    let mut seen: BTreeMap<(String, String, String, u64), (usize, String)> = BTreeMap::new();
     let mut total_steps = 0u64;
     for entry in entries {
         let Some(folder) = entry.folder else {
@@ -342,6 +359,11 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
             .and_then(|episodes| Ok((episodes, read_evaluations(&folder.join("eval.csv"))?)));
         match read {
             Ok((episodes, mut evaluations)) => {
+                // The step it trained to: its last episode, evaluation or checkpoint (a run that
+                // stopped early, at its stop return or interrupted, ends before `total_steps`).
+                let last = |e: &[(u64, f64)]| e.last().map_or(0, |&(step, _)| step);
+                let checkpointed = crate::run::checkpoint::resume_step(&folder).unwrap_or(0);
+                let trained = last(&episodes).max(last(&evaluations)).max(checkpointed).min(total);
                 carry_solved_policy_forward(&mut evaluations, settings, total);
                 let counterpart = match &counterparts {
                     None => Some((entry.panel.clone(), entry.series.clone())),
@@ -361,8 +383,28 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
                 if !order.iter().any(|(p, s)| *p == entry.panel && *s == entry.series) {
                     order.push((entry.panel.clone(), entry.series.clone()));
                 }
-                total_steps = total_steps.max(total);
-                runs.push((entry.panel, entry.series, total, episodes, evaluations));
+                total_steps = total_steps.max(trained);
+                // Two runs of one config and seed are one seed (the quick start's
+                // single run and its `--seeds 1-3` both have seed 1): count the one that ran further.
+                let key = (entry.panel.clone(), entry.series.clone(), config.without_seed(), config.seed);
+                let reached = |e: &[(u64, f64)]| e.last().map_or(0, |&(step, _)| step);
+                if let Some(&(earlier, ref earlier_name)) = seen.get(&key) {
+                    let runs_earlier: &mut RunCurves = &mut runs[earlier];
+                    let keep_new = reached(&episodes) > reached(&runs_earlier.3);
+                    let (kept, dropped) =
+                        if keep_new { (&entry.name, earlier_name) } else { (earlier_name, &entry.name) };
+                    notes.push(format!(
+                        "{dropped} has the same config and seed ({}) as {kept}: one seed, counted once ({kept}, which ran further or came first)",
+                        config.seed
+                    ));
+                    if keep_new {
+                        *runs_earlier = (entry.panel, entry.series, trained, episodes, evaluations);
+                        seen.insert(key, (earlier, entry.name.clone()));
+                    }
+                    continue;
+                }
+                seen.insert(key, (runs.len(), entry.name.clone()));
+                runs.push((entry.panel, entry.series, trained, episodes, evaluations));
             }
             Err(e) => left_out.push(format!("{}: {e}", entry.name)),
         }
@@ -372,11 +414,13 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
     }
     let grid: Vec<u64> = (1..=GRID).map(|k| total_steps * k as u64 / GRID as u64).collect();
     let runs_used = runs.len();
-    for (panel, series, total, episodes, evaluations) in runs {
+    for (panel, series, trained, episodes, evaluations) in runs {
         let curve = smoothed(&episodes);
-        let late: Vec<f64> = episodes.iter().filter(|(s, _)| *s as f64 > 0.9 * total as f64).map(|&(_, r)| r).collect();
+        // The last tenth of the run's own steps: (900k, 1M] for a run of 1M.
+        let late: Vec<f64> =
+            episodes.iter().filter(|(s, _)| *s as f64 > 0.9 * trained as f64).map(|&(_, r)| r).collect();
         panels.entry(panel).or_default().entry(series).or_default().push(SeedResult {
-            curve: on_grid(&curve, &grid),
+            curve: on_grid(&curve, &grid, trained),
             max_average: max_full_window_average(&curve),
             last_tenth: if late.is_empty() { f64::NAN } else { mean(&late) },
             final_evaluation: evaluations.last().map_or(f64::NAN, |&(_, v)| v),
@@ -468,7 +512,9 @@ fn collect(dir: &Path, group_by: GroupBy) -> Result<(String, Option<String>, Vec
         }
         // A grid's runs are grouped by what differs, as any folder of runs.
         let name = Path::new(&info.suite).file_name().map_or(info.suite.clone(), |n| n.to_string_lossy().into());
-        let mut entries = grouped(&dir.join("runs"), &run_folders(&dir.join("runs")), group_by)?;
+        // In the grid's own order (its value lists as written), not the folders' names sorted as text.
+        let folders: Vec<PathBuf> = info.runs.iter().flat_map(|run| run_folders(&dir.join("runs").join(run))).collect();
+        let mut entries = grouped(&dir.join("runs"), &folders, group_by)?;
         for run in &info.runs {
             if run_folders(&dir.join("runs").join(run)).is_empty() {
                 entries.push(RunEntry { name: run.clone(), panel: String::new(), series: String::new(), folder: None });
@@ -509,15 +555,28 @@ fn run_folders(dir: &Path) -> Vec<PathBuf> {
 
 /// Runs grouped into panels by task and into series by the config keys that
 /// differ between them (seed and run folder aside), or by the folder they sit in under `root`.
-fn grouped(root: &Path, folders: &[PathBuf], group_by: GroupBy) -> Result<Vec<RunEntry>> {
+/// A run whose config.toml cannot be read or parsed joins no group: it comes
+/// last, and the report leaves it out with the reason (reading it again).
+fn grouped(root: &Path, all_folders: &[PathBuf], group_by: GroupBy) -> Result<Vec<RunEntry>> {
     let mut flat: Vec<BTreeMap<String, String>> = Vec::new();
-    for folder in folders {
+    let mut folders = Vec::new();
+    let mut unreadable = Vec::new();
+    for folder in all_folders {
         let path = folder.join("config.toml");
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        let value: toml::Value = text.parse().with_context(|| format!("{} is not valid TOML", path.display()))?;
+        let parsed = std::fs::read_to_string(&path).ok().and_then(|text| text.parse::<toml::Value>().ok());
+        let Some(value) = parsed else {
+            unreadable.push(RunEntry {
+                name: folder.display().to_string(),
+                panel: String::new(),
+                series: String::new(),
+                folder: Some(folder.clone()),
+            });
+            continue;
+        };
         let mut keys = BTreeMap::new();
         flatten("", &value, &mut keys);
         flat.push(keys);
+        folders.push(folder.clone());
     }
     // A key counts for a run if it is a top-level one, the task's, or its own algorithm's section's
     // (a DDPG run's `vdfp.*` keys do not describe it); `run.*` is logging and places.
@@ -582,6 +641,7 @@ fn grouped(root: &Path, folders: &[PathBuf], group_by: GroupBy) -> Result<Vec<Ru
                 folder: Some(folder.clone()),
             }
         })
+        .chain(unreadable)
         .collect())
 }
 
@@ -615,16 +675,21 @@ fn tables(
          each with a 95% confidence interval in brackets (percentile bootstrap, {RESAMPLES} resamples of the seeds; \
          none with one seed). Max average return: the best mean of 100 consecutive training episodes (full windows only). \
          Last 10%: the mean training return over the last 10% of steps. Last evaluation: the deterministic policy's \
-         mean return at the last evaluation. \"no data\": no seed has the statistic yet.\n\n"
+         mean return at the last evaluation. \"no data\": no seed has the statistic yet. \
+         {FEW_SEEDS_MARK} marks an interval over fewer than {MEANINGFUL_SEEDS} seeds, which is not meaningful (with 2 seeds it is just \
+         [min, max]), as rliable warns.\n\n"
     );
-    md.push_str("| panel | series | seeds | max average return | IQM | last 10% | last evaluation | published | published figure |\n|---|---|---:|---:|---:|---:|---:|---:|---|\n");
+    md.push_str("| panel | series | seeds | max average return: mean | max average return: IQM | last 10%: mean | last evaluation: mean | published | published figure |\n|---|---|---:|---:|---:|---:|---:|---:|---|\n");
     let mut csv = String::from(
         "panel,series,seeds,statistic,mean,mean_ci_low,mean_ci_high,iqm,iqm_ci_low,iqm_ci_high,published,published_metric\n",
     );
-    let cell = |e: Option<Estimate>| match e {
+    let cell = |e: Option<Estimate>, seeds: usize| match e {
         None => "no data".to_string(),
         Some(Estimate { value, ci: None }) => format!("{value:.0}"),
-        Some(Estimate { value, ci: Some((lo, hi)) }) => format!("{value:.0} [{lo:.0}, {hi:.0}]"),
+        Some(Estimate { value, ci: Some((lo, hi)) }) => {
+            let mark = if seeds < MEANINGFUL_SEEDS { FEW_SEEDS_MARK } else { "" };
+            format!("{value:.0} [{lo:.0}, {hi:.0}]{mark}")
+        }
     };
     for (panel, series) in order {
         let Some(seeds) = panels.get(panel).and_then(|p| p.get(series)) else { continue };
@@ -640,10 +705,10 @@ fn tables(
         md.push_str(&format!(
             "| {panel} | {series} | {} | {} | {} | {} | {} | {pv} | {pm} |\n",
             seeds.len(),
-            cell(bootstrap(&stats[0].1, mean)),
-            cell(bootstrap(&stats[0].1, interquartile_mean)),
-            cell(bootstrap(&stats[1].1, mean)),
-            cell(bootstrap(&stats[2].1, mean)),
+            cell(bootstrap(&stats[0].1, mean), stats[0].1.len()),
+            cell(bootstrap(&stats[0].1, interquartile_mean), stats[0].1.len()),
+            cell(bootstrap(&stats[1].1, mean), stats[1].1.len()),
+            cell(bootstrap(&stats[2].1, mean), stats[2].1.len()),
         ));
         let num = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.1}"));
         for (name, values) in &stats {

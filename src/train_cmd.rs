@@ -237,6 +237,8 @@ fn train_together(device: DeviceChoice, paths: &[PathBuf], progress_every: f64) 
         );
     }
     let seeds: Vec<u64> = opened.iter().map(|(c, ..)| c.seed).collect();
+    // The same run given twice (or two runs of one seed) would train one seed twice.
+    crate::config::check_seed_list(&seeds).map_err(|e| anyhow::anyhow!("--together: {e} (each run once)"))?;
     let (probe, _) = crate::agents::agent_of_group(&opened[0].0, device, seeds.len())?;
     drop(probe);
     let mut members: Vec<Result<GroupMember>> = Vec::new();
@@ -528,7 +530,7 @@ fn resume_command(path: &Path, device: DeviceChoice) -> String {
 
 /// `vdfp-gpu train ARGS` on `device`, as a shell line (this executable's name, the device unless auto).
 fn train_command_line(args: &str, device: DeviceChoice) -> String {
-    let exe = std::env::args().next().unwrap_or_else(|| "vdfp-gpu".into());
+    let exe = std::env::args_os().next().map(|a| a.to_string_lossy().into_owned()).unwrap_or_else(|| "vdfp-gpu".into());
     let device = if device == DeviceChoice::Auto { String::new() } else { format!(" --device {device}") };
     format!("{} train {args}{device}", crate::sweep::shell_quote(&exe))
 }

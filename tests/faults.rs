@@ -105,9 +105,16 @@ fn state_json(run: &Path) -> serde_json::Value {
 }
 
 fn write_state(run: &Path, state: &serde_json::Value) {
-    std::fs::write(run.join("checkpoint/state.json"), serde_json::to_string_pretty(state).unwrap()).unwrap();
-    // An edited state would fail its checksum first: drop the manifest (as a checkpoint of an older binary has none).
-    let _ = std::fs::remove_file(run.join("checkpoint/manifest.json"));
+    let text = serde_json::to_string_pretty(state).unwrap();
+    std::fs::write(run.join("checkpoint/state.json"), &text).unwrap();
+    // An edited state would fail its checksum first: record the new one, so the checks behind it are reached.
+    use sha2::Digest;
+    let digest: String = sha2::Sha256::digest(text.as_bytes()).iter().map(|b| format!("{b:02x}")).collect();
+    let manifest_path = run.join("checkpoint/manifest.json");
+    let mut manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&manifest_path).unwrap()).unwrap();
+    manifest["sha256"]["state.json"] = serde_json::Value::String(digest);
+    std::fs::write(&manifest_path, serde_json::to_string_pretty(&manifest).unwrap()).unwrap();
 }
 
 #[test]
@@ -255,13 +262,22 @@ fn sweep_finds_a_checkpoint_old_and_leaves_out_a_corrupt_run_naming_it() {
     assert!(ok && listing.matches("Finished").count() == 3 && listing.contains("Corrupt"), "{listing}{err}");
     let (ok, o, err) = vdfp(&["sweep", "smoke", "--out", out_arg, "--device", "cpu"], &[]);
     let corrupt_name = runs[1].parent().unwrap().file_name().unwrap().to_str().unwrap();
+    // Left out, and so not done: the sweep fails naming it, and never says all runs are finished.
     assert!(
-        ok && o.contains("0 of 4 runs to do")
+        !ok && o.contains("0 of 4 runs to do")
             && err.contains(&format!("left out {corrupt_name}"))
-            && err.contains("state.json"),
+            && err.contains("1 of 4 runs are left undone")
+            && err.contains("state.json")
+            && !o.contains("are finished"),
         "{o}{err}"
     );
     assert!(!out.join("abandoned").exists(), "a finished run was started over");
+    // A checkpoint missing one of its files is damaged too, not a run to start over.
+    std::fs::remove_file(runs[2].join("checkpoint/state.json")).unwrap();
+    let (ok, listing, _) = vdfp(&["sweep", "smoke", "--out", out_arg, "--list"], &[]);
+    assert!(ok && listing.matches("Corrupt").count() == 2 && listing.contains("lacks state.json"), "{listing}");
+    let (ok, o, err) = vdfp(&["sweep", "smoke", "--out", out_arg, "--device", "cpu"], &[]);
+    assert!(!ok && err.contains("2 of 4 runs are left undone") && !out.join("abandoned").exists(), "{o}{err}");
     let (ok, o, err) = vdfp(&["report", out_arg], &[]);
     assert!(ok && o.contains("report of 4 runs"), "{o}{err}");
 }
@@ -621,4 +637,196 @@ fn a_repeated_stop_signal_is_one_request_and_quitting_now_names_the_resume_step(
             assert!(rest.contains("no checkpoint written yet") && !rest.contains("train --resume"), "{rest}");
         }
     }
+}
+
+#[test]
+fn path_arguments_that_are_not_utf8_train_and_resume() {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = scratch("non-utf8");
+    let config = dir.join(std::ffi::OsStr::from_bytes(b"quick-\xff.toml"));
+    std::fs::copy(QUICK, &config).unwrap();
+    let runs = dir.join("runs");
+    let status = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+        .args(["train", "--device", "cpu", "--no-progress", "--algo", "ddpg", "--set", "total_steps=300"])
+        .arg("--set")
+        .arg(format!("run.dir=\"{}\"", runs.display()))
+        .arg("--config")
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let run = run_folder(&runs);
+    let moved = runs.join(std::ffi::OsStr::from_bytes(b"run-\xfe"));
+    std::fs::rename(&run, &moved).unwrap();
+    let status = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+        .args(["train", "--device", "cpu", "--no-progress", "--set", "total_steps=600", "--resume"])
+        .arg(&moved)
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    assert_eq!(state_json(&moved)["step"].as_u64(), Some(600));
+    let provenance = std::fs::read_to_string(moved.join("run.json")).unwrap();
+    assert!(provenance.contains("quick-\u{fffd}.toml") && provenance.contains("run-\u{fffd}"), "{provenance}");
+}
+
+#[test]
+fn a_missing_or_unreadable_manifest_is_damage_and_never_skips_the_checks() {
+    let dir = scratch("manifest");
+    let run = short_run(&dir, 300);
+    let run_arg = run.to_str().unwrap();
+    let manifest = run.join("checkpoint/manifest.json");
+    let saved = std::fs::read(&manifest).unwrap();
+    let eval = || vdfp(&["eval", run_arg, "--episodes", "1", "--device", "cpu"], &[]);
+    std::fs::remove_file(&manifest).unwrap();
+    let (ok, _, err) = eval();
+    assert!(!ok && err.contains("manifest.json") && err.contains("missing"), "{err}");
+    // Something that is not a readable file at its place (here a folder) is an error too.
+    std::fs::create_dir(&manifest).unwrap();
+    let (ok, _, err) = eval();
+    assert!(!ok && err.contains("manifest.json"), "{err}");
+    std::fs::remove_dir(&manifest).unwrap();
+    std::fs::write(&manifest, saved).unwrap();
+    let (ok, _, err) = eval();
+    assert!(ok, "{err}");
+}
+
+#[test]
+fn logs_that_contradict_the_checkpoint_are_refused_and_a_torn_row_is_dropped() {
+    let dir = scratch("logs");
+    let mut args = quick_ddpg(&dir, 300, 100);
+    args.extend(["--set".into(), "run.eval_every=100".into()]);
+    let (ok, _, err) = vdfp(&args.iter().map(String::as_str).collect::<Vec<_>>(), &[]);
+    assert!(ok, "{err}");
+    let run = run_folder(&dir);
+    let run_arg = run.to_str().unwrap();
+    let resume =
+        || vdfp(&["train", "--resume", run_arg, "--set", "total_steps=600", "--no-progress", "--device", "cpu"], &[]);
+    let (metrics, evals) = (run.join("metrics.csv"), run.join("eval.csv"));
+    let (metrics_good, evals_good) =
+        (std::fs::read_to_string(&metrics).unwrap(), std::fs::read_to_string(&evals).unwrap());
+
+    // A contradiction after the checkpoint's own episode row: episode 2 again, at the end.
+    let second_row = metrics_good.lines().nth(2).unwrap();
+    std::fs::write(&metrics, format!("{metrics_good}{second_row}\n")).unwrap();
+    let (ok, _, err) = resume();
+    assert!(!ok && err.contains("has episode 2 at step"), "{err}");
+    std::fs::write(&metrics, &metrics_good).unwrap();
+
+    // eval.csv emptied to its header, or a symbolic link: refused, naming it.
+    std::fs::write(&evals, format!("{}\n", evals_good.lines().next().unwrap())).unwrap();
+    let (ok, _, err) = resume();
+    assert!(!ok && err.contains("eval.csv holds 0"), "{err}");
+    let copy = dir.join("eval-copy.csv");
+    std::fs::write(&copy, &evals_good).unwrap();
+    std::fs::remove_file(&evals).unwrap();
+    std::os::unix::fs::symlink(&copy, &evals).unwrap();
+    let (ok, _, err) = resume();
+    assert!(!ok && err.contains("symbolic link"), "{err}");
+    std::fs::remove_file(&evals).unwrap();
+    std::fs::write(&evals, &evals_good).unwrap();
+
+    // A row torn by a crash after the checkpoint (no newline, cut short) is dropped at resume.
+    std::fs::write(&metrics, format!("{metrics_good}3")).unwrap();
+    let (ok, _, err) = resume();
+    assert!(ok, "{err}");
+    let text = std::fs::read_to_string(&metrics).unwrap();
+    let width = text.lines().next().unwrap().split(',').count();
+    assert!(text.lines().all(|l| l.split(',').count() == width), "a torn row survived:\n{text}");
+    assert!(text.starts_with(&metrics_good), "rows before the checkpoint were kept as they were");
+    let (ok, out, err) = vdfp(&["report", dir.to_str().unwrap()], &[]);
+    assert!(ok && out.contains("report of 1 runs"), "{out}{err}");
+}
+
+#[test]
+fn two_workers_on_one_run_never_both_train_it() {
+    let dir = scratch("two-workers");
+    let out = dir.join("sweep");
+    let out_arg = out.to_str().unwrap();
+    let index = ["sweep", "smoke", "--out", out_arg, "--device", "cpu", "--index", "0"];
+    // The first worker's run holds still at step 100 until it is stopped.
+    let mut first = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+        .args(index)
+        .env("VDFP_PAUSE_AT_STEP", "100")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = BufReader::new(first.stderr.take().unwrap());
+    let mut line = String::new();
+    while !line.starts_with("paused at step") {
+        line.clear();
+        assert!(stderr.read_line(&mut line).unwrap() > 0, "the first worker never paused");
+    }
+    let (ok, _, err) = vdfp(&index, &[]);
+    assert!(!ok && err.contains("being trained by another sweep worker"), "{err}");
+    // So does a whole sweep beside it: the claimed run is refused, not doubled.
+    let (ok, _, err) = vdfp(&["sweep", "smoke", "--out", out_arg, "--device", "cpu"], &[]);
+    assert!(!ok && err.contains("being trained by another sweep worker"), "{err}");
+    // Stopping the first worker's run (its train child, which has the pause; its pid is in the run's lock) lets it checkpoint.
+    let parent = out.join("runs/InvertedPendulum-v5__ddpg__seed1");
+    let lock = std::fs::read_to_string(run_folder(&parent).join(".lock")).unwrap();
+    let pid = lock.split_whitespace().next().unwrap();
+    assert!(Command::new("kill").args(["-TERM", pid]).status().unwrap().success());
+    first.wait().unwrap();
+    let folders = std::fs::read_dir(out.join("runs/InvertedPendulum-v5__ddpg__seed1"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().is_dir())
+        .count();
+    assert_eq!(folders, 1, "one run folder for the run");
+}
+
+#[test]
+fn the_same_run_given_twice_to_together_is_refused() {
+    let dir = scratch("together-twice");
+    let config = dir.join("a.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "algo = \"ddpg\"\n[env]\ntask = \"InvertedPendulum-v5\"\n[run]\ndir = \"{}\"\n",
+            dir.join("runs").display()
+        ),
+    )
+    .unwrap();
+    let path = config.to_str().unwrap();
+    let (ok, _, err) = vdfp(&["train", "--device", "cpu", "--together", path, "--together", path], &[]);
+    assert!(!ok && err.contains("seed 1 is given twice"), "{err}");
+    assert!(!dir.join("runs").exists(), "no run folder is made");
+}
+
+#[test]
+fn slurm_values_cannot_inject_lines_and_percent_signs_in_out_stay_literal() {
+    let dir = scratch("slurm-values");
+    let bin = dir.join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    // An sbatch that records its arguments, one a line.
+    let fake = bin.join("sbatch");
+    let args_file = dir.join("sbatch-args");
+    std::fs::write(&fake, format!("#!/bin/bash\nprintf '%s\\n' \"$@\" > {:?}\necho 5\n", args_file)).unwrap();
+    assert!(Command::new("chmod").args(["+x", fake.to_str().unwrap()]).status().unwrap().success());
+    let path = format!("{}:{}", bin.display(), std::env::var("PATH").unwrap());
+    let sweep = |out: &Path, extra: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+            .args(["sweep", "smoke", "--out", out.to_str().unwrap(), "--slurm"])
+            .args(extra)
+            .env("PATH", &path)
+            .output()
+            .unwrap();
+        (out.status.success(), String::from_utf8_lossy(&out.stderr).to_string())
+    };
+    let out = dir.join("sweep");
+    for (flag, bad) in [("--partition", "gpu\ntouch /tmp/owned"), ("--time", "1:00:00\necho hi"), ("--time", "")] {
+        let (ok, err) = sweep(&out, &[flag, bad]);
+        assert!(!ok && err.contains("is not a valid Slurm value"), "{flag} {bad:?}: {err}");
+        assert!(!out.join("slurm-array.sh").exists(), "{flag}: no script is written");
+    }
+    let (ok, err) = sweep(&out, &["--partition", "gpu,debug", "--time", "1-12:00:00"]);
+    assert!(ok, "{err}");
+    // A `%` of the folder's own reaches sbatch's --output doubled (literal); a backslash is refused.
+    let percent = dir.join("sweep%j");
+    let (ok, err) = sweep(&percent, &[]);
+    assert!(ok, "{err}");
+    let args = std::fs::read_to_string(&args_file).unwrap();
+    assert!(args.contains("sweep%%j/logs/slurm-%A_%a.log"), "{args}");
+    let (ok, err) = sweep(&dir.join("back\\slash"), &[]);
+    assert!(!ok && err.contains("backslash"), "{err}");
 }

@@ -175,8 +175,14 @@ fn a_report_on_a_folder_of_plain_runs_groups_them_by_what_differs() {
     let run_dir = format!("run.dir=\"{}\"", dir.join("runs").display());
     // A run on another task with a setting of its own: a panel of its own, its setting labels nothing.
     let other_task = ["env.task=\"InvertedDoublePendulum-v5\"", "ddpg.batch_size=32"];
-    for (algo, extra) in [("ddpg", &["seed=1"][..]), ("ddpg", &["seed=2"]), ("ppo", &["seed=1"]), ("ddpg", &other_task)]
-    {
+    // Seed 1 of DDPG twice (as the quick start's single run and its `--seeds 1-3`): one seed.
+    for (algo, extra) in [
+        ("ddpg", &["seed=1"][..]),
+        ("ddpg", &["seed=2"]),
+        ("ddpg", &["seed=1"]),
+        ("ppo", &["seed=1"]),
+        ("ddpg", &other_task),
+    ] {
         let mut args = train_args(TINY_CONFIG, algo, "total_steps=400", &run_dir);
         args.extend(["--set", "ddpg.random_steps=100", "--set", "ppo.min_steps_per_update=256"]);
         for set in extra {
@@ -186,12 +192,17 @@ fn a_report_on_a_folder_of_plain_runs_groups_them_by_what_differs() {
         assert!(ok, "{err}");
     }
     let (ok, said, err) = vdfp(&["report", dir.to_str().unwrap(), "--dpi", "80"]);
-    assert!(ok && said.contains("report of 4 runs (0 left out)"), "{said}{err}");
+    assert!(
+        ok && said.contains("report of 4 runs (0 left out)") && err.contains("same config and seed (1)"),
+        "{said}{err}"
+    );
     let md = std::fs::read_to_string(dir.join("report/results.md")).unwrap();
     assert!(
         md.contains("| InvertedPendulum-v5 | DDPG | 2 |") && md.contains("| InvertedPendulum-v5 | PPO | 1 |"),
         "{md}"
     );
+    // Two seeds: an interval, marked as not meaningful; every column says what it is.
+    assert!(md.contains("(n<5) |") && md.contains("max average return: IQM"), "{md}");
     assert!(md.contains("| InvertedDoublePendulum-v5 | DDPG | 1 |"), "{md}");
     assert!(md.contains("10000 resamples") && !md.contains("NaN"), "{md}");
     let png = std::fs::read(dir.join("report/training.png")).unwrap();
@@ -201,6 +212,35 @@ fn a_report_on_a_folder_of_plain_runs_groups_them_by_what_differs() {
     assert!(ok, "{said}{err}");
     let md = std::fs::read_to_string(dir.join("report/results.md")).unwrap();
     assert!(md.contains("| InvertedPendulum-v5 | runs | 3 |"), "{md}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_report_uses_each_runs_own_last_tenth_and_leaves_out_an_unreadable_config() {
+    let dir = scratch("report-early");
+    let run_dir = format!("run.dir=\"{}\"", dir.join("runs").display());
+    // Every evaluation reaches the stop return: the run ends at its first one, step 200 of 2000.
+    let mut args = train_args(TINY_CONFIG, "ddpg", "total_steps=2000", &run_dir);
+    args.extend(["--set", "ddpg.random_steps=100", "--set", "run.eval_every=200", "--set", "run.stop_at_return=-1e9"]);
+    let (ok, _, err) = vdfp(&args);
+    assert!(ok, "{err}");
+    // A second run whose config.toml is damaged.
+    let mut args = train_args(TINY_CONFIG, "ddpg", "total_steps=300", &run_dir);
+    args.extend(["--set", "ddpg.random_steps=100", "--set", "seed=2"]);
+    let (ok, _, err) = vdfp(&args);
+    assert!(ok, "{err}");
+    let damaged = std::fs::read_dir(dir.join("runs"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.to_string_lossy().contains("__2__"))
+        .unwrap();
+    std::fs::write(damaged.join("config.toml"), "algo = [not toml").unwrap();
+    let (ok, said, err) = vdfp(&["report", dir.to_str().unwrap(), "--dpi", "60"]);
+    assert!(ok && said.contains("report of 1 runs (1 left out)") && err.contains("config.toml"), "{said}{err}");
+    let md = std::fs::read_to_string(dir.join("report/results.md")).unwrap();
+    let row = md.lines().find(|l| l.starts_with("| InvertedPendulum-v5 | DDPG")).unwrap();
+    let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+    assert!(cells[6] != "no data" && cells[6].parse::<f64>().is_ok(), "the last 10% of the run's own 200 steps: {row}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -537,8 +537,13 @@ fn checkpoints_record_layer_shapes_and_flat_ones_from_older_binaries_still_resum
         .collect();
     let flat_bytes = safetensors::serialize(flat, &None).unwrap();
     std::fs::write(&model, flat_bytes).unwrap();
-    // Those binaries wrote no checksum manifest either (a checkpoint without one loads unverified).
+    // Those binaries wrote no checksum manifest either, nor the state's
+    // `checksummed` mark (such a checkpoint loads unverified).
     std::fs::remove_file(run.join("checkpoint/manifest.json")).unwrap();
+    let state_path = run.join("checkpoint/state.json");
+    let mut state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
+    assert_eq!(state.as_object_mut().unwrap().remove("checksummed"), Some(serde_json::Value::Bool(true)));
+    std::fs::write(&state_path, serde_json::to_string_pretty(&state).unwrap()).unwrap();
     let (ok, out, err) = vdfp(&["train", "--resume", run.to_str().unwrap(), "--device", "cpu", "--no-progress"], &[]);
     assert!(ok && out.contains("finished at step 400"), "{out}{err}");
     let a = only_run_in(&straight);

@@ -444,6 +444,7 @@ impl<'a> Trainer<'a> {
                 model_config: model_config(&self.config),
                 wall_time,
                 reached_stop_return: self.reached_stop_return,
+                checksummed: true,
             },
             tensors,
             replay,
@@ -556,7 +557,9 @@ impl<'a> Trainer<'a> {
         let run_name = run.path.display().to_string();
         let resumed_at = (self.step > 0).then_some(self.step);
         if resumed_at.is_some() {
-            check_metrics_reach_checkpoint(&run.metrics_path(), self.step, self.episode)
+            check_logs_are_files(&[run.metrics_path(), run.eval_path()])
+                .and_then(|()| check_metrics_reach_checkpoint(&run.metrics_path(), self.step, self.episode))
+                .and_then(|()| check_evaluations_reach_checkpoint(&run.eval_path(), self.step, self.evaluations))
                 .map_err(|message| TrainError::Resume { run: run_name.clone(), message })?;
         }
         let mut columns = vec!["step", "episode", "charts/episodic_return", "charts/episodic_length"];
@@ -720,39 +723,93 @@ impl<'a> Trainer<'a> {
     }
 }
 
-/// Checks that `metrics.csv` holds the row of the checkpoint's last episode,
-/// ending at or before the checkpoint's step, and no row of a later episode
-/// before it: a resume then drops only rows written after the checkpoint.
-/// A state edited or damaged to another step or episode is refused.
+/// Refuses logs that are symbolic links: a resume rewrites them in place
+/// (dropping rows after the checkpoint), which would replace the link.
+fn check_logs_are_files(paths: &[std::path::PathBuf]) -> Result<(), String> {
+    for path in paths {
+        if std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink()) {
+            return Err(format!(
+                "{} is a symbolic link; a resume rewrites it in place, so put the file itself there",
+                path.display()
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The complete rows of a run's CSV log as (first, second) columns, parsed
+/// (rows that do not parse, such as one torn by a crash, are skipped).
+fn leading_columns(text: &str) -> Vec<(u64, String)> {
+    text.lines()
+        .skip(1)
+        .filter_map(|line| {
+            let mut cells = line.split(',');
+            Some((cells.next()?.parse().ok()?, cells.next()?.to_string()))
+        })
+        .collect()
+}
+
+/// Checks that `metrics.csv` agrees with the checkpoint: the rows up to the
+/// checkpoint's step are episodes 1, 2, ... in order and end with the
+/// checkpoint's last episode, and every row after its step belongs to a
+/// later episode. A resume then drops only rows written after the
+/// checkpoint; a state edited or damaged to another step or episode, or a
+/// log edited or cut short, is refused.
 fn check_metrics_reach_checkpoint(path: &std::path::Path, step: u64, episode: u64) -> Result<(), String> {
     if episode == 0 {
         return Ok(());
     }
     let text = std::fs::read_to_string(path)
         .map_err(|e| format!("its checkpoint is at episode {episode}, but {} cannot be read: {e}", path.display()))?;
-    let mut last_row = None;
-    for line in text.lines().skip(1) {
-        let mut cells = line.split(',');
-        let (Some(Ok(row_step)), Some(Ok(row_episode))) =
-            (cells.next().map(str::parse::<u64>), cells.next().map(str::parse::<u64>))
-        else {
-            continue;
-        };
-        if row_episode == episode {
-            if row_step > step {
+    let shown = path.display();
+    let mut last_kept: Option<(u64, u64)> = None;
+    for (row_step, cell) in leading_columns(&text) {
+        let Ok(row_episode) = cell.parse::<u64>() else { continue };
+        if row_step > step {
+            if row_episode <= episode {
                 return Err(format!(
-                    "its state.json says step {step}, but {} has episode {episode} ending at step {row_step}",
-                    path.display()
+                    "its state.json says episode {episode} at step {step}, but {shown} has episode {row_episode} ending at step {row_step}"
                 ));
             }
-            return Ok(());
+            continue;
         }
-        if row_episode < episode {
-            last_row = Some((row_step, row_episode));
+        let expected = last_kept.map_or(1, |(_, e)| e + 1);
+        if row_episode > episode || row_episode < expected {
+            return Err(format!(
+                "its state.json says episode {episode} at step {step}, but {shown} has episode {row_episode} at step {row_step}{}",
+                last_kept.map(|(s, e)| format!(" after episode {e} at step {s}")).unwrap_or_default()
+            ));
+        }
+        last_kept = Some((row_step, row_episode));
+    }
+    match last_kept {
+        Some((_, e)) if e == episode => Ok(()),
+        _ => {
+            let ends =
+                last_kept.map_or("has no episode rows".to_string(), |(s, e)| format!("ends at episode {e} (step {s})"));
+            Err(format!("its state.json says episode {episode} at step {step}, but {shown} {ends}"))
         }
     }
-    let ends = last_row.map_or("has no episode rows".to_string(), |(s, e)| format!("ends at episode {e} (step {s})"));
-    Err(format!("its state.json says episode {episode} at step {step}, but {} {ends}", path.display()))
+}
+
+/// Checks that `eval.csv` holds the checkpoint's evaluations: one row for
+/// each of them up to its step (an emptied or truncated log would otherwise
+/// lose them silently).
+fn check_evaluations_reach_checkpoint(path: &std::path::Path, step: u64, evaluations: u64) -> Result<(), String> {
+    if evaluations == 0 {
+        return Ok(());
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        format!("its checkpoint has {evaluations} evaluations, but {} cannot be read: {e}", path.display())
+    })?;
+    let found = leading_columns(&text).iter().filter(|(row_step, _)| *row_step <= step).count() as u64;
+    if found != evaluations {
+        return Err(format!(
+            "its checkpoint has {evaluations} evaluations up to step {step}, but {} holds {found}: restore the file (it was emptied, cut short or edited)",
+            path.display()
+        ));
+    }
+    Ok(())
 }
 
 /// Maps an action in `[-1, 1]` per dimension onto the control range.

@@ -65,6 +65,11 @@ pub struct TrainerState {
     /// before `total_steps`.
     #[serde(default)]
     pub reached_stop_return: bool,
+    /// Written beside a `manifest.json` (every checkpoint since this field
+    /// exists): without one, the checkpoint is damaged. Checkpoints of older
+    /// binaries lack both and load unverified.
+    #[serde(default)]
+    pub checksummed: bool,
 }
 
 /// A named f32 tensor and the shape its safetensors entry records
@@ -175,6 +180,24 @@ pub fn find(run: &Path) -> Option<PathBuf> {
         .find(|d| FILES.iter().all(|f| d.join(f).is_file()))
 }
 
+/// Why the run has checkpoint folders but no complete one (files missing
+/// from each), or `None` where it has a complete one or none at all. The
+/// writer never leaves a folder in part (see the module's doc), so this is damage.
+pub fn incomplete(run: &Path) -> Option<String> {
+    if find(run).is_some() {
+        return None;
+    }
+    let partial: Vec<String> = ["checkpoint", "checkpoint.old"]
+        .into_iter()
+        .filter(|d| run.join(d).is_dir())
+        .map(|d| {
+            let missing: Vec<&str> = FILES.into_iter().filter(|f| !run.join(d).join(f).is_file()).collect();
+            format!("{d}/ lacks {}", missing.join(" and "))
+        })
+        .collect();
+    (!partial.is_empty()).then(|| format!("its checkpoint is incomplete ({})", partial.join("; ")))
+}
+
 /// A checkpoint folder's files, read and checked against its manifest.
 struct Verified {
     state: TrainerState,
@@ -190,7 +213,12 @@ fn read_verified(dir: &Path) -> Result<Verified, RunError> {
     };
     let (model, replay, state_bytes) = (read(FILES[0])?, read(FILES[1])?, read(FILES[2])?);
     let manifest_path = dir.join(MANIFEST);
-    if manifest_path.is_file() {
+    let state_path = dir.join(FILES[2]);
+    let state: TrainerState = serde_json::from_slice(&state_bytes)
+        .map_err(|e| RunError::Corrupt { path: state_path.clone(), message: format!("not a trainer state: {e}") })?;
+    // Anything at the manifest's path must be a readable manifest: only a
+    // checkpoint from before manifests (`checksummed` unset) may lack one.
+    if std::fs::symlink_metadata(&manifest_path).is_ok() {
         let text = std::fs::read(&manifest_path).map_err(|e| io_error(&manifest_path, e))?;
         let manifest: Manifest = serde_json::from_slice(&text)
             .map_err(|e| io_error(&manifest_path, format!("not a checkpoint manifest: {e}")))?;
@@ -206,10 +234,12 @@ fn read_verified(dir: &Path) -> Result<Verified, RunError> {
                 });
             }
         }
+    } else if state.checksummed {
+        return Err(RunError::Corrupt {
+            path: manifest_path,
+            message: "it is missing, so the checkpoint's files cannot be checked".into(),
+        });
     }
-    let state_path = dir.join(FILES[2]);
-    let state: TrainerState = serde_json::from_slice(&state_bytes)
-        .map_err(|e| RunError::Corrupt { path: state_path.clone(), message: format!("not a trainer state: {e}") })?;
     Ok(Verified { state, model, replay })
 }
 
@@ -224,8 +254,10 @@ pub fn load(run: &Path) -> Result<Checkpoint, RunError> {
             std::thread::sleep(std::time::Duration::from_millis(100 * attempt));
         }
         let Some(dir) = find(run) else {
-            last_error =
-                Some(RunError::NotARun { path: run.to_path_buf(), message: "it has no complete checkpoint".into() });
+            last_error = Some(match incomplete(run) {
+                Some(why) => RunError::Corrupt { path: run.to_path_buf(), message: why },
+                None => RunError::NotARun { path: run.to_path_buf(), message: "it has no complete checkpoint".into() },
+            });
             continue;
         };
         match read_verified(&dir) {

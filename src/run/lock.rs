@@ -24,13 +24,18 @@ impl FolderLock {
     /// refuses at once, naming the process that holds it.
     pub fn acquire(dir: &Path, name: &str, what: &str) -> Result<FolderLock, RunError> {
         let path = dir.join(name);
-        let mut file = OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
-            .map_err(|e| io_error(&path, format!("cannot open the lock file: {e}")))?;
+        let mut options = OpenOptions::new();
+        options.read(true).write(true).create(true).truncate(false);
+        // A lock file that is a symbolic link is refused, not followed (its target would be overwritten).
+        #[cfg(unix)]
+        std::os::unix::fs::OpenOptionsExt::custom_flags(&mut options, libc::O_NOFOLLOW);
+        if std::fs::symlink_metadata(&path).is_ok_and(|m| m.file_type().is_symlink()) {
+            return Err(io_error(
+                &path,
+                "the lock file is a symbolic link; remove it (a real one is made in its place)",
+            ));
+        }
+        let mut file = options.open(&path).map_err(|e| io_error(&path, format!("cannot open the lock file: {e}")))?;
         match file.try_lock() {
             Ok(()) => {}
             Err(std::fs::TryLockError::WouldBlock) => {
@@ -60,6 +65,9 @@ impl FolderLock {
 
 /// The lock file of a run folder.
 pub const RUN_LOCK: &str = ".lock";
+/// The lock file a sweep worker holds in a run's folder of run folders
+/// (`runs/<name>/`) while it trains that run.
+pub const CLAIM_LOCK: &str = "claim.lock";
 /// The lock file of a sweep folder.
 pub const SWEEP_LOCK: &str = "sweep.lock";
 
@@ -76,6 +84,20 @@ mod tests {
         assert!(err.contains(&format!("process {} (train)", std::process::id())), "{err}");
         drop(first);
         FolderLock::acquire(&dir, RUN_LOCK, "train").unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    #[cfg(unix)]
+    fn a_lock_file_that_is_a_symbolic_link_is_refused_and_its_target_kept() {
+        let dir = std::env::temp_dir().join(format!("vdfp-lock-link-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let target = dir.join("precious.txt");
+        std::fs::write(&target, "keep me").unwrap();
+        std::os::unix::fs::symlink(&target, dir.join(RUN_LOCK)).unwrap();
+        let err = FolderLock::acquire(&dir, RUN_LOCK, "train").unwrap_err().to_string();
+        assert!(err.contains("symbolic link"), "{err}");
+        assert_eq!(std::fs::read_to_string(&target).unwrap(), "keep me");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -12,7 +12,7 @@ pub mod seeds;
 pub mod tensorboard;
 
 use std::fs::{File, OpenOptions};
-use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use crate::config::RunConfig;
@@ -150,14 +150,16 @@ impl CsvLog {
         if let Some(limit) = keep_through_step
             && path.exists()
         {
-            let f = File::open(path).map_err(|e| io_error(path, e))?;
-            let mut kept = String::new();
-            for (i, line) in BufReader::new(f).lines().enumerate() {
-                let line = line.map_err(|e| io_error(path, e))?;
+            let text = std::fs::read_to_string(path).map_err(|e| io_error(path, e))?;
+            let mut lines = text.split_inclusive('\n');
+            let mut kept = lines.next().unwrap_or_default().to_string();
+            let width = kept.trim_end().split(',').count();
+            for line in lines {
+                // A row torn by a crash (no newline yet, or cut short) is dropped with those after the checkpoint.
+                let complete = line.ends_with('\n') && line.trim_end().split(',').count() == width;
                 let step = line.split(',').next().and_then(|s| s.parse::<u64>().ok());
-                if i == 0 || step.is_some_and(|s| s <= limit) {
-                    kept.push_str(&line);
-                    kept.push('\n');
+                if complete && step.is_some_and(|s| s <= limit) {
+                    kept.push_str(line);
                 }
             }
             atomic_write(path, kept.as_bytes())?;

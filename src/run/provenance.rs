@@ -60,7 +60,8 @@ impl RunEntry {
             from_step,
             version: env!("CARGO_PKG_VERSION").into(),
             commit: GIT_COMMIT.into(),
-            command: std::env::args().collect(),
+            // Lossily: a path argument need not be UTF-8.
+            command: std::env::args_os().map(|a| a.to_string_lossy().into_owned()).collect(),
             executor,
             adapter,
             cpu_model: cpu_model(),

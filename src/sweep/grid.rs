@@ -52,11 +52,19 @@ pub fn grid(path: &Path) -> Result<Vec<RunSpec>, String> {
             .ok_or_else(|| format!("{shown}: seeds must be a list of non-negative integers"))?,
         Some(_) => return Err(format!("{shown}: seeds must be a non-empty list of integers, e.g. seeds = [1, 2, 3]")),
     };
+    if let Some(seed) = seeds.iter().enumerate().find_map(|(i, s)| seeds[..i].contains(s).then_some(s)) {
+        return Err(format!("{shown}: seed {seed} is listed twice in seeds (it would run twice as if two seeds)"));
+    }
     let fixed = flat_keys(table.get("set"), "set", &shown.to_string())?;
     let mut axes: Vec<(String, Vec<Value>)> = Vec::new();
     for (key, value) in flat_keys(table.get("grid"), "grid", &shown.to_string())? {
         match value {
-            Value::Array(values) if !values.is_empty() => axes.push((key, values)),
+            Value::Array(values) if !values.is_empty() => {
+                if let Some(v) = values.iter().enumerate().find_map(|(i, v)| values[..i].contains(v).then_some(v)) {
+                    return Err(format!("{shown}: grid.{key} lists {v} twice (its runs would be duplicates)"));
+                }
+                axes.push((key, values))
+            }
             _ => return Err(format!("{shown}: grid.{key} must be a non-empty list of values")),
         }
     }
@@ -176,6 +184,10 @@ mod tests {
         assert!(err.contains("did you mean ddpg.lr_actor"), "{err}");
         write(&dir, "bad2.toml", "base = \"base.toml\"\ngrids = {}\n");
         assert!(grid(&dir.join("bad2.toml")).unwrap_err().contains("did you mean grid"));
+        write(&dir, "twice.toml", "base = \"base.toml\"\nseeds = [1, 1]\n");
+        assert!(grid(&dir.join("twice.toml")).unwrap_err().contains("seed 1 is listed twice"));
+        write(&dir, "twice2.toml", "base = \"base.toml\"\n[grid]\nddpg.lr_actor = [1e-4, 0.0001]\n");
+        assert!(grid(&dir.join("twice2.toml")).unwrap_err().contains("grid.ddpg.lr_actor lists 0.0001 twice"));
         write(&dir, "bad3.toml", "base = \"missing.toml\"\n");
         assert!(grid(&dir.join("bad3.toml")).unwrap_err().contains("relative to the grid file"));
         let _ = std::fs::remove_dir_all(&dir);

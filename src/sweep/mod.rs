@@ -218,6 +218,9 @@ impl Sweep {
         folders.sort();
         let Some(run) = folders.pop() else { return Ok(RunState::NotStarted) };
         // The same lookup as `train --resume` and `eval` (checkpoint/, or checkpoint.old/ after a crash).
+        if let Some(why) = crate::run::checkpoint::incomplete(&run) {
+            return Ok(RunState::Corrupt(run, why));
+        }
         if crate::run::checkpoint::find(&run).is_none() {
             return Ok(RunState::NoCheckpoint(run));
         }
@@ -228,6 +231,16 @@ impl Sweep {
         let total = self.runs[i].config()?.total_steps;
         let finished = state.step >= total || state.reached_stop_return;
         Ok(if finished { RunState::Finished(run) } else { RunState::Interrupted(run, state.step) })
+    }
+
+    /// Claims run `i` for this process while it trains: a second worker on
+    /// the same run (two `--index` tasks, or one beside `sweep` itself) is
+    /// refused instead of starting a duplicate run folder beside it.
+    fn claim(&self, i: usize) -> Result<crate::run::lock::FolderLock> {
+        let parent = self.parent(i);
+        std::fs::create_dir_all(&parent).with_context(|| format!("creating {}", parent.display()))?;
+        crate::run::lock::FolderLock::acquire(&parent, crate::run::lock::CLAIM_LOCK, "sweep")
+            .with_context(|| format!("run {} is being trained by another sweep worker", self.runs[i].name))
     }
 
     /// Takes the sweep folder's lock: one `sweep` at a time drives it.
@@ -311,6 +324,7 @@ impl Sweep {
         if i >= self.runs.len() {
             bail!("run index {i} is out of range: suite {:?} has {} runs", self.info.suite, self.runs.len());
         }
+        let _claim = self.claim(i)?;
         match self.state(i)? {
             RunState::Finished(_) => {
                 crate::say!("{}: already finished", self.runs[i].name);
@@ -345,6 +359,26 @@ impl Sweep {
         Ok(out)
     }
 
+    /// An error naming every run left out for a damaged checkpoint, if any:
+    /// a sweep with such runs is not done, whatever else finished.
+    fn refuse_damaged(&self) -> Result<()> {
+        let mut damaged = Vec::new();
+        for i in 0..self.runs.len() {
+            if let RunState::Corrupt(run, why) = self.state(i)? {
+                damaged.push(format!("{}: {why}", run.display()));
+            }
+        }
+        if !damaged.is_empty() {
+            bail!(
+                "{} of {} runs are left undone because their checkpoints are damaged:\n  {}\nrestore each checkpoint (or move its run folder aside to start it over) and run the same command again",
+                damaged.len(),
+                self.runs.len(),
+                damaged.join("\n  ")
+            );
+        }
+        Ok(())
+    }
+
     /// Runs every unfinished run here, `jobs` at a time; each one's output
     /// goes to its log. The runs stop with this process: each child is asked
     /// to stop (SIGTERM, which checkpoints) when the sweep is stopped by a
@@ -373,19 +407,21 @@ impl Sweep {
             self.dir.join("logs").display()
         );
         let mut queue = groups.into_iter();
-        let mut running: Vec<(Vec<usize>, Child)> = Vec::new();
+        // Each process with its runs and their claims (held until it exits).
+        let mut running: Vec<(Vec<usize>, Child, Vec<crate::run::lock::FolderLock>)> = Vec::new();
         let mut failed = Vec::new();
         let mut stopping = false;
         loop {
             if !stopping && stop.load(std::sync::atomic::Ordering::SeqCst) {
                 stopping = true;
-                for (_, child) in &running {
+                for (_, child, _) in &running {
                     signal_stop(child);
                 }
             }
             while !stopping && running.len() < jobs.max(1) {
                 let Some(group) = queue.next() else { break };
                 let i = group[0];
+                let claims = group.iter().map(|&j| self.claim(j)).collect::<Result<Vec<_>>>()?;
                 let mut cmd = match group.len() {
                     1 => self.train_command(i, device)?,
                     _ => self.together_command(&group, device)?,
@@ -406,16 +442,16 @@ impl Sweep {
                     .spawn()
                     .context("starting vdfp-gpu train")?;
                 crate::say!("started {}", self.names(&group));
-                running.push((group, child));
+                running.push((group, child, claims));
             }
             if running.is_empty() {
                 break;
             }
             std::thread::sleep(Duration::from_millis(200));
             let mut still = Vec::new();
-            for (group, mut child) in running {
+            for (group, mut child, claims) in running {
                 match child.try_wait()? {
-                    None => still.push((group, child)),
+                    None => still.push((group, child, claims)),
                     Some(status) if status.success() => {
                         for &i in &group {
                             // A run stopped by a signal exits cleanly too, at its checkpoint.
@@ -446,6 +482,7 @@ impl Sweep {
                 self.dir.join("logs").display()
             );
         }
+        self.refuse_damaged()?;
         let left = self.unfinished()?.len();
         if left > 0 {
             crate::say!("{left} of {total} runs stopped before their end; run the same command again to resume them");
@@ -464,7 +501,22 @@ impl Sweep {
     pub fn submit_slurm(&self, opts: &SlurmOptions, device: &str) -> Result<Option<String>> {
         let _lock = self.lock()?;
         let todo = self.unfinished()?;
+        // Values that go into #SBATCH lines or sbatch's patterns are checked before anything is written.
+        if let Some(p) = &opts.partition {
+            slurm_value("--partition", p, |c| c.is_ascii_alphanumeric() || "_.,-".contains(c))?;
+        }
+        if let Some(t) = &opts.time {
+            slurm_value("--time", t, |c| c.is_ascii_digit() || ":-".contains(c))
+                .or_else(|e| if ["UNLIMITED", "INFINITE"].contains(&t.as_str()) { Ok(()) } else { Err(e) })?;
+        }
+        let dir_text = std::fs::canonicalize(&self.dir)?.display().to_string();
+        if dir_text.contains('\\') {
+            bail!(
+                "--out {dir_text}: sbatch reads a backslash in its --output path as an escape; use a folder without one"
+            );
+        }
         if todo.is_empty() {
+            self.refuse_damaged()?;
             crate::say!("all {} runs of suite {} are finished", self.runs.len(), self.info.suite);
             return Ok(None);
         }
@@ -499,7 +551,9 @@ impl Sweep {
         let path = dir.join("slurm-array.sh");
         crate::run::atomic_write(&path, script.as_bytes())?;
         let mut cmd = Command::new("sbatch");
-        cmd.arg("--parsable").arg(format!("--output={}", dir.join("logs").join("slurm-%A_%a.log").display()));
+        // sbatch expands `%` patterns in --output: a `%` of the folder's own is written `%%`.
+        let logs = dir.join("logs").display().to_string().replace('%', "%%");
+        cmd.arg("--parsable").arg(format!("--output={logs}/slurm-%A_%a.log"));
         if opts.wait {
             cmd.arg("--wait");
         }
@@ -525,6 +579,15 @@ impl Sweep {
 
 /// Set in the environment of each run a sweep starts (see `stop_with_parent`).
 pub const STOP_ONCE_VAR: &str = "VDFP_STOP_ONCE";
+
+/// Checks a value bound for an `#SBATCH` line: not empty, and every
+/// character one `allowed` accepts (a newline would start a shell line).
+fn slurm_value(flag: &str, value: &str, allowed: impl Fn(char) -> bool) -> Result<()> {
+    if value.is_empty() || !value.chars().all(allowed) {
+        bail!("{flag} {value:?} is not a valid Slurm value (e.g. --partition gpu, --time 1-12:00:00)");
+    }
+    Ok(())
+}
 
 /// `text` quoted for a POSIX shell (single quotes; a quote inside becomes `'\''`).
 pub fn shell_quote(text: &str) -> String {
