@@ -372,6 +372,14 @@ pub fn run(cli: Cli) -> Result<()> {
             group_seeds,
         } => {
             let source = crate::sweep::SweepSource::parse(&suite, quick)?;
+            if list && !out.join("sweep.json").exists() {
+                // Nothing started there yet: list the runs without making the folder (a mistyped --out stays absent).
+                for (i, run) in source.runs()?.0.iter().enumerate() {
+                    crate::say!("{i:>4}  {:<48} NotStarted", run.name);
+                }
+                crate::note!("(no sweep in {} yet)", out.display());
+                return Ok(());
+            }
             let sweep = crate::sweep::Sweep::open_source(&out, source)?;
             let device_choice = device;
             let device = device.to_string();

@@ -259,7 +259,8 @@ impl RunConfig {
         let text = match file {
             Some(path) => Some((
                 path.display().to_string(),
-                std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?,
+                std::fs::read_to_string(path)
+                    .with_context(|| format!("reading config {}{}", path.display(), shipped_configs_hint(path)))?,
             )),
             None => None,
         };
@@ -290,6 +291,12 @@ impl RunConfig {
             return Err(invalid("run.log_every must be at least 1".into()));
         }
         check_seed_list(&self.seeds).map_err(|e| invalid(format!("seeds: {e}")))?;
+        if self.run.eval_episodes > MAX_EVAL_EPISODES {
+            return Err(invalid(format!(
+                "run.eval_episodes must be at most {}, got {}",
+                MAX_EVAL_EPISODES, self.run.eval_episodes
+            )));
+        }
         if self.run.eval_every > 0 && self.run.eval_episodes == 0 {
             return Err(invalid("run.eval_episodes must be at least 1 when run.eval_every is set".into()));
         }
@@ -364,11 +371,52 @@ pub fn toml_differences(old: &str, new: &str) -> Vec<String> {
         .collect()
 }
 
+/// For a config file that does not exist: the configs that come with
+/// vdfp-gpu (the checkout's `configs/`, or `./configs`), by name.
+fn shipped_configs_hint(path: &std::path::Path) -> String {
+    if path.exists() {
+        return String::new();
+    }
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    for dir in [shipped.as_path(), std::path::Path::new("configs")] {
+        let Ok(entries) = std::fs::read_dir(dir) else { continue };
+        let mut names: Vec<String> = entries
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".toml"))
+            .collect();
+        if names.is_empty() {
+            continue;
+        }
+        names.sort();
+        return format!(" (it does not exist; the configs in {}: {})", dir.display(), names.join(", "));
+    }
+    " (it does not exist)".into()
+}
+
 fn parse_toml(name: &str, text: &str) -> Result<Value, ConfigError> {
     text.parse::<toml::Table>()
         .map(Value::Table)
-        .map_err(|e| ConfigError::Syntax { source_name: name.to_string(), message: e.to_string() })
+        .map_err(|e| ConfigError::Syntax { source_name: name.to_string(), message: shorten_lines(&e.to_string()) })
 }
+
+/// A message with each line cut to a readable length (a syntax error quotes
+/// its source line, which in a generated file may be megabytes long).
+fn shorten_lines(message: &str) -> String {
+    const MAX: usize = 200;
+    message
+        .lines()
+        .map(|line| match line.char_indices().nth(MAX) {
+            Some((cut, _)) => format!("{} ...", &line[..cut]),
+            None => line.to_string(),
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// The most episodes one evaluation runs: evaluation `n`'s episode `e` has
+/// seed stream `n * 1000 + e`, so more would share the next one's seeds.
+pub const MAX_EVAL_EPISODES: u32 = 1000;
 
 /// The most seeds one process trains at once (each with its own loop,
 /// replay and MuJoCo task; on a wgpu adapter, one set of dispatches).
@@ -482,6 +530,23 @@ mod tests {
         // A resolved config written out and read back is the same run (resume reads it so).
         let again = RunConfig::load(Some(("config.toml", &authors.to_toml())), &[]).unwrap();
         assert_eq!(again, authors);
+    }
+
+    #[test]
+    fn zero_layer_widths_are_errors_naming_their_key() {
+        for set in [
+            "vdfp.encoder_width=0",
+            "vdfp.encoder_hidden=0",
+            "vdfp.decoder_width=0",
+            "vdfp.decoder_hidden=0",
+            "vdfp.lstm_hidden=0",
+            "vdfp.actor_hidden=[0]",
+            "vdfp.predictor_hidden=[0]",
+        ] {
+            let key = set.split('=').next().unwrap();
+            let err = RunConfig::load(None, &[set.into()]).unwrap_err().to_string();
+            assert!(err.contains(key), "{set}: {err}");
+        }
     }
 
     #[test]

@@ -603,6 +603,9 @@ pub fn eval(
     Ok(())
 }
 
+/// The longest observation line `act` reads (a few hundred numbers take a few KiB).
+const MAX_ACT_LINE: u64 = 1 << 20;
+
 /// `vdfp-gpu act`: one action per observation line (a JSON array), as `{"action": [...]}` lines.
 pub fn act(path: &Path, input: &Path, device: DeviceChoice) -> Result<()> {
     use std::io::{BufRead, Write};
@@ -618,8 +621,20 @@ pub fn act(path: &Path, input: &Path, device: DeviceChoice) -> Result<()> {
     };
     let stdout = std::io::stdout();
     let mut out = std::io::BufWriter::new(stdout.lock());
-    for (n, line) in reader.lines().enumerate() {
-        let line = line.with_context(|| format!("reading {}", input.display()))?;
+    let mut reader = reader;
+    let mut line = String::new();
+    for n in 0.. {
+        line.clear();
+        // One line at most MAX_ACT_LINE bytes: a stream with no newline (/dev/zero) is refused, not buffered.
+        let read = std::io::Read::take(&mut reader, MAX_ACT_LINE + 1)
+            .read_line(&mut line)
+            .with_context(|| format!("reading {}", input.display()))?;
+        if read == 0 {
+            break;
+        }
+        if read as u64 > MAX_ACT_LINE {
+            bail!("{} line {}: longer than {MAX_ACT_LINE} bytes; one observation per line", input.display(), n + 1);
+        }
         if line.trim().is_empty() {
             continue;
         }
@@ -630,6 +645,9 @@ pub fn act(path: &Path, input: &Path, device: DeviceChoice) -> Result<()> {
         }
         if let Some(v) = obs.iter().find(|v| !v.is_finite()) {
             bail!("{} line {}: {v} is not a finite number", input.display(), n + 1);
+        }
+        if let Some(v) = obs.iter().find(|v| v.abs() > f32::MAX as f64) {
+            bail!("{} line {}: {v} is beyond the range of f32, which the policy computes in", input.display(), n + 1);
         }
         let obs32: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
         let action = trainer.deterministic_action(&obs32)?;

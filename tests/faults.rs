@@ -301,7 +301,7 @@ fn slurm_scripts_quote_paths_with_spaces_and_non_ascii() {
         vdfp(&["sweep", "smoke", "--out", out.to_str().unwrap(), "--device", "cpu", "--slurm"], &[("PATH", &path)]);
     assert!(ok && o.contains("submitted job array 77"), "{o}{err}");
     let script = std::fs::read_to_string(out.join("slurm-array.sh")).unwrap();
-    assert!(script.contains("#SBATCH --signal=TERM@120"), "{script}");
+    assert!(script.contains("#SBATCH --signal=B:TERM@120"), "{script}");
     let (_, listing, _) = vdfp(&["sweep", "smoke", "--out", out.to_str().unwrap(), "--list"], &[]);
     assert!(
         listing.lines().next().unwrap().contains("Finished"),
@@ -829,4 +829,79 @@ fn slurm_values_cannot_inject_lines_and_percent_signs_in_out_stay_literal() {
     assert!(args.contains("sweep%%j/logs/slurm-%A_%a.log"), "{args}");
     let (ok, err) = sweep(&dir.join("back\\slash"), &[]);
     assert!(!ok && err.contains("backslash"), "{err}");
+}
+
+#[test]
+fn unbounded_inputs_are_refused_before_they_allocate() {
+    let dir = scratch("unbounded");
+    let run = short_run(&dir, 300);
+    let run_arg = run.to_str().unwrap();
+    // act: a stream with no newline, and a value beyond f32 (it would act as if it were 0 or inf).
+    let (ok, _, err) = vdfp(&["act", run_arg, "--input", "/dev/zero"], &[]);
+    assert!(!ok && err.contains("longer than"), "{err}");
+    let big = dir.join("big.jsonl");
+    std::fs::write(&big, "[1e39, 0, 0, 0, 0]\n").unwrap();
+    let (ok, _, err) = vdfp(&["act", run_arg, "--input", big.to_str().unwrap()], &[]);
+    assert!(!ok && err.contains("beyond the range of f32"), "{err}");
+    // Evaluations: a bound on episodes (each evaluation has 1000 episode seeds), from the CLI and the config.
+    let (ok, _, err) = vdfp(&["eval", run_arg, "--episodes", "100000", "--device", "cpu"], &[]);
+    assert!(!ok && err.contains("at most 1000"), "{err}");
+    let (ok, _, err) = vdfp(&["train", "--print-config", "--set", "run.eval_episodes=100000"], &[]);
+    assert!(!ok && err.contains("run.eval_episodes must be at most 1000"), "{err}");
+    // A syntax error in a 10 MB config says where, briefly.
+    let huge = dir.join("huge.toml");
+    std::fs::write(&huge, format!("algo = \"{}", "x".repeat(10_000_000))).unwrap();
+    let (ok, _, err) = vdfp(&["train", "--print-config", "--config", huge.to_str().unwrap()], &[]);
+    assert!(!ok && err.contains("not valid TOML") && err.len() < 10_000, "{} bytes of stderr", err.len());
+}
+
+#[test]
+fn errors_name_their_cause() {
+    let dir = scratch("causes");
+    // A missing config file: the configs that exist, by name.
+    let (ok, _, err) = vdfp(&["train", "--print-config", "--config", "halfcheeta.toml"], &[]);
+    assert!(!ok && err.contains("does not exist") && err.contains("halfcheetah.toml"), "{err}");
+    // A start state the simulation cannot hold is the task's settings, not diverged training.
+    let run_dir = format!("run.dir=\"{}\"", dir.display());
+    let args = ["train", "--device", "cpu", "--no-progress", "--config", QUICK, "--set", &run_dir];
+    let (ok, _, err) = vdfp(&[&args[..], &["--set", "env.params.reset_noise_scale=1e300"]].concat(), &[]);
+    assert!(!ok && err.contains("simulation is unstable") && err.contains("reset_noise_scale = 1e300"), "{err}");
+    assert!(!err.contains("training diverged"), "{err}");
+}
+
+#[test]
+fn a_stop_signal_to_a_sweep_worker_reaches_its_run() {
+    // What Slurm's `--signal=B:TERM@120` does: SIGTERM to the batch script, which is `sweep --index`.
+    let dir = scratch("worker-signal");
+    let out = dir.join("sweep");
+    let mut worker = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+        .args(["sweep", "smoke", "--out", out.to_str().unwrap(), "--device", "cpu", "--index", "1"])
+        .env("VDFP_PAUSE_AT_STEP", "100")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = BufReader::new(worker.stderr.take().unwrap());
+    let mut line = String::new();
+    while !line.starts_with("paused at step") {
+        line.clear();
+        assert!(stderr.read_line(&mut line).unwrap() > 0, "the worker's run never paused");
+    }
+    signal(&worker, "TERM");
+    let status = worker.wait().unwrap();
+    assert!(status.success(), "{status}");
+    let (_, listing, _) = vdfp(&["sweep", "smoke", "--out", out.to_str().unwrap(), "--list"], &[]);
+    assert!(listing.lines().nth(1).unwrap().contains("Interrupted"), "the run checkpointed and stopped:\n{listing}");
+}
+
+#[test]
+fn small_frictions_a_list_that_makes_nothing_and_a_run_dir_inside_a_run() {
+    let dir = scratch("frictions");
+    let typo = dir.join("sweeps/mian");
+    let (ok, listing, _) = vdfp(&["sweep", "smoke", "--out", typo.to_str().unwrap(), "--list"], &[]);
+    assert!(ok && listing.contains("NotStarted") && !typo.exists(), "--list made {}", typo.display());
+    let run = short_run(&dir, 300);
+    let args = quick_ddpg(&run, 300, 0);
+    let (ok, _, err) = vdfp(&args.iter().map(String::as_str).collect::<Vec<_>>(), &[]);
+    assert!(!ok && err.contains("run.dir is itself a run folder"), "{err}");
 }

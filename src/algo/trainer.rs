@@ -54,6 +54,9 @@ pub enum TrainError {
     /// What watched an evaluation failed (a video's renderer or encoder).
     #[error("{0}")]
     Watch(String),
+    /// A request out of range (e.g. too many evaluation episodes).
+    #[error("{0}")]
+    Config(String),
 }
 
 /// What a finished (or interrupted) run reports.
@@ -95,6 +98,9 @@ pub fn stream_seed(seed: u64, purpose: u64, index: u64) -> u64 {
 pub const PURPOSE_EXPLORE: u64 = 1;
 pub const PURPOSE_BATCH: u64 = 2;
 pub const PURPOSE_EVAL: u64 = 4;
+
+/// The most evaluation episodes whose simulators run at once (in lockstep).
+const EVAL_AT_ONCE: usize = 64;
 pub const PURPOSE_EPISODE: u64 = 5;
 pub const PURPOSE_INIT: u64 = 100;
 
@@ -477,14 +483,32 @@ impl<'a> Trainer<'a> {
     /// actions unused), the same episodes, actions and returns as running
     /// them one after another.
     pub fn evaluate(&mut self, episodes: u32) -> Result<(f64, f64), TrainError> {
-        let k = episodes as usize;
+        if episodes > crate::config::MAX_EVAL_EPISODES {
+            return Err(TrainError::Config(format!(
+                "{episodes} evaluation episodes: at most {} (each evaluation has that many episode seeds)",
+                crate::config::MAX_EVAL_EPISODES
+            )));
+        }
+        // At most EVAL_AT_ONCE simulators run in lockstep; every episode keeps its own seed, so
+        // the returns are the same whatever the chunking (a row's action does not depend on the batch).
+        let mut returns = Vec::with_capacity(episodes as usize);
+        for first in (0..episodes as usize).step_by(EVAL_AT_ONCE) {
+            let k = (episodes as usize - first).min(EVAL_AT_ONCE);
+            returns.extend(self.evaluate_chunk(first, k)?);
+        }
+        self.evaluations += 1;
+        Ok(mean_and_std(&returns))
+    }
+
+    /// The returns of evaluation episodes `first..first + k`, run in lockstep.
+    fn evaluate_chunk(&mut self, first: usize, k: usize) -> Result<Vec<f64>, TrainError> {
         while self.eval_tasks.len() < k {
             self.eval_tasks.push(Task::new(self.kind, self.params.clone(), 0)?);
         }
         let tasks = &mut self.eval_tasks[..k];
         let mut obs: Vec<Vec<f64>> = Vec::with_capacity(k);
         for (e, task) in tasks.iter_mut().enumerate() {
-            task.seed(stream_seed(self.config.seed, PURPOSE_EVAL, self.evaluations * 1000 + e as u64));
+            task.seed(stream_seed(self.config.seed, PURPOSE_EVAL, self.evaluations * 1000 + (first + e) as u64));
             obs.push(task.reset());
         }
         let (obs_dim, act_dim) = (obs.first().map_or(0, Vec::len), self.action_bounds.len());
@@ -509,8 +533,7 @@ impl<'a> Trainer<'a> {
                 obs[e] = step.obs;
             }
         }
-        self.evaluations += 1;
-        Ok(mean_and_std(&returns))
+        Ok(returns)
     }
 
     /// Runs `episodes` deterministic-policy episodes one after another,
@@ -521,6 +544,10 @@ impl<'a> Trainer<'a> {
         episodes: u32,
         watch: &mut dyn FnMut(&mut Task) -> Result<(), TrainError>,
     ) -> Result<(f64, f64), TrainError> {
+        if episodes > crate::config::MAX_EVAL_EPISODES {
+            let most = crate::config::MAX_EVAL_EPISODES;
+            return Err(TrainError::Config(format!("{episodes} evaluation episodes: at most {most}")));
+        }
         let mut task = Task::new(self.kind, self.params.clone(), 0)?;
         let mut returns = Vec::new();
         for e in 0..episodes {
@@ -589,6 +616,15 @@ impl<'a> Trainer<'a> {
         let wall_time = || wall_before + start.elapsed().as_secs_f64();
 
         while self.step < total && !self.reached_stop_return {
+            // An observation beyond f32 comes from the simulation, not from training: say so, naming the task's settings.
+            if let Some(&value) = obs.iter().find(|x| !x.is_finite()) {
+                return Err(TrainError::Env(crate::env::EnvError::Unstable(format!(
+                    "the observation became {value} at step {} (episode {}): the simulation is unstable, not the training; check env.params (reset_noise_scale = {:e})",
+                    self.step,
+                    self.episode + 1,
+                    self.params.reset_noise_scale
+                ))));
+            }
             let mut noise = StdRng::seed_from_u64(stream_seed(self.config.seed, PURPOSE_EXPLORE, self.step));
             let action: Vec<f64> = match self.agent.exploration(self.step) {
                 Exploration::Gaussian(std) => {

@@ -70,4 +70,8 @@ pub enum EnvError {
 
     #[error("environment thread failed: {0}")]
     Runner(String),
+
+    /// The simulation's state left the numbers it can hold.
+    #[error("{0}")]
+    Unstable(String),
 }

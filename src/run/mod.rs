@@ -60,6 +60,12 @@ impl RunDir {
         let stamp =
             std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
         let parent = PathBuf::from(&config.run.dir);
+        if parent.join("config.toml").is_file() {
+            return Err(io_error(
+                &parent,
+                "run.dir is itself a run folder; a new run goes beside it (set run.dir to its parent), and `train --resume` continues this one",
+            ));
+        }
         std::fs::create_dir_all(&parent)
             .map_err(|e| io_error(&parent, format!("cannot create the runs folder: {e}")))?;
         let path = unused_path(&parent, &format!("{}__{}__{}__{}", config.env.task, config.algo, config.seed, stamp));
@@ -110,9 +116,15 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
     let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let tmp = path.with_file_name(format!(".{name}.{}.{call}.tmp", std::process::id()));
-    let mut f = File::create(&tmp).map_err(|e| io_error(&tmp, e))?;
-    f.write_all(bytes).and_then(|_| f.sync_all()).map_err(|e| io_error(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| io_error(path, e))?;
+    let written = File::create(&tmp)
+        .and_then(|mut f| f.write_all(bytes).and_then(|_| f.sync_all()))
+        .map_err(|e| io_error(&tmp, e))
+        .and_then(|()| std::fs::rename(&tmp, path).map_err(|e| io_error(path, e)));
+    if written.is_err() {
+        // A failed write (a full disk) leaves no temporary file behind.
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written?;
     sync_parent(path)
 }
 
@@ -192,4 +204,22 @@ impl CsvLog {
 /// A float as a CSV cell (empty when not yet known).
 pub fn cell(v: Option<f64>) -> String {
     v.map(|x| format!("{x}")).unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_failed_atomic_write_leaves_no_temporary_file() {
+        let dir = std::env::temp_dir().join(format!("vdfp-atomic-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        // The target is a folder that is not empty: the rename into place fails.
+        std::fs::create_dir_all(dir.join("target/inside")).unwrap();
+        assert!(atomic_write(&dir.join("target"), b"data").is_err());
+        let left: Vec<String> =
+            std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        assert_eq!(left, ["target"], "only the target is left");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

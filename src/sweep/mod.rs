@@ -80,6 +80,17 @@ impl SweepSource {
         }
     }
 
+    /// The runs, and a grid's file text (what a sweep folder records of it).
+    pub fn runs(&self) -> Result<(Vec<RunSpec>, Option<String>)> {
+        Ok(match self {
+            SweepSource::Suite { name, quick } => (suite(name, *quick).map_err(anyhow::Error::msg)?, None),
+            SweepSource::Grid(path) => {
+                let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+                (grid::grid(path).map_err(anyhow::Error::msg)?, Some(text))
+            }
+        })
+    }
+
     fn quick(&self) -> bool {
         matches!(self, SweepSource::Suite { quick: true, .. })
     }
@@ -143,13 +154,7 @@ impl Sweep {
     /// Opens `dir` for a suite or a grid (creating it), refusing a folder
     /// written for another suite, form, grid or version.
     pub fn open_source(dir: &Path, source: SweepSource) -> Result<Self> {
-        let (runs, grid_text) = match &source {
-            SweepSource::Suite { name, quick } => (suite(name, *quick).map_err(anyhow::Error::msg)?, None),
-            SweepSource::Grid(path) => {
-                let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-                (grid::grid(path).map_err(anyhow::Error::msg)?, Some(text))
-            }
-        };
+        let (runs, grid_text) = source.runs()?;
         let (suite_name, quick) = (source.argument(), source.quick());
         let suite_name = suite_name.as_str();
         let info = SweepInfo {
@@ -333,7 +338,23 @@ impl Sweep {
             RunState::Corrupt(_, why) => bail!("{}: {why}", self.runs[i].name),
             _ => {}
         }
-        let status = self.train_command(i, device)?.status().context("starting vdfp-gpu train")?;
+        // Slurm's warning signal (`--signal=B:TERM@120`) reaches this process, the
+        // batch script's own: it is passed on to the run, which checkpoints and stops.
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let flag = stop.clone();
+        let _ = ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst));
+        let mut child = self.train_command(i, device)?.spawn().context("starting vdfp-gpu train")?;
+        let mut forwarded = false;
+        let status = loop {
+            if let Some(status) = child.try_wait()? {
+                break status;
+            }
+            if !forwarded && stop.load(std::sync::atomic::Ordering::SeqCst) {
+                forwarded = true;
+                signal_stop(&child);
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        };
         if !status.success() {
             bail!("{} failed ({status})", self.runs[i].name);
         }
@@ -527,8 +548,10 @@ impl Sweep {
         // the script, so spaces and any other characters in them are safe.
         let mut script = String::from("#!/bin/bash\n");
         script.push_str(&format!("#SBATCH --job-name=vdfp-{}\n#SBATCH --array={indices}\n", self.source.short_name()));
-        // SIGTERM two minutes before the time limit: the run checkpoints and stops, and the next submission resumes it.
-        script.push_str("#SBATCH --signal=TERM@120\n");
+        // SIGTERM two minutes before the time limit, to the batch script itself (`B:`; the
+        // script execs the sweep, which passes it on to its run): the run checkpoints and
+        // stops, and the next submission resumes it.
+        script.push_str("#SBATCH --signal=B:TERM@120\n");
         if let Some(p) = &opts.partition {
             script.push_str(&format!("#SBATCH --partition={p}\n"));
         }

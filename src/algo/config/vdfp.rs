@@ -258,6 +258,18 @@ impl VdfpConfig {
         if self.pretrain_return_every == 0 || self.return_every == 0 {
             return Err("vdfp.pretrain_return_every and vdfp.return_every must be at least 1".into());
         }
+        // Layer widths: a zero-wide layer is an error naming its key, never a panic inside a kernel.
+        check::at_least_one(
+            "vdfp",
+            &[
+                ("encoder_width", self.encoder_width),
+                ("encoder_hidden", self.encoder_hidden),
+                ("decoder_width", self.decoder_width),
+                ("decoder_hidden", self.decoder_hidden),
+                ("lstm_hidden", self.lstm_hidden),
+            ],
+        )?;
+        check::widths("vdfp", &[("actor_hidden", &self.actor_hidden), ("predictor_hidden", &self.predictor_hidden)])?;
         Ok(())
     }
 }
