@@ -1060,8 +1060,11 @@ mod tests {
         assert_eq!(s[0], (10, 1.0));
         assert_eq!(s[99].1, 50.5);
         assert_eq!(s[249].1, (151..=250).sum::<u64>() as f64 / 100.0);
-        let g = on_grid(&s, &[5, 10, 15, 2500]);
+        let g = on_grid(&s, &[5, 10, 15, 2500], 2500);
         assert_eq!(g, vec![None, Some(1.0), Some(1.0), Some(s[249].1)]);
+        // A run that trained to step 12 ends at the first grid step past it, not flat to the last.
+        let g = on_grid(&s, &[5, 10, 15, 20], 12);
+        assert_eq!(g, vec![None, Some(1.0), Some(1.0), None]);
         assert_eq!(mean_half_std(&[1.0, 3.0]), (2.0, 0.5));
     }
 
