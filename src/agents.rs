@@ -237,6 +237,13 @@ fn size_keys(config: &RunConfig) -> Vec<String> {
             (weight, format!("{}.{key} = {v}", config.algo))
         })
         .collect();
+    // The episode length sizes every per-episode buffer (a VDFP episode's windows, a rollout).
+    if let Ok((_, params)) = config.task() {
+        keys.push((
+            params.max_episode_steps as i64,
+            format!("env.params.max_episode_steps = {}", params.max_episode_steps),
+        ));
+    }
     keys.sort_by_key(|(w, _)| std::cmp::Reverse(*w));
     keys.into_iter().map(|(_, k)| k).collect()
 }

@@ -87,11 +87,18 @@ impl Preset {
 /// indices, where Algorithm 1 uses one mini-batch per step), and no dropout
 /// (`tf.layers.dropout` is called without `training=True`, so it never
 /// fires, where the paper applies dropout 0.2).
+///
+/// DDPG: the target networks start from their own random weights (the code
+/// never copies the online ones into them; tau = 1e-3 soft updates bring
+/// them closer), and each update trains the actor before the critic.
 pub fn authors_preset() -> Value {
     let text = r#"
 [vdfp]
 actor_batch = "separate"
 dropout = false
+[ddpg]
+target_init = "independent"
+update_order = "actor_first"
 "#;
     Value::Table(text.parse::<toml::Table>().expect("the authors' preset is valid TOML"))
 }
@@ -394,6 +401,18 @@ fn shipped_configs_hint(path: &std::path::Path) -> String {
     " (it does not exist)".into()
 }
 
+/// The TOML text `config` with every key it lacks taken from `defaults`
+/// (its own keys win), written out again; `config` itself where either
+/// does not parse.
+pub fn with_missing_keys_from(config: &str, defaults: &str) -> String {
+    let (Ok(own), Ok(mut filled)) = (config.parse::<toml::Table>(), defaults.parse::<toml::Table>()) else {
+        return config.to_string();
+    };
+    let mut filled_value = Value::Table(std::mem::take(&mut filled));
+    merge(&mut filled_value, Value::Table(own));
+    toml::to_string_pretty(&filled_value).unwrap_or_else(|_| config.to_string())
+}
+
 fn parse_toml(name: &str, text: &str) -> Result<Value, ConfigError> {
     text.parse::<toml::Table>()
         .map(Value::Table)
@@ -517,6 +536,15 @@ mod tests {
         assert_eq!(authors.preset, Preset::Authors);
         assert_eq!(authors.vdfp.actor_batch, ActorBatch::Separate);
         assert!(!authors.vdfp.dropout);
+        use crate::algo::config::ddpg::{TargetInit, UpdateOrder};
+        assert_eq!(
+            (standard.ddpg.target_init, standard.ddpg.update_order),
+            (TargetInit::Copy, UpdateOrder::CriticFirst)
+        );
+        assert_eq!(
+            (authors.ddpg.target_init, authors.ddpg.update_order),
+            (TargetInit::Independent, UpdateOrder::ActorFirst)
+        );
 
         // A key given explicitly wins over the preset, from a file or a --set, in either order.
         let file = "preset = \"authors\"\n[vdfp]\ndropout = true\n";

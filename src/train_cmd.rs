@@ -511,11 +511,12 @@ fn duration_text(seconds: f64) -> String {
 
 /// Refuses a run whose config.toml no longer matches its checkpoint's, listing each changed key.
 fn check_same_model_config(run: &RunDir, config: &RunConfig, ckpt: &checkpoint::Checkpoint, what: &str) -> Result<()> {
-    let current = model_config(config);
-    if ckpt.state.model_config != current {
-        let changed = crate::config::toml_differences(&ckpt.state.model_config, &current);
+    // A key the checkpoint's binary did not have yet is taken at its default (what it trained with).
+    if !crate::algo::trainer::config_matches_checkpoint(&ckpt.state.model_config, config) {
+        let trained_with = crate::algo::trainer::checkpoint_model_config(&ckpt.state.model_config);
+        let changed = crate::config::toml_differences(&trained_with, &model_config(config));
         bail!(
-            "cannot {what} {}: its config.toml differs from the config its checkpoint was trained with (checkpoint -> config.toml):\n  {}\n(a setting \"(not set)\" in the checkpoint did not exist in the vdfp-gpu that wrote it)",
+            "cannot {what} {}: its config.toml differs from the config its checkpoint was trained with (checkpoint -> config.toml):\n  {}\n(\"(not set)\": that side leaves the setting unset)",
             run.path.display(),
             changed.join("\n  ")
         );

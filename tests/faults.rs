@@ -867,6 +867,12 @@ fn errors_name_their_cause() {
     let (ok, _, err) = vdfp(&[&args[..], &["--set", "env.params.reset_noise_scale=1e300"]].concat(), &[]);
     assert!(!ok && err.contains("simulation is unstable") && err.contains("reset_noise_scale = 1e300"), "{err}");
     assert!(!err.contains("training diverged"), "{err}");
+    // A memory refusal caused by the episode length names that key too.
+    let (ok, _, err) = vdfp(
+        &[&args[..], &["--set", "env.params.max_episode_steps=2000000000", "--set", "total_steps=10"]].concat(),
+        &[],
+    );
+    assert!(!ok && err.contains("env.params.max_episode_steps = 2000000000"), "{err}");
 }
 
 #[test]

@@ -105,7 +105,11 @@ fn sweep_refuses_unknown_suites_and_folders_of_another_suite_or_version() {
     );
     assert!(!Path::new("/tmp/never-created").exists());
     let dir = scratch("refuse");
+    // A list alone makes nothing; an index run makes the sweep folder.
     let (ok, _, err) = vdfp(&["sweep", "smoke", "--out", dir.to_str().unwrap(), "--list"], &[]);
+    assert!(ok && !dir.join("sweep.json").exists(), "{err}");
+    let (ok, _, err) =
+        vdfp(&["sweep", "smoke", "--out", dir.to_str().unwrap(), "--device", "cpu", "--index", "0"], &[]);
     assert!(ok, "{err}");
     let (ok, _, err) = vdfp(&["sweep", "main", "--quick", "--out", dir.to_str().unwrap(), "--list"], &[]);
     assert!(!ok && err.contains("holds the full form of suite \"smoke\""), "{err}");

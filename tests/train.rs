@@ -622,6 +622,55 @@ fn config_differences_name_changed_added_and_removed_keys() {
     assert!(toml_differences(new, new).is_empty());
 }
 
+/// A key the checkpoint's binary did not have yet counts at its default,
+/// which is what that binary did: such a checkpoint resumes unless the key
+/// is now set to something else.
+#[test]
+fn a_key_newer_than_the_checkpoint_counts_at_its_default() {
+    use vdfp_gpu::algo::trainer::{config_matches_checkpoint, model_config};
+    use vdfp_gpu::config::RunConfig;
+    let without = |text: String, key: &str| text.lines().filter(|l| !l.starts_with(key)).collect::<Vec<_>>().join("\n");
+    let standard = RunConfig::load(None, &[]).unwrap();
+    let recorded = without(model_config(&standard), "preset =");
+    assert!(config_matches_checkpoint(&recorded, &standard));
+    let actor_first = RunConfig::load(None, &["algo=ddpg".into(), "ddpg.update_order=actor_first".into()]).unwrap();
+    let recorded = without(model_config(&actor_first), "update_order =");
+    assert!(!config_matches_checkpoint(&recorded, &actor_first), "the key's default is not what this run sets");
+    assert!(config_matches_checkpoint(&model_config(&actor_first), &actor_first));
+}
+
+/// DDPG's two switches from the authors' code: targets from their own random
+/// weights, and the actor trained before the critic.
+#[test]
+fn ddpg_targets_can_start_independent_and_the_actor_can_train_first() {
+    use vdfp_gpu::algo::transitions::OffPolicyModel;
+    let build = |sets: &[&str]| {
+        let mut all = vec!["algo=ddpg".to_string()];
+        all.extend(sets.iter().map(|s| s.to_string()));
+        let config = RunConfig::load(None, &all).unwrap();
+        vdfp_gpu::algo::ddpg::DdpgModel::build(17, 6, &config.ddpg, 1).unwrap()
+    };
+    let names = |m: &vdfp_gpu::algo::ddpg::DdpgModel| m.update_programs(0).iter().map(|p| p.name).collect::<Vec<_>>();
+    assert_eq!(names(&build(&[])), ["train_critic", "train_actor", "update_targets"]);
+    assert_eq!(names(&build(&["ddpg.update_order=actor_first"])), ["train_actor", "train_critic", "update_targets"]);
+    assert!(build(&[]).targets_start_as_copies());
+    assert!(!build(&["ddpg.target_init=independent"]).targets_start_as_copies());
+    // In a run: the target actor's first weights equal the online actor's only when copied.
+    for (init, equal) in [("copy", true), ("independent", false)] {
+        let dir = scratch(&format!("ddpg-targets-{init}"));
+        let set_dir = format!("run.dir=\"{}\"", dir.display());
+        let target_init = format!("ddpg.target_init={init}");
+        let mut args = vec!["--set", "total_steps=1", "--set", &target_init, "--set", &set_dir];
+        args.extend_from_slice(&TINY_DDPG[..]);
+        let (ok, _, err) = train_tiny(&args, &[]);
+        assert!(ok, "{err}");
+        let bytes = std::fs::read(only_run_in(&dir).join("checkpoint/model.safetensors")).unwrap();
+        let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let data = |name: &str| file.tensor(name).unwrap_or_else(|e| panic!("{name}: {e}")).data().to_vec();
+        assert_eq!(data("actor.hidden0.weight") == data("actor_target.hidden0.weight"), equal, "{init}");
+    }
+}
+
 #[test]
 fn resume_refuses_a_checkpoint_written_by_another_algorithm() {
     let dir = scratch("other-algo");

@@ -18,6 +18,7 @@
 
 use super::batched_policy::BatchedPolicy;
 use super::config::DdpgConfig;
+use super::config::ddpg::{TargetInit, UpdateOrder};
 use super::trainer::{MetricSpec, MetricsRecord, TrainError, means_of};
 pub use super::transitions::TransitionReplay;
 use super::transitions::{OffPolicyAgent, OffPolicyModel, OffPolicySchedule, TransitionInputs};
@@ -78,6 +79,8 @@ pub struct DdpgModel {
     pub train_critic: Program,
     pub train_actor: Program,
     pub update_targets: Program,
+    pub target_init: TargetInit,
+    pub update_order: UpdateOrder,
 }
 
 fn critic_builder(
@@ -179,6 +182,8 @@ impl DdpgModel {
             train_critic,
             train_actor,
             update_targets,
+            target_init: cfg.target_init,
+            update_order: cfg.update_order,
         })
     }
 }
@@ -233,8 +238,15 @@ impl OffPolicyModel for DdpgModel {
         vec![(&self.actor, &self.actor_target), (&self.critic, &self.critic_target)]
     }
 
+    fn targets_start_as_copies(&self) -> bool {
+        self.target_init == TargetInit::Copy
+    }
+
     fn update_programs(&self, _n: u64) -> Vec<&Program> {
-        vec![&self.train_critic, &self.train_actor, &self.update_targets]
+        match self.update_order {
+            UpdateOrder::CriticFirst => vec![&self.train_critic, &self.train_actor, &self.update_targets],
+            UpdateOrder::ActorFirst => vec![&self.train_actor, &self.train_critic, &self.update_targets],
+        }
     }
 
     fn read_metrics(&self, exec: &mut dyn Executor, updates: u64) -> std::result::Result<MetricsRecord, TrainError> {

@@ -112,6 +112,18 @@ pub fn model_config(config: &RunConfig) -> String {
     c.to_toml()
 }
 
+/// A checkpoint's model config with the keys its binary did not have yet
+/// filled in at their defaults (each new setting defaults to the behaviour
+/// before it, so that is what it trained with).
+pub fn checkpoint_model_config(recorded: &str) -> String {
+    crate::config::with_missing_keys_from(recorded, &model_config(&RunConfig::default()))
+}
+
+/// Whether `config` is the model config a checkpoint recorded (`recorded`).
+pub fn config_matches_checkpoint(recorded: &str, config: &RunConfig) -> bool {
+    crate::config::toml_differences(&checkpoint_model_config(recorded), &model_config(config)).is_empty()
+}
+
 /// How the loop explores at a step.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Exploration {
@@ -365,7 +377,7 @@ impl<'a> Trainer<'a> {
                 ckpt.state.algo, self.config.algo
             )));
         }
-        if ckpt.state.model_config != model_config(&self.config) {
+        if !config_matches_checkpoint(&ckpt.state.model_config, &self.config) {
             return Err(resume_err(
                 "the run's config.toml differs from the one its checkpoint was trained with".into(),
             ));

@@ -11,8 +11,8 @@ use rand::{Rng, SeedableRng};
 use super::batched_policy::BatchedPolicy;
 use super::config::Warmup;
 use super::trainer::{
-    Agent, AgentState, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, TrainError, init_param_sets,
-    load_param_sets, policy_row_by_row, save_param_sets, saved_counter, stream_seed,
+    Agent, AgentState, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, PURPOSE_INIT, TrainError,
+    init_param_sets, load_param_sets, policy_row_by_row, save_param_sets, saved_counter, stream_seed,
 };
 use crate::config::RunConfig;
 use crate::env::Task;
@@ -222,6 +222,23 @@ impl OffPolicyCore {
         Ok(())
     }
 
+    /// Target sets from their own random initialisation: init streams
+    /// `first_stream`, `first_stream + 1`, ... (after the online sets').
+    pub fn init_independent_targets(
+        &mut self,
+        targets: &[&ParamSet],
+        seed: u64,
+        first_stream: u64,
+    ) -> Result<(), TrainError> {
+        for (i, set) in targets.iter().enumerate() {
+            let stream = stream_seed(seed, PURPOSE_INIT + first_stream + i as u64, 0);
+            for (t, values) in set.initial_values(stream) {
+                self.exec.upload(t, &values)?;
+            }
+        }
+        Ok(())
+    }
+
     /// Copies each online set's parameters into its target set.
     pub fn init_targets(&mut self, pairs: &[(&ParamSet, &ParamSet)]) -> Result<(), TrainError> {
         for (src, dst) in pairs {
@@ -310,8 +327,13 @@ pub trait OffPolicyModel: Sized {
     }
     /// Trained parameter sets (checkpointed with their Adam moments).
     fn online(&self) -> Vec<&ParamSet>;
-    /// (online, target) pairs; targets start as copies and are checkpointed.
+    /// (online, target) pairs; targets are checkpointed.
     fn targets(&self) -> Vec<(&ParamSet, &ParamSet)>;
+    /// Whether the targets start as copies of their online sets (else from
+    /// their own random initialisation, as the VDFP authors' DDPG).
+    fn targets_start_as_copies(&self) -> bool {
+        true
+    }
     /// Constant tensors to upload once after initialisation.
     fn constants(&self, _config: &RunConfig) -> Vec<(T, Vec<f32>)> {
         Vec::new()
@@ -346,7 +368,14 @@ impl<M: OffPolicyModel> OffPolicyAgent<M> {
         let s = M::schedule(config);
         let replay = TransitionReplay::new(obs, act, s.replay_size);
         let mut core = OffPolicyCore::new(exec, replay, config.seed, &s);
-        core.init_targets(&model.targets())?;
+        if model.targets_start_as_copies() {
+            core.init_targets(&model.targets())?;
+        } else {
+            // Streams after the online sets' own, so the online networks start as they do with copies.
+            let targets = target_sets(&model);
+            let online = model.online().len() as u64;
+            core.init_independent_targets(&targets, config.seed, online)?;
+        }
         Ok(OffPolicyAgent { model, core, updates: 0 })
     }
 }

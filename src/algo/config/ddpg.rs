@@ -25,6 +25,33 @@ pub struct DdpgConfig {
     /// exploration noise, as the VDFP authors' DDPG script does) or
     /// `"uniform"` (uniformly random actions).
     pub warmup: Warmup,
+    /// How the target networks start: `"copy"` (copies of the online
+    /// networks, as DDPG's paper) or `"independent"` (their own random
+    /// weights, reached only through the tau soft updates: the VDFP authors'
+    /// code never copies them).
+    pub target_init: TargetInit,
+    /// Which network each update trains first: `"critic_first"` (DDPG's
+    /// paper) or `"actor_first"` (the VDFP authors' code, whose actor then
+    /// trains against the critic before that step's critic update).
+    pub update_order: UpdateOrder,
+}
+
+/// How DDPG's target networks start.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetInit {
+    #[default]
+    Copy,
+    Independent,
+}
+
+/// Which of DDPG's two networks an update trains first.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum UpdateOrder {
+    #[default]
+    CriticFirst,
+    ActorFirst,
 }
 
 impl Default for DdpgConfig {
@@ -42,6 +69,8 @@ impl Default for DdpgConfig {
             exploration_noise: 0.1,
             random_steps: 10_000,
             warmup: Warmup::Policy,
+            target_init: TargetInit::Copy,
+            update_order: UpdateOrder::CriticFirst,
         }
     }
 }
