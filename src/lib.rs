@@ -32,6 +32,7 @@ pub mod kernels;
 pub mod nn;
 pub mod report;
 pub mod run;
+pub mod stats;
 pub mod sweep;
 pub mod train_cmd;
 pub mod video;

@@ -27,8 +27,9 @@ use anyhow::{Context, Result, bail};
 use plotters::coord::Shift;
 use plotters::element::DashedPathElement;
 use plotters::prelude::*;
-use rand::{Rng, SeedableRng};
 
+pub use crate::stats::{Estimate, RESAMPLES, bootstrap, interquartile_mean};
+use crate::stats::{Paired, Summary, Welch, mean, mean_half_std, paired_permutation, welch};
 use crate::sweep::{RunState, Sweep, SweepInfo, SweepSource};
 
 /// One published figure: (suite, panel, series, value, what it is).
@@ -84,9 +85,41 @@ const PUBLISHED: &[Published] = &[
     ("delay1", "Walker2d-v5 d=128", "DDPG", 309.0, "return at 1M"),
 ];
 
+/// The authors' per-seed figures behind the main suite's numbers: mean
+/// training return over (900k, 1M] of each of their five seeds, read off their
+/// own curve files (the -v1 tasks).
+const PUBLISHED_SEEDS: &[(&str, &str, [f64; 5])] = &[
+    ("HalfCheetah-v5", "VDFP", [6648.0, 5634.0, 4972.0, 6632.0, 5141.0]),
+    ("HalfCheetah-v5", "DDPG", [5056.0, 4106.0, 4197.0, 4467.0, 5146.0]),
+    ("HalfCheetah-v5", "DDSR", [4625.0, 4545.0, 4521.0, 4107.0, 3342.0]),
+    ("HalfCheetah-v5", "PPO", [2592.0, 2147.0, 2919.0, 2208.0, 2017.0]),
+    ("HalfCheetah-v5", "A2C", [-118.0, 201.0, 460.0, -15.0, 453.0]),
+    ("Walker2d-v5", "VDFP", [2129.0, 2771.0, 2811.0, 2286.0, 1913.0]),
+    ("Walker2d-v5", "DDPG", [1365.0, 969.0, 981.0, 1344.0, 1154.0]),
+    ("Walker2d-v5", "DDSR", [1209.0, 805.0, 880.0, 2427.0, 907.0]),
+    ("Walker2d-v5", "PPO", [1573.0, 1334.0, 1700.0, 1123.0, 939.0]),
+    ("Walker2d-v5", "A2C", [311.0, 275.0, 285.0, 304.0, 314.0]),
+];
+
+/// A series' name with the "(authors' code)" mark dropped: the paper's
+/// algorithm it stands for (both presets compare with the same published run).
+fn paper_series(series: &str) -> &str {
+    series.strip_suffix(AUTHORS_MARK).unwrap_or(series)
+}
+
+const AUTHORS_MARK: &str = " (authors' code)";
+
 /// The authors' figure for a suite's (panel, series), where they published one.
 fn published(suite: &str, panel: &str, series: &str) -> Option<&'static Published> {
+    let series = paper_series(series);
     PUBLISHED.iter().find(|(s, p, se, _, _)| *s == suite && *p == panel && *se == series)
+}
+
+/// The authors' five per-seed figures for a main-suite (panel, series).
+fn published_seeds(suite: &str, panel: &str, series: &str) -> Option<&'static [f64; 5]> {
+    let series = paper_series(series);
+    (suite == "main").then_some(())?;
+    PUBLISHED_SEEDS.iter().find(|(p, s, _)| *p == panel && *s == series).map(|(_, _, seeds)| seeds)
 }
 
 /// Each run of `suite` (full form) by its config with the seed set aside
@@ -101,12 +134,14 @@ fn suite_series_by_config(suite: &str) -> Result<BTreeMap<String, Row>> {
     Ok(by_config)
 }
 
+/// A run that reached this share of its steps counts as finished in the
+/// tests against the authors and between series (990k of 1M).
+const FINISHED_SHARE: f64 = 0.99;
+
 /// Episodes averaged by the smoothed curves (as the paper's plots).
 const SMOOTHING: usize = 100;
 /// Points of the common step grid.
 const GRID: usize = 100;
-/// Bootstrap resamples of the seeds for each confidence interval.
-pub const RESAMPLES: usize = 10_000;
 
 /// An algorithm's name as the paper writes it.
 pub fn paper_name(algo: &str) -> String {
@@ -114,7 +149,7 @@ pub fn paper_name(algo: &str) -> String {
         "vdfp" | "ddpg" | "ddsr" | "ppo" | "a2c" | "td3" | "sac" => algo.to_uppercase(),
         other => match other.strip_suffix("_authors") {
             // The main suite's series run as the authors' code ran them (`preset = "authors"`).
-            Some(base) => format!("{} (authors' code)", paper_name(base)),
+            Some(base) => format!("{}{AUTHORS_MARK}", paper_name(base)),
             None => other.to_string(),
         },
     }
@@ -204,60 +239,11 @@ fn carry_solved_policy_forward(evaluations: &mut Vec<(u64, f64)>, run: &crate::c
     evaluations.extend(later);
 }
 
-fn mean(values: &[f64]) -> f64 {
-    values.iter().sum::<f64>() / values.len() as f64
-}
-
-fn mean_half_std(values: &[f64]) -> (f64, f64) {
-    let m = mean(values);
-    let std = (values.iter().map(|v| (v - m).powi(2)).sum::<f64>() / values.len() as f64).sqrt();
-    (m, 0.5 * std)
-}
-
-/// The interquartile mean: the mean of what is left when a quarter of the
-/// values (rounded down) is cut from each end, as `scipy.stats.trim_mean(x, 0.25)`.
-pub fn interquartile_mean(values: &[f64]) -> f64 {
-    let mut sorted = values.to_vec();
-    sorted.sort_by(f64::total_cmp);
-    let cut = sorted.len() / 4;
-    mean(&sorted[cut..sorted.len() - cut])
-}
-
-/// A statistic over seeds, with its percentile-bootstrap 95% interval.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Estimate {
-    pub value: f64,
-    /// None with fewer than two seeds.
-    pub ci: Option<(f64, f64)>,
-}
-
-/// `statistic` of `values` and its 95% interval from [`RESAMPLES`] resamples
-/// of the seeds with replacement (a fixed stream: the same report every time).
-pub fn bootstrap(values: &[f64], statistic: fn(&[f64]) -> f64) -> Option<Estimate> {
-    if values.is_empty() {
-        return None;
-    }
-    let value = statistic(values);
-    if values.len() < 2 {
-        return Some(Estimate { value, ci: None });
-    }
-    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-    let mut sample = vec![0.0; values.len()];
-    let mut stats: Vec<f64> = (0..RESAMPLES)
-        .map(|_| {
-            for slot in sample.iter_mut() {
-                *slot = values[rng.random_range(0..values.len())];
-            }
-            statistic(&sample)
-        })
-        .collect();
-    stats.sort_by(f64::total_cmp);
-    let at = |q: f64| stats[((q * (RESAMPLES - 1) as f64).round() as usize).min(RESAMPLES - 1)];
-    Some(Estimate { value, ci: Some((at(0.025), at(0.975))) })
-}
-
 /// One seed's results.
 struct SeedResult {
+    seed: u64,
+    /// Trained to at least [`FINISHED_SHARE`] of its steps: its last 10% compares with a finished run's.
+    finished: bool,
     curve: Vec<Option<f64>>,
     evaluations: Vec<(u64, f64)>,
     max_average: f64,
@@ -309,8 +295,17 @@ impl Default for ReportOptions {
     }
 }
 
-/// One run's panel, series, the step it trained to, training episodes and evaluations.
-type RunCurves = (String, String, u64, Vec<(u64, f64)>, Vec<(u64, f64)>);
+/// One run as read: where it is drawn, how far it trained, what it logged.
+struct RunCurves {
+    panel: String,
+    series: String,
+    seed: u64,
+    /// The step it trained to, and the step it was set to train to.
+    trained: u64,
+    total: u64,
+    episodes: Vec<(u64, f64)>,
+    evaluations: Vec<(u64, f64)>,
+}
 
 /// Writes `DIR/report/`: `training.{png,svg}`, `evaluation.{png,svg}`, `results.md`, `results.csv`.
 pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
@@ -390,7 +385,7 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
                 let reached = |e: &[(u64, f64)]| e.last().map_or(0, |&(step, _)| step);
                 if let Some(&(earlier, ref earlier_name)) = seen.get(&key) {
                     let runs_earlier: &mut RunCurves = &mut runs[earlier];
-                    let keep_new = reached(&episodes) > reached(&runs_earlier.3);
+                    let keep_new = reached(&episodes) > reached(&runs_earlier.episodes);
                     let (kept, dropped) =
                         if keep_new { (&entry.name, earlier_name) } else { (earlier_name, &entry.name) };
                     notes.push(format!(
@@ -398,13 +393,29 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
                         config.seed
                     ));
                     if keep_new {
-                        *runs_earlier = (entry.panel, entry.series, trained, episodes, evaluations);
+                        *runs_earlier = RunCurves {
+                            panel: entry.panel,
+                            series: entry.series,
+                            seed: config.seed,
+                            trained,
+                            total,
+                            episodes,
+                            evaluations,
+                        };
                         seen.insert(key, (earlier, entry.name.clone()));
                     }
                     continue;
                 }
                 seen.insert(key, (runs.len(), entry.name.clone()));
-                runs.push((entry.panel, entry.series, trained, episodes, evaluations));
+                runs.push(RunCurves {
+                    panel: entry.panel,
+                    series: entry.series,
+                    seed: config.seed,
+                    trained,
+                    total,
+                    episodes,
+                    evaluations,
+                });
             }
             Err(e) => left_out.push(format!("{}: {e}", entry.name)),
         }
@@ -414,12 +425,14 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
     }
     let grid: Vec<u64> = (1..=GRID).map(|k| total_steps * k as u64 / GRID as u64).collect();
     let runs_used = runs.len();
-    for (panel, series, trained, episodes, evaluations) in runs {
+    for RunCurves { panel, series, seed, trained, total, episodes, evaluations } in runs {
         let curve = smoothed(&episodes);
         // The last tenth of the run's own steps: (900k, 1M] for a run of 1M.
         let late: Vec<f64> =
             episodes.iter().filter(|(s, _)| *s as f64 > 0.9 * trained as f64).map(|&(_, r)| r).collect();
         panels.entry(panel).or_default().entry(series).or_default().push(SeedResult {
+            seed,
+            finished: trained as f64 >= FINISHED_SHARE * total as f64,
             curve: on_grid(&curve, &grid, trained),
             max_average: max_full_window_average(&curve),
             last_tenth: if late.is_empty() { f64::NAN } else { mean(&late) },
@@ -442,8 +455,11 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
             published(suite, &first.0, &first.1).map(|p| (row, p))
         })
         .collect();
-    let (md, csv) = tables(&title, &order, &panels, &published_rows, &left_out);
-    for (name, text) in [("results.md", &md), ("results.csv", &csv)] {
+    let (mut md, csv) = tables(&title, &order, &panels, &published_rows);
+    let (tests_md, tests_csv) = comparisons(&order, &panels, &published_rows);
+    md.push_str(&tests_md);
+    md.push_str(&left_out_list(&left_out));
+    for (name, text) in [("results.md", &md), ("results.csv", &csv), ("comparisons.csv", &tests_csv)] {
         let path = out.join(name);
         crate::run::atomic_write(&path, text.as_bytes())?;
         files.push(path);
@@ -667,7 +683,6 @@ fn tables(
     order: &[Row],
     panels: &BTreeMap<String, BTreeMap<String, Vec<SeedResult>>>,
     published: &BTreeMap<Row, &'static Published>,
-    left_out: &[String],
 ) -> (String, String) {
     let mut md = format!(
         "# Results: {title}\n\n\
@@ -732,11 +747,116 @@ fn tables(
             ));
         }
     }
-    if !left_out.is_empty() {
-        md.push_str(&format!("\nLeft out ({}):\n\n", left_out.len()));
-        for l in left_out {
-            md.push_str(&format!("- {l}\n"));
+    (md, csv)
+}
+
+/// The list of runs left out, for the end of results.md.
+fn left_out_list(left_out: &[String]) -> String {
+    if left_out.is_empty() {
+        return String::new();
+    }
+    let mut md = format!("\nLeft out ({}):\n\n", left_out.len());
+    for l in left_out {
+        md.push_str(&format!("- {l}\n"));
+    }
+    md
+}
+
+/// The tests a reader of the paper asks for, on each row's finished seeds'
+/// last-10% returns (the paper's 1M figure): mean ± sd and its bootstrap
+/// interval, Welch's t-test against the authors' five seeds where they
+/// published them, and within each panel the paired permutation test that a
+/// VDFP row is higher than each other row on the seeds both have.
+/// Markdown for results.md, and `comparisons.csv`.
+fn comparisons(
+    order: &[Row],
+    panels: &BTreeMap<String, BTreeMap<String, Vec<SeedResult>>>,
+    published: &BTreeMap<Row, &'static Published>,
+) -> (String, String) {
+    let finished = |row: &Row| -> Vec<&SeedResult> {
+        panels
+            .get(&row.0)
+            .and_then(|p| p.get(&row.1))
+            .map_or(Vec::new(), |seeds| seeds.iter().filter(|r| r.finished && r.last_tenth.is_finite()).collect())
+    };
+    let mut md = format!(
+        "\n## Tests\n\nOn each series' finished seeds (trained to at least {:.0}% of their steps), \
+         their mean training return over the last 10% of steps, the paper's figure at 1M. \
+         Mean ± sd: over seeds (sd with n - 1). 95% CI: percentile bootstrap of the mean, {RESAMPLES} resamples. \
+         Welch: Welch's two-sided t-test of our mean against the authors' five seeds' mean and sd, \
+         where they published them (their -v1 runs; p < 0.05: the means differ).\n\n\
+         | panel | series | finished seeds | mean ± sd | 95% CI | authors: mean ± sd (5 seeds) | Welch t | df | p |\n\
+         |---|---|---:|---:|---:|---:|---:|---:|---:|\n",
+        FINISHED_SHARE * 100.0
+    );
+    let mut csv = String::from("panel,series,test,against,seeds,value,sd,ci_low,ci_high,t,df,p,higher_in\n");
+    for row in order {
+        let values: Vec<f64> = finished(row).iter().map(|r| r.last_tenth).collect();
+        let ours = Summary::of(&values);
+        let estimate = crate::stats::bootstrap(&values, mean);
+        let authors =
+            published.get(row).and_then(|p| published_seeds(p.0, p.1, p.2)).map(|seeds| Summary::of(seeds.as_slice()));
+        let test: Option<Welch> = authors.and_then(|a| welch(ours, a));
+        let num = |v: f64, digits: usize| if v.is_finite() { format!("{v:.digits$}") } else { String::new() };
+        let dash = |text: String| if text.is_empty() { "-".to_string() } else { text };
+        let mark = if values.len() < MEANINGFUL_SEEDS && values.len() > 1 { FEW_SEEDS_MARK } else { "" };
+        let ci = estimate.and_then(|e| e.ci);
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            row.0,
+            row.1,
+            values.len(),
+            if values.is_empty() { "no data".into() } else { format!("{:.0} ± {}", ours.mean, dash(num(ours.sd, 0))) },
+            ci.map_or("-".into(), |(lo, hi)| format!("[{lo:.0}, {hi:.0}]{mark}")),
+            authors.map_or("-".into(), |a| format!("{:.0} ± {:.0}", a.mean, a.sd)),
+            test.map_or("-".into(), |w| format!("{:.2}", w.t)),
+            test.map_or("-".into(), |w| format!("{:.1}", w.df)),
+            test.map_or("-".into(), |w| format!("{:.3}", w.p)),
+        ));
+        csv.push_str(&format!(
+            "{},{},welch,authors,{},{},{},{},{},{},{},{},\n",
+            csv_field(&row.0),
+            csv_field(&row.1),
+            values.len(),
+            num(ours.mean, 1),
+            num(ours.sd, 1),
+            ci.map_or(String::new(), |c| num(c.0, 1)),
+            ci.map_or(String::new(), |c| num(c.1, 1)),
+            test.map_or(String::new(), |w| num(w.t, 4)),
+            test.map_or(String::new(), |w| num(w.df, 2)),
+            test.map_or(String::new(), |w| num(w.p, 4)),
+        ));
+    }
+    // VDFP rows against every other row of their panel, seed by seed.
+    let is_vdfp = |series: &str| paper_series(series) == "VDFP";
+    let mut ordering = String::new();
+    for a in order.iter().filter(|(_, s)| is_vdfp(s)) {
+        for b in order.iter().filter(|(p, s)| *p == a.0 && !s.starts_with("VDFP")) {
+            let theirs: BTreeMap<u64, f64> = finished(b).iter().map(|r| (r.seed, r.last_tenth)).collect();
+            let pairs: Vec<(f64, f64)> =
+                finished(a).iter().filter_map(|r| Some((r.last_tenth, *theirs.get(&r.seed)?))).collect();
+            let Some(Paired { pairs: n, a_higher, mean_difference, p }) = paired_permutation(&pairs) else { continue };
+            ordering.push_str(&format!(
+                "| {} | {} | {} | {n} | {a_higher} of {n} | {mean_difference:.0} | {p:.3} |\n",
+                a.0, a.1, b.1
+            ));
+            csv.push_str(&format!(
+                "{},{},paired_permutation,{},{n},{mean_difference:.1},,,,,,{p:.4},{a_higher}\n",
+                csv_field(&a.0),
+                csv_field(&a.1),
+                csv_field(&b.1)
+            ));
         }
+    }
+    if !ordering.is_empty() {
+        md.push_str(
+            "\nOrdering: is VDFP higher than each baseline? The seeds both series finished are paired by seed, \
+             and the one-sided p is the exact permutation test's (the share of the 2^n swaps within pairs whose \
+             mean difference is at least the observed one; with 5 pairs the smallest possible p is 1/32 = 0.031).\n\n\
+             | panel | VDFP series | baseline | pairs | VDFP higher | mean difference | p (VDFP higher) |\n\
+             |---|---|---|---:|---:|---:|---:|\n",
+        );
+        md.push_str(&ordering);
     }
     (md, csv)
 }
@@ -1068,24 +1188,49 @@ mod tests {
         assert_eq!(mean_half_std(&[1.0, 3.0]), (2.0, 0.5));
     }
 
-    #[test]
-    fn interquartile_mean_cuts_a_quarter_from_each_end() {
-        // scipy.stats.trim_mean([1, 2, 3, 4, 5, 6, 7, 100], 0.25) = mean(3, 4, 5, 6) = 4.5
-        assert_eq!(interquartile_mean(&[100.0, 2.0, 7.0, 1.0, 3.0, 6.0, 5.0, 4.0]), 4.5);
-        assert_eq!(interquartile_mean(&[1.0, 2.0, 9.0]), 4.0, "fewer than 4: nothing cut");
+    fn seed(seed: u64, last_tenth: f64, finished: bool) -> SeedResult {
+        SeedResult {
+            seed,
+            finished,
+            curve: Vec::new(),
+            evaluations: Vec::new(),
+            max_average: f64::NAN,
+            last_tenth,
+            final_evaluation: f64::NAN,
+        }
     }
 
     #[test]
-    fn bootstrap_intervals_hold_the_estimate_and_narrow_with_more_seeds() {
-        assert_eq!(bootstrap(&[], mean), None);
-        assert_eq!(bootstrap(&[3.0], mean), Some(Estimate { value: 3.0, ci: None }));
-        let few: Vec<f64> = (0..5).map(|i| (i * 37 % 11) as f64).collect();
-        let many: Vec<f64> = (0..80).map(|i| (i * 37 % 11) as f64).collect();
-        let (a, b) = (bootstrap(&few, mean).unwrap(), bootstrap(&many, mean).unwrap());
-        let (lo, hi) = a.ci.unwrap();
-        assert!(lo <= a.value && a.value <= hi && lo < hi, "{a:?}");
-        let width = |e: Estimate| e.ci.unwrap().1 - e.ci.unwrap().0;
-        assert!(width(b) < width(a) / 2.0, "{a:?} {b:?}");
-        assert_eq!(bootstrap(&few, mean), bootstrap(&few, mean), "the same report every time");
+    fn tests_use_finished_seeds_against_the_authors_and_pair_seeds_between_rows() {
+        let panel = "HalfCheetah-v5".to_string();
+        let (vdfp, ddpg) = ("VDFP (authors' code)".to_string(), "DDPG".to_string());
+        let mut rows = BTreeMap::new();
+        // Four finished seeds and one at 400k, which no test may use.
+        rows.insert(
+            vdfp.clone(),
+            vec![
+                seed(1, 4996.0, true),
+                seed(2, 4500.0, true),
+                seed(3, 4800.0, true),
+                seed(4, 4732.0, true),
+                seed(5, 9999.0, false),
+            ],
+        );
+        // DDPG lacks seed 4: three pairs, and VDFP is higher on two.
+        rows.insert(ddpg.clone(), vec![seed(1, 4000.0, true), seed(2, 4600.0, true), seed(3, 4700.0, true)]);
+        let panels = BTreeMap::from([(panel.clone(), rows)]);
+        let order = vec![(panel.clone(), vdfp.clone()), (panel.clone(), ddpg.clone())];
+        let published_rows: BTreeMap<Row, &'static Published> =
+            order.iter().map(|(p, s)| ((p.clone(), s.clone()), published("main", p, s).expect("published"))).collect();
+        let (md, csv) = comparisons(&order, &panels, &published_rows);
+        // scipy.stats.ttest_ind_from_stats against the authors' 6648, 5634, 4972, 6632, 5141: t = -2.818, p = 0.0405.
+        let row = md.lines().find(|l| l.starts_with("| HalfCheetah-v5 | VDFP (authors' code) | 4 |")).expect(&md);
+        assert!(row.contains("4757 ± 205") && row.contains("5805 ± 800") && row.contains("| -2.82 |"), "{row}");
+        assert!(row.contains("| 0.040 |") && row.contains("(n<5)"), "{row}");
+        // Differences +996, -100, +100 of 8 sign patterns: sums >= 996 are 1196, 996, 996 -> 3/8.
+        let ordering = md.lines().find(|l| l.contains("| DDPG | 3 | 2 of 3 |")).expect(&md);
+        assert!(ordering.contains("| 332 | 0.375 |"), "{ordering}");
+        assert!(csv.contains("paired_permutation,DDPG,3,332.0,,,,,,0.3750,2"), "{csv}");
+        assert!(!md.contains("9999") && !md.contains("NaN"), "{md}");
     }
 }
