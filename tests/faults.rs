@@ -350,9 +350,11 @@ fn configs_that_would_crash_are_clear_errors_or_waits() {
     );
     assert!(!ok && err.contains("reset_noise_scale") && !err.contains("panicked"), "{err}");
     let (ok, _, err) =
-        vdfp(&["train", "--device", "cpu", "--set", "vdfp.batch_size=100000000", "--set", &run_dir], &[]);
+        vdfp(&["train", "--device", "cpu", "--set", "vdfp.replay_windows=1000000000", "--set", &run_dir], &[]);
     assert!(
-        !ok && err.contains("vdfp.batch_size = 100000000") && err.contains("GiB") && err.contains("memory available"),
+        !ok && err.contains("vdfp.replay_windows = 1000000000")
+            && err.contains("GiB")
+            && err.contains("memory available"),
         "{err}"
     );
     let (ok, _, err) = vdfp(&["bench", "train", "--seconds", "-1"], &[]);
@@ -873,6 +875,25 @@ fn errors_name_their_cause() {
         &[],
     );
     assert!(!ok && err.contains("env.params.max_episode_steps = 2000000000"), "{err}");
+    // Sizes no machine holds are refused by name, never as a wrapped size or a panic.
+    for set in [
+        "vdfp.batch_size=1000000000000000000",
+        "vdfp.batch_size=10000000000000000",
+        "vdfp.actor_hidden=[1000000000000000000]",
+    ] {
+        let (ok, _, err) = vdfp(&[&args[..], &["--set", set]].concat(), &[]);
+        let key = set.split('=').next().unwrap();
+        assert!(!ok && err.contains(key) && err.contains("262144") && !err.contains("panicked"), "{set}: {err}");
+    }
+    // The largest sizes allowed give a memory refusal whose total is at least its largest tensor.
+    let huge = ["--set", "vdfp.batch_size=262144", "--set", "vdfp.window=262144", "--set", "vdfp.lstm_hidden=262144"];
+    let (ok, _, err) = vdfp(&[&args[..], &huge[..]].concat(), &[]);
+    assert!(!ok && !err.contains("panicked"), "{err}");
+    let gib = |text: &str| -> f64 { text.trim().trim_end_matches(" GiB").trim_end_matches(',').parse().unwrap() };
+    let total = gib(err.split("tensors need ").nth(1).unwrap().split(", more than").next().unwrap());
+    let largest = err.split("the largest are ").nth(1).unwrap().split(", ").next().unwrap();
+    let largest = gib(largest.split_once(' ').unwrap().1);
+    assert!(total >= largest, "total {total} GiB below the largest tensor's {largest} GiB: {err}");
 }
 
 #[test]

@@ -79,15 +79,15 @@ impl DdpgConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
         check::positive("ddpg", &[("lr_actor", self.lr_actor), ("lr_critic", self.lr_critic)])?;
         check::unit_interval("ddpg", &[("tau", self.tau), ("gamma", self.gamma)])?;
-        check::at_least_one(
+        check::counts(
             "ddpg",
             &[
                 ("batch_size", self.batch_size),
-                ("replay_size", self.replay_size),
                 ("critic_hidden", self.critic_hidden),
                 ("critic_state_hidden", self.critic_state_hidden),
             ],
         )?;
+        check::buffers("ddpg", &[("replay_size", self.replay_size)])?;
         check::widths("ddpg", &[("actor_hidden", &self.actor_hidden)])?;
         check::non_negative("ddpg", &[("exploration_noise", self.exploration_noise)])
     }

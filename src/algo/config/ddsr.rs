@@ -60,14 +60,8 @@ impl DdsrConfig {
             ],
         )?;
         check::unit_interval("ddsr", &[("tau", self.tau), ("gamma", self.gamma)])?;
-        check::at_least_one(
-            "ddsr",
-            &[
-                ("batch_size", self.batch_size),
-                ("replay_size", self.replay_size),
-                ("representation_dim", self.representation_dim),
-            ],
-        )?;
+        check::counts("ddsr", &[("batch_size", self.batch_size), ("representation_dim", self.representation_dim)])?;
+        check::buffers("ddsr", &[("replay_size", self.replay_size)])?;
         check::widths(
             "ddsr",
             &[

@@ -54,19 +54,37 @@ pub mod check {
         }
     }
 
-    /// Every count at least 1.
-    pub fn at_least_one(section: &str, pairs: &[(&str, usize)]) -> Result<(), String> {
-        match pairs.iter().find(|(_, v)| *v == 0) {
-            Some((key, _)) => Err(format!("{section}.{key} must be at least 1")),
+    /// The largest count, layer width, batch or window (2^18). A tensor's
+    /// length is a product of at most four sizes (batch x window x 4 x width
+    /// in the LSTM), so with this bound every length and their sum fit in
+    /// 64 bits and the memory check sees true sizes, never wrapped ones.
+    pub const MAX_COUNT: usize = 1 << 18;
+    /// The largest replay buffer or rollout, in steps or windows (2^32).
+    pub const MAX_BUFFER: usize = 1 << 32;
+
+    /// Every count in 1..=[`MAX_COUNT`].
+    pub fn counts(section: &str, pairs: &[(&str, usize)]) -> Result<(), String> {
+        within(section, pairs, MAX_COUNT)
+    }
+
+    /// Every buffer size in 1..=[`MAX_BUFFER`].
+    pub fn buffers(section: &str, pairs: &[(&str, usize)]) -> Result<(), String> {
+        within(section, pairs, MAX_BUFFER)
+    }
+
+    fn within(section: &str, pairs: &[(&str, usize)], max: usize) -> Result<(), String> {
+        match pairs.iter().find(|(_, v)| *v == 0 || *v > max) {
+            Some((key, 0)) => Err(format!("{section}.{key} must be at least 1")),
+            Some((key, v)) => Err(format!("{section}.{key} = {v} is more than the largest supported, {max}")),
             None => Ok(()),
         }
     }
 
-    /// Every list of layer widths non-empty, every width at least 1.
+    /// Every list of layer widths non-empty, every width in 1..=[`MAX_COUNT`].
     pub fn widths(section: &str, pairs: &[(&str, &[usize])]) -> Result<(), String> {
-        match pairs.iter().find(|(_, w)| w.is_empty() || w.contains(&0)) {
+        match pairs.iter().find(|(_, w)| w.is_empty() || w.iter().any(|&n| n == 0 || n > MAX_COUNT)) {
             Some((key, w)) => {
-                Err(format!("{section}.{key} must list at least one layer width, each at least 1, got {w:?}"))
+                Err(format!("{section}.{key} must list at least one layer width, each 1 to {MAX_COUNT}, got {w:?}"))
             }
             None => Ok(()),
         }

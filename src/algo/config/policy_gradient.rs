@@ -69,7 +69,7 @@ impl PolicyGradientConfig {
         if !(self.clip > 0.0) {
             return Err(format!("{algo}.clip must be positive (inf: no clipping), got {}", self.clip));
         }
-        check::at_least_one(
+        check::counts(
             algo,
             &[
                 ("batch_size", self.batch_size),
@@ -78,6 +78,7 @@ impl PolicyGradientConfig {
                 ("episodes_per_update", self.episodes_per_update as usize),
             ],
         )?;
+        check::buffers(algo, &[("min_steps_per_update", self.min_steps_per_update)])?;
         check::widths(algo, &[("actor_hidden", &self.actor_hidden), ("critic_hidden", &self.critic_hidden)])?;
         if self.min_steps_per_update < self.batch_size {
             return Err(format!(

@@ -61,7 +61,8 @@ impl SacConfig {
             ],
         )?;
         check::unit_interval("sac", &[("tau", self.tau), ("gamma", self.gamma)])?;
-        check::at_least_one("sac", &[("batch_size", self.batch_size), ("replay_size", self.replay_size)])?;
+        check::counts("sac", &[("batch_size", self.batch_size)])?;
+        check::buffers("sac", &[("replay_size", self.replay_size)])?;
         check::widths("sac", &[("actor_hidden", &self.actor_hidden), ("critic_hidden", &self.critic_hidden)])?;
         if !(self.log_std_min.is_finite() && self.log_std_max.is_finite() && self.log_std_min < self.log_std_max) {
             return Err(format!(

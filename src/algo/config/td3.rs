@@ -57,14 +57,8 @@ impl Td3Config {
             ],
         )?;
         check::unit_interval("td3", &[("tau", self.tau), ("gamma", self.gamma)])?;
-        check::at_least_one(
-            "td3",
-            &[
-                ("batch_size", self.batch_size),
-                ("replay_size", self.replay_size),
-                ("policy_delay", self.policy_delay as usize),
-            ],
-        )?;
+        check::counts("td3", &[("batch_size", self.batch_size), ("policy_delay", self.policy_delay as usize)])?;
+        check::buffers("td3", &[("replay_size", self.replay_size)])?;
         check::widths("td3", &[("actor_hidden", &self.actor_hidden), ("critic_hidden", &self.critic_hidden)])?;
         check::non_negative("td3", &[("exploration_noise", self.exploration_noise)])
     }

@@ -219,24 +219,24 @@ impl VdfpConfig {
         if self.min_window >= self.window.max(1000) {
             return Err("vdfp.min_window must be shorter than an episode".into());
         }
-        check::at_least_one(
+        check::counts(
             "vdfp",
             &[
                 ("batch_size", self.batch_size),
+                ("window", self.window),
                 ("code_size", self.code_size),
                 ("latent_size", self.latent_size),
-                ("replay_windows", self.replay_windows),
             ],
         )?;
+        check::buffers("vdfp", &[("replay_windows", self.replay_windows)])?;
         if self.conv_heights.len() != self.conv_filters.len()
             || self.conv_heights.is_empty()
-            || self.conv_heights.contains(&0)
-            || self.conv_filters.contains(&0)
+            || self.conv_heights.iter().chain(&self.conv_filters).any(|&n| n == 0 || n > check::MAX_COUNT)
         {
-            return Err(
-                "vdfp.conv_heights and vdfp.conv_filters must be non-empty lists of positive numbers of equal length"
-                    .into(),
-            );
+            return Err(format!(
+                "vdfp.conv_heights and vdfp.conv_filters must be non-empty lists of equal length, each number 1 to {}",
+                check::MAX_COUNT
+            ));
         }
         if !(0.0..1.0).contains(&self.dropout_rate) {
             return Err(format!("vdfp.dropout_rate must be in [0, 1), got {}", self.dropout_rate));
@@ -259,7 +259,7 @@ impl VdfpConfig {
             return Err("vdfp.pretrain_return_every and vdfp.return_every must be at least 1".into());
         }
         // Layer widths: a zero-wide layer is an error naming its key, never a panic inside a kernel.
-        check::at_least_one(
+        check::counts(
             "vdfp",
             &[
                 ("encoder_width", self.encoder_width),
