@@ -156,10 +156,18 @@ fn a_users_two_by_two_grid_with_two_seeds_runs_resumes_refuses_changes_and_repor
     let (_, listed, _) = vdfp(&["sweep", grid.to_str().unwrap(), "--out", on_slurm.to_str().unwrap(), "--list"]);
     assert_eq!(listed.matches("Finished").count(), 1, "array task 5 ran its run:\n{listed}");
 
-    // The grid file changed under a started sweep: refused, nothing run.
-    std::fs::write(&grid, text.replace("[16, 32]", "[16, 64]")).unwrap();
+    // A comment and a third seed added to the grid of a started sweep: only the new seed's runs run.
+    let grown = format!("# three seeds now\n{}", text.replace("seeds = [1, 2]", "seeds = [1, 2, 3]"));
+    std::fs::write(&grid, &grown).unwrap();
+    let (ok, said, err) = vdfp(&args);
+    assert!(ok && said.contains("4 of 12 runs to do"), "{said}{err}");
+    // A run's settings changed, or a run taken away, under a started sweep: refused, nothing run.
+    std::fs::write(&grid, grown.replace("total_steps = 400", "total_steps = 500")).unwrap();
     let (ok, _, err) = vdfp(&args);
-    assert!(!ok && err.contains("another version of the grid file"), "{err}");
+    assert!(!ok && err.contains("another version of the grid file") && err.contains("other settings"), "{err}");
+    std::fs::write(&grid, grown.replace("[16, 32]", "[16, 64]")).unwrap();
+    let (ok, _, err) = vdfp(&args);
+    assert!(!ok && err.contains("another version of the grid file") && err.contains("does not"), "{err}");
     // A misspelt key names the nearest one before anything runs.
     let bad = dir.join("bad.toml");
     std::fs::write(&bad, format!("base = {TINY_CONFIG:?}\n[grid]\nddpg.lr_actr = [1e-4, 3e-4]\n")).unwrap();

@@ -23,8 +23,13 @@ use super::RunSpec;
 /// A grid file's runs, in order: grid keys in alphabetical order (the first
 /// varies slowest), then the seeds.
 pub fn grid(path: &Path) -> Result<Vec<RunSpec>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    grid_from_text(path, &text)
+}
+
+/// The runs of grid file `path` had it held `text` (its base read relative to `path`).
+pub fn grid_from_text(path: &Path, text: &str) -> Result<Vec<RunSpec>, String> {
     let shown = path.display();
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{shown}: {e}"))?;
     let table: toml::Table =
         text.parse().map_err(|e: toml::de::Error| format!("{shown}: not valid TOML: {}", e.message()))?;
     const KEYS: [&str; 4] = ["base", "seeds", "set", "grid"];

@@ -180,20 +180,30 @@ impl Sweep {
                     suite_name
                 );
             }
-            if found.grid_text != info.grid_text {
+            if found.version != info.version {
                 bail!(
-                    "{} was started from another version of the grid file {suite_name}: use another --out folder, or restore the file",
-                    dir.display()
-                );
-            }
-            if found.version != info.version || found.runs != info.runs {
-                bail!(
-                    "{} was written by vdfp-gpu {} whose suite {:?} had other runs; this is {}: use another --out folder",
+                    "{} was written by vdfp-gpu {}; this is {}: use another --out folder",
                     dir.display(),
                     found.version,
-                    found.suite,
                     info.version
                 );
+            }
+            if found.grid_text != info.grid_text || found.runs != info.runs {
+                // The suite or grid grew (a new series, more seeds or values): fine as long as
+                // every run already in the folder is still there with the settings it started with.
+                let earlier = match (&source, &found.grid_text) {
+                    (SweepSource::Grid(grid_path), Some(text)) => Some(
+                        grid::grid_from_text(grid_path, text)
+                            .map_err(|e| anyhow::anyhow!("the grid this sweep started from: {e}"))?,
+                    ),
+                    _ => None,
+                };
+                let what = match &source {
+                    SweepSource::Grid(_) => format!("the grid file {suite_name}"),
+                    SweepSource::Suite { .. } => format!("suite {suite_name}"),
+                };
+                only_runs_added(dir, &what, &found.runs, earlier.as_deref(), &runs)?;
+                crate::run::atomic_write(&path, serde_json::to_string_pretty(&info)?.as_bytes())?;
             }
         } else {
             std::fs::create_dir_all(dir).with_context(|| format!("creating the sweep folder {}", dir.display()))?;
@@ -663,6 +673,37 @@ fn signal_stop(child: &Child) {
     }
     #[cfg(not(unix))]
     let _ = child;
+}
+
+/// Refuses a suite or grid that changed under a started sweep other than by
+/// adding runs: each run the folder was made with (`before`, with its specs
+/// where the grid's old text gives them) must still be in `now`, unchanged.
+fn only_runs_added(
+    dir: &Path,
+    source: &str,
+    before: &[String],
+    before_specs: Option<&[RunSpec]>,
+    now: &[RunSpec],
+) -> Result<()> {
+    let restore = "use another --out folder, or restore the file (adding seeds, values or series is fine)";
+    for name in before {
+        let Some(spec) = now.iter().find(|r| &r.name == name) else {
+            bail!(
+                "{} was started from another version of {source}, which had run {name}; this one does not: {restore}",
+                dir.display()
+            );
+        };
+        let earlier = before_specs.and_then(|specs| specs.iter().find(|r| &r.name == name));
+        if let Some(earlier) = earlier
+            && (earlier.sets != spec.sets || earlier.base != spec.base || earlier.seed != spec.seed)
+        {
+            bail!(
+                "{} was started from another version of {source}: its run {name} would now have other settings; {restore}",
+                dir.display()
+            );
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
