@@ -3,12 +3,15 @@
 # packages if needed, starts a single-node cluster on this machine (munge,
 # slurmctld, slurmd; ProctrackType=proctrack/linuxproc, TaskPlugin=task/none),
 # submits the smoke suite's quick form as one job array, waits for it, checks
-# that every run finished and that `vdfp-gpu report` reads them, then stops
-# the daemons. Needs root (it writes /etc/slurm/slurm.conf). Called by
+# that every run finished and that `vdfp-gpu report` reads them; then runs a
+# job into its time limit (held at a step until Slurm's warning signal) and
+# checks that it checkpointed there and that its resubmission finishes with
+# the same bits as an uninterrupted run; then stops the daemons. Needs root (it writes /etc/slurm/slurm.conf). Called by
 # scripts/test.sh when VDFP_SLURM_CHECK=1 (as .ci/run does).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-BIN="$ROOT/target/release/vdfp-gpu"
+# VDFP_BIN: another build to check (default: this checkout's release build).
+BIN="${VDFP_BIN:-$ROOT/target/release/vdfp-gpu}"
 log() { printf '[slurm-check] %s\n' "$*"; }
 die() { printf '[slurm-check] error: %s\n' "$*" >&2; exit 1; }
 
@@ -84,3 +87,37 @@ unfinished=$("$BIN" sweep smoke --quick --out "$out" --list | grep -vc Finished 
 grep -q "| InvertedPendulum-v5 | PPO | 2 |" "$out/report/results.md" || die "the report lacks the runs"
 ls "$out"/logs/slurm-*.log >/dev/null || die "no Slurm task logs"
 log "ok: every array task ran its run; report in $out/report"
+
+# The time limit: a run held at step 1000 (VDFP_PAUSE_AT_STEP) until Slurm's
+# warning signal, 120 s before a 3-minute limit, must checkpoint there; its
+# resubmission must resume and end with the bits of a run never interrupted.
+limit=$(mktemp -d /tmp/vdfp-slurm-limit.XXXXXX)
+cat > "$limit/limit.toml" <<GRID
+base = "$ROOT/configs/tiny.toml"
+seeds = [1]
+[set]
+algo = "ddpg"
+total_steps = 3000
+ddpg.random_steps = 500
+run.checkpoint_every = 1000
+GRID
+log "a job held at step 1000 runs into its 3-minute time limit"
+VDFP_PAUSE_AT_STEP=1000 "$BIN" sweep "$limit/limit.toml" --out "$limit/slurm" --device cpu --slurm --time 00:03:00 --wait || true
+listed=$("$BIN" sweep "$limit/limit.toml" --out "$limit/slurm" --list)
+echo "$listed" | grep -q "Interrupted" || { echo "$listed"; cat "$limit"/slurm/logs/* || true; die "the time-limited run did not checkpoint on Slurm's warning signal"; }
+run_folder() { find "$1/runs" -mindepth 2 -maxdepth 2 -type d | head -1; }
+grep -q "paused at step 1000" "$limit"/slurm/logs/*.log || die "the run never reached step 1000"
+log "checkpointed at the warning signal: $(echo "$listed" | tail -1 | tr -s ' ')"
+env -u VDFP_PAUSE_AT_STEP "$BIN" sweep "$limit/limit.toml" --out "$limit/slurm" --device cpu --slurm --time 00:10:00 --wait
+"$BIN" sweep "$limit/limit.toml" --out "$limit/slurm" --list | grep -q Finished || die "the resubmitted run did not finish"
+"$BIN" sweep "$limit/limit.toml" --out "$limit/reference" --device cpu >/dev/null
+resumed=$(run_folder "$limit/slurm")
+reference=$(run_folder "$limit/reference")
+grep -q '"kind": "resume"' "$resumed/run.json" || die "run.json records no resume"
+# Every logged value but the throughput and wall-clock columns (the last two), and every evaluation.
+cmp <(cut -d, -f1-7 "$resumed/metrics.csv") <(cut -d, -f1-7 "$reference/metrics.csv") || die "the resumed run's metrics differ from an uninterrupted run's"
+cmp "$resumed/eval.csv" "$reference/eval.csv" || die "the resumed run's evaluations differ from an uninterrupted run's"
+"$BIN" export "$resumed" --onnx "$limit/resumed.onnx" >/dev/null
+"$BIN" export "$reference" --onnx "$limit/reference.onnx" >/dev/null
+cmp "$limit/resumed.onnx" "$limit/reference.onnx" || die "the resumed run's final actor differs from an uninterrupted run's"
+log "ok: the time-limited job checkpointed at its warning signal, and its resubmission ended with the uninterrupted run's bits"
