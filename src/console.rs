@@ -8,6 +8,7 @@
 //! standard error; both take `format!` arguments and add the newline.
 
 use std::io::Write;
+use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Whether a failed write has been reported already.
@@ -24,11 +25,28 @@ pub fn out(text: &str) {
     }
 }
 
+/// The progress bar standard error's lines are drawn beside, if one is shown.
+static BAR: Mutex<Option<indicatif::ProgressBar>> = Mutex::new(None);
+
+/// Lines written to standard error while `bar` is shown go above it (the bar
+/// is cleared, the line written, the bar drawn again), so no stale copy of
+/// the bar is left in the terminal; `None` when the bar is gone.
+pub fn draw_beside(bar: Option<indicatif::ProgressBar>) {
+    *BAR.lock().unwrap_or_else(|e| e.into_inner()) = bar;
+}
+
 /// Writes `text` to standard error; a failure is ignored (there is nowhere left to report it).
 pub fn err(text: &str) {
-    let mut stderr = std::io::stderr().lock();
-    if stderr.write_all(text.as_bytes()).and_then(|()| stderr.flush()).is_err() {
-        WARNED.store(true, Ordering::SeqCst);
+    let write = || {
+        let mut stderr = std::io::stderr().lock();
+        if stderr.write_all(text.as_bytes()).and_then(|()| stderr.flush()).is_err() {
+            WARNED.store(true, Ordering::SeqCst);
+        }
+    };
+    let bar = BAR.lock().unwrap_or_else(|e| e.into_inner()).clone();
+    match bar {
+        Some(bar) => bar.suspend(write),
+        None => write(),
     }
 }
 

@@ -118,10 +118,14 @@ pub fn train(options: &TrainOptions) -> Result<()> {
     let draw_bar = progress && std::io::stderr().is_terminal();
     let bar = if draw_bar { indicatif::ProgressBar::new(config.total_steps) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {msg}  ETA {eta}")
+        // The ETA is ours (in the message): indicatif's would count a resumed run's earlier steps as this run's.
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {msg}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar.set_position(trainer.step());
+    if draw_bar {
+        crate::console::draw_beside(Some(bar.clone()));
+    }
     crate::note!(
         "training {} with {} from step {} to {} ({} steps to go)",
         config.env.task,
@@ -133,35 +137,31 @@ pub fn train(options: &TrainOptions) -> Result<()> {
     let to_go = config.total_steps.saturating_sub(trainer.step());
     // Estimates run to total_steps; with a stop return training may end sooner.
     let bound = if config.run.stop_at_return.is_some() { "at most " } else { "" };
-    // A resumed run estimates from its own last logged rate; a new one once it has run a little.
-    let past_rate = last_logged_rate(&run.metrics_path());
-    match past_rate {
-        Some(rate) if to_go > 0 => {
-            crate::note!(
-                "estimated time: {bound}{} (at the {rate:.0} steps/s this run last logged)",
-                duration_text(to_go as f64 / rate)
-            )
-        }
-        _ if to_go > 0 => crate::note!("estimated time: printed after the first 1% of the steps"),
-        _ => {}
+    if to_go > 0 {
+        crate::note!("estimated time: printed once training has run 1% of the steps to go, past any random phase");
     }
-    let (first_step, estimate_after) = (trainer.step(), (to_go / 100).max(100));
-    let mut estimated = past_rate.is_some();
+    let mut eta = Eta::new((to_go / 100).max(100));
+    let mut estimated = false;
     let mut last_line = std::time::Instant::now();
     let mut last_eval_shown = None;
     let result = trainer.train(&run, &stop, |p| {
-        if !estimated && p.step - first_step >= estimate_after && p.step < p.total {
+        let left = eta.observe(p);
+        if let Some(left) = left
+            && !estimated
+            && p.step < p.total
+        {
             estimated = true;
-            let left = (p.total - p.step) as f64 / p.steps_per_second.max(1e-9);
             crate::note!(
-                "estimated time to go: {bound}{} (at {:.0} steps/s so far)",
+                "estimated time to go at step {}: {bound}{} (at {:.0} steps/s while training)",
+                p.step,
                 duration_text(left),
-                p.steps_per_second
+                eta.rate().unwrap_or(0.0)
             );
         }
+        let left = left.map_or_else(|| "-".to_string(), |l| format!("{bound}{}", duration_text(l)));
         let fmt = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "-".into());
         let msg = format!(
-            "{} | {:.0} steps/s | return latest {} mean(100) {}",
+            "{} | {:.0} steps/s | return latest {} mean(100) {} | ETA {left}",
             p.phase,
             p.steps_per_second,
             fmt(p.latest_return),
@@ -180,10 +180,10 @@ pub fn train(options: &TrainOptions) -> Result<()> {
         }
         if last_line.elapsed().as_secs_f64() >= progress_every {
             last_line = std::time::Instant::now();
-            let left = p.total.saturating_sub(p.step) as f64 / p.steps_per_second.max(1e-9);
-            crate::note!("step {}/{}: {msg} | ETA {bound}{}", p.step, p.total, duration_text(left));
+            crate::note!("step {}/{}: {msg}", p.step, p.total);
         }
     });
+    crate::console::draw_beside(None);
     bar.finish_and_clear();
     finish(result, &run, &resume_hint)
 }
@@ -490,13 +490,42 @@ pub(crate) fn open_for_resume(
     Ok((run, config, ckpt, lock))
 }
 
-/// The `charts/SPS` of a run's last `metrics.csv` row, if there is one.
-fn last_logged_rate(metrics: &Path) -> Option<f64> {
-    let text = std::fs::read_to_string(metrics).ok()?;
-    let mut lines = text.lines();
-    let col = lines.next()?.split(',').position(|h| h == "charts/SPS")?;
-    let rate: f64 = lines.last()?.split(',').nth(col)?.parse().ok()?;
-    (rate.is_finite() && rate > 0.0).then_some(rate)
+/// The time to go, from the rate of the agent's learning phase (`"train"`)
+/// as this process runs it: random collection and pre-training run at other
+/// speeds (collection many times faster), and a resumed run's steps before
+/// its resume are not this process's.
+struct Eta {
+    /// (step, time) of the first learning step this process saw.
+    start: Option<(u64, std::time::Instant)>,
+    /// Learning steps to measure before estimating.
+    min_steps: u64,
+    rate: Option<f64>,
+}
+
+impl Eta {
+    fn new(min_steps: u64) -> Self {
+        Eta { start: None, min_steps, rate: None }
+    }
+
+    /// Seconds to go after this report; None until `min_steps` learning steps have run.
+    fn observe(&mut self, p: &Progress) -> Option<f64> {
+        if p.phase != "train" {
+            return None;
+        }
+        let (first, since) = *self.start.get_or_insert((p.step, std::time::Instant::now()));
+        let done = p.step.saturating_sub(first);
+        if done < self.min_steps {
+            return None;
+        }
+        let rate = done as f64 / since.elapsed().as_secs_f64().max(1e-9);
+        self.rate = Some(rate);
+        Some(p.total.saturating_sub(p.step) as f64 / rate)
+    }
+
+    /// Learning steps per second so far.
+    fn rate(&self) -> Option<f64> {
+        self.rate
+    }
 }
 
 /// Seconds as `1h02m`, `3m05s` or `12s`.
@@ -588,8 +617,17 @@ pub fn eval(
         None => trainer.evaluate(episodes)?,
         Some((file, options)) => {
             let (kind, params) = config.task()?;
+            let most = episodes as u64 * params.max_episode_steps as u64;
             let mut recorder = crate::video::Recorder::new(kind, params, file, options)?;
+            crate::note!("rendering {episodes} episodes to {} (at most {most} frames)", file.display());
+            // Rendering takes a while (tens of seconds for 1000 frames): a line every few seconds says how far it is.
+            let (mut frames, mut last_line) = (0u64, std::time::Instant::now());
             let result = trainer.evaluate_watched(episodes, &mut |task| {
+                frames += 1;
+                if last_line.elapsed().as_secs_f64() >= 5.0 {
+                    last_line = std::time::Instant::now();
+                    crate::note!("rendering: {frames} of at most {most} frames");
+                }
                 recorder.frame(task).map_err(|e| crate::algo::trainer::TrainError::Watch(format!("{e:#}")))
             })?;
             let frames = recorder.finish()?;

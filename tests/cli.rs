@@ -200,6 +200,8 @@ fn a_redirected_run_logs_progress_lines() {
         "--set",
         "run.eval_every=1000",
         "--set",
+        "ddpg.random_steps=1000",
+        "--set",
         &run_dir,
         "--progress-every",
         "0.05",
@@ -207,14 +209,19 @@ fn a_redirected_run_logs_progress_lines() {
     let (ok, _, err) = vdfp(&args);
     assert!(ok, "{err}");
     assert!(err.contains("training InvertedPendulum-v5 with ddpg from step 0 to 3000"), "{err}");
-    assert!(err.contains("estimated time to go: ") && err.contains("steps/s so far"), "{err}");
+    // The estimate measures the learning phase only: random collection runs many times faster.
+    let estimated_at = |err: &str| -> u64 {
+        let line = err.lines().find(|l| l.starts_with("estimated time to go at step ")).expect(err);
+        line.trim_start_matches("estimated time to go at step ").split(':').next().unwrap().parse().unwrap()
+    };
+    assert!(estimated_at(&err) >= 1100 && err.contains("steps/s while training"), "{err}");
     assert_eq!(err.matches(": evaluation ").count(), 3, "a line per evaluation:\n{err}");
     assert!(
         err.lines().filter(|l| l.contains("steps/s") && l.contains("ETA")).count() >= 2,
         "timed progress lines:\n{err}"
     );
     // quick.toml stops at an evaluation of 950, so the estimates are bounds.
-    assert!(err.contains("estimated time to go: at most "), "{err}");
+    assert!(err.contains("estimated time to go at step ") && err.contains(": at most "), "{err}");
     assert!(err.lines().filter(|l| l.contains("| ETA at most ")).count() >= 2, "timed progress lines:\n{err}");
     // Without a stop return (the embedded default) they are not.
     let unbounded: Vec<&str> = args
@@ -225,7 +232,20 @@ fn a_redirected_run_logs_progress_lines() {
         .collect();
     let (ok, _, err) = vdfp(&unbounded);
     assert!(ok, "{err}");
-    assert!(err.contains("estimated time to go: ") && !err.contains("at most"), "{err}");
+    assert!(err.contains("estimated time to go at step ") && !err.contains("at most"), "{err}");
+    // A resumed run measures its own steps, not those before its resume (which took no time in this process).
+    let resumed = std::env::temp_dir().join(format!("vdfp-cli-progress-resume-{}", std::process::id()));
+    let resumed_dir = format!("run.dir=\"{}\"", resumed.display());
+    let first: Vec<&str> = unbounded.iter().map(|&a| if a == run_dir { resumed_dir.as_str() } else { a }).collect();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_vdfp-gpu")).args(&first).env("VDFP_STOP_AFTER_STEP", "2000").output().unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let folder = std::fs::read_dir(&resumed).unwrap().map(|e| e.unwrap().path()).find(|p| p.is_dir()).unwrap();
+    let (ok, _, err) =
+        vdfp(&["train", "--resume", folder.to_str().unwrap(), "--device", "cpu", "--progress-every", "0.05"]);
+    assert!(ok && err.contains("from step 200"), "{err}");
+    assert!(estimated_at(&err) >= 2100, "{err}");
+    let _ = std::fs::remove_dir_all(&resumed);
 }
 
 /// docs/configuration.md lists every key with its default, as `--print-config` prints them.

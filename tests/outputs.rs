@@ -327,7 +327,7 @@ fn an_evaluation_video_decodes_in_imageio_and_moves() {
             "--height",
             h,
         ]);
-        assert!(ok, "{err}");
+        assert!(ok && err.contains("rendering 2 episodes to"), "a progress line before the frames: {err}");
         // One frame after each reset and each step.
         let frames: &str =
             said.split("wrote ").nth(1).and_then(|s| s.split(" (").nth(1)).unwrap().split(' ').next().unwrap();
