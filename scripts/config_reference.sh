@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Writes docs/configuration.md: every config key with its default, as
-# `vdfp-gpu train --print-config` prints it (tests/cli.rs checks the file
-# is current).
+# Writes docs/configuration.md: every config key with its default and what
+# it means, as `vdfp-gpu train --print-config --explain` prints it (the
+# meanings are the doc comments of the config structs; tests/cli.rs checks
+# the file is current).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 BIN="${VDFP_GPU:-target/release/vdfp-gpu}"
@@ -22,20 +23,17 @@ checkpoints. What each algorithm's settings mean: [algorithms.md](algorithms.md)
 `preset = "authors"` changes the defaults of the settings in which the
 authors' code differs from the paper (listed in algorithms.md, "Two
 presets"); keys you set yourself still win over it.
-Three keys are left out below because they are unset by default:
-`seeds = [1, 2, 3]` trains those seeds at once in one process, as
-`train --seeds` does ([training.md](training.md)); `run.stop_at_return =
-950.0` ends training at the first evaluation whose mean return reaches it,
-and the run then counts as finished (`configs/quick.toml` uses it); and
-`sac.target_entropy` replaces SAC's default entropy target of minus the
-action dimensions.
+Above each key is what it means, with its valid range and units; keys
+that are unset by default (`seeds`, each task setting of `[env.params]`,
+`run.stop_at_return`, `sac.target_entropy`) are listed as comments at the
+end of their section.
 
-Every key and its default (`vdfp-gpu train --print-config`; regenerate
-this page with `bash scripts/config_reference.sh`):
+Every key and its default (`vdfp-gpu train --print-config --explain`;
+regenerate this page with `bash scripts/config_reference.sh`):
 
 ```toml
 HEAD
-    "$BIN" train --print-config
+    "$BIN" train --print-config --explain
     echo '```'
 } > docs/configuration.md
 echo "wrote docs/configuration.md"

@@ -56,6 +56,9 @@ pub enum Command {
         /// Print the resolved config and exit.
         #[arg(long)]
         print_config: bool,
+        /// With --print-config: each key's meaning, valid range and units above it, and the unset keys.
+        #[arg(long, requires = "print_config")]
+        explain: bool,
         /// No progress bar: plain progress lines instead (as whenever standard error is not a terminal).
         #[arg(long)]
         no_progress: bool,
@@ -328,6 +331,7 @@ pub fn run(cli: Cli) -> Result<()> {
             resume,
             algo,
             print_config,
+            explain,
             no_progress,
             progress_every,
             seeds,
@@ -343,6 +347,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 sets: &sets,
                 resume: resume.as_deref(),
                 print_config,
+                explain,
                 progress: !no_progress,
                 progress_every,
                 seeds: seeds.as_deref(),

@@ -20,19 +20,21 @@ pub const DEFAULT_CONFIG: &str = include_str!("../configs/default.toml");
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
-    /// Algorithm name (`vdfp`).
+    /// Algorithm: vdfp, ddpg, ddsr, td3, sac, ppo or a2c; its own section holds its settings.
     pub algo: String,
     /// `standard` (the paper's text and each algorithm's usual form) or
     /// `authors` (the settings in which the VDFP authors' code differs:
     /// [`authors_preset`]). A preset only changes defaults: any key a config
     /// file or `--set` gives explicitly wins over it.
     pub preset: Preset,
+    /// The run's seed: network initialisation, exploration, batches and the task's start states all
+    /// derive from it.
     pub seed: u64,
     /// Seeds to train at once in one process (`train --seeds`); empty: one
     /// run of `seed`. Left out of a run's own `config.toml`.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub seeds: Vec<u64>,
-    /// Env steps in all (collection and pre-training count).
+    /// Env steps in all, collection and pre-training included (at least 1).
     pub total_steps: u64,
     pub env: EnvConfig,
     pub vdfp: VdfpConfig,
@@ -107,6 +109,8 @@ update_order = "actor_first"
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EnvConfig {
+    /// The Gymnasium v5 task: HalfCheetah-v5, Walker2d-v5, Hopper-v5, InvertedPendulum-v5 or
+    /// InvertedDoublePendulum-v5.
     pub task: String,
     /// `none`, `sum:D` (setting 1) or `lag:D` (setting 2).
     pub delay: RewardDelay,
@@ -118,10 +122,12 @@ pub struct EnvConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunSettings {
-    /// Parent folder of run folders.
+    /// Parent folder of run folders (relative to the working directory); each run makes
+    /// `DIR/<task>__<algo>__<seed>__<time>`.
     pub dir: String,
-    /// Evaluate every this many env steps (0: never).
+    /// Evaluate the deterministic policy every this many env steps (0: never).
     pub eval_every: u64,
+    /// Deterministic episodes per evaluation, 1 to 1000 (run 64 at a time).
     pub eval_episodes: u32,
     /// Checkpoint at the first episode end after every this many env steps (0: only at the end).
     pub checkpoint_every: u64,
@@ -344,6 +350,95 @@ impl RunConfig {
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("configs serialise")
     }
+
+    /// [`to_toml`](Self::to_toml) with each key's meaning above it as `#`
+    /// lines (its doc comment), and each section's keys that are unset
+    /// (left out of `to_toml`) listed as comments at its end:
+    /// `train --print-config --explain`, and docs/configuration.md.
+    pub fn to_explained_toml(&self) -> String {
+        let text = self.to_toml();
+        let headers: Vec<&str> =
+            text.lines().filter_map(|l| l.strip_prefix('[').and_then(|l| l.strip_suffix(']'))).collect();
+        let is_section = |section: &str, field: &str| {
+            let full = if section.is_empty() { field.to_string() } else { format!("{section}.{field}") };
+            headers.contains(&full.as_str())
+        };
+        let mut out = String::new();
+        let mut shown: Vec<(String, String)> = Vec::new();
+        let unset = |section: &str, shown: &[(String, String)], out: &mut String| {
+            let Some(name) = section_struct(section) else { return };
+            for &(_, field, doc) in key_docs::CONFIG_DOCS.iter().filter(|(s, _, _)| *s == name) {
+                if !is_section(section, field) && !shown.iter().any(|(s, k)| s == section && k == field) {
+                    comment(out, &format!("{field}: unset by default. {doc}"));
+                }
+            }
+        };
+        let mut section = String::new();
+        for line in text.lines() {
+            if let Some(header) = line.strip_prefix('[').and_then(|l| l.strip_suffix(']')) {
+                unset(&section, &shown, &mut out);
+                out.push('\n');
+                section = header.to_string();
+            } else if let Some((key, _)) = line.split_once(" = ")
+                && !line.starts_with(' ')
+            {
+                if let Some(doc) = key_doc(&section, key) {
+                    comment(&mut out, doc);
+                }
+                shown.push((section.clone(), key.to_string()));
+            } else if line.is_empty() {
+                continue;
+            }
+            out.push_str(line);
+            out.push('\n');
+        }
+        unset(&section, &shown, &mut out);
+        out
+    }
+}
+
+/// The config structs' field doc comments, collected by build.rs.
+mod key_docs {
+    include!(concat!(env!("OUT_DIR"), "/config_docs.rs"));
+}
+
+/// The struct whose fields are a config section's keys (`""`: the top level).
+fn section_struct(section: &str) -> Option<&'static str> {
+    Some(match section {
+        "" => "RunConfig",
+        "env" => "EnvConfig",
+        "env.params" => "TaskOverrides",
+        "run" => "RunSettings",
+        "vdfp" => "VdfpConfig",
+        "ddpg" => "DdpgConfig",
+        "ddsr" => "DdsrConfig",
+        "td3" => "Td3Config",
+        "sac" => "SacConfig",
+        "ppo" | "a2c" => "PolicyGradientConfig",
+        _ => return None,
+    })
+}
+
+/// What `section.key` means (its doc comment; `""` is the top level), where it has one.
+pub fn key_doc(section: &str, key: &str) -> Option<&'static str> {
+    let name = section_struct(section)?;
+    key_docs::CONFIG_DOCS.iter().find(|(s, f, d)| *s == name && *f == key && !d.is_empty()).map(|(_, _, d)| *d)
+}
+
+/// Appends `text` as `# ` lines of at most 80 characters.
+fn comment(out: &mut String, text: &str) {
+    let mut line = String::from("#");
+    for word in text.split_whitespace() {
+        if line.len() + 1 + word.len() > 80 && line.len() > 1 {
+            out.push_str(&line);
+            out.push('\n');
+            line = String::from("#");
+        }
+        line.push(' ');
+        line.push_str(word);
+    }
+    out.push_str(&line);
+    out.push('\n');
 }
 
 /// The dotted keys whose values differ between the TOML texts `old` and
@@ -523,6 +618,29 @@ fn merge(base: &mut Value, top: Value) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_key_of_every_section_is_explained() {
+        let text = RunConfig::default().to_toml();
+        let mut section = String::new();
+        let mut keys = 0;
+        for line in text.lines() {
+            if let Some(header) = line.strip_prefix('[').and_then(|l| l.strip_suffix(']')) {
+                section = header.to_string();
+            } else if let Some((key, _)) = line.split_once(" = ")
+                && !line.starts_with(' ')
+            {
+                keys += 1;
+                assert!(key_doc(&section, key).is_some(), "{section}.{key} has no doc comment to explain it");
+            }
+        }
+        assert!(keys > 100, "{keys} keys");
+        let explained = RunConfig::default().to_explained_toml();
+        // Unset keys appear as comments, and the explained text parses to the same config.
+        assert!(explained.contains("# stop_at_return: unset by default.") && explained.contains("# target_entropy:"));
+        let reparsed: RunConfig = toml::from_str(&explained).unwrap();
+        assert_eq!(reparsed, RunConfig::default());
+    }
     use crate::algo::config::vdfp::ActorBatch;
 
     #[test]

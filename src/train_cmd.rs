@@ -26,6 +26,8 @@ pub struct TrainOptions<'a> {
     /// A run folder, or a seed group's, to continue.
     pub resume: Option<&'a Path>,
     pub print_config: bool,
+    /// With `print_config`: each key's meaning above it.
+    pub explain: bool,
     /// A progress bar where standard error is a terminal.
     pub progress: bool,
     pub progress_every: f64,
@@ -37,8 +39,18 @@ pub struct TrainOptions<'a> {
 }
 
 pub fn train(options: &TrainOptions) -> Result<()> {
-    let TrainOptions { device, config_file, sets, resume, print_config, progress, progress_every, seeds, together } =
-        *options;
+    let TrainOptions {
+        device,
+        config_file,
+        sets,
+        resume,
+        print_config,
+        explain,
+        progress,
+        progress_every,
+        seeds,
+        together,
+    } = *options;
     if !together.is_empty() {
         return train_together(device, together, progress_every);
     }
@@ -65,7 +77,7 @@ pub fn train(options: &TrainOptions) -> Result<()> {
         None => (None, RunConfig::from_file_and_sets(config_file, sets)?, None),
     };
     if print_config {
-        crate::console::out(&config.to_toml());
+        crate::console::out(&if explain { config.to_explained_toml() } else { config.to_toml() });
         return Ok(());
     }
     let agent = agent(&config, device)?;

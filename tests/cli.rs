@@ -248,12 +248,12 @@ fn a_redirected_run_logs_progress_lines() {
     let _ = std::fs::remove_dir_all(&resumed);
 }
 
-/// docs/configuration.md lists every key with its default, as `--print-config` prints them.
+/// docs/configuration.md lists every key with its default and meaning, as `--print-config --explain` prints them.
 #[test]
 fn the_configuration_reference_is_current() {
     let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/configuration.md")).unwrap();
     let block = doc.split("```toml\n").nth(1).and_then(|rest| rest.split("```").next()).expect("a toml block");
-    let (ok, out, err) = vdfp(&["train", "--print-config"]);
+    let (ok, out, err) = vdfp(&["train", "--print-config", "--explain"]);
     assert!(ok, "{err}");
     assert_eq!(block.trim(), out.trim(), "docs/configuration.md is stale: run `bash scripts/config_reference.sh`");
 }

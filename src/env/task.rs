@@ -153,17 +153,31 @@ pub struct TaskParams {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TaskOverrides {
+    /// Physics steps per env step (Gymnasium's frame_skip; at least 1).
     pub frame_skip: Option<u32>,
+    /// Env steps before an episode is truncated (1000 on every task; at least 1).
     pub max_episode_steps: Option<u32>,
+    /// Scale of the uniform (normal for HalfCheetah's velocities) noise on the start state.
     pub reset_noise_scale: Option<f64>,
+    /// Weight of the forward velocity in the reward (locomotion tasks).
     pub forward_reward_weight: Option<f64>,
+    /// Weight of the squared action in the control cost (locomotion tasks).
     pub ctrl_cost_weight: Option<f64>,
+    /// Reward per step while healthy (Walker2d, Hopper).
     pub healthy_reward: Option<f64>,
+    /// End the episode when the body leaves its healthy ranges (Walker2d, Hopper).
     pub terminate_when_unhealthy: Option<bool>,
+    /// [min, max] torso height that counts as healthy (Walker2d, Hopper).
     pub healthy_z_range: Option<[f64; 2]>,
+    /// [min, max] torso angle in radians that counts as healthy (Walker2d, Hopper).
     pub healthy_angle_range: Option<[f64; 2]>,
+    /// [min, max] of every other state entry that counts as healthy (Hopper).
     pub healthy_state_range: Option<[f64; 2]>,
+    /// Leave the x position (and y where there is one) out of the observation (Gymnasium's default:
+    /// true).
     pub exclude_current_positions_from_observation: Option<bool>,
+    /// Append t / max_episode_steps to the observation (the authors' VDFP code; on by default for VDFP
+    /// only).
     pub time_feature: Option<bool>,
 }
 

@@ -8,16 +8,27 @@ use super::{Warmup, check};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DdpgConfig {
+    /// Hidden widths of the actor s -> a (ReLU, tanh out).
     pub actor_hidden: Vec<usize>,
+    /// Width of the critic's first layer, on the state alone (ReLU).
     pub critic_state_hidden: usize,
+    /// Width of the critic's second layer, where the action joins (ReLU).
     pub critic_hidden: usize,
+    /// Adam learning rate of the actor (positive).
     pub lr_actor: f64,
+    /// Adam learning rate of the critic (positive).
     pub lr_critic: f64,
-    /// Soft target-update rate.
+    /// Soft target-update rate: each update moves the targets this share of the way to the online
+    /// networks, in (0, 1].
     pub tau: f64,
+    /// Discount of the critic's TD target, in (0, 1].
     pub gamma: f64,
+    /// Transitions per update, 1 to 262144.
     pub batch_size: usize,
+    /// Replay capacity in transitions (first in, first out), 1 to 2^32.
     pub replay_size: usize,
+    /// Std of the Gaussian noise added to the actor's action while collecting, as a share of the
+    /// control range's half-width (at least 0; the noisy action is clipped to the range).
     pub exploration_noise: f64,
     /// Steps of collection before learning starts (counted in the total).
     pub random_steps: u64,

@@ -8,21 +8,38 @@ use super::check;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DdsrConfig {
+    /// Hidden widths of the actor s -> a (ReLU, tanh out).
     pub actor_hidden: Vec<usize>,
+    /// Hidden widths of the representation phi: s -> phi (ReLU, linear out).
     pub representation_hidden: Vec<usize>,
+    /// Size of the representation phi, and of the reward vector w.
     pub representation_dim: usize,
+    /// Hidden widths of the reconstruction phi -> s (ReLU).
     pub reconstruction_hidden: Vec<usize>,
+    /// Widths of the successor-representation network m(phi(s), a), the action joining at its second
+    /// layer.
     pub sr_hidden: Vec<usize>,
+    /// Adam learning rate of the actor (positive).
     pub lr_actor: f64,
+    /// Adam learning rate of the successor representation (positive).
     pub lr_sr: f64,
+    /// Adam learning rate of the reward vector w (positive).
     pub lr_reward: f64,
-    /// Representation and reconstruction networks.
+    /// Adam learning rate of the representation and reconstruction networks (positive).
     pub lr_features: f64,
+    /// Soft target-update rate of the target SR and actor, in (0, 1].
     pub tau: f64,
+    /// Discount of the successor representation's TD target, in (0, 1].
     pub gamma: f64,
+    /// Transitions per update, 1 to 262144.
     pub batch_size: usize,
+    /// Replay capacity in transitions (first in, first out), 1 to 2^32.
     pub replay_size: usize,
+    /// Std of the Gaussian noise added to the actor's action while collecting, as a share of the
+    /// control range's half-width (at least 0).
     pub exploration_noise: f64,
+    /// Steps of collection before learning starts (counted in the total), acting with the untrained
+    /// actor plus noise.
     pub random_steps: u64,
 }
 

@@ -8,21 +8,32 @@ use super::check;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PolicyGradientConfig {
+    /// Hidden widths of the Gaussian policy's mean network s -> a (ReLU, tanh out).
     pub actor_hidden: Vec<usize>,
+    /// Hidden widths of the value network s -> V (ReLU, linear out).
     pub critic_hidden: Vec<usize>,
+    /// Adam learning rate of the policy (mean network and log std) (positive).
     pub lr_actor: f64,
+    /// Adam learning rate of the value network (positive).
     pub lr_critic: f64,
+    /// Discount of the returns and advantages, in (0, 1].
     pub gamma: f64,
+    /// GAE's lambda, in [0, 1] (1: Monte-Carlo advantages, 0: one-step TD).
     pub gae_lambda: f64,
-    /// PPO's ratio clip (`inf`: no clipping). A2C takes none (`inf`).
+    /// PPO's ratio clip epsilon, positive (`inf`: no clipping, the importance-weighted surrogate). A2C
+    /// takes none (`inf`).
     pub clip: f64,
+    /// Rollout steps per minibatch of an epoch, 1 to 262144 (at most `min_steps_per_update`).
     pub batch_size: usize,
+    /// Passes over the rollout the policy takes per update, 1 to 262144.
     pub actor_epochs: u32,
+    /// Passes over the rollout the value network takes per update, 1 to 262144.
     pub critic_epochs: u32,
-    /// Update after this many episodes...
+    /// Update after this many episodes (at least 1)...
     pub episodes_per_update: u32,
-    /// ...once at least this many steps are stored (at least a batch).
+    /// ...once at least this many steps are stored (at least `batch_size`).
     pub min_steps_per_update: usize,
+    /// The policy's log std at the start, the same for every action (finite; 0 is std 1).
     pub initial_log_std: f64,
 }
 

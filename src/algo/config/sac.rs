@@ -8,22 +8,35 @@ use super::check;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SacConfig {
+    /// Hidden widths of the Gaussian policy (ReLU; a mean and a log std per action, tanh-squashed).
     pub actor_hidden: Vec<usize>,
+    /// Hidden widths of each of the two Q networks (ReLU).
     pub critic_hidden: Vec<usize>,
+    /// Adam learning rate of the policy (positive).
     pub lr_actor: f64,
+    /// Adam learning rate of both Q networks (positive).
     pub lr_critic: f64,
+    /// Adam learning rate of the temperature's log (positive).
     pub lr_alpha: f64,
+    /// Soft target-update rate of the target Q networks, in (0, 1].
     pub tau: f64,
+    /// Discount of the soft TD target, in (0, 1].
     pub gamma: f64,
+    /// Transitions per update, 1 to 262144.
     pub batch_size: usize,
+    /// Replay capacity in transitions (first in, first out), 1 to 2^32.
     pub replay_size: usize,
+    /// Steps of uniformly random actions before learning starts (counted in the total).
     pub random_steps: u64,
     /// Train the temperature towards `target_entropy` (else alpha stays `initial_alpha`).
     pub autotune: bool,
+    /// The entropy temperature alpha at the start (positive).
     pub initial_alpha: f64,
     /// Entropy target; unset means -(action dimensions), the paper's heuristic.
     pub target_entropy: Option<f64>,
+    /// Lower clip of the policy's log std (below `log_std_max`).
     pub log_std_min: f64,
+    /// Upper clip of the policy's log std.
     pub log_std_max: f64,
 }
 

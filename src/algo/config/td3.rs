@@ -8,20 +8,32 @@ use super::check;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Td3Config {
+    /// Hidden widths of the actor s -> a (ReLU, tanh out).
     pub actor_hidden: Vec<usize>,
+    /// Hidden widths of each of the twin critics on (s, a) (ReLU).
     pub critic_hidden: Vec<usize>,
+    /// Adam learning rate of the actor (positive).
     pub lr_actor: f64,
+    /// Adam learning rate of both critics (positive).
     pub lr_critic: f64,
+    /// Soft target-update rate of the target actor and critics, in (0, 1].
     pub tau: f64,
+    /// Discount of the clipped double-Q target, in (0, 1].
     pub gamma: f64,
+    /// Transitions per update, 1 to 262144.
     pub batch_size: usize,
+    /// Replay capacity in transitions (first in, first out), 1 to 2^32.
     pub replay_size: usize,
+    /// Std of the Gaussian noise added to the actor's action while collecting, as a share of the
+    /// control range's half-width (at least 0).
     pub exploration_noise: f64,
-    /// Std of the target policy smoothing noise, and its clip.
+    /// Std of the target policy smoothing noise, in the normalised action space (at least 0).
     pub policy_noise: f64,
+    /// Clip of the target policy smoothing noise (at least 0).
     pub noise_clip: f64,
-    /// Critic updates per actor (and target) update.
+    /// Critic updates per actor (and target) update, at least 1.
     pub policy_delay: u64,
+    /// Steps of uniformly random actions before learning starts (counted in the total).
     pub random_steps: u64,
 }
 

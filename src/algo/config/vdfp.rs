@@ -73,29 +73,41 @@ pub enum ActorBatch {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VdfpConfig {
-    /// Window length L (64 for HalfCheetah, 256 for Walker2d); above 64 it must be a multiple of 64.
+    /// Window length L in env steps (64 for HalfCheetah, 256 for Walker2d); above 64 it must be a
+    /// multiple of 64.
     pub window: usize,
     /// Windows whose start lies in an episode's last `min_window` steps are not stored.
     pub min_window: usize,
+    /// Discount of the return the return model U learns, in (0, 1].
     pub gamma: f64,
-    /// Replay capacity in windows (first in, first out).
+    /// Replay capacity in windows (first in, first out), 1 to 2^32.
     pub replay_windows: usize,
+    /// Windows per VAE (and return-model, and actor) update, 1 to 262144.
     pub batch_size: usize,
     /// Size m of the trajectory representation.
     pub code_size: usize,
     /// Size of the VAE's latent z.
     pub latent_size: usize,
+    /// The trajectory convolutions' heights in steps, one per filter bank (each at most `window`, or 64
+    /// above it).
     pub conv_heights: Vec<usize>,
+    /// Filters per bank, one per entry of `conv_heights` (their sum is the pooled features' width).
     pub conv_filters: Vec<usize>,
     /// Dropout after the highway layer while the return model trains (the paper; the authors' code never fired it).
     pub dropout: bool,
+    /// Dropout's drop probability when `dropout` is on, in [0, 1).
     pub dropout_rate: f64,
+    /// Width of the VAE encoder's conditioning layer (the pairwise product of (s, a) and m).
     pub encoder_width: usize,
+    /// Width of the VAE encoder's hidden ReLU layer before mu and log sigma.
     pub encoder_hidden: usize,
+    /// Width of the VAE decoder's conditioning layer (the pairwise product of (s, a) and z).
     pub decoder_width: usize,
+    /// Width of the VAE decoder's hidden ReLU layer before the predicted m.
     pub decoder_hidden: usize,
     /// `cnn` (the paper) or `lstm` (its ablation).
     pub representation: RepresentationKind,
+    /// LSTM units when `representation = "lstm"`.
     pub lstm_hidden: usize,
     /// `pairwise` (the paper) or `concat` (its ablation).
     pub conditioning: Conditioning,
@@ -105,20 +117,28 @@ pub struct VdfpConfig {
     pub predictor_hidden: Vec<usize>,
     /// Width of a ReLU layer before U's linear output: 0 (the paper, U linear) or e.g. 50 (its ablation).
     pub return_hidden: usize,
+    /// Hidden widths of the actor s -> a (ReLU, tanh out).
     pub actor_hidden: Vec<usize>,
+    /// Weight beta of the VAE's KL term against its reconstruction (the paper's 1000; at least 0).
     pub kl_weight: f64,
+    /// Lower clip of the VAE encoder's log sigma (below `log_sigma_max`).
     pub log_sigma_min: f64,
+    /// Upper clip of the VAE encoder's log sigma.
     pub log_sigma_max: f64,
-    /// Clip of the VAE's training noise.
+    /// Clip of the VAE's reparameterisation noise while it trains (at least 0).
     pub train_noise_clip: f64,
     /// Clip c of the generative noise when the actor trains (0: the mean; `inf`: none).
     pub generative_noise_clip: f64,
+    /// Adam learning rate of the return model U and the representation it trains (positive).
     pub lr_return: f64,
+    /// Adam learning rate of the conditional VAE (positive).
     pub lr_vae: f64,
+    /// Adam learning rate of the actor (positive).
     pub lr_actor: f64,
-    /// Std of the Gaussian exploration noise added to the actor's action.
+    /// Std of the Gaussian noise added to the actor's action while collecting, as a share of the
+    /// control range's half-width (at least 0).
     pub exploration_noise: f64,
-    /// Env steps of collection only.
+    /// Env steps of collection only, before the VAE and return model train (at most `pretrain_until`).
     pub collect_steps: u64,
     /// Env step at which the actor starts training (the end of pre-training).
     pub pretrain_until: u64,
