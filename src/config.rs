@@ -346,6 +346,32 @@ impl RunConfig {
         c.to_toml()
     }
 
+    /// The settings that describe this run, as (dotted key, value): the
+    /// top-level keys, `env`, `run` and the run's own algorithm's section
+    /// (the other algorithms' sections do not apply), for TensorBoard's
+    /// HParams table.
+    pub fn hyperparameters(&self) -> Vec<(String, Value)> {
+        fn flatten(prefix: &str, value: &Value, out: &mut Vec<(String, Value)>) {
+            match value {
+                Value::Table(t) => {
+                    for (k, v) in t {
+                        flatten(&if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, v, out);
+                    }
+                }
+                other => out.push((prefix.to_string(), other.clone())),
+            }
+        }
+        let Ok(Value::Table(root)) = toml::from_str::<Value>(&self.to_toml()) else { return Vec::new() };
+        let mut out = Vec::new();
+        for (key, value) in &root {
+            let section = value.is_table();
+            if !section || ["env", "run"].contains(&key.as_str()) || *key == self.algo {
+                flatten(key, value, &mut out);
+            }
+        }
+        out
+    }
+
     /// The resolved config as TOML (written into every run folder).
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("configs serialise")

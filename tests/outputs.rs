@@ -101,6 +101,9 @@ fn event_files_equal_the_csvs_in_tensorboards_reader_across_a_crash_and_resume()
     );
     let said = python_check("tensorboard_matches_csv.py", &[run.to_str().unwrap()]);
     assert!(said.contains("match"), "{said}");
+    // The config, as the HParams plugin's hyperparameters and as text.
+    let said = python_check("tensorboard_hparams.py", &[run.to_str().unwrap()]);
+    assert!(said.contains("hyperparameters match"), "{said}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

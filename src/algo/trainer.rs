@@ -607,6 +607,11 @@ impl<'a> Trainer<'a> {
         let mut metrics = CsvLog::open(&run.metrics_path(), &columns, resumed_at)?;
         let mut evals = CsvLog::open(&run.eval_path(), &EVAL_COLUMNS, resumed_at)?;
         let mut events = EventWriter::create(&run.path, resumed_at)?;
+        if resumed_at.is_none() {
+            // Seeds of one config form one group in the HParams table.
+            let group = crate::run::checkpoint::sha256_hex(self.config.without_seed().as_bytes());
+            events.config(&self.config.hyperparameters(), &self.config.to_toml(), &group[..16])?;
+        }
         // TensorBoard's scalars: the CSV columns but the step (the event's own) and wall_time.
         let metric_tags: Vec<&str> = columns[1..columns.len() - 1].to_vec();
         let total = self.config.total_steps;

@@ -37,7 +37,7 @@ pub struct Manifest {
     pub sha256: std::collections::BTreeMap<String, String>,
 }
 
-fn sha256_hex(bytes: &[u8]) -> String {
+pub fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 

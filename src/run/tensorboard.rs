@@ -10,6 +10,10 @@
 //! run opens a new file that starts with `SessionLog.START` at the first step
 //! after its checkpoint: TensorBoard then drops the first file's events past
 //! the checkpoint, as `metrics.csv` drops its rows.
+//!
+//! A new run's first file also holds its config: as hyperparameters for the
+//! HParams plugin (a `SessionStartInfo`, so runs can be compared in its
+//! table against their scalars) and as text for the Text plugin.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -41,14 +45,100 @@ pub struct Summary {
     pub value: Vec<SummaryValue>,
 }
 
-/// `Summary.Value` with a `simple_value`.
+/// `Summary.Value`: a `simple_value`, or a plugin's tensor with its metadata.
 #[derive(Clone, PartialEq, prost::Message)]
 pub struct SummaryValue {
     #[prost(string, tag = "1")]
     pub tag: String,
     #[prost(float, optional, tag = "2")]
     pub simple_value: Option<f32>,
+    #[prost(message, optional, tag = "8")]
+    pub tensor: Option<TensorProto>,
+    #[prost(message, optional, tag = "9")]
+    pub metadata: Option<SummaryMetadata>,
 }
+
+/// `SummaryMetadata`: which plugin reads the value.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct SummaryMetadata {
+    #[prost(message, optional, tag = "1")]
+    pub plugin_data: Option<PluginData>,
+}
+
+/// `SummaryMetadata.PluginData`.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct PluginData {
+    #[prost(string, tag = "1")]
+    pub plugin_name: String,
+    #[prost(bytes = "vec", tag = "2")]
+    pub content: Vec<u8>,
+}
+
+/// `TensorProto`: the fields the text and HParams summaries use.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct TensorProto {
+    #[prost(int32, tag = "1")]
+    pub dtype: i32,
+    #[prost(message, optional, tag = "2")]
+    pub tensor_shape: Option<TensorShape>,
+    #[prost(bytes = "vec", repeated, tag = "8")]
+    pub string_val: Vec<Vec<u8>>,
+}
+
+/// `TensorShapeProto`: its dimensions' sizes.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct TensorShape {
+    #[prost(message, repeated, tag = "2")]
+    pub dim: Vec<TensorDim>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct TensorDim {
+    #[prost(int64, tag = "1")]
+    pub size: i64,
+}
+
+/// `tensorboard/plugins/hparams/plugin_data.proto`: `HParamsPluginData`
+/// holding a session's start (version 0).
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct HParamsPluginData {
+    #[prost(int32, tag = "1")]
+    pub version: i32,
+    #[prost(message, optional, tag = "3")]
+    pub session_start_info: Option<SessionStartInfo>,
+}
+
+/// `SessionStartInfo`: the run's hyperparameters.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct SessionStartInfo {
+    #[prost(btree_map = "string, message", tag = "1")]
+    pub hparams: std::collections::BTreeMap<String, ProtoValue>,
+    #[prost(string, tag = "4")]
+    pub group_name: String,
+    #[prost(double, tag = "5")]
+    pub start_time_secs: f64,
+}
+
+/// `google.protobuf.Value`: a number, a string or a bool.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct ProtoValue {
+    #[prost(oneof = "ProtoKind", tags = "2, 3, 4")]
+    pub kind: Option<ProtoKind>,
+}
+
+#[derive(Clone, PartialEq, prost::Oneof)]
+pub enum ProtoKind {
+    #[prost(double, tag = "2")]
+    Number(f64),
+    #[prost(string, tag = "3")]
+    Text(String),
+    #[prost(bool, tag = "4")]
+    Bool(bool),
+}
+
+/// TensorFlow's `DT_FLOAT` and `DT_STRING`.
+const DT_FLOAT: i32 = 1;
+const DT_STRING: i32 = 7;
 
 /// `SessionLog`: status 1 is START.
 #[derive(Clone, PartialEq, prost::Message)]
@@ -163,7 +253,9 @@ impl EventWriter {
     ) -> Result<(), RunError> {
         let value: Vec<SummaryValue> = values
             .into_iter()
-            .filter_map(|(tag, v)| v.map(|v| SummaryValue { tag: tag.to_string(), simple_value: Some(v as f32) }))
+            .filter_map(|(tag, v)| {
+                v.map(|v| SummaryValue { tag: tag.to_string(), simple_value: Some(v as f32), ..Default::default() })
+            })
             .collect();
         if value.is_empty() {
             return Ok(());
@@ -172,6 +264,64 @@ impl EventWriter {
             wall_time: unix_time(),
             step: step as i64,
             summary: Some(Summary { value }),
+            ..Default::default()
+        })
+    }
+
+    /// Writes the run's config at step 0: `hparams` (dotted key, value) for
+    /// the HParams plugin, and `toml` as text (tag `config`) for the Text plugin.
+    pub fn config(&mut self, hparams: &[(String, toml::Value)], toml: &str, group: &str) -> Result<(), RunError> {
+        let value = |v: &toml::Value| {
+            let kind = match v {
+                toml::Value::Integer(n) => ProtoKind::Number(*n as f64),
+                toml::Value::Float(x) => ProtoKind::Number(*x),
+                toml::Value::Boolean(b) => ProtoKind::Bool(*b),
+                toml::Value::String(text) => ProtoKind::Text(text.clone()),
+                other => ProtoKind::Text(other.to_string()),
+            };
+            ProtoValue { kind: Some(kind) }
+        };
+        let session = HParamsPluginData {
+            version: 0,
+            session_start_info: Some(SessionStartInfo {
+                hparams: hparams.iter().map(|(k, v)| (k.clone(), value(v))).collect(),
+                group_name: group.to_string(),
+                start_time_secs: unix_time(),
+            }),
+        };
+        let plugin = |name: &str, content: Vec<u8>| {
+            Some(SummaryMetadata { plugin_data: Some(PluginData { plugin_name: name.into(), content }) })
+        };
+        // The HParams plugin reads its data from the metadata; the tensor is its empty placeholder.
+        let empty = TensorProto {
+            dtype: DT_FLOAT,
+            tensor_shape: Some(TensorShape { dim: vec![TensorDim { size: 0 }] }),
+            string_val: Vec::new(),
+        };
+        // Markdown: indented four spaces, the TOML shows as code.
+        let text: String = toml.lines().map(|l| format!("    {l}\n")).collect();
+        let values = vec![
+            SummaryValue {
+                tag: "_hparams_/session_start_info".into(),
+                tensor: Some(empty),
+                metadata: plugin("hparams", session.encode_to_vec()),
+                ..Default::default()
+            },
+            SummaryValue {
+                tag: "config".into(),
+                tensor: Some(TensorProto {
+                    dtype: DT_STRING,
+                    tensor_shape: Some(TensorShape::default()),
+                    string_val: vec![text.into_bytes()],
+                }),
+                metadata: plugin("text", Vec::new()),
+                ..Default::default()
+            },
+        ];
+        self.write(&Event {
+            wall_time: unix_time(),
+            step: 0,
+            summary: Some(Summary { value: values }),
             ..Default::default()
         })
     }
@@ -199,7 +349,11 @@ mod tests {
             wall_time: 1.5,
             step: 7,
             summary: Some(Summary {
-                value: vec![SummaryValue { tag: "charts/episodic_return".into(), simple_value: Some(-3.25) }],
+                value: vec![SummaryValue {
+                    tag: "charts/episodic_return".into(),
+                    simple_value: Some(-3.25),
+                    ..Default::default()
+                }],
             }),
             ..Default::default()
         };
