@@ -932,3 +932,51 @@ fn small_frictions_a_list_that_makes_nothing_and_a_run_dir_inside_a_run() {
     let (ok, _, err) = vdfp(&args.iter().map(String::as_str).collect::<Vec<_>>(), &[]);
     assert!(!ok && err.contains("run.dir is itself a run folder"), "{err}");
 }
+
+/// `vdfp-gpu args` run as the unprivileged user `nobody` (through setpriv),
+/// for folders only root may read; None where this process is not root.
+fn vdfp_as_nobody(args: &[&str]) -> Option<(bool, String)> {
+    let root = Command::new("id").arg("-u").output().ok().is_some_and(|o| o.stdout.starts_with(b"0\n"));
+    if !root || !Path::new("/usr/bin/setpriv").exists() {
+        return None;
+    }
+    let out = Command::new("/usr/bin/setpriv")
+        .args(["--reuid=65534", "--regid=65534", "--clear-groups", env!("CARGO_BIN_EXE_vdfp-gpu")])
+        .args(args)
+        .env("HOME", "/tmp")
+        .output()
+        .expect("run vdfp-gpu as nobody");
+    Some((out.status.success(), String::from_utf8_lossy(&out.stderr).into()))
+}
+
+#[test]
+fn an_unreadable_run_folder_or_checkpoint_is_named_with_its_cause() {
+    let dir = scratch("unreadable");
+    let run = short_run(&dir, 300);
+    let chmod =
+        |path: &Path, mode: &str| assert!(Command::new("chmod").arg(mode).arg(path).status().unwrap().success());
+    let eval = ["eval", run.to_str().unwrap(), "--episodes", "1", "--device", "cpu"];
+    // A checkpoint folder nobody may read is not "no checkpoint".
+    chmod(&run.join("checkpoint"), "700");
+    if run.join("checkpoint.old").exists() {
+        chmod(&run.join("checkpoint.old"), "700");
+    }
+    let Some((ok, err)) = vdfp_as_nobody(&eval) else {
+        eprintln!("skipped: needs root (to run vdfp-gpu as another user) and setpriv");
+        return;
+    };
+    assert!(!ok && err.contains("Permission denied") && !err.contains("no complete checkpoint"), "{err}");
+    // Nor is a run folder nobody may read "no config.toml".
+    chmod(&run, "700");
+    let (ok, err) = vdfp_as_nobody(&eval).unwrap();
+    assert!(!ok && err.contains("Permission denied") && !err.contains("no config.toml"), "{err}");
+    // A file where the checkpoint folder should be is named too.
+    chmod(&run, "755");
+    let _ = std::fs::remove_dir_all(run.join("checkpoint.old"));
+    let _ = Command::new("chmod").args(["-R", "755"]).arg(run.join("checkpoint")).status();
+    std::fs::remove_dir_all(run.join("checkpoint")).unwrap();
+    std::fs::write(run.join("checkpoint"), "not a folder").unwrap();
+    let (ok, _, err) = vdfp(&eval, &[]);
+    assert!(!ok && !err.contains("no complete checkpoint"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -187,15 +187,42 @@ pub fn incomplete(run: &Path) -> Option<String> {
     if find(run).is_some() {
         return None;
     }
-    let partial: Vec<String> = ["checkpoint", "checkpoint.old"]
-        .into_iter()
-        .filter(|d| run.join(d).is_dir())
-        .map(|d| {
-            let missing: Vec<&str> = FILES.into_iter().filter(|f| !run.join(d).join(f).is_file()).collect();
-            format!("{d}/ lacks {}", missing.join(" and "))
-        })
-        .collect();
-    (!partial.is_empty()).then(|| format!("its checkpoint is incomplete ({})", partial.join("; ")))
+    // A folder or file that cannot be read (permission denied, a file where a folder should
+    // be) is named with its cause: it is not the same as no checkpoint.
+    let unreadable = |path: &Path| match std::fs::metadata(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Some(e.to_string()),
+        _ => None,
+    };
+    if let Some(e) = unreadable(run) {
+        return Some(format!("it cannot be read ({e})"));
+    }
+    let mut partial = Vec::new();
+    for d in ["checkpoint", "checkpoint.old"] {
+        let folder = run.join(d);
+        if let Some(e) = unreadable(&folder) {
+            partial.push(format!("{d}/ cannot be read ({e})"));
+            continue;
+        }
+        if folder.exists() && !folder.is_dir() {
+            partial.push(format!("{d} is a file, not a folder"));
+            continue;
+        }
+        if !folder.is_dir() {
+            continue;
+        }
+        let mut missing = Vec::new();
+        for f in FILES {
+            match unreadable(&folder.join(f)) {
+                Some(e) => partial.push(format!("{d}/{f} cannot be read ({e})")),
+                None if !folder.join(f).is_file() => missing.push(f),
+                None => {}
+            }
+        }
+        if !missing.is_empty() {
+            partial.push(format!("{d}/ lacks {}", missing.join(" and ")));
+        }
+    }
+    (!partial.is_empty()).then(|| format!("its checkpoint is incomplete or unreadable ({})", partial.join("; ")))
 }
 
 /// A checkpoint folder's files, read and checked against its manifest.
@@ -297,9 +324,9 @@ fn old_checkpoint_note(run: &Path, bad: &Path) -> String {
 
 /// The state of the run's checkpoint alone (what `sweep` needs to know where a run stands).
 pub fn load_state(run: &Path) -> Result<TrainerState, RunError> {
-    let dir = find(run).ok_or_else(|| RunError::NotARun {
-        path: run.to_path_buf(),
-        message: "it has no complete checkpoint".into(),
+    let dir = find(run).ok_or_else(|| match incomplete(run) {
+        Some(why) => RunError::Corrupt { path: run.to_path_buf(), message: why },
+        None => RunError::NotARun { path: run.to_path_buf(), message: "it has no complete checkpoint".into() },
     })?;
     read_verified(&dir).map(|v| v.state)
 }

@@ -78,8 +78,22 @@ impl RunDir {
     /// Opens an existing run folder and reads its config.
     pub fn open(path: &Path) -> Result<(Self, RunConfig), RunError> {
         let config_path = path.join("config.toml");
-        if !path.is_dir() || !config_path.is_file() {
-            return Err(RunError::NotARun { path: path.to_path_buf(), message: "no config.toml in it".into() });
+        // Only a missing file means "not a run": any other failure (permission denied, a
+        // file where a folder should be) is named with its cause.
+        let not_a_run = |message: String| RunError::NotARun { path: path.to_path_buf(), message };
+        match std::fs::metadata(path) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Err(not_a_run("it does not exist".into())),
+            Err(e) => return Err(io_error(path, format!("cannot read it: {e}"))),
+            Ok(m) if !m.is_dir() => return Err(not_a_run("it is a file, not a run folder".into())),
+            Ok(_) => {}
+        }
+        match std::fs::metadata(&config_path) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Err(not_a_run("no config.toml in it".into()));
+            }
+            Err(e) => return Err(io_error(&config_path, format!("cannot read it: {e}"))),
+            Ok(m) if !m.is_file() => return Err(not_a_run("its config.toml is not a file".into())),
+            Ok(_) => {}
         }
         let text = std::fs::read_to_string(&config_path).map_err(|e| io_error(&config_path, e))?;
         let config = RunConfig::load(Some((&config_path.display().to_string(), &text)), &[]).map_err(|e| {
