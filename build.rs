@@ -35,7 +35,9 @@ fn embed_git_commit() {
     };
     let commit = match git(&["rev-parse", "HEAD"]) {
         Some(hash) if !hash.is_empty() => {
-            let dirty = git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+            // --no-optional-locks: a status that refreshed .git/index would touch it and rerun this script next time.
+            let dirty = git(&["--no-optional-locks", "status", "--porcelain", "--untracked-files=no"])
+                .is_some_and(|s| !s.is_empty());
             if dirty { format!("{hash}-dirty") } else { hash }
         }
         _ => "unknown".to_string(),
