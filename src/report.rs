@@ -242,7 +242,8 @@ fn carry_solved_policy_forward(evaluations: &mut Vec<(u64, f64)>, run: &crate::c
 /// One seed's results.
 struct SeedResult {
     seed: u64,
-    /// Trained to at least [`FINISHED_SHARE`] of its steps: its last 10% compares with a finished run's.
+    /// Trained to at least [`FINISHED_SHARE`] of its steps, or ended by its
+    /// stop return: its last 10% compares with a finished run's.
     finished: bool,
     curve: Vec<Option<f64>>,
     evaluations: Vec<(u64, f64)>,
@@ -300,9 +301,9 @@ struct RunCurves {
     panel: String,
     series: String,
     seed: u64,
-    /// The step it trained to, and the step it was set to train to.
+    /// The step it trained to, and whether that finished it (see [`SeedResult::finished`]).
     trained: u64,
-    total: u64,
+    finished: bool,
     episodes: Vec<(u64, f64)>,
     evaluations: Vec<(u64, f64)>,
 }
@@ -359,6 +360,9 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
                 let last = |e: &[(u64, f64)]| e.last().map_or(0, |&(step, _)| step);
                 let checkpointed = crate::run::checkpoint::resume_step(&folder).unwrap_or(0);
                 let trained = last(&episodes).max(last(&evaluations)).max(checkpointed).min(total);
+                // Finished: trained (nearly) to its last step, or ended by reaching its stop return.
+                let solved = evaluations.last().is_some_and(|&(_, v)| settings.stops_at(v));
+                let finished = solved || trained as f64 >= FINISHED_SHARE * total as f64;
                 carry_solved_policy_forward(&mut evaluations, settings, total);
                 let counterpart = match &counterparts {
                     None => Some((entry.panel.clone(), entry.series.clone())),
@@ -398,7 +402,7 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
                             series: entry.series,
                             seed: config.seed,
                             trained,
-                            total,
+                            finished,
                             episodes,
                             evaluations,
                         };
@@ -412,7 +416,7 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
                     series: entry.series,
                     seed: config.seed,
                     trained,
-                    total,
+                    finished,
                     episodes,
                     evaluations,
                 });
@@ -425,14 +429,14 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
     }
     let grid: Vec<u64> = (1..=GRID).map(|k| total_steps * k as u64 / GRID as u64).collect();
     let runs_used = runs.len();
-    for RunCurves { panel, series, seed, trained, total, episodes, evaluations } in runs {
+    for RunCurves { panel, series, seed, trained, finished, episodes, evaluations } in runs {
         let curve = smoothed(&episodes);
         // The last tenth of the run's own steps: (900k, 1M] for a run of 1M.
         let late: Vec<f64> =
             episodes.iter().filter(|(s, _)| *s as f64 > 0.9 * trained as f64).map(|&(_, r)| r).collect();
         panels.entry(panel).or_default().entry(series).or_default().push(SeedResult {
             seed,
-            finished: trained as f64 >= FINISHED_SHARE * total as f64,
+            finished,
             curve: on_grid(&curve, &grid, trained),
             max_average: max_full_window_average(&curve),
             last_tenth: if late.is_empty() { f64::NAN } else { mean(&late) },
@@ -780,7 +784,7 @@ fn comparisons(
             .map_or(Vec::new(), |seeds| seeds.iter().filter(|r| r.finished && r.last_tenth.is_finite()).collect())
     };
     let mut md = format!(
-        "\n## Tests\n\nOn each series' finished seeds (trained to at least {:.0}% of their steps), \
+        "\n## Tests\n\nOn each series' finished seeds (trained to at least {:.0}% of their steps, or ended by their stop return), \
          their mean training return over the last 10% of steps, the paper's figure at 1M. \
          Mean ± sd: over seeds (sd with n - 1). 95% CI: percentile bootstrap of the mean, {RESAMPLES} resamples. \
          Welch: Welch's two-sided t-test of our mean against the authors' five seeds' mean and sd, \
@@ -913,7 +917,7 @@ impl CurveKind {
     }
 
     fn caption(self) -> [&'static str; 2] {
-        let band = "Line: the mean over seeds; band: \u{b1} half a standard deviation over seeds.";
+        let band = "Line: the mean over seeds (those still running, where some ended sooner); band: \u{b1} half a standard deviation over them.";
         match self {
             CurveKind::Training => ["Training episodes' returns, each averaged over the last 100 episodes.", band],
             CurveKind::Evaluation => ["The deterministic policy's mean return at each evaluation.", band],

@@ -252,6 +252,10 @@ fn a_report_uses_each_runs_own_last_tenth_and_leaves_out_an_unreadable_config() 
     let row = md.lines().find(|l| l.starts_with("| InvertedPendulum-v5 | DDPG")).unwrap();
     let cells: Vec<&str> = row.split('|').map(str::trim).collect();
     assert!(cells[6] != "no data" && cells[6].parse::<f64>().is_ok(), "the last 10% of the run's own 200 steps: {row}");
+    // Ended by its stop return, it is a finished seed for the tests.
+    let tests = md.split("## Tests").nth(1).expect("a Tests section");
+    let row = tests.lines().find(|l| l.starts_with("| InvertedPendulum-v5 | DDPG")).unwrap();
+    assert!(row.starts_with("| InvertedPendulum-v5 | DDPG | 1 |") && !row.contains("no data"), "{row}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
