@@ -93,6 +93,17 @@ impl Preset {
 /// DDPG: the target networks start from their own random weights (the code
 /// never copies the online ones into them; tau = 1e-3 soft updates bring
 /// them closer), and each update trains the actor before the critic.
+///
+/// PPO and A2C: the log-variance starts at -1 (log std -0.5, std 0.61) and
+/// is the sum of 13 copies of one parameter (`logvar_speed = (10 * 64) //
+/// 48`), so under Adam it moves 13 times as fast (`log_std_lr_scale =
+/// 6.5`); the policy steps on the whole rollout's gradient (PPO 10 times per
+/// update, A2C once: its epoch count is unused); the sampled action is
+/// stored clipped to [-1, 1]; and the observation carries the time feature
+/// t / 1000 (see [`RunConfig::task`]). PPO's value network fits Monte-Carlo
+/// returns on the current and the previous rollout; A2C's fits the current
+/// rollout, and the visible A2C code does not show its targets, so they stay
+/// the standard GAE returns.
 pub fn authors_preset() -> Value {
     let text = r#"
 [vdfp]
@@ -101,6 +112,19 @@ dropout = false
 [ddpg]
 target_init = "independent"
 update_order = "actor_first"
+[ppo]
+initial_log_std = -0.5
+log_std_lr_scale = 6.5
+actor_update = "full_batch"
+store_clipped_actions = true
+value_target = "monte_carlo"
+critic_previous_rollout = true
+[a2c]
+initial_log_std = -0.5
+log_std_lr_scale = 6.5
+actor_update = "full_batch"
+actor_epochs = 1
+store_clipped_actions = true
 "#;
     Value::Table(text.parse::<toml::Table>().expect("the authors' preset is valid TOML"))
 }
@@ -327,12 +351,14 @@ impl RunConfig {
     }
 
     /// The task and its resolved settings (VDFP and DDPG turn the time
-    /// feature on unless told otherwise, as the authors' scripts did; the
-    /// other baselines see the raw task).
+    /// feature on unless told otherwise, as the authors' scripts did, and so
+    /// do PPO and A2C under `preset = "authors"`; the other baselines see the
+    /// raw task).
     pub fn task(&self) -> Result<(TaskKind, TaskParams), crate::env::EnvError> {
         let kind = TaskKind::from_name(&self.env.task)?;
         let mut overrides = self.env.params.clone();
-        overrides.time_feature.get_or_insert(matches!(self.algo.as_str(), "vdfp" | "ddpg"));
+        let authors_pg = self.preset == Preset::Authors && matches!(self.algo.as_str(), "ppo" | "a2c");
+        overrides.time_feature.get_or_insert(matches!(self.algo.as_str(), "vdfp" | "ddpg") || authors_pg);
         Ok((kind, overrides.apply(kind)?))
     }
 
@@ -370,6 +396,20 @@ impl RunConfig {
             }
         }
         out
+    }
+
+    /// What makes two runs the same experiment, the seed and run folder
+    /// aside: their [`hyperparameters`](Self::hyperparameters) (the settings
+    /// the run's algorithm reads). Unlike [`without_seed`](Self::without_seed)
+    /// it ignores the other algorithms' sections, so a run whose config was
+    /// written before another algorithm gained a key still matches its suite
+    /// run.
+    pub fn identity(&self) -> String {
+        let mut c = self.clone();
+        c.seed = 0;
+        c.seeds.clear();
+        c.run.dir = String::new();
+        c.hyperparameters().iter().map(|(k, v)| format!("{k} = {v}\n")).collect()
     }
 
     /// The resolved config as TOML (written into every run folder).

@@ -26,6 +26,7 @@ use rand::seq::SliceRandom;
 
 use super::batched_policy::BatchedPolicy;
 use super::config::PolicyGradientConfig;
+use super::config::policy_gradient::{ActorUpdate, ValueTarget};
 use super::trainer::{
     Agent, AgentState, EpisodeData, Exploration, LoadError, MetricSpec, MetricsRecord, PURPOSE_BATCH, TrainError,
     init_param_sets, load_param_sets, means_of, policy_row_by_row, save_param_sets, saved_counter, stream_seed,
@@ -75,7 +76,12 @@ pub struct PgModel {
     pub eval_act: Option<BatchedPolicy>,
     pub sample: Program,
     pub evaluate: Program,
+    /// The policy's step on one minibatch; with `actor_update = "full_batch"`
+    /// its gradient only, which the agent sums over the rollout before
+    /// `actor_adam` steps.
     pub train_actor: Program,
+    /// Adam on the policy's gradient as it stands (full-batch updates only).
+    pub actor_adam: Option<Program>,
     pub train_critic: Program,
 }
 
@@ -178,8 +184,24 @@ impl PgModel {
         }
         t.clipped_surrogate(io.logp, io.logp_old, io.advantages, io.loss_actor, io.clip_fraction, cfg.clip as f32);
         t.backward(io.loss_actor, &[&actor]);
-        actor.adam_step(t.program());
+        // The log std (the set's last parameter) may step at its own multiple of the rate.
+        let adam = |set: &ParamSet, program: &mut Program| {
+            if cfg.log_std_lr_scale == 1.0 {
+                set.adam_step(program);
+            } else {
+                set.adam_step_in_parts_at_rates(program, &[(set.params.len() - 1, cfg.log_std_lr_scale as f32)]);
+            }
+        };
+        let full_batch = cfg.actor_update == ActorUpdate::FullBatch;
+        if !full_batch {
+            adam(&actor, t.program());
+        }
         let train_actor = t.finish();
+        let actor_adam = full_batch.then(|| {
+            let mut program = Program::new("actor_adam");
+            adam(&actor, &mut program);
+            program
+        });
 
         // train_critic: V on the MSE to the rollout's returns.
         let mut t = Tape::new(&mut g, "train_critic");
@@ -205,6 +227,7 @@ impl PgModel {
             sample: sample_p,
             evaluate,
             train_actor,
+            actor_adam,
             train_critic,
         })
     }
@@ -307,6 +330,21 @@ pub fn gae(
     (adv, returns)
 }
 
+/// Each step's discounted return to the end of its episode, without a
+/// bootstrap at time limits: the VDFP authors' PPO value targets.
+pub fn monte_carlo_returns(rewards: &[f32], episode_end: &[f32], gamma: f64) -> Vec<f64> {
+    let mut returns = vec![0.0f64; rewards.len()];
+    let mut running = 0.0f64;
+    for t in (0..rewards.len()).rev() {
+        if episode_end[t] != 0.0 {
+            running = 0.0;
+        }
+        running = rewards[t] as f64 + gamma * running;
+        returns[t] = running;
+    }
+    returns
+}
+
 const METRICS: [MetricSpec; 4] = [
     MetricSpec::loss("losses/actor"),
     MetricSpec::loss("losses/value"),
@@ -327,6 +365,9 @@ pub struct PolicyGradientAgent {
     act: usize,
     seed: u64,
     rollout: Rollout,
+    /// The previous rollout's states and value targets, which the value
+    /// network fits again with `critic_previous_rollout` (else empty).
+    previous: (Vec<f32>, Vec<f32>),
     updates: u64,
 }
 
@@ -356,6 +397,7 @@ impl PolicyGradientAgent {
             act,
             seed: config.seed,
             rollout: Rollout::default(),
+            previous: (Vec::new(), Vec::new()),
             updates: 0,
         })
     }
@@ -387,36 +429,85 @@ impl PolicyGradientAgent {
     fn update(&mut self) -> std::result::Result<(), TrainError> {
         let (logp_old, values, next_values) = self.evaluate_rollout()?;
         let r = &self.rollout;
-        let (adv, returns) =
+        let (adv, gae_returns) =
             gae(&r.rewards, &values, &next_values, &r.terminated, &r.episode_end, self.cfg.gamma, self.cfg.gae_lambda);
         let n = adv.len();
         let mean = adv.iter().sum::<f64>() / n as f64;
         let std = (adv.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
         let adv: Vec<f32> = adv.iter().map(|a| ((a - mean) / (std + 1e-8)) as f32).collect();
-        let returns: Vec<f32> = returns.iter().map(|&x| x as f32).collect();
+        let targets: Vec<f32> = match self.cfg.value_target {
+            ValueTarget::Gae => gae_returns.iter().map(|&x| x as f32).collect(),
+            ValueTarget::MonteCarlo => {
+                monte_carlo_returns(&r.rewards, &r.episode_end, self.cfg.gamma).iter().map(|&x| x as f32).collect()
+            }
+        };
         let (b, io) = (self.cfg.batch_size, self.model.io);
         let gather = |v: &[f32], idx: &[usize], width: usize| -> Vec<f32> {
             idx.iter().flat_map(|&i| v[i * width..(i + 1) * width].iter().copied()).collect()
         };
         let mut order: Vec<usize> = (0..n).collect();
-        for (epoch, actor) in
-            (0..self.cfg.actor_epochs).map(|e| (e, true)).chain((0..self.cfg.critic_epochs).map(|e| (e, false)))
-        {
-            let stream = self.updates * 1000 + epoch as u64 * 2 + (!actor) as u64;
-            order.shuffle(&mut StdRng::seed_from_u64(stream_seed(self.seed, PURPOSE_BATCH, stream)));
-            for idx in order.chunks_exact(b) {
-                let r = &self.rollout;
-                self.exec.upload(io.states, &gather(&r.states, idx, self.obs))?;
-                if actor {
-                    self.exec.upload(io.actions, &gather(&r.actions, idx, self.act))?;
-                    self.exec.upload(io.logp_old, &gather(&logp_old, idx, 1))?;
-                    self.exec.upload(io.advantages, &gather(&adv, idx, 1))?;
-                    self.exec.run(&self.model.train_actor)?;
-                } else {
-                    self.exec.upload(io.returns, &gather(&returns, idx, 1))?;
-                    self.exec.run(&self.model.train_critic)?;
+        for epoch in 0..self.cfg.actor_epochs {
+            let r = &self.rollout;
+            match &self.model.actor_adam {
+                None => {
+                    let stream = self.updates * 1000 + epoch as u64 * 2;
+                    order.shuffle(&mut StdRng::seed_from_u64(stream_seed(self.seed, PURPOSE_BATCH, stream)));
+                    for idx in order.chunks_exact(b) {
+                        self.exec.upload(io.states, &gather(&r.states, idx, self.obs))?;
+                        self.exec.upload(io.actions, &gather(&r.actions, idx, self.act))?;
+                        self.exec.upload(io.logp_old, &gather(&logp_old, idx, 1))?;
+                        self.exec.upload(io.advantages, &gather(&adv, idx, 1))?;
+                        self.exec.run(&self.model.train_actor)?;
+                    }
+                }
+                Some(actor_adam) => {
+                    // The whole rollout's mean gradient, a batch at a time: each batch's mean
+                    // weighted by its share (padding rows have advantage 0, so no gradient).
+                    let span = self.model.actor.span_grad;
+                    let mut sum = vec![0.0f64; span.len];
+                    for start in (0..n).step_by(b) {
+                        let rows = b.min(n - start);
+                        let chunk = |v: &[f32], width: usize| {
+                            let mut c = v[start * width..(start + rows) * width].to_vec();
+                            c.resize(b * width, 0.0);
+                            c
+                        };
+                        self.exec.upload(io.states, &chunk(&r.states, self.obs))?;
+                        self.exec.upload(io.actions, &chunk(&r.actions, self.act))?;
+                        self.exec.upload(io.logp_old, &chunk(&logp_old, 1))?;
+                        self.exec.upload(io.advantages, &chunk(&adv, 1))?;
+                        self.exec.run(&self.model.train_actor)?;
+                        let weight = b as f64 / n as f64;
+                        for (total, g) in sum.iter_mut().zip(self.exec.download(span)?) {
+                            *total += weight * g as f64;
+                        }
+                    }
+                    self.exec.upload(span, &sum.iter().map(|&g| g as f32).collect::<Vec<f32>>())?;
+                    self.exec.run(actor_adam)?;
                 }
             }
+        }
+        // The value network: this rollout, and the previous one's states and targets where asked.
+        let (states, all_targets) = if self.cfg.critic_previous_rollout {
+            let r = &self.rollout;
+            ([r.states.as_slice(), &self.previous.0].concat(), [targets.as_slice(), &self.previous.1].concat())
+        } else {
+            (self.rollout.states.clone(), targets.clone())
+        };
+        if order.len() != all_targets.len() {
+            order = (0..all_targets.len()).collect();
+        }
+        for epoch in 0..self.cfg.critic_epochs {
+            let stream = self.updates * 1000 + epoch as u64 * 2 + 1;
+            order.shuffle(&mut StdRng::seed_from_u64(stream_seed(self.seed, PURPOSE_BATCH, stream)));
+            for idx in order.chunks_exact(b) {
+                self.exec.upload(io.states, &gather(&states, idx, self.obs))?;
+                self.exec.upload(io.returns, &gather(&all_targets, idx, 1))?;
+                self.exec.run(&self.model.train_critic)?;
+            }
+        }
+        if self.cfg.critic_previous_rollout {
+            self.previous = (std::mem::take(&mut self.rollout.states), targets);
         }
         self.updates += 1;
         self.rollout.clear();
@@ -472,7 +563,11 @@ impl Agent for PolicyGradientAgent {
     ) -> std::result::Result<(), TrainError> {
         let r = &mut self.rollout;
         r.states.extend_from_slice(obs);
-        r.actions.extend_from_slice(action);
+        if self.cfg.store_clipped_actions {
+            r.actions.extend(action.iter().map(|a| a.clamp(-1.0, 1.0)));
+        } else {
+            r.actions.extend_from_slice(action);
+        }
         r.rewards.push(reward as f32);
         r.next_states.extend_from_slice(next_obs);
         r.terminated.push(terminated as u32 as f32);
@@ -517,9 +612,14 @@ impl Agent for PolicyGradientAgent {
 
     fn save(&mut self) -> std::result::Result<AgentState, TrainError> {
         let tensors = save_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic])?;
+        let mut replay = self.rollout.tensors();
+        if self.cfg.critic_previous_rollout {
+            replay.push(("previous_states".into(), self.previous.0.clone()));
+            replay.push(("previous_targets".into(), self.previous.1.clone()));
+        }
         Ok(AgentState {
             tensors,
-            replay: self.rollout.tensors(),
+            replay,
             counters: serde_json::json!({ "updates": self.updates, "rollout_episodes": self.rollout.episodes }),
         })
     }
@@ -528,6 +628,19 @@ impl Agent for PolicyGradientAgent {
         load_param_sets(self.exec.as_mut(), &[&self.model.actor, &self.model.critic], &state.tensors)?;
         self.updates = saved_counter(&state.counters, "updates")?;
         let episodes = saved_counter(&state.counters, "rollout_episodes")? as u32;
-        self.rollout.restore(state.replay, episodes, self.obs, self.act).map_err(LoadError::Replay)
+        let (previous, rollout): (Vec<_>, Vec<_>) =
+            state.replay.into_iter().partition(|(name, _)| name.starts_with("previous_"));
+        let find = |name: &str| previous.iter().find(|(n, _)| n == name).map(|(_, v)| v.clone()).unwrap_or_default();
+        let (states, targets) = (find("previous_states"), find("previous_targets"));
+        if states.len() != targets.len() * self.obs {
+            return Err(LoadError::Replay(format!(
+                "the checkpoint's previous rollout has {} state values for {} targets of {} observations",
+                states.len(),
+                targets.len(),
+                self.obs
+            )));
+        }
+        self.previous = (states, targets);
+        self.rollout.restore(rollout, episodes, self.obs, self.act).map_err(LoadError::Replay)
     }
 }

@@ -287,11 +287,21 @@ impl ParamSet {
     /// the result is the same as one op, and a program's later ops that read
     /// one part wait only for that part's op.
     pub fn adam_step_in_parts(&self, program: &mut Program, part_starts: &[usize]) {
+        let parts: Vec<(usize, f32)> = part_starts.iter().map(|&start| (start, 1.0)).collect();
+        self.adam_step_in_parts_at_rates(program, &parts);
+    }
+
+    /// [`adam_step_in_parts`](Self::adam_step_in_parts), each part from its
+    /// start on at its own multiple of the set's learning rate (the first
+    /// part, from index 0, at the set's own): a parameter that should adapt
+    /// faster than its network (PPO's log std) without a set of its own.
+    pub fn adam_step_in_parts_at_rates(&self, program: &mut Program, parts: &[(usize, f32)]) {
         program.push(Op::CounterIncrement { slot: self.counter_slot });
         let mut bounds = vec![0];
-        bounds.extend_from_slice(part_starts);
+        bounds.extend(parts.iter().map(|&(start, _)| start));
         bounds.push(self.params.len());
-        for part in bounds.windows(2).rev() {
+        let rates: Vec<f32> = std::iter::once(1.0).chain(parts.iter().map(|&(_, rate)| rate)).collect();
+        for (part, rate) in bounds.windows(2).zip(&rates).rev() {
             let param = Graph::span(self.params[part[0]], self.params[part[1] - 1]);
             // The moments are laid out as the parameters are, from their own span's start.
             let moment = |span: T| T { offset: span.offset + (param.offset - self.span_param.offset), len: param.len };
@@ -302,7 +312,7 @@ impl ParamSet {
                 param,
                 m: moment(self.span_m),
                 v: moment(self.span_v),
-                cfg: self.adam,
+                cfg: AdamConfig { lr: self.adam.lr * rate, ..self.adam },
             });
         }
     }

@@ -35,6 +35,42 @@ pub struct PolicyGradientConfig {
     pub min_steps_per_update: usize,
     /// The policy's log std at the start, the same for every action (finite; 0 is std 1).
     pub initial_log_std: f64,
+    /// The log std's Adam learning rate as a multiple of `lr_actor` (positive). The VDFP authors'
+    /// code sums 13 copies of a log-variance parameter, so each step moves the log-variance 13
+    /// times as far, the log std 6.5 times: their preset's value.
+    pub log_std_lr_scale: f64,
+    /// `minibatches` (each epoch one step per shuffled minibatch of `batch_size`) or `full_batch`
+    /// (each epoch one step on the gradient of the whole rollout, as the VDFP authors' code, whose
+    /// batch size applies to the value network only).
+    pub actor_update: ActorUpdate,
+    /// Store each sampled action clipped to [-1, 1], as the VDFP authors' code does, so the
+    /// log-probabilities are taken there (false: the sample itself; the task clips it either way).
+    pub store_clipped_actions: bool,
+    /// What the value network fits: `gae` (the advantages plus V, bootstrapped at time limits)
+    /// or `monte_carlo` (each step's discounted return to its episode's end, as the VDFP authors'
+    /// PPO code).
+    pub value_target: ValueTarget,
+    /// Fit the value network on the previous rollout too (with its own targets), as the VDFP
+    /// authors' PPO code does.
+    pub critic_previous_rollout: bool,
+}
+
+/// How the policy's epochs step through a rollout.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActorUpdate {
+    #[default]
+    Minibatches,
+    FullBatch,
+}
+
+/// The value network's regression target.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ValueTarget {
+    #[default]
+    Gae,
+    MonteCarlo,
 }
 
 impl Default for PolicyGradientConfig {
@@ -60,6 +96,11 @@ impl PolicyGradientConfig {
             episodes_per_update: 2,
             min_steps_per_update: 256,
             initial_log_std: 0.0,
+            log_std_lr_scale: 1.0,
+            actor_update: ActorUpdate::Minibatches,
+            store_clipped_actions: false,
+            value_target: ValueTarget::Gae,
+            critic_previous_rollout: false,
         }
     }
 
@@ -97,6 +138,7 @@ impl PolicyGradientConfig {
                 self.min_steps_per_update, self.batch_size
             ));
         }
+        check::positive(algo, &[("log_std_lr_scale", self.log_std_lr_scale)])?;
         if !self.initial_log_std.is_finite() {
             return Err(format!("{algo}.initial_log_std must be finite"));
         }
