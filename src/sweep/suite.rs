@@ -93,7 +93,7 @@ type Series = (&'static str, &'static [&'static str]);
 /// groups', so a run's `--index` never changes when a series is added.
 /// `_authors` series run an algorithm as the VDFP authors' code ran it
 /// (`preset = "authors"`).
-pub const MAIN_SERIES: [&[Series]; 2] = [
+pub const MAIN_SERIES: [&[Series]; 3] = [
     &[
         ("vdfp", &["algo=\"vdfp\""]),
         ("ddpg", &["algo=\"ddpg\""]),
@@ -104,6 +104,11 @@ pub const MAIN_SERIES: [&[Series]; 2] = [
         ("sac", &["algo=\"sac\""]),
     ],
     &[("vdfp_authors", &["algo=\"vdfp\"", "preset=\"authors\""])],
+    &[
+        ("ddpg_authors", &["algo=\"ddpg\"", "preset=\"authors\""]),
+        ("ppo_authors", &["algo=\"ppo\"", "preset=\"authors\""]),
+        ("a2c_authors", &["algo=\"a2c\"", "preset=\"authors\""]),
+    ],
 ];
 
 const DELAY_ALGOS: [&str; 4] = ["vdfp", "ddpg", "ppo", "ddsr"];
@@ -239,7 +244,7 @@ mod tests {
     #[test]
     fn suites_mirror_the_paper() {
         let main = suite("main", false).unwrap();
-        assert_eq!(main.len(), 2 * 8 * 5);
+        assert_eq!(main.len(), 2 * 11 * 5);
         // The indices RESULTS.md's commands name stay put as series are added.
         for (index, name) in [
             (0, "HalfCheetah-v5__vdfp__seed1"),
@@ -248,6 +253,11 @@ mod tests {
             (65, "Walker2d-v5__sac__seed1"),
             (70, "HalfCheetah-v5__vdfp_authors__seed1"),
             (75, "Walker2d-v5__vdfp_authors__seed1"),
+            (80, "HalfCheetah-v5__ddpg_authors__seed1"),
+            (85, "HalfCheetah-v5__ppo_authors__seed1"),
+            (90, "HalfCheetah-v5__a2c_authors__seed1"),
+            (95, "Walker2d-v5__ddpg_authors__seed1"),
+            (109, "Walker2d-v5__a2c_authors__seed5"),
         ] {
             assert_eq!(main[index].name, name);
         }
