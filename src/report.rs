@@ -123,13 +123,13 @@ fn published_seeds(suite: &str, panel: &str, series: &str) -> Option<&'static [f
 }
 
 /// Each run of `suite` (full form) by its config with the seed set aside
-/// ([`RunConfig::without_seed`]): its (panel, series).
+/// ([`RunConfig::identity`]): its (panel, series).
 fn suite_series_by_config(suite: &str) -> Result<BTreeMap<String, Row>> {
     let specs = crate::sweep::suite::suite(suite, false).map_err(anyhow::Error::msg)?;
     let mut by_config = BTreeMap::new();
     for spec in specs {
         let config = spec.config().with_context(|| format!("suite {suite}, run {}", spec.name))?;
-        by_config.insert(config.without_seed(), (spec.panel, paper_name(&spec.series)));
+        by_config.insert(config.identity(), (spec.panel, paper_name(&spec.series)));
     }
     Ok(by_config)
 }
@@ -367,7 +367,7 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
                 let counterpart = match &counterparts {
                     None => Some((entry.panel.clone(), entry.series.clone())),
                     Some(by_config) => {
-                        let found = by_config.get(&config.without_seed()).cloned();
+                        let found = by_config.get(&config.identity()).cloned();
                         if found.is_none() {
                             notes.push(format!(
                                 "{}: no run of suite {} has its config (the seed aside); no published number",
@@ -385,7 +385,7 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
                 total_steps = total_steps.max(trained);
                 // Two runs of one config and seed are one seed (the quick start's
                 // single run and its `--seeds 1-3` both have seed 1): count the one that ran further.
-                let key = (entry.panel.clone(), entry.series.clone(), config.without_seed(), config.seed);
+                let key = (entry.panel.clone(), entry.series.clone(), config.identity(), config.seed);
                 let reached = |e: &[(u64, f64)]| e.last().map_or(0, |&(step, _)| step);
                 if let Some(&(earlier, ref earlier_name)) = seen.get(&key) {
                     let runs_earlier: &mut RunCurves = &mut runs[earlier];
