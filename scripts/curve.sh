@@ -3,7 +3,7 @@
 # mean training-episode return (undiscounted, with exploration noise, as the
 # paper plots) and the deterministic evaluation at the bin's end; then the
 # mean training return over steps (100k, 200k], the paper's 200k figure.
-# Usage: scripts/curve.sh RUN_DIR [BIN]
+# Usage: scripts/curve.sh RUN_DIR [BIN]   (its metrics.csv, or metrics.csv.gz as committed runs keep it)
 set -euo pipefail
 run="$1"; bin="${2:-10000}"
 echo "| steps | episodes | mean training return | evaluation (mean +- std) |"
@@ -15,4 +15,4 @@ awk -F, -v bin="$bin" -v evalfile="$run/eval.csv" '
   END { for (i = 0; i <= maxb; i++) { e = ((i + 1) * bin in ev) ? ev[(i + 1) * bin] : "-"
           printf "| %dk | %d | %.1f | %s |\n", (i + 1) * bin / 1000, n[i], (n[i] ? s[i] / n[i] : 0), e }
         if (nl) printf "\nmean training return over steps (100k, 200k]: %.1f (%d episodes)\n", late / nl, nl }
-' "$run/metrics.csv"
+' <(gzip -dcf "$run/metrics.csv" 2>/dev/null || gzip -dc "$run/metrics.csv.gz")

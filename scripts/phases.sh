@@ -13,7 +13,7 @@ for run in "$@"; do
       function add(p, lo, hi) { if ($1 > lo && $1 <= hi) { s[p] += $3; n[p]++ } }
       NR > 1 { add(1, 5000, 20000); add(2, 20000, 35000); add(3, 20000, 60000); add(4, 60000, 100000); add(5, 100000, 200000) }
       END { printf "| %s |", name; for (p = 1; p <= 5; p++) printf " %s |", (n[p] ? sprintf("%.0f", s[p] / n[p]) : "-"); printf "\n" }
-    ' "$run/metrics.csv"
+    ' <(gzip -dcf "$run/metrics.csv" 2>/dev/null || gzip -dc "$run/metrics.csv.gz")
 done | awk -F'|' '
   { print; for (p = 3; p <= 7; p++) if ($p ~ /[0-9]/) { x[p, ++k[p]] = $p + 0 } }
   END { printf "| mean +- sample std |"

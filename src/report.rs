@@ -166,7 +166,7 @@ pub fn read_episodes(path: &Path) -> std::result::Result<Vec<(u64, f64)>, String
 
 /// One run's evaluations: (step, mean return); empty when it has none.
 pub fn read_evaluations(path: &Path) -> std::result::Result<Vec<(u64, f64)>, String> {
-    if !path.exists() {
+    if !path.exists() && !path.with_extension("csv.gz").exists() {
         return Ok(Vec::new());
     }
     read_columns(path, "eval/mean_return")
@@ -174,7 +174,7 @@ pub fn read_evaluations(path: &Path) -> std::result::Result<Vec<(u64, f64)>, Str
 
 /// The step and one column of a CSV log, every row finite.
 fn read_columns(path: &Path, column: &str) -> std::result::Result<Vec<(u64, f64)>, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let text = crate::run::read_log(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().ok_or_else(|| format!("{}: empty", path.display()))?.split(',').collect();
     let col = |name: &str| {
@@ -582,8 +582,9 @@ fn grouped(root: &Path, all_folders: &[PathBuf], group_by: GroupBy) -> Result<Ve
     let mut folders = Vec::new();
     let mut unreadable = Vec::new();
     for folder in all_folders {
-        let path = folder.join("config.toml");
-        let parsed = std::fs::read_to_string(&path).ok().and_then(|text| text.parse::<toml::Value>().ok());
+        // The resolved config: a key an older version did not write counts at its default.
+        let parsed =
+            crate::run::RunDir::open(folder).ok().and_then(|(_, config)| config.to_toml().parse::<toml::Value>().ok());
         let Some(value) = parsed else {
             unreadable.push(RunEntry {
                 name: folder.display().to_string(),
@@ -611,11 +612,26 @@ fn grouped(root: &Path, all_folders: &[PathBuf], group_by: GroupBy) -> Result<Ve
         let first = values.next();
         values.any(|v| Some(v) != first)
     };
+    // A preset names its series ("VDFP (authors' code)"); the keys it sets are left out of the
+    // label where a run has the value its own preset gives them.
+    let preset_keys: Vec<String> = {
+        let mut keys = BTreeMap::new();
+        flatten("", &crate::config::authors_preset(), &mut keys);
+        keys.into_keys().collect()
+    };
+    let preset_default = |keys: &BTreeMap<String, String>, key: &str| -> Option<String> {
+        let sets = [format!("algo=\"{}\"", algo_of(keys)), format!("preset=\"{}\"", keys.get("preset")?)];
+        let config = crate::config::RunConfig::load(None, &sets).ok()?;
+        let mut defaults = BTreeMap::new();
+        flatten("", &config.to_toml().parse::<toml::Value>().ok()?, &mut defaults);
+        defaults.remove(key)
+    };
     let label = |keys: &BTreeMap<String, String>, differing: &[&String]| -> Vec<String> {
         let algo = algo_of(keys);
         differing
             .iter()
-            .filter(|k| relevant(k, &algo))
+            .filter(|k| relevant(k, &algo) && k.as_str() != "preset")
+            .filter(|k| !preset_keys.contains(*k) || keys.get(k.as_str()) != preset_default(keys, k).as_ref())
             .map(|k| format!("{k}={}", keys.get(*k).map_or("(unset)", String::as_str)))
             .collect()
     };
@@ -646,7 +662,10 @@ fn grouped(root: &Path, all_folders: &[PathBuf], group_by: GroupBy) -> Result<Ve
                 .copied()
                 .filter(|k| !k.starts_with("env.") && *k != "algo" && differs_among(k, &members))
                 .collect();
-            let algo = paper_name(keys.get("algo").map_or("vdfp", String::as_str));
+            let mut algo = paper_name(keys.get("algo").map_or("vdfp", String::as_str));
+            if keys.get("preset").is_some_and(|p| p == "authors") {
+                algo.push_str(AUTHORS_MARK);
+            }
             let others = label(keys, &series_keys);
             let parent = folder.parent().and_then(|p| p.strip_prefix(root).ok()).map(|p| p.display().to_string());
             let series = match (group_by, parent) {

@@ -120,6 +120,22 @@ impl RunDir {
     }
 }
 
+/// A log's text: the file at `path`, or where only `path.gz` exists (runs
+/// committed under `results/` keep their logs gzip-compressed), that file
+/// decompressed.
+pub fn read_log(path: &Path) -> std::io::Result<String> {
+    match std::fs::read_to_string(path) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            let mut gz = path.as_os_str().to_owned();
+            gz.push(".gz");
+            let file = std::fs::File::open(PathBuf::from(gz)).map_err(|_| e)?;
+            let mut text = String::new();
+            std::io::Read::read_to_string(&mut flate2::read::GzDecoder::new(file), &mut text)?;
+            Ok(text)
+        }
+        other => other,
+    }
+}
 /// Writes `bytes` to `path` through a temporary file and a rename, so a
 /// crash or a power loss leaves either the old file or the new one: the
 /// file is synced before the rename and its folder after it.
@@ -223,6 +239,25 @@ pub fn cell(v: Option<f64>) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_log_reads_as_it_is_or_from_its_gzip_copy() {
+        let dir = std::env::temp_dir().join(format!("vdfp-read-log-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (plain, packed) = (dir.join("metrics.csv"), dir.join("eval.csv"));
+        std::fs::write(&plain, "step,x\n1,2\n").unwrap();
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+        std::io::Write::write_all(&mut gz, b"step,y\n3,4\n").unwrap();
+        std::fs::write(dir.join("eval.csv.gz"), gz.finish().unwrap()).unwrap();
+        assert_eq!(read_log(&plain).unwrap(), "step,x\n1,2\n");
+        assert_eq!(read_log(&packed).unwrap(), "step,y\n3,4\n");
+        let missing = read_log(&dir.join("none.csv")).unwrap_err();
+        assert_eq!(missing.kind(), std::io::ErrorKind::NotFound);
+        // A damaged copy is an error, not an empty log.
+        std::fs::write(dir.join("bad.csv.gz"), b"not gzip").unwrap();
+        assert!(read_log(&dir.join("bad.csv")).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn a_failed_atomic_write_leaves_no_temporary_file() {
