@@ -89,7 +89,8 @@ ls "$out"/logs/slurm-*.log >/dev/null || die "no Slurm task logs"
 log "ok: every array task ran its run; report in $out/report"
 
 # The time limit: a run held at step 1000 (VDFP_PAUSE_AT_STEP) until Slurm's
-# warning signal, 120 s before a 3-minute limit, must checkpoint there; its
+# warning signal, 120 s before a 3-minute limit, must checkpoint there (it
+# checkpoints nowhere else: checkpoint_every = 0); its
 # resubmission must resume and end with the bits of a run never interrupted.
 limit=$(mktemp -d /tmp/vdfp-slurm-limit.XXXXXX)
 cat > "$limit/limit.toml" <<GRID
@@ -99,7 +100,7 @@ seeds = [1]
 algo = "ddpg"
 total_steps = 3000
 ddpg.random_steps = 500
-run.checkpoint_every = 1000
+run.checkpoint_every = 0
 GRID
 log "a job held at step 1000 runs into its 3-minute time limit"
 VDFP_PAUSE_AT_STEP=1000 "$BIN" sweep "$limit/limit.toml" --out "$limit/slurm" --device cpu --slurm --time 00:03:00 --wait || true
@@ -107,6 +108,11 @@ listed=$("$BIN" sweep "$limit/limit.toml" --out "$limit/slurm" --list)
 echo "$listed" | grep -q "Interrupted" || { echo "$listed"; cat "$limit"/slurm/logs/* || true; die "the time-limited run did not checkpoint on Slurm's warning signal"; }
 run_folder() { find "$1/runs" -mindepth 2 -maxdepth 2 -type d | head -1; }
 grep -q "paused at step 1000" "$limit"/slurm/logs/*.log || die "the run never reached step 1000"
+# Slurm's own SIGTERM at the limit would reach it too, 30 s before SIGKILL; the warning must come first.
+if grep -q "DUE TO TIME LIMIT" "$limit"/slurm/logs/*.log; then
+    cat "$limit"/slurm/logs/*.log
+    die "the run was still going at its time limit: the warning signal (--signal=B:TERM@120) did not reach it"
+fi
 log "checkpointed at the warning signal: $(echo "$listed" | tail -1 | tr -s ' ')"
 env -u VDFP_PAUSE_AT_STEP "$BIN" sweep "$limit/limit.toml" --out "$limit/slurm" --device cpu --slurm --time 00:10:00 --wait
 "$BIN" sweep "$limit/limit.toml" --out "$limit/slurm" --list | grep -q Finished || die "the resubmitted run did not finish"
