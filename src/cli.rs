@@ -155,13 +155,18 @@ pub enum Command {
         #[arg(long, requires = "video")]
         fps: Option<f64>,
     },
-    /// Export a run's deterministic actor as an ONNX model (observation -> action in the control range).
+    /// Export a run's deterministic actor: as an ONNX model (observation -> action in the control
+    /// range), or as its policy file (the actor's parameters alone, which eval, act and export read
+    /// from a run folder without a checkpoint).
     Export {
         /// The run folder.
         run: PathBuf,
         /// The ONNX file to write.
+        #[arg(long, required_unless_present = "policy")]
+        onnx: Option<PathBuf>,
+        /// The policy file to write (`policy.safetensors` in a run folder is read in place of a checkpoint).
         #[arg(long)]
-        onnx: PathBuf,
+        policy: Option<PathBuf>,
     },
     /// Act with a run's deterministic policy: JSON-lines observations in, `{"action": [...]}` lines out.
     Act {
@@ -358,7 +363,15 @@ pub fn run(cli: Cli) -> Result<()> {
             let options = crate::video::VideoOptions { width, height, fps };
             crate::train_cmd::eval(&run, episodes, device, video.as_deref().map(|v| (v, options)))
         }
-        Command::Export { run, onnx } => crate::export::export_onnx(&run, &onnx),
+        Command::Export { run, onnx, policy } => {
+            if let Some(file) = policy {
+                crate::export::export_policy(&run, &file)?;
+            }
+            match onnx {
+                Some(file) => crate::export::export_onnx(&run, &file),
+                None => Ok(()),
+            }
+        }
         Command::Act { run, input, device } => crate::train_cmd::act(&run, &input, device),
         Command::Sweep {
             suite,

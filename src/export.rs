@@ -161,10 +161,18 @@ fn value_info(name: &str, width: usize) -> onnx::ValueInfoProto {
 /// Writes `file`: the ONNX actor of the run in `run`.
 pub fn export_onnx(run: &Path, file: &Path) -> Result<()> {
     let (dir, config) = crate::run::RunDir::open(run)?;
-    let ckpt = crate::run::checkpoint::load(&dir.path)?;
+    use crate::run::checkpoint;
+    // A committed run's policy file stands in for the checkpoint it was taken from.
+    let (tensors, step) = if checkpoint::find(&dir.path).is_none() && dir.path.join(checkpoint::POLICY_FILE).is_file() {
+        let policy = checkpoint::load_policy(&dir.path)?;
+        (policy.tensors, policy.step)
+    } else {
+        let ckpt = checkpoint::load(&dir.path)?;
+        (ckpt.tensors, ckpt.state.step)
+    };
     let (kind, params) = config.task()?;
     let task = crate::env::Task::new(kind, params.clone(), 0)?;
-    let actor = Actor::from_checkpoint(&config.algo, &ckpt.tensors, task.action_dim())?;
+    let actor = Actor::from_checkpoint(&config.algo, &tensors, task.action_dim())?;
     if actor.inputs() != task.obs_dim() {
         bail!("the actor takes {} inputs, but {} observes {}", actor.inputs(), config.env.task, task.obs_dim());
     }
@@ -173,12 +181,24 @@ pub fn export_onnx(run: &Path, file: &Path) -> Result<()> {
         "vdfp-gpu {} actor for {} at step {}: observation [N, {}] (the task's observation{time}) -> action [N, {}] in the task's control range",
         crate::report::paper_name(&config.algo),
         config.env.task,
-        ckpt.state.step,
+        step,
         actor.inputs(),
         actor.actions
     );
     crate::run::atomic_write(file, &actor.onnx(task.action_bounds(), &doc))?;
     crate::say!("{doc}\nwrote {}", file.display());
+    Ok(())
+}
+
+/// `vdfp-gpu export --policy`: the run's policy alone (the actor's
+/// parameters), which `eval`, `act` and `export` read from a run folder that
+/// has no checkpoint (see `checkpoint::POLICY_FILE`).
+pub fn export_policy(run: &Path, file: &Path) -> Result<()> {
+    let (dir, _) = crate::run::RunDir::open(run)?;
+    let ckpt = crate::run::checkpoint::load(&dir.path)?;
+    crate::run::checkpoint::save_policy(file, &ckpt)?;
+    let kept = ckpt.tensors.iter().filter(|t| t.name.starts_with("actor.") && !t.name.contains(".adam_")).count();
+    crate::say!("wrote {} ({kept} actor tensors, step {})", file.display(), ckpt.state.step);
     Ok(())
 }
 

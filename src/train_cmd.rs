@@ -609,6 +609,13 @@ fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir, resume_hint: &
 /// A run's checkpoint loaded into a trainer, with its config and step.
 fn load_run(path: &Path, device: DeviceChoice, what: &str) -> Result<(Trainer<'static>, RunConfig, u64)> {
     let (run, config) = RunDir::open(path)?;
+    // A committed run keeps only its policy: enough to evaluate, act and export.
+    if checkpoint::find(&run.path).is_none() && run.path.join(checkpoint::POLICY_FILE).is_file() {
+        let policy = checkpoint::load_policy(&run.path)?;
+        let mut trainer = Trainer::new(&config, agent(&config, device)?)?;
+        trainer.load_policy(&policy, &run.path.display().to_string())?;
+        return Ok((trainer, config, policy.step));
+    }
     let ckpt = checkpoint::load(&run.path)?;
     check_same_model_config(&run, &config, &ckpt, what)?;
     let step = ckpt.state.step;

@@ -350,3 +350,38 @@ fn an_evaluation_video_decodes_in_imageio_and_moves() {
     assert!(!odd.exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A run folder with its config and policy file alone (as the runs under
+/// results/ are committed) evaluates, acts and exports as its full run does.
+#[test]
+fn a_policy_file_stands_in_for_the_checkpoint() {
+    let dir = scratch("policy");
+    for algo in ["vdfp", "ppo"] {
+        let run = tiny_run(&dir, algo);
+        let bare = dir.join(format!("{algo}-committed"));
+        std::fs::create_dir_all(&bare).unwrap();
+        std::fs::copy(run.join("config.toml"), bare.join("config.toml")).unwrap();
+        let policy = bare.join("policy.safetensors");
+        let (ok, said, err) = vdfp(&["export", run.to_str().unwrap(), "--policy", policy.to_str().unwrap()]);
+        assert!(ok && said.contains("actor tensors"), "{algo}: {said}{err}");
+        assert!(std::fs::metadata(&policy).unwrap().len() < 2 << 20, "{algo}: the policy file is small");
+        let eval = |folder: &Path| {
+            let (ok, said, err) = vdfp(&["eval", folder.to_str().unwrap(), "--episodes", "2", "--device", "cpu"]);
+            assert!(ok, "{algo}: {err}");
+            said.lines().last().unwrap().split(": ").skip(1).collect::<Vec<_>>().join(": ")
+        };
+        assert_eq!(eval(&run), eval(&bare), "{algo}: the same step and returns from either");
+        let obs = dir.join("obs.jsonl");
+        std::fs::write(&obs, "[0.1, -0.2, 0.05, 0.3]\n[0.0, 0.0, 0.0, 0.0]\n").unwrap();
+        let act = |folder: &Path| vdfp(&["act", folder.to_str().unwrap(), "--input", obs.to_str().unwrap()]).1;
+        assert_eq!(act(&run), act(&bare), "{algo}");
+        let onnx = dir.join(format!("{algo}.onnx"));
+        let (ok, _, err) = vdfp(&["export", bare.to_str().unwrap(), "--onnx", onnx.to_str().unwrap()]);
+        assert!(ok && onnx.exists(), "{algo}: {err}");
+    }
+    // A policy file of another algorithm's model is refused by name.
+    std::fs::copy(dir.join("ppo-committed/policy.safetensors"), dir.join("vdfp-committed/policy.safetensors")).unwrap();
+    let (ok, _, err) = vdfp(&["eval", dir.join("vdfp-committed").to_str().unwrap(), "--device", "cpu"]);
+    assert!(!ok && err.contains("policy"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

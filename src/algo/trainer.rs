@@ -369,6 +369,29 @@ impl<'a> Trainer<'a> {
     }
 
     /// Loads a checkpoint taken by a run with the same config.
+    /// Loads a policy file (`checkpoint::load_policy`) into the agent's
+    /// tensors of the same names: enough to evaluate and act, not to train.
+    pub fn load_policy(&mut self, policy: &crate::run::checkpoint::Policy, run: &str) -> Result<(), TrainError> {
+        let resume_err = |message: String| TrainError::Resume { run: run.to_string(), message };
+        self.evaluations = policy.evaluations;
+        for t in &policy.tensors {
+            let target = self.agent.graph().named().iter().find(|(name, _)| *name == t.name).map(|(_, target)| *target);
+            let target = target.ok_or_else(|| {
+                resume_err(format!("its policy has {}, which this run's {} model lacks", t.name, self.config.algo))
+            })?;
+            if target.len != t.data.len() {
+                return Err(resume_err(format!(
+                    "its policy's {} has {} values, this run's model {}",
+                    t.name,
+                    t.data.len(),
+                    target.len
+                )));
+            }
+            self.agent.executor().upload(target, &t.data)?;
+        }
+        Ok(())
+    }
+
     pub fn restore(&mut self, ckpt: Checkpoint, run: &str) -> Result<(), TrainError> {
         let resume_err = |message: String| TrainError::Resume { run: run.to_string(), message };
         if ckpt.state.algo != self.config.algo {

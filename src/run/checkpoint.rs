@@ -119,6 +119,59 @@ fn read_tensors(path: &Path, bytes: &[u8]) -> Result<Vec<NamedTensor>, RunError>
     Ok(out)
 }
 
+/// The file a run folder keeps its policy in when it has no checkpoint: the
+/// deterministic actor's parameters alone (a few hundred KB where a
+/// checkpoint with its replay takes tens of MB), for the runs committed
+/// under `results/`, which `eval`, `act` and `export` read as they would a
+/// checkpoint.
+pub const POLICY_FILE: &str = "policy.safetensors";
+
+/// Whether a checkpoint tensor is the policy's: the actor's parameters
+/// (`actor.*`), not their Adam moments nor any target copy.
+fn is_policy_tensor(name: &str) -> bool {
+    name.starts_with("actor.") && !name.ends_with(".adam_m") && !name.ends_with(".adam_v")
+}
+
+/// Writes the policy of `ckpt` (trained to `step`) to `file`.
+pub fn save_policy(file: &Path, ckpt: &Checkpoint) -> Result<(), RunError> {
+    let policy = ckpt.tensors.iter().filter(|t| is_policy_tensor(&t.name));
+    let meta: Option<HashMap<String, String>> = Some(HashMap::from([
+        ("format".to_string(), "vdfp-gpu policy; weights [inputs, outputs]".to_string()),
+        ("step".to_string(), ckpt.state.step.to_string()),
+        // Evaluation episodes draw their start states by the evaluation count: kept, `eval` sees the same ones.
+        ("evaluations".to_string(), ckpt.state.evaluations.to_string()),
+    ]));
+    let views = views(policy.map(|t| (t.name.as_str(), t.shape.clone(), t.data.as_slice())));
+    let bytes = safetensors::serialize(views.map_err(|e| io_error(file, e))?, &meta).map_err(|e| io_error(file, e))?;
+    crate::run::atomic_write(file, &bytes)
+}
+
+/// A run folder's policy file.
+pub struct Policy {
+    pub tensors: Vec<NamedTensor>,
+    /// The step it was trained to, and the evaluations run by then.
+    pub step: u64,
+    pub evaluations: u64,
+}
+
+/// Reads a run folder's policy file.
+pub fn load_policy(run: &Path) -> Result<Policy, RunError> {
+    let path = run.join(POLICY_FILE);
+    let bytes = std::fs::read(&path).map_err(|e| io_error(&path, e))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| io_error(&path, format!("not a safetensors file: {e}")))?;
+    let number = |key: &str| -> Result<u64, RunError> {
+        let value = meta.metadata().as_ref().and_then(|m| m.get(key)).and_then(|s| s.parse().ok());
+        value.ok_or_else(|| io_error(&path, format!("it names no {key} (not a vdfp-gpu policy file)")))
+    };
+    let (step, evaluations) = (number("step")?, number("evaluations")?);
+    let tensors = read_tensors(&path, &bytes)?;
+    if tensors.is_empty() || !tensors.iter().all(|t| is_policy_tensor(&t.name)) {
+        return Err(io_error(&path, "it holds no actor, or tensors that are not the actor's"));
+    }
+    Ok(Policy { tensors, step, evaluations })
+}
+
 /// Writes `ckpt` into `<run>/checkpoint/` atomically (see the module docs).
 pub fn save(run: &Path, ckpt: &Checkpoint) -> Result<(), RunError> {
     let tmp = run.join("checkpoint.tmp");
