@@ -632,6 +632,7 @@ fn schema() -> Value {
         healthy_state_range: Some([0.0, 1.0]),
         exclude_current_positions_from_observation: Some(true),
         time_feature: Some(true),
+        xml_file: Some("model.xml".into()),
     };
     full.sac.target_entropy = Some(0.0);
     full.run.stop_at_return = Some(0.0);

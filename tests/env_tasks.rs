@@ -348,3 +348,36 @@ fn dropping_a_runner_mid_step_does_not_hang() {
     runner.send(vec![vec![0.0; 6]; 2]).unwrap();
     drop(runner);
 }
+
+/// `xml_file` loads another model, as Gymnasium's keyword does: Walker2d's v4
+/// file (`walker2d.xml`, a left foot of friction 0.9) walks differently from
+/// v5's under the same actions; a name that is not a model file is refused.
+#[test]
+fn xml_file_picks_the_model_and_names_a_missing_one() {
+    let trace = |xml: Option<&str>| {
+        let p =
+            TaskOverrides { xml_file: xml.map(String::from), ..Default::default() }.apply(TaskKind::Walker2d).unwrap();
+        let mut task = Task::new(TaskKind::Walker2d, p, 5).unwrap();
+        task.reset();
+        let mut obs = Vec::new();
+        for t in 0..300 {
+            let action: Vec<f64> = (0..6).map(|i| ((t * 6 + i) as f64 * 0.7).sin()).collect();
+            let step = task.step(&action).unwrap();
+            obs.extend(step.obs.iter().map(|x| x.to_bits()));
+            if step.done() {
+                task.reset();
+            }
+        }
+        obs
+    };
+    assert_eq!(trace(None), trace(Some("walker2d_v5.xml")), "v5's file is the default");
+    assert_ne!(trace(None), trace(Some("walker2d.xml")), "v4's feet make another trajectory");
+    let err = TaskOverrides { xml_file: Some("walker2d.json".into()), ..Default::default() }
+        .apply(TaskKind::Walker2d)
+        .unwrap_err();
+    assert!(err.to_string().contains("xml_file"), "{err}");
+    let p =
+        TaskOverrides { xml_file: Some("missing.xml".into()), ..Default::default() }.apply(TaskKind::Walker2d).unwrap();
+    let err = Task::new(TaskKind::Walker2d, p, 0).err().expect("no such file").to_string();
+    assert!(err.contains("missing.xml") && err.contains("xml_file"), "{err}");
+}

@@ -94,6 +94,7 @@ impl TaskKind {
             healthy_state_range: None,
             exclude_current_positions_from_observation: Some(true),
             time_feature: false,
+            xml_file: None,
         };
         match self {
             TaskKind::HalfCheetah => locomotion(5, 0.1, 0.1),
@@ -146,6 +147,9 @@ pub struct TaskParams {
     pub exclude_current_positions_from_observation: Option<bool>,
     /// Append `t / max_episode_steps` to the observation (the authors' VDFP code did).
     pub time_feature: bool,
+    /// The model file (Gymnasium's `xml_file`); None: the task's own.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub xml_file: Option<String>,
 }
 
 /// What a config may change about a task: every field optional, unknown
@@ -179,6 +183,10 @@ pub struct TaskOverrides {
     /// Append t / max_episode_steps to the observation (the authors' VDFP code; on by default for VDFP
     /// only).
     pub time_feature: Option<bool>,
+    /// The model file, as Gymnasium's `xml_file`: a file of its assets folder or a path (unset: the
+    /// task's own; `walker2d.xml` is Walker2d's v4 model, whose left foot has friction 0.9 where
+    /// v5's `walker2d_v5.xml` gives both feet 1.9).
+    pub xml_file: Option<String>,
 }
 
 impl TaskOverrides {
@@ -228,6 +236,12 @@ impl TaskOverrides {
         }
         if let Some(v) = self.time_feature {
             p.time_feature = v;
+        }
+        if let Some(file) = &self.xml_file {
+            if !file.ends_with(".xml") {
+                return Err(bad("xml_file", "must name a MuJoCo model file (.xml)"));
+            }
+            p.xml_file = Some(file.clone());
         }
         set(&mut p.forward_reward_weight, &self.forward_reward_weight, "forward_reward_weight", &bad)?;
         set(&mut p.ctrl_cost_weight, &self.ctrl_cost_weight, "ctrl_cost_weight", &bad)?;
@@ -331,14 +345,14 @@ impl Task {
 
     fn load(kind: TaskKind, params: TaskParams, seed: u64, offscreen: Option<(u32, u32)>) -> Result<Self, EnvError> {
         super::install_warning_handler();
-        let path = assets_dir().join(kind.xml_file());
+        let path = assets_dir().join(params.xml_file.as_deref().unwrap_or(kind.xml_file()));
         if !path.is_file() {
-            return Err(EnvError::Model {
-                path: path.clone(),
-                message:
-                    "file not found; run scripts/setup.sh (or set VDFP_ASSETS_DIR to Gymnasium's mujoco/assets folder)"
-                        .into(),
-            });
+            let message = if params.xml_file.is_some() {
+                "file not found (env.params.xml_file names it: a file of Gymnasium's assets folder, or a path)"
+            } else {
+                "file not found; run scripts/setup.sh (or set VDFP_ASSETS_DIR to Gymnasium's mujoco/assets folder)"
+            };
+            return Err(EnvError::Model { path: path.clone(), message: message.into() });
         }
         let mut model =
             MjModel::from_xml(&path).map_err(|e| EnvError::Model { path: path.clone(), message: e.to_string() })?;
