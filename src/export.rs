@@ -163,7 +163,7 @@ pub fn export_onnx(run: &Path, file: &Path) -> Result<()> {
     let (dir, config) = crate::run::RunDir::open(run)?;
     use crate::run::checkpoint;
     // A committed run's policy file stands in for the checkpoint it was taken from.
-    let (tensors, step) = if checkpoint::find(&dir.path).is_none() && dir.path.join(checkpoint::POLICY_FILE).is_file() {
+    let (tensors, step) = if checkpoint::has_only_policy(&dir.path) {
         let policy = checkpoint::load_policy(&dir.path)?;
         (policy.tensors, policy.step)
     } else {
@@ -196,8 +196,7 @@ pub fn export_onnx(run: &Path, file: &Path) -> Result<()> {
 pub fn export_policy(run: &Path, file: &Path) -> Result<()> {
     let (dir, _) = crate::run::RunDir::open(run)?;
     let ckpt = crate::run::checkpoint::load(&dir.path)?;
-    crate::run::checkpoint::save_policy(file, &ckpt)?;
-    let kept = ckpt.tensors.iter().filter(|t| t.name.starts_with("actor.") && !t.name.contains(".adam_")).count();
+    let kept = crate::run::checkpoint::save_policy(file, &ckpt)?;
     crate::say!("wrote {} ({kept} actor tensors, step {})", file.display(), ckpt.state.step);
     Ok(())
 }

@@ -387,31 +387,8 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
                 // single run and its `--seeds 1-3` both have seed 1): count the one that ran further.
                 let key = (entry.panel.clone(), entry.series.clone(), config.identity(), config.seed);
                 let reached = |e: &[(u64, f64)]| e.last().map_or(0, |&(step, _)| step);
-                if let Some(&(earlier, ref earlier_name)) = seen.get(&key) {
-                    let runs_earlier: &mut RunCurves = &mut runs[earlier];
-                    let keep_new = reached(&episodes) > reached(&runs_earlier.episodes);
-                    let (kept, dropped) =
-                        if keep_new { (&entry.name, earlier_name) } else { (earlier_name, &entry.name) };
-                    notes.push(format!(
-                        "{dropped} has the same config and seed ({}) as {kept}: one seed, counted once ({kept}, which ran further or came first)",
-                        config.seed
-                    ));
-                    if keep_new {
-                        *runs_earlier = RunCurves {
-                            panel: entry.panel,
-                            series: entry.series,
-                            seed: config.seed,
-                            trained,
-                            finished,
-                            episodes,
-                            evaluations,
-                        };
-                        seen.insert(key, (earlier, entry.name.clone()));
-                    }
-                    continue;
-                }
-                seen.insert(key, (runs.len(), entry.name.clone()));
-                runs.push(RunCurves {
+                let name = entry.name;
+                let run = RunCurves {
                     panel: entry.panel,
                     series: entry.series,
                     seed: config.seed,
@@ -419,7 +396,23 @@ pub fn report(dir: &Path, options: &ReportOptions) -> Result<ReportSummary> {
                     finished,
                     episodes,
                     evaluations,
-                });
+                };
+                if let Some(&(earlier, ref earlier_name)) = seen.get(&key) {
+                    let runs_earlier: &mut RunCurves = &mut runs[earlier];
+                    let keep_new = reached(&run.episodes) > reached(&runs_earlier.episodes);
+                    let (kept, dropped) = if keep_new { (&name, earlier_name) } else { (earlier_name, &name) };
+                    notes.push(format!(
+                        "{dropped} has the same config and seed ({}) as {kept}: one seed, counted once ({kept}, which ran further or came first)",
+                        config.seed
+                    ));
+                    if keep_new {
+                        *runs_earlier = run;
+                        seen.insert(key, (earlier, name));
+                    }
+                    continue;
+                }
+                seen.insert(key, (runs.len(), name));
+                runs.push(run);
             }
             Err(e) => left_out.push(format!("{}: {e}", entry.name)),
         }
@@ -619,19 +612,31 @@ fn grouped(root: &Path, all_folders: &[PathBuf], group_by: GroupBy) -> Result<Ve
         flatten("", &crate::config::authors_preset(), &mut keys);
         keys.into_keys().collect()
     };
-    let preset_default = |keys: &BTreeMap<String, String>, key: &str| -> Option<String> {
-        let sets = [format!("algo=\"{}\"", algo_of(keys)), format!("preset=\"{}\"", keys.get("preset")?)];
-        let config = crate::config::RunConfig::load(None, &sets).ok()?;
-        let mut defaults = BTreeMap::new();
-        flatten("", &config.to_toml().parse::<toml::Value>().ok()?, &mut defaults);
-        defaults.remove(key)
+    // Each (algorithm, preset) pair's defaults, resolved once.
+    let mut preset_defaults: BTreeMap<(String, String), BTreeMap<String, String>> = BTreeMap::new();
+    for keys in &flat {
+        let Some(preset) = keys.get("preset") else { continue };
+        preset_defaults.entry((algo_of(keys), preset.clone())).or_insert_with_key(|(algo, preset)| {
+            let sets = [format!("algo=\"{algo}\""), format!("preset=\"{preset}\"")];
+            let mut defaults = BTreeMap::new();
+            if let Some(value) = crate::config::RunConfig::load(None, &sets)
+                .ok()
+                .and_then(|config| config.to_toml().parse::<toml::Value>().ok())
+            {
+                flatten("", &value, &mut defaults);
+            }
+            defaults
+        });
+    }
+    let preset_default = |keys: &BTreeMap<String, String>, key: &str| -> Option<&String> {
+        preset_defaults.get(&(algo_of(keys), keys.get("preset")?.clone()))?.get(key)
     };
     let label = |keys: &BTreeMap<String, String>, differing: &[&String]| -> Vec<String> {
         let algo = algo_of(keys);
         differing
             .iter()
             .filter(|k| relevant(k, &algo) && k.as_str() != "preset")
-            .filter(|k| !preset_keys.contains(*k) || keys.get(k.as_str()) != preset_default(keys, k).as_ref())
+            .filter(|k| !preset_keys.contains(*k) || keys.get(k.as_str()) != preset_default(keys, k))
             .map(|k| format!("{k}={}", keys.get(*k).map_or("(unset)", String::as_str)))
             .collect()
     };

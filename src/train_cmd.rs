@@ -610,7 +610,7 @@ fn finish(result: Result<TrainSummary, TrainError>, run: &RunDir, resume_hint: &
 fn load_run(path: &Path, device: DeviceChoice, what: &str) -> Result<(Trainer<'static>, RunConfig, u64)> {
     let (run, config) = RunDir::open(path)?;
     // A committed run keeps only its policy: enough to evaluate, act and export.
-    if checkpoint::find(&run.path).is_none() && run.path.join(checkpoint::POLICY_FILE).is_file() {
+    if checkpoint::has_only_policy(&run.path) {
         let policy = checkpoint::load_policy(&run.path)?;
         let mut trainer = Trainer::new(&config, agent(&config, device)?)?;
         trainer.load_policy(&policy, &run.path.display().to_string())?;

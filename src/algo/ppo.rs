@@ -330,6 +330,13 @@ pub fn gae(
     (adv, returns)
 }
 
+/// Rows `start..start + rows` of `v` (rows of `width`), zero-padded to `batch` rows.
+fn padded_rows(v: &[f32], start: usize, rows: usize, batch: usize, width: usize) -> Vec<f32> {
+    let mut c = v[start * width..(start + rows) * width].to_vec();
+    c.resize(batch * width, 0.0);
+    c
+}
+
 /// Each step's discounted return to the end of its episode, without a
 /// bootstrap at time limits: the VDFP authors' PPO value targets.
 pub fn monte_carlo_returns(rewards: &[f32], episode_end: &[f32], gamma: f64) -> Vec<f64> {
@@ -409,11 +416,7 @@ impl PolicyGradientAgent {
             (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
         for start in (0..n).step_by(b) {
             let rows = b.min(n - start);
-            let chunk = |v: &[f32], width: usize| {
-                let mut c = v[start * width..(start + rows) * width].to_vec();
-                c.resize(b * width, 0.0);
-                c
-            };
+            let chunk = |v: &[f32], width: usize| padded_rows(v, start, rows, b, width);
             self.exec.upload(io.states, &chunk(&self.rollout.states, self.obs))?;
             self.exec.upload(io.actions, &chunk(&self.rollout.actions, self.act))?;
             self.exec.upload(io.next_states, &chunk(&self.rollout.next_states, self.obs))?;
@@ -467,11 +470,7 @@ impl PolicyGradientAgent {
                     let mut sum = vec![0.0f64; span.len];
                     for start in (0..n).step_by(b) {
                         let rows = b.min(n - start);
-                        let chunk = |v: &[f32], width: usize| {
-                            let mut c = v[start * width..(start + rows) * width].to_vec();
-                            c.resize(b * width, 0.0);
-                            c
-                        };
+                        let chunk = |v: &[f32], width: usize| padded_rows(v, start, rows, b, width);
                         self.exec.upload(io.states, &chunk(&r.states, self.obs))?;
                         self.exec.upload(io.actions, &chunk(&r.actions, self.act))?;
                         self.exec.upload(io.logp_old, &chunk(&logp_old, 1))?;

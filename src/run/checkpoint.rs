@@ -132,8 +132,13 @@ fn is_policy_tensor(name: &str) -> bool {
     name.starts_with("actor.") && !name.ends_with(".adam_m") && !name.ends_with(".adam_v")
 }
 
-/// Writes the policy of `ckpt` (trained to `step`) to `file`.
-pub fn save_policy(file: &Path, ckpt: &Checkpoint) -> Result<(), RunError> {
+/// Whether `run` keeps only its policy: a policy file and no complete checkpoint.
+pub fn has_only_policy(run: &Path) -> bool {
+    find(run).is_none() && run.join(POLICY_FILE).is_file()
+}
+
+/// Writes the policy of `ckpt` to `file`; returns how many tensors it holds.
+pub fn save_policy(file: &Path, ckpt: &Checkpoint) -> Result<usize, RunError> {
     let policy = ckpt.tensors.iter().filter(|t| is_policy_tensor(&t.name));
     let meta: Option<HashMap<String, String>> = Some(HashMap::from([
         ("format".to_string(), "vdfp-gpu policy; weights [inputs, outputs]".to_string()),
@@ -142,8 +147,11 @@ pub fn save_policy(file: &Path, ckpt: &Checkpoint) -> Result<(), RunError> {
         ("evaluations".to_string(), ckpt.state.evaluations.to_string()),
     ]));
     let views = views(policy.map(|t| (t.name.as_str(), t.shape.clone(), t.data.as_slice())));
-    let bytes = safetensors::serialize(views.map_err(|e| io_error(file, e))?, &meta).map_err(|e| io_error(file, e))?;
-    crate::run::atomic_write(file, &bytes)
+    let views = views.map_err(|e| io_error(file, e))?;
+    let count = views.len();
+    let bytes = safetensors::serialize(views, &meta).map_err(|e| io_error(file, e))?;
+    crate::run::atomic_write(file, &bytes)?;
+    Ok(count)
 }
 
 /// A run folder's policy file.
