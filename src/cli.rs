@@ -11,11 +11,13 @@ use clap::{Parser, Subcommand};
 use crate::bench;
 use crate::env::{self, TaskKind};
 use crate::gpu::{self, DeviceChoice, Gpu, GpuContext, Resolved};
+use crate::kernels::conv::ConvForwardKernel;
 
 #[derive(Debug, Parser)]
 #[command(
     name = "vdfp-gpu",
-    version,
+    // The commit too: a binary copied elsewhere (a GPU pack, a sweep's copy) says what it was built from.
+    version = concat!(env!("CARGO_PKG_VERSION"), " (commit ", env!("VDFP_GIT_COMMIT"), ")"),
     about = "VDFP and its baselines on hand-written WGSL kernels, MuJoCo on the host"
 )]
 pub struct Cli {
@@ -261,6 +263,11 @@ pub enum BenchCommand {
         /// CPU adapters).
         #[arg(long, default_value = "auto", value_parser = ["auto", "on", "off"])]
         level_passes: String,
+        /// The conv forward kernel of wgpu executors: `per-window` (few long invocations),
+        /// `parallel` (a workgroup per window), or each adapter's default (`auto`:
+        /// per-window on CPU adapters, parallel on hardware GPUs).
+        #[arg(long, default_value = "auto", value_parser = ["auto", "per-window", "parallel"])]
+        conv_forward: String,
     },
 }
 
@@ -306,6 +313,7 @@ pub fn run(cli: Cli) -> Result<()> {
                     fusion,
                     record_ahead,
                     level_passes,
+                    conv_forward,
                 },
         } => {
             if let Some(algo) = algo {
@@ -324,6 +332,7 @@ pub fn run(cli: Cli) -> Result<()> {
                     fusion: on_off(&fusion),
                     record_ahead: on_off(&record_ahead),
                     level_passes: on_off(&level_passes),
+                    conv_forward: ConvForwardKernel::from_name(&conv_forward),
                 },
             })
         }
@@ -442,7 +451,12 @@ pub fn run(cli: Cli) -> Result<()> {
 
 fn info() -> Result<()> {
     let adapters = gpu::list_adapters();
-    crate::say!("vdfp-gpu {}  (MuJoCo {})", env!("CARGO_PKG_VERSION"), mujoco_version_string());
+    crate::say!(
+        "vdfp-gpu {}  (commit {}, MuJoCo {})",
+        env!("CARGO_PKG_VERSION"),
+        crate::run::provenance::GIT_COMMIT,
+        mujoco_version_string()
+    );
     if adapters.is_empty() {
         crate::say!("wgpu sees no adapters (install a Vulkan driver: scripts/setup.sh installs Mesa's lavapipe).");
     }

@@ -345,6 +345,31 @@ fn recording_ahead_trains_bit_for_bit_as_recording_at_each_submit() {
     }
 }
 
+/// `bench train` ends at its deadline wherever the loop is, mid-episode or
+/// mid-evaluation (HalfCheetah's episodes are 1000 steps, and here an
+/// evaluation of 10 episodes comes every 200 steps), and prints what it
+/// measured: a caller's time limit never waits for an episode's end.
+#[test]
+fn bench_train_stops_at_its_deadline() {
+    let began = std::time::Instant::now();
+    let out = Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+        .args(["bench", "train", "--device", "cpu", "--loop-seconds", "2", "--json"])
+        .args(["--set", "run.eval_every=200", "--set", "run.eval_episodes=10"])
+        .env("RAYON_NUM_THREADS", "1")
+        .output()
+        .unwrap();
+    let wall = began.elapsed().as_secs_f64();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(stdout.lines().next().unwrap()).unwrap();
+    let setup = v["setup_seconds"].as_f64().unwrap_or_else(|| panic!("setup_seconds missing: {v}"));
+    let looped = v["loop_wall_seconds"].as_f64().unwrap_or_else(|| panic!("loop_wall_seconds missing: {v}"));
+    // The deadline: a tenth of warm-up plus the 2 s measured.
+    assert!((2.2..=2.2 + 2.0).contains(&looped), "the loop ran {looped:.2} s for a 2.2 s deadline: {v}");
+    assert!(wall - setup <= 2.2 + 2.0 + 1.0, "{wall:.2} s in all, {setup:.2} s of it setting up: {v}");
+    assert!(v["steps"].as_u64().unwrap() > 0, "{v}");
+}
+
 /// `bench train --seeds 2` runs two seeds' loops at once, as `train
 /// --seeds` does, and reports their aggregate.
 #[test]

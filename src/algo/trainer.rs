@@ -57,6 +57,9 @@ pub enum TrainError {
     /// A request out of range (e.g. too many evaluation episodes).
     #[error("{0}")]
     Config(String),
+    /// The deadline set by [`Trainer::quit_at`] passed (a benchmark's time limit).
+    #[error("the training loop's deadline passed")]
+    Deadline,
 }
 
 /// What a finished (or interrupted) run reports.
@@ -332,6 +335,10 @@ pub struct Trainer<'a> {
     action_bounds: Vec<[f64; 2]>,
     /// One task per evaluation episode, made on first use.
     eval_tasks: Vec<Task>,
+    /// Where `train` ends at once, without a checkpoint ([`Trainer::quit_at`]).
+    deadline: Option<Instant>,
+    /// Env steps between two progress reports.
+    progress_every: u64,
 }
 
 impl<'a> Trainer<'a> {
@@ -355,6 +362,8 @@ impl<'a> Trainer<'a> {
             reached_stop_return: false,
             wall_time_before: 0.0,
             eval_tasks: Vec::new(),
+            deadline: None,
+            progress_every: 100,
         })
     }
 
@@ -366,6 +375,23 @@ impl<'a> Trainer<'a> {
     /// steady loop, after [`Agent::prefill_for_benchmark`]).
     pub fn start_at(&mut self, step: u64) {
         self.step = step;
+    }
+
+    /// Ends [`train`](Self::train) at `deadline` wherever it is, mid-episode
+    /// or mid-evaluation, without a checkpoint: a benchmark's time limit,
+    /// which must not wait for an episode's end.
+    pub fn quit_at(&mut self, deadline: Instant) {
+        self.deadline = Some(deadline);
+    }
+
+    /// Reports progress every `steps` env steps instead of every 100 (a
+    /// benchmark's finer clock).
+    pub fn report_progress_every(&mut self, steps: u64) {
+        self.progress_every = steps.max(1);
+    }
+
+    fn past_deadline(&self) -> bool {
+        self.deadline.is_some_and(|at| Instant::now() >= at)
     }
 
     /// Loads a checkpoint taken by a run with the same config.
@@ -551,6 +577,9 @@ impl<'a> Trainer<'a> {
         let mut returns = vec![0.0; k];
         let mut running = vec![true; k];
         while running.iter().any(|&r| r) {
+            if self.deadline.is_some_and(|at| Instant::now() >= at) {
+                return Err(TrainError::Deadline);
+            }
             for (e, o) in obs.iter().enumerate().filter(|&(e, _)| running[e]) {
                 for (dst, &x) in states[e * obs_dim..(e + 1) * obs_dim].iter_mut().zip(o) {
                     *dst = x as f32;
@@ -656,6 +685,10 @@ impl<'a> Trainer<'a> {
         let wall_time = || wall_before + start.elapsed().as_secs_f64();
 
         while self.step < total && !self.reached_stop_return {
+            if self.past_deadline() {
+                interrupted = true;
+                break;
+            }
             // An observation beyond f32 comes from the simulation, not from training: say so, naming the task's settings.
             if let Some(&value) = obs.iter().find(|x| !x.is_finite()) {
                 return Err(TrainError::Env(crate::env::EnvError::Unstable(format!(
@@ -699,7 +732,13 @@ impl<'a> Trainer<'a> {
                 self.read_metrics(&run_name)?;
             }
             if self.config.run.eval_every > 0 && self.step.is_multiple_of(self.config.run.eval_every) {
-                let (mean, std) = self.evaluate(self.config.run.eval_episodes)?;
+                let (mean, std) = match self.evaluate(self.config.run.eval_episodes) {
+                    Err(TrainError::Deadline) => {
+                        interrupted = true;
+                        break;
+                    }
+                    result => result?,
+                };
                 self.last_eval = Some((mean, std));
                 self.last_eval_step = Some(self.step);
                 // Stops after this step's episode-end work, as the last step of a run would.
@@ -765,7 +804,7 @@ impl<'a> Trainer<'a> {
                     }
                 }
             }
-            if self.step.is_multiple_of(100) || self.step == total || self.reached_stop_return {
+            if self.step.is_multiple_of(self.progress_every) || self.step == total || self.reached_stop_return {
                 let mean = (!self.recent_returns.is_empty())
                     .then(|| self.recent_returns.iter().sum::<f64>() / self.recent_returns.len() as f64);
                 on_progress(&Progress {

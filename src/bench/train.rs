@@ -11,7 +11,7 @@ use std::path::Path;
 use anyhow::Result;
 
 use serde::Serialize;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::time::Instant;
 
 use crate::agents::{agent, executor};
@@ -56,6 +56,8 @@ pub struct GpuOptions {
     pub record_ahead: Option<bool>,
     /// A command buffer per dependency level (`gpu::program`).
     pub level_passes: Option<bool>,
+    /// The conv forward kernel (`kernels::conv::ConvForwardKernel`).
+    pub conv_forward: Option<crate::kernels::conv::ConvForwardKernel>,
 }
 
 impl GpuOptions {
@@ -69,20 +71,25 @@ impl GpuOptions {
         if let Some(on) = self.level_passes {
             exec.set_level_passes(on);
         }
+        if self.conv_forward.is_some() {
+            exec.set_conv_forward(self.conv_forward);
+        }
     }
 }
 
 pub fn bench_train(options: &BenchTrainOptions) -> Result<()> {
     let BenchTrainOptions { device, config_file, sets, seconds, loop_seconds, profile, json, seeds, gpu } = *options;
     let config = RunConfig::from_file_and_sets(config_file, sets)?;
-    let timings: Vec<LoopTiming> = super::bench_devices(device)?
-        .into_iter()
-        .map(|d| time_seed_loops(&config, d, loop_seconds, gpu, seeds))
-        .collect::<Result<_>>()?;
-    if json {
-        for t in &timings {
-            crate::say!("{}", serde_json::to_string(t)?);
+    let mut timings = Vec::new();
+    for d in super::bench_devices(device)? {
+        let timing = time_seed_loops(&config, d, loop_seconds, gpu, seeds)?;
+        if json {
+            // Each executor's line as soon as it is measured: a caller's time limit keeps the earlier ones.
+            crate::say!("{}", serde_json::to_string(&timing)?);
         }
+        timings.push(timing);
+    }
+    if json {
         return Ok(());
     }
     print_loop_table(&config, loop_seconds, &timings);
@@ -148,8 +155,17 @@ pub struct LoopTiming {
     pub record_ahead: bool,
     /// Whether a wgpu executor recorded a command buffer per dependency level (`gpu::program`).
     pub level_passes: bool,
+    /// The conv forward kernel chosen (`per-window`, `parallel`); none for the adapter's default.
+    pub conv_forward: Option<&'static str>,
     pub steps: u64,
+    /// Seconds measured: the loop's, past its warm-up tenth.
     pub seconds: f64,
+    /// Seconds before the loop: building the agent and its programs, and
+    /// pre-filling the replay.
+    pub setup_seconds: f64,
+    /// Seconds from the loop's start to its end at the deadline (warm-up,
+    /// measured window and stopping).
+    pub loop_wall_seconds: f64,
     pub steps_per_s: f64,
     pub dispatches_per_step: f64,
     /// Barrier points as a wgpu executor records the step, by wgpu's rules
@@ -218,6 +234,8 @@ pub fn time_seed_loops(
         seeds,
         steps: timings.iter().map(|t| t.steps).sum(),
         seconds: mean(|t| t.seconds),
+        setup_seconds: mean(|t| t.setup_seconds),
+        loop_wall_seconds: mean(|t| t.loop_wall_seconds),
         steps_per_s: timings.iter().map(|t| t.steps_per_s).sum(),
         dispatches_per_step: mean(|t| t.dispatches_per_step),
         barriers_per_step: mean(|t| t.barriers_per_step),
@@ -251,10 +269,12 @@ fn time_loop(
     gpu: GpuOptions,
     make: &dyn Fn(&RunConfig) -> Result<Box<dyn crate::algo::trainer::Agent>>,
 ) -> Result<LoopTiming> {
+    let setup_began = Instant::now();
     let mut agent = make(config)?;
     gpu.apply(agent.executor());
     let (fusion, record_ahead, level_passes) =
         (agent.executor().fusion(), agent.executor().record_ahead(), agent.executor().level_passes());
+    let conv_forward = agent.executor().conv_forward().map(|k| k.label());
     let (executor, adapter) = (agent.executor().describe(), agent.executor().adapter());
     let start_step = agent.prefill_for_benchmark()?;
     let mut config = config.clone();
@@ -265,24 +285,32 @@ fn time_loop(
     let run = RunDir::create(&config)?;
     let mut trainer = Trainer::new(&config, agent)?;
     trainer.start_at(start_step);
-    let stop = AtomicBool::new(false);
+    // The first tenth is warm-up; the loop ends at the deadline wherever it
+    // is (mid-episode or mid-evaluation), without a checkpoint.
     let began = Instant::now();
+    let warm_up = std::time::Duration::from_secs_f64(seconds / 10.0);
+    trainer.quit_at(began + warm_up + std::time::Duration::from_secs_f64(seconds));
+    trainer.report_progress_every(1);
+    let never = AtomicBool::new(false);
     let mut first: Option<(Instant, u64, ExecutorCounts)> = None;
     let mut last: Option<(Instant, u64, ExecutorCounts)> = None;
-    let result = trainer.train(&run, &stop, |p| {
+    let result = trainer.train(&run, &never, |p| {
         let now = Instant::now();
         match first {
-            None if (now - began).as_secs_f64() >= seconds / 10.0 => first = Some((now, p.step, p.counts)),
-            Some((t0, ..)) if last.is_none() && (now - t0).as_secs_f64() >= seconds => {
-                last = Some((now, p.step, p.counts));
-                stop.store(true, Ordering::Relaxed);
-            }
-            _ => {}
+            None if now - began >= warm_up => first = Some((now, p.step, p.counts)),
+            None => {}
+            Some(_) => last = Some((now, p.step, p.counts)),
         }
     });
+    let loop_wall_seconds = began.elapsed().as_secs_f64();
     let _ = std::fs::remove_dir_all(&scratch);
     result?;
-    let ((t0, s0, c0), (t1, s1, c1)) = first.zip(last).expect("the loop ran until the deadline");
+    let ((t0, s0, c0), (t1, s1, c1)) = first.zip(last).ok_or_else(|| {
+        anyhow::anyhow!(
+            "the loop ran fewer than 2 env steps after its warm-up in {:.1} s: too few to measure (give a longer --loop-seconds)",
+            seconds * 1.1
+        )
+    })?;
     let steps = s1 - s0;
     let counts = c1.since(&c0);
     let per_step = |x: u64| x as f64 / steps as f64;
@@ -296,8 +324,11 @@ fn time_loop(
         fusion,
         record_ahead,
         level_passes,
+        conv_forward,
         steps,
         seconds: elapsed,
+        setup_seconds: (began - setup_began).as_secs_f64(),
+        loop_wall_seconds,
         steps_per_s: steps as f64 / elapsed,
         dispatches_per_step: per_step(counts.dispatches),
         barriers_per_step: per_step(counts.barriers),

@@ -172,6 +172,23 @@ impl ConvForwardKernel {
         if cpu_adapter { ConvForwardKernel::PerWindow } else { ConvForwardKernel::Parallel }
     }
 
+    /// `per-window` or `parallel` (a command line's spelling); anything else is none.
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "per-window" => Some(ConvForwardKernel::PerWindow),
+            "parallel" => Some(ConvForwardKernel::Parallel),
+            _ => None,
+        }
+    }
+
+    /// The command line's spelling (see [`from_name`](Self::from_name)).
+    pub fn label(self) -> &'static str {
+        match self {
+            ConvForwardKernel::PerWindow => "per-window",
+            ConvForwardKernel::Parallel => "parallel",
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             ConvForwardKernel::PerWindow => "conv/conv_bank_forward",
@@ -220,6 +237,10 @@ impl ConvBankGpu {
     pub fn with_forward_kernel(mut self, kernel: ConvForwardKernel) -> Self {
         self.forward_kernel = kernel;
         self
+    }
+
+    pub fn set_forward_kernel(&mut self, kernel: ConvForwardKernel) {
+        self.forward_kernel = kernel;
     }
 
     pub fn forward_kernel(&self) -> ConvForwardKernel {

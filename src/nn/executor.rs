@@ -86,6 +86,13 @@ pub trait Executor {
     fn level_passes(&self) -> bool {
         false
     }
+    /// The conv forward kernel of programs compiled from now on (wgpu
+    /// executors; `None`: the adapter's default, `ConvForwardKernel::for_adapter`).
+    fn set_conv_forward(&mut self, _kernel: Option<crate::kernels::conv::ConvForwardKernel>) {}
+    /// The kernel chosen (see [`set_conv_forward`](Self::set_conv_forward)); `None` for the adapter's default.
+    fn conv_forward(&self) -> Option<crate::kernels::conv::ConvForwardKernel> {
+        None
+    }
 }
 
 impl CpuExecutor {

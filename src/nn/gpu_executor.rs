@@ -344,6 +344,14 @@ impl Executor for GpuExecutor {
     fn level_passes(&self) -> bool {
         self.level_passes
     }
+
+    fn set_conv_forward(&mut self, kernel: Option<crate::kernels::conv::ConvForwardKernel>) {
+        self.banks.set_forward_kernel(kernel);
+    }
+
+    fn conv_forward(&self) -> Option<crate::kernels::conv::ConvForwardKernel> {
+        self.banks.forward_kernel()
+    }
 }
 
 impl Drop for GpuExecutor {

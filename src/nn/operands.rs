@@ -8,7 +8,7 @@ use std::sync::Arc;
 use super::tensor::{T, U};
 use crate::error::{Result, shape_error};
 use crate::gpu::{DType, Gpu, GpuContext, GpuTensor};
-use crate::kernels::conv::{ConvBank, ConvBankGpu};
+use crate::kernels::conv::{ConvBank, ConvBankGpu, ConvForwardKernel};
 use crate::kernels::rng::RngKey;
 
 /// A random stream's key with its counter's current value: what a CPU twin draws from.
@@ -210,19 +210,38 @@ impl ArenaBuffers {
     }
 }
 
-/// Each conv bank's kernels, built once per distinct bank.
+/// Each conv bank's kernels, built once per distinct bank, with the
+/// adapter's forward kernel unless one is chosen.
 #[derive(Default)]
-pub struct ConvBanks(Vec<(Arc<ConvBank>, ConvBankGpu)>);
+pub struct ConvBanks {
+    banks: Vec<(Arc<ConvBank>, ConvBankGpu)>,
+    forward: Option<ConvForwardKernel>,
+}
 
 impl ConvBanks {
     pub fn get(&mut self, gpu: &Gpu, bank: &Arc<ConvBank>) -> Result<&ConvBankGpu> {
-        let i = match self.0.iter().position(|(b, _)| Arc::ptr_eq(b, bank) || **b == **bank) {
+        let i = match self.banks.iter().position(|(b, _)| Arc::ptr_eq(b, bank) || **b == **bank) {
             Some(i) => i,
             None => {
-                self.0.push((bank.clone(), ConvBankGpu::new(gpu, (**bank).clone())?));
-                self.0.len() - 1
+                let mut kernels = ConvBankGpu::new(gpu, (**bank).clone())?;
+                if let Some(forward) = self.forward {
+                    kernels.set_forward_kernel(forward);
+                }
+                self.banks.push((bank.clone(), kernels));
+                self.banks.len() - 1
             }
         };
-        Ok(&self.0[i].1)
+        Ok(&self.banks[i].1)
+    }
+
+    /// The forward kernel of every bank from now on (`None`: the adapter's default).
+    pub fn set_forward_kernel(&mut self, kernel: Option<ConvForwardKernel>) {
+        self.forward = kernel;
+        // Built again on their next use, with that kernel.
+        self.banks.clear();
+    }
+
+    pub fn forward_kernel(&self) -> Option<ConvForwardKernel> {
+        self.forward
     }
 }

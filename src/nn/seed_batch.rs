@@ -534,6 +534,14 @@ impl Executor for SeedExecutor {
     fn level_passes(&self) -> bool {
         self.batch.lock().level_passes
     }
+
+    fn set_conv_forward(&mut self, kernel: Option<crate::kernels::conv::ConvForwardKernel>) {
+        self.batch.lock().banks.set_forward_kernel(kernel);
+    }
+
+    fn conv_forward(&self) -> Option<crate::kernels::conv::ConvForwardKernel> {
+        self.batch.lock().banks.forward_kernel()
+    }
 }
 
 impl Drop for SeedExecutor {
