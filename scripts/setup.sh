@@ -159,6 +159,21 @@ install_test_python() {
     cp "$reqs" "$env/requirements.txt"
 }
 
+# What only the tests use: spirv-val (the SPIR-V of every shader variant),
+# Khronos' validation layer (a lavapipe run under synchronization
+# validation), and patchelf and xz for the GPU machine's pack.
+install_test_system_packages() {
+    [ "${VDFP_SKIP_APT:-0}" = 1 ] && return
+    command -v apt-get >/dev/null || { log "no apt-get: install spirv-tools and the Vulkan validation layer yourself"; return; }
+    if command -v spirv-val >/dev/null && command -v patchelf >/dev/null && command -v xz >/dev/null \
+        && dpkg -s vulkan-validationlayers >/dev/null 2>&1; then
+        return
+    fi
+    log "installing spirv-tools, the Vulkan validation layer, patchelf and xz"
+    as_root apt-get update -qq
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq spirv-tools vulkan-validationlayers patchelf xz-utils >/dev/null
+}
+
 check_rust() {
     command -v cargo >/dev/null || die "cargo not found: install Rust 1.95+ from https://rustup.rs"
 }
@@ -166,6 +181,7 @@ check_rust() {
 install_system_packages
 install_mujoco
 install_gymnasium_assets
+[ "$WITH_TESTS" = 1 ] && install_test_system_packages
 [ "$WITH_TESTS" = 1 ] && install_test_python
 check_rust
 log "done"

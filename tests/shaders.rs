@@ -1,25 +1,16 @@
-//! Every shader composes, parses and validates with naga, without an adapter,
-//! and its reflected bindings agree with what the host binds.
+//! Portability without a GPU. Every shader composes, parses and validates
+//! with naga, without an adapter, and its reflected bindings agree with what
+//! the host binds; every variant the host can request translates to SPIR-V
+//! (checked by `spirv-val`), MSL and HLSL, as wgpu's Vulkan, Metal and DX12
+//! backends translate it; and the training loop runs on lavapipe under
+//! Khronos' validation layer with synchronization validation on, without a
+//! message.
 
 use vdfp_gpu::gpu::shader::{self, BindingKind, KERNELS};
 
+/// The variants of `name` without the seed-batched ones (what the host binds a uniform to).
 fn variants(name: &str) -> Vec<Vec<(&'static str, String)>> {
-    match name {
-        "linear/matmul" | "linear/matmul_vec4" | "linear/matmul_wide" => {
-            [(false, false), (true, false), (false, true), (true, true)]
-                .into_iter()
-                .map(|(a, b)| {
-                    vec![
-                        ("TRANS_A", a.to_string()),
-                        ("TRANS_B", b.to_string()),
-                        ("TILE_X", "8".into()),
-                        ("TILE_Y", "8".into()),
-                    ]
-                })
-                .collect()
-        }
-        _ => vec![vec![]],
-    }
+    shader::variants(name).into_iter().filter(|d| !d.iter().any(|(k, _)| *k == shader::SEEDS)).collect()
 }
 
 #[test]
@@ -109,4 +100,139 @@ fn every_shader_has_a_seed_batched_variant_that_validates() {
             }
         }
     }
+}
+
+/// What the device-independent checks could not say: each variant translated
+/// for every backend wgpu runs it on. SPIR-V 1.0 (Vulkan 1.0), MSL 2.1
+/// (macOS 10.14, the oldest Metal wgpu supports) and 2.4, HLSL shader models
+/// 5.1 (DX12 feature level 12_0 through FXC) and 6.0 (DXC).
+#[test]
+fn every_variant_translates_to_spirv_msl_and_hlsl() {
+    use naga::back::{hlsl, msl, spv};
+    let spirv_val = std::process::Command::new("spirv-val").arg("--version").output().is_ok();
+    assert!(
+        spirv_val || std::env::var_os("VDFP_NO_SPIRV_VAL").is_some(),
+        "spirv-val is not installed (scripts/setup.sh --tests installs spirv-tools; VDFP_NO_SPIRV_VAL=1 skips it)"
+    );
+    let dir = std::env::temp_dir().join(format!("vdfp-gpu-spirv-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut count = 0;
+    for def in KERNELS {
+        for defines in shader::variants(def.name) {
+            let what = format!("{} {defines:?}", def.name);
+            let wgsl = shader::compose(def, &defines).unwrap_or_else(|e| panic!("{what}: {e}"));
+            let module =
+                naga::front::wgsl::parse_str(&wgsl).unwrap_or_else(|e| panic!("{what}: {}", e.emit_to_string(&wgsl)));
+            let info =
+                naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
+                    .validate(&module)
+                    .unwrap_or_else(|e| panic!("{what}: {e:?}"));
+            let compute_main = (naga::ShaderStage::Compute, "main".to_string());
+
+            let spv_pipeline =
+                spv::PipelineOptions { shader_stage: compute_main.0, entry_point: compute_main.1.clone() };
+            let words = spv::write_vec(&module, &info, &spv::Options::default(), Some(&spv_pipeline))
+                .unwrap_or_else(|e| panic!("{what}: SPIR-V: {e}"));
+            if spirv_val {
+                let file = dir.join("kernel.spv");
+                std::fs::write(&file, bytemuck::cast_slice::<u32, u8>(&words)).unwrap();
+                let out = std::process::Command::new("spirv-val")
+                    .args(["--target-env", "vulkan1.0"])
+                    .arg(&file)
+                    .output()
+                    .unwrap();
+                assert!(out.status.success(), "{what}: spirv-val: {}", String::from_utf8_lossy(&out.stderr));
+            }
+
+            let msl_pipeline = msl::PipelineOptions { entry_point: Some(compute_main.clone()), ..Default::default() };
+            for lang_version in [(2, 1), (2, 4)] {
+                let options = msl::Options { lang_version, ..Default::default() };
+                msl::write_string(&module, &info, &options, &msl_pipeline)
+                    .unwrap_or_else(|e| panic!("{what}: MSL {lang_version:?}: {e}"));
+            }
+
+            let hlsl_pipeline = hlsl::PipelineOptions { entry_point: Some(compute_main.clone()) };
+            for shader_model in [hlsl::ShaderModel::V5_1, hlsl::ShaderModel::V6_0] {
+                let options = hlsl::Options { shader_model, ..Default::default() };
+                let mut text = String::new();
+                hlsl::Writer::new(&mut text, &options, &hlsl_pipeline)
+                    .write(&module, &info, None)
+                    .unwrap_or_else(|e| panic!("{what}: HLSL {shader_model:?}: {e}"));
+                assert!(text.contains("[numthreads("), "{what}: HLSL {shader_model:?} has no compute entry point");
+            }
+            count += 1;
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    // 51 kernels, four variants each (alone, read-write, seed-batched, both), eight matmul transposes more.
+    assert!(count >= 4 * KERNELS.len(), "{count} variants");
+    eprintln!(
+        "{count} variants translated to SPIR-V{}, MSL 2.1/2.4 and HLSL 5.1/6.0",
+        if spirv_val { " (spirv-val)" } else { "" }
+    );
+}
+
+/// The host asks only for listed variants: anything else is an error naming the list.
+#[test]
+fn an_unlisted_variant_is_refused() {
+    let gpu = vdfp_gpu::gpu::Gpu::new(
+        vdfp_gpu::gpu::GpuContext::new(vdfp_gpu::gpu::DeviceChoice::CpuAdapter).expect("lavapipe"),
+    );
+    let err = gpu.kernel("reduce/sum_rows", &[("WG", "32".into())]).err().expect("WG 32 is not listed").to_string();
+    assert!(err.contains("gpu::shader::variants"), "{err}");
+    assert!(gpu.kernel("reduce/sum_rows", &[("WG", "64".into())]).is_ok());
+}
+
+/// The real training loop (`bench train`: VDFP on InvertedPendulum with the
+/// paper's networks, an evaluation every 100 steps and short episodes, so
+/// that every program runs) on lavapipe under the validation layer with
+/// synchronization validation: fused with a command buffer per dependency
+/// level, unfused with one per program, and two seeds in one set of
+/// dispatches. Any message the layer reports (error, warning or
+/// performance warning) fails the test.
+#[test]
+fn the_training_loop_is_clean_under_the_validation_layer() {
+    let dir = std::env::temp_dir().join(format!("vdfp-gpu-validation-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let log = dir.join("messages.log");
+    std::fs::write(
+        dir.join("vk_layer_settings.txt"),
+        format!(
+            "khronos_validation.enables = VK_VALIDATION_FEATURE_ENABLE_SYNCHRONIZATION_VALIDATION_EXT\n\
+             khronos_validation.report_flags = error,warn,perf\n\
+             khronos_validation.debug_action = VK_DBG_LAYER_ACTION_LOG_MSG\n\
+             khronos_validation.log_filename = {}\n",
+            log.display()
+        ),
+    )
+    .unwrap();
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/quick.toml");
+    for knobs in [
+        ["--fusion", "on", "--level-passes", "on", "--seeds", "1"],
+        ["--fusion", "off", "--level-passes", "off", "--seeds", "1"],
+        ["--fusion", "on", "--level-passes", "on", "--seeds", "2"],
+    ] {
+        let _ = std::fs::remove_file(&log);
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
+            .args(["bench", "train", "--device", "cpu-adapter", "--json", "--loop-seconds", "6", "--config", config])
+            .args(["--set", "run.eval_every=100", "--set", "run.eval_episodes=2"])
+            .args(knobs)
+            .env("VK_INSTANCE_LAYERS", "VK_LAYER_KHRONOS_validation")
+            .env("VK_LAYER_SETTINGS_PATH", &dir)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "{knobs:?}: {stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_str(stdout.lines().next().unwrap()).unwrap();
+        assert!(v["steps"].as_u64().unwrap() >= 20, "{knobs:?}: too few steps to say anything: {v}");
+        let messages = std::fs::read_to_string(&log).unwrap_or_else(|_| {
+            panic!(
+                "the validation layer did not run (no {}): scripts/setup.sh --tests installs vulkan-validationlayers",
+                log.display()
+            )
+        });
+        assert!(messages.is_empty(), "{knobs:?}: the validation layer reported:\n{messages}");
+        eprintln!("{knobs:?}: {} steps under synchronization validation, no message", v["steps"]);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }

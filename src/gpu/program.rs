@@ -198,6 +198,12 @@ impl Gpu {
             return Ok(k.clone());
         }
         let def = shader::kernel_def(name)?;
+        if !shader::variants(name).iter().any(|v| v.as_slice() == defines) {
+            return Err(Error::Shader {
+                name: name.into(),
+                message: format!("no variant with the defines {defines:?} (gpu::shader::variants lists them)"),
+            });
+        }
         let wgsl = shader::compose(&def, defines)?;
         let reflection = shader::reflect(name, &wgsl)?;
         let wg = reflection.workgroup_size;

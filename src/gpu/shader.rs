@@ -115,11 +115,64 @@ pub fn kernel_def(name: &str) -> Result<ShaderDef> {
         .ok_or_else(|| Error::Shader { name: name.into(), message: "no such kernel".into() })
 }
 
-/// Resolves includes and fills placeholders. `WG` defaults to [`WORKGROUP_SIZE`];
-/// `defines` adds or overrides others. Any placeholder left unfilled is an error.
 /// Define that turns every `var<storage, read>` into `read_write` (for a dispatch that binds one buffer both ways).
 pub const ALL_READ_WRITE: &str = "ALL_READ_WRITE";
 
+/// Tile edge of the matmul kernels (their `TILE_X` and `TILE_Y`).
+pub const MATMUL_TILE: u32 = 8;
+
+/// The defines kernel `name`'s constructor passes (`kernels::*`), one list
+/// per variant it can ask for.
+fn constructor_defines(name: &str) -> Vec<Vec<(&'static str, String)>> {
+    let matmul = |transposes: &[(bool, bool)]| -> Vec<Vec<(&'static str, String)>> {
+        transposes
+            .iter()
+            .map(|&(a, b)| {
+                vec![
+                    ("TRANS_A", a.to_string()),
+                    ("TRANS_B", b.to_string()),
+                    ("TILE_X", MATMUL_TILE.to_string()),
+                    ("TILE_Y", MATMUL_TILE.to_string()),
+                ]
+            })
+            .collect()
+    };
+    let every_transpose = [(false, false), (true, false), (false, true), (true, true)];
+    match name {
+        "linear/matmul" | "linear/matmul_vec4" => matmul(&every_transpose),
+        // Chosen for forward products only (`kernels::dense::matmul_kernel_for`).
+        "linear/matmul_wide" => matmul(&[(false, false)]),
+        "reduce/sum_rows" | "conv/conv_bank_forward" | "conv/conv_bank_forward_parallel" => {
+            vec![vec![("WG", "64".into())]]
+        }
+        _ => vec![vec![]],
+    }
+}
+
+/// Every variant of kernel `name` the host can request: each of its
+/// constructor's define lists, alone, with [`ALL_READ_WRITE`] (a dispatch
+/// binding one buffer both ways), with [`SEEDS`] (seeds in one dispatch) and
+/// with both, in that order. `Gpu::kernel` refuses any other, so this list is
+/// what the portability tests translate for every backend.
+pub fn variants(name: &str) -> Vec<Vec<(&'static str, String)>> {
+    let mut all = Vec::new();
+    for base in constructor_defines(name) {
+        for (read_write, seeds) in [(false, false), (true, false), (false, true), (true, true)] {
+            let mut defines = base.clone();
+            if read_write {
+                defines.push((ALL_READ_WRITE, "1".into()));
+            }
+            if seeds {
+                defines.push((SEEDS, "1".into()));
+            }
+            all.push(defines);
+        }
+    }
+    all
+}
+
+/// Resolves includes and fills placeholders. `WG` defaults to [`WORKGROUP_SIZE`];
+/// `defines` adds or overrides others. Any placeholder left unfilled is an error.
 pub fn compose(def: &ShaderDef, defines: &[(&str, String)]) -> Result<String> {
     let mut text = String::with_capacity(def.source.len() + 2048);
     for line in def.source.lines() {

@@ -83,7 +83,7 @@ impl MatmulShape {
 
 /// Workgroup side (8 x 8 invocations); each invocation computes a 4 x 4 tile
 /// of C (8 x 8 in `linear/matmul_wide`).
-const TILE: u32 = 8;
+const TILE: u32 = crate::gpu::shader::MATMUL_TILE;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
