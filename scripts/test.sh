@@ -8,3 +8,7 @@ cargo test --release "$@"
 if [ "${VDFP_SLURM_CHECK:-0}" = 1 ]; then
     bash scripts/slurm_check.sh
 fi
+# The GPU machine's pack and check, on lavapipe (CI sets it).
+if [ "${VDFP_GPU_PACK_CHECK:-0}" = 1 ]; then
+    bash scripts/gpu_pack_check.sh
+fi

@@ -214,7 +214,7 @@ fn the_training_loop_is_clean_under_the_validation_layer() {
     ] {
         let _ = std::fs::remove_file(&log);
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_vdfp-gpu"))
-            .args(["bench", "train", "--device", "cpu-adapter", "--json", "--loop-seconds", "6", "--config", config])
+            .args(["bench", "train", "--device", "cpu-adapter", "--json", "--loop-seconds", "10", "--config", config])
             .args(["--set", "run.eval_every=100", "--set", "run.eval_episodes=2"])
             .args(knobs)
             .env("VK_INSTANCE_LAYERS", "VK_LAYER_KHRONOS_validation")
@@ -224,7 +224,7 @@ fn the_training_loop_is_clean_under_the_validation_layer() {
         let stdout = String::from_utf8_lossy(&out.stdout);
         assert!(out.status.success(), "{knobs:?}: {stdout}\n{}", String::from_utf8_lossy(&out.stderr));
         let v: serde_json::Value = serde_json::from_str(stdout.lines().next().unwrap()).unwrap();
-        assert!(v["steps"].as_u64().unwrap() >= 20, "{knobs:?}: too few steps to say anything: {v}");
+        assert!(v["steps"].as_u64().unwrap() >= 50, "{knobs:?}: too few steps to say anything: {v}");
         let messages = std::fs::read_to_string(&log).unwrap_or_else(|_| {
             panic!(
                 "the validation layer did not run (no {}): scripts/setup.sh --tests installs vulkan-validationlayers",
