@@ -152,7 +152,8 @@ fn conv_bank_forward_keeps_the_first_of_tied_maxima() {
 }
 
 /// The parallel kernel's longest invocation does a small part of the
-/// per-window kernel's on the paper's bank.
+/// per-window kernel's on the paper's bank, at most about a thousand
+/// multiply-adds: a GPU's level waits for its slowest invocation.
 #[test]
 fn the_parallel_forward_spreads_the_work_over_time_steps() {
     let bank = ConvBank::paper(24);
@@ -160,8 +161,13 @@ fn the_parallel_forward_spreads_the_work_over_time_steps() {
     let parallel = ConvForwardKernel::Parallel.max_invocation_fmas(&bank);
     // PerWindow: filters of height 32, 33 positions rounded to 36, 5 at once: 5 * 36 * 32 * 24.
     assert_eq!(per_window, 5 * 36 * 32 * 24);
-    // Parallel: one position of 5 filters of height 64.
-    assert_eq!(parallel, 5 * 64 * 24);
+    // Parallel: a part of 192 weights of one position, for 5 filters (every height in one round).
+    assert_eq!(parallel, 5 * 192);
+    for features in [17, 24, 40] {
+        let bank = ConvBank::paper(features);
+        let most = ConvForwardKernel::Parallel.max_invocation_fmas(&bank);
+        assert!(most <= 1000, "{features} features: {most} multiply-adds in one invocation");
+    }
 }
 
 #[test]

@@ -155,8 +155,11 @@ pub enum ConvForwardKernel {
     /// a CPU adapter's SIMD lanes run best.
     PerWindow,
     /// `conv/conv_bank_forward_parallel`: one workgroup per (window, filter
-    /// group), one invocation per time step, the window staged in workgroup
-    /// memory and the max-pool a workgroup reduction. What a GPU runs best.
+    /// group), one invocation per (time step, part of at most
+    /// [`PARALLEL_CHUNK`](Self::PARALLEL_CHUNK) weights of its dot products),
+    /// the window staged in workgroup memory and the max-pool a workgroup
+    /// reduction. What a GPU runs best: on the paper's bank no invocation
+    /// does more than 960 multiply-adds.
     Parallel,
 }
 
@@ -164,7 +167,9 @@ impl ConvForwardKernel {
     /// Time steps one `PerWindow` invocation computes together.
     const PER_WINDOW_STEPS: usize = 4;
     /// Invocations per `Parallel` workgroup (the shader's `WG`).
-    const PARALLEL_WG: usize = 64;
+    const PARALLEL_WG: usize = 256;
+    /// Weights per filter in one `Parallel` invocation's part of a position's dot products (the shader's `CHUNK`).
+    pub const PARALLEL_CHUNK: usize = 192;
 
     /// The kernel an adapter gets by default: `PerWindow` on CPU adapters
     /// (lavapipe ran it faster, BENCHMARKS.md), `Parallel` on GPUs.
@@ -204,7 +209,13 @@ impl ConvForwardKernel {
             let positions = bank.time - h + 1;
             let steps = match self {
                 ConvForwardKernel::PerWindow => positions.div_ceil(Self::PER_WINDOW_STEPS) * Self::PER_WINDOW_STEPS,
-                ConvForwardKernel::Parallel => positions.div_ceil(Self::PARALLEL_WG),
+                ConvForwardKernel::Parallel => {
+                    // As the shader splits it: parts of a span, positions in rounds.
+                    let span = h * bank.features;
+                    let parts = span.div_ceil(Self::PARALLEL_CHUNK).clamp(1, Self::PARALLEL_WG);
+                    let rounds = positions.div_ceil(Self::PARALLEL_WG / parts);
+                    return FORWARD_GROUP * span.div_ceil(parts) * rounds;
+                }
             };
             FORWARD_GROUP * steps * h * bank.features
         };
@@ -285,7 +296,11 @@ impl ConvBankGpu {
             ConvForwardKernel::PerWindow => items,
             ConvForwardKernel::Parallel => items * ConvForwardKernel::PARALLEL_WG,
         };
-        let grid = gpu.grid_1d(invocations, 64);
+        let workgroup = match self.forward_kernel {
+            ConvForwardKernel::PerWindow => 64,
+            ConvForwardKernel::Parallel => ConvForwardKernel::PARALLEL_WG,
+        };
+        let grid = gpu.grid_1d(invocations, workgroup as u32);
         gpu.dispatch(&kernel, &params, &[x, w, bias, &self.forward_groups, y, argmax], grid)
     }
 
