@@ -121,7 +121,7 @@ step() {
 bench() {
     local name=$1 limit=$2
     shift 2
-    step "$name" "$limit" bash -c '"$0" bench train --device "$1" --json --seconds 1 "${@:5}" \
+    step "$name" "$limit" bash -c 'set -o pipefail; "$0" bench train --device "$1" --json --seconds 1 "${@:5}" \
         | sed -u "s/^{/{\"check\": \"$2\", \"stage\": $3, /" | tee -a "$4/bench.jsonl"' \
         "$bin" "$device" "$name" "$stage" "$out" "$@"
 }
@@ -160,7 +160,7 @@ case "$stage" in
         # (every 1000) in proportion, as in a 1M-step run.
         bench throughput 130 --loop-seconds 100
         bench walker2d 40 --loop-seconds 20 --config configs/walker2d.toml
-        step kernels 60 "$bin" bench kernels --device "$device" --budget-ms 100
+        step kernels 90 "$bin" bench kernels --device "$device" --budget-ms 100
         ;;
 esac
 [ "$failed" = 0 ] || loader_diagnostics

@@ -142,7 +142,11 @@ impl SeedAgents {
 }
 
 /// The agent the config names, its executor made by `make`.
-fn agent_from(config: &RunConfig, make: &dyn Fn(&Graph) -> crate::Result<Box<dyn Executor>>) -> Result<Box<dyn Agent>> {
+/// The agent the config names, on the executor `make` lays out for its graph.
+pub fn agent_from(
+    config: &RunConfig,
+    make: &dyn Fn(&Graph) -> crate::Result<Box<dyn Executor>>,
+) -> Result<Box<dyn Agent>> {
     Ok(match config.algo.as_str() {
         "vdfp" => Box::new(VdfpAgent::new(config, make)?),
         "ddpg" => Box::new(crate::algo::ddpg::DdpgAgent::new(config, make)?),

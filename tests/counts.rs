@@ -301,9 +301,13 @@ fn a_fused_vdfp_step_on_halfcheetah_records_at_most_44_dispatches_in_2_submits()
     // A barrier where a dependency level begins, and between two dispatches
     // of one level only where they write one region: the encoder's two
     // heads' backward passes, whose weight gradients lie in one parameter
-    // set's gradient region (Adam reads it as one tensor), twice a step.
-    assert!(n.barriers <= n.dependency_levels + 2 * steps, "{n:?}");
-    assert!(n.barriers + 10 * steps < n.dispatches, "{n:?}");
+    // set's gradient region (Adam reads it as one tensor), twice a step;
+    // and one before each readback's copy and each command buffer of
+    // uploads (at most one per upload).
+    let copies = n.readbacks + n.uploads;
+    assert!(n.barriers <= n.dependency_levels + 2 * steps + copies, "{n:?}");
+    assert!(n.barriers >= n.readbacks + steps, "a readback's copy and at least one upload buffer a step: {n:?}");
+    assert!(n.barriers - copies + 10 * steps < n.dispatches, "{n:?}");
 }
 
 /// Recording each program's next command buffer on a helper thread

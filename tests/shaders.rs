@@ -236,3 +236,44 @@ fn the_training_loop_is_clean_under_the_validation_layer() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Every algorithm's paper-sized model (HalfCheetah-v5, the default config)
+/// builds, trains and acts on lavapipe with its limits lowered to the
+/// smallest supported device (`gpu::context::minimum_device_limits`: Metal
+/// on M1, DX12 feature level 12_0, NVIDIA's Vulkan driver), with fusion on
+/// as on a hardware GPU: no kernel, buffer or binding needs more.
+#[test]
+fn every_algorithm_fits_the_minimum_device() {
+    use std::sync::Arc;
+    use vdfp_gpu::gpu::context::{lower_limits, minimum_device_limits};
+    use vdfp_gpu::gpu::{DeviceChoice, GpuContext};
+    use vdfp_gpu::nn::executor::Executor;
+    use vdfp_gpu::nn::gpu_executor::GpuExecutor;
+    let minimum = minimum_device_limits();
+    let ctx = GpuContext::with_limits(DeviceChoice::CpuAdapter, |l| lower_limits(l, &minimum)).expect("lavapipe");
+    assert_eq!(ctx.limits.max_storage_buffers_per_shader_stage, 16);
+    for algo in ["vdfp", "ddpg", "ddsr", "td3", "sac", "ppo", "a2c"] {
+        let config = vdfp_gpu::config::RunConfig::from_file_and_sets(None, &[format!("algo=\"{algo}\"")]).unwrap();
+        let make = |g: &vdfp_gpu::nn::graph::Graph| -> vdfp_gpu::Result<Box<dyn Executor>> {
+            Ok(Box::new(GpuExecutor::new(Arc::clone(&ctx), g)?))
+        };
+        let mut agent = vdfp_gpu::agents::agent_from(&config, &make).unwrap_or_else(|e| panic!("{algo}: {e:#}"));
+        agent.executor().set_fusion(true);
+        agent.executor().set_level_passes(true);
+        let (kind, params) = config.task().unwrap();
+        let (obs_dim, act_dim) = {
+            let task = vdfp_gpu::env::Task::new(kind, params, 0).unwrap();
+            (task.obs_dim(), task.action_bounds().len())
+        };
+        let obs = vec![0.1f32; obs_dim];
+        let start = agent.prefill_for_benchmark().unwrap_or_else(|e| panic!("{algo}: {e}"));
+        for step in start..start + 3 {
+            agent.policy(&obs).unwrap_or_else(|e| panic!("{algo}: {e}"));
+            agent.updates(step).unwrap_or_else(|e| panic!("{algo}: {e}"));
+        }
+        agent.read_metrics(start + 3).unwrap_or_else(|e| panic!("{algo}: {e}"));
+        let actions = agent.policy_rows(&obs.repeat(10), 10).unwrap_or_else(|e| panic!("{algo}: {e}"));
+        assert_eq!(actions.len(), 10 * act_dim, "{algo}");
+        assert!(actions.iter().all(|a| a.is_finite()), "{algo}: {actions:?}");
+    }
+}

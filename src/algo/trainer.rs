@@ -87,6 +87,8 @@ pub struct Progress {
     pub last_eval: Option<(u64, f64, f64)>,
     /// The executor's running totals (for `bench train`'s counts per step).
     pub counts: crate::nn::counts::ExecutorCounts,
+    /// The host's recording time so far on a wgpu executor (`Executor::host_recording_ns`).
+    pub host_recording_ns: Option<u64>,
 }
 
 /// Mixes a seed with a purpose and an index into an independent stream seed.
@@ -816,6 +818,7 @@ impl<'a> Trainer<'a> {
                     steps_per_second: sps(&start, self.step - start_step),
                     last_eval: self.last_eval_step.zip(self.last_eval).map(|(at, (m, sd))| (at, m, sd)),
                     counts: self.agent.executor().counts(),
+                    host_recording_ns: self.agent.executor().host_recording_ns(),
                 });
             }
         }

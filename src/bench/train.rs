@@ -181,6 +181,12 @@ pub struct LoopTiming {
     pub upload_bytes_per_step: f64,
     pub readbacks_per_step: f64,
     pub readback_bytes_per_step: f64,
+    /// Microseconds per env step the host spent recording GPU work
+    /// (`GpuContext::recording`: uploads, programs not recorded ahead,
+    /// readback copies; not the submits or waits). None on the CPU twins.
+    /// With several seeds sharing an adapter, all seeds' time per env step
+    /// of one seed.
+    pub host_recording_us_per_step: Option<f64>,
     /// Seeds in one set of dispatches (`nn::seed_batch`, on wgpu): the
     /// batch's dispatches per env step (all seeds together), and the share
     /// of the seeds' time spent waiting in rounds for other seeds' host
@@ -246,6 +252,7 @@ pub fn time_seed_loops(
         upload_bytes_per_step: mean(|t| t.upload_bytes_per_step),
         readbacks_per_step: mean(|t| t.readbacks_per_step),
         readback_bytes_per_step: mean(|t| t.readback_bytes_per_step),
+        host_recording_us_per_step: timings[0].host_recording_us_per_step,
         batch_dispatches_per_step: batch
             .map(|c| mean(|t| t.dispatches_per_step) * k * c.dispatches as f64 / c.seed_dispatches.max(1) as f64),
         seed_wait_share: batch.map(|c| c.seed_wait_seconds / (k * began.elapsed().as_secs_f64())),
@@ -292,20 +299,20 @@ fn time_loop(
     trainer.quit_at(began + warm_up + std::time::Duration::from_secs_f64(seconds));
     trainer.report_progress_every(1);
     let never = AtomicBool::new(false);
-    let mut first: Option<(Instant, u64, ExecutorCounts)> = None;
-    let mut last: Option<(Instant, u64, ExecutorCounts)> = None;
+    let mut first: Option<(Instant, u64, ExecutorCounts, Option<u64>)> = None;
+    let mut last: Option<(Instant, u64, ExecutorCounts, Option<u64>)> = None;
     let result = trainer.train(&run, &never, |p| {
         let now = Instant::now();
         match first {
-            None if now - began >= warm_up => first = Some((now, p.step, p.counts)),
+            None if now - began >= warm_up => first = Some((now, p.step, p.counts, p.host_recording_ns)),
             None => {}
-            Some(_) => last = Some((now, p.step, p.counts)),
+            Some(_) => last = Some((now, p.step, p.counts, p.host_recording_ns)),
         }
     });
     let loop_wall_seconds = began.elapsed().as_secs_f64();
     let _ = std::fs::remove_dir_all(&scratch);
     result?;
-    let ((t0, s0, c0), (t1, s1, c1)) = first.zip(last).ok_or_else(|| {
+    let ((t0, s0, c0, h0), (t1, s1, c1, h1)) = first.zip(last).ok_or_else(|| {
         anyhow::anyhow!(
             "the loop ran fewer than 2 env steps after its warm-up in {:.1} s: too few to measure (give a longer --loop-seconds)",
             seconds * 1.1
@@ -339,6 +346,7 @@ fn time_loop(
         upload_bytes_per_step: per_step(counts.upload_bytes),
         readbacks_per_step: per_step(counts.readbacks),
         readback_bytes_per_step: per_step(counts.readback_bytes),
+        host_recording_us_per_step: h0.zip(h1).map(|(a, b)| (b - a) as f64 / 1e3 / steps as f64),
         batch_dispatches_per_step: None,
         seed_wait_share: None,
     })

@@ -96,6 +96,55 @@ pub enum Resolved {
     NativeCpu,
 }
 
+/// The smallest device vdfp-gpu supports, limit by limit as wgpu reports
+/// it: the least of Metal on Apple M1, DX12 at feature level 12_0 (resource
+/// binding tier 2) and NVIDIA's Vulkan driver, for every limit the trainer
+/// depends on (docs/install.md states it). The suite trains every algorithm
+/// on lavapipe with its limits lowered to these.
+pub fn minimum_device_limits() -> wgpu::Limits {
+    wgpu::Limits {
+        // DX12 tier 2: 64 UAVs across stages, which wgpu halves per stage and again between buffers and textures.
+        max_storage_buffers_per_shader_stage: 16,
+        // Metal's floor on macOS (M1's maxBufferLength is larger); DX12 binds up to 2 GiB, NVIDIA 4 GiB.
+        max_buffer_size: 1 << 30,
+        max_storage_buffer_binding_size: 1 << 30,
+        // DX12's constant buffers.
+        max_uniform_buffer_binding_size: 1 << 16,
+        max_uniform_buffers_per_shader_stage: 12,
+        // M1 and DX12 (NVIDIA: 48 KiB).
+        max_compute_workgroup_storage_size: 32 << 10,
+        max_compute_invocations_per_workgroup: 1024,
+        max_compute_workgroup_size_x: 1024,
+        max_compute_workgroup_size_y: 1024,
+        max_compute_workgroup_size_z: 64,
+        max_compute_workgroups_per_dimension: 65535,
+        max_bind_groups: 4,
+        ..wgpu::Limits::defaults()
+    }
+}
+
+/// `limits` lowered to `to` wherever `to` is lower, for the limits
+/// [`minimum_device_limits`] states.
+pub fn lower_limits(limits: &mut wgpu::Limits, to: &wgpu::Limits) {
+    macro_rules! lower {
+        ($($field:ident),*) => { $(limits.$field = limits.$field.min(to.$field);)* };
+    }
+    lower!(
+        max_storage_buffers_per_shader_stage,
+        max_buffer_size,
+        max_storage_buffer_binding_size,
+        max_uniform_buffer_binding_size,
+        max_uniform_buffers_per_shader_stage,
+        max_compute_workgroup_storage_size,
+        max_compute_invocations_per_workgroup,
+        max_compute_workgroup_size_x,
+        max_compute_workgroup_size_y,
+        max_compute_workgroup_size_z,
+        max_compute_workgroups_per_dimension,
+        max_bind_groups
+    );
+}
+
 fn instance() -> wgpu::Instance {
     let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
     if desc.backends.is_empty() {
@@ -149,6 +198,9 @@ pub struct GpuContext {
     /// Mappable buffers that readbacks copy into, reused across reads
     /// instead of one created per read (see `tensor.rs`).
     pub(crate) staging: std::sync::Mutex<Vec<wgpu::Buffer>>,
+    /// Nanoseconds the host has spent recording and submitting work
+    /// ([`host_recording`](Self::host_recording)).
+    host_recording_ns: std::sync::atomic::AtomicU64,
 }
 
 impl GpuContext {
@@ -192,7 +244,34 @@ impl GpuContext {
         // Errors are captured by error scopes where they can happen; anything
         // else is reported instead of aborting the process.
         device.on_uncaptured_error(Arc::new(|e: wgpu::Error| crate::note!("vdfp-gpu: uncaptured GPU error: {e}")));
-        Ok(Arc::new(GpuContext { device, queue, adapter: summary, limits, staging: Default::default() }))
+        Ok(Arc::new(GpuContext {
+            device,
+            queue,
+            adapter: summary,
+            limits,
+            staging: Default::default(),
+            host_recording_ns: Default::default(),
+        }))
+    }
+
+    /// Runs `f`, counting its time as the host's recording: building the
+    /// command buffers of uploads, programs not recorded ahead and readback
+    /// copies, the work the stepping thread does between the GPU's results.
+    /// The submits themselves are not counted (a CPU adapter such as
+    /// lavapipe runs the work inside them), nor waits for the GPU, nor the
+    /// helper thread's recording ahead.
+    pub fn recording<T>(&self, f: impl FnOnce() -> T) -> T {
+        let began = std::time::Instant::now();
+        let value = f();
+        let ns = began.elapsed().as_nanos() as u64;
+        self.host_recording_ns.fetch_add(ns, std::sync::atomic::Ordering::Relaxed);
+        value
+    }
+
+    /// The host's recording time so far ([`recording`](Self::recording)), in
+    /// nanoseconds: this context's, so all seeds' where seeds share one.
+    pub fn host_recording_ns(&self) -> u64 {
+        self.host_recording_ns.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Runs `f` inside a validation + out-of-memory error scope and turns a

@@ -7,6 +7,7 @@ pub mod program;
 pub mod recorder;
 pub mod shader;
 pub mod tensor;
+pub mod upload;
 
 pub use context::{AdapterSummary, DeviceChoice, GpuContext, Resolved, list_adapters, resolve};
 pub use program::{Dispatch, DispatchList, Gpu, Kernel};

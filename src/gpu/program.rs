@@ -47,6 +47,15 @@ pub struct Dispatch {
 /// A buffer's identity (its allocation's address), for barrier accounting.
 pub type BufferId = usize;
 
+/// The copy of a program's result into a mappable buffer, recorded with
+/// the program ([`DispatchList::record_with`]).
+#[derive(Clone)]
+pub struct Readback {
+    pub src: GpuTensor,
+    /// `MAP_READ | COPY_DST`, at least `src.bytes()` long.
+    pub staging: Arc<wgpu::Buffer>,
+}
+
 /// A fixed list of dispatches, replayed in one submit.
 #[derive(Default)]
 pub struct DispatchList {
@@ -98,24 +107,38 @@ impl DispatchList {
     /// wgpu orders storage writes between dispatches of a pass, and between
     /// command buffers of a submit.
     pub fn record(&self, device: &wgpu::Device) -> Vec<wgpu::CommandBuffer> {
-        self.command_buffers()
-            .map(|dispatches| {
-                let mut encoder =
-                    device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("level") });
-                {
-                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                        label: Some("level"),
-                        timestamp_writes: None,
-                    });
-                    for d in dispatches {
-                        pass.set_pipeline(&d.kernel.pipeline);
-                        pass.set_bind_group(0, &d.bind_group, &[]);
-                        pass.dispatch_workgroups(d.workgroups[0], d.workgroups[1], d.workgroups[2]);
-                    }
+        self.record_with(device, None)
+    }
+
+    /// [`record`](Self::record), with `readback`'s copy after the last
+    /// dispatch, in the last command buffer: a program and the readback of
+    /// its result recorded together, ahead of the step that needs them.
+    pub fn record_with(&self, device: &wgpu::Device, readback: Option<&Readback>) -> Vec<wgpu::CommandBuffer> {
+        let groups: Vec<&[Dispatch]> = self.command_buffers().collect();
+        let mut buffers = Vec::with_capacity(groups.len().max(1));
+        let last = groups.len().saturating_sub(1);
+        for i in 0..groups.len().max(1) {
+            let mut encoder = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("level") });
+            if let Some(dispatches) = groups.get(i) {
+                let mut pass = encoder
+                    .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("level"), timestamp_writes: None });
+                for d in *dispatches {
+                    pass.set_pipeline(&d.kernel.pipeline);
+                    pass.set_bind_group(0, &d.bind_group, &[]);
+                    pass.dispatch_workgroups(d.workgroups[0], d.workgroups[1], d.workgroups[2]);
                 }
-                encoder.finish()
-            })
-            .collect()
+            }
+            if i == last
+                && let Some(r) = readback
+            {
+                encoder.copy_buffer_to_buffer(&r.src.buffer, r.src.offset, &r.staging, 0, r.src.bytes());
+            } else if groups.is_empty() {
+                // Nothing to record: an empty list records no command buffer.
+                return Vec::new();
+            }
+            buffers.push(encoder.finish());
+        }
+        buffers
     }
 
     /// How many command buffers [`record`](Self::record) makes.

@@ -13,29 +13,37 @@ use std::thread::JoinHandle;
 
 use crate::error::{Error, Result};
 use crate::gpu::DispatchList;
+use crate::gpu::program::Readback;
 
-type Recorded = (u64, std::result::Result<Vec<wgpu::CommandBuffer>, String>);
+/// What is recorded: a program (its id), and the readback recorded after
+/// it, if any (a tag naming the tensor; 0 for none).
+pub type RecordKey = (u64, u64);
 
-/// A helper thread that records [`DispatchList`]s into command buffers, keyed by program.
+type Recorded = (RecordKey, std::result::Result<Vec<wgpu::CommandBuffer>, String>);
+
+/// A job for the helper: what to record, and the readback to record after it.
+type Job = (RecordKey, Arc<DispatchList>, Option<Readback>);
+
+/// A helper thread that records [`DispatchList`]s into command buffers, keyed by program and readback.
 pub struct Recorder {
-    jobs: Option<Sender<(u64, Arc<DispatchList>)>>,
+    jobs: Option<Sender<Job>>,
     done: Receiver<Recorded>,
     /// Asked for and not yet received.
-    pending: HashSet<u64>,
-    ready: HashMap<u64, std::result::Result<Vec<wgpu::CommandBuffer>, String>>,
+    pending: HashSet<RecordKey>,
+    ready: HashMap<RecordKey, std::result::Result<Vec<wgpu::CommandBuffer>, String>>,
     thread: Option<JoinHandle<()>>,
 }
 
 impl Recorder {
     pub fn new(device: wgpu::Device) -> Self {
-        let (jobs, job_rx) = channel::<(u64, Arc<DispatchList>)>();
+        let (jobs, job_rx) = channel::<Job>();
         let (done_tx, done) = channel::<Recorded>();
         let thread = std::thread::Builder::new()
             .name("wgpu recorder".into())
             .spawn(move || {
-                for (id, list) in job_rx {
+                for (id, list, readback) in job_rx {
                     let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
-                    let buffer = list.record(&device);
+                    let buffer = list.record_with(&device, readback.as_ref());
                     let recorded = match pollster::block_on(validation.pop()) {
                         Some(e) => Err(e.to_string()),
                         None => Ok(buffer),
@@ -49,14 +57,15 @@ impl Recorder {
         Recorder { jobs: Some(jobs), done, pending: HashSet::new(), ready: HashMap::new(), thread: Some(thread) }
     }
 
-    /// Asks for program `id`'s next command buffer (once: a buffer asked
-    /// for and not yet taken is not recorded twice).
-    pub fn prepare(&mut self, id: u64, list: &Arc<DispatchList>) {
+    /// Asks for the next command buffers of `id` (a program and its
+    /// readback, recorded with `readback`): once, so a buffer asked for and
+    /// not yet taken is not recorded twice.
+    pub fn prepare(&mut self, id: RecordKey, list: &Arc<DispatchList>, readback: Option<&Readback>) {
         if self.pending.contains(&id) || self.ready.contains_key(&id) {
             return;
         }
         if let Some(jobs) = &self.jobs
-            && jobs.send((id, Arc::clone(list))).is_ok()
+            && jobs.send((id, Arc::clone(list), readback.cloned())).is_ok()
         {
             self.pending.insert(id);
         }
@@ -64,7 +73,7 @@ impl Recorder {
 
     /// Program `id`'s command buffers if they were asked for, waiting for the
     /// helper where it is still recording them.
-    pub fn take(&mut self, id: u64) -> Result<Option<Vec<wgpu::CommandBuffer>>> {
+    pub fn take(&mut self, id: RecordKey) -> Result<Option<Vec<wgpu::CommandBuffer>>> {
         while !self.ready.contains_key(&id) && self.pending.contains(&id) {
             let Ok((got, recorded)) = self.done.recv() else {
                 // The helper is gone: record inline from now on.

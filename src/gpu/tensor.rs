@@ -119,7 +119,7 @@ impl GpuContext {
         Ok(t)
     }
 
-    fn check_len(t: &GpuTensor, len: usize, what: &str) -> Result<()> {
+    pub(crate) fn check_len(t: &GpuTensor, len: usize, what: &str) -> Result<()> {
         if t.len != len {
             return Err(crate::error::shape_error(
                 "tensor",
@@ -162,7 +162,7 @@ impl GpuContext {
     /// Submits `work` and copies several views back after it, in one submit and one wait.
     pub fn submit_and_read_many(&self, work: Work, ts: &[GpuTensor]) -> Result<Vec<Vec<f32>>> {
         let views: Vec<&GpuTensor> = ts.iter().collect();
-        let bytes = self.submit_and_read_all(work, &views, || ())?;
+        let bytes = self.submit_and_read_all(work, &views)?;
         Ok(bytes.iter().map(|b| bytemuck::pod_collect_to_vec(b)).collect())
     }
 
@@ -174,38 +174,34 @@ impl GpuContext {
     /// and returns `t`'s bytes: a program and the readback of its result
     /// cost one submit.
     pub fn submit_and_read(&self, work: Work, t: &GpuTensor) -> Result<Vec<u8>> {
-        self.submit_and_read_then(work, t, || ())
-    }
-
-    /// [`submit_and_read`](Self::submit_and_read), calling `submitted`
-    /// between the submit and the wait for the bytes.
-    pub fn submit_and_read_then(&self, work: Work, t: &GpuTensor, submitted: impl FnOnce()) -> Result<Vec<u8>> {
-        let mut bytes = self.submit_and_read_all(work, &[t], submitted)?;
+        let mut bytes = self.submit_and_read_all(work, &[t])?;
         Ok(bytes.pop().expect("one tensor read"))
     }
 
     /// Submits `work` and the copies of `ts`, one after another, into one
-    /// staging buffer, calls `submitted`, waits once and returns each
+    /// staging buffer, waits once and returns each
     /// tensor's bytes.
-    fn submit_and_read_all(&self, work: Work, ts: &[&GpuTensor], submitted: impl FnOnce()) -> Result<Vec<Vec<u8>>> {
+    fn submit_and_read_all(&self, work: Work, ts: &[&GpuTensor]) -> Result<Vec<Vec<u8>>> {
         let what = || match ts {
             [t] => format!("a tensor of {} elements", t.len),
             _ => format!("{} tensors", ts.len()),
         };
         let total: u64 = ts.iter().map(|t| t.bytes()).sum();
-        let staging = self.take_staging(total);
-        let mut encoder = self.device.create_command_encoder(&Default::default());
+        let (staging, copies) = self.recording(|| {
+            let staging = self.take_staging(total);
+            let mut encoder = self.device.create_command_encoder(&Default::default());
+            let mut at = 0;
+            for t in ts {
+                encoder.copy_buffer_to_buffer(&t.buffer, t.offset, &staging, at, t.bytes());
+                at += t.bytes();
+            }
+            (staging, encoder.finish())
+        });
         let recorded = match work {
             Work::Nothing => Vec::new(),
             Work::Recorded(buffers) => buffers,
         };
-        let mut at = 0;
-        for t in ts {
-            encoder.copy_buffer_to_buffer(&t.buffer, t.offset, &staging, at, t.bytes());
-            at += t.bytes();
-        }
-        self.queue.submit(recorded.into_iter().chain([encoder.finish()]));
-        submitted();
+        self.queue.submit(recorded.into_iter().chain([copies]));
         if total == 0 {
             self.return_staging(staging);
             return Ok(ts.iter().map(|_| Vec::new()).collect());
@@ -232,6 +228,37 @@ impl GpuContext {
         drop(view);
         staging.unmap();
         self.return_staging(staging);
+        Ok(out)
+    }
+
+    /// Submits `buffers`, whose last copies `readback.src` into
+    /// `readback.staging` (`DispatchList::record_with`), calls `submitted`,
+    /// waits and returns the tensor's bytes.
+    pub fn submit_and_map(
+        &self,
+        buffers: Vec<wgpu::CommandBuffer>,
+        readback: &crate::gpu::program::Readback,
+        submitted: impl FnOnce(),
+    ) -> Result<Vec<u8>> {
+        let what = || format!("a tensor of {} elements", readback.src.len);
+        let bytes = readback.src.bytes();
+        self.queue.submit(buffers);
+        submitted();
+        let (tx, rx) = std::sync::mpsc::channel();
+        readback.staging.slice(..bytes).map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait()?;
+        rx.recv()
+            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?
+            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
+        let out = readback
+            .staging
+            .slice(..bytes)
+            .get_mapped_range()
+            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?
+            .to_vec();
+        readback.staging.unmap();
         Ok(out)
     }
 

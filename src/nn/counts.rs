@@ -75,6 +75,13 @@ impl ExecutorCounts {
         self.upload_bytes += 4 * values as u64;
     }
 
+    /// Barriers wgpu puts before copies, which only the wgpu executors
+    /// count: one before each readback's copy and one before each command
+    /// buffer of uploads (`gpu::upload`).
+    pub fn copy_barriers(&mut self, copies: usize) {
+        self.barriers += copies as u64;
+    }
+
     /// A readback in a submit of its own.
     pub fn readback(&mut self, values: usize) {
         self.submits += 1;

@@ -61,6 +61,11 @@ pub trait Executor {
     }
     /// What the executor has run and moved so far.
     fn counts(&self) -> ExecutorCounts;
+    /// Nanoseconds the host has spent recording and submitting GPU work so
+    /// far (`GpuContext::recording`); `None` on the CPU twins.
+    fn host_recording_ns(&self) -> Option<u64> {
+        None
+    }
     /// Whether programs compiled from now on record runs of ops as one
     /// dispatch (`nn::fusion`; wgpu executors, by default on hardware GPUs
     /// and off on CPU adapters). The CPU twins always run every op.

@@ -15,7 +15,9 @@ use super::fusion;
 use super::graph::{Footprint, Graph, Op, OpGraph, Program, T, U};
 use super::operands::{ArenaBuffers, ConvBanks, GpuOpContext};
 use crate::error::Result;
+use crate::gpu::program::Readback;
 use crate::gpu::recorder::Recorder;
+use crate::gpu::upload::Uploads;
 use crate::gpu::{self, DType, Gpu, GpuContext, GpuTensor, Work};
 use crate::kernels::optim;
 
@@ -39,6 +41,12 @@ pub struct GpuExecutor {
     /// next submit, and what those programs touch.
     queued_buffers: Vec<wgpu::CommandBuffer>,
     queued: Queued,
+    /// Uploads since the last program queued or submitted, as copies that
+    /// go before the next one (`gpu::upload`).
+    uploads: Uploads,
+    /// Mappable buffers that `run_and_download` copies a tensor into, one
+    /// per tensor (by [`readback_of`](Self::readback_of)'s tag), reused.
+    readback_buffers: HashMap<u64, Arc<wgpu::Buffer>>,
     /// Record runs of ops as one dispatch where `nn::fusion` can. On by
     /// default on hardware GPUs, where each dispatch costs a launch and a
     /// barrier; off on CPU adapters (lavapipe), which run dispatches back to
@@ -75,6 +83,7 @@ impl GpuExecutor {
         let indices = ArenaBuffers::new(&gpu.ctx, "graph indices", &layout.u32_regions, DType::U32)?;
         let counters = gpu.ctx.tensor("step counters", layout.counters, DType::U32)?;
         let recorder = Some(Recorder::new(gpu.ctx.device.clone()));
+        let uploads = Uploads::new(gpu.ctx.device.clone());
         Ok(GpuExecutor {
             gpu,
             arena,
@@ -86,6 +95,8 @@ impl GpuExecutor {
             counts: ExecutorCounts::default(),
             queued_buffers: Vec::new(),
             queued: Queued::default(),
+            uploads,
+            readback_buffers: HashMap::new(),
             fuse: hardware,
             level_passes: hardware,
         })
@@ -119,6 +130,16 @@ impl GpuExecutor {
         program: &Program,
         queued: bool,
     ) -> Result<(Arc<gpu::DispatchList>, Vec<wgpu::CommandBuffer>)> {
+        self.prepare_run_with(program, queued, None)
+    }
+
+    /// [`prepare_run`](Self::prepare_run), with `readback`'s copy recorded after the program.
+    fn prepare_run_with(
+        &mut self,
+        program: &Program,
+        queued: bool,
+        readback: Option<&(u64, Readback)>,
+    ) -> Result<(Arc<gpu::DispatchList>, Vec<wgpu::CommandBuffer>)> {
         let compiled = self.compiled(program)?;
         let (list, depth, barriers) = (Arc::clone(&compiled.list), compiled.depth, compiled.barriers);
         if queued {
@@ -127,32 +148,48 @@ impl GpuExecutor {
             self.counts.program(list.dispatches.len(), depth);
         }
         self.counts.recorded(list.command_buffer_count(), barriers);
+        // Taking what the helper recorded ahead may wait for it: not the stepping thread's recording.
+        let key = (program.id(), readback.map_or(0, |(tag, _)| *tag));
         let recorded = match &mut self.recorder {
-            Some(recorder) => recorder.take(program.id())?,
+            Some(recorder) => recorder.take(key)?,
             None => None,
         };
         self.counts.recorded_ahead += recorded.is_some() as u64;
+        let ctx = &self.gpu.ctx;
+        let readback = readback.map(|(_, r)| r);
         let buffers = match recorded {
             Some(buffers) => buffers,
-            None => self.gpu.ctx.scoped("recording a program", || list.record(&self.gpu.ctx.device))?,
+            None => ctx.recording(|| ctx.scoped("recording a program", || list.record_with(&ctx.device, readback)))?,
         };
         Ok((list, buffers))
     }
 
-    /// The queued programs' command buffers, to go first in the next submit.
+    /// The uploads so far, in order after the programs queued before them.
+    fn queue_uploads(&mut self) {
+        let uploads = &mut self.uploads;
+        if let Some(copies) = self.gpu.ctx.recording(|| uploads.take()) {
+            self.counts.copy_barriers(1);
+            self.queued_buffers.push(copies);
+        }
+    }
+
+    /// The queued programs' and uploads' command buffers, to go first in the next submit.
     fn take_queued(&mut self) -> Vec<wgpu::CommandBuffer> {
+        self.queue_uploads();
         self.queued.submitted();
         std::mem::take(&mut self.queued_buffers)
     }
 
     /// Submits the queued programs on their own (an upload needs them done first).
     fn submit_queued(&mut self) -> Result<()> {
+        // Uploads alone wait for the next submit (as `write_buffer`'s would).
         if self.queued_buffers.is_empty() {
             return Ok(());
         }
         let buffers = self.take_queued();
         self.counts.queue_submitted();
-        self.gpu.ctx.scoped("submitting queued programs", || self.gpu.ctx.queue.submit(buffers))?;
+        let ctx = &self.gpu.ctx;
+        ctx.scoped("submitting queued programs", || ctx.queue.submit(buffers))?;
         Ok(())
     }
 
@@ -169,8 +206,31 @@ impl GpuExecutor {
     /// After a submit: the program's next command buffer, recorded ahead.
     fn record_next(&mut self, program: &Program, list: &Arc<gpu::DispatchList>) {
         if let Some(recorder) = &mut self.recorder {
-            recorder.prepare(program.id(), list);
+            recorder.prepare((program.id(), 0), list, None);
         }
+    }
+
+    /// The readback of `t` after a program: a mappable buffer kept for that
+    /// tensor, so the copy is recorded ahead with the program. Its tag
+    /// names the tensor (never 0, which is no readback).
+    fn readback_of(&mut self, t: T) -> Result<(u64, Readback)> {
+        let src = self.view(t)?;
+        let tag = ((t.offset as u64) << 32 | t.len as u64) + 1;
+        let staging = match self.readback_buffers.get(&tag) {
+            Some(b) => Arc::clone(b),
+            None => {
+                let buffer = self.gpu.ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("readback after a program"),
+                    size: src.bytes().max(4),
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                let buffer = Arc::new(buffer);
+                self.readback_buffers.insert(tag, Arc::clone(&buffer));
+                buffer
+            }
+        };
+        Ok((tag, Readback { src, staging }))
     }
 
     /// The program's dispatches in program order, each with the merged footprint of the ops it runs.
@@ -239,17 +299,21 @@ impl Executor for GpuExecutor {
             self.submit_queued()?;
         }
         self.counts.upload(values.len());
-        self.gpu.ctx.write(&self.view(t)?, values)
+        let view = self.view(t)?;
+        let uploads = &mut self.uploads;
+        self.gpu.ctx.recording(|| uploads.write(&view, values))
     }
 
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
         self.counts.readback(t.len);
+        self.counts.copy_barriers(1);
         let (work, view) = (self.queued_work(), self.view(t)?);
         Ok(bytemuck::cast_slice(&self.gpu.ctx.submit_and_read(work, &view)?).to_vec())
     }
 
     fn download_many(&mut self, ts: &[T]) -> Result<Vec<Vec<f32>>> {
         self.counts.readbacks_in_one_submit(ts.iter().map(|t| t.len));
+        self.counts.copy_barriers(ts.len());
         let views = ts.iter().map(|&t| self.view(t)).collect::<Result<Vec<GpuTensor>>>()?;
         let work = self.queued_work();
         self.gpu.ctx.submit_and_read_many(work, &views)
@@ -260,7 +324,9 @@ impl Executor for GpuExecutor {
             self.submit_queued()?;
         }
         self.counts.upload(values.len());
-        self.gpu.ctx.write_u32(&self.view_u32(u)?, values)
+        let view = self.view_u32(u)?;
+        let uploads = &mut self.uploads;
+        self.gpu.ctx.recording(|| uploads.write(&view, values))
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
@@ -269,13 +335,15 @@ impl Executor for GpuExecutor {
         }
         let (list, buffers) = self.prepare_run(program, false)?;
         let buffers: Vec<_> = self.take_queued().into_iter().chain(buffers).collect();
-        self.gpu.ctx.scoped("submitting a program", || self.gpu.ctx.queue.submit(buffers))?;
+        let ctx = &self.gpu.ctx;
+        ctx.scoped("submitting a program", || ctx.queue.submit(buffers))?;
         self.record_next(program, &list);
         Ok(())
     }
 
     fn run_later(&mut self, program: &Program) -> Result<()> {
         let (list, buffers) = self.prepare_run(program, true)?;
+        self.queue_uploads();
         self.queued_buffers.extend(buffers);
         self.queued.push(program.footprint());
         self.record_next(program, &list);
@@ -288,18 +356,24 @@ impl Executor for GpuExecutor {
 
     fn run_and_download(&mut self, program: &Program, t: T) -> Result<Vec<f32>> {
         self.queued.read_back();
-        let (list, buffers) = self.prepare_run(program, false)?;
+        let readback = self.readback_of(t)?;
+        let (list, buffers) = self.prepare_run_with(program, false, Some(&readback))?;
         self.counts.readback_after_program(t.len);
-        let view = self.view(t)?;
-        let work = Work::Recorded(self.take_queued().into_iter().chain(buffers).collect());
-        // Submitted: the helper records the next run while this one computes.
+        self.counts.copy_barriers(1);
+        let buffers: Vec<_> = self.take_queued().into_iter().chain(buffers).collect();
+        // Submitted: the helper records the next run, readback included, while this one computes.
         let ctx = Arc::clone(&self.gpu.ctx);
-        let bytes = ctx.submit_and_read_then(work, &view, || self.record_next(program, &list))?;
+        let bytes = ctx.submit_and_map(buffers, &readback.1, || {
+            if let Some(recorder) = &mut self.recorder {
+                recorder.prepare((program.id(), readback.0), &list, Some(&readback.1));
+            }
+        })?;
         Ok(bytemuck::cast_slice(&bytes).to_vec())
     }
 
     fn counters(&mut self) -> Result<Vec<u32>> {
         self.counts.readback(self.counters.len);
+        self.counts.copy_barriers(1);
         let work = self.queued_work();
         Ok(bytemuck::cast_slice(&self.gpu.ctx.submit_and_read(work, &self.counters)?).to_vec())
     }
@@ -317,6 +391,10 @@ impl Executor for GpuExecutor {
 
     fn counts(&self) -> ExecutorCounts {
         self.counts
+    }
+
+    fn host_recording_ns(&self) -> Option<u64> {
+        Some(self.gpu.ctx.host_recording_ns())
     }
 
     fn set_fusion(&mut self, on: bool) {

@@ -32,6 +32,7 @@ use super::gpu_executor::compile_dispatches;
 use super::graph::{Graph, OpGraph, Program, T, U};
 use super::operands::{ArenaBuffers, ArenaLayout, ConvBanks, GpuOpContext};
 use crate::error::{Error, Result};
+use crate::gpu::upload::Uploads;
 use crate::gpu::{DType, Dispatch, DispatchList, Gpu, GpuContext, GpuTensor, Work};
 
 /// The seeds' arenas on one adapter, and what runs them together.
@@ -60,6 +61,9 @@ struct State {
     fuse: bool,
     level_passes: bool,
     counts: BatchCounts,
+    /// Every seed's uploads since the last submit, as copies that go first
+    /// in the next one (`gpu::upload`; each seed uploads into its own copies).
+    uploads: Uploads,
 }
 
 /// What the batch as a whole has submitted.
@@ -142,6 +146,7 @@ impl SeedBatch {
             fuse: hardware,
             level_passes: hardware,
             counts: BatchCounts::default(),
+            uploads: Uploads::new(gpu.ctx.device.clone()),
         };
         Ok(Arc::new(SeedBatch {
             gpu,
@@ -177,6 +182,7 @@ impl SeedBatch {
             pending: Vec::new(),
             queued: Queued::default(),
             counts: ExecutorCounts::default(),
+            uploaded: false,
         })
     }
 
@@ -318,15 +324,18 @@ impl SeedBatch {
             }
             st.counts.dispatches += list.dispatches.len() as u64;
             st.counts.seed_dispatches += (list.dispatches.len() * heads.len()) as u64;
-            buffers.extend(self.gpu.ctx.scoped("recording a batch of seeds", || list.record(&self.gpu.ctx.device))?);
+            let ctx = &self.gpu.ctx;
+            buffers.extend(ctx.recording(|| ctx.scoped("recording a batch of seeds", || list.record(&ctx.device)))?);
         }
         let views: Vec<GpuTensor> = requests.iter().flat_map(|(_, r)| r.reads.iter().cloned()).collect();
         if buffers.is_empty() && views.is_empty() {
             return Ok(requests.iter().map(|_| Vec::new()).collect());
         }
+        let buffers: Vec<_> = self.gpu.ctx.recording(|| st.uploads.take()).into_iter().chain(buffers).collect();
         st.counts.submits += 1;
         let mut reads = if views.is_empty() {
-            self.gpu.ctx.scoped("submitting a batch of seeds", || self.gpu.ctx.queue.submit(buffers))?;
+            let ctx = &self.gpu.ctx;
+            ctx.scoped("submitting a batch of seeds", || ctx.queue.submit(buffers))?;
             Vec::new()
         } else {
             self.gpu.ctx.submit_and_read_many(Work::Recorded(buffers), &views)?
@@ -341,16 +350,17 @@ impl SeedBatch {
             return Ok(());
         }
         let mut st = self.lock();
-        let mut buffers = Vec::new();
+        let ctx = &self.gpu.ctx;
+        let mut buffers: Vec<_> = ctx.recording(|| st.uploads.take()).into_iter().collect();
         for p in programs {
             let list = self.merged_list(&mut st, &[(seed, p.as_ref())])?;
             st.counts.solo_programs += 1;
             st.counts.dispatches += list.dispatches.len() as u64;
             st.counts.seed_dispatches += list.dispatches.len() as u64;
-            buffers.extend(list.record(&self.gpu.ctx.device));
+            buffers.extend(ctx.recording(|| list.record(&ctx.device)));
         }
         st.counts.submits += 1;
-        self.gpu.ctx.scoped("submitting a seed's queued programs", || self.gpu.ctx.queue.submit(buffers))?;
+        ctx.scoped("submitting a seed's queued programs", || ctx.queue.submit(buffers))?;
         Ok(())
     }
 
@@ -379,6 +389,8 @@ pub struct SeedExecutor {
     pending: Vec<Arc<SeedProgram>>,
     queued: Queued,
     counts: ExecutorCounts,
+    /// Uploaded since its last round: the next upload shares their command buffer (and its barrier).
+    uploaded: bool,
 }
 
 impl SeedExecutor {
@@ -402,6 +414,7 @@ impl SeedExecutor {
 
     /// A round with the queued programs, `program` if any, and `reads`.
     fn round(&mut self, program: Option<Arc<SeedProgram>>, reads: Vec<GpuTensor>) -> Result<Vec<Vec<f32>>> {
+        self.uploaded = false;
         let mut programs = std::mem::take(&mut self.pending);
         programs.extend(program);
         self.batch.wait_for_round(self.seed, Request { programs, reads })
@@ -417,6 +430,14 @@ impl SeedExecutor {
             self.round(None, Vec::new())?;
         }
         Ok(())
+    }
+
+    /// The barrier before the command buffer of uploads this one joins, once per round.
+    fn count_upload_buffer(&mut self) {
+        if !self.uploaded {
+            self.counts.copy_barriers(1);
+            self.uploaded = true;
+        }
     }
 
     fn count_program(&mut self, p: &SeedProgram, queued: bool) {
@@ -445,11 +466,15 @@ impl Executor for SeedExecutor {
     fn upload(&mut self, t: T, values: &[f32]) -> Result<()> {
         self.before_upload(self.queued.blocks(t))?;
         self.counts.upload(values.len());
-        self.batch.gpu.ctx.write(&self.view(t)?, values)
+        let view = self.view(t)?;
+        self.count_upload_buffer();
+        let mut st = self.batch.lock();
+        self.batch.gpu.ctx.recording(|| st.uploads.write(&view, values))
     }
 
     fn download(&mut self, t: T) -> Result<Vec<f32>> {
         self.counts.readback(t.len);
+        self.counts.copy_barriers(1);
         self.queued.read_back();
         let view = self.view(t)?;
         Ok(self.round(None, vec![view])?.remove(0))
@@ -457,6 +482,7 @@ impl Executor for SeedExecutor {
 
     fn download_many(&mut self, ts: &[T]) -> Result<Vec<Vec<f32>>> {
         self.counts.readbacks_in_one_submit(ts.iter().map(|t| t.len));
+        self.counts.copy_barriers(ts.len());
         self.queued.read_back();
         let views = ts.iter().map(|&t| self.view(t)).collect::<Result<Vec<_>>>()?;
         self.round(None, views)
@@ -465,7 +491,10 @@ impl Executor for SeedExecutor {
     fn upload_u32(&mut self, u: U, values: &[u32]) -> Result<()> {
         self.before_upload(self.queued.blocks_u32(u))?;
         self.counts.upload(values.len());
-        self.batch.gpu.ctx.write_u32(&self.view_u32(u)?, values)
+        let view = self.view_u32(u)?;
+        self.count_upload_buffer();
+        let mut st = self.batch.lock();
+        self.batch.gpu.ctx.recording(|| st.uploads.write(&view, values))
     }
 
     fn run(&mut self, program: &Program) -> Result<()> {
@@ -495,12 +524,14 @@ impl Executor for SeedExecutor {
         let p = self.compiled(program)?;
         self.count_program(&p, false);
         self.counts.readback_after_program(t.len);
+        self.counts.copy_barriers(1);
         let view = self.view(t)?;
         Ok(self.round(Some(p), vec![view])?.remove(0))
     }
 
     fn counters(&mut self) -> Result<Vec<u32>> {
         self.counts.readback(self.counters.len);
+        self.counts.copy_barriers(1);
         self.queued.read_back();
         let values = self.round(None, vec![self.counters.clone()])?.remove(0);
         Ok(values.into_iter().map(f32::to_bits).collect())
@@ -517,6 +548,10 @@ impl Executor for SeedExecutor {
 
     fn counts(&self) -> ExecutorCounts {
         self.counts
+    }
+
+    fn host_recording_ns(&self) -> Option<u64> {
+        Some(self.batch.gpu.ctx.host_recording_ns())
     }
 
     fn set_fusion(&mut self, on: bool) {
