@@ -9,8 +9,11 @@
 // One workgroup per row: the row's activations stay in workgroup memory
 // between layers, and the layers run one after another inside the dispatch
 // (a barrier between them), which for a batch of rows costs less than a
-// dispatch and a barrier per layer. Every tensor has its own binding
-// (common/mlp_layer.wgsl holds one layer slot's).
+// dispatch and a barrier per layer. WG invocations share a row's outputs:
+// 64 for a batch, 256 for a few rows (a policy's act), so that a GPU spreads
+// a lone row over more lanes (`kernels::dense::mlp_forward_workgroup`).
+// Every tensor has its own binding (common/mlp_layer.wgsl holds one layer
+// slot's).
 struct Layer {
     k: u32, n: u32,
     act: u32,        // 0 identity, 1 ReLU, 2 tanh, 3 sigmoid
@@ -28,7 +31,7 @@ struct Params {
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(14) var<storage, read_write> copy_dst: array<f32>;
 
-const WG: u32 = 64u;
+const WG: u32 = {{WG}}u;
 var<workgroup> cur: array<f32, 1024>;
 var<workgroup> nxt: array<f32, 1024>;
 
@@ -46,7 +49,7 @@ fn activate(v: f32, act: u32) -> f32 {
 #include "common/mlp_layer.wgsl" L=2 B0=8 B1=9 B2=10
 #include "common/mlp_layer.wgsl" L=3 B0=11 B1=12 B2=13
 
-@compute @workgroup_size(64)
+@compute @workgroup_size({{WG}})
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
     let row = wg.x;
     let k0 = params.layer[0].k;

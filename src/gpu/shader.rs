@@ -145,6 +145,8 @@ fn constructor_defines(name: &str) -> Vec<Vec<(&'static str, String)>> {
         "reduce/sum_rows" | "conv/conv_bank_forward" | "conv/conv_bank_forward_parallel" => {
             vec![vec![("WG", "64".into())]]
         }
+        // A batch, and a few rows (`kernels::dense::mlp_forward_workgroup`).
+        "linear/mlp_forward" => vec![vec![("WG", "64".into())], vec![("WG", "256".into())]],
         _ => vec![vec![]],
     }
 }

@@ -430,8 +430,26 @@ pub fn mlp_forward(gpu: &Gpu, mlp: &MlpForward) -> Result<Dispatch> {
         buffers.extend([l.w, l.bias.unwrap_or(l.w), l.c]);
     }
     buffers.push(copy_dst);
-    let kernel = gpu.kernel("linear/mlp_forward", &[])?;
+    let wg = mlp_forward_workgroup(mlp.rows);
+    let kernel = gpu.kernel("linear/mlp_forward", &[("WG", wg.to_string())])?;
     gpu.dispatch(&kernel, &params, &buffers, [mlp.rows as u32, 1, 1])
+}
+
+/// Rows up to which a forward chain gets [`MLP_FORWARD_WIDE_WG`] invocations per row.
+pub const MLP_FORWARD_WIDE_ROWS: usize = 16;
+/// Invocations per row of a chain over a few rows; a batch gets 64.
+pub const MLP_FORWARD_WIDE_WG: u32 = 256;
+
+/// Invocations per row (the workgroup) of `linear/mlp_forward` over `rows`
+/// rows. The chain's layers depend on each other, so a row stays in one
+/// workgroup; what varies is how many invocations share its outputs. A
+/// batch (VDFP's 64 rows) fills 64 workgroups of 64, plenty for a GPU's
+/// cores; a policy's act (one row) or an evaluation's states (up to 10)
+/// would leave most of a GPU idle with 64, and each invocation of the
+/// actor's 400-to-300 layer would do 5 outputs of 400 multiply-adds where
+/// 256 invocations do 2.
+pub fn mlp_forward_workgroup(rows: usize) -> u32 {
+    if rows <= MLP_FORWARD_WIDE_ROWS { MLP_FORWARD_WIDE_WG } else { 64 }
 }
 
 /// Two dense layers with identity activation and their pairwise product
