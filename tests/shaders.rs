@@ -277,3 +277,68 @@ fn every_algorithm_fits_the_minimum_device() {
         assert!(actions.iter().all(|a| a.is_finite()), "{algo}: {actions:?}");
     }
 }
+
+/// No kernel's result relies on what an access out of bounds does: every
+/// algorithm's steps (quick config, paper-sized networks), unfused, on a
+/// lavapipe context whose kernels clamp every buffer index into range (as
+/// Metal and DX12 do; `GpuContext::clamping_out_of_bounds`), give the CPU
+/// twins' actions and metrics, as the default context (reads out of bounds
+/// zero, writes skipped) does in `tests/counts.rs`. Unfused, so every
+/// kernel but the fused ones: lavapipe takes minutes to compile a fused
+/// kernel that comes in as SPIR-V.
+#[test]
+fn no_kernel_relies_on_out_of_bounds_reads_being_zero() {
+    use std::sync::Arc;
+    use vdfp_gpu::gpu::{DeviceChoice, GpuContext};
+    use vdfp_gpu::nn::executor::Executor;
+    use vdfp_gpu::nn::gpu_executor::GpuExecutor;
+    let clamping = GpuContext::clamping_out_of_bounds(DeviceChoice::CpuAdapter).expect("lavapipe");
+    assert!(clamping.clamps_indices);
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/quick.toml")).unwrap();
+    for algo in ["vdfp", "ddpg", "ddsr", "td3", "sac", "ppo", "a2c"] {
+        let config =
+            vdfp_gpu::config::RunConfig::load(Some(("quick.toml", &text)), &[format!("algo=\"{algo}\"")]).unwrap();
+        let (kind, params) = config.task().unwrap();
+        let obs_dim = vdfp_gpu::env::Task::new(kind, params, 0).unwrap().obs_dim();
+        let obs: Vec<f32> = (0..obs_dim).map(|i| 0.1 * i as f32 - 0.2).collect();
+        let run = |device: Option<bool>| {
+            let mut agent = match device {
+                None => vdfp_gpu::agents::agent(&config, DeviceChoice::Cpu).unwrap(),
+                Some(fuse) => {
+                    let make = |g: &vdfp_gpu::nn::graph::Graph| -> vdfp_gpu::Result<Box<dyn Executor>> {
+                        Ok(Box::new(GpuExecutor::new(Arc::clone(&clamping), g)?))
+                    };
+                    let mut agent = vdfp_gpu::agents::agent_from(&config, &make).unwrap();
+                    agent.executor().set_fusion(fuse);
+                    agent.executor().set_level_passes(fuse);
+                    agent
+                }
+            };
+            let start = agent.prefill_for_benchmark().unwrap();
+            for step in start..start + 5 {
+                agent.policy(&obs).unwrap();
+                agent.updates(step).unwrap();
+            }
+            let metrics: Vec<f64> =
+                agent.read_metrics(start + 5).unwrap().iter().map(|(_, m)| m.unwrap_or(0.0)).collect();
+            let actions = agent.policy_rows(&obs.repeat(3), 3).unwrap();
+            (metrics, actions)
+        };
+        let (want_metrics, want_actions) = run(None);
+        for fuse in [false] {
+            let (metrics, actions) = run(Some(fuse));
+            for (w, g) in want_actions.iter().zip(&actions) {
+                assert!(
+                    (w - g).abs() <= 1e-4,
+                    "{algo} (fused: {fuse}): action {g} with clamped indices, {w} on the twins"
+                );
+            }
+            for (w, g) in want_metrics.iter().zip(&metrics) {
+                assert!(
+                    (w - g).abs() <= 1e-3 * w.abs().max(1.0),
+                    "{algo} (fused: {fuse}): metric {g}, {w} on the twins"
+                );
+            }
+        }
+    }
+}

@@ -198,9 +198,12 @@ pub struct GpuContext {
     /// Mappable buffers that readbacks copy into, reused across reads
     /// instead of one created per read (see `tensor.rs`).
     pub(crate) staging: std::sync::Mutex<Vec<wgpu::Buffer>>,
-    /// Nanoseconds the host has spent recording and submitting work
-    /// ([`host_recording`](Self::host_recording)).
+    /// Nanoseconds the host has spent recording work
+    /// ([`recording`](Self::recording)).
     host_recording_ns: std::sync::atomic::AtomicU64,
+    /// Kernels clamp every index into range instead of wgpu's reading zero
+    /// out of bounds ([`clamping_out_of_bounds`](Self::clamping_out_of_bounds)).
+    pub clamps_indices: bool,
 }
 
 impl GpuContext {
@@ -208,6 +211,18 @@ impl GpuContext {
     /// resolves to the native CPU twins (they need no context).
     pub fn new(choice: DeviceChoice) -> Result<Arc<GpuContext>> {
         Self::with_limits(choice, |_| {})
+    }
+
+    /// [`new`](Self::new), with every kernel compiled to clamp its buffer
+    /// indices into range (`shader::spirv_clamped`), as Metal and DX12 treat
+    /// accesses out of bounds, where wgpu's Vulkan path reads zero and skips
+    /// the write: the same results as a default context show that no
+    /// kernel relies on either.
+    pub fn clamping_out_of_bounds(choice: DeviceChoice) -> Result<Arc<GpuContext>> {
+        let ctx = Self::with_limits(choice, |_| {})?;
+        let mut ctx = Arc::into_inner(ctx).expect("a context no one else holds yet");
+        ctx.clamps_indices = true;
+        Ok(Arc::new(ctx))
     }
 
     /// [`new`](Self::new), with the device's limits lowered by `lower` from
@@ -251,6 +266,7 @@ impl GpuContext {
             limits,
             staging: Default::default(),
             host_recording_ns: Default::default(),
+            clamps_indices: false,
         }))
     }
 

@@ -261,11 +261,13 @@ impl Gpu {
             })
             .collect();
         let device = &self.ctx.device;
+        let clamped = if self.ctx.clamps_indices { Some(shader::spirv_clamped(name, &wgsl)?) } else { None };
         let kernel = self.ctx.scoped(&format!("compiling kernel {name}"), || {
-            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(name),
-                source: wgpu::ShaderSource::Wgsl(wgsl.as_str().into()),
-            });
+            let source = match &clamped {
+                Some(words) => wgpu::ShaderSource::SpirV(words.as_slice().into()),
+                None => wgpu::ShaderSource::Wgsl(wgsl.as_str().into()),
+            };
+            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(name), source });
             let layout = device
                 .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(name), entries: &entries });
             let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {

@@ -462,6 +462,31 @@ pub fn reflect(name: &str, wgsl: &str) -> Result<Reflection> {
     })
 }
 
+/// `wgsl` (a composed kernel) as SPIR-V whose every index into a storage
+/// or uniform buffer is clamped into range, as Metal and DX12 treat reads out of
+/// bounds, where wgpu's Vulkan path reads zero and skips the write: a
+/// context that clamps (`GpuContext::clamping_out_of_bounds`) runs this, to
+/// show that no kernel's result relies on out-of-bounds reads being zero.
+pub fn spirv_clamped(name: &str, wgsl: &str) -> Result<Vec<u32>> {
+    use naga::back::spv;
+    use naga::proc::{BoundsCheckPolicies, BoundsCheckPolicy};
+    let fail = |message: String| Error::Shader { name: name.into(), message };
+    let module = naga::front::wgsl::parse_str(wgsl).map_err(|e| fail(e.emit_to_string(wgsl)))?;
+    let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
+        .validate(&module)
+        .map_err(|e| fail(format!("validation failed: {}", e.emit_to_string(wgsl))))?;
+    // Buffers as Metal and DX12 bound them; arrays in workgroup and
+    // function memory keep wgpu's checks (reads of zero, writes skipped).
+    let policies = BoundsCheckPolicies {
+        buffer: BoundsCheckPolicy::Restrict,
+        index: BoundsCheckPolicy::ReadZeroSkipWrite,
+        ..Default::default()
+    };
+    let options = spv::Options { bounds_check_policies: policies, ..Default::default() };
+    let pipeline = spv::PipelineOptions { shader_stage: naga::ShaderStage::Compute, entry_point: "main".into() };
+    spv::write_vec(&module, &info, &options, Some(&pipeline)).map_err(|e| fail(format!("SPIR-V: {e}")))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
