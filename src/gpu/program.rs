@@ -115,30 +115,34 @@ impl DispatchList {
     /// its result recorded together, ahead of the step that needs them.
     pub fn record_with(&self, device: &wgpu::Device, readback: Option<&Readback>) -> Vec<wgpu::CommandBuffer> {
         let groups: Vec<&[Dispatch]> = self.command_buffers().collect();
-        let mut buffers = Vec::with_capacity(groups.len().max(1));
-        let last = groups.len().saturating_sub(1);
-        for i in 0..groups.len().max(1) {
-            let mut encoder = device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("level") });
-            if let Some(dispatches) = groups.get(i) {
-                let mut pass = encoder
-                    .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("level"), timestamp_writes: None });
-                for d in *dispatches {
-                    pass.set_pipeline(&d.kernel.pipeline);
-                    pass.set_bind_group(0, &d.bind_group, &[]);
-                    pass.dispatch_workgroups(d.workgroups[0], d.workgroups[1], d.workgroups[2]);
-                }
-            }
-            if i == last
-                && let Some(r) = readback
-            {
-                encoder.copy_buffer_to_buffer(&r.src.buffer, r.src.offset, &r.staging, 0, r.src.bytes());
-            } else if groups.is_empty() {
-                // Nothing to record: an empty list records no command buffer.
-                return Vec::new();
-            }
-            buffers.push(encoder.finish());
+        if groups.is_empty() && readback.is_none() {
+            return Vec::new();
         }
-        buffers
+        // An empty list with a readback records the copy alone.
+        let count = groups.len().max(1);
+        (0..count)
+            .map(|i| {
+                let mut encoder =
+                    device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("level") });
+                if let Some(dispatches) = groups.get(i) {
+                    let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                        label: Some("level"),
+                        timestamp_writes: None,
+                    });
+                    for d in *dispatches {
+                        pass.set_pipeline(&d.kernel.pipeline);
+                        pass.set_bind_group(0, &d.bind_group, &[]);
+                        pass.dispatch_workgroups(d.workgroups[0], d.workgroups[1], d.workgroups[2]);
+                    }
+                }
+                if i + 1 == count
+                    && let Some(r) = readback
+                {
+                    encoder.copy_buffer_to_buffer(&r.src.buffer, r.src.offset, &r.staging, 0, r.src.bytes());
+                }
+                encoder.finish()
+            })
+            .collect()
     }
 
     /// How many command buffers [`record`](Self::record) makes.

@@ -206,27 +206,16 @@ impl GpuContext {
             self.return_staging(staging);
             return Ok(ts.iter().map(|_| Vec::new()).collect());
         }
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.slice(..total).map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.wait()?;
-        rx.recv()
-            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?
-            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
-        let view = staging
-            .slice(..total)
-            .get_mapped_range()
-            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
-        let mut out = Vec::with_capacity(ts.len());
-        let mut at = 0usize;
-        for t in ts {
-            let n = t.bytes() as usize;
-            out.push(view[at..at + n].to_vec());
-            at += n;
-        }
-        drop(view);
-        staging.unmap();
+        let out = self.wait_and_read(&staging, total, &what, |view| {
+            let mut out = Vec::with_capacity(ts.len());
+            let mut at = 0usize;
+            for t in ts {
+                let n = t.bytes() as usize;
+                out.push(view[at..at + n].to_vec());
+                at += n;
+            }
+            out
+        })?;
         self.return_staging(staging);
         Ok(out)
     }
@@ -241,24 +230,32 @@ impl GpuContext {
         submitted: impl FnOnce(),
     ) -> Result<Vec<u8>> {
         let what = || format!("a tensor of {} elements", readback.src.len);
-        let bytes = readback.src.bytes();
         self.queue.submit(buffers);
         submitted();
+        self.wait_and_read(&readback.staging, readback.src.bytes(), &what, |view| view.to_vec())
+    }
+
+    /// Maps the first `bytes` of `staging` (copied into by work already
+    /// submitted), waits for the GPU, hands them to `read` and unmaps; a
+    /// failure names `what` was read.
+    fn wait_and_read<T>(
+        &self,
+        staging: &wgpu::Buffer,
+        bytes: u64,
+        what: &dyn Fn() -> String,
+        read: impl FnOnce(&[u8]) -> T,
+    ) -> Result<T> {
+        let fail = |e: &dyn std::fmt::Display| Error::Readback { what: what(), message: e.to_string() };
         let (tx, rx) = std::sync::mpsc::channel();
-        readback.staging.slice(..bytes).map_async(wgpu::MapMode::Read, move |r| {
+        staging.slice(..bytes).map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
         self.wait()?;
-        rx.recv()
-            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?
-            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?;
-        let out = readback
-            .staging
-            .slice(..bytes)
-            .get_mapped_range()
-            .map_err(|e| Error::Readback { what: what(), message: e.to_string() })?
-            .to_vec();
-        readback.staging.unmap();
+        rx.recv().map_err(|e| fail(&e))?.map_err(|e| fail(&e))?;
+        let view = staging.slice(..bytes).get_mapped_range().map_err(|e| fail(&e))?;
+        let out = read(&view);
+        drop(view);
+        staging.unmap();
         Ok(out)
     }
 
